@@ -1,0 +1,76 @@
+//! Costs ℓ(x, u) with analytic first and second derivatives (DESIGN.md §5).
+//!
+//! A [`Cost`] evaluates one time step; `final_step` selects the terms of the last state x_T
+//! (the paper's 1-based T; index T − 1 of a trajectory), where the final-step multiplier or the
+//! final-only terms apply. Costs are positive (lower is better); the paper's tables print their
+//! negation, which the reports show beside ours.
+
+pub mod derivatives;
+pub mod expansion;
+pub mod pendulum;
+
+#[cfg(test)]
+mod fd_check;
+
+pub use derivatives::CostDerivatives;
+pub use pendulum::{PendulumCost, PendulumCostParams};
+
+/// One step's cost and its derivatives in x and u.
+pub trait Cost: Send + Sync {
+    /// (dX, dU) this cost expects.
+    fn dims(&self) -> (usize, usize);
+
+    /// ℓ(x, u) at one step.
+    fn value(&self, x: &[f64], u: &[f64], final_step: bool) -> f64;
+
+    /// ℓ and its derivatives ℓx, ℓu, ℓxx, ℓuu, ℓux at one step, written into `out`.
+    fn derivatives(&self, x: &[f64], u: &[f64], final_step: bool, out: &mut CostDerivatives);
+
+    /// The total cost of a trajectory: `xs` (T × dX) and `us` (T × dU), row-major.
+    fn trajectory_cost(&self, xs: &[f64], us: &[f64]) -> f64 {
+        let (dx, du) = self.dims();
+        let t = xs.len() / dx;
+        (0..t)
+            .map(|s| {
+                self.value(
+                    &xs[s * dx..(s + 1) * dx],
+                    &us[s * du..(s + 1) * du],
+                    s + 1 == t,
+                )
+            })
+            .sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fd_check::max_derivative_error;
+    use super::*;
+    use crate::rng::Rng;
+
+    #[test]
+    fn pendulum_derivatives_match_finite_differences() {
+        let cost = PendulumCost::new(PendulumCostParams::default());
+        let mut r = Rng::new(3);
+        for _ in 0..50 {
+            let x = [r.uniform_in(-7.0, 7.0), r.uniform_in(-8.0, 8.0)];
+            let u = [r.uniform_in(-3.0, 3.0)];
+            for final_step in [false, true] {
+                let e = max_derivative_error(&cost, &x, &u, final_step);
+                assert!(e < 1e-6, "error {e} at {x:?} {u:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn pendulum_value_by_hand() {
+        let cost = PendulumCost::new(PendulumCostParams::default());
+        // ½·1e-3·4 + ½(1·0.25 + 0.1·4) = 0.002 + 0.325
+        assert!((cost.value(&[0.5, 2.0], &[2.0], false) - 0.327).abs() < 1e-15);
+        // final: ½·1e-3·4 + 1000·0.325
+        assert!((cost.value(&[0.5, 2.0], &[2.0], true) - 325.002).abs() < 1e-9);
+        let xs = [0.5, 2.0, 0.5, 2.0];
+        let us = [2.0, 2.0];
+        assert!((cost.trajectory_cost(&xs, &us) - 325.329).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,17 @@
+//! The library every smtgps process links.
+//!
+//! - [`config`]: the experiment configuration files (TOML), validated with errors that name the
+//!   key and the file.
+//! - [`cost`]: the costs of eq. 18 (pendulum) and eq. 19 (peg), with analytic derivatives, and
+//!   their per-step quadratic expansion consumed by the LQR.
+//! - [`shape`], [`controller`], [`dynamics`], [`lqr`]: the trajectory-centric core (DESIGN.md §4),
+//!   laid out as flat row-major `f64` arrays so they can cross process boundaries as slices.
+//! - [`rng`]: the seeded random streams every rollout draws from.
+
+pub mod config;
+pub mod controller;
+pub mod cost;
+pub mod dynamics;
+pub mod lqr;
+pub mod rng;
+pub mod shape;

@@ -1,0 +1,210 @@
+//! Analytic forward kinematics of the arm in f64, written from the joint axes and link offsets
+//! alone (no rapier), so that tests can check it against the simulator's body poses.
+//!
+//! Frames: link i (i = 0..7, joint i moves it) has its origin at joint i and its rotation
+//! `R_i = R_{i-1} · Rot(a_i, q_i)`, where `a_i` is the joint's axis in the parent frame
+//! ([`JOINT_AXES`]: pan z, lift y, upper-arm roll x, elbow flex y, forearm roll x, wrist flex y,
+//! wrist roll x); at q = 0 every link frame is aligned with the world. Joint i's origin is
+//! `o_i = o_{i-1} + R_{i-1} · d_i` with the offsets of [`joint_offsets`]. The peg's centre (the
+//! tool point) is `o_6 + R_6 · (tool_length, 0, 0)` and the peg runs along `R_6`'s z axis;
+//! end-effector point 0 is its bottom end (local z = -peg_length/2), point 1 its top end.
+
+use super::params::{NUM_JOINTS, PegParams};
+
+/// 3-vector.
+pub type Vec3 = [f64; 3];
+/// Row-major 3 × 3 matrix.
+pub type Mat3 = [[f64; 3]; 3];
+
+/// Joint axes in the parent link's frame (also in the link's own frame).
+pub const JOINT_AXES: [Vec3; NUM_JOINTS] = [
+    [0.0, 0.0, 1.0],
+    [0.0, 1.0, 0.0],
+    [1.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0],
+    [1.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0],
+    [1.0, 0.0, 0.0],
+];
+
+/// Offset of joint i's origin in the frame of link i-1 (joint 0's offset is relative to the
+/// base position).
+pub fn joint_offsets(p: &PegParams) -> [Vec3; NUM_JOINTS] {
+    [
+        [0.0, 0.0, 0.0],
+        [p.shoulder_offset, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+        [p.upper_arm_length, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+        [p.forearm_length, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+    ]
+}
+
+/// World position of the arm base (the shoulder-pan joint) for condition offset `base`.
+pub fn base_world(p: &PegParams, base: [f64; 2]) -> Vec3 {
+    [
+        p.base_position[0] + base[0],
+        p.base_position[1] + base[1],
+        p.base_position[2],
+    ]
+}
+
+/// Poses of every link frame in world coordinates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkFrames {
+    /// Origin of link i (the position of joint i).
+    pub origins: [Vec3; NUM_JOINTS],
+    /// Rotation of link i (columns are the link's x, y, z axes in world coordinates).
+    pub rotations: [Mat3; NUM_JOINTS],
+    /// World direction of joint i's axis.
+    pub axes: [Vec3; NUM_JOINTS],
+    /// World position of the peg's centre (the tool point).
+    pub tool: Vec3,
+}
+
+/// The two end-effector points (peg bottom, peg top), stacked, with derivatives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EePoints {
+    /// `[p0x, p0y, p0z, p1x, p1y, p1z]` in world coordinates.
+    pub points: [f64; 6],
+    /// `jac[i][j] = ∂ points[i] / ∂ q_j`.
+    pub jac: [[f64; NUM_JOINTS]; 6],
+    /// `hess[i][j][k] = ∂² points[i] / ∂q_j ∂q_k` (symmetric in j, k).
+    pub hess: [[[f64; NUM_JOINTS]; NUM_JOINTS]; 6],
+}
+
+fn add(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn scale(a: Vec3, s: f64) -> Vec3 {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+
+fn cross(a: Vec3, b: Vec3) -> Vec3 {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn mat_vec(m: &Mat3, v: Vec3) -> Vec3 {
+    [
+        m[0][0] * v[0] + m[0][1] * v[1] + m[0][2] * v[2],
+        m[1][0] * v[0] + m[1][1] * v[1] + m[1][2] * v[2],
+        m[2][0] * v[0] + m[2][1] * v[1] + m[2][2] * v[2],
+    ]
+}
+
+fn mat_mul(a: &Mat3, b: &Mat3) -> Mat3 {
+    let mut out = [[0.0; 3]; 3];
+    for (i, row) in out.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
+        }
+    }
+    out
+}
+
+/// Rotation by `angle` about the unit vector `axis` (Rodrigues' formula).
+pub fn axis_angle(axis: Vec3, angle: f64) -> Mat3 {
+    let [x, y, z] = axis;
+    let (s, c) = angle.sin_cos();
+    let t = 1.0 - c;
+    [
+        [c + x * x * t, x * y * t - z * s, x * z * t + y * s],
+        [y * x * t + z * s, c + y * y * t, y * z * t - x * s],
+        [z * x * t - y * s, z * y * t + x * s, c + z * z * t],
+    ]
+}
+
+/// World poses of all link frames, the joint axes and the tool point at joint angles `q`.
+pub fn link_frames(params: &PegParams, base: [f64; 2], q: &[f64; NUM_JOINTS]) -> LinkFrames {
+    let offsets = joint_offsets(params);
+    let mut rot: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let mut origin = base_world(params, base);
+    let mut frames = LinkFrames {
+        origins: [[0.0; 3]; NUM_JOINTS],
+        rotations: [rot; NUM_JOINTS],
+        axes: [[0.0; 3]; NUM_JOINTS],
+        tool: [0.0; 3],
+    };
+    for i in 0..NUM_JOINTS {
+        origin = add(origin, mat_vec(&rot, offsets[i]));
+        frames.axes[i] = mat_vec(&rot, JOINT_AXES[i]);
+        rot = mat_mul(&rot, &axis_angle(JOINT_AXES[i], q[i]));
+        frames.origins[i] = origin;
+        frames.rotations[i] = rot;
+    }
+    frames.tool = add(origin, mat_vec(&rot, [params.tool_length, 0.0, 0.0]));
+    frames
+}
+
+/// The two peg end points from the link frames: `[bottom, top]`.
+pub fn peg_ends(params: &PegParams, frames: &LinkFrames) -> [Vec3; 2] {
+    let r = &frames.rotations[NUM_JOINTS - 1];
+    let z = [r[0][2], r[1][2], r[2][2]];
+    let h = 0.5 * params.peg_length;
+    [sub(frames.tool, scale(z, h)), add(frames.tool, scale(z, h))]
+}
+
+/// Points and Jacobian only (what the environment needs every step).
+pub(crate) fn points_and_jacobian(
+    params: &PegParams,
+    base: [f64; 2],
+    q: &[f64; NUM_JOINTS],
+) -> ([f64; 6], [[f64; NUM_JOINTS]; 6]) {
+    let frames = link_frames(params, base, q);
+    let ends = peg_ends(params, &frames);
+    let mut points = [0.0; 6];
+    let mut jac = [[0.0; NUM_JOINTS]; 6];
+    for (m, p) in ends.iter().enumerate() {
+        points[3 * m..3 * m + 3].copy_from_slice(p);
+        for j in 0..NUM_JOINTS {
+            let col = cross(frames.axes[j], sub(*p, frames.origins[j]));
+            for c in 0..3 {
+                jac[3 * m + c][j] = col[c];
+            }
+        }
+    }
+    (points, jac)
+}
+
+/// Forward kinematics of the two end-effector points for joint angles `q` and condition base
+/// offset `base`, with the Jacobian and the Hessian.
+///
+/// For a revolute chain `∂p/∂q_j = a_j × (p − o_j)` and, for j ≤ k,
+/// `∂²p/∂q_j∂q_k = a_j × (a_k × (p − o_k))` (axes `a`, joint origins `o`, world frame).
+pub fn ee_points(params: &PegParams, base: [f64; 2], q: &[f64; NUM_JOINTS]) -> EePoints {
+    let frames = link_frames(params, base, q);
+    let ends = peg_ends(params, &frames);
+    let mut out = EePoints {
+        points: [0.0; 6],
+        jac: [[0.0; NUM_JOINTS]; 6],
+        hess: [[[0.0; NUM_JOINTS]; NUM_JOINTS]; 6],
+    };
+    for (m, p) in ends.iter().enumerate() {
+        out.points[3 * m..3 * m + 3].copy_from_slice(p);
+        for k in 0..NUM_JOINTS {
+            let lever = sub(*p, frames.origins[k]);
+            let col = cross(frames.axes[k], lever);
+            for c in 0..3 {
+                out.jac[3 * m + c][k] = col[c];
+            }
+            for j in 0..=k {
+                let h = cross(frames.axes[j], col);
+                for c in 0..3 {
+                    out.hess[3 * m + c][j][k] = h[c];
+                    out.hess[3 * m + c][k][j] = h[c];
+                }
+            }
+        }
+    }
+    out
+}

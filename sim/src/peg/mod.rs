@@ -1,0 +1,1 @@
+//! The 7-DOF peg-insertion arm (being built).
