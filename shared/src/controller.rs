@@ -48,4 +48,42 @@ impl LinearGaussianController {
             inv_covar: inv,
         }
     }
+
+    /// u = K_t x + k_t + chol(C_t)ᵀ ξ, written into `u` (dU); the mean action where `xi` is None.
+    pub fn action(&self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
+        let (dx, du) = (self.shape.dx, self.shape.du);
+        let gain = &self.gain[t * du * dx..(t + 1) * du * dx];
+        let bias = &self.bias[t * du..(t + 1) * du];
+        for i in 0..du {
+            let row = &gain[i * dx..(i + 1) * dx];
+            u[i] = bias[i] + row.iter().zip(x).map(|(g, xj)| g * xj).sum::<f64>();
+        }
+        if let Some(xi) = xi {
+            // (cholᵀ ξ)_i = Σ_j chol[j][i] ξ_j, chol upper triangular (j ≤ i).
+            let chol = &self.chol_covar[t * du * du..(t + 1) * du * du];
+            for i in 0..du {
+                u[i] += (0..=i).map(|j| chol[j * du + i] * xi[j]).sum::<f64>();
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn action_is_affine_plus_upper_cholesky_noise() {
+        let shape = Shape::new(1, 2, 2);
+        let mut c = LinearGaussianController::zero(shape, 1.0);
+        c.gain = vec![1.0, 2.0, 3.0, 4.0];
+        c.bias = vec![0.5, -0.5];
+        // C = cholᵀ chol with chol = [[2, 1], [0, 3]]: cholᵀ ξ = [2 ξ0, ξ0 + 3 ξ1].
+        c.chol_covar = vec![2.0, 1.0, 0.0, 3.0];
+        let mut u = [0.0; 2];
+        c.action(0, &[1.0, 1.0], None, &mut u);
+        assert_eq!(u, [3.5, 6.5]);
+        c.action(0, &[1.0, 1.0], Some(&[1.0, 2.0]), &mut u);
+        assert_eq!(u, [5.5, 13.5]);
+    }
 }

@@ -6,12 +6,16 @@
 //!   their per-step quadratic expansion consumed by the LQR.
 //! - [`shape`], [`controller`], [`dynamics`], [`lqr`]: the trajectory-centric core (DESIGN.md §4),
 //!   laid out as flat row-major `f64` arrays so they can cross process boundaries as slices.
+//! - [`trajectory`]: trajectories and rollouts of a controller in an environment.
+//! - [`experiment`]: an experiment's environment, cost and initial controller from its config.
 //! - [`rng`]: the seeded random streams every rollout draws from.
 
 pub mod config;
 pub mod controller;
 pub mod cost;
 pub mod dynamics;
+pub mod experiment;
 pub mod lqr;
 pub mod rng;
 pub mod shape;
+pub mod trajectory;

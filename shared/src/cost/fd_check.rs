@@ -8,7 +8,7 @@ use super::{Cost, CostDerivatives};
 pub fn max_derivative_error(cost: &dyn Cost, x: &[f64], u: &[f64], final_step: bool) -> f64 {
     let (dx, du) = cost.dims();
     let n = dx + du;
-    let h = 1e-6;
+    let h = 1e-5;
     let mut d = CostDerivatives::new(dx, du);
     cost.derivatives(x, u, final_step, &mut d);
     let mut worst: f64 = (d.l - cost.value(x, u, final_step)).abs() / d.l.abs().max(1.0);

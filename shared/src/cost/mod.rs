@@ -7,12 +7,14 @@
 
 pub mod derivatives;
 pub mod expansion;
+pub mod peg;
 pub mod pendulum;
 
 #[cfg(test)]
 mod fd_check;
 
 pub use derivatives::CostDerivatives;
+pub use peg::{PegCost, PegCostParams};
 pub use pendulum::{PendulumCost, PendulumCostParams};
 
 /// One step's cost and its derivatives in x and u.
@@ -60,6 +62,40 @@ mod tests {
                 assert!(e < 1e-6, "error {e} at {x:?} {u:?}");
             }
         }
+    }
+
+    #[test]
+    fn peg_derivatives_match_finite_differences() {
+        let env = smtgps_sim::peg::PegParams::default();
+        let mut r = Rng::new(11);
+        for k in 0..20 {
+            let base = [r.uniform_in(-0.12, 0.12), r.uniform_in(-0.12, 0.12)];
+            let cost = PegCost::new(PegCostParams::default(), env.clone(), base);
+            let mut x = vec![0.0; 26];
+            for (i, v) in x.iter_mut().take(14).enumerate() {
+                *v = if i < 7 { env.x0_q[i] } else { 0.0 } + r.uniform_in(-0.5, 0.5);
+            }
+            let u: Vec<f64> = (0..7).map(|_| r.uniform_in(-5.0, 5.0)).collect();
+            let e = max_derivative_error(&cost, &x, &u, k % 2 == 0);
+            assert!(e < 1e-5, "error {e} at {x:?}");
+        }
+    }
+
+    #[test]
+    fn peg_cost_is_minimal_at_the_target() {
+        // l12 of a zero offset is l1·√α per term: with the final term, 0.1√α + 10·1·√α.
+        let p = PegCostParams::default();
+        let z = [0.0; 6];
+        let v = l12_value_for_test(&z, &p);
+        assert!((v - (p.l1 + p.final_multiplier * p.final_l1) * p.alpha.sqrt()).abs() < 1e-15);
+        let z1 = [0.01, 0.0, 0.0, 0.0, 0.0, 0.0];
+        assert!(l12_value_for_test(&z1, &p) > v);
+    }
+
+    fn l12_value_for_test(z: &[f64; 6], p: &PegCostParams) -> f64 {
+        peg::l12_for_test(z, &p.point_weights, p.l1, p.l2, p.alpha)
+            + p.final_multiplier
+                * peg::l12_for_test(z, &p.point_weights, p.final_l1, p.final_l2, p.alpha)
     }
 
     #[test]

@@ -1,0 +1,142 @@
+//! Building an experiment's environment and cost from its config.
+
+use thiserror::Error;
+
+use crate::config::Config;
+use crate::controller::LinearGaussianController;
+use crate::cost::{Cost, PegCost, PendulumCost};
+use crate::shape::Shape;
+use crate::trajectory::{RolloutError, Trajectory, rollout};
+use smtgps_sim::env::Environment;
+use smtgps_sim::params::ParamError;
+use smtgps_sim::peg::PegArm;
+use smtgps_sim::pendulum::Pendulum;
+
+/// An environment could not be built, or a rollout failed.
+#[derive(Debug, Error)]
+pub enum ExperimentError {
+    /// The environment rejected its parameters.
+    #[error("environment parameters: {0}")]
+    Params(#[from] ParamError),
+    /// A rollout failed.
+    #[error(transparent)]
+    Rollout(#[from] RolloutError),
+    /// A condition index is out of range.
+    #[error("condition {index} does not exist (the config has {count})")]
+    Condition {
+        /// Requested index.
+        index: usize,
+        /// How many there are.
+        count: usize,
+    },
+}
+
+/// A new environment for the experiment.
+pub fn make_env(config: &Config) -> Result<Box<dyn Environment>, ExperimentError> {
+    Ok(match config {
+        Config::Pendulum(c) => Box::new(Pendulum::new(c.env.clone())?),
+        Config::Peg(c) => Box::new(PegArm::new(c.env.clone())?),
+    })
+}
+
+/// The cost of the experiment at `condition` (the arm's cost depends on its base offset).
+pub fn make_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
+    match config {
+        Config::Pendulum(c) => Box::new(PendulumCost::new(c.cost.clone())),
+        Config::Peg(c) => {
+            let base = [
+                condition.first().copied().unwrap_or(0.0),
+                condition.get(1).copied().unwrap_or(0.0),
+            ];
+            Box::new(PegCost::new(c.cost.clone(), c.env.clone(), base))
+        }
+    }
+}
+
+/// The initial local controller of the config: K = 0, k = 0, C = init_var · I.
+pub fn initial_controller(config: &Config, env: &dyn Environment) -> LinearGaussianController {
+    let d = env.dims();
+    LinearGaussianController::zero(
+        Shape::new(d.horizon, d.dx, d.du),
+        config.controller().init_var,
+    )
+}
+
+/// The outcome of one rollout on one condition.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConditionSummary {
+    /// Index into the config's conditions.
+    pub condition: usize,
+    /// The condition vector.
+    pub condition_vector: Vec<f64>,
+    /// The trajectory.
+    pub trajectory: Trajectory,
+    /// Σ ℓ.
+    pub total_cost: f64,
+    /// Distance to the goal at the final state (|θ| wrapped, or metres).
+    pub goal_error: f64,
+    /// Whether the final state succeeds.
+    pub success: bool,
+}
+
+/// Rolls the mean of `controller` out from condition `index` and summarises it.
+pub fn summarise_mean_rollout(
+    config: &Config,
+    env: &mut dyn Environment,
+    controller: &LinearGaussianController,
+    index: usize,
+) -> Result<ConditionSummary, ExperimentError> {
+    let conditions = config.conditions();
+    let cond = conditions.get(index).ok_or(ExperimentError::Condition {
+        index,
+        count: conditions.len(),
+    })?;
+    let cost = make_cost(config, cond);
+    let trajectory = rollout(env, cond, controller, None, cost.as_ref())?;
+    let xf = trajectory.final_state();
+    Ok(ConditionSummary {
+        condition: index,
+        condition_vector: cond.clone(),
+        total_cost: trajectory.total_cost(),
+        goal_error: env.goal_error(xf),
+        success: env.is_success(xf),
+        trajectory,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    #[test]
+    fn zero_torque_pendulum_falls_and_never_succeeds() {
+        let config =
+            Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"))
+                .expect("shipped config");
+        let mut env = make_env(&config).unwrap();
+        let ctrl = initial_controller(&config, env.as_ref());
+        for i in 0..4 {
+            let s = summarise_mean_rollout(&config, env.as_mut(), &ctrl, i).unwrap();
+            assert!(!s.success, "a zero-torque pendulum cannot stand up: {s:?}");
+            // The action cost is zero, so the total is Σ_t ½ (θ² + 0.1 θ̇²) with ×1000 at T.
+            let cost = PendulumCost::new(match &config {
+                Config::Pendulum(c) => c.cost.clone(),
+                _ => unreachable!(),
+            });
+            let by_hand: f64 = (0..100)
+                .map(|t| {
+                    let x = s.trajectory.x(t);
+                    let m = if t == 99 { 1000.0 } else { 1.0 };
+                    m * 0.5 * (x[0] * x[0] + 0.1 * x[1] * x[1])
+                })
+                .sum();
+            assert!(
+                (s.total_cost - by_hand).abs() < 1e-9 * by_hand,
+                "{}",
+                cost.params.w_u
+            );
+            assert!(s.trajectory.us.iter().all(|&u| u == 0.0));
+        }
+    }
+}
