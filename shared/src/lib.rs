@@ -8,6 +8,7 @@
 //!   laid out as flat row-major `f64` arrays so they can cross process boundaries as slices.
 //! - [`trajectory`]: trajectories and rollouts of a controller in an environment.
 //! - [`experiment`]: an experiment's environment, cost and initial controller from its config.
+//! - [`noise`]: the smoothed exploration noise of a rollout.
 //! - [`rng`]: the seeded random streams every rollout draws from.
 
 pub mod config;
@@ -16,6 +17,7 @@ pub mod cost;
 pub mod dynamics;
 pub mod experiment;
 pub mod lqr;
+pub mod noise;
 pub mod rng;
 pub mod shape;
 pub mod trajectory;
