@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 use crate::cost::PendulumCostParams;
-use smtgps_sim::params::{ParamError, positive};
+use crate::ilqr::{DynamicsConfig, IlqrConfig};
+use smtgps_sim::params::{ParamError, non_negative, positive};
 use smtgps_sim::peg::PegParams;
 use smtgps_sim::pendulum::PendulumParams;
 
@@ -115,17 +116,57 @@ impl RunConfig {
     }
 }
 
-/// `[controller]`: the initial local controller.
+/// `[controller]`: the initial local controller, by `kind`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ControllerConfig {
-    /// Variance of the initial controller's Gaussian noise (C = init_var · I).
-    pub init_var: f64,
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum ControllerConfig {
+    /// K = 0, k = 0, C = init_var · I.
+    Zero {
+        /// Variance of the controller's noise.
+        init_var: f64,
+    },
+    /// [GPS] `init_lqr`: the LQR holding x0 under guessed dynamics q' = q + dt q̇ + dt² G u.
+    GuessedDynamics {
+        /// Variance scale of the controller.
+        init_var: f64,
+        /// Per-joint gains G (one per action dimension).
+        gains: Vec<f64>,
+        /// Stiffness on the joint angles.
+        stiffness: f64,
+        /// Relative stiffness on the joint velocities.
+        stiffness_vel: f64,
+        /// Multiplier of the cost at the last step.
+        final_weight: f64,
+    },
 }
 
 impl ControllerConfig {
-    fn validate(&self) -> Result<(), ParamError> {
-        positive("init_var", self.init_var)
+    fn validate(&self, du: usize) -> Result<(), ParamError> {
+        match self {
+            ControllerConfig::Zero { init_var } => positive("init_var", *init_var),
+            ControllerConfig::GuessedDynamics {
+                init_var,
+                gains,
+                stiffness,
+                stiffness_vel,
+                final_weight,
+            } => {
+                positive("init_var", *init_var)?;
+                if gains.len() != du {
+                    return Err(ParamError::new(
+                        "gains",
+                        format!("{} entries", gains.len()),
+                        format!("needs one gain per action dimension (dU = {du})"),
+                    ));
+                }
+                for (i, g) in gains.iter().enumerate() {
+                    positive(&format!("gains[{i}]"), *g)?;
+                }
+                positive("stiffness", *stiffness)?;
+                non_negative("stiffness_vel", *stiffness_vel)?;
+                positive("final_weight", *final_weight)
+            }
+        }
     }
 }
 
@@ -146,6 +187,10 @@ pub struct PendulumConfig {
     pub cost: PendulumCostParams,
     /// `[controller]`.
     pub controller: ControllerConfig,
+    /// `[ilqr]`.
+    pub ilqr: IlqrConfig,
+    /// `[dynamics]`.
+    pub dynamics: DynamicsConfig,
 }
 
 /// A peg-insertion experiment (`environment = "peg"`).
@@ -162,6 +207,10 @@ pub struct PegConfig {
     pub cost: PegCostParams,
     /// `[controller]`.
     pub controller: ControllerConfig,
+    /// `[ilqr]`.
+    pub ilqr: IlqrConfig,
+    /// `[dynamics]`.
+    pub dynamics: DynamicsConfig,
 }
 
 /// A loaded, validated experiment configuration.
@@ -215,13 +264,19 @@ impl Config {
             Config::Pendulum(c) => {
                 c.env.validate().map_err(inv("env"))?;
                 c.cost.validate().map_err(inv("cost"))?;
-                c.controller.validate().map_err(inv("controller"))?;
+                c.controller.validate(1).map_err(inv("controller"))?;
+                c.ilqr.validate().map_err(inv("ilqr"))?;
+                c.dynamics.validate().map_err(inv("dynamics"))?;
                 c.run.validate(c.env.conditions.len()).map_err(inv("run"))
             }
             Config::Peg(c) => {
                 c.env.validate().map_err(inv("env"))?;
                 c.cost.validate().map_err(inv("cost"))?;
-                c.controller.validate().map_err(inv("controller"))?;
+                c.controller
+                    .validate(smtgps_sim::peg::NUM_JOINTS)
+                    .map_err(inv("controller"))?;
+                c.ilqr.validate().map_err(inv("ilqr"))?;
+                c.dynamics.validate().map_err(inv("dynamics"))?;
                 c.run.validate(c.env.conditions.len()).map_err(inv("run"))
             }
         }
@@ -240,6 +295,22 @@ impl Config {
         match self {
             Config::Pendulum(c) => &c.controller,
             Config::Peg(c) => &c.controller,
+        }
+    }
+
+    /// `[ilqr]`.
+    pub fn ilqr(&self) -> &IlqrConfig {
+        match self {
+            Config::Pendulum(c) => &c.ilqr,
+            Config::Peg(c) => &c.ilqr,
+        }
+    }
+
+    /// `[dynamics]`.
+    pub fn dynamics(&self) -> &DynamicsConfig {
+        match self {
+            Config::Pendulum(c) => &c.dynamics,
+            Config::Peg(c) => &c.dynamics,
         }
     }
 
@@ -291,6 +362,9 @@ mod tests {
         let text = PENDULUM.replace("[controller]", "[controller]\ngain = 1.0");
         let e = parse(&text).unwrap_err().to_string();
         assert!(e.contains("gain") && e.contains("configs/test.toml"), "{e}");
+        let text = PENDULUM.replace("kind = \"zero\"", "kind = \"zeros\"");
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("zeros"), "{e}");
         let text = format!("{PENDULUM}\n[extra]\nx = 1\n");
         let e = parse(&text).unwrap_err().to_string();
         assert!(e.contains("extra"), "{e}");
@@ -309,6 +383,13 @@ mod tests {
             ("dt = 0.05", "dt = -0.05", "env.dt"),
             ("w_u = 1e-3", "w_u = 0.0", "cost.w_u"),
             ("init_var = 1.0", "init_var = -1.0", "controller.init_var"),
+            ("samples = 5", "samples = 1", "ilqr.samples"),
+            ("kl_step = 1.0", "kl_step = 0.0", "ilqr.kl_step"),
+            (
+                "max_samples = 20",
+                "max_samples = 1",
+                "dynamics.max_samples",
+            ),
             (
                 "task_order = [0, 1, 2, 3]",
                 "task_order = [0, 7]",

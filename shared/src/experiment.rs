@@ -2,9 +2,11 @@
 
 use thiserror::Error;
 
-use crate::config::Config;
+use crate::config::{Config, ControllerConfig};
 use crate::controller::LinearGaussianController;
 use crate::cost::{Cost, PegCost, PendulumCost};
+use crate::ilqr::{GuessedDynamicsInit, initial_controller_guessed};
+use crate::lqr::LqrError;
 use crate::shape::Shape;
 use crate::trajectory::{RolloutError, Trajectory, rollout};
 use smtgps_sim::env::Environment;
@@ -21,6 +23,9 @@ pub enum ExperimentError {
     /// A rollout failed.
     #[error(transparent)]
     Rollout(#[from] RolloutError),
+    /// The initial controller's LQR failed.
+    #[error("initial controller: {0}")]
+    Lqr(#[from] LqrError),
     /// A condition index is out of range.
     #[error("condition {index} does not exist (the config has {count})")]
     Condition {
@@ -53,13 +58,39 @@ pub fn make_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
     }
 }
 
-/// The initial local controller of the config: K = 0, k = 0, C = init_var · I.
-pub fn initial_controller(config: &Config, env: &dyn Environment) -> LinearGaussianController {
+/// The initial local controller of the config at `condition`: K = 0, k = 0, C = init_var · I,
+/// or the [GPS] LQR on guessed dynamics that holds the condition's initial state.
+pub fn initial_controller(
+    config: &Config,
+    env: &mut dyn Environment,
+    condition: &[f64],
+) -> Result<LinearGaussianController, ExperimentError> {
     let d = env.dims();
-    LinearGaussianController::zero(
-        Shape::new(d.horizon, d.dx, d.du),
-        config.controller().init_var,
-    )
+    let shape = Shape::new(d.horizon, d.dx, d.du);
+    match config.controller() {
+        ControllerConfig::Zero { init_var } => Ok(LinearGaussianController::zero(shape, *init_var)),
+        ControllerConfig::GuessedDynamics {
+            init_var,
+            gains,
+            stiffness,
+            stiffness_vel,
+            final_weight,
+        } => {
+            env.reset(condition)
+                .map_err(|source| RolloutError::Sim { t: 0, source })?;
+            let mut x0 = vec![0.0; d.dx];
+            env.observe(&mut x0)
+                .map_err(|source| RolloutError::Sim { t: 0, source })?;
+            let init = GuessedDynamicsInit {
+                gains: gains.clone(),
+                init_var: *init_var,
+                stiffness: *stiffness,
+                stiffness_vel: *stiffness_vel,
+                final_weight: *final_weight,
+            };
+            Ok(initial_controller_guessed(shape, &x0, d.dt, &init)?)
+        }
+    }
 }
 
 /// The outcome of one rollout on one condition.
@@ -115,8 +146,9 @@ mod tests {
             Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"))
                 .expect("shipped config");
         let mut env = make_env(&config).unwrap();
-        let ctrl = initial_controller(&config, env.as_ref());
         for i in 0..4 {
+            let cond = config.conditions()[i].clone();
+            let ctrl = initial_controller(&config, env.as_mut(), &cond).unwrap();
             let s = summarise_mean_rollout(&config, env.as_mut(), &ctrl, i).unwrap();
             assert!(!s.success, "a zero-torque pendulum cannot stand up: {s:?}");
             // The action cost is zero, so the total is Σ_t ½ (θ² + 0.1 θ̇²) with ×1000 at T.

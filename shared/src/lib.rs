@@ -9,6 +9,7 @@
 //! - [`trajectory`]: trajectories and rollouts of a controller in an environment.
 //! - [`experiment`]: an experiment's environment, cost and initial controller from its config.
 //! - [`noise`]: the smoothed exploration noise of a rollout.
+//! - [`ilqr`]: the sample → fit → optimise loop for one task condition.
 //! - [`rng`]: the seeded random streams every rollout draws from.
 
 pub mod config;
@@ -16,6 +17,7 @@ pub mod controller;
 pub mod cost;
 pub mod dynamics;
 pub mod experiment;
+pub mod ilqr;
 pub mod lqr;
 pub mod noise;
 pub mod rng;

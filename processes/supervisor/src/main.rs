@@ -9,6 +9,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod ilqr_cmd;
 mod summary;
 
 #[derive(Parser)]
@@ -29,12 +30,25 @@ enum Command {
         /// The experiment's config file.
         config: PathBuf,
     },
+    /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
+    Ilqr {
+        /// The experiment's config file.
+        config: PathBuf,
+        /// Only this condition (an index into env.conditions).
+        #[arg(long)]
+        condition: Option<usize>,
+    },
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Run { config } => summary::run(&config),
+        Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
+            Ok(true) => Ok(()),
+            Ok(false) => Err(anyhow::anyhow!("some conditions were not solved")),
+            Err(e) => Err(e),
+        },
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -10,10 +10,9 @@ use smtgps_shared::experiment::{initial_controller, make_env, summarise_mean_rol
 pub fn run(config_path: &Path) -> anyhow::Result<()> {
     let config = Config::load(config_path)?;
     let mut env = make_env(&config).context("building the environment")?;
-    let controller = initial_controller(&config, env.as_ref());
     let d = env.dims();
     println!(
-        "smtgps: {} (T = {}, dX = {}, dU = {}, dt = {}), run '{}', initial controller K = 0, k = 0 (mean action)",
+        "smtgps: {} (T = {}, dX = {}, dU = {}, dt = {}), run '{}', the initial controller's mean action",
         config.environment(),
         d.horizon,
         d.dx,
@@ -25,7 +24,10 @@ pub fn run(config_path: &Path) -> anyhow::Result<()> {
         "{:>4} {:>9}  {:>26}  {:>12}  {:>10}  {:>7}",
         "task", "condition", "condition vector", "total cost", "goal error", "success"
     );
+    let conditions = config.conditions();
     for (task, &index) in config.run().task_order.iter().enumerate() {
+        let controller = initial_controller(&config, env.as_mut(), &conditions[index])
+            .with_context(|| format!("initial controller of condition {index}"))?;
         let s = summarise_mean_rollout(&config, env.as_mut(), &controller, index)
             .with_context(|| format!("rolling out condition {index}"))?;
         let cond = format!(

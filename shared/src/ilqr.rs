@@ -1,0 +1,421 @@
+//! The trajectory-centric loop for one task condition (lines 3–8 of Algorithm 2): sample N
+//! rollouts of the local controller, fit linear-Gaussian dynamics with the GMM prior, and take a
+//! KL-bounded LQR step, until the controller's samples succeed or K iterations pass.
+//!
+//! The C-step of SMT-GPS is unconstrained (eq. 5); the bound KL(p_new ‖ p_prev) ≤ ε against the
+//! previous controller (ε = kl_step · T) only keeps each step where the fitted dynamics are valid.
+
+use serde::Deserialize;
+use thiserror::Error;
+
+use crate::controller::LinearGaussianController;
+use crate::cost::Cost;
+use crate::cost::expansion::CostExpansion;
+use crate::dynamics::{
+    DynamicsError, FitOptions, GmmPrior, LinearGaussianDynamics, PriorOptions, fit_dynamics,
+};
+use crate::lqr::{LqrError, LqrOptions, backward_unconstrained, update};
+use crate::noise::smoothed_noise;
+use crate::rng::Rng;
+use crate::shape::Shape;
+use crate::trajectory::{RolloutError, Trajectory, rollout};
+use smtgps_sim::env::Environment;
+use smtgps_sim::params::{ParamError, non_negative, positive};
+
+/// `[ilqr]`: the loop's settings.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IlqrConfig {
+    /// N, rollouts per iteration.
+    pub samples: usize,
+    /// K, the most iterations per condition.
+    pub max_iterations: usize,
+    /// ε per time step: the total KL bound is kl_step · T nats.
+    pub kl_step: f64,
+    /// σ of the exploration noise's Gaussian smoothing, in steps (0: white noise).
+    pub noise_smoothing: f64,
+    /// The controller has succeeded when at least this fraction of an iteration's samples
+    /// succeed (1.0: all of them).
+    pub success_fraction: f64,
+    /// Initial η of the dual search.
+    pub initial_eta: f64,
+}
+
+impl Default for IlqrConfig {
+    fn default() -> Self {
+        Self {
+            samples: 5,
+            max_iterations: 50,
+            kl_step: 1.0,
+            noise_smoothing: 2.0,
+            success_fraction: 1.0,
+            initial_eta: 1.0,
+        }
+    }
+}
+
+impl IlqrConfig {
+    /// Checks every value's range; the error names the key.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        if self.samples < 2 {
+            return Err(ParamError::new(
+                "samples",
+                self.samples,
+                "must be >= 2 (a dynamics fit needs two samples)",
+            ));
+        }
+        if self.max_iterations == 0 {
+            return Err(ParamError::new("max_iterations", 0, "must be >= 1"));
+        }
+        positive("kl_step", self.kl_step)?;
+        non_negative("noise_smoothing", self.noise_smoothing)?;
+        let f = self.success_fraction;
+        if !(f.is_finite() && f > 0.0 && f <= 1.0) {
+            return Err(ParamError::new("success_fraction", f, "must be in (0, 1]"));
+        }
+        positive("initial_eta", self.initial_eta)
+    }
+}
+
+/// `[dynamics]`: the GMM prior and the fit.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DynamicsConfig {
+    /// Upper bound on the GMM's clusters.
+    pub max_clusters: usize,
+    /// Transition points per cluster when choosing the cluster count.
+    pub min_samples_per_cluster: usize,
+    /// The prior keeps the last max_samples − 1 trajectories of the condition.
+    pub max_samples: usize,
+    /// Multiplier of the prior's weight.
+    pub strength: f64,
+    /// Ridge added to the xu block of the joint covariance before conditioning.
+    pub regularization: f64,
+}
+
+impl Default for DynamicsConfig {
+    fn default() -> Self {
+        let p = PriorOptions::default();
+        Self {
+            max_clusters: p.max_clusters,
+            min_samples_per_cluster: p.min_samples_per_cluster,
+            max_samples: p.max_samples,
+            strength: p.strength,
+            regularization: FitOptions::default().regularization,
+        }
+    }
+}
+
+impl DynamicsConfig {
+    /// Checks every value's range; the error names the key.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        if self.max_clusters < 1 {
+            return Err(ParamError::new("max_clusters", 0, "must be >= 1"));
+        }
+        if self.min_samples_per_cluster < 1 {
+            return Err(ParamError::new(
+                "min_samples_per_cluster",
+                0,
+                "must be >= 1",
+            ));
+        }
+        if self.max_samples < 2 {
+            return Err(ParamError::new(
+                "max_samples",
+                self.max_samples,
+                "must be >= 2",
+            ));
+        }
+        positive("strength", self.strength)?;
+        non_negative("regularization", self.regularization)
+    }
+
+    /// The prior's options.
+    pub fn prior_options(&self) -> PriorOptions {
+        PriorOptions {
+            max_clusters: self.max_clusters,
+            min_samples_per_cluster: self.min_samples_per_cluster,
+            max_samples: self.max_samples,
+            strength: self.strength,
+            ..PriorOptions::default()
+        }
+    }
+
+    /// The fit's options.
+    pub fn fit_options(&self) -> FitOptions {
+        FitOptions {
+            regularization: self.regularization,
+            ..FitOptions::default()
+        }
+    }
+}
+
+/// Errors of the loop, each naming the stage.
+#[derive(Debug, Error)]
+pub enum IlqrError {
+    /// A rollout failed.
+    #[error("iteration {iteration}, sample {sample}: {source}")]
+    Rollout {
+        /// Iteration.
+        iteration: usize,
+        /// Sample index.
+        sample: usize,
+        /// Why.
+        source: RolloutError,
+    },
+    /// The dynamics fit failed.
+    #[error("iteration {iteration}: dynamics fit: {source}")]
+    Dynamics {
+        /// Iteration.
+        iteration: usize,
+        /// Why.
+        source: DynamicsError,
+    },
+    /// The LQR step failed.
+    #[error("iteration {iteration}: LQR: {source}")]
+    Lqr {
+        /// Iteration.
+        iteration: usize,
+        /// Why.
+        source: LqrError,
+    },
+}
+
+/// What one iteration saw and did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IterationReport {
+    /// Iteration index (0-based).
+    pub iteration: usize,
+    /// Mean total cost of the iteration's samples.
+    pub mean_cost: f64,
+    /// Mean goal error of their final states.
+    pub mean_goal_error: f64,
+    /// How many of the samples succeeded.
+    pub successes: usize,
+    /// The KL of the step taken after sampling (None on the last, successful, iteration).
+    pub kl: Option<f64>,
+    /// The η of that step.
+    pub eta: Option<f64>,
+}
+
+/// The outcome of the loop on one condition.
+#[derive(Debug, Clone)]
+pub struct ConditionResult {
+    /// The final local controller p_m.
+    pub controller: LinearGaussianController,
+    /// The last iteration's samples: from `controller` if `succeeded`, else from the controller
+    /// before the last step.
+    pub samples: Vec<Trajectory>,
+    /// One report per iteration.
+    pub iterations: Vec<IterationReport>,
+    /// Whether the controller's samples met the success fraction.
+    pub succeeded: bool,
+    /// The last dynamics fitted (None if the first samples already succeeded).
+    pub dynamics: Option<LinearGaussianDynamics>,
+}
+
+/// Draws the `sample`-th rollout of an iteration: seeded from (run seed, task, iteration,
+/// sample), so it does not depend on which process or thread runs it.
+#[allow(clippy::too_many_arguments)]
+pub fn sample_rollout(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    controller: &LinearGaussianController,
+    cost: &dyn Cost,
+    noise_smoothing: f64,
+    ids: RolloutId,
+    noise: &mut Vec<f64>,
+) -> Result<Trajectory, RolloutError> {
+    let s = controller.shape;
+    noise.resize(s.t * s.du, 0.0);
+    let mut rng = Rng::for_rollout(ids.run_seed, ids.task, ids.iteration, ids.sample);
+    smoothed_noise(&mut rng, s.t, s.du, noise_smoothing, noise);
+    rollout(env, condition, controller, Some(noise), cost)
+}
+
+/// The identity of one rollout, which also seeds it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct RolloutId {
+    /// The run's seed.
+    pub run_seed: u64,
+    /// Task index (position in the arrival order).
+    pub task: u64,
+    /// Iteration within the task.
+    pub iteration: u64,
+    /// Sample index within the iteration.
+    pub sample: u64,
+}
+
+/// Runs the loop on one condition from `initial` and reports every iteration to `progress`.
+#[allow(clippy::too_many_arguments)]
+pub fn solve_condition(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    cost: &dyn Cost,
+    initial: LinearGaussianController,
+    config: &IlqrConfig,
+    dynamics_config: &DynamicsConfig,
+    run_seed: u64,
+    task: u64,
+    mut progress: impl FnMut(&IterationReport),
+) -> Result<ConditionResult, IlqrError> {
+    let shape = initial.shape;
+    let (t_len, dx, du) = (shape.t, shape.dx, shape.du);
+    let n = config.samples;
+    let mut prior = GmmPrior::new(dynamics_config.prior_options(), run_seed ^ (task << 32));
+    let fit_options = dynamics_config.fit_options();
+    let lqr_options = LqrOptions::default();
+    let epsilon = config.kl_step * t_len as f64;
+    let mut controller = initial;
+    let mut eta = config.initial_eta;
+    let mut iterations = Vec::new();
+    let mut noise = Vec::new();
+    let mut xs = vec![0.0; n * t_len * dx];
+    let mut us = vec![0.0; n * t_len * du];
+    let mut dynamics = None;
+    let mut last_samples = Vec::new();
+    for iteration in 0..config.max_iterations {
+        let mut samples = Vec::with_capacity(n);
+        for sample in 0..n {
+            let id = RolloutId {
+                run_seed,
+                task,
+                iteration: iteration as u64,
+                sample: sample as u64,
+            };
+            let traj = sample_rollout(
+                env,
+                condition,
+                &controller,
+                cost,
+                config.noise_smoothing,
+                id,
+                &mut noise,
+            )
+            .map_err(|source| IlqrError::Rollout {
+                iteration,
+                sample,
+                source,
+            })?;
+            samples.push(traj);
+        }
+        let successes = samples
+            .iter()
+            .filter(|s| env.is_success(s.final_state()))
+            .count();
+        let mut report = IterationReport {
+            iteration,
+            mean_cost: samples.iter().map(Trajectory::total_cost).sum::<f64>() / n as f64,
+            mean_goal_error: samples
+                .iter()
+                .map(|s| env.goal_error(s.final_state()))
+                .sum::<f64>()
+                / n as f64,
+            successes,
+            kl: None,
+            eta: None,
+        };
+        if successes as f64 >= config.success_fraction * n as f64 {
+            progress(&report);
+            iterations.push(report);
+            return Ok(ConditionResult {
+                controller,
+                samples,
+                iterations,
+                succeeded: true,
+                dynamics,
+            });
+        }
+        for (i, s) in samples.iter().enumerate() {
+            xs[i * t_len * dx..(i + 1) * t_len * dx].copy_from_slice(&s.xs);
+            us[i * t_len * du..(i + 1) * t_len * du].copy_from_slice(&s.us);
+        }
+        let fitted = fit_dynamics(&xs, &us, shape, n, &mut prior, &fit_options)
+            .map_err(|source| IlqrError::Dynamics { iteration, source })?;
+        let expansion = CostExpansion::around_samples(
+            cost,
+            shape,
+            samples.iter().map(|s| (&s.xs[..], &s.us[..])),
+        );
+        let step = update(&fitted, &expansion, &controller, eta, epsilon, &lqr_options)
+            .map_err(|source| IlqrError::Lqr { iteration, source })?;
+        report.kl = Some(step.kl);
+        report.eta = Some(step.eta);
+        progress(&report);
+        iterations.push(report);
+        eta = step.next_eta;
+        controller = step.controller;
+        dynamics = Some(fitted);
+        last_samples = samples;
+    }
+    Ok(ConditionResult {
+        controller,
+        samples: last_samples,
+        iterations,
+        succeeded: false,
+        dynamics,
+    })
+}
+
+/// `[controller]` settings of the initial controller from guessed dynamics [GPS `init_lqr`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct GuessedDynamicsInit {
+    /// Per-joint gains G of the guessed dynamics q' = q + dt q̇ + dt² G u, q̇' = q̇ + dt G u.
+    pub gains: Vec<f64>,
+    /// Variance scale: the quadratic cost is divided by it (C = init_var · …).
+    pub init_var: f64,
+    /// Stiffness on the joint angles.
+    pub stiffness: f64,
+    /// Relative stiffness on the joint velocities.
+    pub stiffness_vel: f64,
+    /// Multiplier of the cost at the last step.
+    pub final_weight: f64,
+}
+
+/// The initial controller of [GPS]: the LQR that holds x0 under the guessed dynamics
+/// q' = q + dt q̇ + dt² G u, q̇' = q̇ + dt G u (the first dU state entries are joint angles, the
+/// next dU their velocities, the rest unmodelled), for the cost
+/// ½ (y − ŷ)ᵀ diag(stiffness, stiffness·stiffness_vel, 0…, 1) (y − ŷ) / init_var, ŷ = [x0; 0].
+pub fn initial_controller_guessed(
+    shape: Shape,
+    x0: &[f64],
+    dt: f64,
+    init: &GuessedDynamicsInit,
+) -> Result<LinearGaussianController, LqrError> {
+    let (t_len, dx, du, n) = (shape.t, shape.dx, shape.du, shape.n());
+    let mut dyn_ = LinearGaussianDynamics::zeros(shape);
+    for t in 0..t_len {
+        let fm = &mut dyn_.fm[t * dx * n..(t + 1) * dx * n];
+        for j in 0..du {
+            let g = init.gains.get(j).copied().unwrap_or(1.0);
+            // q_j' = q_j + dt q̇_j + dt² g_j u_j
+            fm[j * n + j] = 1.0;
+            fm[j * n + du + j] = dt;
+            fm[j * n + dx + j] = dt * dt * g;
+            // q̇_j' = q̇_j + dt g_j u_j
+            fm[(du + j) * n + du + j] = 1.0;
+            fm[(du + j) * n + dx + j] = dt * g;
+        }
+    }
+    let mut diag = vec![0.0; n];
+    for j in 0..du {
+        diag[j] = init.stiffness;
+        diag[du + j] = init.stiffness * init.stiffness_vel;
+        diag[dx + j] = 1.0;
+    }
+    let mut cost = CostExpansion::zeros(shape);
+    for t in 0..t_len {
+        let w = if t + 1 == t_len {
+            init.final_weight
+        } else {
+            1.0
+        };
+        for i in 0..n {
+            let c = w * diag[i] / init.init_var;
+            cost.cm[t * n * n + i * n + i] = c;
+            let target = if i < dx { x0[i] } else { 0.0 };
+            cost.cv[t * n + i] = -c * target;
+        }
+    }
+    backward_unconstrained(&dyn_, &cost)
+}
