@@ -352,6 +352,20 @@ mod tests {
     }
 
     #[test]
+    fn shipped_peg_config_holds_the_defaults() {
+        let text = include_str!("../../configs/peg.toml");
+        let Config::Peg(c) = parse(text).expect("shipped config parses") else {
+            panic!("not a peg config");
+        };
+        assert_eq!(c.env, PegParams::default());
+        assert_eq!(c.cost, PegCostParams::default());
+        let e = parse(&text.replace("peg_radius = 0.028", "peg_radius = 0.04")).unwrap_err();
+        assert!(e.to_string().contains("env.peg_radius"), "{e}");
+        let e = parse(&text.replace("gains = [0.32", "gains = [-0.32")).unwrap_err();
+        assert!(e.to_string().contains("controller.gains[0]"), "{e}");
+    }
+
+    #[test]
     fn unknown_key_is_named_with_the_file() {
         let text = PENDULUM.replace("max_speed = 8.0", "max_speed = 8.0\nmax_sped = 3.0");
         let e = parse(&text).unwrap_err().to_string();
