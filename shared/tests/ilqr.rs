@@ -1,0 +1,170 @@
+//! The trajectory-centric loop end to end on the pendulum, and its error paths.
+
+use std::f64::consts::PI;
+use std::path::Path;
+
+use smtgps_shared::config::Config;
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
+use smtgps_shared::ilqr::{
+    GuessedDynamicsInit, IlqrError, initial_controller_guessed, solve_condition,
+};
+use smtgps_shared::shape::Shape;
+use smtgps_shared::trajectory::RolloutError;
+use smtgps_sim::env::SimError;
+
+fn config(name: &str) -> Config {
+    Config::load(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs")
+            .join(name),
+    )
+    .expect("shipped config loads")
+}
+
+/// Swing-up from each Table I angle with N = 5 samples per iteration, seeded: every condition
+/// succeeds (|θ_T| < 0.1π on all five samples of the final controller) within 30 iterations.
+#[test]
+fn pendulum_swing_up_succeeds_on_all_four_conditions() {
+    let config = config("pendulum.toml");
+    let mut env = make_env(&config).unwrap();
+    for (task, cond) in config.conditions().iter().enumerate() {
+        let cost = make_cost(&config, cond);
+        let init = initial_controller(&config, env.as_mut(), cond).unwrap();
+        let mut ilqr = config.ilqr().clone();
+        ilqr.max_iterations = 30;
+        let result = solve_condition(
+            env.as_mut(),
+            cond,
+            cost.as_ref(),
+            init,
+            &ilqr,
+            config.dynamics(),
+            config.run().seed,
+            task as u64,
+            |_| {},
+        )
+        .unwrap();
+        assert!(
+            result.succeeded,
+            "condition {task} not solved: {:?}",
+            result.iterations
+        );
+        for s in &result.samples {
+            let theta = s.final_state()[0];
+            let wrapped = (theta + PI).rem_euclid(2.0 * PI) - PI;
+            assert!(wrapped.abs() < 0.1 * PI, "condition {task}: θ_T = {theta}");
+        }
+        // The costs came down from the first iteration's.
+        let first = result.iterations[0].mean_cost;
+        let last = result.iterations.last().unwrap().mean_cost;
+        assert!(last < first, "condition {task}: cost {first} -> {last}");
+    }
+}
+
+/// The same seed gives the same result; another seed gives other samples.
+#[test]
+fn the_loop_is_deterministic_per_seed() {
+    let config = config("pendulum.toml");
+    let run = |seed: u64| {
+        let mut env = make_env(&config).unwrap();
+        let cond = &config.conditions()[3];
+        let cost = make_cost(&config, cond);
+        let init = initial_controller(&config, env.as_mut(), cond).unwrap();
+        let mut ilqr = config.ilqr().clone();
+        ilqr.max_iterations = 3;
+        solve_condition(
+            env.as_mut(),
+            cond,
+            cost.as_ref(),
+            init,
+            &ilqr,
+            config.dynamics(),
+            seed,
+            0,
+            |_| {},
+        )
+        .unwrap()
+    };
+    let (a, b, c) = (run(7), run(7), run(8));
+    assert_eq!(a.controller, b.controller);
+    assert_eq!(a.iterations, b.iterations);
+    assert_ne!(a.iterations[0].mean_cost, c.iterations[0].mean_cost);
+}
+
+/// A NaN in the controller reaches the environment as a named error, not a NaN trajectory.
+#[test]
+fn a_nan_controller_is_a_named_error() {
+    let config = config("pendulum.toml");
+    let mut env = make_env(&config).unwrap();
+    let cond = &config.conditions()[0];
+    let cost = make_cost(&config, cond);
+    let mut init = LinearGaussianController::zero(Shape::new(100, 2, 1), 1.0);
+    init.bias[10] = f64::NAN;
+    let err = solve_condition(
+        env.as_mut(),
+        cond,
+        cost.as_ref(),
+        init,
+        config.ilqr(),
+        config.dynamics(),
+        1,
+        0,
+        |_| {},
+    )
+    .unwrap_err();
+    match &err {
+        IlqrError::Rollout {
+            iteration: 0,
+            sample: 0,
+            source:
+                RolloutError::Sim {
+                    t: 10,
+                    source: SimError::NonFiniteAction { index: 0, .. },
+                },
+        } => {}
+        other => panic!("unexpected error: {other}"),
+    }
+    assert!(err.to_string().contains("step 10"), "{err}");
+}
+
+/// The guessed-dynamics controller holds x0: at x0 its mean action is zero, and it stabilises
+/// the guessed double integrator (the closed loop's state decays back to x0).
+#[test]
+fn guessed_dynamics_controller_holds_the_initial_state() {
+    let (dx, du, t_len, dt) = (6, 2, 60, 0.05);
+    let x0 = [0.3, -0.7, 0.0, 0.0, 1.0, 2.0];
+    let init = GuessedDynamicsInit {
+        gains: vec![0.5, 2.0],
+        init_var: 1.0,
+        stiffness: 1.0,
+        stiffness_vel: 0.5,
+        final_weight: 50.0,
+    };
+    let c = initial_controller_guessed(Shape::new(t_len, dx, du), &x0, dt, &init).unwrap();
+    let mut u = [0.0; 2];
+    for t in 0..t_len {
+        c.action(t, &x0, None, &mut u);
+        assert!(u.iter().all(|v| v.abs() < 1e-9), "t {t}: {u:?}");
+    }
+    // Perturb the joint angles and run the guessed dynamics in closed loop.
+    let mut x = x0;
+    x[0] += 0.2;
+    x[1] -= 0.1;
+    let err0 = ((x[0] - x0[0]).powi(2) + (x[1] - x0[1]).powi(2)).sqrt();
+    for t in 0..t_len - 1 {
+        c.action(t, &x, None, &mut u);
+        for j in 0..du {
+            let g = init.gains[j];
+            x[j] += dt * x[du + j] + dt * dt * g * u[j];
+            x[du + j] += dt * g * u[j];
+        }
+    }
+    let err = ((x[0] - x0[0]).powi(2) + (x[1] - x0[1]).powi(2)).sqrt();
+    assert!(err < 0.5 * err0, "not pulled back: {err0} -> {err}");
+    // The covariance is positive definite at every step.
+    for t in 0..t_len {
+        let cv = &c.covar[t * 4..(t + 1) * 4];
+        assert!(cv[0] > 0.0 && cv[0] * cv[3] - cv[1] * cv[2] > 0.0);
+    }
+}
