@@ -1,1 +1,211 @@
-fn main() {}
+//! LQR benchmarks on the GPS reference cases (`lqr_arm`, `lqr_pend`): one backward pass, the
+//! dual search (`update`), the forward pass and the KL, single-threaded.
+//!
+//! After criterion's report it prints the min of 50 timed single calls of each (the reference's
+//! timings are the min of 7) and the speed-up over the reference's 1-thread minimum
+//! (shared/reference/README.md). Skips with a notice when the cases are absent.
+//!
+//! `cargo bench -p smtgps-shared --bench lqr -- --measurement-time 2 --warm-up-time 1`
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use common::Case;
+use criterion::Criterion;
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::cost::expansion::CostExpansion;
+use smtgps_shared::dynamics::LinearGaussianDynamics;
+use smtgps_shared::lqr::{self, BackwardWorkspace, LqrOptions};
+use smtgps_shared::shape::Shape;
+
+struct Problem {
+    name: &'static str,
+    dynamics: LinearGaussianDynamics,
+    cost: CostExpansion,
+    previous: LinearGaussianController,
+    /// The dual search's final controller, for the forward pass and the KL.
+    solution: LinearGaussianController,
+    eta0: f64,
+    epsilon: f64,
+    /// Reference 1-thread minimum (ms): backward, update, forward, KL.
+    reference_ms: [Option<f64>; 4],
+}
+
+fn load(name: &'static str, reference_ms: [Option<f64>; 4]) -> Option<Problem> {
+    let c = Case::load(name)?;
+    let shape = Shape::new(
+        c.scalar("T") as usize,
+        c.scalar("dX") as usize,
+        c.scalar("dU") as usize,
+    );
+    let controller = |prefix: &str| LinearGaussianController {
+        shape,
+        gain: c.array(&format!("{prefix}K")).to_vec(),
+        bias: c.array(&format!("{prefix}k")).to_vec(),
+        covar: c.array(&format!("{prefix}pol_covar")).to_vec(),
+        chol_covar: c.array(&format!("{prefix}chol_pol_covar")).to_vec(),
+        inv_covar: c.array(&format!("{prefix}inv_pol_covar")).to_vec(),
+    };
+    Some(Problem {
+        name,
+        dynamics: LinearGaussianDynamics {
+            shape,
+            fm: c.array("Fm").to_vec(),
+            fv: c.array("fv").to_vec(),
+            dynsig: c.array("dynsig").to_vec(),
+            x0mu: c.array("x0mu").to_vec(),
+            x0sigma: c.array("x0sigma").to_vec(),
+        },
+        cost: CostExpansion {
+            shape,
+            cm: c.array("Cm").to_vec(),
+            cv: c.array("cv").to_vec(),
+            cc: c.array("cc").to_vec(),
+        },
+        previous: controller("prev_"),
+        solution: controller(""),
+        eta0: c.scalar("eta0"),
+        epsilon: c.scalar("kl_step"),
+        reference_ms,
+    })
+}
+
+/// The four measured operations of one problem.
+/// A named operation to time.
+type Operation<'a> = (&'static str, Box<dyn FnMut() + 'a>);
+
+fn operations(p: &Problem) -> [Operation<'_>; 4] {
+    let options = LqrOptions::default();
+    let marginals = lqr::forward(&p.dynamics, &p.solution).expect("forward");
+    [
+        (
+            "backward",
+            Box::new(move || {
+                black_box(
+                    lqr::backward(&p.dynamics, &p.cost, &p.previous, p.eta0, &options)
+                        .expect("backward"),
+                );
+            }),
+        ),
+        (
+            "update",
+            Box::new(move || {
+                black_box(
+                    lqr::update(
+                        &p.dynamics,
+                        &p.cost,
+                        &p.previous,
+                        p.eta0,
+                        p.epsilon,
+                        &options,
+                    )
+                    .expect("update"),
+                );
+            }),
+        ),
+        (
+            "forward",
+            Box::new(move || {
+                black_box(lqr::forward(&p.dynamics, &p.solution).expect("forward"));
+            }),
+        ),
+        (
+            "kl",
+            Box::new(move || {
+                black_box(lqr::kl_divergence(&marginals, &p.solution, &p.previous).expect("kl"));
+            }),
+        ),
+    ]
+}
+
+/// Min over `runs` timed single calls (the reference's figures are the min of 7; more runs
+/// make the min robust on a busy machine).
+fn min_time(f: &mut dyn FnMut(), runs: usize) -> Duration {
+    f(); // warm caches and allocator
+    (0..runs)
+        .map(|_| {
+            let start = Instant::now();
+            f();
+            start.elapsed()
+        })
+        .min()
+        .unwrap_or_default()
+}
+
+fn main() {
+    let problems: Vec<Problem> = [
+        load("lqr_arm", [Some(20.8), Some(135.0), Some(2.9), Some(12.2)]),
+        load("lqr_pend", [Some(11.9), Some(128.0), None, None]),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    if problems.is_empty() {
+        eprintln!("NOTICE: no reference cases found; nothing to benchmark");
+        return;
+    }
+
+    let mut criterion = Criterion::default()
+        .measurement_time(Duration::from_secs(2))
+        .warm_up_time(Duration::from_millis(500))
+        .sample_size(20)
+        .configure_from_args();
+    for p in &problems {
+        let mut group = criterion.benchmark_group(format!("lqr/{}", p.name));
+        for (name, mut op) in operations(p) {
+            group.bench_function(name, |b| b.iter(&mut op));
+        }
+        group.finish();
+    }
+    criterion.final_summary();
+    if std::env::args().any(|a| a == "--profile-time" || a == "--list") {
+        return; // profiling (or listing) one benchmark: no summary
+    }
+
+    // A workspace reused across passes, as the dual search does (no allocation per pass).
+    for p in &problems {
+        let options = LqrOptions::default();
+        let mut workspace = BackwardWorkspace::new(p.dynamics.shape);
+        let mut out = LinearGaussianController::zero(p.dynamics.shape, 1.0);
+        let mut op = || {
+            workspace
+                .run(
+                    (&p.dynamics).into(),
+                    (&p.cost).into(),
+                    (&p.previous).into(),
+                    p.eta0,
+                    &options,
+                    (&mut out).into(),
+                )
+                .expect("backward");
+        };
+        let t = min_time(&mut op, 50);
+        println!(
+            "{:>9} backward (reused workspace): {:.3} ms",
+            p.name,
+            t.as_secs_f64() * 1e3
+        );
+    }
+
+    println!("\nmin of 50 single calls (single-threaded) vs the reference's 1-thread min of 7:");
+    for p in &problems {
+        for ((name, mut op), reference) in operations(p).into_iter().zip(p.reference_ms) {
+            let t = min_time(&mut op, 50);
+            let ms = t.as_secs_f64() * 1e3;
+            match reference {
+                Some(r) => println!(
+                    "{:>9} {name:>9}: {ms:8.3} ms   reference {r:7.1} ms   speed-up {:6.1}x",
+                    p.name,
+                    r / ms
+                ),
+                None => println!(
+                    "{:>9} {name:>9}: {ms:8.3} ms   (no reference timing)",
+                    p.name
+                ),
+            }
+        }
+    }
+}

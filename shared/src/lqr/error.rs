@@ -69,6 +69,25 @@ pub enum LqrError {
         /// What it must be.
         reason: &'static str,
     },
+    /// A Cholesky factor handed in has a non-positive diagonal entry (it is no factor of a
+    /// positive-definite covariance).
+    #[error("{array} at time step t = {t} has a non-positive diagonal entry {value}")]
+    InvalidCholesky {
+        /// Which array.
+        array: &'static str,
+        /// The time step.
+        t: usize,
+        /// The offending diagonal value.
+        value: f64,
+    },
+    /// A covariance handed in is not positive definite (its Cholesky factorisation failed).
+    #[error("{array} at time step t = {t} is not positive definite")]
+    CovarianceNotPositiveDefinite {
+        /// Which array.
+        array: &'static str,
+        /// The time step.
+        t: usize,
+    },
     /// A computed quantity overflowed (finite inputs, non-finite result) at time step `t`.
     #[error("non-finite {quantity} at time step t = {t} (overflow: the problem is badly scaled)")]
     NonFiniteResult {

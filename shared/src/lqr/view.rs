@@ -8,6 +8,7 @@
 use crate::controller::LinearGaussianController;
 use crate::cost::expansion::CostExpansion;
 use crate::dynamics::LinearGaussianDynamics;
+use crate::lqr::backward::all_finite;
 use crate::lqr::error::LqrError;
 use crate::shape::Shape;
 
@@ -305,10 +306,8 @@ pub(crate) fn check_len(array: &'static str, len: usize, shape: &[usize]) -> Res
 /// names the first non-finite entry by its numpy index.
 pub(crate) fn check(array: &'static str, data: &[f64], shape: &[usize]) -> Result<(), LqrError> {
     check_len(array, data.len(), shape)?;
-    // A sum is NaN or infinite iff some term is (or it overflowed): one fast pass, and the slow
-    // search for the index only on failure.
-    let fast = data.iter().fold(0.0_f64, |acc, &v| acc + v * 0.0);
-    if fast == 0.0 {
+    // One fast pass; the search for the index only on failure.
+    if all_finite(data) {
         return Ok(());
     }
     match data.iter().position(|v| !v.is_finite()) {

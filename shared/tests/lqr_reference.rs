@@ -1,0 +1,239 @@
+//! The LQR, the dual search and the MDGPS path reproduce the GPS reference code's outputs
+//! (`lqr_arm.npz`, `lqr_pend.npz`) to 1e-9 relative.
+//!
+//! Errors are |ours − theirs| / max(|theirs|, 1e-12): the absolute floor 1e-12 only matters for
+//! entries that are exactly zero in the reference (the lower triangles of the Cholesky factors,
+//! zero blocks of Σ_0); every other entry is compared purely relatively.
+
+mod common;
+use common::{Case, max_rel_err};
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::cost::expansion::CostExpansion;
+use smtgps_shared::dynamics::LinearGaussianDynamics;
+use smtgps_shared::lqr::{self, LqrOptions};
+use smtgps_shared::shape::Shape;
+
+const TOL: f64 = 1e-9;
+const FLOOR: f64 = 1e-12;
+
+struct Problem {
+    case: Case,
+    dynamics: LinearGaussianDynamics,
+    cost: CostExpansion,
+    previous: LinearGaussianController,
+    options: LqrOptions,
+}
+
+fn load(name: &str) -> Option<Problem> {
+    let c = Case::load(name)?;
+    let shape = Shape::new(
+        c.scalar("T") as usize,
+        c.scalar("dX") as usize,
+        c.scalar("dU") as usize,
+    );
+    let dynamics = LinearGaussianDynamics {
+        shape,
+        fm: c.array("Fm").to_vec(),
+        fv: c.array("fv").to_vec(),
+        dynsig: c.array("dynsig").to_vec(),
+        x0mu: c.array("x0mu").to_vec(),
+        x0sigma: c.array("x0sigma").to_vec(),
+    };
+    let cost = CostExpansion {
+        shape,
+        cm: c.array("Cm").to_vec(),
+        cv: c.array("cv").to_vec(),
+        cc: c.array("cc").to_vec(),
+    };
+    let previous = LinearGaussianController {
+        shape,
+        gain: c.array("prev_K").to_vec(),
+        bias: c.array("prev_k").to_vec(),
+        covar: c.array("prev_pol_covar").to_vec(),
+        chol_covar: c.array("prev_chol_pol_covar").to_vec(),
+        inv_covar: c.array("prev_inv_pol_covar").to_vec(),
+    };
+    let options = LqrOptions {
+        del0: c.scalar("del0"),
+        min_eta: c.scalar("min_eta"),
+        max_eta: c.scalar("max_eta"),
+        max_ent_traj: c.scalar("max_ent_traj"),
+        ..LqrOptions::default()
+    };
+    Some(Problem {
+        case: c,
+        dynamics,
+        cost,
+        previous,
+        options,
+    })
+}
+
+/// Asserts ours ≈ theirs[key] to TOL and prints the error.
+fn expect(case: &Case, key: &str, ours: &[f64]) {
+    assert_eq!(
+        ours.len(),
+        case.array(key).len(),
+        "{}: {key} length",
+        case.name
+    );
+    let err = max_rel_err(ours, case.array(key), FLOOR);
+    println!("{:>9} {key:>22}: max rel err {err:.2e}", case.name);
+    assert!(
+        err <= TOL,
+        "{}: {key} max rel err {err:e} > {TOL:e}",
+        case.name
+    );
+}
+
+fn expect_scalar(case: &Case, key: &str, ours: f64) {
+    expect(case, key, &[ours]);
+}
+
+fn single_backward_pass(name: &str) {
+    let Some(p) = load(name) else { return };
+    let c = &p.case;
+    let result = lqr::backward(
+        &p.dynamics,
+        &p.cost,
+        &p.previous,
+        c.scalar("eta0"),
+        &p.options,
+    )
+    .expect("backward pass");
+    expect(c, "bwd_K", &result.controller.gain);
+    expect(c, "bwd_k", &result.controller.bias);
+    expect(c, "bwd_pol_covar", &result.controller.covar);
+    expect(c, "bwd_chol_pol_covar", &result.controller.chol_covar);
+    expect(c, "bwd_inv_pol_covar", &result.controller.inv_covar);
+    expect_scalar(c, "bwd_eta", result.info.eta);
+}
+
+fn dual_search(name: &str) {
+    let Some(p) = load(name) else { return };
+    let c = &p.case;
+    let epsilon = c.scalar("kl_step");
+    assert_eq!(
+        epsilon,
+        c.scalar("base_kl_step") * c.scalar("step_mult") * c.scalar("T")
+    );
+    let result = lqr::update(
+        &p.dynamics,
+        &p.cost,
+        &p.previous,
+        c.scalar("eta0"),
+        epsilon,
+        &p.options,
+    )
+    .expect("dual search");
+    expect(c, "K", &result.controller.gain);
+    expect(c, "k", &result.controller.bias);
+    expect(c, "pol_covar", &result.controller.covar);
+    expect(c, "chol_pol_covar", &result.controller.chol_covar);
+    expect(c, "inv_pol_covar", &result.controller.inv_covar);
+    expect_scalar(c, "eta", result.eta);
+    expect_scalar(c, "kl", result.kl);
+    expect(c, "kl_per_t", &result.kl_per_t);
+    expect(c, "fwd_mu", &result.marginals.mu);
+    expect(c, "fwd_sigma", &result.marginals.sigma);
+    expect(c, "eta_hist", &result.trace.eta_in);
+    expect(c, "eta_out_hist", &result.trace.eta_out);
+    expect(c, "kl_hist", &result.trace.kl);
+    assert_eq!(result.converged, c.scalar("converged") != 0.0);
+    assert_eq!(result.trace.kl.len(), c.scalar("n_dual_iters") as usize);
+    assert_eq!(result.sweeps, c.scalar("n_bwd_sweeps") as usize);
+    assert_eq!(result.next_eta, result.eta, "converged: next η is η");
+}
+
+fn mdgps(name: &str) {
+    let Some(p) = load(name) else { return };
+    let c = &p.case;
+    // The global policy's linearisation K̄ = 0, k̄ = 0, S̄ = I, built here from K̄, k̄, S̄ as the
+    // reference's PolicyInfo.traj_distr() does (not read from the case).
+    let shape = p.dynamics.shape;
+    let (t, dx, du) = (shape.t, shape.dx, shape.du);
+    let mut identity = vec![0.0; t * du * du];
+    for block in identity.chunks_exact_mut(du * du) {
+        block.iter_mut().step_by(du + 1).for_each(|v| *v = 1.0);
+    }
+    let linearisation = lqr::controller_from_covariance(
+        shape,
+        &vec![0.0; t * du * dx],
+        &vec![0.0; t * du],
+        &identity,
+    )
+    .expect("linearisation");
+    let result = lqr::update(
+        &p.dynamics,
+        &p.cost,
+        &linearisation,
+        c.scalar("eta0"),
+        c.scalar("kl_step"),
+        &p.options,
+    )
+    .expect("MDGPS dual search");
+    expect(c, "mdgps_K", &result.controller.gain);
+    expect(c, "mdgps_k", &result.controller.bias);
+    expect(c, "mdgps_pol_covar", &result.controller.covar);
+    expect_scalar(c, "mdgps_eta", result.eta);
+}
+
+/// The forward pass and the KL alone, on the reference's final controller.
+fn forward_and_kl(name: &str) {
+    let Some(p) = load(name) else { return };
+    let c = &p.case;
+    let controller = LinearGaussianController {
+        shape: p.dynamics.shape,
+        gain: c.array("K").to_vec(),
+        bias: c.array("k").to_vec(),
+        covar: c.array("pol_covar").to_vec(),
+        chol_covar: c.array("chol_pol_covar").to_vec(),
+        inv_covar: c.array("inv_pol_covar").to_vec(),
+    };
+    let marginals = lqr::forward(&p.dynamics, &controller).expect("forward");
+    expect(c, "fwd_mu", &marginals.mu);
+    expect(c, "fwd_sigma", &marginals.sigma);
+    let kl = lqr::kl_divergence(&marginals, &controller, &p.previous).expect("kl");
+    expect(c, "kl_per_t", &kl.per_t);
+    expect_scalar(c, "kl", kl.total);
+}
+
+#[test]
+fn arm_single_backward_pass() {
+    single_backward_pass("lqr_arm");
+}
+
+#[test]
+fn pendulum_single_backward_pass() {
+    single_backward_pass("lqr_pend");
+}
+
+#[test]
+fn arm_dual_search() {
+    dual_search("lqr_arm");
+}
+
+#[test]
+fn pendulum_dual_search() {
+    dual_search("lqr_pend");
+}
+
+#[test]
+fn arm_mdgps() {
+    mdgps("lqr_arm");
+}
+
+#[test]
+fn pendulum_mdgps() {
+    mdgps("lqr_pend");
+}
+
+#[test]
+fn arm_forward_and_kl() {
+    forward_and_kl("lqr_arm");
+}
+
+#[test]
+fn pendulum_forward_and_kl() {
+    forward_and_kl("lqr_pend");
+}
