@@ -1,7 +1,7 @@
 //! LQR benchmarks on the GPS reference cases (`lqr_arm`, `lqr_pend`): one backward pass, the
 //! dual search (`update`), the forward pass and the KL, single-threaded.
 //!
-//! After criterion's report it prints the min of 50 timed single calls of each (the reference's
+//! After criterion's report it prints the min of 100 timed single calls of each (the reference's
 //! timings are the min of 7) and the speed-up over the reference's 1-thread minimum
 //! (shared/reference/README.md). Skips with a notice when the cases are absent.
 //!
@@ -182,7 +182,7 @@ fn main() {
                 )
                 .expect("backward");
         };
-        let t = min_time(&mut op, 50);
+        let t = min_time(&mut op, 100);
         println!(
             "{:>9} backward (reused workspace): {:.3} ms",
             p.name,
@@ -190,10 +190,10 @@ fn main() {
         );
     }
 
-    println!("\nmin of 50 single calls (single-threaded) vs the reference's 1-thread min of 7:");
+    println!("\nmin of 100 single calls (single-threaded) vs the reference's 1-thread min of 7:");
     for p in &problems {
         for ((name, mut op), reference) in operations(p).into_iter().zip(p.reference_ms) {
-            let t = min_time(&mut op, 50);
+            let t = min_time(&mut op, 100);
             let ms = t.as_secs_f64() * 1e3;
             match reference {
                 Some(r) => println!(

@@ -446,6 +446,23 @@ fn a_cost_that_never_becomes_pd_is_an_error_naming_the_time_step() {
         }
         other => panic!("expected NotPositiveDefinite, got {other:?}"),
     }
+    // A NaN at a step no sweep reaches (below the failing t = 2) is still reported as such.
+    let mut nan_dynamics = dynamics.clone();
+    nan_dynamics.fm[0] = f64::NAN;
+    assert!(matches!(
+        lqr::backward(&nan_dynamics, &cost, &prev, 1.0, &LqrOptions::default()),
+        Err(LqrError::NonFinite {
+            array: "dynamics.fm",
+            ..
+        })
+    ));
+    assert!(matches!(
+        lqr::backward_unconstrained(&nan_dynamics, &cost),
+        Err(LqrError::NonFinite {
+            array: "dynamics.fm",
+            ..
+        })
+    ));
     // The unconstrained pass has no η to raise.
     assert!(matches!(
         lqr::backward_unconstrained(&dynamics, &cost),
