@@ -1,0 +1,101 @@
+//! Adam (Kingma & Ba) with bias correction, over the flat θ.
+
+/// Adam's hyperparameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamParams {
+    /// Learning rate (1e-3).
+    pub lr: f64,
+    /// First-moment decay β1 (0.9).
+    pub beta1: f64,
+    /// Second-moment decay β2 (0.999).
+    pub beta2: f64,
+    /// ε added to √v̂ (1e-8).
+    pub eps: f64,
+}
+
+impl Default for AdamParams {
+    fn default() -> Self {
+        Self {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+}
+
+/// Adam's state: the moments m, v (same order as θ) and the step count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Adam {
+    /// Hyperparameters.
+    pub params: AdamParams,
+    /// First moment m.
+    pub m: Vec<f64>,
+    /// Second moment v.
+    pub v: Vec<f64>,
+    /// Steps taken so far.
+    pub step: u64,
+}
+
+impl Adam {
+    /// Zero moments for `n` parameters.
+    pub fn new(params: AdamParams, n: usize) -> Self {
+        Self {
+            params,
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            step: 0,
+        }
+    }
+
+    /// One step: m ← β1 m + (1−β1) g, v ← β2 v + (1−β2) g², θ ← θ − lr m̂ / (√v̂ + ε) with
+    /// m̂ = m / (1 − β1^t), v̂ = v / (1 − β2^t).
+    pub fn update(&mut self, theta: &mut [f64], grad: &[f64]) {
+        self.step += 1;
+        let AdamParams {
+            lr,
+            beta1,
+            beta2,
+            eps,
+        } = self.params;
+        let t = self.step.min(i32::MAX as u64) as i32;
+        let c1 = 1.0 / (1.0 - beta1.powi(t));
+        let c2 = 1.0 / (1.0 - beta2.powi(t));
+        for (((th, g), m), v) in theta.iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
+            *m = beta1 * *m + (1.0 - beta1) * g;
+            *v = beta2 * *v + (1.0 - beta2) * g * g;
+            *th -= lr * (*m * c1) / ((*v * c2).sqrt() + eps);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn first_step_moves_each_parameter_by_lr_against_the_gradient_sign() {
+        let mut a = Adam::new(AdamParams::default(), 2);
+        let mut theta = [1.0, 1.0];
+        a.update(&mut theta, &[3.0, -0.5]);
+        assert!((theta[0] - (1.0 - 1e-3)).abs() < 1e-9);
+        assert!((theta[1] - (1.0 + 1e-3)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn minimises_a_quadratic() {
+        let mut a = Adam::new(
+            AdamParams {
+                lr: 0.05,
+                ..Default::default()
+            },
+            1,
+        );
+        let mut theta = [3.0];
+        for _ in 0..2000 {
+            let g = [2.0 * (theta[0] - 1.0)];
+            a.update(&mut theta, &g);
+        }
+        assert!((theta[0] - 1.0).abs() < 1e-3, "{theta:?}");
+    }
+}

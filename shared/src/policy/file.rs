@@ -1,0 +1,373 @@
+//! The learner's state file: everything needed to continue training or to run the policy.
+//!
+//! # Format (version 1)
+//! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
+//!
+//! | field            | encoding                                                        |
+//! |------------------|-----------------------------------------------------------------|
+//! | magic            | the 8 bytes `SMTGPSPL`                                          |
+//! | version          | u32 = 1                                                         |
+//! | layer sizes      | u64 count, then count × u64                                     |
+//! | mode             | u8: 0 SMT-GPS, 1 Policy1                                        |
+//! | seed             | u64                                                             |
+//! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
+//! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
+//! | θ                | vec                                                             |
+//! | policy variance  | vec (dU)                                                        |
+//! | Adam             | u64 step, vec m, vec v                                          |
+//! | anchors          | u64 count, then per anchor: f64 λ_i, vec θ_i, vec F_i           |
+//!
+//! Nothing may follow the anchors. Every length is checked against the layer sizes.
+
+use std::path::Path;
+
+use crate::policy::adam::Adam;
+use crate::policy::error::PolicyError;
+use crate::policy::ewc::EwcAnchor;
+use crate::policy::learner::{Mode, PolicyConfig, PolicyLearner};
+use crate::policy::mlp::MlpLayout;
+use crate::policy::normalize::Normalization;
+
+/// The first 8 bytes of a policy state file.
+pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
+/// The format version this build writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+impl PolicyLearner {
+    /// The state as bytes (see the module documentation for the format).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut w = Writer(Vec::new());
+        w.0.extend_from_slice(MAGIC);
+        w.0.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        let sizes = self.layout.sizes();
+        w.u64(sizes.len() as u64);
+        for s in sizes {
+            w.u64(*s as u64);
+        }
+        let c = &self.config;
+        w.0.push(match c.mode {
+            Mode::Smtgps => 0,
+            Mode::Policy1 => 1,
+        });
+        w.u64(c.seed);
+        for v in [
+            c.init_std,
+            c.weight_decay,
+            c.lr,
+            c.beta1,
+            c.beta2,
+            c.eps,
+            c.ewc_lambda,
+        ] {
+            w.f64(v);
+        }
+        w.u64(c.batch_size as u64);
+        w.u64(c.steps_per_task as u64);
+        w.vec(&c.task_lambdas);
+        match &self.normalization {
+            None => w.0.push(0),
+            Some(n) => {
+                w.0.push(1);
+                w.vec(&n.scale);
+                w.vec(&n.bias);
+            }
+        }
+        w.vec(&self.theta);
+        w.vec(&self.policy_variance);
+        w.u64(self.adam.step);
+        w.vec(&self.adam.m);
+        w.vec(&self.adam.v);
+        w.u64(self.anchors.len() as u64);
+        for a in &self.anchors {
+            w.f64(a.lambda);
+            w.vec(&a.theta);
+            w.vec(&a.fisher);
+        }
+        w.0
+    }
+
+    /// Writes the state to `path` (through a temporary file beside it and a rename, so a reader
+    /// never sees half a file).
+    pub fn save(&self, path: &Path) -> Result<(), PolicyError> {
+        let io = |source| PolicyError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".tmp");
+        std::fs::write(&tmp, self.to_bytes()).map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)
+    }
+
+    /// Reads a state file written by [`Self::save`]; `expected_sizes` (if given) are the layer
+    /// sizes the caller needs, and a file with others is refused with
+    /// [`PolicyError::ShapeMismatch`].
+    pub fn load(path: &Path, expected_sizes: Option<&[usize]>) -> Result<Self, PolicyError> {
+        let bytes = std::fs::read(path).map_err(|source| PolicyError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_bytes(&bytes, expected_sizes)
+    }
+
+    /// Parses the bytes of [`Self::to_bytes`]; see [`Self::load`].
+    pub fn from_bytes(bytes: &[u8], expected_sizes: Option<&[usize]>) -> Result<Self, PolicyError> {
+        if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
+            if bytes.len() < MAGIC.len() && MAGIC.starts_with(bytes) {
+                return Err(PolicyError::Truncated {
+                    field: "magic",
+                    offset: 0,
+                    needed: MAGIC.len(),
+                    available: bytes.len(),
+                });
+            }
+            return Err(PolicyError::BadMagic {
+                found: bytes[..bytes.len().min(MAGIC.len())].to_vec(),
+                expected: MAGIC,
+            });
+        }
+        let mut r = Reader {
+            buf: bytes,
+            pos: MAGIC.len(),
+        };
+        let version = u32::from_le_bytes(r.array::<4>("version")?);
+        if version != FORMAT_VERSION {
+            return Err(PolicyError::UnsupportedVersion {
+                found: version,
+                supported: FORMAT_VERSION,
+            });
+        }
+        let count = r.len("layer sizes", 8)?;
+        let mut sizes = Vec::with_capacity(count);
+        for _ in 0..count {
+            let s = r.u64("layer sizes")?;
+            sizes.push(usize::try_from(s).map_err(|_| corrupt("layer sizes", "size overflows"))?);
+        }
+        if let Some(expected) = expected_sizes
+            && expected != sizes.as_slice()
+        {
+            return Err(PolicyError::ShapeMismatch {
+                expected: expected.to_vec(),
+                found: sizes,
+            });
+        }
+        let layout = MlpLayout::new(&sizes)
+            .map_err(|e| corrupt("layer sizes", &format!("{sizes:?}: {e}")))?;
+        let (n_params, d_in, du) = (layout.n_params(), layout.n_inputs(), layout.n_outputs());
+        let mode = match r.u8("mode")? {
+            0 => Mode::Smtgps,
+            1 => Mode::Policy1,
+            m => return Err(corrupt("mode", &format!("unknown mode byte {m}"))),
+        };
+        let seed = r.u64("seed")?;
+        let mut h = [0.0; 7];
+        for v in &mut h {
+            *v = r.f64("hyperparameters")?;
+        }
+        let batch_size = r.usize("batch_size")?;
+        let steps_per_task = r.usize("steps_per_task")?;
+        let task_lambdas = r.vec("task_lambdas", None)?;
+        let config = PolicyConfig {
+            hidden: sizes[1..sizes.len() - 1].to_vec(),
+            init_std: h[0],
+            weight_decay: h[1],
+            lr: h[2],
+            beta1: h[3],
+            beta2: h[4],
+            eps: h[5],
+            mode,
+            ewc_lambda: h[6],
+            task_lambdas,
+            batch_size,
+            steps_per_task,
+            seed,
+        };
+        config
+            .validate()
+            .map_err(|e| corrupt("hyperparameters", &e.to_string()))?;
+        let normalization = match r.u8("normalization flag")? {
+            0 => None,
+            1 => Some(Normalization {
+                scale: r.vec("normalization scale", Some(d_in))?,
+                bias: r.vec("normalization bias", Some(d_in))?,
+            }),
+            f => return Err(corrupt("normalization flag", &format!("byte {f}"))),
+        };
+        let theta = r.vec("theta", Some(n_params))?;
+        let policy_variance = r.vec("policy variance", Some(du))?;
+        let step = r.u64("adam step")?;
+        let m = r.vec("adam m", Some(n_params))?;
+        let v = r.vec("adam v", Some(n_params))?;
+        // At least λ and two lengths per anchor; the fields then report their own truncation.
+        let n_anchors = r.len("anchors", 24)?;
+        let mut anchors = Vec::with_capacity(n_anchors);
+        for _ in 0..n_anchors {
+            let lambda = r.f64("anchor lambda")?;
+            anchors.push(EwcAnchor {
+                lambda,
+                theta: r.vec("anchor theta", Some(n_params))?,
+                fisher: r.vec("anchor fisher", Some(n_params))?,
+            });
+        }
+        if r.pos != bytes.len() {
+            return Err(corrupt(
+                "end",
+                &format!("{} trailing bytes", bytes.len() - r.pos),
+            ));
+        }
+        let finite = |field: &'static str, v: &[f64]| match v.iter().position(|x| !x.is_finite()) {
+            None => Ok(()),
+            Some(i) => Err(corrupt(field, &format!("entry {i} is {}", v[i]))),
+        };
+        finite("theta", &theta)?;
+        finite("adam m", &m)?;
+        finite("adam v", &v)?;
+        if let Some(n) = &normalization {
+            finite("normalization scale", &n.scale)?;
+            finite("normalization bias", &n.bias)?;
+        }
+        if policy_variance.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(corrupt("policy variance", "entries must be finite and > 0"));
+        }
+        for a in &anchors {
+            finite("anchor theta", &a.theta)?;
+            finite("anchor fisher", &a.fisher)?;
+            if !(a.lambda.is_finite() && a.lambda >= 0.0) || a.fisher.iter().any(|f| *f < 0.0) {
+                return Err(corrupt("anchor", "λ and Fisher entries must be ≥ 0"));
+            }
+        }
+        let adam = Adam {
+            params: config.adam(),
+            m,
+            v,
+            step,
+        };
+        Ok(Self {
+            config,
+            layout,
+            theta,
+            normalization,
+            anchors,
+            adam,
+            policy_variance,
+        })
+    }
+}
+
+fn corrupt(field: &'static str, reason: &str) -> PolicyError {
+    PolicyError::Corrupt {
+        field,
+        reason: reason.to_string(),
+    }
+}
+
+struct Writer(Vec<u8>);
+
+impl Writer {
+    fn u64(&mut self, v: u64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+
+    fn f64(&mut self, v: f64) {
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+
+    fn vec(&mut self, v: &[f64]) {
+        self.u64(v.len() as u64);
+        for x in v {
+            self.f64(*x);
+        }
+    }
+}
+
+struct Reader<'a> {
+    buf: &'a [u8],
+    pos: usize,
+}
+
+impl Reader<'_> {
+    fn take(&mut self, field: &'static str, needed: usize) -> Result<&[u8], PolicyError> {
+        let available = self.buf.len() - self.pos;
+        if needed > available {
+            return Err(PolicyError::Truncated {
+                field,
+                offset: self.pos,
+                needed,
+                available,
+            });
+        }
+        let s = &self.buf[self.pos..self.pos + needed];
+        self.pos += needed;
+        Ok(s)
+    }
+
+    fn array<const N: usize>(&mut self, field: &'static str) -> Result<[u8; N], PolicyError> {
+        let mut a = [0u8; N];
+        a.copy_from_slice(self.take(field, N)?);
+        Ok(a)
+    }
+
+    fn u8(&mut self, field: &'static str) -> Result<u8, PolicyError> {
+        Ok(self.array::<1>(field)?[0])
+    }
+
+    fn u64(&mut self, field: &'static str) -> Result<u64, PolicyError> {
+        Ok(u64::from_le_bytes(self.array::<8>(field)?))
+    }
+
+    fn f64(&mut self, field: &'static str) -> Result<f64, PolicyError> {
+        Ok(f64::from_le_bytes(self.array::<8>(field)?))
+    }
+
+    fn usize(&mut self, field: &'static str) -> Result<usize, PolicyError> {
+        usize::try_from(self.u64(field)?).map_err(|_| corrupt(field, "value overflows usize"))
+    }
+
+    /// A count of items of at least `item_bytes` each; a count the rest of the file cannot hold
+    /// is reported as truncation (and never allocated).
+    fn len(&mut self, field: &'static str, item_bytes: usize) -> Result<usize, PolicyError> {
+        let offset = self.pos;
+        let n = self.u64(field)?;
+        let available = self.buf.len() - self.pos;
+        let max = (available / item_bytes.max(1)) as u64;
+        if n > max {
+            return Err(PolicyError::Truncated {
+                field,
+                offset,
+                needed: usize::try_from(n)
+                    .unwrap_or(usize::MAX)
+                    .saturating_mul(item_bytes),
+                available,
+            });
+        }
+        Ok(n as usize)
+    }
+
+    fn vec(
+        &mut self,
+        field: &'static str,
+        expected: Option<usize>,
+    ) -> Result<Vec<f64>, PolicyError> {
+        let offset = self.pos;
+        let n = self.u64(field)?;
+        if let Some(e) = expected
+            && n != e as u64
+        {
+            return Err(corrupt(
+                field,
+                &format!("length {n} at byte {offset}, the network needs {e}"),
+            ));
+        }
+        self.pos = offset;
+        let n = self.len(field, 8)?;
+        let bytes = self.take(field, n * 8)?;
+        Ok(bytes
+            .chunks_exact(8)
+            .map(|c| {
+                let mut a = [0u8; 8];
+                a.copy_from_slice(c);
+                f64::from_le_bytes(a)
+            })
+            .collect())
+    }
+}

@@ -1,0 +1,129 @@
+//! The global policy π_θ(u|o) = N(μθ(o), Σ) as a controller a sampler can run.
+
+use crate::policy::error::PolicyError;
+use crate::policy::mlp::MlpLayout;
+use crate::policy::normalize::Normalization;
+
+/// π_θ: the network μθ behind the fixed observation normalisation, with the diagonal policy
+/// covariance Σ = diag(variance). Holds its own scratch, so [`Self::act`] does not allocate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GlobalPolicy {
+    layout: MlpLayout,
+    theta: Vec<f64>,
+    normalization: Normalization,
+    variance: Vec<f64>,
+    std: Vec<f64>,
+    obs: Vec<f64>,
+    a: Vec<f64>,
+    b: Vec<f64>,
+}
+
+impl GlobalPolicy {
+    /// A policy from its parts; checks lengths, finiteness and variance > 0.
+    pub fn new(
+        layout: MlpLayout,
+        theta: Vec<f64>,
+        normalization: Normalization,
+        variance: Vec<f64>,
+    ) -> Result<Self, PolicyError> {
+        for (what, expected, got) in [
+            ("policy theta length", layout.n_params(), theta.len()),
+            (
+                "policy normalization.scale length",
+                layout.n_inputs(),
+                normalization.scale.len(),
+            ),
+            (
+                "policy normalization.bias length",
+                layout.n_inputs(),
+                normalization.bias.len(),
+            ),
+            ("policy variance length", layout.n_outputs(), variance.len()),
+        ] {
+            if expected != got {
+                return Err(PolicyError::Dimension {
+                    what,
+                    expected,
+                    got,
+                });
+            }
+        }
+        crate::policy::error::check_finite("policy theta", &theta, theta.len())?;
+        crate::policy::error::check_finite("policy variance", &variance, variance.len())?;
+        if let Some(index) = variance.iter().position(|v| *v <= 0.0) {
+            return Err(PolicyError::NonPositivePrecision {
+                point: 0,
+                index,
+                value: variance[index],
+            });
+        }
+        Ok(Self::from_parts(layout, theta, normalization, variance))
+    }
+
+    pub(crate) fn from_parts(
+        layout: MlpLayout,
+        theta: Vec<f64>,
+        normalization: Normalization,
+        variance: Vec<f64>,
+    ) -> Self {
+        let width = layout.max_width();
+        Self {
+            std: variance.iter().map(|v| v.sqrt()).collect(),
+            obs: vec![0.0; layout.n_inputs()],
+            a: vec![0.0; width],
+            b: vec![0.0; width],
+            layout,
+            theta,
+            normalization,
+            variance,
+        }
+    }
+
+    /// Observation dimension dO.
+    pub fn d_obs(&self) -> usize {
+        self.layout.n_inputs()
+    }
+
+    /// Action dimension dU.
+    pub fn du(&self) -> usize {
+        self.layout.n_outputs()
+    }
+
+    /// The network's layout.
+    pub fn layout(&self) -> &MlpLayout {
+        &self.layout
+    }
+
+    /// θ.
+    pub fn theta(&self) -> &[f64] {
+        &self.theta
+    }
+
+    /// The observation normalisation.
+    pub fn normalization(&self) -> &Normalization {
+        &self.normalization
+    }
+
+    /// The diagonal of the policy covariance Σ.
+    pub fn variance(&self) -> &[f64] {
+        &self.variance
+    }
+
+    /// μθ(x) into `u` (dU). `x` has dO entries.
+    pub fn mean_action(&mut self, x: &[f64], u: &mut [f64]) {
+        self.normalization.apply(x, &mut self.obs);
+        self.layout
+            .forward_one(&self.theta, &self.obs, u, &mut self.a, &mut self.b);
+    }
+
+    /// u = μθ(x) + Σ^{1/2} ξ (Σ diagonal) written into `u` (dU); the mean action where `xi` is
+    /// None. `x` has dO entries, `xi` dU. No allocation.
+    pub fn act(&mut self, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
+        self.mean_action(x, u);
+        if let Some(xi) = xi {
+            for ((u, s), e) in u.iter_mut().zip(&self.std).zip(xi) {
+                *u += s * e;
+            }
+        }
+    }
+}

@@ -1,0 +1,496 @@
+//! The sequential learner of eq. 6: trains θ task after task with Adam on minibatches of the
+//! task's points, then stores the task's anchor (θ_i, F_i, λ_i) for the EWC term of later tasks.
+
+use serde::{Deserialize, Serialize};
+
+use crate::policy::adam::{Adam, AdamParams};
+use crate::policy::data::TaskData;
+use crate::policy::error::PolicyError;
+use crate::policy::ewc::{EwcAnchor, ewc_penalty};
+use crate::policy::fisher::fisher_diagonal;
+use crate::policy::global::GlobalPolicy;
+use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};
+use crate::policy::mlp::{MlpLayout, Workspace};
+use crate::policy::normalize::Normalization;
+use crate::rng::{Rng, splitmix64};
+
+/// Which learner: SMT-GPS (EWC anchors weighted by λ_i) or the Policy1 baseline (every λ_i = 0:
+/// plain fine-tuning; the Fisher is still computed and stored, for Fig. 5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// λ_i from the config.
+    Smtgps,
+    /// λ_i = 0 for every task.
+    Policy1,
+}
+
+/// The learner's settings (DESIGN §6 defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Hidden layer widths ([100, 100]); the input is dO and the output dU.
+    pub hidden: Vec<usize>,
+    /// Standard deviation of the initial weights (0.01); biases start at 0.
+    pub init_std: f64,
+    /// Weight decay coefficient wd of wd · ½‖θ‖² (5e-3), biases included.
+    pub weight_decay: f64,
+    /// Adam learning rate (1e-3).
+    pub lr: f64,
+    /// Adam β1 (0.9).
+    pub beta1: f64,
+    /// Adam β2 (0.999).
+    pub beta2: f64,
+    /// Adam ε (1e-8).
+    pub eps: f64,
+    /// Minibatch size (25); a task with fewer points uses all of them.
+    pub batch_size: usize,
+    /// Adam steps of [`PolicyLearner::train_task`] (4000).
+    pub steps_per_task: usize,
+    /// SMT-GPS or Policy1.
+    pub mode: Mode,
+    /// λ_i of every task without an entry in `task_lambdas` (1.0: uniform).
+    pub ewc_lambda: f64,
+    /// λ_i per task index (0-based), overriding `ewc_lambda`; empty for uniform.
+    pub task_lambdas: Vec<f64>,
+    /// Seed of the initial weights and of the minibatch shuffles.
+    pub seed: u64,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        let adam = AdamParams::default();
+        Self {
+            hidden: vec![100, 100],
+            init_std: 0.01,
+            weight_decay: 5e-3,
+            lr: adam.lr,
+            beta1: adam.beta1,
+            beta2: adam.beta2,
+            eps: adam.eps,
+            batch_size: 25,
+            steps_per_task: 4000,
+            mode: Mode::Smtgps,
+            ewc_lambda: 1.0,
+            task_lambdas: Vec::new(),
+            seed: 0,
+        }
+    }
+}
+
+impl PolicyConfig {
+    /// Checks every value's range.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        let bad = |field: &'static str, reason: String| Err(PolicyError::Config { field, reason });
+        if self.hidden.contains(&0) {
+            return bad("hidden", format!("{:?} has a zero width", self.hidden));
+        }
+        for (field, v) in [
+            ("init_std", self.init_std),
+            ("weight_decay", self.weight_decay),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, format!("= {v}, expected finite and ≥ 0"));
+            }
+        }
+        for (field, v) in [("lr", self.lr), ("eps", self.eps)] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, format!("= {v}, expected finite and > 0"));
+            }
+        }
+        for (field, v) in [("beta1", self.beta1), ("beta2", self.beta2)] {
+            if !(0.0..1.0).contains(&v) {
+                return bad(field, format!("= {v}, expected in [0, 1)"));
+            }
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "= 0, expected ≥ 1".into());
+        }
+        for v in std::iter::once(&self.ewc_lambda).chain(&self.task_lambdas) {
+            if !(v.is_finite() && *v >= 0.0) {
+                return bad("ewc_lambda", format!("value {v}, expected finite and ≥ 0"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Adam's hyperparameters from this config.
+    pub fn adam(&self) -> AdamParams {
+        AdamParams {
+            lr: self.lr,
+            beta1: self.beta1,
+            beta2: self.beta2,
+            eps: self.eps,
+        }
+    }
+}
+
+/// What one training call did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainReport {
+    /// Adam steps taken.
+    pub steps: usize,
+    /// The minibatch loss (total) at every step, before that step's update.
+    pub losses: Vec<f64>,
+    /// The parts of the last step's minibatch loss.
+    pub last: LossTerms,
+}
+
+/// What [`PolicyLearner::train_task`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskReport {
+    /// The task's index (0-based) = its anchor's index.
+    pub task: usize,
+    /// The training call.
+    pub train: TrainReport,
+    /// The loss over all of the task's points after training.
+    pub loss: LossTerms,
+    /// λ_i stored with the task's anchor.
+    pub lambda: f64,
+}
+
+/// The global policy's learner: θ, the fixed observation normalisation, the anchors of the tasks
+/// trained so far, Adam's state and the policy variance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyLearner {
+    pub(crate) config: PolicyConfig,
+    pub(crate) layout: MlpLayout,
+    pub(crate) theta: Vec<f64>,
+    pub(crate) normalization: Option<Normalization>,
+    pub(crate) anchors: Vec<EwcAnchor>,
+    pub(crate) adam: Adam,
+    pub(crate) policy_variance: Vec<f64>,
+}
+
+impl PolicyLearner {
+    /// A fresh learner for observations of `d_obs` and actions of `du` dimensions: layer sizes
+    /// [d_obs, hidden…, du], weights N(0, init_std²) from `Rng::new(seed)`, biases 0, no
+    /// normalisation yet (fitted by the first training call), policy variance 1.
+    pub fn new(d_obs: usize, du: usize, config: PolicyConfig) -> Result<Self, PolicyError> {
+        config.validate()?;
+        let mut sizes = vec![d_obs];
+        sizes.extend_from_slice(&config.hidden);
+        sizes.push(du);
+        let layout = MlpLayout::new(&sizes)?;
+        let theta = layout.init(&mut Rng::new(config.seed), config.init_std);
+        let adam = Adam::new(config.adam(), layout.n_params());
+        Ok(Self {
+            config,
+            theta,
+            normalization: None,
+            anchors: Vec::new(),
+            adam,
+            policy_variance: vec![1.0; du],
+            layout,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    /// The network's layer sizes and parameter order.
+    pub fn layout(&self) -> &MlpLayout {
+        &self.layout
+    }
+
+    /// θ.
+    pub fn theta(&self) -> &[f64] {
+        &self.theta
+    }
+
+    /// Replaces θ (same length, finite).
+    pub fn set_theta(&mut self, theta: &[f64]) -> Result<(), PolicyError> {
+        self.check_param_len("theta", theta.len())?;
+        crate::policy::error::check_finite("theta", theta, theta.len())?;
+        self.theta.copy_from_slice(theta);
+        Ok(())
+    }
+
+    /// The observation normalisation, once fitted.
+    pub fn normalization(&self) -> Option<&Normalization> {
+        self.normalization.as_ref()
+    }
+
+    /// Sets the normalisation (instead of fitting it on the first training call).
+    pub fn set_normalization(&mut self, n: Normalization) -> Result<(), PolicyError> {
+        let d = self.layout.n_inputs();
+        if n.scale.len() != d || n.bias.len() != d {
+            return Err(PolicyError::Dimension {
+                what: "normalization length",
+                expected: d,
+                got: n.scale.len().max(n.bias.len()),
+            });
+        }
+        crate::policy::error::check_finite("normalization.scale", &n.scale, d)?;
+        crate::policy::error::check_finite("normalization.bias", &n.bias, d)?;
+        self.normalization = Some(n);
+        Ok(())
+    }
+
+    /// The anchors (θ_i, F_i, λ_i) of the tasks trained so far, in task order.
+    pub fn anchors(&self) -> &[EwcAnchor] {
+        &self.anchors
+    }
+
+    /// Appends an anchor (lengths must match θ; F ≥ 0; λ ≥ 0).
+    pub fn push_anchor(&mut self, anchor: EwcAnchor) -> Result<(), PolicyError> {
+        self.check_param_len("anchor theta", anchor.theta.len())?;
+        self.check_param_len("anchor fisher", anchor.fisher.len())?;
+        crate::policy::error::check_finite("anchor theta", &anchor.theta, anchor.theta.len())?;
+        crate::policy::error::check_finite("anchor fisher", &anchor.fisher, anchor.fisher.len())?;
+        if anchor.fisher.iter().any(|f| *f < 0.0)
+            || !(anchor.lambda.is_finite() && anchor.lambda >= 0.0)
+        {
+            return Err(PolicyError::Config {
+                field: "anchor",
+                reason: "Fisher entries and λ must be ≥ 0".into(),
+            });
+        }
+        self.anchors.push(anchor);
+        Ok(())
+    }
+
+    /// Adam's state.
+    pub fn optimizer(&self) -> &Adam {
+        &self.adam
+    }
+
+    /// The policy's action variance per dimension (diagonal covariance): 1 / mean P_kk over the
+    /// points of the latest training call (1 before any training).
+    pub fn policy_variance(&self) -> &[f64] {
+        &self.policy_variance
+    }
+
+    /// SMT-GPS or Policy1.
+    pub fn mode(&self) -> Mode {
+        self.config.mode
+    }
+
+    /// λ_i the anchor of task `task` gets: 0 under Policy1, else `task_lambdas[task]` or
+    /// `ewc_lambda`.
+    pub fn lambda_for_task(&self, task: usize) -> f64 {
+        match self.config.mode {
+            Mode::Policy1 => 0.0,
+            Mode::Smtgps => self
+                .config
+                .task_lambdas
+                .get(task)
+                .copied()
+                .unwrap_or(self.config.ewc_lambda),
+        }
+    }
+
+    /// The global policy π_θ as it stands (a copy, for samplers); identity normalisation and
+    /// variance 1 before the first training.
+    pub fn policy(&self) -> GlobalPolicy {
+        GlobalPolicy::from_parts(
+            self.layout.clone(),
+            self.theta.clone(),
+            self.normalization
+                .clone()
+                .unwrap_or_else(|| Normalization::identity(self.layout.n_inputs())),
+            self.policy_variance.clone(),
+        )
+    }
+
+    /// Trains one task (Algorithm 2's S-step): fits the normalisation if this is the first
+    /// training, runs `steps_per_task` Adam steps on `data` with the EWC term of every earlier
+    /// anchor, sets the policy variance from `data`, then computes the Fisher at the trained θ
+    /// and appends the anchor (θ_m, F_m, λ_m).
+    pub fn train_task(&mut self, data: &TaskData) -> Result<TaskReport, PolicyError> {
+        let train = self.train(data, self.config.steps_per_task)?;
+        let task = self.anchors.len();
+        let lambda = self.lambda_for_task(task);
+        let fisher = self.fisher(data)?;
+        let loss = self.loss(data, None)?;
+        self.anchors.push(EwcAnchor {
+            theta: self.theta.clone(),
+            fisher,
+            lambda,
+        });
+        Ok(TaskReport {
+            task,
+            train,
+            loss,
+            lambda,
+        })
+    }
+
+    /// `steps` Adam steps on minibatches of `data` (loss of eq. 6 with the current anchors),
+    /// without adding an anchor. Fits the normalisation if none is set; sets the policy variance
+    /// from `data`. Minibatches walk a shuffle of the points (a fresh shuffle whenever fewer
+    /// than a batch remain), drawn from a stream seeded by (seed, anchors so far, Adam step), so
+    /// a saved and reloaded learner continues identically.
+    ///
+    /// A non-finite loss stops training with [`PolicyError::NonFiniteLoss`]; θ then holds the
+    /// parameters before that step.
+    pub fn train(&mut self, data: &TaskData, steps: usize) -> Result<TrainReport, PolicyError> {
+        self.check_data(data)?;
+        if self.normalization.is_none() {
+            self.normalization = Some(Normalization::fit(&data.obs, data.d_obs));
+        }
+        self.policy_variance = data.policy_variance();
+        let obs = self.normalized(data);
+        let (d_in, du) = (data.d_obs, data.du);
+        let n = data.len();
+        let batch = self.config.batch_size.min(n);
+        let mut ws = Workspace::new(&self.layout, batch);
+        let mut targets = vec![0.0; batch * du];
+        let mut precision = vec![0.0; batch * du * du];
+        let mut grad = vec![0.0; self.layout.n_params()];
+        let mut order: Vec<usize> = (0..n).collect();
+        let mut rng = shuffle_stream(self.config.seed, self.anchors.len(), self.adam.step);
+        let mut pos = n;
+        let mut losses = Vec::with_capacity(steps);
+        let mut last = LossTerms::default();
+        for step in 0..steps {
+            if pos + batch > n {
+                shuffle(&mut order, &mut rng);
+                pos = 0;
+            }
+            {
+                let input = ws.input_mut(batch);
+                for (r, &j) in order[pos..pos + batch].iter().enumerate() {
+                    input[r * d_in..(r + 1) * d_in].copy_from_slice(&obs[j * d_in..(j + 1) * d_in]);
+                    targets[r * du..(r + 1) * du]
+                        .copy_from_slice(&data.targets[j * du..(j + 1) * du]);
+                    precision[r * du * du..(r + 1) * du * du]
+                        .copy_from_slice(&data.precision[j * du * du..(j + 1) * du * du]);
+                }
+            }
+            pos += batch;
+            self.layout.forward(&self.theta, &mut ws, batch);
+            let data_loss = data_term(&mut ws, batch, du, &targets, &precision);
+            self.layout.backward(&self.theta, &mut ws, batch, &mut grad);
+            last = LossTerms {
+                data: data_loss,
+                weight_decay: weight_decay_term(
+                    &self.theta,
+                    self.config.weight_decay,
+                    Some(&mut grad),
+                ),
+                ewc: ewc_penalty(&self.theta, &self.anchors, Some(&mut grad)),
+            };
+            let total = last.total();
+            if !total.is_finite() {
+                return Err(PolicyError::NonFiniteLoss {
+                    step,
+                    global_step: self.adam.step + 1,
+                    loss: total,
+                });
+            }
+            losses.push(total);
+            self.adam.update(&mut self.theta, &grad);
+        }
+        if let Some(index) = self.theta.iter().position(|t| !t.is_finite()) {
+            return Err(PolicyError::NonFiniteParameters {
+                step: steps.saturating_sub(1),
+                index,
+            });
+        }
+        Ok(TrainReport {
+            steps,
+            losses,
+            last,
+        })
+    }
+
+    /// The loss of eq. 6 over all of `data`'s points at the current θ (normalisation applied;
+    /// identity before the first training), with the current anchors; its gradient into `grad`
+    /// if given.
+    pub fn loss(
+        &self,
+        data: &TaskData,
+        grad: Option<&mut [f64]>,
+    ) -> Result<LossTerms, PolicyError> {
+        self.check_data(data)?;
+        if let Some(g) = grad.as_deref() {
+            self.check_param_len("gradient", g.len())?;
+        }
+        let obs = self.normalized(data);
+        Ok(self
+            .objective()
+            .evaluate(&self.theta, &obs, &data.targets, &data.precision, grad))
+    }
+
+    /// The loss function the learner minimises (network, weight decay, anchors).
+    pub fn objective(&self) -> Objective<'_> {
+        Objective {
+            layout: &self.layout,
+            weight_decay: self.config.weight_decay,
+            anchors: &self.anchors,
+        }
+    }
+
+    /// diag F at the current θ over `data`'s points (see [`fisher_diagonal`]).
+    pub fn fisher(&self, data: &TaskData) -> Result<Vec<f64>, PolicyError> {
+        self.check_data(data)?;
+        let obs = self.normalized(data);
+        Ok(fisher_diagonal(
+            &self.layout,
+            &self.theta,
+            &obs,
+            &data.precision,
+        ))
+    }
+
+    /// `data`'s observations through the normalisation (identity if none is set yet).
+    pub fn normalized(&self, data: &TaskData) -> Vec<f64> {
+        match &self.normalization {
+            Some(n) => n.apply_rows(&data.obs),
+            None => data.obs.clone(),
+        }
+    }
+
+    fn check_data(&self, data: &TaskData) -> Result<(), PolicyError> {
+        if data.d_obs != self.layout.n_inputs() {
+            return Err(PolicyError::Dimension {
+                what: "task data dO (network input)",
+                expected: self.layout.n_inputs(),
+                got: data.d_obs,
+            });
+        }
+        if data.du != self.layout.n_outputs() {
+            return Err(PolicyError::Dimension {
+                what: "task data dU (network output)",
+                expected: self.layout.n_outputs(),
+                got: data.du,
+            });
+        }
+        data.validate()
+    }
+
+    fn check_param_len(&self, what: &'static str, got: usize) -> Result<(), PolicyError> {
+        let expected = self.layout.n_params();
+        if got != expected {
+            return Err(PolicyError::Dimension {
+                what,
+                expected,
+                got,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The shuffle stream of a training call: seeded from the config seed, the number of anchors
+/// and Adam's step count.
+fn shuffle_stream(seed: u64, tasks: usize, step: u64) -> Rng {
+    let mut h = seed ^ 0x5348_5546_464c_4531; // "SHUFFLE1"
+    let mut acc = splitmix64(&mut h);
+    for part in [tasks as u64, step] {
+        let mut m = acc ^ part.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        acc = splitmix64(&mut m);
+    }
+    Rng::new(acc)
+}
+
+/// Fisher–Yates shuffle.
+fn shuffle(order: &mut [usize], rng: &mut Rng) {
+    for i in (1..order.len()).rev() {
+        let j = rng.below(i + 1);
+        order.swap(i, j);
+    }
+}

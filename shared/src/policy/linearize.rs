@@ -1,0 +1,236 @@
+//! The global policy's time-varying linearisation around samples, for the MDGPS C-step:
+//! π̄_t(u|x) = N(K̄_t x + k̄_t, S̄_t).
+//!
+//! At each t the pairs (x_{n,t}, μθ(x_{n,t})) of the N samples are fitted with one Gaussian
+//! (mean, covariance divided by N) and conditioned on x:
+//! K̄ = Σ_ux (Σ_xx + ρ I)⁻¹, k̄ = μ_u − K̄ μ_x, S̄ = diag(policy variance) + Σ_uu − K̄ Σ_xu
+//! (the policy covariance plus the regression residual). The ridge ρ keeps Σ_xx invertible
+//! when there are fewer samples than state dimensions; in those unexplored directions K̄ is 0.
+
+use crate::controller::LinearGaussianController;
+use crate::policy::error::PolicyError;
+use crate::policy::global::GlobalPolicy;
+use crate::shape::Shape;
+use crate::trajectory::Trajectory;
+
+/// Default ridge ρ added to the diagonal of Σ_xx (absolute, in state units squared).
+pub const DEFAULT_RIDGE: f64 = 1e-6;
+
+impl GlobalPolicy {
+    /// K̄_t, k̄_t, S̄_t per time step from `samples` (all of one shape, dX = dO); returned as a
+    /// controller with `chol_covar` (upper) and `inv_covar` of S̄ filled in.
+    pub fn linearize(
+        &mut self,
+        samples: &[Trajectory],
+        ridge: f64,
+    ) -> Result<LinearGaussianController, PolicyError> {
+        let first = samples
+            .first()
+            .ok_or(PolicyError::Empty { what: "samples" })?;
+        let (t_len, dx, du) = (first.shape.t, self.d_obs(), self.du());
+        if first.shape.dx != dx {
+            return Err(PolicyError::Dimension {
+                what: "sample state dimension dX (policy input)",
+                expected: dx,
+                got: first.shape.dx,
+            });
+        }
+        for s in samples {
+            for (what, expected, got) in [
+                ("sample horizon T", t_len, s.shape.t),
+                ("sample state dimension dX", dx, s.shape.dx),
+                ("sample xs length (T·dX)", t_len * dx, s.xs.len()),
+            ] {
+                if expected != got {
+                    return Err(PolicyError::Dimension {
+                        what,
+                        expected,
+                        got,
+                    });
+                }
+            }
+            crate::policy::error::check_finite("sample states xs", &s.xs, dx)?;
+        }
+        if !(ridge.is_finite() && ridge >= 0.0) {
+            return Err(PolicyError::Config {
+                field: "ridge",
+                reason: format!("= {ridge}, expected finite and ≥ 0"),
+            });
+        }
+        let shape = Shape::new(t_len, dx, du);
+        let mut out = LinearGaussianController::zero(shape, 1.0);
+        let n = samples.len();
+        let d = dx + du;
+        let mut pts = vec![0.0; n * d];
+        let mut mean = vec![0.0; d];
+        let mut cov = vec![0.0; d * d];
+        let mut l_xx = vec![0.0; dx * dx];
+        let mut kt = vec![0.0; dx * du]; // K̄ᵀ, (dX, dU) row-major
+        let mut s = vec![0.0; du * du];
+        let mut l_s = vec![0.0; du * du];
+        for t in 0..t_len {
+            for (i, sample) in samples.iter().enumerate() {
+                let row = &mut pts[i * d..(i + 1) * d];
+                row[..dx].copy_from_slice(sample.x(t));
+                let (x, u) = row.split_at_mut(dx);
+                self.mean_action(x, u);
+            }
+            mean.fill(0.0);
+            for row in pts.chunks_exact(d) {
+                mean.iter_mut().zip(row).for_each(|(m, v)| *m += v);
+            }
+            mean.iter_mut().for_each(|m| *m /= n as f64);
+            cov.fill(0.0);
+            for row in pts.chunks_exact(d) {
+                for i in 0..d {
+                    let di = row[i] - mean[i];
+                    for j in 0..=i {
+                        cov[i * d + j] += di * (row[j] - mean[j]);
+                    }
+                }
+            }
+            for i in 0..d {
+                for j in 0..=i {
+                    let v = cov[i * d + j] / n as f64;
+                    cov[i * d + j] = v;
+                    cov[j * d + i] = v;
+                }
+            }
+            // Cholesky of Σ_xx + ρ I.
+            for i in 0..dx {
+                for j in 0..dx {
+                    l_xx[i * dx + j] = cov[i * d + j] + if i == j { ridge } else { 0.0 };
+                }
+            }
+            if !cholesky_lower(&mut l_xx, dx) {
+                return Err(PolicyError::Linearization {
+                    t,
+                    reason: "Σ_xx + ridge·I is not positive definite (raise the ridge)",
+                });
+            }
+            // (Σ_xx + ρI) K̄ᵀ = Σ_xu.
+            for i in 0..dx {
+                for k in 0..du {
+                    kt[i * du + k] = cov[i * d + dx + k];
+                }
+            }
+            cholesky_solve(&l_xx, dx, &mut kt, du);
+            let gain = &mut out.gain[t * du * dx..(t + 1) * du * dx];
+            for k in 0..du {
+                for i in 0..dx {
+                    gain[k * dx + i] = kt[i * du + k];
+                }
+            }
+            for k in 0..du {
+                let kx: f64 = (0..dx).map(|i| gain[k * dx + i] * mean[i]).sum();
+                out.bias[t * du + k] = mean[dx + k] - kx;
+            }
+            // S̄ = diag(var) + Σ_uu − K̄ Σ_xu.
+            for a in 0..du {
+                for b in 0..du {
+                    let kxu: f64 = (0..dx)
+                        .map(|i| gain[a * dx + i] * cov[i * d + dx + b])
+                        .sum();
+                    s[a * du + b] = cov[(dx + a) * d + dx + b] - kxu;
+                }
+            }
+            for a in 0..du {
+                for b in 0..a {
+                    let v = 0.5 * (s[a * du + b] + s[b * du + a]);
+                    s[a * du + b] = v;
+                    s[b * du + a] = v;
+                }
+                s[a * du + a] += self.variance()[a];
+            }
+            l_s.copy_from_slice(&s);
+            if !cholesky_lower(&mut l_s, du) {
+                return Err(PolicyError::Linearization {
+                    t,
+                    reason: "S̄ is not positive definite",
+                });
+            }
+            let o = t * du * du;
+            out.covar[o..o + du * du].copy_from_slice(&s);
+            // Upper factor U = Lᵀ, so S̄ = Uᵀ U.
+            for a in 0..du {
+                for b in 0..du {
+                    out.chol_covar[o + a * du + b] = l_s[b * du + a];
+                }
+            }
+            let inv = &mut out.inv_covar[o..o + du * du];
+            inv.fill(0.0);
+            for a in 0..du {
+                inv[a * du + a] = 1.0;
+            }
+            cholesky_solve(&l_s, du, inv, du);
+        }
+        Ok(out)
+    }
+}
+
+/// In-place lower Cholesky factor of the symmetric (n × n, row-major) `a`; upper part zeroed.
+/// False if `a` is not numerically positive definite.
+pub(crate) fn cholesky_lower(a: &mut [f64], n: usize) -> bool {
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for k in 0..j {
+            d -= a[j * n + k] * a[j * n + k];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        let d = d.sqrt();
+        a[j * n + j] = d;
+        for i in j + 1..n {
+            let mut v = a[i * n + j];
+            for k in 0..j {
+                v -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = v / d;
+        }
+        for k in j + 1..n {
+            a[j * n + k] = 0.0;
+        }
+    }
+    true
+}
+
+/// Solves L Lᵀ X = B in place for B (n × m, row-major), L lower (n × n).
+pub(crate) fn cholesky_solve(l: &[f64], n: usize, b: &mut [f64], m: usize) {
+    for c in 0..m {
+        for i in 0..n {
+            let mut v = b[i * m + c];
+            for k in 0..i {
+                v -= l[i * n + k] * b[k * m + c];
+            }
+            b[i * m + c] = v / l[i * n + i];
+        }
+        for i in (0..n).rev() {
+            let mut v = b[i * m + c];
+            for k in i + 1..n {
+                v -= l[k * n + i] * b[k * m + c];
+            }
+            b[i * m + c] = v / l[i * n + i];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cholesky_solves_a_small_system() {
+        let a = [4.0, 2.0, 0.4, 2.0, 5.0, 1.0, 0.4, 1.0, 3.0];
+        let mut l = a;
+        assert!(cholesky_lower(&mut l, 3));
+        let mut x = [1.0, 2.0, 3.0];
+        cholesky_solve(&l, 3, &mut x, 1);
+        for i in 0..3 {
+            let ax: f64 = (0..3).map(|j| a[i * 3 + j] * x[j]).sum();
+            assert!((ax - [1.0, 2.0, 3.0][i]).abs() < 1e-12);
+        }
+        let mut bad = [1.0, 2.0, 2.0, 1.0];
+        assert!(!cholesky_lower(&mut bad, 2));
+    }
+}

@@ -1,0 +1,343 @@
+//! The multilayer perceptron μθ(o): ReLU hidden layers, a linear output layer, all parameters in
+//! one flat vector θ.
+//!
+//! # Parameter order
+//! For layer l = 0 … L−1 (mapping `sizes[l]` inputs to `sizes[l + 1]` outputs), θ holds W_l
+//! row-major (out × in, so `W_l[i][j]` is at `weight_range(l).start + i·in + j`) followed by b_l (out).
+//! Layers follow one another in order. The Fisher diagonal F_i, the anchors θ_i, the optimiser
+//! moments and the state file use the same order, so they are plain slices.
+//!
+//! # Batches
+//! A batch of B points is a row-major (B × n) matrix; layer l computes
+//! Z = A W_lᵀ + 1 b_lᵀ with faer matmuls, then A' = max(Z, 0) for hidden layers.
+
+use std::ops::Range;
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+
+use crate::policy::error::PolicyError;
+use crate::rng::Rng;
+
+/// The layer sizes of an MLP and where each layer's parameters sit in θ.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MlpLayout {
+    sizes: Vec<usize>,
+    /// `starts[l]` is the offset of W_l; `starts[L]` is the number of parameters.
+    starts: Vec<usize>,
+}
+
+impl MlpLayout {
+    /// A layout for layer sizes `[n_in, hidden…, n_out]` (at least two sizes, all ≥ 1).
+    pub fn new(sizes: &[usize]) -> Result<Self, PolicyError> {
+        if sizes.len() < 2 {
+            return Err(PolicyError::Config {
+                field: "layer sizes",
+                reason: format!("{sizes:?} needs at least an input and an output size"),
+            });
+        }
+        if sizes.contains(&0) {
+            return Err(PolicyError::Config {
+                field: "layer sizes",
+                reason: format!("{sizes:?} has a zero size"),
+            });
+        }
+        let mut starts = vec![0];
+        for w in sizes.windows(2) {
+            let last = starts[starts.len() - 1];
+            starts.push(last + w[1] * w[0] + w[1]);
+        }
+        Ok(Self {
+            sizes: sizes.to_vec(),
+            starts,
+        })
+    }
+
+    /// `[n_in, hidden…, n_out]`.
+    pub fn sizes(&self) -> &[usize] {
+        &self.sizes
+    }
+
+    /// Number of weight layers L (= `sizes().len() − 1`).
+    pub fn n_layers(&self) -> usize {
+        self.sizes.len() - 1
+    }
+
+    /// Input dimension dO.
+    pub fn n_inputs(&self) -> usize {
+        self.sizes[0]
+    }
+
+    /// Output dimension dU.
+    pub fn n_outputs(&self) -> usize {
+        self.sizes[self.sizes.len() - 1]
+    }
+
+    /// Length of θ.
+    pub fn n_params(&self) -> usize {
+        self.starts[self.starts.len() - 1]
+    }
+
+    /// Largest layer width (input included).
+    pub fn max_width(&self) -> usize {
+        self.sizes.iter().copied().max().unwrap_or(0)
+    }
+
+    /// Where W_l (out × in, row-major) sits in θ.
+    pub fn weight_range(&self, l: usize) -> Range<usize> {
+        let s = self.starts[l];
+        s..s + self.sizes[l + 1] * self.sizes[l]
+    }
+
+    /// Where b_l (out) sits in θ.
+    pub fn bias_range(&self, l: usize) -> Range<usize> {
+        let s = self.starts[l] + self.sizes[l + 1] * self.sizes[l];
+        s..s + self.sizes[l + 1]
+    }
+
+    /// Initial θ: every weight N(0, std²) from `rng` (layer by layer, row-major), biases 0.
+    pub fn init(&self, rng: &mut Rng, std: f64) -> Vec<f64> {
+        let mut theta = vec![0.0; self.n_params()];
+        for l in 0..self.n_layers() {
+            for w in &mut theta[self.weight_range(l)] {
+                *w = std * rng.normal();
+            }
+        }
+        theta
+    }
+
+    fn weights<'a>(&self, theta: &'a [f64], l: usize) -> MatRef<'a, f64> {
+        MatRef::from_row_major_slice(
+            &theta[self.weight_range(l)],
+            self.sizes[l + 1],
+            self.sizes[l],
+        )
+    }
+
+    /// μθ(o) for one point, with plain loops (no allocation): `out` (dU); `a`, `b` are scratch
+    /// of at least [`Self::max_width`] entries each.
+    pub fn forward_one(
+        &self,
+        theta: &[f64],
+        input: &[f64],
+        out: &mut [f64],
+        a: &mut [f64],
+        b: &mut [f64],
+    ) {
+        let n_in = self.sizes[0];
+        a[..n_in].copy_from_slice(&input[..n_in]);
+        let (mut cur, mut next) = (a, b);
+        let last = self.n_layers() - 1;
+        for l in 0..=last {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let w = &theta[self.weight_range(l)];
+            let bias = &theta[self.bias_range(l)];
+            for i in 0..n_out {
+                let row = &w[i * n_in..(i + 1) * n_in];
+                let z = bias[i]
+                    + row
+                        .iter()
+                        .zip(&cur[..n_in])
+                        .map(|(w, x)| w * x)
+                        .sum::<f64>();
+                next[i] = if l < last { z.max(0.0) } else { z };
+            }
+            std::mem::swap(&mut cur, &mut next);
+        }
+        out[..self.n_outputs()].copy_from_slice(&cur[..self.n_outputs()]);
+    }
+
+    /// Batched forward pass over the first `rows` rows of `ws.input` (see [`Workspace`]);
+    /// afterwards [`Workspace::output`] holds μθ for each row and the hidden activations are kept
+    /// for [`Self::backward`].
+    pub fn forward(&self, theta: &[f64], ws: &mut Workspace, rows: usize) {
+        debug_assert!(rows <= ws.cap);
+        let last = self.n_layers() - 1;
+        for l in 0..=last {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let (before, after) = ws.acts.split_at_mut(l + 1);
+            let a = MatRef::from_row_major_slice(&before[l][..rows * n_in], rows, n_in);
+            let z_data = &mut after[0][..rows * n_out];
+            matmul(
+                MatMut::from_row_major_slice_mut(z_data, rows, n_out),
+                Accum::Replace,
+                a,
+                self.weights(theta, l).transpose(),
+                1.0,
+                Par::Seq,
+            );
+            let bias = &theta[self.bias_range(l)];
+            for row in z_data.chunks_exact_mut(n_out) {
+                for (z, b) in row.iter_mut().zip(bias) {
+                    *z += b;
+                    if l < last {
+                        *z = z.max(0.0);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Batched backward pass after [`Self::forward`] on the same `rows`: takes ∂ℓ/∂μ from
+    /// [`Workspace::output_grad_mut`] (rows × dU) and writes ∂ℓ/∂θ into `grad` (overwritten,
+    /// summed over the rows). The output gradient buffer is consumed.
+    pub fn backward(&self, theta: &[f64], ws: &mut Workspace, rows: usize, grad: &mut [f64]) {
+        for l in (0..self.n_layers()).rev() {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let delta = MatRef::from_row_major_slice(&ws.delta[..rows * n_out], rows, n_out);
+            let a = MatRef::from_row_major_slice(&ws.acts[l][..rows * n_in], rows, n_in);
+            matmul(
+                MatMut::from_row_major_slice_mut(&mut grad[self.weight_range(l)], n_out, n_in),
+                Accum::Replace,
+                delta.transpose(),
+                a,
+                1.0,
+                Par::Seq,
+            );
+            let gb = &mut grad[self.bias_range(l)];
+            gb.fill(0.0);
+            for row in ws.delta[..rows * n_out].chunks_exact(n_out) {
+                for (g, d) in gb.iter_mut().zip(row) {
+                    *g += d;
+                }
+            }
+            if l > 0 {
+                matmul(
+                    MatMut::from_row_major_slice_mut(&mut ws.delta_next[..rows * n_in], rows, n_in),
+                    Accum::Replace,
+                    delta,
+                    self.weights(theta, l),
+                    1.0,
+                    Par::Seq,
+                );
+                // ReLU: the derivative is 1 where the activation is positive.
+                for (d, a) in ws.delta_next[..rows * n_in]
+                    .iter_mut()
+                    .zip(&ws.acts[l][..rows * n_in])
+                {
+                    if *a <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+                std::mem::swap(&mut ws.delta, &mut ws.delta_next);
+            }
+        }
+    }
+
+    /// Backpropagates the (rows × n_out) `delta` at the output of layer `l` to its input, masking
+    /// with the ReLU of layer l − 1; used by the Fisher pass. Result in `ws.delta` (rows × n_in).
+    pub(crate) fn backprop_layer(&self, theta: &[f64], ws: &mut Workspace, rows: usize, l: usize) {
+        let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+        matmul(
+            MatMut::from_row_major_slice_mut(&mut ws.delta_next[..rows * n_in], rows, n_in),
+            Accum::Replace,
+            MatRef::from_row_major_slice(&ws.delta[..rows * n_out], rows, n_out),
+            self.weights(theta, l),
+            1.0,
+            Par::Seq,
+        );
+        for (d, a) in ws.delta_next[..rows * n_in]
+            .iter_mut()
+            .zip(&ws.acts[l][..rows * n_in])
+        {
+            if *a <= 0.0 {
+                *d = 0.0;
+            }
+        }
+        std::mem::swap(&mut ws.delta, &mut ws.delta_next);
+    }
+}
+
+/// Preallocated buffers for batched passes of up to `cap` points through one layout.
+#[derive(Debug, Clone)]
+pub struct Workspace {
+    cap: usize,
+    /// `acts[0]` is the input (cap × n_0), `acts[l]` the output of layer l − 1 (after its ReLU),
+    /// `acts[L]` the network output μθ (cap × dU).
+    pub(crate) acts: Vec<Vec<f64>>,
+    /// ∂ℓ/∂Z of the layer being backpropagated (cap × max width).
+    pub(crate) delta: Vec<f64>,
+    pub(crate) delta_next: Vec<f64>,
+    /// Per-point scratch of dU entries (the residual u* − μθ).
+    pub(crate) err: Vec<f64>,
+}
+
+impl Workspace {
+    /// Buffers for batches of up to `cap` points.
+    pub fn new(layout: &MlpLayout, cap: usize) -> Self {
+        let width = layout.max_width();
+        Self {
+            cap,
+            acts: layout.sizes().iter().map(|n| vec![0.0; cap * n]).collect(),
+            delta: vec![0.0; cap * width],
+            delta_next: vec![0.0; cap * width],
+            err: vec![0.0; layout.n_outputs()],
+        }
+    }
+
+    /// The largest batch these buffers hold.
+    pub fn capacity(&self) -> usize {
+        self.cap
+    }
+
+    /// The input rows to fill before [`MlpLayout::forward`]: (rows × dO), row-major.
+    pub fn input_mut(&mut self, rows: usize) -> &mut [f64] {
+        let n = self.acts[0].len() / self.cap.max(1);
+        &mut self.acts[0][..rows * n]
+    }
+
+    /// μθ of the last forward pass: (rows × dU), row-major.
+    pub fn output(&self, rows: usize) -> &[f64] {
+        let last = &self.acts[self.acts.len() - 1];
+        let n = last.len() / self.cap.max(1);
+        &last[..rows * n]
+    }
+
+    /// The output and the buffer for ∂ℓ/∂μ (both rows × dU) at once.
+    pub fn output_and_grad_mut(&mut self, rows: usize) -> (&[f64], &mut [f64]) {
+        let last = &self.acts[self.acts.len() - 1];
+        let n = last.len() / self.cap.max(1);
+        (&last[..rows * n], &mut self.delta[..rows * n])
+    }
+
+    /// The buffer for ∂ℓ/∂μ (rows × dU) that [`MlpLayout::backward`] reads.
+    pub fn output_grad_mut(&mut self, rows: usize) -> &mut [f64] {
+        self.output_and_grad_mut(rows).1
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_offsets_follow_the_documented_order() {
+        let l = MlpLayout::new(&[3, 5, 2]).unwrap();
+        assert_eq!(l.weight_range(0), 0..15);
+        assert_eq!(l.bias_range(0), 15..20);
+        assert_eq!(l.weight_range(1), 20..30);
+        assert_eq!(l.bias_range(1), 30..32);
+        assert_eq!(l.n_params(), 32);
+        assert!(MlpLayout::new(&[3]).is_err());
+        assert!(MlpLayout::new(&[3, 0, 2]).is_err());
+    }
+
+    #[test]
+    fn batched_forward_matches_single_point_forward() {
+        let l = MlpLayout::new(&[3, 6, 4, 2]).unwrap();
+        let mut rng = Rng::new(3);
+        let theta = l.init(&mut rng, 0.7);
+        let mut ws = Workspace::new(&l, 5);
+        let mut input = vec![0.0; 15];
+        rng.fill_normal(&mut input);
+        ws.input_mut(5).copy_from_slice(&input);
+        l.forward(&theta, &mut ws, 5);
+        let (mut a, mut b, mut out) = (vec![0.0; 6], vec![0.0; 6], [0.0; 2]);
+        for r in 0..5 {
+            l.forward_one(&theta, &input[r * 3..r * 3 + 3], &mut out, &mut a, &mut b);
+            for (o, w) in out.iter().zip(&ws.output(5)[r * 2..r * 2 + 2]) {
+                assert!((o - w).abs() < 1e-14);
+            }
+        }
+    }
+}
