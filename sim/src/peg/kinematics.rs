@@ -166,10 +166,10 @@ pub(crate) fn points_and_jacobian(
     let mut jac = [[0.0; NUM_JOINTS]; 6];
     for (m, p) in ends.iter().enumerate() {
         points[3 * m..3 * m + 3].copy_from_slice(p);
-        for j in 0..NUM_JOINTS {
-            let col = cross(frames.axes[j], sub(*p, frames.origins[j]));
-            for c in 0..3 {
-                jac[3 * m + c][j] = col[c];
+        for (j, (axis, origin)) in frames.axes.iter().zip(&frames.origins).enumerate() {
+            let col = cross(*axis, sub(*p, *origin));
+            for (row, v) in jac[3 * m..3 * m + 3].iter_mut().zip(col) {
+                row[j] = v;
             }
         }
     }
@@ -194,14 +194,14 @@ pub fn ee_points(params: &PegParams, base: [f64; 2], q: &[f64; NUM_JOINTS]) -> E
         for k in 0..NUM_JOINTS {
             let lever = sub(*p, frames.origins[k]);
             let col = cross(frames.axes[k], lever);
-            for c in 0..3 {
-                out.jac[3 * m + c][k] = col[c];
+            for (row, v) in out.jac[3 * m..3 * m + 3].iter_mut().zip(col) {
+                row[k] = v;
             }
-            for j in 0..=k {
-                let h = cross(frames.axes[j], col);
-                for c in 0..3 {
-                    out.hess[3 * m + c][j][k] = h[c];
-                    out.hess[3 * m + c][k][j] = h[c];
+            for (j, axis) in frames.axes.iter().enumerate().take(k + 1) {
+                let h = cross(*axis, col);
+                for (block, v) in out.hess[3 * m..3 * m + 3].iter_mut().zip(h) {
+                    block[j][k] = v;
+                    block[k][j] = v;
                 }
             }
         }

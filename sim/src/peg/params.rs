@@ -77,6 +77,11 @@ pub struct PegParams {
     pub peg_radius: f64,
     /// Peg density, kg/m³ (its mass is added to link 7).
     pub peg_density: f64,
+    /// Radius of the rounding of the peg's two circular edges (0 for a sharp cylinder). A
+    /// small rounding (2 mm) keeps contacts robust: with rapier's sharp cylinder (whose caps
+    /// the contact generator approximates by squares) a full-torque push drove the peg up to
+    /// 25 mm into the hole's floor; with the rounding the peg stays within 1 mm.
+    pub peg_edge_radius: f64,
     /// Centre `[x, y]` of the square hole.
     pub hole_center: [f64; 2],
     /// Inner half-width of the square hole (the clearance is this minus the peg radius).
@@ -85,7 +90,8 @@ pub struct PegParams {
     pub table_top_z: f64,
     /// Height of the hole's floor (the hole is `table_top_z - hole_floor_z` deep).
     pub hole_floor_z: f64,
-    /// Half of the table's side length (the table is a square centred on the hole).
+    /// Half of the table's side length (the table is a square centred on the hole). Larger
+    /// than the arm's reach (2 m), so the peg cannot be pushed around the table's edge.
     pub table_half_extent: f64,
 
     // --- task ---
@@ -108,6 +114,8 @@ fn cylinder_inertia(m: f64, r: f64, l: f64, axis: usize) -> [f64; 3] {
 }
 
 impl Default for PegParams {
+    // The joint ranges are the [GPS] model's numbers verbatim (-0.5236 is not quite -π/6).
+    #[allow(clippy::approx_constant)]
     fn default() -> Self {
         let inf = f64::INFINITY;
         // Masses of the MuJoCo model's capsules at density 1000 (DESIGN.md §8); inertia from
@@ -164,11 +172,12 @@ impl Default for PegParams {
             peg_length: 0.3,
             peg_radius: 0.028,
             peg_density: 2000.0,
+            peg_edge_radius: 0.002,
             hole_center: [0.0, 0.3],
             hole_half_width: 0.031,
             table_top_z: -0.4,
             hole_floor_z: -0.5,
-            table_half_extent: 0.5,
+            table_half_extent: 2.0,
             targets: [[0.0, 0.3, -0.5], [0.0, 0.3, -0.2]],
             success_threshold: 0.06,
             conditions: vec![[-0.12, -0.12], [-0.12, 0.08], [0.12, 0.08], [0.12, -0.12]],
@@ -224,7 +233,7 @@ impl PegParams {
                 }
             }
             let unlimited = lo == f64::NEG_INFINITY && hi == f64::INFINITY;
-            if !unlimited && !(lo.is_finite() && hi.is_finite()) {
+            if !unlimited && (!lo.is_finite() || !hi.is_finite()) {
                 return Err(ParamError::new(
                     format!("joint_ranges[{i}]"),
                     format!("[{lo}, {hi}]"),
@@ -250,7 +259,10 @@ impl PegParams {
             positive(&format!("link_masses[{i}]"), self.link_masses[i])?;
             for k in 0..3 {
                 finite(&format!("link_coms[{i}][{k}]"), self.link_coms[i][k])?;
-                positive(&format!("link_inertias[{i}][{k}]"), self.link_inertias[i][k])?;
+                positive(
+                    &format!("link_inertias[{i}][{k}]"),
+                    self.link_inertias[i][k],
+                )?;
             }
         }
         non_negative("armature", self.armature)?;
@@ -261,6 +273,14 @@ impl PegParams {
         positive("peg_length", self.peg_length)?;
         positive("peg_radius", self.peg_radius)?;
         positive("peg_density", self.peg_density)?;
+        non_negative("peg_edge_radius", self.peg_edge_radius)?;
+        if self.peg_edge_radius >= self.peg_radius.min(0.5 * self.peg_length) {
+            return Err(ParamError::new(
+                "peg_edge_radius",
+                self.peg_edge_radius,
+                "must be < peg_radius and < peg_length / 2",
+            ));
+        }
         for (i, c) in self.hole_center.iter().enumerate() {
             finite(&format!("hole_center[{i}]"), *c)?;
         }
