@@ -57,8 +57,9 @@ fn bench_pendulum(c: &mut Criterion) {
 fn inserted_q(p: &PegParams, base: [f64; 2]) -> [f64; NUM_JOINTS] {
     let mut q = p.x0_q;
     let [hx, hy] = p.hole_center;
-    for k in 0..=10 {
-        let z = p.table_top_z + 0.1 - k as f64 * 0.01;
+    let (start, end) = (p.table_top_z + 0.1, p.hole_floor_z);
+    for k in 0..=20 {
+        let z = start + (end - start) * k as f64 / 20.0;
         let target = [hx, hy, z, hx, hy, z + p.peg_length];
         for _ in 0..100 {
             let e = kinematics::ee_points(p, base, &q);
@@ -109,6 +110,12 @@ fn bench_peg(c: &mut Criterion) {
     group.throughput(Throughput::Elements(d.horizon as u64 * substeps));
     group.bench_function("physics_steps", |b| {
         b.iter(|| episode(&mut env, &base, &us, &mut x))
+    });
+
+    // Rebuilding the world (what every reset does).
+    group.throughput(Throughput::Elements(1));
+    group.bench_function("reset", |b| {
+        b.iter(|| env.reset(black_box(&base)).expect("valid condition"))
     });
 
     // The peg inside the hole, pushed sideways and down into the walls (contacts every step).

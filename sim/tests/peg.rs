@@ -748,6 +748,21 @@ fn torques_beyond_the_limit_are_clipped() {
 }
 
 #[test]
+fn the_environment_can_move_to_another_thread() {
+    fn assert_send<T: Send>() {}
+    assert_send::<PegArm>();
+    let mut env = arm();
+    env.reset(&[0.0, 0.0]).unwrap();
+    let x = std::thread::spawn(move || {
+        env.step(&[1.0; DU]).unwrap();
+        observe(&env)
+    })
+    .join()
+    .unwrap();
+    assert!(x[layout::QD] > 0.0);
+}
+
+#[test]
 fn validate_rejects_out_of_range_values_naming_the_key() {
     let ok = PegParams::default();
     ok.validate().unwrap();

@@ -12,6 +12,21 @@
 //! with [`kinematics`] in f64 (they agree with the simulated body poses to f32 precision).
 //! Action u (dU = 7): joint torques in N·m, clipped to ±[`PegParams::torque_limit`].
 //! Condition: the arm base's `[x, y]` offset in metres.
+//!
+//! Physics: gravity 0; 5 substeps of 0.01 s per control step; revolute multibody joints (a
+//! reduced-coordinate chain) with per-DoF damping and armature from the parameters; the
+//! torques act as real joint torques (+τ·axis on the child link, −τ·axis on the parent, forces
+//! and torques cleared every substep). Only the peg collides, frictionlessly, with a table whose
+//! square hole is built from cuboids; contacts against it use `contact_natural_frequency` /
+//! `contact_damping_ratio` and no contact recycling, so that a full-torque push keeps the peg
+//! within the 3 mm clearance (to < 1 mm, see `sim/tests/peg.rs`).
+//!
+//! Choices beyond DESIGN.md: the base sits at `base_position` (default y = -0.188, the PR2's
+//! right shoulder, which reproduces the measured x0 peg position of §8); the peg's edges are
+//! rounded by `peg_edge_radius` (2 mm) because rapier's sharp cylinder let full-torque pushes
+//! sink it up to 25 mm into the hole's floor; the table (4 m square) is wider than the arm's
+//! reach, so the peg cannot be pushed round its edge. Every reset rebuilds the rapier world, so
+//! nothing of an earlier episode (contacts, warm starts) leaks into the next.
 
 mod build;
 pub mod kinematics;
