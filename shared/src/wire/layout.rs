@@ -1,0 +1,572 @@
+//! Payload layouts: lengths from (T, dX, dU), and named sub-slices of a payload without copying.
+//!
+//! Every layout is the owned type's fields in their declared order, each flat row-major, so a
+//! copy between an owned value and a loaned sample is one `memcpy` per field:
+//!
+//! | layout | parts, in order | owned type |
+//! |---|---|---|
+//! | trajectory | xs (T·dX), us (T·dU), costs (T) | [`Trajectory`] |
+//! | controller | gain K (T·dU·dX), bias k (T·dU), covar, chol_covar, inv_covar (T·dU·dU each) | [`LinearGaussianController`] |
+//! | dynamics | fm (T·dX·(dX+dU)), fv (T·dX), dynsig (T·dX·dX), x0mu (dX), x0sigma (dX·dX) | [`LinearGaussianDynamics`] |
+//! | vector | θ or diag F, length in the header | `[f64]` |
+//!
+//! The policy linearisation of MDGPS uses the controller layout. Lengths are computed with
+//! checked arithmetic: dimensions read from a header can never overflow into a wrong length.
+
+use crate::controller::LinearGaussianController;
+use crate::dynamics::LinearGaussianDynamics;
+use crate::shape::Shape;
+use crate::trajectory::Trajectory;
+
+use super::error::WireError;
+use super::header::MessageKind;
+
+/// The layout of a slice payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Layout {
+    /// xs, us, costs.
+    Trajectory,
+    /// K, k, covar, chol, inv.
+    Controller,
+    /// fm, fv, dynsig, x0mu, x0sigma.
+    Dynamics,
+    /// A vector whose length is given in the header (θ, diag F).
+    Vector,
+}
+
+impl Layout {
+    /// The layout of a message kind (None for fixed-size messages).
+    pub fn of(kind: MessageKind) -> Option<Layout> {
+        match kind {
+            MessageKind::Trajectory => Some(Layout::Trajectory),
+            MessageKind::Controller | MessageKind::PolicyLinearisation => Some(Layout::Controller),
+            MessageKind::Dynamics => Some(Layout::Dynamics),
+            MessageKind::Policy | MessageKind::Fisher => Some(Layout::Vector),
+            _ => None,
+        }
+    }
+
+    /// The layout's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::Trajectory => "trajectory",
+            Layout::Controller => "controller",
+            Layout::Dynamics => "dynamics",
+            Layout::Vector => "vector",
+        }
+    }
+
+    /// The payload length for `shape` (None for [`Layout::Vector`], whose length is free, or on
+    /// overflow).
+    pub fn checked_len(self, shape: Shape) -> Option<usize> {
+        let (t, dx, du) = (shape.t, shape.dx, shape.du);
+        let m = |a: usize, b: usize| a.checked_mul(b);
+        match self {
+            Layout::Trajectory => m(t, dx)?.checked_add(m(t, du)?)?.checked_add(t),
+            Layout::Controller => {
+                let tuu = m(m(t, du)?, du)?;
+                m(m(t, du)?, dx)?
+                    .checked_add(m(t, du)?)?
+                    .checked_add(m(tuu, 3)?)
+            }
+            Layout::Dynamics => {
+                let n = dx.checked_add(du)?;
+                m(m(t, dx)?, n)?
+                    .checked_add(m(t, dx)?)?
+                    .checked_add(m(m(t, dx)?, dx)?)?
+                    .checked_add(dx)?
+                    .checked_add(m(dx, dx)?)
+            }
+            Layout::Vector => None,
+        }
+    }
+}
+
+/// T·dX + T·dU + T.
+pub fn trajectory_len(shape: Shape) -> usize {
+    shape.t * (shape.dx + shape.du + 1)
+}
+
+/// T·dU·dX + T·dU + 3·T·dU·dU.
+pub fn controller_len(shape: Shape) -> usize {
+    let (t, dx, du) = (shape.t, shape.dx, shape.du);
+    t * du * dx + t * du + 3 * t * du * du
+}
+
+/// T·dX·(dX+dU) + T·dX + T·dX·dX + dX + dX·dX.
+pub fn dynamics_len(shape: Shape) -> usize {
+    let (t, dx, n) = (shape.t, shape.dx, shape.n());
+    t * dx * n + t * dx + t * dx * dx + dx + dx * dx
+}
+
+fn check(
+    layout: &'static str,
+    part: &'static str,
+    got: usize,
+    expected: usize,
+) -> Result<(), WireError> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(WireError::Layout {
+            layout,
+            part,
+            got,
+            expected,
+        })
+    }
+}
+
+/// Splits `s` at the given part lengths (which must sum to `s.len()`, checked by the caller).
+fn split_parts<const N: usize>(mut s: &[f64], lens: [usize; N]) -> [&[f64]; N] {
+    let mut out: [&[f64]; N] = [&[]; N];
+    for (o, n) in out.iter_mut().zip(lens) {
+        let (head, tail) = s.split_at(n);
+        *o = head;
+        s = tail;
+    }
+    out
+}
+
+fn split_parts_mut<const N: usize>(mut s: &mut [f64], lens: [usize; N]) -> [&mut [f64]; N] {
+    let mut out: [&mut [f64]; N] = core::array::from_fn(|_| Default::default());
+    for (o, n) in out.iter_mut().zip(lens) {
+        let (head, tail) = core::mem::take(&mut s).split_at_mut(n);
+        *o = head;
+        s = tail;
+    }
+    out
+}
+
+/// Replaces the contents of `dst` with `src` (one memcpy; reuses the allocation).
+fn assign(dst: &mut Vec<f64>, src: &[f64]) {
+    dst.clear();
+    dst.extend_from_slice(src);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Trajectory
+
+fn trajectory_parts_len(shape: Shape) -> [usize; 3] {
+    [shape.t * shape.dx, shape.t * shape.du, shape.t]
+}
+
+/// A trajectory payload, read in place.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajectorySlices<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
+    /// States, (T, dX).
+    pub xs: &'a [f64],
+    /// Commanded actions, (T, dU).
+    pub us: &'a [f64],
+    /// Per-step costs, (T).
+    pub costs: &'a [f64],
+}
+
+/// A trajectory payload, written in place.
+#[derive(Debug, PartialEq)]
+pub struct TrajectorySlicesMut<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
+    /// States, (T, dX).
+    pub xs: &'a mut [f64],
+    /// Commanded actions, (T, dU).
+    pub us: &'a mut [f64],
+    /// Per-step costs, (T).
+    pub costs: &'a mut [f64],
+}
+
+/// Splits a trajectory payload of `shape` into xs, us, costs (no copy).
+pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>, WireError> {
+    check("trajectory", "whole", s.len(), trajectory_len(shape))?;
+    let [xs, us, costs] = split_parts(s, trajectory_parts_len(shape));
+    Ok(TrajectorySlices {
+        shape,
+        xs,
+        us,
+        costs,
+    })
+}
+
+/// Splits a trajectory payload of `shape` for writing in place.
+pub fn split_trajectory_mut(
+    s: &mut [f64],
+    shape: Shape,
+) -> Result<TrajectorySlicesMut<'_>, WireError> {
+    check("trajectory", "whole", s.len(), trajectory_len(shape))?;
+    let [xs, us, costs] = split_parts_mut(s, trajectory_parts_len(shape));
+    Ok(TrajectorySlicesMut {
+        shape,
+        xs,
+        us,
+        costs,
+    })
+}
+
+/// The fields of an owned trajectory in layout order, after checking their lengths.
+pub fn trajectory_parts(tr: &Trajectory) -> Result<[&[f64]; 3], WireError> {
+    let [a, b, c] = trajectory_parts_len(tr.shape);
+    check("trajectory", "xs", tr.xs.len(), a)?;
+    check("trajectory", "us", tr.us.len(), b)?;
+    check("trajectory", "costs", tr.costs.len(), c)?;
+    Ok([&tr.xs, &tr.us, &tr.costs])
+}
+
+impl TrajectorySlices<'_> {
+    /// An owned copy.
+    pub fn to_owned(&self) -> Trajectory {
+        Trajectory {
+            shape: self.shape,
+            xs: self.xs.to_vec(),
+            us: self.us.to_vec(),
+            costs: self.costs.to_vec(),
+        }
+    }
+
+    /// Copies into an existing owned trajectory, reusing its allocations.
+    pub fn write_into(&self, dst: &mut Trajectory) {
+        dst.shape = self.shape;
+        assign(&mut dst.xs, self.xs);
+        assign(&mut dst.us, self.us);
+        assign(&mut dst.costs, self.costs);
+    }
+
+    /// Σ_t ℓ(x_t, u_t).
+    pub fn total_cost(&self) -> f64 {
+        self.costs.iter().sum()
+    }
+}
+
+impl TrajectorySlicesMut<'_> {
+    /// Copies an owned trajectory of the same shape in (one memcpy per field).
+    pub fn copy_from(&mut self, src: &Trajectory) -> Result<(), WireError> {
+        check_shape("trajectory", src.shape, self.shape)?;
+        let [xs, us, costs] = trajectory_parts(src)?;
+        self.xs.copy_from_slice(xs);
+        self.us.copy_from_slice(us);
+        self.costs.copy_from_slice(costs);
+        Ok(())
+    }
+}
+
+fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), WireError> {
+    for (part, g, e) in [
+        ("T", got.t, expected.t),
+        ("dX", got.dx, expected.dx),
+        ("dU", got.du, expected.du),
+    ] {
+        if g != e {
+            return Err(WireError::Layout {
+                layout,
+                part,
+                got: g,
+                expected: e,
+            });
+        }
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Controller
+
+fn controller_parts_len(shape: Shape) -> [usize; 5] {
+    let (t, dx, du) = (shape.t, shape.dx, shape.du);
+    [t * du * dx, t * du, t * du * du, t * du * du, t * du * du]
+}
+
+/// A controller payload (or a policy linearisation), read in place.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControllerSlices<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
+    /// K_t, (T, dU, dX).
+    pub gain: &'a [f64],
+    /// k_t, (T, dU).
+    pub bias: &'a [f64],
+    /// C_t, (T, dU, dU).
+    pub covar: &'a [f64],
+    /// Upper Cholesky factor of C_t, (T, dU, dU).
+    pub chol_covar: &'a [f64],
+    /// C_t⁻¹, (T, dU, dU).
+    pub inv_covar: &'a [f64],
+}
+
+/// A controller payload, written in place.
+#[derive(Debug, PartialEq)]
+pub struct ControllerSlicesMut<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
+    /// K_t, (T, dU, dX).
+    pub gain: &'a mut [f64],
+    /// k_t, (T, dU).
+    pub bias: &'a mut [f64],
+    /// C_t, (T, dU, dU).
+    pub covar: &'a mut [f64],
+    /// Upper Cholesky factor of C_t, (T, dU, dU).
+    pub chol_covar: &'a mut [f64],
+    /// C_t⁻¹, (T, dU, dU).
+    pub inv_covar: &'a mut [f64],
+}
+
+/// Splits a controller payload of `shape` into K, k, covar, chol, inv (no copy).
+pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, WireError> {
+    check("controller", "whole", s.len(), controller_len(shape))?;
+    let [gain, bias, covar, chol_covar, inv_covar] = split_parts(s, controller_parts_len(shape));
+    Ok(ControllerSlices {
+        shape,
+        gain,
+        bias,
+        covar,
+        chol_covar,
+        inv_covar,
+    })
+}
+
+/// Splits a controller payload of `shape` for writing in place.
+pub fn split_controller_mut(
+    s: &mut [f64],
+    shape: Shape,
+) -> Result<ControllerSlicesMut<'_>, WireError> {
+    check("controller", "whole", s.len(), controller_len(shape))?;
+    let [gain, bias, covar, chol_covar, inv_covar] =
+        split_parts_mut(s, controller_parts_len(shape));
+    Ok(ControllerSlicesMut {
+        shape,
+        gain,
+        bias,
+        covar,
+        chol_covar,
+        inv_covar,
+    })
+}
+
+/// The fields of an owned controller in layout order, after checking their lengths.
+pub fn controller_parts(c: &LinearGaussianController) -> Result<[&[f64]; 5], WireError> {
+    let [a, b, s, _, _] = controller_parts_len(c.shape);
+    check("controller", "gain", c.gain.len(), a)?;
+    check("controller", "bias", c.bias.len(), b)?;
+    check("controller", "covar", c.covar.len(), s)?;
+    check("controller", "chol_covar", c.chol_covar.len(), s)?;
+    check("controller", "inv_covar", c.inv_covar.len(), s)?;
+    Ok([&c.gain, &c.bias, &c.covar, &c.chol_covar, &c.inv_covar])
+}
+
+impl ControllerSlices<'_> {
+    /// An owned copy.
+    pub fn to_owned(&self) -> LinearGaussianController {
+        LinearGaussianController {
+            shape: self.shape,
+            gain: self.gain.to_vec(),
+            bias: self.bias.to_vec(),
+            covar: self.covar.to_vec(),
+            chol_covar: self.chol_covar.to_vec(),
+            inv_covar: self.inv_covar.to_vec(),
+        }
+    }
+
+    /// Copies into an existing owned controller, reusing its allocations.
+    pub fn write_into(&self, dst: &mut LinearGaussianController) {
+        dst.shape = self.shape;
+        assign(&mut dst.gain, self.gain);
+        assign(&mut dst.bias, self.bias);
+        assign(&mut dst.covar, self.covar);
+        assign(&mut dst.chol_covar, self.chol_covar);
+        assign(&mut dst.inv_covar, self.inv_covar);
+    }
+}
+
+impl ControllerSlicesMut<'_> {
+    /// Copies an owned controller of the same shape in (one memcpy per field).
+    pub fn copy_from(&mut self, src: &LinearGaussianController) -> Result<(), WireError> {
+        check_shape("controller", src.shape, self.shape)?;
+        let [gain, bias, covar, chol, inv] = controller_parts(src)?;
+        self.gain.copy_from_slice(gain);
+        self.bias.copy_from_slice(bias);
+        self.covar.copy_from_slice(covar);
+        self.chol_covar.copy_from_slice(chol);
+        self.inv_covar.copy_from_slice(inv);
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Dynamics
+
+fn dynamics_parts_len(shape: Shape) -> [usize; 5] {
+    let (t, dx, n) = (shape.t, shape.dx, shape.n());
+    [t * dx * n, t * dx, t * dx * dx, dx, dx * dx]
+}
+
+/// A dynamics payload, read in place.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DynamicsSlices<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
+    /// F_t, (T, dX, dX + dU).
+    pub fm: &'a [f64],
+    /// f_t, (T, dX).
+    pub fv: &'a [f64],
+    /// Σ_t, (T, dX, dX).
+    pub dynsig: &'a [f64],
+    /// Mean of the initial state, (dX).
+    pub x0mu: &'a [f64],
+    /// Covariance of the initial state, (dX, dX).
+    pub x0sigma: &'a [f64],
+}
+
+/// A dynamics payload, written in place.
+#[derive(Debug, PartialEq)]
+pub struct DynamicsSlicesMut<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
+    /// F_t, (T, dX, dX + dU).
+    pub fm: &'a mut [f64],
+    /// f_t, (T, dX).
+    pub fv: &'a mut [f64],
+    /// Σ_t, (T, dX, dX).
+    pub dynsig: &'a mut [f64],
+    /// Mean of the initial state, (dX).
+    pub x0mu: &'a mut [f64],
+    /// Covariance of the initial state, (dX, dX).
+    pub x0sigma: &'a mut [f64],
+}
+
+/// Splits a dynamics payload of `shape` into fm, fv, dynsig, x0mu, x0sigma (no copy).
+pub fn split_dynamics(s: &[f64], shape: Shape) -> Result<DynamicsSlices<'_>, WireError> {
+    check("dynamics", "whole", s.len(), dynamics_len(shape))?;
+    let [fm, fv, dynsig, x0mu, x0sigma] = split_parts(s, dynamics_parts_len(shape));
+    Ok(DynamicsSlices {
+        shape,
+        fm,
+        fv,
+        dynsig,
+        x0mu,
+        x0sigma,
+    })
+}
+
+/// Splits a dynamics payload of `shape` for writing in place.
+pub fn split_dynamics_mut(s: &mut [f64], shape: Shape) -> Result<DynamicsSlicesMut<'_>, WireError> {
+    check("dynamics", "whole", s.len(), dynamics_len(shape))?;
+    let [fm, fv, dynsig, x0mu, x0sigma] = split_parts_mut(s, dynamics_parts_len(shape));
+    Ok(DynamicsSlicesMut {
+        shape,
+        fm,
+        fv,
+        dynsig,
+        x0mu,
+        x0sigma,
+    })
+}
+
+/// The fields of owned dynamics in layout order, after checking their lengths.
+pub fn dynamics_parts(d: &LinearGaussianDynamics) -> Result<[&[f64]; 5], WireError> {
+    let [a, b, c, e, f] = dynamics_parts_len(d.shape);
+    check("dynamics", "fm", d.fm.len(), a)?;
+    check("dynamics", "fv", d.fv.len(), b)?;
+    check("dynamics", "dynsig", d.dynsig.len(), c)?;
+    check("dynamics", "x0mu", d.x0mu.len(), e)?;
+    check("dynamics", "x0sigma", d.x0sigma.len(), f)?;
+    Ok([&d.fm, &d.fv, &d.dynsig, &d.x0mu, &d.x0sigma])
+}
+
+impl DynamicsSlices<'_> {
+    /// An owned copy.
+    pub fn to_owned(&self) -> LinearGaussianDynamics {
+        LinearGaussianDynamics {
+            shape: self.shape,
+            fm: self.fm.to_vec(),
+            fv: self.fv.to_vec(),
+            dynsig: self.dynsig.to_vec(),
+            x0mu: self.x0mu.to_vec(),
+            x0sigma: self.x0sigma.to_vec(),
+        }
+    }
+
+    /// Copies into existing owned dynamics, reusing their allocations.
+    pub fn write_into(&self, dst: &mut LinearGaussianDynamics) {
+        dst.shape = self.shape;
+        assign(&mut dst.fm, self.fm);
+        assign(&mut dst.fv, self.fv);
+        assign(&mut dst.dynsig, self.dynsig);
+        assign(&mut dst.x0mu, self.x0mu);
+        assign(&mut dst.x0sigma, self.x0sigma);
+    }
+}
+
+impl DynamicsSlicesMut<'_> {
+    /// Copies owned dynamics of the same shape in (one memcpy per field).
+    pub fn copy_from(&mut self, src: &LinearGaussianDynamics) -> Result<(), WireError> {
+        check_shape("dynamics", src.shape, self.shape)?;
+        let [fm, fv, dynsig, x0mu, x0sigma] = dynamics_parts(src)?;
+        self.fm.copy_from_slice(fm);
+        self.fv.copy_from_slice(fv);
+        self.dynsig.copy_from_slice(dynsig);
+        self.x0mu.copy_from_slice(x0mu);
+        self.x0sigma.copy_from_slice(x0sigma);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ramp(n: usize) -> Vec<f64> {
+        (0..n).map(|i| i as f64).collect()
+    }
+
+    #[test]
+    fn lengths_match_the_owned_types() {
+        let shape = Shape::new(5, 3, 2);
+        let c = LinearGaussianController::zero(shape, 1.0);
+        let total: usize = controller_parts(&c).unwrap().iter().map(|p| p.len()).sum();
+        assert_eq!(total, controller_len(shape));
+        let d = LinearGaussianDynamics::zeros(shape);
+        let total: usize = dynamics_parts(&d).unwrap().iter().map(|p| p.len()).sum();
+        assert_eq!(total, dynamics_len(shape));
+        for (layout, len) in [
+            (Layout::Trajectory, trajectory_len(shape)),
+            (Layout::Controller, controller_len(shape)),
+            (Layout::Dynamics, dynamics_len(shape)),
+        ] {
+            assert_eq!(layout.checked_len(shape), Some(len));
+        }
+        let huge = Shape::new(usize::MAX / 2, 3, 2);
+        assert_eq!(Layout::Dynamics.checked_len(huge), None);
+    }
+
+    #[test]
+    fn split_is_in_field_order_and_in_place() {
+        let shape = Shape::new(4, 3, 2);
+        let s = ramp(dynamics_len(shape));
+        let d = split_dynamics(&s, shape).unwrap();
+        assert_eq!(d.fm.as_ptr(), s.as_ptr());
+        assert_eq!(d.fv[0], (4 * 3 * 5) as f64);
+        assert_eq!(*d.x0sigma.last().unwrap(), (s.len() - 1) as f64);
+        let owned = d.to_owned();
+        let mut back = vec![0.0; s.len()];
+        split_dynamics_mut(&mut back, shape)
+            .unwrap()
+            .copy_from(&owned)
+            .unwrap();
+        assert_eq!(back, s);
+        assert!(matches!(
+            split_dynamics(&s[1..], shape),
+            Err(WireError::Layout { .. })
+        ));
+    }
+
+    #[test]
+    fn copy_from_refuses_another_shape() {
+        let c = LinearGaussianController::zero(Shape::new(3, 2, 1), 1.0);
+        let mut buf = vec![0.0; controller_len(Shape::new(3, 2, 2))];
+        let mut m = split_controller_mut(&mut buf, Shape::new(3, 2, 2)).unwrap();
+        assert!(matches!(
+            m.copy_from(&c),
+            Err(WireError::Layout { part: "dU", .. })
+        ));
+    }
+}

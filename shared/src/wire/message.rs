@@ -1,0 +1,282 @@
+//! The fixed-size messages: task assignment, rollout request, control, heartbeat.
+//!
+//! Each is `#[repr(C)]`, starts with a [`Stamp`] (schema version, kind, run epoch — filled in by
+//! the [`Publisher`](super::Publisher)), and has a stable iceoryx2 type name, so a process of
+//! another build with another layout cannot open the channel at all.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use super::channel::Channel;
+use super::header::MessageKind;
+
+/// `RolloutRequest::sampler` for "any sampler may take it".
+pub const ANY_SAMPLER: u32 = u32::MAX;
+
+/// The first field of every fixed-size message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("smtgps::wire::Stamp")]
+pub struct Stamp {
+    /// [`SCHEMA_VERSION`](super::SCHEMA_VERSION) of the producer.
+    pub schema_version: u32,
+    /// [`MessageKind`] as u32.
+    pub kind: u32,
+    /// The run epoch of the producer.
+    pub run_epoch: u64,
+}
+
+/// A fixed-size message of one channel.
+pub trait FixedMessage: Copy + core::fmt::Debug + Default + ZeroCopySend + 'static {
+    /// The channel it travels on.
+    const CHANNEL: Channel;
+    /// Its kind.
+    const KIND: MessageKind;
+    /// Its stamp.
+    fn stamp(&self) -> &Stamp;
+    /// Its stamp, to fill in.
+    fn stamp_mut(&mut self) -> &mut Stamp;
+}
+
+macro_rules! fixed_message {
+    ($ty:ty, $channel:expr, $kind:expr) => {
+        impl FixedMessage for $ty {
+            const CHANNEL: Channel = $channel;
+            const KIND: MessageKind = $kind;
+            fn stamp(&self) -> &Stamp {
+                &self.stamp
+            }
+            fn stamp_mut(&mut self) -> &mut Stamp {
+                &mut self.stamp
+            }
+        }
+    };
+}
+
+/// Which task the run works on now (channel `task`; the latest one is kept in the history).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("smtgps::wire::TaskAssignment")]
+pub struct TaskAssignment {
+    /// Schema, kind, epoch.
+    pub stamp: Stamp,
+    /// Task index m (0-based, in arrival order).
+    pub task: u32,
+    /// The environment's condition index of the task.
+    pub condition: u32,
+    /// Rollouts per iteration N.
+    pub samples_per_iteration: u32,
+    /// At most K iterations for the task.
+    pub max_iterations: u32,
+    /// The run seed every rollout's stream is derived from.
+    pub run_seed: u64,
+}
+fixed_message!(TaskAssignment, Channel::Task, MessageKind::Task);
+
+/// Which controller a rollout runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum ControllerKind {
+    /// The task's local linear-Gaussian controller (channel `controller`).
+    Local = 0,
+    /// The global policy (channel `policy`).
+    Global = 1,
+}
+
+impl ControllerKind {
+    /// The kind of a raw field, if it is one.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            0 => Some(ControllerKind::Local),
+            1 => Some(ControllerKind::Global),
+            _ => None,
+        }
+    }
+}
+
+/// Run rollouts `sample_begin..sample_end` of (task, iteration) (channel `rollout-request`).
+///
+/// Requests are not assumed to arrive (DESIGN §9): the supervisor re-sends what is not answered
+/// in time, and samplers and consumers ignore duplicates by (task, iteration, sample).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("smtgps::wire::RolloutRequest")]
+pub struct RolloutRequest {
+    /// Schema, kind, epoch.
+    pub stamp: Stamp,
+    /// Task index m.
+    pub task: u32,
+    /// Iteration.
+    pub iteration: u32,
+    /// The condition to start from (the task's for training; a test condition for evaluation).
+    pub condition: u32,
+    /// First sample index.
+    pub sample_begin: u32,
+    /// One past the last sample index.
+    pub sample_end: u32,
+    /// [`ControllerKind`] as u32.
+    pub controller: u32,
+    /// The sampler instance that should run it, or [`ANY_SAMPLER`].
+    pub sampler: u32,
+    /// `FLAG_*` bits of [`header`](super::header) (noiseless, evaluation).
+    pub flags: u32,
+}
+fixed_message!(
+    RolloutRequest,
+    Channel::RolloutRequest,
+    MessageKind::RolloutRequest
+);
+
+/// Phases of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum Phase {
+    /// Starting, nothing assigned.
+    Idle = 0,
+    /// Sample / fit / optimise iterations of the current task.
+    LocalOptimisation = 1,
+    /// Collecting the successful trajectories D_m.
+    Collect = 2,
+    /// Training the global policy (EWC).
+    PolicyTraining = 3,
+    /// Evaluating the global policy.
+    Evaluation = 4,
+    /// Done.
+    Finished = 5,
+}
+
+impl Phase {
+    /// The phase of a raw field, if it is one.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            0 => Phase::Idle,
+            1 => Phase::LocalOptimisation,
+            2 => Phase::Collect,
+            3 => Phase::PolicyTraining,
+            4 => Phase::Evaluation,
+            5 => Phase::Finished,
+            _ => return None,
+        })
+    }
+}
+
+/// What a [`Control`] message asks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum ControlCommand {
+    /// Enter `phase` for (task, iteration).
+    SetPhase = 1,
+    /// Finish what is in hand, release every port and exit.
+    Shutdown = 2,
+}
+
+impl ControlCommand {
+    /// The command of a raw field, if it is one.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            1 => Some(ControlCommand::SetPhase),
+            2 => Some(ControlCommand::Shutdown),
+            _ => None,
+        }
+    }
+}
+
+/// Phase change or shutdown (channel `control`; the latest is kept in the history).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("smtgps::wire::Control")]
+pub struct Control {
+    /// Schema, kind, epoch.
+    pub stamp: Stamp,
+    /// [`ControlCommand`] as u32.
+    pub command: u32,
+    /// [`Phase`] as u32.
+    pub phase: u32,
+    /// Task index m.
+    pub task: u32,
+    /// Iteration.
+    pub iteration: u32,
+}
+fixed_message!(Control, Channel::Control, MessageKind::Control);
+
+/// The role of a process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum Role {
+    /// Anything else (tests, benchmarks, tools).
+    Other = 0,
+    /// The supervisor.
+    Supervisor = 1,
+    /// A sampler.
+    Sampler = 2,
+    /// The dynamics fitter.
+    DynamicsFitter = 3,
+    /// The iLQR optimiser.
+    Ilqr = 4,
+    /// The EWC learner.
+    EwcLearner = 5,
+    /// A recorder of channels.
+    Tap = 6,
+}
+
+impl Role {
+    /// The role of a raw field, if it is one.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            0 => Role::Other,
+            1 => Role::Supervisor,
+            2 => Role::Sampler,
+            3 => Role::DynamicsFitter,
+            4 => Role::Ilqr,
+            5 => Role::EwcLearner,
+            6 => Role::Tap,
+            _ => return None,
+        })
+    }
+
+    /// The role's name, as used in node names and process names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Other => "other",
+            Role::Supervisor => "supervisor",
+            Role::Sampler => "sampler",
+            Role::DynamicsFitter => "dynamics-fitter",
+            Role::Ilqr => "ilqr",
+            Role::EwcLearner => "ewc-learner",
+            Role::Tap => "tap",
+        }
+    }
+}
+
+/// What a process is doing, in a [`Heartbeat`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum ProcessState {
+    /// Starting up.
+    Starting = 0,
+    /// Waiting for work.
+    Idle = 1,
+    /// Working.
+    Busy = 2,
+    /// Shutting down.
+    Stopping = 3,
+}
+
+/// "I am alive" (channel `heartbeat`), sent periodically by every process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("smtgps::wire::Heartbeat")]
+pub struct Heartbeat {
+    /// Schema, kind, epoch.
+    pub stamp: Stamp,
+    /// OS process id.
+    pub pid: u32,
+    /// [`Role`] as u32.
+    pub role: u32,
+    /// Instance of the role (sampler index; 0 otherwise).
+    pub instance: u32,
+    /// [`ProcessState`] as u32.
+    pub state: u32,
+    /// Increments with every heartbeat of the process.
+    pub seq: u64,
+}
+fixed_message!(Heartbeat, Channel::Heartbeat, MessageKind::Heartbeat);

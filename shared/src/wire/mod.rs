@@ -1,0 +1,87 @@
+//! The services of a run over iceoryx2 shared memory: names, payload types, headers, limits, and
+//! how every process creates or opens them (DESIGN.md §2).
+//!
+//! - [`channel`] — [`Channel`] (`task`, `rollout-request`, `control`, `trajectory`, `dynamics`,
+//!   `controller`, `policy`, `fisher`, `policy-linearisation`, `heartbeat`), service names
+//!   `smtgps/<run>/<channel>` ([`RunName`]), and each channel's [`Limits`].
+//! - [`header`] — [`SCHEMA_VERSION`], [`MessageKind`], and the [`Header`] of `[f64]` payloads.
+//! - [`message`] — the fixed-size messages ([`TaskAssignment`], [`RolloutRequest`], [`Control`],
+//!   [`Heartbeat`]).
+//! - [`layout`] — payload lengths from (T, dX, dU) and zero-copy split views, matching the field
+//!   order of [`Trajectory`](crate::trajectory::Trajectory),
+//!   [`LinearGaussianController`](crate::controller::LinearGaussianController) and
+//!   [`LinearGaussianDynamics`](crate::dynamics::LinearGaussianDynamics).
+//! - [`node`] — [`WireNode`] / [`WireNodeBuilder`] (signal handling disabled: see its docs for
+//!   Ctrl-C), [`cleanup_dead_nodes`], [`waitset`].
+//! - [`publish`] — [`SlicePublisher`] (loan in place, or one memcpy per field), [`Publisher`].
+//! - [`subscribe`] — [`SliceSubscriber`] (read in place, checked, counted rejections, blocking
+//!   `wait`), [`Subscriber`].
+//! - [`service`] — the one place the services are opened (`open_or_create`, explicit limits, the
+//!   schema attribute).
+//! - [`error`] — [`WireError`].
+//!
+//! ```no_run
+//! use std::time::Duration;
+//! use smtgps_shared::shape::Shape;
+//! use smtgps_shared::wire::{Channel, Expect, Header, Role, WireNode, trajectory_len};
+//!
+//! # fn main() -> Result<(), smtgps_shared::wire::WireError> {
+//! let shape = Shape::new(100, 2, 1);
+//! let epoch = 42;
+//! // sampler 3
+//! let node = WireNode::new("default", Role::Sampler)?;
+//! let out = node.slice_publisher(Channel::Trajectory, epoch, trajectory_len(shape))?;
+//! let header = Header::new(shape).with_task(0).with_iteration(1).with_sample(4).with_producer(3);
+//! let mut loan = out.loan(header, trajectory_len(shape))?;
+//! let tr = loan.trajectory_mut()?; // roll out straight into tr.xs, tr.us, tr.costs
+//! # let _ = tr;
+//! loan.send()?;
+//!
+//! // dynamics fitter
+//! let node = WireNode::new("default", Role::DynamicsFitter)?;
+//! let inbox = node.slice_subscriber(Channel::Trajectory, Expect::shape(shape).with_run_epoch(epoch))?;
+//! if inbox.wait(Duration::from_millis(100))? {
+//!     while let Some(msg) = inbox.receive().transpose() {
+//!         match msg {
+//!             Ok(m) => { let tr = m.trajectory()?; let _cost = tr.total_cost(); }
+//!             Err(e) if e.is_rejection() => eprintln!("{e}"), // counted in inbox.rejections()
+//!             Err(e) => return Err(e),
+//!         }
+//!     }
+//! }
+//! # Ok(())
+//! # }
+//! ```
+
+pub mod channel;
+pub mod error;
+pub mod header;
+pub mod layout;
+pub mod message;
+pub mod node;
+pub mod publish;
+pub mod service;
+pub mod subscribe;
+
+pub use channel::{
+    Channel, FIXED_PROCESSES, Limits, MAX_NODES, MAX_SAMPLERS, MAX_TAPS, PayloadClass, RunName,
+    SPARE_PORTS,
+};
+pub use error::WireError;
+pub use header::{
+    FLAG_EVALUATION, FLAG_GLOBAL_POLICY, FLAG_NOISELESS, Header, MessageKind, SCHEMA_VERSION,
+    Status, new_run_epoch,
+};
+pub use layout::{
+    ControllerSlices, ControllerSlicesMut, DynamicsSlices, DynamicsSlicesMut, Layout,
+    TrajectorySlices, TrajectorySlicesMut, controller_len, dynamics_len, split_controller,
+    split_controller_mut, split_dynamics, split_dynamics_mut, split_trajectory,
+    split_trajectory_mut, trajectory_len,
+};
+pub use message::{
+    ANY_SAMPLER, Control, ControlCommand, ControllerKind, FixedMessage, Heartbeat, Phase,
+    ProcessState, Role, RolloutRequest, Stamp, TaskAssignment,
+};
+pub use node::{CleanupReport, WireNode, WireNodeBuilder, cleanup_dead_nodes, waitset};
+pub use publish::{Loan, Publisher, SlicePublisher};
+pub use subscribe::{Expect, Received, Rejections, SliceSubscriber, Subscriber, validate};

@@ -1,0 +1,414 @@
+//! Publishers: payloads written in place into loaned shared memory, then sent and notified.
+//!
+//! Two ways to write a slice payload, neither with an intermediate buffer:
+//! - [`SlicePublisher::loan`]: a zero-filled sample whose `&mut [f64]` the producer computes
+//!   into directly (e.g. a sampler rolling out straight into the trajectory's xs / us / costs via
+//!   [`Loan::trajectory_mut`]), then [`Loan::send`];
+//! - [`SlicePublisher::send_parts`] (and `send_trajectory` / `send_controller` /
+//!   `send_dynamics` / `send_vector`): one `memcpy` per field of an owned value into an
+//!   uninitialised loan — no fill, no second copy.
+//!
+//! `send` delivers the message and then notifies the channel's event service, which wakes every
+//! subscriber blocked in [`SliceSubscriber::wait`](super::SliceSubscriber::wait).
+
+use core::mem::MaybeUninit;
+
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample_mut::SampleMut;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
+
+use crate::controller::LinearGaussianController;
+use crate::dynamics::LinearGaussianDynamics;
+use crate::trajectory::Trajectory;
+
+use super::channel::{Channel, PayloadClass};
+use super::error::WireError;
+use super::header::{Header, SCHEMA_VERSION, Status};
+use super::layout::{self, ControllerSlicesMut, DynamicsSlicesMut, Layout, TrajectorySlicesMut};
+use super::message::FixedMessage;
+use super::node::WireNode;
+use super::service::{self as svc, EVENT_SENT};
+
+fn notifier(node: &WireNode, channel: Channel) -> Result<Notifier<ipc::Service>, WireError> {
+    svc::event_service(node, channel)?
+        .notifier_builder()
+        .default_event_id(EventId::new(EVENT_SENT))
+        .create()
+        .map_err(|e| WireError::iceoryx(Some(channel), "notifier create", e))
+}
+
+fn notify(notifier: &Notifier<ipc::Service>, channel: Channel) -> Result<(), WireError> {
+    notifier
+        .notify()
+        .map(|_| ())
+        .map_err(|e| WireError::iceoryx(Some(channel), "notify", e))
+}
+
+/// A publisher of `[f64]` payloads on one slice channel.
+///
+/// Keep it alive as long as its messages matter: dropping a publisher withdraws the messages
+/// it sent that subscribers have not received yet (they live in its data segment).
+#[derive(Debug)]
+pub struct SlicePublisher {
+    channel: Channel,
+    layout: Layout,
+    run_epoch: u64,
+    publisher: IoxPublisher<ipc::Service, [f64], Header>,
+    notifier: Notifier<ipc::Service>,
+    wake: bool,
+}
+
+impl SlicePublisher {
+    pub(crate) fn new(
+        node: &WireNode,
+        channel: Channel,
+        run_epoch: u64,
+        initial_len: usize,
+    ) -> Result<Self, WireError> {
+        let layout = slice_layout(channel, "a slice publisher")?;
+        let service = svc::slice_service(node, channel)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(initial_len.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(channel.limits().publisher_loans)
+            .create()
+            .map_err(|e| WireError::iceoryx(Some(channel), "publisher create", e))?;
+        let notifier = notifier(node, channel)?;
+        Ok(SlicePublisher {
+            channel,
+            layout,
+            run_epoch,
+            publisher,
+            notifier,
+            wake: true,
+        })
+    }
+
+    /// Whether sends notify the channel's event service (default true). Turning it off saves
+    /// the notification's system call for consumers that busy-poll (benchmarks); a subscriber
+    /// blocked in `wait` then only sees a message when its timeout expires.
+    pub fn set_wakeup(&mut self, wake: bool) {
+        self.wake = wake;
+    }
+
+    /// The channel.
+    pub fn channel(&self) -> Channel {
+        self.channel
+    }
+
+    /// The run epoch stamped into every header.
+    pub fn run_epoch(&self) -> u64 {
+        self.run_epoch
+    }
+
+    /// Changes the run epoch stamped into later headers.
+    pub fn set_run_epoch(&mut self, run_epoch: u64) {
+        self.run_epoch = run_epoch;
+    }
+
+    /// Checks that `len` is the layout's length for the header's dimensions, and stamps the
+    /// header.
+    fn stamp(&self, mut header: Header, len: usize) -> Result<Header, WireError> {
+        if self.layout != Layout::Vector {
+            let expected = self.layout.checked_len(header.shape());
+            if expected != Some(len) {
+                return Err(WireError::Length {
+                    channel: self.channel,
+                    header: len as u64,
+                    payload: len,
+                    expected,
+                });
+            }
+        }
+        header.schema_version = SCHEMA_VERSION;
+        header.kind = self.channel.kind().as_u32();
+        header.run_epoch = self.run_epoch;
+        header.len = len as u64;
+        Ok(header)
+    }
+
+    fn loan_uninit(
+        &self,
+        header: Header,
+        len: usize,
+    ) -> Result<SampleMutUninit<ipc::Service, [MaybeUninit<f64>], Header>, WireError> {
+        let header = self.stamp(header, len)?;
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| WireError::iceoryx(Some(self.channel), "loan", e))?;
+        *sample.user_header_mut() = header;
+        Ok(sample)
+    }
+
+    /// Loans a sample of `len` f64, zero-filled, with `header` (its `schema_version`, `kind`,
+    /// `run_epoch` and `len` are stamped here; `len` must be the layout's length for the
+    /// header's (T, dX, dU), except on vector channels). Write the payload in place, then
+    /// [`Loan::send`].
+    pub fn loan(&self, header: Header, len: usize) -> Result<Loan<'_>, WireError> {
+        let sample = self.loan_uninit(header, len)?.write_from_fn(|_| 0.0);
+        Ok(Loan {
+            sample,
+            publisher: self,
+        })
+    }
+
+    /// Sends a payload made of `parts` laid end to end (one memcpy each into the loaned
+    /// sample, no fill), then notifies. Returns the number of subscribers it reached.
+    pub fn send_parts(&self, header: Header, parts: &[&[f64]]) -> Result<usize, WireError> {
+        let len = parts.iter().map(|p| p.len()).sum();
+        let mut sample = self.loan_uninit(header, len)?;
+        let dst = sample.payload_mut();
+        let mut offset = 0;
+        for part in parts {
+            let n = part.len();
+            // SAFETY: `dst` has `len` = Σ part lengths elements, so `offset + n <= len`; the
+            // source is a distinct (non-overlapping) slice of initialised f64, and
+            // `MaybeUninit<f64>` has the layout of f64.
+            unsafe {
+                core::ptr::copy_nonoverlapping(
+                    part.as_ptr(),
+                    dst[offset..offset + n].as_mut_ptr().cast::<f64>(),
+                    n,
+                );
+            }
+            offset += n;
+        }
+        // SAFETY: every one of the `len` elements was written by the loop above.
+        let sample = unsafe { sample.assume_init() };
+        self.finish(sample)
+    }
+
+    /// Sends `header` exactly as given (nothing stamped, nothing checked) with `payload`: a
+    /// stand-in for a process of another build, for tests of the subscribers' checks.
+    #[doc(hidden)]
+    pub fn send_raw(&self, header: Header, payload: &[f64]) -> Result<usize, WireError> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(payload.len())
+            .map_err(|e| WireError::iceoryx(Some(self.channel), "loan", e))?;
+        let mut sample = sample.write_from_slice(payload);
+        *sample.user_header_mut() = header;
+        self.finish(sample)
+    }
+
+    /// Sends an owned trajectory (its shape overrides the header's dimensions).
+    pub fn send_trajectory(&self, header: Header, tr: &Trajectory) -> Result<usize, WireError> {
+        self.expect_layout(Layout::Trajectory)?;
+        let parts = layout::trajectory_parts(tr)?;
+        self.send_parts(header.with_shape(tr.shape), &parts)
+    }
+
+    /// Sends an owned controller (on `controller` or `policy-linearisation`).
+    pub fn send_controller(
+        &self,
+        header: Header,
+        c: &LinearGaussianController,
+    ) -> Result<usize, WireError> {
+        self.expect_layout(Layout::Controller)?;
+        let parts = layout::controller_parts(c)?;
+        self.send_parts(header.with_shape(c.shape), &parts)
+    }
+
+    /// Sends owned dynamics.
+    pub fn send_dynamics(
+        &self,
+        header: Header,
+        d: &LinearGaussianDynamics,
+    ) -> Result<usize, WireError> {
+        self.expect_layout(Layout::Dynamics)?;
+        let parts = layout::dynamics_parts(d)?;
+        self.send_parts(header.with_shape(d.shape), &parts)
+    }
+
+    /// Sends a vector (θ on `policy`, diag F on `fisher`).
+    pub fn send_vector(&self, header: Header, v: &[f64]) -> Result<usize, WireError> {
+        self.expect_layout(Layout::Vector)?;
+        self.send_parts(header, &[v])
+    }
+
+    /// Connects subscribers that appeared since the last send (delivering them the history),
+    /// and wakes them. Call it now and then (e.g. with each heartbeat) on a channel whose
+    /// latest message is state (`controller`, `policy`), so a process that starts late gets it
+    /// without waiting for the next send.
+    pub fn refresh(&self) -> Result<(), WireError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| WireError::iceoryx(Some(self.channel), "update_connections", e))?;
+        notify(&self.notifier, self.channel)
+    }
+
+    fn expect_layout(&self, layout: Layout) -> Result<(), WireError> {
+        if self.layout == layout {
+            Ok(())
+        } else {
+            Err(WireError::PayloadClass {
+                channel: self.channel,
+                carries: self.layout.name(),
+                requested: layout.name(),
+            })
+        }
+    }
+
+    fn finish(&self, sample: SampleMut<ipc::Service, [f64], Header>) -> Result<usize, WireError> {
+        let reached = sample
+            .send()
+            .map_err(|e| WireError::iceoryx(Some(self.channel), "send", e))?;
+        if self.wake {
+            notify(&self.notifier, self.channel)?;
+        }
+        Ok(reached)
+    }
+}
+
+/// The layout of a slice channel, or the error for a fixed-size one.
+pub(crate) fn slice_layout(channel: Channel, requested: &'static str) -> Result<Layout, WireError> {
+    match (channel.payload(), Layout::of(channel.kind())) {
+        (PayloadClass::Slice, Some(layout)) => Ok(layout),
+        _ => Err(WireError::PayloadClass {
+            channel,
+            carries: "fixed-size messages",
+            requested,
+        }),
+    }
+}
+
+/// A loaned sample in shared memory, its payload initialised (zeros) and writable in place.
+#[derive(Debug)]
+pub struct Loan<'p> {
+    sample: SampleMut<ipc::Service, [f64], Header>,
+    publisher: &'p SlicePublisher,
+}
+
+impl Loan<'_> {
+    /// The header (already stamped).
+    pub fn header(&self) -> &Header {
+        self.sample.user_header()
+    }
+
+    /// Sets the status (e.g. [`Status::RolloutFailed`] once a rollout written in place fails).
+    pub fn set_status(&mut self, status: Status) {
+        self.sample.user_header_mut().status = status as u32;
+    }
+
+    /// Sets the `FLAG_*` bits.
+    pub fn set_flags(&mut self, flags: u32) {
+        self.sample.user_header_mut().flags = flags;
+    }
+
+    /// The payload.
+    pub fn payload(&self) -> &[f64] {
+        self.sample.payload()
+    }
+
+    /// The payload, writable in place.
+    pub fn payload_mut(&mut self) -> &mut [f64] {
+        self.sample.payload_mut()
+    }
+
+    /// The payload as a trajectory (xs, us, costs), writable in place.
+    pub fn trajectory_mut(&mut self) -> Result<TrajectorySlicesMut<'_>, WireError> {
+        self.publisher.expect_layout(Layout::Trajectory)?;
+        let shape = self.header().shape();
+        layout::split_trajectory_mut(self.sample.payload_mut(), shape)
+    }
+
+    /// The payload as a controller (K, k, covar, chol, inv), writable in place.
+    pub fn controller_mut(&mut self) -> Result<ControllerSlicesMut<'_>, WireError> {
+        self.publisher.expect_layout(Layout::Controller)?;
+        let shape = self.header().shape();
+        layout::split_controller_mut(self.sample.payload_mut(), shape)
+    }
+
+    /// The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), writable in place.
+    pub fn dynamics_mut(&mut self) -> Result<DynamicsSlicesMut<'_>, WireError> {
+        self.publisher.expect_layout(Layout::Dynamics)?;
+        let shape = self.header().shape();
+        layout::split_dynamics_mut(self.sample.payload_mut(), shape)
+    }
+
+    /// Sends the sample and wakes the channel's waiting subscribers. Returns the number of
+    /// subscribers it reached.
+    pub fn send(self) -> Result<usize, WireError> {
+        self.publisher.finish(self.sample)
+    }
+}
+
+/// A publisher of fixed-size messages `M` on `M::CHANNEL` (like [`SlicePublisher`], keep it
+/// alive while its messages matter).
+#[derive(Debug)]
+pub struct Publisher<M: FixedMessage> {
+    run_epoch: u64,
+    publisher: IoxPublisher<ipc::Service, M, ()>,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl<M: FixedMessage> Publisher<M> {
+    pub(crate) fn new(node: &WireNode, run_epoch: u64) -> Result<Self, WireError> {
+        let channel = M::CHANNEL;
+        let service = svc::fixed_service::<M>(node)?;
+        let publisher = service
+            .publisher_builder()
+            .max_loaned_samples(channel.limits().publisher_loans)
+            .create()
+            .map_err(|e| WireError::iceoryx(Some(channel), "publisher create", e))?;
+        let notifier = notifier(node, channel)?;
+        Ok(Publisher {
+            run_epoch,
+            publisher,
+            notifier,
+        })
+    }
+
+    /// The run epoch stamped into every message.
+    pub fn run_epoch(&self) -> u64 {
+        self.run_epoch
+    }
+
+    /// Changes the run epoch stamped into later messages.
+    pub fn set_run_epoch(&mut self, run_epoch: u64) {
+        self.run_epoch = run_epoch;
+    }
+
+    /// Stamps (schema version, kind, run epoch) and sends `msg`, then wakes the waiting
+    /// subscribers. Returns the number of subscribers it reached.
+    pub fn send(&self, mut msg: M) -> Result<usize, WireError> {
+        let stamp = msg.stamp_mut();
+        stamp.schema_version = SCHEMA_VERSION;
+        stamp.kind = M::KIND.as_u32();
+        stamp.run_epoch = self.run_epoch;
+        self.send_raw(msg, true)
+    }
+
+    /// Sends `msg` exactly as given, stamp included, without waking subscribers unless
+    /// `wake` (for tests of the subscribers' checks and for benchmarks).
+    #[doc(hidden)]
+    pub fn send_raw(&self, msg: M, wake: bool) -> Result<usize, WireError> {
+        let channel = M::CHANNEL;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| WireError::iceoryx(Some(channel), "loan", e))?
+            .write_payload(msg);
+        let reached = sample
+            .send()
+            .map_err(|e| WireError::iceoryx(Some(channel), "send", e))?;
+        if wake {
+            notify(&self.notifier, channel)?;
+        }
+        Ok(reached)
+    }
+
+    /// Connects subscribers that appeared since the last send (delivering the history) and
+    /// wakes them; see [`SlicePublisher::refresh`].
+    pub fn refresh(&self) -> Result<(), WireError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| WireError::iceoryx(Some(M::CHANNEL), "update_connections", e))?;
+        notify(&self.notifier, M::CHANNEL)
+    }
+}
