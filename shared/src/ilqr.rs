@@ -30,6 +30,10 @@ pub struct IlqrConfig {
     pub samples: usize,
     /// K, the most iterations per condition.
     pub max_iterations: usize,
+    /// Success stops the loop only from this many iterations on (0: at the first success).
+    /// Iterating past the first success refines the controller (for the pendulum, from
+    /// swinging through upright at T towards holding it there).
+    pub min_iterations: usize,
     /// ε per time step: the total KL bound is kl_step · T nats.
     pub kl_step: f64,
     /// σ of the exploration noise's Gaussian smoothing, in steps (0: white noise).
@@ -46,6 +50,7 @@ impl Default for IlqrConfig {
         Self {
             samples: 5,
             max_iterations: 50,
+            min_iterations: 0,
             kl_step: 1.0,
             noise_smoothing: 2.0,
             success_fraction: 1.0,
@@ -66,6 +71,13 @@ impl IlqrConfig {
         }
         if self.max_iterations == 0 {
             return Err(ParamError::new("max_iterations", 0, "must be >= 1"));
+        }
+        if self.min_iterations > self.max_iterations {
+            return Err(ParamError::new(
+                "min_iterations",
+                self.min_iterations,
+                format!("must be <= max_iterations ({})", self.max_iterations),
+            ));
         }
         positive("kl_step", self.kl_step)?;
         non_negative("noise_smoothing", self.noise_smoothing)?;
@@ -315,7 +327,9 @@ pub fn solve_condition(
             kl: None,
             eta: None,
         };
-        if successes as f64 >= config.success_fraction * n as f64 {
+        if successes as f64 >= config.success_fraction * n as f64
+            && iteration + 1 >= config.min_iterations
+        {
             progress(&report);
             iterations.push(report);
             return Ok(ConditionResult {

@@ -20,6 +20,8 @@ pub mod experiment;
 pub mod ilqr;
 pub mod lqr;
 pub mod noise;
+pub mod policy;
 pub mod rng;
 pub mod shape;
 pub mod trajectory;
+pub mod wire;

@@ -82,8 +82,29 @@ impl Trajectory {
     }
 }
 
-/// Runs `controller` in `env` from `condition`: u_t = K_t x_t + k_t + chol(C_t)ᵀ ξ_t with ξ the
-/// rows of `noise` (T × dU), or the mean action where `noise` is None.
+/// Anything that chooses actions: a local linear-Gaussian controller or the global policy.
+pub trait Actor {
+    /// (T, dX, dU) it acts for; T is `None` for a time-invariant actor (the global policy).
+    fn dims(&self) -> (Option<usize>, usize, usize);
+
+    /// Writes the action at step t for state x into `u`, with standard-normal noise `xi` (dU)
+    /// scaled by the actor's covariance, or the mean action where `xi` is None.
+    fn act(&mut self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]);
+}
+
+impl Actor for LinearGaussianController {
+    fn dims(&self) -> (Option<usize>, usize, usize) {
+        (Some(self.shape.t), self.shape.dx, self.shape.du)
+    }
+
+    fn act(&mut self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
+        self.action(t, x, xi, u);
+    }
+}
+
+/// Runs a linear-Gaussian `controller` in `env` from `condition`:
+/// u_t = K_t x_t + k_t + chol(C_t)ᵀ ξ_t with ξ the rows of `noise` (T × dU), or the mean action
+/// where `noise` is None.
 pub fn rollout(
     env: &mut dyn Environment,
     condition: &[f64],
@@ -91,14 +112,39 @@ pub fn rollout(
     noise: Option<&[f64]>,
     cost: &dyn Cost,
 ) -> Result<Trajectory, RolloutError> {
+    let mut c = ControllerActor(controller);
+    rollout_actor(env, condition, &mut c, noise, cost)
+}
+
+/// Borrows a controller as an [`Actor`] without cloning it.
+struct ControllerActor<'a>(&'a LinearGaussianController);
+
+impl Actor for ControllerActor<'_> {
+    fn dims(&self) -> (Option<usize>, usize, usize) {
+        self.0.dims()
+    }
+
+    fn act(&mut self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
+        self.0.action(t, x, xi, u);
+    }
+}
+
+/// Runs any [`Actor`] in `env` from `condition` with noise rows `noise` (T × dU) or its mean.
+pub fn rollout_actor(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    actor: &mut dyn Actor,
+    noise: Option<&[f64]>,
+    cost: &dyn Cost,
+) -> Result<Trajectory, RolloutError> {
     let d = env.dims();
     let shape = Shape::new(d.horizon, d.dx, d.du);
     let expected = (shape.t, shape.dx, shape.du);
-    let cs = controller.shape;
-    if cs != shape {
+    let (at, adx, adu) = actor.dims();
+    if at.is_some_and(|t| t != shape.t) || (adx, adu) != (shape.dx, shape.du) {
         return Err(RolloutError::Shape {
             what: "controller",
-            got: (cs.t, cs.dx, cs.du),
+            got: (at.unwrap_or(shape.t), adx, adu),
             expected,
         });
     }
@@ -134,7 +180,7 @@ pub fn rollout(
         );
         env.observe(x)
             .map_err(|source| RolloutError::Sim { t, source })?;
-        controller.action(t, x, noise.map(|n| &n[t * du..(t + 1) * du]), u);
+        actor.act(t, x, noise.map(|n| &n[t * du..(t + 1) * du]), u);
         traj.costs[t] = cost.value(x, u, t + 1 == t_len);
         if t + 1 < t_len {
             env.step(u)

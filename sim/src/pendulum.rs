@@ -65,10 +65,18 @@ impl PendulumParams {
         }
         let s = self.success_angle_over_pi;
         if !(s.is_finite() && s > 0.0 && s <= 1.0) {
-            return Err(ParamError::new("success_angle_over_pi", s, "must be in (0, 1]"));
+            return Err(ParamError::new(
+                "success_angle_over_pi",
+                s,
+                "must be in (0, 1]",
+            ));
         }
         if self.conditions.is_empty() {
-            return Err(ParamError::new("conditions", "[]", "needs at least one condition"));
+            return Err(ParamError::new(
+                "conditions",
+                "[]",
+                "needs at least one condition",
+            ));
         }
         for (i, c) in self.conditions.iter().enumerate() {
             for (j, v) in c.iter().enumerate() {
@@ -208,7 +216,10 @@ mod tests {
         p.reset(&[0.0, 1.0]).unwrap();
         p.step(&[10.0]).unwrap();
         p.observe(&mut x).unwrap();
-        assert!((x[1] - 1.3).abs() < 1e-15 && (x[0] - 0.065).abs() < 1e-15, "{x:?}");
+        assert!(
+            (x[1] - 1.3).abs() < 1e-15 && (x[0] - 0.065).abs() < 1e-15,
+            "{x:?}"
+        );
 
         // Negative clipping: u = -7 acts as -2. θ = -π/6, θ̇ = 0: acc = -7.5 - 6 = -13.5.
         p.reset(&[-PI / 6.0, 0.0]).unwrap();
@@ -277,7 +288,9 @@ mod tests {
     fn deterministic() {
         let run = || {
             let mut p = pend();
-            let us: Vec<f64> = (0..99).map(|t| ((t * 7919) % 13) as f64 / 3.0 - 2.0).collect();
+            let us: Vec<f64> = (0..99)
+                .map(|t| ((t * 7919) % 13) as f64 / 3.0 - 2.0)
+                .collect();
             crate::env::rollout_open_loop(&mut p, &[PI, 0.0], &us).unwrap()
         };
         let a = run();

@@ -214,6 +214,28 @@ impl TaskData {
         Ok(out)
     }
 
+    /// Clips every target u* to ±`limit` per action dimension (the actuator's torque limits).
+    ///
+    /// The local controller commands actions beyond the limits where the torque saturates; the
+    /// plant cannot tell them from the limit itself, so imitating the clipped action loses
+    /// nothing and removes targets that contradict each other only outside the actuator's
+    /// range (on the pendulum it cuts the imitation loss about tenfold).
+    pub fn clip_targets(&mut self, limit: &[f64]) -> Result<(), PolicyError> {
+        if limit.len() != self.du {
+            return Err(PolicyError::Dimension {
+                what: "target clip limits (dU)",
+                expected: self.du,
+                got: limit.len(),
+            });
+        }
+        for row in self.targets.chunks_mut(self.du) {
+            for (u, l) in row.iter_mut().zip(limit) {
+                *u = u.clamp(-l.abs(), l.abs());
+            }
+        }
+        Ok(())
+    }
+
     /// Number of points N.
     pub fn len(&self) -> usize {
         self.obs.len().checked_div(self.d_obs).unwrap_or(0)

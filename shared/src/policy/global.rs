@@ -127,3 +127,13 @@ impl GlobalPolicy {
         }
     }
 }
+
+impl crate::trajectory::Actor for GlobalPolicy {
+    fn dims(&self) -> (Option<usize>, usize, usize) {
+        (None, self.layout.n_inputs(), self.layout.n_outputs())
+    }
+
+    fn act(&mut self, _t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
+        GlobalPolicy::act(self, x, xi, u);
+    }
+}

@@ -1,0 +1,86 @@
+//! The global policy imitates the local controller: trained on the pendulum iLQR samples of one
+//! condition, the policy alone swings the pendulum up from that condition.
+
+use std::f64::consts::PI;
+use std::path::Path;
+
+use smtgps_shared::config::Config;
+use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
+use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
+use smtgps_shared::policy::{PolicyConfig, PolicyLearner, TaskData};
+use smtgps_shared::trajectory::rollout_actor;
+
+#[test]
+fn policy_trained_on_ilqr_samples_swings_up_alone() {
+    let config =
+        Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"))
+            .expect("shipped config");
+    let mut env = make_env(&config).unwrap();
+    let index = 0; // θ0 = 0.55π
+    let cond = config.conditions()[index].clone();
+    let cost = make_cost(&config, &cond);
+    let init = initial_controller(&config, env.as_mut(), &cond).unwrap();
+    let ilqr = config.ilqr();
+    let result = solve_condition(
+        env.as_mut(),
+        &cond,
+        cost.as_ref(),
+        init,
+        ilqr,
+        config.dynamics(),
+        config.run().seed,
+        0,
+        |_| {},
+    )
+    .unwrap();
+    assert!(result.succeeded);
+    // D_m: the successful samples of the final local controller (its iteration's, and more).
+    let mut samples: Vec<_> = result.samples.clone();
+    let mut noise = Vec::new();
+    for j in 0..60u64 {
+        let id = RolloutId {
+            run_seed: config.run().seed,
+            task: 0,
+            iteration: 1000,
+            sample: j,
+        };
+        let s = sample_rollout(
+            env.as_mut(),
+            &cond,
+            &result.controller,
+            cost.as_ref(),
+            ilqr.noise_smoothing,
+            id,
+            &mut noise,
+        )
+        .unwrap();
+        if env.is_success(s.final_state()) {
+            samples.push(s);
+        }
+    }
+    assert!(
+        samples.len() >= 40,
+        "only {} successful samples",
+        samples.len()
+    );
+    let mut data = TaskData::from_samples(&samples, &result.controller).unwrap();
+    data.clip_targets(&[2.0]).unwrap();
+    let mut learner = PolicyLearner::new(
+        2,
+        1,
+        PolicyConfig {
+            steps_per_task: 10_000,
+            ..PolicyConfig::default()
+        },
+    )
+    .unwrap();
+    learner.train_task(&data).unwrap();
+    let mut policy = learner.policy();
+    let traj = rollout_actor(env.as_mut(), &cond, &mut policy, None, cost.as_ref()).unwrap();
+    let theta = traj.final_state()[0];
+    let wrapped = (theta + PI).rem_euclid(2.0 * PI) - PI;
+    assert!(
+        wrapped.abs() < 0.1 * PI,
+        "the policy alone ends at θ_T = {wrapped} (|θ| ≥ 0.1π)"
+    );
+}
