@@ -1,5 +1,27 @@
 //! Time-varying linear-Gaussian dynamics p(x_{t+1} | x_t, u_t) = N(F_t [x_t; u_t] + f_t, Σ_t),
 //! fitted per time step with a normal-inverse-Wishart prior from a GMM (DESIGN.md §4).
+//!
+//! - [`gmm`]: the Gaussian mixture over transition points y = [x_t; u_t; x_{t+1}], fitted by EM.
+//! - [`prior`]: the GMM prior of one condition (its recent trajectories, the mixture, and the
+//!   per-step normal-inverse-Wishart prior μ0, Φ, m, n0 it implies).
+//! - [`fit`](mod@fit): the per-step conditional fit (F, f, Σ) and the initial-state estimate;
+//!   [`fit_dynamics`] is the one-call entry point (prior update + fit).
+//! - [`error`]: [`DynamicsError`]; [`labels`]: seeded initial labels for EM.
+
+pub mod error;
+pub mod fit;
+pub mod gmm;
+mod input;
+mod kernels;
+pub mod labels;
+mod linalg;
+pub mod prior;
+
+pub use error::DynamicsError;
+pub use fit::{FitOptions, XuRegularization, fit, fit_dynamics, fit_with_priors};
+pub use gmm::{EmReport, EmStop, Gmm, GmmInit, GmmOptions, StopRule};
+pub use labels::{LabelInit, SplitMix64};
+pub use prior::{GmmPrior, InitialStatePrior, NiwPrior, PriorOptions, StepPriors};
 
 use crate::shape::Shape;
 
