@@ -4,12 +4,23 @@ use common::Case;
 
 #[test]
 fn reference_cases_have_documented_shapes() {
-    let Some(c) = Case::load("lqr_pend") else { return };
-    let (t, dx, du) = (c.scalar("T") as usize, c.scalar("dX") as usize, c.scalar("dU") as usize);
+    let Some(c) = Case::load("lqr_pend") else {
+        return;
+    };
+    let (t, dx, du) = (
+        c.scalar("T") as usize,
+        c.scalar("dX") as usize,
+        c.scalar("dU") as usize,
+    );
     assert_eq!(c.shape("Fm"), &[t, dx, dx + du]);
     assert_eq!(c.shape("K"), &[t, du, dx]);
-    let Some(d) = Case::load("dyn_pend_N5") else { return };
+    let Some(d) = Case::load("dyn_pend_N5") else {
+        return;
+    };
     let n = d.scalar("N") as usize;
-    assert_eq!(d.shape("X"), &[n, d.scalar("T") as usize, d.scalar("dX") as usize]);
+    assert_eq!(
+        d.shape("X"),
+        &[n, d.scalar("T") as usize, d.scalar("dX") as usize]
+    );
     assert!(d.has("gmm_cidx"));
 }
