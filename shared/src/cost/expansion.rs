@@ -137,7 +137,7 @@ mod tests {
         xs[..7].copy_from_slice(&env.x0_q);
         xs[26..33].copy_from_slice(&env.x0_q);
         xs[26] += 0.3;
-        let us = vec![0.7; 14];
+        let us = [0.7; 14];
         let e = CostExpansion::around_samples(&cost, shape, [(&xs[..], &us[..])]);
         for t in 0..2 {
             let y: Vec<f64> = xs[t * 26..(t + 1) * 26]

@@ -11,7 +11,7 @@ use serde::Deserialize;
 use super::{Cost, CostDerivatives};
 use smtgps_sim::params::{ParamError, non_negative, positive};
 use smtgps_sim::peg::PegParams;
-use smtgps_sim::peg::kinematics::ee_points;
+use smtgps_sim::peg::kinematics::{EePoints, ee_points};
 
 const NQ: usize = 7;
 const DX: usize = 26;
@@ -144,13 +144,27 @@ impl PegCost {
         q
     }
 
-    fn terms(&self, final_step: bool) -> Vec<(f64, f64, f64)> {
+    /// The ℓ12 terms of a step as (multiplier, l1, l2): the every-step term, and at the last
+    /// step the final-only term.
+    fn terms(&self, final_step: bool) -> impl Iterator<Item = (f64, f64, f64)> {
         let p = &self.params;
-        let mut terms = vec![(1.0, p.l1, p.l2)];
-        if final_step {
-            terms.push((p.final_multiplier, p.final_l1, p.final_l2));
+        let every = (1.0, p.l1, p.l2);
+        let last = (p.final_multiplier, p.final_l1, p.final_l2);
+        std::iter::once(every).chain(final_step.then_some(last))
+    }
+
+    /// The kinematics at the state's joint angles and the points' offset z = p(q) − p*.
+    fn offset(&self, x: &[f64]) -> (EePoints, [f64; 6]) {
+        let kin = ee_points(&self.env, self.base, &Self::joint_angles(x));
+        let mut z = kin.points;
+        for (zi, ti) in z.iter_mut().zip(&self.target) {
+            *zi -= ti;
         }
-        terms
+        (kin, z)
+    }
+
+    fn action_cost(&self, u: &[f64]) -> f64 {
+        self.wu.iter().zip(u).map(|(w, ui)| 0.5 * w * ui * ui).sum()
     }
 }
 
@@ -160,28 +174,20 @@ impl Cost for PegCost {
     }
 
     fn value(&self, x: &[f64], u: &[f64], final_step: bool) -> f64 {
-        let action: f64 = (0..NQ).map(|j| 0.5 * self.wu[j] * u[j] * u[j]).sum();
-        let kin = ee_points(&self.env, self.base, &Self::joint_angles(x));
-        let mut z = [0.0; 6];
-        for i in 0..6 {
-            z[i] = kin.points[i] - self.target[i];
-        }
+        let (_, z) = self.offset(x);
         let w = &self.params.point_weights;
         let state: f64 = self
             .terms(final_step)
-            .into_iter()
             .map(|(m, l1, l2)| m * l12(&z, w, l1, l2, self.params.alpha).value)
             .sum();
-        action + state
+        self.action_cost(u) + state
     }
 
+    // Index loops mirror the formulas ℓ_q = Jᵀ ℓ_p, ℓ_qq = Jᵀ ℓ_pp J + Σ ℓ_p,i H_i.
+    #[allow(clippy::needless_range_loop)]
     fn derivatives(&self, x: &[f64], u: &[f64], final_step: bool, out: &mut CostDerivatives) {
         out.clear();
-        let kin = ee_points(&self.env, self.base, &Self::joint_angles(x));
-        let mut z = [0.0; 6];
-        for i in 0..6 {
-            z[i] = kin.points[i] - self.target[i];
-        }
+        let (kin, z) = self.offset(x);
         // Derivatives of the point terms in p, summed over the every-step and final terms.
         let mut lp = [0.0; 6];
         let mut lpp = [[0.0; 6]; 6];
@@ -210,12 +216,11 @@ impl Cost for PegCost {
                 out.lxx[a * DX + b] = h;
             }
         }
-        for j in 0..NQ {
-            l += 0.5 * self.wu[j] * u[j] * u[j];
-            out.lu[j] = self.wu[j] * u[j];
-            out.luu[j * NQ + j] = self.wu[j];
+        for (j, (w, uj)) in self.wu.iter().zip(u).enumerate() {
+            out.lu[j] = w * uj;
+            out.luu[j * NQ + j] = *w;
         }
-        out.l = l;
+        out.l = l + self.action_cost(u);
     }
 }
 

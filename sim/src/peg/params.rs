@@ -11,10 +11,10 @@ use crate::params::{ParamError, finite, non_negative, positive};
 /// Number of arm joints (and of action entries).
 pub const NUM_JOINTS: usize = 7;
 
-/// All parameters of [`super::PegArm`]. Missing keys in a config take their [`Default`] value
-/// (the DESIGN.md numbers); unknown keys are an error.
+/// All parameters of [`super::PegArm`]. Every key is required in a config ([`Default`] holds
+/// the DESIGN.md numbers, as `configs/peg.toml` does); unknown keys are an error.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct PegParams {
     // --- time discretisation and solver ---
     /// Physics substep in seconds (0.01, the [GPS] MuJoCo model step).
