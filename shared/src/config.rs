@@ -11,6 +11,7 @@ use thiserror::Error;
 
 use crate::cost::PendulumCostParams;
 use crate::ilqr::{DynamicsConfig, IlqrConfig};
+use crate::policy::{Mode, PolicyConfig};
 use smtgps_sim::params::{ParamError, non_negative, positive};
 use smtgps_sim::peg::PegParams;
 use smtgps_sim::pendulum::PendulumParams;
@@ -170,6 +171,126 @@ impl ControllerConfig {
     }
 }
 
+/// `[policy]`: the global policy and its EWC learner (DESIGN.md §6). Every key is required; the
+/// shipped files hold the defaults of [`PolicyConfig`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySection {
+    /// `smtgps` (Algorithm 2, λ_i from `ewc_lambda` / `task_lambdas`) or `policy1` (every λ_i = 0).
+    pub mode: Mode,
+    /// Hidden layer widths.
+    pub hidden: Vec<usize>,
+    /// Standard deviation of the initial weights.
+    pub init_std: f64,
+    /// Weight decay coefficient.
+    pub weight_decay: f64,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Adam β1.
+    pub beta1: f64,
+    /// Adam β2.
+    pub beta2: f64,
+    /// Adam ε.
+    pub eps: f64,
+    /// Minibatch size.
+    pub batch_size: usize,
+    /// Adam steps per task.
+    pub steps_per_task: usize,
+    /// λ_i of every task without an entry in `task_lambdas`.
+    pub ewc_lambda: f64,
+    /// λ_i per task index (0-based), overriding `ewc_lambda`; `[]` for uniform.
+    pub task_lambdas: Vec<f64>,
+    /// Seed of the initial weights and the minibatch shuffles.
+    pub seed: u64,
+}
+
+impl PolicySection {
+    /// The learner's settings.
+    pub fn to_policy_config(&self) -> PolicyConfig {
+        PolicyConfig {
+            hidden: self.hidden.clone(),
+            init_std: self.init_std,
+            weight_decay: self.weight_decay,
+            lr: self.lr,
+            beta1: self.beta1,
+            beta2: self.beta2,
+            eps: self.eps,
+            batch_size: self.batch_size,
+            steps_per_task: self.steps_per_task,
+            mode: self.mode,
+            ewc_lambda: self.ewc_lambda,
+            task_lambdas: self.task_lambdas.clone(),
+            seed: self.seed,
+        }
+    }
+
+    fn validate(&self) -> Result<(), ParamError> {
+        if self.steps_per_task == 0 {
+            return Err(ParamError::new("steps_per_task", 0, "must be >= 1"));
+        }
+        self.to_policy_config().validate().map_err(|e| match e {
+            crate::policy::PolicyError::Config { field, reason } => {
+                ParamError::new(field, "", reason.trim_start_matches("= ").to_string())
+            }
+            other => ParamError::new("policy", "", other.to_string()),
+        })
+    }
+}
+
+/// `[pipeline]`: the processes of `smtgps run` and the timeouts of their protocol.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Sampler processes (1 ..= 12); results do not depend on it.
+    pub samplers: usize,
+    /// Extra rollouts of a task's successful local controller collected into D_m (sample indices
+    /// N .. N + collect_samples of the successful iteration); 0: only the iteration's N.
+    pub collect_samples: usize,
+    /// Rollouts not answered within this many ms are requested again.
+    pub request_timeout_ms: u64,
+    /// A fit, LQR step or training whose result does not arrive within this many ms is asked
+    /// for again (the inputs re-sent; duplicates are ignored).
+    pub stage_timeout_ms: u64,
+    /// Every process sends a heartbeat this often (ms).
+    pub heartbeat_ms: u64,
+    /// A worker without a heartbeat for this many ms is reported dead and the run stops.
+    pub heartbeat_timeout_ms: u64,
+    /// How long the supervisor waits for every worker's first heartbeat (ms).
+    pub startup_timeout_ms: u64,
+}
+
+impl PipelineConfig {
+    fn validate(&self) -> Result<(), ParamError> {
+        let max = crate::wire::MAX_SAMPLERS;
+        if self.samplers == 0 || self.samplers > max {
+            return Err(ParamError::new(
+                "samplers",
+                self.samplers,
+                format!("must be in 1..={max}"),
+            ));
+        }
+        for (key, v) in [
+            ("request_timeout_ms", self.request_timeout_ms),
+            ("stage_timeout_ms", self.stage_timeout_ms),
+            ("heartbeat_ms", self.heartbeat_ms),
+            ("heartbeat_timeout_ms", self.heartbeat_timeout_ms),
+            ("startup_timeout_ms", self.startup_timeout_ms),
+        ] {
+            if v == 0 {
+                return Err(ParamError::new(key, 0, "must be >= 1"));
+            }
+        }
+        if self.heartbeat_timeout_ms <= 2 * self.heartbeat_ms {
+            return Err(ParamError::new(
+                "heartbeat_timeout_ms",
+                self.heartbeat_timeout_ms,
+                format!("must be > 2 × heartbeat_ms ({})", 2 * self.heartbeat_ms),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The peg cost of eq. 19 (its weights are defined with the cost; re-exported here).
 pub use crate::cost::PegCostParams;
 
@@ -191,6 +312,10 @@ pub struct PendulumConfig {
     pub ilqr: IlqrConfig,
     /// `[dynamics]`.
     pub dynamics: DynamicsConfig,
+    /// `[policy]`.
+    pub policy: PolicySection,
+    /// `[pipeline]`.
+    pub pipeline: PipelineConfig,
 }
 
 /// A peg-insertion experiment (`environment = "peg"`).
@@ -211,6 +336,10 @@ pub struct PegConfig {
     pub ilqr: IlqrConfig,
     /// `[dynamics]`.
     pub dynamics: DynamicsConfig,
+    /// `[policy]`.
+    pub policy: PolicySection,
+    /// `[pipeline]`.
+    pub pipeline: PipelineConfig,
 }
 
 /// A loaded, validated experiment configuration.
@@ -267,6 +396,8 @@ impl Config {
                 c.controller.validate(1).map_err(inv("controller"))?;
                 c.ilqr.validate().map_err(inv("ilqr"))?;
                 c.dynamics.validate().map_err(inv("dynamics"))?;
+                c.policy.validate().map_err(inv("policy"))?;
+                c.pipeline.validate().map_err(inv("pipeline"))?;
                 c.run.validate(c.env.conditions.len()).map_err(inv("run"))
             }
             Config::Peg(c) => {
@@ -277,6 +408,8 @@ impl Config {
                     .map_err(inv("controller"))?;
                 c.ilqr.validate().map_err(inv("ilqr"))?;
                 c.dynamics.validate().map_err(inv("dynamics"))?;
+                c.policy.validate().map_err(inv("policy"))?;
+                c.pipeline.validate().map_err(inv("pipeline"))?;
                 c.run.validate(c.env.conditions.len()).map_err(inv("run"))
             }
         }
@@ -311,6 +444,31 @@ impl Config {
         match self {
             Config::Pendulum(c) => &c.dynamics,
             Config::Peg(c) => &c.dynamics,
+        }
+    }
+
+    /// `[policy]`.
+    pub fn policy(&self) -> &PolicySection {
+        match self {
+            Config::Pendulum(c) => &c.policy,
+            Config::Peg(c) => &c.policy,
+        }
+    }
+
+    /// `[pipeline]`.
+    pub fn pipeline(&self) -> &PipelineConfig {
+        match self {
+            Config::Pendulum(c) => &c.pipeline,
+            Config::Peg(c) => &c.pipeline,
+        }
+    }
+
+    /// The actuator limits per action dimension (±max_torque, ±torque_limit): the policy's
+    /// imitation targets are clipped to them.
+    pub fn action_limits(&self) -> Vec<f64> {
+        match self {
+            Config::Pendulum(c) => vec![c.env.max_torque],
+            Config::Peg(c) => c.env.torque_limit.to_vec(),
         }
     }
 
@@ -349,6 +507,54 @@ mod tests {
         assert_eq!(c.env, PendulumParams::default());
         assert_eq!(c.cost, PendulumCostParams::default());
         assert_eq!(c.run.task_order, vec![0, 1, 2, 3]);
+        assert_eq!(c.policy.to_policy_config(), PolicyConfig::default());
+        assert_eq!(c.pipeline.samplers, 2);
+    }
+
+    #[test]
+    fn policy_and_pipeline_keys_are_required_and_checked() {
+        let text: String = PENDULUM
+            .lines()
+            .filter(|l| !l.starts_with("steps_per_task"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("steps_per_task"), "{e}");
+        let text = PENDULUM.replace("mode = \"smtgps\"", "mode = \"policy1\"");
+        let c = parse(&text).unwrap();
+        assert_eq!(c.policy().mode, Mode::Policy1);
+        for (from, to, key) in [
+            ("samplers = 2", "samplers = 0", "pipeline.samplers"),
+            ("samplers = 2", "samplers = 13", "pipeline.samplers"),
+            (
+                "heartbeat_ms = 100",
+                "heartbeat_ms = 0",
+                "pipeline.heartbeat_ms",
+            ),
+            (
+                "heartbeat_timeout_ms = 5000",
+                "heartbeat_timeout_ms = 150",
+                "pipeline.heartbeat_timeout_ms",
+            ),
+            ("lr = 1e-3", "lr = 0.0", "policy.lr"),
+            ("batch_size = 25", "batch_size = 0", "policy.batch_size"),
+            (
+                "steps_per_task = 4000",
+                "steps_per_task = 0",
+                "policy.steps_per_task",
+            ),
+        ] {
+            let text = PENDULUM.replace(from, to);
+            assert_ne!(text, PENDULUM, "{from} not found in the shipped config");
+            let e = parse(&text).unwrap_err();
+            assert!(
+                matches!(&e, ConfigError::Invalid { key: k, .. } if k == key),
+                "{from} -> {e}"
+            );
+        }
+        let text = PENDULUM.replace("mode = \"smtgps\"", "mode = \"mdgps\"");
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("mdgps"), "{e}");
     }
 
     #[test]
@@ -359,6 +565,7 @@ mod tests {
         };
         assert_eq!(c.env, PegParams::default());
         assert_eq!(c.cost, PegCostParams::default());
+        assert_eq!(c.policy.mode, Mode::Smtgps);
         let e = parse(&text.replace("peg_radius = 0.028", "peg_radius = 0.04")).unwrap_err();
         assert!(e.to_string().contains("env.peg_radius"), "{e}");
         let e = parse(&text.replace("gains = [0.32", "gains = [-0.32")).unwrap_err();

@@ -1,0 +1,25 @@
+//! What every smtgps process shares (DESIGN.md §2): the worker command line ([`WorkerArgs`]),
+//! the error type ([`ProcessError`]), heartbeats ([`Heartbeats`]), a bounded multi-channel wait
+//! ([`wait_any`]), the policy's payload layout on the `policy` channel ([`policy_wire`]), the
+//! per-iteration sample buffer of the consumers ([`IterationBatch`]), and rollouts written in
+//! place into a loaned trajectory ([`rollout`]).
+
+pub mod batch;
+pub mod error;
+pub mod policy_wire;
+pub mod rollout;
+pub mod worker;
+
+pub use batch::IterationBatch;
+pub use error::ProcessError;
+pub use worker::{
+    Heartbeats, WorkerArgs, install_ctrlc, is_shutdown, load_config, shape_of, wait_any,
+};
+
+/// (task, iteration) as one ordered key.
+pub type StageId = (u32, u32);
+
+/// `Control` phase-change targets read from a message: (phase, task, iteration).
+pub fn control_target(c: &smtgps_shared::wire::Control) -> StageId {
+    (c.task, c.iteration)
+}

@@ -1,0 +1,183 @@
+//! Rollouts written straight into a loaned trajectory sample (no owned trajectory, no copy),
+//! by a local controller read in place from its received message, or by the global policy.
+//!
+//! [`rollout_in_place`] does exactly what `trajectory::rollout_actor` does, step by step, so a
+//! trajectory sampled here is bit-identical to the single-process loop's.
+
+use smtgps_shared::cost::Cost;
+use smtgps_shared::noise::smoothed_noise;
+use smtgps_shared::rng::Rng;
+use smtgps_shared::shape::Shape;
+use smtgps_shared::trajectory::{Actor, RolloutError};
+use smtgps_shared::wire::{ControllerSlices, TrajectorySlicesMut};
+use smtgps_sim::env::Environment;
+
+/// A local linear-Gaussian controller over the slices of a received `controller` message.
+#[derive(Debug, Clone, Copy)]
+pub struct SliceController<'a>(pub ControllerSlices<'a>);
+
+impl Actor for SliceController<'_> {
+    fn dims(&self) -> (Option<usize>, usize, usize) {
+        let s = self.0.shape;
+        (Some(s.t), s.dx, s.du)
+    }
+
+    /// u = K_t x + k_t + cholᵀ ξ, the arithmetic of `LinearGaussianController::action`.
+    fn act(&mut self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
+        let (dx, du) = (self.0.shape.dx, self.0.shape.du);
+        let gain = &self.0.gain[t * du * dx..(t + 1) * du * dx];
+        let bias = &self.0.bias[t * du..(t + 1) * du];
+        for i in 0..du {
+            let row = &gain[i * dx..(i + 1) * dx];
+            u[i] = bias[i] + row.iter().zip(x).map(|(g, xj)| g * xj).sum::<f64>();
+        }
+        if let Some(xi) = xi {
+            let chol = &self.0.chol_covar[t * du * du..(t + 1) * du * du];
+            for i in 0..du {
+                u[i] += (0..=i).map(|j| chol[j * du + i] * xi[j]).sum::<f64>();
+            }
+        }
+    }
+}
+
+/// The exploration noise of rollout (run seed, task, iteration, sample): what `sample_rollout`
+/// draws, written into `noise` (resized to T·dU).
+pub fn rollout_noise(
+    shape: Shape,
+    smoothing: f64,
+    run_seed: u64,
+    task: u64,
+    iteration: u64,
+    sample: u64,
+    noise: &mut Vec<f64>,
+) {
+    noise.resize(shape.t * shape.du, 0.0);
+    let mut rng = Rng::for_rollout(run_seed, task, iteration, sample);
+    smoothed_noise(&mut rng, shape.t, shape.du, smoothing, noise);
+}
+
+/// Runs `actor` in `env` from `condition` with noise rows `noise` (T × dU) or its mean, writing
+/// states, commanded actions and costs into `out` in place.
+pub fn rollout_in_place(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    actor: &mut dyn Actor,
+    noise: Option<&[f64]>,
+    cost: &dyn Cost,
+    out: TrajectorySlicesMut<'_>,
+) -> Result<(), RolloutError> {
+    let d = env.dims();
+    let shape = Shape::new(d.horizon, d.dx, d.du);
+    let expected = (shape.t, shape.dx, shape.du);
+    let (at, adx, adu) = actor.dims();
+    if at.is_some_and(|t| t != shape.t) || (adx, adu) != (shape.dx, shape.du) {
+        return Err(RolloutError::Shape {
+            what: "controller",
+            got: (at.unwrap_or(shape.t), adx, adu),
+            expected,
+        });
+    }
+    if out.shape != shape {
+        return Err(RolloutError::Shape {
+            what: "trajectory sample",
+            got: (out.shape.t, out.shape.dx, out.shape.du),
+            expected,
+        });
+    }
+    let (cdx, cdu) = cost.dims();
+    if (cdx, cdu) != (shape.dx, shape.du) {
+        return Err(RolloutError::Shape {
+            what: "cost",
+            got: (shape.t, cdx, cdu),
+            expected,
+        });
+    }
+    if let Some(n) = noise
+        && n.len() != shape.t * shape.du
+    {
+        return Err(RolloutError::NoiseLength {
+            expected: shape.t * shape.du,
+            got: n.len(),
+        });
+    }
+    let (t_len, dx, du) = (shape.t, shape.dx, shape.du);
+    env.reset(condition)
+        .map_err(|source| RolloutError::Sim { t: 0, source })?;
+    for t in 0..t_len {
+        let (x, u) = (
+            &mut out.xs[t * dx..(t + 1) * dx],
+            &mut out.us[t * du..(t + 1) * du],
+        );
+        env.observe(x)
+            .map_err(|source| RolloutError::Sim { t, source })?;
+        actor.act(t, x, noise.map(|n| &n[t * du..(t + 1) * du]), u);
+        out.costs[t] = cost.value(x, u, t + 1 == t_len);
+        if t + 1 < t_len {
+            env.step(u)
+                .map_err(|source| RolloutError::Sim { t, source })?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use smtgps_shared::config::Config;
+    use smtgps_shared::controller::LinearGaussianController;
+    use smtgps_shared::experiment::{make_cost, make_env};
+    use smtgps_shared::ilqr::{RolloutId, sample_rollout};
+    use smtgps_shared::wire::{
+        ControllerSlices, controller_len, split_controller, split_trajectory_mut, trajectory_len,
+    };
+    use std::path::Path;
+
+    #[test]
+    fn in_place_rollout_is_bit_identical_to_sample_rollout() {
+        let config =
+            Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"))
+                .unwrap();
+        let mut env = make_env(&config).unwrap();
+        let cond = config.conditions()[2].clone();
+        let cost = make_cost(&config, &cond);
+        let shape = super::super::worker::shape_of(env.as_ref());
+        let mut c = LinearGaussianController::zero(shape, 0.7);
+        for (i, g) in c.gain.iter_mut().enumerate() {
+            *g = ((i as f64) * 0.37).sin();
+        }
+        for (i, b) in c.bias.iter_mut().enumerate() {
+            *b = ((i as f64) * 0.11).cos();
+        }
+        let id = RolloutId {
+            run_seed: 9,
+            task: 1,
+            iteration: 3,
+            sample: 4,
+        };
+        let mut noise = Vec::new();
+        let want =
+            sample_rollout(env.as_mut(), &cond, &c, cost.as_ref(), 2.0, id, &mut noise).unwrap();
+        // The controller as it lies in a message.
+        let mut payload = Vec::with_capacity(controller_len(shape));
+        for part in [&c.gain, &c.bias, &c.covar, &c.chol_covar, &c.inv_covar] {
+            payload.extend_from_slice(part);
+        }
+        let slices: ControllerSlices<'_> = split_controller(&payload, shape).unwrap();
+        let mut buf = vec![0.0; trajectory_len(shape)];
+        let mut noise2 = Vec::new();
+        rollout_noise(shape, 2.0, 9, 1, 3, 4, &mut noise2);
+        rollout_in_place(
+            env.as_mut(),
+            &cond,
+            &mut SliceController(slices),
+            Some(&noise2),
+            cost.as_ref(),
+            split_trajectory_mut(&mut buf, shape).unwrap(),
+        )
+        .unwrap();
+        let n = shape.t * shape.dx;
+        assert_eq!(&buf[..n], &want.xs[..]);
+        assert_eq!(&buf[n..n + shape.t * shape.du], &want.us[..]);
+        assert_eq!(&buf[n + shape.t * shape.du..], &want.costs[..]);
+    }
+}

@@ -1,0 +1,155 @@
+//! The command line, Ctrl-C, heartbeats and waits of every worker process.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::{
+    CallbackProgression, FileDescriptor, FileDescriptorBased, SynchronousMultiplexing,
+};
+use smtgps_shared::config::Config;
+use smtgps_shared::shape::Shape;
+use smtgps_shared::wire::{Heartbeat, ProcessState, Publisher, Role, WireError, WireNode};
+use smtgps_sim::env::Environment;
+
+use crate::error::ProcessError;
+
+/// The command line every worker takes: the same config file as the supervisor (the config
+/// never crosses the wire), the run name, the run epoch and the instance.
+#[derive(Debug, Clone, clap::Parser)]
+pub struct WorkerArgs {
+    /// The experiment's config file.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The run name (scopes the services: smtgps/<run>/<channel>).
+    #[arg(long)]
+    pub run: String,
+    /// The run epoch chosen by the supervisor; messages of other epochs are rejected.
+    #[arg(long)]
+    pub epoch: u64,
+    /// The instance of the role (sampler index).
+    #[arg(long, default_value_t = 0)]
+    pub instance: u32,
+}
+
+/// Loads the config file.
+pub fn load_config(path: &Path) -> Result<Config, ProcessError> {
+    Ok(Config::load(path)?)
+}
+
+/// (T, dX, dU) of an environment.
+pub fn shape_of(env: &dyn Environment) -> Shape {
+    let d = env.dims();
+    Shape::new(d.horizon, d.dx, d.du)
+}
+
+static SHUTDOWN: AtomicBool = AtomicBool::new(false);
+
+/// Installs a Ctrl-C (SIGINT/SIGTERM) handler that sets the flag [`is_shutdown`] reads.
+pub fn install_ctrlc() -> Result<(), ProcessError> {
+    ctrlc::set_handler(|| SHUTDOWN.store(true, Ordering::SeqCst))
+        .map_err(|e| ProcessError::Ctrlc(e.to_string()))
+}
+
+/// Whether Ctrl-C was pressed.
+pub fn is_shutdown() -> bool {
+    SHUTDOWN.load(Ordering::SeqCst)
+}
+
+/// A process's heartbeat publisher: [`Heartbeats::tick`] sends one when the period is up.
+#[derive(Debug)]
+pub struct Heartbeats {
+    publisher: Publisher<Heartbeat>,
+    role: Role,
+    instance: u32,
+    period: Duration,
+    seq: u64,
+    last: Option<Instant>,
+}
+
+impl Heartbeats {
+    /// A heartbeat publisher of `node` every `period`.
+    pub fn new(node: &WireNode, epoch: u64, period: Duration) -> Result<Self, WireError> {
+        Ok(Heartbeats {
+            publisher: node.publisher::<Heartbeat>(epoch)?,
+            role: node.role(),
+            instance: node.instance(),
+            period,
+            seq: 0,
+            last: None,
+        })
+    }
+
+    /// Sends a heartbeat now.
+    pub fn send(&mut self, state: ProcessState) -> Result<(), WireError> {
+        self.seq += 1;
+        self.last = Some(Instant::now());
+        self.publisher.send(Heartbeat {
+            pid: std::process::id(),
+            role: self.role as u32,
+            instance: self.instance,
+            state: state as u32,
+            seq: self.seq,
+            ..Default::default()
+        })?;
+        Ok(())
+    }
+
+    /// Sends a heartbeat if the period is up.
+    pub fn tick(&mut self, state: ProcessState) -> Result<(), WireError> {
+        match self.last {
+            Some(t) if t.elapsed() < self.period => Ok(()),
+            _ => self.send(state),
+        }
+    }
+
+    /// Time until the next heartbeat is due.
+    pub fn until_next(&self) -> Duration {
+        match self.last {
+            Some(t) => self.period.saturating_sub(t.elapsed()),
+            None => Duration::ZERO,
+        }
+    }
+}
+
+/// A borrowed file descriptor a [`WaitSet`](iceoryx2::waitset::WaitSet) can watch.
+struct Fd<'a>(&'a FileDescriptor);
+
+impl core::fmt::Debug for Fd<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("Fd")
+    }
+}
+
+impl FileDescriptorBased for Fd<'_> {
+    fn file_descriptor(&self) -> &FileDescriptor {
+        self.0
+    }
+}
+
+impl SynchronousMultiplexing for Fd<'_> {}
+
+/// Blocks until any of `sources` (subscribers) has a wake-up or `timeout` passes, on an
+/// iceoryx2 WaitSet with signal handling disabled: no sleep, no spin. The caller then drains
+/// every source's wake-ups *first* and receives everything after, so a message that arrives in
+/// between leaves a fresh wake-up for the next wait.
+pub fn wait_any(
+    sources: &[&dyn FileDescriptorBased],
+    timeout: Duration,
+) -> Result<(), ProcessError> {
+    let err =
+        |what: &str, e: &dyn core::fmt::Debug| ProcessError::Protocol(format!("{what}: {e:?}"));
+    let ws = smtgps_shared::wire::waitset()?;
+    let fds: Vec<Fd<'_>> = sources.iter().map(|s| Fd(s.file_descriptor())).collect();
+    let mut guards = Vec::with_capacity(fds.len());
+    for fd in &fds {
+        guards.push(
+            ws.attach_notification(fd)
+                .map_err(|e| err("waitset attach", &e))?,
+        );
+    }
+    ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+        .map_err(|e| err("waitset wait", &e))?;
+    drop(guards);
+    Ok(())
+}

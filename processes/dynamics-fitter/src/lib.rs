@@ -1,0 +1,324 @@
+//! The dynamics-fitter process: collects each iteration's N training trajectories (ordered by
+//! sample index, duplicates ignored) and, when the supervisor says the iteration did not
+//! succeed (control `SetPhase(LocalOptimisation, task, iteration)`), fits linear-Gaussian
+//! dynamics with the task's GMM prior and publishes them on `dynamics`.
+//!
+//! Each task has its own prior, seeded `run seed ^ (task << 32)` as in `solve_condition`; each
+//! (task, iteration) is fitted once (a repeated go-ahead re-publishes the stored fit, so the
+//! prior sees exactly the single-process sequence of fits).
+
+use std::time::Duration;
+
+use smtgps_process::batch::Offer;
+use smtgps_process::{
+    Heartbeats, IterationBatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config,
+    shape_of, wait_any,
+};
+use smtgps_shared::config::Config;
+use smtgps_shared::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
+use smtgps_shared::experiment::make_env;
+use smtgps_shared::shape::Shape;
+use smtgps_shared::wire::{
+    Channel, Control, ControlCommand, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role,
+    Status, TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder, dynamics_len,
+};
+
+/// The fitter's state, free of I/O.
+pub struct Fitter {
+    config: Config,
+    shape: Shape,
+    n: usize,
+    fit_options: FitOptions,
+    task: Option<u32>,
+    prior: Option<GmmPrior>,
+    batch: Option<IterationBatch>,
+    go: Option<StageId>,
+    last: Option<(StageId, Result<LinearGaussianDynamics, String>)>,
+}
+
+/// What the fitter has to publish.
+#[derive(Debug)]
+pub enum Output<'a> {
+    /// Dynamics of (task, iteration).
+    Dynamics(StageId, &'a LinearGaussianDynamics),
+    /// The fit of (task, iteration) failed.
+    Failed(StageId, &'a str),
+}
+
+impl Fitter {
+    /// From the config and the run's shape.
+    pub fn new(config: Config, shape: Shape) -> Self {
+        Fitter {
+            n: config.ilqr().samples,
+            fit_options: config.dynamics().fit_options(),
+            config,
+            shape,
+            task: None,
+            prior: None,
+            batch: None,
+            go: None,
+            last: None,
+        }
+    }
+
+    fn ensure_task(&mut self, task: u32) -> bool {
+        match self.task {
+            Some(t) if t == task => true,
+            Some(t) if t > task => false,
+            _ => {
+                let seed = self.config.run().seed ^ (u64::from(task) << 32);
+                self.prior = Some(GmmPrior::new(self.config.dynamics().prior_options(), seed));
+                self.task = Some(task);
+                self.batch = None;
+                self.go = None;
+                true
+            }
+        }
+    }
+
+    /// A task assignment.
+    pub fn on_task(&mut self, task: u32) {
+        self.ensure_task(task);
+    }
+
+    /// A trajectory (training samples 0..N of the current task are kept).
+    pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) -> Offer {
+        if h.flags & FLAG_EVALUATION != 0 || h.status != Status::Ok as u32 {
+            return Offer::Outside;
+        }
+        if !self.ensure_task(h.task) {
+            return Offer::Outside;
+        }
+        let id = (h.task, h.iteration);
+        match &self.batch {
+            Some(b) if b.id > id => return Offer::Outside,
+            Some(b) if b.id == id => {}
+            _ => self.batch = Some(IterationBatch::new(id, self.shape, self.n)),
+        }
+        self.batch
+            .as_mut()
+            .map_or(Offer::Outside, |b| b.offer(id, h.sample, tr))
+    }
+
+    /// A control message: a go-ahead to fit (task, iteration).
+    pub fn on_control(&mut self, c: &Control) {
+        if c.command == ControlCommand::SetPhase as u32
+            && c.phase == Phase::LocalOptimisation as u32
+            && self.ensure_task(c.task)
+        {
+            self.go = Some((c.task, c.iteration));
+        }
+    }
+
+    /// Fits if the go-ahead's batch is complete (or returns the stored fit for a repeated
+    /// go-ahead); None while there is nothing to publish.
+    pub fn poll(&mut self) -> Option<Output<'_>> {
+        let go = self.go?;
+        if self.last.as_ref().is_none_or(|(id, _)| *id != go) {
+            let batch = self
+                .batch
+                .as_ref()
+                .filter(|b| b.id == go && b.is_complete())?;
+            let prior = self.prior.as_mut()?;
+            let fit = fit_dynamics(
+                &batch.xs,
+                &batch.us,
+                self.shape,
+                self.n,
+                prior,
+                &self.fit_options,
+            )
+            .map_err(|e| e.to_string());
+            self.last = Some((go, fit));
+        }
+        self.go = None;
+        match &self.last {
+            Some((id, Ok(d))) => Some(Output::Dynamics(*id, d)),
+            Some((id, Err(e))) => Some(Output::Failed(*id, e)),
+            None => None,
+        }
+    }
+}
+
+fn log_rejection(e: WireError) -> Result<(), ProcessError> {
+    if e.is_rejection() {
+        eprintln!("smtgps-dynamics-fitter: rejected a message: {e}");
+        Ok(())
+    } else {
+        Err(e.into())
+    }
+}
+
+/// Runs the fitter until a Shutdown control message or Ctrl-C.
+pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
+    let config = load_config(&args.config)?;
+    let shape = shape_of(make_env(&config)?.as_ref());
+    let epoch = args.epoch;
+    let node = WireNodeBuilder::new(&args.run, Role::DynamicsFitter)
+        .cleanup_dead_nodes(false)
+        .create()?;
+    let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
+    let control = node.subscriber::<Control>(Some(epoch))?;
+    let trajectories = node.slice_subscriber(
+        Channel::Trajectory,
+        Expect::shape(shape).with_run_epoch(epoch),
+    )?;
+    let out = node.slice_publisher(Channel::Dynamics, epoch, dynamics_len(shape))?;
+    let mut hb = Heartbeats::new(
+        &node,
+        epoch,
+        Duration::from_millis(config.pipeline().heartbeat_ms),
+    )?;
+    hb.send(ProcessState::Idle)?;
+    let mut fitter = Fitter::new(config, shape);
+    'main: loop {
+        if is_shutdown() {
+            break;
+        }
+        wait_any(&[&tasks, &control, &trajectories], hb.until_next())?;
+        tasks.drain_wakeups()?;
+        control.drain_wakeups()?;
+        trajectories.drain_wakeups()?;
+        loop {
+            match tasks.receive() {
+                Ok(Some(t)) => fitter.on_task(t.task),
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        loop {
+            match trajectories.receive() {
+                Ok(Some(m)) => {
+                    let tr = m.trajectory()?;
+                    fitter.on_trajectory(m.header(), &tr);
+                }
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        loop {
+            match control.receive() {
+                Ok(Some(c)) if c.command == ControlCommand::Shutdown as u32 => break 'main,
+                Ok(Some(c)) => fitter.on_control(&c),
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        match fitter.poll() {
+            Some(Output::Dynamics((task, iteration), d)) => {
+                let h = Header::new(shape).with_task(task).with_iteration(iteration);
+                out.send_dynamics(h, d)?;
+            }
+            Some(Output::Failed((task, iteration), e)) => {
+                eprintln!("smtgps-dynamics-fitter: task {task}, iteration {iteration}: {e}");
+                let h = Header::new(shape)
+                    .with_task(task)
+                    .with_iteration(iteration)
+                    .with_status(Status::Failed);
+                out.send_parts(h, &[&vec![0.0; dynamics_len(shape)]])?;
+            }
+            None => {}
+        }
+        hb.tick(ProcessState::Idle)?;
+    }
+    let _ = hb.send(ProcessState::Stopping);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use smtgps_process::rollout::rollout_noise;
+    use smtgps_shared::experiment::{initial_controller, make_cost};
+    use smtgps_shared::ilqr::{RolloutId, sample_rollout};
+    use smtgps_shared::wire::{SCHEMA_VERSION, split_trajectory};
+    use std::path::Path;
+
+    #[test]
+    fn fits_once_per_go_ahead_in_sample_order_like_the_single_process_loop() {
+        let config =
+            Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"))
+                .unwrap();
+        let mut env = make_env(&config).unwrap();
+        let shape = shape_of(env.as_ref());
+        let cond = config.conditions()[0].clone();
+        let cost = make_cost(&config, &cond);
+        let ctrl = initial_controller(&config, env.as_mut(), &cond).unwrap();
+        let n = config.ilqr().samples;
+        let mut noise = Vec::new();
+        let samples: Vec<_> = (0..n)
+            .map(|s| {
+                let id = RolloutId {
+                    run_seed: config.run().seed,
+                    task: 0,
+                    iteration: 0,
+                    sample: s as u64,
+                };
+                sample_rollout(
+                    env.as_mut(),
+                    &cond,
+                    &ctrl,
+                    cost.as_ref(),
+                    2.0,
+                    id,
+                    &mut noise,
+                )
+                .unwrap()
+            })
+            .collect();
+        rollout_noise(shape, 2.0, 1, 0, 0, 0, &mut noise);
+        // The reference: the fit solve_condition makes.
+        let mut xs = Vec::new();
+        let mut us = Vec::new();
+        for s in &samples {
+            xs.extend_from_slice(&s.xs);
+            us.extend_from_slice(&s.us);
+        }
+        let mut prior = GmmPrior::new(config.dynamics().prior_options(), config.run().seed);
+        let want = fit_dynamics(
+            &xs,
+            &us,
+            shape,
+            n,
+            &mut prior,
+            &config.dynamics().fit_options(),
+        )
+        .unwrap();
+        let mut f = Fitter::new(config.clone(), shape);
+        f.on_task(0);
+        let header = |s: usize| Header {
+            schema_version: SCHEMA_VERSION,
+            ..Header::new(shape)
+                .with_task(0)
+                .with_iteration(0)
+                .with_sample(s as u32)
+        };
+        // Reverse order, with a duplicate; no go-ahead yet: nothing.
+        for s in (0..n).rev().chain([1]) {
+            let payload: Vec<f64> =
+                [&samples[s].xs[..], &samples[s].us, &samples[s].costs].concat();
+            let tr = split_trajectory(&payload, shape).unwrap();
+            f.on_trajectory(&header(s), &tr);
+        }
+        assert!(f.poll().is_none());
+        let go = Control {
+            command: ControlCommand::SetPhase as u32,
+            phase: Phase::LocalOptimisation as u32,
+            task: 0,
+            iteration: 0,
+            ..Default::default()
+        };
+        f.on_control(&go);
+        match f.poll() {
+            Some(Output::Dynamics(id, d)) => {
+                assert_eq!(id, (0, 0));
+                assert_eq!(d, &want);
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(f.poll().is_none());
+        // A repeated go-ahead re-publishes the same fit (the prior is not fed twice).
+        f.on_control(&go);
+        assert!(matches!(f.poll(), Some(Output::Dynamics((0, 0), d)) if d == &want));
+    }
+}

@@ -1,0 +1,468 @@
+//! The ewc-learner process: buffers the current iteration's trajectories (all of samples
+//! 0..N + collect_samples, from `trajectory`) and the latest local controller (from
+//! `controller`); when the supervisor says the task's local controller succeeded at an iteration
+//! (control `SetPhase(PolicyTraining, task, iteration)`), it trains the global policy on the
+//! successful ones (D_m, targets clipped to the actuator limits) with the EWC term of every
+//! earlier task (`[policy] mode`: smtgps, or policy1 with λ = 0), in a background thread so its
+//! heartbeat goes on, and publishes the policy (θ, normalisation, variance; see
+//! `smtgps_process::policy_wire`) on `policy` and the task's diagonal Fisher on `fisher`.
+//!
+//! A repeated go-ahead for a task already trained re-publishes the stored result.
+
+use std::sync::mpsc::{self, RecvTimeoutError};
+use std::time::Duration;
+
+use smtgps_process::policy_wire::{policy_len, policy_parts};
+use smtgps_process::{
+    Heartbeats, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of, wait_any,
+};
+use smtgps_shared::config::Config;
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::experiment::make_env;
+use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
+use smtgps_shared::shape::Shape;
+use smtgps_shared::trajectory::Trajectory;
+use smtgps_shared::wire::{
+    Channel, Control, ControlCommand, ControllerSlices, Expect, FLAG_EVALUATION, Header, Phase,
+    ProcessState, Role, Status, TrajectorySlices, WireError, WireNodeBuilder,
+};
+use smtgps_sim::env::Environment;
+
+/// A trained task, as published.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trained {
+    /// The (task, iteration) whose samples it was trained on.
+    pub id: StageId,
+    /// The policy payload.
+    pub policy: Vec<f64>,
+    /// diag F of the task.
+    pub fisher: Vec<f64>,
+    /// Points trained on.
+    pub points: usize,
+    /// The final data loss.
+    pub loss: f64,
+}
+
+/// The learner's state, free of I/O.
+pub struct Learner {
+    env: Box<dyn Environment>,
+    shape: Shape,
+    total: usize,
+    limits: Vec<f64>,
+    learner: Option<PolicyLearner>,
+    controller: Option<(StageId, LinearGaussianController)>,
+    batch: Option<(StageId, Vec<Option<Trajectory>>)>,
+    go: Option<StageId>,
+    training: Option<StageId>,
+    trained: Option<Trained>,
+    failed: Option<(StageId, String)>,
+}
+
+/// What [`Learner::poll`] asks the shell to do.
+#[derive(Debug)]
+pub enum Poll {
+    /// Nothing.
+    Nothing,
+    /// Train `learner` on `data` (for (task, iteration)), then hand both back to
+    /// [`Learner::finish`].
+    Train(StageId, PolicyLearner, TaskData),
+    /// Publish the stored result.
+    Publish(Trained),
+    /// Training on (task, iteration) failed: publish a failure.
+    Failed(StageId, String),
+}
+
+impl Learner {
+    /// From the config.
+    pub fn new(config: &Config) -> Result<Self, ProcessError> {
+        let env = make_env(config)?;
+        let shape = shape_of(env.as_ref());
+        let learner = PolicyLearner::new(shape.dx, shape.du, config.policy().to_policy_config())?;
+        Ok(Learner {
+            env,
+            shape,
+            total: config.ilqr().samples + config.pipeline().collect_samples,
+            limits: config.action_limits(),
+            learner: Some(learner),
+            controller: None,
+            batch: None,
+            go: None,
+            training: None,
+            trained: None,
+            failed: None,
+        })
+    }
+
+    /// The run's shape.
+    pub fn shape(&self) -> Shape {
+        self.shape
+    }
+
+    /// A local controller (copied: it is needed after newer messages arrive).
+    pub fn on_controller(&mut self, id: StageId, c: &ControllerSlices<'_>) {
+        if self.controller.as_ref().is_none_or(|(cid, _)| id > *cid) {
+            self.controller = Some((id, c.to_owned()));
+        }
+    }
+
+    /// A trajectory: training samples 0..N + collect of the newest iteration are kept.
+    pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) {
+        if h.flags & FLAG_EVALUATION != 0 {
+            return;
+        }
+        let id = (h.task, h.iteration);
+        let i = h.sample as usize;
+        if i >= self.total {
+            return;
+        }
+        match &self.batch {
+            Some((bid, _)) if *bid > id => return,
+            Some((bid, _)) if *bid == id => {}
+            _ => self.batch = Some((id, vec![None; self.total])),
+        }
+        if let Some((_, v)) = &mut self.batch
+            && v[i].is_none()
+        {
+            // A failed rollout counts as seen, not successful.
+            v[i] = Some(if h.status == Status::Ok as u32 {
+                tr.to_owned()
+            } else {
+                Trajectory {
+                    shape: tr.shape,
+                    xs: Vec::new(),
+                    us: Vec::new(),
+                    costs: Vec::new(),
+                }
+            });
+        }
+    }
+
+    /// A control message: the go-ahead to train on (task, iteration).
+    pub fn on_control(&mut self, c: &Control) {
+        if c.command == ControlCommand::SetPhase as u32 && c.phase == Phase::PolicyTraining as u32 {
+            self.go = Some((c.task, c.iteration));
+        }
+    }
+
+    /// How many of the go-ahead's samples are in.
+    pub fn have(&self) -> usize {
+        self.batch
+            .as_ref()
+            .map_or(0, |(_, v)| v.iter().filter(|s| s.is_some()).count())
+    }
+
+    /// The next thing to do.
+    pub fn poll(&mut self) -> Poll {
+        let Some(go) = self.go else {
+            return Poll::Nothing;
+        };
+        if let Some(t) = &self.trained
+            && t.id.0 >= go.0
+        {
+            self.go = None;
+            return Poll::Publish(t.clone());
+        }
+        if let Some((id, e)) = &self.failed
+            && *id == go
+        {
+            self.go = None;
+            return Poll::Failed(*id, e.clone());
+        }
+        if self.training.is_some() {
+            return Poll::Nothing;
+        }
+        let complete =
+            matches!(&self.batch, Some((id, v)) if *id == go && v.iter().all(Option::is_some));
+        let Some((cid, controller)) = &self.controller else {
+            return Poll::Nothing;
+        };
+        if !complete || *cid != go {
+            return Poll::Nothing;
+        }
+        let samples: Vec<Trajectory> = self
+            .batch
+            .as_ref()
+            .map(|(_, v)| {
+                v.iter()
+                    .flatten()
+                    .filter(|s| !s.xs.is_empty() && self.env.is_success(s.final_state()))
+                    .cloned()
+                    .collect()
+            })
+            .unwrap_or_default();
+        let data = TaskData::from_samples(&samples, controller).and_then(|mut d| {
+            d.clip_targets(&self.limits)?;
+            Ok(d)
+        });
+        match (data, self.learner.take()) {
+            (Ok(d), Some(l)) => {
+                self.training = Some(go);
+                Poll::Train(go, l, d)
+            }
+            (Err(e), l) => {
+                self.learner = l;
+                self.failed = Some((go, e.to_string()));
+                self.go = None;
+                Poll::Failed(go, e.to_string())
+            }
+            (Ok(_), None) => Poll::Nothing,
+        }
+    }
+
+    /// Training of `id` ended: keeps the learner, stores the result and returns what to
+    /// publish.
+    pub fn finish(
+        &mut self,
+        id: StageId,
+        learner: PolicyLearner,
+        points: usize,
+        result: Result<TaskReport, PolicyError>,
+    ) -> Poll {
+        self.training = None;
+        let out = match result {
+            Ok(report) => {
+                let policy = learner.policy();
+                let t = Trained {
+                    id,
+                    policy: policy_parts(&policy).concat(),
+                    fisher: learner
+                        .anchors()
+                        .last()
+                        .map(|a| a.fisher.clone())
+                        .unwrap_or_default(),
+                    points,
+                    loss: report.loss.data,
+                };
+                self.trained = Some(t.clone());
+                Poll::Publish(t)
+            }
+            Err(e) => {
+                self.failed = Some((id, e.to_string()));
+                Poll::Failed(id, e.to_string())
+            }
+        };
+        if self.go == Some(id) {
+            self.go = None;
+        }
+        self.learner = Some(learner);
+        out
+    }
+}
+
+fn log_rejection(e: WireError) -> Result<(), ProcessError> {
+    if e.is_rejection() {
+        eprintln!("smtgps-ewc-learner: rejected a message: {e}");
+        Ok(())
+    } else {
+        Err(e.into())
+    }
+}
+
+type Job = mpsc::Receiver<(
+    StageId,
+    PolicyLearner,
+    usize,
+    Result<TaskReport, PolicyError>,
+)>;
+
+/// Runs the learner until a Shutdown control message or Ctrl-C.
+pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
+    let config = load_config(&args.config)?;
+    let mut core = Learner::new(&config)?;
+    let shape = core.shape();
+    let layout = smtgps_process::policy_wire::policy_layout(&config, shape)?;
+    let epoch = args.epoch;
+    let node = WireNodeBuilder::new(&args.run, Role::EwcLearner)
+        .cleanup_dead_nodes(false)
+        .create()?;
+    let control = node.subscriber::<Control>(Some(epoch))?;
+    let trajectories = node.slice_subscriber(
+        Channel::Trajectory,
+        Expect::shape(shape).with_run_epoch(epoch),
+    )?;
+    let controllers = node.slice_subscriber(
+        Channel::Controller,
+        Expect::shape(shape).with_run_epoch(epoch),
+    )?;
+    let policy_out = node.slice_publisher(Channel::Policy, epoch, policy_len(&layout))?;
+    let fisher_out = node.slice_publisher(Channel::Fisher, epoch, layout.n_params())?;
+    let mut hb = Heartbeats::new(
+        &node,
+        epoch,
+        Duration::from_millis(config.pipeline().heartbeat_ms),
+    )?;
+    hb.send(ProcessState::Idle)?;
+    let mut job: Option<Job> = None;
+    let publish = |p: Poll| -> Result<(), ProcessError> {
+        match p {
+            Poll::Publish(t) => {
+                let h = Header::new(shape).with_task(t.id.0).with_iteration(t.id.1);
+                policy_out.send_vector(h, &t.policy)?;
+                fisher_out.send_vector(h, &t.fisher)?;
+                eprintln!(
+                    "smtgps-ewc-learner: task {} trained on {} points (iteration {}), loss {:.4}",
+                    t.id.0, t.points, t.id.1, t.loss
+                );
+            }
+            Poll::Failed((task, iteration), e) => {
+                eprintln!("smtgps-ewc-learner: task {task}: training failed: {e}");
+                let h = Header::new(shape)
+                    .with_task(task)
+                    .with_iteration(iteration)
+                    .with_status(Status::Failed);
+                policy_out.send_vector(h, &vec![0.0; policy_len(&layout)])?;
+            }
+            Poll::Nothing | Poll::Train(..) => {}
+        }
+        Ok(())
+    };
+    'main: loop {
+        if is_shutdown() {
+            break;
+        }
+        match &job {
+            // While training, block on the training thread's result (bounded by the heartbeat
+            // period); nothing else is needed until the policy is out.
+            Some(rx) => match rx.recv_timeout(hb.until_next()) {
+                Ok((id, learner, points, result)) => {
+                    job = None;
+                    let p = core.finish(id, learner, points, result);
+                    publish(p)?;
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => {
+                    return Err(ProcessError::Protocol(
+                        "the training thread panicked".into(),
+                    ));
+                }
+            },
+            None => wait_any(&[&control, &trajectories, &controllers], hb.until_next())?,
+        }
+        control.drain_wakeups()?;
+        trajectories.drain_wakeups()?;
+        controllers.drain_wakeups()?;
+        loop {
+            match controllers.receive() {
+                Ok(Some(m)) if m.header().status == Status::Ok as u32 => {
+                    let h = *m.header();
+                    core.on_controller((h.task, h.iteration), &m.controller()?);
+                }
+                Ok(Some(_)) => {}
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        loop {
+            match trajectories.receive() {
+                Ok(Some(m)) => core.on_trajectory(m.header(), &m.trajectory()?),
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        loop {
+            match control.receive() {
+                Ok(Some(c)) if c.command == ControlCommand::Shutdown as u32 => break 'main,
+                Ok(Some(c)) => core.on_control(&c),
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        match core.poll() {
+            Poll::Train(id, mut learner, data) => {
+                let points = data.len();
+                let (tx, rx) = mpsc::channel();
+                std::thread::spawn(move || {
+                    let r = learner.train_task(&data);
+                    let _ = tx.send((id, learner, points, r));
+                });
+                job = Some(rx);
+            }
+            p => publish(p)?,
+        }
+        hb.tick(if job.is_some() {
+            ProcessState::Busy
+        } else {
+            ProcessState::Idle
+        })?;
+    }
+    let _ = hb.send(ProcessState::Stopping);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use smtgps_shared::experiment::{make_cost, make_env};
+    use smtgps_shared::ilqr::solve_condition;
+    use smtgps_shared::wire::split_controller;
+    use std::path::Path;
+
+    #[test]
+    fn buffers_the_iteration_trains_on_its_successes_and_republishes() {
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
+        )
+        .unwrap()
+        .replace("steps_per_task = 4000", "steps_per_task = 50")
+        .replace("collect_samples = 60", "collect_samples = 0");
+        let config = Config::parse(&text, Path::new("test.toml")).unwrap();
+        let mut env = make_env(&config).unwrap();
+        let cond = config.conditions()[0].clone();
+        let cost = make_cost(&config, &cond);
+        let init =
+            smtgps_shared::experiment::initial_controller(&config, env.as_mut(), &cond).unwrap();
+        let r = solve_condition(
+            env.as_mut(),
+            &cond,
+            cost.as_ref(),
+            init,
+            config.ilqr(),
+            config.dynamics(),
+            1,
+            0,
+            |_| {},
+        )
+        .unwrap();
+        let k = (r.iterations.len() - 1) as u32;
+        let mut core = Learner::new(&config).unwrap();
+        let shape = core.shape();
+        let c = &r.controller;
+        let cp: Vec<f64> = [&c.gain[..], &c.bias, &c.covar, &c.chol_covar, &c.inv_covar].concat();
+        core.on_controller((0, k), &split_controller(&cp, shape).unwrap());
+        let go = Control {
+            command: ControlCommand::SetPhase as u32,
+            phase: Phase::PolicyTraining as u32,
+            task: 0,
+            iteration: k,
+            ..Default::default()
+        };
+        core.on_control(&go);
+        assert!(matches!(core.poll(), Poll::Nothing), "no samples yet");
+        for (s, tr) in r.samples.iter().enumerate() {
+            let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
+            let h = Header::new(shape)
+                .with_task(0)
+                .with_iteration(k)
+                .with_sample(s as u32);
+            let sl = smtgps_shared::wire::split_trajectory(&p, shape).unwrap();
+            // Duplicates and an older iteration are ignored.
+            core.on_trajectory(&h, &sl);
+            core.on_trajectory(&h, &sl);
+        }
+        assert_eq!(core.have(), config.ilqr().samples);
+        let Poll::Train(id, mut learner, data) = core.poll() else {
+            panic!("should train");
+        };
+        assert_eq!(id, (0, k));
+        assert_eq!(data.len(), r.samples.len() * shape.t);
+        assert!(data.targets.iter().all(|u| u.abs() <= 2.0));
+        let report = learner.train_task(&data);
+        let n = data.len();
+        let Poll::Publish(t) = core.finish(id, learner, n, report) else {
+            panic!("should publish");
+        };
+        assert_eq!(t.fisher.len(), t.policy.len() - 2 * 2 - 1);
+        core.on_control(&go);
+        assert!(matches!(core.poll(), Poll::Publish(t2) if t2 == t));
+    }
+}

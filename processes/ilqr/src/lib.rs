@@ -1,0 +1,437 @@
+//! The ilqr process: on each task assignment it publishes the task's initial local controller
+//! (iteration 0); then for every iteration whose dynamics arrive it takes the KL-bounded LQR
+//! step of `solve_condition` — the cost expanded around the iteration's N samples (collected
+//! from `trajectory`, ordered by sample index), ε = kl_step · T, η carried from step to step —
+//! and publishes the controller of the next iteration.
+//!
+//! The dynamics are used in place (a view over the received message). A repeated dynamics
+//! message for a step already taken re-publishes that step's controller.
+
+use std::time::Duration;
+
+use smtgps_process::batch::Offer;
+use smtgps_process::{
+    Heartbeats, IterationBatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config,
+    shape_of, wait_any,
+};
+use smtgps_shared::config::Config;
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::cost::Cost;
+use smtgps_shared::cost::expansion::CostExpansion;
+use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
+use smtgps_shared::lqr::{DynamicsRef, LqrOptions, update};
+use smtgps_shared::shape::Shape;
+use smtgps_shared::wire::{
+    Channel, Control, ControlCommand, DynamicsSlices, Expect, FLAG_EVALUATION, Header,
+    ProcessState, Role, Status, TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder,
+    controller_len,
+};
+use smtgps_sim::env::Environment;
+
+/// The optimiser's state, free of I/O.
+pub struct Optimiser {
+    config: Config,
+    env: Box<dyn Environment>,
+    shape: Shape,
+    n: usize,
+    task: Option<(u32, usize)>,
+    cost: Option<Box<dyn Cost>>,
+    /// The latest controller, of (task, iteration).
+    controller: Option<(StageId, LinearGaussianController)>,
+    eta: f64,
+    batch: Option<IterationBatch>,
+}
+
+/// The result of a step.
+#[derive(Debug)]
+pub enum Step<'a> {
+    /// The controller to publish (a new step's, or the stored one re-published).
+    Controller(StageId, &'a LinearGaussianController),
+    /// The step of (task, iteration) failed.
+    Failed(StageId, String),
+    /// Not ready (samples missing) or not for the current controller.
+    NotReady,
+}
+
+impl Optimiser {
+    /// From the config.
+    pub fn new(config: Config) -> Result<Self, ProcessError> {
+        let env = make_env(&config)?;
+        Ok(Optimiser {
+            shape: shape_of(env.as_ref()),
+            n: config.ilqr().samples,
+            eta: config.ilqr().initial_eta,
+            env,
+            config,
+            task: None,
+            cost: None,
+            controller: None,
+            batch: None,
+        })
+    }
+
+    /// The run's (T, dX, dU).
+    pub fn shape(&self) -> Shape {
+        self.shape
+    }
+
+    /// A task assignment: a new task gets its initial controller (iteration 0), which is
+    /// returned for publishing; a repeated assignment returns the latest controller again.
+    pub fn on_task(&mut self, task: u32, condition: usize) -> Result<Step<'_>, ProcessError> {
+        match self.task {
+            Some((t, _)) if t > task => return Ok(Step::NotReady),
+            Some((t, _)) if t == task => {}
+            _ => {
+                let conditions = self.config.conditions();
+                let Some(cond) = conditions.get(condition) else {
+                    return Err(ProcessError::Protocol(format!(
+                        "task {task} names condition {condition}; the config has {}",
+                        conditions.len()
+                    )));
+                };
+                let init = initial_controller(&self.config, self.env.as_mut(), cond)?;
+                self.cost = Some(make_cost(&self.config, cond));
+                self.controller = Some(((task, 0), init));
+                self.eta = self.config.ilqr().initial_eta;
+                self.batch = None;
+                self.task = Some((task, condition));
+            }
+        }
+        Ok(match &self.controller {
+            Some((id, c)) => Step::Controller(*id, c),
+            None => Step::NotReady,
+        })
+    }
+
+    /// A trajectory (training samples 0..N of the current task are kept).
+    pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) -> Offer {
+        if h.flags & FLAG_EVALUATION != 0 || h.status != Status::Ok as u32 {
+            return Offer::Outside;
+        }
+        if self.task.is_none_or(|(t, _)| t != h.task) {
+            return Offer::Outside;
+        }
+        let id = (h.task, h.iteration);
+        match &self.batch {
+            Some(b) if b.id > id => return Offer::Outside,
+            Some(b) if b.id == id => {}
+            _ => self.batch = Some(IterationBatch::new(id, self.shape, self.n)),
+        }
+        self.batch
+            .as_mut()
+            .map_or(Offer::Outside, |b| b.offer(id, h.sample, tr))
+    }
+
+    /// Whether the dynamics of `id` can be used now (the batch is complete and the controller
+    /// is that iteration's, or the step was taken already).
+    pub fn ready_for(&self, id: StageId) -> bool {
+        match &self.controller {
+            Some((cid, _)) if *cid == (id.0, id.1 + 1) => true,
+            Some((cid, _)) if *cid == id => self
+                .batch
+                .as_ref()
+                .is_some_and(|b| b.id == id && b.is_complete()),
+            _ => false,
+        }
+    }
+
+    /// Dynamics of (task, iteration) (a view over the received message): the LQR step.
+    pub fn on_dynamics(&mut self, id: StageId, dynamics: &DynamicsSlices<'_>) -> Step<'_> {
+        let Some((cid, _)) = &self.controller else {
+            return Step::NotReady;
+        };
+        let cid = *cid;
+        if cid == (id.0, id.1 + 1) {
+            let (i, c) = self
+                .controller
+                .as_ref()
+                .map(|(i, c)| (*i, c))
+                .expect("checked");
+            return Step::Controller(i, c);
+        }
+        if cid != id || !self.ready_for(id) {
+            return Step::NotReady;
+        }
+        let (Some(batch), Some(cost), Some((_, controller))) =
+            (&self.batch, &self.cost, &self.controller)
+        else {
+            return Step::NotReady;
+        };
+        let expansion = CostExpansion::around_samples(
+            cost.as_ref(),
+            self.shape,
+            (0..batch.len()).map(|i| batch.sample(i)),
+        );
+        let dref = DynamicsRef {
+            shape: dynamics.shape,
+            fm: dynamics.fm,
+            fv: dynamics.fv,
+            dynsig: dynamics.dynsig,
+            x0mu: dynamics.x0mu,
+            x0sigma: dynamics.x0sigma,
+        };
+        let epsilon = self.config.ilqr().kl_step * self.shape.t as f64;
+        match update(
+            dref,
+            &expansion,
+            controller,
+            self.eta,
+            epsilon,
+            &LqrOptions::default(),
+        ) {
+            Ok(step) => {
+                self.eta = step.next_eta;
+                let next = (id.0, id.1 + 1);
+                self.controller = Some((next, step.controller));
+                let (i, c) = self
+                    .controller
+                    .as_ref()
+                    .map(|(i, c)| (*i, c))
+                    .expect("just set");
+                Step::Controller(i, c)
+            }
+            Err(e) => Step::Failed(id, e.to_string()),
+        }
+    }
+}
+
+fn log_rejection(e: WireError) -> Result<(), ProcessError> {
+    if e.is_rejection() {
+        eprintln!("smtgps-ilqr: rejected a message: {e}");
+        Ok(())
+    } else {
+        Err(e.into())
+    }
+}
+
+fn publish(
+    out: &smtgps_shared::wire::SlicePublisher,
+    shape: Shape,
+    step: Step<'_>,
+) -> Result<(), ProcessError> {
+    match step {
+        Step::Controller((task, iteration), c) => {
+            out.send_controller(
+                Header::new(shape).with_task(task).with_iteration(iteration),
+                c,
+            )?;
+        }
+        Step::Failed((task, iteration), e) => {
+            eprintln!("smtgps-ilqr: task {task}, iteration {iteration}: LQR step failed: {e}");
+            let h = Header::new(shape)
+                .with_task(task)
+                .with_iteration(iteration + 1)
+                .with_status(Status::Failed);
+            out.send_parts(h, &[&vec![0.0; controller_len(shape)]])?;
+        }
+        Step::NotReady => {}
+    }
+    Ok(())
+}
+
+/// Runs the optimiser until a Shutdown control message or Ctrl-C.
+pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
+    let config = load_config(&args.config)?;
+    let period = Duration::from_millis(config.pipeline().heartbeat_ms);
+    let mut opt = Optimiser::new(config)?;
+    let shape = opt.shape();
+    let epoch = args.epoch;
+    let node = WireNodeBuilder::new(&args.run, Role::Ilqr)
+        .cleanup_dead_nodes(false)
+        .create()?;
+    let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
+    let control = node.subscriber::<Control>(Some(epoch))?;
+    let trajectories = node.slice_subscriber(
+        Channel::Trajectory,
+        Expect::shape(shape).with_run_epoch(epoch),
+    )?;
+    let dynamics = node.slice_subscriber(
+        Channel::Dynamics,
+        Expect::shape(shape).with_run_epoch(epoch),
+    )?;
+    let out = node.slice_publisher(Channel::Controller, epoch, controller_len(shape))?;
+    let mut hb = Heartbeats::new(&node, epoch, period)?;
+    hb.send(ProcessState::Idle)?;
+    // Dynamics that came before their samples were complete wait here (in place).
+    let mut waiting = None;
+    'main: loop {
+        if is_shutdown() {
+            break;
+        }
+        wait_any(
+            &[&tasks, &control, &trajectories, &dynamics],
+            hb.until_next(),
+        )?;
+        tasks.drain_wakeups()?;
+        control.drain_wakeups()?;
+        trajectories.drain_wakeups()?;
+        dynamics.drain_wakeups()?;
+        loop {
+            match control.receive() {
+                Ok(Some(c)) if c.command == ControlCommand::Shutdown as u32 => break 'main,
+                Ok(Some(_)) => {}
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        loop {
+            match tasks.receive() {
+                Ok(Some(t)) => {
+                    let step = opt.on_task(t.task, t.condition as usize)?;
+                    publish(&out, shape, step)?;
+                }
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        loop {
+            match trajectories.receive() {
+                Ok(Some(m)) => {
+                    let tr = m.trajectory()?;
+                    opt.on_trajectory(m.header(), &tr);
+                }
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        loop {
+            match dynamics.receive() {
+                Ok(Some(m)) => waiting = Some(m),
+                Ok(None) => break,
+                Err(e) => log_rejection(e)?,
+            }
+        }
+        if let Some(m) = &waiting {
+            let h = *m.header();
+            let id = (h.task, h.iteration);
+            if h.status != Status::Ok as u32 {
+                waiting = None; // the supervisor sees the failure on `dynamics` itself
+            } else if opt.ready_for(id) {
+                let d = m.dynamics()?;
+                let step = opt.on_dynamics(id, &d);
+                publish(&out, shape, step)?;
+                waiting = None;
+            }
+        }
+        if hb.until_next().is_zero() {
+            // A sampler that attached late gets the latest controller from the history.
+            out.refresh()?;
+        }
+        hb.tick(ProcessState::Idle)?;
+    }
+    let _ = hb.send(ProcessState::Stopping);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use smtgps_shared::dynamics::{GmmPrior, fit_dynamics};
+    use smtgps_shared::ilqr::{RolloutId, sample_rollout};
+    use smtgps_shared::wire::{split_dynamics, split_trajectory};
+    use std::path::Path;
+
+    #[test]
+    fn one_step_equals_the_single_process_step_and_repeats_republish() {
+        let config =
+            Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"))
+                .unwrap();
+        let mut opt = Optimiser::new(config.clone()).unwrap();
+        let shape = opt.shape();
+        let init = match opt.on_task(0, 1).unwrap() {
+            Step::Controller((0, 0), c) => c.clone(),
+            other => panic!("{other:?}"),
+        };
+        let mut env = make_env(&config).unwrap();
+        let cond = config.conditions()[1].clone();
+        let cost = make_cost(&config, &cond);
+        let n = config.ilqr().samples;
+        let mut noise = Vec::new();
+        let samples: Vec<_> = (0..n)
+            .map(|s| {
+                let id = RolloutId {
+                    run_seed: 1,
+                    task: 0,
+                    iteration: 0,
+                    sample: s as u64,
+                };
+                sample_rollout(
+                    env.as_mut(),
+                    &cond,
+                    &init,
+                    cost.as_ref(),
+                    2.0,
+                    id,
+                    &mut noise,
+                )
+                .unwrap()
+            })
+            .collect();
+        let (mut xs, mut us) = (Vec::new(), Vec::new());
+        for s in &samples {
+            xs.extend_from_slice(&s.xs);
+            us.extend_from_slice(&s.us);
+        }
+        let mut prior = GmmPrior::new(config.dynamics().prior_options(), 1);
+        let dynamics = fit_dynamics(
+            &xs,
+            &us,
+            shape,
+            n,
+            &mut prior,
+            &config.dynamics().fit_options(),
+        )
+        .unwrap();
+        let expansion = CostExpansion::around_samples(
+            cost.as_ref(),
+            shape,
+            samples.iter().map(|s| (&s.xs[..], &s.us[..])),
+        );
+        let want = update(
+            &dynamics,
+            &expansion,
+            &init,
+            1.0,
+            100.0,
+            &LqrOptions::default(),
+        )
+        .unwrap()
+        .controller;
+        let dpayload: Vec<f64> = [
+            &dynamics.fm[..],
+            &dynamics.fv,
+            &dynamics.dynsig,
+            &dynamics.x0mu,
+            &dynamics.x0sigma,
+        ]
+        .concat();
+        let dslices = split_dynamics(&dpayload, shape).unwrap();
+        assert!(matches!(opt.on_dynamics((0, 0), &dslices), Step::NotReady));
+        for (s, tr) in samples.iter().enumerate().rev() {
+            let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
+            let h = Header::new(shape)
+                .with_task(0)
+                .with_iteration(0)
+                .with_sample(s as u32);
+            opt.on_trajectory(&h, &split_trajectory(&p, shape).unwrap());
+        }
+        assert!(opt.ready_for((0, 0)));
+        match opt.on_dynamics((0, 0), &dslices) {
+            Step::Controller((0, 1), c) => assert_eq!(c, &want),
+            other => panic!("{other:?}"),
+        }
+        match opt.on_dynamics((0, 0), &dslices) {
+            Step::Controller((0, 1), c) => assert_eq!(c, &want),
+            other => panic!("{other:?}"),
+        }
+        // A repeated assignment re-publishes the latest controller; a new task starts over.
+        assert!(matches!(
+            opt.on_task(0, 1).unwrap(),
+            Step::Controller((0, 1), _)
+        ));
+        assert!(matches!(
+            opt.on_task(1, 2).unwrap(),
+            Step::Controller((1, 0), _)
+        ));
+    }
+}

@@ -1,0 +1,344 @@
+//! The sampler process: runs the rollouts it is assigned on the `rollout-request` channel —
+//! the task's local controller (read in place from the latest `controller` message) or the
+//! global policy (from the latest `policy` message) — writing each step straight into a loaned
+//! `trajectory` sample. Each rollout is seeded from (run seed, task, iteration, sample), so the
+//! results do not depend on how many samplers share the work.
+//!
+//! A request waits until the controller (or policy) it names has arrived; a request for an
+//! older one than the sampler holds is stale (the stage is over) and dropped.
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use smtgps_process::policy_wire::{policy_from_payload, policy_layout, policy_len};
+use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
+use smtgps_process::{
+    Heartbeats, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of, wait_any,
+};
+use smtgps_shared::config::Config;
+use smtgps_shared::cost::Cost;
+use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::policy::GlobalPolicy;
+use smtgps_shared::shape::Shape;
+use smtgps_shared::trajectory::Actor;
+use smtgps_shared::wire::{
+    ANY_SAMPLER, Channel, Control, ControlCommand, ControllerKind, Expect, FLAG_GLOBAL_POLICY,
+    FLAG_NOISELESS, Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status,
+    WireError, WireNodeBuilder, trajectory_len,
+};
+use smtgps_sim::env::Environment;
+
+/// Whether a request is for this sampler.
+pub fn addressed_to(req: &RolloutRequest, instance: u32) -> bool {
+    req.sampler == ANY_SAMPLER || req.sampler == instance
+}
+
+/// What to do with a pending request given what the sampler holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Readiness {
+    /// Its controller (or policy) is here: run it.
+    Run,
+    /// Not yet: keep it.
+    Wait,
+    /// Stale (the sampler holds a newer one) or malformed: drop it.
+    Drop,
+}
+
+/// Readiness of `req` when the sampler holds the local controller `controller` and the policy
+/// trained after task `policy`.
+pub fn readiness(
+    req: &RolloutRequest,
+    controller: Option<StageId>,
+    policy: Option<u32>,
+) -> Readiness {
+    if req.sample_end < req.sample_begin {
+        return Readiness::Drop;
+    }
+    match ControllerKind::from_u32(req.controller) {
+        Some(ControllerKind::Local) => match controller {
+            Some(id) if id == (req.task, req.iteration) => Readiness::Run,
+            Some(id) if id > (req.task, req.iteration) => Readiness::Drop,
+            _ => Readiness::Wait,
+        },
+        Some(ControllerKind::Global) => match policy {
+            Some(m) if m == req.task => Readiness::Run,
+            Some(m) if m > req.task => Readiness::Drop,
+            _ => Readiness::Wait,
+        },
+        None => Readiness::Drop,
+    }
+}
+
+/// The rollout side of a sampler: environment, costs, conditions, noise buffer.
+pub struct Roller {
+    env: Box<dyn Environment>,
+    costs: Vec<Box<dyn Cost>>,
+    conditions: Vec<Vec<f64>>,
+    shape: Shape,
+    seed: u64,
+    smoothing: f64,
+    instance: u32,
+    noise: Vec<f64>,
+}
+
+impl Roller {
+    /// From the config.
+    pub fn new(config: &Config, instance: u32) -> Result<Self, ProcessError> {
+        let env = make_env(config)?;
+        let conditions = config.conditions();
+        let costs = conditions.iter().map(|c| make_cost(config, c)).collect();
+        Ok(Roller {
+            shape: shape_of(env.as_ref()),
+            env,
+            costs,
+            conditions,
+            seed: config.run().seed,
+            smoothing: config.ilqr().noise_smoothing,
+            instance,
+            noise: Vec::new(),
+        })
+    }
+
+    /// The run's (T, dX, dU).
+    pub fn shape(&self) -> Shape {
+        self.shape
+    }
+
+    /// Runs sample `sample` of `req` with `actor` straight into a loan of `out` and sends it.
+    pub fn run_one(
+        &mut self,
+        req: &RolloutRequest,
+        sample: u32,
+        actor: &mut dyn Actor,
+        out: &SlicePublisher,
+    ) -> Result<(), ProcessError> {
+        let global = req.controller == ControllerKind::Global as u32;
+        let flags = req.flags | if global { FLAG_GLOBAL_POLICY } else { 0 };
+        let header = Header::new(self.shape)
+            .with_task(req.task)
+            .with_iteration(req.iteration)
+            .with_sample(sample)
+            .with_condition(req.condition)
+            .with_flags(flags)
+            .with_producer(self.instance);
+        let Some(cond) = self.conditions.get(req.condition as usize) else {
+            return Err(ProcessError::Protocol(format!(
+                "rollout request for condition {} (the config has {})",
+                req.condition,
+                self.conditions.len()
+            )));
+        };
+        let noise = if flags & FLAG_NOISELESS != 0 {
+            None
+        } else {
+            rollout_noise(
+                self.shape,
+                self.smoothing,
+                self.seed,
+                u64::from(req.task),
+                u64::from(req.iteration),
+                u64::from(sample),
+                &mut self.noise,
+            );
+            Some(&self.noise[..])
+        };
+        let mut loan = out.loan(header, trajectory_len(self.shape))?;
+        let tr = loan.trajectory_mut()?;
+        let cost = self.costs[req.condition as usize].as_ref();
+        if let Err(e) = rollout_in_place(self.env.as_mut(), cond, actor, noise, cost, tr) {
+            eprintln!(
+                "smtgps-sampler {}: rollout (task {}, iteration {}, sample {sample}) failed: {e}",
+                self.instance, req.task, req.iteration
+            );
+            loan.set_status(Status::RolloutFailed);
+        }
+        loan.send()?;
+        Ok(())
+    }
+}
+
+fn log_rejection(who: &str, e: WireError) -> Result<(), ProcessError> {
+    if e.is_rejection() {
+        eprintln!("{who}: rejected a message: {e}");
+        Ok(())
+    } else {
+        Err(e.into())
+    }
+}
+
+/// Runs the sampler until a Shutdown control message or Ctrl-C.
+pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
+    let config = load_config(&args.config)?;
+    let who = format!("smtgps-sampler {}", args.instance);
+    let mut roller = Roller::new(&config, args.instance)?;
+    let shape = roller.shape();
+    let layout = policy_layout(&config, shape)?;
+    let epoch = args.epoch;
+    let node = WireNodeBuilder::new(&args.run, Role::Sampler)
+        .instance(args.instance)
+        .cleanup_dead_nodes(false)
+        .create()?;
+    let requests = node.subscriber::<RolloutRequest>(Some(epoch))?;
+    let control = node.subscriber::<Control>(Some(epoch))?;
+    let controllers = node.slice_subscriber(
+        Channel::Controller,
+        Expect::shape(shape).with_run_epoch(epoch),
+    )?;
+    let policies = node.slice_subscriber(
+        Channel::Policy,
+        Expect::shape(shape)
+            .with_run_epoch(epoch)
+            .with_vector_len(policy_len(&layout)),
+    )?;
+    let out = node.slice_publisher(Channel::Trajectory, epoch, trajectory_len(shape))?;
+    let period = Duration::from_millis(config.pipeline().heartbeat_ms);
+    let mut hb = Heartbeats::new(&node, epoch, period)?;
+    hb.send(ProcessState::Idle)?;
+
+    let mut held: Option<Received> = None;
+    let mut policy: Option<(u32, GlobalPolicy)> = None;
+    let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
+    'main: loop {
+        if is_shutdown() {
+            break;
+        }
+        wait_any(
+            &[&requests, &control, &controllers, &policies],
+            hb.until_next(),
+        )?;
+        requests.drain_wakeups()?;
+        control.drain_wakeups()?;
+        controllers.drain_wakeups()?;
+        policies.drain_wakeups()?;
+        loop {
+            match control.receive() {
+                Ok(Some(c)) => {
+                    if c.command == ControlCommand::Shutdown as u32 {
+                        break 'main;
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => log_rejection(&who, e)?,
+            }
+        }
+        loop {
+            match controllers.receive() {
+                Ok(Some(m)) => {
+                    let h = *m.header();
+                    let newer = held.as_ref().is_none_or(|c| {
+                        (h.task, h.iteration) >= (c.header().task, c.header().iteration)
+                    });
+                    if h.status == Status::Ok as u32 && newer {
+                        held = Some(m);
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => log_rejection(&who, e)?,
+            }
+        }
+        loop {
+            match policies.receive() {
+                Ok(Some(m)) => {
+                    let task = m.header().task;
+                    if m.header().status == Status::Ok as u32
+                        && policy.as_ref().is_none_or(|(t, _)| task >= *t)
+                    {
+                        policy = Some((task, policy_from_payload(&layout, m.vector()?)?));
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => log_rejection(&who, e)?,
+            }
+        }
+        loop {
+            match requests.receive() {
+                Ok(Some(r)) => {
+                    if addressed_to(&r, args.instance) {
+                        pending.push_back(r);
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => log_rejection(&who, e)?,
+            }
+        }
+        let held_id = held
+            .as_ref()
+            .map(|c| (c.header().task, c.header().iteration));
+        let policy_task = policy.as_ref().map(|(t, _)| *t);
+        let mut keep = VecDeque::new();
+        while let Some(req) = pending.pop_front() {
+            match readiness(&req, held_id, policy_task) {
+                Readiness::Wait => keep.push_back(req),
+                Readiness::Drop => {}
+                Readiness::Run => {
+                    for s in req.sample_begin..req.sample_end {
+                        if req.controller == ControllerKind::Global as u32 {
+                            let Some((_, p)) = policy.as_mut() else { break };
+                            roller.run_one(&req, s, p, &out)?;
+                        } else {
+                            let Some(c) = held.as_ref() else { break };
+                            let mut actor = SliceController(c.controller()?);
+                            roller.run_one(&req, s, &mut actor, &out)?;
+                        }
+                        hb.tick(ProcessState::Busy)?;
+                    }
+                }
+            }
+        }
+        pending = keep;
+        hb.tick(if pending.is_empty() {
+            ProcessState::Idle
+        } else {
+            ProcessState::Busy
+        })?;
+    }
+    let _ = hb.send(ProcessState::Stopping);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn req(task: u32, iteration: u32, kind: ControllerKind, sampler: u32) -> RolloutRequest {
+        RolloutRequest {
+            task,
+            iteration,
+            sample_begin: 0,
+            sample_end: 3,
+            controller: kind as u32,
+            sampler,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn requests_are_addressed_by_instance() {
+        let r = req(0, 0, ControllerKind::Local, 2);
+        assert!(addressed_to(&r, 2));
+        assert!(!addressed_to(&r, 1));
+        assert!(addressed_to(
+            &req(0, 0, ControllerKind::Local, ANY_SAMPLER),
+            7
+        ));
+    }
+
+    #[test]
+    fn a_request_waits_for_its_controller_and_stale_ones_are_dropped() {
+        let r = req(1, 2, ControllerKind::Local, 0);
+        assert_eq!(readiness(&r, None, None), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 1)), None), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((0, 9)), None), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 2)), None), Readiness::Run);
+        assert_eq!(readiness(&r, Some((1, 3)), None), Readiness::Drop);
+        assert_eq!(readiness(&r, Some((2, 0)), None), Readiness::Drop);
+        let g = req(1, 0, ControllerKind::Global, 0);
+        assert_eq!(readiness(&g, Some((1, 2)), None), Readiness::Wait);
+        assert_eq!(readiness(&g, None, Some(0)), Readiness::Wait);
+        assert_eq!(readiness(&g, None, Some(1)), Readiness::Run);
+        assert_eq!(readiness(&g, None, Some(2)), Readiness::Drop);
+        let mut bad = r;
+        bad.controller = 7;
+        assert_eq!(readiness(&bad, Some((1, 2)), None), Readiness::Drop);
+    }
+}
