@@ -1,0 +1,249 @@
+//! The run directory's tables: per task the local controller's outcome and the global policy's
+//! on every task so far (`results.md`, `results.csv`), and per-stage timings (`timings.md`).
+//!
+//! The results files hold nothing that depends on timing or on the number of samplers, so two
+//! runs of one seed compare equal byte for byte.
+
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::Duration;
+
+use smtgps_process::ProcessError;
+
+/// The global policy on one task, after training on a later (or the same) task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation {
+    /// The task evaluated (index in arrival order).
+    pub task: usize,
+    /// Its condition.
+    pub condition: usize,
+    /// Σ ℓ of the noiseless rollout.
+    pub cost: f64,
+    /// Final goal error.
+    pub goal_error: f64,
+    /// Success of the final state.
+    pub success: bool,
+}
+
+/// One task's row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskResult {
+    /// Task index.
+    pub task: usize,
+    /// Its condition.
+    pub condition: usize,
+    /// iLQR iterations run.
+    pub iterations: usize,
+    /// Whether the local controller met the success fraction.
+    pub solved: bool,
+    /// Mean Σ ℓ of the last iteration's N samples.
+    pub local_cost: f64,
+    /// Their mean final goal error.
+    pub local_goal_error: f64,
+    /// How many of the N succeeded.
+    pub local_successes: usize,
+    /// N.
+    pub samples: usize,
+    /// Points the policy was trained on (0: not trained).
+    pub train_points: usize,
+    /// The global policy on tasks 0..=task after training on this one.
+    pub global: Vec<Evaluation>,
+}
+
+/// Wall time per stage, as the supervisor sees it (request to last result, go-ahead to
+/// result): compute plus messaging.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Timings {
+    /// Spawning the workers until every first heartbeat.
+    pub startup: Duration,
+    /// Training rollouts of the local controllers.
+    pub sampling: Duration,
+    /// Dynamics fits.
+    pub fitting: Duration,
+    /// LQR steps.
+    pub lqr: Duration,
+    /// Extra rollouts for D_m.
+    pub collect: Duration,
+    /// Policy training (EWC).
+    pub training: Duration,
+    /// Evaluation rollouts of the global policy.
+    pub evaluation: Duration,
+    /// Shutting the workers down.
+    pub shutdown: Duration,
+    /// Everything, from start to the last result (before shutdown).
+    pub total: Duration,
+    /// Rollouts requested again (timeouts, dead samplers).
+    pub rerequests: usize,
+    /// Stage go-aheads sent again.
+    pub resends: usize,
+    /// Messages rejected by the supervisor's subscribers.
+    pub rejected: u64,
+}
+
+fn f(v: f64) -> String {
+    format!("{v:.6}")
+}
+
+fn yes(b: bool) -> &'static str {
+    if b { "yes" } else { "no" }
+}
+
+/// `results.csv`: one row per local controller and per global evaluation.
+pub fn results_csv(rows: &[TaskResult]) -> String {
+    let mut s = String::from(
+        "after_task,task,condition,controller,iterations,successes,cost,final_goal_error,success\n",
+    );
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "{},{},{},local,{},{}/{},{},{},{}",
+            r.task,
+            r.task,
+            r.condition,
+            r.iterations,
+            r.local_successes,
+            r.samples,
+            f(r.local_cost),
+            f(r.local_goal_error),
+            yes(r.solved)
+        );
+        for e in &r.global {
+            let _ = writeln!(
+                s,
+                "{},{},{},global,,,{},{},{}",
+                r.task,
+                e.task,
+                e.condition,
+                f(e.cost),
+                f(e.goal_error),
+                yes(e.success)
+            );
+        }
+    }
+    s
+}
+
+/// `results.md`: the same as tables, with a closing verdict on the global policy.
+pub fn results_md(rows: &[TaskResult], header: &str) -> String {
+    let mut s =
+        format!("# smtgps run results\n\n{header}\n\nCosts are positive (lower is better).\n\n");
+    s.push_str("## Local controllers (last iteration's samples)\n\n");
+    s.push_str("| task | condition | iterations | solved | successes | mean cost | mean final goal error |\n|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {}/{} | {} | {} |",
+            r.task + 1,
+            r.condition,
+            r.iterations,
+            yes(r.solved),
+            r.local_successes,
+            r.samples,
+            f(r.local_cost),
+            f(r.local_goal_error)
+        );
+    }
+    s.push_str("\n## Global policy alone (noiseless) after each task\n\n");
+    s.push_str("| after task | on task | condition | cost | final goal error | success |\n|---|---|---|---|---|---|\n");
+    for r in rows {
+        for e in &r.global {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} |",
+                r.task + 1,
+                e.task + 1,
+                e.condition,
+                f(e.cost),
+                f(e.goal_error),
+                yes(e.success)
+            );
+        }
+    }
+    if let Some(last) = rows.last() {
+        let ok = last.global.iter().filter(|e| e.success).count();
+        let _ = writeln!(
+            s,
+            "\nAfter the last task the global policy alone succeeds on {ok} of {} tasks.",
+            last.global.len().max(rows.len())
+        );
+    }
+    s
+}
+
+/// `timings.md`.
+pub fn timings_md(t: &Timings, samplers: usize) -> String {
+    let ms = |d: Duration| format!("{:.1}", d.as_secs_f64() * 1e3);
+    let staged = t.sampling + t.fitting + t.lqr + t.collect + t.training + t.evaluation;
+    let other = t.total.saturating_sub(staged + t.startup);
+    let mut s = format!(
+        "# smtgps run timings\n\n{samplers} sampler(s). Stage times are wall times seen by the supervisor \
+         (from the request or go-ahead to the last result): compute plus messaging.\n\n| stage | ms |\n|---|---|\n"
+    );
+    for (name, d) in [
+        ("startup (spawn to every first heartbeat)", t.startup),
+        ("sampling (local controllers)", t.sampling),
+        ("dynamics fitting", t.fitting),
+        ("LQR steps", t.lqr),
+        ("collecting D_m", t.collect),
+        ("policy training (EWC)", t.training),
+        ("evaluation (global policy)", t.evaluation),
+        ("other (waiting, messaging between stages)", other),
+        ("total (start to last result)", t.total),
+        ("shutdown", t.shutdown),
+    ] {
+        let _ = writeln!(s, "| {name} | {} |", ms(d));
+    }
+    let _ = writeln!(
+        s,
+        "\nRollouts re-requested: {}; stage go-aheads re-sent: {}; messages rejected: {}.",
+        t.rerequests, t.resends, t.rejected
+    );
+    s
+}
+
+/// Writes `name` into `dir`.
+pub fn write(dir: &Path, name: &str, text: &str) -> Result<(), ProcessError> {
+    let path = dir.join(name);
+    std::fs::write(&path, text).map_err(|e| ProcessError::io(path.display(), e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tables_list_local_and_global_rows() {
+        let rows = vec![TaskResult {
+            task: 0,
+            condition: 2,
+            iterations: 7,
+            solved: true,
+            local_cost: 12.5,
+            local_goal_error: 0.01,
+            local_successes: 5,
+            samples: 5,
+            train_points: 500,
+            global: vec![Evaluation {
+                task: 0,
+                condition: 2,
+                cost: 13.0,
+                goal_error: 0.02,
+                success: true,
+            }],
+        }];
+        let csv = results_csv(&rows);
+        assert_eq!(csv.lines().count(), 3);
+        assert!(
+            csv.contains("0,0,2,local,7,5/5,12.500000,0.010000,yes"),
+            "{csv}"
+        );
+        assert!(
+            csv.contains("0,0,2,global,,,13.000000,0.020000,yes"),
+            "{csv}"
+        );
+        let md = results_md(&rows, "pendulum");
+        assert!(md.contains("succeeds on 1 of 1 tasks"), "{md}");
+        let t = timings_md(&Timings::default(), 2);
+        assert!(t.contains("2 sampler(s)"));
+    }
+}
