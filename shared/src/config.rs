@@ -343,6 +343,8 @@ pub struct PegConfig {
 }
 
 /// A loaded, validated experiment configuration.
+// Loaded once per process; boxing the larger variant would buy nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Config {
     /// The pendulum swing-up.
