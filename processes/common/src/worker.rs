@@ -43,10 +43,40 @@ pub fn shape_of(env: &dyn Environment) -> Shape {
     Shape::new(d.horizon, d.dx, d.du)
 }
 
+/// Notices when the process that spawned this one (the supervisor) is gone — killed with
+/// `kill -9` or crashed — so that a worker never outlives its run.
+#[derive(Debug, Clone, Copy)]
+pub struct ParentWatch(u32);
+
+impl ParentWatch {
+    /// Remembers the current parent.
+    pub fn new() -> Self {
+        ParentWatch(std::os::unix::process::parent_id())
+    }
+
+    /// True once this process has been re-parented (its supervisor died).
+    pub fn gone(&self) -> bool {
+        std::os::unix::process::parent_id() != self.0
+    }
+}
+
+impl Default for ParentWatch {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 static SHUTDOWN: AtomicBool = AtomicBool::new(false);
+
+/// Silences iceoryx2's warnings (e.g. "no config file was loaded": the defaults are what a run
+/// uses) unless `IOX2_LOG_LEVEL` asks for them.
+pub fn quiet_iceoryx() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}
 
 /// Installs a Ctrl-C (SIGINT/SIGTERM) handler that sets the flag [`is_shutdown`] reads.
 pub fn install_ctrlc() -> Result<(), ProcessError> {
+    quiet_iceoryx();
     ctrlc::set_handler(|| SHUTDOWN.store(true, Ordering::SeqCst))
         .map_err(|e| ProcessError::Ctrlc(e.to_string()))
 }

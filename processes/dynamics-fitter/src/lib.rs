@@ -11,8 +11,8 @@ use std::time::Duration;
 
 use smtgps_process::batch::Offer;
 use smtgps_process::{
-    Heartbeats, IterationBatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config,
-    shape_of, wait_any,
+    Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown,
+    load_config, shape_of, wait_any,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
@@ -171,8 +171,13 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     )?;
     hb.send(ProcessState::Idle)?;
     let mut fitter = Fitter::new(config, shape);
+    let parent = ParentWatch::new();
     'main: loop {
         if is_shutdown() {
+            break;
+        }
+        if parent.gone() {
+            eprintln!("smtgps-dynamics-fitter: the supervisor is gone; exiting");
             break;
         }
         wait_any(&[&tasks, &control, &trajectories], hb.until_next())?;

@@ -14,7 +14,8 @@ use std::time::Duration;
 
 use smtgps_process::policy_wire::{policy_len, policy_parts};
 use smtgps_process::{
-    Heartbeats, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of, wait_any,
+    Heartbeats, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of,
+    wait_any,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
@@ -316,8 +317,13 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         }
         Ok(())
     };
+    let parent = ParentWatch::new();
     'main: loop {
         if is_shutdown() {
+            break;
+        }
+        if parent.gone() {
+            eprintln!("smtgps-ewc-learner: the supervisor is gone; exiting");
             break;
         }
         match &job {

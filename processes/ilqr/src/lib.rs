@@ -11,8 +11,8 @@ use std::time::Duration;
 
 use smtgps_process::batch::Offer;
 use smtgps_process::{
-    Heartbeats, IterationBatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config,
-    shape_of, wait_any,
+    Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown,
+    load_config, shape_of, wait_any,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
@@ -254,8 +254,13 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     hb.send(ProcessState::Idle)?;
     // Dynamics that came before their samples were complete wait here (in place).
     let mut waiting = None;
+    let parent = ParentWatch::new();
     'main: loop {
         if is_shutdown() {
+            break;
+        }
+        if parent.gone() {
+            eprintln!("smtgps-ilqr: the supervisor is gone; exiting");
             break;
         }
         wait_any(

@@ -13,7 +13,8 @@ use std::time::Duration;
 use smtgps_process::policy_wire::{policy_from_payload, policy_layout, policy_len};
 use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
 use smtgps_process::{
-    Heartbeats, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of, wait_any,
+    Heartbeats, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of,
+    wait_any,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
@@ -198,8 +199,13 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut held: Option<Received> = None;
     let mut policy: Option<(u32, GlobalPolicy)> = None;
     let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
+    let parent = ParentWatch::new();
     'main: loop {
         if is_shutdown() {
+            break;
+        }
+        if parent.gone() {
+            eprintln!("smtgps-sampler: the supervisor is gone; exiting");
             break;
         }
         wait_any(

@@ -467,6 +467,7 @@ impl Supervisor {
 /// Runs the main job (see the module docs) and writes the run directory.
 pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     let start = Instant::now();
+    smtgps_process::quiet_iceoryx();
     let config = Config::load(&opts.config)?;
     let config_path = std::fs::canonicalize(&opts.config)
         .map_err(|e| ProcessError::io(opts.config.display(), e))?;
@@ -501,7 +502,19 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
             report.cleaned
         );
     }
-    refuse_live_run(&run_name)?;
+    // Workers of a killed earlier run of this name exit within a heartbeat period of noticing
+    // that their supervisor is gone: give them a moment before refusing.
+    let patience = Instant::now() + Duration::from_millis(20 * config.pipeline().heartbeat_ms);
+    loop {
+        match refuse_live_run(&run_name) {
+            Ok(()) => break,
+            Err(e) if Instant::now() >= patience => return Err(e),
+            Err(_) => {
+                std::thread::sleep(Duration::from_millis(50));
+                cleanup_dead_nodes()?;
+            }
+        }
+    }
     let epoch = new_run_epoch();
     let node = WireNode::new(&run_name, Role::Supervisor)?;
     let ex = Expect::shape(shape).with_run_epoch(epoch);

@@ -1,0 +1,217 @@
+//! End to end: the real `smtgps` binary spawns the real workers for a short pendulum run.
+//!
+//! `cargo test` of this package builds only `smtgps`; the workers are built next to it by
+//! `cargo build --release --workspace` (or `cargo test --release --workspace`). Where they are
+//! absent these tests print a notice and skip.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const WORKERS: [&str; 4] = [
+    "smtgps-sampler",
+    "smtgps-dynamics-fitter",
+    "smtgps-ilqr",
+    "smtgps-ewc-learner",
+];
+
+fn smtgps() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_smtgps"))
+}
+
+fn workers_present() -> bool {
+    let dir = smtgps().parent().map(Path::to_path_buf).unwrap_or_default();
+    let missing: Vec<_> = WORKERS.iter().filter(|w| !dir.join(w).is_file()).collect();
+    if !missing.is_empty() {
+        eprintln!(
+            "NOTICE: skipping: worker binaries {missing:?} are not in {}; run `cargo build --release --workspace` first",
+            dir.display()
+        );
+    }
+    missing.is_empty()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("smtgps-e2e-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The shipped pendulum config, shortened: two tasks, short training.
+fn short_config(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
+    )
+    .unwrap();
+    let short = text
+        .replace("task_order = [0, 1, 2, 3]", "task_order = [0, 1]")
+        .replace("steps_per_task = 4000", "steps_per_task = 400")
+        .replace("collect_samples = 60", "collect_samples = 10");
+    assert_ne!(short, text);
+    let path = dir.join("pendulum-short.toml");
+    std::fs::write(&path, short).unwrap();
+    path
+}
+
+fn run(config: &Path, args: &[&str], cwd: &Path) -> Output {
+    Command::new(smtgps())
+        .arg("run")
+        .arg(config)
+        .args(args)
+        .current_dir(cwd)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("samplers");
+    let config = short_config(&dir);
+    let pid = std::process::id();
+    let start = Instant::now();
+    let mut results = Vec::new();
+    for samplers in ["1", "3"] {
+        let run_name = format!("e2e-{pid}-s{samplers}");
+        let out = dir.join(&run_name);
+        let o = run(
+            &config,
+            &[
+                "--run",
+                &run_name,
+                "--samplers",
+                samplers,
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            &dir,
+        );
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "smtgps run failed:\n{stderr}");
+        for f in ["config.toml", "results.md", "results.csv", "timings.md"] {
+            assert!(out.join(f).is_file(), "{f} missing in {}", out.display());
+        }
+        let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+        let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+        let timings = std::fs::read_to_string(out.join("timings.md")).unwrap();
+        assert!(
+            timings.contains(&format!("{samplers} sampler(s)")),
+            "{timings}"
+        );
+        let rows: Vec<Vec<&str>> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').collect())
+            .collect();
+        // Task 0: local + 1 global row; task 1: local + 2 global rows.
+        assert_eq!(rows.len(), 5, "{csv}");
+        let locals: Vec<_> = rows.iter().filter(|r| r[3] == "local").collect();
+        assert_eq!(locals.len(), 2, "{csv}");
+        for r in &locals {
+            assert_eq!(
+                r[8], "yes",
+                "the local controller of task {} must succeed: {csv}",
+                r[1]
+            );
+            assert_eq!(r[5], "5/5", "{csv}");
+        }
+        assert_eq!(rows.iter().filter(|r| r[3] == "global").count(), 3, "{csv}");
+        for r in &rows {
+            for v in &r[6..8] {
+                assert!(v.parse::<f64>().is_ok_and(f64::is_finite), "{csv}");
+            }
+        }
+        assert!(md.contains("## Global policy alone"), "{md}");
+        assert!(
+            stderr.contains("iteration 0"),
+            "no progress line:\n{stderr}"
+        );
+        results.push((csv, md));
+    }
+    assert_eq!(
+        results[0], results[1],
+        "one and three samplers must give identical results"
+    );
+    eprintln!("two short runs in {:.1} s", start.elapsed().as_secs_f64());
+}
+
+#[test]
+fn a_bad_config_is_a_clear_error() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("badconfig");
+    let config = short_config(&dir);
+    let text = std::fs::read_to_string(&config)
+        .unwrap()
+        .replace("samplers = 2", "samplers = 0");
+    std::fs::write(&config, text).unwrap();
+    let o = run(
+        &config,
+        &["--run", &format!("e2e-{}-bad", std::process::id())],
+        &dir,
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        stderr.contains("pipeline.samplers") && stderr.contains("pendulum-short.toml"),
+        "{stderr}"
+    );
+    let o = run(&dir.join("nope.toml"), &[], &dir);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nope.toml"));
+}
+
+#[test]
+fn missing_worker_binaries_are_named_with_the_command_that_builds_them() {
+    let dir = scratch("nobins");
+    let lonely = dir.join("smtgps");
+    std::fs::copy(smtgps(), &lonely).unwrap();
+    let config = short_config(&dir);
+    let o = Command::new(&lonely)
+        .arg("run")
+        .arg(&config)
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(stderr.contains("smtgps-sampler"), "{stderr}");
+    assert!(
+        stderr.contains("cargo build --release --workspace"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_killed_run_leaves_nothing_that_stops_the_next_one() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("killed");
+    let config = short_config(&dir);
+    let run_name = format!("e2e-{}-killed", std::process::id());
+    let mut child = Command::new(smtgps())
+        .arg("run")
+        .arg(&config)
+        .args(["--run", &run_name])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    child.kill().unwrap(); // SIGKILL: no clean-up, the workers are orphaned
+    child.wait().unwrap();
+    // The orphaned workers notice and exit; the next run of the same name cleans up and runs.
+    let o = run(&config, &["--run", &run_name], &dir);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    let csv =
+        std::fs::read_to_string(dir.join("runs").join(&run_name).join("results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 6, "{csv}");
+}
