@@ -66,7 +66,7 @@ pub enum Poll {
     Nothing,
     /// Train `learner` on `data` (for (task, iteration)), then hand both back to
     /// [`Learner::finish`].
-    Train(StageId, PolicyLearner, TaskData),
+    Train(StageId, Box<PolicyLearner>, TaskData),
     /// Publish the stored result.
     Publish(Trained),
     /// Training on (task, iteration) failed: publish a failure.
@@ -198,7 +198,7 @@ impl Learner {
         match (data, self.learner.take()) {
             (Ok(d), Some(l)) => {
                 self.training = Some(go);
-                Poll::Train(go, l, d)
+                Poll::Train(go, Box::new(l), d)
             }
             (Err(e), l) => {
                 self.learner = l;
@@ -379,7 +379,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 let (tx, rx) = mpsc::channel();
                 std::thread::spawn(move || {
                     let r = learner.train_task(&data);
-                    let _ = tx.send((id, learner, points, r));
+                    let _ = tx.send((id, *learner, points, r));
                 });
                 job = Some(rx);
             }
@@ -464,7 +464,7 @@ mod tests {
         assert!(data.targets.iter().all(|u| u.abs() <= 2.0));
         let report = learner.train_task(&data);
         let n = data.len();
-        let Poll::Publish(t) = core.finish(id, learner, n, report) else {
+        let Poll::Publish(t) = core.finish(id, *learner, n, report) else {
             panic!("should publish");
         };
         assert_eq!(t.fisher.len(), t.policy.len() - 2 * 2 - 1);

@@ -167,6 +167,35 @@ fn log_rejection(who: &str, e: WireError) -> Result<(), ProcessError> {
     }
 }
 
+/// Fault injection for tests, from `SMTGPS_TEST_SAMPLER_FAULT=<instance>:<exit|drop>:<n>[;…]`:
+/// sampler `instance` exits abruptly (`exit`) after n rollouts, or silently drops every n-th
+/// rollout it runs (`drop`), so the supervisor's re-requests can be tested end to end.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// Exit (status 3) after this many rollouts.
+    ExitAfter(u64),
+    /// Drop every n-th rollout (not sent).
+    DropEvery(u64),
+}
+
+/// The fault injected into sampler `instance`, if any (see [`Fault`]).
+pub fn fault_for(spec: Option<&str>, instance: u32) -> Option<Fault> {
+    spec?.split(';').find_map(|one| {
+        let mut parts = one.split(':');
+        let i: u32 = parts.next()?.trim().parse().ok()?;
+        let kind = parts.next()?;
+        let n: u64 = parts.next()?.parse().ok().filter(|n| *n > 0)?;
+        if i != instance {
+            return None;
+        }
+        match kind {
+            "exit" => Some(Fault::ExitAfter(n)),
+            "drop" => Some(Fault::DropEvery(n)),
+            _ => None,
+        }
+    })
+}
+
 /// Runs the sampler until a Shutdown control message or Ctrl-C.
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
@@ -196,6 +225,11 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut hb = Heartbeats::new(&node, epoch, period)?;
     hb.send(ProcessState::Idle)?;
 
+    let fault = fault_for(
+        std::env::var("SMTGPS_TEST_SAMPLER_FAULT").ok().as_deref(),
+        args.instance,
+    );
+    let mut rollouts = 0u64;
     let mut held: Option<Received> = None;
     let mut policy: Option<(u32, GlobalPolicy)> = None;
     let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
@@ -278,6 +312,15 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 Readiness::Drop => {}
                 Readiness::Run => {
                     for s in req.sample_begin..req.sample_end {
+                        rollouts += 1;
+                        match fault {
+                            Some(Fault::ExitAfter(n)) if rollouts > n => {
+                                eprintln!("{who}: injected fault: exiting");
+                                std::process::exit(3);
+                            }
+                            Some(Fault::DropEvery(n)) if rollouts % n == 0 => continue,
+                            _ => {}
+                        }
                         if req.controller == ControllerKind::Global as u32 {
                             let Some((_, p)) = policy.as_mut() else { break };
                             roller.run_one(&req, s, p, &out)?;
@@ -316,6 +359,21 @@ mod tests {
             sampler,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn fault_specs_parse_for_their_instance_only() {
+        assert_eq!(fault_for(Some("1:exit:7"), 1), Some(Fault::ExitAfter(7)));
+        assert_eq!(fault_for(Some("1:exit:7"), 0), None);
+        assert_eq!(fault_for(Some("0:drop:3"), 0), Some(Fault::DropEvery(3)));
+        for bad in ["", "x", "0:drop", "0:drop:0", "0:boom:1"] {
+            assert_eq!(fault_for(Some(bad), 0), None, "{bad}");
+        }
+        assert_eq!(fault_for(None, 0), None);
+        let two = Some("2:drop:4;1:exit:6");
+        assert_eq!(fault_for(two, 1), Some(Fault::ExitAfter(6)));
+        assert_eq!(fault_for(two, 2), Some(Fault::DropEvery(4)));
+        assert_eq!(fault_for(two, 0), None);
     }
 
     #[test]

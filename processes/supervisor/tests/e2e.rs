@@ -47,7 +47,8 @@ fn short_config(dir: &Path) -> PathBuf {
     let short = text
         .replace("task_order = [0, 1, 2, 3]", "task_order = [0, 1]")
         .replace("steps_per_task = 4000", "steps_per_task = 400")
-        .replace("collect_samples = 60", "collect_samples = 10");
+        .replace("collect_samples = 60", "collect_samples = 10")
+        .replace("request_timeout_ms = 2000", "request_timeout_ms = 200");
     assert_ne!(short, text);
     let path = dir.join("pendulum-short.toml");
     std::fs::write(&path, short).unwrap();
@@ -55,8 +56,15 @@ fn short_config(dir: &Path) -> PathBuf {
 }
 
 fn run(config: &Path, args: &[&str], cwd: &Path) -> Output {
-    Command::new(smtgps())
-        .arg("run")
+    run_with(config, args, cwd, None)
+}
+
+fn run_with(config: &Path, args: &[&str], cwd: &Path, fault: Option<&str>) -> Output {
+    let mut cmd = Command::new(smtgps());
+    if let Some(f) = fault {
+        cmd.env("SMTGPS_TEST_SAMPLER_FAULT", f);
+    }
+    cmd.arg("run")
         .arg(config)
         .args(args)
         .current_dir(cwd)
