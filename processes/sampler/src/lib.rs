@@ -318,7 +318,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                                 eprintln!("{who}: injected fault: exiting");
                                 std::process::exit(3);
                             }
-                            Some(Fault::DropEvery(n)) if rollouts % n == 0 => continue,
+                            Some(Fault::DropEvery(n)) if rollouts.is_multiple_of(n) => continue,
                             _ => {}
                         }
                         if req.controller == ControllerKind::Global as u32 {

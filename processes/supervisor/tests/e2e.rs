@@ -223,3 +223,49 @@ fn a_killed_run_leaves_nothing_that_stops_the_next_one() {
         std::fs::read_to_string(dir.join("runs").join(&run_name).join("results.csv")).unwrap();
     assert_eq!(csv.lines().count(), 6, "{csv}");
 }
+
+#[test]
+fn ctrl_c_shuts_every_worker_down_cleanly() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("ctrlc");
+    let config = short_config(&dir);
+    // Long training, so that Ctrl-C surely comes mid-run (it also interrupts the training).
+    let long = dir.join("pendulum-long.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &long,
+        text.replace("steps_per_task = 400", "steps_per_task = 200000"),
+    )
+    .unwrap();
+    let run_name = format!("e2e-{}-ctrlc", std::process::id());
+    let child = Command::new(smtgps())
+        .arg("run")
+        .arg(&long)
+        .args(["--run", &run_name])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let k = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(k.success());
+    let start = Instant::now();
+    let o = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(start.elapsed() < Duration::from_secs(10), "{stderr}");
+    assert!(!o.status.success(), "{stderr}");
+    assert!(stderr.contains("interrupted"), "{stderr}");
+    assert!(
+        !stderr.contains("killed"),
+        "a worker did not exit on Shutdown:\n{stderr}"
+    );
+    // Nothing of the run is left: the same run name starts again at once.
+    let o = run(&config, &["--run", &run_name], &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
