@@ -248,8 +248,9 @@ pub struct PipelineConfig {
     pub collect_samples: usize,
     /// Rollouts not answered within this many ms are requested again.
     pub request_timeout_ms: u64,
-    /// A fit, LQR step or training whose result does not arrive within this many ms is asked
-    /// for again (the inputs re-sent; duplicates are ignored).
+    /// A fit, LQR step or training whose result does not arrive within this many ms (counted
+    /// while its worker does not report itself busy) is asked for again (the go-ahead and the
+    /// inputs re-sent; duplicates are ignored).
     pub stage_timeout_ms: u64,
     /// Every process sends a heartbeat this often (ms).
     pub heartbeat_ms: u64,

@@ -110,6 +110,17 @@ impl Fitter {
         }
     }
 
+    /// Whether [`poll`](Self::poll) would fit now (not re-publish): a long call ahead.
+    pub fn will_fit(&self) -> bool {
+        self.go.is_some_and(|go| {
+            self.last.as_ref().is_none_or(|(id, _)| *id != go)
+                && self
+                    .batch
+                    .as_ref()
+                    .is_some_and(|b| b.id == go && b.is_complete())
+        })
+    }
+
     /// Fits if the go-ahead's batch is complete (or returns the stored fit for a repeated
     /// go-ahead); None while there is nothing to publish.
     pub fn poll(&mut self) -> Option<Output<'_>> {
@@ -208,6 +219,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 Ok(None) => break,
                 Err(e) => log_rejection(e)?,
             }
+        }
+        if fitter.will_fit() {
+            hb.send(ProcessState::Busy)?;
         }
         match fitter.poll() {
             Some(Output::Dynamics((task, iteration), d)) => {

@@ -376,6 +376,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         match core.poll() {
             Poll::Train(id, mut learner, data) => {
                 let points = data.len();
+                hb.send(ProcessState::Busy)?;
                 let (tx, rx) = mpsc::channel();
                 std::thread::spawn(move || {
                     let r = learner.train_task(&data);

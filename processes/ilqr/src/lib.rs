@@ -312,6 +312,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             if h.status != Status::Ok as u32 {
                 waiting = None; // the supervisor sees the failure on `dynamics` itself
             } else if opt.ready_for(id) {
+                hb.send(ProcessState::Busy)?;
                 let d = m.dynamics()?;
                 let step = opt.on_dynamics(id, &d);
                 publish(&out, shape, step)?;

@@ -39,8 +39,9 @@ use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
 use smtgps_shared::wire::{
     Channel, Control, ControlCommand, ControllerKind, Expect, FLAG_EVALUATION, FLAG_NOISELESS,
-    Heartbeat, Phase, Publisher, Received, Role, RolloutRequest, RunName, SliceSubscriber, Status,
-    Subscriber, TaskAssignment, WireError, WireNode, cleanup_dead_nodes, new_run_epoch,
+    Heartbeat, Phase, ProcessState, Publisher, Received, Role, RolloutRequest, RunName,
+    SliceSubscriber, Status, Subscriber, TaskAssignment, WireError, WireNode, cleanup_dead_nodes,
+    new_run_epoch,
 };
 use smtgps_sim::env::Environment;
 
@@ -115,6 +116,8 @@ struct Worker {
     child: Child,
     spawned: Instant,
     last_beat: Option<Instant>,
+    /// The [`ProcessState`] of its latest heartbeat.
+    state: u32,
     alive: bool,
 }
 
@@ -205,6 +208,16 @@ impl Supervisor {
             .collect()
     }
 
+    /// Tops the current batch up to the window.
+    fn top_up(&mut self, now: Instant) -> Result<(), ProcessError> {
+        let samplers = self.live_samplers();
+        if let Some(b) = &mut self.batch {
+            let reqs = b.top_up(&samplers, plan::window(), now);
+            self.send_requests(&reqs)?;
+        }
+        Ok(())
+    }
+
     fn send_requests(&self, reqs: &[RolloutRequest]) -> Result<(), ProcessError> {
         for r in reqs {
             self.requests.send(*r)?;
@@ -286,6 +299,7 @@ impl Supervisor {
                         .find(|w| w.role as u32 == hb.role && w.instance == hb.instance)
                     {
                         w.last_beat = Some(now);
+                        w.state = hb.state;
                     }
                 }
                 Ok(None) => break,
@@ -334,7 +348,7 @@ impl Supervisor {
                 self.send_requests(&again)?;
             }
         }
-        Ok(())
+        self.top_up(now)
     }
 
     fn check_workers(&mut self, now: Instant) -> Result<(), ProcessError> {
@@ -383,11 +397,9 @@ impl Supervisor {
 
     /// Requests a batch and waits until every result is in.
     fn run_batch(&mut self, mut batch: Batch) -> Result<Batch, ProcessError> {
-        let now = Instant::now();
-        let samplers = self.live_samplers();
-        let reqs = batch.initial_requests(&samplers, now);
+        batch.started = Instant::now();
         self.batch = Some(batch);
-        self.send_requests(&reqs)?;
+        self.top_up(Instant::now())?;
         loop {
             if self.batch.as_ref().is_some_and(Batch::is_complete) {
                 break;
@@ -400,35 +412,49 @@ impl Supervisor {
             .ok_or_else(|| ProcessError::Protocol("the batch vanished".into()))
     }
 
-    /// Sends a go-ahead and waits for `done` (Some(Ok) / Some(Err)); on the stage timeout
-    /// re-sends the task, the go-ahead and every sample of `inputs`.
+    /// Sends a go-ahead and waits for `done` (Some(Ok) / Some(Err)). The stage timeout runs
+    /// only while none of the `responsible` workers reports itself busy; when it passes, the
+    /// task, the go-ahead and every sample of `inputs` (a window at a time) are sent again.
     fn run_stage(
         &mut self,
         phase: Phase,
         id: StageId,
-        inputs: &mut Batch,
+        inputs: Batch,
+        responsible: &[Role],
         done: impl Fn(&Self) -> Option<Result<(), ProcessError>>,
     ) -> Result<(), ProcessError> {
         self.send_control(phase, id.0, id.1)?;
+        self.batch = Some(inputs);
         let timeout = Duration::from_millis(self.pipeline().stage_timeout_ms);
-        let mut sent = Instant::now();
-        loop {
+        let mut idle_since = Instant::now();
+        let result = loop {
             if let Some(r) = done(self) {
-                return r;
+                break r;
             }
-            if sent.elapsed() >= timeout {
+            let busy = self
+                .workers
+                .0
+                .iter()
+                .any(|w| responsible.contains(&w.role) && w.state == ProcessState::Busy as u32);
+            if busy {
+                idle_since = Instant::now();
+            } else if idle_since.elapsed() >= timeout {
                 self.timings.resends += 1;
                 if let Some(t) = self.current_task {
                     self.tasks.send(t)?;
                 }
-                let samplers = self.live_samplers();
-                let reqs = inputs.resend_all(&samplers, Instant::now());
-                self.send_requests(&reqs)?;
+                if let Some(b) = &mut self.batch {
+                    b.resend_all();
+                }
                 self.send_control(phase, id.0, id.1)?;
-                sent = Instant::now();
+                idle_since = Instant::now();
             }
-            self.pump(timeout.saturating_sub(sent.elapsed()))?;
-        }
+            if let Err(e) = self.pump(timeout.saturating_sub(idle_since.elapsed())) {
+                break Err(e);
+            }
+        };
+        self.batch = None;
+        result
     }
 
     fn shutdown(&mut self) -> Duration {
@@ -562,6 +588,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
                 child,
                 spawned: Instant::now(),
                 last_beat: None,
+                state: ProcessState::Starting as u32,
                 alive: true,
             });
         }
@@ -659,7 +686,7 @@ fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessErr
                 (0..n).map(|s| (s, condition as u32)),
                 t0,
             );
-            let mut batch = sup.run_batch(batch)?;
+            let batch = sup.run_batch(batch)?;
             sup.timings.sampling += t0.elapsed();
             let outcomes: Vec<Outcome> = batch.outcomes().into_iter().filter_map(|o| o.2).collect();
             if let Some(i) = outcomes.iter().position(|o| o.failed) {
@@ -690,7 +717,8 @@ fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessErr
             }
             // Fit and step: dynamics (m, k), then controller (m, k + 1).
             let t1 = Instant::now();
-            sup.run_stage(Phase::LocalOptimisation, (task, k), &mut batch, |s| {
+            let responsible = [Role::DynamicsFitter, Role::Ilqr];
+            sup.run_stage(Phase::LocalOptimisation, (task, k), batch, &responsible, |s| {
                 if let Some((id, st, _)) = s.latest_dynamics
                     && id == (task, k)
                     && st != Status::Ok as u32
@@ -727,14 +755,15 @@ fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessErr
         if let Some(k) = solved_at {
             // D_m: the iteration's N samples and `collect` more of the same controller.
             let t0 = Instant::now();
-            let mut all = Batch::new(
+            let all = Batch::new(
                 task,
                 k,
                 ControllerKind::Local,
                 0,
                 (0..n + collect).map(|s| (s, condition as u32)),
                 t0,
-            );
+            )
+            .settled();
             if collect > 0 {
                 let extra = Batch::new(
                     task,
@@ -762,7 +791,7 @@ fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessErr
                 ),
                 false,
             );
-            sup.run_stage(Phase::PolicyTraining, (task, k), &mut all, |s| {
+            sup.run_stage(Phase::PolicyTraining, (task, k), all, &[Role::EwcLearner], |s| {
                 match s.latest_policy {
                     Some(((t, _), st, _)) if t == task => Some(if st == Status::Ok as u32 {
                         Ok(())

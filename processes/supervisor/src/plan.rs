@@ -46,6 +46,20 @@ struct Entry {
     sampler: u32,
     sent: Instant,
     outcome: Option<Outcome>,
+    /// To be sent (first time, or again for a stage's consumers).
+    queued: bool,
+    /// Sent and not answered since.
+    awaiting: bool,
+}
+
+/// Rollouts in flight at most: half a trajectory subscriber's queue, so that a consumer that
+/// falls a little behind does not lose the oldest (iceoryx2's safe overflow).
+pub fn window() -> usize {
+    (smtgps_shared::wire::Channel::Trajectory
+        .limits()
+        .subscriber_buffer
+        / 2)
+    .max(1)
 }
 
 /// One batch of rollouts the supervisor waits for: (task, iteration), the controller kind and
@@ -85,6 +99,8 @@ impl Batch {
                         sampler: u32::MAX,
                         sent: now,
                         outcome: None,
+                        queued: true,
+                        awaiting: false,
                     },
                 )
             })
@@ -148,6 +164,8 @@ impl Batch {
                     if let Some(e) = self.entries.get_mut(&s) {
                         e.sampler = sampler;
                         e.sent = now;
+                        e.queued = false;
+                        e.awaiting = true;
                     }
                 }
                 out.push(self.request(sampler, r, condition));
@@ -156,13 +174,27 @@ impl Batch {
         out
     }
 
-    /// The first requests of every sample, split among `samplers`.
-    pub fn initial_requests(&mut self, samplers: &[u32], now: Instant) -> Vec<RolloutRequest> {
+    /// Requests for queued samples, in sample order, so that at most `window` are in flight,
+    /// split among `samplers`.
+    pub fn top_up(&mut self, samplers: &[u32], window: usize, now: Instant) -> Vec<RolloutRequest> {
         if samplers.is_empty() {
             return Vec::new();
         }
-        let all: Vec<u32> = self.entries.keys().copied().collect();
-        self.requests_for(&all, samplers, now)
+        let in_flight = self.entries.values().filter(|e| e.awaiting).count();
+        let free = window.saturating_sub(in_flight);
+        let next: Vec<u32> = self
+            .entries
+            .iter()
+            .filter(|(_, e)| e.queued)
+            .map(|(s, _)| *s)
+            .take(free)
+            .collect();
+        self.requests_for(&next, samplers, now)
+    }
+
+    /// Samples sent and not yet answered.
+    pub fn in_flight(&self) -> usize {
+        self.entries.values().filter(|e| e.awaiting).count()
     }
 
     /// Requests again what has not come in `timeout` (or was sent to a sampler not in
@@ -180,7 +212,7 @@ impl Batch {
             .entries
             .iter()
             .filter(|(_, e)| {
-                e.outcome.is_none()
+                e.awaiting
                     && (now.duration_since(e.sent) >= timeout || !samplers.contains(&e.sampler))
             })
             .map(|(s, _)| *s)
@@ -194,13 +226,25 @@ impl Batch {
         self.requests_for(&due, &rotated, now)
     }
 
-    /// Every sample again (a stage's consumers may have missed some), spread over `samplers`.
-    pub fn resend_all(&mut self, samplers: &[u32], now: Instant) -> Vec<RolloutRequest> {
-        if samplers.is_empty() {
-            return Vec::new();
+    /// The batch as already delivered (nothing queued, nothing awaited): the inputs of a stage
+    /// whose samples went out as part of another batch.
+    pub fn settled(mut self) -> Self {
+        for e in self.entries.values_mut() {
+            e.queued = false;
+            e.awaiting = false;
         }
-        let all: Vec<u32> = self.entries.keys().copied().collect();
-        self.requests_for(&all, samplers, now)
+        self
+    }
+
+    /// Queues every sample again (a stage's consumers may have missed some); [`top_up`]
+    /// sends them, a window at a time.
+    ///
+    /// [`top_up`]: Batch::top_up
+    pub fn resend_all(&mut self) {
+        for e in self.entries.values_mut() {
+            e.queued = true;
+            e.awaiting = false;
+        }
     }
 
     /// Records a result; false if it is not of this batch or a duplicate.
@@ -218,11 +262,16 @@ impl Batch {
             return false;
         }
         match self.entries.get_mut(&sample) {
-            Some(e) if e.outcome.is_none() => {
-                e.outcome = Some(outcome);
-                true
+            Some(e) => {
+                e.awaiting = false;
+                if e.outcome.is_none() {
+                    e.outcome = Some(outcome);
+                    true
+                } else {
+                    false
+                }
             }
-            _ => false,
+            None => false,
         }
     }
 
@@ -298,7 +347,7 @@ mod tests {
     fn re_requests_what_is_missing_after_the_timeout_or_from_a_dead_sampler() {
         let t0 = Instant::now();
         let mut b = Batch::new(1, 2, ControllerKind::Local, 0, (0..6).map(|s| (s, 3)), t0);
-        let reqs = b.initial_requests(&[0, 1], t0);
+        let reqs = b.top_up(&[0, 1], 16, t0);
         assert_eq!(reqs.len(), 2);
         assert_eq!(
             (reqs[0].sampler, reqs[0].sample_begin, reqs[0].sample_end),
@@ -341,6 +390,45 @@ mod tests {
         }
         assert!(b.is_complete());
         assert!(b.rerequests(&[0, 1], timeout, later + timeout).is_empty());
+        // A stage re-send queues everything again; it goes out a window at a time.
+        b.resend_all();
+        let r = b.top_up(&[0, 1], 4, later);
+        let asked: Vec<u32> = r
+            .iter()
+            .flat_map(|r| r.sample_begin..r.sample_end)
+            .collect();
+        assert_eq!(asked, vec![0, 1, 2, 3]);
+        assert!(b.top_up(&[0, 1], 4, later).is_empty(), "the window is full");
+        assert!(
+            !b.record(1, 2, 1, 0, ok()),
+            "a duplicate for the supervisor"
+        );
+        let r = b.top_up(&[0, 1], 4, later);
+        assert_eq!((r.len(), r[0].sample_begin, r[0].sample_end), (1, 4, 5));
+        assert!(b.is_complete());
+    }
+
+    #[test]
+    fn a_big_batch_is_sent_a_window_at_a_time() {
+        let t0 = Instant::now();
+        let mut b = Batch::new(0, 0, ControllerKind::Local, 0, (0..40).map(|s| (s, 0)), t0);
+        let r = b.top_up(&[0, 1, 2], 16, t0);
+        let asked: Vec<u32> = r
+            .iter()
+            .flat_map(|r| r.sample_begin..r.sample_end)
+            .collect();
+        assert_eq!(asked, (0..16).collect::<Vec<_>>());
+        assert_eq!(b.in_flight(), 16);
+        for s in 0..10 {
+            b.record(0, 0, s, 0, ok());
+        }
+        let r = b.top_up(&[0, 1, 2], 16, t0);
+        let asked: Vec<u32> = r
+            .iter()
+            .flat_map(|r| r.sample_begin..r.sample_end)
+            .collect();
+        assert_eq!(asked, (16..26).collect::<Vec<_>>());
+        assert_eq!(window(), 16);
     }
 
     #[test]
@@ -355,7 +443,7 @@ mod tests {
             [(0, 0), (1, 1), (2, 2)],
             t0,
         );
-        let reqs = b.initial_requests(&[0, 1], t0);
+        let reqs = b.top_up(&[0, 1], 16, t0);
         assert_eq!(reqs.len(), 3);
         assert_eq!(
             reqs.iter()
