@@ -30,6 +30,9 @@ pub struct WorkerArgs {
     /// The instance of the role (sampler index).
     #[arg(long, default_value_t = 0)]
     pub instance: u32,
+    /// The run directory, for checkpoints (the ewc-learner writes its state there).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 /// Loads the config file.
@@ -49,12 +52,21 @@ pub fn shape_of(env: &dyn Environment) -> Shape {
 pub struct ParentWatch(u32);
 
 impl ParentWatch {
-    /// Remembers the current parent.
+    /// The environment variable the supervisor sets to its pid for the workers it spawns.
+    pub const ENV: &'static str = "SMTGPS_SUPERVISOR_PID";
+
+    /// Watches the supervisor named by [`ParentWatch::ENV`] (so a supervisor that dies before
+    /// this process gets here is still noticed), else the current parent.
     pub fn new() -> Self {
-        ParentWatch(std::os::unix::process::parent_id())
+        let pid = std::env::var(Self::ENV)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(std::os::unix::process::parent_id);
+        ParentWatch(pid)
     }
 
-    /// True once this process has been re-parented (its supervisor died).
+    /// True once this process's parent is no longer the supervisor (it died and this process
+    /// was re-parented).
     pub fn gone(&self) -> bool {
         std::os::unix::process::parent_id() != self.0
     }

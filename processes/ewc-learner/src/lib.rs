@@ -250,6 +250,17 @@ impl Learner {
     }
 }
 
+impl Learner {
+    /// Saves the learner's state (θ, normalisation, every anchor θ_i, F_i, λ_i, Adam) to
+    /// `path`, if it is not training.
+    pub fn save(&self, path: &std::path::Path) -> Result<(), ProcessError> {
+        match &self.learner {
+            Some(l) => Ok(l.save(path)?),
+            None => Ok(()),
+        }
+    }
+}
+
 fn log_rejection(e: WireError) -> Result<(), ProcessError> {
     if e.is_rejection() {
         eprintln!("smtgps-ewc-learner: rejected a message: {e}");
@@ -333,7 +344,15 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 Ok((id, learner, points, result)) => {
                     job = None;
                     let p = core.finish(id, learner, points, result);
+                    let trained = matches!(p, Poll::Publish(_));
                     publish(p)?;
+                    if trained && let Some(dir) = &args.out {
+                        // The checkpoint of the task boundary: a run can be resumed from it.
+                        let path = dir.join(format!("learner-after-task{}.bin", id.0 + 1));
+                        if let Err(e) = core.save(&path) {
+                            eprintln!("smtgps-ewc-learner: checkpoint {}: {e}", path.display());
+                        }
+                    }
                 }
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => {

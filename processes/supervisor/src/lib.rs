@@ -135,18 +135,24 @@ impl Drop for Workers {
     }
 }
 
-fn spawn(
-    dir: &Path,
-    bin: &str,
-    config: &Path,
-    run: &str,
+struct Spawn<'a> {
+    bin_dir: &'a Path,
+    config: &'a Path,
+    run: &'a str,
     epoch: u64,
-    instance: u32,
-) -> Result<Child, ProcessError> {
-    let path = dir.join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
+    out: &'a Path,
+}
+
+fn spawn(s: &Spawn<'_>, bin: &str, instance: u32) -> Result<Child, ProcessError> {
+    let path = s
+        .bin_dir
+        .join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
+    let (config, run, epoch) = (s.config, s.run, s.epoch);
     Command::new(&path)
         .arg("--config")
         .arg(config)
+        .arg("--out")
+        .arg(s.out)
         .args([
             "--run",
             run,
@@ -155,6 +161,10 @@ fn spawn(
             "--instance",
             &instance.to_string(),
         ])
+        .env(
+            smtgps_process::ParentWatch::ENV,
+            std::process::id().to_string(),
+        )
         .stdin(Stdio::null())
         .spawn()
         .map_err(|e| ProcessError::io(path.display(), e))
@@ -515,6 +525,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs").join(&run_name));
     std::fs::create_dir_all(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
+    let abs_dir = std::fs::canonicalize(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
     std::fs::copy(&config_path, dir.join("config.toml"))
         .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
 
@@ -575,7 +586,14 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     for (bin, role) in WORKERS {
         let count = if role == Role::Sampler { n_samplers } else { 1 };
         for i in 0..count as u32 {
-            let child = spawn(&bin_dir, bin, &config_path, &run_name, epoch, i)?;
+            let how = Spawn {
+                bin_dir: &bin_dir,
+                config: &config_path,
+                run: &run_name,
+                epoch,
+                out: &abs_dir,
+            };
+            let child = spawn(&how, bin, i)?;
             let name = if role == Role::Sampler {
                 format!("{bin} {i} (pid {})", child.id())
             } else {

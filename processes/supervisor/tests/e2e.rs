@@ -100,7 +100,14 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
         );
         let stderr = String::from_utf8_lossy(&o.stderr);
         assert!(o.status.success(), "smtgps run failed:\n{stderr}");
-        for f in ["config.toml", "results.md", "results.csv", "timings.md"] {
+        for f in [
+            "config.toml",
+            "results.md",
+            "results.csv",
+            "timings.md",
+            "learner-after-task1.bin",
+            "learner-after-task2.bin",
+        ] {
             assert!(out.join(f).is_file(), "{f} missing in {}", out.display());
         }
         let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
@@ -209,6 +216,7 @@ fn a_killed_run_leaves_nothing_that_stops_the_next_one() {
         .args(["--run", &run_name])
         .current_dir(&dir)
         .stdin(Stdio::null())
+        .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
