@@ -13,8 +13,8 @@ pub mod worker;
 pub use batch::IterationBatch;
 pub use error::ProcessError;
 pub use worker::{
-    Heartbeats, ParentWatch, WorkerArgs, install_ctrlc, is_shutdown, load_config, quiet_iceoryx,
-    shape_of, wait_any,
+    ComputeClock, Heartbeats, ParentWatch, WorkerArgs, install_ctrlc, is_shutdown, load_config,
+    quiet_iceoryx, shape_of, wait_any,
 };
 
 /// (task, iteration) as one ordered key.

@@ -195,3 +195,33 @@ pub fn wait_any(
     drop(guards);
     Ok(())
 }
+
+/// Time a worker spends computing (rollouts, fits, LQR steps, training), written to
+/// `<run dir>/compute-<role>-<instance>.txt` (nanoseconds) when it exits, so the supervisor can
+/// tell compute from waiting and messaging.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ComputeClock {
+    /// Accumulated compute time.
+    pub total: Duration,
+}
+
+impl ComputeClock {
+    /// Runs `f`, adding its wall time.
+    pub fn measure<T>(&mut self, f: impl FnOnce() -> T) -> T {
+        let t = Instant::now();
+        let r = f();
+        self.total += t.elapsed();
+        r
+    }
+
+    /// Writes the total into the run directory (if the worker has one); errors are reported,
+    /// not fatal.
+    pub fn write(&self, args: &WorkerArgs, role: Role) {
+        if let Some(dir) = &args.out {
+            let path = dir.join(format!("compute-{}-{}.txt", role.name(), args.instance));
+            if let Err(e) = std::fs::write(&path, self.total.as_nanos().to_string()) {
+                eprintln!("{}: {}: {e}", role.name(), path.display());
+            }
+        }
+    }
+}

@@ -182,6 +182,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     )?;
     hb.send(ProcessState::Idle)?;
     let mut fitter = Fitter::new(config, shape);
+    let mut clock = smtgps_process::ComputeClock::default();
     let parent = ParentWatch::new();
     'main: loop {
         if is_shutdown() {
@@ -220,10 +221,16 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 Err(e) => log_rejection(e)?,
             }
         }
-        if fitter.will_fit() {
+        let fitting = fitter.will_fit();
+        if fitting {
             hb.send(ProcessState::Busy)?;
         }
-        match fitter.poll() {
+        let t = std::time::Instant::now();
+        let polled = fitter.poll();
+        if fitting {
+            clock.total += t.elapsed();
+        }
+        match polled {
             Some(Output::Dynamics((task, iteration), d)) => {
                 let h = Header::new(shape).with_task(task).with_iteration(iteration);
                 out.send_dynamics(h, d)?;
@@ -241,6 +248,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         hb.tick(ProcessState::Idle)?;
     }
     let _ = hb.send(ProcessState::Stopping);
+    clock.write(args, Role::DynamicsFitter);
     Ok(())
 }
 

@@ -275,6 +275,7 @@ type Job = mpsc::Receiver<(
     PolicyLearner,
     usize,
     Result<TaskReport, PolicyError>,
+    Duration,
 )>;
 
 /// Runs the learner until a Shutdown control message or Ctrl-C.
@@ -305,6 +306,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     )?;
     hb.send(ProcessState::Idle)?;
     let mut job: Option<Job> = None;
+    let mut clock = smtgps_process::ComputeClock::default();
     let publish = |p: Poll| -> Result<(), ProcessError> {
         match p {
             Poll::Publish(t) => {
@@ -341,8 +343,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             // While training, block on the training thread's result (bounded by the heartbeat
             // period); nothing else is needed until the policy is out.
             Some(rx) => match rx.recv_timeout(hb.until_next()) {
-                Ok((id, learner, points, result)) => {
+                Ok((id, learner, points, result, took)) => {
                     job = None;
+                    clock.total += took;
                     let p = core.finish(id, learner, points, result);
                     let trained = matches!(p, Poll::Publish(_));
                     publish(p)?;
@@ -398,8 +401,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 hb.send(ProcessState::Busy)?;
                 let (tx, rx) = mpsc::channel();
                 std::thread::spawn(move || {
+                    let t0 = std::time::Instant::now();
                     let r = learner.train_task(&data);
-                    let _ = tx.send((id, *learner, points, r));
+                    let _ = tx.send((id, *learner, points, r, t0.elapsed()));
                 });
                 job = Some(rx);
             }
@@ -412,6 +416,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         })?;
     }
     let _ = hb.send(ProcessState::Stopping);
+    clock.write(args, Role::EwcLearner);
     Ok(())
 }
 

@@ -254,6 +254,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     hb.send(ProcessState::Idle)?;
     // Dynamics that came before their samples were complete wait here (in place).
     let mut waiting = None;
+    let mut clock = smtgps_process::ComputeClock::default();
     let parent = ParentWatch::new();
     'main: loop {
         if is_shutdown() {
@@ -282,7 +283,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         loop {
             match tasks.receive() {
                 Ok(Some(t)) => {
+                    let t0 = std::time::Instant::now();
                     let step = opt.on_task(t.task, t.condition as usize)?;
+                    clock.total += t0.elapsed();
                     publish(&out, shape, step)?;
                 }
                 Ok(None) => break,
@@ -314,7 +317,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             } else if opt.ready_for(id) {
                 hb.send(ProcessState::Busy)?;
                 let d = m.dynamics()?;
+                let t0 = std::time::Instant::now();
                 let step = opt.on_dynamics(id, &d);
+                clock.total += t0.elapsed();
                 publish(&out, shape, step)?;
                 waiting = None;
             }
@@ -326,6 +331,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         hb.tick(ProcessState::Idle)?;
     }
     let _ = hb.send(ProcessState::Stopping);
+    clock.write(args, Role::Ilqr);
     Ok(())
 }
 

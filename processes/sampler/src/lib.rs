@@ -230,6 +230,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         args.instance,
     );
     let mut rollouts = 0u64;
+    let mut clock = smtgps_process::ComputeClock::default();
     let mut held: Option<Received> = None;
     let mut policy: Option<(u32, GlobalPolicy)> = None;
     let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
@@ -323,11 +324,11 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                         }
                         if req.controller == ControllerKind::Global as u32 {
                             let Some((_, p)) = policy.as_mut() else { break };
-                            roller.run_one(&req, s, p, &out)?;
+                            clock.measure(|| roller.run_one(&req, s, p, &out))?;
                         } else {
                             let Some(c) = held.as_ref() else { break };
                             let mut actor = SliceController(c.controller()?);
-                            roller.run_one(&req, s, &mut actor, &out)?;
+                            clock.measure(|| roller.run_one(&req, s, &mut actor, &out))?;
                         }
                         hb.tick(ProcessState::Busy)?;
                     }
@@ -342,6 +343,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         })?;
     }
     let _ = hb.send(ProcessState::Stopping);
+    clock.write(args, Role::Sampler);
     Ok(())
 }
 

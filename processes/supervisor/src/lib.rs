@@ -526,6 +526,10 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .unwrap_or_else(|| PathBuf::from("runs").join(&run_name));
     std::fs::create_dir_all(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
     let abs_dir = std::fs::canonicalize(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
+    // Compute reports of an earlier run in this directory would be counted as this one's.
+    for (name, _) in read_compute(&dir) {
+        let _ = std::fs::remove_file(dir.join(format!("compute-{name}.txt")));
+    }
     std::fs::copy(&config_path, dir.join("config.toml"))
         .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
 
@@ -625,6 +629,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         + sup.dynamics.rejected()
         + sup.policies.rejected();
     let rows = result?;
+    sup.timings.compute = read_compute(&dir);
     results::write(
         &dir,
         "timings.md",
@@ -636,6 +641,27 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         rows,
         timings: sup.timings.clone(),
     })
+}
+
+/// The compute times the workers wrote into the run directory, by file name.
+fn read_compute(dir: &Path) -> Vec<(String, Duration)> {
+    let mut out = Vec::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if let Some(who) = name
+            .strip_prefix("compute-")
+            .and_then(|n| n.strip_suffix(".txt"))
+            && let Ok(text) = std::fs::read_to_string(e.path())
+            && let Ok(ns) = text.trim().parse::<u64>()
+        {
+            out.push((who.to_string(), Duration::from_nanos(ns)));
+        }
+    }
+    out.sort();
+    out
 }
 
 /// Refuses to start a run whose name a live run already uses.

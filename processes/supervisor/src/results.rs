@@ -78,6 +78,25 @@ pub struct Timings {
     pub resends: usize,
     /// Messages rejected by the supervisor's subscribers.
     pub rejected: u64,
+    /// Compute time each worker reported (`compute-<role>-<instance>.txt`), by role name.
+    pub compute: Vec<(String, Duration)>,
+}
+
+impl Timings {
+    /// Compute on the critical path: fitter + ilqr + learner, plus the samplers' total divided
+    /// by their number (they work in parallel on disjoint shares).
+    pub fn critical_compute(&self, samplers: usize) -> Duration {
+        let mut fixed = Duration::ZERO;
+        let mut sampling = Duration::ZERO;
+        for (name, d) in &self.compute {
+            if name.starts_with("sampler") {
+                sampling += *d;
+            } else {
+                fixed += *d;
+            }
+        }
+        fixed + sampling / samplers.max(1) as u32
+    }
 }
 
 fn f(v: f64) -> String {
@@ -198,6 +217,28 @@ pub fn timings_md(t: &Timings, samplers: usize) -> String {
         "\nRollouts re-requested: {}; stage go-aheads re-sent: {}; messages rejected: {}.",
         t.rerequests, t.resends, t.rejected
     );
+    if !t.compute.is_empty() {
+        s.push_str("\nCompute time reported by each worker:\n\n| worker | ms |\n|---|---|\n");
+        for (name, d) in &t.compute {
+            let _ = writeln!(s, "| {name} | {} |", ms(*d));
+        }
+        let critical = t.critical_compute(samplers);
+        let total = t.total.as_secs_f64().max(1e-9);
+        let outside = t.total.saturating_sub(critical).as_secs_f64();
+        let after_start = t
+            .total
+            .saturating_sub(t.startup)
+            .saturating_sub(critical)
+            .as_secs_f64();
+        let _ = writeln!(
+            s,
+            "\nCompute on the critical path (fitter + ilqr + learner + samplers / {samplers}): {} ms. \
+             Outside stage compute: {:.1} % of the wall time ({:.1} % without the process start-up).",
+            ms(critical),
+            100.0 * outside / total,
+            100.0 * after_start / total
+        );
+    }
     s
 }
 
