@@ -409,6 +409,10 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             }
             p => publish(p)?,
         }
+        if hb.until_next().is_zero() {
+            // A sampler that (re)started late gets the latest policy from the history.
+            policy_out.refresh()?;
+        }
         hb.tick(if job.is_some() {
             ProcessState::Busy
         } else {

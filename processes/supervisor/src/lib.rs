@@ -135,24 +135,28 @@ impl Drop for Workers {
     }
 }
 
-struct Spawn<'a> {
-    bin_dir: &'a Path,
-    config: &'a Path,
-    run: &'a str,
+/// How the workers are started (kept for restarts).
+struct Spawn {
+    bin_dir: PathBuf,
+    config: PathBuf,
+    run: String,
     epoch: u64,
-    out: &'a Path,
+    out: PathBuf,
 }
 
-fn spawn(s: &Spawn<'_>, bin: &str, instance: u32) -> Result<Child, ProcessError> {
+/// Restarts of one sampler instance before its death stops the run (if no other is left).
+const MAX_RESTARTS: usize = 3;
+
+fn spawn(s: &Spawn, bin: &str, instance: u32) -> Result<Child, ProcessError> {
     let path = s
         .bin_dir
         .join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
-    let (config, run, epoch) = (s.config, s.run, s.epoch);
+    let (config, run, epoch) = (&s.config, s.run.as_str(), s.epoch);
     Command::new(&path)
         .arg("--config")
         .arg(config)
         .arg("--out")
-        .arg(s.out)
+        .arg(&s.out)
         .args([
             "--run",
             run,
@@ -202,6 +206,9 @@ struct Supervisor {
     rejected: u64,
     current_task: Option<TaskAssignment>,
     tty: bool,
+    spawn: Spawn,
+    /// Restarts so far, per sampler instance.
+    restarts: Vec<(u32, usize)>,
 }
 
 impl Supervisor {
@@ -213,7 +220,7 @@ impl Supervisor {
         self.workers
             .0
             .iter()
-            .filter(|w| w.role == Role::Sampler && w.alive)
+            .filter(|w| w.role == Role::Sampler && w.alive && w.last_beat.is_some())
             .map(|w| w.instance)
             .collect()
     }
@@ -302,11 +309,10 @@ impl Supervisor {
         loop {
             match self.heartbeats.receive() {
                 Ok(Some(hb)) => {
-                    if let Some(w) = self
-                        .workers
-                        .0
-                        .iter_mut()
-                        .find(|w| w.role as u32 == hb.role && w.instance == hb.instance)
+                    if let Some(w) =
+                        self.workers.0.iter_mut().find(|w| {
+                            w.alive && w.role as u32 == hb.role && w.instance == hb.instance
+                        })
                     {
                         w.last_beat = Some(now);
                         w.state = hb.state;
@@ -384,11 +390,39 @@ impl Supervisor {
             if let Some(why) = why {
                 w.alive = false;
                 let _ = w.child.kill();
-                dead.push((w.role, format!("{} {why}", w.name)));
+                let _ = w.child.wait();
+                dead.push((w.role, w.instance, format!("{} {why}", w.name)));
             }
         }
-        for (role, msg) in dead {
-            if role == Role::Sampler && !self.live_samplers().is_empty() {
+        for (role, instance, msg) in dead {
+            let done = self
+                .restarts
+                .iter()
+                .find(|(i, _)| *i == instance)
+                .map_or(0, |(_, n)| *n);
+            if role == Role::Sampler && done < MAX_RESTARTS {
+                // Its node is dead now: clean it up so the new one can take its name.
+                cleanup_dead_nodes()?;
+                let child = spawn(&self.spawn, "smtgps-sampler", instance)?;
+                let name = format!("smtgps-sampler {instance} (pid {})", child.id());
+                eprintln!(
+                    "\nsmtgps: {msg}; restarted as {name} (restart {} of {MAX_RESTARTS}); its rollouts go to the other samplers meanwhile",
+                    done + 1
+                );
+                self.restarts.retain(|(i, _)| *i != instance);
+                self.restarts.push((instance, done + 1));
+                self.timings.restarts += 1;
+                self.workers.0.push(Worker {
+                    name,
+                    role,
+                    instance,
+                    child,
+                    spawned: now,
+                    last_beat: None,
+                    state: ProcessState::Starting as u32,
+                    alive: true,
+                });
+            } else if role == Role::Sampler && !self.live_samplers().is_empty() {
                 eprintln!("\nsmtgps: {msg}; its rollouts go to the other samplers");
             } else {
                 return Err(ProcessError::Protocol(format!("{msg}; the run stops")));
@@ -579,6 +613,14 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         rejected: 0,
         current_task: None,
         tty: std::io::stderr().is_terminal(),
+        spawn: Spawn {
+            bin_dir: bin_dir.clone(),
+            config: config_path.clone(),
+            run: run_name.clone(),
+            epoch,
+            out: abs_dir.clone(),
+        },
+        restarts: Vec::new(),
         env,
         epoch,
         config,
@@ -590,14 +632,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     for (bin, role) in WORKERS {
         let count = if role == Role::Sampler { n_samplers } else { 1 };
         for i in 0..count as u32 {
-            let how = Spawn {
-                bin_dir: &bin_dir,
-                config: &config_path,
-                run: &run_name,
-                epoch,
-                out: &abs_dir,
-            };
-            let child = spawn(&how, bin, i)?;
+            let child = spawn(&sup.spawn, bin, i)?;
             let name = if role == Role::Sampler {
                 format!("{bin} {i} (pid {})", child.id())
             } else {

@@ -76,6 +76,8 @@ pub struct Timings {
     pub rerequests: usize,
     /// Stage go-aheads sent again.
     pub resends: usize,
+    /// Samplers restarted after they died.
+    pub restarts: usize,
     /// Messages rejected by the supervisor's subscribers.
     pub rejected: u64,
     /// Compute time each worker reported (`compute-<role>-<instance>.txt`), by role name.
@@ -214,8 +216,8 @@ pub fn timings_md(t: &Timings, samplers: usize) -> String {
     }
     let _ = writeln!(
         s,
-        "\nRollouts re-requested: {}; stage go-aheads re-sent: {}; messages rejected: {}.",
-        t.rerequests, t.resends, t.rejected
+        "\nRollouts re-requested: {}; stage go-aheads re-sent: {}; samplers restarted: {}; messages rejected: {}.",
+        t.rerequests, t.resends, t.restarts, t.rejected
     );
     if !t.compute.is_empty() {
         s.push_str("\nCompute time reported by each worker:\n\n| worker | ms |\n|---|---|\n");
