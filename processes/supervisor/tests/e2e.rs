@@ -23,6 +23,13 @@ fn workers_present() -> bool {
     let dir = smtgps().parent().map(Path::to_path_buf).unwrap_or_default();
     let missing: Vec<_> = WORKERS.iter().filter(|w| !dir.join(w).is_file()).collect();
     if !missing.is_empty() {
+        // In CI a skip would be a test that cannot fail: there the README's test command builds
+        // the workers first, so their absence is an error.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "worker binaries {missing:?} are not in {}: the test command must run `cargo build --release --workspace` first",
+            dir.display()
+        );
         eprintln!(
             "NOTICE: skipping: worker binaries {missing:?} are not in {}; run `cargo build --release --workspace` first",
             dir.display()
