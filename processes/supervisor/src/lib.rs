@@ -209,6 +209,12 @@ struct Supervisor {
     spawn: Spawn,
     /// Restarts so far, per sampler instance.
     restarts: Vec<(u32, usize)>,
+    /// Held so that the channel's services exist for the whole run.
+    #[allow(dead_code)]
+    linearisation: SliceSubscriber,
+    /// The supervisor's node (its ports above keep it alive too).
+    #[allow(dead_code)]
+    node: WireNode,
 }
 
 impl Supervisor {
@@ -567,8 +573,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     std::fs::copy(&config_path, dir.join("config.toml"))
         .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
 
-    let env = make_env(&config)?;
-    let shape: Shape = shape_of(env.as_ref());
+    let shape: Shape = shape_of(make_env(&config)?.as_ref());
     let layout = policy_layout(&config, shape)?;
     let report = cleanup_dead_nodes()?;
     if report.cleaned > 0 {
@@ -591,42 +596,62 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         }
     }
     let epoch = new_run_epoch();
-    let node = WireNode::new(&run_name, Role::Supervisor)?;
-    let ex = Expect::shape(shape).with_run_epoch(epoch);
-    let mut sup = Supervisor {
-        tasks: node.publisher::<TaskAssignment>(epoch)?,
-        requests: node.publisher::<RolloutRequest>(epoch)?,
-        control: node.publisher::<Control>(epoch)?,
-        trajectories: node.slice_subscriber(Channel::Trajectory, ex)?,
-        heartbeats: node.subscriber::<Heartbeat>(Some(epoch))?,
-        controllers: node.slice_subscriber(Channel::Controller, ex)?,
-        dynamics: node.slice_subscriber(Channel::Dynamics, ex)?,
-        policies: node
-            .slice_subscriber(Channel::Policy, ex.with_vector_len(policy_len(&layout)))?,
-        fishers: node.slice_subscriber(Channel::Fisher, ex)?,
-        workers: Workers(Vec::new()),
-        batch: None,
-        latest_controller: None,
-        latest_dynamics: None,
-        latest_policy: None,
-        timings: Timings::default(),
-        rejected: 0,
-        current_task: None,
-        tty: std::io::stderr().is_terminal(),
-        spawn: Spawn {
-            bin_dir: bin_dir.clone(),
-            config: config_path.clone(),
-            run: run_name.clone(),
-            epoch,
-            out: abs_dir.clone(),
-        },
-        restarts: Vec::new(),
-        env,
-        epoch,
-        config,
+    // iceoryx2 reports a service that another process is creating or tearing down at this very
+    // moment (e.g. the last run of this name exiting) as `HangsInCreation`: try again, briefly.
+    let mut attempts = 0;
+    let mut sup = loop {
+        let built = (|| -> Result<Supervisor, ProcessError> {
+            let node = WireNode::new(&run_name, Role::Supervisor)?;
+            let ex = Expect::shape(shape).with_run_epoch(epoch);
+            // Every channel's services exist before any worker starts.
+            let linearisation = node.slice_subscriber(Channel::PolicyLinearisation, ex)?;
+            let sup = Supervisor {
+                tasks: node.publisher::<TaskAssignment>(epoch)?,
+                requests: node.publisher::<RolloutRequest>(epoch)?,
+                control: node.publisher::<Control>(epoch)?,
+                trajectories: node.slice_subscriber(Channel::Trajectory, ex)?,
+                heartbeats: node.subscriber::<Heartbeat>(Some(epoch))?,
+                controllers: node.slice_subscriber(Channel::Controller, ex)?,
+                dynamics: node.slice_subscriber(Channel::Dynamics, ex)?,
+                policies: node
+                    .slice_subscriber(Channel::Policy, ex.with_vector_len(policy_len(&layout)))?,
+                fishers: node.slice_subscriber(Channel::Fisher, ex)?,
+                workers: Workers(Vec::new()),
+                batch: None,
+                latest_controller: None,
+                latest_dynamics: None,
+                latest_policy: None,
+                timings: Timings::default(),
+                rejected: 0,
+                current_task: None,
+                tty: std::io::stderr().is_terminal(),
+                spawn: Spawn {
+                    bin_dir: bin_dir.clone(),
+                    config: config_path.clone(),
+                    run: run_name.clone(),
+                    epoch,
+                    out: abs_dir.clone(),
+                },
+                restarts: Vec::new(),
+                env: make_env(&config)?,
+                epoch,
+                config: config.clone(),
+                linearisation,
+                node,
+            };
+            Ok(sup)
+        })();
+        match built {
+            Ok(s) => break s,
+            Err(ProcessError::Wire(WireError::Iceoryx { detail, .. }))
+                if detail.contains("HangsInCreation") && attempts < 20 =>
+            {
+                attempts += 1;
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => return Err(e),
+        }
     };
-    // Every other channel's services exist before any worker starts.
-    let _linearisation = node.slice_subscriber(Channel::PolicyLinearisation, ex)?;
 
     let spawned = Instant::now();
     for (bin, role) in WORKERS {

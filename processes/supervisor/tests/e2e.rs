@@ -90,10 +90,15 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
     let pid = std::process::id();
     let start = Instant::now();
     let mut results = Vec::new();
-    for samplers in ["1", "3"] {
-        let run_name = format!("e2e-{pid}-s{samplers}");
+    // One sampler; three; three of which one drops every 4th rollout (re-requested after the
+    // request timeout) and another dies after 6 rollouts (restarted; meanwhile its share goes
+    // to the others).
+    let faulty = "2:drop:4;1:exit:6";
+    for (samplers, fault) in [("1", None), ("3", None), ("3", Some(faulty))] {
+        let tag = if fault.is_some() { "f" } else { "" };
+        let run_name = format!("e2e-{pid}-s{samplers}{tag}");
         let out = dir.join(&run_name);
-        let o = run(
+        let o = run_with(
             &config,
             &[
                 "--run",
@@ -104,6 +109,7 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
                 out.to_str().unwrap(),
             ],
             &dir,
+            fault,
         );
         let stderr = String::from_utf8_lossy(&o.stderr);
         assert!(o.status.success(), "smtgps run failed:\n{stderr}");
@@ -152,13 +158,23 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             stderr.contains("iteration 0"),
             "no progress line:\n{stderr}"
         );
+        if fault.is_some() {
+            assert!(stderr.contains("restarted as smtgps-sampler 1"), "{stderr}");
+            assert!(!timings.contains("samplers restarted: 0;"), "{timings}");
+            assert!(!timings.contains("Rollouts re-requested: 0;"), "{timings}");
+        }
         results.push((csv, md));
     }
     assert_eq!(
         results[0], results[1],
         "one and three samplers must give identical results"
     );
-    eprintln!("two short runs in {:.1} s", start.elapsed().as_secs_f64());
+    assert_eq!(
+        results[0], results[2],
+        "lost rollouts and a dead sampler must not change the results"
+    );
+    eprintln!("three short runs in {:.1} s", start.elapsed().as_secs_f64());
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -186,6 +202,7 @@ fn a_bad_config_is_a_clear_error() {
     let o = run(&dir.join("nope.toml"), &[], &dir);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("nope.toml"));
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -207,6 +224,7 @@ fn missing_worker_binaries_are_named_with_the_command_that_builds_them() {
         stderr.contains("cargo build --release --workspace"),
         "{stderr}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -237,6 +255,7 @@ fn a_killed_run_leaves_nothing_that_stops_the_next_one() {
     let csv =
         std::fs::read_to_string(dir.join("runs").join(&run_name).join("results.csv")).unwrap();
     assert_eq!(csv.lines().count(), 6, "{csv}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -283,4 +302,5 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
     // Nothing of the run is left: the same run name starts again at once.
     let o = run(&config, &["--run", &run_name], &dir);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
 }
