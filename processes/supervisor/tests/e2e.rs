@@ -173,6 +173,41 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
         results[0], results[2],
         "lost rollouts and a dead sampler must not change the results"
     );
+    // The processes reproduce the single-process loop exactly: same iterations, same costs.
+    let cfg = smtgps_shared::config::Config::load(&config).unwrap();
+    let mut env = smtgps_shared::experiment::make_env(&cfg).unwrap();
+    for (task, &index) in cfg.run().task_order.iter().enumerate() {
+        let cond = cfg.conditions()[index].clone();
+        let cost = smtgps_shared::experiment::make_cost(&cfg, &cond);
+        let init =
+            smtgps_shared::experiment::initial_controller(&cfg, env.as_mut(), &cond).unwrap();
+        let r = smtgps_shared::ilqr::solve_condition(
+            env.as_mut(),
+            &cond,
+            cost.as_ref(),
+            init,
+            cfg.ilqr(),
+            cfg.dynamics(),
+            cfg.run().seed,
+            task as u64,
+            |_| {},
+        )
+        .unwrap();
+        let last = r.iterations.last().unwrap();
+        let row = format!(
+            "{task},{task},{index},local,{},{}/{},{:.6},{:.6},yes",
+            r.iterations.len(),
+            last.successes,
+            cfg.ilqr().samples,
+            last.mean_cost,
+            last.mean_goal_error
+        );
+        assert!(
+            results[0].0.contains(&row),
+            "{row} not in\n{}",
+            results[0].0
+        );
+    }
     eprintln!("three short runs in {:.1} s", start.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
 }
