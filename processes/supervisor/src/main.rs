@@ -3,6 +3,8 @@
 //! - `smtgps run <config> [--run NAME] [--samplers N] [--out DIR]`: the main job, SMT-GPS
 //!   (Algorithm 2) through the worker processes (see the `smtgps_supervisor` library docs);
 //!   writes `runs/<run name>/` (config.toml, results.md, results.csv, timings.md).
+//! - `smtgps bench <config> [--repeat n] [--samplers N]`: the pipeline's wall time, stage times
+//!   and the share of wall time outside stage compute.
 //! - `smtgps ilqr <config> [--condition i]`: the trajectory-centric loop alone, in-process.
 
 use std::path::PathBuf;
@@ -41,6 +43,18 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Benchmark the pipeline: run the main job `--repeat` times (scratch run directories) and
+    /// print the wall time, the stage times and the share outside stage compute.
+    Bench {
+        /// The experiment's config file.
+        config: PathBuf,
+        /// Runs.
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Sampler processes (default: pipeline.samplers of the config).
+        #[arg(long)]
+        samplers: Option<usize>,
+    },
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
     Ilqr {
         /// The experiment's config file.
@@ -66,6 +80,11 @@ fn main() -> ExitCode {
             out,
             bin_dir: None,
         }),
+        Command::Bench {
+            config,
+            repeat,
+            samplers,
+        } => bench_main(config, repeat, samplers),
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
             Ok(true) => Ok(()),
             Ok(false) => Err(anyhow::anyhow!("some conditions were not solved")),
@@ -95,6 +114,59 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
         s.timings.total.as_secs_f64(),
         s.rows.len(),
         s.dir.display()
+    );
+    Ok(())
+}
+
+fn bench_main(config: PathBuf, repeat: usize, samplers: Option<usize>) -> anyhow::Result<()> {
+    smtgps_process::install_ctrlc()?;
+    let scratch = std::env::temp_dir().join(format!("smtgps-bench-{}", std::process::id()));
+    let mut walls = Vec::new();
+    let mut last = None;
+    for i in 0..repeat.max(1) {
+        let s = smtgps_supervisor::run(&smtgps_supervisor::RunOptions {
+            config: config.clone(),
+            run: Some(format!("bench-{}-{i}", std::process::id())),
+            samplers,
+            out: Some(scratch.join(i.to_string())),
+            bin_dir: None,
+        })?;
+        walls.push(s.timings.total.as_secs_f64());
+        last = Some(s);
+    }
+    let _ = std::fs::remove_dir_all(&scratch);
+    walls.sort_by(f64::total_cmp);
+    let Some(s) = last else { return Ok(()) };
+    let t = &s.timings;
+    let n = samplers.unwrap_or_else(|| {
+        smtgps_shared::config::Config::load(&config)
+            .map(|c| c.pipeline().samplers)
+            .unwrap_or(1)
+    });
+    let critical = t.critical_compute(n).as_secs_f64();
+    let total = t.total.as_secs_f64();
+    println!(
+        "pipeline on {}: {} tasks, {} run(s): wall time min {:.2} s, median {:.2} s",
+        config.display(),
+        s.rows.len(),
+        walls.len(),
+        walls[0],
+        walls[walls.len() / 2]
+    );
+    println!(
+        "last run: startup {:.0} ms, sampling {:.0} ms, fitting {:.0} ms, LQR {:.0} ms, collect {:.0} ms, training {:.0} ms, evaluation {:.0} ms",
+        t.startup.as_secs_f64() * 1e3,
+        t.sampling.as_secs_f64() * 1e3,
+        t.fitting.as_secs_f64() * 1e3,
+        t.lqr.as_secs_f64() * 1e3,
+        t.collect.as_secs_f64() * 1e3,
+        t.training.as_secs_f64() * 1e3,
+        t.evaluation.as_secs_f64() * 1e3
+    );
+    println!(
+        "outside stage compute: {:.1} % of the wall time ({:.1} % without the process start-up)",
+        100.0 * (total - critical).max(0.0) / total,
+        100.0 * (total - t.startup.as_secs_f64() - critical).max(0.0) / total
     );
     Ok(())
 }
