@@ -51,19 +51,45 @@ impl LinearGaussianController {
 
     /// u = K_t x + k_t + chol(C_t)ᵀ ξ, written into `u` (dU); the mean action where `xi` is None.
     pub fn action(&self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
-        let (dx, du) = (self.shape.dx, self.shape.du);
-        let gain = &self.gain[t * du * dx..(t + 1) * du * dx];
-        let bias = &self.bias[t * du..(t + 1) * du];
+        affine_gaussian_action(
+            self.shape,
+            &self.gain,
+            &self.bias,
+            &self.chol_covar,
+            t,
+            x,
+            xi,
+            u,
+        );
+    }
+}
+
+/// u = K_t x + k_t + chol_tᵀ ξ over flat controller arrays (`gain` (T, dU, dX), `bias` (T, dU),
+/// upper `chol` (T, dU, dU)), so an owned controller and one read in place from a shared-memory
+/// message compute the same action bit for bit.
+#[allow(clippy::too_many_arguments)]
+pub fn affine_gaussian_action(
+    shape: Shape,
+    gain: &[f64],
+    bias: &[f64],
+    chol: &[f64],
+    t: usize,
+    x: &[f64],
+    xi: Option<&[f64]>,
+    u: &mut [f64],
+) {
+    let (dx, du) = (shape.dx, shape.du);
+    let gain = &gain[t * du * dx..(t + 1) * du * dx];
+    let bias = &bias[t * du..(t + 1) * du];
+    for i in 0..du {
+        let row = &gain[i * dx..(i + 1) * dx];
+        u[i] = bias[i] + row.iter().zip(x).map(|(g, xj)| g * xj).sum::<f64>();
+    }
+    if let Some(xi) = xi {
+        // (cholᵀ ξ)_i = Σ_j chol[j][i] ξ_j, chol upper triangular (j ≤ i).
+        let chol = &chol[t * du * du..(t + 1) * du * du];
         for i in 0..du {
-            let row = &gain[i * dx..(i + 1) * dx];
-            u[i] = bias[i] + row.iter().zip(x).map(|(g, xj)| g * xj).sum::<f64>();
-        }
-        if let Some(xi) = xi {
-            // (cholᵀ ξ)_i = Σ_j chol[j][i] ξ_j, chol upper triangular (j ≤ i).
-            let chol = &self.chol_covar[t * du * du..(t + 1) * du * du];
-            for i in 0..du {
-                u[i] += (0..=i).map(|j| chol[j * du + i] * xi[j]).sum::<f64>();
-            }
+            u[i] += (0..=i).map(|j| chol[j * du + i] * xi[j]).sum::<f64>();
         }
     }
 }

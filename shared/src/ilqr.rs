@@ -238,11 +238,16 @@ pub fn sample_rollout(
     ids: RolloutId,
     noise: &mut Vec<f64>,
 ) -> Result<Trajectory, RolloutError> {
-    let s = controller.shape;
-    noise.resize(s.t * s.du, 0.0);
-    let mut rng = Rng::for_rollout(ids.run_seed, ids.task, ids.iteration, ids.sample);
-    smoothed_noise(&mut rng, s.t, s.du, noise_smoothing, noise);
+    rollout_noise(controller.shape, noise_smoothing, ids, noise);
     rollout(env, condition, controller, Some(noise), cost)
+}
+
+/// The exploration noise of rollout `ids`: smoothed standard-normal rows (T × dU) drawn from the
+/// rollout's own seeded stream, written into `noise` (resized to T·dU).
+pub fn rollout_noise(shape: Shape, noise_smoothing: f64, ids: RolloutId, noise: &mut Vec<f64>) {
+    noise.resize(shape.t * shape.du, 0.0);
+    let mut rng = Rng::for_rollout(ids.run_seed, ids.task, ids.iteration, ids.sample);
+    smoothed_noise(&mut rng, shape.t, shape.du, noise_smoothing, noise);
 }
 
 /// The identity of one rollout, which also seeds it.

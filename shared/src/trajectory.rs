@@ -139,6 +139,51 @@ pub fn rollout_actor(
 ) -> Result<Trajectory, RolloutError> {
     let d = env.dims();
     let shape = Shape::new(d.horizon, d.dx, d.du);
+    let mut traj = Trajectory {
+        shape,
+        xs: vec![0.0; shape.t * shape.dx],
+        us: vec![0.0; shape.t * shape.du],
+        costs: vec![0.0; shape.t],
+    };
+    rollout_into(
+        env,
+        condition,
+        actor,
+        noise,
+        cost,
+        TrajectoryBuffers {
+            xs: &mut traj.xs,
+            us: &mut traj.us,
+            costs: &mut traj.costs,
+        },
+    )?;
+    Ok(traj)
+}
+
+/// Where a rollout writes: states (T × dX), commanded actions (T × dU) and per-step costs (T),
+/// for example the slices of a loaned shared-memory sample.
+#[derive(Debug)]
+pub struct TrajectoryBuffers<'a> {
+    /// States, (T, dX).
+    pub xs: &'a mut [f64],
+    /// Commanded actions, (T, dU).
+    pub us: &'a mut [f64],
+    /// Per-step costs, (T).
+    pub costs: &'a mut [f64],
+}
+
+/// Runs any [`Actor`] in `env` from `condition`, writing the trajectory into `out` in place
+/// (each step straight into the caller's buffers: no owned trajectory, no copy).
+pub fn rollout_into(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    actor: &mut dyn Actor,
+    noise: Option<&[f64]>,
+    cost: &dyn Cost,
+    out: TrajectoryBuffers<'_>,
+) -> Result<(), RolloutError> {
+    let d = env.dims();
+    let shape = Shape::new(d.horizon, d.dx, d.du);
     let expected = (shape.t, shape.dx, shape.du);
     let (at, adx, adu) = actor.dims();
     if at.is_some_and(|t| t != shape.t) || (adx, adu) != (shape.dx, shape.du) {
@@ -165,27 +210,32 @@ pub fn rollout_actor(
         });
     }
     let (t_len, dx, du) = (shape.t, shape.dx, shape.du);
-    let mut traj = Trajectory {
-        shape,
-        xs: vec![0.0; t_len * dx],
-        us: vec![0.0; t_len * du],
-        costs: vec![0.0; t_len],
-    };
+    if out.xs.len() != t_len * dx || out.us.len() != t_len * du || out.costs.len() != t_len {
+        return Err(RolloutError::Shape {
+            what: "trajectory buffers",
+            got: (
+                out.costs.len(),
+                out.xs.len() / t_len.max(1),
+                out.us.len() / t_len.max(1),
+            ),
+            expected,
+        });
+    }
     env.reset(condition)
         .map_err(|source| RolloutError::Sim { t: 0, source })?;
     for t in 0..t_len {
         let (x, u) = (
-            &mut traj.xs[t * dx..(t + 1) * dx],
-            &mut traj.us[t * du..(t + 1) * du],
+            &mut out.xs[t * dx..(t + 1) * dx],
+            &mut out.us[t * du..(t + 1) * du],
         );
         env.observe(x)
             .map_err(|source| RolloutError::Sim { t, source })?;
         actor.act(t, x, noise.map(|n| &n[t * du..(t + 1) * du]), u);
-        traj.costs[t] = cost.value(x, u, t + 1 == t_len);
+        out.costs[t] = cost.value(x, u, t + 1 == t_len);
         if t + 1 < t_len {
             env.step(u)
                 .map_err(|source| RolloutError::Sim { t, source })?;
         }
     }
-    Ok(traj)
+    Ok(())
 }

@@ -4,11 +4,11 @@
 //! [`rollout_in_place`] does exactly what `trajectory::rollout_actor` does, step by step, so a
 //! trajectory sampled here is bit-identical to the single-process loop's.
 
+use smtgps_shared::controller::affine_gaussian_action;
 use smtgps_shared::cost::Cost;
-use smtgps_shared::noise::smoothed_noise;
-use smtgps_shared::rng::Rng;
+use smtgps_shared::ilqr::RolloutId;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::{Actor, RolloutError};
+use smtgps_shared::trajectory::{Actor, RolloutError, TrajectoryBuffers, rollout_into};
 use smtgps_shared::wire::{ControllerSlices, TrajectorySlicesMut};
 use smtgps_sim::env::Environment;
 
@@ -24,19 +24,8 @@ impl Actor for SliceController<'_> {
 
     /// u = K_t x + k_t + cholᵀ ξ, the arithmetic of `LinearGaussianController::action`.
     fn act(&mut self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
-        let (dx, du) = (self.0.shape.dx, self.0.shape.du);
-        let gain = &self.0.gain[t * du * dx..(t + 1) * du * dx];
-        let bias = &self.0.bias[t * du..(t + 1) * du];
-        for i in 0..du {
-            let row = &gain[i * dx..(i + 1) * dx];
-            u[i] = bias[i] + row.iter().zip(x).map(|(g, xj)| g * xj).sum::<f64>();
-        }
-        if let Some(xi) = xi {
-            let chol = &self.0.chol_covar[t * du * du..(t + 1) * du * du];
-            for i in 0..du {
-                u[i] += (0..=i).map(|j| chol[j * du + i] * xi[j]).sum::<f64>();
-            }
-        }
+        let c = &self.0;
+        affine_gaussian_action(c.shape, c.gain, c.bias, c.chol_covar, t, x, xi, u);
     }
 }
 
@@ -51,13 +40,17 @@ pub fn rollout_noise(
     sample: u64,
     noise: &mut Vec<f64>,
 ) {
-    noise.resize(shape.t * shape.du, 0.0);
-    let mut rng = Rng::for_rollout(run_seed, task, iteration, sample);
-    smoothed_noise(&mut rng, shape.t, shape.du, smoothing, noise);
+    let id = RolloutId {
+        run_seed,
+        task,
+        iteration,
+        sample,
+    };
+    smtgps_shared::ilqr::rollout_noise(shape, smoothing, id, noise);
 }
 
 /// Runs `actor` in `env` from `condition` with noise rows `noise` (T × dU) or its mean, writing
-/// states, commanded actions and costs into `out` in place.
+/// states, commanded actions and costs into `out` in place (`trajectory::rollout_into`).
 pub fn rollout_in_place(
     env: &mut dyn Environment,
     condition: &[f64],
@@ -68,56 +61,19 @@ pub fn rollout_in_place(
 ) -> Result<(), RolloutError> {
     let d = env.dims();
     let shape = Shape::new(d.horizon, d.dx, d.du);
-    let expected = (shape.t, shape.dx, shape.du);
-    let (at, adx, adu) = actor.dims();
-    if at.is_some_and(|t| t != shape.t) || (adx, adu) != (shape.dx, shape.du) {
-        return Err(RolloutError::Shape {
-            what: "controller",
-            got: (at.unwrap_or(shape.t), adx, adu),
-            expected,
-        });
-    }
     if out.shape != shape {
         return Err(RolloutError::Shape {
             what: "trajectory sample",
             got: (out.shape.t, out.shape.dx, out.shape.du),
-            expected,
+            expected: (shape.t, shape.dx, shape.du),
         });
     }
-    let (cdx, cdu) = cost.dims();
-    if (cdx, cdu) != (shape.dx, shape.du) {
-        return Err(RolloutError::Shape {
-            what: "cost",
-            got: (shape.t, cdx, cdu),
-            expected,
-        });
-    }
-    if let Some(n) = noise
-        && n.len() != shape.t * shape.du
-    {
-        return Err(RolloutError::NoiseLength {
-            expected: shape.t * shape.du,
-            got: n.len(),
-        });
-    }
-    let (t_len, dx, du) = (shape.t, shape.dx, shape.du);
-    env.reset(condition)
-        .map_err(|source| RolloutError::Sim { t: 0, source })?;
-    for t in 0..t_len {
-        let (x, u) = (
-            &mut out.xs[t * dx..(t + 1) * dx],
-            &mut out.us[t * du..(t + 1) * du],
-        );
-        env.observe(x)
-            .map_err(|source| RolloutError::Sim { t, source })?;
-        actor.act(t, x, noise.map(|n| &n[t * du..(t + 1) * du]), u);
-        out.costs[t] = cost.value(x, u, t + 1 == t_len);
-        if t + 1 < t_len {
-            env.step(u)
-                .map_err(|source| RolloutError::Sim { t, source })?;
-        }
-    }
-    Ok(())
+    let buffers = TrajectoryBuffers {
+        xs: out.xs,
+        us: out.us,
+        costs: out.costs,
+    };
+    rollout_into(env, condition, actor, noise, cost, buffers)
 }
 
 #[cfg(test)]
