@@ -309,7 +309,7 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
     )
     .unwrap();
     let run_name = format!("e2e-{}-ctrlc", std::process::id());
-    let child = Command::new(smtgps())
+    let mut child = Command::new(smtgps())
         .arg("run")
         .arg(&long)
         .args(["--run", &run_name])
@@ -318,15 +318,46 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(300));
+    // Interrupt once training has started (not during start-up, while services are created).
+    let stderr_pipe = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut all = String::new();
+        for line in std::io::BufReader::new(stderr_pipe)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send(line.clone());
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(line) if line.contains("training the global policy") => break,
+            Ok(_) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        assert!(Instant::now() < deadline, "training never started");
+    }
+    std::thread::sleep(Duration::from_millis(100));
     let k = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status()
         .unwrap();
     assert!(k.success());
     let start = Instant::now();
-    let o = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&o.stderr);
+    let status = child.wait().unwrap();
+    let stderr = reader.join().unwrap();
+    let o = std::process::Output {
+        status,
+        stdout: Vec::new(),
+        stderr: stderr.clone().into_bytes(),
+    };
     assert!(start.elapsed() < Duration::from_secs(10), "{stderr}");
     assert!(!o.status.success(), "{stderr}");
     assert!(stderr.contains("interrupted"), "{stderr}");
