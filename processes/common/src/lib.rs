@@ -5,6 +5,7 @@
 //! place into a loaned trajectory ([`rollout`]).
 
 pub mod batch;
+pub mod cli_check;
 pub mod error;
 pub mod policy_wire;
 pub mod rollout;

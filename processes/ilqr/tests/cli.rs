@@ -2,32 +2,14 @@
 //! the `smtgps-ilqr` executable next to `smtgps`, where the supervisor's end-to-end tests
 //! look for it.)
 
-use std::process::Command;
+use smtgps_process::cli_check;
 
 #[test]
 fn a_missing_config_is_a_clear_error() {
-    let o = Command::new(env!("CARGO_BIN_EXE_smtgps-ilqr"))
-        .args([
-            "--config",
-            "/nonexistent/smtgps.toml",
-            "--run",
-            "cli-test",
-            "--epoch",
-            "1",
-        ])
-        .output()
-        .unwrap();
-    assert!(!o.status.success());
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(stderr.contains("/nonexistent/smtgps.toml"), "{stderr}");
+    cli_check::assert_missing_config_is_named(env!("CARGO_BIN_EXE_smtgps-ilqr"));
 }
 
 #[test]
 fn missing_arguments_are_named() {
-    let o = Command::new(env!("CARGO_BIN_EXE_smtgps-ilqr"))
-        .output()
-        .unwrap();
-    assert!(!o.status.success());
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(stderr.contains("--config"), "{stderr}");
+    cli_check::assert_missing_arguments_are_named(env!("CARGO_BIN_EXE_smtgps-ilqr"));
 }
