@@ -295,18 +295,19 @@ impl PipelineConfig {
 /// The peg cost of eq. 19 (its weights are defined with the cost; re-exported here).
 pub use crate::cost::PegCostParams;
 
-/// A pendulum experiment (`environment = "pendulum"`).
+/// One experiment file: the sections every experiment has, around its environment's `[env]`
+/// (parameters `E`) and `[cost]` (weights `C`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct PendulumConfig {
-    /// Always "pendulum".
+pub struct Experiment<E, C> {
+    /// The environment's name, "pendulum" or "peg".
     pub environment: String,
     /// `[run]`.
     pub run: RunConfig,
     /// `[env]`.
-    pub env: PendulumParams,
+    pub env: E,
     /// `[cost]`.
-    pub cost: PendulumCostParams,
+    pub cost: C,
     /// `[controller]`.
     pub controller: ControllerConfig,
     /// `[ilqr]`.
@@ -319,28 +320,39 @@ pub struct PendulumConfig {
     pub pipeline: PipelineConfig,
 }
 
+impl<E, C> Experiment<E, C> {
+    /// Validates the sections every experiment has, for dU actions and `conditions` task
+    /// conditions; the error names the file and the key.
+    fn validate_common(
+        &self,
+        file: &Path,
+        du: usize,
+        conditions: usize,
+    ) -> Result<(), ConfigError> {
+        let inv = |section: &'static str| move |e| ConfigError::invalid(file, section, e);
+        self.controller.validate(du).map_err(inv("controller"))?;
+        self.ilqr.validate().map_err(inv("ilqr"))?;
+        self.dynamics.validate().map_err(inv("dynamics"))?;
+        self.policy.validate().map_err(inv("policy"))?;
+        self.pipeline.validate().map_err(inv("pipeline"))?;
+        self.run.validate(conditions).map_err(inv("run"))
+    }
+}
+
+/// A pendulum experiment (`environment = "pendulum"`).
+pub type PendulumConfig = Experiment<PendulumParams, PendulumCostParams>;
+
 /// A peg-insertion experiment (`environment = "peg"`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PegConfig {
-    /// Always "peg".
-    pub environment: String,
-    /// `[run]`.
-    pub run: RunConfig,
-    /// `[env]`.
-    pub env: PegParams,
-    /// `[cost]`.
-    pub cost: PegCostParams,
-    /// `[controller]`.
-    pub controller: ControllerConfig,
-    /// `[ilqr]`.
-    pub ilqr: IlqrConfig,
-    /// `[dynamics]`.
-    pub dynamics: DynamicsConfig,
-    /// `[policy]`.
-    pub policy: PolicySection,
-    /// `[pipeline]`.
-    pub pipeline: PipelineConfig,
+pub type PegConfig = Experiment<PegParams, PegCostParams>;
+
+/// A section every experiment variant has, by field name.
+macro_rules! common_section {
+    ($config:expr, $field:ident) => {
+        match $config {
+            Config::Pendulum(c) => &c.$field,
+            Config::Peg(c) => &c.$field,
+        }
+    };
 }
 
 /// A loaded, validated experiment configuration.
@@ -396,74 +408,44 @@ impl Config {
             Config::Pendulum(c) => {
                 c.env.validate().map_err(inv("env"))?;
                 c.cost.validate().map_err(inv("cost"))?;
-                c.controller.validate(1).map_err(inv("controller"))?;
-                c.ilqr.validate().map_err(inv("ilqr"))?;
-                c.dynamics.validate().map_err(inv("dynamics"))?;
-                c.policy.validate().map_err(inv("policy"))?;
-                c.pipeline.validate().map_err(inv("pipeline"))?;
-                c.run.validate(c.env.conditions.len()).map_err(inv("run"))
+                c.validate_common(file, 1, c.env.conditions.len())
             }
             Config::Peg(c) => {
                 c.env.validate().map_err(inv("env"))?;
                 c.cost.validate().map_err(inv("cost"))?;
-                c.controller
-                    .validate(smtgps_sim::peg::NUM_JOINTS)
-                    .map_err(inv("controller"))?;
-                c.ilqr.validate().map_err(inv("ilqr"))?;
-                c.dynamics.validate().map_err(inv("dynamics"))?;
-                c.policy.validate().map_err(inv("policy"))?;
-                c.pipeline.validate().map_err(inv("pipeline"))?;
-                c.run.validate(c.env.conditions.len()).map_err(inv("run"))
+                c.validate_common(file, smtgps_sim::peg::NUM_JOINTS, c.env.conditions.len())
             }
         }
     }
 
     /// `[run]`.
     pub fn run(&self) -> &RunConfig {
-        match self {
-            Config::Pendulum(c) => &c.run,
-            Config::Peg(c) => &c.run,
-        }
+        common_section!(self, run)
     }
 
     /// `[controller]`.
     pub fn controller(&self) -> &ControllerConfig {
-        match self {
-            Config::Pendulum(c) => &c.controller,
-            Config::Peg(c) => &c.controller,
-        }
+        common_section!(self, controller)
     }
 
     /// `[ilqr]`.
     pub fn ilqr(&self) -> &IlqrConfig {
-        match self {
-            Config::Pendulum(c) => &c.ilqr,
-            Config::Peg(c) => &c.ilqr,
-        }
+        common_section!(self, ilqr)
     }
 
     /// `[dynamics]`.
     pub fn dynamics(&self) -> &DynamicsConfig {
-        match self {
-            Config::Pendulum(c) => &c.dynamics,
-            Config::Peg(c) => &c.dynamics,
-        }
+        common_section!(self, dynamics)
     }
 
     /// `[policy]`.
     pub fn policy(&self) -> &PolicySection {
-        match self {
-            Config::Pendulum(c) => &c.policy,
-            Config::Peg(c) => &c.policy,
-        }
+        common_section!(self, policy)
     }
 
     /// `[pipeline]`.
     pub fn pipeline(&self) -> &PipelineConfig {
-        match self {
-            Config::Pendulum(c) => &c.pipeline,
-            Config::Peg(c) => &c.pipeline,
-        }
+        common_section!(self, pipeline)
     }
 
     /// The actuator limits per action dimension (±max_torque, ±torque_limit): the policy's
