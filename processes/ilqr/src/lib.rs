@@ -19,7 +19,7 @@ use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::cost::expansion::CostExpansion;
 use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
-use smtgps_shared::lqr::{DynamicsRef, LqrOptions, update};
+use smtgps_shared::lqr::{LqrOptions, update};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::wire::{
     Channel, Control, ControlCommand, DynamicsSlices, Expect, FLAG_EVALUATION, Header,
@@ -162,17 +162,9 @@ impl Optimiser {
             self.shape,
             (0..batch.len()).map(|i| batch.sample(i)),
         );
-        let dref = DynamicsRef {
-            shape: dynamics.shape,
-            fm: dynamics.fm,
-            fv: dynamics.fv,
-            dynsig: dynamics.dynsig,
-            x0mu: dynamics.x0mu,
-            x0sigma: dynamics.x0sigma,
-        };
         let epsilon = self.config.ilqr().kl_step * self.shape.t as f64;
         match update(
-            dref,
+            *dynamics,
             &expansion,
             controller,
             self.eta,

@@ -16,7 +16,7 @@ use crate::shape::Shape;
 ///
 /// `fm` (T, dX, n), `fv` (T, dX), `dynsig` (T, dX, dX), `x0mu` (dX), `x0sigma` (dX, dX);
 /// index T-1 of `fm`, `fv`, `dynsig` is not used.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DynamicsRef<'a> {
     /// T, dX, dU.
     pub shape: Shape,
@@ -99,7 +99,7 @@ impl CostRef<'_> {
 /// and C_t⁻¹.
 ///
 /// `gain` (T, dU, dX), `bias` (T, dU), `covar`, `chol_covar`, `inv_covar` (T, dU, dU).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ControllerRef<'a> {
     /// T, dX, dU.
     pub shape: Shape,

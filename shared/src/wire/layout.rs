@@ -276,22 +276,9 @@ fn controller_parts_len(shape: Shape) -> [usize; 5] {
     [t * du * dx, t * du, t * du * du, t * du * du, t * du * du]
 }
 
-/// A controller payload (or a policy linearisation), read in place.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ControllerSlices<'a> {
-    /// T, dX, dU.
-    pub shape: Shape,
-    /// K_t, (T, dU, dX).
-    pub gain: &'a [f64],
-    /// k_t, (T, dU).
-    pub bias: &'a [f64],
-    /// C_t, (T, dU, dU).
-    pub covar: &'a [f64],
-    /// Upper Cholesky factor of C_t, (T, dU, dU).
-    pub chol_covar: &'a [f64],
-    /// C_t⁻¹, (T, dU, dU).
-    pub inv_covar: &'a [f64],
-}
+/// A controller payload (or a policy linearisation), read in place: the LQR's own view, so a
+/// received controller feeds `lqr::update` without conversion.
+pub type ControllerSlices<'a> = crate::lqr::ControllerRef<'a>;
 
 /// A controller payload, written in place.
 #[derive(Debug, PartialEq)]
@@ -399,22 +386,9 @@ fn dynamics_parts_len(shape: Shape) -> [usize; 5] {
     [t * dx * n, t * dx, t * dx * dx, dx, dx * dx]
 }
 
-/// A dynamics payload, read in place.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct DynamicsSlices<'a> {
-    /// T, dX, dU.
-    pub shape: Shape,
-    /// F_t, (T, dX, dX + dU).
-    pub fm: &'a [f64],
-    /// f_t, (T, dX).
-    pub fv: &'a [f64],
-    /// Σ_t, (T, dX, dX).
-    pub dynsig: &'a [f64],
-    /// Mean of the initial state, (dX).
-    pub x0mu: &'a [f64],
-    /// Covariance of the initial state, (dX, dX).
-    pub x0sigma: &'a [f64],
-}
+/// A dynamics payload, read in place: the LQR's own view, so received dynamics feed
+/// `lqr::update` without conversion.
+pub type DynamicsSlices<'a> = crate::lqr::DynamicsRef<'a>;
 
 /// A dynamics payload, written in place.
 #[derive(Debug, PartialEq)]
