@@ -1,0 +1,317 @@
+//! A study of the global policy on the pendulum: Algorithm 2 in one process (the same library
+//! calls as the `smtgps run` pipeline, which reproduces them exactly), with the choices that
+//! decide whether the policy alone can swing up exposed as environment variables, and several
+//! seeds in one go. It exists to reproduce the measurements behind the open question of issue 5
+//! ("after the last task the global policy alone succeeds on all four").
+//!
+//! ```text
+//! cargo run --release -p smtgps-shared --example policy_study -- configs/pendulum.toml
+//! SEEDS=1,2,3,4,5 OBS=trig WARM=1 cargo run --release -p smtgps-shared --example policy_study
+//! ```
+//!
+//! Knobs (unset = the config's value):
+//! - `SEEDS` run seeds, comma-separated (default: the config's `run.seed`)
+//! - `MIN_ITERATIONS`, `SAMPLES`, `KL_STEP`, `FINAL_MULTIPLIER`, `W_V` the local optimiser's
+//!   `ilqr.min_iterations`, `ilqr.samples`, `ilqr.kl_step`, `cost.final_multiplier`, `cost.w_v`
+//! - `LOCAL_SUCCESS` success angle / π the local optimiser must reach (the task keeps 0.1)
+//! - `WARM=1` start each task's local controller from the previous task's final one
+//! - `STEPS`, `LAMBDA`, `WEIGHT_DECAY`, `LR`, `BATCH` the learner's settings
+//! - `OBS` policy observation: `state` ([θ, θ̇], default), `trig` ([cos θ, sin θ, θ̇], gymnasium's),
+//!   `state+time` / `trig+time` (t/T appended)
+//! - `JOINT=1` after each task train a fresh policy on every task's D_m at once (the batch upper
+//!   bound: no sequence, no EWC)
+//! - `COLLECT` extra rollouts of the solved controller for D_m (default the config's
+//!   `pipeline.collect_samples`); `VERBOSE=1` per-task detail and a hold test of the policy
+
+use std::error::Error;
+use std::f64::consts::PI;
+use std::path::PathBuf;
+
+use smtgps_shared::config::Config;
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
+use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
+use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData};
+use smtgps_shared::trajectory::{Actor, Trajectory, rollout_actor};
+
+type Result<T> = std::result::Result<T, Box<dyn Error>>;
+
+fn knob<T: std::str::FromStr>(name: &str) -> Option<T> {
+    std::env::var(name).ok().and_then(|v| v.parse().ok())
+}
+
+fn wrap(theta: f64) -> f64 {
+    (theta + PI).rem_euclid(2.0 * PI) - PI
+}
+
+/// What the policy sees.
+#[derive(Clone, Copy)]
+struct Observation {
+    trig: bool,
+    time: bool,
+}
+
+impl Observation {
+    fn dim(self) -> usize {
+        2 + self.trig as usize + self.time as usize
+    }
+
+    fn write(self, x: &[f64], t: usize, horizon: usize, out: &mut Vec<f64>) {
+        out.clear();
+        if self.trig {
+            out.extend_from_slice(&[x[0].cos(), x[0].sin(), x[1]]);
+        } else {
+            out.extend_from_slice(x);
+        }
+        if self.time {
+            out.push(t as f64 / horizon as f64);
+        }
+    }
+
+    /// D_m with its observations mapped (the targets and precisions are unchanged).
+    fn map(self, data: TaskData, horizon: usize) -> Result<TaskData> {
+        let dx = data.d_obs;
+        let mut obs = Vec::with_capacity(data.len() * self.dim());
+        let mut row = Vec::new();
+        for (j, x) in data.obs.chunks_exact(dx).enumerate() {
+            self.write(x, j % horizon, horizon, &mut row);
+            obs.extend_from_slice(&row);
+        }
+        Ok(TaskData::new(
+            self.dim(),
+            data.du,
+            obs,
+            data.targets,
+            data.precision,
+        )?)
+    }
+}
+
+/// The global policy behind the observation map, as a rollout actor.
+struct Observed {
+    policy: GlobalPolicy,
+    obs: Observation,
+    horizon: usize,
+    row: Vec<f64>,
+}
+
+impl Actor for Observed {
+    fn dims(&self) -> (Option<usize>, usize, usize) {
+        (None, 2, self.policy.du())
+    }
+
+    fn act(&mut self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
+        self.obs.write(x, t, self.horizon, &mut self.row);
+        self.policy.act(&self.row, xi, u);
+    }
+}
+
+struct Knobs {
+    warm: bool,
+    joint: bool,
+    verbose: bool,
+    collect: u64,
+    local_success: Option<f64>,
+    obs: Observation,
+}
+
+/// One seed of Algorithm 2; returns how many tasks the policy alone solves after the last.
+fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
+    let mut config = base.clone();
+    let mut local_config = base.clone();
+    if let (Config::Pendulum(c), Config::Pendulum(l)) = (&mut config, &mut local_config) {
+        if let Some(s) = k.local_success {
+            l.env.success_angle_over_pi = s;
+        }
+        l.cost = c.cost.clone();
+    } else {
+        return Err("this study is for the pendulum config".into());
+    }
+    let mut env = make_env(&config)?;
+    let mut local_env = make_env(&local_config)?;
+    let d = env.dims();
+    let ilqr = config.ilqr().clone();
+    let limits = config.action_limits();
+    let policy_config = config.policy().to_policy_config();
+    let mut learner = PolicyLearner::new(k.obs.dim(), d.du, policy_config.clone())?;
+    let conditions = config.conditions();
+    let order = config.run().task_order.clone();
+    let mut previous: Option<LinearGaussianController> = None;
+    let mut all: Vec<TaskData> = Vec::new();
+    let mut solved = 0;
+    for (task, &ci) in order.iter().enumerate() {
+        let cond = conditions[ci].clone();
+        let cost = make_cost(&config, &cond);
+        let init = match (&previous, k.warm) {
+            (Some(p), true) => p.clone(),
+            _ => initial_controller(&config, env.as_mut(), &cond)?,
+        };
+        let r = solve_condition(
+            local_env.as_mut(),
+            &cond,
+            cost.as_ref(),
+            init,
+            &ilqr,
+            config.dynamics(),
+            seed,
+            task as u64,
+            |_| {},
+        )?;
+        previous = Some(r.controller.clone());
+        let mut samples: Vec<Trajectory> = r.samples.clone();
+        let mut noise = Vec::new();
+        for j in 0..k.collect {
+            let id = RolloutId {
+                run_seed: seed,
+                task: task as u64,
+                iteration: r.iterations.len() as u64 - 1,
+                sample: ilqr.samples as u64 + j,
+            };
+            samples.push(sample_rollout(
+                env.as_mut(),
+                &cond,
+                &r.controller,
+                cost.as_ref(),
+                ilqr.noise_smoothing,
+                id,
+                &mut noise,
+            )?);
+        }
+        let good: Vec<Trajectory> = samples
+            .iter()
+            .filter(|s| env.is_success(s.final_state()))
+            .cloned()
+            .collect();
+        if k.verbose {
+            let upright_from = samples
+                .iter()
+                .map(|s| {
+                    (0..d.horizon)
+                        .rev()
+                        .take_while(|&t| wrap(s.x(t)[0]).abs() < 0.1 * PI)
+                        .last()
+                        .unwrap_or(d.horizon) as f64
+                })
+                .sum::<f64>()
+                / samples.len() as f64;
+            println!(
+                "  task {task} (θ0 {:.2}π): local solved {} after {} iterations, D_m {}/{}, upright from step {upright_from:.1} on average",
+                cond[0] / PI,
+                r.succeeded,
+                r.iterations.len(),
+                good.len(),
+                samples.len()
+            );
+        }
+        if good.is_empty() {
+            continue;
+        }
+        let mut data = TaskData::from_samples(&good, &r.controller)?;
+        data.clip_targets(&limits)?;
+        let data = k.obs.map(data, d.horizon)?;
+        all.push(data.clone());
+        if k.joint {
+            let parts: Vec<&TaskData> = all.iter().collect();
+            learner = PolicyLearner::new(k.obs.dim(), d.du, policy_config.clone())?;
+            learner.train_task(&TaskData::merged(&parts)?)?;
+        } else {
+            learner.train_task(&data)?;
+        }
+        let mut actor = Observed {
+            policy: learner.policy(),
+            obs: k.obs,
+            horizon: d.horizon,
+            row: Vec::new(),
+        };
+        solved = 0;
+        let mut line = String::new();
+        for &cj in &order[..=task] {
+            let c = &conditions[cj];
+            let cost = make_cost(&config, c);
+            let tr = rollout_actor(env.as_mut(), c, &mut actor, None, cost.as_ref())?;
+            let th = wrap(tr.final_state()[0]);
+            solved += (th.abs() < 0.1 * PI) as usize;
+            line += &format!(" θ_T {:+.3}π", th / PI);
+        }
+        if k.verbose {
+            println!(
+                "    policy after task {task}: {solved}/{} ({line} )",
+                task + 1
+            );
+            let mut hold = String::new();
+            for th0 in [0.02, 0.05, -0.05] {
+                let c = [th0 * PI, 0.0];
+                let cost = make_cost(&config, &c);
+                let tr = rollout_actor(env.as_mut(), &c, &mut actor, None, cost.as_ref())?;
+                let worst = (0..d.horizon)
+                    .map(|t| wrap(tr.x(t)[0]).abs())
+                    .fold(0.0, f64::max);
+                hold += &format!(" from {th0}π: max |θ| {:.2}π;", worst / PI);
+            }
+            println!("    hold test (policy started near upright, at rest):{hold}");
+        }
+    }
+    Ok(solved)
+}
+
+fn main() -> Result<()> {
+    let path: PathBuf = std::env::args()
+        .nth(1)
+        .unwrap_or_else(|| "configs/pendulum.toml".into())
+        .into();
+    let mut config = Config::load(&path)?;
+    let Config::Pendulum(c) = &mut config else {
+        return Err(format!("{}: this study is for the pendulum", path.display()).into());
+    };
+    macro_rules! set {
+        ($field:expr, $name:literal) => {
+            if let Some(v) = knob($name) {
+                $field = v;
+            }
+        };
+    }
+    set!(c.ilqr.min_iterations, "MIN_ITERATIONS");
+    set!(c.ilqr.samples, "SAMPLES");
+    set!(c.ilqr.kl_step, "KL_STEP");
+    set!(c.cost.final_multiplier, "FINAL_MULTIPLIER");
+    set!(c.cost.w_v, "W_V");
+    set!(c.policy.steps_per_task, "STEPS");
+    set!(c.policy.ewc_lambda, "LAMBDA");
+    set!(c.policy.weight_decay, "WEIGHT_DECAY");
+    set!(c.policy.lr, "LR");
+    set!(c.policy.batch_size, "BATCH");
+    let obs = std::env::var("OBS").unwrap_or_else(|_| "state".into());
+    let k = Knobs {
+        warm: knob::<u8>("WARM").unwrap_or(0) > 0,
+        joint: knob::<u8>("JOINT").unwrap_or(0) > 0,
+        verbose: knob::<u8>("VERBOSE").unwrap_or(0) > 0,
+        collect: knob("COLLECT").unwrap_or(c.pipeline.collect_samples as u64),
+        local_success: knob("LOCAL_SUCCESS"),
+        obs: Observation {
+            trig: obs.starts_with("trig"),
+            time: obs.ends_with("+time"),
+        },
+    };
+    if !matches!(obs.as_str(), "state" | "trig" | "state+time" | "trig+time") {
+        return Err(format!("OBS = {obs}: expected state, trig, state+time or trig+time").into());
+    }
+    let seeds: Vec<u64> = match std::env::var("SEEDS") {
+        Ok(s) => s
+            .split(',')
+            .map(|v| v.trim().parse())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| format!("SEEDS = {s}: {e}"))?,
+        Err(_) => vec![config.run().seed],
+    };
+    let tasks = config.run().task_order.len();
+    let mut line = String::new();
+    for seed in seeds {
+        if k.verbose {
+            println!("seed {seed}");
+        }
+        let solved = run(&config, seed, &k)?;
+        line += &format!(" {solved}/{tasks}");
+    }
+    println!("policy alone succeeds after the last task, per seed:{line}");
+    Ok(())
+}
