@@ -13,7 +13,8 @@
 //! - `SEEDS` run seeds, comma-separated (default: the config's `run.seed`)
 //! - `MIN_ITERATIONS`, `SAMPLES`, `KL_STEP`, `FINAL_MULTIPLIER`, `W_V` the local optimiser's
 //!   `ilqr.min_iterations`, `ilqr.samples`, `ilqr.kl_step`, `cost.final_multiplier`, `cost.w_v`
-//! - `LOCAL_SUCCESS` success angle / π the local optimiser must reach (the task keeps 0.1)
+//! - `LOCAL_SUCCESS` success angle / π the local optimiser must reach (the task keeps 0.1);
+//!   `LOCAL_MAX_SPEED` it must also end with |θ̇_T| below this (rad/s)
 //! - `WARM=1` start each task's local controller from the previous task's final one
 //! - `STEPS`, `LAMBDA`, `WEIGHT_DECAY`, `LR`, `BATCH` the learner's settings
 //! - `OBS` policy observation: `state` ([θ, θ̇], default), `trig` ([cos θ, sin θ, θ̇], gymnasium's),
@@ -33,6 +34,36 @@ use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
 use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
 use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData};
 use smtgps_shared::trajectory::{Actor, Trajectory, rollout_actor};
+
+/// The environment with a stricter success test for the local optimiser: |θ̇_T| < `max_speed` too.
+struct SlowArrival {
+    env: Box<dyn smtgps_sim::env::Environment>,
+    max_speed: f64,
+}
+
+impl smtgps_sim::env::Environment for SlowArrival {
+    fn dims(&self) -> smtgps_sim::env::Dims {
+        self.env.dims()
+    }
+    fn condition_len(&self) -> usize {
+        self.env.condition_len()
+    }
+    fn reset(&mut self, c: &[f64]) -> std::result::Result<(), smtgps_sim::env::SimError> {
+        self.env.reset(c)
+    }
+    fn step(&mut self, u: &[f64]) -> std::result::Result<(), smtgps_sim::env::SimError> {
+        self.env.step(u)
+    }
+    fn observe(&self, x: &mut [f64]) -> std::result::Result<(), smtgps_sim::env::SimError> {
+        self.env.observe(x)
+    }
+    fn is_success(&self, x: &[f64]) -> bool {
+        self.env.is_success(x) && x[1].abs() < self.max_speed
+    }
+    fn goal_error(&self, x: &[f64]) -> f64 {
+        self.env.goal_error(x)
+    }
+}
 
 type Result<T> = std::result::Result<T, Box<dyn Error>>;
 
@@ -112,6 +143,7 @@ struct Knobs {
     verbose: bool,
     collect: u64,
     local_success: Option<f64>,
+    local_max_speed: f64,
     obs: Observation,
 }
 
@@ -128,7 +160,10 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         return Err("this study is for the pendulum config".into());
     }
     let mut env = make_env(&config)?;
-    let mut local_env = make_env(&local_config)?;
+    let mut local_env: Box<dyn smtgps_sim::env::Environment> = Box::new(SlowArrival {
+        env: make_env(&local_config)?,
+        max_speed: k.local_max_speed,
+    });
     let d = env.dims();
     let ilqr = config.ilqr().clone();
     let limits = config.action_limits();
@@ -287,6 +322,7 @@ fn main() -> Result<()> {
         verbose: knob::<u8>("VERBOSE").unwrap_or(0) > 0,
         collect: knob("COLLECT").unwrap_or(c.pipeline.collect_samples as u64),
         local_success: knob("LOCAL_SUCCESS"),
+        local_max_speed: knob("LOCAL_MAX_SPEED").unwrap_or(f64::INFINITY),
         obs: Observation {
             trig: obs.starts_with("trig"),
             time: obs.ends_with("+time"),
