@@ -167,6 +167,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let epoch = args.epoch;
     let node = WireNodeBuilder::new(&args.run, Role::DynamicsFitter)
         .cleanup_dead_nodes(false)
+        .open_only(true)
         .create()?;
     let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;

@@ -287,6 +287,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let epoch = args.epoch;
     let node = WireNodeBuilder::new(&args.run, Role::EwcLearner)
         .cleanup_dead_nodes(false)
+        .open_only(true)
         .create()?;
     let control = node.subscriber::<Control>(Some(epoch))?;
     let trajectories = node.slice_subscriber(

@@ -230,6 +230,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let epoch = args.epoch;
     let node = WireNodeBuilder::new(&args.run, Role::Ilqr)
         .cleanup_dead_nodes(false)
+        .open_only(true)
         .create()?;
     let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;

@@ -207,6 +207,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let node = WireNodeBuilder::new(&args.run, Role::Sampler)
         .instance(args.instance)
         .cleanup_dead_nodes(false)
+        .open_only(true)
         .create()?;
     let requests = node.subscriber::<RolloutRequest>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;

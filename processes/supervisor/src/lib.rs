@@ -3,10 +3,12 @@
 //!
 //! # Protocol
 //!
-//! 1. Clean up dead nodes, create every service, spawn `smtgps-dynamics-fitter`, `smtgps-ilqr`,
-//!    `smtgps-ewc-learner` and `[pipeline] samplers` × `smtgps-sampler` from the directory of
-//!    this executable (`--config --run --epoch --instance`), and wait for each one's first
-//!    heartbeat.
+//! 1. Clean up dead nodes, create every service (the workers only open them, so a worker
+//!    stopped at any moment cannot leave one half-created), spawn `smtgps-dynamics-fitter`,
+//!    `smtgps-ilqr`, `smtgps-ewc-learner` and `[pipeline] samplers` × `smtgps-sampler` from the
+//!    directory of this executable (`--config --run --epoch --instance`), and wait for each
+//!    one's first heartbeat. Ctrl-C at any step stops the start-up: the workers spawned so far
+//!    get `control Shutdown`, and the services are dropped once they have exited.
 //! 2. For each task m in `run.task_order`: publish `task` (ilqr answers with the initial
 //!    controller, iteration 0). Per iteration k: split samples 0..N among the live samplers
 //!    (`rollout-request`); read each trajectory's costs and final state in place; decide success
@@ -185,6 +187,9 @@ fn rejection(e: WireError, rejected: &mut u64) -> Result<(), ProcessError> {
 }
 
 struct Supervisor {
+    /// First, so that it drops first: on any early return, whatever still runs is killed before
+    /// the services below are dropped.
+    workers: Workers,
     config: Config,
     env: Box<dyn Environment>,
     epoch: u64,
@@ -197,7 +202,6 @@ struct Supervisor {
     dynamics: SliceSubscriber,
     policies: SliceSubscriber,
     fishers: SliceSubscriber,
-    workers: Workers,
     batch: Option<Batch>,
     latest_controller: Option<(StageId, u32, Instant)>,
     latest_dynamics: Option<(StageId, u32, Instant)>,
@@ -507,6 +511,38 @@ impl Supervisor {
         result
     }
 
+    /// Spawns every worker and waits for each one's first heartbeat. Stops at Ctrl-C (the
+    /// caller then shuts down whatever was spawned).
+    fn start_workers(&mut self, n_samplers: usize) -> Result<(), ProcessError> {
+        for (bin, role) in WORKERS {
+            let count = if role == Role::Sampler { n_samplers } else { 1 };
+            for i in 0..count as u32 {
+                interrupted("starting the workers")?;
+                let child = spawn(&self.spawn, bin, i)?;
+                let name = if role == Role::Sampler {
+                    format!("{bin} {i} (pid {})", child.id())
+                } else {
+                    format!("{bin} (pid {})", child.id())
+                };
+                self.workers.0.push(Worker {
+                    name,
+                    role,
+                    instance: i,
+                    child,
+                    spawned: Instant::now(),
+                    last_beat: None,
+                    state: ProcessState::Starting as u32,
+                    alive: true,
+                });
+            }
+        }
+        while self.workers.0.iter().any(|w| w.last_beat.is_none()) {
+            interrupted("waiting for the workers' first heartbeats")?;
+            self.pump(Duration::from_millis(50))?;
+        }
+        Ok(())
+    }
+
     fn shutdown(&mut self) -> Duration {
         let start = Instant::now();
         let _ = self.control.send(Control {
@@ -525,6 +561,9 @@ impl Supervisor {
             if running == 0 {
                 break;
             }
+            // A worker still starting up subscribes to `control` after the Shutdown was sent:
+            // deliver it from the history.
+            let _ = self.control.refresh();
             // Workers send a last heartbeat (Stopping) as they exit: wake on it.
             let _ = self.heartbeats.wait(Duration::from_millis(20));
             while let Ok(Some(_)) = self.heartbeats.receive() {}
@@ -540,7 +579,24 @@ impl Supervisor {
     }
 }
 
+/// The error of a Ctrl-C noticed while `doing` (start-up steps check it between steps).
+fn interrupted(doing: &str) -> Result<(), ProcessError> {
+    if is_shutdown() {
+        Err(ProcessError::Protocol(format!(
+            "interrupted (Ctrl-C) while {doing}"
+        )))
+    } else {
+        Ok(())
+    }
+}
+
 /// Runs the main job (see the module docs) and writes the run directory.
+///
+/// Nothing in the run directory is touched before the run's services are created: a start
+/// refused (a live run of this name, a service left half-created by a killed run) or
+/// interrupted by Ctrl-C loses no data. After that, whatever ends the run — Ctrl-C while the
+/// workers start or later, a failure — shuts every spawned worker down before the services are
+/// dropped.
 pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     let start = Instant::now();
     smtgps_process::quiet_iceoryx();
@@ -564,14 +620,6 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs").join(&run_name));
-    std::fs::create_dir_all(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
-    let abs_dir = std::fs::canonicalize(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
-    // Compute reports of an earlier run in this directory would be counted as this one's.
-    for (name, _) in read_compute(&dir) {
-        let _ = std::fs::remove_file(dir.join(format!("compute-{name}.txt")));
-    }
-    std::fs::copy(&config_path, dir.join("config.toml"))
-        .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
 
     let shape: Shape = shape_of(make_env(&config)?.as_ref());
     let layout = policy_layout(&config, shape)?;
@@ -585,101 +633,95 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     // Workers of a killed earlier run of this name exit within a heartbeat period of noticing
     // that their supervisor is gone: give them a moment before refusing.
     let patience = Instant::now() + Duration::from_millis(20 * config.pipeline().heartbeat_ms);
+    interrupted("cleaning up after earlier runs")?;
     loop {
         match refuse_live_run(&run_name) {
             Ok(()) => break,
             Err(e) if Instant::now() >= patience => return Err(e),
             Err(_) => {
+                interrupted("waiting for an earlier run of this name to exit")?;
                 std::thread::sleep(Duration::from_millis(50));
                 cleanup_dead_nodes()?;
             }
         }
     }
     let epoch = new_run_epoch();
-    // iceoryx2 reports a service that another process is creating or tearing down at this very
-    // moment (e.g. the last run of this name exiting) as `HangsInCreation`: try again, briefly.
-    let mut attempts = 0;
-    let mut sup = loop {
-        let built = (|| -> Result<Supervisor, ProcessError> {
-            let node = WireNode::new(&run_name, Role::Supervisor)?;
-            let ex = Expect::shape(shape).with_run_epoch(epoch);
-            // Every channel's services exist before any worker starts.
-            let linearisation = node.slice_subscriber(Channel::PolicyLinearisation, ex)?;
-            let sup = Supervisor {
-                tasks: node.publisher::<TaskAssignment>(epoch)?,
-                requests: node.publisher::<RolloutRequest>(epoch)?,
-                control: node.publisher::<Control>(epoch)?,
-                trajectories: node.slice_subscriber(Channel::Trajectory, ex)?,
-                heartbeats: node.subscriber::<Heartbeat>(Some(epoch))?,
-                controllers: node.slice_subscriber(Channel::Controller, ex)?,
-                dynamics: node.slice_subscriber(Channel::Dynamics, ex)?,
-                policies: node
-                    .slice_subscriber(Channel::Policy, ex.with_vector_len(policy_len(&layout)))?,
-                fishers: node.slice_subscriber(Channel::Fisher, ex)?,
-                workers: Workers(Vec::new()),
-                batch: None,
-                latest_controller: None,
-                latest_dynamics: None,
-                latest_policy: None,
-                timings: Timings::default(),
-                rejected: 0,
-                current_task: None,
-                tty: std::io::stderr().is_terminal(),
-                spawn: Spawn {
-                    bin_dir: bin_dir.clone(),
-                    config: config_path.clone(),
-                    run: run_name.clone(),
-                    epoch,
-                    out: abs_dir.clone(),
-                },
-                restarts: Vec::new(),
-                env: make_env(&config)?,
+    interrupted("creating the run's services")?;
+    let built = (|| -> Result<Supervisor, ProcessError> {
+        let node = WireNode::new(&run_name, Role::Supervisor)?;
+        let ex = Expect::shape(shape).with_run_epoch(epoch);
+        // Every channel's services exist before any worker starts (the workers only open them).
+        let linearisation = node.slice_subscriber(Channel::PolicyLinearisation, ex)?;
+        let sup = Supervisor {
+            tasks: node.publisher::<TaskAssignment>(epoch)?,
+            requests: node.publisher::<RolloutRequest>(epoch)?,
+            control: node.publisher::<Control>(epoch)?,
+            trajectories: node.slice_subscriber(Channel::Trajectory, ex)?,
+            heartbeats: node.subscriber::<Heartbeat>(Some(epoch))?,
+            controllers: node.slice_subscriber(Channel::Controller, ex)?,
+            dynamics: node.slice_subscriber(Channel::Dynamics, ex)?,
+            policies: node
+                .slice_subscriber(Channel::Policy, ex.with_vector_len(policy_len(&layout)))?,
+            fishers: node.slice_subscriber(Channel::Fisher, ex)?,
+            workers: Workers(Vec::new()),
+            batch: None,
+            latest_controller: None,
+            latest_dynamics: None,
+            latest_policy: None,
+            timings: Timings::default(),
+            rejected: 0,
+            current_task: None,
+            tty: std::io::stderr().is_terminal(),
+            spawn: Spawn {
+                bin_dir: bin_dir.clone(),
+                config: config_path.clone(),
+                run: run_name.clone(),
                 epoch,
-                config: config.clone(),
-                linearisation,
-                node,
-            };
-            Ok(sup)
-        })();
-        match built {
-            Ok(s) => break s,
-            Err(ProcessError::Wire(WireError::Iceoryx { detail, .. }))
-                if detail.contains("HangsInCreation") && attempts < 20 =>
-            {
-                attempts += 1;
-                std::thread::sleep(Duration::from_millis(100));
-            }
-            Err(e) => return Err(e),
+                // Set once the run directory exists (below).
+                out: PathBuf::new(),
+            },
+            restarts: Vec::new(),
+            env: make_env(&config)?,
+            epoch,
+            config: config.clone(),
+            linearisation,
+            node,
+        };
+        Ok(sup)
+    })();
+    let mut sup = match built {
+        Ok(s) => s,
+        // iceoryx2 reports a service still in creation after its creation timeout as
+        // `HangsInCreation`. A live process of this run may be creating it (a second start of the
+        // same run): refuse as for any live run. Otherwise its creator was killed mid-way (the
+        // next start of the name would fail the same way): name it and the remedy, at once.
+        Err(ProcessError::Wire(e @ WireError::ServiceHalfCreated { .. })) => {
+            refuse_live_run(&run_name)?;
+            return Err(e.into());
+        }
+        // A signal cuts short iceoryx2's waits: report the Ctrl-C, not the cut-short call.
+        Err(e) => {
+            interrupted("creating the run's services")?;
+            return Err(e);
         }
     };
+    interrupted("creating the run's services")?;
+
+    std::fs::create_dir_all(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
+    let abs_dir = std::fs::canonicalize(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
+    // Compute reports of an earlier run in this directory would be counted as this one's.
+    for (name, _) in read_compute(&dir) {
+        let _ = std::fs::remove_file(dir.join(format!("compute-{name}.txt")));
+    }
+    std::fs::copy(&config_path, dir.join("config.toml"))
+        .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
+    sup.spawn.out = abs_dir;
 
     let spawned = Instant::now();
-    for (bin, role) in WORKERS {
-        let count = if role == Role::Sampler { n_samplers } else { 1 };
-        for i in 0..count as u32 {
-            let child = spawn(&sup.spawn, bin, i)?;
-            let name = if role == Role::Sampler {
-                format!("{bin} {i} (pid {})", child.id())
-            } else {
-                format!("{bin} (pid {})", child.id())
-            };
-            sup.workers.0.push(Worker {
-                name,
-                role,
-                instance: i,
-                child,
-                spawned: Instant::now(),
-                last_beat: None,
-                state: ProcessState::Starting as u32,
-                alive: true,
-            });
-        }
-    }
-    while sup.workers.0.iter().any(|w| w.last_beat.is_none()) {
-        sup.pump(Duration::from_millis(50))?;
-    }
-    sup.timings.startup = spawned.elapsed();
-    let result = drive(&mut sup, &dir);
+    let result = sup.start_workers(n_samplers).and_then(|()| {
+        sup.timings.startup = spawned.elapsed();
+        drive(&mut sup, &dir)
+    });
     sup.timings.total = start.elapsed();
     sup.timings.shutdown = sup.shutdown();
     sup.timings.rejected = sup.rejected

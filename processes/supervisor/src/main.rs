@@ -100,9 +100,15 @@ fn main() -> ExitCode {
     }
 }
 
+/// A [`smtgps_process::ProcessError`] as one message: its text already includes its cause, which
+/// `{:#}` would print a second time.
+fn flat(e: smtgps_process::ProcessError) -> anyhow::Error {
+    anyhow::anyhow!("{e}")
+}
+
 fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
     smtgps_process::install_ctrlc()?;
-    let s = smtgps_supervisor::run(&opts)?;
+    let s = smtgps_supervisor::run(&opts).map_err(flat)?;
     let ok = s
         .rows
         .last()
@@ -130,7 +136,8 @@ fn bench_main(config: PathBuf, repeat: usize, samplers: Option<usize>) -> anyhow
             samplers,
             out: Some(scratch.join(i.to_string())),
             bin_dir: None,
-        })?;
+        })
+        .map_err(flat)?;
         walls.push(s.timings.total.as_secs_f64());
         last = Some(s);
     }

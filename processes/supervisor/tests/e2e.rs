@@ -293,6 +293,136 @@ fn a_killed_run_leaves_nothing_that_stops_the_next_one() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The processes the supervisor `pid` has spawned (its main thread's children), if `/proc`
+/// tells.
+fn children(pid: u32) -> Option<Vec<u32>> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children")).ok()?;
+    Some(
+        text.split_whitespace()
+            .filter_map(|p| p.parse().ok())
+            .collect(),
+    )
+}
+
+/// When an attempt sends its Ctrl-C.
+#[derive(Debug, Clone, Copy)]
+enum Interrupt {
+    /// This long after `smtgps run` was spawned.
+    AfterSpawn(u64),
+    /// This long after the first worker process appeared (the workers are opening the run's
+    /// services and sending their first heartbeats).
+    AfterWorkers(u64),
+}
+
+/// Ctrl-C at any moment of start-up — right after the spawn, while the services are created,
+/// while the workers open them and send their first heartbeats — stops the run within seconds,
+/// stops every worker, and leaves nothing that stops the next start of the same run name.
+#[test]
+fn ctrl_c_during_start_up_leaves_nothing_that_stops_the_next_run() {
+    use std::os::unix::process::ExitStatusExt;
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("ctrlc-startup");
+    let config = short_config(&dir);
+    let run_name = format!("e2e-{}-ctrlc-startup", std::process::id());
+    let can_see_workers = children(std::process::id()).is_some();
+    if !can_see_workers {
+        eprintln!("NOTICE: /proc/<pid>/task/<pid>/children is unreadable: only timed Ctrl-Cs");
+    }
+    let mut when: Vec<Interrupt> = [0, 150, 300].map(Interrupt::AfterSpawn).to_vec();
+    if can_see_workers {
+        // The workers open the run's services over the next ~100-150 ms. Before the fix, a
+        // Ctrl-C in that window left a service half-created about one time in four: 12 tries
+        // make the bug all but certain to show.
+        when.extend((0..=110).step_by(10).map(Interrupt::AfterWorkers));
+    }
+    // Every attempt uses the same run name, so each one also checks that the one before left
+    // nothing behind (a half-created service made the next start hang ~25 s, then fail).
+    for w in when {
+        let mut child = Command::new(smtgps())
+            .arg("run")
+            .arg(&config)
+            .args(["--run", &run_name])
+            .current_dir(&dir)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let pid = child.id();
+        let mut workers = Vec::new();
+        match w {
+            Interrupt::AfterSpawn(ms) => {
+                std::thread::sleep(Duration::from_millis(ms));
+                workers = children(pid).unwrap_or_default();
+            }
+            Interrupt::AfterWorkers(ms) => {
+                // Start-up takes ~0.1 s; a start stuck on what the attempt before left does not
+                // spawn any worker.
+                let deadline = Instant::now() + Duration::from_secs(10);
+                while workers.is_empty() {
+                    workers = children(pid).unwrap_or_default();
+                    let exited = matches!(child.try_wait(), Ok(Some(_)));
+                    if exited || Instant::now() >= deadline {
+                        let _ = child.kill();
+                        let o = child.wait_with_output().unwrap();
+                        panic!(
+                            "{w:?}: no worker spawned (the attempt before left the run name \
+                             unusable?):\n{}",
+                            String::from_utf8_lossy(&o.stderr)
+                        );
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                std::thread::sleep(Duration::from_millis(ms));
+                workers.extend(children(pid).unwrap_or_default());
+            }
+        }
+        let k = Command::new("kill")
+            .args(["-INT", &pid.to_string()])
+            .status()
+            .unwrap();
+        assert!(k.success());
+        let sent = Instant::now();
+        let o = child.wait_with_output().unwrap();
+        let took = sent.elapsed();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        // A Ctrl-C right after the spawn may come before the handler is installed (before
+        // anything is created): then the signal itself ends the process.
+        const SIGINT: i32 = 2;
+        let by_signal = matches!(w, Interrupt::AfterSpawn(0)) && o.status.signal() == Some(SIGINT);
+        assert!(
+            by_signal || (!o.status.success() && stderr.contains("interrupted")),
+            "Ctrl-C {w:?} ({:?}):\n{stderr}",
+            o.status
+        );
+        assert!(
+            took < Duration::from_secs(5),
+            "Ctrl-C {w:?}: exited after {took:?}:\n{stderr}"
+        );
+        assert!(
+            !stderr.contains("did not exit on Shutdown") && !stderr.contains("half-created"),
+            "Ctrl-C {w:?}:\n{stderr}"
+        );
+        let left: Vec<_> = workers
+            .iter()
+            .filter(|p| Path::new(&format!("/proc/{p}")).exists())
+            .collect();
+        assert!(
+            left.is_empty(),
+            "Ctrl-C {w:?}: workers {left:?} outlived the supervisor"
+        );
+    }
+    // And the same run name runs to the end.
+    let o = run(&config, &["--run", &run_name], &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let csv =
+        std::fs::read_to_string(dir.join("runs").join(&run_name).join("results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 6, "{csv}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn ctrl_c_shuts_every_worker_down_cleanly() {
     if !workers_present() {
@@ -318,7 +448,8 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Interrupt once training has started (not during start-up, while services are created).
+    // Interrupt once training has started, so that the interruption is mid-run (Ctrl-C during
+    // start-up has its own test above).
     let stderr_pipe = child.stderr.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel::<String>();
     let reader = std::thread::spawn(move || {

@@ -65,6 +65,43 @@ pub enum WireError {
         detail: String,
     },
 
+    /// A node that only opens services (see
+    /// [`WireNodeBuilder::open_only`](super::WireNodeBuilder::open_only)) found a channel's
+    /// service absent: the supervisor that creates the run's services is gone or never started.
+    #[error(
+        "channel `{channel}` of run `{run}` does not exist: this process only joins a run whose \
+         services its supervisor created, and that supervisor is gone or was never started \
+         (start runs with `smtgps run`)"
+    )]
+    ServiceMissing {
+        /// The channel.
+        channel: Channel,
+        /// The run name.
+        run: String,
+    },
+
+    /// A channel's service was left half-created by a process killed while creating it (for
+    /// example by `kill -9` during start-up). iceoryx2 0.10 can neither open, create nor remove
+    /// such a service (its dead-node clean-up does not see it), so every later start of the run
+    /// name would hang in `open_or_create` and then fail; this names it instead.
+    #[error(
+        "channel `{channel}` of run `{run}` ({pattern} service) was left half-created by a \
+         process killed while creating it (e.g. `kill -9` during start-up); iceoryx2 cannot open, \
+         create or remove it: use another run name (`smtgps run --run NAME`), or, once no process \
+         of run `{run}` is running, delete the file in {dir} that names \
+         service_name = \"smtgps/{run}/{channel}\""
+    )]
+    ServiceHalfCreated {
+        /// The channel.
+        channel: Channel,
+        /// The run name.
+        run: String,
+        /// The iceoryx2 messaging pattern of the stuck service ("publish-subscribe" or "event").
+        pattern: &'static str,
+        /// iceoryx2's directory of static service configs, where the stuck one lies.
+        dir: String,
+    },
+
     /// A message of another schema version (rejected and counted).
     #[error(
         "channel `{channel}`: a message of wire schema {got}, this binary speaks schema \

@@ -93,6 +93,7 @@ pub struct WireNodeBuilder {
     role: Role,
     instance: u32,
     cleanup: bool,
+    open_only: bool,
 }
 
 impl WireNodeBuilder {
@@ -103,6 +104,7 @@ impl WireNodeBuilder {
             role,
             instance: 0,
             cleanup: true,
+            open_only: false,
         }
     }
 
@@ -115,6 +117,16 @@ impl WireNodeBuilder {
     /// Whether [`cleanup_dead_nodes`] runs before the node is created (default true).
     pub fn cleanup_dead_nodes(mut self, cleanup: bool) -> Self {
         self.cleanup = cleanup;
+        self
+    }
+
+    /// Whether the node only opens the run's services, never creates them (default false:
+    /// `open_or_create`). The workers of a run are open-only: their supervisor creates every
+    /// service before it starts them, so a service they do not find means the supervisor is gone
+    /// ([`WireError::ServiceMissing`]), and a worker killed at any moment cannot leave a service
+    /// half-created (see [`WireError::ServiceHalfCreated`]).
+    pub fn open_only(mut self, open_only: bool) -> Self {
+        self.open_only = open_only;
         self
     }
 
@@ -141,6 +153,7 @@ impl WireNodeBuilder {
             role: self.role,
             instance: self.instance,
             cleanup,
+            open_only: self.open_only,
         })
     }
 }
@@ -153,6 +166,7 @@ pub struct WireNode {
     role: Role,
     instance: u32,
     cleanup: CleanupReport,
+    open_only: bool,
 }
 
 impl WireNode {
@@ -174,6 +188,11 @@ impl WireNode {
     /// The instance.
     pub fn instance(&self) -> u32 {
         self.instance
+    }
+
+    /// Whether the node only opens services (see [`WireNodeBuilder::open_only`]).
+    pub fn opens_only(&self) -> bool {
+        self.open_only
     }
 
     /// What the clean-up before the node's creation found.

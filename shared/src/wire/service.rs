@@ -1,16 +1,25 @@
 //! Opening a channel's services: the only code that calls iceoryx2's service builders.
 //!
-//! Every service is opened with `open_or_create`, with every limit of [`Channel::limits`] set
-//! explicitly (so whichever process comes first creates it with the same settings the others
-//! require) and with the attribute `smtgps.schema = SCHEMA_VERSION`, so that a process of
-//! another schema fails to open it with [`WireError::ServiceSchema`] instead of exchanging
-//! messages it would misread.
+//! Every service is opened with `open_or_create` — or, by a node built with
+//! [`WireNodeBuilder::open_only`](super::WireNodeBuilder::open_only) (the workers of a run), with
+//! `open` only — with every limit of [`Channel::limits`] set explicitly (so whichever process
+//! comes first creates it with the same settings the others require) and with the attribute
+//! `smtgps.schema = SCHEMA_VERSION`, so that a process of another schema fails to open it with
+//! [`WireError::ServiceSchema`] instead of exchanging messages it would misread.
+//!
+//! A process killed while it creates a service leaves that service half-created, and iceoryx2
+//! 0.10 can neither open, create nor remove it afterwards (its dead-node clean-up does not see
+//! it): `open_or_create` waits the creation timeout and fails with `HangsInCreation`, which is
+//! reported as [`WireError::ServiceHalfCreated`] naming the run, the channel and the remedy.
+//! That is why the workers never create services: the supervisor creates all of them before it
+//! starts any worker, so a worker killed at any moment (e.g. by a supervisor stopping a run
+//! during start-up) cannot leave one half-created.
 
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue, AttributeVerifier};
 use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
 use iceoryx2::service::builder::publish_subscribe::{
-    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+    PublishSubscribeCreateError, PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
 };
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
@@ -77,48 +86,124 @@ fn incompatible(
     }
 }
 
+/// The service of `channel` is stuck in creation (its creator died mid-way).
+fn half_created(node: &WireNode, channel: Channel, pattern: &'static str) -> WireError {
+    WireError::ServiceHalfCreated {
+        channel,
+        run: node.run().to_string(),
+        pattern,
+        dir: node.node().config().global.service_dir().to_string(),
+    }
+}
+
+/// The service of `channel` does not exist (or is being removed) for an open-only node.
+fn missing(node: &WireNode, channel: Channel) -> WireError {
+    WireError::ServiceMissing {
+        channel,
+        run: node.run().to_string(),
+    }
+}
+
+/// Maps a failure to open an existing publish-subscribe service; `op` names the call for the
+/// errors passed on as they are.
+fn pubsub_open_error(
+    node: &WireNode,
+    channel: Channel,
+    op: &'static str,
+    e: PublishSubscribeOpenError,
+) -> WireError {
+    use PublishSubscribeOpenError as O;
+    match e {
+        O::IncompatibleTypes
+        | O::IncompatibleAttributes
+        | O::IncompatibleOverflowBehavior
+        | O::DoesNotSupportRequestedAmountOfPublishers
+        | O::DoesNotSupportRequestedAmountOfSubscribers
+        | O::DoesNotSupportRequestedAmountOfNodes
+        | O::DoesNotSupportRequestedMinBufferSize
+        | O::DoesNotSupportRequestedMinHistorySize
+        | O::DoesNotSupportRequestedMinSubscriberBorrowedSamples => incompatible(
+            node,
+            channel,
+            MessagingPattern::PublishSubscribe,
+            format!("{e:?}"),
+        ),
+        O::HangsInCreation => half_created(node, channel, "publish-subscribe"),
+        e => WireError::iceoryx(Some(channel), op, e),
+    }
+}
+
 fn pubsub_error(
     node: &WireNode,
     channel: Channel,
     e: PublishSubscribeOpenOrCreateError,
 ) -> WireError {
-    use PublishSubscribeOpenError as O;
+    const OP: &str = "open_or_create publish-subscribe";
     match e {
-        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
-            o @ (O::IncompatibleTypes
-            | O::IncompatibleAttributes
-            | O::IncompatibleOverflowBehavior
-            | O::DoesNotSupportRequestedAmountOfPublishers
-            | O::DoesNotSupportRequestedAmountOfSubscribers
-            | O::DoesNotSupportRequestedAmountOfNodes
-            | O::DoesNotSupportRequestedMinBufferSize
-            | O::DoesNotSupportRequestedMinHistorySize
-            | O::DoesNotSupportRequestedMinSubscriberBorrowedSamples),
-        ) => incompatible(
-            node,
-            channel,
-            MessagingPattern::PublishSubscribe,
-            format!("{o:?}"),
-        ),
-        e => WireError::iceoryx(Some(channel), "open_or_create publish-subscribe", e),
+        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(o) => {
+            pubsub_open_error(node, channel, OP, o)
+        }
+        PublishSubscribeOpenOrCreateError::PublishSubscribeCreateError(
+            PublishSubscribeCreateError::HangsInCreation,
+        ) => half_created(node, channel, "publish-subscribe"),
+        e => WireError::iceoryx(Some(channel), OP, e),
+    }
+}
+
+/// Maps a failure to open an existing event service (see [`pubsub_open_error`]).
+fn event_open_error(
+    node: &WireNode,
+    channel: Channel,
+    op: &'static str,
+    e: EventOpenError,
+) -> WireError {
+    use EventOpenError as O;
+    match e {
+        O::IncompatibleAttributes
+        | O::DoesNotSupportRequestedAmountOfNotifiers
+        | O::DoesNotSupportRequestedAmountOfListeners
+        | O::DoesNotSupportRequestedAmountOfNodes
+        | O::DoesNotSupportRequestedMaxEventId
+        | O::IncompatibleNotifierCreatedEvent
+        | O::IncompatibleNotifierDroppedEvent
+        | O::IncompatibleNotifierDeadEvent
+        | O::IncompatibleDeadline => {
+            incompatible(node, channel, MessagingPattern::Event, format!("{e:?}"))
+        }
+        O::HangsInCreation => half_created(node, channel, "event"),
+        e => WireError::iceoryx(Some(channel), op, e),
     }
 }
 
 fn event_error(node: &WireNode, channel: Channel, e: EventOpenOrCreateError) -> WireError {
-    use EventOpenError as O;
+    const OP: &str = "open_or_create event";
     match e {
-        EventOpenOrCreateError::EventOpenError(
-            o @ (O::IncompatibleAttributes
-            | O::DoesNotSupportRequestedAmountOfNotifiers
-            | O::DoesNotSupportRequestedAmountOfListeners
-            | O::DoesNotSupportRequestedAmountOfNodes
-            | O::DoesNotSupportRequestedMaxEventId
-            | O::IncompatibleNotifierCreatedEvent
-            | O::IncompatibleNotifierDroppedEvent
-            | O::IncompatibleNotifierDeadEvent
-            | O::IncompatibleDeadline),
-        ) => incompatible(node, channel, MessagingPattern::Event, format!("{o:?}")),
-        e => WireError::iceoryx(Some(channel), "open_or_create event", e),
+        EventOpenOrCreateError::EventOpenError(o) => event_open_error(node, channel, OP, o),
+        e => WireError::iceoryx(Some(channel), OP, e),
+    }
+}
+
+/// An open-only node's failure to open a service: absent (or being removed) is
+/// [`WireError::ServiceMissing`]; the rest as for `open_or_create`.
+fn pubsub_open_only_error(
+    node: &WireNode,
+    channel: Channel,
+    e: PublishSubscribeOpenError,
+) -> WireError {
+    match e {
+        PublishSubscribeOpenError::DoesNotExist
+        | PublishSubscribeOpenError::IsMarkedForDestruction => missing(node, channel),
+        e => pubsub_open_error(node, channel, "open publish-subscribe", e),
+    }
+}
+
+/// See [`pubsub_open_only_error`].
+fn event_open_only_error(node: &WireNode, channel: Channel, e: EventOpenError) -> WireError {
+    match e {
+        EventOpenError::DoesNotExist | EventOpenError::IsMarkedForDestruction => {
+            missing(node, channel)
+        }
+        e => event_open_error(node, channel, "open event", e),
     }
 }
 
@@ -137,7 +222,8 @@ macro_rules! with_limits {
     }};
 }
 
-/// Opens (or creates) the publish-subscribe service of a slice channel.
+/// Opens (or, unless the node is open-only, creates) the publish-subscribe service of a slice
+/// channel.
 pub(crate) fn slice_service(node: &WireNode, channel: Channel) -> Result<SliceService, WireError> {
     let name = service_name(node, channel)?;
     let verifier = schema_verifier(channel)?;
@@ -146,12 +232,20 @@ pub(crate) fn slice_service(node: &WireNode, channel: Channel) -> Result<SliceSe
         .service_builder(&name)
         .publish_subscribe::<[f64]>()
         .user_header::<Header>();
-    with_limits!(builder, channel.limits())
-        .open_or_create_with_attributes(&verifier)
-        .map_err(|e| pubsub_error(node, channel, e))
+    let builder = with_limits!(builder, channel.limits());
+    if node.opens_only() {
+        builder
+            .open_with_attributes(&verifier)
+            .map_err(|e| pubsub_open_only_error(node, channel, e))
+    } else {
+        builder
+            .open_or_create_with_attributes(&verifier)
+            .map_err(|e| pubsub_error(node, channel, e))
+    }
 }
 
-/// Opens (or creates) the publish-subscribe service of a fixed-size channel.
+/// Opens (or, unless the node is open-only, creates) the publish-subscribe service of a
+/// fixed-size channel.
 pub(crate) fn fixed_service<M: super::message::FixedMessage>(
     node: &WireNode,
 ) -> Result<FixedService<M>, WireError> {
@@ -159,9 +253,16 @@ pub(crate) fn fixed_service<M: super::message::FixedMessage>(
     let name = service_name(node, channel)?;
     let verifier = schema_verifier(channel)?;
     let builder = node.node().service_builder(&name).publish_subscribe::<M>();
-    with_limits!(builder, channel.limits())
-        .open_or_create_with_attributes(&verifier)
-        .map_err(|e| pubsub_error(node, channel, e))
+    let builder = with_limits!(builder, channel.limits());
+    if node.opens_only() {
+        builder
+            .open_with_attributes(&verifier)
+            .map_err(|e| pubsub_open_only_error(node, channel, e))
+    } else {
+        builder
+            .open_or_create_with_attributes(&verifier)
+            .map_err(|e| pubsub_error(node, channel, e))
+    }
 }
 
 /// The event id a publisher's send notifies with.
@@ -169,12 +270,14 @@ pub(crate) const EVENT_SENT: usize = 1;
 /// The largest event id of a channel's event service.
 const EVENT_ID_MAX: usize = 15;
 
-/// Opens (or creates) the event service of a channel (the same name as its data service).
+/// Opens (or, unless the node is open-only, creates) the event service of a channel (the same
+/// name as its data service).
 pub(crate) fn event_service(node: &WireNode, channel: Channel) -> Result<EventService, WireError> {
     let name = service_name(node, channel)?;
     let verifier = schema_verifier(channel)?;
     let l = channel.limits();
-    node.node()
+    let builder = node
+        .node()
         .service_builder(&name)
         .event()
         .max_notifiers(l.max_publishers)
@@ -184,7 +287,98 @@ pub(crate) fn event_service(node: &WireNode, channel: Channel) -> Result<EventSe
         .disable_notifier_created_event()
         .disable_notifier_dropped_event()
         .disable_notifier_dead_event()
-        .disable_deadline()
-        .open_or_create_with_attributes(&verifier)
-        .map_err(|e| event_error(node, channel, e))
+        .disable_deadline();
+    if node.opens_only() {
+        builder
+            .open_with_attributes(&verifier)
+            .map_err(|e| event_open_only_error(node, channel, e))
+    } else {
+        builder
+            .open_or_create_with_attributes(&verifier)
+            .map_err(|e| event_error(node, channel, e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use core::time::Duration;
+
+    use super::*;
+    use crate::shape::Shape;
+    use crate::wire::{Control, ControlCommand, Expect, Role, WireNodeBuilder};
+
+    fn exists(run: &str, channel: Channel, pattern: MessagingPattern) -> bool {
+        let name = ServiceName::new(&format!("smtgps/{run}/{channel}")).unwrap();
+        ipc::Service::does_exist(&name, Config::global_config(), pattern).unwrap()
+    }
+
+    #[test]
+    fn an_open_only_node_opens_what_exists_and_creates_nothing() {
+        let run = format!("unit-{}-open-only", std::process::id());
+        let joiner = WireNodeBuilder::new(&run, Role::Sampler)
+            .cleanup_dead_nodes(false)
+            .open_only(true)
+            .create()
+            .unwrap();
+        assert!(joiner.opens_only());
+        match joiner.subscriber::<Control>(None) {
+            Err(WireError::ServiceMissing {
+                channel: Channel::Control,
+                run: r,
+            }) => assert_eq!(r, run),
+            other => panic!("expected ServiceMissing, got {other:?}"),
+        }
+        let shape = Shape::new(3, 2, 1);
+        match joiner.slice_subscriber(Channel::Trajectory, Expect::shape(shape)) {
+            Err(WireError::ServiceMissing {
+                channel: Channel::Trajectory,
+                ..
+            }) => {}
+            other => panic!("expected ServiceMissing, got {other:?}"),
+        }
+        for c in [Channel::Control, Channel::Trajectory] {
+            assert!(!exists(&run, c, MessagingPattern::PublishSubscribe), "{c}");
+            assert!(!exists(&run, c, MessagingPattern::Event), "{c}");
+        }
+        // Once an ordinary node (the supervisor) has created them, the open-only node joins.
+        let owner = WireNodeBuilder::new(&run, Role::Supervisor)
+            .cleanup_dead_nodes(false)
+            .create()
+            .unwrap();
+        assert!(!owner.opens_only());
+        let tx = owner.publisher::<Control>(7).unwrap();
+        let rx = joiner.subscriber::<Control>(Some(7)).unwrap();
+        tx.send(Control {
+            command: ControlCommand::Shutdown as u32,
+            ..Default::default()
+        })
+        .unwrap();
+        let got = rx.receive_timeout(Duration::from_secs(2)).unwrap();
+        assert_eq!(
+            got.map(|c| c.command),
+            Some(ControlCommand::Shutdown as u32)
+        );
+    }
+
+    #[test]
+    fn a_half_created_service_is_named_with_the_remedy() {
+        let e = WireError::ServiceHalfCreated {
+            channel: Channel::Policy,
+            run: "r1".into(),
+            pattern: "event",
+            dir: "/tmp/iceoryx2/services".into(),
+        };
+        let text = e.to_string();
+        for part in [
+            "`policy`",
+            "`r1`",
+            "event service",
+            "another run name",
+            "/tmp/iceoryx2/services",
+            "smtgps/r1/policy",
+        ] {
+            assert!(text.contains(part), "{part:?} not in {text}");
+        }
+        assert!(!e.is_rejection());
+    }
 }
