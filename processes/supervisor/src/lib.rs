@@ -717,9 +717,8 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
     sup.spawn.out = abs_dir;
 
-    let spawned = Instant::now();
     let result = sup.start_workers(n_samplers).and_then(|()| {
-        sup.timings.startup = spawned.elapsed();
+        sup.timings.startup = start.elapsed();
         drive(&mut sup, &dir)
     });
     sup.timings.total = start.elapsed();

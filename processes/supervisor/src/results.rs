@@ -54,7 +54,8 @@ pub struct TaskResult {
 /// result): compute plus messaging.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Timings {
-    /// Spawning the workers until every first heartbeat.
+    /// Start-up: from the start of the run (config, services, spawning the workers) until every
+    /// worker's first heartbeat.
     pub startup: Duration,
     /// Training rollouts of the local controllers.
     pub sampling: Duration,
@@ -201,7 +202,10 @@ pub fn timings_md(t: &Timings, samplers: usize) -> String {
          (from the request or go-ahead to the last result): compute plus messaging.\n\n| stage | ms |\n|---|---|\n"
     );
     for (name, d) in [
-        ("startup (spawn to every first heartbeat)", t.startup),
+        (
+            "start-up (config, services, spawn, every first heartbeat)",
+            t.startup,
+        ),
         ("sampling (local controllers)", t.sampling),
         ("dynamics fitting", t.fitting),
         ("LQR steps", t.lqr),
