@@ -222,6 +222,22 @@ macro_rules! with_limits {
     }};
 }
 
+/// Opens the service of `builder` (open-only nodes) or opens or creates it, with the channel's
+/// schema `verifier`, mapping a failure with `$open_only_error` or `$open_or_create_error`.
+macro_rules! open_builder {
+    ($builder:expr, $node:expr, $channel:expr, $verifier:expr, $open_only_error:ident, $open_or_create_error:ident) => {
+        if $node.opens_only() {
+            $builder
+                .open_with_attributes(&$verifier)
+                .map_err(|e| $open_only_error($node, $channel, e))
+        } else {
+            $builder
+                .open_or_create_with_attributes(&$verifier)
+                .map_err(|e| $open_or_create_error($node, $channel, e))
+        }
+    };
+}
+
 /// Opens (or, unless the node is open-only, creates) the publish-subscribe service of a slice
 /// channel.
 pub(crate) fn slice_service(node: &WireNode, channel: Channel) -> Result<SliceService, WireError> {
@@ -233,15 +249,14 @@ pub(crate) fn slice_service(node: &WireNode, channel: Channel) -> Result<SliceSe
         .publish_subscribe::<[f64]>()
         .user_header::<Header>();
     let builder = with_limits!(builder, channel.limits());
-    if node.opens_only() {
-        builder
-            .open_with_attributes(&verifier)
-            .map_err(|e| pubsub_open_only_error(node, channel, e))
-    } else {
-        builder
-            .open_or_create_with_attributes(&verifier)
-            .map_err(|e| pubsub_error(node, channel, e))
-    }
+    open_builder!(
+        builder,
+        node,
+        channel,
+        verifier,
+        pubsub_open_only_error,
+        pubsub_error
+    )
 }
 
 /// Opens (or, unless the node is open-only, creates) the publish-subscribe service of a
@@ -254,15 +269,14 @@ pub(crate) fn fixed_service<M: super::message::FixedMessage>(
     let verifier = schema_verifier(channel)?;
     let builder = node.node().service_builder(&name).publish_subscribe::<M>();
     let builder = with_limits!(builder, channel.limits());
-    if node.opens_only() {
-        builder
-            .open_with_attributes(&verifier)
-            .map_err(|e| pubsub_open_only_error(node, channel, e))
-    } else {
-        builder
-            .open_or_create_with_attributes(&verifier)
-            .map_err(|e| pubsub_error(node, channel, e))
-    }
+    open_builder!(
+        builder,
+        node,
+        channel,
+        verifier,
+        pubsub_open_only_error,
+        pubsub_error
+    )
 }
 
 /// The event id a publisher's send notifies with.
@@ -288,15 +302,14 @@ pub(crate) fn event_service(node: &WireNode, channel: Channel) -> Result<EventSe
         .disable_notifier_dropped_event()
         .disable_notifier_dead_event()
         .disable_deadline();
-    if node.opens_only() {
-        builder
-            .open_with_attributes(&verifier)
-            .map_err(|e| event_open_only_error(node, channel, e))
-    } else {
-        builder
-            .open_or_create_with_attributes(&verifier)
-            .map_err(|e| event_error(node, channel, e))
-    }
+    open_builder!(
+        builder,
+        node,
+        channel,
+        verifier,
+        event_open_only_error,
+        event_error
+    )
 }
 
 #[cfg(test)]
