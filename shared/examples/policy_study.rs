@@ -21,6 +21,10 @@
 //!   `state+time` / `trig+time` (t/T appended)
 //! - `JOINT=1` after each task train a fresh policy on every task's D_m at once (the batch upper
 //!   bound: no sequence, no EWC)
+//! - `COST=periodic` gymnasium's periodic angle term (θ wrapped) instead of eq. 18 on the
+//!   unwrapped θ, for the local optimiser, D_m and the study's costs
+//! - `CEM_VAR=v` start each task's local controller from a cross-entropy search over open-loop
+//!   torque sequences (k_t = the search's mean, K = 0, C = v · I)
 //! - `COUPLED=1` replace the task's iLQR loop by an MDGPS-style one (not Algorithm 2: the C-step
 //!   is bounded by KL to the policy's linearisation and the policy trains every iteration,
 //!   `COUPLED_STEPS` Adam steps, bound `COUPLED_KL` · T)
@@ -66,6 +70,110 @@ impl smtgps_sim::env::Environment for SlowArrival {
     fn goal_error(&self, x: &[f64]) -> f64 {
         self.env.goal_error(x)
     }
+}
+
+/// Gymnasium's periodic version of eq. 18: the angle term on θ wrapped to [−π, π) (so the two
+/// ways up cost the same), the state terms × `final_multiplier` at the last step.
+struct PeriodicCost {
+    p: smtgps_shared::cost::PendulumCostParams,
+}
+
+impl smtgps_shared::cost::Cost for PeriodicCost {
+    fn dims(&self) -> (usize, usize) {
+        (2, 1)
+    }
+    fn value(&self, x: &[f64], u: &[f64], final_step: bool) -> f64 {
+        let m = if final_step {
+            self.p.final_multiplier
+        } else {
+            1.0
+        };
+        let th = wrap(x[0]);
+        0.5 * self.p.w_u * u[0] * u[0] + 0.5 * m * (self.p.w_x * th * th + self.p.w_v * x[1] * x[1])
+    }
+    fn derivatives(
+        &self,
+        x: &[f64],
+        u: &[f64],
+        final_step: bool,
+        out: &mut smtgps_shared::cost::CostDerivatives,
+    ) {
+        let m = if final_step {
+            self.p.final_multiplier
+        } else {
+            1.0
+        };
+        out.clear();
+        out.l = self.value(x, u, final_step);
+        out.lx[0] = m * self.p.w_x * wrap(x[0]);
+        out.lx[1] = m * self.p.w_v * x[1];
+        out.lu[0] = self.p.w_u * u[0];
+        out.lxx[0] = m * self.p.w_x;
+        out.lxx[3] = m * self.p.w_v;
+        out.luu[0] = self.p.w_u;
+    }
+}
+
+/// An open-loop action sequence as an actor.
+struct OpenLoop {
+    u: Vec<f64>,
+}
+
+impl Actor for OpenLoop {
+    fn dims(&self) -> (Option<usize>, usize, usize) {
+        (Some(self.u.len()), 2, 1)
+    }
+    fn act(&mut self, t: usize, _x: &[f64], _xi: Option<&[f64]>, u: &mut [f64]) {
+        u[0] = self.u[t];
+    }
+}
+
+/// The cross-entropy method over open-loop torque sequences (a global search the iLQR lacks):
+/// 100 candidates of temporally smoothed noise around the mean, the best 10 refit the mean and
+/// spread, 40 rounds.
+fn cem_actions(
+    env: &mut dyn smtgps_sim::env::Environment,
+    cond: &[f64],
+    cost: &dyn smtgps_shared::cost::Cost,
+    horizon: usize,
+    seed: u64,
+    task: usize,
+) -> Result<Vec<f64>> {
+    let (pop, elite, rounds) = (100, 10, 40);
+    let mut mean = vec![0.0; horizon];
+    let mut spread = vec![2.0; horizon];
+    let shape = smtgps_shared::shape::Shape::new(horizon, 2, 1);
+    let mut noise = Vec::new();
+    for round in 0..rounds {
+        let mut scored = Vec::with_capacity(pop);
+        for j in 0..pop {
+            let id = RolloutId {
+                run_seed: seed,
+                task: task as u64,
+                iteration: 10_000 + round,
+                sample: j as u64,
+            };
+            smtgps_shared::ilqr::rollout_noise(shape, 2.0, id, &mut noise);
+            let u: Vec<f64> = (0..horizon)
+                .map(|t| (mean[t] + spread[t] * noise[t]).clamp(-2.0, 2.0))
+                .collect();
+            let mut actor = OpenLoop { u };
+            let tr = rollout_actor(env, cond, &mut actor, None, cost)?;
+            scored.push((tr.total_cost(), actor.u));
+        }
+        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for t in 0..horizon {
+            let m = scored[..elite].iter().map(|s| s.1[t]).sum::<f64>() / elite as f64;
+            let v = scored[..elite]
+                .iter()
+                .map(|s| (s.1[t] - m).powi(2))
+                .sum::<f64>()
+                / elite as f64;
+            mean[t] = m;
+            spread[t] = v.sqrt().max(0.05);
+        }
+    }
+    Ok(mean)
 }
 
 type Result<T> = std::result::Result<T, Box<dyn Error>>;
@@ -147,6 +255,8 @@ struct Knobs {
     collect: u64,
     local_success: Option<f64>,
     local_max_speed: f64,
+    cem_var: Option<f64>,
+    periodic: bool,
     coupled: bool,
     coupled_steps: usize,
     coupled_eps: f64,
@@ -315,11 +425,33 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
     let mut solved = 0;
     for (task, &ci) in order.iter().enumerate() {
         let cond = conditions[ci].clone();
-        let cost = make_cost(&config, &cond);
-        let init = match (&previous, k.warm) {
+        let cost: Box<dyn smtgps_shared::cost::Cost> = match (&config, k.periodic) {
+            (Config::Pendulum(c), true) => Box::new(PeriodicCost { p: c.cost.clone() }),
+            _ => make_cost(&config, &cond),
+        };
+        let mut init = match (&previous, k.warm) {
             (Some(p), true) => p.clone(),
             _ => initial_controller(&config, env.as_mut(), &cond)?,
         };
+        if let Some(var) = k.cem_var {
+            let u = cem_actions(env.as_mut(), &cond, cost.as_ref(), d.horizon, seed, task)?;
+            let mut c = LinearGaussianController::zero(init.shape, var);
+            c.bias.copy_from_slice(&u);
+            init = c;
+            if k.verbose {
+                let mut actor = OpenLoop { u };
+                let tr = rollout_actor(env.as_mut(), &cond, &mut actor, None, cost.as_ref())?;
+                let th: Vec<String> = (0..d.horizon)
+                    .step_by(10)
+                    .map(|t| format!("{:.2}", tr.x(t)[0] / PI))
+                    .collect();
+                println!(
+                    "    CEM open loop: cost {:.1}, θ/π every 10 steps {}",
+                    tr.total_cost(),
+                    th.join(" ")
+                );
+            }
+        }
         let r = if k.coupled {
             coupled_solve(
                 &config,
@@ -476,6 +608,8 @@ fn main() -> Result<()> {
         collect: knob("COLLECT").unwrap_or(c.pipeline.collect_samples as u64),
         local_success: knob("LOCAL_SUCCESS"),
         local_max_speed: knob("LOCAL_MAX_SPEED").unwrap_or(f64::INFINITY),
+        cem_var: knob("CEM_VAR"),
+        periodic: std::env::var("COST").is_ok_and(|v| v == "periodic"),
         coupled: knob::<u8>("COUPLED").unwrap_or(0) > 0,
         coupled_steps: knob("COUPLED_STEPS").unwrap_or(500),
         coupled_eps: knob("COUPLED_KL").unwrap_or(1.0),
