@@ -14,6 +14,19 @@ pub fn splitmix64(state: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// A seed derived from `seed` and the identity `parts`: SplitMix64 of the seed, then of the
+/// running value xor each part times the odd `multiplier` (distinct callers pass distinct
+/// multipliers, so their streams are unrelated). Distinct identities give unrelated seeds.
+pub fn mix_seed(seed: u64, parts: &[u64], multiplier: u64) -> u64 {
+    let mut h = seed;
+    let mut acc = splitmix64(&mut h);
+    for part in parts {
+        let mut m = acc ^ part.wrapping_mul(multiplier);
+        acc = splitmix64(&mut m);
+    }
+    acc
+}
+
 /// A xoshiro256++ generator with a Gaussian sampler.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Rng {
@@ -36,13 +49,11 @@ impl Rng {
     /// The stream of one rollout: a generator seeded from the run seed and the rollout's
     /// identity (task, iteration, sample index). Distinct identities give unrelated streams.
     pub fn for_rollout(run_seed: u64, task: u64, iteration: u64, sample: u64) -> Self {
-        let mut h = run_seed;
-        let mut acc = splitmix64(&mut h);
-        for part in [task, iteration, sample] {
-            let mut m = acc ^ part.wrapping_mul(0xD6E8_FEB8_6659_FD93);
-            acc = splitmix64(&mut m);
-        }
-        Self::new(acc)
+        Self::new(mix_seed(
+            run_seed,
+            &[task, iteration, sample],
+            0xD6E8_FEB8_6659_FD93,
+        ))
     }
 
     /// The next 64 random bits.

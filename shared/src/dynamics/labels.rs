@@ -24,7 +24,7 @@ pub enum LabelInit {
     Balanced,
 }
 
-/// SplitMix64 (Steele, Lea and Flood), a small, fast, seedable 64-bit generator.
+/// SplitMix64 (Steele, Lea and Flood; [`crate::rng::splitmix64`]) as a generator with state.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SplitMix64 {
     state: u64,
@@ -38,11 +38,7 @@ impl SplitMix64 {
 
     /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        crate::rng::splitmix64(&mut self.state)
     }
 
     /// A uniform index in 0..n (n > 0), by multiply-shift (bias below n / 2⁶⁴).

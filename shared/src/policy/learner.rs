@@ -12,7 +12,7 @@ use crate::policy::global::GlobalPolicy;
 use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};
 use crate::policy::mlp::{MlpLayout, Workspace};
 use crate::policy::normalize::Normalization;
-use crate::rng::{Rng, splitmix64};
+use crate::rng::{Rng, mix_seed};
 
 /// Which learner: SMT-GPS (EWC anchors weighted by λ_i) or the Policy1 baseline (every λ_i = 0:
 /// plain fine-tuning; the Fisher is still computed and stored, for Fig. 5).
@@ -478,13 +478,11 @@ impl PolicyLearner {
 /// The shuffle stream of a training call: seeded from the config seed, the number of anchors
 /// and Adam's step count.
 fn shuffle_stream(seed: u64, tasks: usize, step: u64) -> Rng {
-    let mut h = seed ^ 0x5348_5546_464c_4531; // "SHUFFLE1"
-    let mut acc = splitmix64(&mut h);
-    for part in [tasks as u64, step] {
-        let mut m = acc ^ part.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        acc = splitmix64(&mut m);
-    }
-    Rng::new(acc)
+    Rng::new(mix_seed(
+        seed ^ 0x5348_5546_464c_4531, // "SHUFFLE1"
+        &[tasks as u64, step],
+        0x9E37_79B9_7F4A_7C15,
+    ))
 }
 
 /// Fisher–Yates shuffle.
