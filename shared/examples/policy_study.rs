@@ -25,6 +25,10 @@
 //!   unwrapped θ, for the local optimiser, D_m and the study's costs
 //! - `CEM_VAR=v` start each task's local controller from a cross-entropy search over open-loop
 //!   torque sequences (k_t = the search's mean, K = 0, C = v · I)
+//! - `HEURISTIC_VAR=v` start each task's local controller from a hand-made energy-pumping +
+//!   PD swing-up-and-hold controller (C = v · I; with v = 0.001 its samples succeed at once and
+//!   it is the task's local controller): not part of any algorithm, a yardstick for what the
+//!   learner does with local controllers that hold the pendulum upright
 //! - `COUPLED=1` replace the task's iLQR loop by an MDGPS-style one (not Algorithm 2: the C-step
 //!   is bounded by KL to the policy's linearisation and the policy trains every iteration,
 //!   `COUPLED_STEPS` Adam steps, bound `COUPLED_KL` · T)
@@ -112,6 +116,43 @@ impl smtgps_shared::cost::Cost for PeriodicCost {
         out.lxx[3] = m * self.p.w_v;
         out.luu[0] = self.p.w_u;
     }
+}
+
+/// A hand-made swing-up-and-hold controller (NOT part of any algorithm: a yardstick for what the
+/// learner does with good local controllers): energy pumping u = 2 sign(θ̇) while the energy
+/// ½θ̇² + 15 cos θ is below the upright value 15 (and braking above it), PD
+/// u = −(40 wrap(θ) + 10 θ̇)/3 within 0.3 rad of upright; clipped to ±2. Returned as the
+/// time-varying linear-Gaussian controller of its linearisation along its own nominal path
+/// (K = the PD's gain where it is unsaturated, 0 elsewhere), C = var · I.
+fn heuristic_controller(
+    shape: smtgps_shared::shape::Shape,
+    cond: &[f64],
+    var: f64,
+) -> LinearGaussianController {
+    let mut c = LinearGaussianController::zero(shape, var);
+    let (mut th, mut v) = (cond[0], cond[1]);
+    for t in 0..shape.t {
+        let w = wrap(th);
+        let e = 0.5 * v * v + 15.0 * th.cos();
+        let (u, gain) = if w.abs() < 0.3 {
+            let raw = -(40.0 * w + 10.0 * v) / 3.0;
+            if raw.abs() < 2.0 {
+                (raw, [-40.0 / 3.0, -10.0 / 3.0])
+            } else {
+                (raw.clamp(-2.0, 2.0), [0.0, 0.0])
+            }
+        } else {
+            let dir = if v.abs() > 1e-6 { v.signum() } else { 1.0 };
+            (2.0 * dir * if e < 15.0 { 1.0 } else { -1.0 }, [0.0, 0.0])
+        };
+        // u = K x + k with x the unwrapped state: k absorbs the wrap offset.
+        c.gain[t * 2] = gain[0];
+        c.gain[t * 2 + 1] = gain[1];
+        c.bias[t] = u - gain[0] * th - gain[1] * v;
+        v = (v + (15.0 * th.sin() + 3.0 * u) * 0.05).clamp(-8.0, 8.0);
+        th += v * 0.05;
+    }
+    c
 }
 
 /// An open-loop action sequence as an actor.
@@ -256,6 +297,7 @@ struct Knobs {
     local_success: Option<f64>,
     local_max_speed: f64,
     cem_var: Option<f64>,
+    heuristic_var: Option<f64>,
     periodic: bool,
     coupled: bool,
     coupled_steps: usize,
@@ -433,6 +475,9 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             (Some(p), true) => p.clone(),
             _ => initial_controller(&config, env.as_mut(), &cond)?,
         };
+        if let Some(var) = k.heuristic_var {
+            init = heuristic_controller(init.shape, &cond, var);
+        }
         if let Some(var) = k.cem_var {
             let u = cem_actions(env.as_mut(), &cond, cost.as_ref(), d.horizon, seed, task)?;
             let mut c = LinearGaussianController::zero(init.shape, var);
@@ -609,6 +654,7 @@ fn main() -> Result<()> {
         local_success: knob("LOCAL_SUCCESS"),
         local_max_speed: knob("LOCAL_MAX_SPEED").unwrap_or(f64::INFINITY),
         cem_var: knob("CEM_VAR"),
+        heuristic_var: knob("HEURISTIC_VAR"),
         periodic: std::env::var("COST").is_ok_and(|v| v == "periodic"),
         coupled: knob::<u8>("COUPLED").unwrap_or(0) > 0,
         coupled_steps: knob("COUPLED_STEPS").unwrap_or(500),
