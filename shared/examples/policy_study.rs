@@ -41,7 +41,7 @@ use std::path::PathBuf;
 
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
+use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
 use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData};
 use smtgps_shared::trajectory::{Actor, Trajectory, rollout_actor};
@@ -473,7 +473,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         };
         let mut init = match (&previous, k.warm) {
             (Some(p), true) => p.clone(),
-            _ => initial_controller(&config, env.as_mut(), &cond)?,
+            _ => starting_controller(&config, env.as_mut(), &cond, cost.as_ref(), seed, task as u64)?,
         };
         if let Some(var) = k.heuristic_var {
             init = heuristic_controller(init.shape, &cond, var);
@@ -524,6 +524,15 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         };
         previous = Some(r.controller.clone());
         let mut samples: Vec<Trajectory> = r.samples.clone();
+        let collector = match knob::<f64>("COLLECT_VAR") {
+            Some(v) => {
+                let mut c = LinearGaussianController::zero(r.controller.shape, v);
+                c.gain.copy_from_slice(&r.controller.gain);
+                c.bias.copy_from_slice(&r.controller.bias);
+                c
+            }
+            None => r.controller.clone(),
+        };
         let mut noise = Vec::new();
         for j in 0..k.collect {
             let id = RolloutId {
@@ -535,7 +544,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             samples.push(sample_rollout(
                 env.as_mut(),
                 &cond,
-                &r.controller,
+                &collector,
                 cost.as_ref(),
                 ilqr.noise_smoothing,
                 id,
@@ -544,7 +553,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         }
         let good: Vec<Trajectory> = samples
             .iter()
-            .filter(|s| env.is_success(s.final_state()))
+            .filter(|s| ilqr.succeeds(env.as_ref(), &s.xs, d.dx))
             .cloned()
             .collect();
         if k.verbose {

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 use crate::cost::PendulumCostParams;
+use crate::search::SearchConfig;
 use crate::ilqr::{DynamicsConfig, IlqrConfig};
 use crate::policy::{Mode, PolicyConfig};
 use smtgps_sim::params::{ParamError, non_negative, positive};
@@ -202,6 +203,10 @@ pub struct PolicySection {
     pub task_lambdas: Vec<f64>,
     /// Seed of the initial weights and the minibatch shuffles.
     pub seed: u64,
+    /// The network's input features of the state: "state" or "angle-trig".
+    pub observation: crate::policy::Features,
+    /// Fixed input scales, one per network input (bias 0); `[]` fits them on the first task.
+    pub input_scale: Vec<f64>,
 }
 
 impl PolicySection {
@@ -221,6 +226,8 @@ impl PolicySection {
             ewc_lambda: self.ewc_lambda,
             task_lambdas: self.task_lambdas.clone(),
             seed: self.seed,
+            features: self.observation,
+            input_scale: self.input_scale.clone(),
         }
     }
 
@@ -310,6 +317,8 @@ pub struct Experiment<E, C> {
     pub cost: C,
     /// `[controller]`.
     pub controller: ControllerConfig,
+    /// `[search]`: the global search before the local optimiser.
+    pub search: SearchConfig,
     /// `[ilqr]`.
     pub ilqr: IlqrConfig,
     /// `[dynamics]`.
@@ -331,6 +340,7 @@ impl<E, C> Experiment<E, C> {
     ) -> Result<(), ConfigError> {
         let inv = |section: &'static str| move |e| ConfigError::invalid(file, section, e);
         self.controller.validate(du).map_err(inv("controller"))?;
+        self.search.validate().map_err(inv("search"))?;
         self.ilqr.validate().map_err(inv("ilqr"))?;
         self.dynamics.validate().map_err(inv("dynamics"))?;
         self.policy.validate().map_err(inv("policy"))?;
@@ -426,6 +436,11 @@ impl Config {
     /// `[controller]`.
     pub fn controller(&self) -> &ControllerConfig {
         common_section!(self, controller)
+    }
+
+    /// `[search]`.
+    pub fn search(&self) -> &SearchConfig {
+        common_section!(self, search)
     }
 
     /// `[ilqr]`.

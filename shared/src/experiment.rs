@@ -7,6 +7,7 @@ use crate::controller::LinearGaussianController;
 use crate::cost::{Cost, PegCost, PendulumCost};
 use crate::ilqr::{GuessedDynamicsInit, initial_controller_guessed};
 use crate::lqr::LqrError;
+use crate::search::{SearchKind, cross_entropy};
 use crate::shape::Shape;
 use crate::trajectory::{RolloutError, Trajectory, rollout};
 use smtgps_sim::env::Environment;
@@ -93,6 +94,37 @@ pub fn initial_controller(
     }
 }
 
+/// The controller the local loop of task `task` starts from: [`initial_controller`], or, under
+/// `[search] kind = "cem"`, the best open-loop sequence of the cross-entropy search at
+/// `condition` (K = 0, C = variance · I), seeded from (run seed, task).
+pub fn starting_controller(
+    config: &Config,
+    env: &mut dyn Environment,
+    condition: &[f64],
+    cost: &dyn Cost,
+    run_seed: u64,
+    task: u64,
+) -> Result<LinearGaussianController, ExperimentError> {
+    let search = config.search();
+    match search.kind {
+        SearchKind::None => initial_controller(config, env, condition),
+        SearchKind::Cem => {
+            let d = env.dims();
+            let shape = Shape::new(d.horizon, d.dx, d.du);
+            let found = cross_entropy(
+                env,
+                condition,
+                cost,
+                &config.action_limits(),
+                search,
+                run_seed,
+                task,
+            )?;
+            Ok(found.controller(shape, search.variance))
+        }
+    }
+}
+
 /// The outcome of one rollout on one condition.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ConditionSummary {
@@ -151,7 +183,8 @@ mod tests {
             let ctrl = initial_controller(&config, env.as_mut(), &cond).unwrap();
             let s = summarise_mean_rollout(&config, env.as_mut(), &ctrl, i).unwrap();
             assert!(!s.success, "a zero-torque pendulum cannot stand up: {s:?}");
-            // The action cost is zero, so the total is Σ_t ½ (θ² + 0.1 θ̇²) with ×1000 at T.
+            // The action cost is zero, so the total is Σ_t ½ (wrap(θ)² + 0.1 θ̇²) (the shipped
+            // periodic angle term, final multiplier 1).
             let cost = PendulumCost::new(match &config {
                 Config::Pendulum(c) => c.cost.clone(),
                 _ => unreachable!(),
@@ -159,8 +192,8 @@ mod tests {
             let by_hand: f64 = (0..100)
                 .map(|t| {
                     let x = s.trajectory.x(t);
-                    let m = if t == 99 { 1000.0 } else { 1.0 };
-                    m * 0.5 * (x[0] * x[0] + 0.1 * x[1] * x[1])
+                    let th = crate::cost::wrap_angle(x[0]);
+                    0.5 * (th * th + 0.1 * x[1] * x[1])
                 })
                 .sum();
             assert!(

@@ -14,7 +14,7 @@ use crate::cost::expansion::CostExpansion;
 use crate::dynamics::{
     DynamicsError, FitOptions, GmmPrior, LinearGaussianDynamics, PriorOptions, fit_dynamics,
 };
-use crate::lqr::{LqrError, LqrOptions, backward_unconstrained, update};
+use crate::lqr::{DynamicsRef, LqrError, LqrOptions, backward, backward_unconstrained, update};
 use crate::noise::smoothed_noise;
 use crate::rng::Rng;
 use crate::shape::Shape;
@@ -43,6 +43,30 @@ pub struct IlqrConfig {
     pub success_fraction: f64,
     /// Initial η of the dual search.
     pub initial_eta: f64,
+    /// How each iteration chooses η (the C-step's rule).
+    pub step_rule: StepRule,
+    /// `best-eta`: the η candidates run from 10^lo to 10^hi in half-decade steps.
+    pub eta_ladder: [f64; 2],
+    /// `best-eta`: noisy rollouts (the same noise for every candidate) that score a candidate.
+    pub evaluation_rollouts: usize,
+    /// A sample succeeds when the environment's test holds at its final state and at the
+    /// `hold_steps` states before it (0: the paper's test at T alone).
+    pub hold_steps: usize,
+}
+
+/// How the C-step picks the η of its backward pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StepRule {
+    /// GPS's dual search: the η whose controller has KL(p_new ‖ p_prev) = kl_step · T
+    /// (DESIGN §4); C = the LQR's Q_uu⁻¹.
+    KlBound,
+    /// A trust-region search on the system itself: one backward pass per η of `eta_ladder`
+    /// around the current controller's mean rollout, each candidate (with the current C) scored
+    /// by the mean cost of `evaluation_rollouts` noisy rollouts with common noise, the best one
+    /// kept if it beats the current controller on the same noise. It adds feedback where the
+    /// KL bound cannot (against a small-variance controller every gain is a large KL).
+    BestEta,
 }
 
 impl Default for IlqrConfig {
@@ -55,6 +79,10 @@ impl Default for IlqrConfig {
             noise_smoothing: 2.0,
             success_fraction: 1.0,
             initial_eta: 1.0,
+            step_rule: StepRule::KlBound,
+            eta_ladder: [-6.0, 3.0],
+            evaluation_rollouts: 5,
+            hold_steps: 0,
         }
     }
 }
@@ -85,7 +113,39 @@ impl IlqrConfig {
         if !(f.is_finite() && f > 0.0 && f <= 1.0) {
             return Err(ParamError::new("success_fraction", f, "must be in (0, 1]"));
         }
-        positive("initial_eta", self.initial_eta)
+        positive("initial_eta", self.initial_eta)?;
+        let [lo, hi] = self.eta_ladder;
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi && (-16.0..=16.0).contains(&lo)
+            && (-16.0..=16.0).contains(&hi))
+        {
+            return Err(ParamError::new(
+                "eta_ladder",
+                format!("[{lo}, {hi}]"),
+                "must be [lo, hi] with -16 <= lo <= hi <= 16 (decades of η)",
+            ));
+        }
+        if self.evaluation_rollouts == 0 {
+            return Err(ParamError::new("evaluation_rollouts", 0, "must be >= 1"));
+        }
+        Ok(())
+    }
+
+    /// Whether a trajectory (T × dX states, row-major) succeeds: the environment's test at the
+    /// final state and at the `hold_steps` states before it.
+    pub fn succeeds(&self, env: &dyn Environment, xs: &[f64], dx: usize) -> bool {
+        let t_len = xs.len() / dx.max(1);
+        (t_len.saturating_sub(self.hold_steps + 1)..t_len)
+            .all(|t| env.is_success(&xs[t * dx..(t + 1) * dx]))
+    }
+
+    /// ε = kl_step · T, the KL bound of one step.
+    pub fn epsilon(&self, t_len: usize) -> f64 {
+        self.kl_step * t_len as f64
+    }
+
+    /// Whether the loop stops after an iteration with `successes` of `n` samples succeeding.
+    pub fn done(&self, iteration: usize, successes: usize, n: usize) -> bool {
+        successes as f64 >= self.success_fraction * n as f64 && iteration + 1 >= self.min_iterations
     }
 }
 
@@ -263,6 +323,137 @@ pub struct RolloutId {
     pub sample: u64,
 }
 
+/// What one C-step chose.
+#[derive(Debug, Clone)]
+pub struct StepOutcome {
+    /// The next controller.
+    pub controller: LinearGaussianController,
+    /// KL(p_new ‖ p_prev) of a `kl-bound` step (None for `best-eta`).
+    pub kl: Option<f64>,
+    /// The η the controller was computed at (for `best-eta`, NaN when no candidate beat the
+    /// current controller and it was kept).
+    pub eta: f64,
+    /// The η the next dual search starts from.
+    pub next_eta: f64,
+}
+
+/// Seeds of the `best-eta` scoring rollouts: a stream apart from the iterations' samples.
+const EVALUATION_STREAM: u64 = 1 << 40;
+
+/// One C-step of the local loop (line 7 of Algorithm 2) under `config.step_rule`, given the
+/// dynamics fitted to an iteration's samples (`samples`: each one's states and actions). The
+/// `best-eta` rule rolls candidates out in `env` at `condition`, seeded from `ids` (run seed,
+/// task, iteration), so it is reproducible wherever it runs.
+#[allow(clippy::too_many_arguments)]
+pub fn c_step<'a>(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    cost: &dyn Cost,
+    dynamics: impl Into<DynamicsRef<'a>>,
+    samples: &[(&[f64], &[f64])],
+    controller: &LinearGaussianController,
+    eta: f64,
+    config: &IlqrConfig,
+    ids: RolloutId,
+) -> Result<StepOutcome, IlqrError> {
+    let dynamics = dynamics.into();
+    let shape = controller.shape;
+    let iteration = ids.iteration as usize;
+    let options = LqrOptions::default();
+    let lqr = |source| IlqrError::Lqr { iteration, source };
+    match config.step_rule {
+        StepRule::KlBound => {
+            let expansion = CostExpansion::around_samples(cost, shape, samples.iter().copied());
+            let step = update(
+                dynamics,
+                &expansion,
+                controller,
+                eta,
+                config.epsilon(shape.t),
+                &options,
+            )
+            .map_err(lqr)?;
+            Ok(StepOutcome {
+                controller: step.controller,
+                kl: Some(step.kl),
+                eta: step.eta,
+                next_eta: step.next_eta,
+            })
+        }
+        StepRule::BestEta => {
+            let rollout_err = |sample: usize| {
+                move |source| IlqrError::Rollout {
+                    iteration,
+                    sample,
+                    source,
+                }
+            };
+            let nominal = rollout(env, condition, controller, None, cost).map_err(rollout_err(0))?;
+            let expansion = CostExpansion::around_samples(
+                cost,
+                shape,
+                [(&nominal.xs[..], &nominal.us[..])],
+            );
+            let mut noise = Vec::new();
+            let mut score = |env: &mut dyn Environment, c: &LinearGaussianController| {
+                let mut total = 0.0;
+                for j in 0..config.evaluation_rollouts {
+                    let id = RolloutId {
+                        iteration: EVALUATION_STREAM | ids.iteration,
+                        sample: j as u64,
+                        ..ids
+                    };
+                    let tr = sample_rollout(
+                        env,
+                        condition,
+                        c,
+                        cost,
+                        config.noise_smoothing,
+                        id,
+                        &mut noise,
+                    )
+                    .map_err(rollout_err(j))?;
+                    total += tr.total_cost();
+                }
+                Ok::<f64, IlqrError>(total / config.evaluation_rollouts as f64)
+            };
+            let mut best_score = score(env, controller)?;
+            let mut best: Option<(f64, LinearGaussianController)> = None;
+            let [lo, hi] = config.eta_ladder;
+            let rungs = ((hi - lo) * 2.0).round() as usize;
+            for r in 0..=rungs {
+                let eta_r = 10f64.powf(lo + 0.5 * r as f64);
+                // A rung whose Q_uu is not positive definite at any η below 1e16 is skipped.
+                let Ok(b) = backward(dynamics, &expansion, controller, eta_r, &options) else {
+                    continue;
+                };
+                let mut candidate = controller.clone();
+                candidate.gain.copy_from_slice(&b.controller.gain);
+                candidate.bias.copy_from_slice(&b.controller.bias);
+                let sc = score(env, &candidate)?;
+                if sc < best_score {
+                    best_score = sc;
+                    best = Some((b.info.eta, candidate));
+                }
+            }
+            Ok(match best {
+                Some((eta_used, controller)) => StepOutcome {
+                    controller,
+                    kl: None,
+                    eta: eta_used,
+                    next_eta: eta_used,
+                },
+                None => StepOutcome {
+                    controller: controller.clone(),
+                    kl: None,
+                    eta: f64::NAN,
+                    next_eta: eta,
+                },
+            })
+        }
+    }
+}
+
 /// Runs the loop on one condition from `initial` and reports every iteration to `progress`.
 #[allow(clippy::too_many_arguments)]
 pub fn solve_condition(
@@ -281,8 +472,6 @@ pub fn solve_condition(
     let n = config.samples;
     let mut prior = GmmPrior::new(dynamics_config.prior_options(), run_seed ^ (task << 32));
     let fit_options = dynamics_config.fit_options();
-    let lqr_options = LqrOptions::default();
-    let epsilon = config.kl_step * t_len as f64;
     let mut controller = initial;
     let mut eta = config.initial_eta;
     let mut iterations = Vec::new();
@@ -318,7 +507,7 @@ pub fn solve_condition(
         }
         let successes = samples
             .iter()
-            .filter(|s| env.is_success(s.final_state()))
+            .filter(|s| config.succeeds(&*env, &s.xs, dx))
             .count();
         let mut report = IterationReport {
             iteration,
@@ -332,9 +521,7 @@ pub fn solve_condition(
             kl: None,
             eta: None,
         };
-        if successes as f64 >= config.success_fraction * n as f64
-            && iteration + 1 >= config.min_iterations
-        {
+        if config.done(iteration, successes, n) {
             progress(&report);
             iterations.push(report);
             return Ok(ConditionResult {
@@ -351,14 +538,26 @@ pub fn solve_condition(
         }
         let fitted = fit_dynamics(&xs, &us, shape, n, &mut prior, &fit_options)
             .map_err(|source| IlqrError::Dynamics { iteration, source })?;
-        let expansion = CostExpansion::around_samples(
+        let views: Vec<(&[f64], &[f64])> =
+            samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
+        let ids = RolloutId {
+            run_seed,
+            task,
+            iteration: iteration as u64,
+            sample: 0,
+        };
+        let step = c_step(
+            env,
+            condition,
             cost,
-            shape,
-            samples.iter().map(|s| (&s.xs[..], &s.us[..])),
-        );
-        let step = update(&fitted, &expansion, &controller, eta, epsilon, &lqr_options)
-            .map_err(|source| IlqrError::Lqr { iteration, source })?;
-        report.kl = Some(step.kl);
+            &fitted,
+            &views,
+            &controller,
+            eta,
+            config,
+            ids,
+        )?;
+        report.kl = step.kl;
         report.eta = Some(step.eta);
         progress(&report);
         iterations.push(report);

@@ -11,6 +11,7 @@
 //! - [`noise`]: the smoothed exploration noise of a rollout.
 //! - [`ilqr`]: the sample → fit → optimise loop for one task condition.
 //! - [`rng`]: the seeded random streams every rollout draws from.
+//! - [`search`]: the global search over whole trajectories (cross-entropy) before the C-step.
 
 pub mod config;
 pub mod controller;
@@ -22,6 +23,7 @@ pub mod lqr;
 pub mod noise;
 pub mod policy;
 pub mod rng;
+pub mod search;
 pub mod shape;
 pub mod trajectory;
 pub mod wire;

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
+use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::ilqr::{
     GuessedDynamicsInit, IlqrError, initial_controller_guessed, solve_condition,
 };
@@ -30,7 +30,9 @@ fn pendulum_swing_up_succeeds_on_all_four_conditions() {
     let mut env = make_env(&config).unwrap();
     for (task, cond) in config.conditions().iter().enumerate() {
         let cost = make_cost(&config, cond);
-        let init = initial_controller(&config, env.as_mut(), cond).unwrap();
+        let init =
+            starting_controller(&config, env.as_mut(), cond, cost.as_ref(), config.run().seed, task as u64)
+                .unwrap();
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 30;
         let result = solve_condition(
@@ -70,7 +72,7 @@ fn the_loop_is_deterministic_per_seed() {
         let mut env = make_env(&config).unwrap();
         let cond = &config.conditions()[3];
         let cost = make_cost(&config, cond);
-        let init = initial_controller(&config, env.as_mut(), cond).unwrap();
+        let init = starting_controller(&config, env.as_mut(), cond, cost.as_ref(), seed, 0).unwrap();
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 3;
         solve_condition(

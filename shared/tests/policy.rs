@@ -478,7 +478,15 @@ fn linearisation_of_a_linear_policy_recovers_its_gain() {
     };
     let variance = vec![0.04, 0.09];
     let mut policy =
-        GlobalPolicy::new(layout.clone(), theta.clone(), norm.clone(), variance).unwrap();
+        GlobalPolicy::new(
+            Features::State,
+            3,
+            layout.clone(),
+            theta.clone(),
+            norm.clone(),
+            variance,
+        )
+        .unwrap();
     let samples = samples_around(&mut rng, &[0.5, -1.0, 2.0], 0.3, 12, 4);
     let lin = policy.linearize(&samples, 1e-10).unwrap();
     let (w0, w1) = (
@@ -527,7 +535,15 @@ fn linearisation_of_a_nonlinear_policy_matches_its_jacobian_at_tight_samples() {
     let mut rng = Rng::new(13);
     let theta = layout.init(&mut rng, 0.6);
     let mut policy =
-        GlobalPolicy::new(layout, theta, Normalization::identity(3), vec![0.5, 0.5]).unwrap();
+        GlobalPolicy::new(
+            Features::State,
+            3,
+            layout,
+            theta,
+            Normalization::identity(3),
+            vec![0.5, 0.5],
+        )
+        .unwrap();
     let center = [0.4, -0.3, 0.8];
     let samples = samples_around(&mut rng, &center, 1e-4, 30, 1);
     let lin = policy.linearize(&samples, 1e-14).unwrap();

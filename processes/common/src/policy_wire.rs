@@ -3,12 +3,12 @@
 //! sizes `[dX, hidden…, dU]` known to every process from the shared config.
 
 use smtgps_shared::config::Config;
-use smtgps_shared::policy::{GlobalPolicy, MlpLayout, Normalization, PolicyError};
+use smtgps_shared::policy::{Features, GlobalPolicy, MlpLayout, Normalization, PolicyError};
 use smtgps_shared::shape::Shape;
 
 /// The policy network's layout from the config's `[policy] hidden` and the run's shape.
 pub fn policy_layout(config: &Config, shape: Shape) -> Result<MlpLayout, PolicyError> {
-    let mut sizes = vec![shape.dx];
+    let mut sizes = vec![config.policy().observation.dim(shape.dx)];
     sizes.extend_from_slice(&config.policy().hidden);
     sizes.push(shape.du);
     MlpLayout::new(&sizes)
@@ -31,6 +31,8 @@ pub fn policy_parts(p: &GlobalPolicy) -> [&[f64]; 4] {
 
 /// A runnable policy from a received payload (checked: lengths, finiteness, variance > 0).
 pub fn policy_from_payload(
+    features: Features,
+    d_state: usize,
     layout: &MlpLayout,
     payload: &[f64],
 ) -> Result<GlobalPolicy, PolicyError> {
@@ -47,6 +49,8 @@ pub fn policy_from_payload(
     let bias = payload[np + d..np + 2 * d].to_vec();
     let variance = payload[np + 2 * d..np + 2 * d + du].to_vec();
     GlobalPolicy::new(
+        features,
+        d_state,
         layout.clone(),
         theta,
         Normalization { scale, bias },
@@ -73,8 +77,8 @@ mod tests {
         let p = learner.policy();
         let payload: Vec<f64> = policy_parts(&p).concat();
         assert_eq!(payload.len(), policy_len(p.layout()));
-        let q = policy_from_payload(p.layout(), &payload).unwrap();
+        let q = policy_from_payload(Features::State, 2, p.layout(), &payload).unwrap();
         assert_eq!(p, q);
-        assert!(policy_from_payload(p.layout(), &payload[1..]).is_err());
+        assert!(policy_from_payload(Features::State, 2, p.layout(), &payload[1..]).is_err());
     }
 }

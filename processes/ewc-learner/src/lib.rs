@@ -18,6 +18,7 @@ use smtgps_process::{
     wait_any,
 };
 use smtgps_shared::config::Config;
+use smtgps_shared::ilqr::IlqrConfig;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
@@ -47,6 +48,7 @@ pub struct Trained {
 /// The learner's state, free of I/O.
 pub struct Learner {
     env: Box<dyn Environment>,
+    ilqr: IlqrConfig,
     shape: Shape,
     total: usize,
     limits: Vec<f64>,
@@ -81,6 +83,7 @@ impl Learner {
         let learner = PolicyLearner::new(shape.dx, shape.du, config.policy().to_policy_config())?;
         Ok(Learner {
             env,
+            ilqr: config.ilqr().clone(),
             shape,
             total: config.ilqr().samples + config.pipeline().collect_samples,
             limits: config.action_limits(),
@@ -186,7 +189,7 @@ impl Learner {
             .map(|(_, v)| {
                 v.iter()
                     .flatten()
-                    .filter(|s| !s.xs.is_empty() && self.env.is_success(s.final_state()))
+                    .filter(|s| !s.xs.is_empty() && self.ilqr.succeeds(self.env.as_ref(), &s.xs, s.shape.dx))
                     .cloned()
                     .collect()
             })

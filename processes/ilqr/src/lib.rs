@@ -1,8 +1,9 @@
-//! The ilqr process: on each task assignment it publishes the task's initial local controller
-//! (iteration 0); then for every iteration whose dynamics arrive it takes the KL-bounded LQR
-//! step of `solve_condition` — the cost expanded around the iteration's N samples (collected
-//! from `trajectory`, ordered by sample index), ε = kl_step · T, η carried from step to step —
-//! and publishes the controller of the next iteration.
+//! The ilqr process: on each task assignment it publishes the task's starting local controller
+//! (iteration 0: the `[controller]` initial one, or the `[search]` result); then for every
+//! iteration whose dynamics arrive it takes the C-step of `solve_condition` (`ilqr::c_step`,
+//! the same function) on the iteration's N samples (collected from `trajectory`, ordered by
+//! sample index), η carried from step to step, and publishes the controller of the next
+//! iteration.
 //!
 //! The dynamics are used in place (a view over the received message). A repeated dynamics
 //! message for a step already taken re-publishes that step's controller.
@@ -17,9 +18,8 @@ use smtgps_process::{
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
-use smtgps_shared::cost::expansion::CostExpansion;
-use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
-use smtgps_shared::lqr::{LqrOptions, update};
+use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
+use smtgps_shared::ilqr::{RolloutId, c_step};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::wire::{
     Channel, Control, ControlCommand, DynamicsSlices, Expect, FLAG_EVALUATION, Header,
@@ -89,8 +89,16 @@ impl Optimiser {
                         conditions.len()
                     )));
                 };
-                let init = initial_controller(&self.config, self.env.as_mut(), cond)?;
-                self.cost = Some(make_cost(&self.config, cond));
+                let cost = make_cost(&self.config, cond);
+                let init = starting_controller(
+                    &self.config,
+                    self.env.as_mut(),
+                    cond,
+                    cost.as_ref(),
+                    self.config.run().seed,
+                    u64::from(task),
+                )?;
+                self.cost = Some(cost);
                 self.controller = Some(((task, 0), init));
                 self.eta = self.config.ilqr().initial_eta;
                 self.batch = None;
@@ -157,19 +165,29 @@ impl Optimiser {
         else {
             return Step::NotReady;
         };
-        let expansion = CostExpansion::around_samples(
+        let samples: Vec<(&[f64], &[f64])> = (0..batch.len()).map(|i| batch.sample(i)).collect();
+        let Some(condition) = self
+            .task
+            .and_then(|(_, c)| self.config.conditions().get(c).cloned())
+        else {
+            return Step::NotReady;
+        };
+        let ids = RolloutId {
+            run_seed: self.config.run().seed,
+            task: u64::from(id.0),
+            iteration: u64::from(id.1),
+            sample: 0,
+        };
+        match c_step(
+            self.env.as_mut(),
+            &condition,
             cost.as_ref(),
-            self.shape,
-            (0..batch.len()).map(|i| batch.sample(i)),
-        );
-        let epsilon = self.config.ilqr().kl_step * self.shape.t as f64;
-        match update(
             *dynamics,
-            &expansion,
+            &samples,
             controller,
             self.eta,
-            epsilon,
-            &LqrOptions::default(),
+            self.config.ilqr(),
+            ids,
         ) {
             Ok(step) => {
                 self.eta = step.next_eta;
@@ -332,7 +350,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
 mod tests {
     use super::*;
     use smtgps_shared::dynamics::{GmmPrior, fit_dynamics};
-    use smtgps_shared::ilqr::{RolloutId, sample_rollout};
+    use smtgps_shared::ilqr::sample_rollout;
     use smtgps_shared::wire::{split_dynamics, split_trajectory};
     use std::path::Path;
 
@@ -387,18 +405,25 @@ mod tests {
             &config.dynamics().fit_options(),
         )
         .unwrap();
-        let expansion = CostExpansion::around_samples(
+        // The single-process loop's step (`solve_condition` calls the same `c_step`).
+        let views: Vec<(&[f64], &[f64])> =
+            samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
+        let ids = RolloutId {
+            run_seed: 1,
+            task: 0,
+            iteration: 0,
+            sample: 0,
+        };
+        let want = c_step(
+            env.as_mut(),
+            &cond,
             cost.as_ref(),
-            shape,
-            samples.iter().map(|s| (&s.xs[..], &s.us[..])),
-        );
-        let want = update(
             &dynamics,
-            &expansion,
+            &views,
             &init,
-            1.0,
-            100.0,
-            &LqrOptions::default(),
+            config.ilqr().initial_eta,
+            config.ilqr(),
+            ids,
         )
         .unwrap()
         .controller;

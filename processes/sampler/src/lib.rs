@@ -285,7 +285,15 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                     if m.header().status == Status::Ok as u32
                         && policy.as_ref().is_none_or(|(t, _)| task >= *t)
                     {
-                        policy = Some((task, policy_from_payload(&layout, m.vector()?)?));
+                        policy = Some((
+                            task,
+                            policy_from_payload(
+                                config.policy().observation,
+                                shape.dx,
+                                &layout,
+                                m.vector()?,
+                            )?,
+                        ));
                     }
                 }
                 Ok(None) => break,

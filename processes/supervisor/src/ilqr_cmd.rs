@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
+use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::ilqr::solve_condition;
 
 /// Solves each condition of `config_path` (all in task order, or only `only`) and prints a line
@@ -29,7 +29,14 @@ pub fn run(config_path: &Path, only: Option<usize>) -> anyhow::Result<bool> {
     for (task, &index) in order.iter().enumerate() {
         let cond = &conditions[index];
         let cost = make_cost(&config, cond);
-        let init = initial_controller(&config, env.as_mut(), cond)?;
+        let init = starting_controller(
+            &config,
+            env.as_mut(),
+            cond,
+            cost.as_ref(),
+            config.run().seed,
+            task as u64,
+        )?;
         println!(
             "condition {index} {:?}: N = {} samples per iteration, at most {} iterations",
             cond, ilqr.samples, ilqr.max_iterations

@@ -271,6 +271,7 @@ impl Supervisor {
             cost: tr.costs.iter().sum(),
             goal_error: self.env.goal_error(xf),
             success: self.env.is_success(xf),
+            held: self.config.ilqr().succeeds(self.env.as_ref(), tr.xs, s.dx),
             failed: m.header().status != Status::Ok as u32,
         })
     }
@@ -839,7 +840,7 @@ fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessErr
                     "task {task}, iteration {k}: rollout {i} failed in the sampler (see its message above)"
                 )));
             }
-            let successes = outcomes.iter().filter(|o| o.success).count();
+            let successes = outcomes.iter().filter(|o| o.held).count();
             let mean_cost = outcomes.iter().map(|o| o.cost).sum::<f64>() / n as f64;
             let mean_err = outcomes.iter().map(|o| o.goal_error).sum::<f64>() / n as f64;
             sup.progress(
@@ -851,9 +852,7 @@ fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessErr
                 false,
             );
             last = Some((k, mean_cost, mean_err, successes));
-            if successes as f64 >= ilqr.success_fraction * n as f64
-                && k as usize + 1 >= ilqr.min_iterations
-            {
+            if ilqr.done(k as usize, successes, n as usize) {
                 solved_at = Some(k);
                 break;
             }
@@ -922,7 +921,7 @@ fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessErr
                 train_points = extra
                     .outcomes()
                     .iter()
-                    .filter(|o| o.2.is_some_and(|o| o.success))
+                    .filter(|o| o.2.is_some_and(|o| o.held))
                     .count();
             }
             train_points += local_succ;

@@ -34,8 +34,11 @@ pub struct Outcome {
     pub cost: f64,
     /// Goal error of the final state.
     pub goal_error: f64,
-    /// Whether the final state succeeds.
+    /// Whether the final state succeeds (the paper's test).
     pub success: bool,
+    /// Whether the local loop counts it a success: the test also holds over the last
+    /// `ilqr.hold_steps` states.
+    pub held: bool,
     /// Whether the rollout itself failed.
     pub failed: bool,
 }
@@ -339,6 +342,7 @@ mod tests {
             cost: 1.0,
             goal_error: 0.1,
             success: true,
+            held: true,
             failed: false,
         }
     }

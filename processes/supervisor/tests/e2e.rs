@@ -179,8 +179,15 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
     for (task, &index) in cfg.run().task_order.iter().enumerate() {
         let cond = cfg.conditions()[index].clone();
         let cost = smtgps_shared::experiment::make_cost(&cfg, &cond);
-        let init =
-            smtgps_shared::experiment::initial_controller(&cfg, env.as_mut(), &cond).unwrap();
+        let init = smtgps_shared::experiment::starting_controller(
+            &cfg,
+            env.as_mut(),
+            &cond,
+            cost.as_ref(),
+            cfg.run().seed,
+            task as u64,
+        )
+        .unwrap();
         let r = smtgps_shared::ilqr::solve_condition(
             env.as_mut(),
             &cond,

@@ -109,12 +109,17 @@ impl CostExpansion {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cost::{PendulumCost, PendulumCostParams};
+    use crate::cost::{AngleTerm, PendulumCost, PendulumCostParams};
 
     #[test]
     fn quadratic_cost_is_reproduced_exactly() {
-        // The pendulum cost is quadratic, so the expansion around any sample is the cost itself.
-        let cost = PendulumCost::new(PendulumCostParams::default());
+        // Eq. 18 on the unwrapped angle is quadratic, so the expansion around any sample is the
+        // cost itself.
+        let cost = PendulumCost::new(PendulumCostParams {
+            angle: AngleTerm::Unwrapped,
+            final_multiplier: 1000.0,
+            ..PendulumCostParams::default()
+        });
         let shape = Shape::new(3, 2, 1);
         let xs = [0.5, 1.0, -0.2, 0.3, 2.0, -1.0];
         let us = [1.5, -0.5, 0.25];

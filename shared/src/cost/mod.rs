@@ -15,7 +15,7 @@ mod fd_check;
 
 pub use derivatives::CostDerivatives;
 pub use peg::{PegCost, PegCostParams};
-pub use pendulum::{PendulumCost, PendulumCostParams};
+pub use pendulum::{AngleTerm, PendulumCost, PendulumCostParams, gymnasium_cost, wrap_angle};
 
 /// One step's cost and its derivatives in x and u.
 pub trait Cost: Send + Sync {
@@ -50,9 +50,17 @@ mod tests {
     use super::*;
     use crate::rng::Rng;
 
+    fn unwrapped() -> PendulumCostParams {
+        PendulumCostParams {
+            angle: AngleTerm::Unwrapped,
+            final_multiplier: 1000.0,
+            ..PendulumCostParams::default()
+        }
+    }
+
     #[test]
     fn pendulum_derivatives_match_finite_differences() {
-        let cost = PendulumCost::new(PendulumCostParams::default());
+        let cost = PendulumCost::new(unwrapped());
         let mut r = Rng::new(3);
         for _ in 0..50 {
             let x = [r.uniform_in(-7.0, 7.0), r.uniform_in(-8.0, 8.0)];
@@ -62,6 +70,63 @@ mod tests {
                 assert!(e < 1e-6, "error {e} at {x:?} {u:?}");
             }
         }
+    }
+
+    #[test]
+    fn periodic_angle_terms_match_closed_forms_and_finite_differences() {
+        let mut r = Rng::new(5);
+        for angle in [AngleTerm::Wrapped, AngleTerm::Chord] {
+            let p = PendulumCostParams {
+                angle,
+                ..PendulumCostParams::default()
+            };
+            let cost = PendulumCost::new(p.clone());
+            let mut d = CostDerivatives::new(2, 1);
+            for _ in 0..50 {
+                // Away from the wrapped term's kink at the bottom (θ = ±π mod 2π).
+                let th = r.uniform_in(-7.0, 7.0);
+                if (wrap_angle(th).abs() - std::f64::consts::PI).abs() < 1e-3 {
+                    continue;
+                }
+                let x = [th, r.uniform_in(-8.0, 8.0)];
+                let u = [r.uniform_in(-3.0, 3.0)];
+                // Periodic: a full turn costs the same.
+                let shifted = [th + 2.0 * std::f64::consts::PI, x[1]];
+                let v = cost.value(&x, &u, false);
+                assert!((v - cost.value(&shifted, &u, false)).abs() < 1e-9);
+                // Closed forms of the angle term: ½ wrap(θ)² and 1 − cos θ.
+                let a2 = match angle {
+                    AngleTerm::Wrapped => 0.5 * wrap_angle(th).powi(2),
+                    _ => 1.0 - th.cos(),
+                };
+                let by_hand = 0.5 * p.w_u * u[0] * u[0] + p.w_x * a2 + 0.5 * p.w_v * x[1] * x[1];
+                assert!((v - by_hand).abs() < 1e-12 * by_hand.max(1.0), "{angle:?}");
+                match angle {
+                    AngleTerm::Wrapped => {
+                        let e = max_derivative_error(&cost, &x, &u, true);
+                        assert!(e < 1e-6, "error {e} at {x:?}");
+                    }
+                    _ => {
+                        // The gradient is exact (w_x sin θ); the Hessian is Gauss-Newton.
+                        cost.derivatives(&x, &u, false, &mut d);
+                        let h = 1e-6;
+                        let fd = (cost.value(&[th + h, x[1]], &u, false)
+                            - cost.value(&[th - h, x[1]], &u, false))
+                            / (2.0 * h);
+                        assert!((d.lx[0] - fd).abs() < 1e-6 && (d.lx[0] - th.sin()).abs() < 1e-12);
+                        assert!((d.lxx[0] - (0.5 * th).cos().powi(2)).abs() < 1e-12);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gymnasium_cost_by_hand() {
+        // θ = 2π + 0.5 wraps to 0.5; u = 3 clips to 2: 0.25 + 0.1·4 + 0.001·4 = 0.654.
+        let xs = [2.0 * std::f64::consts::PI + 0.5, 2.0, 0.0, 0.0];
+        let us = [3.0, 0.0];
+        assert!((gymnasium_cost(&xs, &us, 2.0) - 0.654).abs() < 1e-12);
     }
 
     #[test]
@@ -100,7 +165,7 @@ mod tests {
 
     #[test]
     fn pendulum_value_by_hand() {
-        let cost = PendulumCost::new(PendulumCostParams::default());
+        let cost = PendulumCost::new(unwrapped());
         // ½·1e-3·4 + ½(1·0.25 + 0.1·4) = 0.002 + 0.325
         assert!((cost.value(&[0.5, 2.0], &[2.0], false) - 0.327).abs() < 1e-15);
         // final: ½·1e-3·4 + 1000·0.325

@@ -21,6 +21,7 @@
 
 use std::path::Path;
 
+use crate::policy::features::Features;
 use crate::policy::adam::Adam;
 use crate::policy::error::PolicyError;
 use crate::policy::ewc::EwcAnchor;
@@ -31,7 +32,7 @@ use crate::policy::normalize::Normalization;
 /// The first 8 bytes of a policy state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 impl PolicyLearner {
     /// The state as bytes (see the module documentation for the format).
@@ -50,6 +51,9 @@ impl PolicyLearner {
             Mode::Policy1 => 1,
         });
         w.u64(c.seed);
+        w.0.push(c.features.to_byte());
+        w.u64(self.d_state as u64);
+        w.vec(&c.input_scale);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -160,6 +164,16 @@ impl PolicyLearner {
             m => return Err(corrupt("mode", &format!("unknown mode byte {m}"))),
         };
         let seed = r.u64("seed")?;
+        let features = Features::from_byte(r.u8("features")?)
+            .ok_or_else(|| corrupt("features", "unknown features byte"))?;
+        let d_state = r.usize("state dimension")?;
+        let input_scale = r.vec("input_scale", None)?;
+        if features.dim(d_state) != d_in {
+            return Err(corrupt(
+                "state dimension",
+                &format!("{d_state} gives {} features, the network takes {d_in}", features.dim(d_state)),
+            ));
+        }
         let mut h = [0.0; 7];
         for v in &mut h {
             *v = r.f64("hyperparameters")?;
@@ -181,6 +195,8 @@ impl PolicyLearner {
             batch_size,
             steps_per_task,
             seed,
+            features,
+            input_scale,
         };
         config
             .validate()
@@ -250,6 +266,7 @@ impl PolicyLearner {
             anchors,
             adam,
             policy_variance,
+            d_state,
         })
     }
 }

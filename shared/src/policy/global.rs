@@ -1,6 +1,7 @@
 //! The global policy π_θ(u|o) = N(μθ(o), Σ) as a controller a sampler can run.
 
 use crate::policy::error::PolicyError;
+use crate::policy::features::Features;
 use crate::policy::mlp::MlpLayout;
 use crate::policy::normalize::Normalization;
 
@@ -8,25 +9,36 @@ use crate::policy::normalize::Normalization;
 /// covariance Σ = diag(variance). Holds its own scratch, so [`Self::act`] does not allocate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GlobalPolicy {
+    features: Features,
+    d_state: usize,
     layout: MlpLayout,
     theta: Vec<f64>,
     normalization: Normalization,
     variance: Vec<f64>,
     std: Vec<f64>,
+    phi: Vec<f64>,
     obs: Vec<f64>,
     a: Vec<f64>,
     b: Vec<f64>,
 }
 
 impl GlobalPolicy {
-    /// A policy from its parts; checks lengths, finiteness and variance > 0.
+    /// A policy from its parts, its network seeing `features` of a `d_state`-entry state;
+    /// checks lengths, finiteness and variance > 0.
     pub fn new(
+        features: Features,
+        d_state: usize,
         layout: MlpLayout,
         theta: Vec<f64>,
         normalization: Normalization,
         variance: Vec<f64>,
     ) -> Result<Self, PolicyError> {
         for (what, expected, got) in [
+            (
+                "policy network inputs (the features of the state)",
+                features.dim(d_state),
+                layout.n_inputs(),
+            ),
             ("policy theta length", layout.n_params(), theta.len()),
             (
                 "policy normalization.scale length",
@@ -57,10 +69,19 @@ impl GlobalPolicy {
                 value: variance[index],
             });
         }
-        Ok(Self::from_parts(layout, theta, normalization, variance))
+        Ok(Self::from_parts(
+            features,
+            d_state,
+            layout,
+            theta,
+            normalization,
+            variance,
+        ))
     }
 
     pub(crate) fn from_parts(
+        features: Features,
+        d_state: usize,
         layout: MlpLayout,
         theta: Vec<f64>,
         normalization: Normalization,
@@ -69,7 +90,10 @@ impl GlobalPolicy {
         let width = layout.max_width();
         Self {
             std: variance.iter().map(|v| v.sqrt()).collect(),
+            phi: vec![0.0; layout.n_inputs()],
             obs: vec![0.0; layout.n_inputs()],
+            features,
+            d_state,
             a: vec![0.0; width],
             b: vec![0.0; width],
             layout,
@@ -79,9 +103,15 @@ impl GlobalPolicy {
         }
     }
 
-    /// Observation dimension dO.
+    /// Observation dimension dO: the state the policy acts on (its features are computed
+    /// inside).
     pub fn d_obs(&self) -> usize {
-        self.layout.n_inputs()
+        self.d_state
+    }
+
+    /// The network's input features.
+    pub fn features(&self) -> Features {
+        self.features
     }
 
     /// Action dimension dU.
@@ -111,7 +141,8 @@ impl GlobalPolicy {
 
     /// μθ(x) into `u` (dU). `x` has dO entries.
     pub fn mean_action(&mut self, x: &[f64], u: &mut [f64]) {
-        self.normalization.apply(x, &mut self.obs);
+        self.features.map(x, &mut self.phi);
+        self.normalization.apply(&self.phi, &mut self.obs);
         self.layout
             .forward_one(&self.theta, &self.obs, u, &mut self.a, &mut self.b);
     }
@@ -130,7 +161,7 @@ impl GlobalPolicy {
 
 impl crate::trajectory::Actor for GlobalPolicy {
     fn dims(&self) -> (Option<usize>, usize, usize) {
-        (None, self.layout.n_inputs(), self.layout.n_outputs())
+        (None, self.d_state, self.layout.n_outputs())
     }
 
     fn act(&mut self, _t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {

@@ -11,6 +11,7 @@ use crate::policy::fisher::fisher_diagonal;
 use crate::policy::global::GlobalPolicy;
 use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};
 use crate::policy::mlp::{MlpLayout, Workspace};
+use crate::policy::features::Features;
 use crate::policy::normalize::Normalization;
 use crate::rng::{Rng, mix_seed};
 
@@ -55,6 +56,11 @@ pub struct PolicyConfig {
     pub task_lambdas: Vec<f64>,
     /// Seed of the initial weights and of the minibatch shuffles.
     pub seed: u64,
+    /// The network's input features φ(x) of the state.
+    pub features: Features,
+    /// Fixed input scales (one per feature, bias 0) instead of a normalisation fitted on the
+    /// first task's data; empty to fit. Fixed scales keep later tasks' states in range.
+    pub input_scale: Vec<f64>,
 }
 
 impl Default for PolicyConfig {
@@ -74,6 +80,8 @@ impl Default for PolicyConfig {
             ewc_lambda: 1.0,
             task_lambdas: Vec::new(),
             seed: 0,
+            features: Features::State,
+            input_scale: Vec::new(),
         }
     }
 }
@@ -105,6 +113,9 @@ impl PolicyConfig {
         }
         if self.batch_size == 0 {
             return bad("batch_size", "= 0, expected ≥ 1".into());
+        }
+        if let Some(v) = self.input_scale.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+            return bad("input_scale", format!("has {v}, expected finite values > 0"));
         }
         for v in std::iter::once(&self.ewc_lambda).chain(&self.task_lambdas) {
             if !(v.is_finite() && *v >= 0.0) {
@@ -160,6 +171,8 @@ pub struct PolicyLearner {
     pub(crate) anchors: Vec<EwcAnchor>,
     pub(crate) adam: Adam,
     pub(crate) policy_variance: Vec<f64>,
+    /// dX of the states the features are computed from.
+    pub(crate) d_state: usize,
 }
 
 impl PolicyLearner {
@@ -168,7 +181,17 @@ impl PolicyLearner {
     /// normalisation yet (fitted by the first training call), policy variance 1.
     pub fn new(d_obs: usize, du: usize, config: PolicyConfig) -> Result<Self, PolicyError> {
         config.validate()?;
-        let mut sizes = vec![d_obs];
+        let d_in = config.features.dim(d_obs);
+        if !config.input_scale.is_empty() && config.input_scale.len() != d_in {
+            return Err(PolicyError::Config {
+                field: "input_scale",
+                reason: format!(
+                    "has {} entries, expected one per network input ({d_in})",
+                    config.input_scale.len()
+                ),
+            });
+        }
+        let mut sizes = vec![d_in];
         sizes.extend_from_slice(&config.hidden);
         sizes.push(du);
         let layout = MlpLayout::new(&sizes)?;
@@ -182,6 +205,7 @@ impl PolicyLearner {
             adam,
             policy_variance: vec![1.0; du],
             layout,
+            d_state: d_obs,
         })
     }
 
@@ -286,6 +310,8 @@ impl PolicyLearner {
     /// variance 1 before the first training.
     pub fn policy(&self) -> GlobalPolicy {
         GlobalPolicy::from_parts(
+            self.config.features,
+            self.d_state,
             self.layout.clone(),
             self.theta.clone(),
             self.normalization
@@ -329,11 +355,19 @@ impl PolicyLearner {
     pub fn train(&mut self, data: &TaskData, steps: usize) -> Result<TrainReport, PolicyError> {
         self.check_data(data)?;
         if self.normalization.is_none() {
-            self.normalization = Some(Normalization::fit(&data.obs, data.d_obs));
+            self.normalization = Some(if self.config.input_scale.is_empty() {
+                let features = self.config.features.map_rows(&data.obs, data.d_obs);
+                Normalization::fit(&features, self.layout.n_inputs())
+            } else {
+                Normalization {
+                    scale: self.config.input_scale.clone(),
+                    bias: vec![0.0; self.layout.n_inputs()],
+                }
+            });
         }
         self.policy_variance = data.policy_variance();
         let obs = self.normalized(data);
-        let (d_in, du) = (data.d_obs, data.du);
+        let (d_in, du) = (self.layout.n_inputs(), data.du);
         let n = data.len();
         let batch = self.config.batch_size.min(n);
         let mut ws = Workspace::new(&self.layout, batch);
@@ -438,17 +472,18 @@ impl PolicyLearner {
 
     /// `data`'s observations through the normalisation (identity if none is set yet).
     pub fn normalized(&self, data: &TaskData) -> Vec<f64> {
+        let features = self.config.features.map_rows(&data.obs, data.d_obs);
         match &self.normalization {
-            Some(n) => n.apply_rows(&data.obs),
-            None => data.obs.clone(),
+            Some(n) => n.apply_rows(&features),
+            None => features,
         }
     }
 
     fn check_data(&self, data: &TaskData) -> Result<(), PolicyError> {
-        if data.d_obs != self.layout.n_inputs() {
+        if data.d_obs != self.d_state {
             return Err(PolicyError::Dimension {
-                what: "task data dO (network input)",
-                expected: self.layout.n_inputs(),
+                what: "task data dO (the state the features are computed from)",
+                expected: self.d_state,
                 got: data.d_obs,
             });
         }
