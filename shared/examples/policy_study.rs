@@ -473,7 +473,14 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         };
         let mut init = match (&previous, k.warm) {
             (Some(p), true) => p.clone(),
-            _ => starting_controller(&config, env.as_mut(), &cond, cost.as_ref(), seed, task as u64)?,
+            _ => starting_controller(
+                &config,
+                env.as_mut(),
+                &cond,
+                cost.as_ref(),
+                seed,
+                task as u64,
+            )?,
         };
         if let Some(var) = k.heuristic_var {
             init = heuristic_controller(init.shape, &cond, var);

@@ -10,9 +10,9 @@ use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 use crate::cost::PendulumCostParams;
-use crate::search::SearchConfig;
 use crate::ilqr::{DynamicsConfig, IlqrConfig};
 use crate::policy::{Mode, PolicyConfig};
+use crate::search::SearchConfig;
 use smtgps_sim::params::{ParamError, non_negative, positive};
 use smtgps_sim::peg::PegParams;
 use smtgps_sim::pendulum::PendulumParams;

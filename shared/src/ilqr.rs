@@ -115,7 +115,10 @@ impl IlqrConfig {
         }
         positive("initial_eta", self.initial_eta)?;
         let [lo, hi] = self.eta_ladder;
-        if !(lo.is_finite() && hi.is_finite() && lo <= hi && (-16.0..=16.0).contains(&lo)
+        if !(lo.is_finite()
+            && hi.is_finite()
+            && lo <= hi
+            && (-16.0..=16.0).contains(&lo)
             && (-16.0..=16.0).contains(&hi))
         {
             return Err(ParamError::new(
@@ -388,12 +391,10 @@ pub fn c_step<'a>(
                     source,
                 }
             };
-            let nominal = rollout(env, condition, controller, None, cost).map_err(rollout_err(0))?;
-            let expansion = CostExpansion::around_samples(
-                cost,
-                shape,
-                [(&nominal.xs[..], &nominal.us[..])],
-            );
+            let nominal =
+                rollout(env, condition, controller, None, cost).map_err(rollout_err(0))?;
+            let expansion =
+                CostExpansion::around_samples(cost, shape, [(&nominal.xs[..], &nominal.us[..])]);
             let mut noise = Vec::new();
             let mut score = |env: &mut dyn Environment, c: &LinearGaussianController| {
                 let mut total = 0.0;
@@ -538,8 +539,7 @@ pub fn solve_condition(
         }
         let fitted = fit_dynamics(&xs, &us, shape, n, &mut prior, &fit_options)
             .map_err(|source| IlqrError::Dynamics { iteration, source })?;
-        let views: Vec<(&[f64], &[f64])> =
-            samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
+        let views: Vec<(&[f64], &[f64])> = samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
         let ids = RolloutId {
             run_seed,
             task,

@@ -30,9 +30,15 @@ fn pendulum_swing_up_succeeds_on_all_four_conditions() {
     let mut env = make_env(&config).unwrap();
     for (task, cond) in config.conditions().iter().enumerate() {
         let cost = make_cost(&config, cond);
-        let init =
-            starting_controller(&config, env.as_mut(), cond, cost.as_ref(), config.run().seed, task as u64)
-                .unwrap();
+        let init = starting_controller(
+            &config,
+            env.as_mut(),
+            cond,
+            cost.as_ref(),
+            config.run().seed,
+            task as u64,
+        )
+        .unwrap();
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 30;
         let result = solve_condition(
@@ -72,7 +78,8 @@ fn the_loop_is_deterministic_per_seed() {
         let mut env = make_env(&config).unwrap();
         let cond = &config.conditions()[3];
         let cost = make_cost(&config, cond);
-        let init = starting_controller(&config, env.as_mut(), cond, cost.as_ref(), seed, 0).unwrap();
+        let init =
+            starting_controller(&config, env.as_mut(), cond, cost.as_ref(), seed, 0).unwrap();
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 3;
         solve_condition(

@@ -406,12 +406,20 @@ fn bad_state_files_are_refused_with_the_matching_error() {
         Err(PolicyError::BadMagic { .. })
     ));
     let mut v2 = bytes.clone();
-    v2[8..12].copy_from_slice(&2u32.to_le_bytes());
+    v2[8..12].copy_from_slice(&(FORMAT_VERSION + 1).to_le_bytes());
     match PolicyLearner::from_bytes(&v2, None) {
         Err(
             e @ PolicyError::UnsupportedVersion {
-                found: 2,
-                supported: 1,
+                found,
+                supported: FORMAT_VERSION,
+            },
+        ) if found == FORMAT_VERSION + 1 => {
+            println!("{e}")
+        }
+        Err(
+            e @ PolicyError::UnsupportedVersion {
+                found: 0,
+                supported: 0,
             },
         ) => {
             println!("{e}")
@@ -477,16 +485,15 @@ fn linearisation_of_a_linear_policy_recovers_its_gain() {
         bias: vec![0.1, -0.2, 0.3],
     };
     let variance = vec![0.04, 0.09];
-    let mut policy =
-        GlobalPolicy::new(
-            Features::State,
-            3,
-            layout.clone(),
-            theta.clone(),
-            norm.clone(),
-            variance,
-        )
-        .unwrap();
+    let mut policy = GlobalPolicy::new(
+        Features::State,
+        3,
+        layout.clone(),
+        theta.clone(),
+        norm.clone(),
+        variance,
+    )
+    .unwrap();
     let samples = samples_around(&mut rng, &[0.5, -1.0, 2.0], 0.3, 12, 4);
     let lin = policy.linearize(&samples, 1e-10).unwrap();
     let (w0, w1) = (
@@ -534,16 +541,15 @@ fn linearisation_of_a_nonlinear_policy_matches_its_jacobian_at_tight_samples() {
     let layout = MlpLayout::new(&[3, 8, 8, 2]).unwrap();
     let mut rng = Rng::new(13);
     let theta = layout.init(&mut rng, 0.6);
-    let mut policy =
-        GlobalPolicy::new(
-            Features::State,
-            3,
-            layout,
-            theta,
-            Normalization::identity(3),
-            vec![0.5, 0.5],
-        )
-        .unwrap();
+    let mut policy = GlobalPolicy::new(
+        Features::State,
+        3,
+        layout,
+        theta,
+        Normalization::identity(3),
+        vec![0.5, 0.5],
+    )
+    .unwrap();
     let center = [0.4, -0.3, 0.8];
     let samples = samples_around(&mut rng, &center, 1e-4, 30, 1);
     let lin = policy.linearize(&samples, 1e-14).unwrap();

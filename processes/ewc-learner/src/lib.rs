@@ -18,9 +18,9 @@ use smtgps_process::{
     wait_any,
 };
 use smtgps_shared::config::Config;
-use smtgps_shared::ilqr::IlqrConfig;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::experiment::make_env;
+use smtgps_shared::ilqr::IlqrConfig;
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Trajectory;
@@ -189,7 +189,9 @@ impl Learner {
             .map(|(_, v)| {
                 v.iter()
                     .flatten()
-                    .filter(|s| !s.xs.is_empty() && self.ilqr.succeeds(self.env.as_ref(), &s.xs, s.shape.dx))
+                    .filter(|s| {
+                        !s.xs.is_empty() && self.ilqr.succeeds(self.env.as_ref(), &s.xs, s.shape.dx)
+                    })
                     .cloned()
                     .collect()
             })
@@ -448,8 +450,15 @@ mod tests {
         let mut env = make_env(&config).unwrap();
         let cond = config.conditions()[0].clone();
         let cost = make_cost(&config, &cond);
-        let init =
-            smtgps_shared::experiment::initial_controller(&config, env.as_mut(), &cond).unwrap();
+        let init = smtgps_shared::experiment::starting_controller(
+            &config,
+            env.as_mut(),
+            &cond,
+            cost.as_ref(),
+            1,
+            0,
+        )
+        .unwrap();
         let r = solve_condition(
             env.as_mut(),
             &cond,

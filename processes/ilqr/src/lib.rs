@@ -406,8 +406,7 @@ mod tests {
         )
         .unwrap();
         // The single-process loop's step (`solve_condition` calls the same `c_step`).
-        let views: Vec<(&[f64], &[f64])> =
-            samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
+        let views: Vec<(&[f64], &[f64])> = samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
         let ids = RolloutId {
             run_seed: 1,
             task: 0,

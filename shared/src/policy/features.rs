@@ -42,7 +42,10 @@ impl Features {
         let d = self.dim(dx);
         let rows = xs.len() / dx.max(1);
         let mut out = vec![0.0; rows * d];
-        for (o, x) in out.chunks_exact_mut(d.max(1)).zip(xs.chunks_exact(dx.max(1))) {
+        for (o, x) in out
+            .chunks_exact_mut(d.max(1))
+            .zip(xs.chunks_exact(dx.max(1)))
+        {
             self.map(x, o);
         }
         out
@@ -82,7 +85,10 @@ mod tests {
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < 1e-12);
         }
-        assert_eq!(Features::State.map_rows(&[1.0, 2.0, 3.0, 4.0], 2), vec![1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(
+            Features::State.map_rows(&[1.0, 2.0, 3.0, 4.0], 2),
+            vec![1.0, 2.0, 3.0, 4.0]
+        );
         assert_eq!(f.map_rows(&[0.0, 5.0], 2), vec![1.0, 0.0, 5.0]);
     }
 }

@@ -21,10 +21,10 @@
 
 use std::path::Path;
 
-use crate::policy::features::Features;
 use crate::policy::adam::Adam;
 use crate::policy::error::PolicyError;
 use crate::policy::ewc::EwcAnchor;
+use crate::policy::features::Features;
 use crate::policy::learner::{Mode, PolicyConfig, PolicyLearner};
 use crate::policy::mlp::MlpLayout;
 use crate::policy::normalize::Normalization;
@@ -171,7 +171,10 @@ impl PolicyLearner {
         if features.dim(d_state) != d_in {
             return Err(corrupt(
                 "state dimension",
-                &format!("{d_state} gives {} features, the network takes {d_in}", features.dim(d_state)),
+                &format!(
+                    "{d_state} gives {} features, the network takes {d_in}",
+                    features.dim(d_state)
+                ),
             ));
         }
         let mut h = [0.0; 7];

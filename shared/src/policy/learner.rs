@@ -7,11 +7,11 @@ use crate::policy::adam::{Adam, AdamParams};
 use crate::policy::data::TaskData;
 use crate::policy::error::PolicyError;
 use crate::policy::ewc::{EwcAnchor, ewc_penalty};
+use crate::policy::features::Features;
 use crate::policy::fisher::fisher_diagonal;
 use crate::policy::global::GlobalPolicy;
 use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};
 use crate::policy::mlp::{MlpLayout, Workspace};
-use crate::policy::features::Features;
 use crate::policy::normalize::Normalization;
 use crate::rng::{Rng, mix_seed};
 
@@ -114,8 +114,15 @@ impl PolicyConfig {
         if self.batch_size == 0 {
             return bad("batch_size", "= 0, expected ≥ 1".into());
         }
-        if let Some(v) = self.input_scale.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
-            return bad("input_scale", format!("has {v}, expected finite values > 0"));
+        if let Some(v) = self
+            .input_scale
+            .iter()
+            .find(|v| !(v.is_finite() && **v > 0.0))
+        {
+            return bad(
+                "input_scale",
+                format!("has {v}, expected finite values > 0"),
+            );
         }
         for v in std::iter::once(&self.ewc_lambda).chain(&self.task_lambdas) {
             if !(v.is_finite() && *v >= 0.0) {
