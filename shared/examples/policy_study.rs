@@ -23,8 +23,8 @@
 //!   bound: no sequence, no EWC)
 //! - `COST=periodic` gymnasium's periodic angle term (θ wrapped) instead of eq. 18 on the
 //!   unwrapped θ, for the local optimiser, D_m and the study's costs
-//! - `CEM_VAR=v` start each task's local controller from a cross-entropy search over open-loop
-//!   torque sequences (k_t = the search's mean, K = 0, C = v · I)
+//! - the cross-entropy search before the local loop is the config's `[search]` section
+//!   (`configs/pendulum-hold.toml` turns it on)
 //! - `HEURISTIC_VAR=v` start each task's local controller from a hand-made energy-pumping +
 //!   PD swing-up-and-hold controller (C = v · I; with v = 0.001 its samples succeed at once and
 //!   it is the task's local controller): not part of any algorithm, a yardstick for what the
@@ -155,68 +155,6 @@ fn heuristic_controller(
     c
 }
 
-/// An open-loop action sequence as an actor.
-struct OpenLoop {
-    u: Vec<f64>,
-}
-
-impl Actor for OpenLoop {
-    fn dims(&self) -> (Option<usize>, usize, usize) {
-        (Some(self.u.len()), 2, 1)
-    }
-    fn act(&mut self, t: usize, _x: &[f64], _xi: Option<&[f64]>, u: &mut [f64]) {
-        u[0] = self.u[t];
-    }
-}
-
-/// The cross-entropy method over open-loop torque sequences (a global search the iLQR lacks):
-/// 100 candidates of temporally smoothed noise around the mean, the best 10 refit the mean and
-/// spread, 40 rounds.
-fn cem_actions(
-    env: &mut dyn smtgps_sim::env::Environment,
-    cond: &[f64],
-    cost: &dyn smtgps_shared::cost::Cost,
-    horizon: usize,
-    seed: u64,
-    task: usize,
-) -> Result<Vec<f64>> {
-    let (pop, elite, rounds) = (100, 10, 40);
-    let mut mean = vec![0.0; horizon];
-    let mut spread = vec![2.0; horizon];
-    let shape = smtgps_shared::shape::Shape::new(horizon, 2, 1);
-    let mut noise = Vec::new();
-    for round in 0..rounds {
-        let mut scored = Vec::with_capacity(pop);
-        for j in 0..pop {
-            let id = RolloutId {
-                run_seed: seed,
-                task: task as u64,
-                iteration: 10_000 + round,
-                sample: j as u64,
-            };
-            smtgps_shared::ilqr::rollout_noise(shape, 2.0, id, &mut noise);
-            let u: Vec<f64> = (0..horizon)
-                .map(|t| (mean[t] + spread[t] * noise[t]).clamp(-2.0, 2.0))
-                .collect();
-            let mut actor = OpenLoop { u };
-            let tr = rollout_actor(env, cond, &mut actor, None, cost)?;
-            scored.push((tr.total_cost(), actor.u));
-        }
-        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
-        for t in 0..horizon {
-            let m = scored[..elite].iter().map(|s| s.1[t]).sum::<f64>() / elite as f64;
-            let v = scored[..elite]
-                .iter()
-                .map(|s| (s.1[t] - m).powi(2))
-                .sum::<f64>()
-                / elite as f64;
-            mean[t] = m;
-            spread[t] = v.sqrt().max(0.05);
-        }
-    }
-    Ok(mean)
-}
-
 type Result<T> = std::result::Result<T, Box<dyn Error>>;
 
 fn knob<T: std::str::FromStr>(name: &str) -> Option<T> {
@@ -296,7 +234,6 @@ struct Knobs {
     collect: u64,
     local_success: Option<f64>,
     local_max_speed: f64,
-    cem_var: Option<f64>,
     heuristic_var: Option<f64>,
     periodic: bool,
     coupled: bool,
@@ -485,25 +422,6 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         if let Some(var) = k.heuristic_var {
             init = heuristic_controller(init.shape, &cond, var);
         }
-        if let Some(var) = k.cem_var {
-            let u = cem_actions(env.as_mut(), &cond, cost.as_ref(), d.horizon, seed, task)?;
-            let mut c = LinearGaussianController::zero(init.shape, var);
-            c.bias.copy_from_slice(&u);
-            init = c;
-            if k.verbose {
-                let mut actor = OpenLoop { u };
-                let tr = rollout_actor(env.as_mut(), &cond, &mut actor, None, cost.as_ref())?;
-                let th: Vec<String> = (0..d.horizon)
-                    .step_by(10)
-                    .map(|t| format!("{:.2}", tr.x(t)[0] / PI))
-                    .collect();
-                println!(
-                    "    CEM open loop: cost {:.1}, θ/π every 10 steps {}",
-                    tr.total_cost(),
-                    th.join(" ")
-                );
-            }
-        }
         let r = if k.coupled {
             coupled_solve(
                 &config,
@@ -669,7 +587,6 @@ fn main() -> Result<()> {
         collect: knob("COLLECT").unwrap_or(c.pipeline.collect_samples as u64),
         local_success: knob("LOCAL_SUCCESS"),
         local_max_speed: knob("LOCAL_MAX_SPEED").unwrap_or(f64::INFINITY),
-        cem_var: knob("CEM_VAR"),
         heuristic_var: knob("HEURISTIC_VAR"),
         periodic: std::env::var("COST").is_ok_and(|v| v == "periodic"),
         coupled: knob::<u8>("COUPLED").unwrap_or(0) > 0,
