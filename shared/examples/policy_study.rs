@@ -32,6 +32,9 @@
 //! - `COUPLED=1` replace the task's iLQR loop by an MDGPS-style one (not Algorithm 2: the C-step
 //!   is bounded by KL to the policy's linearisation and the policy trains every iteration,
 //!   `COUPLED_STEPS` Adam steps, bound `COUPLED_KL` · T)
+//! - `DAGGER=r` after a task's training, `r` rounds of: policy rollouts on the task (the
+//!   noiseless one and `DAGGER_NOISY` with the policy's noise × `DAGGER_SCALE`, defaults 10, 1), relabelled with the
+//!   local controller and added to the task's data, then training again
 //! - `COLLECT` extra rollouts of the solved controller for D_m (default the config's
 //!   `pipeline.collect_samples`); `VERBOSE=1` per-task detail and a hold test of the policy
 
@@ -43,7 +46,7 @@ use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
-use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData};
+use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData, train_task_relabelled};
 use smtgps_shared::trajectory::{Actor, Trajectory, rollout_actor};
 
 /// The environment with a stricter success test for the local optimiser: |θ̇_T| < `max_speed` too.
@@ -396,6 +399,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
     let ilqr = config.ilqr().clone();
     let limits = config.action_limits();
     let policy_config = config.policy().to_policy_config();
+    let relabel = config.policy().relabel();
     let mut learner = PolicyLearner::new(k.obs.dim(), d.du, policy_config.clone())?;
     let conditions = config.conditions();
     let order = config.run().task_order.clone();
@@ -513,6 +517,22 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             let parts: Vec<&TaskData> = all.iter().collect();
             learner = PolicyLearner::new(k.obs.dim(), d.du, policy_config.clone())?;
             learner.train_task(&TaskData::merged(&parts)?)?;
+        } else if relabel.rounds > 0 {
+            if k.obs.trig || k.obs.time {
+                return Err("relabelling runs on the policy's own features: use OBS=state".into());
+            }
+            train_task_relabelled(
+                &mut learner,
+                &data,
+                env.as_mut(),
+                &cond,
+                cost.as_ref(),
+                &r.controller,
+                &limits,
+                &relabel,
+                seed,
+                task as u64,
+            )?;
         } else {
             learner.train_task(&data)?;
         }
@@ -579,6 +599,10 @@ fn main() -> Result<()> {
     set!(c.policy.weight_decay, "WEIGHT_DECAY");
     set!(c.policy.lr, "LR");
     set!(c.policy.batch_size, "BATCH");
+    set!(c.policy.relabel_rounds, "RELABEL_ROUNDS");
+    set!(c.policy.relabel_rollouts, "RELABEL_ROLLOUTS");
+    set!(c.policy.relabel_noise, "RELABEL_NOISE");
+    set!(c.policy.relabel_steps, "RELABEL_STEPS");
     let obs = std::env::var("OBS").unwrap_or_else(|_| "state".into());
     let k = Knobs {
         warm: knob::<u8>("WARM").unwrap_or(0) > 0,

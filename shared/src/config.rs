@@ -207,9 +207,27 @@ pub struct PolicySection {
     pub observation: crate::policy::Features,
     /// Fixed input scales, one per network input (bias 0); `[]` fits them on the first task.
     pub input_scale: Vec<f64>,
+    /// Rounds of relabelled policy rollouts after training on D_m (0: none).
+    pub relabel_rounds: usize,
+    /// Noisy policy rollouts per relabelling round.
+    pub relabel_rollouts: usize,
+    /// Multiplier of the policy's noise in those rollouts.
+    pub relabel_noise: f64,
+    /// Adam steps after each relabelling round.
+    pub relabel_steps: usize,
 }
 
 impl PolicySection {
+    /// The relabelling settings.
+    pub fn relabel(&self) -> crate::policy::Relabel {
+        crate::policy::Relabel {
+            rounds: self.relabel_rounds,
+            rollouts: self.relabel_rollouts,
+            noise_scale: self.relabel_noise,
+            steps: self.relabel_steps,
+        }
+    }
+
     /// The learner's settings.
     pub fn to_policy_config(&self) -> PolicyConfig {
         PolicyConfig {
@@ -235,6 +253,7 @@ impl PolicySection {
         if self.steps_per_task == 0 {
             return Err(ParamError::new("steps_per_task", 0, "must be >= 1"));
         }
+        non_negative("relabel_noise", self.relabel_noise)?;
         self.to_policy_config().validate().map_err(|e| match e {
             crate::policy::PolicyError::Config { field, reason } => {
                 ParamError::new(field, "", reason.trim_start_matches("= ").to_string())
@@ -365,6 +384,38 @@ macro_rules! common_section {
     };
 }
 
+/// `text` with the `seed` key of its `[run]` section set to `seed`, its comment and every
+/// other line kept; None if `[run]` has no `seed` line.
+pub fn override_run_seed(text: &str, seed: u64) -> Option<String> {
+    let mut section = String::new();
+    let mut done = false;
+    let mut out = String::with_capacity(text.len() + 8);
+    for line in text.split_inclusive('\n') {
+        let trimmed = line.trim_start();
+        if trimmed.starts_with('[') {
+            section = trimmed
+                .trim_end()
+                .trim_start_matches('[')
+                .split(']')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_string();
+        }
+        let key = trimmed.split('=').next().unwrap_or("").trim();
+        if !done && section == "run" && key == "seed" && trimmed.contains('=') {
+            let comment = line.find('#').map_or("", |i| &line[i..]).trim_end();
+            let newline = if line.ends_with('\n') { "\n" } else { "" };
+            let sep = if comment.is_empty() { "" } else { "  " };
+            out.push_str(&format!("seed = {seed}{sep}{comment}{newline}"));
+            done = true;
+        } else {
+            out.push_str(line);
+        }
+    }
+    done.then_some(out)
+}
+
 /// A loaded, validated experiment configuration.
 // Loaded once per process; boxing the larger variant would buy nothing.
 #[allow(clippy::large_enum_variant)]
@@ -486,6 +537,34 @@ impl Config {
             Config::Pendulum(c) => c.env.condition_vectors(),
             Config::Peg(c) => c.env.conditions.iter().map(|c| c.to_vec()).collect(),
         }
+    }
+}
+
+#[cfg(test)]
+mod seed_tests {
+    use super::*;
+
+    #[test]
+    fn the_run_seed_is_overridden_in_place() {
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"),
+        )
+        .unwrap();
+        let new = override_run_seed(&text, 42).unwrap();
+        let c = Config::parse(&new, Path::new("x.toml")).unwrap();
+        let old = Config::parse(&text, Path::new("x.toml")).unwrap();
+        assert_eq!(c.run().seed, 42);
+        // Nothing else changes: the policy seed and every other line are kept.
+        assert_eq!(c.policy().seed, old.policy().seed);
+        assert_eq!(new.lines().count(), text.lines().count());
+        assert_eq!(
+            new.lines()
+                .zip(text.lines())
+                .filter(|(a, b)| a != b)
+                .count(),
+            1
+        );
+        assert!(override_run_seed("[run]\nname = \"x\"\n[policy]\nseed = 3\n", 1).is_none());
     }
 }
 

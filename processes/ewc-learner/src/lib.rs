@@ -19,9 +19,11 @@ use smtgps_process::{
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::experiment::make_env;
+use smtgps_shared::experiment::{make_cost, make_env};
 use smtgps_shared::ilqr::IlqrConfig;
-use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
+use smtgps_shared::policy::{
+    PolicyError, PolicyLearner, TaskData, TaskReport, train_task_relabelled,
+};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Trajectory;
 use smtgps_shared::wire::{
@@ -68,7 +70,12 @@ pub enum Poll {
     Nothing,
     /// Train `learner` on `data` (for (task, iteration)), then hand both back to
     /// [`Learner::finish`].
-    Train(StageId, Box<PolicyLearner>, TaskData),
+    Train(
+        StageId,
+        Box<PolicyLearner>,
+        TaskData,
+        Box<LinearGaussianController>,
+    ),
     /// Publish the stored result.
     Publish(Trained),
     /// Training on (task, iteration) failed: publish a failure.
@@ -203,7 +210,7 @@ impl Learner {
         match (data, self.learner.take()) {
             (Ok(d), Some(l)) => {
                 self.training = Some(go);
-                Poll::Train(go, Box::new(l), d)
+                Poll::Train(go, Box::new(l), d, Box::new(controller.clone()))
             }
             (Err(e), l) => {
                 self.learner = l;
@@ -282,6 +289,46 @@ type Job = mpsc::Receiver<(
     Result<TaskReport, PolicyError>,
     Duration,
 )>;
+
+/// The S-step of task `task` (run on the training thread): `train_task_relabelled` with the
+/// config's `[policy]` relabelling, at the task's condition (`run.task_order[task]`), with the
+/// local controller `controller`, in an environment of its own.
+pub fn train_task(
+    config: &Config,
+    learner: &mut PolicyLearner,
+    data: &TaskData,
+    controller: &LinearGaussianController,
+    task: u32,
+) -> Result<TaskReport, PolicyError> {
+    let relabel = config.policy().relabel();
+    if relabel.rounds == 0 {
+        return learner.train_task(data);
+    }
+    let bad = |reason: String| PolicyError::Config {
+        field: "relabel_rounds",
+        reason,
+    };
+    let condition = config
+        .run()
+        .task_order
+        .get(task as usize)
+        .and_then(|&c| config.conditions().get(c).cloned())
+        .ok_or_else(|| bad(format!("task {task} has no condition in run.task_order")))?;
+    let mut env = make_env(config).map_err(|e| bad(format!("environment: {e}")))?;
+    let cost = make_cost(config, &condition);
+    train_task_relabelled(
+        learner,
+        data,
+        env.as_mut(),
+        &condition,
+        cost.as_ref(),
+        controller,
+        &config.action_limits(),
+        &relabel,
+        config.run().seed,
+        u64::from(task),
+    )
+}
 
 /// Runs the learner until a Shutdown control message or Ctrl-C.
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
@@ -402,13 +449,14 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             }
         }
         match core.poll() {
-            Poll::Train(id, mut learner, data) => {
+            Poll::Train(id, mut learner, data, controller) => {
                 let points = data.len();
                 hb.send(ProcessState::Busy)?;
                 let (tx, rx) = mpsc::channel();
+                let config = config.clone();
                 std::thread::spawn(move || {
                     let t0 = std::time::Instant::now();
-                    let r = learner.train_task(&data);
+                    let r = train_task(&config, &mut learner, &data, &controller, id.0);
                     let _ = tx.send((id, *learner, points, r, t0.elapsed()));
                 });
                 job = Some(rx);
@@ -498,7 +546,7 @@ mod tests {
             core.on_trajectory(&h, &sl);
         }
         assert_eq!(core.have(), config.ilqr().samples);
-        let Poll::Train(id, mut learner, data) = core.poll() else {
+        let Poll::Train(id, mut learner, data, _) = core.poll() else {
             panic!("should train");
         };
         assert_eq!(id, (0, k));

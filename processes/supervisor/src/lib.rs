@@ -69,6 +69,8 @@ pub struct RunOptions {
     pub samplers: Option<usize>,
     /// The run directory (default `runs/<run name>`).
     pub out: Option<PathBuf>,
+    /// Overrides `run.seed` (the run directory's `config.toml` holds the override).
+    pub seed: Option<u64>,
     /// The directory of the worker binaries (default: this executable's).
     pub bin_dir: Option<PathBuf>,
 }
@@ -601,9 +603,20 @@ fn interrupted(doing: &str) -> Result<(), ProcessError> {
 pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     let start = Instant::now();
     smtgps_process::quiet_iceoryx();
-    let config = Config::load(&opts.config)?;
     let config_path = std::fs::canonicalize(&opts.config)
         .map_err(|e| ProcessError::io(opts.config.display(), e))?;
+    let mut config_text = std::fs::read_to_string(&config_path)
+        .map_err(|e| ProcessError::io(opts.config.display(), e))?;
+    if let Some(seed) = opts.seed {
+        config_text =
+            smtgps_shared::config::override_run_seed(&config_text, seed).ok_or_else(|| {
+                ProcessError::Protocol(format!(
+                    "--seed {seed}: {} has no `seed` key in [run] to override",
+                    opts.config.display()
+                ))
+            })?;
+    }
+    let config = Config::parse(&config_text, &opts.config)?;
     let run_name = opts
         .run
         .clone()
@@ -714,8 +727,10 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     for (name, _) in read_compute(&dir) {
         let _ = std::fs::remove_file(dir.join(format!("compute-{name}.txt")));
     }
-    std::fs::copy(&config_path, dir.join("config.toml"))
+    // The workers read the run's own copy (which holds a --seed override).
+    std::fs::write(dir.join("config.toml"), &config_text)
         .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
+    sup.spawn.config = abs_dir.join("config.toml");
     sup.spawn.out = abs_dir;
 
     let result = sup.start_workers(n_samplers).and_then(|()| {

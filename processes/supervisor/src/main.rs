@@ -1,6 +1,6 @@
 //! `smtgps`: the command a user runs from a shell.
 //!
-//! - `smtgps run <config> [--run NAME] [--samplers N] [--out DIR]`: the main job, SMT-GPS
+//! - `smtgps run <config> [--run NAME] [--samplers N] [--out DIR] [--seed S]`: the main job, SMT-GPS
 //!   (Algorithm 2) through the worker processes (see the `smtgps_supervisor` library docs);
 //!   writes `runs/<run name>/` (config.toml, results.md, results.csv, timings.md).
 //! - `smtgps bench <config> [--repeat n] [--samplers N]`: the pipeline's wall time, stage times
@@ -42,6 +42,9 @@ enum Command {
         /// The run directory (default: runs/<run name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// The run's seed (overrides run.seed; policy.seed stays the config's).
+        #[arg(long)]
+        seed: Option<u64>,
     },
     /// Benchmark the pipeline: run the main job `--repeat` times (scratch run directories) and
     /// print the wall time, the stage times and the share outside stage compute.
@@ -73,11 +76,13 @@ fn main() -> ExitCode {
             run,
             samplers,
             out,
+            seed,
         } => run_main(smtgps_supervisor::RunOptions {
             config,
             run,
             samplers,
             out,
+            seed,
             bin_dir: None,
         }),
         Command::Bench {
@@ -135,6 +140,7 @@ fn bench_main(config: PathBuf, repeat: usize, samplers: Option<usize>) -> anyhow
             run: Some(format!("bench-{}-{i}", std::process::id())),
             samplers,
             out: Some(scratch.join(i.to_string())),
+            seed: None,
             bin_dir: None,
         })
         .map_err(flat)?;

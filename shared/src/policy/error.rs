@@ -7,6 +7,9 @@ use thiserror::Error;
 /// Everything that can go wrong in [`crate::policy`].
 #[derive(Debug, Error)]
 pub enum PolicyError {
+    /// A rollout of the policy (for relabelling) failed.
+    #[error("policy rollout for relabelling: {0}")]
+    Rollout(#[from] crate::trajectory::RolloutError),
     /// A configuration value is out of range.
     #[error("policy config: {field} {reason}")]
     Config {

@@ -333,7 +333,16 @@ impl PolicyLearner {
     /// anchor, sets the policy variance from `data`, then computes the Fisher at the trained θ
     /// and appends the anchor (θ_m, F_m, λ_m).
     pub fn train_task(&mut self, data: &TaskData) -> Result<TaskReport, PolicyError> {
-        let train = self.train(data, self.config.steps_per_task)?;
+        self.train_task_steps(data, self.config.steps_per_task)
+    }
+
+    /// [`Self::train_task`] with `steps` Adam steps instead of `steps_per_task`.
+    pub fn train_task_steps(
+        &mut self,
+        data: &TaskData,
+        steps: usize,
+    ) -> Result<TaskReport, PolicyError> {
+        let train = self.train(data, steps)?;
         let task = self.anchors.len();
         let lambda = self.lambda_for_task(task);
         let fisher = self.fisher(data)?;

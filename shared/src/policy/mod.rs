@@ -27,6 +27,7 @@ pub mod linearize;
 pub mod loss;
 pub mod mlp;
 pub mod normalize;
+pub mod relabel;
 
 pub use adam::{Adam, AdamParams};
 pub use data::TaskData;
@@ -41,3 +42,4 @@ pub use linearize::DEFAULT_RIDGE;
 pub use loss::{LossTerms, Objective, weight_decay_term};
 pub use mlp::{MlpLayout, Workspace};
 pub use normalize::Normalization;
+pub use relabel::{Relabel, train_task_relabelled};
