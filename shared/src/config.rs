@@ -586,7 +586,16 @@ mod tests {
         assert_eq!(c.env, PendulumParams::default());
         assert_eq!(c.cost, PendulumCostParams::default());
         assert_eq!(c.run.task_order, vec![0, 1, 2, 3]);
-        assert_eq!(c.policy.to_policy_config(), PolicyConfig::default());
+        // The learner's defaults, with the pendulum's own input features, scales and λ.
+        assert_eq!(
+            c.policy.to_policy_config(),
+            PolicyConfig {
+                features: crate::policy::Features::AngleTrig,
+                input_scale: vec![1.0, 1.0, 0.125],
+                ewc_lambda: 0.0,
+                ..PolicyConfig::default()
+            }
+        );
         assert_eq!(c.pipeline.samplers, 2);
     }
 
@@ -683,7 +692,7 @@ mod tests {
             ("dt = 0.05", "dt = -0.05", "env.dt"),
             ("w_u = 1e-3", "w_u = 0.0", "cost.w_u"),
             ("init_var = 1.0", "init_var = -1.0", "controller.init_var"),
-            ("samples = 5", "samples = 1", "ilqr.samples"),
+            ("samples = 10", "samples = 1", "ilqr.samples"),
             ("kl_step = 1.0", "kl_step = 0.0", "ilqr.kl_step"),
             (
                 "max_samples = 20",

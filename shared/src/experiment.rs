@@ -183,7 +183,8 @@ mod tests {
             let ctrl = initial_controller(&config, env.as_mut(), &cond).unwrap();
             let s = summarise_mean_rollout(&config, env.as_mut(), &ctrl, i).unwrap();
             assert!(!s.success, "a zero-torque pendulum cannot stand up: {s:?}");
-            // The action cost is zero, so the total is Σ_t ½ (θ² + 0.1 θ̇²) with ×1000 at T.
+            // The action cost is zero, so the total is Σ_t ½ (wrap(θ)² + 0.1 θ̇²) (the shipped
+            // wrapped angle term, final multiplier 1).
             let cost = PendulumCost::new(match &config {
                 Config::Pendulum(c) => c.cost.clone(),
                 _ => unreachable!(),
@@ -191,8 +192,8 @@ mod tests {
             let by_hand: f64 = (0..100)
                 .map(|t| {
                     let x = s.trajectory.x(t);
-                    let m = if t == 99 { 1000.0 } else { 1.0 };
-                    m * 0.5 * (x[0] * x[0] + 0.1 * x[1] * x[1])
+                    let th = crate::cost::wrap_angle(x[0]);
+                    0.5 * (th * th + 0.1 * x[1] * x[1])
                 })
                 .sum();
             assert!(

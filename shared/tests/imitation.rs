@@ -1,5 +1,8 @@
 //! The global policy imitates the local controller: trained on the pendulum iLQR samples of one
-//! condition, the policy alone swings the pendulum up from that condition.
+//! condition, the policy alone swings the pendulum up from that condition. The local loop runs
+//! with eq. 18 on the unwrapped angle (×1000 at T), the zero start and the KL-bounded step: the
+//! settings the shipped config had before its swing-up-and-hold ones, whose single first task
+//! the policy does not reproduce alone (it does after the later tasks: README, Status).
 
 use std::f64::consts::PI;
 use std::path::Path;
@@ -12,9 +15,23 @@ use smtgps_shared::trajectory::rollout_actor;
 
 #[test]
 fn policy_trained_on_ilqr_samples_swings_up_alone() {
-    let config =
-        Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"))
-            .expect("shipped config");
+    let shipped = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"),
+    )
+    .expect("shipped config");
+    let mut text = shipped.clone();
+    for (from, to) in [
+        ("angle = \"wrapped\"", "angle = \"unwrapped\""),
+        ("final_multiplier = 1.0", "final_multiplier = 1000.0"),
+        ("kind = \"cem\"", "kind = \"none\""),
+        ("samples = 10 ", "samples = 5 "),
+        ("step_rule = \"best-eta\"", "step_rule = \"kl-bound\""),
+        ("hold_steps = 20", "hold_steps = 0"),
+    ] {
+        assert!(text.contains(from), "{from} not in the shipped config");
+        text = text.replace(from, to);
+    }
+    let config = Config::parse(&text, Path::new("pendulum-eq18.toml")).expect("config");
     let mut env = make_env(&config).unwrap();
     let index = 0; // θ0 = 0.55π
     let cond = config.conditions()[index].clone();

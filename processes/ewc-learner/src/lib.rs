@@ -557,7 +557,9 @@ mod tests {
         let Poll::Publish(t) = core.finish(id, *learner, n, report) else {
             panic!("should publish");
         };
-        assert_eq!(t.fisher.len(), t.policy.len() - 2 * 2 - 1);
+        // The policy payload is θ, then the input normalisation (scale, bias), then the variance.
+        let inputs = config.policy().observation.dim(shape.dx);
+        assert_eq!(t.fisher.len(), t.policy.len() - 2 * inputs - shape.du);
         core.on_control(&go);
         assert!(matches!(core.poll(), Poll::Publish(t2) if t2 == t));
     }

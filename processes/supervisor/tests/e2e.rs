@@ -54,6 +54,7 @@ fn short_config(dir: &Path) -> PathBuf {
     let short = text
         .replace("task_order = [0, 1, 2, 3]", "task_order = [0, 1]")
         .replace("steps_per_task = 4000", "steps_per_task = 400")
+        .replace("relabel_steps = 1000", "relabel_steps = 100")
         .replace("collect_samples = 60", "collect_samples = 10")
         .replace("request_timeout_ms = 2000", "request_timeout_ms = 200");
     assert_ne!(short, text);
@@ -145,7 +146,11 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
                 "the local controller of task {} must succeed: {csv}",
                 r[1]
             );
-            assert_eq!(r[5], "5/5", "{csv}");
+            let n = smtgps_shared::config::Config::load(&config)
+                .unwrap()
+                .ilqr()
+                .samples;
+            assert_eq!(r[5], format!("{n}/{n}"), "{csv}");
         }
         assert_eq!(rows.iter().filter(|r| r[3] == "global").count(), 3, "{csv}");
         for r in &rows {

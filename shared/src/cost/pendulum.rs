@@ -72,11 +72,11 @@ pub struct PendulumCostParams {
 impl Default for PendulumCostParams {
     fn default() -> Self {
         Self {
-            angle: AngleTerm::Unwrapped,
+            angle: AngleTerm::Wrapped,
             w_u: 1e-3,
             w_x: 1.0,
             w_v: 0.1,
-            final_multiplier: 1000.0,
+            final_multiplier: 1.0,
         }
     }
 }
