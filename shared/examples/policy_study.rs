@@ -24,7 +24,7 @@
 //! - `COST=periodic` gymnasium's periodic angle term (θ wrapped) instead of eq. 18 on the
 //!   unwrapped θ, for the local optimiser, D_m and the study's costs
 //! - the cross-entropy search before the local loop is the config's `[search]` section
-//!   (`configs/pendulum-hold.toml` turns it on)
+//!   (`configs/pendulum.toml` turns it on)
 //! - `HEURISTIC_VAR=v` start each task's local controller from a hand-made energy-pumping +
 //!   PD swing-up-and-hold controller (C = v · I; with v = 0.001 its samples succeed at once and
 //!   it is the task's local controller): not part of any algorithm, a yardstick for what the
