@@ -191,3 +191,43 @@ pub fn cross_entropy(
         rollouts: config.rounds * config.population,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cost::{PendulumCost, PendulumCostParams};
+    use smtgps_sim::pendulum::{Pendulum, PendulumParams};
+
+    #[test]
+    fn the_search_improves_on_doing_nothing_stays_in_limits_and_repeats() {
+        let mut env = Pendulum::new(PendulumParams::default()).unwrap();
+        let cost = PendulumCost::new(PendulumCostParams::default());
+        let cond = [std::f64::consts::PI, 0.0];
+        let config = SearchConfig {
+            kind: SearchKind::Cem,
+            population: 40,
+            rounds: 8,
+            ..SearchConfig::default()
+        };
+        let run = |env: &mut Pendulum, seed| {
+            cross_entropy(env, &cond, &cost, &[2.0], &config, seed, 0).unwrap()
+        };
+        let a = run(&mut env, 1);
+        let zero = LinearGaussianController::zero(Shape::new(100, 2, 1), 1.0);
+        let idle = rollout(&mut env, &cond, &zero, None, &cost)
+            .unwrap()
+            .total_cost();
+        assert!(a.cost < idle, "search {} vs zero torque {idle}", a.cost);
+        assert!(a.actions.iter().all(|u| u.abs() <= 2.0));
+        assert!(a.best_per_round.windows(2).all(|w| w[1] <= w[0]));
+        assert_eq!(a.rollouts, 320);
+        // Its reported cost is the sequence's own, and the same seed gives the same search.
+        let c = a.controller(Shape::new(100, 2, 1), 0.1);
+        let again = rollout(&mut env, &cond, &c, None, &cost)
+            .unwrap()
+            .total_cost();
+        assert!((again - a.cost).abs() < 1e-9);
+        assert_eq!(run(&mut env, 1), a);
+        assert_ne!(run(&mut env, 2).actions, a.actions);
+    }
+}

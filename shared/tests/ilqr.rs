@@ -177,3 +177,45 @@ fn guessed_dynamics_controller_holds_the_initial_state() {
         assert!(cv[0] > 0.0 && cv[0] * cv[3] - cv[1] * cv[2] > 0.0);
     }
 }
+
+/// The shipped pendulum loop (the cross-entropy start, then the best-eta C-step until the samples
+/// hold upright over their last 20 steps) swings up from 0.7π AND holds: the final controller's
+/// mean rollout is within 0.1π of upright from step 80 or earlier to the end of the horizon.
+#[test]
+fn pendulum_local_controller_swings_up_and_holds_from_0_7_pi() {
+    let config = config("pendulum.toml");
+    let mut env = make_env(&config).unwrap();
+    let cond = &config.conditions()[1];
+    assert!((cond[0] - 0.7 * PI).abs() < 1e-12);
+    let cost = make_cost(&config, cond);
+    let seed = config.run().seed;
+    let init = starting_controller(&config, env.as_mut(), cond, cost.as_ref(), seed, 1).unwrap();
+    let result = solve_condition(
+        env.as_mut(),
+        cond,
+        cost.as_ref(),
+        init,
+        config.ilqr(),
+        config.dynamics(),
+        seed,
+        1,
+        |_| {},
+    )
+    .unwrap();
+    assert!(result.succeeded, "{:?}", result.iterations.last());
+    let mean = smtgps_shared::trajectory::rollout(
+        env.as_mut(),
+        cond,
+        &result.controller,
+        None,
+        cost.as_ref(),
+    )
+    .unwrap();
+    let upright = |t: usize| smtgps_shared::cost::wrap_angle(mean.x(t)[0]).abs() < 0.1 * PI;
+    let from = (0..100)
+        .rev()
+        .take_while(|&t| upright(t))
+        .last()
+        .unwrap_or(100);
+    assert!(from <= 80, "upright only from step {from}");
+}

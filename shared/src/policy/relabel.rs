@@ -85,3 +85,75 @@ pub fn train_task_relabelled(
     }
     learner.train_task_steps(&grown, relabel.steps)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cost::{PendulumCost, PendulumCostParams};
+    use crate::policy::PolicyConfig;
+    use crate::shape::Shape;
+    use crate::trajectory::rollout;
+    use smtgps_sim::pendulum::{Pendulum, PendulumParams};
+
+    #[test]
+    fn no_rounds_is_the_plain_s_step_and_rounds_add_one_anchor() {
+        let mut env = Pendulum::new(PendulumParams::default()).unwrap();
+        let cost = PendulumCost::new(PendulumCostParams::default());
+        let cond = [0.5, 0.0];
+        let shape = Shape::new(100, 2, 1);
+        let mut teacher = LinearGaussianController::zero(shape, 0.1);
+        for t in 0..shape.t {
+            teacher.gain[t * 2] = -3.0;
+            teacher.gain[t * 2 + 1] = -1.0;
+        }
+        let sample = rollout(&mut env, &cond, &teacher, None, &cost).unwrap();
+        let data = TaskData::from_samples(&[sample], &teacher).unwrap();
+        let config = PolicyConfig {
+            hidden: vec![8],
+            steps_per_task: 30,
+            ..PolicyConfig::default()
+        };
+        let mut plain = PolicyLearner::new(2, 1, config.clone()).unwrap();
+        plain.train_task(&data).unwrap();
+        let mut none = PolicyLearner::new(2, 1, config.clone()).unwrap();
+        let off = Relabel {
+            rounds: 0,
+            rollouts: 3,
+            noise_scale: 1.0,
+            steps: 10,
+        };
+        let r = train_task_relabelled(
+            &mut none,
+            &data,
+            &mut env,
+            &cond,
+            &cost,
+            &teacher,
+            &[2.0],
+            &off,
+            1,
+            0,
+        )
+        .unwrap();
+        assert_eq!(none, plain);
+        assert_eq!(r.task, 0);
+        let mut relabelled = PolicyLearner::new(2, 1, config).unwrap();
+        let on = Relabel { rounds: 2, ..off };
+        train_task_relabelled(
+            &mut relabelled,
+            &data,
+            &mut env,
+            &cond,
+            &cost,
+            &teacher,
+            &[2.0],
+            &on,
+            1,
+            0,
+        )
+        .unwrap();
+        assert_eq!(relabelled.anchors().len(), 1);
+        assert_ne!(relabelled.theta(), plain.theta());
+        assert!(relabelled.anchors()[0].fisher.iter().all(|f| f.is_finite()));
+    }
+}
