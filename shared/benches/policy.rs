@@ -48,6 +48,7 @@ fn learner_with_anchors(anchors: usize) -> PolicyLearner {
                 theta,
                 fisher,
                 lambda: 1.0,
+                floor: 0.0,
             })
             .expect("anchor shape");
     }

@@ -215,6 +215,8 @@ pub struct PolicySection {
     pub relabel_noise: f64,
     /// Adam steps after each relabelling round.
     pub relabel_steps: usize,
+    /// The EWC floor of each anchor, × its largest Fisher entry (0: the paper's form).
+    pub fisher_floor: f64,
 }
 
 impl PolicySection {
@@ -246,6 +248,7 @@ impl PolicySection {
             seed: self.seed,
             features: self.observation,
             input_scale: self.input_scale.clone(),
+            fisher_floor: self.fisher_floor,
         }
     }
 

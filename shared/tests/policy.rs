@@ -151,6 +151,7 @@ fn gradient_of_the_full_loss_matches_central_differences() {
                 theta,
                 fisher,
                 lambda,
+                floor: 0.0,
             })
             .unwrap();
     }

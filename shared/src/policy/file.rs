@@ -54,6 +54,7 @@ impl PolicyLearner {
         w.0.push(c.features.to_byte());
         w.u64(self.d_state as u64);
         w.vec(&c.input_scale);
+        w.f64(c.fisher_floor);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -84,6 +85,7 @@ impl PolicyLearner {
         w.u64(self.anchors.len() as u64);
         for a in &self.anchors {
             w.f64(a.lambda);
+            w.f64(a.floor);
             w.vec(&a.theta);
             w.vec(&a.fisher);
         }
@@ -168,6 +170,7 @@ impl PolicyLearner {
             .ok_or_else(|| corrupt("features", "unknown features byte"))?;
         let d_state = r.usize("state dimension")?;
         let input_scale = r.vec("input_scale", None)?;
+        let fisher_floor = r.f64("fisher_floor")?;
         if features.dim(d_state) != d_in {
             return Err(corrupt(
                 "state dimension",
@@ -200,6 +203,7 @@ impl PolicyLearner {
             seed,
             features,
             input_scale,
+            fisher_floor,
         };
         config
             .validate()
@@ -222,8 +226,10 @@ impl PolicyLearner {
         let mut anchors = Vec::with_capacity(n_anchors);
         for _ in 0..n_anchors {
             let lambda = r.f64("anchor lambda")?;
+            let floor = r.f64("anchor floor")?;
             anchors.push(EwcAnchor {
                 lambda,
+                floor,
                 theta: r.vec("anchor theta", Some(n_params))?,
                 fisher: r.vec("anchor fisher", Some(n_params))?,
             });

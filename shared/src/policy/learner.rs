@@ -61,6 +61,9 @@ pub struct PolicyConfig {
     /// Fixed input scales (one per feature, bias 0) instead of a normalisation fitted on the
     /// first task's data; empty to fit. Fixed scales keep later tasks' states in range.
     pub input_scale: Vec<f64>,
+    /// The EWC floor φ_m of each new anchor, as a fraction of its largest Fisher entry
+    /// (0: the paper's plain diagonal form).
+    pub fisher_floor: f64,
 }
 
 impl Default for PolicyConfig {
@@ -82,6 +85,7 @@ impl Default for PolicyConfig {
             seed: 0,
             features: Features::State,
             input_scale: Vec::new(),
+            fisher_floor: 0.0,
         }
     }
 }
@@ -113,6 +117,12 @@ impl PolicyConfig {
         }
         if self.batch_size == 0 {
             return bad("batch_size", "= 0, expected ≥ 1".into());
+        }
+        if !(self.fisher_floor.is_finite() && self.fisher_floor >= 0.0) {
+            return bad(
+                "fisher_floor",
+                format!("= {}, expected finite and ≥ 0", self.fisher_floor),
+            );
         }
         if let Some(v) = self
             .input_scale
@@ -273,10 +283,11 @@ impl PolicyLearner {
         crate::policy::error::check_finite("anchor fisher", &anchor.fisher, anchor.fisher.len())?;
         if anchor.fisher.iter().any(|f| *f < 0.0)
             || !(anchor.lambda.is_finite() && anchor.lambda >= 0.0)
+            || !(anchor.floor.is_finite() && anchor.floor >= 0.0)
         {
             return Err(PolicyError::Config {
                 field: "anchor",
-                reason: "Fisher entries and λ must be ≥ 0".into(),
+                reason: "Fisher entries, λ and the floor must be ≥ 0".into(),
             });
         }
         self.anchors.push(anchor);
@@ -347,7 +358,9 @@ impl PolicyLearner {
         let lambda = self.lambda_for_task(task);
         let fisher = self.fisher(data)?;
         let loss = self.loss(data, None)?;
+        let floor = self.config.fisher_floor * fisher.iter().fold(0.0, |m: f64, f| m.max(*f));
         self.anchors.push(EwcAnchor {
+            floor,
             theta: self.theta.clone(),
             fisher,
             lambda,
