@@ -21,8 +21,7 @@
 //!   `state+time` / `trig+time` (t/T appended)
 //! - `JOINT=1` after each task train a fresh policy on every task's D_m at once (the batch upper
 //!   bound: no sequence, no EWC)
-//! - `COST=periodic` gymnasium's periodic angle term (θ wrapped) instead of eq. 18 on the
-//!   unwrapped θ, for the local optimiser, D_m and the study's costs
+//! - the angle term of the cost is the config's `cost.angle`
 //! - the cross-entropy search before the local loop is the config's `[search]` section
 //!   (`configs/pendulum.toml` turns it on)
 //! - `HEURISTIC_VAR=v` start each task's local controller from a hand-made energy-pumping +
@@ -44,6 +43,7 @@ use std::path::PathBuf;
 
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::cost::wrap_angle as wrap;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
 use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData, train_task_relabelled};
@@ -79,51 +79,6 @@ impl smtgps_sim::env::Environment for SlowArrival {
     }
 }
 
-/// Gymnasium's periodic version of eq. 18: the angle term on θ wrapped to [−π, π) (so the two
-/// ways up cost the same), the state terms × `final_multiplier` at the last step.
-struct PeriodicCost {
-    p: smtgps_shared::cost::PendulumCostParams,
-}
-
-impl smtgps_shared::cost::Cost for PeriodicCost {
-    fn dims(&self) -> (usize, usize) {
-        (2, 1)
-    }
-    fn value(&self, x: &[f64], u: &[f64], final_step: bool) -> f64 {
-        let m = if final_step {
-            self.p.final_multiplier
-        } else {
-            1.0
-        };
-        let th = wrap(x[0]);
-        0.5 * self.p.w_u * u[0] * u[0] + 0.5 * m * (self.p.w_x * th * th + self.p.w_v * x[1] * x[1])
-    }
-    fn derivatives(
-        &self,
-        x: &[f64],
-        u: &[f64],
-        final_step: bool,
-        out: &mut smtgps_shared::cost::CostDerivatives,
-    ) {
-        let m = if final_step {
-            self.p.final_multiplier
-        } else {
-            1.0
-        };
-        out.clear();
-        out.l = self.value(x, u, final_step);
-        out.lx[0] = m * self.p.w_x * wrap(x[0]);
-        out.lx[1] = m * self.p.w_v * x[1];
-        out.lu[0] = self.p.w_u * u[0];
-        out.lxx[0] = m * self.p.w_x;
-        out.lxx[3] = m * self.p.w_v;
-        out.luu[0] = self.p.w_u;
-    }
-}
-
-/// A hand-made swing-up-and-hold controller (NOT part of any algorithm: a yardstick for what the
-/// learner does with good local controllers): energy pumping u = 2 sign(θ̇) while the energy
-/// ½θ̇² + 15 cos θ is below the upright value 15 (and braking above it), PD
 /// u = −(40 wrap(θ) + 10 θ̇)/3 within 0.3 rad of upright; clipped to ±2. Returned as the
 /// time-varying linear-Gaussian controller of its linearisation along its own nominal path
 /// (K = the PD's gain where it is unsaturated, 0 elsewhere), C = var · I.
@@ -162,10 +117,6 @@ type Result<T> = std::result::Result<T, Box<dyn Error>>;
 
 fn knob<T: std::str::FromStr>(name: &str) -> Option<T> {
     std::env::var(name).ok().and_then(|v| v.parse().ok())
-}
-
-fn wrap(theta: f64) -> f64 {
-    (theta + PI).rem_euclid(2.0 * PI) - PI
 }
 
 /// What the policy sees.
@@ -238,7 +189,6 @@ struct Knobs {
     local_success: Option<f64>,
     local_max_speed: f64,
     heuristic_var: Option<f64>,
-    periodic: bool,
     coupled: bool,
     coupled_steps: usize,
     coupled_eps: f64,
@@ -408,10 +358,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
     let mut solved = 0;
     for (task, &ci) in order.iter().enumerate() {
         let cond = conditions[ci].clone();
-        let cost: Box<dyn smtgps_shared::cost::Cost> = match (&config, k.periodic) {
-            (Config::Pendulum(c), true) => Box::new(PeriodicCost { p: c.cost.clone() }),
-            _ => make_cost(&config, &cond),
-        };
+        let cost = make_cost(&config, &cond);
         let mut init = match (&previous, k.warm) {
             (Some(p), true) => p.clone(),
             _ => starting_controller(
@@ -612,7 +559,6 @@ fn main() -> Result<()> {
         local_success: knob("LOCAL_SUCCESS"),
         local_max_speed: knob("LOCAL_MAX_SPEED").unwrap_or(f64::INFINITY),
         heuristic_var: knob("HEURISTIC_VAR"),
-        periodic: std::env::var("COST").is_ok_and(|v| v == "periodic"),
         coupled: knob::<u8>("COUPLED").unwrap_or(0) > 0,
         coupled_steps: knob("COUPLED_STEPS").unwrap_or(500),
         coupled_eps: knob("COUPLED_KL").unwrap_or(1.0),

@@ -187,6 +187,8 @@ pub struct PolicySection {
     pub weight_decay: f64,
     /// Adam learning rate.
     pub lr: f64,
+    /// The learning rate anneals (cosine) over each training call to this fraction of `lr`.
+    pub lr_final_fraction: f64,
     /// Adam β1.
     pub beta1: f64,
     /// Adam β2.
@@ -237,6 +239,7 @@ impl PolicySection {
             init_std: self.init_std,
             weight_decay: self.weight_decay,
             lr: self.lr,
+            lr_final_fraction: self.lr_final_fraction,
             beta1: self.beta1,
             beta2: self.beta2,
             eps: self.eps,
@@ -275,6 +278,10 @@ pub struct PipelineConfig {
     /// Extra rollouts of a task's successful local controller collected into D_m (sample indices
     /// N .. N + collect_samples of the successful iteration); 0: only the iteration's N.
     pub collect_samples: usize,
+    /// Rollouts of the global policy with its own noise per task in each evaluation, beside
+    /// the noiseless one (the paper's 50; 0: noiseless only). Their success rate, mean cost and
+    /// mean final error go into the results.
+    pub noisy_evaluations: usize,
     /// Rollouts not answered within this many ms are requested again.
     pub request_timeout_ms: u64,
     /// A fit, LQR step or training whose result does not arrive within this many ms (counted

@@ -231,7 +231,7 @@ pub fn rollout_into(
         env.observe(x)
             .map_err(|source| RolloutError::Sim { t, source })?;
         actor.act(t, x, noise.map(|n| &n[t * du..(t + 1) * du]), u);
-        out.costs[t] = cost.value(x, u, t + 1 == t_len);
+        out.costs[t] = cost.value(x, u, t_len - 1 - t);
         if t + 1 < t_len {
             env.step(u)
                 .map_err(|source| RolloutError::Sim { t, source })?;

@@ -78,6 +78,14 @@ pub trait Environment {
     /// A scalar measure of how far the state x is from the goal, in the units the paper reports
     /// (|θ| wrapped for the pendulum, end-effector distance in metres for the arm).
     fn goal_error(&self, x: &[f64]) -> f64;
+
+    /// A public benchmark's own per-episode cost of a trajectory (T × dX states and T × dU
+    /// actions, row-major), where this system has one, so that results sit beside that
+    /// benchmark's users' numbers: gymnasium's Pendulum-v1 cost for the pendulum; `None` for
+    /// the arm.
+    fn benchmark_cost(&self, _xs: &[f64], _us: &[f64]) -> Option<f64> {
+        None
+    }
 }
 
 /// Checks an action's length and finiteness.

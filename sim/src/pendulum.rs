@@ -106,6 +106,20 @@ pub fn wrap_angle(theta: f64) -> f64 {
     (theta + PI).rem_euclid(2.0 * PI) - PI
 }
 
+/// Gymnasium's Pendulum-v1 cost of one episode: Σ wrap(θ)² + 0.1 θ̇² + 0.001 u², u clipped to
+/// ±`max_torque` (no ½; the negated per-episode reward gymnasium users quote). `xs` is (T × 2),
+/// `us` (T × 1), row-major; every step's state and action count.
+pub fn gymnasium_cost(xs: &[f64], us: &[f64], max_torque: f64) -> f64 {
+    xs.chunks_exact(2)
+        .zip(us)
+        .map(|(x, &u)| {
+            let th = wrap_angle(x[0]);
+            let u = u.clamp(-max_torque, max_torque);
+            th * th + 0.1 * x[1] * x[1] + 0.001 * u * u
+        })
+        .sum()
+}
+
 /// The pendulum environment.
 #[derive(Debug, Clone)]
 pub struct Pendulum {
@@ -188,6 +202,10 @@ impl Environment for Pendulum {
 
     fn goal_error(&self, x: &[f64]) -> f64 {
         x.first().map_or(f64::INFINITY, |&t| wrap_angle(t).abs())
+    }
+
+    fn benchmark_cost(&self, xs: &[f64], us: &[f64]) -> Option<f64> {
+        Some(gymnasium_cost(xs, us, self.params.max_torque))
     }
 }
 

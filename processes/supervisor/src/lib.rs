@@ -17,8 +17,10 @@
 //! 3. Successful at k: request `collect_samples` more rollouts of the same controller (samples
 //!    N.. of (m, k)), then `control SetPhase(PolicyTraining, m, k)` → the learner trains on the
 //!    successful ones and publishes `policy` and `fisher` (m).
-//! 4. Evaluate the global policy, noiselessly, on every task so far (task m, iteration 0,
-//!    sample j = the task evaluated, flags EVALUATION | NOISELESS, controller Global).
+//! 4. Evaluate the global policy on every task so far: noiselessly (task m, iteration 0,
+//!    sample j = the task evaluated, flags EVALUATION | NOISELESS, controller Global), then with
+//!    its own noise, `noisy_evaluations` = R rollouts per task (iteration 1, samples j·R ..
+//!    (j + 1)·R, flags EVALUATION).
 //! 5. `control Shutdown`; every worker exits.
 //!
 //! Nothing is assumed delivered (DESIGN §9): rollouts not answered in `request_timeout_ms` are
@@ -48,7 +50,7 @@ use smtgps_shared::wire::{
 use smtgps_sim::env::Environment;
 
 use plan::{Batch, Outcome};
-use results::{Evaluation, TaskResult, Timings};
+use results::{Evaluation, NoisyEvaluation, TaskResult, Timings};
 
 /// The worker binaries, by role.
 pub const WORKERS: [(&str, Role); 4] = [
@@ -275,6 +277,7 @@ impl Supervisor {
             success: self.env.is_success(xf),
             held: self.config.ilqr().succeeds(self.env.as_ref(), tr.xs, s.dx),
             failed: m.header().status != Status::Ok as u32,
+            benchmark: self.env.benchmark_cost(tr.xs, tr.us),
         })
     }
 
@@ -806,6 +809,61 @@ fn refuse_live_run(run: &str) -> Result<(), ProcessError> {
     }
 }
 
+/// The global policy trained after task `policy_task` on each of `tasks` (their conditions):
+/// one noiseless rollout each (iteration 0, sample j = the task evaluated) and
+/// `noisy_evaluations` with the policy's own noise (iteration 1, samples j·R .. (j+1)·R).
+fn evaluate(
+    sup: &mut Supervisor,
+    policy_task: u32,
+    tasks: &[usize],
+) -> Result<Vec<Evaluation>, ProcessError> {
+    let now = Instant::now();
+    let noiseless = Batch::new(
+        policy_task,
+        0,
+        ControllerKind::Global,
+        FLAG_EVALUATION | FLAG_NOISELESS,
+        tasks.iter().enumerate().map(|(j, &c)| (j as u32, c as u32)),
+        now,
+    );
+    let noiseless = sup.run_batch(noiseless)?;
+    let r = sup.config.pipeline().noisy_evaluations as u32;
+    let mut noisy = Vec::new();
+    if r > 0 {
+        let batch = Batch::new(
+            policy_task,
+            1,
+            ControllerKind::Global,
+            FLAG_EVALUATION,
+            tasks
+                .iter()
+                .enumerate()
+                .flat_map(|(j, &c)| (j as u32 * r..(j as u32 + 1) * r).map(move |s| (s, c as u32))),
+            now,
+        );
+        noisy = sup.run_batch(batch)?.outcomes();
+    }
+    let mut global = Vec::new();
+    for (j, c, o) in noiseless.outcomes() {
+        let Some(o) = o else { continue };
+        let mine: Vec<Outcome> = noisy
+            .iter()
+            .filter(|(s, _, _)| s / r.max(1) == j)
+            .filter_map(|(_, _, o)| *o)
+            .collect();
+        global.push(Evaluation {
+            task: j as usize,
+            condition: c as usize,
+            cost: o.cost,
+            goal_error: o.goal_error,
+            success: o.success && !o.failed,
+            benchmark: o.benchmark,
+            noisy: NoisyEvaluation::of(&mine),
+        });
+    }
+    Ok(global)
+}
+
 fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessError> {
     let order = sup.config.run().task_order.clone();
     let ilqr = sup.config.ilqr().clone();
@@ -979,28 +1037,8 @@ fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessErr
         let policy_task = sup.latest_policy.map(|p| (p.0).0);
         if have_policy && let Some(pt) = policy_task {
             let t0 = Instant::now();
-            let flags = FLAG_EVALUATION | FLAG_NOISELESS;
-            let eval = Batch::new(
-                pt,
-                0,
-                ControllerKind::Global,
-                flags,
-                (0..=m).map(|j| (j as u32, order[j] as u32)),
-                t0,
-            );
-            let eval = sup.run_batch(eval)?;
+            global = evaluate(sup, pt, &order[..=m])?;
             sup.timings.evaluation += t0.elapsed();
-            for (j, c, o) in eval.outcomes() {
-                if let Some(o) = o {
-                    global.push(Evaluation {
-                        task: j as usize,
-                        condition: c as usize,
-                        cost: o.cost,
-                        goal_error: o.goal_error,
-                        success: o.success && !o.failed,
-                    });
-                }
-            }
         }
         let ok = global.iter().filter(|e| e.success).count();
         sup.progress(

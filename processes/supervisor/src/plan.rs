@@ -41,6 +41,8 @@ pub struct Outcome {
     pub held: bool,
     /// Whether the rollout itself failed.
     pub failed: bool,
+    /// The environment's benchmark cost of the rollout (gymnasium's for the pendulum).
+    pub benchmark: Option<f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -344,6 +346,7 @@ mod tests {
             success: true,
             held: true,
             failed: false,
+            benchmark: None,
         }
     }
 

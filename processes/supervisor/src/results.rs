@@ -10,6 +10,8 @@ use std::time::Duration;
 
 use smtgps_process::ProcessError;
 
+use crate::plan::Outcome;
+
 /// The global policy on one task, after training on a later (or the same) task.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Evaluation {
@@ -23,6 +25,49 @@ pub struct Evaluation {
     pub goal_error: f64,
     /// Success of the final state.
     pub success: bool,
+    /// The environment's benchmark cost of the rollout (gymnasium's for the pendulum).
+    pub benchmark: Option<f64>,
+    /// The same policy over `[pipeline] noisy_evaluations` rollouts with its own noise.
+    pub noisy: Option<NoisyEvaluation>,
+}
+
+/// The global policy on one task over rollouts with the policy's own noise, as the paper
+/// evaluates it (50 rollouts).
+#[derive(Debug, Clone, PartialEq)]
+pub struct NoisyEvaluation {
+    /// Rollouts.
+    pub rollouts: usize,
+    /// How many end in success.
+    pub successes: usize,
+    /// Mean Σ ℓ.
+    pub mean_cost: f64,
+    /// Mean final goal error.
+    pub mean_goal_error: f64,
+    /// Mean benchmark cost, where the environment has one.
+    pub mean_benchmark: Option<f64>,
+}
+
+impl NoisyEvaluation {
+    /// Summary of rollouts' outcomes (`None` for none).
+    pub fn of(outcomes: &[Outcome]) -> Option<Self> {
+        if outcomes.is_empty() {
+            return None;
+        }
+        let n = outcomes.len() as f64;
+        let mean = |f: &dyn Fn(&Outcome) -> f64| outcomes.iter().map(f).sum::<f64>() / n;
+        let mean_benchmark = outcomes
+            .iter()
+            .map(|o| o.benchmark)
+            .sum::<Option<f64>>()
+            .map(|s| s / n);
+        Some(NoisyEvaluation {
+            rollouts: outcomes.len(),
+            successes: outcomes.iter().filter(|o| o.success && !o.failed).count(),
+            mean_cost: mean(&|o| o.cost),
+            mean_goal_error: mean(&|o| o.goal_error),
+            mean_benchmark,
+        })
+    }
 }
 
 /// One task's row.
@@ -110,15 +155,22 @@ fn yes(b: bool) -> &'static str {
     if b { "yes" } else { "no" }
 }
 
-/// `results.csv`: one row per local controller and per global evaluation.
+fn opt(v: Option<f64>) -> String {
+    v.map(f).unwrap_or_default()
+}
+
+/// `results.csv`: one row per local controller and per global evaluation. Controller `global`
+/// is the policy's noiseless rollout; `global-noisy` its rollouts with its own noise (successes
+/// k/n, mean cost and final error, success = all n succeed). `benchmark_cost` is the
+/// environment's benchmark cost (gymnasium's Pendulum-v1 cost; empty for the arm).
 pub fn results_csv(rows: &[TaskResult]) -> String {
     let mut s = String::from(
-        "after_task,task,condition,controller,iterations,successes,cost,final_goal_error,success\n",
+        "after_task,task,condition,controller,iterations,successes,cost,final_goal_error,success,benchmark_cost\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},local,{},{}/{},{},{},{}",
+            "{},{},{},local,{},{}/{},{},{},{},",
             r.task,
             r.task,
             r.condition,
@@ -132,14 +184,30 @@ pub fn results_csv(rows: &[TaskResult]) -> String {
         for e in &r.global {
             let _ = writeln!(
                 s,
-                "{},{},{},global,,,{},{},{}",
+                "{},{},{},global,,,{},{},{},{}",
                 r.task,
                 e.task,
                 e.condition,
                 f(e.cost),
                 f(e.goal_error),
-                yes(e.success)
+                yes(e.success),
+                opt(e.benchmark)
             );
+            if let Some(n) = &e.noisy {
+                let _ = writeln!(
+                    s,
+                    "{},{},{},global-noisy,,{}/{},{},{},{},{}",
+                    r.task,
+                    e.task,
+                    e.condition,
+                    n.successes,
+                    n.rollouts,
+                    f(n.mean_cost),
+                    f(n.mean_goal_error),
+                    yes(n.successes == n.rollouts),
+                    opt(n.mean_benchmark)
+                );
+            }
         }
     }
     s
@@ -165,19 +233,34 @@ pub fn results_md(rows: &[TaskResult], header: &str) -> String {
             f(r.local_goal_error)
         );
     }
-    s.push_str("\n## Global policy alone (noiseless) after each task\n\n");
-    s.push_str("| after task | on task | condition | cost | final goal error | success |\n|---|---|---|---|---|---|\n");
+    s.push_str("\n## Global policy alone after each task\n\n");
+    s.push_str(
+        "Noiseless: one rollout of the policy's mean. Noisy: rollouts with the policy's own noise \
+         (successes, mean cost, mean final goal error). Benchmark: the environment's benchmark cost \
+         (gymnasium's Pendulum-v1 Σ wrap(θ)² + 0.1 θ̇² + 0.001 u² over the horizon), where it has one.\n\n",
+    );
+    s.push_str("| after task | on task | condition | cost | final goal error | success | benchmark | noisy successes | noisy cost | noisy final error | noisy benchmark |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         for e in &r.global {
+            let (ns, nc, ne, nb) = match &e.noisy {
+                Some(n) => (
+                    format!("{}/{}", n.successes, n.rollouts),
+                    f(n.mean_cost),
+                    f(n.mean_goal_error),
+                    opt(n.mean_benchmark),
+                ),
+                None => Default::default(),
+            };
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {ns} | {nc} | {ne} | {nb} |",
                 r.task + 1,
                 e.task + 1,
                 e.condition,
                 f(e.cost),
                 f(e.goal_error),
-                yes(e.success)
+                yes(e.success),
+                opt(e.benchmark)
             );
         }
     }
@@ -276,16 +359,40 @@ mod tests {
                 cost: 13.0,
                 goal_error: 0.02,
                 success: true,
+                benchmark: Some(3.0),
+                noisy: NoisyEvaluation::of(&[
+                    Outcome {
+                        cost: 14.0,
+                        goal_error: 0.03,
+                        success: true,
+                        held: true,
+                        failed: false,
+                        benchmark: Some(4.0),
+                    },
+                    Outcome {
+                        cost: 16.0,
+                        goal_error: 0.05,
+                        success: false,
+                        held: false,
+                        failed: false,
+                        benchmark: Some(6.0),
+                    },
+                ]),
             }],
         }];
         let csv = results_csv(&rows);
-        assert_eq!(csv.lines().count(), 3);
+        assert_eq!(csv.lines().count(), 4);
         assert!(
-            csv.contains("0,0,2,local,7,5/5,12.500000,0.010000,yes"),
+            csv.contains("0,0,2,local,7,5/5,12.500000,0.010000,yes,\n"),
             "{csv}"
         );
         assert!(
-            csv.contains("0,0,2,global,,,13.000000,0.020000,yes"),
+            csv.contains("0,0,2,global,,,13.000000,0.020000,yes,3.000000\n"),
+            "{csv}"
+        );
+        // Means over the two noisy rollouts; one of two succeeds.
+        assert!(
+            csv.contains("0,0,2,global-noisy,,1/2,15.000000,0.040000,no,5.000000\n"),
             "{csv}"
         );
         let md = results_md(&rows, "pendulum");

@@ -56,6 +56,7 @@ fn short_config(dir: &Path) -> PathBuf {
         .replace("steps_per_task = 4000", "steps_per_task = 400")
         .replace("relabel_steps = 1000", "relabel_steps = 100")
         .replace("collect_samples = 60", "collect_samples = 10")
+        .replace("noisy_evaluations = 50", "noisy_evaluations = 4")
         .replace("request_timeout_ms = 2000", "request_timeout_ms = 200");
     assert_ne!(short, text);
     let path = dir.join("pendulum-short.toml");
@@ -136,8 +137,8 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             .skip(1)
             .map(|l| l.split(',').collect())
             .collect();
-        // Task 0: local + 1 global row; task 1: local + 2 global rows.
-        assert_eq!(rows.len(), 5, "{csv}");
+        // Task 0: local + 1 global + 1 noisy row; task 1: local + 2 global + 2 noisy rows.
+        assert_eq!(rows.len(), 8, "{csv}");
         let locals: Vec<_> = rows.iter().filter(|r| r[3] == "local").collect();
         assert_eq!(locals.len(), 2, "{csv}");
         for r in &locals {
@@ -153,6 +154,13 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             assert_eq!(r[5], format!("{n}/{n}"), "{csv}");
         }
         assert_eq!(rows.iter().filter(|r| r[3] == "global").count(), 3, "{csv}");
+        for r in rows.iter().filter(|r| r[3] == "global-noisy") {
+            assert!(r[5].ends_with("/4"), "4 noisy rollouts per task: {csv}");
+            // The pendulum reports gymnasium's cost: with w_x = 1, w_v = 0.1 and |u| ≤ 2 it is
+            // twice Σ ℓ up to the torque term.
+            let (cost, gym) = (r[6].parse::<f64>().unwrap(), r[9].parse::<f64>().unwrap());
+            assert!((gym - 2.0 * cost).abs() < 1e-3 * cost + 1.0, "{csv}");
+        }
         for r in &rows {
             for v in &r[6..8] {
                 assert!(v.parse::<f64>().is_ok_and(f64::is_finite), "{csv}");
@@ -301,7 +309,7 @@ fn a_killed_run_leaves_nothing_that_stops_the_next_one() {
     assert!(o.status.success(), "{stderr}");
     let csv =
         std::fs::read_to_string(dir.join("runs").join(&run_name).join("results.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 6, "{csv}");
+    assert_eq!(csv.lines().count(), 9, "{csv}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -431,7 +439,7 @@ fn ctrl_c_during_start_up_leaves_nothing_that_stops_the_next_run() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let csv =
         std::fs::read_to_string(dir.join("runs").join(&run_name).join("results.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 6, "{csv}");
+    assert_eq!(csv.lines().count(), 9, "{csv}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -53,7 +53,7 @@ impl CostExpansion {
             count += 1;
             for t in 0..t_len {
                 let (x, u) = (&xs[t * dx..(t + 1) * dx], &us[t * du..(t + 1) * du]);
-                cost.derivatives(x, u, t + 1 == t_len, &mut d);
+                cost.derivatives(x, u, t_len - 1 - t, &mut d);
                 y[..dx].copy_from_slice(x);
                 y[dx..].copy_from_slice(u);
                 // The Hessian over y = [x; u]: [[ℓxx, ℓuxᵀ], [ℓux, ℓuu]].
@@ -128,7 +128,7 @@ mod tests {
             .iter()
             .enumerate()
         {
-            let direct = cost.value(&y[..2], &y[2..], t == 2);
+            let direct = cost.value(&y[..2], &y[2..], 2 - t);
             assert!((e.value(t, y) - direct).abs() < 1e-12, "t {t}");
         }
     }
@@ -150,13 +150,13 @@ mod tests {
                 .chain(&us[t * 7..(t + 1) * 7])
                 .copied()
                 .collect();
-            let direct = cost.value(&y[..26], &y[26..], t == 1);
+            let direct = cost.value(&y[..26], &y[26..], 1 - t);
             assert!((e.value(t, &y) - direct).abs() < 1e-9 * direct.abs().max(1.0));
             // A small step: the expansion agrees to second order.
             let mut y2 = y.clone();
             y2[1] += 1e-3;
             y2[30] -= 1e-3;
-            let d2 = cost.value(&y2[..26], &y2[26..], t == 1);
+            let d2 = cost.value(&y2[..26], &y2[26..], 1 - t);
             assert!((e.value(t, &y2) - d2).abs() < 1e-6 * d2.abs().max(1.0));
         }
     }

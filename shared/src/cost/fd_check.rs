@@ -5,15 +5,15 @@ use super::{Cost, CostDerivatives};
 /// Largest error of the analytic derivatives of `cost` at (x, u) against central differences:
 /// ℓx, ℓu against differences of ℓ; ℓxx, ℓuu, ℓux against differences of the analytic ℓx, ℓu
 /// (which the first check ties to ℓ). Errors are relative to max(1, |value|).
-pub fn max_derivative_error(cost: &dyn Cost, x: &[f64], u: &[f64], final_step: bool) -> f64 {
+pub fn max_derivative_error(cost: &dyn Cost, x: &[f64], u: &[f64], to_go: usize) -> f64 {
     let (dx, du) = cost.dims();
     let n = dx + du;
     let h = 1e-5;
     let mut d = CostDerivatives::new(dx, du);
-    cost.derivatives(x, u, final_step, &mut d);
-    let mut worst: f64 = (d.l - cost.value(x, u, final_step)).abs() / d.l.abs().max(1.0);
+    cost.derivatives(x, u, to_go, &mut d);
+    let mut worst: f64 = (d.l - cost.value(x, u, to_go)).abs() / d.l.abs().max(1.0);
     let grad = |z: &[f64], out: &mut CostDerivatives| {
-        cost.derivatives(&z[..dx], &z[dx..], final_step, out);
+        cost.derivatives(&z[..dx], &z[dx..], to_go, out);
         let mut g = out.lx.clone();
         g.extend_from_slice(&out.lu);
         g
@@ -42,8 +42,8 @@ pub fn max_derivative_error(cost: &dyn Cost, x: &[f64], u: &[f64], final_step: b
         let mut zm = z0.clone();
         zp[k] += h;
         zm[k] -= h;
-        let fd = (cost.value(&zp[..dx], &zp[dx..], final_step)
-            - cost.value(&zm[..dx], &zm[dx..], final_step))
+        let fd = (cost.value(&zp[..dx], &zp[dx..], to_go)
+            - cost.value(&zm[..dx], &zm[dx..], to_go))
             / (2.0 * h);
         worst = worst.max((fd - analytic_g[k]).abs() / analytic_g[k].abs().max(1.0));
         let gp = grad(&zp, &mut scratch);

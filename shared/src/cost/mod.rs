@@ -1,8 +1,8 @@
 //! Costs ℓ(x, u) with analytic first and second derivatives (DESIGN.md §5).
 //!
-//! A [`Cost`] evaluates one time step; `final_step` selects the terms of the last state x_T
-//! (the paper's 1-based T; index T − 1 of a trajectory), where the final-step multiplier or the
-//! final-only terms apply. Costs are positive (lower is better); the paper's tables print their
+//! A [`Cost`] evaluates one time step; `to_go` counts the steps after it (0 at the last state
+//! x_T, the paper's 1-based T; index T − 1 of a trajectory), where the final-step multiplier or
+//! the final-only terms apply. Costs are positive (lower is better); the paper's tables print their
 //! negation, which the reports show beside ours.
 
 pub mod derivatives;
@@ -23,10 +23,10 @@ pub trait Cost: Send + Sync {
     fn dims(&self) -> (usize, usize);
 
     /// ℓ(x, u) at one step.
-    fn value(&self, x: &[f64], u: &[f64], final_step: bool) -> f64;
+    fn value(&self, x: &[f64], u: &[f64], to_go: usize) -> f64;
 
     /// ℓ and its derivatives ℓx, ℓu, ℓxx, ℓuu, ℓux at one step, written into `out`.
-    fn derivatives(&self, x: &[f64], u: &[f64], final_step: bool, out: &mut CostDerivatives);
+    fn derivatives(&self, x: &[f64], u: &[f64], to_go: usize, out: &mut CostDerivatives);
 
     /// The total cost of a trajectory: `xs` (T × dX) and `us` (T × dU), row-major.
     fn trajectory_cost(&self, xs: &[f64], us: &[f64]) -> f64 {
@@ -37,7 +37,7 @@ pub trait Cost: Send + Sync {
                 self.value(
                     &xs[s * dx..(s + 1) * dx],
                     &us[s * du..(s + 1) * du],
-                    s + 1 == t,
+                    t - 1 - s,
                 )
             })
             .sum()
@@ -65,8 +65,8 @@ mod tests {
         for _ in 0..50 {
             let x = [r.uniform_in(-7.0, 7.0), r.uniform_in(-8.0, 8.0)];
             let u = [r.uniform_in(-3.0, 3.0)];
-            for final_step in [false, true] {
-                let e = max_derivative_error(&cost, &x, &u, final_step);
+            for to_go in [1, 0] {
+                let e = max_derivative_error(&cost, &x, &u, to_go);
                 assert!(e < 1e-6, "error {e} at {x:?} {u:?}");
             }
         }
@@ -92,8 +92,8 @@ mod tests {
                 let u = [r.uniform_in(-3.0, 3.0)];
                 // Periodic: a full turn costs the same.
                 let shifted = [th + 2.0 * std::f64::consts::PI, x[1]];
-                let v = cost.value(&x, &u, false);
-                assert!((v - cost.value(&shifted, &u, false)).abs() < 1e-9);
+                let v = cost.value(&x, &u, 1);
+                assert!((v - cost.value(&shifted, &u, 1)).abs() < 1e-9);
                 // Closed forms of the angle term: ½ wrap(θ)² and 1 − cos θ.
                 let a2 = match angle {
                     AngleTerm::Wrapped => 0.5 * wrap_angle(th).powi(2),
@@ -103,15 +103,15 @@ mod tests {
                 assert!((v - by_hand).abs() < 1e-12 * by_hand.max(1.0), "{angle:?}");
                 match angle {
                     AngleTerm::Wrapped => {
-                        let e = max_derivative_error(&cost, &x, &u, true);
+                        let e = max_derivative_error(&cost, &x, &u, 0);
                         assert!(e < 1e-6, "error {e} at {x:?}");
                     }
                     _ => {
                         // The gradient is exact (w_x sin θ); the Hessian is Gauss-Newton.
-                        cost.derivatives(&x, &u, false, &mut d);
+                        cost.derivatives(&x, &u, 1, &mut d);
                         let h = 1e-6;
-                        let fd = (cost.value(&[th + h, x[1]], &u, false)
-                            - cost.value(&[th - h, x[1]], &u, false))
+                        let fd = (cost.value(&[th + h, x[1]], &u, 1)
+                            - cost.value(&[th - h, x[1]], &u, 1))
                             / (2.0 * h);
                         assert!((d.lx[0] - fd).abs() < 1e-6 && (d.lx[0] - th.sin()).abs() < 1e-12);
                         assert!((d.lxx[0] - (0.5 * th).cos().powi(2)).abs() < 1e-12);
@@ -119,6 +119,38 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_hold_window_multiplies_the_last_h_steps_only() {
+        let p = PendulumCostParams {
+            final_multiplier: 10.0,
+            hold_window: 3,
+            ..PendulumCostParams::default()
+        };
+        let cost = PendulumCost::new(p.clone());
+        let plain = PendulumCost::new(PendulumCostParams {
+            final_multiplier: 1.0,
+            ..p
+        });
+        let (x, u) = ([0.3, -1.0], [0.5]);
+        // ½ (0.09 + 0.1) = 0.095 of state terms; ½ 1e-3 · 0.25 of torque.
+        let (state, torque) = (0.095, 0.000125);
+        for to_go in 0..6 {
+            let m = if to_go < 3 { 10.0 } else { 1.0 };
+            let v = cost.value(&x, &u, to_go);
+            assert!(
+                (v - (torque + m * state)).abs() < 1e-12,
+                "to_go {to_go}: {v}"
+            );
+            assert!((plain.value(&x, &u, to_go) - (torque + state)).abs() < 1e-12);
+            assert!(max_derivative_error(&cost, &x, &u, to_go) < 1e-6);
+        }
+        // Over a trajectory of 5 identical steps, 3 are multiplied.
+        let xs = [x; 5].concat();
+        let us = [u; 5].concat();
+        let total = cost.trajectory_cost(&xs, &us);
+        assert!((total - (5.0 * torque + (3.0 * 10.0 + 2.0) * state)).abs() < 1e-12);
     }
 
     #[test]
@@ -141,7 +173,7 @@ mod tests {
                 *v = if i < 7 { env.x0_q[i] } else { 0.0 } + r.uniform_in(-0.5, 0.5);
             }
             let u: Vec<f64> = (0..7).map(|_| r.uniform_in(-5.0, 5.0)).collect();
-            let e = max_derivative_error(&cost, &x, &u, k % 2 == 0);
+            let e = max_derivative_error(&cost, &x, &u, k % 2);
             assert!(e < 1e-5, "error {e} at {x:?}");
         }
     }
@@ -167,9 +199,9 @@ mod tests {
     fn pendulum_value_by_hand() {
         let cost = PendulumCost::new(unwrapped());
         // ½·1e-3·4 + ½(1·0.25 + 0.1·4) = 0.002 + 0.325
-        assert!((cost.value(&[0.5, 2.0], &[2.0], false) - 0.327).abs() < 1e-15);
+        assert!((cost.value(&[0.5, 2.0], &[2.0], 1) - 0.327).abs() < 1e-15);
         // final: ½·1e-3·4 + 1000·0.325
-        assert!((cost.value(&[0.5, 2.0], &[2.0], true) - 325.002).abs() < 1e-9);
+        assert!((cost.value(&[0.5, 2.0], &[2.0], 0) - 325.002).abs() < 1e-9);
         let xs = [0.5, 2.0, 0.5, 2.0];
         let us = [2.0, 2.0];
         assert!((cost.trajectory_cost(&xs, &us) - 325.329).abs() < 1e-9);

@@ -173,11 +173,11 @@ impl Cost for PegCost {
         (DX, NQ)
     }
 
-    fn value(&self, x: &[f64], u: &[f64], final_step: bool) -> f64 {
+    fn value(&self, x: &[f64], u: &[f64], to_go: usize) -> f64 {
         let (_, z) = self.offset(x);
         let w = &self.params.point_weights;
         let state: f64 = self
-            .terms(final_step)
+            .terms(to_go == 0)
             .map(|(m, l1, l2)| m * l12(&z, w, l1, l2, self.params.alpha).value)
             .sum();
         self.action_cost(u) + state
@@ -185,14 +185,14 @@ impl Cost for PegCost {
 
     // Index loops mirror the formulas ℓ_q = Jᵀ ℓ_p, ℓ_qq = Jᵀ ℓ_pp J + Σ ℓ_p,i H_i.
     #[allow(clippy::needless_range_loop)]
-    fn derivatives(&self, x: &[f64], u: &[f64], final_step: bool, out: &mut CostDerivatives) {
+    fn derivatives(&self, x: &[f64], u: &[f64], to_go: usize, out: &mut CostDerivatives) {
         out.clear();
         let (kin, z) = self.offset(x);
         // Derivatives of the point terms in p, summed over the every-step and final terms.
         let mut lp = [0.0; 6];
         let mut lpp = [[0.0; 6]; 6];
         let mut l = 0.0;
-        for (m, l1, l2) in self.terms(final_step) {
+        for (m, l1, l2) in self.terms(to_go == 0) {
             let t = l12(&z, &self.params.point_weights, l1, l2, self.params.alpha);
             l += m * t.value;
             for i in 0..6 {

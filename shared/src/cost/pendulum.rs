@@ -1,5 +1,5 @@
 //! The pendulum cost of eq. 18: ½ w_u u² + ½ w_x a(θ)² + ½ w_v θ̇², the state terms multiplied by
-//! `final_multiplier` at the last step (the paper's missing square on the velocity term is a
+//! `final_multiplier` at the last `hold_window` steps (1: the last only) (the paper's missing square on the velocity term is a
 //! typo). The angle term a(θ) is chosen by [`AngleTerm`]: the unwrapped θ (smooth, but going up
 //! the far side costs more than half a turn), gymnasium's wrapped θ ∈ [−π, π) (periodic, with a
 //! kink at the bottom), or the chord 2 sin(θ/2) (periodic and smooth: ½ a² = 1 − cos θ), whose
@@ -23,10 +23,7 @@ pub enum AngleTerm {
     Chord,
 }
 
-/// wrap(θ) ∈ [−π, π).
-pub fn wrap_angle(theta: f64) -> f64 {
-    (theta + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI
-}
+pub use smtgps_sim::pendulum::{gymnasium_cost, wrap_angle};
 
 impl AngleTerm {
     /// (a(θ), a′(θ)).
@@ -37,20 +34,6 @@ impl AngleTerm {
             Self::Chord => (2.0 * (0.5 * theta).sin(), (0.5 * theta).cos()),
         }
     }
-}
-
-/// Gymnasium's Pendulum-v1 cost of one episode: Σ wrap(θ)² + 0.1 θ̇² + 0.001 u², u clipped to
-/// ±`max_torque` (no ½; the negated per-episode reward gymnasium users quote). `xs` is (T × 2),
-/// `us` (T × 1), row-major; every step's state and action count.
-pub fn gymnasium_cost(xs: &[f64], us: &[f64], max_torque: f64) -> f64 {
-    xs.chunks_exact(2)
-        .zip(us)
-        .map(|(x, &u)| {
-            let th = wrap_angle(x[0]);
-            let u = u.clamp(-max_torque, max_torque);
-            th * th + 0.1 * x[1] * x[1] + 0.001 * u * u
-        })
-        .sum()
 }
 
 /// Weights of eq. 18.
@@ -67,6 +50,9 @@ pub struct PendulumCostParams {
     pub w_v: f64,
     /// Multiplier of the state terms at the final step.
     pub final_multiplier: f64,
+    /// H: the multiplier applies at the last H states x_{T−H+1} … x_T (1: the last only,
+    /// eq. 18), a window in which the pendulum must already hold upright.
+    pub hold_window: usize,
 }
 
 impl Default for PendulumCostParams {
@@ -77,6 +63,7 @@ impl Default for PendulumCostParams {
             w_x: 1.0,
             w_v: 0.1,
             final_multiplier: 1.0,
+            hold_window: 1,
         }
     }
 }
@@ -87,7 +74,15 @@ impl PendulumCostParams {
         positive("w_u", self.w_u)?;
         non_negative("w_x", self.w_x)?;
         non_negative("w_v", self.w_v)?;
-        positive("final_multiplier", self.final_multiplier)
+        positive("final_multiplier", self.final_multiplier)?;
+        if self.hold_window == 0 {
+            return Err(ParamError::new(
+                "hold_window",
+                0,
+                "must be >= 1 (1: the multiplier at the last step only)",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -104,8 +99,9 @@ impl PendulumCost {
         Self { params }
     }
 
-    fn state_scale(&self, final_step: bool) -> f64 {
-        if final_step {
+    /// The state terms' multiplier at a step with `to_go` steps after it.
+    fn state_scale(&self, to_go: usize) -> f64 {
+        if to_go < self.params.hold_window {
             self.params.final_multiplier
         } else {
             1.0
@@ -118,18 +114,18 @@ impl Cost for PendulumCost {
         (2, 1)
     }
 
-    fn value(&self, x: &[f64], u: &[f64], final_step: bool) -> f64 {
+    fn value(&self, x: &[f64], u: &[f64], to_go: usize) -> f64 {
         let p = &self.params;
-        let m = self.state_scale(final_step);
+        let m = self.state_scale(to_go);
         let (a, _) = p.angle.residual(x[0]);
         0.5 * p.w_u * u[0] * u[0] + 0.5 * m * (p.w_x * a * a + p.w_v * x[1] * x[1])
     }
 
-    fn derivatives(&self, x: &[f64], u: &[f64], final_step: bool, out: &mut CostDerivatives) {
+    fn derivatives(&self, x: &[f64], u: &[f64], to_go: usize, out: &mut CostDerivatives) {
         let p = &self.params;
-        let m = self.state_scale(final_step);
+        let m = self.state_scale(to_go);
         out.clear();
-        out.l = self.value(x, u, final_step);
+        out.l = self.value(x, u, to_go);
         let (a, da) = p.angle.residual(x[0]);
         out.lx[0] = m * p.w_x * a * da;
         out.lx[1] = m * p.w_v * x[1];

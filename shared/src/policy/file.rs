@@ -1,15 +1,18 @@
 //! The learner's state file: everything needed to continue training or to run the policy.
 //!
-//! # Format (version 1)
+//! # Format (version 3)
 //! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
 //!
 //! | field            | encoding                                                        |
 //! |------------------|-----------------------------------------------------------------|
 //! | magic            | the 8 bytes `SMTGPSPL`                                          |
-//! | version          | u32 = 1                                                         |
+//! | version          | u32 = 3                                                         |
 //! | layer sizes      | u64 count, then count × u64                                     |
 //! | mode             | u8: 0 SMT-GPS, 1 Policy1                                        |
 //! | seed             | u64                                                             |
+//! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
+//! | input scales     | vec input_scale                                                 |
+//! | training extras  | f64 fisher_floor, lr_final_fraction                              |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -32,7 +35,7 @@ use crate::policy::normalize::Normalization;
 /// The first 8 bytes of a policy state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
 
 impl PolicyLearner {
     /// The state as bytes (see the module documentation for the format).
@@ -55,6 +58,7 @@ impl PolicyLearner {
         w.u64(self.d_state as u64);
         w.vec(&c.input_scale);
         w.f64(c.fisher_floor);
+        w.f64(c.lr_final_fraction);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -171,6 +175,7 @@ impl PolicyLearner {
         let d_state = r.usize("state dimension")?;
         let input_scale = r.vec("input_scale", None)?;
         let fisher_floor = r.f64("fisher_floor")?;
+        let lr_final_fraction = r.f64("lr_final_fraction")?;
         if features.dim(d_state) != d_in {
             return Err(corrupt(
                 "state dimension",
@@ -204,6 +209,7 @@ impl PolicyLearner {
             features,
             input_scale,
             fisher_floor,
+            lr_final_fraction,
         };
         config
             .validate()

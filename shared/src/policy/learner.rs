@@ -38,6 +38,10 @@ pub struct PolicyConfig {
     pub weight_decay: f64,
     /// Adam learning rate (1e-3).
     pub lr: f64,
+    /// The learning rate anneals over each training call (cosine) from `lr` to
+    /// `lr_final_fraction · lr`, so that the last steps settle instead of jittering around the
+    /// minimum (1: constant, the paper's form).
+    pub lr_final_fraction: f64,
     /// Adam β1 (0.9).
     pub beta1: f64,
     /// Adam β2 (0.999).
@@ -74,6 +78,7 @@ impl Default for PolicyConfig {
             init_std: 0.01,
             weight_decay: 5e-3,
             lr: adam.lr,
+            lr_final_fraction: 1.0,
             beta1: adam.beta1,
             beta2: adam.beta2,
             eps: adam.eps,
@@ -114,6 +119,12 @@ impl PolicyConfig {
             if !(0.0..1.0).contains(&v) {
                 return bad(field, format!("= {v}, expected in [0, 1)"));
             }
+        }
+        if !(self.lr_final_fraction > 0.0 && self.lr_final_fraction <= 1.0) {
+            return bad(
+                "lr_final_fraction",
+                format!("= {}, expected in (0, 1]", self.lr_final_fraction),
+            );
         }
         if self.batch_size == 0 {
             return bad("batch_size", "= 0, expected ≥ 1".into());
@@ -373,6 +384,14 @@ impl PolicyLearner {
         })
     }
 
+    /// The learning rate's factor at `step` of `steps`: ½(1 + cos(π step / steps)) from 1 down
+    /// towards `lr_final_fraction`.
+    fn lr_factor(&self, step: usize, steps: usize) -> f64 {
+        let f = self.config.lr_final_fraction;
+        let phase = step as f64 / steps.max(1) as f64;
+        f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * phase).cos())
+    }
+
     /// `steps` Adam steps on minibatches of `data` (loss of eq. 6 with the current anchors),
     /// without adding an anchor. Fits the normalisation if none is set; sets the policy variance
     /// from `data`. Minibatches walk a shuffle of the points (a fresh shuffle whenever fewer
@@ -445,8 +464,10 @@ impl PolicyLearner {
                 });
             }
             losses.push(total);
+            self.adam.params.lr = self.config.lr * self.lr_factor(step, steps);
             self.adam.update(&mut self.theta, &grad);
         }
+        self.adam.params.lr = self.config.lr;
         if let Some(index) = self.theta.iter().position(|t| !t.is_finite()) {
             return Err(PolicyError::NonFiniteParameters {
                 step: steps.saturating_sub(1),
