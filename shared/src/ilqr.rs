@@ -16,6 +16,7 @@ use crate::dynamics::{
 };
 use crate::lqr::{DynamicsRef, LqrError, LqrOptions, backward, backward_unconstrained, update};
 use crate::noise::smoothed_noise;
+use crate::pi2::{Pi2Error, Pi2Params, pi2_step};
 use crate::rng::Rng;
 use crate::shape::Shape;
 use crate::trajectory::{RolloutError, Trajectory, rollout};
@@ -52,6 +53,27 @@ pub struct IlqrConfig {
     /// A sample succeeds when the environment's test holds at its final state and at the
     /// `hold_steps` states before it (0: the paper's test at T alone).
     pub hold_steps: usize,
+    /// The C-step's optimiser.
+    pub optimizer: Optimizer,
+    /// PI²: ε, the KL bound of the sample weights per step.
+    pub pi2_kl_threshold: f64,
+    /// PI²: the covariance damping d (0: the weighted sample covariance itself).
+    pub pi2_covariance_damping: f64,
+    /// PI²: the lower bound of the temperature η.
+    pub pi2_min_temperature: f64,
+}
+
+/// The C-step's optimiser (the paper's local policy optimiser: iLQR or PI²).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Optimizer {
+    /// The LQR backward pass on the fitted dynamics, η chosen by `step_rule`.
+    Lqr,
+    /// PI² on the samples' costs-to-go (no model): the feedforward terms and C; K is kept.
+    Pi2,
+    /// PI² while no sample succeeds at T (far from the goal), the LQR step once one does
+    /// (to add feedback and refine), in the spirit of the GPS reference's PILQR.
+    Pi2Lqr,
 }
 
 /// How the C-step picks the η of its backward pass.
@@ -83,6 +105,10 @@ impl Default for IlqrConfig {
             eta_ladder: [-6.0, 3.0],
             evaluation_rollouts: 5,
             hold_steps: 0,
+            optimizer: Optimizer::Lqr,
+            pi2_kl_threshold: 1.0,
+            pi2_covariance_damping: 2.0,
+            pi2_min_temperature: 1e-3,
         }
     }
 }
@@ -130,7 +156,16 @@ impl IlqrConfig {
         if self.evaluation_rollouts == 0 {
             return Err(ParamError::new("evaluation_rollouts", 0, "must be >= 1"));
         }
-        Ok(())
+        self.pi2().validate()
+    }
+
+    /// The PI² step's settings.
+    pub fn pi2(&self) -> Pi2Params {
+        Pi2Params {
+            kl_threshold: self.pi2_kl_threshold,
+            covariance_damping: self.pi2_covariance_damping,
+            min_temperature: self.pi2_min_temperature,
+        }
     }
 
     /// Whether a trajectory (T × dX states, row-major) succeeds: the environment's test at the
@@ -254,6 +289,14 @@ pub enum IlqrError {
         /// Why.
         source: LqrError,
     },
+    /// The PI² step failed.
+    #[error("iteration {iteration}: PI²: {source}")]
+    Pi2 {
+        /// Iteration.
+        iteration: usize,
+        /// Why.
+        source: Pi2Error,
+    },
 }
 
 /// What one iteration saw and did.
@@ -343,7 +386,8 @@ pub struct StepOutcome {
 /// Seeds of the `best-eta` scoring rollouts: a stream apart from the iterations' samples.
 const EVALUATION_STREAM: u64 = 1 << 40;
 
-/// One C-step of the local loop (line 7 of Algorithm 2) under `config.step_rule`, given the
+/// One C-step of the local loop (line 7 of Algorithm 2) by `config.optimizer`: a PI² step
+/// on the samples, or an LQR step under `config.step_rule`, given the
 /// dynamics fitted to an iteration's samples (`samples`: each one's states and actions). The
 /// `best-eta` rule rolls candidates out in `env` at `condition`, seeded from `ids` (run seed,
 /// task, iteration), so it is reproducible wherever it runs.
@@ -362,6 +406,19 @@ pub fn c_step<'a>(
     let dynamics = dynamics.into();
     let shape = controller.shape;
     let iteration = ids.iteration as usize;
+    let far = !samples
+        .iter()
+        .any(|(xs, _)| xs.len() >= shape.dx && env.is_success(&xs[xs.len() - shape.dx..]));
+    if config.optimizer == Optimizer::Pi2 || (config.optimizer == Optimizer::Pi2Lqr && far) {
+        let next = pi2_step(samples, cost, controller, &config.pi2())
+            .map_err(|source| IlqrError::Pi2 { iteration, source })?;
+        return Ok(StepOutcome {
+            controller: next,
+            kl: None,
+            eta: f64::NAN,
+            next_eta: eta,
+        });
+    }
     let options = LqrOptions::default();
     let lqr = |source| IlqrError::Lqr { iteration, source };
     match config.step_rule {

@@ -21,6 +21,7 @@ pub mod experiment;
 pub mod ilqr;
 pub mod lqr;
 pub mod noise;
+pub mod pi2;
 pub mod policy;
 pub mod rng;
 pub mod search;

@@ -45,6 +45,8 @@ pub struct SearchConfig {
     pub elite_fraction: f64,
     /// Rounds.
     pub rounds: usize,
+    /// Independent searches (each from its own seed stream); the best sequence of all is kept.
+    pub restarts: usize,
     /// Initial per-step spread of every action, as a fraction of its limit.
     pub initial_spread: f64,
     /// Floor of the spread, as a fraction of the action limit (keeps the search exploring).
@@ -62,6 +64,7 @@ impl Default for SearchConfig {
             population: 200,
             elite_fraction: 0.1,
             rounds: 40,
+            restarts: 1,
             initial_spread: 1.0,
             min_spread: 0.025,
             smoothing: 2.0,
@@ -86,6 +89,9 @@ impl SearchConfig {
         }
         if self.rounds == 0 {
             return Err(ParamError::new("rounds", 0, "must be >= 1"));
+        }
+        if self.restarts == 0 {
+            return Err(ParamError::new("restarts", 0, "must be >= 1"));
         }
         positive("initial_spread", self.initial_spread)?;
         non_negative("min_spread", self.min_spread)?;
@@ -124,8 +130,10 @@ impl SearchResult {
 /// Seeds of the search's candidates: a stream apart from the iterations' rollouts.
 const SEARCH_STREAM: u64 = 0x5EA2_C4F1_0000_0001;
 
-/// Runs the cross-entropy search at `condition`. `limits` are the per-action bounds |u_j| ≤ l_j
-/// (every candidate is clipped to them, so the sequence is what the actuator can do).
+/// Runs the cross-entropy search at `condition` `restarts` times and keeps the cheapest
+/// sequence (the first on ties). `limits` are the per-action bounds |u_j| ≤ l_j (every candidate
+/// is clipped to them, so the sequence is what the actuator can do). `best_per_round` follows
+/// the search that won; `rollouts` counts them all.
 pub fn cross_entropy(
     env: &mut dyn Environment,
     condition: &[f64],
@@ -133,6 +141,34 @@ pub fn cross_entropy(
     limits: &[f64],
     config: &SearchConfig,
     run_seed: u64,
+    task: u64,
+) -> Result<SearchResult, RolloutError> {
+    let mut best: Option<SearchResult> = None;
+    for restart in 0..config.restarts {
+        // Restart 0 keeps the stream of a single search.
+        let stream = if restart == 0 {
+            mix_seed(run_seed, &[task], SEARCH_STREAM)
+        } else {
+            mix_seed(run_seed, &[task, restart as u64], SEARCH_STREAM)
+        };
+        let found = search_once(env, condition, cost, limits, config, stream, task)?;
+        best = Some(match best {
+            Some(b) if b.cost <= found.cost => b,
+            _ => found,
+        });
+    }
+    let mut best = best.expect("restarts >= 1 (validated)");
+    best.rollouts = config.restarts * config.rounds * config.population;
+    Ok(best)
+}
+
+fn search_once(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    cost: &dyn Cost,
+    limits: &[f64],
+    config: &SearchConfig,
+    stream: u64,
     task: u64,
 ) -> Result<SearchResult, RolloutError> {
     let d = env.dims();
@@ -153,7 +189,6 @@ pub fn cross_entropy(
     let mut scored: Vec<(f64, Vec<f64>)> = Vec::with_capacity(config.population);
     let mut best: Option<(f64, Vec<f64>)> = None;
     let mut best_per_round = Vec::with_capacity(config.rounds);
-    let stream = mix_seed(run_seed, &[task], SEARCH_STREAM);
     for round in 0..config.rounds {
         scored.clear();
         for j in 0..config.population {
@@ -229,5 +264,13 @@ mod tests {
         assert!((again - a.cost).abs() < 1e-9);
         assert_eq!(run(&mut env, 1), a);
         assert_ne!(run(&mut env, 2).actions, a.actions);
+        // Restarts keep the best of independent searches: never worse than the first alone.
+        let three = SearchConfig {
+            restarts: 3,
+            ..config.clone()
+        };
+        let b = cross_entropy(&mut env, &cond, &cost, &[2.0], &three, 1, 0).unwrap();
+        assert!(b.cost <= a.cost);
+        assert_eq!(b.rollouts, 960);
     }
 }
