@@ -181,6 +181,8 @@ pub struct PolicySection {
     pub mode: Mode,
     /// Hidden layer widths.
     pub hidden: Vec<usize>,
+    /// The hidden layers' activation: "relu" (the paper's), "leaky-relu", "softplus", "tanh".
+    pub activation: crate::policy::Activation,
     /// Standard deviation of the initial weights.
     pub init_std: f64,
     /// Weight decay coefficient.
@@ -236,6 +238,7 @@ impl PolicySection {
     pub fn to_policy_config(&self) -> PolicyConfig {
         PolicyConfig {
             hidden: self.hidden.clone(),
+            activation: self.activation,
             init_std: self.init_std,
             weight_decay: self.weight_decay,
             lr: self.lr,

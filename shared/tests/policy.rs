@@ -91,7 +91,7 @@ fn hidden_pre_activations(layout: &MlpLayout, theta: &[f64], obs: &[f64]) -> Vec
             if l + 1 < layout.n_layers() {
                 out.extend_from_slice(&z);
             }
-            a = z.iter().map(|v| v.max(0.0)).collect();
+            a = z.iter().map(|v| layout.activation().apply(*v)).collect();
         }
     }
     out
@@ -100,9 +100,19 @@ fn hidden_pre_activations(layout: &MlpLayout, theta: &[f64], obs: &[f64]) -> Vec
 /// A learner on [3, 5, 4, 2] with weights N(0, 0.8²), and a seed whose net has no hidden
 /// pre-activation within 1e-3 of the ReLU kink on `data` (so finite differences are smooth).
 fn smooth_small_learner(data: &TaskData, weight_decay: f64) -> PolicyLearner {
+    smooth_small_learner_with(data, weight_decay, Activation::Relu)
+}
+
+/// [`smooth_small_learner`] with another hidden activation.
+fn smooth_small_learner_with(
+    data: &TaskData,
+    weight_decay: f64,
+    activation: Activation,
+) -> PolicyLearner {
     for seed in 0..1000 {
         let cfg = PolicyConfig {
             hidden: vec![5, 4],
+            activation,
             init_std: 0.8,
             weight_decay,
             seed,
@@ -133,11 +143,24 @@ fn assert_close(what: &str, got: &[f64], want: &[f64], rel: f64, floor: f64) {
 // ---------------------------------------------------------------------------------------------
 // Gradient and Fisher.
 
+const ACTIVATIONS: [Activation; 4] = [
+    Activation::Relu,
+    Activation::LeakyRelu,
+    Activation::Softplus,
+    Activation::Tanh,
+];
+
 #[test]
 fn gradient_of_the_full_loss_matches_central_differences() {
+    for activation in ACTIVATIONS {
+        gradient_matches_central_differences(activation);
+    }
+}
+
+fn gradient_matches_central_differences(activation: Activation) {
     let mut rng = Rng::new(11);
     let data = random_data(&mut rng, 3, 2, 6, false);
-    let mut learner = smooth_small_learner(&data, 0.05);
+    let mut learner = smooth_small_learner_with(&data, 0.05, activation);
     let n = learner.layout().n_params();
     for lambda in [0.7, 1.3] {
         let theta = learner
@@ -171,15 +194,24 @@ fn gradient_of_the_full_loss_matches_central_differences() {
         let minus = learner.loss(&data, None).unwrap().total();
         fd[j] = (plus - minus) / (2.0 * h);
     }
-    assert_close("gradient", &grad, &fd, 1e-6, 1e-3);
+    assert_close(
+        &format!("gradient ({activation:?})"),
+        &grad,
+        &fd,
+        1e-6,
+        1e-3,
+    );
 }
 
 #[test]
 fn fisher_diagonal_equals_jacobian_form_from_finite_differences() {
     let mut rng = Rng::new(5);
-    for diagonal in [true, false] {
+    for (diagonal, activation) in [true, false]
+        .into_iter()
+        .flat_map(|d| ACTIVATIONS.map(|a| (d, a)))
+    {
         let data = random_data(&mut rng, 3, 2, 5, diagonal);
-        let mut learner = smooth_small_learner(&data, 0.0);
+        let mut learner = smooth_small_learner_with(&data, 0.0, activation);
         let (n, du, pts) = (learner.layout().n_params(), 2, data.len());
         let fisher = learner.fisher(&data).unwrap();
         assert!(fisher.iter().all(|f| *f >= 0.0));
@@ -673,4 +705,36 @@ fn a_non_finite_loss_stops_training_naming_the_step() {
         l.train(&wrong, 1),
         Err(PolicyError::Dimension { .. })
     ));
+}
+
+/// DESIGN §6's mechanism and its fix: a hidden unit inactive on every point gets exactly zero
+/// diagonal Fisher on its in-weights under ReLU (EWC cannot protect them), and a positive one
+/// under the activations without dead regions.
+#[test]
+fn only_relu_gives_a_dead_unit_zero_fisher() {
+    let mut rng = Rng::new(21);
+    let data = random_data(&mut rng, 3, 2, 12, true);
+    for activation in ACTIVATIONS {
+        let cfg = PolicyConfig {
+            hidden: vec![6],
+            activation,
+            init_std: 0.3,
+            ..Default::default()
+        };
+        let mut learner = PolicyLearner::new(3, 2, cfg).unwrap();
+        // Unit 0 of the hidden layer: pre-activation w·o − 10 < 0 on every point.
+        let mut theta = learner.theta().to_vec();
+        theta[learner.layout().bias_range(0).start] = -10.0;
+        learner.set_theta(&theta).unwrap();
+        let z = hidden_pre_activations(learner.layout(), learner.theta(), &data.obs);
+        assert!(z.chunks_exact(6).all(|row| row[0] < 0.0));
+        let fisher = learner.fisher(&data).unwrap();
+        let w0 = learner.layout().weight_range(0);
+        let unit0 = &fisher[w0.start..w0.start + 3];
+        if activation == Activation::Relu {
+            assert!(unit0.iter().all(|f| *f == 0.0), "{activation:?}: {unit0:?}");
+        } else {
+            assert!(unit0.iter().all(|f| *f > 0.0), "{activation:?}: {unit0:?}");
+        }
+    }
 }

@@ -11,7 +11,7 @@ pub fn policy_layout(config: &Config, shape: Shape) -> Result<MlpLayout, PolicyE
     let mut sizes = vec![config.policy().observation.dim(shape.dx)];
     sizes.extend_from_slice(&config.policy().hidden);
     sizes.push(shape.du);
-    MlpLayout::new(&sizes)
+    MlpLayout::with_activation(&sizes, config.policy().activation)
 }
 
 /// The payload length for `layout`.

@@ -12,7 +12,7 @@
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale                                                 |
-//! | training extras  | f64 fisher_floor, lr_final_fraction                              |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -29,7 +29,7 @@ use crate::policy::error::PolicyError;
 use crate::policy::ewc::EwcAnchor;
 use crate::policy::features::Features;
 use crate::policy::learner::{Mode, PolicyConfig, PolicyLearner};
-use crate::policy::mlp::MlpLayout;
+use crate::policy::mlp::{Activation, MlpLayout};
 use crate::policy::normalize::Normalization;
 
 /// The first 8 bytes of a policy state file.
@@ -59,6 +59,7 @@ impl PolicyLearner {
         w.vec(&c.input_scale);
         w.f64(c.fisher_floor);
         w.f64(c.lr_final_fraction);
+        w.0.push(c.activation.to_byte());
         for v in [
             c.init_std,
             c.weight_decay,
@@ -176,6 +177,8 @@ impl PolicyLearner {
         let input_scale = r.vec("input_scale", None)?;
         let fisher_floor = r.f64("fisher_floor")?;
         let lr_final_fraction = r.f64("lr_final_fraction")?;
+        let activation = Activation::from_byte(r.u8("activation")?)
+            .ok_or_else(|| corrupt("activation", "unknown activation byte"))?;
         if features.dim(d_state) != d_in {
             return Err(corrupt(
                 "state dimension",
@@ -210,6 +213,7 @@ impl PolicyLearner {
             input_scale,
             fisher_floor,
             lr_final_fraction,
+            activation,
         };
         config
             .validate()
@@ -273,6 +277,8 @@ impl PolicyLearner {
             v,
             step,
         };
+        let layout = MlpLayout::with_activation(layout.sizes(), config.activation)
+            .map_err(|e| corrupt("layer sizes", &e.to_string()))?;
         Ok(Self {
             config,
             layout,

@@ -11,7 +11,7 @@ use crate::policy::features::Features;
 use crate::policy::fisher::fisher_diagonal;
 use crate::policy::global::GlobalPolicy;
 use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};
-use crate::policy::mlp::{MlpLayout, Workspace};
+use crate::policy::mlp::{Activation, MlpLayout, Workspace};
 use crate::policy::normalize::Normalization;
 use crate::rng::{Rng, mix_seed};
 
@@ -32,6 +32,8 @@ pub enum Mode {
 pub struct PolicyConfig {
     /// Hidden layer widths ([100, 100]); the input is dO and the output dU.
     pub hidden: Vec<usize>,
+    /// The hidden layers' activation (ReLU, the paper's).
+    pub activation: Activation,
     /// Standard deviation of the initial weights (0.01); biases start at 0.
     pub init_std: f64,
     /// Weight decay coefficient wd of wd · ½‖θ‖² (5e-3), biases included.
@@ -75,6 +77,7 @@ impl Default for PolicyConfig {
         let adam = AdamParams::default();
         Self {
             hidden: vec![100, 100],
+            activation: Activation::Relu,
             init_std: 0.01,
             weight_decay: 5e-3,
             lr: adam.lr,
@@ -222,7 +225,7 @@ impl PolicyLearner {
         let mut sizes = vec![d_in];
         sizes.extend_from_slice(&config.hidden);
         sizes.push(du);
-        let layout = MlpLayout::new(&sizes)?;
+        let layout = MlpLayout::with_activation(&sizes, config.activation)?;
         let theta = layout.init(&mut Rng::new(config.seed), config.init_std);
         let adam = Adam::new(config.adam(), layout.n_params());
         Ok(Self {

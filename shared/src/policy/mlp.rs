@@ -1,5 +1,5 @@
-//! The multilayer perceptron μθ(o): ReLU hidden layers, a linear output layer, all parameters in
-//! one flat vector θ.
+//! The multilayer perceptron μθ(o): hidden layers with one [`Activation`] (ReLU by default, the
+//! paper's), a linear output layer, all parameters in one flat vector θ.
 //!
 //! # Parameter order
 //! For layer l = 0 … L−1 (mapping `sizes[l]` inputs to `sizes[l + 1]` outputs), θ holds W_l
@@ -9,7 +9,7 @@
 //!
 //! # Batches
 //! A batch of B points is a row-major (B × n) matrix; layer l computes
-//! Z = A W_lᵀ + 1 b_lᵀ with faer matmuls, then A' = max(Z, 0) for hidden layers.
+//! Z = A W_lᵀ + 1 b_lᵀ with faer matmuls, then A' = σ(Z) for hidden layers.
 
 use std::ops::Range;
 
@@ -19,17 +19,102 @@ use faer::{Accum, MatMut, MatRef, Par};
 use crate::policy::error::PolicyError;
 use crate::rng::Rng;
 
-/// The layer sizes of an MLP and where each layer's parameters sit in θ.
+/// The hidden layers' activation σ. Every derivative is a function of the output a = σ(z),
+/// which is what the backward pass keeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Activation {
+    /// max(z, 0) (the paper's). A unit inactive on every point of a task has zero gradient
+    /// there, so its weights get zero diagonal Fisher (DESIGN §6).
+    #[default]
+    Relu,
+    /// max(z, 0.01 z): no dead region.
+    LeakyRelu,
+    /// ln(1 + eᶻ): smooth, no dead region.
+    Softplus,
+    /// tanh z.
+    Tanh,
+}
+
+impl Activation {
+    /// σ(z).
+    pub fn apply(self, z: f64) -> f64 {
+        match self {
+            Self::Relu => z.max(0.0),
+            Self::LeakyRelu => {
+                if z > 0.0 {
+                    z
+                } else {
+                    0.01 * z
+                }
+            }
+            Self::Softplus => z.max(0.0) + (-z.abs()).exp().ln_1p(),
+            Self::Tanh => z.tanh(),
+        }
+    }
+
+    /// σ′(z) from a = σ(z).
+    pub fn derivative_from_output(self, a: f64) -> f64 {
+        match self {
+            Self::Relu => {
+                if a > 0.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Self::LeakyRelu => {
+                if a > 0.0 {
+                    1.0
+                } else {
+                    0.01
+                }
+            }
+            // σ′ = logistic(z) = 1 − e^(−a).
+            Self::Softplus => -(-a).exp_m1(),
+            Self::Tanh => 1.0 - a * a,
+        }
+    }
+
+    /// The byte of the state file.
+    pub fn to_byte(self) -> u8 {
+        match self {
+            Self::Relu => 0,
+            Self::LeakyRelu => 1,
+            Self::Softplus => 2,
+            Self::Tanh => 3,
+        }
+    }
+
+    /// From the state file's byte.
+    pub fn from_byte(b: u8) -> Option<Self> {
+        Some(match b {
+            0 => Self::Relu,
+            1 => Self::LeakyRelu,
+            2 => Self::Softplus,
+            3 => Self::Tanh,
+            _ => return None,
+        })
+    }
+}
+
+/// The layer sizes of an MLP, its activation and where each layer's parameters sit in θ.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct MlpLayout {
     sizes: Vec<usize>,
+    activation: Activation,
     /// `starts[l]` is the offset of W_l; `starts[L]` is the number of parameters.
     starts: Vec<usize>,
 }
 
 impl MlpLayout {
-    /// A layout for layer sizes `[n_in, hidden…, n_out]` (at least two sizes, all ≥ 1).
+    /// A ReLU layout for layer sizes `[n_in, hidden…, n_out]` (at least two sizes, all ≥ 1).
     pub fn new(sizes: &[usize]) -> Result<Self, PolicyError> {
+        Self::with_activation(sizes, Activation::Relu)
+    }
+
+    /// A layout with the given hidden activation.
+    pub fn with_activation(sizes: &[usize], activation: Activation) -> Result<Self, PolicyError> {
         if sizes.len() < 2 {
             return Err(PolicyError::Config {
                 field: "layer sizes",
@@ -49,8 +134,14 @@ impl MlpLayout {
         }
         Ok(Self {
             sizes: sizes.to_vec(),
+            activation,
             starts,
         })
+    }
+
+    /// The hidden layers' activation.
+    pub fn activation(&self) -> Activation {
+        self.activation
     }
 
     /// `[n_in, hidden…, n_out]`.
@@ -140,7 +231,11 @@ impl MlpLayout {
                         .zip(&cur[..n_in])
                         .map(|(w, x)| w * x)
                         .sum::<f64>();
-                next[i] = if l < last { z.max(0.0) } else { z };
+                next[i] = if l < last {
+                    self.activation.apply(z)
+                } else {
+                    z
+                };
             }
             std::mem::swap(&mut cur, &mut next);
         }
@@ -171,7 +266,7 @@ impl MlpLayout {
                 for (z, b) in row.iter_mut().zip(bias) {
                     *z += b;
                     if l < last {
-                        *z = z.max(0.0);
+                        *z = self.activation.apply(*z);
                     }
                 }
             }
@@ -210,14 +305,11 @@ impl MlpLayout {
                     1.0,
                     Par::Seq,
                 );
-                // ReLU: the derivative is 1 where the activation is positive.
                 for (d, a) in ws.delta_next[..rows * n_in]
                     .iter_mut()
                     .zip(&ws.acts[l][..rows * n_in])
                 {
-                    if *a <= 0.0 {
-                        *d = 0.0;
-                    }
+                    *d *= self.activation.derivative_from_output(*a);
                 }
                 std::mem::swap(&mut ws.delta, &mut ws.delta_next);
             }
@@ -225,7 +317,7 @@ impl MlpLayout {
     }
 
     /// Backpropagates the (rows × n_out) `delta` at the output of layer `l` to its input, masking
-    /// with the ReLU of layer l − 1; used by the Fisher pass. Result in `ws.delta` (rows × n_in).
+    /// with the activation's derivative at layer l − 1; used by the Fisher pass. Result in `ws.delta` (rows × n_in).
     pub(crate) fn backprop_layer(&self, theta: &[f64], ws: &mut Workspace, rows: usize, l: usize) {
         let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
         matmul(
@@ -240,9 +332,7 @@ impl MlpLayout {
             .iter_mut()
             .zip(&ws.acts[l][..rows * n_in])
         {
-            if *a <= 0.0 {
-                *d = 0.0;
-            }
+            *d *= self.activation.derivative_from_output(*a);
         }
         std::mem::swap(&mut ws.delta, &mut ws.delta_next);
     }
@@ -252,7 +342,7 @@ impl MlpLayout {
 #[derive(Debug, Clone)]
 pub struct Workspace {
     cap: usize,
-    /// `acts[0]` is the input (cap × n_0), `acts[l]` the output of layer l − 1 (after its ReLU),
+    /// `acts[0]` is the input (cap × n_0), `acts[l]` the output of layer l − 1 (after its activation),
     /// `acts[L]` the network output μθ (cap × dU).
     pub(crate) acts: Vec<Vec<f64>>,
     /// ∂ℓ/∂Z of the layer being backpropagated (cap × max width).

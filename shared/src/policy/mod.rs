@@ -40,6 +40,6 @@ pub use global::GlobalPolicy;
 pub use learner::{Mode, PolicyConfig, PolicyLearner, TaskReport, TrainReport};
 pub use linearize::DEFAULT_RIDGE;
 pub use loss::{LossTerms, Objective, weight_decay_term};
-pub use mlp::{MlpLayout, Workspace};
+pub use mlp::{Activation, MlpLayout, Workspace};
 pub use normalize::Normalization;
 pub use relabel::{Relabel, train_task_relabelled};
