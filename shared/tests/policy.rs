@@ -97,13 +97,8 @@ fn hidden_pre_activations(layout: &MlpLayout, theta: &[f64], obs: &[f64]) -> Vec
     out
 }
 
-/// A learner on [3, 5, 4, 2] with weights N(0, 0.8²), and a seed whose net has no hidden
-/// pre-activation within 1e-3 of the ReLU kink on `data` (so finite differences are smooth).
-fn smooth_small_learner(data: &TaskData, weight_decay: f64) -> PolicyLearner {
-    smooth_small_learner_with(data, weight_decay, Activation::Relu)
-}
-
-/// [`smooth_small_learner`] with another hidden activation.
+/// A learner on [3, 5, 4, 2] with weights N(0, 0.8²) and the given activation, and a seed whose
+/// net has no hidden pre-activation within 1e-3 of the (leaky) ReLU kink on `data` (so finite differences are smooth).
 fn smooth_small_learner_with(
     data: &TaskData,
     weight_decay: f64,
