@@ -172,7 +172,7 @@ impl ControllerConfig {
     }
 }
 
-/// `[policy]`: the global policy and its EWC learner (DESIGN.md §6). Every key is required; the
+/// `[policy]`: the global policy and its EWC learner (docs/design.md §6). Every key is required; the
 /// shipped files hold the defaults of [`PolicyConfig`].
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]

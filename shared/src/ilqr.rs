@@ -81,7 +81,7 @@ pub enum Optimizer {
 #[serde(rename_all = "kebab-case")]
 pub enum StepRule {
     /// GPS's dual search: the η whose controller has KL(p_new ‖ p_prev) = kl_step · T
-    /// (DESIGN §4); C = the LQR's Q_uu⁻¹.
+    /// (docs/design.md §4); C = the LQR's Q_uu⁻¹.
     KlBound,
     /// A trust-region search on the system itself: one backward pass per η of `eta_ladder`
     /// around the current controller's mean rollout, each candidate (with the current C) scored

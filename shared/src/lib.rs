@@ -4,7 +4,7 @@
 //!   key and the file.
 //! - [`cost`]: the costs of eq. 18 (pendulum) and eq. 19 (peg), with analytic derivatives, and
 //!   their per-step quadratic expansion consumed by the LQR.
-//! - [`shape`], [`controller`], [`dynamics`], [`lqr`]: the trajectory-centric core (DESIGN.md §4),
+//! - [`shape`], [`controller`], [`dynamics`], [`lqr`]: the trajectory-centric core (docs/design.md §4),
 //!   laid out as flat row-major `f64` arrays so they can cross process boundaries as slices.
 //! - [`trajectory`]: trajectories and rollouts of a controller in an environment.
 //! - [`experiment`]: an experiment's environment, cost and initial controller from its config.

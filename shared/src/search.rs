@@ -1,4 +1,4 @@
-//! A global search over whole trajectories before the local C-step (DESIGN.md §4): the
+//! A global search over whole trajectories before the local C-step (docs/design.md §4): the
 //! cross-entropy method over open-loop action sequences.
 //!
 //! The local LQR step only improves a controller near the trajectories it samples, and from a

@@ -702,7 +702,7 @@ fn a_non_finite_loss_stops_training_naming_the_step() {
     ));
 }
 
-/// DESIGN §6's mechanism and its fix: a hidden unit inactive on every point gets exactly zero
+/// docs/design.md §6's mechanism and its fix: a hidden unit inactive on every point gets exactly zero
 /// diagonal Fisher on its in-weights under ReLU (EWC cannot protect them), and a positive one
 /// under the activations without dead regions.
 #[test]

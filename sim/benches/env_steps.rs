@@ -2,7 +2,7 @@
 //!
 //! Each iteration is one episode as a sampler runs it: reset, then T × (step + observe). The
 //! throughput counts control steps (and, for the arm, also physics substeps of 0.01 s), so
-//! criterion prints elements/s. Targets (DESIGN.md §8): pendulum ≥ 10 M steps/s, arm ≥ 15 000
+//! criterion prints elements/s. Targets (docs/design.md §8): pendulum ≥ 10 M steps/s, arm ≥ 15 000
 //! physics steps/s.
 //!
 //! Run: `cargo bench -p smtgps-sim --bench env_steps`.

@@ -1,4 +1,4 @@
-//! Environments for smtgps (DESIGN.md §3).
+//! Environments for smtgps (docs/design.md §3).
 //!
 //! - [`env`]: the [`env::Environment`] trait every simulator implements.
 //! - [`pendulum`]: the gymnasium Pendulum-v1 physics with the four Table I conditions.

@@ -1,4 +1,4 @@
-//! The pendulum of gymnasium's Pendulum-v1 (DESIGN.md §3), so results compare with that ecosystem.
+//! The pendulum of gymnasium's Pendulum-v1 (docs/design.md §3), so results compare with that ecosystem.
 //!
 //! θ = 0 is upright. One control step of dt with torque u clipped to ±u_max:
 //! θ̇' = clip(θ̇ + (3g/(2l) sin θ + 3/(m l²) u) dt, ±θ̇_max), θ' = θ + θ̇' dt.

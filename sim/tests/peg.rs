@@ -207,7 +207,7 @@ fn forward_kinematics_matches_rapier_body_poses() {
             worst = worst.max(check_kinematics_against_rapier(&env, base, 1e-4));
         }
     }
-    // x0 of DESIGN.md §8: the peg's bottom end at about (0.37, 0.38, -0.13), 14° from vertical.
+    // x0 of docs/design.md §8: the peg's bottom end at about (0.37, 0.38, -0.13), 14° from vertical.
     env.reset(&[0.0, 0.0]).unwrap();
     let x = observe(&env);
     let bottom = &x[layout::EE..layout::EE + 3];

@@ -1,4 +1,4 @@
-//! What every smtgps process shares (DESIGN.md §2): the worker command line ([`WorkerArgs`]),
+//! What every smtgps process shares (docs/design.md §2): the worker command line ([`WorkerArgs`]),
 //! the error type ([`ProcessError`]), heartbeats ([`Heartbeats`]), a bounded multi-channel wait
 //! ([`wait_any`]), the policy's payload layout on the `policy` channel ([`policy_wire`]), the
 //! per-iteration sample buffer of the consumers ([`IterationBatch`]), and rollouts written in

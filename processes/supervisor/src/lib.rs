@@ -23,7 +23,7 @@
 //!    (j + 1)·R, flags EVALUATION).
 //! 5. `control Shutdown`; every worker exits.
 //!
-//! Nothing is assumed delivered (DESIGN §9): rollouts not answered in `request_timeout_ms` are
+//! Nothing is assumed delivered (docs/design.md §9): rollouts not answered in `request_timeout_ms` are
 //! requested again (from other samplers first; at once when their sampler died); a stage whose
 //! result does not come in `stage_timeout_ms` gets its go-ahead, its task assignment and its
 //! samples re-sent; every consumer ignores duplicates and re-publishes stored results.

@@ -1,4 +1,4 @@
-//! Costs ℓ(x, u) with analytic first and second derivatives (DESIGN.md §5).
+//! Costs ℓ(x, u) with analytic first and second derivatives (docs/design.md §5).
 //!
 //! A [`Cost`] evaluates one time step; `to_go` counts the steps after it (0 at the last state
 //! x_T, the paper's 1-based T; index T − 1 of a trajectory), where the final-step multiplier or

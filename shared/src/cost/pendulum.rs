@@ -4,7 +4,7 @@
 //! the far side costs more than half a turn), gymnasium's wrapped θ ∈ [−π, π) (periodic, with a
 //! kink at the bottom), or the chord 2 sin(θ/2) (periodic and smooth: ½ a² = 1 − cos θ), whose
 //! second derivative is taken in the Gauss-Newton form w_x a′² = w_x cos²(θ/2) ≥ 0 so that the
-//! LQR's cost Hessian stays positive semi-definite (DESIGN.md §5).
+//! LQR's cost Hessian stays positive semi-definite (docs/design.md §5).
 
 use serde::Deserialize;
 

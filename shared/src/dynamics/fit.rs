@@ -26,7 +26,7 @@ use crate::shape::Shape;
 /// conditioning.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum XuRegularization {
-    /// reg · I on the xu block (the default, and what DESIGN.md §4 and the paper describe).
+    /// reg · I on the xu block (the default, and what docs/design.md §4 and the paper describe).
     ///
     /// This is a true ridge: it bounds the smallest eigenvalue of Σ_xu,xu below by reg, so the
     /// conditioning is well posed even without a prior or with fewer samples than dX + dU.

@@ -1,5 +1,5 @@
 //! Time-varying linear-Gaussian dynamics p(x_{t+1} | x_t, u_t) = N(F_t [x_t; u_t] + f_t, Σ_t),
-//! fitted per time step with a normal-inverse-Wishart prior from a GMM (DESIGN.md §4).
+//! fitted per time step with a normal-inverse-Wishart prior from a GMM (docs/design.md §4).
 //!
 //! - [`gmm`]: the Gaussian mixture over transition points y = [x_t; u_t; x_{t+1}], fitted by EM.
 //! - [`prior`]: the GMM prior of one condition (its recent trajectories, the mixture, and the

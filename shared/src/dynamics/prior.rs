@@ -16,7 +16,7 @@ use super::labels::SplitMix64;
 use super::linalg::{clear_upper_simd_state, log_sum_exp};
 use crate::shape::Shape;
 
-/// Settings of the GMM prior. The defaults are the values of DESIGN.md §4 (and of the
+/// Settings of the GMM prior. The defaults are the values of docs/design.md §4 (and of the
 /// reference cases).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PriorOptions {

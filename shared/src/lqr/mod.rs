@@ -1,5 +1,5 @@
 //! LQR backward and forward passes, the KL between linear-Gaussian controllers, and the η dual
-//! search for the KL-constrained C-step (DESIGN.md §4).
+//! search for the KL-constrained C-step (docs/design.md §4).
 //!
 //! The symbols of the paper and of the GPS reference code: a controller u_t ~ N(K_t x_t + k_t, C_t);
 //! a cost expansion ½ zᵀ C_t z + c_tᵀ z, z = [x; u]; the state-action function Q_t with blocks

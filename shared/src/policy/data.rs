@@ -246,7 +246,7 @@ impl TaskData {
         self.obs.is_empty()
     }
 
-    /// The policy variance of DESIGN §6: 1 / mean over the points of P_kk, per action dimension
+    /// The policy variance of docs/design.md §6: 1 / mean over the points of P_kk, per action dimension
     /// (the reciprocal of the diagonal of the mean precision, as the GPS reference code does).
     pub fn policy_variance(&self) -> Vec<f64> {
         let du = self.du;

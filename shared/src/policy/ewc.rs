@@ -1,7 +1,7 @@
 //! Elastic weight consolidation: the anchors (θ_i, F_i, λ_i) of earlier tasks and their penalty
 //! Σ_i (λ_i/2) (θ − θ_i)ᵀ diag(F_i + φ_i) (θ − θ_i), the second term of eq. 6. The floor φ_i
 //! (0 in the paper's form) keeps parameters whose Fisher on D_i is exactly 0 (ReLU units dead
-//! on every point of D_i, DESIGN.md §6) from moving freely.
+//! on every point of D_i, docs/design.md §6) from moving freely.
 
 /// What task i leaves behind for later tasks: its trained parameters θ_i, the diagonal of its
 /// Fisher information F_i at θ_i (same order as θ, see [`crate::policy::mlp`]) and its weight λ_i.

@@ -1,4 +1,4 @@
-//! The policy's input features φ(x) of a state x (DESIGN.md §6): the state
+//! The policy's input features φ(x) of a state x (docs/design.md §6): the state
 //! itself, or, for a state whose first entry is an angle, [cos x₀, sin x₀, x₁, …] (gymnasium's
 //! Pendulum-v1 observation), so that the two ways up are one input and the input stays bounded
 //! over any number of turns.

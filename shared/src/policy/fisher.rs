@@ -2,7 +2,7 @@
 //!
 //! For the Gaussian policy N(μθ(o), Σ) with Σ fixed, the Fisher is E[Jᵀ Σ⁻¹ J] with
 //! J = ∂μθ/∂θ; with the target precision P in place of Σ⁻¹ and its diagonal only,
-//! diag F = mean over the task's points of Σ_k (∂μ_k/∂θ)² P_kk (DESIGN §6).
+//! diag F = mean over the task's points of Σ_k (∂μ_k/∂θ)² P_kk (docs/design.md §6).
 //!
 //! Per point and output k, `∂μ_k/∂W_l[i][j] = δ_k[i] a[j]` (δ_k the backpropagated unit vector of
 //! output k, a the layer's input), so `Σ_points P_kk (δ_k[i] a[j])²` is the matmul

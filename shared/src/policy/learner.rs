@@ -26,7 +26,7 @@ pub enum Mode {
     Policy1,
 }
 
-/// The learner's settings (DESIGN §6 defaults).
+/// The learner's settings (docs/design.md §6 defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyConfig {

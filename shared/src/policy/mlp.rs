@@ -25,7 +25,7 @@ use crate::rng::Rng;
 #[serde(rename_all = "kebab-case")]
 pub enum Activation {
     /// max(z, 0) (the paper's). A unit inactive on every point of a task has zero gradient
-    /// there, so its weights get zero diagonal Fisher (DESIGN §6).
+    /// there, so its weights get zero diagonal Fisher (docs/design.md §6).
     #[default]
     Relu,
     /// max(z, 0.01 z): no dead region.

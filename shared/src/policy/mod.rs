@@ -1,4 +1,4 @@
-//! The global policy π_θ and its sequential multi-task learner (SMT-GPS, eq. 6; DESIGN §6).
+//! The global policy π_θ and its sequential multi-task learner (SMT-GPS, eq. 6; docs/design.md §6).
 //!
 //! The policy is an MLP μθ(o) ([`mlp`]) on the normalised observation ([`normalize`]), with a
 //! fixed diagonal Gaussian covariance ([`GlobalPolicy`]). For task m it is trained on the points

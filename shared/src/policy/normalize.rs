@@ -1,4 +1,4 @@
-//! Observation normalisation o ↦ o ⊙ scale + bias (DESIGN §6), fitted on the first task's
+//! Observation normalisation o ↦ o ⊙ scale + bias (docs/design.md §6), fitted on the first task's
 //! observations and then fixed, so the network sees the same input map on every later task.
 
 /// Per-dimension affine map of the observation: scale = 1 / max(std, 1e-3), bias = −mean·scale.

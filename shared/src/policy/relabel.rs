@@ -1,4 +1,4 @@
-//! Training on the states the policy itself visits (DAgger-style relabelling, DESIGN.md §6):
+//! Training on the states the policy itself visits (DAgger-style relabelling, docs/design.md §6):
 //! the policy imitating D_m alone drifts off the local controller's narrow tube in closed loop
 //! and meets states it never saw. The linear-Gaussian local controller p_m defines its action
 //! u = K_t x + k_t at every state, so after training on D_m the policy is rolled out on the

@@ -183,7 +183,7 @@ impl Channel {
                 ..base
             },
             Channel::Controller | Channel::Policy => base,
-            // Requests are re-sent when not answered (DESIGN §9): no history, a deep queue so
+            // Requests are re-sent when not answered (docs/design.md §9): no history, a deep queue so
             // that a whole batch addressed to one sampler fits.
             Channel::RolloutRequest => Limits {
                 subscriber_buffer: 64,

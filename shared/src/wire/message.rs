@@ -95,7 +95,7 @@ impl ControllerKind {
 
 /// Run rollouts `sample_begin..sample_end` of (task, iteration) (channel `rollout-request`).
 ///
-/// Requests are not assumed to arrive (DESIGN §9): the supervisor re-sends what is not answered
+/// Requests are not assumed to arrive (docs/design.md §9): the supervisor re-sends what is not answered
 /// in time, and samplers and consumers ignore duplicates by (task, iteration, sample).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]

@@ -1,5 +1,5 @@
 //! The services of a run over iceoryx2 shared memory: names, payload types, headers, limits, and
-//! how every process creates or opens them (DESIGN.md §2).
+//! how every process creates or opens them (docs/design.md §2).
 //!
 //! - [`channel`] — [`Channel`] (`task`, `rollout-request`, `control`, `trajectory`, `dynamics`,
 //!   `controller`, `policy`, `fisher`, `policy-linearisation`, `heartbeat`), service names

@@ -1,4 +1,4 @@
-//! The 7-DOF peg-insertion arm (DESIGN.md §3, §8): a torque-controlled PR2-like arm in
+//! The 7-DOF peg-insertion arm (docs/design.md §3, §8): a torque-controlled PR2-like arm in
 //! rapier3d that must bring a peg from its initial pose into a hole in a table.
 //!
 //! - [`params`]: [`PegParams`], every number of the environment, with validation.
@@ -21,7 +21,7 @@
 //! `contact_damping_ratio` and no contact recycling, so that a full-torque push keeps the peg
 //! within the 3 mm clearance (to < 1 mm, see `sim/tests/peg.rs`).
 //!
-//! Choices beyond DESIGN.md: the base sits at `base_position` (default y = -0.188, the PR2's
+//! Choices beyond docs/design.md: the base sits at `base_position` (default y = -0.188, the PR2's
 //! right shoulder, which reproduces the measured x0 peg position of §8); the peg's edges are
 //! rounded by `peg_edge_radius` (2 mm) because rapier's sharp cylinder let full-torque pushes
 //! sink it up to 25 mm into the hole's floor; the table (4 m square) is wider than the arm's

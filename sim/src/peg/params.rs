@@ -1,4 +1,4 @@
-//! Every number of the peg-insertion environment (DESIGN.md §3 and §8), with validation.
+//! Every number of the peg-insertion environment (docs/design.md §3 and §8), with validation.
 //!
 //! Units: metres, radians, seconds, kilograms, newton-metres. The world frame has z up; the arm
 //! base sits at [`PegParams::base_position`] plus the condition's `[x, y]` offset; the hole is a
@@ -12,7 +12,7 @@ use crate::params::{ParamError, finite, non_negative, positive};
 pub const NUM_JOINTS: usize = 7;
 
 /// All parameters of [`super::PegArm`]. Every key is required in a config ([`Default`] holds
-/// the DESIGN.md numbers, as `configs/peg.toml` does); unknown keys are an error.
+/// the docs/design.md numbers, as `configs/peg.toml` does); unknown keys are an error.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PegParams {
@@ -39,7 +39,7 @@ pub struct PegParams {
     // --- arm ---
     /// World position of the shoulder-pan joint for a zero condition offset. The default
     /// y = -0.188 is the PR2's right shoulder; with it x0 puts the peg's bottom end at about
-    /// (0.37, 0.38, -0.13), as measured in DESIGN.md §8.
+    /// (0.37, 0.38, -0.13), as measured in docs/design.md §8.
     pub base_position: [f64; 3],
     /// Initial joint angles x0 (zero initial velocity).
     pub x0_q: [f64; NUM_JOINTS],
@@ -118,7 +118,7 @@ impl Default for PegParams {
     #[allow(clippy::approx_constant)]
     fn default() -> Self {
         let inf = f64::INFINITY;
-        // Masses of the MuJoCo model's capsules at density 1000 (DESIGN.md §8); inertia from
+        // Masses of the MuJoCo model's capsules at density 1000 (docs/design.md §8); inertia from
         // the main capsule of each link taken as a solid cylinder.
         let link_masses = [24.3, 10.5, 5.71, 1.36, 3.33, 0.017, 2.46];
         let link_coms = [
