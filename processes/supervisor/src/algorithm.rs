@@ -1,0 +1,372 @@
+//! Algorithm 2 as the supervisor drives it (protocol steps 2 to 4 of the crate docs): for each
+//! task of `run.task_order`, the local loop (rollouts of the local controller, then a dynamics
+//! fit and an LQR step, until the controller succeeds or the iterations run out), then D_m
+//! collected and the global policy trained on it, then the global policy evaluated on every
+//! task so far; `results.csv` and `results.md` are rewritten after each task.
+
+use std::path::Path;
+use std::time::Instant;
+
+use smtgps_process::ProcessError;
+use smtgps_shared::ilqr::IlqrConfig;
+use smtgps_shared::wire::{
+    ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
+};
+
+use crate::Supervisor;
+use crate::plan::{Batch, Outcome};
+use crate::results::{self, Evaluation, NoisyEvaluation, TaskResult};
+
+/// One task of the order, as the phases below need it.
+#[derive(Debug, Clone, Copy)]
+struct Task {
+    /// m, its place in the order.
+    m: usize,
+    /// The order's length.
+    of: usize,
+    /// m as the wire carries it.
+    id: u32,
+    /// Its condition index.
+    condition: usize,
+    /// N, the samples per iteration.
+    n: u32,
+}
+
+/// What one task's local loop returned.
+#[derive(Debug, Clone, Copy)]
+struct Local {
+    /// The iteration whose controller succeeded, if one did.
+    solved_at: Option<u32>,
+    /// The last iteration run (0 if none ran).
+    last_iteration: u32,
+    /// Its mean cost (NaN if no iteration ran).
+    cost: f64,
+    /// Its mean final goal error (NaN if no iteration ran).
+    goal_error: f64,
+    /// Its successful rollouts (0 if no iteration ran).
+    successes: usize,
+}
+
+/// Runs every task of `run.task_order` and writes the results files after each; returns one
+/// row per task.
+pub(crate) fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessError> {
+    let order = sup.config.run().task_order.clone();
+    let ilqr = sup.config.ilqr().clone();
+    let n = ilqr.samples as u32;
+    let collect = sup.config.pipeline().collect_samples as u32;
+    let header = format!(
+        "Environment {}, seed {}, mode {:?}, task order {:?} (condition indices), N = {}, collect_samples = {}, policy steps per task = {}.",
+        sup.config.environment(),
+        sup.config.run().seed,
+        sup.config.policy().mode,
+        order,
+        n,
+        collect,
+        sup.config.policy().steps_per_task
+    );
+    let mut rows: Vec<TaskResult> = Vec::new();
+    let mut have_policy = false;
+    for (m, &condition) in order.iter().enumerate() {
+        let task = m as u32;
+        let t = Task {
+            m,
+            of: order.len(),
+            id: task,
+            condition,
+            n,
+        };
+        let assignment = TaskAssignment {
+            task,
+            condition: condition as u32,
+            samples_per_iteration: n,
+            max_iterations: ilqr.max_iterations as u32,
+            run_seed: sup.config.run().seed,
+            ..Default::default()
+        };
+        sup.current_task = Some(assignment);
+        sup.tasks.send(assignment)?;
+        let Local {
+            solved_at,
+            last_iteration: iters,
+            cost: local_cost,
+            goal_error: local_err,
+            successes: local_succ,
+        } = local_loop(sup, t, &ilqr)?;
+        let mut train_points = 0;
+        if let Some(k) = solved_at {
+            train_points = collect_and_train(sup, t, k, collect, local_succ)?;
+            have_policy = true;
+        } else {
+            sup.progress(
+                &format!(
+                    "task {}/{}: the local controller did not succeed in {} iterations; the policy is not trained on it",
+                    m + 1,
+                    order.len(),
+                    ilqr.max_iterations
+                ),
+                false,
+            );
+        }
+        let mut global = Vec::new();
+        let policy_task = sup.latest_policy.map(|p| (p.0).0);
+        if have_policy && let Some(pt) = policy_task {
+            let t0 = Instant::now();
+            global = evaluate(sup, pt, &order[..=m])?;
+            sup.timings.evaluation += t0.elapsed();
+        }
+        let ok = global.iter().filter(|e| e.success).count();
+        sup.progress(
+            &format!(
+                "task {}/{} (condition {condition}): local {} after {} iteration(s), mean cost {local_cost:.3}; global policy succeeds on {ok}/{} tasks so far",
+                m + 1,
+                order.len(),
+                if solved_at.is_some() { "solved" } else { "NOT solved" },
+                iters + 1,
+                m + 1
+            ),
+            true,
+        );
+        rows.push(TaskResult {
+            task: m,
+            condition,
+            iterations: iters as usize + 1,
+            solved: solved_at.is_some(),
+            local_cost,
+            local_goal_error: local_err,
+            local_successes: local_succ,
+            samples: n as usize,
+            train_points: train_points * sup.env.dims().horizon,
+            global,
+        });
+        results::write(dir, "results.csv", &results::results_csv(&rows))?;
+        results::write(dir, "results.md", &results::results_md(&rows, &header))?;
+    }
+    Ok(rows)
+}
+
+/// The local loop of task `t` (protocol step 2): per iteration k, N rollouts of the local
+/// controller; until it succeeds (or the iterations run out), a dynamics fit and an LQR step.
+fn local_loop(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<Local, ProcessError> {
+    let Task {
+        m,
+        of,
+        id: task,
+        condition,
+        n,
+    } = t;
+    let mut solved_at = None;
+    let mut last = None;
+    for k in 0..ilqr.max_iterations as u32 {
+        let t0 = Instant::now();
+        let batch = Batch::new(
+            task,
+            k,
+            ControllerKind::Local,
+            0,
+            (0..n).map(|s| (s, condition as u32)),
+            t0,
+        );
+        let batch = sup.run_batch(batch)?;
+        sup.timings.sampling += t0.elapsed();
+        let outcomes: Vec<Outcome> = batch.outcomes().into_iter().filter_map(|o| o.2).collect();
+        if let Some(i) = outcomes.iter().position(|o| o.failed) {
+            return Err(ProcessError::Protocol(format!(
+                "task {task}, iteration {k}: rollout {i} failed in the sampler (see its message above)"
+            )));
+        }
+        let successes = outcomes.iter().filter(|o| o.held).count();
+        let mean_cost = outcomes.iter().map(|o| o.cost).sum::<f64>() / n as f64;
+        let mean_err = outcomes.iter().map(|o| o.goal_error).sum::<f64>() / n as f64;
+        sup.progress(
+            &format!(
+                "task {}/{} (condition {condition}) iteration {k}: mean cost {mean_cost:.3}, final goal error {mean_err:.4}, successes {successes}/{n}",
+                m + 1,
+                of
+            ),
+            false,
+        );
+        last = Some((k, mean_cost, mean_err, successes));
+        if ilqr.done(k as usize, successes, n as usize) {
+            solved_at = Some(k);
+            break;
+        }
+        if k as usize + 1 == ilqr.max_iterations {
+            break;
+        }
+        fit_and_step(sup, task, k, batch)?;
+    }
+    let (last_iteration, cost, goal_error, successes) = last.unwrap_or((0, f64::NAN, f64::NAN, 0));
+    Ok(Local {
+        solved_at,
+        last_iteration,
+        cost,
+        goal_error,
+        successes,
+    })
+}
+
+/// Fit and step: dynamics (m, k) from the iteration's rollouts `batch`, then controller
+/// (m, k + 1).
+fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result<(), ProcessError> {
+    let t1 = Instant::now();
+    let responsible = [Role::DynamicsFitter, Role::Ilqr];
+    sup.run_stage(Phase::LocalOptimisation, (task, k), batch, &responsible, |s| {
+        if let Some((id, st, _)) = s.latest_dynamics
+            && id == (task, k)
+            && st != Status::Ok as u32
+        {
+            return Some(Err(ProcessError::Protocol(format!(
+                "the dynamics fit of task {task}, iteration {k} failed (see smtgps-dynamics-fitter's message)"
+            ))));
+        }
+        match s.latest_controller {
+            Some((id, st, _)) if id == (task, k + 1) => Some(if st == Status::Ok as u32 {
+                Ok(())
+            } else {
+                Err(ProcessError::Protocol(format!(
+                    "the LQR step of task {task}, iteration {k} failed (see smtgps-ilqr's message)"
+                )))
+            }),
+            _ => None,
+        }
+    })?;
+    let t_ctrl = sup
+        .latest_controller
+        .map(|c| c.2)
+        .unwrap_or_else(Instant::now);
+    let t_dyn = sup
+        .latest_dynamics
+        .filter(|d| d.0 == (task, k))
+        .map(|d| d.2)
+        .unwrap_or(t_ctrl);
+    sup.timings.fitting += t_dyn.saturating_duration_since(t1);
+    sup.timings.lqr += t_ctrl.saturating_duration_since(t_dyn);
+    Ok(())
+}
+
+/// Task `t` solved at iteration `k` (protocol step 3): D_m, the iteration's N samples
+/// (`local_successes` of them successful) and `collect` more of the same controller, then the
+/// global policy trained on it. Returns the successful samples of D_m.
+fn collect_and_train(
+    sup: &mut Supervisor,
+    t: Task,
+    k: u32,
+    collect: u32,
+    local_successes: usize,
+) -> Result<usize, ProcessError> {
+    let Task {
+        m,
+        of,
+        id: task,
+        condition,
+        n,
+    } = t;
+    let mut train_points = 0;
+    // D_m: the iteration's N samples and `collect` more of the same controller.
+    let t0 = Instant::now();
+    let all = Batch::new(
+        task,
+        k,
+        ControllerKind::Local,
+        0,
+        (0..n + collect).map(|s| (s, condition as u32)),
+        t0,
+    )
+    .settled();
+    if collect > 0 {
+        let extra = Batch::new(
+            task,
+            k,
+            ControllerKind::Local,
+            0,
+            (n..n + collect).map(|s| (s, condition as u32)),
+            t0,
+        );
+        let extra = sup.run_batch(extra)?;
+        train_points = extra
+            .outcomes()
+            .iter()
+            .filter(|o| o.2.is_some_and(|o| o.held))
+            .count();
+    }
+    train_points += local_successes;
+    sup.timings.collect += t0.elapsed();
+    let t1 = Instant::now();
+    sup.progress(
+        &format!(
+            "task {}/{}: local controller solved at iteration {k}; training the global policy on {train_points} samples",
+            m + 1,
+            of
+        ),
+        false,
+    );
+    sup.run_stage(Phase::PolicyTraining, (task, k), all, &[Role::EwcLearner], |s| {
+        match s.latest_policy {
+            Some(((t, _), st, _)) if t == task => Some(if st == Status::Ok as u32 {
+                Ok(())
+            } else {
+                Err(ProcessError::Protocol(format!(
+                    "training the global policy on task {task} failed (see smtgps-ewc-learner's message)"
+                )))
+            }),
+            _ => None,
+        }
+    })?;
+    sup.timings.training += t1.elapsed();
+    Ok(train_points)
+}
+
+/// The global policy trained after task `policy_task` on each of `tasks` (their conditions):
+/// one noiseless rollout each (iteration 0, sample j = the task evaluated) and
+/// `noisy_evaluations` with the policy's own noise (iteration 1, samples j·R .. (j+1)·R).
+fn evaluate(
+    sup: &mut Supervisor,
+    policy_task: u32,
+    tasks: &[usize],
+) -> Result<Vec<Evaluation>, ProcessError> {
+    let now = Instant::now();
+    let noiseless = Batch::new(
+        policy_task,
+        0,
+        ControllerKind::Global,
+        FLAG_EVALUATION | FLAG_NOISELESS,
+        tasks.iter().enumerate().map(|(j, &c)| (j as u32, c as u32)),
+        now,
+    );
+    let noiseless = sup.run_batch(noiseless)?;
+    let r = sup.config.pipeline().noisy_evaluations as u32;
+    let mut noisy = Vec::new();
+    if r > 0 {
+        let batch = Batch::new(
+            policy_task,
+            1,
+            ControllerKind::Global,
+            FLAG_EVALUATION,
+            tasks
+                .iter()
+                .enumerate()
+                .flat_map(|(j, &c)| (j as u32 * r..(j as u32 + 1) * r).map(move |s| (s, c as u32))),
+            now,
+        );
+        noisy = sup.run_batch(batch)?.outcomes();
+    }
+    let mut global = Vec::new();
+    for (j, c, o) in noiseless.outcomes() {
+        let Some(o) = o else { continue };
+        let mine: Vec<Outcome> = noisy
+            .iter()
+            .filter(|(s, _, _)| s / r.max(1) == j)
+            .filter_map(|(_, _, o)| *o)
+            .collect();
+        global.push(Evaluation {
+            task: j as usize,
+            condition: c as usize,
+            cost: o.cost,
+            goal_error: o.goal_error,
+            success: o.success && !o.failed,
+            benchmark: o.benchmark,
+            noisy: NoisyEvaluation::of(&mine),
+        });
+    }
+    Ok(global)
+}

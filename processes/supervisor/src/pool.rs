@@ -1,0 +1,256 @@
+//! The worker pool: the worker binaries and their directory, the spawned processes and how
+//! they are started, and the [`Supervisor`] methods that start them, watch their heartbeats
+//! and exits (restarting a dead sampler up to [`MAX_RESTARTS`] times), list the live samplers
+//! and shut every worker down at the end.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use smtgps_process::ProcessError;
+use smtgps_shared::wire::{Control, ControlCommand, ProcessState, Role, cleanup_dead_nodes};
+
+use crate::Supervisor;
+use crate::startup::interrupted;
+
+/// The worker binaries, by role.
+pub const WORKERS: [(&str, Role); 4] = [
+    ("smtgps-dynamics-fitter", Role::DynamicsFitter),
+    ("smtgps-ilqr", Role::Ilqr),
+    ("smtgps-ewc-learner", Role::EwcLearner),
+    ("smtgps-sampler", Role::Sampler),
+];
+
+/// The worker binaries' directory, checked: every binary must be there.
+pub fn worker_dir(explicit: Option<&Path>) -> Result<PathBuf, ProcessError> {
+    let dir = match explicit {
+        Some(d) => d.to_path_buf(),
+        None => std::env::current_exe()
+            .map_err(|e| ProcessError::io("the smtgps executable", e))?
+            .parent()
+            .map(Path::to_path_buf)
+            .ok_or_else(|| {
+                ProcessError::Protocol("the smtgps executable has no directory".into())
+            })?,
+    };
+    let missing: Vec<String> = WORKERS
+        .iter()
+        .map(|(b, _)| dir.join(format!("{b}{}", std::env::consts::EXE_SUFFIX)))
+        .filter(|p| !p.is_file())
+        .map(|p| p.display().to_string())
+        .collect();
+    if !missing.is_empty() {
+        return Err(ProcessError::Protocol(format!(
+            "worker binaries missing: {}; they are built next to smtgps by `cargo build --release --workspace`",
+            missing.join(", ")
+        )));
+    }
+    Ok(dir)
+}
+
+pub(crate) struct Worker {
+    pub(crate) name: String,
+    pub(crate) role: Role,
+    pub(crate) instance: u32,
+    pub(crate) child: Child,
+    pub(crate) spawned: Instant,
+    pub(crate) last_beat: Option<Instant>,
+    /// The [`ProcessState`] of its latest heartbeat.
+    pub(crate) state: u32,
+    pub(crate) alive: bool,
+}
+
+/// The spawned workers; dropping it kills whatever still runs.
+pub(crate) struct Workers(pub(crate) Vec<Worker>);
+
+impl Drop for Workers {
+    fn drop(&mut self) {
+        for w in &mut self.0 {
+            if matches!(w.child.try_wait(), Ok(None)) {
+                let _ = w.child.kill();
+                let _ = w.child.wait();
+            }
+        }
+    }
+}
+
+/// How the workers are started (kept for restarts).
+pub(crate) struct Spawn {
+    pub(crate) bin_dir: PathBuf,
+    pub(crate) config: PathBuf,
+    pub(crate) run: String,
+    pub(crate) epoch: u64,
+    pub(crate) out: PathBuf,
+}
+
+/// Restarts of one sampler instance before its death stops the run (if no other is left).
+const MAX_RESTARTS: usize = 3;
+
+fn spawn(s: &Spawn, bin: &str, instance: u32) -> Result<Child, ProcessError> {
+    let path = s
+        .bin_dir
+        .join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
+    let (config, run, epoch) = (&s.config, s.run.as_str(), s.epoch);
+    Command::new(&path)
+        .arg("--config")
+        .arg(config)
+        .arg("--out")
+        .arg(&s.out)
+        .args([
+            "--run",
+            run,
+            "--epoch",
+            &epoch.to_string(),
+            "--instance",
+            &instance.to_string(),
+        ])
+        .env(
+            smtgps_process::ParentWatch::ENV,
+            std::process::id().to_string(),
+        )
+        .stdin(Stdio::null())
+        .spawn()
+        .map_err(|e| ProcessError::io(path.display(), e))
+}
+
+impl Supervisor {
+    pub(crate) fn live_samplers(&self) -> Vec<u32> {
+        self.workers
+            .0
+            .iter()
+            .filter(|w| w.role == Role::Sampler && w.alive && w.last_beat.is_some())
+            .map(|w| w.instance)
+            .collect()
+    }
+
+    pub(crate) fn check_workers(&mut self, now: Instant) -> Result<(), ProcessError> {
+        let hb_timeout = Duration::from_millis(self.pipeline().heartbeat_timeout_ms);
+        let startup = Duration::from_millis(self.pipeline().startup_timeout_ms);
+        let mut dead = Vec::new();
+        for w in self.workers.0.iter_mut().filter(|w| w.alive) {
+            let why = match w.child.try_wait() {
+                Ok(Some(status)) => Some(format!("exited ({status})")),
+                Ok(None) => match w.last_beat {
+                    Some(t) if now.duration_since(t) > hb_timeout => Some(format!(
+                        "sent no heartbeat for {} ms",
+                        now.duration_since(t).as_millis()
+                    )),
+                    None if now.duration_since(w.spawned) > startup => Some(format!(
+                        "sent no first heartbeat within {} ms (pipeline.startup_timeout_ms)",
+                        startup.as_millis()
+                    )),
+                    _ => None,
+                },
+                Err(e) => Some(format!("cannot be waited for: {e}")),
+            };
+            if let Some(why) = why {
+                w.alive = false;
+                let _ = w.child.kill();
+                let _ = w.child.wait();
+                dead.push((w.role, w.instance, format!("{} {why}", w.name)));
+            }
+        }
+        for (role, instance, msg) in dead {
+            let done = self
+                .restarts
+                .iter()
+                .find(|(i, _)| *i == instance)
+                .map_or(0, |(_, n)| *n);
+            if role == Role::Sampler && done < MAX_RESTARTS {
+                // Its node is dead now: clean it up so the new one can take its name.
+                cleanup_dead_nodes()?;
+                let child = spawn(&self.spawn, "smtgps-sampler", instance)?;
+                let name = format!("smtgps-sampler {instance} (pid {})", child.id());
+                eprintln!(
+                    "\nsmtgps: {msg}; restarted as {name} (restart {} of {MAX_RESTARTS}); its rollouts go to the other samplers meanwhile",
+                    done + 1
+                );
+                self.restarts.retain(|(i, _)| *i != instance);
+                self.restarts.push((instance, done + 1));
+                self.timings.restarts += 1;
+                self.workers.0.push(Worker {
+                    name,
+                    role,
+                    instance,
+                    child,
+                    spawned: now,
+                    last_beat: None,
+                    state: ProcessState::Starting as u32,
+                    alive: true,
+                });
+            } else if role == Role::Sampler && !self.live_samplers().is_empty() {
+                eprintln!("\nsmtgps: {msg}; its rollouts go to the other samplers");
+            } else {
+                return Err(ProcessError::Protocol(format!("{msg}; the run stops")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Spawns every worker and waits for each one's first heartbeat. Stops at Ctrl-C (the
+    /// caller then shuts down whatever was spawned).
+    pub(crate) fn start_workers(&mut self, n_samplers: usize) -> Result<(), ProcessError> {
+        for (bin, role) in WORKERS {
+            let count = if role == Role::Sampler { n_samplers } else { 1 };
+            for i in 0..count as u32 {
+                interrupted("starting the workers")?;
+                let child = spawn(&self.spawn, bin, i)?;
+                let name = if role == Role::Sampler {
+                    format!("{bin} {i} (pid {})", child.id())
+                } else {
+                    format!("{bin} (pid {})", child.id())
+                };
+                self.workers.0.push(Worker {
+                    name,
+                    role,
+                    instance: i,
+                    child,
+                    spawned: Instant::now(),
+                    last_beat: None,
+                    state: ProcessState::Starting as u32,
+                    alive: true,
+                });
+            }
+        }
+        while self.workers.0.iter().any(|w| w.last_beat.is_none()) {
+            interrupted("waiting for the workers' first heartbeats")?;
+            self.pump(Duration::from_millis(50))?;
+        }
+        Ok(())
+    }
+
+    pub(crate) fn shutdown(&mut self) -> Duration {
+        let start = Instant::now();
+        let _ = self.control.send(Control {
+            command: ControlCommand::Shutdown as u32,
+            ..Default::default()
+        });
+        let deadline = start + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            let running = self
+                .workers
+                .0
+                .iter_mut()
+                .map(|w| matches!(w.child.try_wait(), Ok(None)))
+                .filter(|running| *running)
+                .count();
+            if running == 0 {
+                break;
+            }
+            // A worker still starting up subscribes to `control` after the Shutdown was sent:
+            // deliver it from the history.
+            let _ = self.control.refresh();
+            // Workers send a last heartbeat (Stopping) as they exit: wake on it.
+            let _ = self.heartbeats.wait(Duration::from_millis(20));
+            while let Ok(Some(_)) = self.heartbeats.receive() {}
+        }
+        for w in &mut self.workers.0 {
+            if matches!(w.child.try_wait(), Ok(None)) {
+                eprintln!("smtgps: {} did not exit on Shutdown; killed", w.name);
+                let _ = w.child.kill();
+                let _ = w.child.wait();
+            }
+        }
+        start.elapsed()
+    }
+}

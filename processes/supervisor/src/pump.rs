@@ -1,0 +1,240 @@
+//! The message pump: the [`Supervisor`] methods that send rollout requests, go-aheads and
+//! progress lines, take in every channel's messages (trajectories, heartbeats, controllers,
+//! dynamics, policies, Fisher information), re-request overdue rollouts, and run a batch of
+//! rollouts or a stage (with its timeout and re-sends) to completion.
+
+use std::time::{Duration, Instant};
+
+use smtgps_process::{ProcessError, StageId, is_shutdown, wait_any};
+use smtgps_shared::wire::{
+    Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, Status, WireError,
+};
+
+use crate::Supervisor;
+use crate::plan::{self, Batch, Outcome};
+
+fn rejection(e: WireError, rejected: &mut u64) -> Result<(), ProcessError> {
+    if e.is_rejection() {
+        *rejected += 1;
+        eprintln!("smtgps: rejected a message: {e}");
+        Ok(())
+    } else {
+        Err(e.into())
+    }
+}
+
+impl Supervisor {
+    /// Tops the current batch up to the window.
+    fn top_up(&mut self, now: Instant) -> Result<(), ProcessError> {
+        let samplers = self.live_samplers();
+        if let Some(b) = &mut self.batch {
+            let reqs = b.top_up(&samplers, plan::window(), now);
+            self.send_requests(&reqs)?;
+        }
+        Ok(())
+    }
+
+    fn send_requests(&self, reqs: &[RolloutRequest]) -> Result<(), ProcessError> {
+        for r in reqs {
+            self.requests.send(*r)?;
+        }
+        Ok(())
+    }
+
+    fn send_control(&self, phase: Phase, task: u32, iteration: u32) -> Result<(), ProcessError> {
+        self.control.send(Control {
+            command: ControlCommand::SetPhase as u32,
+            phase: phase as u32,
+            task,
+            iteration,
+            ..Default::default()
+        })?;
+        Ok(())
+    }
+
+    fn outcome(&self, m: &Received) -> Result<Outcome, ProcessError> {
+        let tr = m.trajectory()?;
+        let s = tr.shape;
+        let xf = &tr.xs[(s.t - 1) * s.dx..s.t * s.dx];
+        Ok(Outcome {
+            cost: tr.costs.iter().sum(),
+            goal_error: self.env.goal_error(xf),
+            success: self.env.is_success(xf),
+            held: self.config.ilqr().succeeds(self.env.as_ref(), tr.xs, s.dx),
+            failed: m.header().status != Status::Ok as u32,
+            benchmark: self.env.benchmark_cost(tr.xs, tr.us),
+        })
+    }
+
+    /// Waits (bounded) for anything, takes in every message, checks the workers and re-requests
+    /// overdue rollouts of the current batch.
+    pub(crate) fn pump(&mut self, timeout: Duration) -> Result<(), ProcessError> {
+        let timeout = timeout.min(Duration::from_millis(self.pipeline().heartbeat_ms));
+        wait_any(
+            &[
+                &self.trajectories,
+                &self.heartbeats,
+                &self.controllers,
+                &self.dynamics,
+                &self.policies,
+                &self.fishers,
+            ],
+            timeout,
+        )?;
+        for d in [
+            &self.trajectories,
+            &self.controllers,
+            &self.dynamics,
+            &self.policies,
+            &self.fishers,
+        ] {
+            d.drain_wakeups()?;
+        }
+        self.heartbeats.drain_wakeups()?;
+        let now = Instant::now();
+        loop {
+            match self.trajectories.receive() {
+                Ok(Some(m)) => {
+                    let h = *m.header();
+                    if self.batch.is_some() {
+                        let o = self.outcome(&m)?;
+                        if let Some(b) = &mut self.batch {
+                            b.record(h.task, h.iteration, h.sample, h.flags, o);
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => rejection(e, &mut self.rejected)?,
+            }
+        }
+        loop {
+            match self.heartbeats.receive() {
+                Ok(Some(hb)) => {
+                    if let Some(w) =
+                        self.workers.0.iter_mut().find(|w| {
+                            w.alive && w.role as u32 == hb.role && w.instance == hb.instance
+                        })
+                    {
+                        w.last_beat = Some(now);
+                        w.state = hb.state;
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => rejection(e, &mut self.rejected)?,
+            }
+        }
+        for (sub, slot) in [
+            (&self.controllers, &mut self.latest_controller),
+            (&self.dynamics, &mut self.latest_dynamics),
+            (&self.policies, &mut self.latest_policy),
+        ] {
+            loop {
+                match sub.receive() {
+                    Ok(Some(m)) => {
+                        let h = m.header();
+                        *slot = Some(((h.task, h.iteration), h.status, now));
+                    }
+                    Ok(None) => break,
+                    Err(e) => rejection(e, &mut self.rejected)?,
+                }
+            }
+        }
+        loop {
+            match self.fishers.receive() {
+                Ok(Some(_)) => {}
+                Ok(None) => break,
+                Err(e) => rejection(e, &mut self.rejected)?,
+            }
+        }
+        self.check_workers(now)?;
+        if is_shutdown() {
+            return Err(ProcessError::Protocol("interrupted (Ctrl-C)".into()));
+        }
+        let samplers = self.live_samplers();
+        let timeout = Duration::from_millis(self.pipeline().request_timeout_ms);
+        if let Some(b) = &mut self.batch {
+            let again = b.rerequests(&samplers, timeout, now);
+            if !again.is_empty() {
+                self.timings.rerequests += again
+                    .iter()
+                    .map(|r| (r.sample_end - r.sample_begin) as usize)
+                    .sum::<usize>();
+                if let Some(t) = self.current_task {
+                    self.tasks.send(t)?;
+                }
+                self.send_requests(&again)?;
+            }
+        }
+        self.top_up(now)
+    }
+
+    pub(crate) fn progress(&self, line: &str, end: bool) {
+        if self.tty {
+            eprint!("\r\x1b[K{line}{}", if end { "\n" } else { "" });
+        } else {
+            eprintln!("{line}");
+        }
+    }
+
+    /// Requests a batch and waits until every result is in.
+    pub(crate) fn run_batch(&mut self, mut batch: Batch) -> Result<Batch, ProcessError> {
+        batch.started = Instant::now();
+        self.batch = Some(batch);
+        self.top_up(Instant::now())?;
+        loop {
+            if self.batch.as_ref().is_some_and(Batch::is_complete) {
+                break;
+            }
+            let t = Duration::from_millis(self.pipeline().request_timeout_ms);
+            self.pump(t)?;
+        }
+        self.batch
+            .take()
+            .ok_or_else(|| ProcessError::Protocol("the batch vanished".into()))
+    }
+
+    /// Sends a go-ahead and waits for `done` (Some(Ok) / Some(Err)). The stage timeout runs
+    /// only while none of the `responsible` workers reports itself busy; when it passes, the
+    /// task, the go-ahead and every sample of `inputs` (a window at a time) are sent again.
+    pub(crate) fn run_stage(
+        &mut self,
+        phase: Phase,
+        id: StageId,
+        inputs: Batch,
+        responsible: &[Role],
+        done: impl Fn(&Self) -> Option<Result<(), ProcessError>>,
+    ) -> Result<(), ProcessError> {
+        self.send_control(phase, id.0, id.1)?;
+        self.batch = Some(inputs);
+        let timeout = Duration::from_millis(self.pipeline().stage_timeout_ms);
+        let mut idle_since = Instant::now();
+        let result = loop {
+            if let Some(r) = done(self) {
+                break r;
+            }
+            let busy = self
+                .workers
+                .0
+                .iter()
+                .any(|w| responsible.contains(&w.role) && w.state == ProcessState::Busy as u32);
+            if busy {
+                idle_since = Instant::now();
+            } else if idle_since.elapsed() >= timeout {
+                self.timings.resends += 1;
+                if let Some(t) = self.current_task {
+                    self.tasks.send(t)?;
+                }
+                if let Some(b) = &mut self.batch {
+                    b.resend_all();
+                }
+                self.send_control(phase, id.0, id.1)?;
+                idle_since = Instant::now();
+            }
+            if let Err(e) = self.pump(timeout.saturating_sub(idle_since.elapsed())) {
+                break Err(e);
+            }
+        };
+        self.batch = None;
+        result
+    }
+}

@@ -1,0 +1,226 @@
+//! Start-up of `smtgps run`, the steps before the workers are spawned (protocol step 1 of the
+//! crate docs): reading the config (with a `--seed` override), waiting for or refusing an
+//! earlier run of the same name, creating the run's node and every channel's services around a
+//! new [`Supervisor`], and preparing the run directory; also the Ctrl-C check the start-up steps
+//! make between steps and the workers' compute reports in the run directory.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use smtgps_process::policy_wire::policy_len;
+use smtgps_process::{ProcessError, is_shutdown};
+use smtgps_shared::config::Config;
+use smtgps_shared::experiment::make_env;
+use smtgps_shared::policy::MlpLayout;
+use smtgps_shared::shape::Shape;
+use smtgps_shared::wire::{
+    Channel, Control, Expect, Heartbeat, Role, RolloutRequest, TaskAssignment, WireError, WireNode,
+    cleanup_dead_nodes,
+};
+
+use crate::pool::{Spawn, Workers};
+use crate::results::Timings;
+use crate::{RunOptions, Supervisor};
+
+/// The config file of a run, as read.
+pub(crate) struct ConfigFile {
+    /// The file, canonical.
+    pub(crate) path: PathBuf,
+    /// Its text, with a `--seed` override applied (the run directory's `config.toml`).
+    pub(crate) text: String,
+    /// The text, parsed.
+    pub(crate) config: Config,
+}
+
+/// Reads and parses `opts.config`, applying `opts.seed`.
+pub(crate) fn read_config(opts: &RunOptions) -> Result<ConfigFile, ProcessError> {
+    let config_path = std::fs::canonicalize(&opts.config)
+        .map_err(|e| ProcessError::io(opts.config.display(), e))?;
+    let mut config_text = std::fs::read_to_string(&config_path)
+        .map_err(|e| ProcessError::io(opts.config.display(), e))?;
+    if let Some(seed) = opts.seed {
+        config_text =
+            smtgps_shared::config::override_run_seed(&config_text, seed).ok_or_else(|| {
+                ProcessError::Protocol(format!(
+                    "--seed {seed}: {} has no `seed` key in [run] to override",
+                    opts.config.display()
+                ))
+            })?;
+    }
+    let config = Config::parse(&config_text, &opts.config)?;
+    Ok(ConfigFile {
+        path: config_path,
+        text: config_text,
+        config,
+    })
+}
+
+/// Cleans up dead nodes and waits (a while) for a live earlier run named `run_name` to exit;
+/// refuses to start if it does not.
+pub(crate) fn wait_for_earlier_runs(run_name: &str, config: &Config) -> Result<(), ProcessError> {
+    let report = cleanup_dead_nodes()?;
+    if report.cleaned > 0 {
+        eprintln!(
+            "smtgps: cleaned up {} dead node(s) left by an earlier run",
+            report.cleaned
+        );
+    }
+    // Workers of a killed earlier run of this name exit within a heartbeat period of noticing
+    // that their supervisor is gone: give them a moment before refusing.
+    let patience = Instant::now() + Duration::from_millis(20 * config.pipeline().heartbeat_ms);
+    interrupted("cleaning up after earlier runs")?;
+    loop {
+        match refuse_live_run(run_name) {
+            Ok(()) => break,
+            Err(e) if Instant::now() >= patience => return Err(e),
+            Err(_) => {
+                interrupted("waiting for an earlier run of this name to exit")?;
+                std::thread::sleep(Duration::from_millis(50));
+                cleanup_dead_nodes()?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Refuses to start a run whose name a live run already uses.
+fn refuse_live_run(run: &str) -> Result<(), ProcessError> {
+    use iceoryx2::node::{NodeState, NodeView};
+    use iceoryx2::prelude::*;
+    let prefix = format!("smtgps/{run}/");
+    let mut live = Vec::new();
+    let _ = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
+        if let NodeState::Alive(view) = &state
+            && let Some(d) = view.details()
+            && d.name().as_str().starts_with(&prefix)
+        {
+            live.push(d.name().as_str().to_string());
+        }
+        CallbackProgression::Continue
+    });
+    if live.is_empty() {
+        Ok(())
+    } else {
+        Err(ProcessError::Protocol(format!(
+            "run '{run}' is already running on this host (live nodes: {}); stop it or choose another run name (--run)",
+            live.join(", ")
+        )))
+    }
+}
+
+/// Creates the supervisor's node, every channel's services and the [`Supervisor`] around them
+/// (no worker yet). A failure is reported as a live run of this name, as a service left
+/// half-created or as a Ctrl-C where it was one.
+pub(crate) fn open_supervisor(
+    config: &Config,
+    shape: Shape,
+    layout: &MlpLayout,
+    spawn: Spawn,
+) -> Result<Supervisor, ProcessError> {
+    let run_name = spawn.run.clone();
+    match create_supervisor(config, shape, layout, spawn) {
+        Ok(s) => Ok(s),
+        // iceoryx2 reports a service still in creation after its creation timeout as
+        // `HangsInCreation`. A live process of this run may be creating it (a second start of the
+        // same run): refuse as for any live run. Otherwise its creator was killed mid-way (the
+        // next start of the name would fail the same way): name it and the remedy, at once.
+        Err(ProcessError::Wire(e @ WireError::ServiceHalfCreated { .. })) => {
+            refuse_live_run(&run_name)?;
+            Err(e.into())
+        }
+        // A signal cuts short iceoryx2's waits: report the Ctrl-C, not the cut-short call.
+        Err(e) => {
+            interrupted("creating the run's services")?;
+            Err(e)
+        }
+    }
+}
+
+fn create_supervisor(
+    config: &Config,
+    shape: Shape,
+    layout: &MlpLayout,
+    spawn: Spawn,
+) -> Result<Supervisor, ProcessError> {
+    let epoch = spawn.epoch;
+    let node = WireNode::new(&spawn.run, Role::Supervisor)?;
+    let ex = Expect::shape(shape).with_run_epoch(epoch);
+    // Every channel's services exist before any worker starts (the workers only open them).
+    let linearisation = node.slice_subscriber(Channel::PolicyLinearisation, ex)?;
+    let sup = Supervisor {
+        tasks: node.publisher::<TaskAssignment>(epoch)?,
+        requests: node.publisher::<RolloutRequest>(epoch)?,
+        control: node.publisher::<Control>(epoch)?,
+        trajectories: node.slice_subscriber(Channel::Trajectory, ex)?,
+        heartbeats: node.subscriber::<Heartbeat>(Some(epoch))?,
+        controllers: node.slice_subscriber(Channel::Controller, ex)?,
+        dynamics: node.slice_subscriber(Channel::Dynamics, ex)?,
+        policies: node.slice_subscriber(Channel::Policy, ex.with_vector_len(policy_len(layout)))?,
+        fishers: node.slice_subscriber(Channel::Fisher, ex)?,
+        workers: Workers(Vec::new()),
+        batch: None,
+        latest_controller: None,
+        latest_dynamics: None,
+        latest_policy: None,
+        timings: Timings::default(),
+        rejected: 0,
+        current_task: None,
+        tty: std::io::stderr().is_terminal(),
+        spawn,
+        restarts: Vec::new(),
+        env: make_env(config)?,
+        epoch,
+        config: config.clone(),
+        linearisation,
+        node,
+    };
+    Ok(sup)
+}
+
+/// Creates the run directory `dir`, removes compute reports of an earlier run from it and writes
+/// the run's own `config.toml` (`config_text`); returns the directory, canonical.
+pub(crate) fn prepare_run_dir(dir: &Path, config_text: &str) -> Result<PathBuf, ProcessError> {
+    std::fs::create_dir_all(dir).map_err(|e| ProcessError::io(dir.display(), e))?;
+    let abs_dir = std::fs::canonicalize(dir).map_err(|e| ProcessError::io(dir.display(), e))?;
+    // Compute reports of an earlier run in this directory would be counted as this one's.
+    for (name, _) in read_compute(dir) {
+        let _ = std::fs::remove_file(dir.join(format!("compute-{name}.txt")));
+    }
+    // The workers read the run's own copy (which holds a --seed override).
+    std::fs::write(dir.join("config.toml"), config_text)
+        .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
+    Ok(abs_dir)
+}
+
+/// The compute times the workers wrote into the run directory, by file name.
+pub(crate) fn read_compute(dir: &Path) -> Vec<(String, Duration)> {
+    let mut out = Vec::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if let Some(who) = name
+            .strip_prefix("compute-")
+            .and_then(|n| n.strip_suffix(".txt"))
+            && let Ok(text) = std::fs::read_to_string(e.path())
+            && let Ok(ns) = text.trim().parse::<u64>()
+        {
+            out.push((who.to_string(), Duration::from_nanos(ns)));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The error of a Ctrl-C noticed while `doing` (start-up steps check it between steps).
+pub(crate) fn interrupted(doing: &str) -> Result<(), ProcessError> {
+    if is_shutdown() {
+        Err(ProcessError::Protocol(format!(
+            "interrupted (Ctrl-C) while {doing}"
+        )))
+    } else {
+        Ok(())
+    }
+}
