@@ -211,6 +211,8 @@ pub struct PolicySection {
     pub observation: crate::policy::Features,
     /// Fixed input scales, one per network input (bias 0); `[]` fits them on the first task.
     pub input_scale: Vec<f64>,
+    /// With fixed scales, the centre of each input (`[]`: 0).
+    pub input_offset: Vec<f64>,
     /// Rounds of relabelled policy rollouts after training on D_m (0: none).
     pub relabel_rounds: usize,
     /// Noisy policy rollouts per relabelling round.
@@ -254,6 +256,7 @@ impl PolicySection {
             seed: self.seed,
             features: self.observation,
             input_scale: self.input_scale.clone(),
+            input_offset: self.input_offset.clone(),
             fisher_floor: self.fisher_floor,
         }
     }

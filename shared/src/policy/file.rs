@@ -11,7 +11,7 @@
 //! | mode             | u8: 0 SMT-GPS, 1 Policy1                                        |
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
-//! | input scales     | vec input_scale                                                 |
+//! | input scales     | vec input_scale, vec input_offset                               |
 //! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
@@ -57,6 +57,7 @@ impl PolicyLearner {
         w.0.push(c.features.to_byte());
         w.u64(self.d_state as u64);
         w.vec(&c.input_scale);
+        w.vec(&c.input_offset);
         w.f64(c.fisher_floor);
         w.f64(c.lr_final_fraction);
         w.0.push(c.activation.to_byte());
@@ -175,6 +176,7 @@ impl PolicyLearner {
             .ok_or_else(|| corrupt("features", "unknown features byte"))?;
         let d_state = r.usize("state dimension")?;
         let input_scale = r.vec("input_scale", None)?;
+        let input_offset = r.vec("input_offset", None)?;
         let fisher_floor = r.f64("fisher_floor")?;
         let lr_final_fraction = r.f64("lr_final_fraction")?;
         let activation = Activation::from_byte(r.u8("activation")?)
@@ -211,6 +213,7 @@ impl PolicyLearner {
             seed,
             features,
             input_scale,
+            input_offset,
             fisher_floor,
             lr_final_fraction,
             activation,

@@ -67,6 +67,9 @@ pub struct PolicyConfig {
     /// Fixed input scales (one per feature, bias 0) instead of a normalisation fitted on the
     /// first task's data; empty to fit. Fixed scales keep later tasks' states in range.
     pub input_scale: Vec<f64>,
+    /// With fixed scales, the point each input is centred on: the network sees
+    /// (φ − offset) ⊙ scale (empty: 0).
+    pub input_offset: Vec<f64>,
     /// The EWC floor φ_m of each new anchor, as a fraction of its largest Fisher entry
     /// (0: the paper's plain diagonal form).
     pub fisher_floor: f64,
@@ -93,6 +96,7 @@ impl Default for PolicyConfig {
             seed: 0,
             features: Features::State,
             input_scale: Vec::new(),
+            input_offset: Vec::new(),
             fisher_floor: 0.0,
         }
     }
@@ -147,6 +151,19 @@ impl PolicyConfig {
                 "input_scale",
                 format!("has {v}, expected finite values > 0"),
             );
+        }
+        if !self.input_offset.is_empty() && self.input_offset.len() != self.input_scale.len() {
+            return bad(
+                "input_offset",
+                format!(
+                    "has {} entries, expected one per input_scale entry ({})",
+                    self.input_offset.len(),
+                    self.input_scale.len()
+                ),
+            );
+        }
+        if let Some(v) = self.input_offset.iter().find(|v| !v.is_finite()) {
+            return bad("input_offset", format!("has {v}, expected finite values"));
         }
         for v in std::iter::once(&self.ewc_lambda).chain(&self.task_lambdas) {
             if !(v.is_finite() && *v >= 0.0) {
@@ -410,10 +427,12 @@ impl PolicyLearner {
                 let features = self.config.features.map_rows(&data.obs, data.d_obs);
                 Normalization::fit(&features, self.layout.n_inputs())
             } else {
-                Normalization {
-                    scale: self.config.input_scale.clone(),
-                    bias: vec![0.0; self.layout.n_inputs()],
-                }
+                let scale = self.config.input_scale.clone();
+                let bias = match self.config.input_offset.as_slice() {
+                    [] => vec![0.0; scale.len()],
+                    offset => offset.iter().zip(&scale).map(|(o, s)| -o * s).collect(),
+                };
+                Normalization { scale, bias }
             });
         }
         self.policy_variance = data.policy_variance();
