@@ -94,7 +94,6 @@ struct Supervisor {
     workers: Workers,
     config: Config,
     env: Box<dyn Environment>,
-    epoch: u64,
     tasks: Publisher<TaskAssignment>,
     requests: Publisher<RolloutRequest>,
     control: Publisher<Control>,
@@ -193,7 +192,8 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         + sup.heartbeats.rejected()
         + sup.controllers.rejected()
         + sup.dynamics.rejected()
-        + sup.policies.rejected();
+        + sup.policies.rejected()
+        + sup.fishers.rejected();
     let rows = result?;
     sup.timings.compute = read_compute(&dir);
     results::write(
@@ -201,7 +201,6 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         "timings.md",
         &results::timings_md(&sup.timings, n_samplers),
     )?;
-    let _ = sup.epoch;
     Ok(RunSummary {
         dir,
         rows,

@@ -39,7 +39,7 @@ enum Command {
         /// Sampler processes (default: pipeline.samplers of the config).
         #[arg(long)]
         samplers: Option<usize>,
-        /// The run directory (default: runs/<run name>).
+        /// The run directory (default: runs/RUN, RUN the run name).
         #[arg(long)]
         out: Option<PathBuf>,
         /// The run's seed (overrides run.seed; policy.seed stays the config's).

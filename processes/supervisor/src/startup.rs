@@ -170,7 +170,6 @@ fn create_supervisor(
         spawn,
         restarts: Vec::new(),
         env: make_env(config)?,
-        epoch,
         config: config.clone(),
         linearisation,
         node,
