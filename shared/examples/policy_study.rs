@@ -214,14 +214,11 @@ fn coupled_solve(
     k: &Knobs,
 ) -> Result<smtgps_shared::ilqr::ConditionResult> {
     use smtgps_shared::cost::expansion::CostExpansion;
-    use smtgps_shared::dynamics::{GmmPrior, fit_dynamics};
+    use smtgps_shared::dynamics::fit_dynamics;
     use smtgps_shared::lqr::{LqrOptions, update};
     let ilqr = config.ilqr();
     let shape = init.shape;
-    let mut prior = GmmPrior::new(
-        config.dynamics().prior_options(),
-        seed ^ ((task as u64) << 32),
-    );
+    let mut prior = config.dynamics().prior_for_task(seed, task as u64);
     let fit = config.dynamics().fit_options();
     let eps = k.coupled_eps * shape.t as f64;
     let limits = config.action_limits();

@@ -14,6 +14,7 @@ use crate::cost::expansion::CostExpansion;
 use crate::dynamics::{
     DynamicsError, FitOptions, GmmPrior, LinearGaussianDynamics, PriorOptions, fit_dynamics,
 };
+use crate::local_loop::{LocalLoop, SampleOutcome, Verdict};
 use crate::lqr::{DynamicsRef, LqrError, LqrOptions, backward, backward_unconstrained, update};
 use crate::noise::smoothed_noise;
 use crate::pi2::{Pi2Error, Pi2Params, pi2_step};
@@ -240,6 +241,11 @@ impl DynamicsConfig {
         non_negative("regularization", self.regularization)
     }
 
+    /// A new task's empty GMM prior, seeded from (run seed, task): `run_seed ^ (task << 32)`.
+    pub fn prior_for_task(&self, run_seed: u64, task: u64) -> GmmPrior {
+        GmmPrior::new(self.prior_options(), run_seed ^ (task << 32))
+    }
+
     /// The prior's options.
     pub fn prior_options(&self) -> PriorOptions {
         PriorOptions {
@@ -321,8 +327,8 @@ pub struct IterationReport {
 pub struct ConditionResult {
     /// The final local controller p_m.
     pub controller: LinearGaussianController,
-    /// The last iteration's samples: from `controller` if `succeeded`, else from the controller
-    /// before the last step.
+    /// The last iteration's samples, from `controller` (the loop takes no step after the last
+    /// iteration, so the controller returned is the one they measure).
     pub samples: Vec<Trajectory>,
     /// One report per iteration.
     pub iterations: Vec<IterationReport>,
@@ -528,17 +534,17 @@ pub fn solve_condition(
     let shape = initial.shape;
     let (t_len, dx, du) = (shape.t, shape.dx, shape.du);
     let n = config.samples;
-    let mut prior = GmmPrior::new(dynamics_config.prior_options(), run_seed ^ (task << 32));
+    let mut prior = dynamics_config.prior_for_task(run_seed, task);
     let fit_options = dynamics_config.fit_options();
     let mut controller = initial;
     let mut eta = config.initial_eta;
-    let mut iterations = Vec::new();
+    let mut local = LocalLoop::new(config);
     let mut noise = Vec::new();
     let mut xs = vec![0.0; n * t_len * dx];
     let mut us = vec![0.0; n * t_len * du];
     let mut dynamics = None;
-    let mut last_samples = Vec::new();
-    for iteration in 0..config.max_iterations {
+    loop {
+        let iteration = local.iteration();
         let mut samples = Vec::with_capacity(n);
         for sample in 0..n {
             let id = RolloutId {
@@ -563,32 +569,24 @@ pub fn solve_condition(
             })?;
             samples.push(traj);
         }
-        let successes = samples
+        let outcomes: Vec<SampleOutcome> = samples
             .iter()
-            .filter(|s| config.succeeds(&*env, &s.xs, dx))
-            .count();
-        let mut report = IterationReport {
-            iteration,
-            mean_cost: samples.iter().map(Trajectory::total_cost).sum::<f64>() / n as f64,
-            mean_goal_error: samples
-                .iter()
-                .map(|s| env.goal_error(s.final_state()))
-                .sum::<f64>()
-                / n as f64,
-            successes,
-            kl: None,
-            eta: None,
-        };
-        if config.done(iteration, successes, n) {
-            progress(&report);
-            iterations.push(report);
-            return Ok(ConditionResult {
-                controller,
-                samples,
-                iterations,
-                succeeded: true,
-                dynamics,
-            });
+            .map(|s| SampleOutcome::of(&*env, config, &s.xs, &s.costs))
+            .collect();
+        match local.record(&outcomes) {
+            Verdict::Step => {}
+            verdict => {
+                if let Some(r) = local.last() {
+                    progress(r);
+                }
+                return Ok(ConditionResult {
+                    controller,
+                    samples,
+                    iterations: local.into_reports(),
+                    succeeded: verdict == Verdict::Solved,
+                    dynamics,
+                });
+            }
         }
         for (i, s) in samples.iter().enumerate() {
             xs[i * t_len * dx..(i + 1) * t_len * dx].copy_from_slice(&s.xs);
@@ -614,22 +612,14 @@ pub fn solve_condition(
             config,
             ids,
         )?;
-        report.kl = step.kl;
-        report.eta = Some(step.eta);
-        progress(&report);
-        iterations.push(report);
+        local.stepped(step.kl, step.eta);
+        if let Some(r) = local.last() {
+            progress(r);
+        }
         eta = step.next_eta;
         controller = step.controller;
         dynamics = Some(fitted);
-        last_samples = samples;
     }
-    Ok(ConditionResult {
-        controller,
-        samples: last_samples,
-        iterations,
-        succeeded: false,
-        dynamics,
-    })
 }
 
 /// `[controller]` settings of the initial controller from guessed dynamics [GPS `init_lqr`].

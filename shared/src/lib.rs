@@ -19,6 +19,7 @@ pub mod cost;
 pub mod dynamics;
 pub mod experiment;
 pub mod ilqr;
+pub mod local_loop;
 pub mod lqr;
 pub mod noise;
 pub mod pi2;

@@ -3,7 +3,7 @@
 //! succeed (control `SetPhase(LocalOptimisation, task, iteration)`), fits linear-Gaussian
 //! dynamics with the task's GMM prior and publishes them on `dynamics`.
 //!
-//! Each task has its own prior, seeded `run seed ^ (task << 32)` as in `solve_condition`; each
+//! Each task has its own prior, seeded by `DynamicsConfig::prior_for_task` as in `solve_condition`; each
 //! (task, iteration) is fitted once (a repeated go-ahead re-publishes the stored fit, so the
 //! prior sees exactly the single-process sequence of fits).
 
@@ -66,8 +66,8 @@ impl Fitter {
             Some(t) if t == task => true,
             Some(t) if t > task => false,
             _ => {
-                let seed = self.config.run().seed ^ (u64::from(task) << 32);
-                self.prior = Some(GmmPrior::new(self.config.dynamics().prior_options(), seed));
+                let prior = self.config.dynamics();
+                self.prior = Some(prior.prior_for_task(self.config.run().seed, u64::from(task)));
                 self.task = Some(task);
                 self.batch = None;
                 self.go = None;

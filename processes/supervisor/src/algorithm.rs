@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use smtgps_process::ProcessError;
 use smtgps_shared::ilqr::IlqrConfig;
+use smtgps_shared::local_loop::{LocalLoop, SampleOutcome, Verdict};
 use smtgps_shared::wire::{
     ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
 };
@@ -154,9 +155,9 @@ fn local_loop(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<Local,
         condition,
         n,
     } = t;
-    let mut solved_at = None;
-    let mut last = None;
-    for k in 0..ilqr.max_iterations as u32 {
+    let mut local = LocalLoop::new(ilqr);
+    let solved_at = loop {
+        let k = local.iteration() as u32;
         let t0 = Instant::now();
         let batch = Batch::new(
             task,
@@ -174,28 +175,46 @@ fn local_loop(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<Local,
                 "task {task}, iteration {k}: rollout {i} failed in the sampler (see its message above)"
             )));
         }
-        let successes = outcomes.iter().filter(|o| o.held).count();
-        let mean_cost = outcomes.iter().map(|o| o.cost).sum::<f64>() / n as f64;
-        let mean_err = outcomes.iter().map(|o| o.goal_error).sum::<f64>() / n as f64;
-        sup.progress(
-            &format!(
-                "task {}/{} (condition {condition}) iteration {k}: mean cost {mean_cost:.3}, final goal error {mean_err:.4}, successes {successes}/{n}",
-                m + 1,
-                of
-            ),
-            false,
-        );
-        last = Some((k, mean_cost, mean_err, successes));
-        if ilqr.done(k as usize, successes, n as usize) {
-            solved_at = Some(k);
-            break;
+        let judged: Vec<SampleOutcome> = outcomes
+            .iter()
+            .map(|o| SampleOutcome {
+                cost: o.cost,
+                goal_error: o.goal_error,
+                succeeded: o.held,
+            })
+            .collect();
+        let verdict = local.record(&judged);
+        if let Some(r) = local.last() {
+            sup.progress(
+                &format!(
+                    "task {}/{} (condition {condition}) iteration {k}: mean cost {:.3}, final goal error {:.4}, successes {}/{n}",
+                    m + 1,
+                    of,
+                    r.mean_cost,
+                    r.mean_goal_error,
+                    r.successes
+                ),
+                false,
+            );
         }
-        if k as usize + 1 == ilqr.max_iterations {
-            break;
+        match verdict {
+            Verdict::Solved => break Some(k),
+            Verdict::OutOfIterations => break None,
+            Verdict::Step => {
+                fit_and_step(sup, task, k, batch)?;
+                local.stepped(None, f64::NAN);
+            }
         }
-        fit_and_step(sup, task, k, batch)?;
-    }
-    let (last_iteration, cost, goal_error, successes) = last.unwrap_or((0, f64::NAN, f64::NAN, 0));
+    };
+    let (last_iteration, cost, goal_error, successes) =
+        local.last().map_or((0, f64::NAN, f64::NAN, 0), |r| {
+            (
+                r.iteration as u32,
+                r.mean_cost,
+                r.mean_goal_error,
+                r.successes,
+            )
+        });
     Ok(Local {
         solved_at,
         last_iteration,

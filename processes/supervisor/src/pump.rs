@@ -6,6 +6,7 @@
 use std::time::{Duration, Instant};
 
 use smtgps_process::{ProcessError, StageId, is_shutdown, wait_any};
+use smtgps_shared::local_loop::SampleOutcome;
 use smtgps_shared::wire::{
     Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, Status, WireError,
 };
@@ -56,11 +57,12 @@ impl Supervisor {
         let tr = m.trajectory()?;
         let s = tr.shape;
         let xf = &tr.xs[(s.t - 1) * s.dx..s.t * s.dx];
+        let judged = SampleOutcome::of(self.env.as_ref(), self.config.ilqr(), tr.xs, tr.costs);
         Ok(Outcome {
-            cost: tr.costs.iter().sum(),
-            goal_error: self.env.goal_error(xf),
+            cost: judged.cost,
+            goal_error: judged.goal_error,
             success: self.env.is_success(xf),
-            held: self.config.ilqr().succeeds(self.env.as_ref(), tr.xs, s.dx),
+            held: judged.succeeded,
             failed: m.header().status != Status::Ok as u32,
             benchmark: self.env.benchmark_cost(tr.xs, tr.us),
         })

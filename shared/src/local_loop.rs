@@ -1,0 +1,168 @@
+//! The local loop of one task (lines 4–8 of Algorithm 2) as an I/O-free state machine: it is
+//! told each iteration's sample outcomes and says whether to step the controller, stop with
+//! success, or stop out of iterations. It owns the loop's rules once (the success test with its
+//! hold steps, the success fraction, the minimum and maximum iterations, the iteration
+//! summaries), so the single-process loop ([`crate::ilqr::solve_condition`]) and the
+//! supervisor's pipeline drive the same rules and report the same numbers.
+
+use smtgps_sim::env::Environment;
+
+use crate::ilqr::{IlqrConfig, IterationReport};
+
+/// One rollout of an iteration as the loop judges it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleOutcome {
+    /// Σ ℓ.
+    pub cost: f64,
+    /// Goal error of the final state.
+    pub goal_error: f64,
+    /// The success test at T and the `hold_steps` states before it.
+    pub succeeded: bool,
+}
+
+impl SampleOutcome {
+    /// The outcome of a trajectory: states `xs` (T × dX, row-major) and per-step costs.
+    pub fn of(env: &dyn Environment, config: &IlqrConfig, xs: &[f64], costs: &[f64]) -> Self {
+        let dx = env.dims().dx;
+        let final_state = &xs[xs.len().saturating_sub(dx)..];
+        SampleOutcome {
+            cost: costs.iter().sum(),
+            goal_error: env.goal_error(final_state),
+            succeeded: config.succeeds(env, xs, dx),
+        }
+    }
+}
+
+/// What the loop does after an iteration's samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// Fit the dynamics and step the controller, then sample iteration k + 1.
+    Step,
+    /// The controller succeeded at this iteration: stop.
+    Solved,
+    /// The last iteration did not succeed: stop without a step.
+    OutOfIterations,
+}
+
+/// The loop's state: the iteration whose samples come next, and one report per iteration.
+#[derive(Debug, Clone)]
+pub struct LocalLoop {
+    config: IlqrConfig,
+    iteration: usize,
+    reports: Vec<IterationReport>,
+}
+
+impl LocalLoop {
+    /// A loop at iteration 0 under `config` (`[ilqr]`).
+    pub fn new(config: &IlqrConfig) -> Self {
+        LocalLoop {
+            config: config.clone(),
+            iteration: 0,
+            reports: Vec::new(),
+        }
+    }
+
+    /// The iteration whose samples are awaited.
+    pub fn iteration(&self) -> usize {
+        self.iteration
+    }
+
+    /// Records the current iteration's samples and decides. An empty set counts as no
+    /// success (its means are NaN).
+    pub fn record(&mut self, outcomes: &[SampleOutcome]) -> Verdict {
+        let n = outcomes.len();
+        let mean = |f: fn(&SampleOutcome) -> f64| outcomes.iter().map(f).sum::<f64>() / n as f64;
+        let successes = outcomes.iter().filter(|o| o.succeeded).count();
+        self.reports.push(IterationReport {
+            iteration: self.iteration,
+            mean_cost: mean(|o| o.cost),
+            mean_goal_error: mean(|o| o.goal_error),
+            successes,
+            kl: None,
+            eta: None,
+        });
+        if n > 0 && self.config.done(self.iteration, successes, n) {
+            Verdict::Solved
+        } else if self.iteration + 1 >= self.config.max_iterations {
+            Verdict::OutOfIterations
+        } else {
+            Verdict::Step
+        }
+    }
+
+    /// The step after a [`Verdict::Step`] was taken, with its KL (if bounded) and η: the
+    /// iteration's report gets them and the loop moves to the next iteration.
+    pub fn stepped(&mut self, kl: Option<f64>, eta: f64) {
+        if let Some(r) = self.reports.last_mut() {
+            r.kl = kl;
+            r.eta = Some(eta);
+        }
+        self.iteration += 1;
+    }
+
+    /// The last iteration's report.
+    pub fn last(&self) -> Option<&IterationReport> {
+        self.reports.last()
+    }
+
+    /// Every iteration's report.
+    pub fn reports(&self) -> &[IterationReport] {
+        &self.reports
+    }
+
+    /// The reports, consuming the loop.
+    pub fn into_reports(self) -> Vec<IterationReport> {
+        self.reports
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn outcomes(n: usize, ok: usize) -> Vec<SampleOutcome> {
+        (0..n)
+            .map(|i| SampleOutcome {
+                cost: i as f64,
+                goal_error: 0.1 * i as f64,
+                succeeded: i < ok,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_loop_steps_until_success_after_the_minimum_or_runs_out() {
+        let config = IlqrConfig {
+            max_iterations: 4,
+            min_iterations: 2,
+            success_fraction: 0.8,
+            ..IlqrConfig::default()
+        };
+        let mut l = LocalLoop::new(&config);
+        // 4 of 5 meet 0.8, but iteration 0 is before the minimum of 2 iterations.
+        assert_eq!(l.record(&outcomes(5, 4)), Verdict::Step);
+        let r = l.last().unwrap();
+        assert_eq!((r.iteration, r.successes), (0, 4));
+        assert_eq!((r.mean_cost, r.mean_goal_error), (2.0, 0.2));
+        l.stepped(Some(0.5), 3.0);
+        assert_eq!(l.iteration(), 1);
+        assert_eq!(l.reports()[0].kl, Some(0.5));
+        assert_eq!(l.reports()[0].eta, Some(3.0));
+        // 3 of 5 fall short of 0.8.
+        assert_eq!(l.record(&outcomes(5, 3)), Verdict::Step);
+        l.stepped(None, 1.0);
+        assert_eq!(l.record(&outcomes(5, 4)), Verdict::Solved);
+        assert_eq!(l.last().unwrap().kl, None);
+        // Out of iterations: the last one gets no step.
+        let mut l = LocalLoop::new(&config);
+        for k in 0..3 {
+            assert_eq!(l.record(&outcomes(5, 0)), Verdict::Step, "{k}");
+            l.stepped(None, 1.0);
+        }
+        assert_eq!(l.record(&outcomes(5, 0)), Verdict::OutOfIterations);
+        assert_eq!(l.into_reports().len(), 4);
+        // No samples: never a success.
+        let mut l = LocalLoop::new(&config);
+        assert_eq!(l.record(&[]), Verdict::Step);
+    }
+}
