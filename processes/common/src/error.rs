@@ -37,9 +37,44 @@ pub enum ProcessError {
     /// Ctrl-C could not be handled.
     #[error("installing the Ctrl-C handler: {0}")]
     Ctrlc(String),
-    /// The protocol went wrong (a worker died, a result never came, a worker failed).
+    /// A command-line value is out of range or cannot apply to the config.
     #[error("{0}")]
-    Protocol(String),
+    Usage(String),
+    /// The worker binaries are not next to `smtgps`.
+    #[error(
+        "worker binaries missing: {}; they are built next to smtgps by `cargo build --release --workspace`",
+        .0.join(", ")
+    )]
+    MissingBinaries(Vec<String>),
+    /// A run of the same name is live on this host.
+    #[error(
+        "run '{run}' is already running on this host (live nodes: {}); stop it or choose another run name (--run)",
+        .live.join(", ")
+    )]
+    AlreadyRunning {
+        /// The run name.
+        run: String,
+        /// Its live nodes.
+        live: Vec<String>,
+    },
+    /// Ctrl-C.
+    #[error("interrupted (Ctrl-C){}", .0.as_deref().map(|d| format!(" while {d}")).unwrap_or_default())]
+    Interrupted(Option<String>),
+    /// A worker died or stopped answering, past what the run can absorb.
+    #[error("{0}; the run stops")]
+    WorkerLost(String),
+    /// A worker reported that its stage failed (its own message says why).
+    #[error("{0}")]
+    StageFailed(String),
+    /// A message asked for something the config does not have.
+    #[error("{0}")]
+    BadRequest(String),
+    /// The event loop's waiting primitive failed.
+    #[error("{0}")]
+    Wait(String),
+    /// A broken invariant of the process itself (a bug: please report it).
+    #[error("internal error: {0}")]
+    Internal(String),
 }
 
 impl ProcessError {

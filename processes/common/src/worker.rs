@@ -179,8 +179,7 @@ pub fn wait_any(
     sources: &[&dyn FileDescriptorBased],
     timeout: Duration,
 ) -> Result<(), ProcessError> {
-    let err =
-        |what: &str, e: &dyn core::fmt::Debug| ProcessError::Protocol(format!("{what}: {e:?}"));
+    let err = |what: &str, e: &dyn core::fmt::Debug| ProcessError::Wait(format!("{what}: {e:?}"));
     let ws = smtgps_shared::wire::waitset()?;
     let fds: Vec<Fd<'_>> = sources.iter().map(|s| Fd(s.file_descriptor())).collect();
     let mut guards = Vec::with_capacity(fds.len());

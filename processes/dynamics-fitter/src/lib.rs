@@ -83,7 +83,7 @@ impl Fitter {
 
     /// A trajectory (training samples 0..N of the current task are kept).
     pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) -> Offer {
-        if h.flags & FLAG_EVALUATION != 0 || h.status != Status::Ok as u32 {
+        if h.flags & FLAG_EVALUATION != 0 || !h.is_ok() {
             return Offer::Outside;
         }
         if !self.ensure_task(h.task) {

@@ -135,7 +135,7 @@ impl Learner {
             && v[i].is_none()
         {
             // A failed rollout counts as seen, not successful.
-            v[i] = Some(if h.status == Status::Ok as u32 {
+            v[i] = Some(if h.is_ok() {
                 tr.to_owned()
             } else {
                 Trajectory {
@@ -412,7 +412,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 }
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => {
-                    return Err(ProcessError::Protocol(
+                    return Err(ProcessError::Internal(
                         "the training thread panicked".into(),
                     ));
                 }
@@ -424,7 +424,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         controllers.drain_wakeups()?;
         loop {
             match controllers.receive() {
-                Ok(Some(m)) if m.header().status == Status::Ok as u32 => {
+                Ok(Some(m)) if m.header().is_ok() => {
                     let h = *m.header();
                     core.on_controller((h.task, h.iteration), &m.controller()?);
                 }

@@ -84,7 +84,7 @@ impl Optimiser {
             _ => {
                 let conditions = self.config.conditions();
                 let Some(cond) = conditions.get(condition) else {
-                    return Err(ProcessError::Protocol(format!(
+                    return Err(ProcessError::BadRequest(format!(
                         "task {task} names condition {condition}; the config has {}",
                         conditions.len()
                     )));
@@ -113,7 +113,7 @@ impl Optimiser {
 
     /// A trajectory (training samples 0..N of the current task are kept).
     pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) -> Offer {
-        if h.flags & FLAG_EVALUATION != 0 || h.status != Status::Ok as u32 {
+        if h.flags & FLAG_EVALUATION != 0 || !h.is_ok() {
             return Offer::Outside;
         }
         if self.task.is_none_or(|(t, _)| t != h.task) {
@@ -323,7 +323,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         if let Some(m) = &waiting {
             let h = *m.header();
             let id = (h.task, h.iteration);
-            if h.status != Status::Ok as u32 {
+            if !h.is_ok() {
                 waiting = None; // the supervisor sees the failure on `dynamics` itself
             } else if opt.ready_for(id) {
                 hb.send(ProcessState::Busy)?;

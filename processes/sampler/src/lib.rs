@@ -123,7 +123,7 @@ impl Roller {
             .with_flags(flags)
             .with_producer(self.instance);
         let Some(cond) = self.conditions.get(req.condition as usize) else {
-            return Err(ProcessError::Protocol(format!(
+            return Err(ProcessError::BadRequest(format!(
                 "rollout request for condition {} (the config has {})",
                 req.condition,
                 self.conditions.len()
@@ -270,7 +270,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                     let newer = held.as_ref().is_none_or(|c| {
                         (h.task, h.iteration) >= (c.header().task, c.header().iteration)
                     });
-                    if h.status == Status::Ok as u32 && newer {
+                    if h.is_ok() && newer {
                         held = Some(m);
                     }
                 }
@@ -282,9 +282,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             match policies.receive() {
                 Ok(Some(m)) => {
                     let task = m.header().task;
-                    if m.header().status == Status::Ok as u32
-                        && policy.as_ref().is_none_or(|(t, _)| task >= *t)
-                    {
+                    if m.header().is_ok() && policy.as_ref().is_none_or(|(t, _)| task >= *t) {
                         policy = Some((
                             task,
                             policy_from_payload(

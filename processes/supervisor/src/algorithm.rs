@@ -171,7 +171,7 @@ fn local_loop(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<Local,
         sup.timings.sampling += t0.elapsed();
         let outcomes: Vec<Outcome> = batch.outcomes().into_iter().filter_map(|o| o.2).collect();
         if let Some(i) = outcomes.iter().position(|o| o.failed) {
-            return Err(ProcessError::Protocol(format!(
+            return Err(ProcessError::StageFailed(format!(
                 "task {task}, iteration {k}: rollout {i} failed in the sampler (see its message above)"
             )));
         }
@@ -232,17 +232,17 @@ fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result
     sup.run_stage(Phase::LocalOptimisation, (task, k), batch, &responsible, |s| {
         if let Some((id, st, _)) = s.latest_dynamics
             && id == (task, k)
-            && st != Status::Ok as u32
+            && Status::from_u32(st) != Some(Status::Ok)
         {
-            return Some(Err(ProcessError::Protocol(format!(
+            return Some(Err(ProcessError::StageFailed(format!(
                 "the dynamics fit of task {task}, iteration {k} failed (see smtgps-dynamics-fitter's message)"
             ))));
         }
         match s.latest_controller {
-            Some((id, st, _)) if id == (task, k + 1) => Some(if st == Status::Ok as u32 {
+            Some((id, st, _)) if id == (task, k + 1) => Some(if Status::from_u32(st) == Some(Status::Ok) {
                 Ok(())
             } else {
-                Err(ProcessError::Protocol(format!(
+                Err(ProcessError::StageFailed(format!(
                     "the LQR step of task {task}, iteration {k} failed (see smtgps-ilqr's message)"
                 )))
             }),
@@ -321,10 +321,10 @@ fn collect_and_train(
     );
     sup.run_stage(Phase::PolicyTraining, (task, k), all, &[Role::EwcLearner], |s| {
         match s.latest_policy {
-            Some(((t, _), st, _)) if t == task => Some(if st == Status::Ok as u32 {
+            Some(((t, _), st, _)) if t == task => Some(if Status::from_u32(st) == Some(Status::Ok) {
                 Ok(())
             } else {
-                Err(ProcessError::Protocol(format!(
+                Err(ProcessError::StageFailed(format!(
                     "training the global policy on task {task} failed (see smtgps-ewc-learner's message)"
                 )))
             }),

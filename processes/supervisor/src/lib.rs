@@ -150,7 +150,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     RunName::new(&run_name)?;
     let n_samplers = opts.samplers.unwrap_or(config.pipeline().samplers);
     if n_samplers == 0 || n_samplers > smtgps_shared::wire::MAX_SAMPLERS {
-        return Err(ProcessError::Protocol(format!(
+        return Err(ProcessError::Usage(format!(
             "--samplers {n_samplers}: must be in 1..={}",
             smtgps_shared::wire::MAX_SAMPLERS
         )));

@@ -30,7 +30,7 @@ pub fn worker_dir(explicit: Option<&Path>) -> Result<PathBuf, ProcessError> {
             .parent()
             .map(Path::to_path_buf)
             .ok_or_else(|| {
-                ProcessError::Protocol("the smtgps executable has no directory".into())
+                ProcessError::Internal("the smtgps executable has no directory".into())
             })?,
     };
     let missing: Vec<String> = WORKERS
@@ -40,10 +40,7 @@ pub fn worker_dir(explicit: Option<&Path>) -> Result<PathBuf, ProcessError> {
         .map(|p| p.display().to_string())
         .collect();
     if !missing.is_empty() {
-        return Err(ProcessError::Protocol(format!(
-            "worker binaries missing: {}; they are built next to smtgps by `cargo build --release --workspace`",
-            missing.join(", ")
-        )));
+        return Err(ProcessError::MissingBinaries(missing));
     }
     Ok(dir)
 }
@@ -181,7 +178,7 @@ impl Supervisor {
             } else if role == Role::Sampler && !self.live_samplers().is_empty() {
                 eprintln!("\nsmtgps: {msg}; its rollouts go to the other samplers");
             } else {
-                return Err(ProcessError::Protocol(format!("{msg}; the run stops")));
+                return Err(ProcessError::WorkerLost(msg));
             }
         }
         Ok(())

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use smtgps_process::{ProcessError, StageId, is_shutdown, wait_any};
 use smtgps_shared::local_loop::SampleOutcome;
 use smtgps_shared::wire::{
-    Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, Status, WireError,
+    Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, WireError,
 };
 
 use crate::Supervisor;
@@ -63,7 +63,7 @@ impl Supervisor {
             goal_error: judged.goal_error,
             success: self.env.is_success(xf),
             held: judged.succeeded,
-            failed: m.header().status != Status::Ok as u32,
+            failed: !m.header().is_ok(),
             benchmark: self.env.benchmark_cost(tr.xs, tr.us),
         })
     }
@@ -150,7 +150,7 @@ impl Supervisor {
         }
         self.check_workers(now)?;
         if is_shutdown() {
-            return Err(ProcessError::Protocol("interrupted (Ctrl-C)".into()));
+            return Err(ProcessError::Interrupted(None));
         }
         let samplers = self.live_samplers();
         let timeout = Duration::from_millis(self.pipeline().request_timeout_ms);
@@ -192,7 +192,7 @@ impl Supervisor {
         }
         self.batch
             .take()
-            .ok_or_else(|| ProcessError::Protocol("the batch vanished".into()))
+            .ok_or_else(|| ProcessError::Internal("the batch vanished".into()))
     }
 
     /// Sends a go-ahead and waits for `done` (Some(Ok) / Some(Err)). The stage timeout runs

@@ -42,7 +42,7 @@ pub(crate) fn read_config(opts: &RunOptions) -> Result<ConfigFile, ProcessError>
     if let Some(seed) = opts.seed {
         config_text =
             smtgps_shared::config::override_run_seed(&config_text, seed).ok_or_else(|| {
-                ProcessError::Protocol(format!(
+                ProcessError::Usage(format!(
                     "--seed {seed}: {} has no `seed` key in [run] to override",
                     opts.config.display()
                 ))
@@ -102,10 +102,10 @@ fn refuse_live_run(run: &str) -> Result<(), ProcessError> {
     if live.is_empty() {
         Ok(())
     } else {
-        Err(ProcessError::Protocol(format!(
-            "run '{run}' is already running on this host (live nodes: {}); stop it or choose another run name (--run)",
-            live.join(", ")
-        )))
+        Err(ProcessError::AlreadyRunning {
+            run: run.to_string(),
+            live,
+        })
     }
 }
 
@@ -216,9 +216,7 @@ pub(crate) fn read_compute(dir: &Path) -> Vec<(String, Duration)> {
 /// The error of a Ctrl-C noticed while `doing` (start-up steps check it between steps).
 pub(crate) fn interrupted(doing: &str) -> Result<(), ProcessError> {
     if is_shutdown() {
-        Err(ProcessError::Protocol(format!(
-            "interrupted (Ctrl-C) while {doing}"
-        )))
+        Err(ProcessError::Interrupted(Some(doing.to_string())))
     } else {
         Ok(())
     }

@@ -224,6 +224,11 @@ impl Header {
     pub fn status(&self) -> Option<Status> {
         Status::from_u32(self.status)
     }
+
+    /// Whether the message reports success (`Status::Ok`).
+    pub fn is_ok(&self) -> bool {
+        self.status() == Some(Status::Ok)
+    }
 }
 
 #[cfg(test)]
