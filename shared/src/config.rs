@@ -11,7 +11,7 @@ use thiserror::Error;
 
 use crate::cost::PendulumCostParams;
 use crate::ilqr::{DynamicsConfig, IlqrConfig};
-use crate::policy::{Mode, PolicyConfig};
+use crate::policy::PolicyConfig;
 use crate::search::SearchConfig;
 use smtgps_sim::params::{ParamError, non_negative, positive};
 use smtgps_sim::peg::PegParams;
@@ -172,107 +172,17 @@ impl ControllerConfig {
     }
 }
 
-/// `[policy]`: the global policy and its EWC learner (docs/design.md §6). Every key is required; the
-/// shipped files hold the defaults of [`PolicyConfig`].
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PolicySection {
-    /// `smtgps` (Algorithm 2, λ_i from `ewc_lambda` / `task_lambdas`) or `policy1` (every λ_i = 0).
-    pub mode: Mode,
-    /// Hidden layer widths.
-    pub hidden: Vec<usize>,
-    /// The hidden layers' activation: "relu" (the paper's), "leaky-relu", "softplus", "tanh".
-    pub activation: crate::policy::Activation,
-    /// Standard deviation of the initial weights.
-    pub init_std: f64,
-    /// Weight decay coefficient.
-    pub weight_decay: f64,
-    /// Adam learning rate.
-    pub lr: f64,
-    /// The learning rate anneals (cosine) over each training call to this fraction of `lr`.
-    pub lr_final_fraction: f64,
-    /// Adam β1.
-    pub beta1: f64,
-    /// Adam β2.
-    pub beta2: f64,
-    /// Adam ε.
-    pub eps: f64,
-    /// Minibatch size.
-    pub batch_size: usize,
-    /// Adam steps per task.
-    pub steps_per_task: usize,
-    /// λ_i of every task without an entry in `task_lambdas`.
-    pub ewc_lambda: f64,
-    /// λ_i per task index (0-based), overriding `ewc_lambda`; `[]` for uniform.
-    pub task_lambdas: Vec<f64>,
-    /// Seed of the initial weights and the minibatch shuffles.
-    pub seed: u64,
-    /// The network's input features of the state: "state" or "angle-trig".
-    pub observation: crate::policy::Features,
-    /// Fixed input scales, one per network input (bias 0); `[]` fits them on the first task.
-    pub input_scale: Vec<f64>,
-    /// With fixed scales, the centre of each input (`[]`: 0).
-    pub input_offset: Vec<f64>,
-    /// Rounds of relabelled policy rollouts after training on D_m (0: none).
-    pub relabel_rounds: usize,
-    /// Noisy policy rollouts per relabelling round.
-    pub relabel_rollouts: usize,
-    /// Multiplier of the policy's noise in those rollouts.
-    pub relabel_noise: f64,
-    /// Adam steps after each relabelling round.
-    pub relabel_steps: usize,
-    /// The EWC floor of each anchor, × its largest Fisher entry (0: the paper's form).
-    pub fisher_floor: f64,
-}
-
-impl PolicySection {
-    /// The relabelling settings.
-    pub fn relabel(&self) -> crate::policy::Relabel {
-        crate::policy::Relabel {
-            rounds: self.relabel_rounds,
-            rollouts: self.relabel_rollouts,
-            noise_scale: self.relabel_noise,
-            steps: self.relabel_steps,
-        }
+/// Checks `[policy]` (a [`PolicyConfig`]); the error names the key.
+fn validate_policy(p: &PolicyConfig) -> Result<(), ParamError> {
+    if p.steps_per_task == 0 {
+        return Err(ParamError::new("steps_per_task", 0, "must be >= 1"));
     }
-
-    /// The learner's settings.
-    pub fn to_policy_config(&self) -> PolicyConfig {
-        PolicyConfig {
-            hidden: self.hidden.clone(),
-            activation: self.activation,
-            init_std: self.init_std,
-            weight_decay: self.weight_decay,
-            lr: self.lr,
-            lr_final_fraction: self.lr_final_fraction,
-            beta1: self.beta1,
-            beta2: self.beta2,
-            eps: self.eps,
-            batch_size: self.batch_size,
-            steps_per_task: self.steps_per_task,
-            mode: self.mode,
-            ewc_lambda: self.ewc_lambda,
-            task_lambdas: self.task_lambdas.clone(),
-            seed: self.seed,
-            features: self.observation,
-            input_scale: self.input_scale.clone(),
-            input_offset: self.input_offset.clone(),
-            fisher_floor: self.fisher_floor,
+    p.validate().map_err(|e| match e {
+        crate::policy::PolicyError::Config { field, reason } => {
+            ParamError::new(field, "", reason.trim_start_matches("= ").to_string())
         }
-    }
-
-    fn validate(&self) -> Result<(), ParamError> {
-        if self.steps_per_task == 0 {
-            return Err(ParamError::new("steps_per_task", 0, "must be >= 1"));
-        }
-        non_negative("relabel_noise", self.relabel_noise)?;
-        self.to_policy_config().validate().map_err(|e| match e {
-            crate::policy::PolicyError::Config { field, reason } => {
-                ParamError::new(field, "", reason.trim_start_matches("= ").to_string())
-            }
-            other => ParamError::new("policy", "", other.to_string()),
-        })
-    }
+        other => ParamError::new("policy", "", other.to_string()),
+    })
 }
 
 /// `[pipeline]`: the processes of `smtgps run` and the timeouts of their protocol.
@@ -359,7 +269,7 @@ pub struct Experiment<E, C> {
     /// `[dynamics]`.
     pub dynamics: DynamicsConfig,
     /// `[policy]`.
-    pub policy: PolicySection,
+    pub policy: PolicyConfig,
     /// `[pipeline]`.
     pub pipeline: PipelineConfig,
 }
@@ -378,7 +288,7 @@ impl<E, C> Experiment<E, C> {
         self.search.validate().map_err(inv("search"))?;
         self.ilqr.validate().map_err(inv("ilqr"))?;
         self.dynamics.validate().map_err(inv("dynamics"))?;
-        self.policy.validate().map_err(inv("policy"))?;
+        validate_policy(&self.policy).map_err(inv("policy"))?;
         self.pipeline.validate().map_err(inv("pipeline"))?;
         self.run.validate(conditions).map_err(inv("run"))
     }
@@ -521,7 +431,7 @@ impl Config {
     }
 
     /// `[policy]`.
-    pub fn policy(&self) -> &PolicySection {
+    pub fn policy(&self) -> &PolicyConfig {
         common_section!(self, policy)
     }
 
@@ -587,6 +497,7 @@ mod seed_tests {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::Mode;
 
     const PENDULUM: &str = include_str!("../../configs/pendulum.toml");
 
@@ -604,11 +515,12 @@ mod tests {
         assert_eq!(c.run.task_order, vec![0, 1, 2, 3]);
         // The learner's defaults, with the pendulum's own input features, scales and λ.
         assert_eq!(
-            c.policy.to_policy_config(),
+            c.policy,
             PolicyConfig {
                 features: crate::policy::Features::AngleTrig,
                 input_scale: vec![1.0, 1.0, 0.125],
                 ewc_lambda: 0.0,
+                relabel_rounds: 5,
                 ..PolicyConfig::default()
             }
         );

@@ -8,7 +8,7 @@ use smtgps_shared::shape::Shape;
 
 /// The policy network's layout from the config's `[policy] hidden` and the run's shape.
 pub fn policy_layout(config: &Config, shape: Shape) -> Result<MlpLayout, PolicyError> {
-    let mut sizes = vec![config.policy().observation.dim(shape.dx)];
+    let mut sizes = vec![config.policy().features.dim(shape.dx)];
     sizes.extend_from_slice(&config.policy().hidden);
     sizes.push(shape.du);
     MlpLayout::with_activation(&sizes, config.policy().activation)

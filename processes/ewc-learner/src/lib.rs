@@ -87,7 +87,7 @@ impl Learner {
     pub fn new(config: &Config) -> Result<Self, ProcessError> {
         let env = make_env(config)?;
         let shape = shape_of(env.as_ref());
-        let learner = PolicyLearner::new(shape.dx, shape.du, config.policy().to_policy_config())?;
+        let learner = PolicyLearner::new(shape.dx, shape.du, config.policy().clone())?;
         Ok(Learner {
             env,
             ilqr: config.ilqr().clone(),
@@ -558,7 +558,7 @@ mod tests {
             panic!("should publish");
         };
         // The policy payload is θ, then the input normalisation (scale, bias), then the variance.
-        let inputs = config.policy().observation.dim(shape.dx);
+        let inputs = config.policy().features.dim(shape.dx);
         assert_eq!(t.fisher.len(), t.policy.len() - 2 * inputs - shape.du);
         core.on_control(&go);
         assert!(matches!(core.poll(), Poll::Publish(t2) if t2 == t));

@@ -286,7 +286,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                         policy = Some((
                             task,
                             policy_from_payload(
-                                config.policy().observation,
+                                config.policy().features,
                                 shape.dx,
                                 &layout,
                                 m.vector()?,

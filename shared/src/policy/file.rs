@@ -12,7 +12,7 @@
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh) |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -61,6 +61,10 @@ impl PolicyLearner {
         w.f64(c.fisher_floor);
         w.f64(c.lr_final_fraction);
         w.0.push(c.activation.to_byte());
+        w.u64(c.relabel_rounds as u64);
+        w.u64(c.relabel_rollouts as u64);
+        w.f64(c.relabel_noise);
+        w.u64(c.relabel_steps as u64);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -181,6 +185,10 @@ impl PolicyLearner {
         let lr_final_fraction = r.f64("lr_final_fraction")?;
         let activation = Activation::from_byte(r.u8("activation")?)
             .ok_or_else(|| corrupt("activation", "unknown activation byte"))?;
+        let relabel_rounds = r.usize("relabel_rounds")?;
+        let relabel_rollouts = r.usize("relabel_rollouts")?;
+        let relabel_noise = r.f64("relabel_noise")?;
+        let relabel_steps = r.usize("relabel_steps")?;
         if features.dim(d_state) != d_in {
             return Err(corrupt(
                 "state dimension",
@@ -217,6 +225,10 @@ impl PolicyLearner {
             fisher_floor,
             lr_final_fraction,
             activation,
+            relabel_rounds,
+            relabel_rollouts,
+            relabel_noise,
+            relabel_steps,
         };
         config
             .validate()

@@ -26,9 +26,10 @@ pub enum Mode {
     Policy1,
 }
 
-/// The learner's settings (docs/design.md §6 defaults).
+/// The learner's settings (docs/design.md §6 defaults), which are also the config's `[policy]`
+/// section: there every key is required and unknown keys are rejected.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
     /// Hidden layer widths ([100, 100]); the input is dO and the output dU.
     pub hidden: Vec<usize>,
@@ -62,7 +63,8 @@ pub struct PolicyConfig {
     pub task_lambdas: Vec<f64>,
     /// Seed of the initial weights and of the minibatch shuffles.
     pub seed: u64,
-    /// The network's input features φ(x) of the state.
+    /// The network's input features φ(x) of the state (`observation` in the config).
+    #[serde(rename = "observation")]
     pub features: Features,
     /// Fixed input scales (one per feature, bias 0) instead of a normalisation fitted on the
     /// first task's data; empty to fit. Fixed scales keep later tasks' states in range.
@@ -73,6 +75,14 @@ pub struct PolicyConfig {
     /// The EWC floor φ_m of each new anchor, as a fraction of its largest Fisher entry
     /// (0: the paper's plain diagonal form).
     pub fisher_floor: f64,
+    /// Rounds of relabelled policy rollouts after training on D_m (0: none, the paper's S-step).
+    pub relabel_rounds: usize,
+    /// Noisy policy rollouts per relabelling round (besides the noiseless one).
+    pub relabel_rollouts: usize,
+    /// Multiplier of the policy's noise in those rollouts.
+    pub relabel_noise: f64,
+    /// Adam steps after each relabelling round.
+    pub relabel_steps: usize,
 }
 
 impl Default for PolicyConfig {
@@ -98,6 +108,10 @@ impl Default for PolicyConfig {
             input_scale: Vec::new(),
             input_offset: Vec::new(),
             fisher_floor: 0.0,
+            relabel_rounds: 0,
+            relabel_rollouts: 30,
+            relabel_noise: 10.0,
+            relabel_steps: 1000,
         }
     }
 }
@@ -136,6 +150,12 @@ impl PolicyConfig {
         if self.batch_size == 0 {
             return bad("batch_size", "= 0, expected ≥ 1".into());
         }
+        if !(self.relabel_noise.is_finite() && self.relabel_noise >= 0.0) {
+            return bad(
+                "relabel_noise",
+                format!("= {}, expected finite and ≥ 0", self.relabel_noise),
+            );
+        }
         if !(self.fisher_floor.is_finite() && self.fisher_floor >= 0.0) {
             return bad(
                 "fisher_floor",
@@ -171,6 +191,16 @@ impl PolicyConfig {
             }
         }
         Ok(())
+    }
+
+    /// The relabelling settings.
+    pub fn relabel(&self) -> crate::policy::Relabel {
+        crate::policy::Relabel {
+            rounds: self.relabel_rounds,
+            rollouts: self.relabel_rollouts,
+            noise_scale: self.relabel_noise,
+            steps: self.relabel_steps,
+        }
     }
 
     /// Adam's hyperparameters from this config.
