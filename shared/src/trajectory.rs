@@ -152,6 +152,7 @@ pub fn rollout_actor(
         noise,
         cost,
         TrajectoryBuffers {
+            shape,
             xs: &mut traj.xs,
             us: &mut traj.us,
             costs: &mut traj.costs,
@@ -161,9 +162,12 @@ pub fn rollout_actor(
 }
 
 /// Where a rollout writes: states (T × dX), commanded actions (T × dU) and per-step costs (T),
-/// for example the slices of a loaned shared-memory sample.
-#[derive(Debug)]
+/// for example the slices of a loaned shared-memory sample (the wire's trajectory payload is
+/// split into exactly this view).
+#[derive(Debug, PartialEq)]
 pub struct TrajectoryBuffers<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
     /// States, (T, dX).
     pub xs: &'a mut [f64],
     /// Commanded actions, (T, dU).
@@ -190,6 +194,13 @@ pub fn rollout_into(
         return Err(RolloutError::Shape {
             what: "controller",
             got: (at.unwrap_or(shape.t), adx, adu),
+            expected,
+        });
+    }
+    if out.shape != shape {
+        return Err(RolloutError::Shape {
+            what: "trajectory buffers",
+            got: (out.shape.t, out.shape.dx, out.shape.du),
             expected,
         });
     }

@@ -9,7 +9,7 @@ use smtgps_shared::cost::Cost;
 use smtgps_shared::ilqr::RolloutId;
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::{Actor, RolloutError, TrajectoryBuffers, rollout_into};
-use smtgps_shared::wire::{ControllerSlices, TrajectorySlicesMut};
+use smtgps_shared::wire::ControllerSlices;
 use smtgps_sim::env::Environment;
 
 /// A local linear-Gaussian controller over the slices of a received `controller` message.
@@ -57,23 +57,9 @@ pub fn rollout_in_place(
     actor: &mut dyn Actor,
     noise: Option<&[f64]>,
     cost: &dyn Cost,
-    out: TrajectorySlicesMut<'_>,
+    out: TrajectoryBuffers<'_>,
 ) -> Result<(), RolloutError> {
-    let d = env.dims();
-    let shape = Shape::new(d.horizon, d.dx, d.du);
-    if out.shape != shape {
-        return Err(RolloutError::Shape {
-            what: "trajectory sample",
-            got: (out.shape.t, out.shape.dx, out.shape.du),
-            expected: (shape.t, shape.dx, shape.du),
-        });
-    }
-    let buffers = TrajectoryBuffers {
-        xs: out.xs,
-        us: out.us,
-        costs: out.costs,
-    };
-    rollout_into(env, condition, actor, noise, cost, buffers)
+    rollout_into(env, condition, actor, noise, cost, out)
 }
 
 #[cfg(test)]

@@ -15,8 +15,9 @@
 
 use crate::controller::LinearGaussianController;
 use crate::dynamics::LinearGaussianDynamics;
+use crate::lqr::ControllerMut;
 use crate::shape::Shape;
-use crate::trajectory::Trajectory;
+use crate::trajectory::{Trajectory, TrajectoryBuffers};
 
 use super::error::WireError;
 use super::header::MessageKind;
@@ -164,19 +165,6 @@ pub struct TrajectorySlices<'a> {
     pub costs: &'a [f64],
 }
 
-/// A trajectory payload, written in place.
-#[derive(Debug, PartialEq)]
-pub struct TrajectorySlicesMut<'a> {
-    /// T, dX, dU.
-    pub shape: Shape,
-    /// States, (T, dX).
-    pub xs: &'a mut [f64],
-    /// Commanded actions, (T, dU).
-    pub us: &'a mut [f64],
-    /// Per-step costs, (T).
-    pub costs: &'a mut [f64],
-}
-
 /// Splits a trajectory payload of `shape` into xs, us, costs (no copy).
 pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>, WireError> {
     check("trajectory", "whole", s.len(), trajectory_len(shape))?;
@@ -193,10 +181,10 @@ pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>,
 pub fn split_trajectory_mut(
     s: &mut [f64],
     shape: Shape,
-) -> Result<TrajectorySlicesMut<'_>, WireError> {
+) -> Result<TrajectoryBuffers<'_>, WireError> {
     check("trajectory", "whole", s.len(), trajectory_len(shape))?;
     let [xs, us, costs] = split_parts_mut(s, trajectory_parts_len(shape));
-    Ok(TrajectorySlicesMut {
+    Ok(TrajectoryBuffers {
         shape,
         xs,
         us,
@@ -238,7 +226,7 @@ impl TrajectorySlices<'_> {
     }
 }
 
-impl TrajectorySlicesMut<'_> {
+impl TrajectoryBuffers<'_> {
     /// Copies an owned trajectory of the same shape in (one memcpy per field).
     pub fn copy_from(&mut self, src: &Trajectory) -> Result<(), WireError> {
         check_shape("trajectory", src.shape, self.shape)?;
@@ -280,23 +268,6 @@ fn controller_parts_len(shape: Shape) -> [usize; 5] {
 /// received controller feeds `lqr::update` without conversion.
 pub type ControllerSlices<'a> = crate::lqr::ControllerRef<'a>;
 
-/// A controller payload, written in place.
-#[derive(Debug, PartialEq)]
-pub struct ControllerSlicesMut<'a> {
-    /// T, dX, dU.
-    pub shape: Shape,
-    /// K_t, (T, dU, dX).
-    pub gain: &'a mut [f64],
-    /// k_t, (T, dU).
-    pub bias: &'a mut [f64],
-    /// C_t, (T, dU, dU).
-    pub covar: &'a mut [f64],
-    /// Upper Cholesky factor of C_t, (T, dU, dU).
-    pub chol_covar: &'a mut [f64],
-    /// C_t⁻¹, (T, dU, dU).
-    pub inv_covar: &'a mut [f64],
-}
-
 /// Splits a controller payload of `shape` into K, k, covar, chol, inv (no copy).
 pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, WireError> {
     check("controller", "whole", s.len(), controller_len(shape))?;
@@ -312,14 +283,11 @@ pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>,
 }
 
 /// Splits a controller payload of `shape` for writing in place.
-pub fn split_controller_mut(
-    s: &mut [f64],
-    shape: Shape,
-) -> Result<ControllerSlicesMut<'_>, WireError> {
+pub fn split_controller_mut(s: &mut [f64], shape: Shape) -> Result<ControllerMut<'_>, WireError> {
     check("controller", "whole", s.len(), controller_len(shape))?;
     let [gain, bias, covar, chol_covar, inv_covar] =
         split_parts_mut(s, controller_parts_len(shape));
-    Ok(ControllerSlicesMut {
+    Ok(ControllerMut {
         shape,
         gain,
         bias,
@@ -364,7 +332,7 @@ impl ControllerSlices<'_> {
     }
 }
 
-impl ControllerSlicesMut<'_> {
+impl ControllerMut<'_> {
     /// Copies an owned controller of the same shape in (one memcpy per field).
     pub fn copy_from(&mut self, src: &LinearGaussianController) -> Result<(), WireError> {
         check_shape("controller", src.shape, self.shape)?;

@@ -73,10 +73,9 @@ pub use header::{
     Status, new_run_epoch,
 };
 pub use layout::{
-    ControllerSlices, ControllerSlicesMut, DynamicsSlices, DynamicsSlicesMut, Layout,
-    TrajectorySlices, TrajectorySlicesMut, controller_len, dynamics_len, split_controller,
-    split_controller_mut, split_dynamics, split_dynamics_mut, split_trajectory,
-    split_trajectory_mut, trajectory_len,
+    ControllerSlices, DynamicsSlices, DynamicsSlicesMut, Layout, TrajectorySlices, controller_len,
+    dynamics_len, split_controller, split_controller_mut, split_dynamics, split_dynamics_mut,
+    split_trajectory, split_trajectory_mut, trajectory_len,
 };
 pub use message::{
     ANY_SAMPLER, Control, ControlCommand, ControllerKind, FixedMessage, Heartbeat, Phase,

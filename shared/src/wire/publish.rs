@@ -27,10 +27,12 @@ use crate::trajectory::Trajectory;
 use super::channel::{Channel, PayloadClass};
 use super::error::WireError;
 use super::header::{Header, SCHEMA_VERSION, Status};
-use super::layout::{self, ControllerSlicesMut, DynamicsSlicesMut, Layout, TrajectorySlicesMut};
+use super::layout::{self, DynamicsSlicesMut, Layout};
 use super::message::FixedMessage;
 use super::node::WireNode;
 use super::service::{self as svc, EVENT_SENT};
+use crate::lqr::ControllerMut;
+use crate::trajectory::TrajectoryBuffers;
 
 fn notifier(node: &WireNode, channel: Channel) -> Result<Notifier<ipc::Service>, WireError> {
     svc::event_service(node, channel)?
@@ -311,14 +313,14 @@ impl Loan<'_> {
     }
 
     /// The payload as a trajectory (xs, us, costs), writable in place.
-    pub fn trajectory_mut(&mut self) -> Result<TrajectorySlicesMut<'_>, WireError> {
+    pub fn trajectory_mut(&mut self) -> Result<TrajectoryBuffers<'_>, WireError> {
         self.publisher.expect_layout(Layout::Trajectory)?;
         let shape = self.header().shape();
         layout::split_trajectory_mut(self.sample.payload_mut(), shape)
     }
 
     /// The payload as a controller (K, k, covar, chol, inv), writable in place.
-    pub fn controller_mut(&mut self) -> Result<ControllerSlicesMut<'_>, WireError> {
+    pub fn controller_mut(&mut self) -> Result<ControllerMut<'_>, WireError> {
         self.publisher.expect_layout(Layout::Controller)?;
         let shape = self.header().shape();
         layout::split_controller_mut(self.sample.payload_mut(), shape)
