@@ -1,13 +1,12 @@
 //! What every smtgps process shares (docs/design.md §2): the worker command line ([`WorkerArgs`]),
 //! the error type ([`ProcessError`]), heartbeats ([`Heartbeats`]), a bounded multi-channel wait
-//! ([`wait_any`]), the policy's payload layout on the `policy` channel ([`policy_wire`]), the
+//! ([`wait_any`]), the
 //! per-iteration sample buffer of the consumers ([`IterationBatch`]), and rollouts written in
 //! place into a loaned trajectory ([`rollout`]).
 
 pub mod batch;
 pub mod cli_check;
 pub mod error;
-pub mod policy_wire;
 pub mod rollout;
 pub mod worker;
 

@@ -5,14 +5,13 @@
 //! successful ones (D_m, targets clipped to the actuator limits) with the EWC term of every
 //! earlier task (`[policy] mode`: smtgps, or policy1 with λ = 0), in a background thread so its
 //! heartbeat goes on, and publishes the policy (θ, normalisation, variance; see
-//! `smtgps_process::policy_wire`) on `policy` and the task's diagonal Fisher on `fisher`.
+//! `smtgps_shared::wire::policy`) on `policy` and the task's diagonal Fisher on `fisher`.
 //!
 //! A repeated go-ahead for a task already trained re-publishes the stored result.
 
 use std::sync::mpsc::{self, RecvTimeoutError};
 use std::time::Duration;
 
-use smtgps_process::policy_wire::{policy_len, policy_parts};
 use smtgps_process::{
     Heartbeats, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of,
     wait_any,
@@ -26,6 +25,7 @@ use smtgps_shared::policy::{
 };
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Trajectory;
+use smtgps_shared::wire::policy::{policy_len, policy_parts};
 use smtgps_shared::wire::{
     Channel, Control, ControlCommand, ControllerSlices, Expect, FLAG_EVALUATION, Header, Phase,
     ProcessState, Role, Status, TrajectorySlices, WireError, WireNodeBuilder,
@@ -335,7 +335,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
     let mut core = Learner::new(&config)?;
     let shape = core.shape();
-    let layout = smtgps_process::policy_wire::policy_layout(&config, shape)?;
+    let layout = smtgps_shared::wire::policy::policy_layout(&config, shape)?;
     let epoch = args.epoch;
     let node = WireNodeBuilder::new(&args.run, Role::EwcLearner)
         .cleanup_dead_nodes(false)

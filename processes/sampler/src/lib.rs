@@ -10,7 +10,6 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
-use smtgps_process::policy_wire::{policy_from_payload, policy_layout, policy_len};
 use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
 use smtgps_process::{
     Heartbeats, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of,
@@ -22,6 +21,7 @@ use smtgps_shared::experiment::{make_cost, make_env};
 use smtgps_shared::policy::GlobalPolicy;
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Actor;
+use smtgps_shared::wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_shared::wire::{
     ANY_SAMPLER, Channel, Control, ControlCommand, ControllerKind, Expect, FLAG_GLOBAL_POLICY,
     FLAG_NOISELESS, Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status,

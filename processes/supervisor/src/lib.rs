@@ -38,11 +38,11 @@ mod startup;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use smtgps_process::policy_wire::policy_layout;
 use smtgps_process::{ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
+use smtgps_shared::wire::policy::policy_layout;
 use smtgps_shared::wire::{
     Control, Heartbeat, Publisher, RolloutRequest, RunName, SliceSubscriber, Subscriber,
     TaskAssignment, WireNode, new_run_epoch,

@@ -8,12 +8,12 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use smtgps_process::policy_wire::policy_len;
 use smtgps_process::{ProcessError, is_shutdown};
 use smtgps_shared::config::Config;
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::policy::MlpLayout;
 use smtgps_shared::shape::Shape;
+use smtgps_shared::wire::policy::policy_len;
 use smtgps_shared::wire::{
     Channel, Control, Expect, Heartbeat, Role, RolloutRequest, TaskAssignment, WireError, WireNode,
     cleanup_dead_nodes,

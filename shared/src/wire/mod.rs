@@ -59,6 +59,7 @@ pub mod header;
 pub mod layout;
 pub mod message;
 pub mod node;
+pub mod policy;
 pub mod publish;
 pub mod service;
 pub mod subscribe;
