@@ -29,6 +29,7 @@
 //! samples re-sent; every consumer ignores duplicates and re-publishes stored results.
 
 mod algorithm;
+pub mod jobs;
 pub mod plan;
 mod pool;
 mod pump;

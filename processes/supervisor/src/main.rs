@@ -58,6 +58,8 @@ enum Command {
         #[arg(long)]
         samplers: Option<usize>,
     },
+    /// List the smtgps jobs running on this host, with their processes and pids.
+    List,
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
     Ilqr {
         /// The experiment's config file.
@@ -90,6 +92,13 @@ fn main() -> ExitCode {
             repeat,
             samplers,
         } => bench_main(config, repeat, samplers),
+        Command::List => {
+            print!(
+                "{}",
+                smtgps_supervisor::jobs::list_text(&smtgps_supervisor::jobs::live_runs())
+            );
+            Ok(())
+        }
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
             Ok(true) => Ok(()),
             Ok(false) => Err(anyhow::anyhow!("some conditions were not solved")),

@@ -86,26 +86,15 @@ pub(crate) fn wait_for_earlier_runs(run_name: &str, config: &Config) -> Result<(
 
 /// Refuses to start a run whose name a live run already uses.
 fn refuse_live_run(run: &str) -> Result<(), ProcessError> {
-    use iceoryx2::node::{NodeState, NodeView};
-    use iceoryx2::prelude::*;
-    let prefix = format!("smtgps/{run}/");
-    let mut live = Vec::new();
-    let _ = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
-        if let NodeState::Alive(view) = &state
-            && let Some(d) = view.details()
-            && d.name().as_str().starts_with(&prefix)
-        {
-            live.push(d.name().as_str().to_string());
-        }
-        CallbackProgression::Continue
-    });
-    if live.is_empty() {
-        Ok(())
-    } else {
-        Err(ProcessError::AlreadyRunning {
+    match crate::jobs::live_runs().remove(run) {
+        None => Ok(()),
+        Some(procs) => Err(ProcessError::AlreadyRunning {
             run: run.to_string(),
-            live,
-        })
+            live: procs
+                .into_iter()
+                .map(|p| format!("smtgps/{run}/{}", p.name))
+                .collect(),
+        }),
     }
 }
 

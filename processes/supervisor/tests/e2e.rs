@@ -521,3 +521,59 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn list_shows_a_live_run_with_its_processes_and_not_after_it_ends() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("list");
+    let config = short_config(&dir);
+    let run_name = format!("e2e-list-{}", std::process::id());
+    let mut child = Command::new(smtgps())
+        .arg("run")
+        .arg(&config)
+        .args(["--run", &run_name])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let list = || {
+        let o = Command::new(smtgps()).arg("list").output().unwrap();
+        assert!(o.status.success());
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    let start = Instant::now();
+    let mut seen = String::new();
+    while start.elapsed() < Duration::from_secs(20) {
+        let out = list();
+        if let Some(line) = out
+            .lines()
+            .find(|l| l.starts_with(&format!("{run_name}\t")))
+        {
+            if line.contains("ewc-learner-0") && line.contains("sampler-1") {
+                seen = line.to_string();
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(
+        seen.contains("supervisor-0")
+            && seen.contains("dynamics-fitter-0")
+            && seen.contains("ilqr-0"),
+        "the run never showed all its processes: {seen:?}"
+    );
+    // Its pids are live processes.
+    for pid in seen.split('(').skip(1).filter_map(|p| p.split(')').next()) {
+        assert!(Path::new(&format!("/proc/{pid}")).exists(), "{seen}");
+    }
+    assert!(child.wait().unwrap().success());
+    assert!(
+        !list().contains(&format!("{run_name}\t")),
+        "the ended run is still listed"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

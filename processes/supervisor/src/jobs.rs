@@ -1,0 +1,94 @@
+//! The smtgps jobs running on this host, read from iceoryx2's node registry: every process of a
+//! run registers a node named `smtgps/<run>/<role>-<instance>` (the supervisor too), so the live
+//! nodes name the live runs and their processes.
+
+use std::collections::BTreeMap;
+
+use iceoryx2::node::{NodeState, NodeView};
+use iceoryx2::prelude::*;
+
+/// One live process of a run.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct LiveProcess {
+    /// `<role>-<instance>`, e.g. `sampler-1`.
+    pub name: String,
+    /// Its process id.
+    pub pid: u32,
+}
+
+/// The live smtgps processes on this host, by run name (sorted).
+pub fn live_runs() -> BTreeMap<String, Vec<LiveProcess>> {
+    smtgps_process::quiet_iceoryx();
+    let mut runs: BTreeMap<String, Vec<LiveProcess>> = BTreeMap::new();
+    let _ = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
+        if let NodeState::Alive(view) = &state
+            && let Some(d) = view.details()
+            && let Some((run, process)) = split_node_name(d.name().as_str())
+        {
+            runs.entry(run.to_string()).or_default().push(LiveProcess {
+                name: process.to_string(),
+                pid: view
+                    .id()
+                    .pid::<ipc::Service>()
+                    .map_or(0, |p| p.value() as u32),
+            });
+        }
+        CallbackProgression::Continue
+    });
+    for p in runs.values_mut() {
+        p.sort();
+    }
+    runs
+}
+
+/// `smtgps/<run>/<process>` → (run, process).
+pub fn split_node_name(name: &str) -> Option<(&str, &str)> {
+    let rest = name.strip_prefix("smtgps/")?;
+    let (run, process) = rest.split_once('/')?;
+    (!run.is_empty() && !process.is_empty() && !process.contains('/')).then_some((run, process))
+}
+
+/// The `smtgps list` table: one line per run with its processes and their pids.
+pub fn list_text(runs: &BTreeMap<String, Vec<LiveProcess>>) -> String {
+    if runs.is_empty() {
+        return "no smtgps jobs are running on this host\n".to_string();
+    }
+    let mut s = String::from("run\tprocesses (pid)\n");
+    for (run, procs) in runs {
+        let list: Vec<String> = procs
+            .iter()
+            .map(|p| format!("{} ({})", p.name, p.pid))
+            .collect();
+        s.push_str(&format!("{run}\t{}\n", list.join(", ")));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn node_names_split_into_run_and_process() {
+        assert_eq!(
+            split_node_name("smtgps/default/sampler-1"),
+            Some(("default", "sampler-1"))
+        );
+        assert_eq!(split_node_name("smtgps/default"), None);
+        assert_eq!(split_node_name("other/default/sampler-1"), None);
+        assert_eq!(split_node_name("smtgps//sampler-1"), None);
+        let mut runs = BTreeMap::new();
+        assert!(list_text(&runs).contains("no smtgps jobs"));
+        runs.insert(
+            "a".to_string(),
+            vec![LiveProcess {
+                name: "supervisor-0".into(),
+                pid: 7,
+            }],
+        );
+        assert_eq!(
+            list_text(&runs),
+            "run\tprocesses (pid)\na\tsupervisor-0 (7)\n"
+        );
+    }
+}
