@@ -552,11 +552,11 @@ fn list_shows_a_live_run_with_its_processes_and_not_after_it_ends() {
         if let Some(line) = out
             .lines()
             .find(|l| l.starts_with(&format!("{run_name}\t")))
+            && line.contains("ewc-learner-0")
+            && line.contains("sampler-1")
         {
-            if line.contains("ewc-learner-0") && line.contains("sampler-1") {
-                seen = line.to_string();
-                break;
-            }
+            seen = line.to_string();
+            break;
         }
         std::thread::sleep(Duration::from_millis(50));
     }
