@@ -64,6 +64,20 @@ fn short_config(dir: &Path) -> PathBuf {
     path
 }
 
+/// `smtgps run <config> --run <name>` in the background, stdout discarded, stderr to `stderr`.
+fn spawn_run(config: &Path, run_name: &str, cwd: &Path, stderr: Stdio) -> std::process::Child {
+    Command::new(smtgps())
+        .arg("run")
+        .arg(config)
+        .args(["--run", run_name])
+        .current_dir(cwd)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .spawn()
+        .unwrap()
+}
+
 fn run(config: &Path, args: &[&str], cwd: &Path) -> Output {
     run_with(config, args, cwd, None)
 }
@@ -290,16 +304,7 @@ fn a_killed_run_leaves_nothing_that_stops_the_next_one() {
     let dir = scratch("killed");
     let config = short_config(&dir);
     let run_name = format!("e2e-{}-killed", std::process::id());
-    let mut child = Command::new(smtgps())
-        .arg("run")
-        .arg(&config)
-        .args(["--run", &run_name])
-        .current_dir(&dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_run(&config, &run_name, &dir, Stdio::null());
     std::thread::sleep(Duration::from_millis(400));
     child.kill().unwrap(); // SIGKILL: no clean-up, the workers are orphaned
     child.wait().unwrap();
@@ -360,16 +365,7 @@ fn ctrl_c_during_start_up_leaves_nothing_that_stops_the_next_run() {
     // Every attempt uses the same run name, so each one also checks that the one before left
     // nothing behind (a half-created service made the next start hang ~25 s, then fail).
     for w in when {
-        let mut child = Command::new(smtgps())
-            .arg("run")
-            .arg(&config)
-            .args(["--run", &run_name])
-            .current_dir(&dir)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut child = spawn_run(&config, &run_name, &dir, Stdio::piped());
         let pid = child.id();
         let mut workers = Vec::new();
         match w {
@@ -530,16 +526,7 @@ fn list_shows_a_live_run_with_its_processes_and_not_after_it_ends() {
     let dir = scratch("list");
     let config = short_config(&dir);
     let run_name = format!("e2e-list-{}", std::process::id());
-    let mut child = Command::new(smtgps())
-        .arg("run")
-        .arg(&config)
-        .args(["--run", &run_name])
-        .current_dir(&dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_run(&config, &run_name, &dir, Stdio::null());
     let list = || {
         let o = Command::new(smtgps()).arg("list").output().unwrap();
         assert!(o.status.success());
