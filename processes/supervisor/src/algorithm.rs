@@ -224,6 +224,15 @@ fn local_loop(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<Local,
     })
 }
 
+/// Ok when a stage's result has status Ok, else the stage failed with `failure`.
+fn stage_result(status: u32, failure: String) -> Result<(), ProcessError> {
+    if Status::from_u32(status) == Some(Status::Ok) {
+        Ok(())
+    } else {
+        Err(ProcessError::StageFailed(failure))
+    }
+}
+
 /// Fit and step: dynamics (m, k) from the iteration's rollouts `batch`, then controller
 /// (m, k + 1).
 fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result<(), ProcessError> {
@@ -239,13 +248,10 @@ fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result
             ))));
         }
         match s.latest_controller {
-            Some((id, st, _)) if id == (task, k + 1) => Some(if Status::from_u32(st) == Some(Status::Ok) {
-                Ok(())
-            } else {
-                Err(ProcessError::StageFailed(format!(
-                    "the LQR step of task {task}, iteration {k} failed (see smtgps-ilqr's message)"
-                )))
-            }),
+            Some((id, st, _)) if id == (task, k + 1) => Some(stage_result(
+                st,
+                format!("the LQR step of task {task}, iteration {k} failed (see smtgps-ilqr's message)"),
+            )),
             _ => None,
         }
     })?;
@@ -321,13 +327,12 @@ fn collect_and_train(
     );
     sup.run_stage(Phase::PolicyTraining, (task, k), all, &[Role::EwcLearner], |s| {
         match s.latest_policy {
-            Some(((t, _), st, _)) if t == task => Some(if Status::from_u32(st) == Some(Status::Ok) {
-                Ok(())
-            } else {
-                Err(ProcessError::StageFailed(format!(
+            Some(((t, _), st, _)) if t == task => Some(stage_result(
+                st,
+                format!(
                     "training the global policy on task {task} failed (see smtgps-ewc-learner's message)"
-                )))
-            }),
+                ),
+            )),
             _ => None,
         }
     })?;
