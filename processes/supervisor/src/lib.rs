@@ -35,6 +35,7 @@ mod pool;
 mod pump;
 pub mod results;
 mod startup;
+pub mod status;
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -115,6 +116,12 @@ struct Supervisor {
     spawn: Spawn,
     /// Restarts so far, per sampler instance.
     restarts: Vec<(u32, usize)>,
+    /// The last progress line, for the live status.
+    last_progress: String,
+    /// When `status.json` was last written (None: not yet).
+    status_written: Option<Instant>,
+    /// Whether writing it failed once (reported once).
+    status_failed: bool,
     /// Held so that the channel's services exist for the whole run.
     #[allow(dead_code)]
     linearisation: SliceSubscriber,
@@ -188,6 +195,11 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     });
     sup.timings.total = start.elapsed();
     sup.timings.shutdown = sup.shutdown();
+    let state = match &result {
+        Ok(_) => "finished".to_string(),
+        Err(e) => format!("failed: {e}"),
+    };
+    let _ = status::write_status(&sup.spawn.out, &sup.status(&state, Instant::now()));
     sup.timings.rejected = sup.rejected
         + sup.trajectories.rejected()
         + sup.heartbeats.rejected()

@@ -60,6 +60,16 @@ enum Command {
     },
     /// List the smtgps jobs running on this host, with their processes and pids.
     List,
+    /// Show a run's live status: its task and last iteration (mean cost, goal error,
+    /// successes), and each worker with its pid, the age of its last heartbeat and its restarts.
+    Status {
+        /// The run name (its directory is runs/RUN unless --out says otherwise).
+        #[arg(long)]
+        run: String,
+        /// The run directory.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
     Ilqr {
         /// The experiment's config file.
@@ -99,6 +109,7 @@ fn main() -> ExitCode {
             );
             Ok(())
         }
+        Command::Status { run, out } => status_main(&run, out),
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
             Ok(true) => Ok(()),
             Ok(false) => Err(anyhow::anyhow!("some conditions were not solved")),
@@ -118,6 +129,17 @@ fn main() -> ExitCode {
 /// `{:#}` would print a second time.
 fn flat(e: smtgps_process::ProcessError) -> anyhow::Error {
     anyhow::anyhow!("{e}")
+}
+
+fn status_main(run: &str, out: Option<PathBuf>) -> anyhow::Result<()> {
+    use smtgps_supervisor::{jobs, status};
+    let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(run));
+    let s = status::read_status(&dir).map_err(|e| {
+        anyhow::anyhow!("{e}\n(no status of run '{run}' in {}: is the name right, or was it started with --out?)", dir.display())
+    })?;
+    let live = jobs::live_runs().contains_key(run);
+    print!("{}", s.text(live, status::unix_ms()));
+    Ok(())
 }
 
 fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {

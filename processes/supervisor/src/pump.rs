@@ -72,6 +72,7 @@ impl Supervisor {
     /// overdue rollouts of the current batch.
     pub(crate) fn pump(&mut self, timeout: Duration) -> Result<(), ProcessError> {
         let timeout = timeout.min(Duration::from_millis(self.pipeline().heartbeat_ms));
+        self.refresh_status(false);
         wait_any(
             &[
                 &self.trajectories,
@@ -170,7 +171,9 @@ impl Supervisor {
         self.top_up(now)
     }
 
-    pub(crate) fn progress(&self, line: &str, end: bool) {
+    pub(crate) fn progress(&mut self, line: &str, end: bool) {
+        self.last_progress = line.to_string();
+        self.refresh_status(true);
         if self.tty {
             eprint!("\r\x1b[K{line}{}", if end { "\n" } else { "" });
         } else {

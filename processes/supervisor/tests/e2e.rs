@@ -519,7 +519,7 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
 }
 
 #[test]
-fn list_shows_a_live_run_with_its_processes_and_not_after_it_ends() {
+fn list_and_status_show_a_live_run_and_then_its_end() {
     if !workers_present() {
         return;
     }
@@ -557,7 +557,28 @@ fn list_shows_a_live_run_with_its_processes_and_not_after_it_ends() {
     for pid in seen.split('(').skip(1).filter_map(|p| p.split(')').next()) {
         assert!(Path::new(&format!("/proc/{pid}")).exists(), "{seen}");
     }
+    let status = || {
+        let o = Command::new(smtgps())
+            .args(["status", "--run", &run_name])
+            .current_dir(&dir)
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    let shows_workers =
+        |s: &str| s.contains(": running") && s.contains("smtgps-sampler 1") && s.contains("ms ago");
+    let mut live = status();
+    while !shows_workers(&live) && start.elapsed() < Duration::from_secs(20) {
+        std::thread::sleep(Duration::from_millis(50));
+        live = status();
+    }
+    assert!(shows_workers(&live), "{live}");
     assert!(child.wait().unwrap().success());
+    let done = status();
+    assert!(
+        done.contains(": finished") && done.contains("task 2/2"),
+        "{done}"
+    );
     assert!(
         !list().contains(&format!("{run_name}\t")),
         "the ended run is still listed"

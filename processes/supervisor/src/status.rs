@@ -1,0 +1,230 @@
+//! The live view of a run: the supervisor rewrites `status.json` in the run directory as the run
+//! goes (on every progress line, and at least every half second while it waits), and
+//! `smtgps status --run <name>` reads it back beside the host's live processes.
+//!
+//! The file is replaced atomically (written beside, then renamed), so a reader never sees half
+//! of it.
+
+use std::path::Path;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use serde::{Deserialize, Serialize};
+use smtgps_process::ProcessError;
+
+use crate::Supervisor;
+
+/// The file's name in the run directory.
+pub const STATUS_FILE: &str = "status.json";
+
+/// How often the supervisor rewrites the file while nothing else happens.
+const REFRESH: Duration = Duration::from_millis(500);
+
+/// One worker as the supervisor sees it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerStatus {
+    /// E.g. `smtgps-sampler 1 (pid 1234)`.
+    pub name: String,
+    /// Its process id.
+    pub pid: u32,
+    /// Whether it is running.
+    pub alive: bool,
+    /// Milliseconds since its last heartbeat when the file was written (None: none yet).
+    pub heartbeat_age_ms: Option<u64>,
+    /// How often its instance was restarted.
+    pub restarts: usize,
+}
+
+/// The run's state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunStatus {
+    /// The run name.
+    pub run: String,
+    /// The supervisor's process id.
+    pub supervisor_pid: u32,
+    /// `running`, `finished` or `failed: <why>`.
+    pub state: String,
+    /// The last progress line (task, iteration, mean cost, goal error, successes).
+    pub progress: String,
+    /// The current task, 1-based (0 before the first).
+    pub task: usize,
+    /// Tasks in the order.
+    pub tasks: usize,
+    /// When the file was written (ms since the Unix epoch).
+    pub updated_unix_ms: u64,
+    /// Every worker spawned, the dead ones included.
+    pub workers: Vec<WorkerStatus>,
+}
+
+impl RunStatus {
+    /// The text `smtgps status` prints; `live` says whether the run's processes are up.
+    pub fn text(&self, live: bool, now_unix_ms: u64) -> String {
+        let age = now_unix_ms.saturating_sub(self.updated_unix_ms);
+        let mut s = format!(
+            "run {} (supervisor pid {}): {}{}\n",
+            self.run,
+            self.supervisor_pid,
+            self.state,
+            if live || self.state != "running" {
+                String::new()
+            } else {
+                " — but no process of it is alive (killed?)".to_string()
+            }
+        );
+        s.push_str(&format!(
+            "task {}/{}; last: {}\nupdated {:.1} s ago\n\nworker\tpid\talive\tlast heartbeat\trestarts\n",
+            self.task,
+            self.tasks,
+            if self.progress.is_empty() {
+                "-"
+            } else {
+                &self.progress
+            },
+            age as f64 / 1e3
+        ));
+        for w in &self.workers {
+            s.push_str(&format!(
+                "{}\t{}\t{}\t{}\t{}\n",
+                w.name,
+                w.pid,
+                if w.alive { "yes" } else { "no" },
+                w.heartbeat_age_ms
+                    .map_or("none yet".to_string(), |a| format!("{a} ms ago")),
+                w.restarts
+            ));
+        }
+        s
+    }
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn unix_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+/// Writes `status` into `dir` atomically.
+pub fn write_status(dir: &Path, status: &RunStatus) -> Result<(), ProcessError> {
+    let text = serde_json::to_string_pretty(status)
+        .map_err(|e| ProcessError::Internal(format!("status.json: {e}")))?;
+    let tmp = dir.join(format!("{STATUS_FILE}.tmp"));
+    std::fs::write(&tmp, text).map_err(|e| ProcessError::io(tmp.display(), e))?;
+    let path = dir.join(STATUS_FILE);
+    std::fs::rename(&tmp, &path).map_err(|e| ProcessError::io(path.display(), e))
+}
+
+/// Reads `status.json` from `dir`.
+pub fn read_status(dir: &Path) -> Result<RunStatus, ProcessError> {
+    let path = dir.join(STATUS_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| ProcessError::io(path.display(), e))?;
+    serde_json::from_str(&text).map_err(|e| {
+        ProcessError::Usage(format!(
+            "{}: not a status file of this smtgps version ({e})",
+            path.display()
+        ))
+    })
+}
+
+impl Supervisor {
+    /// The run's status now, in state `state`.
+    pub(crate) fn status(&self, state: &str, now: Instant) -> RunStatus {
+        let workers = self
+            .workers
+            .0
+            .iter()
+            .map(|w| WorkerStatus {
+                name: w.name.clone(),
+                pid: w.child.id(),
+                alive: w.alive,
+                heartbeat_age_ms: w
+                    .last_beat
+                    .map(|t| now.saturating_duration_since(t).as_millis() as u64),
+                restarts: self
+                    .restarts
+                    .iter()
+                    .find(|(i, _)| w.role == smtgps_shared::wire::Role::Sampler && *i == w.instance)
+                    .map_or(0, |(_, n)| *n),
+            })
+            .collect();
+        RunStatus {
+            run: self.spawn.run.clone(),
+            supervisor_pid: std::process::id(),
+            state: state.to_string(),
+            progress: self.last_progress.clone(),
+            task: self.current_task.map_or(0, |t| t.task as usize + 1),
+            tasks: self.config.run().task_order.len(),
+            updated_unix_ms: unix_ms(),
+            workers,
+        }
+    }
+
+    /// Rewrites `status.json` (state `running`) if `force` or the last write is older than the
+    /// refresh period. A failed write is reported once and otherwise ignored: the live view must
+    /// never stop the run.
+    pub(crate) fn refresh_status(&mut self, force: bool) {
+        let now = Instant::now();
+        if !force
+            && self
+                .status_written
+                .is_some_and(|t| now.saturating_duration_since(t) < REFRESH)
+        {
+            return;
+        }
+        self.status_written = Some(now);
+        let status = self.status("running", now);
+        if let Err(e) = write_status(&self.spawn.out, &status)
+            && !self.status_failed
+        {
+            self.status_failed = true;
+            eprintln!("\nsmtgps: cannot write the live status ({e}); the run goes on");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn status_round_trips_through_the_file_and_prints_every_worker() {
+        let dir = std::env::temp_dir().join(format!("smtgps-status-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let s = RunStatus {
+            run: "r".into(),
+            supervisor_pid: 1,
+            state: "running".into(),
+            progress: "task 1/2 (condition 0) iteration 3: mean cost 1.000".into(),
+            task: 1,
+            tasks: 2,
+            updated_unix_ms: 10_000,
+            workers: vec![WorkerStatus {
+                name: "smtgps-sampler 0 (pid 5)".into(),
+                pid: 5,
+                alive: true,
+                heartbeat_age_ms: Some(40),
+                restarts: 1,
+            }],
+        };
+        write_status(&dir, &s).unwrap();
+        assert_eq!(read_status(&dir).unwrap(), s);
+        let t = s.text(true, 12_500);
+        assert!(
+            t.contains("task 1/2; last: task 1/2 (condition 0) iteration 3"),
+            "{t}"
+        );
+        assert!(t.contains("updated 2.5 s ago"), "{t}");
+        assert!(
+            t.contains("smtgps-sampler 0 (pid 5)\t5\tyes\t40 ms ago\t1"),
+            "{t}"
+        );
+        assert!(s.text(false, 12_500).contains("no process of it is alive"));
+        std::fs::write(dir.join(STATUS_FILE), "{}").unwrap();
+        assert!(
+            read_status(&dir)
+                .unwrap_err()
+                .to_string()
+                .contains("not a status file")
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
