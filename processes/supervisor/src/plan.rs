@@ -154,13 +154,12 @@ impl Batch {
             }
         }
         let mut out = Vec::new();
-        let mut next = 0usize;
         for (run, condition) in runs {
             let shares = if run.len() == 1 {
-                // Single rollouts go round-robin.
-                let s = samplers[next % samplers.len()];
-                next += 1;
-                vec![(s, run)]
+                // A single rollout (a window's refill as results come in) goes to the sampler
+                // with the fewest rollouts in flight, the first of them on ties: always the first
+                // one would leave the others idle once the window is full.
+                vec![(self.least_loaded(samplers), run)]
             } else {
                 split(run, samplers)
             };
@@ -177,6 +176,21 @@ impl Batch {
             }
         }
         out
+    }
+
+    /// The sampler of `samplers` with the fewest rollouts in flight (the first on ties).
+    fn least_loaded(&self, samplers: &[u32]) -> u32 {
+        let load = |s: u32| {
+            self.entries
+                .values()
+                .filter(|e| e.awaiting && e.sampler == s)
+                .count()
+        };
+        samplers
+            .iter()
+            .copied()
+            .min_by_key(|&s| load(s))
+            .unwrap_or(samplers[0])
     }
 
     /// Requests for queued samples, in sample order, so that at most `window` are in flight,
@@ -436,6 +450,31 @@ mod tests {
             .collect();
         assert_eq!(asked, (16..26).collect::<Vec<_>>());
         assert_eq!(window(), 16);
+    }
+
+    #[test]
+    fn a_refill_goes_to_the_sampler_with_the_fewest_in_flight() {
+        let t0 = Instant::now();
+        let mut b = Batch::new(0, 0, ControllerKind::Local, 0, (0..10).map(|s| (s, 0)), t0);
+        // Window 4: samples 0, 1 to sampler 0 and 2, 3 to sampler 1.
+        let r = b.top_up(&[0, 1], 4, t0);
+        assert_eq!(
+            r.iter()
+                .map(|r| (r.sampler, r.sample_begin, r.sample_end))
+                .collect::<Vec<_>>(),
+            vec![(0, 0, 2), (1, 2, 4)]
+        );
+        // Sampler 1 answers first: the refill is its.
+        b.record(0, 0, 2, 0, ok());
+        let r = b.top_up(&[0, 1], 4, t0);
+        assert_eq!((r.len(), r[0].sampler, r[0].sample_begin), (1, 1, 4));
+        // Then sampler 0 answers twice: both refills go to it, one at a time.
+        b.record(0, 0, 0, 0, ok());
+        let r = b.top_up(&[0, 1], 4, t0);
+        assert_eq!((r[0].sampler, r[0].sample_begin), (0, 5));
+        b.record(0, 0, 1, 0, ok());
+        let r = b.top_up(&[0, 1], 4, t0);
+        assert_eq!((r[0].sampler, r[0].sample_begin), (0, 6));
     }
 
     #[test]
