@@ -37,9 +37,7 @@ pub enum ConfigError {
         message: String,
     },
     /// The top-level `environment` key is missing or names no known environment.
-    #[error(
-        "{file}: environment = {found:?} is not known; set the top-level key `environment` to \"pendulum\" or \"peg\""
-    )]
+    #[error("{file}: {}", unknown_environment(found.as_deref()))]
     UnknownEnvironment {
         /// The file.
         file: PathBuf,
@@ -47,7 +45,7 @@ pub enum ConfigError {
         found: Option<String>,
     },
     /// A value is out of its allowed range.
-    #[error("{file}: {key} = {value}: {expected}")]
+    #[error("{file}: {key}{}: {expected}", if value.is_empty() { String::new() } else { format!(" = {value}") })]
     Invalid {
         /// The file.
         file: PathBuf,
@@ -58,6 +56,15 @@ pub enum ConfigError {
         /// The rule it broke.
         expected: String,
     },
+}
+
+/// The words for a missing or unknown `environment`.
+fn unknown_environment(found: Option<&str>) -> String {
+    let fix = "set the top-level key `environment` to \"pendulum\" or \"peg\"";
+    match found {
+        None => format!("the top-level key `environment` is missing; {fix}"),
+        Some(name) => format!("environment = \"{name}\" is not known; {fix}"),
+    }
 }
 
 impl ConfigError {
@@ -178,8 +185,12 @@ fn validate_policy(p: &PolicyConfig) -> Result<(), ParamError> {
         return Err(ParamError::new("steps_per_task", 0, "must be >= 1"));
     }
     p.validate().map_err(|e| match e {
+        // The learner says "= <value>, expected <rule>" or "<what it has>".
         crate::policy::PolicyError::Config { field, reason } => {
-            ParamError::new(field, "", reason.trim_start_matches("= ").to_string())
+            match reason.strip_prefix("= ").and_then(|r| r.split_once(", ")) {
+                Some((value, rule)) => ParamError::new(field, value, rule.to_string()),
+                None => ParamError::new(field, "", reason),
+            }
         }
         other => ParamError::new("policy", "", other.to_string()),
     })
@@ -571,6 +582,14 @@ mod tests {
         let text = PENDULUM.replace("mode = \"smtgps\"", "mode = \"mdgps\"");
         let e = parse(&text).unwrap_err().to_string();
         assert!(e.contains("mdgps"), "{e}");
+        // In words: the value and the rule, no empty value and no debug text.
+        let e = parse(&PENDULUM.replace("lr = 1e-3", "lr = -0.001"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.ends_with("policy.lr = -0.001: expected finite and > 0"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -657,7 +676,13 @@ mod tests {
         assert!(e.contains("horizon"), "{e}");
         let text = PENDULUM.replace("environment = \"pendulum\"", "environment = \"cartpole\"");
         let e = parse(&text).unwrap_err().to_string();
-        assert!(e.contains("cartpole") && e.contains("environment"), "{e}");
+        assert!(
+            e.contains("environment = \"cartpole\" is not known") && !e.contains("Some("),
+            "{e}"
+        );
+        let text = PENDULUM.replace("environment = \"pendulum\"\n", "");
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(e.contains("`environment` is missing"), "{e}");
         let e = Config::load("/nonexistent/x.toml").unwrap_err().to_string();
         assert!(e.contains("/nonexistent/x.toml"), "{e}");
     }

@@ -441,10 +441,21 @@ fn ctrl_c_during_start_up_leaves_nothing_that_stops_the_next_run() {
 
 #[test]
 fn ctrl_c_shuts_every_worker_down_cleanly() {
+    signal_mid_run_shuts_every_worker_down_cleanly("INT", false);
+}
+
+/// What `docker stop`, systemd and `kill -- -PGID` send: SIGTERM to the whole process group.
+#[test]
+fn sigterm_to_the_process_group_shuts_every_worker_down_cleanly() {
+    signal_mid_run_shuts_every_worker_down_cleanly("TERM", true);
+}
+
+fn signal_mid_run_shuts_every_worker_down_cleanly(signal: &str, to_group: bool) {
+    use std::os::unix::process::CommandExt;
     if !workers_present() {
         return;
     }
-    let dir = scratch("ctrlc");
+    let dir = scratch(&format!("sig{signal}"));
     let config = short_config(&dir);
     // Long training, so that Ctrl-C surely comes mid-run (it also interrupts the training).
     let long = dir.join("pendulum-long.toml");
@@ -454,7 +465,7 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
         text.replace("steps_per_task = 400", "steps_per_task = 200000"),
     )
     .unwrap();
-    let run_name = format!("e2e-{}-ctrlc", std::process::id());
+    let run_name = format!("e2e-{}-sig{signal}", std::process::id());
     let mut child = Command::new(smtgps())
         .arg("run")
         .arg(&long)
@@ -462,6 +473,8 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
         .current_dir(&dir)
         .stdin(Stdio::null())
         .stderr(Stdio::piped())
+        // Its own process group, so that a signal to the group reaches it and its workers only.
+        .process_group(0)
         .spawn()
         .unwrap();
     // Interrupt once training has started, so that the interruption is mid-run (Ctrl-C during
@@ -492,8 +505,13 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
         assert!(Instant::now() < deadline, "training never started");
     }
     std::thread::sleep(Duration::from_millis(100));
+    let target = if to_group {
+        format!("-{}", child.id())
+    } else {
+        child.id().to_string()
+    };
     let k = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
+        .args([format!("-{signal}").as_str(), "--", &target])
         .status()
         .unwrap();
     assert!(k.success());
@@ -512,6 +530,10 @@ fn ctrl_c_shuts_every_worker_down_cleanly() {
         !stderr.contains("killed"),
         "a worker did not exit on Shutdown:\n{stderr}"
     );
+    // No process of the run is left.
+    let listed = Command::new(smtgps()).arg("list").output().unwrap();
+    let listed = String::from_utf8_lossy(&listed.stdout);
+    assert!(!listed.contains(&format!("{run_name}\t")), "{listed}");
     // Nothing of the run is left: the same run name starts again at once.
     let o = run(&config, &["--run", &run_name], &dir);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
