@@ -171,6 +171,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
 
     let shape: Shape = shape_of(make_env(&config)?.as_ref());
     let layout = policy_layout(&config, shape)?;
+    let _lock = startup::lock_run(&run_name)?;
     startup::wait_for_earlier_runs(&run_name, &config)?;
     let epoch = new_run_epoch();
     interrupted("creating the run's services")?;

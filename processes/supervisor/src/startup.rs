@@ -56,6 +56,40 @@ pub(crate) fn read_config(opts: &RunOptions) -> Result<ConfigFile, ProcessError>
     })
 }
 
+/// Takes the run name's lock for the life of the returned file: a second `smtgps run` of the same
+/// name on this host is refused at once, even one started at the same moment (the live-node check
+/// alone cannot see a run that has not created its nodes yet). The lock is the OS's (flock): it
+/// goes with the process, so a killed supervisor leaves none behind.
+pub(crate) fn lock_run(run_name: &str) -> Result<std::fs::File, ProcessError> {
+    let dir = std::env::temp_dir().join("smtgps-runs");
+    std::fs::create_dir_all(&dir).map_err(|e| ProcessError::io(dir.display(), e))?;
+    let path = dir.join(format!("{run_name}.lock"));
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .map_err(|e| ProcessError::io(path.display(), e))?;
+    match file.try_lock() {
+        Ok(()) => {
+            // Whoever holds it says so (for the refusal's message); errors here change nothing.
+            let _ = file.set_len(0);
+            let _ =
+                std::io::Write::write_all(&mut &file, std::process::id().to_string().as_bytes());
+            Ok(file)
+        }
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default();
+            Err(ProcessError::AlreadyRunning {
+                run: run_name.to_string(),
+                live: vec![format!("the supervisor with pid {}", holder.trim())],
+            })
+        }
+        Err(std::fs::TryLockError::Error(e)) => Err(ProcessError::io(path.display(), e)),
+    }
+}
+
 /// Cleans up dead nodes and waits (a while) for a live earlier run named `run_name` to exit;
 /// refuses to start if it does not.
 pub(crate) fn wait_for_earlier_runs(run_name: &str, config: &Config) -> Result<(), ProcessError> {

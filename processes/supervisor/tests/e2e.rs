@@ -607,3 +607,57 @@ fn list_and_status_show_a_live_run_and_then_its_end() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn of_two_runs_of_one_name_started_together_the_second_is_refused_every_time() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("twice");
+    let config = short_config(&dir);
+    // Long training, so that the run that starts is still running when the other is refused.
+    let long = dir.join("pendulum-long.toml");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &long,
+        text.replace("steps_per_task = 400", "steps_per_task = 200000"),
+    )
+    .unwrap();
+    let run_name = format!("e2e-{}-twice", std::process::id());
+    for attempt in 0..20 {
+        let mut pair: Vec<_> = (0..2)
+            .map(|_| spawn_run(&long, &run_name, &dir, Stdio::piped()))
+            .collect();
+        // Wait for one of them to end: it must be a refusal.
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let refused = loop {
+            if let Some(i) = (0..2).find(|&i| matches!(pair[i].try_wait(), Ok(Some(_)))) {
+                break i;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "attempt {attempt}: neither was refused"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        let out = pair.remove(refused).wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains("is already running"),
+            "attempt {attempt}: {stderr}"
+        );
+        // The other one runs: stop it.
+        let mut other = pair.remove(0);
+        assert!(
+            matches!(other.try_wait(), Ok(None)),
+            "attempt {attempt}: the other run ended too"
+        );
+        let k = Command::new("kill")
+            .args(["-INT", &other.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(k.success());
+        let _ = other.wait();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
