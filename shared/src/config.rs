@@ -93,16 +93,16 @@ pub struct RunConfig {
 
 impl RunConfig {
     fn validate(&self, conditions: usize) -> Result<(), ParamError> {
-        let name_ok = !self.name.is_empty()
-            && self
-                .name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-        if !name_ok {
+        // One rule for `run.name` and `--run`: the wire's.
+        if let Err(crate::wire::WireError::RunName { reason, .. }) =
+            crate::wire::RunName::new(&self.name)
+        {
             return Err(ParamError::new(
                 "name",
                 &self.name,
-                "must be non-empty and use only letters, digits, '-' and '_'",
+                format!(
+                    "is not a run name ({reason}): use 1–64 of the characters A-Z a-z 0-9 . _ -"
+                ),
             ));
         }
         if self.task_order.is_empty() {

@@ -41,6 +41,75 @@ pub fn live_runs() -> BTreeMap<String, Vec<LiveProcess>> {
     runs
 }
 
+/// What `smtgps clean` removed.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct CleanReport {
+    /// Dead nodes whose resources were removed.
+    pub nodes: usize,
+    /// Dead nodes whose resources could not be removed.
+    pub failed: usize,
+    /// Run-name locks no live run held, removed.
+    pub locks: Vec<String>,
+}
+
+impl CleanReport {
+    /// The lines `smtgps clean` prints.
+    pub fn text(&self) -> String {
+        let mut s = format!(
+            "removed the resources of {} dead node(s){}\n",
+            self.nodes,
+            if self.failed > 0 {
+                format!(
+                    "; {} could not be removed (permissions or another iceoryx2 version)",
+                    self.failed
+                )
+            } else {
+                String::new()
+            }
+        );
+        s.push_str(&if self.locks.is_empty() {
+            "no stale run-name lock\n".to_string()
+        } else {
+            format!(
+                "removed the stale run-name lock(s) of: {}\n",
+                self.locks.join(", ")
+            )
+        });
+        s
+    }
+}
+
+/// Removes what dead runs left: dead nodes' iceoryx2 resources, and the lock files of run names
+/// that no live supervisor holds (the lock of a live run is held, so it stays).
+pub fn clean() -> Result<CleanReport, smtgps_process::ProcessError> {
+    smtgps_process::quiet_iceoryx();
+    let r = smtgps_shared::wire::cleanup_dead_nodes()?;
+    let mut report = CleanReport {
+        nodes: r.cleaned,
+        failed: r.failed,
+        locks: Vec::new(),
+    };
+    let dir = std::env::temp_dir().join("smtgps-runs");
+    for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+        let path = entry.path();
+        let Some(run) = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.strip_suffix(".lock"))
+        else {
+            continue;
+        };
+        let Ok(file) = std::fs::OpenOptions::new().write(true).open(&path) else {
+            continue;
+        };
+        if file.try_lock().is_ok() && std::fs::remove_file(&path).is_ok() {
+            report.locks.push(run.to_string());
+        }
+    }
+    report.locks.sort();
+    Ok(report)
+}
+
 /// `smtgps/<run>/<process>` → (run, process).
 pub fn split_node_name(name: &str) -> Option<(&str, &str)> {
     let rest = name.strip_prefix("smtgps/")?;
@@ -67,6 +136,25 @@ pub fn list_text(runs: &BTreeMap<String, Vec<LiveProcess>>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn clean_removes_unheld_run_locks_and_keeps_held_ones() {
+        let dir = std::env::temp_dir().join("smtgps-runs");
+        std::fs::create_dir_all(&dir).unwrap();
+        let pid = std::process::id();
+        let (free, held) = (format!("unit-{pid}-free"), format!("unit-{pid}-held"));
+        std::fs::write(dir.join(format!("{free}.lock")), "1").unwrap();
+        let lock = std::fs::File::create(dir.join(format!("{held}.lock"))).unwrap();
+        lock.try_lock().unwrap();
+        let report = clean().unwrap();
+        assert!(report.locks.contains(&free), "{report:?}");
+        assert!(!report.locks.contains(&held), "{report:?}");
+        assert!(!dir.join(format!("{free}.lock")).exists());
+        assert!(dir.join(format!("{held}.lock")).exists());
+        assert!(report.text().contains(&free));
+        drop(lock);
+        let _ = std::fs::remove_file(dir.join(format!("{held}.lock")));
+    }
 
     #[test]
     fn node_names_split_into_run_and_process() {

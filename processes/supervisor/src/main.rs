@@ -5,6 +5,9 @@
 //!   writes `runs/<run name>/` (config.toml, results.md, results.csv, timings.md).
 //! - `smtgps bench <config> [--repeat n] [--samplers N]`: the pipeline's wall time, stage times
 //!   and the share of wall time outside stage compute.
+//! - `smtgps status --run NAME [--out DIR]`: a run's live view.
+//! - `smtgps list`: the jobs running on this host.
+//! - `smtgps clean`: removes what dead runs left behind.
 //! - `smtgps ilqr <config> [--condition i]`: the trajectory-centric loop alone, in-process.
 
 use std::path::PathBuf;
@@ -30,6 +33,7 @@ enum Command {
     /// Run the main job (SMT-GPS through the worker processes) on a config file, e.g.
     /// configs/pendulum.toml. The workers (smtgps-sampler, smtgps-dynamics-fitter, smtgps-ilqr,
     /// smtgps-ewc-learner) must be next to this executable: `cargo build --release --workspace`.
+    #[command(after_help = "Example: smtgps run configs/pendulum.toml --seed 2 --run pend-s2")]
     Run {
         /// The experiment's config file.
         config: PathBuf,
@@ -48,6 +52,7 @@ enum Command {
     },
     /// Benchmark the pipeline: run the main job `--repeat` times (scratch run directories) and
     /// print the wall time, the stage times and the share outside stage compute.
+    #[command(after_help = "Example: smtgps bench configs/peg.toml --repeat 3 --samplers 2")]
     Bench {
         /// The experiment's config file.
         config: PathBuf,
@@ -59,9 +64,15 @@ enum Command {
         samplers: Option<usize>,
     },
     /// List the smtgps jobs running on this host, with their processes and pids.
+    #[command(after_help = "Example: smtgps list")]
     List,
+    /// Remove what dead runs left behind: the iceoryx2 resources of dead processes' nodes and
+    /// the unheld run-name locks; says what it removed.
+    #[command(after_help = "Example: smtgps clean")]
+    Clean,
     /// Show a run's live status: its task and last iteration (mean cost, goal error,
     /// successes), and each worker with its pid, the age of its last heartbeat and its restarts.
+    #[command(after_help = "Example: smtgps status --run default")]
     Status {
         /// The run name (its directory is runs/RUN unless --out says otherwise).
         #[arg(long)]
@@ -71,6 +82,7 @@ enum Command {
         out: Option<PathBuf>,
     },
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
+    #[command(after_help = "Example: smtgps ilqr configs/pendulum.toml --condition 1")]
     Ilqr {
         /// The experiment's config file.
         config: PathBuf,
@@ -110,6 +122,9 @@ fn main() -> ExitCode {
             Ok(())
         }
         Command::Status { run, out } => status_main(&run, out),
+        Command::Clean => smtgps_supervisor::jobs::clean()
+            .map(|r| print!("{}", r.text()))
+            .map_err(flat),
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
             Ok(true) => Ok(()),
             Ok(false) => Err(anyhow::anyhow!("some conditions were not solved")),
