@@ -201,6 +201,9 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         Err(e) => format!("failed: {e}"),
     };
     let _ = status::write_status(&sup.spawn.out, &sup.status(&state, Instant::now()));
+    if let Err(e) = &result {
+        startup::mark_stopped(&dir, e);
+    }
     sup.timings.rejected = sup.rejected
         + sup.trajectories.rejected()
         + sup.heartbeats.rejected()

@@ -208,14 +208,65 @@ fn create_supervisor(
 pub(crate) fn prepare_run_dir(dir: &Path, config_text: &str) -> Result<PathBuf, ProcessError> {
     std::fs::create_dir_all(dir).map_err(|e| ProcessError::io(dir.display(), e))?;
     let abs_dir = std::fs::canonicalize(dir).map_err(|e| ProcessError::io(dir.display(), e))?;
-    // Compute reports of an earlier run in this directory would be counted as this one's.
-    for (name, _) in read_compute(dir) {
-        let _ = std::fs::remove_file(dir.join(format!("compute-{name}.txt")));
-    }
+    archive_earlier_run(dir)?;
     // The workers read the run's own copy (which holds a --seed override).
     std::fs::write(dir.join("config.toml"), config_text)
         .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
     Ok(abs_dir)
+}
+
+/// Whether `name` is a file a run writes into its directory.
+fn is_run_file(name: &str) -> bool {
+    matches!(
+        name,
+        "config.toml" | "results.md" | "results.csv" | "timings.md" | "status.json"
+    ) || (name.starts_with("learner-after-task") && name.ends_with(".bin"))
+        || (name.starts_with("compute-") && name.ends_with(".txt"))
+}
+
+/// Moves an earlier run's files out of `dir` into `dir/previous-N` (the first free N), so that
+/// a new run starts from a clean directory and nothing of the earlier one is lost or mixed in.
+fn archive_earlier_run(dir: &Path) -> Result<(), ProcessError> {
+    let files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| ProcessError::io(dir.display(), e))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.is_file()
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(is_run_file)
+        })
+        .collect();
+    if files.is_empty() {
+        return Ok(());
+    }
+    let archive = (1..)
+        .map(|n| dir.join(format!("previous-{n}")))
+        .find(|p| !p.exists())
+        .expect("some previous-N is free");
+    std::fs::create_dir(&archive).map_err(|e| ProcessError::io(archive.display(), e))?;
+    for f in &files {
+        let to = archive.join(f.file_name().unwrap_or_default());
+        std::fs::rename(f, &to).map_err(|e| ProcessError::io(f.display(), e))?;
+    }
+    eprintln!(
+        "smtgps: {} held an earlier run; its files are now in {}",
+        dir.display(),
+        archive.display()
+    );
+    Ok(())
+}
+
+/// Marks `results.md` of a run that stopped before its end (creating it if no task finished).
+pub(crate) fn mark_stopped(dir: &Path, why: &ProcessError) {
+    let path = dir.join("results.md");
+    let mut text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|_| "# smtgps run results\n\nNo task finished.\n".to_string());
+    text.push_str(&format!(
+        "\n**The run stopped before its end: {why}.** The rows above are the tasks it finished.\n"
+    ));
+    let _ = std::fs::write(&path, text);
 }
 
 /// The compute times the workers wrote into the run directory, by file name.

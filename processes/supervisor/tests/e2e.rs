@@ -534,9 +534,18 @@ fn signal_mid_run_shuts_every_worker_down_cleanly(signal: &str, to_group: bool) 
     let listed = Command::new(smtgps()).arg("list").output().unwrap();
     let listed = String::from_utf8_lossy(&listed.stdout);
     assert!(!listed.contains(&format!("{run_name}\t")), "{listed}");
-    // Nothing of the run is left: the same run name starts again at once.
+    // The interrupted run's results say so.
+    let run_dir = dir.join("runs").join(&run_name);
+    let md = std::fs::read_to_string(run_dir.join("results.md")).unwrap();
+    assert!(md.contains("The run stopped before its end"), "{md}");
+    // Nothing of the run is left: the same run name starts again at once, in a clean directory
+    // (the interrupted run's files moved to previous-1, not mixed in).
     let o = run(&config, &["--run", &run_name], &dir);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = std::fs::read_to_string(run_dir.join("results.md")).unwrap();
+    assert!(!md.contains("stopped before its end"), "{md}");
+    let old = std::fs::read_to_string(run_dir.join("previous-1").join("results.md")).unwrap();
+    assert!(old.contains("stopped before its end"), "{old}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
