@@ -153,86 +153,11 @@ impl PolicyLearner {
                 supported: FORMAT_VERSION,
             });
         }
-        let count = r.len("layer sizes", 8)?;
-        let mut sizes = Vec::with_capacity(count);
-        for _ in 0..count {
-            let s = r.u64("layer sizes")?;
-            sizes.push(usize::try_from(s).map_err(|_| corrupt("layer sizes", "size overflows"))?);
-        }
-        if let Some(expected) = expected_sizes
-            && expected != sizes.as_slice()
-        {
-            return Err(PolicyError::ShapeMismatch {
-                expected: expected.to_vec(),
-                found: sizes,
-            });
-        }
+        let sizes = read_sizes(&mut r, expected_sizes)?;
         let layout = MlpLayout::new(&sizes)
             .map_err(|e| corrupt("layer sizes", &format!("{sizes:?}: {e}")))?;
         let (n_params, d_in, du) = (layout.n_params(), layout.n_inputs(), layout.n_outputs());
-        let mode = match r.u8("mode")? {
-            0 => Mode::Smtgps,
-            1 => Mode::Policy1,
-            m => return Err(corrupt("mode", &format!("unknown mode byte {m}"))),
-        };
-        let seed = r.u64("seed")?;
-        let features = Features::from_byte(r.u8("features")?)
-            .ok_or_else(|| corrupt("features", "unknown features byte"))?;
-        let d_state = r.usize("state dimension")?;
-        let input_scale = r.vec("input_scale", None)?;
-        let input_offset = r.vec("input_offset", None)?;
-        let fisher_floor = r.f64("fisher_floor")?;
-        let lr_final_fraction = r.f64("lr_final_fraction")?;
-        let activation = Activation::from_byte(r.u8("activation")?)
-            .ok_or_else(|| corrupt("activation", "unknown activation byte"))?;
-        let relabel_rounds = r.usize("relabel_rounds")?;
-        let relabel_rollouts = r.usize("relabel_rollouts")?;
-        let relabel_noise = r.f64("relabel_noise")?;
-        let relabel_steps = r.usize("relabel_steps")?;
-        if features.dim(d_state) != d_in {
-            return Err(corrupt(
-                "state dimension",
-                &format!(
-                    "{d_state} gives {} features, the network takes {d_in}",
-                    features.dim(d_state)
-                ),
-            ));
-        }
-        let mut h = [0.0; 7];
-        for v in &mut h {
-            *v = r.f64("hyperparameters")?;
-        }
-        let batch_size = r.usize("batch_size")?;
-        let steps_per_task = r.usize("steps_per_task")?;
-        let task_lambdas = r.vec("task_lambdas", None)?;
-        let config = PolicyConfig {
-            hidden: sizes[1..sizes.len() - 1].to_vec(),
-            init_std: h[0],
-            weight_decay: h[1],
-            lr: h[2],
-            beta1: h[3],
-            beta2: h[4],
-            eps: h[5],
-            mode,
-            ewc_lambda: h[6],
-            task_lambdas,
-            batch_size,
-            steps_per_task,
-            seed,
-            features,
-            input_scale,
-            input_offset,
-            fisher_floor,
-            lr_final_fraction,
-            activation,
-            relabel_rounds,
-            relabel_rollouts,
-            relabel_noise,
-            relabel_steps,
-        };
-        config
-            .validate()
-            .map_err(|e| corrupt("hyperparameters", &e.to_string()))?;
+        let (config, d_state) = read_config(&mut r, &sizes, d_in)?;
         let normalization = match r.u8("normalization flag")? {
             0 => None,
             1 => Some(Normalization {
@@ -246,46 +171,21 @@ impl PolicyLearner {
         let step = r.u64("adam step")?;
         let m = r.vec("adam m", Some(n_params))?;
         let v = r.vec("adam v", Some(n_params))?;
-        // At least λ and two lengths per anchor; the fields then report their own truncation.
-        let n_anchors = r.len("anchors", 24)?;
-        let mut anchors = Vec::with_capacity(n_anchors);
-        for _ in 0..n_anchors {
-            let lambda = r.f64("anchor lambda")?;
-            let floor = r.f64("anchor floor")?;
-            anchors.push(EwcAnchor {
-                lambda,
-                floor,
-                theta: r.vec("anchor theta", Some(n_params))?,
-                fisher: r.vec("anchor fisher", Some(n_params))?,
-            });
-        }
+        let anchors = read_anchors(&mut r, n_params)?;
         if r.pos != bytes.len() {
             return Err(corrupt(
                 "end",
                 &format!("{} trailing bytes", bytes.len() - r.pos),
             ));
         }
-        let finite = |field: &'static str, v: &[f64]| match v.iter().position(|x| !x.is_finite()) {
-            None => Ok(()),
-            Some(i) => Err(corrupt(field, &format!("entry {i} is {}", v[i]))),
-        };
-        finite("theta", &theta)?;
-        finite("adam m", &m)?;
-        finite("adam v", &v)?;
-        if let Some(n) = &normalization {
-            finite("normalization scale", &n.scale)?;
-            finite("normalization bias", &n.bias)?;
-        }
-        if policy_variance.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
-            return Err(corrupt("policy variance", "entries must be finite and > 0"));
-        }
-        for a in &anchors {
-            finite("anchor theta", &a.theta)?;
-            finite("anchor fisher", &a.fisher)?;
-            if !(a.lambda.is_finite() && a.lambda >= 0.0) || a.fisher.iter().any(|f| *f < 0.0) {
-                return Err(corrupt("anchor", "λ and Fisher entries must be ≥ 0"));
-            }
-        }
+        check_values(
+            &theta,
+            &m,
+            &v,
+            normalization.as_ref(),
+            &policy_variance,
+            &anchors,
+        )?;
         let adam = Adam {
             params: config.adam(),
             m,
@@ -305,6 +205,151 @@ impl PolicyLearner {
             d_state,
         })
     }
+}
+
+/// The layer sizes, checked against `expected` if given.
+fn read_sizes(
+    r: &mut Reader<'_>,
+    expected_sizes: Option<&[usize]>,
+) -> Result<Vec<usize>, PolicyError> {
+    let count = r.len("layer sizes", 8)?;
+    let mut sizes = Vec::with_capacity(count);
+    for _ in 0..count {
+        let s = r.u64("layer sizes")?;
+        sizes.push(usize::try_from(s).map_err(|_| corrupt("layer sizes", "size overflows"))?);
+    }
+    if let Some(expected) = expected_sizes
+        && expected != sizes.as_slice()
+    {
+        return Err(PolicyError::ShapeMismatch {
+            expected: expected.to_vec(),
+            found: sizes,
+        });
+    }
+    Ok(sizes)
+}
+
+/// The learner's settings and the state dimension, checked (the network takes `d_in` inputs).
+fn read_config(
+    r: &mut Reader<'_>,
+    sizes: &[usize],
+    d_in: usize,
+) -> Result<(PolicyConfig, usize), PolicyError> {
+    let mode = match r.u8("mode")? {
+        0 => Mode::Smtgps,
+        1 => Mode::Policy1,
+        m => return Err(corrupt("mode", &format!("unknown mode byte {m}"))),
+    };
+    let seed = r.u64("seed")?;
+    let features = Features::from_byte(r.u8("features")?)
+        .ok_or_else(|| corrupt("features", "unknown features byte"))?;
+    let d_state = r.usize("state dimension")?;
+    let input_scale = r.vec("input_scale", None)?;
+    let input_offset = r.vec("input_offset", None)?;
+    let fisher_floor = r.f64("fisher_floor")?;
+    let lr_final_fraction = r.f64("lr_final_fraction")?;
+    let activation = Activation::from_byte(r.u8("activation")?)
+        .ok_or_else(|| corrupt("activation", "unknown activation byte"))?;
+    let relabel_rounds = r.usize("relabel_rounds")?;
+    let relabel_rollouts = r.usize("relabel_rollouts")?;
+    let relabel_noise = r.f64("relabel_noise")?;
+    let relabel_steps = r.usize("relabel_steps")?;
+    if features.dim(d_state) != d_in {
+        return Err(corrupt(
+            "state dimension",
+            &format!(
+                "{d_state} gives {} features, the network takes {d_in}",
+                features.dim(d_state)
+            ),
+        ));
+    }
+    let mut h = [0.0; 7];
+    for v in &mut h {
+        *v = r.f64("hyperparameters")?;
+    }
+    let batch_size = r.usize("batch_size")?;
+    let steps_per_task = r.usize("steps_per_task")?;
+    let task_lambdas = r.vec("task_lambdas", None)?;
+    let config = PolicyConfig {
+        hidden: sizes[1..sizes.len() - 1].to_vec(),
+        init_std: h[0],
+        weight_decay: h[1],
+        lr: h[2],
+        beta1: h[3],
+        beta2: h[4],
+        eps: h[5],
+        mode,
+        ewc_lambda: h[6],
+        task_lambdas,
+        batch_size,
+        steps_per_task,
+        seed,
+        features,
+        input_scale,
+        input_offset,
+        fisher_floor,
+        lr_final_fraction,
+        activation,
+        relabel_rounds,
+        relabel_rollouts,
+        relabel_noise,
+        relabel_steps,
+    };
+    config
+        .validate()
+        .map_err(|e| corrupt("hyperparameters", &e.to_string()))?;
+    Ok((config, d_state))
+}
+
+/// The EWC anchors, each with `n_params` entries.
+fn read_anchors(r: &mut Reader<'_>, n_params: usize) -> Result<Vec<EwcAnchor>, PolicyError> {
+    // At least λ and two lengths per anchor; the fields then report their own truncation.
+    let n_anchors = r.len("anchors", 24)?;
+    let mut anchors = Vec::with_capacity(n_anchors);
+    for _ in 0..n_anchors {
+        let lambda = r.f64("anchor lambda")?;
+        let floor = r.f64("anchor floor")?;
+        anchors.push(EwcAnchor {
+            lambda,
+            floor,
+            theta: r.vec("anchor theta", Some(n_params))?,
+            fisher: r.vec("anchor fisher", Some(n_params))?,
+        });
+    }
+    Ok(anchors)
+}
+
+/// Every stored number finite, the variance positive, λ and F non-negative.
+fn check_values(
+    theta: &[f64],
+    m: &[f64],
+    v: &[f64],
+    normalization: Option<&Normalization>,
+    policy_variance: &[f64],
+    anchors: &[EwcAnchor],
+) -> Result<(), PolicyError> {
+    let finite = |field: &'static str, v: &[f64]| match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(corrupt(field, &format!("entry {i} is {}", v[i]))),
+    };
+    finite("theta", theta)?;
+    finite("adam m", m)?;
+    finite("adam v", v)?;
+    if let Some(n) = normalization {
+        finite("normalization scale", &n.scale)?;
+        finite("normalization bias", &n.bias)?;
+    }
+    if policy_variance.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+        return Err(corrupt("policy variance", "entries must be finite and > 0"));
+    }
+    for a in anchors {
+        finite("anchor theta", &a.theta)?;
+        finite("anchor fisher", &a.fisher)?;
+        if !(a.lambda.is_finite() && a.lambda >= 0.0) || a.fisher.iter().any(|f| *f < 0.0) {
+            return Err(corrupt("anchor", "λ and Fisher entries must be ≥ 0"));
+        }
+    }
+    Ok(())
 }
 
 fn corrupt(field: &'static str, reason: &str) -> PolicyError {
