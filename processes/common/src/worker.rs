@@ -33,6 +33,12 @@ pub struct WorkerArgs {
     /// The run directory, for checkpoints (the ewc-learner writes its state there).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The ewc-learner: continue from this checkpoint (a resumed run).
+    #[arg(long)]
+    pub resume_from: Option<PathBuf>,
+    /// The ewc-learner: the last task the checkpoint was trained on (0-based).
+    #[arg(long)]
+    pub resume_task: Option<u32>,
 }
 
 /// Loads the config file.

@@ -263,6 +263,26 @@ impl Learner {
 }
 
 impl Learner {
+    /// Continues from `learner`, a checkpoint trained on tasks up to `task`: its policy is the
+    /// stored result of `task`, published now (iteration 0: the checkpoint does not keep it).
+    pub fn resume(&mut self, learner: PolicyLearner, task: u32) -> Poll {
+        let policy = learner.policy();
+        let t = Trained {
+            id: (task, 0),
+            policy: policy_parts(&policy).concat(),
+            fisher: learner
+                .anchors()
+                .last()
+                .map(|a| a.fisher.clone())
+                .unwrap_or_default(),
+            points: 0,
+            loss: f64::NAN,
+        };
+        self.learner = Some(learner);
+        self.trained = Some(t.clone());
+        Poll::Publish(t)
+    }
+
     /// Saves the learner's state (θ, normalisation, every anchor θ_i, F_i, λ_i, Adam) to
     /// `path`, if it is not training.
     pub fn save(&self, path: &std::path::Path) -> Result<(), ProcessError> {
@@ -383,6 +403,14 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         }
         Ok(())
     };
+    if let (Some(path), Some(task)) = (&args.resume_from, args.resume_task) {
+        let learner = PolicyLearner::load(path, Some(layout.sizes()))?;
+        eprintln!(
+            "smtgps-ewc-learner: resumed from {} (trained up to task {task})",
+            path.display()
+        );
+        publish(core.resume(learner, task))?;
+    }
     let parent = ParentWatch::new();
     'main: loop {
         if is_shutdown() {

@@ -50,7 +50,11 @@ struct Local {
 
 /// Runs every task of `run.task_order` and writes the results files after each; returns one
 /// row per task.
-pub(crate) fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessError> {
+pub(crate) fn drive(
+    sup: &mut Supervisor,
+    dir: &Path,
+    done: Vec<TaskResult>,
+) -> Result<Vec<TaskResult>, ProcessError> {
     let order = sup.config.run().task_order.clone();
     let ilqr = sup.config.ilqr().clone();
     let n = ilqr.samples as u32;
@@ -65,9 +69,14 @@ pub(crate) fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>,
         collect,
         sup.config.policy().steps_per_task
     );
-    let mut rows: Vec<TaskResult> = Vec::new();
+    let mut rows: Vec<TaskResult> = done;
     let mut have_policy = false;
-    for (m, &condition) in order.iter().enumerate() {
+    if !rows.is_empty() {
+        // A resumed run: the learner publishes its checkpoint's policy on start.
+        wait_for_resumed_policy(sup, rows.len() as u32 - 1)?;
+        have_policy = true;
+    }
+    for (m, &condition) in order.iter().enumerate().skip(rows.len()) {
         let task = m as u32;
         let t = Task {
             m,
@@ -222,6 +231,23 @@ fn local_loop(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<Local,
         goal_error,
         successes,
     })
+}
+
+/// Waits for the resumed learner's policy of `task` (bounded by the start-up timeout).
+fn wait_for_resumed_policy(sup: &mut Supervisor, task: u32) -> Result<(), ProcessError> {
+    let limit = std::time::Duration::from_millis(sup.config.pipeline().startup_timeout_ms);
+    let t0 = Instant::now();
+    while sup.latest_policy.is_none_or(|p| (p.0).0 != task) {
+        if t0.elapsed() > limit {
+            return Err(ProcessError::WorkerLost(format!(
+                "the resumed learner did not publish its checkpoint's policy (task {}) within {} ms",
+                task + 1,
+                limit.as_millis()
+            )));
+        }
+        sup.pump(std::time::Duration::from_millis(50))?;
+    }
+    Ok(())
 }
 
 /// Ok when a stage's result has status Ok, else the stage failed with `failure`.

@@ -73,6 +73,9 @@ pub struct RunOptions {
     pub seed: Option<u64>,
     /// The directory of the worker binaries (default: this executable's).
     pub bin_dir: Option<PathBuf>,
+    /// Continue the run in the run directory from its last checkpoint
+    /// (`learner-after-taskN.bin`) and the results of the tasks before it.
+    pub resume: bool,
 }
 
 /// What a finished run produced.
@@ -182,17 +185,25 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         epoch,
         // Set once the run directory exists (below).
         out: PathBuf::new(),
+        resume: None,
     };
     let mut sup = startup::open_supervisor(&config, shape, &layout, spawn)?;
     interrupted("creating the run's services")?;
 
-    let abs_dir = startup::prepare_run_dir(&dir, &config_text)?;
+    let done = if opts.resume {
+        let (rows, checkpoint, task) = startup::resume_point(&dir, &config, &layout)?;
+        sup.spawn.resume = Some((checkpoint, task));
+        rows
+    } else {
+        Vec::new()
+    };
+    let abs_dir = startup::prepare_run_dir(&dir, &config_text, !opts.resume)?;
     sup.spawn.config = abs_dir.join("config.toml");
     sup.spawn.out = abs_dir;
 
     let result = sup.start_workers(n_samplers).and_then(|()| {
         sup.timings.startup = start.elapsed();
-        drive(&mut sup, &dir)
+        drive(&mut sup, &dir, done)
     });
     sup.timings.total = start.elapsed();
     sup.timings.shutdown = sup.shutdown();

@@ -49,6 +49,11 @@ enum Command {
         /// The run's seed (overrides run.seed; policy.seed stays the config's).
         #[arg(long)]
         seed: Option<u64>,
+        /// Continue the run in its directory from its last checkpoint (learner-after-taskN.bin)
+        /// and the results of the tasks before it; the same config and seed give the results
+        /// of an uninterrupted run.
+        #[arg(long)]
+        resume: bool,
     },
     /// Benchmark the pipeline: run the main job `--repeat` times (scratch run directories) and
     /// print the wall time, the stage times and the share outside stage compute.
@@ -101,6 +106,7 @@ fn main() -> ExitCode {
             samplers,
             out,
             seed,
+            resume,
         } => run_main(smtgps_supervisor::RunOptions {
             config,
             run,
@@ -108,6 +114,7 @@ fn main() -> ExitCode {
             out,
             seed,
             bin_dir: None,
+            resume,
         }),
         Command::Bench {
             config,
@@ -188,6 +195,7 @@ fn bench_main(config: PathBuf, repeat: usize, samplers: Option<usize>) -> anyhow
             out: Some(scratch.join(i.to_string())),
             seed: None,
             bin_dir: None,
+            resume: false,
         })
         .map_err(flat)?;
         walls.push(s.timings.total.as_secs_f64());

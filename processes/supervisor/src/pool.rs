@@ -78,6 +78,8 @@ pub(crate) struct Spawn {
     pub(crate) run: String,
     pub(crate) epoch: u64,
     pub(crate) out: PathBuf,
+    /// A resumed run: the learner's checkpoint and the last task it was trained on.
+    pub(crate) resume: Option<(PathBuf, u32)>,
 }
 
 /// Restarts of one sampler instance before its death stops the run (if no other is left).
@@ -88,8 +90,15 @@ fn spawn(s: &Spawn, bin: &str, instance: u32) -> Result<Child, ProcessError> {
         .bin_dir
         .join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
     let (config, run, epoch) = (&s.config, s.run.as_str(), s.epoch);
-    Command::new(&path)
-        .arg("--config")
+    let mut cmd = Command::new(&path);
+    if bin == "smtgps-ewc-learner"
+        && let Some((file, task)) = &s.resume
+    {
+        cmd.arg("--resume-from")
+            .arg(file)
+            .args(["--resume-task", &task.to_string()]);
+    }
+    cmd.arg("--config")
         .arg(config)
         .arg("--out")
         .arg(&s.out)
@@ -108,6 +117,20 @@ fn spawn(s: &Spawn, bin: &str, instance: u32) -> Result<Child, ProcessError> {
         .stdin(Stdio::null())
         .spawn()
         .map_err(|e| ProcessError::io(path.display(), e))
+}
+
+/// Whether a shutdown is requested now or within `wait`.
+fn shutdown_within(wait: Duration) -> bool {
+    let until = Instant::now() + wait;
+    loop {
+        if smtgps_process::is_shutdown() {
+            return true;
+        }
+        if Instant::now() >= until {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 impl Supervisor {
@@ -146,6 +169,11 @@ impl Supervisor {
                 let _ = w.child.wait();
                 dead.push((w.role, w.instance, format!("{} {why}", w.name)));
             }
+        }
+        if !dead.is_empty() && shutdown_within(Duration::from_millis(200)) {
+            // A signal to the process group reaches the workers too; one may exit before this
+            // process's own handler has run. That is an interruption, not a lost worker.
+            return Err(ProcessError::Interrupted(None));
         }
         for (role, instance, msg) in dead {
             let done = self

@@ -213,6 +213,95 @@ pub fn results_csv(rows: &[TaskResult]) -> String {
     s
 }
 
+/// Parses [`results_csv`]'s text back into rows (a resumed run starts from them). The points
+/// trained on are not in the file and come back as 0.
+pub fn parse_results_csv(text: &str) -> Result<Vec<TaskResult>, String> {
+    let mut rows: Vec<TaskResult> = Vec::new();
+    let num = |v: &str, what: &str| -> Result<f64, String> {
+        v.parse::<f64>()
+            .map_err(|_| format!("{what} `{v}` is not a number"))
+    };
+    let int = |v: &str, what: &str| -> Result<usize, String> {
+        v.parse::<usize>()
+            .map_err(|_| format!("{what} `{v}` is not a count"))
+    };
+    let opt = |v: &str| -> Result<Option<f64>, String> {
+        if v.is_empty() {
+            Ok(None)
+        } else {
+            num(v, "benchmark_cost").map(Some)
+        }
+    };
+    let ratio = |v: &str| -> Result<(usize, usize), String> {
+        let (k, n) = v
+            .split_once('/')
+            .ok_or_else(|| format!("successes `{v}` is not k/n"))?;
+        Ok((int(k, "successes")?, int(n, "samples")?))
+    };
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let bad = |e: String| format!("line {}: {e}", i + 1);
+        if f.len() != 10 {
+            return Err(bad(format!("{} fields, expected 10", f.len())));
+        }
+        let (after, task, condition) = (
+            int(f[0], "after_task").map_err(bad)?,
+            int(f[1], "task").map_err(bad)?,
+            int(f[2], "condition").map_err(bad)?,
+        );
+        match f[3] {
+            "local" => {
+                let (k, n) = ratio(f[5]).map_err(bad)?;
+                rows.push(TaskResult {
+                    task,
+                    condition,
+                    iterations: int(f[4], "iterations").map_err(bad)?,
+                    solved: f[8] == "yes",
+                    local_cost: num(f[6], "cost").map_err(bad)?,
+                    local_goal_error: num(f[7], "final_goal_error").map_err(bad)?,
+                    local_successes: k,
+                    samples: n,
+                    train_points: 0,
+                    global: Vec::new(),
+                });
+            }
+            kind @ ("global" | "global-noisy") => {
+                let row = rows
+                    .iter_mut()
+                    .find(|r| r.task == after)
+                    .ok_or_else(|| bad(format!("a {kind} row before its task's local row")))?;
+                if kind == "global" {
+                    row.global.push(Evaluation {
+                        task,
+                        condition,
+                        cost: num(f[6], "cost").map_err(bad)?,
+                        goal_error: num(f[7], "final_goal_error").map_err(bad)?,
+                        success: f[8] == "yes",
+                        benchmark: opt(f[9]).map_err(bad)?,
+                        noisy: None,
+                    });
+                } else {
+                    let (k, n) = ratio(f[5]).map_err(bad)?;
+                    let e = row
+                        .global
+                        .last_mut()
+                        .filter(|e| e.task == task)
+                        .ok_or_else(|| bad("a global-noisy row without its global row".into()))?;
+                    e.noisy = Some(NoisyEvaluation {
+                        rollouts: n,
+                        successes: k,
+                        mean_cost: num(f[6], "cost").map_err(bad)?,
+                        mean_goal_error: num(f[7], "final_goal_error").map_err(bad)?,
+                        mean_benchmark: opt(f[9]).map_err(bad)?,
+                    });
+                }
+            }
+            other => return Err(bad(format!("unknown controller `{other}`"))),
+        }
+    }
+    Ok(rows)
+}
+
 /// `results.md`: the same as tables, with a closing verdict on the global policy.
 pub fn results_md(rows: &[TaskResult], header: &str) -> String {
     let mut s =
@@ -395,6 +484,11 @@ mod tests {
             csv.contains("0,0,2,global-noisy,,1/2,15.000000,0.040000,no,5.000000\n"),
             "{csv}"
         );
+        // It reads back into the same rows, the points trained on excepted.
+        let mut back = parse_results_csv(&csv).unwrap();
+        back[0].train_points = rows[0].train_points;
+        assert_eq!(back, rows);
+        assert!(parse_results_csv("h\n0,0,2,global,,,1,2,yes,\n").is_err());
         let md = results_md(&rows, "pendulum");
         assert!(md.contains("succeeds on 1 of 1 tasks"), "{md}");
         let t = timings_md(&Timings::default(), 2);

@@ -205,14 +205,71 @@ fn create_supervisor(
 
 /// Creates the run directory `dir`, removes compute reports of an earlier run from it and writes
 /// the run's own `config.toml` (`config_text`); returns the directory, canonical.
-pub(crate) fn prepare_run_dir(dir: &Path, config_text: &str) -> Result<PathBuf, ProcessError> {
+pub(crate) fn prepare_run_dir(
+    dir: &Path,
+    config_text: &str,
+    archive: bool,
+) -> Result<PathBuf, ProcessError> {
     std::fs::create_dir_all(dir).map_err(|e| ProcessError::io(dir.display(), e))?;
     let abs_dir = std::fs::canonicalize(dir).map_err(|e| ProcessError::io(dir.display(), e))?;
-    archive_earlier_run(dir)?;
+    if archive {
+        archive_earlier_run(dir)?;
+    }
     // The workers read the run's own copy (which holds a --seed override).
     std::fs::write(dir.join("config.toml"), config_text)
         .map_err(|e| ProcessError::io(dir.join("config.toml").display(), e))?;
     Ok(abs_dir)
+}
+
+/// Where a resumed run continues: the results rows of the tasks before its last checkpoint, the
+/// checkpoint, and the last task it was trained on. The checkpoint must load with this config's
+/// network and hold this config's `[policy]` settings; the results must cover those tasks.
+pub(crate) fn resume_point(
+    dir: &Path,
+    config: &Config,
+    layout: &smtgps_shared::policy::MlpLayout,
+) -> Result<(Vec<crate::results::TaskResult>, PathBuf, u32), ProcessError> {
+    let tasks = config.run().task_order.len();
+    let Some(n) = (1..=tasks)
+        .rev()
+        .find(|n| dir.join(format!("learner-after-task{n}.bin")).is_file())
+    else {
+        return Err(ProcessError::Usage(format!(
+            "--resume: {} holds no checkpoint (learner-after-taskN.bin); start the run without --resume",
+            dir.display()
+        )));
+    };
+    let checkpoint = dir.join(format!("learner-after-task{n}.bin"));
+    let refuse = |why: String| {
+        ProcessError::Usage(format!(
+            "--resume: checkpoint {}: {why}",
+            checkpoint.display()
+        ))
+    };
+    let learner = smtgps_shared::policy::PolicyLearner::load(&checkpoint, Some(layout.sizes()))
+        .map_err(|e| refuse(e.to_string()))?;
+    if learner.config() != config.policy() {
+        return Err(refuse(
+            "it was written with other [policy] settings than this config's".into(),
+        ));
+    }
+    let csv = dir.join("results.csv");
+    let text = std::fs::read_to_string(&csv).map_err(|e| ProcessError::io(csv.display(), e))?;
+    let mut rows = crate::results::parse_results_csv(&text)
+        .map_err(|e| ProcessError::Usage(format!("--resume: {}: {e}", csv.display())))?;
+    rows.retain(|r| r.task < n);
+    if rows.len() != n || rows.iter().enumerate().any(|(i, r)| r.task != i) {
+        return Err(ProcessError::Usage(format!(
+            "--resume: {} does not hold the results of tasks 1..{n} that the checkpoint follows",
+            csv.display()
+        )));
+    }
+    eprintln!(
+        "smtgps: resuming {} after task {n} of {tasks} from {}",
+        dir.display(),
+        checkpoint.display()
+    );
+    Ok((rows, checkpoint, n as u32 - 1))
 }
 
 /// Whether `name` is a file a run writes into its directory.

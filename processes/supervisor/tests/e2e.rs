@@ -670,3 +670,72 @@ fn of_two_runs_of_one_name_started_together_the_second_is_refused_every_time() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_run_resumed_from_its_checkpoint_ends_with_the_uninterrupted_results() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("resume");
+    let config = short_config(&dir);
+    let pid = std::process::id();
+    let (full, cut) = (dir.join("full"), dir.join("cut"));
+    let full_name = format!("e2e-{pid}-full");
+    let o = run(
+        &config,
+        &["--run", &full_name, "--out", full.to_str().unwrap()],
+        &dir,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // The run as the supervisor's death between tasks 1 and 2 leaves it: task 1's checkpoint
+    // and results rows, nothing of task 2.
+    std::fs::create_dir_all(&cut).unwrap();
+    for f in ["config.toml", "learner-after-task1.bin"] {
+        std::fs::copy(full.join(f), cut.join(f)).unwrap();
+    }
+    let csv = std::fs::read_to_string(full.join("results.csv")).unwrap();
+    let task1: String = csv
+        .lines()
+        .enumerate()
+        .filter(|(i, l)| *i == 0 || l.starts_with("0,"))
+        .map(|(_, l)| format!("{l}\n"))
+        .collect();
+    std::fs::write(cut.join("results.csv"), &task1).unwrap();
+    let cut_name = format!("e2e-{pid}-cut");
+    let args = [
+        "--run",
+        &cut_name,
+        "--out",
+        cut.to_str().unwrap(),
+        "--resume",
+    ];
+    let o = run(&config, &args, &dir);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("resuming"), "{stderr}");
+    for f in ["results.csv", "results.md", "learner-after-task2.bin"] {
+        assert_eq!(
+            std::fs::read(full.join(f)).unwrap(),
+            std::fs::read(cut.join(f)).unwrap(),
+            "{f} differs from the uninterrupted run's"
+        );
+    }
+    // A truncated checkpoint is refused, naming it, and nothing is touched.
+    std::fs::remove_file(cut.join("learner-after-task2.bin")).unwrap();
+    let bytes = std::fs::read(cut.join("learner-after-task1.bin")).unwrap();
+    std::fs::write(
+        cut.join("learner-after-task1.bin"),
+        &bytes[..bytes.len() / 2],
+    )
+    .unwrap();
+    let before = std::fs::read(cut.join("results.csv")).unwrap();
+    let o = run(&config, &args, &dir);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("learner-after-task1.bin") && stderr.contains("truncated"),
+        "{stderr}"
+    );
+    assert_eq!(std::fs::read(cut.join("results.csv")).unwrap(), before);
+    let _ = std::fs::remove_dir_all(&dir);
+}
