@@ -47,6 +47,24 @@ pub struct Trained {
     pub loss: f64,
 }
 
+impl Trained {
+    /// The result of `learner` after training `id` on `points` points with final data loss
+    /// `loss`: its policy payload and its last anchor's Fisher.
+    fn of(id: StageId, learner: &PolicyLearner, points: usize, loss: f64) -> Self {
+        Trained {
+            id,
+            policy: policy_parts(&learner.policy()).concat(),
+            fisher: learner
+                .anchors()
+                .last()
+                .map(|a| a.fisher.clone())
+                .unwrap_or_default(),
+            points,
+            loss,
+        }
+    }
+}
+
 /// The learner's state, free of I/O.
 pub struct Learner {
     env: Box<dyn Environment>,
@@ -234,18 +252,7 @@ impl Learner {
         self.training = None;
         let out = match result {
             Ok(report) => {
-                let policy = learner.policy();
-                let t = Trained {
-                    id,
-                    policy: policy_parts(&policy).concat(),
-                    fisher: learner
-                        .anchors()
-                        .last()
-                        .map(|a| a.fisher.clone())
-                        .unwrap_or_default(),
-                    points,
-                    loss: report.loss.data,
-                };
+                let t = Trained::of(id, &learner, points, report.loss.data);
                 self.trained = Some(t.clone());
                 Poll::Publish(t)
             }
@@ -266,18 +273,7 @@ impl Learner {
     /// Continues from `learner`, a checkpoint trained on tasks up to `task`: its policy is the
     /// stored result of `task`, published now (iteration 0: the checkpoint does not keep it).
     pub fn resume(&mut self, learner: PolicyLearner, task: u32) -> Poll {
-        let policy = learner.policy();
-        let t = Trained {
-            id: (task, 0),
-            policy: policy_parts(&policy).concat(),
-            fisher: learner
-                .anchors()
-                .last()
-                .map(|a| a.fisher.clone())
-                .unwrap_or_default(),
-            points: 0,
-            loss: f64::NAN,
-        };
+        let t = Trained::of((task, 0), &learner, 0, f64::NAN);
         self.learner = Some(learner);
         self.trained = Some(t.clone());
         Poll::Publish(t)

@@ -64,6 +64,19 @@ fn short_config(dir: &Path) -> PathBuf {
     path
 }
 
+/// `config` with training long enough (200,000 Adam steps) that a run is surely mid-way when a
+/// test acts on it.
+fn long_config(dir: &Path, config: &Path) -> PathBuf {
+    let long = dir.join("pendulum-long.toml");
+    let text = std::fs::read_to_string(config).unwrap();
+    std::fs::write(
+        &long,
+        text.replace("steps_per_task = 400", "steps_per_task = 200000"),
+    )
+    .unwrap();
+    long
+}
+
 /// `smtgps run <config> --run <name>` in the background, stdout discarded, stderr to `stderr`.
 fn spawn_run(config: &Path, run_name: &str, cwd: &Path, stderr: Stdio) -> std::process::Child {
     Command::new(smtgps())
@@ -458,13 +471,7 @@ fn signal_mid_run_shuts_every_worker_down_cleanly(signal: &str, to_group: bool) 
     let dir = scratch(&format!("sig{signal}"));
     let config = short_config(&dir);
     // Long training, so that Ctrl-C surely comes mid-run (it also interrupts the training).
-    let long = dir.join("pendulum-long.toml");
-    let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
-        &long,
-        text.replace("steps_per_task = 400", "steps_per_task = 200000"),
-    )
-    .unwrap();
+    let long = long_config(&dir, &config);
     let run_name = format!("e2e-{}-sig{signal}", std::process::id());
     let mut child = Command::new(smtgps())
         .arg("run")
@@ -625,13 +632,7 @@ fn of_two_runs_of_one_name_started_together_the_second_is_refused_every_time() {
     let dir = scratch("twice");
     let config = short_config(&dir);
     // Long training, so that the run that starts is still running when the other is refused.
-    let long = dir.join("pendulum-long.toml");
-    let text = std::fs::read_to_string(&config).unwrap();
-    std::fs::write(
-        &long,
-        text.replace("steps_per_task = 400", "steps_per_task = 200000"),
-    )
-    .unwrap();
+    let long = long_config(&dir, &config);
     let run_name = format!("e2e-{}-twice", std::process::id());
     for attempt in 0..20 {
         let mut pair: Vec<_> = (0..2)
