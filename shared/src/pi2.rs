@@ -103,10 +103,18 @@ pub fn temperature(s: &[f64], kl: f64, min_eta: f64) -> f64 {
 
 /// The weights p_i ∝ exp(−S_i / η), summing to 1.
 pub fn weights(s: &[f64], eta: f64) -> Vec<f64> {
+    let mut p = Vec::with_capacity(s.len());
+    weights_into(s, eta, &mut p);
+    p
+}
+
+/// [`weights`] into `p` (cleared first), without allocating once `p` has the capacity.
+fn weights_into(s: &[f64], eta: f64, p: &mut Vec<f64>) {
     let min = s.iter().copied().fold(f64::INFINITY, f64::min);
-    let w: Vec<f64> = s.iter().map(|v| (-(v - min) / eta).exp()).collect();
-    let total: f64 = w.iter().sum();
-    w.into_iter().map(|v| v / total).collect()
+    p.clear();
+    p.extend(s.iter().map(|v| (-(v - min) / eta).exp()));
+    let total: f64 = p.iter().sum();
+    p.iter_mut().for_each(|v| *v /= total);
 }
 
 /// Costs-to-go of one step normalised to [0, 1] as the reference does: (S − min) / (max − min + 1e-5).
@@ -152,8 +160,14 @@ pub fn pi2_step(
         }
     }
     let mut out = controller.clone();
+    // Buffers of one step, reused across the steps.
     let mut s = vec![0.0; n];
     let mut ffw = vec![0.0; n * du];
+    let mut mean = vec![0.0; du];
+    let mut cov = vec![0.0; du * du];
+    let mut lower = vec![0.0; du * du];
+    let mut inv = vec![0.0; du * du];
+    let mut p = Vec::with_capacity(n);
     for t in 0..t_len {
         for i in 0..n {
             s[i] = to_go[i * t_len + t];
@@ -168,14 +182,14 @@ pub fn pi2_step(
         }
         normalised(&mut s);
         let eta = temperature(&s, params.kl_threshold, params.min_temperature);
-        let p = weights(&s, eta);
-        let mut mean = vec![0.0; du];
+        weights_into(&s, eta, &mut p);
+        mean.fill(0.0);
         for i in 0..n {
             for a in 0..du {
                 mean[a] += p[i] * ffw[i * du + a];
             }
         }
-        let mut cov = vec![0.0; du * du];
+        cov.fill(0.0);
         for i in 0..n {
             for a in 0..du {
                 for b in 0..du {
@@ -199,11 +213,11 @@ pub fn pi2_step(
                 *c = mult * old;
             }
         }
-        let mut lower = cov.clone();
+        lower.copy_from_slice(&cov);
         if !cholesky_lower(&mut lower, du) {
             return Err(Pi2Error::Covariance(t));
         }
-        let mut inv = vec![0.0; du * du];
+        inv.fill(0.0);
         for a in 0..du {
             inv[a * du + a] = 1.0;
         }
