@@ -358,14 +358,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         let cost = make_cost(&config, &cond);
         let mut init = match (&previous, k.warm) {
             (Some(p), true) => p.clone(),
-            _ => starting_controller(
-                &config,
-                env.as_mut(),
-                &cond,
-                cost.as_ref(),
-                seed,
-                task as u64,
-            )?,
+            _ => starting_controller(&config, env.as_mut(), &cond, seed, task as u64)?,
         };
         if let Some(var) = k.heuristic_var {
             init = heuristic_controller(init.shape, &cond, var);

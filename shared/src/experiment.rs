@@ -4,10 +4,10 @@ use thiserror::Error;
 
 use crate::config::{Config, ControllerConfig};
 use crate::controller::LinearGaussianController;
-use crate::cost::{Cost, PegCost, PendulumCost};
+use crate::cost::{Cost, PegCost, PendulumCost, PendulumCostParams};
 use crate::ilqr::{GuessedDynamicsInit, initial_controller_guessed};
 use crate::lqr::LqrError;
-use crate::search::{SearchKind, cross_entropy};
+use crate::search::{SearchCost, SearchKind, cross_entropy};
 use crate::shape::Shape;
 use crate::trajectory::{RolloutError, Trajectory, rollout};
 use smtgps_sim::env::Environment;
@@ -59,6 +59,27 @@ pub fn make_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
     }
 }
 
+/// The cost `[search]` scores its candidates with at `condition`: [`make_cost`]'s under
+/// `cost = "training"`; under `"running"` the same without the final emphasis (final multiplier
+/// 1, applied to the last state only).
+pub fn make_search_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
+    if config.search().cost == SearchCost::Training {
+        return make_cost(config, condition);
+    }
+    match config {
+        Config::Pendulum(c) => Box::new(PendulumCost::new(PendulumCostParams {
+            final_multiplier: 1.0,
+            hold_window: 1,
+            ..c.cost.clone()
+        })),
+        Config::Peg(c) => {
+            let mut peg = c.clone();
+            peg.cost.final_multiplier = 1.0;
+            make_cost(&Config::Peg(peg), condition)
+        }
+    }
+}
+
 /// The initial local controller of the config at `condition`: K = 0, k = 0, C = init_var · I,
 /// or the [GPS] LQR on guessed dynamics that holds the condition's initial state.
 pub fn initial_controller(
@@ -96,12 +117,11 @@ pub fn initial_controller(
 
 /// The controller the local loop of task `task` starts from: [`initial_controller`], or, under
 /// `[search] kind = "cem"`, the best open-loop sequence of the cross-entropy search at
-/// `condition` (K = 0, C = variance · I), seeded from (run seed, task).
+/// `condition` (K = 0, C = variance · I) under [`make_search_cost`], seeded from (run seed, task).
 pub fn starting_controller(
     config: &Config,
     env: &mut dyn Environment,
     condition: &[f64],
-    cost: &dyn Cost,
     run_seed: u64,
     task: u64,
 ) -> Result<LinearGaussianController, ExperimentError> {
@@ -111,10 +131,11 @@ pub fn starting_controller(
         SearchKind::Cem => {
             let d = env.dims();
             let shape = Shape::new(d.horizon, d.dx, d.du);
+            let cost = make_search_cost(config, condition);
             let found = cross_entropy(
                 env,
                 condition,
-                cost,
+                cost.as_ref(),
                 &config.action_limits(),
                 search,
                 run_seed,
@@ -203,5 +224,53 @@ mod tests {
             );
             assert!(s.trajectory.us.iter().all(|&u| u == 0.0));
         }
+    }
+
+    #[test]
+    fn the_running_search_cost_drops_the_final_emphasis_only() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let Config::Pendulum(mut pend) = Config::load(root.join("pendulum.toml")).unwrap() else {
+            panic!("pendulum config");
+        };
+        pend.cost.hold_window = 20;
+        pend.cost.final_multiplier = 10.0;
+        let x = [0.3, -0.5];
+        let u = [0.7];
+        for kind in [SearchCost::Training, SearchCost::Running] {
+            pend.search.cost = kind;
+            let config = Config::Pendulum(pend.clone());
+            let train = make_cost(&config, &[0.5, 0.0]);
+            let search = make_search_cost(&config, &[0.5, 0.0]);
+            // ½ w_u u² + ½ (w_x θ² + w_v θ̇²) × the multiplier: 10 over the last 20 states.
+            let by_hand = |m: f64| 0.5e-3 * 0.49 + 0.5 * m * (0.09 + 0.1 * 0.25);
+            for to_go in [0, 19, 20, 99] {
+                let m = if to_go < 20 { 10.0 } else { 1.0 };
+                assert!((train.value(&x, &u, to_go) - by_hand(m)).abs() < 1e-12);
+                let expect = if kind == SearchCost::Running { 1.0 } else { m };
+                let got = search.value(&x, &u, to_go);
+                assert!(
+                    (got - by_hand(expect)).abs() < 1e-12,
+                    "{kind:?} {to_go}: {got}"
+                );
+            }
+        }
+        // The arm: the final-only term is kept, its multiplier set to 1.
+        let Config::Peg(mut peg) = Config::load(root.join("peg.toml")).unwrap() else {
+            panic!("peg config");
+        };
+        peg.search.cost = SearchCost::Running;
+        let cond = peg.env.conditions[0].to_vec();
+        let mut one = peg.clone();
+        one.cost.final_multiplier = 1.0;
+        one.search.cost = SearchCost::Training;
+        let (dx, du) = make_cost(&Config::Peg(peg.clone()), &cond).dims();
+        let (x, u) = (vec![0.1; dx], vec![0.2; du]);
+        let search = make_search_cost(&Config::Peg(peg.clone()), &cond);
+        let reference = make_cost(&Config::Peg(one), &cond);
+        let train = make_cost(&Config::Peg(peg), &cond);
+        for to_go in [0, 1, 50] {
+            assert_eq!(search.value(&x, &u, to_go), reference.value(&x, &u, to_go));
+        }
+        assert!(train.value(&x, &u, 0) > search.value(&x, &u, 0));
     }
 }

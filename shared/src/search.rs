@@ -33,12 +33,26 @@ pub enum SearchKind {
     Cem,
 }
 
+/// Which cost the search scores its candidates with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SearchCost {
+    /// The local loop's cost, `[cost]` as written.
+    Training,
+    /// `[cost]` without its final emphasis (final multiplier 1 over the last state only): the
+    /// search then favours early arrivals over a precise last state, which the local optimiser
+    /// refines under the training cost (docs/design.md §4).
+    Running,
+}
+
 /// `[search]`: the global search's settings.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SearchConfig {
     /// Which search.
     pub kind: SearchKind,
+    /// Which cost scores the candidates.
+    pub cost: SearchCost,
     /// Candidates per round.
     pub population: usize,
     /// Share of each round's candidates that refit the mean and spread.
@@ -61,6 +75,7 @@ impl Default for SearchConfig {
     fn default() -> Self {
         Self {
             kind: SearchKind::None,
+            cost: SearchCost::Training,
             population: 200,
             elite_fraction: 0.1,
             rounds: 40,

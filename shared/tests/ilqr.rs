@@ -31,15 +31,8 @@ fn pendulum_swing_up_succeeds_on_all_four_conditions() {
     let mut env = make_env(&config).unwrap();
     for (task, cond) in config.conditions().iter().enumerate() {
         let cost = make_cost(&config, cond);
-        let init = starting_controller(
-            &config,
-            env.as_mut(),
-            cond,
-            cost.as_ref(),
-            config.run().seed,
-            task as u64,
-        )
-        .unwrap();
+        let init = starting_controller(&config, env.as_mut(), cond, config.run().seed, task as u64)
+            .unwrap();
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 30;
         let result = solve_condition(
@@ -79,8 +72,7 @@ fn the_loop_is_deterministic_per_seed() {
         let mut env = make_env(&config).unwrap();
         let cond = &config.conditions()[3];
         let cost = make_cost(&config, cond);
-        let init =
-            starting_controller(&config, env.as_mut(), cond, cost.as_ref(), seed, 0).unwrap();
+        let init = starting_controller(&config, env.as_mut(), cond, seed, 0).unwrap();
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 3;
         solve_condition(
@@ -192,7 +184,7 @@ fn swings_up_and_holds_from_0_7_pi(change: impl Fn(&mut IlqrConfig)) -> usize {
     assert!((cond[0] - 0.7 * PI).abs() < 1e-12);
     let cost = make_cost(&config, cond);
     let seed = config.run().seed;
-    let init = starting_controller(&config, env.as_mut(), cond, cost.as_ref(), seed, 1).unwrap();
+    let init = starting_controller(&config, env.as_mut(), cond, seed, 1).unwrap();
     let result = solve_condition(
         env.as_mut(),
         cond,
@@ -252,7 +244,7 @@ fn the_pi2_step_lowers_the_cost_of_its_samples() {
     let cond = &config.conditions()[1];
     let cost = make_cost(&config, cond);
     let seed = config.run().seed;
-    let init = starting_controller(&config, env.as_mut(), cond, cost.as_ref(), seed, 1).unwrap();
+    let init = starting_controller(&config, env.as_mut(), cond, seed, 1).unwrap();
     let mut costs = Vec::new();
     let result = solve_condition(
         env.as_mut(),

@@ -522,15 +522,9 @@ mod tests {
         let mut env = make_env(&config).unwrap();
         let cond = config.conditions()[0].clone();
         let cost = make_cost(&config, &cond);
-        let init = smtgps_shared::experiment::starting_controller(
-            &config,
-            env.as_mut(),
-            &cond,
-            cost.as_ref(),
-            1,
-            0,
-        )
-        .unwrap();
+        let init =
+            smtgps_shared::experiment::starting_controller(&config, env.as_mut(), &cond, 1, 0)
+                .unwrap();
         let r = solve_condition(
             env.as_mut(),
             &cond,

@@ -94,7 +94,6 @@ impl Optimiser {
                     &self.config,
                     self.env.as_mut(),
                     cond,
-                    cost.as_ref(),
                     self.config.run().seed,
                     u64::from(task),
                 )?;

@@ -29,14 +29,8 @@ pub fn run(config_path: &Path, only: Option<usize>) -> anyhow::Result<bool> {
     for (task, &index) in order.iter().enumerate() {
         let cond = &conditions[index];
         let cost = make_cost(&config, cond);
-        let init = starting_controller(
-            &config,
-            env.as_mut(),
-            cond,
-            cost.as_ref(),
-            config.run().seed,
-            task as u64,
-        )?;
+        let init =
+            starting_controller(&config, env.as_mut(), cond, config.run().seed, task as u64)?;
         println!(
             "condition {index} {:?}: N = {} samples per iteration, at most {} iterations",
             cond, ilqr.samples, ilqr.max_iterations

@@ -223,7 +223,6 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             &cfg,
             env.as_mut(),
             &cond,
-            cost.as_ref(),
             cfg.run().seed,
             task as u64,
         )
