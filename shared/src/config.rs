@@ -209,6 +209,10 @@ pub struct PipelineConfig {
     /// the noiseless one (the paper's 50; 0: noiseless only). Their success rate, mean cost and
     /// mean final error go into the results.
     pub noisy_evaluations: usize,
+    /// Starts of the hold test, in `env.conditions`' units: after the last task the global
+    /// policy alone is rolled out noiselessly from each, and holds when every state of the
+    /// horizon passes the success test ([]: no hold test).
+    pub hold_starts: Vec<[f64; 2]>,
     /// Rollouts not answered within this many ms are requested again.
     pub request_timeout_ms: u64,
     /// A fit, LQR step or training whose result does not arrive within this many ms (counted
@@ -243,6 +247,13 @@ impl PipelineConfig {
             if v == 0 {
                 return Err(ParamError::new(key, 0, "must be >= 1"));
             }
+        }
+        if let Some(bad) = self.hold_starts.iter().flatten().find(|v| !v.is_finite()) {
+            return Err(ParamError::new(
+                "hold_starts",
+                bad,
+                "must hold finite numbers",
+            ));
         }
         if self.heartbeat_timeout_ms <= 2 * self.heartbeat_ms {
             return Err(ParamError::new(
@@ -473,6 +484,15 @@ impl Config {
         match self {
             Config::Pendulum(c) => c.env.condition_vectors(),
             Config::Peg(c) => c.env.conditions.iter().map(|c| c.to_vec()).collect(),
+        }
+    }
+
+    /// A condition written in `env.conditions`' units (the pendulum's θ0 in units of π) as the
+    /// environment takes it.
+    pub fn condition_vector(&self, c: [f64; 2]) -> Vec<f64> {
+        match self {
+            Config::Pendulum(_) => smtgps_sim::pendulum::PendulumParams::condition_vector(c),
+            Config::Peg(_) => c.to_vec(),
         }
     }
 }

@@ -96,8 +96,13 @@ impl PendulumParams {
     pub fn condition_vectors(&self) -> Vec<Vec<f64>> {
         self.conditions
             .iter()
-            .map(|c| vec![c[0] * PI, c[1]])
+            .map(|&c| Self::condition_vector(c))
             .collect()
+    }
+
+    /// One condition as the environment takes it: [θ0 / π, θ̇0] → [θ0, θ̇0].
+    pub fn condition_vector(c: [f64; 2]) -> Vec<f64> {
+        vec![c[0] * PI, c[1]]
     }
 }
 

@@ -29,6 +29,7 @@
 //! samples re-sent; every consumer ignores duplicates and re-publishes stored results.
 
 mod algorithm;
+pub mod hold;
 pub mod jobs;
 pub mod plan;
 mod pool;
@@ -87,6 +88,8 @@ pub struct RunSummary {
     pub rows: Vec<TaskResult>,
     /// Stage timings.
     pub timings: Timings,
+    /// The hold test after the last task (empty without `[pipeline] hold_starts`).
+    pub holds: Vec<hold::Hold>,
 }
 
 /// The run in progress: the workers, the run's ports and what has come in so far. Its fields
@@ -224,6 +227,14 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         + sup.fishers.rejected();
     let rows = result?;
     sup.timings.compute = read_compute(&dir);
+    let holds = match hold::last_checkpoint(&dir, config.run().task_order.len()) {
+        Some(checkpoint) if !config.pipeline().hold_starts.is_empty() => {
+            let holds = hold::hold_test(&config, &checkpoint)?;
+            results::append(&dir, "results.md", &hold::hold_md(&holds))?;
+            holds
+        }
+        _ => Vec::new(),
+    };
     results::write(
         &dir,
         "timings.md",
@@ -233,5 +244,6 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         dir,
         rows,
         timings: sup.timings.clone(),
+        holds,
     })
 }

@@ -172,8 +172,17 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
         .last()
         .map(|r| r.global.iter().filter(|e| e.success).count())
         .unwrap_or(0);
+    let held = if s.holds.is_empty() {
+        String::new()
+    } else {
+        format!(
+            "; it holds from {} of {} hold-test starts",
+            s.holds.iter().filter(|h| h.held).count(),
+            s.holds.len()
+        )
+    };
     println!(
-        "smtgps: {} tasks in {:.2} s; the global policy alone succeeds on {ok} of {} tasks; results in {}",
+        "smtgps: {} tasks in {:.2} s; the global policy alone succeeds on {ok} of {} tasks{held}; results in {}",
         s.rows.len(),
         s.timings.total.as_secs_f64(),
         s.rows.len(),

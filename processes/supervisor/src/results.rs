@@ -426,6 +426,17 @@ pub fn write(dir: &Path, name: &str, text: &str) -> Result<(), ProcessError> {
     std::fs::write(&path, text).map_err(|e| ProcessError::io(path.display(), e))
 }
 
+/// Appends `text` to `name` in `dir`.
+pub fn append(dir: &Path, name: &str, text: &str) -> Result<(), ProcessError> {
+    use std::io::Write as _;
+    let path = dir.join(name);
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(&path)
+        .and_then(|mut f| f.write_all(text.as_bytes()))
+        .map_err(|e| ProcessError::io(path.display(), e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
