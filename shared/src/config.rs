@@ -542,7 +542,15 @@ mod tests {
             panic!("not a pendulum config");
         };
         assert_eq!(c.env, PendulumParams::default());
-        assert_eq!(c.cost, PendulumCostParams::default());
+        // Eq. 18 with a hold window: the state terms × 20 over the last 40 states.
+        assert_eq!(
+            c.cost,
+            PendulumCostParams {
+                final_multiplier: 20.0,
+                hold_window: 40,
+                ..PendulumCostParams::default()
+            }
+        );
         assert_eq!(c.run.task_order, vec![0, 1, 2, 3]);
         // The learner's defaults, with the pendulum's own input features, scales and λ.
         assert_eq!(
@@ -552,6 +560,7 @@ mod tests {
                 input_scale: vec![1.0, 1.0, 0.125],
                 ewc_lambda: 0.0,
                 relabel_rounds: 5,
+                lr_final_fraction: 0.1,
                 ..PolicyConfig::default()
             }
         );

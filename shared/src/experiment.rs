@@ -204,8 +204,8 @@ mod tests {
             let ctrl = initial_controller(&config, env.as_mut(), &cond).unwrap();
             let s = summarise_mean_rollout(&config, env.as_mut(), &ctrl, i).unwrap();
             assert!(!s.success, "a zero-torque pendulum cannot stand up: {s:?}");
-            // The action cost is zero, so the total is Σ_t ½ (wrap(θ)² + 0.1 θ̇²) (the shipped
-            // wrapped angle term, final multiplier 1).
+            // The action cost is zero, so the total is Σ_t ½ m_t (wrap(θ)² + 0.1 θ̇²) (the
+            // shipped wrapped angle term; m_t = 20 over the last 40 states, 1 before).
             let cost = PendulumCost::new(match &config {
                 Config::Pendulum(c) => c.cost.clone(),
                 _ => unreachable!(),
@@ -214,7 +214,8 @@ mod tests {
                 .map(|t| {
                     let x = s.trajectory.x(t);
                     let th = crate::cost::wrap_angle(x[0]);
-                    0.5 * (th * th + 0.1 * x[1] * x[1])
+                    let m = if t >= 60 { 20.0 } else { 1.0 };
+                    0.5 * m * (th * th + 0.1 * x[1] * x[1])
                 })
                 .sum();
             assert!(

@@ -22,7 +22,9 @@ fn policy_trained_on_ilqr_samples_swings_up_alone() {
     let mut text = shipped.clone();
     for (from, to) in [
         ("angle = \"wrapped\"", "angle = \"unwrapped\""),
-        ("final_multiplier = 1.0", "final_multiplier = 1000.0"),
+        ("final_multiplier = 20.0", "final_multiplier = 1000.0"),
+        ("hold_window = 40 ", "hold_window = 1 "),
+        ("min_iterations = 10 ", "min_iterations = 0 "),
         ("kind = \"cem\"", "kind = \"none\""),
         ("samples = 10 ", "samples = 5 "),
         ("step_rule = \"best-eta\"", "step_rule = \"kl-bound\""),

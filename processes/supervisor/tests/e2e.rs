@@ -57,7 +57,9 @@ fn short_config(dir: &Path) -> PathBuf {
         .replace("relabel_steps = 1000", "relabel_steps = 100")
         .replace("collect_samples = 60", "collect_samples = 10")
         .replace("noisy_evaluations = 50", "noisy_evaluations = 4")
-        .replace("request_timeout_ms = 2000", "request_timeout_ms = 200");
+        .replace("request_timeout_ms = 2000", "request_timeout_ms = 200")
+        // Eq. 18 without the hold window, so that gymnasium's cost is exactly 2 × ours (below).
+        .replace("final_multiplier = 20.0", "final_multiplier = 1.0");
     assert_ne!(short, text);
     let path = dir.join("pendulum-short.toml");
     std::fs::write(&path, short).unwrap();
@@ -155,6 +157,13 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
         let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
         let md = std::fs::read_to_string(out.join("results.md")).unwrap();
         let timings = std::fs::read_to_string(out.join("timings.md")).unwrap();
+        // The hold test of the shipped [pipeline] hold_starts, one row per start.
+        let hold = md
+            .split("## Hold test")
+            .nth(1)
+            .expect("a hold-test section");
+        assert_eq!(hold.matches("| [0.02, 0.0] |").count(), 1, "{md}");
+        assert_eq!(hold.matches("| [-0.02, 0.0] |").count(), 1, "{md}");
         assert!(
             timings.contains(&format!("{samplers} sampler(s)")),
             "{timings}"
