@@ -14,7 +14,7 @@ pub use batch::IterationBatch;
 pub use error::ProcessError;
 pub use worker::{
     ComputeClock, Heartbeats, ParentWatch, WorkerArgs, install_ctrlc, is_shutdown, load_config,
-    quiet_iceoryx, shape_of, wait_any,
+    process_alive, quiet_iceoryx, shape_of, wait_any,
 };
 
 /// (task, iteration) as one ordered key.

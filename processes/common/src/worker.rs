@@ -52,14 +52,20 @@ pub fn shape_of(env: &dyn Environment) -> Shape {
     Shape::new(d.horizon, d.dx, d.du)
 }
 
-/// Notices when the process that spawned this one (the supervisor) is gone — killed with
-/// `kill -9` or crashed — so that a worker never outlives its run.
+/// Notices when the supervisor is gone — killed with `kill -9` or crashed — so that a worker
+/// never outlives its run. A spawned worker watches its parent; a sampler a user attached
+/// (`smtgps sampler --run`, [`ParentWatch::ATTACHED_ENV`] set) watches the supervisor's pid.
 #[derive(Debug, Clone, Copy)]
-pub struct ParentWatch(u32);
+pub struct ParentWatch {
+    pid: u32,
+    attached: bool,
+}
 
 impl ParentWatch {
     /// The environment variable the supervisor sets to its pid for the workers it spawns.
     pub const ENV: &'static str = "SMTGPS_SUPERVISOR_PID";
+    /// Set (to 1) for a worker that is not the supervisor's child: it attached to a live run.
+    pub const ATTACHED_ENV: &'static str = "SMTGPS_ATTACHED";
 
     /// Watches the supervisor named by [`ParentWatch::ENV`] (so a supervisor that dies before
     /// this process gets here is still noticed), else the current parent.
@@ -68,13 +74,18 @@ impl ParentWatch {
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or_else(std::os::unix::process::parent_id);
-        ParentWatch(pid)
+        let attached = std::env::var_os(Self::ATTACHED_ENV).is_some_and(|v| v == "1");
+        ParentWatch { pid, attached }
     }
 
-    /// True once this process's parent is no longer the supervisor (it died and this process
-    /// was re-parented).
+    /// True once the supervisor is gone: a spawned worker's parent is no longer the supervisor
+    /// (it died and this process was re-parented); an attached worker's supervisor pid is gone.
     pub fn gone(&self) -> bool {
-        std::os::unix::process::parent_id() != self.0
+        if self.attached {
+            !process_alive(self.pid)
+        } else {
+            std::os::unix::process::parent_id() != self.pid
+        }
     }
 }
 
@@ -82,6 +93,20 @@ impl Default for ParentWatch {
     fn default() -> Self {
         Self::new()
     }
+}
+
+/// Whether a process with id `pid` exists (the null signal probes it and touches nothing).
+pub fn process_alive(pid: u32) -> bool {
+    let Ok(pid) = i32::try_from(pid) else {
+        return false;
+    };
+    if pid <= 0 {
+        return false;
+    }
+    // SAFETY: kill with signal 0 sends nothing; it only checks that the process exists and may
+    // be signalled. It reads no memory of ours.
+    let r = unsafe { libc::kill(pid, 0) };
+    r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
 }
 
 static SHUTDOWN: AtomicBool = AtomicBool::new(false);
@@ -228,5 +253,21 @@ impl ComputeClock {
                 eprintln!("{}: {}: {e}", role.name(), path.display());
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn this_process_is_alive_and_a_reaped_child_is_not() {
+        assert!(process_alive(std::process::id()));
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let pid = child.id();
+        child.wait().unwrap();
+        assert!(!process_alive(pid));
+        assert!(!process_alive(0));
+        assert!(!process_alive(u32::MAX));
     }
 }

@@ -29,6 +29,7 @@
 //! samples re-sent; every consumer ignores duplicates and re-publishes stored results.
 
 mod algorithm;
+pub mod attach;
 pub mod hold;
 pub mod jobs;
 pub mod plan;
@@ -210,6 +211,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     });
     sup.timings.total = start.elapsed();
     sup.timings.shutdown = sup.shutdown();
+    let _ = std::fs::remove_dir_all(attach::claims_dir(&run_name, epoch));
     let state = match &result {
         Ok(_) => "finished".to_string(),
         Err(e) => format!("failed: {e}"),

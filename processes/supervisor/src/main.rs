@@ -6,6 +6,7 @@
 //! - `smtgps bench <config> [--repeat n] [--samplers N]`: the pipeline's wall time, stage times
 //!   and the share of wall time outside stage compute.
 //! - `smtgps status --run NAME [--out DIR]`: a run's live view.
+//! - `smtgps sampler --run NAME [--out DIR]`: one more sampler process joins a running job.
 //! - `smtgps list`: the jobs running on this host.
 //! - `smtgps clean`: removes what dead runs left behind.
 //! - `smtgps ilqr <config> [--condition i]`: the trajectory-centric loop alone, in-process.
@@ -86,6 +87,18 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Start one more sampler process that joins a running job: it gets a share of the rollouts
+    /// from the next request on; stopping it (Ctrl-C, kill -9) costs only speed. The results
+    /// equal the undisturbed run's.
+    #[command(after_help = "Example: smtgps sampler --run default")]
+    Sampler {
+        /// The running job's run name.
+        #[arg(long)]
+        run: String,
+        /// Its run directory (default: runs/RUN).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
     #[command(after_help = "Example: smtgps ilqr configs/pendulum.toml --condition 1")]
     Ilqr {
@@ -129,6 +142,7 @@ fn main() -> ExitCode {
             Ok(())
         }
         Command::Status { run, out } => status_main(&run, out),
+        Command::Sampler { run, out } => sampler_main(&run, out),
         Command::Clean => smtgps_supervisor::jobs::clean()
             .map(|r| print!("{}", r.text()))
             .map_err(flat),
@@ -162,6 +176,14 @@ fn status_main(run: &str, out: Option<PathBuf>) -> anyhow::Result<()> {
     let live = jobs::live_runs().contains_key(run);
     print!("{}", s.text(live, status::unix_ms()));
     Ok(())
+}
+
+fn sampler_main(run: &str, out: Option<PathBuf>) -> anyhow::Result<()> {
+    use smtgps_supervisor::{attach, jobs};
+    let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(run));
+    let live = jobs::live_runs().contains_key(run);
+    let plan = attach::plan(run, &dir, live).map_err(flat)?;
+    Err(flat(attach::exec(&plan)))
 }
 
 fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {

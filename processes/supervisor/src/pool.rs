@@ -49,7 +49,9 @@ pub(crate) struct Worker {
     pub(crate) name: String,
     pub(crate) role: Role,
     pub(crate) instance: u32,
-    pub(crate) child: Child,
+    /// The spawned process; None for a sampler a user attached (`smtgps sampler --run`).
+    pub(crate) child: Option<Child>,
+    pub(crate) pid: u32,
     pub(crate) spawned: Instant,
     pub(crate) last_beat: Option<Instant>,
     /// The [`ProcessState`] of its latest heartbeat.
@@ -63,10 +65,63 @@ pub(crate) struct Workers(pub(crate) Vec<Worker>);
 impl Drop for Workers {
     fn drop(&mut self) {
         for w in &mut self.0 {
-            if matches!(w.child.try_wait(), Ok(None)) {
-                let _ = w.child.kill();
-                let _ = w.child.wait();
-            }
+            w.kill();
+        }
+    }
+}
+
+impl Worker {
+    /// A spawned worker.
+    pub(crate) fn spawned(name: String, role: Role, instance: u32, child: Child) -> Self {
+        Worker {
+            name,
+            role,
+            instance,
+            pid: child.id(),
+            child: Some(child),
+            spawned: Instant::now(),
+            last_beat: None,
+            state: ProcessState::Starting as u32,
+            alive: true,
+        }
+    }
+
+    /// A sampler a user started by hand, known from its first heartbeat.
+    pub(crate) fn attached(instance: u32, pid: u32, now: Instant) -> Self {
+        Worker {
+            name: format!("smtgps-sampler {instance} (pid {pid}, attached)"),
+            role: Role::Sampler,
+            instance,
+            child: None,
+            pid,
+            spawned: now,
+            last_beat: Some(now),
+            state: ProcessState::Idle as u32,
+            alive: true,
+        }
+    }
+
+    /// Whether the process still runs; `Err` says why it does not.
+    fn running(&mut self) -> Result<(), String> {
+        match &mut self.child {
+            Some(child) => match child.try_wait() {
+                Ok(None) => Ok(()),
+                Ok(Some(status)) => Err(format!("exited ({status})")),
+                Err(e) => Err(format!("cannot be waited for: {e}")),
+            },
+            None if self.state == ProcessState::Stopping as u32 => Err("stopped".into()),
+            None if smtgps_process::process_alive(self.pid) => Ok(()),
+            None => Err("is gone".into()),
+        }
+    }
+
+    /// Kills a spawned worker that still runs (an attached one belongs to its user).
+    fn kill(&mut self) {
+        if let Some(child) = &mut self.child
+            && matches!(child.try_wait(), Ok(None))
+        {
+            let _ = child.kill();
+            let _ = child.wait();
         }
     }
 }
@@ -148,9 +203,9 @@ impl Supervisor {
         let startup = Duration::from_millis(self.pipeline().startup_timeout_ms);
         let mut dead = Vec::new();
         for w in self.workers.0.iter_mut().filter(|w| w.alive) {
-            let why = match w.child.try_wait() {
-                Ok(Some(status)) => Some(format!("exited ({status})")),
-                Ok(None) => match w.last_beat {
+            let why = match w.running() {
+                Err(why) => Some(why),
+                Ok(()) => match w.last_beat {
                     Some(t) if now.duration_since(t) > hb_timeout => Some(format!(
                         "sent no heartbeat for {} ms",
                         now.duration_since(t).as_millis()
@@ -161,13 +216,16 @@ impl Supervisor {
                     )),
                     _ => None,
                 },
-                Err(e) => Some(format!("cannot be waited for: {e}")),
             };
             if let Some(why) = why {
                 w.alive = false;
-                let _ = w.child.kill();
-                let _ = w.child.wait();
-                dead.push((w.role, w.instance, format!("{} {why}", w.name)));
+                w.kill();
+                dead.push((
+                    w.role,
+                    w.instance,
+                    w.child.is_none(),
+                    format!("{} {why}", w.name),
+                ));
             }
         }
         if !dead.is_empty() && shutdown_within(Duration::from_millis(200)) {
@@ -175,7 +233,15 @@ impl Supervisor {
             // process's own handler has run. That is an interruption, not a lost worker.
             return Err(ProcessError::Interrupted(None));
         }
-        for (role, instance, msg) in dead {
+        for (role, instance, attached, msg) in dead {
+            if attached {
+                // Its user started it and owns it: no restart, its share goes to the others.
+                if self.live_samplers().is_empty() {
+                    return Err(ProcessError::WorkerLost(msg));
+                }
+                eprintln!("\nsmtgps: {msg}; its rollouts go to the other samplers");
+                continue;
+            }
             let done = self
                 .restarts
                 .iter()
@@ -193,16 +259,9 @@ impl Supervisor {
                 self.restarts.retain(|(i, _)| *i != instance);
                 self.restarts.push((instance, done + 1));
                 self.timings.restarts += 1;
-                self.workers.0.push(Worker {
-                    name,
-                    role,
-                    instance,
-                    child,
-                    spawned: now,
-                    last_beat: None,
-                    state: ProcessState::Starting as u32,
-                    alive: true,
-                });
+                self.workers
+                    .0
+                    .push(Worker::spawned(name, role, instance, child));
             } else if role == Role::Sampler && !self.live_samplers().is_empty() {
                 eprintln!("\nsmtgps: {msg}; its rollouts go to the other samplers");
             } else {
@@ -225,16 +284,7 @@ impl Supervisor {
                 } else {
                     format!("{bin} (pid {})", child.id())
                 };
-                self.workers.0.push(Worker {
-                    name,
-                    role,
-                    instance: i,
-                    child,
-                    spawned: Instant::now(),
-                    last_beat: None,
-                    state: ProcessState::Starting as u32,
-                    alive: true,
-                });
+                self.workers.0.push(Worker::spawned(name, role, i, child));
             }
         }
         while self.workers.0.iter().any(|w| w.last_beat.is_none()) {
@@ -256,7 +306,8 @@ impl Supervisor {
                 .workers
                 .0
                 .iter_mut()
-                .map(|w| matches!(w.child.try_wait(), Ok(None)))
+                .filter(|w| w.alive || w.child.is_some())
+                .map(|w| w.running().is_ok())
                 .filter(|running| *running)
                 .count();
             if running == 0 {
@@ -267,13 +318,23 @@ impl Supervisor {
             let _ = self.control.refresh();
             // Workers send a last heartbeat (Stopping) as they exit: wake on it.
             let _ = self.heartbeats.wait(Duration::from_millis(20));
-            while let Ok(Some(_)) = self.heartbeats.receive() {}
+            while let Ok(Some(hb)) = self.heartbeats.receive() {
+                if let Some(w) = self.workers.0.iter_mut().find(|w| {
+                    w.child.is_none() && w.role as u32 == hb.role && w.instance == hb.instance
+                }) {
+                    w.state = hb.state;
+                }
+            }
         }
         for w in &mut self.workers.0 {
-            if matches!(w.child.try_wait(), Ok(None)) {
+            if w.child.is_some() && w.running().is_ok() {
                 eprintln!("smtgps: {} did not exit on Shutdown; killed", w.name);
-                let _ = w.child.kill();
-                let _ = w.child.wait();
+                w.kill();
+            } else if w.child.is_none() && w.alive && w.running().is_ok() {
+                eprintln!(
+                    "smtgps: {} did not exit on Shutdown; it exits when it sees the supervisor gone",
+                    w.name
+                );
             }
         }
         start.elapsed()

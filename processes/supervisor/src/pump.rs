@@ -13,6 +13,7 @@ use smtgps_shared::wire::{
 
 use crate::Supervisor;
 use crate::plan::{self, Batch, Outcome};
+use crate::pool::Worker;
 
 fn rejection(e: WireError, rejected: &mut u64) -> Result<(), ProcessError> {
     if e.is_rejection() {
@@ -120,6 +121,15 @@ impl Supervisor {
                     {
                         w.last_beat = Some(now);
                         w.state = hb.state;
+                    } else if hb.role == Role::Sampler as u32
+                        && hb.state != ProcessState::Stopping as u32
+                        && !self.workers.0.iter().any(|w| w.pid == hb.pid)
+                    {
+                        // A sampler started by hand (`smtgps sampler --run`): it gets a
+                        // share of the rollouts from the next request on.
+                        let w = Worker::attached(hb.instance, hb.pid, now);
+                        eprintln!("\nsmtgps: {} joined the run", w.name);
+                        self.workers.0.push(w);
                     }
                 }
                 Ok(None) => break,

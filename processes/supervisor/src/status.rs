@@ -24,6 +24,10 @@ const REFRESH: Duration = Duration::from_millis(500);
 pub struct WorkerStatus {
     /// E.g. `smtgps-sampler 1 (pid 1234)`.
     pub name: String,
+    /// Its role, e.g. `sampler`.
+    pub role: String,
+    /// The instance of its role (the sampler index; 0 otherwise).
+    pub instance: u32,
     /// Its process id.
     pub pid: u32,
     /// Whether it is running.
@@ -41,6 +45,8 @@ pub struct RunStatus {
     pub run: String,
     /// The supervisor's process id.
     pub supervisor_pid: u32,
+    /// The run epoch: a process joining the run (`smtgps sampler --run`) must carry it.
+    pub epoch: u64,
     /// `running`, `finished` or `failed: <why>`.
     pub state: String,
     /// The last progress line (task, iteration, mean cost, goal error, successes).
@@ -134,7 +140,9 @@ impl Supervisor {
             .iter()
             .map(|w| WorkerStatus {
                 name: w.name.clone(),
-                pid: w.child.id(),
+                role: w.role.name().to_string(),
+                instance: w.instance,
+                pid: w.pid,
                 alive: w.alive,
                 heartbeat_age_ms: w
                     .last_beat
@@ -149,6 +157,7 @@ impl Supervisor {
         RunStatus {
             run: self.spawn.run.clone(),
             supervisor_pid: std::process::id(),
+            epoch: self.spawn.epoch,
             state: state.to_string(),
             progress: self.last_progress.clone(),
             task: self.current_task.map_or(0, |t| t.task as usize + 1),
@@ -192,6 +201,7 @@ mod tests {
         let s = RunStatus {
             run: "r".into(),
             supervisor_pid: 1,
+            epoch: 7,
             state: "running".into(),
             progress: "task 1/2 (condition 0) iteration 3: mean cost 1.000".into(),
             task: 1,
@@ -199,6 +209,8 @@ mod tests {
             updated_unix_ms: 10_000,
             workers: vec![WorkerStatus {
                 name: "smtgps-sampler 0 (pid 5)".into(),
+                role: "sampler".into(),
+                instance: 0,
                 pid: 5,
                 alive: true,
                 heartbeat_age_ms: Some(40),

@@ -748,3 +748,105 @@ fn a_run_resumed_from_its_checkpoint_ends_with_the_uninterrupted_results() {
     assert_eq!(std::fs::read(cut.join("results.csv")).unwrap(), before);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `smtgps sampler --run NAME` started by hand joins a running job: the supervisor takes it into
+/// the pool, a second joiner killed with `kill -9` costs only speed, and the results equal the
+/// undisturbed run's byte for byte.
+#[test]
+fn samplers_started_by_hand_join_a_running_job_and_may_be_killed() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("attach");
+    let short = short_config(&dir);
+    let text = std::fs::read_to_string(&short)
+        .unwrap()
+        .replace("samplers = 2", "samplers = 1")
+        .replace("steps_per_task = 400", "steps_per_task = 10000");
+    let config = dir.join("pendulum-attach.toml");
+    std::fs::write(&config, text).unwrap();
+    let pid = std::process::id();
+    let alone = format!("e2e-alone-{pid}");
+    let o = run(&config, &["--run", &alone], &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let joined = format!("e2e-joined-{pid}");
+    let log = dir.join("joined.log");
+    let mut job = spawn_run(
+        &config,
+        &joined,
+        &dir,
+        Stdio::from(std::fs::File::create(&log).unwrap()),
+    );
+    let start = Instant::now();
+    let status_path = dir.join("runs").join(&joined).join("status.json");
+    while !std::fs::read_to_string(&status_path).is_ok_and(|s| s.contains("iteration 1")) {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the run never reached iteration 1"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let sampler = |name: &str| {
+        Command::new(smtgps())
+            .args(["sampler", "--run", name])
+            .current_dir(&dir)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let kept = sampler(&joined);
+    let mut killed = sampler(&joined);
+    let joined_twice = || {
+        std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .matches("attached) joined the run")
+            .count()
+            == 2
+    };
+    while !joined_twice() {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the samplers never joined:\n{}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    killed.kill().unwrap(); // SIGKILL
+    killed.wait().unwrap();
+    assert!(job.wait().unwrap().success());
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    // The killed one is noticed (its process is gone); the kept one exits with the run.
+    assert!(stderr.contains("attached) is gone"), "{stderr}");
+    let kept = kept.wait_with_output().unwrap();
+    assert!(
+        kept.status.success(),
+        "{}",
+        String::from_utf8_lossy(&kept.stderr)
+    );
+    assert!(
+        String::from_utf8_lossy(&kept.stderr).contains("joining run"),
+        "{}",
+        String::from_utf8_lossy(&kept.stderr)
+    );
+    let csv = |name: &str| {
+        std::fs::read_to_string(dir.join("runs").join(name).join("results.csv")).unwrap()
+    };
+    assert_eq!(
+        csv(&alone),
+        csv(&joined),
+        "joining samplers changed the results"
+    );
+    // A run that is over refuses a joiner, with the reason.
+    let late = Command::new(smtgps())
+        .args(["sampler", "--run", &joined])
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    assert!(!late.status.success());
+    let why = String::from_utf8_lossy(&late.stderr);
+    assert!(why.contains("is not running (finished)"), "{why}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
