@@ -225,6 +225,13 @@ pub struct PipelineConfig {
     pub heartbeat_timeout_ms: u64,
     /// How long the supervisor waits for every worker's first heartbeat (ms).
     pub startup_timeout_ms: u64,
+    /// Restarts a run survives: of each sampler instance (the sampler alone is restarted), and
+    /// of the whole run (a lost dynamics-fitter, ilqr or ewc-learner, or the last sampler:
+    /// every worker restarts on a new epoch and the run resumes from its last checkpoint, the
+    /// current task redone). Past it the run stops, resumable with `smtgps run --resume`.
+    pub max_restarts: usize,
+    /// Wait before each restart (ms).
+    pub restart_backoff_ms: u64,
 }
 
 impl PipelineConfig {

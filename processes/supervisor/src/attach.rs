@@ -193,6 +193,7 @@ mod tests {
                     restarts: 0,
                 }])
                 .collect(),
+            run_restarts: 0,
         }
     }
 

@@ -40,7 +40,7 @@ mod startup;
 pub mod status;
 
 use std::path::PathBuf;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use smtgps_process::{ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
@@ -141,6 +141,17 @@ impl Supervisor {
     fn pipeline(&self) -> &smtgps_shared::config::PipelineConfig {
         self.config.pipeline()
     }
+
+    /// Messages rejected so far by the supervisor's subscribers.
+    fn rejected_total(&self) -> u64 {
+        self.rejected
+            + self.trajectories.rejected()
+            + self.heartbeats.rejected()
+            + self.controllers.rejected()
+            + self.dynamics.rejected()
+            + self.policies.rejected()
+            + self.fishers.rejected()
+    }
 }
 
 /// Runs the main job (see the module docs) and writes the run directory.
@@ -205,13 +216,57 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     sup.spawn.config = abs_dir.join("config.toml");
     sup.spawn.out = abs_dir;
 
-    let result = sup.start_workers(n_samplers).and_then(|()| {
-        sup.timings.startup = start.elapsed();
-        drive(&mut sup, &dir, done)
-    });
+    let mut done = done;
+    let mut rejected = 0;
+    let result = loop {
+        let result = sup.start_workers(n_samplers).and_then(|()| {
+            if sup.timings.recoveries == 0 {
+                sup.timings.startup = start.elapsed();
+            }
+            drive(&mut sup, &dir, done.clone())
+        });
+        let max = config.pipeline().max_restarts;
+        let Err(ProcessError::WorkerLost(lost)) = &result else {
+            break result;
+        };
+        if sup.timings.recoveries >= max {
+            break result;
+        }
+        // Recovery: every worker restarts on a new epoch (the old one's messages are then
+        // rejected) and the run resumes after the last task its results hold, as
+        // `smtgps run --resume` would; the current task is redone, with the same seeds.
+        let n = sup.timings.recoveries + 1;
+        eprintln!("\nsmtgps: {lost}; restarting every worker (restart {n} of {max})");
+        let took = sup.shutdown();
+        sup.timings.shutdown += took;
+        rejected += sup.rejected_total();
+        let _ = std::fs::remove_dir_all(attach::claims_dir(&run_name, sup.spawn.epoch));
+        let (rows, resume) = startup::recovery_point(&dir, &config, &layout)?;
+        match &resume {
+            Some((file, task)) => eprintln!(
+                "smtgps: resuming after task {} from {}",
+                task + 1,
+                file.display()
+            ),
+            None => eprintln!("smtgps: starting again from the first task"),
+        }
+        std::thread::sleep(Duration::from_millis(config.pipeline().restart_backoff_ms));
+        interrupted("restarting the workers")?;
+        let spawn = Spawn {
+            epoch: new_run_epoch(),
+            resume,
+            ..sup.spawn.clone()
+        };
+        let mut timings = std::mem::take(&mut sup.timings);
+        timings.recoveries = n;
+        sup = startup::open_supervisor(&config, shape, &layout, spawn)?;
+        sup.timings = timings;
+        done = rows;
+    };
     sup.timings.total = start.elapsed();
-    sup.timings.shutdown = sup.shutdown();
-    let _ = std::fs::remove_dir_all(attach::claims_dir(&run_name, epoch));
+    let took = sup.shutdown();
+    sup.timings.shutdown += took;
+    let _ = std::fs::remove_dir_all(attach::claims_dir(&run_name, sup.spawn.epoch));
     let state = match &result {
         Ok(_) => "finished".to_string(),
         Err(e) => format!("failed: {e}"),
@@ -220,13 +275,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     if let Err(e) = &result {
         startup::mark_stopped(&dir, e);
     }
-    sup.timings.rejected = sup.rejected
-        + sup.trajectories.rejected()
-        + sup.heartbeats.rejected()
-        + sup.controllers.rejected()
-        + sup.dynamics.rejected()
-        + sup.policies.rejected()
-        + sup.fishers.rejected();
+    sup.timings.rejected = rejected + sup.rejected_total();
     let rows = result?;
     sup.timings.compute = read_compute(&dir);
     let holds = match hold::last_checkpoint(&dir, config.run().task_order.len()) {

@@ -1,6 +1,6 @@
 //! The worker pool: the worker binaries and their directory, the spawned processes and how
 //! they are started, and the [`Supervisor`] methods that start them, watch their heartbeats
-//! and exits (restarting a dead sampler up to [`MAX_RESTARTS`] times), list the live samplers
+//! and exits (restarting a dead sampler up to `[pipeline] max_restarts` times), list the live samplers
 //! and shut every worker down at the end.
 
 use std::path::{Path, PathBuf};
@@ -127,6 +127,7 @@ impl Worker {
 }
 
 /// How the workers are started (kept for restarts).
+#[derive(Clone)]
 pub(crate) struct Spawn {
     pub(crate) bin_dir: PathBuf,
     pub(crate) config: PathBuf,
@@ -136,9 +137,6 @@ pub(crate) struct Spawn {
     /// A resumed run: the learner's checkpoint and the last task it was trained on.
     pub(crate) resume: Option<(PathBuf, u32)>,
 }
-
-/// Restarts of one sampler instance before its death stops the run (if no other is left).
-const MAX_RESTARTS: usize = 3;
 
 fn spawn(s: &Spawn, bin: &str, instance: u32) -> Result<Child, ProcessError> {
     let path = s
@@ -247,13 +245,15 @@ impl Supervisor {
                 .iter()
                 .find(|(i, _)| *i == instance)
                 .map_or(0, |(_, n)| *n);
-            if role == Role::Sampler && done < MAX_RESTARTS {
+            let max = self.pipeline().max_restarts;
+            if role == Role::Sampler && done < max {
+                std::thread::sleep(Duration::from_millis(self.pipeline().restart_backoff_ms));
                 // Its node is dead now: clean it up so the new one can take its name.
                 cleanup_dead_nodes()?;
                 let child = spawn(&self.spawn, "smtgps-sampler", instance)?;
                 let name = format!("smtgps-sampler {instance} (pid {})", child.id());
                 eprintln!(
-                    "\nsmtgps: {msg}; restarted as {name} (restart {} of {MAX_RESTARTS}); its rollouts go to the other samplers meanwhile",
+                    "\nsmtgps: {msg}; restarted as {name} (restart {} of {max}); its rollouts go to the other samplers meanwhile",
                     done + 1
                 );
                 self.restarts.retain(|(i, _)| *i != instance);

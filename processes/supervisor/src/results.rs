@@ -124,6 +124,8 @@ pub struct Timings {
     pub resends: usize,
     /// Samplers restarted after they died.
     pub restarts: usize,
+    /// Times every worker was restarted and the run resumed (a lost fixed worker).
+    pub recoveries: usize,
     /// Messages rejected by the supervisor's subscribers.
     pub rejected: u64,
     /// Compute time each worker reported (`compute-<role>-<instance>.txt`), by role name.
@@ -392,8 +394,8 @@ pub fn timings_md(t: &Timings, samplers: usize) -> String {
     }
     let _ = writeln!(
         s,
-        "\nRollouts re-requested: {}; stage go-aheads re-sent: {}; samplers restarted: {}; messages rejected: {}.",
-        t.rerequests, t.resends, t.restarts, t.rejected
+        "\nRollouts re-requested: {}; stage go-aheads re-sent: {}; samplers restarted: {}; runs restarted (every worker, after a lost one): {}; messages rejected: {}.",
+        t.rerequests, t.resends, t.restarts, t.recoveries, t.rejected
     );
     if !t.compute.is_empty() {
         s.push_str("\nCompute time reported by each worker:\n\n| worker | ms |\n|---|---|\n");

@@ -239,10 +239,54 @@ pub(crate) fn resume_point(
             dir.display()
         )));
     };
+    let (rows, checkpoint) = resume_at(dir, config, layout, n, "--resume")?;
+    eprintln!(
+        "smtgps: resuming {} after task {n} of {tasks} from {}",
+        dir.display(),
+        checkpoint.display()
+    );
+    Ok((rows, checkpoint, n as u32 - 1))
+}
+
+/// A resumed learner's checkpoint and the last task it was trained on (0-based).
+pub(crate) type Resume = (PathBuf, u32);
+
+/// Where a run that lost a worker continues: after the last task its `results.csv` holds (its
+/// checkpoint `learner-after-taskN.bin` is written before the row), or from the start when it
+/// holds none.
+pub(crate) fn recovery_point(
+    dir: &Path,
+    config: &Config,
+    layout: &smtgps_shared::policy::MlpLayout,
+) -> Result<(Vec<crate::results::TaskResult>, Option<Resume>), ProcessError> {
+    let csv = dir.join("results.csv");
+    let n = match std::fs::read_to_string(&csv) {
+        Ok(text) => crate::results::parse_results_csv(&text)
+            .map_err(|e| ProcessError::Internal(format!("{}: {e}", csv.display())))?
+            .len(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+        Err(e) => return Err(ProcessError::io(csv.display(), e)),
+    };
+    if n == 0 {
+        return Ok((Vec::new(), None));
+    }
+    let (rows, checkpoint) = resume_at(dir, config, layout, n, "restart")?;
+    Ok((rows, Some((checkpoint, n as u32 - 1))))
+}
+
+/// The results rows of tasks 1..=n and the checkpoint after task n, checked: the checkpoint loads
+/// with this config's network and holds its `[policy]` settings, the rows cover those tasks.
+fn resume_at(
+    dir: &Path,
+    config: &Config,
+    layout: &smtgps_shared::policy::MlpLayout,
+    n: usize,
+    what: &str,
+) -> Result<(Vec<crate::results::TaskResult>, PathBuf), ProcessError> {
     let checkpoint = dir.join(format!("learner-after-task{n}.bin"));
     let refuse = |why: String| {
         ProcessError::Usage(format!(
-            "--resume: checkpoint {}: {why}",
+            "{what}: checkpoint {}: {why}",
             checkpoint.display()
         ))
     };
@@ -256,20 +300,15 @@ pub(crate) fn resume_point(
     let csv = dir.join("results.csv");
     let text = std::fs::read_to_string(&csv).map_err(|e| ProcessError::io(csv.display(), e))?;
     let mut rows = crate::results::parse_results_csv(&text)
-        .map_err(|e| ProcessError::Usage(format!("--resume: {}: {e}", csv.display())))?;
+        .map_err(|e| ProcessError::Usage(format!("{what}: {}: {e}", csv.display())))?;
     rows.retain(|r| r.task < n);
     if rows.len() != n || rows.iter().enumerate().any(|(i, r)| r.task != i) {
         return Err(ProcessError::Usage(format!(
-            "--resume: {} does not hold the results of tasks 1..{n} that the checkpoint follows",
+            "{what}: {} does not hold the results of tasks 1..{n} that the checkpoint follows",
             csv.display()
         )));
     }
-    eprintln!(
-        "smtgps: resuming {} after task {n} of {tasks} from {}",
-        dir.display(),
-        checkpoint.display()
-    );
-    Ok((rows, checkpoint, n as u32 - 1))
+    Ok((rows, checkpoint))
 }
 
 /// Whether `name` is a file a run writes into its directory.

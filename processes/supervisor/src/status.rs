@@ -57,8 +57,10 @@ pub struct RunStatus {
     pub tasks: usize,
     /// When the file was written (ms since the Unix epoch).
     pub updated_unix_ms: u64,
-    /// Every worker spawned, the dead ones included.
+    /// Every worker spawned, the dead ones included (since the last restart of the whole run).
     pub workers: Vec<WorkerStatus>,
+    /// Restarts of the whole run so far (every worker, after a lost one).
+    pub run_restarts: usize,
 }
 
 impl RunStatus {
@@ -77,7 +79,7 @@ impl RunStatus {
             }
         );
         s.push_str(&format!(
-            "task {}/{}; last: {}\nupdated {:.1} s ago\n\nworker\tpid\talive\tlast heartbeat\trestarts\n",
+            "task {}/{}; last: {}\nupdated {:.1} s ago; restarts of the whole run: {}\n\nworker\tpid\talive\tlast heartbeat\trestarts\n",
             self.task,
             self.tasks,
             if self.progress.is_empty() {
@@ -85,7 +87,8 @@ impl RunStatus {
             } else {
                 &self.progress
             },
-            age as f64 / 1e3
+            age as f64 / 1e3,
+            self.run_restarts
         ));
         for w in &self.workers {
             s.push_str(&format!(
@@ -164,6 +167,7 @@ impl Supervisor {
             tasks: self.config.run().task_order.len(),
             updated_unix_ms: unix_ms(),
             workers,
+            run_restarts: self.timings.recoveries,
         }
     }
 
@@ -216,6 +220,7 @@ mod tests {
                 heartbeat_age_ms: Some(40),
                 restarts: 1,
             }],
+            run_restarts: 2,
         };
         write_status(&dir, &s).unwrap();
         assert_eq!(read_status(&dir).unwrap(), s);
@@ -224,7 +229,10 @@ mod tests {
             t.contains("task 1/2; last: task 1/2 (condition 0) iteration 3"),
             "{t}"
         );
-        assert!(t.contains("updated 2.5 s ago"), "{t}");
+        assert!(
+            t.contains("updated 2.5 s ago; restarts of the whole run: 2"),
+            "{t}"
+        );
         assert!(
             t.contains("smtgps-sampler 0 (pid 5)\t5\tyes\t40 ms ago\t1"),
             "{t}"

@@ -850,3 +850,105 @@ fn samplers_started_by_hand_join_a_running_job_and_may_be_killed() {
     assert!(why.contains("is not running (finished)"), "{why}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The pid of `worker` (e.g. "smtgps-dynamics-fitter") in a run's `status.json` once `ready`
+/// holds for the file's text.
+fn worker_pid(status: &Path, worker: &str, ready: impl Fn(&str) -> bool) -> u32 {
+    let start = Instant::now();
+    loop {
+        let text = std::fs::read_to_string(status).unwrap_or_default();
+        if ready(&text)
+            && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text)
+            && let Some(pid) = v["workers"].as_array().and_then(|ws| {
+                ws.iter()
+                    .filter(|w| w["alive"] == true)
+                    .find(|w| w["name"].as_str().is_some_and(|n| n.starts_with(worker)))
+                    .and_then(|w| w["pid"].as_u64())
+            })
+        {
+            return pid as u32;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "{worker} never showed in {}: {text}",
+            status.display()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// `kill -9` of a fixed worker (here the dynamics-fitter in task 1, then the ewc-learner in task
+/// 2) restarts every worker and resumes the run after its last finished task: the run ends with
+/// the results of an undisturbed run, byte for byte.
+#[test]
+fn a_killed_fitter_or_learner_restarts_the_run_with_the_undisturbed_results() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("recover");
+    let short = short_config(&dir);
+    let text = std::fs::read_to_string(&short)
+        .unwrap()
+        .replace("steps_per_task = 400", "steps_per_task = 5000");
+    let config = dir.join("pendulum-recover.toml");
+    std::fs::write(&config, text).unwrap();
+    let pid = std::process::id();
+    let calm = format!("e2e-calm-{pid}");
+    let o = run(&config, &["--run", &calm], &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let hit = format!("e2e-hit-{pid}");
+    let log = dir.join("hit.log");
+    let mut job = spawn_run(
+        &config,
+        &hit,
+        &dir,
+        Stdio::from(std::fs::File::create(&log).unwrap()),
+    );
+    let status = dir.join("runs").join(&hit).join("status.json");
+    let kill9 = |pid: u32| {
+        let k = Command::new("kill")
+            .args(["-9", &pid.to_string()])
+            .status()
+            .unwrap();
+        assert!(k.success());
+    };
+    let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| {
+        s.contains("task 1/2 (condition 0) iteration 2")
+    });
+    kill9(fitter);
+    let learner = worker_pid(&status, "smtgps-ewc-learner", |s| {
+        s.contains("task 2/2 (condition 1) iteration 1")
+    });
+    kill9(learner);
+    assert!(
+        job.wait().unwrap().success(),
+        "{}",
+        std::fs::read_to_string(&log).unwrap()
+    );
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        stderr.contains("restarting every worker (restart 1 of 3)")
+            && stderr.contains("starting again from the first task"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("restarting every worker (restart 2 of 3)")
+            && stderr.contains("resuming after task 1 from"),
+        "{stderr}"
+    );
+    let run_dir = |name: &str| dir.join("runs").join(name);
+    for f in ["results.csv", "results.md"] {
+        assert_eq!(
+            std::fs::read_to_string(run_dir(&calm).join(f)).unwrap(),
+            std::fs::read_to_string(run_dir(&hit).join(f)).unwrap(),
+            "{f}: the restarts changed the results"
+        );
+    }
+    let timings = std::fs::read_to_string(run_dir(&hit).join("timings.md")).unwrap();
+    assert!(
+        timings.contains("runs restarted (every worker, after a lost one): 2"),
+        "{timings}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
