@@ -36,6 +36,7 @@ mod pump;
 pub mod results;
 mod startup;
 pub mod status;
+pub mod tap;
 
 use std::path::PathBuf;
 use std::time::Instant;
