@@ -1,6 +1,8 @@
 //! `smtgps tap` records a live run's channels into an MCAP file, in the spirit of
 //! `ros2 bag record`; `smtgps mcap info` summarises such a file.
 //!
+//! - [`live`] — the tap itself: finds the run, subscribes, receives until the run ends or
+//!   Ctrl-C ([`tap`], [`TapOptions`]).
 //! - [`record`] — the MCAP writer ([`Recorder`], [`Record`]).
 //! - [`encode`] / [`schema`] — the bytes of each message and the schema of each channel.
 //! - [`stats`] — the counts (recorded, lost, rejected) of the summary line and the metadata.
@@ -58,15 +60,28 @@
 //! **Metadata**: a record `smtgps.tap` written when the tap finishes: run, channels, run epochs,
 //! start and end, why it stopped, and per channel the messages recorded, lost, rejected and the
 //! times its queue was found full (see [`stats`] for what each count can and cannot tell).
+//!
+//! # Never slowing the job
+//!
+//! Every service is opened with safe overflow (`shared/src/wire/service.rs`): a publisher never
+//! waits for a subscriber. When a tap's queue is full, iceoryx2 drops the oldest message *of
+//! that tap's queue* and the send goes on; the publisher's data segment has room for every
+//! subscriber's full queue and borrowed samples, so a loan never fails for want of a slow
+//! subscriber; a notification to a listener whose socket is full is a warning (silenced), not
+//! an error. The channels' limits leave room for [`MAX_TAPS`](smtgps_shared::wire::MAX_TAPS)
+//! taps. The test `a_tap_that_never_reads_neither_blocks_nor_fails_the_publisher` of [`live`]
+//! checks it.
 
 pub mod encode;
 pub mod error;
 pub mod info;
+pub mod live;
 pub mod record;
 pub mod schema;
 pub mod stats;
 
 pub use error::TapError;
 pub use info::{McapInfo, info_file};
+pub use live::{TapOptions, parse_channels, tap};
 pub use record::{Record, Recorder};
 pub use stats::{StopReason, TapSummary};
