@@ -8,12 +8,15 @@
 //! - `smtgps status --run NAME [--out DIR]`: a run's live view.
 //! - `smtgps list`: the jobs running on this host.
 //! - `smtgps clean`: removes what dead runs left behind.
+//! - `smtgps tap --run NAME -o FILE (--channels a,b | --all) [--wait S]`: records a live run's
+//!   channels into an MCAP file until the run ends or Ctrl-C.
+//! - `smtgps mcap info FILE`: an MCAP file's channels, message counts, time span and lost count.
 //! - `smtgps ilqr <config> [--condition i]`: the trajectory-centric loop alone, in-process.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{ArgGroup, Parser, Subcommand};
 
 mod ilqr_cmd;
 
@@ -86,6 +89,36 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Record a live run's channels into an MCAP file (like `ros2 bag record`) until the run
+    /// ends or Ctrl-C; the file is finished either way. Prints what it recorded and lost.
+    #[command(
+        group(ArgGroup::new("which").required(true).args(["channels", "all"])),
+        after_help = "Example: smtgps tap --run pend-s2 --all -o pend-s2.mcap\n\
+                      Channels: task, rollout-request, control, trajectory, dynamics, controller, \
+                      policy, fisher, policy-linearisation, heartbeat"
+    )]
+    Tap {
+        /// The run name (see `smtgps list`).
+        #[arg(long)]
+        run: String,
+        /// The MCAP file to write (it must not exist).
+        #[arg(short = 'o', long = "output")]
+        output: PathBuf,
+        /// The channels to record, comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        channels: Vec<String>,
+        /// Record every channel.
+        #[arg(long)]
+        all: bool,
+        /// Wait up to this many seconds for the run to start (to start the tap first).
+        #[arg(long, value_name = "SECONDS", default_value_t = 0)]
+        wait: u64,
+    },
+    /// Read MCAP files written by `smtgps tap`.
+    Mcap {
+        #[command(subcommand)]
+        command: McapCommand,
+    },
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
     #[command(after_help = "Example: smtgps ilqr configs/pendulum.toml --condition 1")]
     Ilqr {
@@ -94,6 +127,17 @@ enum Command {
         /// Only this condition (an index into env.conditions).
         #[arg(long)]
         condition: Option<usize>,
+    },
+}
+
+#[derive(Subcommand)]
+enum McapCommand {
+    /// Summarise an MCAP file: its channels, message counts, time span, and the tap's counts
+    /// of lost and rejected messages.
+    #[command(after_help = "Example: smtgps mcap info pend-s2.mcap")]
+    Info {
+        /// The MCAP file.
+        file: PathBuf,
     },
 }
 
@@ -132,6 +176,18 @@ fn main() -> ExitCode {
         Command::Clean => smtgps_supervisor::jobs::clean()
             .map(|r| print!("{}", r.text()))
             .map_err(flat),
+        Command::Tap {
+            run,
+            output,
+            channels,
+            all,
+            wait,
+        } => tap_main(run, output, &channels, all, wait),
+        Command::Mcap {
+            command: McapCommand::Info { file },
+        } => smtgps_supervisor::tap::info_file(&file)
+            .map(|i| print!("{}", i.text(&file.display().to_string())))
+            .map_err(tap_flat),
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
             Ok(true) => Ok(()),
             Ok(false) => Err(anyhow::anyhow!("some conditions were not solved")),
@@ -151,6 +207,32 @@ fn main() -> ExitCode {
 /// `{:#}` would print a second time.
 fn flat(e: smtgps_process::ProcessError) -> anyhow::Error {
     anyhow::anyhow!("{e}")
+}
+
+/// A [`smtgps_supervisor::tap::TapError`] as one message (see [`flat`]).
+fn tap_flat(e: smtgps_supervisor::tap::TapError) -> anyhow::Error {
+    anyhow::anyhow!("{e}")
+}
+
+fn tap_main(
+    run: String,
+    output: PathBuf,
+    channels: &[String],
+    all: bool,
+    wait: u64,
+) -> anyhow::Result<()> {
+    use smtgps_supervisor::tap;
+    let channels = tap::parse_channels(channels, all).map_err(tap_flat)?;
+    smtgps_process::install_ctrlc()?;
+    let opts = tap::TapOptions {
+        run,
+        output,
+        channels,
+        wait: std::time::Duration::from_secs(wait),
+    };
+    let summary = tap::tap(&opts, &smtgps_process::is_shutdown).map_err(tap_flat)?;
+    println!("{}", summary.line());
+    Ok(())
 }
 
 fn status_main(run: &str, out: Option<PathBuf>) -> anyhow::Result<()> {
