@@ -740,3 +740,225 @@ fn a_run_resumed_from_its_checkpoint_ends_with_the_uninterrupted_results() {
     assert_eq!(std::fs::read(cut.join("results.csv")).unwrap(), before);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `smtgps tap --run NAME ...` in the background (it waits up to 20 s for the run to start),
+/// its stdout and stderr piped.
+fn spawn_tap(run_name: &str, out: &Path, channels: &[&str], cwd: &Path) -> std::process::Child {
+    Command::new(smtgps())
+        .args(["tap", "--run", run_name, "--wait", "20", "-o"])
+        .arg(out)
+        .args(channels)
+        .current_dir(cwd)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// The text a finished child printed: (success, stdout, stderr).
+fn finished(child: std::process::Child) -> (bool, String, String) {
+    let o = child.wait_with_output().unwrap();
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stdout).to_string(),
+        String::from_utf8_lossy(&o.stderr).to_string(),
+    )
+}
+
+/// `smtgps tap` records a whole run into a finished MCAP file and exits by itself when the
+/// run ends; a second tap interrupted with SIGINT mid-run leaves a finished, readable file too;
+/// `smtgps mcap info` reads both; and the run's results equal the same run's without a tap.
+#[test]
+fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
+    use smtgps_shared::wire::Channel;
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("tap");
+    let config = short_config(&dir);
+    let pid = std::process::id();
+    let start = Instant::now();
+    // The same run without a tap.
+    let plain = dir.join("untapped");
+    let o = run(
+        &config,
+        &[
+            "--run",
+            &format!("e2e-{pid}-untapped"),
+            "--out",
+            plain.to_str().unwrap(),
+        ],
+        &dir,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // Two taps started first (they wait for the run), then the run.
+    let run_name = format!("e2e-{pid}-tapped");
+    let (full, cut) = (dir.join("full.mcap"), dir.join("cut.mcap"));
+    let tap_all = spawn_tap(&run_name, &full, &["--all"], &dir);
+    let tap_cut = spawn_tap(
+        &run_name,
+        &cut,
+        &["--channels", "trajectory,heartbeat,control"],
+        &dir,
+    );
+    let tapped = dir.join("tapped");
+    let mut child = Command::new(smtgps())
+        .arg("run")
+        .arg(&config)
+        .args(["--run", &run_name, "--out", tapped.to_str().unwrap()])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr_pipe = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut all = String::new();
+        for line in std::io::BufReader::new(stderr_pipe)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send(line.clone());
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    // Mid-run (task 1's training), SIGINT the second tap.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(line) if line.contains("training the global policy") => break,
+            Ok(_) | Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                panic!("the run ended before training")
+            }
+        }
+        assert!(Instant::now() < deadline, "training never started");
+    }
+    let k = Command::new("kill")
+        .args(["-INT", &tap_cut.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(k.success());
+    let (ok, cut_out, cut_err) = finished(tap_cut);
+    assert!(ok, "the interrupted tap failed:\n{cut_err}");
+    assert!(cut_out.contains("(interrupted)"), "{cut_out}");
+    assert!(
+        child.wait().unwrap().success(),
+        "{}",
+        reader.join().unwrap()
+    );
+
+    // The first tap exits by itself once the run's processes are gone.
+    let mut tap_all = tap_all;
+    let ended = Instant::now();
+    while tap_all.try_wait().unwrap().is_none() {
+        if ended.elapsed() > Duration::from_secs(10) {
+            let _ = tap_all.kill();
+            panic!("the tap did not exit after the run ended");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (ok, all_out, all_err) = finished(tap_all);
+    assert!(ok, "the tap failed:\n{all_err}");
+    assert!(
+        all_out.contains("(the run ended)") && all_out.contains("lost "),
+        "{all_out}"
+    );
+    assert!(all_err.contains("recording 10 channel(s)"), "{all_err}");
+
+    // The tap changed nothing.
+    assert_eq!(
+        std::fs::read(plain.join("results.csv")).unwrap(),
+        std::fs::read(tapped.join("results.csv")).unwrap(),
+        "a tapped run's results.csv differs from the untapped run's"
+    );
+
+    // Every rollout of the local optimisation is in the file (at least once; a re-request may
+    // add a duplicate), bar a first batch the tap could have been too late for.
+    let cfg = smtgps_shared::config::Config::load(&config).unwrap();
+    let n = cfg.ilqr().samples;
+    let csv = std::fs::read_to_string(tapped.join("results.csv")).unwrap();
+    let local_rollouts: usize = csv
+        .lines()
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .filter(|r| r.get(3) == Some(&"local"))
+        .map(|r| r[4].parse::<usize>().unwrap() * n)
+        .sum();
+    let bytes = std::fs::read(&full).unwrap();
+    let summary = mcap::Summary::read(&bytes)
+        .unwrap()
+        .expect("a summary section");
+    let stats = summary.stats.clone().unwrap();
+    let count = |topic: &str| {
+        summary
+            .channels
+            .values()
+            .find(|c| c.topic == topic)
+            .map(|c| {
+                stats
+                    .channel_message_counts
+                    .get(&c.id)
+                    .copied()
+                    .unwrap_or(0)
+            })
+    };
+    for c in Channel::ALL {
+        assert!(
+            count(&format!("smtgps/{run_name}/{c}")).is_some(),
+            "no channel {c} in the file"
+        );
+    }
+    let trajectories = count(&format!("smtgps/{run_name}/trajectory")).unwrap() as usize;
+    assert!(
+        trajectories + n >= local_rollouts && trajectories > 0,
+        "{trajectories} trajectories recorded, the run had {local_rollouts} local rollouts"
+    );
+    // A recorded trajectory decodes to the run's (T, dX, dU) with finite costs.
+    let shape =
+        smtgps_process::shape_of(smtgps_shared::experiment::make_env(&cfg).unwrap().as_ref());
+    let m = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(Result::unwrap)
+        .find(|m| m.channel.topic.ends_with("/trajectory"))
+        .unwrap();
+    let (h, p) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
+    assert_eq!(h.shape(), shape);
+    let tr = smtgps_shared::wire::split_trajectory(&p, shape).unwrap();
+    assert!(tr.costs.iter().all(|c| c.is_finite()));
+
+    // `smtgps mcap info` prints the channels and counts of both files.
+    let info = |file: &Path| {
+        let o = Command::new(smtgps())
+            .args(["mcap", "info"])
+            .arg(file)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).to_string()
+    };
+    let text = info(&full);
+    let line = text
+        .lines()
+        .find(|l| l.contains(&format!("smtgps/{run_name}/trajectory ")))
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!(line.contains(&format!(" {trajectories} ")), "{text}");
+    assert!(
+        text.contains("summary:   yes") && text.contains("lost:"),
+        "{text}"
+    );
+    let text = info(&cut);
+    assert!(
+        text.contains("summary:   yes") && text.contains("stopped: interrupted"),
+        "{text}"
+    );
+    assert!(text.contains("channels:  3"), "{text}");
+    eprintln!("tap test in {:.1} s", start.elapsed().as_secs_f64());
+    let _ = std::fs::remove_dir_all(&dir);
+}
