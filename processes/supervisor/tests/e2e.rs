@@ -880,17 +880,26 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
         "a tapped run's results.csv differs from the untapped run's"
     );
 
-    // Every rollout of the local optimisation is in the file (at least once; a re-request may
-    // add a duplicate), bar a first batch the tap could have been too late for.
+    // Every rollout of the run is in the file (a re-request may add a duplicate), bar a first
+    // batch the tap could have been too late for, or counted lost: the run's rollouts are the
+    // local iterations' N each, collect_samples per task, and after task m the noiseless and
+    // noisy evaluations of the m tasks so far.
     let cfg = smtgps_shared::config::Config::load(&config).unwrap();
     let n = cfg.ilqr().samples;
     let csv = std::fs::read_to_string(tapped.join("results.csv")).unwrap();
-    let local_rollouts: usize = csv
+    let local: usize = csv
         .lines()
         .map(|l| l.split(',').collect::<Vec<_>>())
         .filter(|r| r.get(3) == Some(&"local"))
         .map(|r| r[4].parse::<usize>().unwrap() * n)
         .sum();
+    let tasks = cfg.run().task_order.len();
+    let p = cfg.pipeline();
+    let rollouts = local
+        + tasks * p.collect_samples
+        + (1..=tasks)
+            .map(|m| m * (1 + p.noisy_evaluations))
+            .sum::<usize>();
     let bytes = std::fs::read(&full).unwrap();
     let summary = mcap::Summary::read(&bytes)
         .unwrap()
@@ -916,9 +925,26 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
         );
     }
     let trajectories = count(&format!("smtgps/{run_name}/trajectory")).unwrap() as usize;
+    let mut distinct = std::collections::BTreeSet::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic.ends_with("/trajectory") {
+            let (h, _) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
+            distinct.insert((h.task, h.iteration, h.sample, h.condition, h.flags));
+        }
+    }
+    let meta = summary
+        .metadata_indexes
+        .iter()
+        .find(|i| i.name == "smtgps.tap")
+        .map(|i| mcap::read::metadata(&bytes, i).unwrap())
+        .expect("the smtgps.tap metadata");
+    let lost: usize = meta.metadata["trajectory.lost"].parse().unwrap();
     assert!(
-        trajectories + n >= local_rollouts && trajectories > 0,
-        "{trajectories} trajectories recorded, the run had {local_rollouts} local rollouts"
+        distinct.len() + n >= rollouts && distinct.len() + lost <= rollouts,
+        "{} distinct trajectories recorded ({trajectories} in all), {lost} counted lost; the \
+         run made {rollouts} rollouts",
+        distinct.len()
     );
     // A recorded trajectory decodes to the run's (T, dX, dU) with finite costs.
     let shape =

@@ -9,6 +9,7 @@ use smtgps_shared::wire::{
 };
 
 use super::error::TapError;
+use super::record::Body;
 
 /// Bytes of the header in front of a recorded payload.
 pub const HEADER_BYTES: usize = 64;
@@ -226,6 +227,8 @@ pub trait JsonMessage: FixedMessage {
     const DESCRIPTION: &'static str;
     /// Its fields, stamp first, each numeric field's decoded name beside it.
     fn fields(&self) -> Vec<JsonField>;
+    /// The message as a record's body.
+    fn body(&self) -> Body;
 }
 
 fn stamp_fields<M: FixedMessage>(m: &M) -> Vec<JsonField> {
@@ -280,6 +283,9 @@ fn state_name(v: u32) -> &'static str {
 }
 
 impl JsonMessage for TaskAssignment {
+    fn body(&self) -> Body {
+        Body::Task(*self)
+    }
     const SCHEMA_NAME: &'static str = "smtgps.TaskAssignment";
     const DESCRIPTION: &'static str = "Which task the run works on now (channel `task`)";
     fn fields(&self) -> Vec<JsonField> {
@@ -316,6 +322,9 @@ impl JsonMessage for TaskAssignment {
 }
 
 impl JsonMessage for RolloutRequest {
+    fn body(&self) -> Body {
+        Body::Request(*self)
+    }
     const SCHEMA_NAME: &'static str = "smtgps.RolloutRequest";
     const DESCRIPTION: &'static str =
         "Run rollouts sample_begin..sample_end of (task, iteration) (channel `rollout-request`)";
@@ -365,6 +374,9 @@ impl JsonMessage for RolloutRequest {
 }
 
 impl JsonMessage for Control {
+    fn body(&self) -> Body {
+        Body::Control(*self)
+    }
     const SCHEMA_NAME: &'static str = "smtgps.Control";
     const DESCRIPTION: &'static str = "Phase change or shutdown (channel `control`)";
     fn fields(&self) -> Vec<JsonField> {
@@ -387,6 +399,9 @@ impl JsonMessage for Control {
 }
 
 impl JsonMessage for Heartbeat {
+    fn body(&self) -> Body {
+        Body::Heartbeat(*self)
+    }
     const SCHEMA_NAME: &'static str = "smtgps.Heartbeat";
     const DESCRIPTION: &'static str = "A process is alive (channel `heartbeat`)";
     fn fields(&self) -> Vec<JsonField> {

@@ -44,9 +44,6 @@ pub enum TapError {
         /// The file.
         path: String,
     },
-    /// Waiting on the channels failed.
-    #[error(transparent)]
-    Process(#[from] smtgps_process::ProcessError),
     /// A channel failed.
     #[error("wire: {0}")]
     Wire(#[from] smtgps_shared::wire::WireError),
@@ -77,6 +74,9 @@ pub enum TapError {
     /// A recorded message does not decode.
     #[error("a recorded message does not decode: {0}")]
     Decode(String),
+    /// Ctrl-C before recording started.
+    #[error("interrupted (Ctrl-C) {0}")]
+    Interrupted(String),
     /// Ctrl-C could not be handled, or the writer thread died.
     #[error("{0}")]
     Internal(String),

@@ -8,7 +8,8 @@
 //! shared memory.
 //!
 //! The run is live while any of its processes other than taps has a live iceoryx2 node (what
-//! `smtgps list` shows); once none has, the tap receives what is left and finishes the file.
+//! `smtgps list` shows) and its supervisor's process is alive (see `Liveness`); once not,
+//! the tap receives what is left and finishes the file.
 
 use std::collections::BTreeSet;
 use std::fs::File;
@@ -17,7 +18,8 @@ use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use iceoryx2::prelude::FileDescriptorBased;
+use iceoryx2::prelude::{CallbackProgression, WaitSet, WaitSetGuard, ipc};
+use iceoryx2::waitset::WaitSetAttachmentError;
 use smtgps_shared::wire::{
     Channel, Control, Expect, Heartbeat, MAX_TAPS, Role, RolloutRequest, RunName, SliceSubscriber,
     Subscriber, TaskAssignment, WireError, WireNode, WireNodeBuilder,
@@ -26,7 +28,8 @@ use smtgps_shared::wire::{
 use super::encode::JsonMessage;
 use super::error::TapError;
 use super::record::{Record, Recorder};
-use super::stats::{HeartbeatGaps, StopReason, TapSummary};
+use super::stats::{HeartbeatGaps, RolloutLedger, StopReason, TapSummary};
+use crate::jobs::LiveProcess;
 
 /// How often the tap checks that the run is still live.
 const LIVENESS_PERIOD: Duration = Duration::from_millis(200);
@@ -76,13 +79,68 @@ pub fn parse_channels(names: &[String], all: bool) -> Result<Vec<Channel>, TapEr
         .collect())
 }
 
-/// The run's live processes: (those other than taps, the taps), as `<role>-<instance>`.
-fn run_processes(run: &str) -> (Vec<String>, Vec<String>) {
+/// The run's live processes: (those other than taps, the taps).
+fn run_processes(run: &str) -> (Vec<LiveProcess>, Vec<LiveProcess>) {
     let procs = crate::jobs::live_runs().remove(run).unwrap_or_default();
     procs
         .into_iter()
-        .map(|p| p.name)
-        .partition(|name| !name.starts_with(&format!("{}-", Role::Tap.name())))
+        .partition(|p| !p.name.starts_with(&format!("{}-", Role::Tap.name())))
+}
+
+/// Whether a process is alive (not gone, not a zombie), from `/proc/<pid>/stat`; None where
+/// `/proc` cannot tell.
+fn process_alive(pid: u32) -> Option<bool> {
+    std::fs::read_to_string("/proc/self/stat").ok()?;
+    let alive = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .ok()
+        .and_then(|stat| {
+            let (_, rest) = stat.rsplit_once(')')?;
+            let state = rest.split_whitespace().next()?;
+            Some(state != "Z" && state != "X")
+        })
+        .unwrap_or(false);
+    Some(alive)
+}
+
+/// Tells whether the run is still live: while one of its processes other than a tap has a live
+/// node. Listing iceoryx2's nodes takes milliseconds, so it is done every [`NODES_PERIOD`];
+/// in between, where `/proc` tells, the supervisor's process is checked (a file read): the
+/// supervisor outlives its workers (it shuts them down first), so its exit is the run's end.
+#[derive(Debug, Clone)]
+struct Liveness {
+    run: String,
+    supervisor: Option<u32>,
+    nodes_checked: Instant,
+}
+
+/// How often [`Liveness`] lists the nodes.
+const NODES_PERIOD: Duration = Duration::from_secs(1);
+
+impl Liveness {
+    fn new(run: &str, procs: &[LiveProcess]) -> Self {
+        let supervisor = procs
+            .iter()
+            .find(|p| p.name == format!("{}-0", Role::Supervisor.name()))
+            .map(|p| p.pid)
+            .filter(|&pid| pid != 0 && process_alive(pid).is_some());
+        Liveness {
+            run: run.to_string(),
+            supervisor,
+            nodes_checked: Instant::now(),
+        }
+    }
+
+    fn is_live(&mut self) -> bool {
+        let by_pid = self.supervisor.and_then(process_alive);
+        if by_pid == Some(false) {
+            return false;
+        }
+        if by_pid.is_none() || self.nodes_checked.elapsed() >= NODES_PERIOD {
+            self.nodes_checked = Instant::now();
+            return !run_processes(&self.run).0.is_empty();
+        }
+        true
+    }
 }
 
 /// Wall-clock nanoseconds since the Unix epoch, advancing with a monotonic clock (so log times
@@ -118,10 +176,13 @@ enum Port {
     Heartbeat(Subscriber<Heartbeat>),
 }
 
-/// What a drain adds to the summary besides the records.
-struct Tally<'a> {
-    gaps: &'a mut HeartbeatGaps,
-    epochs: &'a mut BTreeSet<u64>,
+/// What the drains learn besides the records: heartbeat gaps, rollouts asked for and
+/// answered, the run epochs seen, and the heartbeats found missing by the current drain.
+#[derive(Debug, Default)]
+struct Tracker {
+    gaps: HeartbeatGaps,
+    ledger: RolloutLedger,
+    epochs: BTreeSet<u64>,
     lost: u64,
 }
 
@@ -148,13 +209,17 @@ impl Port {
         }
     }
 
-    fn fd(&self) -> &dyn FileDescriptorBased {
+    /// Attaches the port's wake-ups to `ws`.
+    fn attach<'w, 'a>(
+        &'a self,
+        ws: &'w WaitSet<ipc::Service>,
+    ) -> Result<WaitSetGuard<'w, 'a, ipc::Service>, WaitSetAttachmentError> {
         match self {
-            Port::Slice(s) => s,
-            Port::Task(s) => s,
-            Port::Request(s) => s,
-            Port::Control(s) => s,
-            Port::Heartbeat(s) => s,
+            Port::Slice(s) => ws.attach_notification(s),
+            Port::Task(s) => ws.attach_notification(s),
+            Port::Request(s) => ws.attach_notification(s),
+            Port::Control(s) => ws.attach_notification(s),
+            Port::Heartbeat(s) => ws.attach_notification(s),
         }
     }
 
@@ -178,23 +243,49 @@ impl Port {
         }
     }
 
-    /// Receives every waiting message into `out`; returns how many it took off the queue
-    /// (rejected ones included).
+    /// Receives every waiting message into `out`; returns the most it took from one
+    /// publisher's queue (see [`Taken`]).
     fn drain(
         &self,
         clock: &Clock,
         out: &mut Vec<Record>,
-        tally: &mut Tally<'_>,
+        tally: &mut Tracker,
     ) -> Result<usize, WireError> {
         match self {
             Port::Slice(s) => drain_slice(s, clock, out, tally),
-            Port::Task(s) => drain_fixed(s, clock, out, tally, |_, _| {}),
-            Port::Request(s) => drain_fixed(s, clock, out, tally, |_, _| {}),
-            Port::Control(s) => drain_fixed(s, clock, out, tally, |_, _| {}),
+            Port::Task(s) => drain_fixed(s, clock, out, tally, |_, _| 0),
+            Port::Request(s) => drain_fixed(s, clock, out, tally, |r, t| {
+                t.ledger.request(r);
+                0
+            }),
+            Port::Control(s) => drain_fixed(s, clock, out, tally, |_, _| 0),
             Port::Heartbeat(s) => drain_fixed(s, clock, out, tally, |hb, t| {
                 t.lost += t.gaps.see(hb);
+                u64::from(hb.pid)
             }),
         }
+    }
+}
+
+/// Messages taken off a subscriber in one drain, per publisher. iceoryx2 keeps one queue per
+/// publisher-subscriber connection, and a queue can only have dropped a message if the drain
+/// finds it holding its capacity; the publisher is told by the message (a slice header's
+/// `producer`, a heartbeat's `pid`; the other fixed channels have one publisher). Rejected
+/// messages, whose publisher is unknown, count towards every one.
+#[derive(Debug, Default)]
+struct Taken {
+    by_source: std::collections::BTreeMap<u64, usize>,
+    unknown: usize,
+}
+
+impl Taken {
+    fn add(&mut self, source: u64) {
+        *self.by_source.entry(source).or_default() += 1;
+    }
+
+    /// The most any one queue can have held.
+    fn most(&self) -> usize {
+        self.by_source.values().copied().max().unwrap_or(0) + self.unknown
     }
 }
 
@@ -202,14 +293,17 @@ fn drain_slice(
     s: &SliceSubscriber,
     clock: &Clock,
     out: &mut Vec<Record>,
-    tally: &mut Tally<'_>,
+    tally: &mut Tracker,
 ) -> Result<usize, WireError> {
-    let mut n = 0;
+    let mut taken = Taken::default();
     loop {
         match s.receive() {
             Ok(Some(m)) => {
-                n += 1;
+                taken.add(u64::from(m.header().producer));
                 tally.epochs.insert(m.header().run_epoch);
+                if s.channel() == Channel::Trajectory {
+                    tally.ledger.answer(m.header());
+                }
                 out.push(Record::slice(
                     s.channel(),
                     m.header(),
@@ -217,32 +311,32 @@ fn drain_slice(
                     clock.now_ns(),
                 ));
             }
-            Ok(None) => return Ok(n),
+            Ok(None) => return Ok(taken.most()),
             // Counted in the subscriber's rejections.
-            Err(e) if e.is_rejection() => n += 1,
+            Err(e) if e.is_rejection() => taken.unknown += 1,
             Err(e) => return Err(e),
         }
     }
 }
 
+/// Like [`drain_slice`]; `seen` notes a message and says which publisher sent it.
 fn drain_fixed<M: JsonMessage>(
     s: &Subscriber<M>,
     clock: &Clock,
     out: &mut Vec<Record>,
-    tally: &mut Tally<'_>,
-    mut seen: impl FnMut(&M, &mut Tally<'_>),
+    tally: &mut Tracker,
+    mut seen: impl FnMut(&M, &mut Tracker) -> u64,
 ) -> Result<usize, WireError> {
-    let mut n = 0;
+    let mut taken = Taken::default();
     loop {
         match s.receive() {
             Ok(Some(m)) => {
-                n += 1;
                 tally.epochs.insert(m.stamp().run_epoch);
-                seen(&m, tally);
+                taken.add(seen(&m, tally));
                 out.push(Record::fixed(&m, clock.now_ns()));
             }
-            Ok(None) => return Ok(n),
-            Err(e) if e.is_rejection() => n += 1,
+            Ok(None) => return Ok(taken.most()),
+            Err(e) if e.is_rejection() => taken.unknown += 1,
             Err(e) => return Err(e),
         }
     }
@@ -259,19 +353,26 @@ fn create_output(path: &Path) -> Result<File, TapError> {
     }
 }
 
-/// Waits (up to `wait`) for a live process of `run` other than a tap; returns the live taps.
+/// Waits (up to `wait`) for a live process of `run` other than a tap; returns the run's
+/// liveness check and the names of its live taps.
 fn wait_for_run(
     run: &str,
     wait: Duration,
     stop: &dyn Fn() -> bool,
-) -> Result<Vec<String>, TapError> {
+) -> Result<(Liveness, Vec<String>), TapError> {
     let deadline = Instant::now() + wait;
     loop {
         let (procs, taps) = run_processes(run);
         if !procs.is_empty() {
-            return Ok(taps);
+            let taps = taps.into_iter().map(|p| p.name).collect();
+            return Ok((Liveness::new(run, &procs), taps));
         }
-        if stop() || Instant::now() >= deadline {
+        if stop() {
+            return Err(TapError::Interrupted(format!(
+                "while waiting for run '{run}' to start"
+            )));
+        }
+        if Instant::now() >= deadline {
             return Err(TapError::NotLive {
                 run: run.to_string(),
             });
@@ -295,6 +396,7 @@ fn free_instance(run: &str, taps: &[String]) -> Result<u32, TapError> {
 fn open_ports(
     node: &WireNode,
     channels: &[Channel],
+    live: &mut Liveness,
     stop: &dyn Fn() -> bool,
 ) -> Result<Vec<Port>, TapError> {
     let run = node.run().to_string();
@@ -308,9 +410,7 @@ fn open_ports(
                     break;
                 }
                 Err(WireError::ServiceMissing { .. })
-                    if Instant::now() < deadline
-                        && !stop()
-                        && !run_processes(&run).0.is_empty() =>
+                    if Instant::now() < deadline && !stop() && live.is_live() =>
                 {
                     std::thread::sleep(POLL);
                 }
@@ -337,19 +437,18 @@ pub fn tap(opts: &TapOptions, stop: &dyn Fn() -> bool) -> Result<TapSummary, Tap
     }
     let file = create_output(&opts.output)?;
     let name = opts.output.display().to_string();
-    let started = wait_for_run(run.as_str(), opts.wait, stop)
-        .and_then(|taps| free_instance(run.as_str(), &taps))
-        .and_then(|instance| {
-            let node = WireNodeBuilder::new(run.as_str(), Role::Tap)
-                .instance(instance)
-                .cleanup_dead_nodes(false)
-                .open_only(true)
-                .create()?;
-            let ports = open_ports(&node, &opts.channels, stop)?;
-            let recorder = Recorder::new(BufWriter::new(file), &name, &run, &opts.channels)?;
-            Ok((node, ports, recorder))
-        });
-    let (node, ports, recorder) = match started {
+    let started = wait_for_run(run.as_str(), opts.wait, stop).and_then(|(mut live, taps)| {
+        let instance = free_instance(run.as_str(), &taps)?;
+        let node = WireNodeBuilder::new(run.as_str(), Role::Tap)
+            .instance(instance)
+            .cleanup_dead_nodes(false)
+            .open_only(true)
+            .create()?;
+        let ports = open_ports(&node, &opts.channels, &mut live, stop)?;
+        let recorder = Recorder::new(BufWriter::new(file), &name, &run, &opts.channels)?;
+        Ok((live, node, ports, recorder))
+    });
+    let (mut live, node, ports, recorder) = match started {
         Ok(s) => s,
         Err(e) => {
             let _ = std::fs::remove_file(&opts.output);
@@ -381,10 +480,18 @@ pub fn tap(opts: &TapOptions, stop: &dyn Fn() -> bool) -> Result<TapSummary, Tap
         })
         .map_err(|e| TapError::Internal(format!("starting the tap's writer thread: {e}")))?;
 
-    let mut epochs = BTreeSet::new();
-    let looped = receive_loop(&ports, &clock, &tx, &mut summary, &mut epochs, stop);
+    let mut tracker = Tracker::default();
+    let looped = receive_loop(
+        &ports,
+        &mut live,
+        &clock,
+        &tx,
+        &mut summary,
+        &mut tracker,
+        stop,
+    );
     drop(tx);
-    summary.epochs = epochs;
+    summary.epochs = std::mem::take(&mut tracker.epochs);
     summary.ended_ns = clock.now_ns();
     for p in &ports {
         if let Some(s) = summary.channel_mut(p.channel()) {
@@ -400,6 +507,17 @@ pub fn tap(opts: &TapOptions, stop: &dyn Fn() -> bool) -> Result<TapSummary, Tap
         Ok(reason) => *reason,
         Err(_) => StopReason::Failed,
     };
+    // Rollouts still in flight when a recording stops early are not lost: count the unanswered
+    // ones only when the tap saw the run to its end (and recorded both channels).
+    let both = [Channel::RolloutRequest, Channel::Trajectory]
+        .iter()
+        .all(|c| opts.channels.contains(c));
+    if both
+        && summary.stopped == StopReason::RunEnded
+        && let Some(t) = summary.channel_mut(Channel::Trajectory)
+    {
+        t.lost = tracker.ledger.unanswered();
+    }
     let finished = written.and_then(|recorder| {
         let w = recorder.finish(&summary)?;
         w.into_inner()
@@ -417,17 +535,30 @@ pub fn tap(opts: &TapOptions, stop: &dyn Fn() -> bool) -> Result<TapSummary, Tap
 
 /// Waits on every port, drains them all, and passes the records to the writer, until the run
 /// ends or `stop()`.
+///
+/// One wait set holds every port for the whole recording. After a wake-up the ports are drained
+/// in passes until a pass finds nothing (or [`WAIT`] has passed): in a burst the busiest
+/// channel is visited again after each of the others, not once per wake-up.
 fn receive_loop(
     ports: &[Port],
+    live: &mut Liveness,
     clock: &Clock,
     tx: &mpsc::Sender<Record>,
     summary: &mut TapSummary,
-    epochs: &mut BTreeSet<u64>,
+    tracker: &mut Tracker,
     stop: &dyn Fn() -> bool,
 ) -> Result<StopReason, TapError> {
-    let run = summary.run.clone();
-    let fds: Vec<&dyn FileDescriptorBased> = ports.iter().map(Port::fd).collect();
-    let mut gaps = HeartbeatGaps::default();
+    let waiting = |what: &str, e: &dyn core::fmt::Debug| {
+        TapError::Internal(format!("the tap's wait set: {what}: {e:?}"))
+    };
+    let ws = smtgps_shared::wire::waitset()?;
+    let mut guards = Vec::with_capacity(ports.len());
+    for p in ports {
+        guards.push(
+            p.attach(&ws)
+                .map_err(|e| waiting("attaching a channel", &e))?,
+        );
+    }
     let mut records = Vec::new();
     let mut checked = Instant::now();
     let reason = loop {
@@ -437,39 +568,44 @@ fn receive_loop(
         // Checked before the drain, so that whatever the run sent before it ended is received.
         let ended = checked.elapsed() >= LIVENESS_PERIOD && {
             checked = Instant::now();
-            run_processes(&run).0.is_empty()
+            !live.is_live()
         };
         if !ended {
-            smtgps_process::wait_any(&fds, WAIT)?;
+            ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, WAIT)
+                .map_err(|e| waiting("waiting", &e))?;
         }
         for p in ports {
             p.drain_wakeups()?;
         }
-        for p in ports {
-            let mut tally = Tally {
-                gaps: &mut gaps,
-                epochs: &mut *epochs,
-                lost: 0,
-            };
-            let n = p.drain(clock, &mut records, &mut tally)?;
-            let lost = tally.lost;
-            if let Some(s) = summary.channel_mut(p.channel()) {
-                s.recorded += records.len() as u64;
-                s.lost += lost;
-                if n >= p.channel().limits().subscriber_buffer {
-                    s.queue_full += 1;
+        let drained = Instant::now();
+        loop {
+            let mut got = 0;
+            for p in ports {
+                let most = p.drain(clock, &mut records, tracker)?;
+                let lost = std::mem::take(&mut tracker.lost);
+                got += records.len();
+                if let Some(s) = summary.channel_mut(p.channel()) {
+                    s.recorded += records.len() as u64;
+                    s.lost += lost;
+                    if most >= p.channel().limits().subscriber_buffer {
+                        s.queue_full += 1;
+                    }
+                }
+                for r in records.drain(..) {
+                    tx.send(r).map_err(|_| {
+                        TapError::Internal("the tap's writer thread stopped".to_string())
+                    })?;
                 }
             }
-            for r in records.drain(..) {
-                tx.send(r).map_err(|_| {
-                    TapError::Internal("the tap's writer thread stopped".to_string())
-                })?;
+            if got == 0 || drained.elapsed() >= WAIT {
+                break;
             }
         }
         if ended {
             break StopReason::RunEnded;
         }
     };
+    drop(guards);
     Ok(reason)
 }
 
@@ -545,7 +681,7 @@ mod tests {
         heartbeat: Publisher<Heartbeat>,
         trajectory: SlicePublisher,
         _others: Vec<SlicePublisher>,
-        _requests: Publisher<RolloutRequest>,
+        requests: Publisher<RolloutRequest>,
         _node: WireNode,
     }
 
@@ -574,7 +710,7 @@ mod tests {
                 heartbeat: node.publisher(5).unwrap(),
                 trajectory: node.slice_publisher(Channel::Trajectory, 5, n).unwrap(),
                 _others: others,
-                _requests: node.publisher(5).unwrap(),
+                requests: node.publisher(5).unwrap(),
                 _node: node,
             }
         }
@@ -625,7 +761,7 @@ mod tests {
     }
 
     #[test]
-    fn a_tap_records_a_run_until_it_ends_and_counts_missed_heartbeats() {
+    fn a_tap_records_a_run_until_it_ends_and_counts_missed_heartbeats_and_rollouts() {
         let run = format!("unit-{}-tap-ends", std::process::id());
         let out = scratch_file("ends");
         let fake = FakeRun::new(&run);
@@ -634,6 +770,14 @@ mod tests {
         fake.task
             .send(TaskAssignment {
                 task: 3,
+                ..Default::default()
+            })
+            .unwrap();
+        // 21 rollouts asked for, 20 answered: one unanswered.
+        fake.requests
+            .send(RolloutRequest {
+                sample_begin: 0,
+                sample_end: 21,
                 ..Default::default()
             })
             .unwrap();
@@ -664,7 +808,8 @@ mod tests {
         assert_eq!(count(Channel::Task).recorded, 1);
         assert_eq!(count(Channel::Control).recorded, 1);
         assert_eq!(count(Channel::Heartbeat).lost, 2);
-        assert_eq!(summary.lost(), 2);
+        assert_eq!(count(Channel::Trajectory).lost, 1);
+        assert_eq!(summary.lost(), 3);
         assert!(summary.epochs.contains(&5), "{:?}", summary.epochs);
         assert!(
             summary.line().contains("the run ended"),
@@ -675,7 +820,7 @@ mod tests {
         let info = info_file(&out).unwrap();
         assert_eq!(info.summary, Ok(()));
         assert_eq!(info.channels.len(), Channel::ALL.len());
-        assert_eq!(info.tap_value("lost"), Some("2"));
+        assert_eq!(info.tap_value("lost"), Some("3"));
         assert_eq!(info.messages, summary.recorded());
         let bytes = std::fs::read(&out).unwrap();
         let mut got = Vec::new();

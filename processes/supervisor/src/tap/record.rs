@@ -2,11 +2,14 @@
 //! the `smtgps.tap` metadata record at the end. It knows nothing of iceoryx2: it writes
 //! [`Record`]s, so it is tested in memory.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::io::{Seek, Write};
 
 use mcap::records::Metadata;
-use smtgps_shared::wire::{Channel, Header, PayloadClass, RunName};
+use smtgps_shared::wire::{
+    Channel, Control, Header, Heartbeat, PayloadClass, RolloutRequest, RunName, TaskAssignment,
+};
 
 use super::encode::{JsonMessage, encode_slice, fixed_json};
 use super::error::TapError;
@@ -17,24 +20,54 @@ use super::stats::{METADATA_NAME, TapSummary};
 /// SIGKILL loses little (every closed chunk is readable), large enough to compress well.
 pub const CHUNK_BYTES: u64 = 256 * 1024;
 
-/// One message to record: its channel, when the tap received it, and its encoded bytes.
+/// One message to record: its channel, when the tap received it, and its content.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Record {
     /// The channel.
     pub channel: Channel,
     /// Receive time, ns since the Unix epoch (the MCAP log and publish time).
     pub time_ns: u64,
-    /// The message as encoded for the channel (JSON or header + f64).
-    pub data: Vec<u8>,
+    /// The message.
+    pub body: Body,
+}
+
+/// A message as received: a `[f64]` message already encoded (header + little-endian f64: a
+/// copy out of shared memory), or a fixed-size message, encoded as JSON only when it is written
+/// (on the tap's writer thread, not in its receiving loop).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Body {
+    /// The recorded bytes of a `[f64]` message.
+    Encoded(Vec<u8>),
+    /// A `task` message.
+    Task(TaskAssignment),
+    /// A `rollout-request` message.
+    Request(RolloutRequest),
+    /// A `control` message.
+    Control(Control),
+    /// A `heartbeat` message.
+    Heartbeat(Heartbeat),
+}
+
+impl Body {
+    /// The bytes as recorded.
+    pub fn bytes(&self) -> Cow<'_, [u8]> {
+        match self {
+            Body::Encoded(b) => Cow::Borrowed(b),
+            Body::Task(m) => Cow::Owned(fixed_json(m)),
+            Body::Request(m) => Cow::Owned(fixed_json(m)),
+            Body::Control(m) => Cow::Owned(fixed_json(m)),
+            Body::Heartbeat(m) => Cow::Owned(fixed_json(m)),
+        }
+    }
 }
 
 impl Record {
-    /// A fixed-size message, as JSON.
+    /// A fixed-size message (JSON in the file).
     pub fn fixed<M: JsonMessage>(msg: &M, time_ns: u64) -> Self {
         Record {
             channel: M::CHANNEL,
             time_ns,
-            data: fixed_json(msg),
+            body: msg.body(),
         }
     }
 
@@ -43,7 +76,7 @@ impl Record {
         Record {
             channel,
             time_ns,
-            data: encode_slice(header, payload),
+            body: Body::Encoded(encode_slice(header, payload)),
         }
     }
 }
@@ -119,7 +152,7 @@ impl<W: Write + Seek> Recorder<W> {
         };
         *seq = seq.wrapping_add(1);
         self.writer
-            .write_to_known_channel(&header, &record.data)
+            .write_to_known_channel(&header, &record.body.bytes())
             .map_err(|e| TapError::mcap(&self.name, e))
     }
 

@@ -6,17 +6,25 @@
 //!
 //! iceoryx2 0.10 samples carry no sequence number, and a subscriber with safe overflow is not
 //! told when its oldest message was dropped. So the tap counts:
-//! - **lost** — heartbeats missing from a process's own `seq` (exact, for the heartbeat channel);
-//! - **queue full** — the times a channel's queue was found holding as many messages as it can
-//!   (a drain of ≥ its capacity): only then can an older message have been dropped, so zero means
-//!   none was; a non-zero count means some may have been (how many is unknown);
+//! - **lost** — heartbeats missing from a process's own `seq` (exact, for the heartbeat
+//!   channel), and rollouts requested on `rollout-request` that no recorded trajectory answers
+//!   (for the trajectory channel, when the tap recorded both to the run's end: the supervisor
+//!   waits for every rollout it asks for; requests the tap itself missed are not counted);
+//! - **queue full** — the times one of a channel's queues (iceoryx2 keeps one per publisher, told
+//!   apart by a slice header's `producer` or a heartbeat's `pid`) was found holding as many
+//!   messages as it can (one drain took ≥ its capacity from one publisher): only then can an older
+//!   message have been dropped, so zero means none was; a non-zero count means some may have
+//!   been (how many is unknown; messages of one producer from a restarted process are counted
+//!   together, which can only over-report);
 //! - **rejected** — messages the wire checks refused (another schema version or kind, or a length
 //!   that disagrees with the header), not recorded.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
-use smtgps_shared::wire::{Channel, Heartbeat, SCHEMA_VERSION};
+use smtgps_shared::wire::{
+    Channel, FLAG_GLOBAL_POLICY, Header, Heartbeat, RolloutRequest, SCHEMA_VERSION,
+};
 
 /// The name of the metadata record a tap writes when it finishes.
 pub const METADATA_NAME: &str = "smtgps.tap";
@@ -147,8 +155,8 @@ impl TapSummary {
     pub fn line(&self) -> String {
         format!(
             "smtgps tap: recorded {} messages of run '{}' on {} channel(s) in {:.1} s to {} \
-             ({}); lost {} (heartbeat gaps), queue full (older messages may be lost) on {}, \
-             rejected {}",
+             ({}); lost {} (heartbeat gaps, unanswered rollouts), queue full (older messages \
+             may be lost) on {}, rejected {}",
             self.recorded(),
             self.run,
             self.channels.len(),
@@ -186,9 +194,11 @@ impl TapSummary {
         put("queue_full", self.total(|s| s.queue_full).to_string());
         put(
             "lost_note",
-            "lost: heartbeats missing from a process's seq (exact); queue_full: times a \
-             channel's queue was found full, when older messages may have been dropped \
-             (iceoryx2 samples carry no sequence number); rejected: refused by the wire checks"
+            "lost: heartbeats missing from a process's seq, and (when the tap recorded \
+             rollout-request and trajectory to the run's end) requested rollouts no recorded \
+             trajectory answers; queue_full: times a publisher's queue was found full, when \
+             older messages may have been dropped (iceoryx2 samples carry no sequence number); \
+             rejected: refused by the wire checks"
                 .to_string(),
         );
         for s in &self.channels {
@@ -199,6 +209,56 @@ impl TapSummary {
             put(&format!("{c}.queue_full"), s.queue_full.to_string());
         }
         m
+    }
+}
+
+/// A rollout's identity: (task, iteration, sample, condition, flags without
+/// `FLAG_GLOBAL_POLICY`, which the sampler adds for global-policy rollouts).
+type RolloutKey = (u32, u32, u32, u32, u32);
+
+/// The longest sample range of one request the ledger takes (a foreign message cannot make it
+/// allocate without bound).
+const MAX_REQUEST_RANGE: u32 = 1 << 16;
+
+/// Rollouts asked for on `rollout-request` and the trajectories that answer them (a re-request
+/// and a duplicate answer count once).
+#[derive(Debug, Clone, Default)]
+pub struct RolloutLedger {
+    requested: BTreeSet<RolloutKey>,
+    answered: BTreeSet<RolloutKey>,
+}
+
+impl RolloutLedger {
+    /// Notes the rollouts `r` asks for.
+    pub fn request(&mut self, r: &RolloutRequest) {
+        let end = r
+            .sample_end
+            .min(r.sample_begin.saturating_add(MAX_REQUEST_RANGE));
+        for sample in r.sample_begin..end {
+            self.requested.insert((
+                r.task,
+                r.iteration,
+                sample,
+                r.condition,
+                r.flags & !FLAG_GLOBAL_POLICY,
+            ));
+        }
+    }
+
+    /// Notes the rollout a trajectory's header answers.
+    pub fn answer(&mut self, h: &Header) {
+        self.answered.insert((
+            h.task,
+            h.iteration,
+            h.sample,
+            h.condition,
+            h.flags & !FLAG_GLOBAL_POLICY,
+        ));
+    }
+
+    /// Rollouts requested that no trajectory answered.
+    pub fn unanswered(&self) -> u64 {
+        self.requested.difference(&self.answered).count() as u64
     }
 }
 
@@ -242,6 +302,47 @@ mod tests {
         assert_eq!(g.see(&hb(2, 2)), 0);
         // A restarted process (new pid) starts its own sequence.
         assert_eq!(g.see(&hb(3, 1)), 0);
+    }
+
+    #[test]
+    fn the_ledger_counts_requested_rollouts_that_no_trajectory_answers() {
+        use smtgps_shared::shape::Shape;
+        use smtgps_shared::wire::{FLAG_EVALUATION, FLAG_NOISELESS};
+        let mut l = RolloutLedger::default();
+        let req = |task, iteration, begin, end, flags| RolloutRequest {
+            task,
+            iteration,
+            sample_begin: begin,
+            sample_end: end,
+            flags,
+            ..Default::default()
+        };
+        l.request(&req(0, 0, 0, 5, 0));
+        // A re-request of samples 3..5 counts once.
+        l.request(&req(0, 0, 3, 5, 0));
+        // An evaluation of the same (task, iteration, sample) is another rollout.
+        l.request(&req(0, 0, 0, 1, FLAG_EVALUATION | FLAG_NOISELESS));
+        assert_eq!(l.unanswered(), 6);
+        let answer = |sample, flags| {
+            Header::new(Shape::new(1, 1, 1))
+                .with_sample(sample)
+                .with_flags(flags)
+        };
+        for s in 0..5 {
+            l.answer(&answer(s, 0));
+        }
+        // A duplicate answer counts once.
+        l.answer(&answer(4, 0));
+        assert_eq!(l.unanswered(), 1);
+        // The sampler marks global-policy rollouts; the key ignores that bit.
+        l.answer(&answer(
+            0,
+            FLAG_EVALUATION | FLAG_NOISELESS | FLAG_GLOBAL_POLICY,
+        ));
+        assert_eq!(l.unanswered(), 0);
+        // A foreign request's range is bounded.
+        l.request(&req(1, 0, 0, u32::MAX, 0));
+        assert_eq!(l.unanswered(), u64::from(MAX_REQUEST_RANGE));
     }
 
     #[test]
