@@ -102,7 +102,7 @@ impl McapInfo {
                 self.tap_value("stopped").unwrap_or("?")
             ));
             s.push_str(&format!(
-                "lost:      {} (heartbeat gaps); queue found full {} time(s) (older messages may \
+                "lost:      {} (heartbeat gaps, unanswered rollouts); queue found full {} time(s) (older messages may \
                  be lost); rejected {}\n",
                 self.tap_value("lost").unwrap_or("?"),
                 self.tap_value("queue_full").unwrap_or("?"),
