@@ -38,8 +38,11 @@ const WAIT: Duration = Duration::from_millis(50);
 /// How long the tap waits for the run's services once the run's processes are live (the
 /// supervisor creates them right after its node).
 const SERVICES_TIMEOUT: Duration = Duration::from_secs(10);
-/// The poll period while waiting for the run or its services.
+/// The poll period while waiting for the run's services.
 const POLL: Duration = Duration::from_millis(10);
+/// The poll period while waiting for the run to start (listing the nodes takes milliseconds:
+/// a tap waiting for a run must not take a core from the run's start-up).
+const POLL_RUN: Duration = Duration::from_millis(50);
 
 /// What `smtgps tap` was asked.
 #[derive(Debug, Clone)]
@@ -377,7 +380,7 @@ fn wait_for_run(
                 run: run.to_string(),
             });
         }
-        std::thread::sleep(POLL);
+        std::thread::sleep(POLL_RUN);
     }
 }
 
