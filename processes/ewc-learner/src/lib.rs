@@ -348,7 +348,7 @@ pub fn train_task(
 
 /// Runs the learner until a Shutdown control message or Ctrl-C.
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
-    let config = load_config(&args.config)?;
+    let mut config = load_config(&args.config)?;
     let mut core = Learner::new(&config)?;
     let shape = core.shape();
     let layout = smtgps_shared::wire::policy::policy_layout(&config, shape)?;
@@ -476,6 +476,11 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             Poll::Train(id, mut learner, data, controller) => {
                 let points = data.len();
                 hb.send(ProcessState::Busy)?;
+                if id.0 as usize >= config.run().task_order.len() {
+                    // A task added while the job runs (`smtgps task add`): its condition is in
+                    // the run's config file now.
+                    config = load_config(&args.config)?;
+                }
                 let (tx, rx) = mpsc::channel();
                 let config = config.clone();
                 std::thread::spawn(move || {

@@ -31,6 +31,8 @@ use smtgps_sim::env::Environment;
 /// The optimiser's state, free of I/O.
 pub struct Optimiser {
     config: Config,
+    /// The run's config file, read again for a condition added while the job runs.
+    config_path: Option<std::path::PathBuf>,
     env: Box<dyn Environment>,
     shape: Shape,
     n: usize,
@@ -63,11 +65,19 @@ impl Optimiser {
             eta: config.ilqr().initial_eta,
             env,
             config,
+            config_path: None,
             task: None,
             cost: None,
             controller: None,
             batch: None,
         })
+    }
+
+    /// Reads `path` again when a task names a condition the optimiser does not know (one added
+    /// with `smtgps task add`).
+    pub fn with_config_path(mut self, path: &std::path::Path) -> Self {
+        self.config_path = Some(path.to_path_buf());
+        self
     }
 
     /// The run's (T, dX, dU).
@@ -82,6 +92,11 @@ impl Optimiser {
             Some((t, _)) if t > task => return Ok(Step::NotReady),
             Some((t, _)) if t == task => {}
             _ => {
+                if condition >= self.config.conditions().len()
+                    && let Some(path) = &self.config_path
+                {
+                    self.config = smtgps_process::load_config(path)?;
+                }
                 let conditions = self.config.conditions();
                 let Some(cond) = conditions.get(condition) else {
                     return Err(ProcessError::BadRequest(format!(
@@ -242,7 +257,7 @@ fn publish(
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
     let period = Duration::from_millis(config.pipeline().heartbeat_ms);
-    let mut opt = Optimiser::new(config)?;
+    let mut opt = Optimiser::new(config)?.with_config_path(&args.config);
     let shape = opt.shape();
     let epoch = args.epoch;
     let node = WireNodeBuilder::new(&args.run, Role::Ilqr)

@@ -80,6 +80,8 @@ pub struct Roller {
     smoothing: f64,
     instance: u32,
     noise: Vec<f64>,
+    /// The run's config file, read again for a condition added while the job runs.
+    config_path: Option<std::path::PathBuf>,
 }
 
 impl Roller {
@@ -97,7 +99,29 @@ impl Roller {
             smoothing: config.ilqr().noise_smoothing,
             instance,
             noise: Vec::new(),
+            config_path: None,
         })
+    }
+
+    /// Reads `path` again when a request names a condition this sampler does not know (one
+    /// added with `smtgps task add`).
+    pub fn with_config_path(mut self, path: &std::path::Path) -> Self {
+        self.config_path = Some(path.to_path_buf());
+        self
+    }
+
+    /// Takes in the conditions added to the config file since it was read.
+    fn reload_conditions(&mut self) -> Result<(), ProcessError> {
+        if let Some(path) = &self.config_path {
+            let config = load_config(path)?;
+            self.conditions = config.conditions();
+            self.costs = self
+                .conditions
+                .iter()
+                .map(|c| make_cost(&config, c))
+                .collect();
+        }
+        Ok(())
     }
 
     /// The run's (T, dX, dU).
@@ -122,6 +146,9 @@ impl Roller {
             .with_condition(req.condition)
             .with_flags(flags)
             .with_producer(self.instance);
+        if req.condition as usize >= self.conditions.len() {
+            self.reload_conditions()?;
+        }
         let Some(cond) = self.conditions.get(req.condition as usize) else {
             return Err(ProcessError::BadRequest(format!(
                 "rollout request for condition {} (the config has {})",
@@ -200,7 +227,7 @@ pub fn fault_for(spec: Option<&str>, instance: u32) -> Option<Fault> {
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
     let who = format!("smtgps-sampler {}", args.instance);
-    let mut roller = Roller::new(&config, args.instance)?;
+    let mut roller = Roller::new(&config, args.instance)?.with_config_path(&args.config);
     let shape = roller.shape();
     let layout = policy_layout(&config, shape)?;
     let epoch = args.epoch;

@@ -55,20 +55,21 @@ pub(crate) fn drive(
     dir: &Path,
     done: Vec<TaskResult>,
 ) -> Result<Vec<TaskResult>, ProcessError> {
-    let order = sup.config.run().task_order.clone();
     let ilqr = sup.config.ilqr().clone();
     let n = ilqr.samples as u32;
     let collect = sup.config.pipeline().collect_samples as u32;
-    let header = format!(
-        "Environment {}, seed {}, mode {:?}, task order {:?} (condition indices), N = {}, collect_samples = {}, policy steps per task = {}.",
-        sup.config.environment(),
-        sup.config.run().seed,
-        sup.config.policy().mode,
-        order,
-        n,
-        collect,
-        sup.config.policy().steps_per_task
-    );
+    let header = |config: &smtgps_shared::config::Config| {
+        format!(
+            "Environment {}, seed {}, mode {:?}, task order {:?} (condition indices), N = {}, collect_samples = {}, policy steps per task = {}.",
+            config.environment(),
+            config.run().seed,
+            config.policy().mode,
+            config.run().task_order,
+            n,
+            collect,
+            config.policy().steps_per_task
+        )
+    };
     let mut rows: Vec<TaskResult> = done;
     let mut have_policy = false;
     if !rows.is_empty() {
@@ -76,7 +77,15 @@ pub(crate) fn drive(
         wait_for_resumed_policy(sup, rows.len() as u32 - 1)?;
         have_policy = true;
     }
-    for (m, &condition) in order.iter().enumerate().skip(rows.len()) {
+    let mut order = Vec::new();
+    let mut m = rows.len();
+    loop {
+        // Tasks added while the job runs (`smtgps task add`) are learned after the ones before.
+        adopt_added_tasks(sup);
+        order.clone_from(&sup.config.run().task_order);
+        let Some(&condition) = order.get(m) else {
+            break;
+        };
         let task = m as u32;
         let t = Task {
             m,
@@ -149,9 +158,36 @@ pub(crate) fn drive(
             global,
         });
         results::write(dir, "results.csv", &results::results_csv(&rows))?;
-        results::write(dir, "results.md", &results::results_md(&rows, &header))?;
+        results::write(
+            dir,
+            "results.md",
+            &results::results_md(&rows, &header(&sup.config)),
+        )?;
+        m += 1;
     }
     Ok(rows)
+}
+
+/// Takes in the tasks `smtgps task add` appended to the run's config since the last look: the
+/// supervisor then works on the grown `run.task_order`. Any other change to the file is
+/// reported once per look and ignored.
+fn adopt_added_tasks(sup: &mut Supervisor) {
+    match crate::task_add::reload(&sup.config, &sup.spawn.config) {
+        Ok(Some(new)) => {
+            let before = sup.config.run().task_order.len();
+            let conditions = new.conditions();
+            for (i, &c) in new.run().task_order.iter().enumerate().skip(before) {
+                eprintln!(
+                    "\nsmtgps: task {} added: condition {c} {:?}",
+                    i + 1,
+                    conditions.get(c).map_or(&[][..], |v| &v[..])
+                );
+            }
+            sup.config = new;
+        }
+        Ok(None) => {}
+        Err(why) => eprintln!("\nsmtgps: {why}"),
+    }
 }
 
 /// The local loop of task `t` (protocol step 2): per iteration k, N rollouts of the local

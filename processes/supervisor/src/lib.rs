@@ -39,6 +39,7 @@ pub mod results;
 mod startup;
 pub mod status;
 pub mod tap;
+pub mod task_add;
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -242,6 +243,8 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         sup.timings.shutdown += took;
         rejected += sup.rejected_total();
         let _ = std::fs::remove_dir_all(attach::claims_dir(&run_name, sup.spawn.epoch));
+        // With the tasks added while it ran (`smtgps task add`).
+        let config = sup.config.clone();
         let (rows, resume) = startup::recovery_point(&dir, &config, &layout)?;
         match &resume {
             Some((file, task)) => eprintln!(
@@ -279,6 +282,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     sup.timings.rejected = rejected + sup.rejected_total();
     let rows = result?;
     sup.timings.compute = read_compute(&dir);
+    let config = sup.config.clone();
     let holds = match hold::last_checkpoint(&dir, config.run().task_order.len()) {
         Some(checkpoint) if !config.pipeline().hold_starts.is_empty() => {
             let holds = hold::hold_test(&config, &checkpoint)?;

@@ -7,6 +7,7 @@
 //!   and the share of wall time outside stage compute.
 //! - `smtgps status --run NAME [--out DIR]`: a run's live view.
 //! - `smtgps sampler --run NAME [--out DIR]`: one more sampler process joins a running job.
+//! - `smtgps task add --run NAME [--out DIR] VALUES…`: a new task condition for a running job.
 //! - `smtgps list`: the jobs running on this host.
 //! - `smtgps clean`: removes what dead runs left behind.
 //! - `smtgps tap --run NAME -o FILE (--channels a,b | --all) [--wait S]`: records a live run's
@@ -127,6 +128,11 @@ enum Command {
         #[arg(long, value_name = "SECONDS", default_value_t = 0)]
         wait: u64,
     },
+    /// Change a running job's tasks.
+    Task {
+        #[command(subcommand)]
+        command: TaskCommand,
+    },
     /// Read MCAP files written by `smtgps tap`.
     Mcap {
         #[command(subcommand)]
@@ -140,6 +146,25 @@ enum Command {
         /// Only this condition (an index into env.conditions).
         #[arg(long)]
         condition: Option<usize>,
+    },
+}
+
+#[derive(Subcommand)]
+enum TaskCommand {
+    /// Queue a new task condition into a running job, in `env.conditions`' units (the
+    /// pendulum: θ0 / π and θ̇0; the peg: the base offset x, y in m). It is checked as a config
+    /// value, learned after the tasks before it, and evaluated with the rest.
+    #[command(after_help = "Example: smtgps task add --run default 0.6 0.0")]
+    Add {
+        /// The running job's run name.
+        #[arg(long)]
+        run: String,
+        /// Its run directory (default: runs/RUN).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The condition's values.
+        #[arg(required = true, allow_negative_numbers = true)]
+        values: Vec<f64>,
     },
 }
 
@@ -197,6 +222,9 @@ fn main() -> ExitCode {
             all,
             wait,
         } => tap_main(run, output, &channels, all, wait),
+        Command::Task {
+            command: TaskCommand::Add { run, out, values },
+        } => task_add_main(&run, out, &values),
         Command::Mcap {
             command: McapCommand::Info { file },
         } => smtgps_supervisor::tap::info_file(&file)
@@ -257,6 +285,18 @@ fn status_main(run: &str, out: Option<PathBuf>) -> anyhow::Result<()> {
     })?;
     let live = jobs::live_runs().contains_key(run);
     print!("{}", s.text(live, status::unix_ms()));
+    Ok(())
+}
+
+fn task_add_main(run: &str, out: Option<PathBuf>, values: &[f64]) -> anyhow::Result<()> {
+    use smtgps_supervisor::{jobs, task_add};
+    let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(run));
+    let live = jobs::live_runs().contains_key(run);
+    let added = task_add::add(run, &dir, live, values).map_err(flat)?;
+    println!(
+        "smtgps: condition {values:?} queued into run '{run}' as condition {} (task {}); it is learned after the tasks before it",
+        added.condition, added.task
+    );
     Ok(())
 }
 

@@ -1200,3 +1200,85 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
     eprintln!("tap test in {:.1} s", start.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `smtgps task add` while the job runs: a malformed condition is refused with the key and the
+/// job goes on; a good one is learned after the configured tasks and evaluated with them.
+#[test]
+fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("task-add");
+    let short = short_config(&dir);
+    let text = std::fs::read_to_string(&short)
+        .unwrap()
+        .replace("steps_per_task = 400", "steps_per_task = 5000");
+    let config = dir.join("pendulum-add.toml");
+    std::fs::write(&config, text).unwrap();
+    let name = format!("e2e-add-{}", std::process::id());
+    let log = dir.join("add.log");
+    let mut job = spawn_run(
+        &config,
+        &name,
+        &dir,
+        Stdio::from(std::fs::File::create(&log).unwrap()),
+    );
+    let status = dir.join("runs").join(&name).join("status.json");
+    let start = Instant::now();
+    while !std::fs::read_to_string(&status).is_ok_and(|s| s.contains("iteration 1")) {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the run never started"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let add = |values: &[&str]| {
+        Command::new(smtgps())
+            .args(["task", "add", "--run", &name])
+            .args(values)
+            .current_dir(&dir)
+            .output()
+            .unwrap()
+    };
+    for bad in [&["0.6"][..], &["nan", "0.0"][..]] {
+        let o = add(bad);
+        assert!(!o.status.success(), "{bad:?} was accepted");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains("refused") && e.contains("conditions"), "{e}");
+    }
+    let o = add(&["0.8", "0.0"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("as condition 4 (task 3)"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    assert!(job.wait().unwrap().success());
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert!(stderr.contains("task 3 added: condition 4"), "{stderr}");
+    let csv = std::fs::read_to_string(dir.join("runs").join(&name).join("results.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    // Task 3 (0-based 2) on condition 4: its local controller, and the policy after it on all
+    // three tasks, noiseless and noisy.
+    assert!(
+        rows.iter()
+            .any(|r| r[..4] == ["2", "2", "4", "local"] && r[8] == "yes"),
+        "{csv}"
+    );
+    let after: Vec<_> = rows
+        .iter()
+        .filter(|r| r[0] == "2" && r[3] == "global")
+        .collect();
+    assert_eq!(after.len(), 3, "{csv}");
+    assert_eq!(after[2][2], "4", "{csv}");
+    // The run's config records the added task.
+    let run_config =
+        smtgps_shared::config::Config::load(dir.join("runs").join(&name).join("config.toml"))
+            .unwrap();
+    assert_eq!(run_config.run().task_order, [0, 1, 4]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
