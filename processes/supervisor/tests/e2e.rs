@@ -878,10 +878,10 @@ fn worker_pid(status: &Path, worker: &str, ready: impl Fn(&str) -> bool) -> u32 
 }
 
 /// `kill -9` of a fixed worker (here the dynamics-fitter in task 1, then the ewc-learner in task
-/// 2) restarts every worker and resumes the run after its last finished task: the run ends with
+/// 2, then the restarted run's ilqr in task 2) restarts every worker and resumes the run after its last finished task: the run ends with
 /// the results of an undisturbed run, byte for byte.
 #[test]
-fn a_killed_fitter_or_learner_restarts_the_run_with_the_undisturbed_results() {
+fn a_killed_fitter_learner_or_ilqr_restarts_the_run_with_the_undisturbed_results() {
     if !workers_present() {
         return;
     }
@@ -920,7 +920,30 @@ fn a_killed_fitter_or_learner_restarts_the_run_with_the_undisturbed_results() {
     let learner = worker_pid(&status, "smtgps-ewc-learner", |s| {
         s.contains("task 2/2 (condition 1) iteration 1")
     });
+    let old_ilqr = worker_pid(&status, "smtgps-ilqr", |_| true);
     kill9(learner);
+    // Then the ilqr of the restarted run, in task 2.
+    let start = Instant::now();
+    while !std::fs::read_to_string(&log)
+        .unwrap_or_default()
+        .contains("resuming after task 1")
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "no restart after the learner"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let ilqr = loop {
+        let pid = worker_pid(&status, "smtgps-ilqr", |s| {
+            s.contains("task 2/2 (condition 1) iteration")
+        });
+        if pid != old_ilqr {
+            break pid;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    kill9(ilqr);
     assert!(
         job.wait().unwrap().success(),
         "{}",
@@ -937,6 +960,11 @@ fn a_killed_fitter_or_learner_restarts_the_run_with_the_undisturbed_results() {
             && stderr.contains("resuming after task 1 from"),
         "{stderr}"
     );
+    assert!(
+        stderr.contains("smtgps-ilqr")
+            && stderr.contains("restarting every worker (restart 3 of 3)"),
+        "{stderr}"
+    );
     let run_dir = |name: &str| dir.join("runs").join(name);
     for f in ["results.csv", "results.md"] {
         assert_eq!(
@@ -947,7 +975,7 @@ fn a_killed_fitter_or_learner_restarts_the_run_with_the_undisturbed_results() {
     }
     let timings = std::fs::read_to_string(run_dir(&hit).join("timings.md")).unwrap();
     assert!(
-        timings.contains("runs restarted (every worker, after a lost one): 2"),
+        timings.contains("runs restarted (every worker, after a lost one): 3"),
         "{timings}"
     );
     let _ = std::fs::remove_dir_all(&dir);
