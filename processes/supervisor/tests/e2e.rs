@@ -79,6 +79,28 @@ fn long_config(dir: &Path, config: &Path) -> PathBuf {
     long
 }
 
+/// The piped stderr of `child`, line by line as it comes (`rx`) and whole at its end (`reader`).
+fn stderr_lines(
+    child: &mut std::process::Child,
+) -> (
+    std::sync::mpsc::Receiver<String>,
+    std::thread::JoinHandle<String>,
+) {
+    let pipe = child.stderr.take().expect("stderr piped");
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        let mut all = String::new();
+        for line in std::io::BufReader::new(pipe).lines().map_while(Result::ok) {
+            let _ = tx.send(line.clone());
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    (rx, reader)
+}
+
 /// `smtgps run <config> --run <name>` in the background, stdout discarded, stderr to `stderr`.
 fn spawn_run(config: &Path, run_name: &str, cwd: &Path, stderr: Stdio) -> std::process::Child {
     Command::new(smtgps())
@@ -494,21 +516,7 @@ fn signal_mid_run_shuts_every_worker_down_cleanly(signal: &str, to_group: bool) 
         .unwrap();
     // Interrupt once training has started, so that the interruption is mid-run (Ctrl-C during
     // start-up has its own test above).
-    let stderr_pipe = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel::<String>();
-    let reader = std::thread::spawn(move || {
-        use std::io::BufRead;
-        let mut all = String::new();
-        for line in std::io::BufReader::new(stderr_pipe)
-            .lines()
-            .map_while(Result::ok)
-        {
-            let _ = tx.send(line.clone());
-            all.push_str(&line);
-            all.push('\n');
-        }
-        all
-    });
+    let (rx, reader) = stderr_lines(&mut child);
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         match rx.recv_timeout(Duration::from_millis(100)) {
@@ -1054,21 +1062,7 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let stderr_pipe = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel::<String>();
-    let reader = std::thread::spawn(move || {
-        use std::io::BufRead;
-        let mut all = String::new();
-        for line in std::io::BufReader::new(stderr_pipe)
-            .lines()
-            .map_while(Result::ok)
-        {
-            let _ = tx.send(line.clone());
-            all.push_str(&line);
-            all.push('\n');
-        }
-        all
-    });
+    let (rx, reader) = stderr_lines(&mut child);
     // Mid-run (task 1's training), SIGINT the second tap.
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
