@@ -13,6 +13,7 @@
 //! - `smtgps tap --run NAME -o FILE (--channels a,b | --all) [--wait S]`: records a live run's
 //!   channels into an MCAP file until the run ends or Ctrl-C.
 //! - `smtgps mcap info FILE`: an MCAP file's channels, message counts, time span and lost count.
+//! - `smtgps ddpg <config> [--seed S] [--out DIR]`: the DDPG baseline on the pendulum.
 //! - `smtgps ilqr <config> [--condition i]`: the trajectory-centric loop alone, in-process.
 
 use std::path::PathBuf;
@@ -20,6 +21,7 @@ use std::process::ExitCode;
 
 use clap::{ArgGroup, Parser, Subcommand};
 
+mod ddpg_cmd;
 mod ilqr_cmd;
 
 #[derive(Parser)]
@@ -138,6 +140,19 @@ enum Command {
         #[command(subcommand)]
         command: McapCommand,
     },
+    /// Run the DDPG baseline (issue 12) on the pendulum tasks in sequence, in-process, with every
+    /// transition replayed; writes its learning curve and evaluations into runs/RUN.
+    #[command(after_help = "Example: smtgps ddpg configs/pendulum-ddpg.toml --seed 2")]
+    Ddpg {
+        /// The DDPG experiment's config file.
+        config: PathBuf,
+        /// The seed (overrides ddpg.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// The run directory (default: runs/RUN, RUN the config's run.name).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
     #[command(after_help = "Example: smtgps ilqr configs/pendulum.toml --condition 1")]
     Ilqr {
@@ -230,6 +245,7 @@ fn main() -> ExitCode {
         } => smtgps_supervisor::tap::info_file(&file)
             .map(|i| print!("{}", i.text(&file.display().to_string())))
             .map_err(tap_flat),
+        Command::Ddpg { config, seed, out } => ddpg_cmd::run(&config, seed, out),
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
             Ok(true) => Ok(()),
             Ok(false) => Err(anyhow::anyhow!("some conditions were not solved")),

@@ -1304,3 +1304,53 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
     assert_eq!(run_config.run().task_order, [0, 1, 4]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `smtgps ddpg` at a small size: it writes its curve and evaluations, one row per task so far
+/// after each task; a wrong key is named.
+#[test]
+fn the_ddpg_baseline_writes_its_curve_and_evaluations() {
+    let dir = scratch("ddpg");
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum-ddpg.toml"),
+    )
+    .unwrap();
+    let small = text
+        .replace("task_order = [0, 1, 2, 3]", "task_order = [0, 3]")
+        .replace("actor_hidden = [400, 300]", "actor_hidden = [16, 16]")
+        .replace("critic_hidden = [400, 300]", "critic_hidden = [16, 16]")
+        .replace("batch_size = 256", "batch_size = 16")
+        .replace("learning_starts = 10000 ", "learning_starts = 200 ")
+        .replace("steps_per_task = 20000", "steps_per_task = 400")
+        .replace("eval_episodes = 50 ", "eval_episodes = 3 ");
+    assert_ne!(small, text);
+    let config = dir.join("ddpg.toml");
+    std::fs::write(&config, &small).unwrap();
+    let out = dir.join("out");
+    let o = Command::new(smtgps())
+        .arg("ddpg")
+        .arg(&config)
+        .args(["--seed", "3", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let curve = std::fs::read_to_string(out.join("ddpg-curve.csv")).unwrap();
+    // 400 steps per task in 200-step episodes: 2 episodes per task.
+    assert_eq!(curve.lines().count(), 1 + 4, "{curve}");
+    let results = std::fs::read_to_string(out.join("ddpg-results.csv")).unwrap();
+    let rows: Vec<&str> = results.lines().skip(1).collect();
+    assert_eq!(rows.len(), 1 + 2, "{results}");
+    assert!(rows[2].starts_with("1,1,3,"), "{results}");
+    let md = std::fs::read_to_string(out.join("ddpg-results.md")).unwrap();
+    assert!(md.contains("random-start return"), "{md}");
+    std::fs::write(&config, small.replace("gamma = 0.98", "gamma = 1.5")).unwrap();
+    let o = Command::new(smtgps())
+        .arg("ddpg")
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("ddpg.gamma") && e.contains("(0, 1)"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

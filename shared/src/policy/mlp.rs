@@ -324,6 +324,25 @@ impl MlpLayout {
         }
     }
 
+    /// Batched input gradient after [`Self::forward`] on the same `rows`: takes ∂ℓ/∂μ from
+    /// [`Workspace::output_grad_mut`] (rows × dU) and writes ∂ℓ/∂input (rows × n_0) into `out`,
+    /// without the parameters' gradient (DDPG's actor step needs ∂Q/∂a of the critic). The
+    /// output gradient buffer is consumed.
+    pub fn input_gradient(&self, theta: &[f64], ws: &mut Workspace, rows: usize, out: &mut [f64]) {
+        for l in (1..self.n_layers()).rev() {
+            self.backprop_layer(theta, ws, rows, l);
+        }
+        let (n_in, n_out) = (self.sizes[0], self.sizes[1]);
+        matmul(
+            MatMut::from_row_major_slice_mut(&mut out[..rows * n_in], rows, n_in),
+            Accum::Replace,
+            MatRef::from_row_major_slice(&ws.delta[..rows * n_out], rows, n_out),
+            self.weights(theta, 0),
+            1.0,
+            Par::Seq,
+        );
+    }
+
     /// Backpropagates the (rows × n_out) `delta` at the output of layer `l` to its input, masking
     /// with the activation's derivative at layer l − 1; used by the Fisher pass. Result in `ws.delta` (rows × n_in).
     pub(crate) fn backprop_layer(&self, theta: &[f64], ws: &mut Workspace, rows: usize, l: usize) {
@@ -418,6 +437,49 @@ mod tests {
         assert_eq!(l.n_params(), 32);
         assert!(MlpLayout::new(&[3]).is_err());
         assert!(MlpLayout::new(&[3, 0, 2]).is_err());
+    }
+
+    #[test]
+    fn the_input_gradient_matches_finite_differences() {
+        for activation in [Activation::Relu, Activation::Tanh] {
+            let l = MlpLayout::with_activation(&[4, 7, 5, 2], activation).unwrap();
+            let mut rng = Rng::new(11);
+            let theta = l.init(&mut rng, 0.6);
+            let (rows, n0) = (3, 4);
+            let mut input = vec![0.0; rows * n0];
+            rng.fill_normal(&mut input);
+            // ℓ = Σ_rows c · μ(input), so ∂ℓ/∂input is the input gradient with output grad c.
+            let c = [0.7, -1.3];
+            let loss = |x: &[f64]| {
+                let mut ws = Workspace::new(&l, rows);
+                ws.input_mut(rows).copy_from_slice(x);
+                l.forward(&theta, &mut ws, rows);
+                ws.output(rows)
+                    .chunks_exact(2)
+                    .map(|o| c[0] * o[0] + c[1] * o[1])
+                    .sum::<f64>()
+            };
+            let mut ws = Workspace::new(&l, rows);
+            ws.input_mut(rows).copy_from_slice(&input);
+            l.forward(&theta, &mut ws, rows);
+            for g in ws.output_grad_mut(rows).chunks_exact_mut(2) {
+                g.copy_from_slice(&c);
+            }
+            let mut grad = vec![0.0; rows * n0];
+            l.input_gradient(&theta, &mut ws, rows, &mut grad);
+            for i in 0..rows * n0 {
+                let h = 1e-6;
+                let (mut up, mut down) = (input.clone(), input.clone());
+                up[i] += h;
+                down[i] -= h;
+                let fd = (loss(&up) - loss(&down)) / (2.0 * h);
+                assert!(
+                    (fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "{i}: {fd} vs {}",
+                    grad[i]
+                );
+            }
+        }
     }
 
     #[test]
