@@ -232,7 +232,11 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
             break result;
         };
         if sup.timings.recoveries >= max {
-            break result;
+            let why = format!(
+                "{lost} (past [pipeline] max_restarts = {max}); continue the run with `smtgps run {} --resume`",
+                dir.join("config.toml").display()
+            );
+            break Err(ProcessError::WorkerLost(why));
         }
         // Recovery: every worker restarts on a new epoch (the old one's messages are then
         // rejected) and the run resumes after the last task its results hold, as

@@ -1354,3 +1354,70 @@ fn the_ddpg_baseline_writes_its_curve_and_evaluations() {
     assert!(e.contains("ddpg.gamma") && e.contains("(0, 1)"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Past `[pipeline] max_restarts` a lost worker stops the run with a message naming the limit
+/// and the command that continues it; `--resume` then ends with the undisturbed results.
+#[test]
+fn past_the_restart_limit_the_run_stops_and_resumes() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("limit");
+    let short = short_config(&dir);
+    let text = std::fs::read_to_string(&short)
+        .unwrap()
+        .replace("steps_per_task = 400", "steps_per_task = 5000");
+    let calm_config = dir.join("pendulum-calm.toml");
+    std::fs::write(&calm_config, &text).unwrap();
+    let config = dir.join("pendulum-limit.toml");
+    std::fs::write(
+        &config,
+        text.replace("max_restarts = 3", "max_restarts = 0"),
+    )
+    .unwrap();
+    let pid = std::process::id();
+    let calm = format!("e2e-limit-calm-{pid}");
+    let o = run(&calm_config, &["--run", &calm], &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let name = format!("e2e-limit-{pid}");
+    let log = dir.join("limit.log");
+    let mut job = spawn_run(
+        &config,
+        &name,
+        &dir,
+        Stdio::from(std::fs::File::create(&log).unwrap()),
+    );
+    let status = dir.join("runs").join(&name).join("status.json");
+    let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| {
+        s.contains("task 2/2 (condition 1) iteration 1")
+    });
+    let k = Command::new("kill")
+        .args(["-9", &fitter.to_string()])
+        .status()
+        .unwrap();
+    assert!(k.success());
+    assert!(
+        !job.wait().unwrap().success(),
+        "the run went on past the limit"
+    );
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        stderr.contains("past [pipeline] max_restarts = 0") && stderr.contains("--resume"),
+        "{stderr}"
+    );
+    let run_dir = dir.join("runs").join(&name);
+    let md = std::fs::read_to_string(run_dir.join("results.md")).unwrap();
+    assert!(md.contains("The run stopped before its end"), "{md}");
+    let o = run(
+        &run_dir.join("config.toml"),
+        &["--run", &name, "--resume"],
+        &dir,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        std::fs::read_to_string(dir.join("runs").join(&calm).join("results.csv")).unwrap(),
+        std::fs::read_to_string(run_dir.join("results.csv")).unwrap(),
+        "the resumed run's results differ from the undisturbed run's"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
