@@ -1421,3 +1421,71 @@ fn past_the_restart_limit_the_run_stops_and_resumes() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A tap started while the run is already under way records from then on, exits by itself at
+/// the run's end, and leaves a finished file that `smtgps mcap info` reads.
+#[test]
+fn a_tap_started_late_still_leaves_a_finished_file() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("tap-late");
+    let short = short_config(&dir);
+    let text = std::fs::read_to_string(&short)
+        .unwrap()
+        .replace("steps_per_task = 400", "steps_per_task = 3000");
+    let config = dir.join("pendulum-late.toml");
+    std::fs::write(&config, text).unwrap();
+    let name = format!("e2e-tap-late-{}", std::process::id());
+    let mut job = spawn_run(&config, &name, &dir, Stdio::null());
+    let status = dir.join("runs").join(&name).join("status.json");
+    let start = Instant::now();
+    while !std::fs::read_to_string(&status).is_ok_and(|s| s.contains("iteration 2")) {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the run never started"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let file = dir.join("late.mcap");
+    let tap = Command::new(smtgps())
+        .args([
+            "tap",
+            "--run",
+            &name,
+            "--channels",
+            "trajectory,heartbeat",
+            "-o",
+        ])
+        .arg(&file)
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(job.wait().unwrap().success());
+    let (ok, _, err) = finished(tap);
+    assert!(ok, "the late tap failed:\n{err}");
+    let o = Command::new(smtgps())
+        .args(["mcap", "info"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(
+        text.contains("summary:   yes") && text.contains("channels:  2"),
+        "{text}"
+    );
+    let line = text
+        .lines()
+        .find(|l| l.contains(&format!("smtgps/{name}/trajectory ")))
+        .unwrap_or_else(|| panic!("{text}"));
+    let count: usize = line
+        .split_whitespace()
+        .find_map(|w| w.parse().ok())
+        .unwrap_or(0);
+    assert!(count > 0, "no trajectory recorded: {text}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
