@@ -140,8 +140,9 @@ enum Command {
         #[command(subcommand)]
         command: McapCommand,
     },
-    /// Run the DDPG baseline (the paper's model-free comparison) on the pendulum tasks in sequence, with every
-    /// transition replayed; writes its learning curve and evaluations into runs/RUN.
+    /// Run the DDPG baseline (the paper's model-free comparison) on the pendulum tasks in
+    /// sequence, every transition replayed; writes its learning curve and evaluations into
+    /// runs/RUN.
     #[command(after_help = "Example: smtgps ddpg configs/pendulum-ddpg.toml --seed 2")]
     Ddpg {
         /// The DDPG experiment's config file.
