@@ -859,6 +859,29 @@ fn samplers_started_by_hand_join_a_running_job_and_may_be_killed() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Whether the progress line in a run's `status.json` text is at task `task` (1-based) and
+/// iteration `iteration` or later (a poll may miss the exact line: iterations are fast).
+fn reached(status: &str, task: usize, iteration: usize) -> bool {
+    let Ok(v) = serde_json::from_str::<serde_json::Value>(status) else {
+        return false;
+    };
+    let progress = v["progress"].as_str().unwrap_or("");
+    let number_after = |key: &str| -> Option<usize> {
+        let rest = progress.split(key).nth(1)?;
+        rest.split(|c: char| !c.is_ascii_digit())
+            .next()?
+            .parse()
+            .ok()
+    };
+    match (number_after("task "), number_after("iteration ")) {
+        (Some(t), _) if t > task => true,
+        (Some(t), Some(i)) => t == task && i >= iteration,
+        // "task m/n: local controller solved …" comes after every iteration of task m.
+        (Some(t), None) => t == task && progress.contains("solved"),
+        _ => false,
+    }
+}
+
 /// The pid of `worker` (e.g. "smtgps-dynamics-fitter") in a run's `status.json` once `ready`
 /// holds for the file's text.
 fn worker_pid(status: &Path, worker: &str, ready: impl Fn(&str) -> bool) -> u32 {
@@ -921,13 +944,9 @@ fn a_killed_fitter_learner_or_ilqr_restarts_the_run_with_the_undisturbed_results
             .unwrap();
         assert!(k.success());
     };
-    let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| {
-        s.contains("task 1/2 (condition 0) iteration 2")
-    });
+    let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| reached(s, 1, 2));
     kill9(fitter);
-    let learner = worker_pid(&status, "smtgps-ewc-learner", |s| {
-        s.contains("task 2/2 (condition 1) iteration 1")
-    });
+    let learner = worker_pid(&status, "smtgps-ewc-learner", |s| reached(s, 2, 1));
     let old_ilqr = worker_pid(&status, "smtgps-ilqr", |_| true);
     kill9(learner);
     // Then the ilqr of the restarted run, in task 2.
@@ -1388,9 +1407,7 @@ fn past_the_restart_limit_the_run_stops_and_resumes() {
         Stdio::from(std::fs::File::create(&log).unwrap()),
     );
     let status = dir.join("runs").join(&name).join("status.json");
-    let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| {
-        s.contains("task 2/2 (condition 1) iteration 1")
-    });
+    let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| reached(s, 2, 1));
     let k = Command::new("kill")
         .args(["-9", &fitter.to_string()])
         .status()
@@ -1487,5 +1504,68 @@ fn a_tap_started_late_still_leaves_a_finished_file() {
         .find_map(|w| w.parse().ok())
         .unwrap_or(0);
     assert!(count > 0, "no trajectory recorded: {text}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Each fixed worker killed with `kill -9` in a run of its own, at a moment drawn from a seeded
+/// stream (a task and an iteration): each run restarts and ends with the undisturbed results.
+#[test]
+fn each_fixed_worker_killed_at_a_seeded_random_moment_changes_nothing() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("random-kill");
+    let short = short_config(&dir);
+    let text = std::fs::read_to_string(&short)
+        .unwrap()
+        .replace("steps_per_task = 400", "steps_per_task = 3000");
+    let config = dir.join("pendulum-kill.toml");
+    std::fs::write(&config, text).unwrap();
+    let pid = std::process::id();
+    let calm = format!("e2e-rk-calm-{pid}");
+    let o = run(&config, &["--run", &calm], &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let reference =
+        std::fs::read_to_string(dir.join("runs").join(&calm).join("results.csv")).unwrap();
+    let mut rng = smtgps_shared::rng::Rng::new(20261215);
+    for worker in [
+        "smtgps-dynamics-fitter",
+        "smtgps-ilqr",
+        "smtgps-ewc-learner",
+    ] {
+        let task = 1 + rng.below(2);
+        let iteration = 1 + rng.below(8);
+        let name = format!("e2e-rk-{}-{pid}", &worker[7..10]);
+        let log = dir.join(format!("{name}.log"));
+        let mut job = spawn_run(
+            &config,
+            &name,
+            &dir,
+            Stdio::from(std::fs::File::create(&log).unwrap()),
+        );
+        let status = dir.join("runs").join(&name).join("status.json");
+        let moment = format!(
+            "task {task}/2 (condition {}) iteration {iteration}",
+            task - 1
+        );
+        let victim = worker_pid(&status, worker, |s| s.contains(&moment));
+        let k = Command::new("kill")
+            .args(["-9", &victim.to_string()])
+            .status()
+            .unwrap();
+        assert!(k.success());
+        assert!(job.wait().unwrap().success(), "{worker} at {moment}");
+        let stderr = std::fs::read_to_string(&log).unwrap();
+        assert!(
+            stderr.contains(worker) && stderr.contains("restarting every worker (restart 1 of 3)"),
+            "{worker} at {moment}: {stderr}"
+        );
+        let got =
+            std::fs::read_to_string(dir.join("runs").join(&name).join("results.csv")).unwrap();
+        assert_eq!(
+            got, reference,
+            "{worker} killed at {moment} changed the results"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
