@@ -7,7 +7,7 @@ use crate::controller::LinearGaussianController;
 use crate::cost::{Cost, PegCost, PendulumCost, PendulumCostParams};
 use crate::ilqr::{GuessedDynamicsInit, initial_controller_guessed};
 use crate::lqr::LqrError;
-use crate::search::{SearchCost, SearchKind, cross_entropy};
+use crate::search::{SearchCost, SearchKind, cross_entropy_attempt};
 use crate::shape::Shape;
 use crate::trajectory::{RolloutError, Trajectory, rollout};
 use smtgps_sim::env::Environment;
@@ -125,14 +125,32 @@ pub fn starting_controller(
     run_seed: u64,
     task: u64,
 ) -> Result<LinearGaussianController, ExperimentError> {
+    match fresh_start(config, env, condition, run_seed, task, 0)? {
+        Some(c) => Ok(c),
+        None => initial_controller(config, env, condition),
+    }
+}
+
+/// The controller a local loop starts from on its `attempt`-th start (0: the first; a stalled
+/// loop's fresh starts count on, see `[search] retry_after`): the cross-entropy search's best
+/// sequence on that attempt's streams. None without a search (`kind = "none"`: starting again
+/// from the same initial controller would repeat the stall).
+pub fn fresh_start(
+    config: &Config,
+    env: &mut dyn Environment,
+    condition: &[f64],
+    run_seed: u64,
+    task: u64,
+    attempt: usize,
+) -> Result<Option<LinearGaussianController>, ExperimentError> {
     let search = config.search();
     match search.kind {
-        SearchKind::None => initial_controller(config, env, condition),
+        SearchKind::None => Ok(None),
         SearchKind::Cem => {
             let d = env.dims();
             let shape = Shape::new(d.horizon, d.dx, d.du);
             let cost = make_search_cost(config, condition);
-            let found = cross_entropy(
+            let found = cross_entropy_attempt(
                 env,
                 condition,
                 cost.as_ref(),
@@ -140,9 +158,31 @@ pub fn starting_controller(
                 search,
                 run_seed,
                 task,
+                attempt,
             )?;
-            Ok(found.controller(shape, search.variance))
+            Ok(Some(found.controller(shape, search.variance)))
         }
+    }
+}
+
+/// The fresh starts of a stalled local loop at `condition` of task `task` under `config`'s
+/// `[search] retry_after`, for [`crate::ilqr::solve_condition_restarting`].
+pub fn restarts<'a>(
+    config: &'a Config,
+    condition: &'a [f64],
+    run_seed: u64,
+    task: u64,
+) -> crate::ilqr::Restarts<'a> {
+    crate::ilqr::Restarts {
+        after: config.search().retry_after,
+        start: Box::new(move |env, attempt| {
+            fresh_start(config, env, condition, run_seed, task, attempt).map_err(|e| {
+                crate::ilqr::IlqrError::FreshStart {
+                    attempt,
+                    why: e.to_string(),
+                }
+            })
+        }),
     }
 }
 

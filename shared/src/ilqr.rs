@@ -303,6 +303,14 @@ pub enum IlqrError {
         /// Why.
         source: Pi2Error,
     },
+    /// A stalled loop's fresh start (its search) failed.
+    #[error("fresh start {attempt}: {why}")]
+    FreshStart {
+        /// Attempt.
+        attempt: usize,
+        /// Why.
+        why: String,
+    },
 }
 
 /// What one iteration saw and did.
@@ -529,6 +537,62 @@ pub fn solve_condition(
     dynamics_config: &DynamicsConfig,
     run_seed: u64,
     task: u64,
+    progress: impl FnMut(&IterationReport),
+) -> Result<ConditionResult, IlqrError> {
+    let mut never = Restarts::never();
+    solve_condition_restarting(
+        env,
+        condition,
+        cost,
+        initial,
+        config,
+        dynamics_config,
+        run_seed,
+        task,
+        &mut never,
+        progress,
+    )
+}
+
+/// A stalled local loop's fresh starts (see [`LocalLoop::fresh_start`]): after `after` iterations
+/// in a row with no sample succeeding, `start(env, attempt)` gives the controller to start from
+/// afresh (None: none, the loop goes on).
+pub struct Restarts<'a> {
+    /// Iterations in a row without a success before a fresh start (0: never).
+    pub after: usize,
+    /// The fresh start of attempt 1, 2, …
+    #[allow(clippy::type_complexity)]
+    pub start: Box<
+        dyn FnMut(
+                &mut dyn Environment,
+                usize,
+            ) -> Result<Option<LinearGaussianController>, IlqrError>
+            + 'a,
+    >,
+}
+
+impl Restarts<'_> {
+    /// No fresh starts.
+    pub fn never() -> Self {
+        Restarts {
+            after: 0,
+            start: Box::new(|_, _| Ok(None)),
+        }
+    }
+}
+
+/// [`solve_condition`] with fresh starts of a stalled loop.
+#[allow(clippy::too_many_arguments)]
+pub fn solve_condition_restarting(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    cost: &dyn Cost,
+    initial: LinearGaussianController,
+    config: &IlqrConfig,
+    dynamics_config: &DynamicsConfig,
+    run_seed: u64,
+    task: u64,
+    restarts: &mut Restarts<'_>,
     mut progress: impl FnMut(&IterationReport),
 ) -> Result<ConditionResult, IlqrError> {
     let shape = initial.shape;
@@ -538,7 +602,7 @@ pub fn solve_condition(
     let fit_options = dynamics_config.fit_options();
     let mut controller = initial;
     let mut eta = config.initial_eta;
-    let mut local = LocalLoop::new(config);
+    let mut local = LocalLoop::new(config).with_retry_after(restarts.after);
     let mut noise = Vec::new();
     let mut xs = vec![0.0; n * t_len * dx];
     let mut us = vec![0.0; n * t_len * du];
@@ -617,7 +681,15 @@ pub fn solve_condition(
             progress(r);
         }
         eta = step.next_eta;
+        let fresh = match local.fresh_start() {
+            Some(attempt) => (restarts.start)(env, attempt)?,
+            None => None,
+        };
         controller = step.controller;
+        if let Some(c) = fresh {
+            controller = c;
+            eta = config.initial_eta;
+        }
         dynamics = Some(fitted);
     }
 }

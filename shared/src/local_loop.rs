@@ -50,6 +50,17 @@ pub struct LocalLoop {
     config: IlqrConfig,
     iteration: usize,
     reports: Vec<IterationReport>,
+    /// `[search] retry_after` (0: no fresh starts).
+    retry_after: usize,
+    /// Iterations in a row in which no sample succeeded.
+    stalled: usize,
+    /// Fresh starts so far.
+    attempts: usize,
+    /// The iteration the controller last started at (0, or the iteration after a fresh start):
+    /// `min_iterations` counts from it.
+    started_at: usize,
+    /// The fresh start the step after the last recorded iteration makes, if any.
+    fresh: Option<usize>,
 }
 
 impl LocalLoop {
@@ -59,7 +70,27 @@ impl LocalLoop {
             config: config.clone(),
             iteration: 0,
             reports: Vec::new(),
+            retry_after: 0,
+            stalled: 0,
+            attempts: 0,
+            started_at: 0,
+            fresh: None,
         }
+    }
+
+    /// With fresh starts of a stalled loop: after `retry_after` iterations in a row in which no
+    /// sample succeeded, the step starts the controller afresh (attempt 1, 2, …; see
+    /// [`Self::fresh_start`]) and `min_iterations` counts again from the next iteration.
+    pub fn with_retry_after(mut self, retry_after: usize) -> Self {
+        self.retry_after = retry_after;
+        self
+    }
+
+    /// The fresh start (its attempt) the step after the last recorded iteration makes: the
+    /// loop stalled. The single-process loop, the ilqr process and the supervisor all decide it
+    /// from the same sample outcomes.
+    pub fn fresh_start(&self) -> Option<usize> {
+        self.fresh
     }
 
     /// The iteration whose samples are awaited.
@@ -81,13 +112,22 @@ impl LocalLoop {
             kl: None,
             eta: None,
         });
-        if n > 0 && self.config.done(self.iteration, successes, n) {
-            Verdict::Solved
-        } else if self.iteration + 1 >= self.config.max_iterations {
-            Verdict::OutOfIterations
-        } else {
-            Verdict::Step
+        self.fresh = None;
+        let since_start = self.iteration - self.started_at;
+        if n > 0 && self.config.done(since_start, successes, n) {
+            return Verdict::Solved;
         }
+        if self.iteration + 1 >= self.config.max_iterations {
+            return Verdict::OutOfIterations;
+        }
+        self.stalled = if successes == 0 { self.stalled + 1 } else { 0 };
+        if self.retry_after > 0 && self.stalled >= self.retry_after {
+            self.stalled = 0;
+            self.attempts += 1;
+            self.started_at = self.iteration + 1;
+            self.fresh = Some(self.attempts);
+        }
+        Verdict::Step
     }
 
     /// The step after a [`Verdict::Step`] was taken, with its KL (if bounded) and η: the
@@ -128,6 +168,42 @@ mod tests {
                 succeeded: i < ok,
             })
             .collect()
+    }
+
+    #[test]
+    fn a_stalled_loop_starts_afresh_and_counts_its_minimum_again() {
+        let config = IlqrConfig {
+            max_iterations: 20,
+            min_iterations: 2,
+            ..IlqrConfig::default()
+        };
+        let mut l = LocalLoop::new(&config).with_retry_after(3);
+        // Iterations 0–2 without a success: the step after iteration 2 is fresh start 1.
+        for k in 0..3 {
+            assert_eq!(l.record(&outcomes(4, 0)), Verdict::Step);
+            assert_eq!(l.fresh_start(), if k == 2 { Some(1) } else { None });
+            l.stepped(None, 1.0);
+        }
+        // Iteration 3 succeeds, but the minimum (2) now counts from iteration 3: it steps, and
+        // iteration 4, the second since the fresh start, solves.
+        assert_eq!(l.record(&outcomes(4, 4)), Verdict::Step);
+        assert_eq!(l.fresh_start(), None);
+        l.stepped(None, 1.0);
+        assert_eq!(l.record(&outcomes(4, 4)), Verdict::Solved);
+        // A success in between resets the count.
+        let mut l = LocalLoop::new(&config).with_retry_after(2);
+        for ok in [0, 1, 0, 1] {
+            assert_eq!(l.record(&outcomes(4, ok)), Verdict::Step);
+            assert_eq!(l.fresh_start(), None);
+            l.stepped(None, 1.0);
+        }
+        // Without retry_after there is never a fresh start.
+        let mut l = LocalLoop::new(&config);
+        for _ in 0..10 {
+            l.record(&outcomes(4, 0));
+            assert_eq!(l.fresh_start(), None);
+            l.stepped(None, 1.0);
+        }
     }
 
     #[test]

@@ -69,6 +69,10 @@ pub struct SearchConfig {
     pub smoothing: f64,
     /// C = variance · I of the controller the local optimiser starts from.
     pub variance: f64,
+    /// A stalled local loop starts afresh: after this many iterations in a row in which no
+    /// sample succeeded at T, the loop restarts from a new search on a stream of its own
+    /// (0: never).
+    pub retry_after: usize,
 }
 
 impl Default for SearchConfig {
@@ -84,6 +88,7 @@ impl Default for SearchConfig {
             min_spread: 0.025,
             smoothing: 2.0,
             variance: 0.1,
+            retry_after: 0,
         }
     }
 }
@@ -158,8 +163,25 @@ pub fn cross_entropy(
     run_seed: u64,
     task: u64,
 ) -> Result<SearchResult, RolloutError> {
+    cross_entropy_attempt(env, condition, cost, limits, config, run_seed, task, 0)
+}
+
+/// [`cross_entropy`] for a stalled local loop's `attempt`-th fresh start (0: the first search):
+/// its searches take the streams after the earlier attempts' (`attempt` × `restarts` on).
+#[allow(clippy::too_many_arguments)]
+pub fn cross_entropy_attempt(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    cost: &dyn Cost,
+    limits: &[f64],
+    config: &SearchConfig,
+    run_seed: u64,
+    task: u64,
+    attempt: usize,
+) -> Result<SearchResult, RolloutError> {
     let mut best: Option<SearchResult> = None;
-    for restart in 0..config.restarts {
+    for r in 0..config.restarts {
+        let restart = attempt * config.restarts + r;
         // Restart 0 keeps the stream of a single search.
         let stream = if restart == 0 {
             mix_seed(run_seed, &[task], SEARCH_STREAM)

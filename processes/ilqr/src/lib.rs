@@ -18,8 +18,9 @@ use smtgps_process::{
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
-use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
+use smtgps_shared::experiment::{fresh_start, make_cost, make_env, starting_controller};
 use smtgps_shared::ilqr::{RolloutId, c_step};
+use smtgps_shared::local_loop::{LocalLoop, SampleOutcome};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::wire::{
     Channel, Control, ControlCommand, DynamicsSlices, Expect, FLAG_EVALUATION, Header,
@@ -42,6 +43,9 @@ pub struct Optimiser {
     controller: Option<(StageId, LinearGaussianController)>,
     eta: f64,
     batch: Option<IterationBatch>,
+    /// The task's local loop, fed the same sample outcomes as the supervisor's: it says when the
+    /// loop has stalled and the step starts afresh (`[search] retry_after`).
+    local: LocalLoop,
 }
 
 /// The result of a step.
@@ -59,6 +63,7 @@ impl Optimiser {
     /// From the config.
     pub fn new(config: Config) -> Result<Self, ProcessError> {
         let env = make_env(&config)?;
+        let local = LocalLoop::new(config.ilqr()).with_retry_after(config.search().retry_after);
         Ok(Optimiser {
             shape: shape_of(env.as_ref()),
             n: config.ilqr().samples,
@@ -66,6 +71,7 @@ impl Optimiser {
             env,
             config,
             config_path: None,
+            local,
             task: None,
             cost: None,
             controller: None,
@@ -116,6 +122,8 @@ impl Optimiser {
                 self.controller = Some(((task, 0), init));
                 self.eta = self.config.ilqr().initial_eta;
                 self.batch = None;
+                self.local = LocalLoop::new(self.config.ilqr())
+                    .with_retry_after(self.config.search().retry_after);
                 self.task = Some((task, condition));
             }
         }
@@ -192,6 +200,21 @@ impl Optimiser {
             iteration: u64::from(id.1),
             sample: 0,
         };
+        // The supervisor asked for this step: its loop's verdict on these samples was "step".
+        let outcomes: Vec<SampleOutcome> = samples
+            .iter()
+            .map(|(xs, _)| SampleOutcome {
+                cost: 0.0,
+                goal_error: 0.0,
+                succeeded: self
+                    .config
+                    .ilqr()
+                    .succeeds(self.env.as_ref(), xs, self.shape.dx),
+            })
+            .collect();
+        // One step per iteration, in order, from the task's start (a restarted run redoes it).
+        debug_assert_eq!(self.local.iteration(), id.1 as usize);
+        self.local.record(&outcomes);
         match c_step(
             self.env.as_mut(),
             &condition,
@@ -206,7 +229,32 @@ impl Optimiser {
             Ok(step) => {
                 self.eta = step.next_eta;
                 let next = (id.0, id.1 + 1);
-                self.controller = Some((next, step.controller));
+                let retry = self.local.fresh_start();
+                self.local.stepped(step.kl, step.eta);
+                let mut controller = step.controller;
+                if let Some(attempt) = retry {
+                    match fresh_start(
+                        &self.config,
+                        self.env.as_mut(),
+                        &condition,
+                        self.config.run().seed,
+                        u64::from(id.0),
+                        attempt,
+                    ) {
+                        Ok(Some(c)) => {
+                            eprintln!(
+                                "\nsmtgps-ilqr: task {} stalled (no sample succeeded in {} iterations); starting afresh from search attempt {attempt}",
+                                id.0 + 1,
+                                self.config.search().retry_after
+                            );
+                            controller = c;
+                            self.eta = self.config.ilqr().initial_eta;
+                        }
+                        Ok(None) => {}
+                        Err(e) => return Step::Failed(id, format!("fresh start {attempt}: {e}")),
+                    }
+                }
+                self.controller = Some((next, controller));
                 let (i, c) = self
                     .controller
                     .as_ref()

@@ -200,7 +200,7 @@ fn local_loop(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<Local,
         condition,
         n,
     } = t;
-    let mut local = LocalLoop::new(ilqr);
+    let mut local = LocalLoop::new(ilqr).with_retry_after(sup.config.search().retry_after);
     let solved_at = loop {
         let k = local.iteration() as u32;
         let t0 = Instant::now();

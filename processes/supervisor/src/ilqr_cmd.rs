@@ -6,8 +6,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::solve_condition;
+use smtgps_shared::experiment::{make_cost, make_env, restarts, starting_controller};
+use smtgps_shared::ilqr::solve_condition_restarting;
 
 /// Solves each condition of `config_path` (all in task order, or only `only`) and prints a line
 /// per iteration.
@@ -36,7 +36,8 @@ pub fn run(config_path: &Path, only: Option<usize>) -> anyhow::Result<bool> {
             cond, ilqr.samples, ilqr.max_iterations
         );
         let start = Instant::now();
-        let result = solve_condition(
+        let mut fresh = restarts(&config, cond, config.run().seed, task as u64);
+        let result = solve_condition_restarting(
             env.as_mut(),
             cond,
             cost.as_ref(),
@@ -45,6 +46,7 @@ pub fn run(config_path: &Path, only: Option<usize>) -> anyhow::Result<bool> {
             config.dynamics(),
             config.run().seed,
             task as u64,
+            &mut fresh,
             |r| {
                 println!(
                     "  iter {:>3}  mean cost {:>12.3}  mean goal error {:>8.4}  successes {}/{}{}",

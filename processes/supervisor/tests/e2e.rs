@@ -258,7 +258,9 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             task as u64,
         )
         .unwrap();
-        let r = smtgps_shared::ilqr::solve_condition(
+        let mut fresh =
+            smtgps_shared::experiment::restarts(&cfg, &cond, cfg.run().seed, task as u64);
+        let r = smtgps_shared::ilqr::solve_condition_restarting(
             env.as_mut(),
             &cond,
             cost.as_ref(),
@@ -267,6 +269,7 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             cfg.dynamics(),
             cfg.run().seed,
             task as u64,
+            &mut fresh,
             |_| {},
         )
         .unwrap();
@@ -1253,7 +1256,8 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
     let short = short_config(&dir);
     let text = std::fs::read_to_string(&short)
         .unwrap()
-        .replace("steps_per_task = 400", "steps_per_task = 5000");
+        .replace("steps_per_task = 400", "steps_per_task = 5000")
+        .replace("retry_after = 0", "retry_after = 10");
     let config = dir.join("pendulum-add.toml");
     std::fs::write(&config, text).unwrap();
     let name = format!("e2e-add-{}", std::process::id());
@@ -1287,7 +1291,9 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
         let e = String::from_utf8_lossy(&o.stderr);
         assert!(e.contains("refused") && e.contains("conditions"), "{e}");
     }
-    let o = add(&["0.8", "0.0"]);
+    // 0.6π as the third task stalls from the search's start (no sample succeeds) and is solved
+    // after a fresh start (`[search] retry_after`).
+    let o = add(&["0.6", "0.0"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(
         String::from_utf8_lossy(&o.stdout).contains("as condition 4 (task 3)"),
@@ -1321,6 +1327,40 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
         smtgps_shared::config::Config::load(dir.join("runs").join(&name).join("config.toml"))
             .unwrap();
     assert_eq!(run_config.run().task_order, [0, 1, 4]);
+    // Its local loop through the processes, fresh start included, is the in-process loop's.
+    let cond = run_config.conditions()[4].clone();
+    let mut env = smtgps_shared::experiment::make_env(&run_config).unwrap();
+    let cost = smtgps_shared::experiment::make_cost(&run_config, &cond);
+    let seed = run_config.run().seed;
+    let init =
+        smtgps_shared::experiment::starting_controller(&run_config, env.as_mut(), &cond, seed, 2)
+            .unwrap();
+    let mut fresh = smtgps_shared::experiment::restarts(&run_config, &cond, seed, 2);
+    let r = smtgps_shared::ilqr::solve_condition_restarting(
+        env.as_mut(),
+        &cond,
+        cost.as_ref(),
+        init,
+        run_config.ilqr(),
+        run_config.dynamics(),
+        seed,
+        2,
+        &mut fresh,
+        |_| {},
+    )
+    .unwrap();
+    assert!(r.succeeded && r.iterations.len() > run_config.search().retry_after);
+    let last = r.iterations.last().unwrap();
+    let row = format!(
+        "2,2,4,local,{},{}/{},{:.6},{:.6},yes",
+        r.iterations.len(),
+        last.successes,
+        run_config.ilqr().samples,
+        last.mean_cost,
+        last.mean_goal_error
+    );
+    assert!(csv.contains(&row), "{row} not in\n{csv}");
+    assert!(stderr.contains("stalled"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
