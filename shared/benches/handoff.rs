@@ -1,19 +1,44 @@
 //! One-way hand-off latency between two processes through the real wire channels, beside the
 //! same transfer over a Unix socket.
 //!
-//! The bench re-executes itself as the peer (`SMTGPS_HANDOFF_PEER` selects the mode). The
-//! parent sends a payload, the peer echoes it, and one-way latency is half the round trip.
-//! One hand-off is: the producer has the payload in its own memory and makes it available; the
-//! consumer is woken and can read it as `&[f64]`.
+//! The bench re-executes itself as the peer (`SMTGPS_HANDOFF_PEER` selects the mode). One
+//! hand-off is: the producer has the payload and makes it available; the consumer is woken and
+//! can read it as `&[f64]`.
 //!
-//! - **iceoryx2 + event** (production path): `SlicePublisher::send_parts` (one memcpy into the
-//!   loaned sample) + notify; the consumer sleeps in `SliceSubscriber::wait`, then reads the
-//!   payload in place. The peer echoes by copying the received payload into its own loan.
-//! - **iceoryx2 + busy poll** (reference): the same without the notification; the consumer spins
-//!   on `receive`.
+//! - **iceoryx2 in place** (the production path, as the sampler's `run_one`): the producer
+//!   `SlicePublisher::loan`s a sample of the payload's length and computes the payload into it
+//!   in place; then, with the payload written, it stores `CLOCK_MONOTONIC` (ns) into element 0
+//!   and calls `Loan::send` (send + notify). The consumer sleeps in `SliceSubscriber::wait`, is
+//!   woken, reads the first and the last element in place (the last one is checked against the
+//!   value the producer wrote; nothing is copied), then reads `CLOCK_MONOTONIC` itself. Latency
+//!   is measured one way directly: receive time − send time. `CLOCK_MONOTONIC` is one
+//!   system-wide clock (the one behind `Instant`), read through `libc::clock_gettime` because an
+//!   `Instant` cannot be sent to another process. The consumer reports its latency back in an
+//!   8 B message, which is not timed; the producer waits for it before the next hand-off. This
+//!   is direct, not "round trip minus the 8 B one-way latency", so the figure carries neither
+//!   the echo nor the noise of a difference of two measured distributions.
+//!
+//!   A zero-copy channel's latency does not grow with the payload, but back to back a larger
+//!   payload also means a longer time between hand-offs (its loan, zero-filled, and its fill:
+//!   ≈ 160 µs for the dynamics), which the consumer spends asleep, and on a virtual machine
+//!   waking a vCPU that has been idle for tens of µs can itself cost tens of µs. So the mode
+//!   runs twice: back to back, and **paced**, every size's hand-off sent no sooner than the
+//!   largest size's loan and fill (p50) after its iteration began (the producer spins out the
+//!   rest), so the consumer sleeps as long for every size and only the payload differs. Under
+//!   the table: the ratio of the largest payload's p50 to the 8 B p50, back to back and paced
+//!   (the claim: ≈ 1), and a control, 8 B paced by writing as much private memory as the
+//!   largest loan instead of spinning (the same stores), which shows what the producer's writes
+//!   (caches) add to any message sent right after them.
+//! - **iceoryx2 + event** (echo): `SlicePublisher::send_parts` (one memcpy of an owned payload
+//!   into the loaned sample) + notify; the consumer sleeps in `SliceSubscriber::wait`, reads the
+//!   payload in place, and echoes it by copying it into its own loan. One-way latency is half
+//!   the round trip, so it includes the memcpy on each side: it grows with the payload.
+//! - **iceoryx2 + busy poll** (reference): the echo without the notification; the consumer
+//!   spins on `receive`.
 //! - **Unix socket**: a 16-byte header (sequence, length) and the f64s as little-endian bytes,
 //!   serialized into a reused buffer, `write_all`; the consumer `read_exact`s and deserializes
-//!   into a reused `Vec<f64>` (the naive alternative, no serde crate).
+//!   into a reused `Vec<f64>` (the naive alternative, no serde crate); echoed, half the round
+//!   trip.
 //!
 //! Payloads are the peg problem's sizes (T = 100, dX = 26, dU = 7): 8 B, a trajectory, K + k + C
 //! of a controller (190 KB), a whole controller (with chol and inverse) and the dynamics.
@@ -41,6 +66,7 @@ const REPLY_TIMEOUT: Duration = Duration::from_secs(5);
 
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Mode {
+    InPlace,
     Event,
     Poll,
     Socket,
@@ -49,6 +75,7 @@ enum Mode {
 impl Mode {
     fn name(self) -> &'static str {
         match self {
+            Mode::InPlace => "in-place",
             Mode::Event => "event",
             Mode::Poll => "poll",
             Mode::Socket => "socket",
@@ -56,9 +83,14 @@ impl Mode {
     }
 
     fn from_name(s: &str) -> Option<Mode> {
-        [Mode::Event, Mode::Poll, Mode::Socket]
-            .into_iter()
-            .find(|m| m.name() == s)
+        Mode::ALL.into_iter().find(|m| m.name() == s)
+    }
+
+    const ALL: [Mode; 4] = [Mode::InPlace, Mode::Event, Mode::Poll, Mode::Socket];
+
+    /// Whether the consumer sleeps on the event service (else it spins).
+    fn wakes(self) -> bool {
+        matches!(self, Mode::InPlace | Mode::Event)
     }
 }
 
@@ -79,14 +111,21 @@ fn main() -> Result<()> {
     ];
     let run = format!("handoff{}", std::process::id());
     let mut results = Vec::new();
-    for mode in [Mode::Event, Mode::Poll, Mode::Socket] {
+    let mut in_place = None;
+    for mode in Mode::ALL {
         let r = match mode {
+            Mode::InPlace => {
+                let r = bench_in_place(&run, &sizes)?;
+                let per_size = r.sizes.clone();
+                in_place = Some(r);
+                per_size
+            }
             Mode::Socket => bench_socket(&sizes)?,
             _ => bench_iceoryx(mode, &run, &sizes)?,
         };
         results.push(r);
     }
-    print_table(&sizes, &results);
+    print_table(&sizes, &results, &in_place.ok_or("in-place mode not run")?);
     Ok(())
 }
 
@@ -99,7 +138,7 @@ fn iterations(len: usize) -> (usize, usize) {
     }
 }
 
-/// (p50, p99) of one-way latency in µs, per size.
+/// (p50, p99) of one-way latency in µs, per size (in the order of `Mode::ALL`).
 type Stats = Vec<(f64, f64)>;
 
 fn stats(mut one_way_us: Vec<f64>) -> (f64, f64) {
@@ -110,6 +149,23 @@ fn stats(mut one_way_us: Vec<f64>) -> (f64, f64) {
 
 fn payload(len: usize) -> Vec<f64> {
     (0..len).map(|i| i as f64 * 0.5 + 1.0).collect()
+}
+
+/// Element `j` of the in-place payload of hand-off `seq` (the consumer checks the last one).
+fn in_place_value(j: usize, seq: u32) -> f64 {
+    j as f64 * 0.5 + f64::from(seq)
+}
+
+/// `CLOCK_MONOTONIC` in ns: one system-wide clock, so both processes' readings compare.
+fn now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec and CLOCK_MONOTONIC is always available.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_MONOTONIC)");
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 fn spawn_peer(spec: &str) -> Result<Child> {
@@ -141,13 +197,13 @@ struct Ends {
 fn ends(node: &WireNode, send_on: Channel, receive_on: Channel, mode: Mode) -> Result<Ends> {
     let max = wire::dynamics_len(Shape::new(100, 26, 7));
     let mut out = node.slice_publisher(send_on, 1, max)?;
-    out.set_wakeup(mode == Mode::Event);
+    out.set_wakeup(mode.wakes());
     let inbox = node.slice_subscriber(receive_on, Expect::any())?;
     Ok(Ends { out, inbox })
 }
 
 /// The next message with `iteration == want_iteration` and `sample == want_sample`, waiting
-/// on the event (Event) or spinning (Poll); stale handshake echoes are skipped.
+/// on the event (Event, InPlace) or spinning (Poll); stale handshake echoes are skipped.
 fn next(
     e: &Ends,
     mode: Mode,
@@ -163,7 +219,7 @@ fn next(
                 _ => return Ok(Some(m)),
             }
         }
-        if mode == Mode::Event {
+        if mode.wakes() {
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() || !e.inbox.wait(left)? {
                 return Ok(None);
@@ -174,18 +230,13 @@ fn next(
     }
 }
 
-fn bench_iceoryx(mode: Mode, run: &str, sizes: &[(&str, usize)]) -> Result<Stats> {
-    let run = format!("{run}-{}", mode.name());
-    let node = WireNode::new(&run, Role::Other)?;
-    let e = ends(&node, Channel::Policy, Channel::Fisher, mode)?;
-    let child = spawn_peer(&format!("{}:{run}", mode.name()))?;
-
-    // handshake: ping until the peer answers
+/// Pings until the peer answers, then drops the extra answers.
+fn handshake(e: &Ends, mode: Mode) -> Result<()> {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
         e.out
             .send_vector(Header::default().with_iteration(HELLO), &[0.0])?;
-        if next(&e, mode, Duration::from_millis(50), None)?.is_some() {
+        if next(e, mode, Duration::from_millis(50), None)?.is_some() {
             break;
         }
         if Instant::now() >= deadline {
@@ -194,6 +245,179 @@ fn bench_iceoryx(mode: Mode, run: &str, sizes: &[(&str, usize)]) -> Result<Stats
     }
     std::thread::sleep(Duration::from_millis(100));
     while e.inbox.receive()?.is_some() {}
+    Ok(())
+}
+
+/// `Header::flags` of an in-place report whose payload read back as written.
+const READ_OK: u32 = 1;
+
+/// One in-place measurement: a payload of `len` f64, hand-off after the producer wrote
+/// `private` f64 of its own memory and, from the start of the iteration, spun at least `pause`.
+#[derive(Clone, Copy)]
+struct Case {
+    len: usize,
+    private: usize,
+    pause: Duration,
+}
+
+/// What the in-place mode measured.
+struct InPlace {
+    /// Per size, back to back.
+    sizes: Stats,
+    /// Per size, paced: each hand-off at least `fill_us` after its iteration began.
+    paced: Stats,
+    /// p50 (µs) of the largest loan plus its fill, before the clock.
+    fill_us: f64,
+    /// 8 B, after the producer wrote as much private memory as the largest loan.
+    after_write: (f64, f64),
+}
+
+/// The production path: loan, write in place, timestamp, send; the peer times its in-place read
+/// and reports the one-way latency (see the module doc); then paced, then the write control.
+fn bench_in_place(run: &str, sizes: &[(&str, usize)]) -> Result<InPlace> {
+    let mode = Mode::InPlace;
+    let run = format!("{run}-{}", mode.name());
+    let node = WireNode::new(&run, Role::Other)?;
+    let e = ends(&node, Channel::Policy, Channel::Fisher, mode)?;
+    let child = spawn_peer(&format!("{}:{run}", mode.name()))?;
+    handshake(&e, mode)?;
+
+    let mut per_size = Vec::new();
+    let mut fill_us = 0.0;
+    for &(_, len) in sizes {
+        let (latency, fill) = in_place_case(
+            &e,
+            Case {
+                len,
+                private: 0,
+                pause: Duration::ZERO,
+            },
+        )?;
+        per_size.push(latency);
+        fill_us = fill; // the largest size's, last
+    }
+    let pause = Duration::from_secs_f64(fill_us * 1e-6);
+    let mut paced = Vec::new();
+    for &(_, len) in sizes {
+        let case = Case {
+            len,
+            private: 0,
+            pause,
+        };
+        paced.push(in_place_case(&e, case)?.0);
+    }
+    let largest = sizes[sizes.len() - 1].1;
+    let (after_write, _) = in_place_case(
+        &e,
+        Case {
+            len: 1,
+            private: largest,
+            pause: Duration::ZERO,
+        },
+    )?;
+    e.out
+        .send_vector(Header::default().with_iteration(STOP), &[0.0])?;
+    finish_peer(child);
+    Ok(InPlace {
+        sizes: per_size,
+        paced,
+        fill_us,
+        after_write,
+    })
+}
+
+/// (p50, p99) of the one-way latency (µs), and the p50 (µs) of the private write, the loan and
+/// the fill, all before the clock.
+fn in_place_case(e: &Ends, case: Case) -> Result<((f64, f64), f64)> {
+    let mode = Mode::InPlace;
+    let len = case.len;
+    let (warm, n) = iterations(len.max(case.private));
+    let mut one_way = Vec::with_capacity(n);
+    let mut fills = Vec::with_capacity(n);
+    let mut scratch = vec![0.0; case.private];
+    for i in 0..warm + n {
+        let seq = i as u32;
+        let start = Instant::now();
+        if case.private > 0 {
+            // the write control: the stores of the largest loan's zero-fill and fill, elsewhere
+            scratch.fill(0.0);
+            for (j, v) in scratch.iter_mut().enumerate() {
+                *v = in_place_value(j, seq);
+            }
+            std::hint::black_box(&mut scratch);
+        }
+        let h = Header::default()
+            .with_iteration(len as u32)
+            .with_sample(seq);
+        let mut loan = e.out.loan(h, len)?;
+        // the producer computes its result into the loan (as a rollout fills its trajectory),
+        // before the clock starts
+        let p = loan.payload_mut();
+        for (j, v) in p.iter_mut().enumerate() {
+            *v = in_place_value(j, seq);
+        }
+        let fill = start.elapsed();
+        while start.elapsed() < case.pause {
+            std::hint::spin_loop();
+        }
+        p[0] = f64::from_bits(now_ns());
+        loan.send()?;
+        let m =
+            next(e, mode, REPLY_TIMEOUT, Some((len as u32, seq)))?.ok_or("no report from peer")?;
+        if m.header().flags != READ_OK || m.payload().len() != 1 {
+            return Err("the peer read another payload than the one written".into());
+        }
+        let ns = m.payload()[0].to_bits();
+        drop(m);
+        if i >= warm {
+            one_way.push(ns as f64 / 1e3);
+            fills.push(fill.as_secs_f64() * 1e6);
+        }
+    }
+    Ok((stats(one_way), stats(fills).0))
+}
+
+fn peer_in_place(run: &str) -> Result<()> {
+    let mode = Mode::InPlace;
+    let node = WireNode::new(run, Role::Other)?;
+    let e = ends(&node, Channel::Fisher, Channel::Policy, mode)?;
+    loop {
+        let Some(m) = next(&e, mode, PEER_IDLE, None)? else {
+            return Ok(()); // idle: the parent is gone
+        };
+        let h = *m.header();
+        match h.iteration {
+            STOP => return Ok(()),
+            HELLO => {
+                e.out.send_parts(h, &[m.payload()])?;
+                continue;
+            }
+            _ => {}
+        }
+        // read in place: the send time (element 0) and the last element, then the clock;
+        // black_box keeps both loads before the clock read
+        let p = m.payload();
+        let (first, last) = std::hint::black_box((p[0], p[p.len() - 1]));
+        let received = now_ns();
+        let len = p.len();
+        drop(m);
+        let read_ok = len == h.iteration as usize
+            && (len == 1 || last.to_bits() == in_place_value(len - 1, h.sample).to_bits());
+        let latency = received.saturating_sub(first.to_bits());
+        let report = Header::default()
+            .with_iteration(h.iteration)
+            .with_sample(h.sample)
+            .with_flags(if read_ok { READ_OK } else { 0 });
+        e.out.send_vector(report, &[f64::from_bits(latency)])?;
+    }
+}
+
+fn bench_iceoryx(mode: Mode, run: &str, sizes: &[(&str, usize)]) -> Result<Stats> {
+    let run = format!("{run}-{}", mode.name());
+    let node = WireNode::new(&run, Role::Other)?;
+    let e = ends(&node, Channel::Policy, Channel::Fisher, mode)?;
+    let child = spawn_peer(&format!("{}:{run}", mode.name()))?;
+    handshake(&e, mode)?;
 
     let mut out = Vec::new();
     for &(_, len) in sizes {
@@ -326,6 +550,7 @@ fn peer_socket(path: &str) -> Result<()> {
 fn peer(spec: &str) -> Result<()> {
     let (mode, arg) = spec.split_once(':').ok_or("peer spec is mode:arg")?;
     match Mode::from_name(mode).ok_or("unknown peer mode")? {
+        Mode::InPlace => peer_in_place(arg),
         Mode::Socket => peer_socket(arg),
         m => peer_iceoryx(m, arg),
     }
@@ -333,15 +558,19 @@ fn peer(spec: &str) -> Result<()> {
 
 // ---------------------------------------------------------------------------------------------
 
-fn print_table(sizes: &[(&str, usize)], r: &[Stats]) {
-    let (ev, po, so) = (&r[0], &r[1], &r[2]);
-    println!();
-    println!("One-way hand-off latency between two processes (µs; half the round trip)");
+fn print_table(sizes: &[(&str, usize)], r: &[Stats], in_place: &InPlace) {
+    let (ip, ev, po, so) = (&r[0], &r[1], &r[2], &r[3]);
+    let pc = &in_place.paced;
     println!();
     println!(
-        "| payload | bytes | iceoryx2+event p50 | p99 | iceoryx2 poll p50 | p99 | unix socket p50 | p99 | socket / iceoryx2+event p50 | p99 |"
+        "One-way hand-off latency between two processes (µs; in place: measured one way, \
+         send to in-place read; the others: half the round trip of an echo)"
     );
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!();
+    println!(
+        "| payload | bytes | iceoryx2 in place p50 | p99 | in place, paced p50 | p99 | iceoryx2+event (copy, echo) p50 | p99 | iceoryx2 poll p50 | p99 | unix socket p50 | p99 | socket / iceoryx2+event p50 | p99 |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (i, (name, len)) in sizes.iter().enumerate() {
         let bytes = len * 8;
         let b = if bytes >= 1 << 20 {
@@ -352,7 +581,11 @@ fn print_table(sizes: &[(&str, usize)], r: &[Stats]) {
             format!("{bytes} B")
         };
         println!(
-            "| {name} | {b} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} |",
+            "| {name} | {b} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} |",
+            ip[i].0,
+            ip[i].1,
+            pc[i].0,
+            pc[i].1,
             ev[i].0,
             ev[i].1,
             po[i].0,
@@ -363,4 +596,23 @@ fn print_table(sizes: &[(&str, usize)], r: &[Stats]) {
             so[i].1 / ev[i].1
         );
     }
+    let (last, first) = (ip.len() - 1, 0);
+    println!();
+    println!(
+        "iceoryx2 in place, {} / {}: back to back p50 ratio {:.2}, p99 ratio {:.2}; \
+         paced p50 ratio {:.2}, p99 ratio {:.2} (zero copy: ≈ 1)",
+        sizes[last].0,
+        sizes[first].0,
+        ip[last].0 / ip[first].0,
+        ip[last].1 / ip[first].1,
+        pc[last].0 / pc[first].0,
+        pc[last].1 / pc[first].1
+    );
+    let w = in_place.after_write;
+    println!(
+        "paced: every hand-off sent ≥ {:.0} µs after its iteration began (the p50 of the {} loan and \
+         fill, before the clock); control, {} paced by writing as much private memory instead: \
+         p50 {:.1}, p99 {:.1}",
+        in_place.fill_us, sizes[last].0, sizes[first].0, w.0, w.1
+    );
 }
