@@ -79,6 +79,30 @@ fn long_config(dir: &Path, config: &Path) -> PathBuf {
     long
 }
 
+/// The short config with `replace` applied (each `from` must be in it), written to `dir/file`.
+fn short_variant(dir: &Path, file: &str, replace: &[(&str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(short_config(dir)).unwrap();
+    for (from, to) in replace {
+        assert!(text.contains(from), "{from} is not in the short config");
+        text = text.replace(from, to);
+    }
+    let path = dir.join(file);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// [`spawn_run`] with stderr into `dir/<run_name>.log`, whose path is returned.
+fn spawn_logged(config: &Path, run_name: &str, dir: &Path) -> (std::process::Child, PathBuf) {
+    let log = dir.join(format!("{run_name}.log"));
+    let child = spawn_run(
+        config,
+        run_name,
+        dir,
+        Stdio::from(std::fs::File::create(&log).unwrap()),
+    );
+    (child, log)
+}
+
 /// The piped stderr of `child`, line by line as it comes (`rx`) and whole at its end (`reader`).
 fn stderr_lines(
     child: &mut std::process::Child,
@@ -769,26 +793,21 @@ fn samplers_started_by_hand_join_a_running_job_and_may_be_killed() {
         return;
     }
     let dir = scratch("attach");
-    let short = short_config(&dir);
-    let text = std::fs::read_to_string(&short)
-        .unwrap()
-        .replace("samplers = 2", "samplers = 1")
-        .replace("steps_per_task = 400", "steps_per_task = 10000");
-    let config = dir.join("pendulum-attach.toml");
-    std::fs::write(&config, text).unwrap();
+    let config = short_variant(
+        &dir,
+        "pendulum-attach.toml",
+        &[
+            ("samplers = 2", "samplers = 1"),
+            ("steps_per_task = 400", "steps_per_task = 10000"),
+        ],
+    );
     let pid = std::process::id();
     let alone = format!("e2e-alone-{pid}");
     let o = run(&config, &["--run", &alone], &dir);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
     let joined = format!("e2e-joined-{pid}");
-    let log = dir.join("joined.log");
-    let mut job = spawn_run(
-        &config,
-        &joined,
-        &dir,
-        Stdio::from(std::fs::File::create(&log).unwrap()),
-    );
+    let (mut job, log) = spawn_logged(&config, &joined, &dir);
     let start = Instant::now();
     let status_path = dir.join("runs").join(&joined).join("status.json");
     while !std::fs::read_to_string(&status_path).is_ok_and(|s| s.contains("iteration 1")) {
@@ -920,25 +939,18 @@ fn a_killed_fitter_learner_or_ilqr_restarts_the_run_with_the_undisturbed_results
         return;
     }
     let dir = scratch("recover");
-    let short = short_config(&dir);
-    let text = std::fs::read_to_string(&short)
-        .unwrap()
-        .replace("steps_per_task = 400", "steps_per_task = 5000");
-    let config = dir.join("pendulum-recover.toml");
-    std::fs::write(&config, text).unwrap();
+    let config = short_variant(
+        &dir,
+        "pendulum-recover.toml",
+        &[("steps_per_task = 400", "steps_per_task = 5000")],
+    );
     let pid = std::process::id();
     let calm = format!("e2e-calm-{pid}");
     let o = run(&config, &["--run", &calm], &dir);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
     let hit = format!("e2e-hit-{pid}");
-    let log = dir.join("hit.log");
-    let mut job = spawn_run(
-        &config,
-        &hit,
-        &dir,
-        Stdio::from(std::fs::File::create(&log).unwrap()),
-    );
+    let (mut job, log) = spawn_logged(&config, &hit, &dir);
     let status = dir.join("runs").join(&hit).join("status.json");
     let kill9 = |pid: u32| {
         let k = Command::new("kill")
@@ -1253,21 +1265,16 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
         return;
     }
     let dir = scratch("task-add");
-    let short = short_config(&dir);
-    let text = std::fs::read_to_string(&short)
-        .unwrap()
-        .replace("steps_per_task = 400", "steps_per_task = 5000")
-        .replace("retry_after = 0", "retry_after = 10");
-    let config = dir.join("pendulum-add.toml");
-    std::fs::write(&config, text).unwrap();
-    let name = format!("e2e-add-{}", std::process::id());
-    let log = dir.join("add.log");
-    let mut job = spawn_run(
-        &config,
-        &name,
+    let config = short_variant(
         &dir,
-        Stdio::from(std::fs::File::create(&log).unwrap()),
+        "pendulum-add.toml",
+        &[
+            ("steps_per_task = 400", "steps_per_task = 5000"),
+            ("retry_after = 0", "retry_after = 10"),
+        ],
     );
+    let name = format!("e2e-add-{}", std::process::id());
+    let (mut job, log) = spawn_logged(&config, &name, &dir);
     let status = dir.join("runs").join(&name).join("status.json");
     let start = Instant::now();
     while !std::fs::read_to_string(&status).is_ok_and(|s| s.contains("iteration 1")) {
@@ -1439,13 +1446,7 @@ fn past_the_restart_limit_the_run_stops_and_resumes() {
     let o = run(&calm_config, &["--run", &calm], &dir);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let name = format!("e2e-limit-{pid}");
-    let log = dir.join("limit.log");
-    let mut job = spawn_run(
-        &config,
-        &name,
-        &dir,
-        Stdio::from(std::fs::File::create(&log).unwrap()),
-    );
+    let (mut job, log) = spawn_logged(&config, &name, &dir);
     let status = dir.join("runs").join(&name).join("status.json");
     let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| reached(s, 2, 1));
     let k = Command::new("kill")
@@ -1487,12 +1488,11 @@ fn a_tap_started_late_still_leaves_a_finished_file() {
         return;
     }
     let dir = scratch("tap-late");
-    let short = short_config(&dir);
-    let text = std::fs::read_to_string(&short)
-        .unwrap()
-        .replace("steps_per_task = 400", "steps_per_task = 3000");
-    let config = dir.join("pendulum-late.toml");
-    std::fs::write(&config, text).unwrap();
+    let config = short_variant(
+        &dir,
+        "pendulum-late.toml",
+        &[("steps_per_task = 400", "steps_per_task = 3000")],
+    );
     let name = format!("e2e-tap-late-{}", std::process::id());
     let mut job = spawn_run(&config, &name, &dir, Stdio::null());
     let status = dir.join("runs").join(&name).join("status.json");
@@ -1555,12 +1555,11 @@ fn each_fixed_worker_killed_at_a_seeded_random_moment_changes_nothing() {
         return;
     }
     let dir = scratch("random-kill");
-    let short = short_config(&dir);
-    let text = std::fs::read_to_string(&short)
-        .unwrap()
-        .replace("steps_per_task = 400", "steps_per_task = 3000");
-    let config = dir.join("pendulum-kill.toml");
-    std::fs::write(&config, text).unwrap();
+    let config = short_variant(
+        &dir,
+        "pendulum-kill.toml",
+        &[("steps_per_task = 400", "steps_per_task = 3000")],
+    );
     let pid = std::process::id();
     let calm = format!("e2e-rk-calm-{pid}");
     let o = run(&config, &["--run", &calm], &dir);
