@@ -191,6 +191,12 @@ pub struct Ddpg {
     grad_critic: Vec<f64>,
     input_grad: Vec<f64>,
     targets: Vec<f64>,
+    /// The minibatch: its indices into the buffer, (o, a, o') rows, and the actor's μ.
+    picks: Vec<usize>,
+    batch_obs: Vec<f64>,
+    batch_act: Vec<f64>,
+    batch_next: Vec<f64>,
+    mu: Vec<f64>,
 }
 
 /// Weights ~ N(0, 1 / fan-in) (LeCun), biases 0.
@@ -243,6 +249,11 @@ impl Ddpg {
             grad_critic: vec![0.0; critic.n_params()],
             input_grad: vec![0.0; b * (d_obs + du)],
             targets: vec![0.0; b],
+            picks: vec![0; b],
+            batch_obs: vec![0.0; b * d_obs],
+            batch_act: vec![0.0; b * du],
+            batch_next: vec![0.0; b * d_obs],
+            mu: vec![0.0; b * du],
             actor_target: actor_theta.clone(),
             critic_target: critic_theta.clone(),
             actor_theta,
@@ -277,18 +288,26 @@ impl Ddpg {
         out[0]
     }
 
-    /// Fills the critic's input rows [o, a(o)] for `obs` (rows × dO) with the actor `theta`,
-    /// leaving the actor's pre-tanh outputs in its workspace.
-    fn critic_input_of_actor(&mut self, theta_is_target: bool, obs: &[f64], rows: usize) {
+    /// Fills the critic's input rows [o, a(o)] for the batch's o (`next`: o') with the actor
+    /// (`target`: its target copy), leaving the actor's pre-tanh outputs in its workspace.
+    fn critic_input_of_actor(&mut self, target: bool, next: bool, rows: usize) {
         let (d_obs, du) = (self.actor.n_inputs(), self.max_action.len());
-        self.actor_ws.input_mut(rows).copy_from_slice(obs);
-        let theta = if theta_is_target {
+        let obs = if next {
+            &self.batch_next
+        } else {
+            &self.batch_obs
+        };
+        self.actor_ws
+            .input_mut(rows)
+            .copy_from_slice(&obs[..rows * d_obs]);
+        let theta = if target {
             &self.actor_target
         } else {
             &self.actor_theta
         };
         self.actor.forward(theta, &mut self.actor_ws, rows);
-        let mu = self.actor_ws.output(rows).to_vec();
+        let mu = &mut self.mu;
+        mu.copy_from_slice(self.actor_ws.output(rows));
         let input = self.critic_ws.input_mut(rows);
         for r in 0..rows {
             let row = &mut input[r * (d_obs + du)..(r + 1) * (d_obs + du)];
@@ -303,31 +322,28 @@ impl Ddpg {
     /// critic's loss before its step.
     pub fn update(&mut self, buffer: &ReplayBuffer, rng: &mut Rng) -> f64 {
         let (b, d_obs, du) = (self.batch, buffer.d_obs, buffer.d_act);
-        let picks: Vec<usize> = (0..b).map(|_| rng.below(buffer.len())).collect();
-        let gather = |src: &[f64], d: usize| -> Vec<f64> {
-            picks
-                .iter()
-                .flat_map(|&i| src[i * d..(i + 1) * d].iter().copied())
-                .collect()
-        };
-        let (obs, act, next_obs) = (
-            gather(&buffer.obs, d_obs),
-            gather(&buffer.act, du),
-            gather(&buffer.next_obs, d_obs),
-        );
+        for (k, p) in self.picks.iter_mut().enumerate() {
+            let i = rng.below(buffer.len());
+            *p = i;
+            self.batch_obs[k * d_obs..(k + 1) * d_obs]
+                .copy_from_slice(&buffer.obs[i * d_obs..(i + 1) * d_obs]);
+            self.batch_act[k * du..(k + 1) * du].copy_from_slice(&buffer.act[i * du..(i + 1) * du]);
+            self.batch_next[k * d_obs..(k + 1) * d_obs]
+                .copy_from_slice(&buffer.next_obs[i * d_obs..(i + 1) * d_obs]);
+        }
         // y = r + γ Q'(o', a'(o')).
-        self.critic_input_of_actor(true, &next_obs, b);
+        self.critic_input_of_actor(true, true, b);
         self.critic
             .forward(&self.critic_target, &mut self.critic_ws, b);
-        for (k, (&i, q)) in picks.iter().zip(self.critic_ws.output(b)).enumerate() {
+        for (k, (&i, q)) in self.picks.iter().zip(self.critic_ws.output(b)).enumerate() {
             self.targets[k] = buffer.reward[i] + self.gamma * q;
         }
         // Critic: ½ mean (Q(o, a) − y)².
         let input = self.critic_ws.input_mut(b);
         for r in 0..b {
             let row = &mut input[r * (d_obs + du)..(r + 1) * (d_obs + du)];
-            row[..d_obs].copy_from_slice(&obs[r * d_obs..(r + 1) * d_obs]);
-            row[d_obs..].copy_from_slice(&act[r * du..(r + 1) * du]);
+            row[..d_obs].copy_from_slice(&self.batch_obs[r * d_obs..(r + 1) * d_obs]);
+            row[d_obs..].copy_from_slice(&self.batch_act[r * du..(r + 1) * du]);
         }
         self.critic
             .forward(&self.critic_theta, &mut self.critic_ws, b);
@@ -349,7 +365,7 @@ impl Ddpg {
         self.critic_adam
             .update(&mut self.critic_theta, &self.grad_critic);
         // Actor: −mean Q(o, a(o)), through ∂Q/∂a and a = a_max tanh(μ).
-        self.critic_input_of_actor(false, &obs, b);
+        self.critic_input_of_actor(false, false, b);
         self.critic
             .forward(&self.critic_theta, &mut self.critic_ws, b);
         self.critic_ws.output_grad_mut(b).fill(-1.0 / b as f64);
