@@ -30,6 +30,7 @@
 
 mod algorithm;
 pub mod attach;
+pub mod experiment;
 pub mod hold;
 pub mod jobs;
 pub mod plan;

@@ -1608,3 +1608,139 @@ fn each_fixed_worker_killed_at_a_seeded_random_moment_changes_nothing() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A shipped config with `replace` applied (each `from` must be in it), written to `dir/file`.
+fn shipped_variant(dir: &Path, shipped: &str, file: &str, replace: &[(&str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../configs")
+            .join(shipped),
+    )
+    .unwrap();
+    for (from, to) in replace {
+        assert!(text.contains(from), "{from} is not in {shipped}");
+        text = text.replace(from, to);
+    }
+    let path = dir.join(file);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// `smtgps experiment all` at tiny sizes (one seed, two tasks, a few positions): every
+/// experiment writes its CSV, its markdown with the paper's numbers beside ours, its SVGs and
+/// its provenance, from runs made through the real processes; a second call reuses every run.
+#[test]
+fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
+    let dir = scratch("experiment");
+    let pendulum = short_config(&dir);
+    let peg = shipped_variant(
+        &dir,
+        "peg.toml",
+        "peg-tiny.toml",
+        &[
+            ("task_order = [0, 1, 2, 3]", "task_order = [0, 1]"),
+            ("hidden = [256, 256]", "hidden = [32, 32]"),
+            ("steps_per_task = 8000", "steps_per_task = 300"),
+            ("collect_samples = 60", "collect_samples = 5"),
+            ("noisy_evaluations = 50", "noisy_evaluations = 2"),
+        ],
+    );
+    let ddpg = shipped_variant(
+        &dir,
+        "pendulum-ddpg.toml",
+        "ddpg-tiny.toml",
+        &[
+            ("task_order = [0, 1, 2, 3]", "task_order = [0, 1]"),
+            ("actor_hidden = [400, 300]", "actor_hidden = [16, 16]"),
+            ("critic_hidden = [400, 300]", "critic_hidden = [16, 16]"),
+            ("batch_size = 256", "batch_size = 16"),
+            ("learning_starts = 10000", "learning_starts = 100"),
+            ("steps_per_task = 20000", "steps_per_task = 400"),
+            ("eval_episodes = 50", "eval_episodes = 2"),
+        ],
+    );
+    let out = dir.join("results");
+    let experiment = || {
+        let start = Instant::now();
+        let o = Command::new(smtgps())
+            .arg("experiment")
+            .arg("all")
+            .arg("--out")
+            .arg(&out)
+            .arg("--pendulum")
+            .arg(&pendulum)
+            .arg("--peg")
+            .arg(&peg)
+            .arg("--ddpg")
+            .arg(&ddpg)
+            .args(["--seeds", "1", "--peg-seeds", "1", "--fig4-per-task", "3"])
+            .args(["--table3-per-quadrant", "2"])
+            .current_dir(&dir)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(o.status.success(), "experiment failed: {stderr}");
+        eprintln!("experiment all in {:.1} s", start.elapsed().as_secs_f64());
+        stderr
+    };
+    let first = experiment();
+    // Four runs, each made once: SMT-GPS and DDPG on the pendulum, SMT-GPS and Policy1 on the peg.
+    assert_eq!(first.matches("made ").count(), 4, "{first}");
+    for (folder, files, paper) in [
+        (
+            "table2",
+            &["table2.csv", "table2.md", "ddpg-curve.svg"][..],
+            "0.0035",
+        ),
+        ("table3", &["table3.csv", "table3.md"][..], "0.9667"),
+        (
+            "fig4",
+            &[
+                "fig4.csv",
+                "fig4.md",
+                "fig4-success.svg",
+                "fig4-distance.svg",
+                "fig4-positions.svg",
+            ][..],
+            "fails in some areas",
+        ),
+        ("fig5", &["fig5.csv", "fig5.md", "fig5.svg"][..], "Policy1"),
+    ] {
+        for f in files {
+            let p = out.join(folder).join(f);
+            let text =
+                std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            if f.ends_with(".svg") {
+                assert!(text.starts_with("<svg"), "{} is not an SVG", p.display());
+            }
+        }
+        let md = std::fs::read_to_string(out.join(folder).join(format!("{folder}.md"))).unwrap();
+        assert!(
+            md.contains(paper),
+            "{folder}.md lacks the paper's {paper}:\n{md}"
+        );
+        assert!(md.contains("Wall time") && !md.contains("Partial"), "{md}");
+    }
+    // Fig. 4's CSV: 2 methods × 1 seed × 2 tasks after which × 6 positions (3 per condition).
+    let fig4 = std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap();
+    assert_eq!(fig4.lines().count(), 1 + 2 * 2 * 6, "{fig4}");
+    // Table III: 2 per quadrant = 8 positions, one seed.
+    let table3 = std::fs::read_to_string(out.join("table3/table3.csv")).unwrap();
+    assert_eq!(table3.lines().count(), 1 + 8, "{table3}");
+    // Table II: DDPG and SMT-GPS rows after each of the two tasks.
+    let table2 = std::fs::read_to_string(out.join("table2/table2.csv")).unwrap();
+    assert_eq!(table2.lines().count(), 1 + 2 * 2, "{table2}");
+    assert!(out.join("configs/peg-policy1.toml").is_file());
+    let policy1 = std::fs::read_to_string(out.join("configs/peg-policy1.toml")).unwrap();
+    assert!(policy1.contains("mode = \"policy1\""), "{policy1}");
+    // A second call makes nothing and writes the same tables.
+    let second = experiment();
+    assert_eq!(second.matches("made ").count(), 0, "{second}");
+    assert_eq!(second.matches("reused ").count(), 7, "{second}");
+    assert_eq!(
+        std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap(),
+        fig4
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
