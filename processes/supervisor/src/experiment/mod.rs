@@ -295,7 +295,7 @@ pub fn run(settings: Settings) -> anyhow::Result<()> {
         }
     };
     let chosen: Vec<Which> = if all {
-        vec![Which::Table2, Which::Fig4, Which::Fig5, Which::Table3]
+        vec![Which::Fig4, Which::Fig5, Which::Table3, Which::Table2]
     } else {
         vec![which]
     };
