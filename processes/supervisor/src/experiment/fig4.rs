@@ -102,6 +102,31 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
     Ok(partial)
 }
 
+/// The results of all seeds and methods, with the per-neighbourhood statistics.
+struct Fig4<'a> {
+    tasks: usize,
+    positions: &'a [Position],
+    results: &'a [(Method, Vec<(u64, SeedResult)>)],
+    /// stats[method][after][group] = per-seed (success, distance).
+    stats: Vec<Vec<Vec<PerSeed>>>,
+}
+
+impl Fig4<'_> {
+    /// Per seed, the success rate (or the mean distance) of method `m` after task `a + 1` near
+    /// task `g + 1`.
+    fn col(&self, m: usize, a: usize, g: usize, dist: bool) -> Vec<f64> {
+        self.stats
+            .get(m)
+            .map(|s| {
+                s[a][g]
+                    .iter()
+                    .map(|v| if dist { v.1 } else { v.0 })
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+}
+
 fn write(
     job: &Job,
     dir: &std::path::Path,
@@ -111,6 +136,39 @@ fn write(
     started: Instant,
     partial: Option<&str>,
 ) -> anyhow::Result<()> {
+    std::fs::write(dir.join("fig4.csv"), csv(positions, results)).context("fig4.csv")?;
+    // stats[method][after][group] = per-seed (success, distance).
+    let stats = results
+        .iter()
+        .map(|(_, seeds)| {
+            (0..tasks)
+                .map(|a| {
+                    let per_seed: Vec<Vec<(f64, f64)>> = seeds
+                        .iter()
+                        .filter(|(_, r)| r.after.len() > a)
+                        .map(|(_, r)| by_group(positions, &r.after[a], tasks))
+                        .collect();
+                    (0..tasks)
+                        .map(|g| per_seed.iter().map(|v| v[g]).collect())
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    let f = Fig4 {
+        tasks,
+        positions,
+        results,
+        stats,
+    };
+    let md = markdown(job, &f) + &job.provenance(started, partial);
+    std::fs::write(dir.join("fig4.md"), md).context("fig4.md")?;
+    draw_trends(dir, &f)?;
+    draw_positions(dir, &f)
+}
+
+/// One row per (method, seed, task after which, position).
+fn csv(positions: &[Position], results: &[(Method, Vec<(u64, SeedResult)>)]) -> String {
     let mut csv = String::from("method,seed,after_task,near_task,x,y,distance,cost,success\n");
     for (m, seeds) in results {
         for (seed, r) in seeds {
@@ -132,36 +190,13 @@ fn write(
             }
         }
     }
-    std::fs::write(dir.join("fig4.csv"), csv).context("fig4.csv")?;
-    // stats[method][after][group] = per-seed (success, distance).
-    let stats: Vec<Vec<Vec<PerSeed>>> = results
-        .iter()
-        .map(|(_, seeds)| {
-            (0..tasks)
-                .map(|a| {
-                    let per_seed: Vec<Vec<(f64, f64)>> = seeds
-                        .iter()
-                        .filter(|(_, r)| r.after.len() > a)
-                        .map(|(_, r)| by_group(positions, &r.after[a], tasks))
-                        .collect();
-                    (0..tasks)
-                        .map(|g| per_seed.iter().map(|v| v[g]).collect())
-                        .collect()
-                })
-                .collect()
-        })
-        .collect();
-    let col = |m: usize, a: usize, g: usize, dist: bool| -> Vec<f64> {
-        stats
-            .get(m)
-            .map(|s| {
-                s[a][g]
-                    .iter()
-                    .map(|v| if dist { v.1 } else { v.0 })
-                    .collect()
-            })
-            .unwrap_or_default()
-    };
+    csv
+}
+
+/// The table per (task after which, neighbourhood) and the verdict on the early tasks.
+fn markdown(job: &Job, f: &Fig4) -> String {
+    let (tasks, positions, results) = (f.tasks, f.positions, f.results);
+    let col = |m, a, g, dist| f.col(m, a, g, dist);
     let n_seeds: Vec<usize> = results.iter().map(|(_, s)| s.len()).collect();
     let s = &job.settings;
     let mut md = format!(
@@ -236,9 +271,13 @@ fn write(
             }
         );
     }
-    md.push_str(&job.provenance(started, partial));
-    std::fs::write(dir.join("fig4.md"), md).context("fig4.md")?;
-    // Figures: per neighbourhood, the success and the distance over the tasks.
+    md
+}
+
+/// Per neighbourhood, the success and the distance over the tasks.
+fn draw_trends(dir: &std::path::Path, f: &Fig4) -> anyhow::Result<()> {
+    let (tasks, results) = (f.tasks, f.results);
+    let col = |m, a, g, dist| f.col(m, a, g, dist);
     for (file, dist, label, range) in [
         ("fig4-success.svg", false, "success rate", Some((0.0, 1.05))),
         ("fig4-distance.svg", true, "final distance (m)", None),
@@ -277,7 +316,13 @@ fn write(
             &panels,
         )?;
     }
-    // Where the first seed's policy succeeds after the last task.
+    Ok(())
+}
+
+/// Where the first seed's policy succeeds after the last task.
+fn draw_positions(dir: &std::path::Path, f: &Fig4) -> anyhow::Result<()> {
+    let (tasks, positions, results) = (f.tasks, f.positions, f.results);
+    let last = tasks - 1;
     let panels: Vec<Panel> = results
         .iter()
         .filter_map(|(m, seeds)| {

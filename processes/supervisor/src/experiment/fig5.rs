@@ -85,8 +85,20 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             break;
         }
     }
+    std::fs::write(dir.join("fig5.csv"), csv(&results, tasks)).context("fig5.csv")?;
+    let md = markdown(&results, tasks) + &job.provenance(started, partial.as_deref());
+    std::fs::write(dir.join("fig5.md"), md).context("fig5.md")?;
+    draw_first_seed(&dir, &results, tasks)?;
+    Ok(partial)
+}
+
+/// Each method's seeds and their differences.
+type Results = [(Method, Vec<(u64, Differences)>)];
+
+/// One row per (method, seed, earlier task): the summary of its differences.
+fn csv(results: &Results, tasks: usize) -> String {
     let mut csv = String::from("method,seed,task,last_task,mean_abs,max_abs,rms\n");
-    for (m, seeds) in &results {
+    for (m, seeds) in results {
         for (seed, diffs) in seeds {
             for (i, d) in diffs.iter().enumerate() {
                 let s = summarise(d);
@@ -102,7 +114,11 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             }
         }
     }
-    std::fs::write(dir.join("fig5.csv"), csv).context("fig5.csv")?;
+    csv
+}
+
+/// The table of mean and largest |F_i − F_T| and the target's check.
+fn markdown(results: &Results, tasks: usize) -> String {
     let stat = |m: usize, i: usize, f: fn(&Diff) -> f64| -> Vec<f64> {
         results
             .get(m)
@@ -157,9 +173,11 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             "The target (smaller for SMT-GPS than for Policy1 everywhere) is not met."
         }
     );
-    md.push_str(&job.provenance(started, partial.as_deref()));
-    std::fs::write(dir.join("fig5.md"), md).context("fig5.md")?;
-    // The first seed's differences, weight by weight (binned to their extremes).
+    md
+}
+
+/// The first seed's differences, weight by weight (binned to their extremes).
+fn draw_first_seed(dir: &std::path::Path, results: &Results, tasks: usize) -> anyhow::Result<()> {
     let mut panels = Vec::new();
     for i in 0..tasks.saturating_sub(1) {
         for (m, (method, seeds)) in results.iter().enumerate() {
@@ -205,7 +223,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             &panels,
         )?;
     }
-    Ok(partial)
+    Ok(())
 }
 
 #[cfg(test)]

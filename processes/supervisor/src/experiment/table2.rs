@@ -162,10 +162,19 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
         }
     };
     let partial = smt.partial.clone().or(ddpg.partial.clone());
+    std::fs::write(dir.join("table2.csv"), csv(&smt, &ddpg)).context("table2.csv")?;
+    let md = markdown(&smt, &ddpg, tasks) + &job.provenance(started, partial.as_deref());
+    std::fs::write(dir.join("table2.md"), md).context("table2.md")?;
+    draw_curves(&dir, &curves)?;
+    Ok(partial)
+}
+
+/// One row per (method, seed, task after which).
+fn csv(smt: &super::Progress<Vec<After>>, ddpg: &super::Progress<Vec<After>>) -> String {
     let mut out = String::from(
         "method,seed,after_task,gymnasium_cost_sum,mean_final_error,successes,rollouts,worst_noiseless_final_error\n",
     );
-    for (name, p) in [("ddpg", &ddpg), ("smtgps", &smt)] {
+    for (name, p) in [("ddpg", ddpg), ("smtgps", smt)] {
         for (seed, afters) in &p.done {
             for (a, x) in afters.iter().enumerate() {
                 let _ = writeln!(
@@ -181,7 +190,15 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             }
         }
     }
-    std::fs::write(dir.join("table2.csv"), out).context("table2.csv")?;
+    out
+}
+
+/// The table beside the paper's, and the target's check.
+fn markdown(
+    smt: &super::Progress<Vec<After>>,
+    ddpg: &super::Progress<Vec<After>>,
+    tasks: usize,
+) -> String {
     let col = |p: &super::Progress<Vec<After>>, a: usize, f: fn(&After) -> f64| -> Vec<f64> {
         p.done.iter().filter_map(|(_, v)| v.get(a).map(f)).collect()
     };
@@ -212,12 +229,12 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             a + 1,
             paper(&PAPER_DDPG, 0),
             paper(&PAPER_DDPG, 1),
-            fmt_mean_std(&col(&ddpg, a, |x| x.cost_sum), 1),
-            fmt_mean_std(&col(&ddpg, a, |x| x.final_error), 4),
+            fmt_mean_std(&col(ddpg, a, |x| x.cost_sum), 1),
+            fmt_mean_std(&col(ddpg, a, |x| x.final_error), 4),
             paper(&PAPER_SMTGPS, 0),
             paper(&PAPER_SMTGPS, 1),
-            fmt_mean_std(&col(&smt, a, |x| x.cost_sum), 1),
-            fmt_mean_std(&col(&smt, a, |x| x.final_error), 4),
+            fmt_mean_std(&col(smt, a, |x| x.cost_sum), 1),
+            fmt_mean_std(&col(smt, a, |x| x.final_error), 4),
             {
                 let k: usize = smt
                     .done
@@ -248,7 +265,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
                 .and_then(|(_, v)| v.get(last))
                 .map_or("–".into(), |x| format!("{:.4}", x.worst_noiseless))
         };
-        let _ = writeln!(md, "| {} | {} | {} |", i + 1, g(&smt), g(&ddpg));
+        let _ = writeln!(md, "| {} | {} | {} |", i + 1, g(smt), g(ddpg));
     }
     let met = smt
         .done
@@ -260,8 +277,11 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
         "\nSMT-GPS meets it on {met} of {} seeds.",
         smt.done.len()
     );
-    md.push_str(&job.provenance(started, partial.as_deref()));
-    std::fs::write(dir.join("table2.md"), md).context("table2.md")?;
+    md
+}
+
+/// DDPG's return per episode, one line per seed.
+fn draw_curves(dir: &Path, curves: &[(u64, Curve)]) -> anyhow::Result<()> {
     if !curves.is_empty() {
         let panel = Panel {
             title: "DDPG on the four tasks in sequence (every transition replayed)".into(),
@@ -286,5 +306,5 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             &[panel],
         )?;
     }
-    Ok(partial)
+    Ok(())
 }
