@@ -22,6 +22,7 @@ pub mod experiment;
 pub mod ilqr;
 pub mod local_loop;
 pub mod lqr;
+pub mod mdgps;
 pub mod noise;
 pub mod pi2;
 pub mod policy;

@@ -23,6 +23,7 @@ use clap::{ArgGroup, Parser, Subcommand};
 
 mod ddpg_cmd;
 mod ilqr_cmd;
+mod mdgps_cmd;
 
 #[derive(Parser)]
 #[command(
@@ -153,6 +154,27 @@ enum Command {
         /// The run directory (default: runs/RUN, RUN the config's run.name).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Run the MDGPS batch baseline in-process: every condition of the config from the start,
+    /// each iteration sampling every local controller, training the policy on all of them and
+    /// taking each C-step KL-bounded against the policy's linearisation (step size adapted);
+    /// writes mdgps.csv, results.md and the trained policy into runs/RUN-mdgps.
+    #[command(after_help = "Example: smtgps mdgps configs/peg.toml --seed 2")]
+    Mdgps {
+        /// The experiment's config file.
+        config: PathBuf,
+        /// The seed (overrides run.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// The run directory (default: runs/RUN-mdgps).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Iterations (default: ilqr.max_iterations).
+        #[arg(long)]
+        iterations: Option<usize>,
+        /// Adam steps per S-step.
+        #[arg(long, default_value_t = 2000)]
+        policy_steps: usize,
     },
     /// Regenerate the paper's results: Table II (pendulum, DDPG vs SMT-GPS), Table III (peg,
     /// held-out positions), Fig. 4 (peg, SMT-GPS vs Policy1 around the training conditions),
@@ -291,6 +313,13 @@ fn main() -> ExitCode {
             .map(|i| print!("{}", i.text(&file.display().to_string())))
             .map_err(tap_flat),
         Command::Ddpg { config, seed, out } => ddpg_cmd::run(&config, seed, out),
+        Command::Mdgps {
+            config,
+            seed,
+            out,
+            iterations,
+            policy_steps,
+        } => mdgps_cmd::run(&config, seed, out, iterations, policy_steps),
         Command::Experiment {
             which,
             out,

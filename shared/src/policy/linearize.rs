@@ -168,6 +168,105 @@ impl GlobalPolicy {
     }
 }
 
+impl GlobalPolicy {
+    /// π̄_t(u|x) = N(K̄_t x + k̄_t, S̄) from the network's own derivatives: K̄_t is the mean over
+    /// the samples of the Jacobian ∂μθ/∂x at x_{n,t} (through the features and the input
+    /// scaling), k̄_t = mean μθ(x_{n,t}) − K̄_t mean x_{n,t}, and S̄ = diag(policy variance).
+    ///
+    /// Unlike [`Self::linearize`]'s regression, it is well posed with fewer samples than state
+    /// dimensions (the peg's 5 samples in 26 dimensions): the regression then fits the samples'
+    /// few directions and leaves arbitrary gains elsewhere, which an MDGPS C-step bounded by KL to
+    /// it follows.
+    pub fn linearize_jacobian(
+        &self,
+        samples: &[Trajectory],
+    ) -> Result<LinearGaussianController, PolicyError> {
+        let first = samples
+            .first()
+            .ok_or(PolicyError::Empty { what: "samples" })?;
+        let (t_len, dx, du) = (first.shape.t, self.d_obs(), self.du());
+        for s in samples {
+            for (what, expected, got) in [
+                ("sample state dimension dX (policy input)", dx, s.shape.dx),
+                ("sample horizon T", t_len, s.shape.t),
+            ] {
+                if expected != got {
+                    return Err(PolicyError::Dimension {
+                        what,
+                        expected,
+                        got,
+                    });
+                }
+            }
+        }
+        let layout = self.layout();
+        let norm = self.normalization();
+        let features = self.features();
+        let (n, n_in) = (samples.len(), layout.n_inputs());
+        let mut ws = crate::policy::mlp::Workspace::new(layout, n);
+        let mut out = LinearGaussianController::zero(Shape::new(t_len, dx, du), 1.0);
+        let mut phi = vec![0.0; n_in];
+        let mut grad = vec![0.0; n * n_in];
+        let mut mu = vec![0.0; n * du];
+        let mut jac = vec![0.0; du * dx];
+        for t in 0..t_len {
+            for (i, sample) in samples.iter().enumerate() {
+                features.map(sample.x(t), &mut phi);
+                norm.apply(&phi, &mut ws.input_mut(n)[i * n_in..(i + 1) * n_in]);
+            }
+            layout.forward(self.theta(), &mut ws, n);
+            mu.copy_from_slice(ws.output(n));
+            jac.fill(0.0);
+            for k in 0..du {
+                let g = ws.output_grad_mut(n);
+                g.fill(0.0);
+                for i in 0..n {
+                    g[i * du + k] = 1.0;
+                }
+                layout.input_gradient(self.theta(), &mut ws, n, &mut grad);
+                for (i, sample) in samples.iter().enumerate() {
+                    let gi = &grad[i * n_in..(i + 1) * n_in];
+                    let row = &mut jac[k * dx..(k + 1) * dx];
+                    // ∂μ/∂φ_j = ∂μ/∂input_j · scale_j, then through φ(x).
+                    let d = |j: usize| gi[j] * norm.scale[j];
+                    match features {
+                        crate::policy::Features::State => {
+                            for (j, r) in row.iter_mut().enumerate() {
+                                *r += d(j) / n as f64;
+                            }
+                        }
+                        crate::policy::Features::AngleTrig => {
+                            let a = sample.x(t)[0];
+                            row[0] += (-d(0) * a.sin() + d(1) * a.cos()) / n as f64;
+                            for (j, r) in row.iter_mut().enumerate().skip(1) {
+                                *r += d(j + 1) / n as f64;
+                            }
+                        }
+                    }
+                }
+            }
+            out.gain[t * du * dx..(t + 1) * du * dx].copy_from_slice(&jac);
+            for k in 0..du {
+                let mean_mu = (0..n).map(|i| mu[i * du + k]).sum::<f64>() / n as f64;
+                let kx: f64 = (0..dx)
+                    .map(|j| {
+                        jac[k * dx + j] * samples.iter().map(|s| s.x(t)[j]).sum::<f64>() / n as f64
+                    })
+                    .sum();
+                out.bias[t * du + k] = mean_mu - kx;
+            }
+            let o = t * du * du;
+            for a in 0..du {
+                let v = self.variance()[a];
+                out.covar[o + a * du + a] = v;
+                out.chol_covar[o + a * du + a] = v.sqrt();
+                out.inv_covar[o + a * du + a] = 1.0 / v;
+            }
+        }
+        Ok(out)
+    }
+}
+
 /// In-place lower Cholesky factor of the symmetric (n × n, row-major) `a`; upper part zeroed.
 /// False if `a` is not numerically positive definite.
 pub(crate) fn cholesky_lower(a: &mut [f64], n: usize) -> bool {
@@ -232,5 +331,72 @@ mod tests {
         }
         let mut bad = [1.0, 2.0, 2.0, 1.0];
         assert!(!cholesky_lower(&mut bad, 2));
+    }
+
+    /// A two-sample, three-step trajectory set of a 2-entry state and one action.
+    fn samples() -> Vec<Trajectory> {
+        let shape = Shape::new(3, 2, 1);
+        [[0.3, -0.2], [1.1, 0.4]]
+            .iter()
+            .map(|x0| Trajectory {
+                shape,
+                xs: (0..3)
+                    .flat_map(|t| [x0[0] + 0.2 * t as f64, x0[1] - 0.1 * t as f64])
+                    .collect(),
+                us: vec![0.0; 3],
+                costs: vec![0.0; 3],
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_jacobian_linearisation_matches_finite_differences_through_features_and_scaling() {
+        use crate::policy::{Activation, Features, MlpLayout, Normalization};
+        use crate::rng::Rng;
+        for (features, n_in) in [(Features::State, 2), (Features::AngleTrig, 3)] {
+            let layout = MlpLayout::with_activation(&[n_in, 8, 8, 1], Activation::Tanh).unwrap();
+            let theta = layout.init(&mut Rng::new(7), 0.7);
+            let norm = Normalization {
+                scale: (0..n_in).map(|j| 0.5 + j as f64).collect(),
+                bias: (0..n_in).map(|j| 0.1 * j as f64).collect(),
+            };
+            let mut policy =
+                GlobalPolicy::new(features, 2, layout, theta, norm, vec![0.3]).unwrap();
+            let samples = samples();
+            let lin = policy.linearize_jacobian(&samples).unwrap();
+            for t in 0..3 {
+                // The mean over the samples of central differences of μθ.
+                let mut want = [0.0; 2];
+                let mut mean_mu = 0.0;
+                let mut mean_x = [0.0; 2];
+                for s in &samples {
+                    let x = s.x(t).to_vec();
+                    let mut u = [0.0];
+                    policy.mean_action(&x, &mut u);
+                    mean_mu += u[0] / 2.0;
+                    for j in 0..2 {
+                        mean_x[j] += x[j] / 2.0;
+                        let (mut hi, mut lo) = (x.clone(), x.clone());
+                        hi[j] += 1e-6;
+                        lo[j] -= 1e-6;
+                        let (mut uh, mut ul) = ([0.0], [0.0]);
+                        policy.mean_action(&hi, &mut uh);
+                        policy.mean_action(&lo, &mut ul);
+                        want[j] += (uh[0] - ul[0]) / 2e-6 / 2.0;
+                    }
+                }
+                for (j, w) in want.iter().enumerate() {
+                    let got = lin.gain[t * 2 + j];
+                    assert!(
+                        (got - w).abs() < 1e-6,
+                        "{features:?} t {t} K[{j}] {got} vs {w}"
+                    );
+                }
+                let bias = mean_mu - want[0] * mean_x[0] - want[1] * mean_x[1];
+                assert!((lin.bias[t] - bias).abs() < 1e-6);
+                assert_eq!(lin.covar[t], 0.3);
+                assert!((lin.inv_covar[t] - 1.0 / 0.3).abs() < 1e-12);
+            }
+        }
     }
 }

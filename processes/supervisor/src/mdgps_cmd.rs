@@ -1,0 +1,113 @@
+//! `smtgps mdgps`: the MDGPS batch baseline on every condition of a config at once, in-process
+//! (`smtgps_shared::mdgps`); writes its iterations, a summary and the trained policy (as the
+//! checkpoint after the last task, so the experiments evaluate it as they do a sequential run's)
+//! into the run directory.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use smtgps_shared::config::{Config, override_run_seed};
+use smtgps_shared::experiment::make_env;
+use smtgps_shared::mdgps::{MdgpsOptions, run_mdgps};
+use smtgps_shared::policy::PolicyLearner;
+
+/// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per
+/// S-step, `iterations` iterations, by default `ilqr.max_iterations`) into `out` (default
+/// `runs/<run.name>-mdgps`).
+pub fn run(
+    config_path: &Path,
+    seed: Option<u64>,
+    out: Option<PathBuf>,
+    iterations: Option<usize>,
+    policy_steps: usize,
+) -> anyhow::Result<()> {
+    let text =
+        std::fs::read_to_string(config_path).with_context(|| config_path.display().to_string())?;
+    let text = match seed {
+        Some(s) => override_run_seed(&text, s)
+            .with_context(|| format!("{}: no run.seed to override", config_path.display()))?,
+        None => text,
+    };
+    let config = Config::parse(&text, config_path)?;
+    let run_seed = config.run().seed;
+    let dir =
+        out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-mdgps", config.run().name)));
+    std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
+    std::fs::write(dir.join("config.toml"), &text)
+        .with_context(|| dir.join("config.toml").display().to_string())?;
+    let options = MdgpsOptions {
+        iterations: iterations.unwrap_or(config.ilqr().max_iterations),
+        policy_steps,
+        min_step_mult: 0.5,
+        max_step_mult: 3.0,
+    };
+    let env = make_env(&config)?;
+    let d = env.dims();
+    let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone())?;
+    let start = Instant::now();
+    let mut csv = String::from(
+        "iteration,condition,mean_cost,successes,samples,policy_final_error,policy_success,step_mult\n",
+    );
+    let samples = config.ilqr().samples;
+    let mut last = Vec::new();
+    run_mdgps(&config, &mut learner, run_seed, &options, |r| {
+        for c in &r.conditions {
+            let _ = writeln!(
+                csv,
+                "{},{},{:.6},{},{samples},{:.6},{},{:.4}",
+                r.iteration,
+                c.condition,
+                c.mean_cost,
+                c.successes,
+                c.policy_error,
+                if c.policy_success { "yes" } else { "no" },
+                c.step_mult
+            );
+        }
+        let ok = r.conditions.iter().filter(|c| c.policy_success).count();
+        eprintln!(
+            "mdgps iteration {} ({:.0} s): local successes {:?} of {samples}; the policy alone succeeds on {ok} of {}",
+            r.iteration,
+            start.elapsed().as_secs_f64(),
+            r.conditions.iter().map(|c| c.successes).collect::<Vec<_>>(),
+            r.conditions.len()
+        );
+        let _ = std::fs::write(dir.join("mdgps.csv"), &csv);
+        last = r.conditions.clone();
+    })?;
+    let tasks = config.run().task_order.len();
+    let ckpt = dir.join(format!("learner-after-task{tasks}.bin"));
+    learner.save(&ckpt)?;
+    let mut md = format!(
+        "# smtgps MDGPS baseline\n\nSeed {run_seed}, conditions {:?} trained together, {} iterations of {} samples each, {} Adam steps per S-step, {:.1} s.\n\
+         The policy alone after the last iteration (noiseless):\n\n| condition | final goal error | success | local successes | step multiplier |\n|---|---|---|---|---|\n",
+        config.run().task_order,
+        options.iterations,
+        samples,
+        options.policy_steps,
+        start.elapsed().as_secs_f64()
+    );
+    for c in &last {
+        let _ = writeln!(
+            md,
+            "| {} | {:.4} | {} | {}/{samples} | {:.2} |",
+            c.condition,
+            c.policy_error,
+            if c.policy_success { "yes" } else { "no" },
+            c.successes,
+            c.step_mult
+        );
+    }
+    std::fs::write(dir.join("results.md"), md).context("results.md")?;
+    let ok = last.iter().filter(|c| c.policy_success).count();
+    println!(
+        "smtgps mdgps: {} iterations in {:.1} s; the policy alone succeeds on {ok} of {}; results in {}",
+        options.iterations,
+        start.elapsed().as_secs_f64(),
+        last.len(),
+        dir.display()
+    );
+    Ok(())
+}

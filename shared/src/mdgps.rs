@@ -1,0 +1,348 @@
+//! MDGPS, the batch baseline (the paper's Algorithm 1; Montgomery & Levine 2016, the GPS
+//! reference's `algorithm_mdgps`): every condition is known from the start, and each iteration
+//! 1. samples N rollouts of each condition's local controller p_m,
+//! 2. fits each condition's dynamics (its own GMM prior) and expands its cost around the samples,
+//! 3. adapts each condition's step size from the improvement the last C-step predicted against
+//!    the one it achieved (docs/design.md §4: mult = pred / (2 max(1e-4, pred − act)) clipped to
+//!    [0.1, 5], the step multiplier kept in [min_step_mult, max_step_mult]),
+//! 4. C-step: each p_m minimises its cost subject to KL(p_m ‖ π̄_m) ≤ kl_step · step_mult · T,
+//!    with π̄_m the policy linearised at the condition's samples (its Jacobian; the same dual search as
+//!    SMT-GPS's C-step, against the policy instead of the previous controller),
+//! 5. S-step: trains π_θ on every condition's samples at once, each state labelled with the new
+//!    local controller's action u = K_t x + k_t (no EWC term: nothing is sequential).
+//!
+//! As in the reference, the first iteration trains the policy on the initial controllers
+//! before its C-step, so that the first linearisation is not of an untrained network.
+//!
+//! Rollouts are seeded from (run seed, condition, iteration, sample), the prior of condition m
+//! from (run seed, m), as SMT-GPS's task m.
+
+use thiserror::Error;
+
+use crate::config::Config;
+use crate::controller::LinearGaussianController;
+use crate::cost::expansion::CostExpansion;
+use crate::dynamics::{DynamicsError, LinearGaussianDynamics, fit_dynamics};
+use crate::experiment::{ExperimentError, make_cost, make_env, starting_controller};
+use crate::ilqr::{RolloutId, sample_rollout};
+use crate::lqr::{LqrError, LqrOptions, forward, update};
+use crate::policy::{PolicyError, PolicyLearner, TaskData};
+use crate::trajectory::{RolloutError, Trajectory, rollout_actor};
+
+/// What can stop an MDGPS run.
+#[derive(Debug, Error)]
+pub enum MdgpsError {
+    #[error(transparent)]
+    Experiment(#[from] ExperimentError),
+    #[error("rollout: {0}")]
+    Rollout(#[from] RolloutError),
+    #[error("dynamics fit: {0}")]
+    Dynamics(#[from] DynamicsError),
+    #[error("LQR: {0}")]
+    Lqr(#[from] LqrError),
+    #[error("policy: {0}")]
+    Policy(#[from] PolicyError),
+    #[error("{0}")]
+    Options(String),
+}
+
+/// MDGPS's own settings (the rest is the config's `[ilqr]`, `[dynamics]` and `[policy]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MdgpsOptions {
+    /// Iterations of the whole loop.
+    pub iterations: usize,
+    /// Adam steps of each S-step.
+    pub policy_steps: usize,
+    /// Bounds of the step multiplier (GPS: 0.5 and 3).
+    pub min_step_mult: f64,
+    pub max_step_mult: f64,
+}
+
+impl MdgpsOptions {
+    fn validate(&self) -> Result<(), MdgpsError> {
+        if self.iterations == 0 || self.policy_steps == 0 {
+            return Err(MdgpsError::Options(
+                "iterations and policy steps must be ≥ 1".into(),
+            ));
+        }
+        if !(self.min_step_mult > 0.0 && self.min_step_mult <= self.max_step_mult) {
+            return Err(MdgpsError::Options(format!(
+                "step multiplier bounds [{}, {}]: expected 0 < min ≤ max",
+                self.min_step_mult, self.max_step_mult
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One condition's state after an iteration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConditionReport {
+    /// Index into `env.conditions`.
+    pub condition: usize,
+    /// Mean cost of the iteration's samples of p_m.
+    pub mean_cost: f64,
+    /// How many of them passed the success test at T.
+    pub successes: usize,
+    /// The policy alone (noiseless) after the iteration's S-step: final goal error and success.
+    pub policy_error: f64,
+    pub policy_success: bool,
+    /// The step multiplier the C-step used.
+    pub step_mult: f64,
+}
+
+/// One iteration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IterationReport {
+    pub iteration: usize,
+    pub conditions: Vec<ConditionReport>,
+}
+
+/// The expected cost of `controller` under linear-Gaussian `dynamics` and the quadratic
+/// `expansion`: Σ_t ½ μ_tᵀ C_t μ_t + c_tᵀ μ_t + cc_t + ½ tr(C_t Σ_t), from the forward pass's
+/// marginals N(μ_t, Σ_t) (the reference's `estimate_cost`).
+pub fn expected_cost(
+    dynamics: &LinearGaussianDynamics,
+    expansion: &CostExpansion,
+    controller: &LinearGaussianController,
+) -> Result<f64, LqrError> {
+    let m = forward(dynamics, controller)?;
+    let (t_len, n) = (expansion.shape.t, expansion.shape.n());
+    let mut total = 0.0;
+    for t in 0..t_len {
+        total += expansion.value(t, &m.mu[t * n..(t + 1) * n]);
+        let cm = &expansion.cm[t * n * n..(t + 1) * n * n];
+        let sigma = &m.sigma[t * n * n..(t + 1) * n * n];
+        total += 0.5 * cm.iter().zip(sigma).map(|(c, s)| c * s).sum::<f64>();
+    }
+    Ok(total)
+}
+
+/// The step multiplier after a C-step that predicted `predicted` and achieved `actual`
+/// improvement: mult = predicted / (2 max(1e-4, predicted − actual)) clipped to [0.1, 5], times
+/// the current multiplier, kept in [lo, hi].
+pub fn next_step_mult(current: f64, predicted: f64, actual: f64, lo: f64, hi: f64) -> f64 {
+    let mult = (predicted / (2.0 * (predicted - actual).max(1e-4))).clamp(0.1, 5.0);
+    (mult * current).clamp(lo, hi)
+}
+
+/// The S-step: `steps` Adam steps on every condition's samples, each state labelled with its
+/// condition's controller's action (clipped to the limits) and weighted by its precision.
+fn s_step(
+    learner: &mut PolicyLearner,
+    samples: &[Vec<Trajectory>],
+    controllers: &[LinearGaussianController],
+    limits: &[f64],
+    steps: usize,
+) -> Result<(), MdgpsError> {
+    let mut parts = Vec::with_capacity(samples.len());
+    for (s, c) in samples.iter().zip(controllers) {
+        let mut d = TaskData::from_samples(s, c)?;
+        d.clip_targets(limits)?;
+        parts.push(d);
+    }
+    let data = TaskData::merged(&parts.iter().collect::<Vec<_>>())?;
+    learner.train(&data, steps)?;
+    Ok(())
+}
+
+/// What the previous iteration left for the step adjustment: the controller that drew its
+/// samples and the dynamics and cost fitted to them.
+struct Previous {
+    controller: LinearGaussianController,
+    dynamics: LinearGaussianDynamics,
+    expansion: CostExpansion,
+}
+
+/// Runs MDGPS on every condition of `config.run().task_order` at once, training `learner`;
+/// reports each iteration to `observe`. Returns the final local controllers.
+pub fn run_mdgps(
+    config: &Config,
+    learner: &mut PolicyLearner,
+    run_seed: u64,
+    options: &MdgpsOptions,
+    mut observe: impl FnMut(&IterationReport),
+) -> Result<Vec<LinearGaussianController>, MdgpsError> {
+    options.validate()?;
+    let ilqr = config.ilqr();
+    let all = config.conditions();
+    let order = config.run().task_order.clone();
+    let conds: Vec<Vec<f64>> = order.iter().map(|&c| all[c].clone()).collect();
+    let costs: Vec<_> = conds.iter().map(|c| make_cost(config, c)).collect();
+    let limits = config.action_limits();
+    let mut env = make_env(config)?;
+    let mut controllers = Vec::with_capacity(conds.len());
+    for (m, c) in conds.iter().enumerate() {
+        controllers.push(starting_controller(
+            config,
+            env.as_mut(),
+            c,
+            run_seed,
+            m as u64,
+        )?);
+    }
+    let shape = controllers[0].shape;
+    let mut priors: Vec<_> = (0..conds.len())
+        .map(|m| config.dynamics().prior_for_task(run_seed, m as u64))
+        .collect();
+    let fit = config.dynamics().fit_options();
+    let mut etas = vec![ilqr.initial_eta; conds.len()];
+    let mut step_mults = vec![1.0; conds.len()];
+    let mut previous: Vec<Option<Previous>> = (0..conds.len()).map(|_| None).collect();
+    let mut noise = Vec::new();
+    for it in 0..options.iterations {
+        // 1-2: samples, dynamics and cost expansions of every condition.
+        let mut samples: Vec<Vec<Trajectory>> = Vec::with_capacity(conds.len());
+        let mut fitted = Vec::with_capacity(conds.len());
+        for (m, c) in conds.iter().enumerate() {
+            let mut s = Vec::with_capacity(ilqr.samples);
+            for j in 0..ilqr.samples as u64 {
+                let id = RolloutId {
+                    run_seed,
+                    task: m as u64,
+                    iteration: it as u64,
+                    sample: j,
+                };
+                s.push(sample_rollout(
+                    env.as_mut(),
+                    c,
+                    &controllers[m],
+                    costs[m].as_ref(),
+                    ilqr.noise_smoothing,
+                    id,
+                    &mut noise,
+                )?);
+            }
+            let xs: Vec<f64> = s.iter().flat_map(|t| t.xs.iter().copied()).collect();
+            let us: Vec<f64> = s.iter().flat_map(|t| t.us.iter().copied()).collect();
+            let dynamics = fit_dynamics(&xs, &us, shape, s.len(), &mut priors[m], &fit)?;
+            let expansion = CostExpansion::around_samples(
+                costs[m].as_ref(),
+                shape,
+                s.iter().map(|t| (&t.xs[..], &t.us[..])),
+            );
+            samples.push(s);
+            fitted.push((dynamics, expansion));
+        }
+        // 3: the step adjustment from the last C-step's predicted and achieved improvement.
+        for m in 0..conds.len() {
+            if let Some(p) = &previous[m] {
+                let before = expected_cost(&p.dynamics, &p.expansion, &p.controller)?;
+                let predicted = expected_cost(&p.dynamics, &p.expansion, &controllers[m])?;
+                let actual = expected_cost(&fitted[m].0, &fitted[m].1, &controllers[m])?;
+                step_mults[m] = next_step_mult(
+                    step_mults[m],
+                    before - predicted,
+                    before - actual,
+                    options.min_step_mult,
+                    options.max_step_mult,
+                );
+            }
+        }
+        // 4: on the first iteration the policy first catches up with the initial controllers.
+        if it == 0 {
+            s_step(
+                learner,
+                &samples,
+                &controllers,
+                &limits,
+                options.policy_steps,
+            )?;
+        }
+        // 5: the C-steps against the policy's linearisation around each condition's samples.
+        let policy = learner.policy();
+        let mut next = Vec::with_capacity(conds.len());
+        for m in 0..conds.len() {
+            let reference = policy.linearize_jacobian(&samples[m])?;
+            let eps = ilqr.epsilon(shape.t) * step_mults[m];
+            let (dynamics, expansion) = &fitted[m];
+            let step = update(
+                dynamics,
+                expansion,
+                &reference,
+                etas[m],
+                eps,
+                &LqrOptions::default(),
+            )?;
+            etas[m] = step.next_eta;
+            next.push(step.controller);
+        }
+        // 6: the S-step: the policy imitates the new controllers at the samples' states.
+        s_step(learner, &samples, &next, &limits, options.policy_steps)?;
+        let mut policy = learner.policy();
+        let mut reports = Vec::with_capacity(conds.len());
+        for (m, new) in next.into_iter().enumerate() {
+            let tr = rollout_actor(
+                env.as_mut(),
+                &conds[m],
+                &mut policy,
+                None,
+                costs[m].as_ref(),
+            )?;
+            let x = tr.final_state();
+            reports.push(ConditionReport {
+                condition: order[m],
+                mean_cost: samples[m].iter().map(Trajectory::total_cost).sum::<f64>()
+                    / samples[m].len() as f64,
+                successes: samples[m]
+                    .iter()
+                    .filter(|s| env.is_success(s.final_state()))
+                    .count(),
+                policy_error: env.goal_error(x),
+                policy_success: env.is_success(x),
+                step_mult: step_mults[m],
+            });
+            let (dynamics, expansion) = fitted[m].clone();
+            previous[m] = Some(Previous {
+                controller: std::mem::replace(&mut controllers[m], new),
+                dynamics,
+                expansion,
+            });
+        }
+        observe(&IterationReport {
+            iteration: it,
+            conditions: reports,
+        });
+    }
+    Ok(controllers)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::shape::Shape;
+
+    #[test]
+    fn the_step_multiplier_follows_the_gps_rule() {
+        // Achieved what was predicted: mult = p / (2 · 1e-4) clipped to 5.
+        assert_eq!(next_step_mult(1.0, 2.0, 2.0, 0.5, 3.0), 3.0);
+        // Achieved half: mult = 2 / (2 · 1) = 1.
+        assert_eq!(next_step_mult(1.0, 2.0, 1.0, 0.5, 3.0), 1.0);
+        // Got worse: mult = 1 / (2 · 3) clipped to ≥ 0.1 → 1/6, kept ≥ 0.5.
+        assert_eq!(next_step_mult(1.0, 1.0, -2.0, 0.5, 3.0), 0.5);
+        assert!((next_step_mult(2.0, 1.0, -2.0, 0.1, 3.0) - 2.0 / 6.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn expected_cost_of_a_deterministic_scalar_system_matches_its_rollout() {
+        // x' = x + u, u = −0.5 x, x0 = 1 exactly: x_t = 0.5^t; cost ½ x² + ½ u² per step.
+        let shape = Shape::new(4, 1, 1);
+        let mut dynamics = LinearGaussianDynamics::zeros(shape);
+        for t in 0..4 {
+            dynamics.fm[t * 2] = 1.0;
+            dynamics.fm[t * 2 + 1] = 1.0;
+        }
+        dynamics.x0mu[0] = 1.0;
+        let mut controller = LinearGaussianController::zero(shape, 1e-12);
+        controller.gain.iter_mut().for_each(|k| *k = -0.5);
+        let mut expansion = CostExpansion::zeros(shape);
+        for t in 0..4 {
+            expansion.cm[t * 4] = 1.0;
+            expansion.cm[t * 4 + 3] = 1.0;
+        }
+        let got = expected_cost(&dynamics, &expansion, &controller).unwrap();
+        let want: f64 = (0..4).map(|t| 0.5f64.powi(2 * t) * (0.5 + 0.125)).sum();
+        // The 1e-12 action variance adds ½ · 1e-12 per step and its propagation.
+        assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+    }
+}
