@@ -1685,8 +1685,9 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
         stderr
     };
     let first = experiment();
-    // Four runs, each made once: SMT-GPS and DDPG on the pendulum, SMT-GPS and Policy1 on the peg.
-    assert_eq!(first.matches("made ").count(), 4, "{first}");
+    // Five runs, each made once: SMT-GPS and DDPG on the pendulum, SMT-GPS, Policy1 and MDGPS on
+    // the peg.
+    assert_eq!(first.matches("made ").count(), 5, "{first}");
     for (folder, files, paper) in [
         (
             "table2",
@@ -1725,9 +1726,13 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
     // Fig. 4's CSV: 2 methods × 1 seed × 2 tasks after which × 6 positions (3 per condition).
     let fig4 = std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap();
     assert_eq!(fig4.lines().count(), 1 + 2 * 2 * 6, "{fig4}");
-    // Table III: 2 per quadrant = 8 positions, one seed.
+    // Table III: 2 per quadrant = 8 positions, one seed, SMT-GPS and MDGPS.
     let table3 = std::fs::read_to_string(out.join("table3/table3.csv")).unwrap();
-    assert_eq!(table3.lines().count(), 1 + 8, "{table3}");
+    assert_eq!(table3.lines().count(), 1 + 2 * 8, "{table3}");
+    assert!(
+        table3.lines().any(|l| l.starts_with("mdgps,1,")),
+        "{table3}"
+    );
     // Table II: DDPG and SMT-GPS rows after each of the two tasks.
     let table2 = std::fs::read_to_string(out.join("table2/table2.csv")).unwrap();
     assert_eq!(table2.lines().count(), 1 + 2 * 2, "{table2}");
@@ -1737,7 +1742,7 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
     // A second call makes nothing and writes the same tables.
     let second = experiment();
     assert_eq!(second.matches("made ").count(), 0, "{second}");
-    assert_eq!(second.matches("reused ").count(), 7, "{second}");
+    assert_eq!(second.matches("reused ").count(), 8, "{second}");
     assert_eq!(
         std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap(),
         fig4

@@ -1,6 +1,6 @@
 //! `smtgps experiment table2|table3|fig4|fig5|all --out DIR`: the paper's results regenerated
 //! (docs/design.md §7). Each experiment makes the runs it needs with this executable's own
-//! commands (`smtgps run` through the worker processes, `smtgps ddpg`), evaluates their
+//! commands (`smtgps run` through the worker processes, `smtgps ddpg`, `smtgps mdgps`), evaluates their
 //! checkpoints in-process, and writes into `DIR/<experiment>/`: a CSV, a markdown table with the
 //! paper's numbers beside ours, SVG figures, the command and its wall time. The runs live in
 //! `DIR/runs/` and are shared: `all` makes each once, and a second call reuses complete runs.
@@ -33,7 +33,7 @@ pub use runs::RunOutcome;
 pub enum Which {
     /// Table II: pendulum, DDPG vs SMT-GPS after each task.
     Table2,
-    /// Table III: peg, SMT-GPS (vs MDGPS) on the 120 held-out positions.
+    /// Table III: peg, SMT-GPS vs MDGPS on the 120 held-out positions.
     Table3,
     /// Fig. 4: peg, SMT-GPS vs Policy1 at positions around the training conditions.
     Fig4,
@@ -288,7 +288,7 @@ pub fn run(settings: Settings) -> anyhow::Result<()> {
     let units = |w: Which| -> u64 {
         match w {
             Which::Table2 => s.seeds + 2 * s.ddpg_seeds,
-            Which::Table3 => 2 * s.peg_seeds,
+            Which::Table3 => 4 * s.peg_seeds,
             Which::Fig4 => 2 * s.peg_seeds * 5,
             Which::Fig5 => 2 * s.peg_seeds,
             Which::All => 0,

@@ -1,5 +1,5 @@
 //! The runs an experiment stands on, each made by this executable's own commands in a child
-//! process (`smtgps run` through the worker processes, `smtgps ddpg`), with stderr in a log
+//! process (`smtgps run` through the worker processes, `smtgps ddpg`, `smtgps mdgps`), with stderr in a log
 //! beside the run directory. A run whose directory holds a `complete` marker and the same config
 //! is reused, so `experiment all` makes each run once and an interrupted experiment goes on
 //! where it stopped.
@@ -17,7 +17,7 @@ const COMPLETE: &str = "complete";
 /// One run to make.
 #[derive(Debug, Clone)]
 pub struct RunSpec {
-    /// The subcommand: "run" or "ddpg".
+    /// The subcommand: "run", "ddpg" or "mdgps".
     pub command: &'static str,
     /// The config file the child reads (written into the experiment's folder).
     pub config: PathBuf,

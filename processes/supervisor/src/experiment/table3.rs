@@ -1,6 +1,7 @@
-//! Table III: the peg's global policy after the last task at the 120 held-out positions
-//! (30 in each quadrant of the square the training conditions span): mean final distance, mean
-//! cost and success rate, beside the paper's SMT-GPS and MDGPS rows.
+//! Table III: the peg's global policy at the 120 held-out positions (30 in each quadrant of the
+//! square the training conditions span): mean final distance, mean cost and success rate, of
+//! SMT-GPS after its last task and of MDGPS (every condition trained at once, `smtgps mdgps`)
+//! after its last iteration, beside the paper's two rows.
 
 use std::fmt::Write as _;
 use std::time::Instant;
@@ -8,9 +9,9 @@ use std::time::Instant;
 use anyhow::Context;
 
 use super::evaluate::{Outcome, evaluate};
-use super::positions::held_out;
-use super::stats::fmt_mean_std;
-use super::{Job, Method, over_seeds};
+use super::positions::{Position, held_out};
+use super::stats::{fmt_mean_std, mean_std};
+use super::{Job, Method, Progress, over_seeds};
 
 /// The quadrants in the order `held_out` draws them.
 const QUADRANTS: [&str; 4] = [
@@ -19,6 +20,29 @@ const QUADRANTS: [&str; 4] = [
     "x high, y high",
     "x high, y low",
 ];
+
+/// One algorithm's seeds: its name, and the outcomes at the positions per seed.
+struct Algorithm {
+    key: &'static str,
+    label: &'static str,
+    seeds: Progress<Vec<Outcome>>,
+}
+
+impl Algorithm {
+    /// Per seed, `f` of its outcomes.
+    fn per_seed(&self, f: impl Fn(&[Outcome]) -> f64) -> Vec<f64> {
+        self.seeds.done.iter().map(|(_, o)| f(o)).collect()
+    }
+    fn distance(&self) -> Vec<f64> {
+        self.per_seed(|o| o.iter().map(|o| o.distance).sum::<f64>() / o.len().max(1) as f64)
+    }
+    fn cost(&self) -> Vec<f64> {
+        self.per_seed(|o| o.iter().map(|o| o.cost).sum::<f64>() / o.len().max(1) as f64)
+    }
+    fn success(&self) -> Vec<f64> {
+        self.per_seed(|o| o.iter().filter(|o| o.success).count() as f64 / o.len().max(1) as f64)
+    }
+}
 
 /// Runs Table III; returns why it is partial, if it is.
 pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
@@ -34,89 +58,151 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
         .collect();
     let positions = held_out(&train, s.table3_per_quadrant);
     let tasks = order.len();
-    let p = over_seeds(s.peg_seeds, |seed| -> anyhow::Result<Vec<Outcome>> {
-        let run = job.ensure_run("run", "peg-smtgps", &(path.clone(), text.clone()), seed)?;
-        job.bar.set_message(format!("table3: seed {seed}"));
-        let ckpt = crate::hold::last_checkpoint(&run, tasks)
-            .with_context(|| format!("{}: no checkpoint", run.display()))?;
-        let out = evaluate(&config, &ckpt, &positions, s.threads)?;
-        job.bar.inc(1);
-        Ok(out)
-    });
+    let cfg = (path, text);
+    let measure = |command: &'static str, name: &str| {
+        over_seeds(s.peg_seeds, |seed| -> anyhow::Result<Vec<Outcome>> {
+            let run = job.ensure_run(command, name, &cfg, seed)?;
+            job.bar.set_message(format!("table3: {name} seed {seed}"));
+            let ckpt = crate::hold::last_checkpoint(&run, tasks)
+                .with_context(|| format!("{}: no checkpoint", run.display()))?;
+            let out = evaluate(&config, &ckpt, &positions, s.threads)?;
+            job.bar.inc(1);
+            Ok(out)
+        })
+    };
+    let smtgps = Algorithm {
+        key: "smtgps",
+        label: "SMT-GPS",
+        seeds: measure("run", "peg-smtgps"),
+    };
+    let mdgps = Algorithm {
+        key: "mdgps",
+        label: "MDGPS",
+        seeds: if smtgps.seeds.partial.is_none() {
+            // MDGPS runs in-process on one thread: make the seeds side by side.
+            job.prefetch("mdgps", "peg-mdgps", &cfg, s.peg_seeds);
+            measure("mdgps", "peg-mdgps")
+        } else {
+            Progress {
+                done: Vec::new(),
+                partial: Some("not started".into()),
+            }
+        },
+    };
+    let partial = smtgps.seeds.partial.clone().or(mdgps.seeds.partial.clone());
+    let algorithms = [smtgps, mdgps];
+    std::fs::write(dir.join("table3.csv"), csv(&positions, &algorithms)).context("table3.csv")?;
+    let md = markdown(job, &positions, &algorithms) + &job.provenance(started, partial.as_deref());
+    std::fs::write(dir.join("table3.md"), md).context("table3.md")?;
+    Ok(partial)
+}
+
+/// One row per (algorithm, seed, position).
+fn csv(positions: &[Position], algorithms: &[Algorithm]) -> String {
     let mut csv = String::from("method,seed,position,quadrant,x,y,distance,cost,success\n");
-    for (seed, outs) in &p.done {
-        for (i, (q, o)) in positions.iter().zip(outs).enumerate() {
+    for a in algorithms {
+        for (seed, outs) in &a.seeds.done {
+            for (i, (q, o)) in positions.iter().zip(outs).enumerate() {
+                let _ = writeln!(
+                    csv,
+                    "{},{seed},{i},{},{:.6},{:.6},{:.6},{:.6},{}",
+                    a.key,
+                    q.group + 1,
+                    q.offset[0],
+                    q.offset[1],
+                    o.distance,
+                    o.cost,
+                    if o.success { "yes" } else { "no" }
+                );
+            }
+        }
+    }
+    csv
+}
+
+/// The table beside the paper's, per seed and per quadrant, and the targets' check.
+fn markdown(job: &Job, positions: &[Position], algorithms: &[Algorithm]) -> String {
+    let s = &job.settings;
+    let mut md = format!(
+        "# Table III: peg, SMT-GPS vs MDGPS on {} held-out positions\n\n\
+         The global policy alone, noiseless, at {} base offsets drawn uniformly in each quadrant of the square the \
+         training conditions span (fixed draws): SMT-GPS after its last task, MDGPS (`smtgps mdgps`: every condition \
+         from the start, its default iterations and S-step length) after its last iteration. Distance: ‖points − targets‖ at T (m). \
+         Cost: eq. 19 summed over the 100 steps (ours is a cost, positive; the paper prints a reward, negative, in its \
+         own scale). Mean ± std over seeds (SMT-GPS {}, MDGPS {}).\n\n\
+         | algorithm | distance to target | average cost | success rate |\n|---|---|---|---|\n\
+         | SMT-GPS (paper) | 0.009096 | −584.2872 | 0.9667 |\n\
+         | MDGPS (paper) | 0.007466 | −587.5530 | 0.9833 |\n",
+        positions.len(),
+        s.table3_per_quadrant,
+        algorithms[0].seeds.done.len(),
+        algorithms[1].seeds.done.len(),
+    );
+    for a in algorithms {
+        let _ = writeln!(
+            md,
+            "| **{} (ours)** | {} | {} | {} |",
+            a.label,
+            fmt_mean_std(&a.distance(), 4),
+            fmt_mean_std(&a.cost(), 1),
+            fmt_mean_std(&a.success(), 3)
+        );
+    }
+    let _ = write!(
+        md,
+        "\n| algorithm | seed | distance | cost | success rate |\n|---|---|---|---|---|\n"
+    );
+    for a in algorithms {
+        let (d, c, r) = (a.distance(), a.cost(), a.success());
+        for (i, (seed, _)) in a.seeds.done.iter().enumerate() {
             let _ = writeln!(
-                csv,
-                "smtgps,{seed},{i},{},{:.6},{:.6},{:.6},{:.6},{}",
-                q.group + 1,
-                q.offset[0],
-                q.offset[1],
-                o.distance,
-                o.cost,
-                if o.success { "yes" } else { "no" }
+                md,
+                "| {} | {seed} | {:.4} | {:.1} | {:.3} |",
+                a.label, d[i], c[i], r[i]
             );
         }
     }
-    std::fs::write(dir.join("table3.csv"), csv).context("table3.csv")?;
-    let per_seed =
-        |f: &dyn Fn(&[Outcome]) -> f64| -> Vec<f64> { p.done.iter().map(|(_, o)| f(o)).collect() };
-    let n = positions.len().max(1) as f64;
-    let dist = per_seed(&|o| o.iter().map(|o| o.distance).sum::<f64>() / n);
-    let cost = per_seed(&|o| o.iter().map(|o| o.cost).sum::<f64>() / n);
-    let succ = per_seed(&|o| o.iter().filter(|o| o.success).count() as f64 / n);
-    let mut md = format!(
-        "# Table III: peg, SMT-GPS vs MDGPS on {} held-out positions\n\n\
-         The global policy alone after the last task, noiseless, at {} base offsets drawn uniformly in each quadrant of the square the \
-         training conditions span (fixed draws). Distance: ‖points − targets‖ at T (m). Cost: eq. 19 summed over the 100 steps \
-         (ours is a cost, positive; the paper prints a reward, negative, in its own scale). Mean ± std over {} seeds.\n\n\
-         | algorithm | distance to target | average cost | success rate |\n|---|---|---|---|\n\
-         | SMT-GPS (paper) | 0.009096 | −584.2872 | 0.9667 |\n\
-         | MDGPS (paper) | 0.007466 | −587.5530 | 0.9833 |\n\
-         | **SMT-GPS (ours)** | {} | {} | {} |\n\
-         | MDGPS (ours) | not built yet (issue 12) | | |\n",
-        positions.len(),
-        s.table3_per_quadrant,
-        p.done.len(),
-        fmt_mean_std(&dist, 4),
-        fmt_mean_std(&cost, 1),
-        fmt_mean_std(&succ, 3),
-    );
     let _ = write!(
         md,
-        "\n| seed | distance | cost | success rate |\n|---|---|---|---|\n"
+        "\n| quadrant | SMT-GPS success | MDGPS success |\n|---|---|---|\n"
     );
-    for (i, (seed, _)) in p.done.iter().enumerate() {
+    for (g, quadrant) in QUADRANTS.iter().enumerate() {
+        let rate = |a: &Algorithm| {
+            fmt_mean_std(
+                &a.per_seed(|o| {
+                    let hits: Vec<&Outcome> = positions
+                        .iter()
+                        .zip(o)
+                        .filter(|(q, _)| q.group == g)
+                        .map(|(_, o)| o)
+                        .collect();
+                    hits.iter().filter(|o| o.success).count() as f64 / hits.len().max(1) as f64
+                }),
+                3,
+            )
+        };
         let _ = writeln!(
             md,
-            "| {seed} | {:.4} | {:.1} | {:.3} |",
-            dist[i], cost[i], succ[i]
+            "| {} ({quadrant}) | {} | {} |",
+            g + 1,
+            rate(&algorithms[0]),
+            rate(&algorithms[1])
         );
     }
-    let _ = write!(md, "\n| quadrant | success rate |\n|---|---|\n");
-    for (g, quadrant) in QUADRANTS.iter().enumerate() {
-        let v: Vec<f64> = p
-            .done
-            .iter()
-            .map(|(_, o)| {
-                let hits: Vec<&Outcome> = positions
-                    .iter()
-                    .zip(o)
-                    .filter(|(q, _)| q.group == g)
-                    .map(|(_, o)| o)
-                    .collect();
-                hits.iter().filter(|o| o.success).count() as f64 / hits.len().max(1) as f64
-            })
-            .collect();
-        let _ = writeln!(md, "| {} ({}) | {} |", g + 1, quadrant, fmt_mean_std(&v, 3));
-    }
-    let ok = !succ.is_empty() && succ.iter().all(|s| *s >= 0.95);
+    let (smt, md_rate) = (algorithms[0].success(), algorithms[1].success());
+    let every = !smt.is_empty() && smt.iter().all(|s| *s >= 0.95);
     let _ = writeln!(
         md,
-        "\nTarget success ≥ 0.95: {}.",
-        if ok { "met on every seed" } else { "not met" }
+        "\nTargets: SMT-GPS success ≥ 0.95 on every seed: {}. Within 0.02 of MDGPS (mean {} against {}): {}.",
+        if every { "met" } else { "not met" },
+        fmt_mean_std(&smt, 3),
+        fmt_mean_std(&md_rate, 3),
+        if !smt.is_empty() && !md_rate.is_empty() && mean_std(&smt).0 >= mean_std(&md_rate).0 - 0.02
+        {
+            "met"
+        } else {
+            "not met"
+        }
     );
-    md.push_str(&job.provenance(started, p.partial.as_deref()));
-    std::fs::write(dir.join("table3.md"), md).context("table3.md")?;
-    Ok(p.partial)
+    md
 }
