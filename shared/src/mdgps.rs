@@ -134,7 +134,7 @@ fn s_step(
     controllers: &[LinearGaussianController],
     limits: &[f64],
     steps: usize,
-) -> Result<(), MdgpsError> {
+) -> Result<TaskData, MdgpsError> {
     let mut parts = Vec::with_capacity(samples.len());
     for (s, c) in samples.iter().zip(controllers) {
         let mut d = TaskData::from_samples(s, c)?;
@@ -143,7 +143,7 @@ fn s_step(
     }
     let data = TaskData::merged(&parts.iter().collect::<Vec<_>>())?;
     learner.train(&data, steps)?;
-    Ok(())
+    Ok(data)
 }
 
 /// What the previous iteration left for the step adjustment: the controller that drew its
@@ -161,12 +161,48 @@ pub fn run_mdgps(
     learner: &mut PolicyLearner,
     run_seed: u64,
     options: &MdgpsOptions,
-    mut observe: impl FnMut(&IterationReport),
+    observe: impl FnMut(&IterationReport),
 ) -> Result<Vec<LinearGaussianController>, MdgpsError> {
+    let all: Vec<usize> = (0..config.run().task_order.len()).collect();
+    Ok(mdgps_on(config, learner, run_seed, options, &all, observe)?.0)
+}
+
+/// SMT-GPS with MDGPS's coupled C-step (issue 10's "MDGPS-style coupling"): the tasks arrive
+/// one after another; each is solved by [`run_mdgps`]'s loop on its condition alone, the
+/// S-steps carrying the EWC term of the earlier tasks (the learner's anchors), and then leaves
+/// its anchor (θ_m, F_m on its last samples, λ_m). `after_task(m, learner)` sees the learner
+/// after each task.
+pub fn run_mdgps_sequential(
+    config: &Config,
+    learner: &mut PolicyLearner,
+    run_seed: u64,
+    options: &MdgpsOptions,
+    mut observe: impl FnMut(&IterationReport),
+    mut after_task: impl FnMut(usize, &PolicyLearner) -> Result<(), MdgpsError>,
+) -> Result<(), MdgpsError> {
+    for m in 0..config.run().task_order.len() {
+        let (_, data) = mdgps_on(config, learner, run_seed, options, &[m], &mut observe)?;
+        learner.train_task_steps(&data, 0)?;
+        after_task(m, learner)?;
+    }
+    Ok(())
+}
+
+/// The MDGPS loop on the tasks `tasks` (positions in `run.task_order`; each seeds its rollouts
+/// and prior as that task). Returns the final controllers and the last S-step's data.
+fn mdgps_on(
+    config: &Config,
+    learner: &mut PolicyLearner,
+    run_seed: u64,
+    options: &MdgpsOptions,
+    tasks: &[usize],
+    mut observe: impl FnMut(&IterationReport),
+) -> Result<(Vec<LinearGaussianController>, TaskData), MdgpsError> {
     options.validate()?;
     let ilqr = config.ilqr();
     let all = config.conditions();
-    let order = config.run().task_order.clone();
+    let order: Vec<usize> = tasks.iter().map(|&m| config.run().task_order[m]).collect();
+    let ids: Vec<u64> = tasks.iter().map(|&m| m as u64).collect();
     let conds: Vec<Vec<f64>> = order.iter().map(|&c| all[c].clone()).collect();
     let costs: Vec<_> = conds.iter().map(|c| make_cost(config, c)).collect();
     let limits = config.action_limits();
@@ -178,18 +214,22 @@ pub fn run_mdgps(
             env.as_mut(),
             c,
             run_seed,
-            m as u64,
+            ids[m],
         )?);
     }
+    // A policy trained before (on earlier tasks) is linearised as it is; an untrained one first
+    // catches up with the initial controllers.
+    let untrained = learner.normalization().is_none();
     let shape = controllers[0].shape;
     let mut priors: Vec<_> = (0..conds.len())
-        .map(|m| config.dynamics().prior_for_task(run_seed, m as u64))
+        .map(|m| config.dynamics().prior_for_task(run_seed, ids[m]))
         .collect();
     let fit = config.dynamics().fit_options();
     let mut etas = vec![ilqr.initial_eta; conds.len()];
     let mut step_mults = vec![1.0; conds.len()];
     let mut previous: Vec<Option<Previous>> = (0..conds.len()).map(|_| None).collect();
     let mut noise = Vec::new();
+    let mut last_data = None;
     for it in 0..options.iterations {
         // 1-2: samples, dynamics and cost expansions of every condition.
         let mut samples: Vec<Vec<Trajectory>> = Vec::with_capacity(conds.len());
@@ -199,7 +239,7 @@ pub fn run_mdgps(
             for j in 0..ilqr.samples as u64 {
                 let id = RolloutId {
                     run_seed,
-                    task: m as u64,
+                    task: ids[m],
                     iteration: it as u64,
                     sample: j,
                 };
@@ -240,7 +280,7 @@ pub fn run_mdgps(
             }
         }
         // 4: on the first iteration the policy first catches up with the initial controllers.
-        if it == 0 {
+        if it == 0 && untrained {
             s_step(
                 learner,
                 &samples,
@@ -268,7 +308,7 @@ pub fn run_mdgps(
             next.push(step.controller);
         }
         // 6: the S-step: the policy imitates the new controllers at the samples' states.
-        s_step(learner, &samples, &next, &limits, options.policy_steps)?;
+        last_data = Some(s_step(learner, &samples, &next, &limits, options.policy_steps)?);
         let mut policy = learner.policy();
         let mut reports = Vec::with_capacity(conds.len());
         for (m, new) in next.into_iter().enumerate() {
@@ -304,7 +344,8 @@ pub fn run_mdgps(
             conditions: reports,
         });
     }
-    Ok(controllers)
+    let data = last_data.ok_or_else(|| MdgpsError::Options("no iteration ran".into()))?;
+    Ok((controllers, data))
 }
 
 #[cfg(test)]

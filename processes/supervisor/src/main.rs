@@ -175,6 +175,11 @@ enum Command {
         /// Adam steps per S-step.
         #[arg(long, default_value_t = 2000)]
         policy_steps: usize,
+        /// The tasks in sequence instead (SMT-GPS with MDGPS's coupled C-step): each task's
+        /// condition alone, the S-steps with the EWC term of the earlier tasks, a checkpoint
+        /// and an evaluation on every task so far after each.
+        #[arg(long)]
+        sequential: bool,
     },
     /// Regenerate the paper's results: Table II (pendulum, DDPG vs SMT-GPS), Table III (peg,
     /// held-out positions), Fig. 4 (peg, SMT-GPS vs Policy1 around the training conditions),
@@ -319,7 +324,8 @@ fn main() -> ExitCode {
             out,
             iterations,
             policy_steps,
-        } => mdgps_cmd::run(&config, seed, out, iterations, policy_steps),
+            sequential,
+        } => mdgps_cmd::run(&config, seed, out, iterations, policy_steps, sequential),
         Command::Experiment {
             which,
             out,

@@ -10,7 +10,9 @@ use std::time::Instant;
 use anyhow::Context;
 use smtgps_shared::config::{Config, override_run_seed};
 use smtgps_shared::experiment::make_env;
-use smtgps_shared::mdgps::{MdgpsOptions, run_mdgps};
+use smtgps_shared::experiment::make_cost;
+use smtgps_shared::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
+use smtgps_shared::trajectory::rollout_actor;
 use smtgps_shared::policy::PolicyLearner;
 
 /// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per
@@ -22,6 +24,7 @@ pub fn run(
     out: Option<PathBuf>,
     iterations: Option<usize>,
     policy_steps: usize,
+    sequential: bool,
 ) -> anyhow::Result<()> {
     let text =
         std::fs::read_to_string(config_path).with_context(|| config_path.display().to_string())?;
@@ -52,7 +55,8 @@ pub fn run(
     );
     let samples = config.ilqr().samples;
     let mut last = Vec::new();
-    run_mdgps(&config, &mut learner, run_seed, &options, |r| {
+    let mut seq = String::from("after_task,task,condition,final_goal_error,success\n");
+    let observe = |r: &smtgps_shared::mdgps::IterationReport| {
         for c in &r.conditions {
             let _ = writeln!(
                 csv,
@@ -76,10 +80,34 @@ pub fn run(
         );
         let _ = std::fs::write(dir.join("mdgps.csv"), &csv);
         last = r.conditions.clone();
-    })?;
+    };
+    if sequential {
+        let order = config.run().task_order.clone();
+        let conditions = config.conditions();
+        let mut env = make_env(&config)?;
+        run_mdgps_sequential(&config, &mut learner, run_seed, &options, observe, |m, learner| {
+            learner.save(&dir.join(format!("learner-after-task{}.bin", m + 1)))?;
+            let mut policy = learner.policy();
+            let mut ok = 0;
+            for (i, &c) in order[..=m].iter().enumerate() {
+                let cost = make_cost(&config, &conditions[c]);
+                let tr = rollout_actor(env.as_mut(), &conditions[c], &mut policy, None, cost.as_ref())?;
+                let x = tr.final_state();
+                let (e, yes) = (env.goal_error(x), env.is_success(x));
+                ok += usize::from(yes);
+                let _ = writeln!(seq, "{m},{i},{c},{e:.6},{}", if yes { "yes" } else { "no" });
+            }
+            eprintln!("mdgps (sequential): after task {}, the policy alone succeeds on {ok} of {}", m + 1, m + 1);
+            std::fs::write(dir.join("results.csv"), &seq).map_err(|e| MdgpsError::Options(e.to_string()))?;
+            Ok(())
+        })?;
+    } else {
+        run_mdgps(&config, &mut learner, run_seed, &options, observe)?;
+    }
     let tasks = config.run().task_order.len();
-    let ckpt = dir.join(format!("learner-after-task{tasks}.bin"));
-    learner.save(&ckpt)?;
+    if !sequential {
+        learner.save(&dir.join(format!("learner-after-task{tasks}.bin")))?;
+    }
     let mut md = format!(
         "# smtgps MDGPS baseline\n\nSeed {run_seed}, conditions {:?} trained together, {} iterations of {} samples each, {} Adam steps per S-step, {:.1} s.\n\
          The policy alone after the last iteration (noiseless):\n\n| condition | final goal error | success | local successes | step multiplier |\n|---|---|---|---|---|\n",
