@@ -187,44 +187,7 @@ enum Command {
     /// numbers, SVG figures and its provenance into OUT/<experiment>/; the runs it makes live in
     /// OUT/runs/ and are reused when complete. Ctrl-C leaves partial, readable outputs.
     #[command(after_help = "Example: smtgps experiment fig4 --out results")]
-    Experiment {
-        /// Which result.
-        #[arg(value_enum)]
-        which: smtgps_supervisor::experiment::Which,
-        /// The output folder.
-        #[arg(long)]
-        out: PathBuf,
-        /// The SMT-GPS pendulum config (Table II).
-        #[arg(long, default_value = "configs/pendulum.toml")]
-        pendulum: PathBuf,
-        /// The peg config (Table III, Figs 4-5); [policy] mode is set per method.
-        #[arg(long, default_value = "configs/peg.toml")]
-        peg: PathBuf,
-        /// The DDPG config (Table II).
-        #[arg(long, default_value = "configs/pendulum-ddpg.toml")]
-        ddpg: PathBuf,
-        /// Pendulum seeds 1..=N for SMT-GPS.
-        #[arg(long, default_value_t = 5)]
-        seeds: u64,
-        /// DDPG seeds 1..=N (default: --seeds).
-        #[arg(long)]
-        ddpg_seeds: Option<u64>,
-        /// Peg seeds 1..=N.
-        #[arg(long, default_value_t = 3)]
-        peg_seeds: u64,
-        /// Fig. 4: positions drawn around each training condition.
-        #[arg(long, default_value_t = 50)]
-        fig4_per_task: usize,
-        /// Fig. 4: half-width (m, in x and y) of the square they are drawn in.
-        #[arg(long, default_value_t = 0.03)]
-        fig4_radius: f64,
-        /// Table III: positions per quadrant of the training conditions' square.
-        #[arg(long, default_value_t = 30)]
-        table3_per_quadrant: usize,
-        /// Threads of the in-process policy evaluations.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-    },
+    Experiment(smtgps_supervisor::experiment::Settings),
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
     #[command(after_help = "Example: smtgps ilqr configs/pendulum.toml --condition 1")]
     Ilqr {
@@ -326,34 +289,10 @@ fn main() -> ExitCode {
             policy_steps,
             sequential,
         } => mdgps_cmd::run(&config, seed, out, iterations, policy_steps, sequential),
-        Command::Experiment {
-            which,
-            out,
-            pendulum,
-            peg,
-            ddpg,
-            seeds,
-            ddpg_seeds,
-            peg_seeds,
-            fig4_per_task,
-            fig4_radius,
-            table3_per_quadrant,
-            threads,
-        } => smtgps_supervisor::experiment::run(smtgps_supervisor::experiment::Settings {
-            which,
-            out,
-            pendulum,
-            peg,
-            ddpg,
-            seeds,
-            ddpg_seeds: ddpg_seeds.unwrap_or(seeds),
-            peg_seeds,
-            fig4_per_task,
-            fig4_radius,
-            table3_per_quadrant,
-            threads: threads.max(1),
-            command: std::env::args().collect::<Vec<_>>().join(" "),
-        }),
+        Command::Experiment(mut settings) => {
+            settings.command = std::env::args().collect::<Vec<_>>().join(" ");
+            smtgps_supervisor::experiment::run(settings)
+        }
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
             Ok(true) => Ok(()),
             Ok(false) => Err(anyhow::anyhow!("some conditions were not solved")),

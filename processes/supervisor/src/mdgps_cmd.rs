@@ -9,11 +9,11 @@ use std::time::Instant;
 
 use anyhow::Context;
 use smtgps_shared::config::{Config, override_run_seed};
-use smtgps_shared::experiment::make_env;
 use smtgps_shared::experiment::make_cost;
+use smtgps_shared::experiment::make_env;
 use smtgps_shared::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
-use smtgps_shared::trajectory::rollout_actor;
 use smtgps_shared::policy::PolicyLearner;
+use smtgps_shared::trajectory::rollout_actor;
 
 /// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per
 /// S-step, `iterations` iterations, by default `ilqr.max_iterations`) into `out` (default
@@ -85,22 +85,40 @@ pub fn run(
         let order = config.run().task_order.clone();
         let conditions = config.conditions();
         let mut env = make_env(&config)?;
-        run_mdgps_sequential(&config, &mut learner, run_seed, &options, observe, |m, learner| {
-            learner.save(&dir.join(format!("learner-after-task{}.bin", m + 1)))?;
-            let mut policy = learner.policy();
-            let mut ok = 0;
-            for (i, &c) in order[..=m].iter().enumerate() {
-                let cost = make_cost(&config, &conditions[c]);
-                let tr = rollout_actor(env.as_mut(), &conditions[c], &mut policy, None, cost.as_ref())?;
-                let x = tr.final_state();
-                let (e, yes) = (env.goal_error(x), env.is_success(x));
-                ok += usize::from(yes);
-                let _ = writeln!(seq, "{m},{i},{c},{e:.6},{}", if yes { "yes" } else { "no" });
-            }
-            eprintln!("mdgps (sequential): after task {}, the policy alone succeeds on {ok} of {}", m + 1, m + 1);
-            std::fs::write(dir.join("results.csv"), &seq).map_err(|e| MdgpsError::Options(e.to_string()))?;
-            Ok(())
-        })?;
+        run_mdgps_sequential(
+            &config,
+            &mut learner,
+            run_seed,
+            &options,
+            observe,
+            |m, learner| {
+                learner.save(&dir.join(format!("learner-after-task{}.bin", m + 1)))?;
+                let mut policy = learner.policy();
+                let mut ok = 0;
+                for (i, &c) in order[..=m].iter().enumerate() {
+                    let cost = make_cost(&config, &conditions[c]);
+                    let tr = rollout_actor(
+                        env.as_mut(),
+                        &conditions[c],
+                        &mut policy,
+                        None,
+                        cost.as_ref(),
+                    )?;
+                    let x = tr.final_state();
+                    let (e, yes) = (env.goal_error(x), env.is_success(x));
+                    ok += usize::from(yes);
+                    let _ = writeln!(seq, "{m},{i},{c},{e:.6},{}", if yes { "yes" } else { "no" });
+                }
+                eprintln!(
+                    "mdgps (sequential): after task {}, the policy alone succeeds on {ok} of {}",
+                    m + 1,
+                    m + 1
+                );
+                std::fs::write(dir.join("results.csv"), &seq)
+                    .map_err(|e| MdgpsError::Options(e.to_string()))?;
+                Ok(())
+            },
+        )?;
     } else {
         run_mdgps(&config, &mut learner, run_seed, &options, observe)?;
     }

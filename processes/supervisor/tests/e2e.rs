@@ -81,12 +81,21 @@ fn long_config(dir: &Path, config: &Path) -> PathBuf {
 
 /// The short config with `replace` applied (each `from` must be in it), written to `dir/file`.
 fn short_variant(dir: &Path, file: &str, replace: &[(&str, &str)]) -> PathBuf {
-    let mut text = std::fs::read_to_string(short_config(dir)).unwrap();
+    let text = std::fs::read_to_string(short_config(dir)).unwrap();
+    write_replaced(text, "the short config", dir.join(file), replace)
+}
+
+/// `text` with `replace` applied (each `from` must be in it), written to `path`.
+fn write_replaced(
+    mut text: String,
+    what: &str,
+    path: PathBuf,
+    replace: &[(&str, &str)],
+) -> PathBuf {
     for (from, to) in replace {
-        assert!(text.contains(from), "{from} is not in the short config");
+        assert!(text.contains(from), "{from} is not in {what}");
         text = text.replace(from, to);
     }
-    let path = dir.join(file);
     std::fs::write(&path, text).unwrap();
     path
 }
@@ -1611,19 +1620,13 @@ fn each_fixed_worker_killed_at_a_seeded_random_moment_changes_nothing() {
 
 /// A shipped config with `replace` applied (each `from` must be in it), written to `dir/file`.
 fn shipped_variant(dir: &Path, shipped: &str, file: &str, replace: &[(&str, &str)]) -> PathBuf {
-    let mut text = std::fs::read_to_string(
+    let text = std::fs::read_to_string(
         Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../../configs")
             .join(shipped),
     )
     .unwrap();
-    for (from, to) in replace {
-        assert!(text.contains(from), "{from} is not in {shipped}");
-        text = text.replace(from, to);
-    }
-    let path = dir.join(file);
-    std::fs::write(&path, text).unwrap();
-    path
+    write_replaced(text, shipped, dir.join(file), replace)
 }
 
 /// `smtgps experiment all` at tiny sizes (one seed, two tasks, a few positions): every

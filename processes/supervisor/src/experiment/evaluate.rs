@@ -24,6 +24,25 @@ pub struct Outcome {
     pub success: bool,
 }
 
+/// The outcomes at the positions of `group`.
+pub fn in_group<'a>(
+    positions: &[Position],
+    outcomes: &'a [Outcome],
+    group: usize,
+) -> Vec<&'a Outcome> {
+    positions
+        .iter()
+        .zip(outcomes)
+        .filter(|(p, _)| p.group == group)
+        .map(|(_, o)| o)
+        .collect()
+}
+
+/// The share of `outcomes` that succeed (0 for none).
+pub fn success_rate(outcomes: &[&Outcome]) -> f64 {
+    outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len().max(1) as f64
+}
+
 /// Rolls the policy of `checkpoint` out from every position, on `threads` threads (≥ 1).
 pub fn evaluate(
     config: &Config,

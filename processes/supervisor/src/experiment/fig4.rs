@@ -7,9 +7,9 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use super::evaluate::{Outcome, evaluate};
+use super::evaluate::{Outcome, evaluate, in_group, success_rate};
 use super::plot::{Mark, Panel, Series, draw};
-use super::positions::{Position, around};
+use super::positions::{Position, around, training_offsets};
 use super::stats::{fmt_mean_std, mean_std};
 use super::{Job, Method, over_seeds};
 
@@ -27,16 +27,10 @@ struct SeedResult {
 fn by_group(positions: &[Position], outcomes: &[Outcome], groups: usize) -> Vec<(f64, f64)> {
     (0..groups)
         .map(|g| {
-            let o: Vec<&Outcome> = positions
-                .iter()
-                .zip(outcomes)
-                .filter(|(p, _)| p.group == g)
-                .map(|(_, o)| o)
-                .collect();
-            let n = o.len().max(1) as f64;
+            let o = in_group(positions, outcomes, g);
             (
-                o.iter().filter(|o| o.success).count() as f64 / n,
-                o.iter().map(|o| o.distance).sum::<f64>() / n,
+                success_rate(&o),
+                o.iter().map(|o| o.distance).sum::<f64>() / o.len().max(1) as f64,
             )
         })
         .collect()
@@ -53,19 +47,9 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
     for method in METHODS {
         let (path, text, config) = job.peg_config(method)?;
         let order = config.run().task_order.clone();
-        let conditions = config.conditions();
-        let train: Vec<[f64; 2]> = order
-            .iter()
-            .map(|&c| [conditions[c][0], conditions[c][1]])
-            .collect();
-        let positions = around(&train, s.fig4_per_task, s.fig4_radius);
+        let positions = around(&training_offsets(&config), s.fig4_per_task, s.fig4_radius);
         let p = over_seeds(s.peg_seeds, |seed| {
-            let run = job.ensure_run(
-                "run",
-                &format!("peg-{}", method.key()),
-                &(path.clone(), text.clone()),
-                seed,
-            )?;
+            let run = job.peg_run(method, &(path.clone(), text.clone()), seed)?;
             let mut after = Vec::new();
             for n in 1..=order.len() {
                 job.bar.set_message(format!(
@@ -75,7 +59,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
                 // A task whose local controller failed trains nothing: the policy is the one before.
                 let ckpt = crate::hold::last_checkpoint(&run, n)
                     .with_context(|| format!("{}: no checkpoint up to task {n}", run.display()))?;
-                after.push(evaluate(&config, &ckpt, &positions, s.threads)?);
+                after.push(evaluate(&config, &ckpt, &positions, s.threads())?);
                 job.bar.inc(1);
             }
             Ok(SeedResult { after })

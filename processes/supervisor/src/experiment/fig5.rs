@@ -67,12 +67,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
         let (path, text, config) = job.peg_config(method)?;
         tasks = config.run().task_order.len();
         let p = over_seeds(job.settings.peg_seeds, |seed| {
-            let run = job.ensure_run(
-                "run",
-                &format!("peg-{}", method.key()),
-                &(path.clone(), text.clone()),
-                seed,
-            )?;
+            let run = job.peg_run(method, &(path.clone(), text.clone()), seed)?;
             let ckpt = crate::hold::last_checkpoint(&run, tasks)
                 .with_context(|| format!("{}: no checkpoint", run.display()))?;
             let learner =

@@ -43,32 +43,60 @@ pub enum Which {
     All,
 }
 
-/// The experiment's settings (the command's flags).
-#[derive(Debug, Clone)]
+/// The experiment's settings: the flags of `smtgps experiment`.
+#[derive(Debug, Clone, clap::Args)]
 pub struct Settings {
+    /// Which result.
+    #[arg(value_enum)]
     pub which: Which,
+    /// The output folder.
+    #[arg(long)]
     pub out: PathBuf,
     /// The SMT-GPS pendulum config (Table II).
+    #[arg(long, default_value = "configs/pendulum.toml")]
     pub pendulum: PathBuf,
-    /// The peg config (Table III, Figs 4–5); its `[policy] mode` is set per method.
+    /// The peg config (Table III, Figs 4-5); its [policy] mode is set per method.
+    #[arg(long, default_value = "configs/peg.toml")]
     pub peg: PathBuf,
     /// The DDPG config (Table II).
+    #[arg(long, default_value = "configs/pendulum-ddpg.toml")]
     pub ddpg: PathBuf,
-    /// Pendulum seeds 1..=seeds (SMT-GPS).
+    /// Pendulum seeds 1..=N for SMT-GPS.
+    #[arg(long, default_value_t = 5)]
     pub seeds: u64,
-    /// DDPG seeds 1..=ddpg_seeds.
-    pub ddpg_seeds: u64,
-    /// Peg seeds 1..=peg_seeds.
+    /// DDPG seeds 1..=N (default: --seeds).
+    #[arg(long)]
+    pub ddpg_seeds: Option<u64>,
+    /// Peg seeds 1..=N.
+    #[arg(long, default_value_t = 3)]
     pub peg_seeds: u64,
-    /// Fig. 4: positions per training condition, and their half-width (m).
+    /// Fig. 4: positions drawn around each training condition.
+    #[arg(long, default_value_t = 50)]
     pub fig4_per_task: usize,
+    /// Fig. 4: half-width (m, in x and y) of the square they are drawn in.
+    #[arg(long, default_value_t = 0.03)]
     pub fig4_radius: f64,
-    /// Table III: positions per quadrant.
+    /// Table III: positions per quadrant of the training conditions' square.
+    #[arg(long, default_value_t = 30)]
     pub table3_per_quadrant: usize,
-    /// Threads of the in-process evaluations.
-    pub threads: usize,
-    /// The command line, for the record.
+    /// Threads of the in-process policy evaluations (and of the one-thread runs made side by
+    /// side).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..))]
+    pub threads: u64,
+    /// The command line, for the record (filled in by the command).
+    #[arg(skip)]
     pub command: String,
+}
+
+impl Settings {
+    /// DDPG's seed count (default: the pendulum's).
+    pub fn ddpg_seeds(&self) -> u64 {
+        self.ddpg_seeds.unwrap_or(self.seeds)
+    }
+
+    fn threads(&self) -> usize {
+        self.threads as usize
+    }
 }
 
 /// What the experiments share: the settings, the progress bar, and where runs go.
@@ -136,6 +164,16 @@ impl Job {
         Ok((p, text.to_string(), config))
     }
 
+    /// Makes (or reuses) the peg run `DIR/runs/peg-<method>-s<seed>` of `smtgps run`.
+    pub fn peg_run(
+        &self,
+        method: Method,
+        config: &(PathBuf, String),
+        seed: u64,
+    ) -> anyhow::Result<PathBuf> {
+        self.ensure_run("run", &format!("peg-{}", method.key()), config, seed)
+    }
+
     /// The run `DIR/runs/<name>-s<seed>` of `command` on `config`.
     fn spec(
         &self,
@@ -194,7 +232,7 @@ impl Job {
     ) {
         let next = std::sync::atomic::AtomicU64::new(1);
         std::thread::scope(|s| {
-            for _ in 0..self.settings.threads.min(seeds as usize) {
+            for _ in 0..self.settings.threads().min(seeds as usize) {
                 s.spawn(|| {
                     loop {
                         let seed = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
@@ -287,7 +325,7 @@ pub fn run(settings: Settings) -> anyhow::Result<()> {
     let s = &settings;
     let units = |w: Which| -> u64 {
         match w {
-            Which::Table2 => s.seeds + 2 * s.ddpg_seeds,
+            Which::Table2 => s.seeds + 2 * s.ddpg_seeds(),
             Which::Table3 => 4 * s.peg_seeds,
             Which::Fig4 => 2 * s.peg_seeds * 5,
             Which::Fig5 => 2 * s.peg_seeds,

@@ -20,6 +20,17 @@ pub struct Position {
     pub group: usize,
 }
 
+/// The base offsets of the training conditions in task order.
+pub fn training_offsets(config: &smtgps_shared::config::Config) -> Vec<[f64; 2]> {
+    let conditions = config.conditions();
+    config
+        .run()
+        .task_order
+        .iter()
+        .map(|&c| [conditions[c][0], conditions[c][1]])
+        .collect()
+}
+
 /// The bounding box [x_lo, x_hi] × [y_lo, y_hi] of `conditions`.
 fn bounds(conditions: &[[f64; 2]]) -> [[f64; 2]; 2] {
     let mut b = [[f64::INFINITY, f64::NEG_INFINITY]; 2];

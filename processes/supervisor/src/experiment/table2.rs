@@ -145,8 +145,8 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
     let mut curves: Vec<(u64, Curve)> = Vec::new();
     let ddpg = if smt.partial.is_none() {
         // DDPG runs on one thread: make the seeds side by side, then read them in order.
-        job.prefetch("ddpg", "pendulum-ddpg", &ddpg_cfg, s.ddpg_seeds);
-        over_seeds(s.ddpg_seeds, |seed| {
+        job.prefetch("ddpg", "pendulum-ddpg", &ddpg_cfg, s.ddpg_seeds());
+        over_seeds(s.ddpg_seeds(), |seed| {
             let run = job.ensure_run("ddpg", "pendulum-ddpg", &ddpg_cfg, seed)?;
             let curve = csv::read(&run.join("ddpg-curve.csv"))?
                 .iter()

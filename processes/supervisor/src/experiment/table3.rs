@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use super::evaluate::{Outcome, evaluate};
-use super::positions::{Position, held_out};
+use super::evaluate::{Outcome, evaluate, in_group, success_rate};
+use super::positions::{Position, held_out, training_offsets};
 use super::stats::{fmt_mean_std, mean_std};
 use super::{Job, Method, Progress, over_seeds};
 
@@ -51,12 +51,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
     let s = &job.settings;
     let (path, text, config) = job.peg_config(Method::Smtgps)?;
     let order = config.run().task_order.clone();
-    let conditions = config.conditions();
-    let train: Vec<[f64; 2]> = order
-        .iter()
-        .map(|&c| [conditions[c][0], conditions[c][1]])
-        .collect();
-    let positions = held_out(&train, s.table3_per_quadrant);
+    let positions = held_out(&training_offsets(&config), s.table3_per_quadrant);
     let tasks = order.len();
     let cfg = (path, text);
     let measure = |command: &'static str, name: &str| {
@@ -65,7 +60,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             job.bar.set_message(format!("table3: {name} seed {seed}"));
             let ckpt = crate::hold::last_checkpoint(&run, tasks)
                 .with_context(|| format!("{}: no checkpoint", run.display()))?;
-            let out = evaluate(&config, &ckpt, &positions, s.threads)?;
+            let out = evaluate(&config, &ckpt, &positions, s.threads())?;
             job.bar.inc(1);
             Ok(out)
         })
@@ -168,18 +163,7 @@ fn markdown(job: &Job, positions: &[Position], algorithms: &[Algorithm]) -> Stri
     );
     for (g, quadrant) in QUADRANTS.iter().enumerate() {
         let rate = |a: &Algorithm| {
-            fmt_mean_std(
-                &a.per_seed(|o| {
-                    let hits: Vec<&Outcome> = positions
-                        .iter()
-                        .zip(o)
-                        .filter(|(q, _)| q.group == g)
-                        .map(|(_, o)| o)
-                        .collect();
-                    hits.iter().filter(|o| o.success).count() as f64 / hits.len().max(1) as f64
-                }),
-                3,
-            )
+            fmt_mean_std(&a.per_seed(|o| success_rate(&in_group(positions, o, g))), 3)
         };
         let _ = writeln!(
             md,
