@@ -18,11 +18,9 @@ use smtgps_process::{
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::experiment::make_env;
 use smtgps_shared::ilqr::IlqrConfig;
-use smtgps_shared::policy::{
-    PolicyError, PolicyLearner, TaskData, TaskReport, train_task_relabelled,
-};
+use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Trajectory;
 use smtgps_shared::wire::policy::{policy_len, policy_parts};
@@ -31,6 +29,9 @@ use smtgps_shared::wire::{
     ProcessState, Role, Status, TrajectorySlices, WireError, WireNodeBuilder,
 };
 use smtgps_sim::env::Environment;
+
+mod s_step;
+pub use s_step::train_task;
 
 /// A trained task, as published.
 #[derive(Debug, Clone, PartialEq)]
@@ -306,46 +307,6 @@ type Job = mpsc::Receiver<(
     Duration,
 )>;
 
-/// The S-step of task `task` (run on the training thread): `train_task_relabelled` with the
-/// config's `[policy]` relabelling, at the task's condition (`run.task_order[task]`), with the
-/// local controller `controller`, in an environment of its own.
-pub fn train_task(
-    config: &Config,
-    learner: &mut PolicyLearner,
-    data: &TaskData,
-    controller: &LinearGaussianController,
-    task: u32,
-) -> Result<TaskReport, PolicyError> {
-    let relabel = config.policy().relabel();
-    if relabel.rounds == 0 {
-        return learner.train_task(data);
-    }
-    let bad = |reason: String| PolicyError::Config {
-        field: "relabel_rounds",
-        reason,
-    };
-    let condition = config
-        .run()
-        .task_order
-        .get(task as usize)
-        .and_then(|&c| config.conditions().get(c).cloned())
-        .ok_or_else(|| bad(format!("task {task} has no condition in run.task_order")))?;
-    let mut env = make_env(config).map_err(|e| bad(format!("environment: {e}")))?;
-    let cost = make_cost(config, &condition);
-    train_task_relabelled(
-        learner,
-        data,
-        env.as_mut(),
-        &condition,
-        cost.as_ref(),
-        controller,
-        &config.action_limits(),
-        &relabel,
-        config.run().seed,
-        u64::from(task),
-    )
-}
-
 /// Runs the learner until a Shutdown control message or Ctrl-C.
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut config = load_config(&args.config)?;
@@ -508,82 +469,4 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use smtgps_shared::experiment::{make_cost, make_env};
-    use smtgps_shared::ilqr::solve_condition;
-    use smtgps_shared::wire::split_controller;
-    use std::path::Path;
-
-    #[test]
-    fn buffers_the_iteration_trains_on_its_successes_and_republishes() {
-        let text = std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
-        )
-        .unwrap()
-        .replace("steps_per_task = 4000", "steps_per_task = 50")
-        .replace("collect_samples = 60", "collect_samples = 0");
-        let config = Config::parse(&text, Path::new("test.toml")).unwrap();
-        let mut env = make_env(&config).unwrap();
-        let cond = config.conditions()[0].clone();
-        let cost = make_cost(&config, &cond);
-        let init =
-            smtgps_shared::experiment::starting_controller(&config, env.as_mut(), &cond, 1, 0)
-                .unwrap();
-        let r = solve_condition(
-            env.as_mut(),
-            &cond,
-            cost.as_ref(),
-            init,
-            config.ilqr(),
-            config.dynamics(),
-            1,
-            0,
-            |_| {},
-        )
-        .unwrap();
-        let k = (r.iterations.len() - 1) as u32;
-        let mut core = Learner::new(&config).unwrap();
-        let shape = core.shape();
-        let c = &r.controller;
-        let cp: Vec<f64> = [&c.gain[..], &c.bias, &c.covar, &c.chol_covar, &c.inv_covar].concat();
-        core.on_controller((0, k), &split_controller(&cp, shape).unwrap());
-        let go = Control {
-            command: ControlCommand::SetPhase as u32,
-            phase: Phase::PolicyTraining as u32,
-            task: 0,
-            iteration: k,
-            ..Default::default()
-        };
-        core.on_control(&go);
-        assert!(matches!(core.poll(), Poll::Nothing), "no samples yet");
-        for (s, tr) in r.samples.iter().enumerate() {
-            let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
-            let h = Header::new(shape)
-                .with_task(0)
-                .with_iteration(k)
-                .with_sample(s as u32);
-            let sl = smtgps_shared::wire::split_trajectory(&p, shape).unwrap();
-            // Duplicates and an older iteration are ignored.
-            core.on_trajectory(&h, &sl);
-            core.on_trajectory(&h, &sl);
-        }
-        assert_eq!(core.have(), config.ilqr().samples);
-        let Poll::Train(id, mut learner, data, _) = core.poll() else {
-            panic!("should train");
-        };
-        assert_eq!(id, (0, k));
-        assert_eq!(data.len(), r.samples.len() * shape.t);
-        assert!(data.targets.iter().all(|u| u.abs() <= 2.0));
-        let report = learner.train_task(&data);
-        let n = data.len();
-        let Poll::Publish(t) = core.finish(id, *learner, n, report) else {
-            panic!("should publish");
-        };
-        // The policy payload is θ, then the input normalisation (scale, bias), then the variance.
-        let inputs = config.policy().features.dim(shape.dx);
-        assert_eq!(t.fisher.len(), t.policy.len() - 2 * inputs - shape.du);
-        core.on_control(&go);
-        assert!(matches!(core.poll(), Poll::Publish(t2) if t2 == t));
-    }
-}
+mod tests;
