@@ -308,7 +308,13 @@ fn mdgps_on(
             next.push(step.controller);
         }
         // 6: the S-step: the policy imitates the new controllers at the samples' states.
-        last_data = Some(s_step(learner, &samples, &next, &limits, options.policy_steps)?);
+        last_data = Some(s_step(
+            learner,
+            &samples,
+            &next,
+            &limits,
+            options.policy_steps,
+        )?);
         let mut policy = learner.policy();
         let mut reports = Vec::with_capacity(conds.len());
         for (m, new) in next.into_iter().enumerate() {
