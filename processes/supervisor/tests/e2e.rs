@@ -1724,7 +1724,10 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
             md.contains(paper),
             "{folder}.md lacks the paper's {paper}:\n{md}"
         );
-        assert!(md.contains("Wall time") && !md.contains("Partial"), "{md}");
+        assert!(
+            md.contains("Wall time of this call") && !md.contains("Partial"),
+            "{md}"
+        );
     }
     // Fig. 4's CSV: 2 methods × 1 seed × 2 tasks after which × 6 positions (3 per condition).
     let fig4 = std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap();
