@@ -1596,7 +1596,8 @@ fn each_fixed_worker_killed_at_a_seeded_random_moment_changes_nothing() {
             "task {task}/2 (condition {}) iteration {iteration}",
             task - 1
         );
-        let victim = worker_pid(&status, worker, |s| s.contains(&moment));
+        // At that iteration or just after it: a 10 ms poll can miss one fast iteration's line.
+        let victim = worker_pid(&status, worker, |s| reached(s, task, iteration));
         let k = Command::new("kill")
             .args(["-9", &victim.to_string()])
             .status()
