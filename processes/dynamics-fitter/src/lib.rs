@@ -19,8 +19,8 @@ use smtgps_shared::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
 use smtgps_shared::wire::{
-    Channel, Control, ControlCommand, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role,
-    Status, TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder, dynamics_len,
+    Channel, Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status,
+    TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder, dynamics_len,
 };
 
 /// The fitter's state, free of I/O.
@@ -102,10 +102,7 @@ impl Fitter {
 
     /// A control message: a go-ahead to fit (task, iteration).
     pub fn on_control(&mut self, c: &Control) {
-        if c.command == ControlCommand::SetPhase as u32
-            && c.phase == Phase::LocalOptimisation as u32
-            && self.ensure_task(c.task)
-        {
+        if c.sets_phase(Phase::LocalOptimisation) && self.ensure_task(c.task) {
             self.go = Some((c.task, c.iteration));
         }
     }
@@ -216,7 +213,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         }
         loop {
             match control.receive() {
-                Ok(Some(c)) if c.command == ControlCommand::Shutdown as u32 => break 'main,
+                Ok(Some(c)) if c.is_shutdown() => break 'main,
                 Ok(Some(c)) => fitter.on_control(&c),
                 Ok(None) => break,
                 Err(e) => log_rejection(e)?,
@@ -330,7 +327,7 @@ mod tests {
         }
         assert!(f.poll().is_none());
         let go = Control {
-            command: ControlCommand::SetPhase as u32,
+            command: smtgps_shared::wire::ControlCommand::SetPhase as u32,
             phase: Phase::LocalOptimisation as u32,
             task: 0,
             iteration: 0,

@@ -25,8 +25,8 @@ use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Trajectory;
 use smtgps_shared::wire::policy::{policy_len, policy_parts};
 use smtgps_shared::wire::{
-    Channel, Control, ControlCommand, ControllerSlices, Expect, FLAG_EVALUATION, Header, Phase,
-    ProcessState, Role, Status, TrajectorySlices, WireError, WireNodeBuilder,
+    Channel, Control, ControllerSlices, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role,
+    Status, TrajectorySlices, WireError, WireNodeBuilder,
 };
 use smtgps_sim::env::Environment;
 
@@ -169,7 +169,7 @@ impl Learner {
 
     /// A control message: the go-ahead to train on (task, iteration).
     pub fn on_control(&mut self, c: &Control) {
-        if c.command == ControlCommand::SetPhase as u32 && c.phase == Phase::PolicyTraining as u32 {
+        if c.sets_phase(Phase::PolicyTraining) {
             self.go = Some((c.task, c.iteration));
         }
     }
@@ -427,7 +427,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         }
         loop {
             match control.receive() {
-                Ok(Some(c)) if c.command == ControlCommand::Shutdown as u32 => break 'main,
+                Ok(Some(c)) if c.is_shutdown() => break 'main,
                 Ok(Some(c)) => core.on_control(&c),
                 Ok(None) => break,
                 Err(e) => log_rejection(e)?,

@@ -3,7 +3,7 @@
 use super::*;
 use smtgps_shared::experiment::{make_cost, make_env};
 use smtgps_shared::ilqr::solve_condition;
-use smtgps_shared::wire::split_controller;
+use smtgps_shared::wire::{ControlCommand, split_controller};
 use std::path::Path;
 
 #[test]

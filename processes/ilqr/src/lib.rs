@@ -23,9 +23,8 @@ use smtgps_shared::ilqr::{RolloutId, c_step};
 use smtgps_shared::local_loop::{LocalLoop, SampleOutcome};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::wire::{
-    Channel, Control, ControlCommand, DynamicsSlices, Expect, FLAG_EVALUATION, Header,
-    ProcessState, Role, Status, TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder,
-    controller_len,
+    Channel, Control, DynamicsSlices, Expect, FLAG_EVALUATION, Header, ProcessState, Role, Status,
+    TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder, controller_len,
 };
 use smtgps_sim::env::Environment;
 
@@ -347,7 +346,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         dynamics.drain_wakeups()?;
         loop {
             match control.receive() {
-                Ok(Some(c)) if c.command == ControlCommand::Shutdown as u32 => break 'main,
+                Ok(Some(c)) if c.is_shutdown() => break 'main,
                 Ok(Some(_)) => {}
                 Ok(None) => break,
                 Err(e) => log_rejection(e)?,

@@ -23,9 +23,9 @@ use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Actor;
 use smtgps_shared::wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_shared::wire::{
-    ANY_SAMPLER, Channel, Control, ControlCommand, ControllerKind, Expect, FLAG_GLOBAL_POLICY,
-    FLAG_NOISELESS, Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status,
-    WireError, WireNodeBuilder, trajectory_len,
+    ANY_SAMPLER, Channel, Control, ControllerKind, Expect, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
+    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, WireError,
+    WireNodeBuilder, trajectory_len,
 };
 use smtgps_sim::env::Environment;
 
@@ -137,7 +137,7 @@ impl Roller {
         actor: &mut dyn Actor,
         out: &SlicePublisher,
     ) -> Result<(), ProcessError> {
-        let global = req.controller == ControllerKind::Global as u32;
+        let global = req.is_global();
         let flags = req.flags | if global { FLAG_GLOBAL_POLICY } else { 0 };
         let header = Header::new(self.shape)
             .with_task(req.task)
@@ -282,7 +282,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         loop {
             match control.receive() {
                 Ok(Some(c)) => {
-                    if c.command == ControlCommand::Shutdown as u32 {
+                    if c.is_shutdown() {
                         break 'main;
                     }
                 }
@@ -356,7 +356,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                             Some(Fault::DropEvery(n)) if rollouts.is_multiple_of(n) => continue,
                             _ => {}
                         }
-                        if req.controller == ControllerKind::Global as u32 {
+                        if req.is_global() {
                             let Some((_, p)) = policy.as_mut() else { break };
                             clock.measure(|| roller.run_one(&req, s, p, &out))?;
                         } else {

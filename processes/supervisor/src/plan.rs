@@ -497,10 +497,7 @@ mod tests {
                 .collect::<Vec<_>>(),
             vec![(0, 0), (1, 1), (0, 2)]
         );
-        assert!(
-            reqs.iter()
-                .all(|r| r.controller == ControllerKind::Global as u32)
-        );
+        assert!(reqs.iter().all(|r| r.is_global()));
         // A training result of the same ids is not an evaluation result.
         assert!(!b.record(2, 0, 0, 0, ok()));
         assert!(b.record(

@@ -55,7 +55,7 @@ pub(crate) struct Worker {
     pub(crate) spawned: Instant,
     pub(crate) last_beat: Option<Instant>,
     /// The [`ProcessState`] of its latest heartbeat.
-    pub(crate) state: u32,
+    pub(crate) state: Option<ProcessState>,
     pub(crate) alive: bool,
 }
 
@@ -81,7 +81,7 @@ impl Worker {
             child: Some(child),
             spawned: Instant::now(),
             last_beat: None,
-            state: ProcessState::Starting as u32,
+            state: Some(ProcessState::Starting),
             alive: true,
         }
     }
@@ -96,7 +96,7 @@ impl Worker {
             pid,
             spawned: now,
             last_beat: Some(now),
-            state: ProcessState::Idle as u32,
+            state: Some(ProcessState::Idle),
             alive: true,
         }
     }
@@ -109,7 +109,7 @@ impl Worker {
                 Ok(Some(status)) => Err(format!("exited ({status})")),
                 Err(e) => Err(format!("cannot be waited for: {e}")),
             },
-            None if self.state == ProcessState::Stopping as u32 => Err("stopped".into()),
+            None if self.state == Some(ProcessState::Stopping) => Err("stopped".into()),
             None if smtgps_process::process_alive(self.pid) => Ok(()),
             None => Err("is gone".into()),
         }
@@ -319,10 +319,13 @@ impl Supervisor {
             // Workers send a last heartbeat (Stopping) as they exit: wake on it.
             let _ = self.heartbeats.wait(Duration::from_millis(20));
             while let Ok(Some(hb)) = self.heartbeats.receive() {
-                if let Some(w) = self.workers.0.iter_mut().find(|w| {
-                    w.child.is_none() && w.role as u32 == hb.role && w.instance == hb.instance
-                }) {
-                    w.state = hb.state;
+                if let Some(w) = self
+                    .workers
+                    .0
+                    .iter_mut()
+                    .find(|w| w.child.is_none() && hb.is_from(w.role, w.instance))
+                {
+                    w.state = hb.sender_state();
                 }
             }
         }

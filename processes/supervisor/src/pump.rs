@@ -114,15 +114,16 @@ impl Supervisor {
         loop {
             match self.heartbeats.receive() {
                 Ok(Some(hb)) => {
-                    if let Some(w) =
-                        self.workers.0.iter_mut().find(|w| {
-                            w.alive && w.role as u32 == hb.role && w.instance == hb.instance
-                        })
+                    if let Some(w) = self
+                        .workers
+                        .0
+                        .iter_mut()
+                        .find(|w| w.alive && hb.is_from(w.role, w.instance))
                     {
                         w.last_beat = Some(now);
-                        w.state = hb.state;
-                    } else if hb.role == Role::Sampler as u32
-                        && hb.state != ProcessState::Stopping as u32
+                        w.state = hb.sender_state();
+                    } else if hb.sender_role() == Some(Role::Sampler)
+                        && hb.sender_state() != Some(ProcessState::Stopping)
                         && !self.workers.0.iter().any(|w| w.pid == hb.pid)
                     {
                         // A sampler started by hand (`smtgps sampler --run`): it gets a
@@ -231,7 +232,7 @@ impl Supervisor {
                 .workers
                 .0
                 .iter()
-                .any(|w| responsible.contains(&w.role) && w.state == ProcessState::Busy as u32);
+                .any(|w| responsible.contains(&w.role) && w.state == Some(ProcessState::Busy));
             if busy {
                 idle_since = Instant::now();
             } else if idle_since.elapsed() >= timeout {

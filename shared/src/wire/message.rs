@@ -126,6 +126,18 @@ fixed_message!(
     MessageKind::RolloutRequest
 );
 
+impl RolloutRequest {
+    /// The controller to run (None: a value no [`ControllerKind`] has).
+    pub fn controller_kind(&self) -> Option<ControllerKind> {
+        ControllerKind::from_u32(self.controller)
+    }
+
+    /// Whether the request is for the global policy.
+    pub fn is_global(&self) -> bool {
+        self.controller_kind() == Some(ControllerKind::Global)
+    }
+}
+
 /// Phases of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u32)]
@@ -198,6 +210,28 @@ pub struct Control {
 }
 fixed_message!(Control, Channel::Control, MessageKind::Control);
 
+impl Control {
+    /// The command (None: a value no [`ControlCommand`] has).
+    pub fn command(&self) -> Option<ControlCommand> {
+        ControlCommand::from_u32(self.command)
+    }
+
+    /// The phase (None: a value no [`Phase`] has).
+    pub fn phase(&self) -> Option<Phase> {
+        Phase::from_u32(self.phase)
+    }
+
+    /// Whether this is a shutdown.
+    pub fn is_shutdown(&self) -> bool {
+        self.command() == Some(ControlCommand::Shutdown)
+    }
+
+    /// Whether this sets the phase `phase`.
+    pub fn sets_phase(&self, phase: Phase) -> bool {
+        self.command() == Some(ControlCommand::SetPhase) && self.phase() == Some(phase)
+    }
+}
+
 /// The role of a process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u32)]
@@ -261,6 +295,19 @@ pub enum ProcessState {
     Stopping = 3,
 }
 
+impl ProcessState {
+    /// The state of a raw field, if it is one.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            0 => ProcessState::Starting,
+            1 => ProcessState::Idle,
+            2 => ProcessState::Busy,
+            3 => ProcessState::Stopping,
+            _ => return None,
+        })
+    }
+}
+
 /// "I am alive" (channel `heartbeat`), sent periodically by every process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
 #[repr(C)]
@@ -280,3 +327,20 @@ pub struct Heartbeat {
     pub seq: u64,
 }
 fixed_message!(Heartbeat, Channel::Heartbeat, MessageKind::Heartbeat);
+
+impl Heartbeat {
+    /// The sender's role (None: a value no [`Role`] has).
+    pub fn sender_role(&self) -> Option<Role> {
+        Role::from_u32(self.role)
+    }
+
+    /// The sender's state (None: a value no [`ProcessState`] has).
+    pub fn sender_state(&self) -> Option<ProcessState> {
+        ProcessState::from_u32(self.state)
+    }
+
+    /// Whether it comes from instance `instance` of `role`.
+    pub fn is_from(&self, role: Role, instance: u32) -> bool {
+        self.sender_role() == Some(role) && self.instance == instance
+    }
+}
