@@ -349,6 +349,8 @@ fn trained_learner() -> (PolicyLearner, TaskData, TaskData) {
         batch_size: 7,
         task_lambdas: vec![2.5],
         seed: 4,
+        // A non-default value of every enum, so the round trip covers its byte.
+        relabel_time: smtgps_shared::policy::RelabelTime::Nearest,
         ..Default::default()
     };
     let mut l = PolicyLearner::new(4, 2, cfg).unwrap();

@@ -179,6 +179,27 @@ mod tests {
     }
 
     #[test]
+    fn the_peg_hold_window_adds_the_final_term_at_the_last_h_steps_only() {
+        let env = smtgps_sim::peg::PegParams::default();
+        let p = PegCostParams {
+            hold_window: 3,
+            ..PegCostParams::default()
+        };
+        let windowed = PegCost::new(p.clone(), env.clone(), [0.05, -0.02]);
+        let plain = PegCost::new(PegCostParams::default(), env.clone(), [0.05, -0.02]);
+        let mut x = vec![0.0; 26];
+        x[..7].copy_from_slice(&env.x0_q);
+        let u = [1.0, -2.0, 0.5, 0.0, 3.0, -1.0, 0.2];
+        let (last, every) = (plain.value(&x, &u, 0), plain.value(&x, &u, 1));
+        assert!(last > every);
+        for to_go in 0..6 {
+            let want = if to_go < 3 { last } else { every };
+            assert_eq!(windowed.value(&x, &u, to_go), want, "to_go {to_go}");
+            assert!(max_derivative_error(&windowed, &x, &u, to_go) < 1e-5);
+        }
+    }
+
+    #[test]
     fn peg_cost_is_minimal_at_the_target() {
         // l12 of a zero offset is l1·√α per term: with the final term, 0.1√α + 10·1·√α.
         let p = PegCostParams::default();

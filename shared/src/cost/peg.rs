@@ -1,5 +1,5 @@
 //! The peg-insertion cost of eq. 19: ½ Σ_j w_u,j u_j² + ℓ12(p(q) − p*) at every step, and at the
-//! last step a further final-only ℓ12 term (the GPS peg example's two forward-kinematics costs).
+//! last step (the last `hold_window` steps) a further final-only ℓ12 term (the GPS peg example's two forward-kinematics costs).
 //!
 //! ℓ12(z) = ½ l2 Σ_i w_p,i z_i² + l1 √(α + Σ_i w_p,i z_i²) over the six coordinates of the two
 //! end-effector points. p(q) comes from the arm's analytic forward kinematics, so the derivatives
@@ -38,6 +38,9 @@ pub struct PegCostParams {
     pub final_l2: f64,
     /// Multiplier of the final-only term.
     pub final_multiplier: f64,
+    /// H: the final-only term applies at the last H states (1: x_T only, eq. 19 and the GPS
+    /// peg example), so that a local controller that arrives early is rewarded for staying.
+    pub hold_window: usize,
 }
 
 impl Default for PegCostParams {
@@ -52,6 +55,7 @@ impl Default for PegCostParams {
             final_l1: 1.0,
             final_l2: 0.0,
             final_multiplier: 10.0,
+            hold_window: 1,
         }
     }
 }
@@ -71,7 +75,15 @@ impl PegCostParams {
         positive("alpha", self.alpha)?;
         non_negative("final_l1", self.final_l1)?;
         non_negative("final_l2", self.final_l2)?;
-        non_negative("final_multiplier", self.final_multiplier)
+        non_negative("final_multiplier", self.final_multiplier)?;
+        if self.hold_window == 0 {
+            return Err(ParamError::new(
+                "hold_window",
+                0,
+                "must be >= 1 (1: the final-only term at the last step only)",
+            ));
+        }
+        Ok(())
     }
 
     /// w_u per joint.
@@ -177,7 +189,7 @@ impl Cost for PegCost {
         let (_, z) = self.offset(x);
         let w = &self.params.point_weights;
         let state: f64 = self
-            .terms(to_go == 0)
+            .terms(to_go < self.params.hold_window)
             .map(|(m, l1, l2)| m * l12(&z, w, l1, l2, self.params.alpha).value)
             .sum();
         self.action_cost(u) + state
@@ -192,7 +204,7 @@ impl Cost for PegCost {
         let mut lp = [0.0; 6];
         let mut lpp = [[0.0; 6]; 6];
         let mut l = 0.0;
-        for (m, l1, l2) in self.terms(to_go == 0) {
+        for (m, l1, l2) in self.terms(to_go < self.params.hold_window) {
             let t = l12(&z, &self.params.point_weights, l1, l2, self.params.alpha);
             l += m * t.value;
             for i in 0..6 {

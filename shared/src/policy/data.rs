@@ -115,6 +115,16 @@ impl TaskData {
         samples: &[Trajectory],
         controller: &LinearGaussianController,
     ) -> Result<Self, PolicyError> {
+        Self::from_samples_at(samples, controller, |t, _| t)
+    }
+
+    /// [`Self::from_samples`] with each state x_t labelled at the controller's step
+    /// `step(t, x_t)` instead of t: u* = K_τ x_t + k_τ, P = C_τ⁻¹ with τ = step(t, x_t) (< T).
+    pub fn from_samples_at(
+        samples: &[Trajectory],
+        controller: &LinearGaussianController,
+        mut step: impl FnMut(usize, &[f64]) -> usize,
+    ) -> Result<Self, PolicyError> {
         let shape = controller.shape;
         let (t_len, dx, du) = (shape.t, shape.dx, shape.du);
         if samples.is_empty() || t_len == 0 {
@@ -178,9 +188,11 @@ impl TaskData {
                         value: x[j],
                     });
                 }
+                let tau = step(t, x).min(t_len - 1);
                 obs.extend_from_slice(x);
-                controller.action(t, x, None, &mut targets[point * du..(point + 1) * du]);
-                precision.extend_from_slice(&controller.inv_covar[t * du * du..(t + 1) * du * du]);
+                controller.action(tau, x, None, &mut targets[point * du..(point + 1) * du]);
+                precision
+                    .extend_from_slice(&controller.inv_covar[tau * du * du..(tau + 1) * du * du]);
             }
         }
         Self::new(dx, du, obs, targets, precision)

@@ -1,18 +1,18 @@
 //! The learner's state file: everything needed to continue training or to run the policy.
 //!
-//! # Format (version 3)
+//! # Format (version 4)
 //! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
 //!
 //! | field            | encoding                                                        |
 //! |------------------|-----------------------------------------------------------------|
 //! | magic            | the 8 bytes `SMTGPSPL`                                          |
-//! | version          | u32 = 3                                                         |
+//! | version          | u32 = 4                                                         |
 //! | layer sizes      | u64 count, then count × u64                                     |
 //! | mode             | u8: 0 SMT-GPS, 1 Policy1                                        |
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -31,11 +31,12 @@ use crate::policy::features::Features;
 use crate::policy::learner::{Mode, PolicyConfig, PolicyLearner};
 use crate::policy::mlp::{Activation, MlpLayout};
 use crate::policy::normalize::Normalization;
+use crate::policy::relabel::RelabelTime;
 
 /// The first 8 bytes of a policy state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 3;
+pub const FORMAT_VERSION: u32 = 4;
 
 impl PolicyLearner {
     /// The state as bytes (see the module documentation for the format).
@@ -65,6 +66,7 @@ impl PolicyLearner {
         w.u64(c.relabel_rollouts as u64);
         w.f64(c.relabel_noise);
         w.u64(c.relabel_steps as u64);
+        w.0.push(c.relabel_time.to_byte());
         for v in [
             c.init_std,
             c.weight_decay,
@@ -254,6 +256,8 @@ fn read_config(
     let relabel_rollouts = r.usize("relabel_rollouts")?;
     let relabel_noise = r.f64("relabel_noise")?;
     let relabel_steps = r.usize("relabel_steps")?;
+    let relabel_time = RelabelTime::from_byte(r.u8("relabel_time")?)
+        .ok_or_else(|| corrupt("relabel_time", "unknown relabel-time byte"))?;
     if features.dim(d_state) != d_in {
         return Err(corrupt(
             "state dimension",
@@ -294,6 +298,7 @@ fn read_config(
         relabel_rollouts,
         relabel_noise,
         relabel_steps,
+        relabel_time,
     };
     config
         .validate()

@@ -83,6 +83,8 @@ pub struct PolicyConfig {
     pub relabel_noise: f64,
     /// Adam steps after each relabelling round.
     pub relabel_steps: usize,
+    /// Which step of the local controller labels a visited state (`clock` or `nearest`).
+    pub relabel_time: crate::policy::RelabelTime,
 }
 
 impl Default for PolicyConfig {
@@ -112,6 +114,7 @@ impl Default for PolicyConfig {
             relabel_rollouts: 30,
             relabel_noise: 10.0,
             relabel_steps: 1000,
+            relabel_time: crate::policy::RelabelTime::Clock,
         }
     }
 }
@@ -196,6 +199,7 @@ impl PolicyConfig {
     /// The relabelling settings.
     pub fn relabel(&self) -> crate::policy::Relabel {
         crate::policy::Relabel {
+            time: self.relabel_time,
             rounds: self.relabel_rounds,
             rollouts: self.relabel_rollouts,
             noise_scale: self.relabel_noise,

@@ -42,4 +42,4 @@ pub use linearize::DEFAULT_RIDGE;
 pub use loss::{LossTerms, Objective, weight_decay_term};
 pub use mlp::{Activation, MlpLayout, Workspace};
 pub use normalize::Normalization;
-pub use relabel::{Relabel, train_task_relabelled};
+pub use relabel::{Relabel, RelabelTask, RelabelTime, relabel_round, train_task_relabelled};

@@ -18,9 +18,45 @@ use crate::policy::learner::{PolicyLearner, TaskReport};
 use crate::trajectory::rollout_actor;
 use smtgps_sim::env::Environment;
 
+/// The step of the local controller that labels a visited state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RelabelTime {
+    /// The clock: the state visited at t is labelled u = K_t x + k_t.
+    #[default]
+    Clock,
+    /// The step τ whose state on the local controller's noiseless rollout is nearest to the
+    /// visited one (in the policy's normalised inputs): u = K_τ x + k_τ. A policy that stalls
+    /// early, away from the controller's path, is labelled by the feedback of the part of the
+    /// path it stalled near, not by the late feedback fitted where the task ends (on the peg,
+    /// inside the hole, where the walls block the lateral directions).
+    Nearest,
+}
+
+impl RelabelTime {
+    /// The config's byte in the learner's state file.
+    pub fn to_byte(self) -> u8 {
+        match self {
+            Self::Clock => 0,
+            Self::Nearest => 1,
+        }
+    }
+
+    /// The value of a state file's byte.
+    pub fn from_byte(b: u8) -> Option<Self> {
+        match b {
+            0 => Some(Self::Clock),
+            1 => Some(Self::Nearest),
+            _ => None,
+        }
+    }
+}
+
 /// `[policy]` relabelling settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Relabel {
+    /// Which step of the local controller labels a visited state.
+    pub time: RelabelTime,
     /// Rounds of rollout, relabel and train after the training on D_m (0: none).
     pub rounds: usize,
     /// Noisy policy rollouts per round (beside the noiseless one).
@@ -56,34 +92,142 @@ pub fn train_task_relabelled(
     }
     learner.train(data, learner.config().steps_per_task)?;
     let mut grown = data.clone();
-    let mut noise = Vec::new();
+    let teacher = RelabelTask {
+        condition,
+        cost,
+        controller,
+        task,
+    };
     for round in 0..relabel.rounds {
-        let mut visited = Vec::with_capacity(relabel.rollouts + 1);
-        for j in 0..=relabel.rollouts {
-            let mut policy = learner.policy();
-            let xi = if j == 0 {
-                None
-            } else {
-                let id = RolloutId {
-                    run_seed,
-                    task,
-                    iteration: RELABEL_STREAM | round as u64,
-                    sample: j as u64,
-                };
-                rollout_noise(controller.shape, 0.0, id, &mut noise);
-                noise.iter_mut().for_each(|v| *v *= relabel.noise_scale);
-                Some(&noise[..])
-            };
-            visited.push(rollout_actor(env, condition, &mut policy, xi, cost)?);
-        }
-        let mut extra = TaskData::from_samples(&visited, controller)?;
-        extra.clip_targets(limits)?;
+        let extra = relabel_round(learner, env, &teacher, limits, relabel, run_seed, round)?;
         grown = TaskData::merged(&[&grown, &extra])?;
         if round + 1 < relabel.rounds {
             learner.train(&grown, relabel.steps)?;
         }
     }
     learner.train_task_steps(&grown, relabel.steps)
+}
+
+/// One task's local controller as a labeller: its condition, cost, controller and task index.
+#[derive(Clone, Copy)]
+pub struct RelabelTask<'a> {
+    pub condition: &'a [f64],
+    pub cost: &'a dyn Cost,
+    pub controller: &'a LinearGaussianController,
+    pub task: u64,
+}
+
+/// One round of relabelling: the policy's noiseless rollout and `relabel.rollouts` with its
+/// noise × `noise_scale` on the task's condition, every visited state labelled with the local
+/// controller's action (at the step `relabel.time` picks; clipped to `limits`). Rollouts are
+/// seeded from (run seed, task, round, rollout).
+pub fn relabel_round(
+    learner: &PolicyLearner,
+    env: &mut dyn Environment,
+    teacher: &RelabelTask<'_>,
+    limits: &[f64],
+    relabel: &Relabel,
+    run_seed: u64,
+    round: usize,
+) -> Result<TaskData, PolicyError> {
+    let RelabelTask {
+        condition,
+        cost,
+        controller,
+        task,
+    } = *teacher;
+    let mut noise = Vec::new();
+    let mut visited = Vec::with_capacity(relabel.rollouts + 1);
+    for j in 0..=relabel.rollouts {
+        let mut policy = learner.policy();
+        let xi = if j == 0 {
+            None
+        } else {
+            let id = RolloutId {
+                run_seed,
+                task,
+                iteration: RELABEL_STREAM | round as u64,
+                sample: j as u64,
+            };
+            rollout_noise(controller.shape, 0.0, id, &mut noise);
+            noise.iter_mut().for_each(|v| *v *= relabel.noise_scale);
+            Some(&noise[..])
+        };
+        visited.push(rollout_actor(env, condition, &mut policy, xi, cost)?);
+    }
+    let mut extra = match relabel.time {
+        RelabelTime::Clock => TaskData::from_samples(&visited, controller)?,
+        RelabelTime::Nearest => {
+            let mut path = NominalPath::of(learner, env, condition, controller, cost)?;
+            TaskData::from_samples_at(&visited, controller, |_, x| path.nearest(x))?
+        }
+    };
+    extra.clip_targets(limits)?;
+    Ok(extra)
+}
+
+/// The local controller's noiseless rollout in the policy's normalised inputs, to find the
+/// step nearest to a visited state.
+struct NominalPath {
+    features: crate::policy::Features,
+    normalization: crate::policy::Normalization,
+    /// (T, dim φ), normalised.
+    points: Vec<f64>,
+    dim: usize,
+    phi: Vec<f64>,
+    z: Vec<f64>,
+}
+
+impl NominalPath {
+    fn of(
+        learner: &PolicyLearner,
+        env: &mut dyn Environment,
+        condition: &[f64],
+        controller: &LinearGaussianController,
+        cost: &dyn Cost,
+    ) -> Result<Self, PolicyError> {
+        let normalization = learner.normalization().cloned().ok_or(PolicyError::Empty {
+            what: "the policy's normalisation (train before relabelling)",
+        })?;
+        let features = learner.config().features;
+        let mut teacher = controller.clone();
+        let tr = rollout_actor(env, condition, &mut teacher, None, cost)?;
+        let dx = controller.shape.dx;
+        let dim = features.dim(dx);
+        let mut phi = vec![0.0; dim];
+        let mut points = vec![0.0; controller.shape.t * dim];
+        for (t, row) in points.chunks_exact_mut(dim).enumerate() {
+            features.map(tr.x(t), &mut phi);
+            normalization.apply(&phi, row);
+        }
+        Ok(Self {
+            features,
+            normalization,
+            points,
+            dim,
+            phi: vec![0.0; dim],
+            z: vec![0.0; dim],
+        })
+    }
+
+    /// The first step τ minimising ‖n(φ(x)) − n(φ(x̄_τ))‖.
+    fn nearest(&mut self, x: &[f64]) -> usize {
+        self.features.map(x, &mut self.phi);
+        self.normalization.apply(&self.phi, &mut self.z);
+        let z = &self.z;
+        let mut best = (0, f64::INFINITY);
+        for (t, row) in self.points.chunks_exact(self.dim).enumerate() {
+            let d: f64 = row
+                .iter()
+                .zip(z.iter())
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum();
+            if d < best.1 {
+                best = (t, d);
+            }
+        }
+        best.0
+    }
 }
 
 #[cfg(test)]
@@ -117,6 +261,7 @@ mod tests {
         plain.train_task(&data).unwrap();
         let mut none = PolicyLearner::new(2, 1, config.clone()).unwrap();
         let off = Relabel {
+            time: RelabelTime::Clock,
             rounds: 0,
             rollouts: 3,
             noise_scale: 1.0,
@@ -155,5 +300,51 @@ mod tests {
         assert_eq!(relabelled.anchors().len(), 1);
         assert_ne!(relabelled.theta(), plain.theta());
         assert!(relabelled.anchors()[0].fisher.iter().all(|f| f.is_finite()));
+    }
+
+    #[test]
+    fn a_state_on_the_controllers_path_is_labelled_at_its_own_step() {
+        let mut env = Pendulum::new(PendulumParams::default()).unwrap();
+        let cost = PendulumCost::new(PendulumCostParams::default());
+        let cond = [0.5, 0.0];
+        let shape = Shape::new(100, 2, 1);
+        let mut teacher = LinearGaussianController::zero(shape, 0.1);
+        for t in 0..shape.t {
+            teacher.gain[t * 2] = -3.0 - t as f64;
+            teacher.gain[t * 2 + 1] = -1.0;
+            teacher.bias[t] = 0.1 * t as f64;
+        }
+        let path = rollout(&mut env, &cond, &teacher, None, &cost).unwrap();
+        let data = TaskData::from_samples(std::slice::from_ref(&path), &teacher).unwrap();
+        let config = PolicyConfig {
+            hidden: vec![4],
+            steps_per_task: 1,
+            ..PolicyConfig::default()
+        };
+        let mut learner = PolicyLearner::new(2, 1, config).unwrap();
+        learner.train(&data, 1).unwrap();
+        let mut nominal = NominalPath::of(&learner, &mut env, &cond, &teacher, &cost).unwrap();
+        // The path's own states map to their own steps (the pendulum falls from 0.5 rad, so
+        // its states are distinct).
+        for t in 0..shape.t {
+            assert_eq!(nominal.nearest(path.x(t)), t);
+        }
+        // Every state of the path visited at step 0 is labelled with the controller's step
+        // for that state, not with step 0.
+        let mut stalled = path.clone();
+        for t in 0..shape.t {
+            let x = path.x(12).to_vec();
+            stalled.xs[t * 2..t * 2 + 2].copy_from_slice(&x);
+        }
+        let matched =
+            TaskData::from_samples_at(&[stalled.clone()], &teacher, |_, x| nominal.nearest(x))
+                .unwrap();
+        let clock = TaskData::from_samples(&[stalled], &teacher).unwrap();
+        let mut want = [0.0];
+        teacher.action(12, path.x(12), None, &mut want);
+        for t in 0..shape.t {
+            assert_eq!(matched.targets[t], want[0]);
+        }
+        assert_ne!(clock.targets[0], want[0]);
     }
 }
