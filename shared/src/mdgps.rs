@@ -164,7 +164,45 @@ pub fn run_mdgps(
     observe: impl FnMut(&IterationReport),
 ) -> Result<Vec<LinearGaussianController>, MdgpsError> {
     let all: Vec<usize> = (0..config.run().task_order.len()).collect();
-    Ok(mdgps_on(config, learner, run_seed, options, &all, observe)?.0)
+    Ok(mdgps_on(config, learner, run_seed, options, &all, None, observe)?.0)
+}
+
+/// Where a coupled refinement starts: the task's solved local controller, and the first
+/// iteration number its rollouts are seeded with (after the solve's own iterations, so that
+/// no rollout repeats one of the solve's).
+#[derive(Debug, Clone)]
+pub struct Start {
+    pub controller: LinearGaussianController,
+    pub first_iteration: usize,
+}
+
+/// A coupled refinement of task `task` (a position in `run.task_order`) after Algorithm 2's
+/// uncoupled solve and S-step: `options.iterations` MDGPS iterations on that condition alone,
+/// from `start`, each C-step bounded by KL to the policy's linearisation and each S-step
+/// carrying the learner's EWC anchors of the earlier tasks. Returns the refined controller and
+/// the last S-step's data (the task's samples labelled with it).
+pub fn refine_coupled(
+    config: &Config,
+    learner: &mut PolicyLearner,
+    run_seed: u64,
+    options: &MdgpsOptions,
+    task: usize,
+    start: Start,
+    observe: impl FnMut(&IterationReport),
+) -> Result<(LinearGaussianController, TaskData), MdgpsError> {
+    let (mut controllers, data) = mdgps_on(
+        config,
+        learner,
+        run_seed,
+        options,
+        &[task],
+        Some(start),
+        observe,
+    )?;
+    let controller = controllers
+        .pop()
+        .ok_or_else(|| MdgpsError::Options("no controller".into()))?;
+    Ok((controller, data))
 }
 
 /// SMT-GPS with MDGPS's coupled C-step (issue 10's "MDGPS-style coupling"): the tasks arrive
@@ -181,7 +219,7 @@ pub fn run_mdgps_sequential(
     mut after_task: impl FnMut(usize, &PolicyLearner) -> Result<(), MdgpsError>,
 ) -> Result<(), MdgpsError> {
     for m in 0..config.run().task_order.len() {
-        let (_, data) = mdgps_on(config, learner, run_seed, options, &[m], &mut observe)?;
+        let (_, data) = mdgps_on(config, learner, run_seed, options, &[m], None, &mut observe)?;
         learner.train_task_steps(&data, 0)?;
         after_task(m, learner)?;
     }
@@ -189,13 +227,15 @@ pub fn run_mdgps_sequential(
 }
 
 /// The MDGPS loop on the tasks `tasks` (positions in `run.task_order`; each seeds its rollouts
-/// and prior as that task). Returns the final controllers and the last S-step's data.
+/// and prior as that task), from their starting controllers or, for one task, from `start`.
+/// Returns the final controllers and the last S-step's data.
 fn mdgps_on(
     config: &Config,
     learner: &mut PolicyLearner,
     run_seed: u64,
     options: &MdgpsOptions,
     tasks: &[usize],
+    start: Option<Start>,
     mut observe: impl FnMut(&IterationReport),
 ) -> Result<(Vec<LinearGaussianController>, TaskData), MdgpsError> {
     options.validate()?;
@@ -208,14 +248,25 @@ fn mdgps_on(
     let limits = config.action_limits();
     let mut env = make_env(config)?;
     let mut controllers = Vec::with_capacity(conds.len());
-    for (m, c) in conds.iter().enumerate() {
-        controllers.push(starting_controller(
-            config,
-            env.as_mut(),
-            c,
-            run_seed,
-            ids[m],
-        )?);
+    let first_iteration = start.as_ref().map_or(0, |s| s.first_iteration);
+    match start {
+        Some(s) if conds.len() == 1 => controllers.push(s.controller),
+        Some(_) => {
+            return Err(MdgpsError::Options(
+                "a given start is for one task only".into(),
+            ));
+        }
+        None => {
+            for (m, c) in conds.iter().enumerate() {
+                controllers.push(starting_controller(
+                    config,
+                    env.as_mut(),
+                    c,
+                    run_seed,
+                    ids[m],
+                )?);
+            }
+        }
     }
     // A policy trained before (on earlier tasks) is linearised as it is; an untrained one first
     // catches up with the initial controllers.
@@ -240,7 +291,7 @@ fn mdgps_on(
                 let id = RolloutId {
                     run_seed,
                     task: ids[m],
-                    iteration: it as u64,
+                    iteration: (first_iteration + it) as u64,
                     sample: j,
                 };
                 s.push(sample_rollout(
