@@ -10,7 +10,8 @@
 //! ```
 //!
 //! Knobs: `SEEDS` (default the config's seed), `REFINE` coupled iterations per task (0),
-//! `REFINE_STEPS` Adam steps per coupled S-step (1000), `NOISY` noisy policy rollouts per task
+//! `REFINE_STEPS` Adam steps per coupled S-step (1000), `REFINE_KEEP=1` every coupled S-step
+//! also labels D_m's states with the new controller, `NOISY` noisy policy rollouts per task
 //! in the evaluation (20), `COLLECT_SCALE` the extra D_m rollouts' noise variance × this (1), `VERBOSE=1` per-task lines, `TRACE=1` the peg's points over the last
 //! steps of a failed rollout, `JOINT=1` evaluate the batch bound instead (a fresh policy trained
 //! on every task's D_m at once, then relabelled on every task; `JOINT_MULT`).
@@ -150,6 +151,11 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
                 Start {
                     controller: r.controller.clone(),
                     first_iteration: r.iterations.len(),
+                    states: if knob("REFINE_KEEP", 0usize) == 1 {
+                        good.clone()
+                    } else {
+                        Vec::new()
+                    },
                 },
                 |it| {
                     if verbose {
@@ -161,7 +167,11 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
                     }
                 },
             )?;
-            let merged = TaskData::merged(&[&data, &refined])?;
+            let merged = if knob("REFINE_KEEP", 0usize) == 1 {
+                refined
+            } else {
+                TaskData::merged(&[&data, &refined])?
+            };
             fresh.train_task_steps(&merged, 0)?;
             learner = fresh;
             teacher = c;

@@ -174,6 +174,9 @@ pub fn run_mdgps(
 pub struct Start {
     pub controller: LinearGaussianController,
     pub first_iteration: usize,
+    /// More trajectories whose states every S-step also labels with the new controller (the
+    /// task's D_m, so that a refinement's S-step is not fitted to N samples alone).
+    pub states: Vec<Trajectory>,
 }
 
 /// A coupled refinement of task `task` (a position in `run.task_order`) after Algorithm 2's
@@ -249,8 +252,12 @@ fn mdgps_on(
     let mut env = make_env(config)?;
     let mut controllers = Vec::with_capacity(conds.len());
     let first_iteration = start.as_ref().map_or(0, |s| s.first_iteration);
+    let mut kept: Vec<Trajectory> = Vec::new();
     match start {
-        Some(s) if conds.len() == 1 => controllers.push(s.controller),
+        Some(s) if conds.len() == 1 => {
+            controllers.push(s.controller);
+            kept = s.states;
+        }
         Some(_) => {
             return Err(MdgpsError::Options(
                 "a given start is for one task only".into(),
@@ -359,9 +366,16 @@ fn mdgps_on(
             next.push(step.controller);
         }
         // 6: the S-step: the policy imitates the new controllers at the samples' states.
+        let with_kept: Vec<Vec<Trajectory>>;
+        let labelled = if kept.is_empty() {
+            &samples
+        } else {
+            with_kept = vec![samples[0].iter().chain(&kept).cloned().collect()];
+            &with_kept
+        };
         last_data = Some(s_step(
             learner,
-            &samples,
+            labelled,
             &next,
             &limits,
             options.policy_steps,

@@ -1,0 +1,136 @@
+//! A coupled refinement (`mdgps::refine_coupled`) on the shipped pendulum config at a small
+//! size: it starts from the controller it is given, its S-steps label the kept states too, it
+//! keeps the learner's anchors as they were, and its rollouts are seeded after the given
+//! iteration (so none repeats one of the solve's).
+
+use std::path::Path;
+
+use smtgps_shared::config::Config;
+use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
+use smtgps_shared::ilqr::{RolloutId, sample_rollout};
+use smtgps_shared::mdgps::{MdgpsOptions, Start, refine_coupled};
+use smtgps_shared::policy::{PolicyLearner, TaskData};
+
+fn small_config() -> Config {
+    let shipped = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"),
+    )
+    .expect("shipped config");
+    let mut text = shipped;
+    for (from, to) in [
+        ("kind = \"cem\"", "kind = \"none\""),
+        ("hidden = [100, 100]", "hidden = [8]"),
+    ] {
+        assert!(text.contains(from), "{from} not in the shipped config");
+        text = text.replace(from, to);
+    }
+    Config::parse(&text, Path::new("pendulum-small.toml")).expect("config")
+}
+
+#[test]
+fn a_refinement_starts_from_its_controller_labels_the_kept_states_and_keeps_the_anchors() {
+    let config = small_config();
+    let mut env = make_env(&config).unwrap();
+    let cond = config.conditions()[config.run().task_order[0]].clone();
+    let cost = make_cost(&config, &cond);
+    let seed = config.run().seed;
+    let start = starting_controller(&config, env.as_mut(), &cond, seed, 0).unwrap();
+    let n = config.ilqr().samples;
+    let mut noise = Vec::new();
+    let kept: Vec<_> = (0..3u64)
+        .map(|j| {
+            let id = RolloutId {
+                run_seed: seed,
+                task: 0,
+                iteration: 0,
+                sample: j,
+            };
+            sample_rollout(
+                env.as_mut(),
+                &cond,
+                &start,
+                cost.as_ref(),
+                config.ilqr().noise_smoothing,
+                id,
+                &mut noise,
+            )
+            .unwrap()
+        })
+        .collect();
+    let d = env.dims();
+    let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone()).unwrap();
+    let data = TaskData::from_samples(&kept, &start).unwrap();
+    learner.train_task_steps(&data, 50).unwrap();
+    let anchors = learner.anchors().to_vec();
+    let options = MdgpsOptions {
+        iterations: 2,
+        policy_steps: 20,
+        min_step_mult: 0.5,
+        max_step_mult: 3.0,
+    };
+    let mut seen = Vec::new();
+    let refine = |learner: &mut PolicyLearner, states, seen: &mut Vec<f64>| {
+        refine_coupled(
+            &config,
+            learner,
+            seed,
+            &options,
+            0,
+            Start {
+                controller: start.clone(),
+                first_iteration: 7,
+                states,
+            },
+            |r| seen.push(r.conditions[0].mean_cost),
+        )
+        .unwrap()
+    };
+    let (controller, labelled) = refine(&mut learner, kept.clone(), &mut seen);
+    assert_eq!(seen.len(), 2);
+    assert_eq!(
+        learner.anchors(),
+        &anchors[..],
+        "a refinement sets no anchor"
+    );
+    // The last S-step labels its iteration's N samples and the 3 kept trajectories.
+    assert_eq!(labelled.len(), (n + 3) * d.horizon);
+    assert_ne!(
+        controller.gain, start.gain,
+        "the C-steps moved the controller"
+    );
+    // The first iteration's samples are the given controller's, seeded at iteration 7: their
+    // mean cost is that of those rollouts, not of iteration 0's.
+    let at = |iteration: u64| {
+        let mut noise = Vec::new();
+        let mut env = make_env(&config).unwrap();
+        (0..n as u64)
+            .map(|j| {
+                let id = RolloutId {
+                    run_seed: seed,
+                    task: 0,
+                    iteration,
+                    sample: j,
+                };
+                sample_rollout(
+                    env.as_mut(),
+                    &cond,
+                    &start,
+                    cost.as_ref(),
+                    config.ilqr().noise_smoothing,
+                    id,
+                    &mut noise,
+                )
+                .unwrap()
+                .total_cost()
+            })
+            .sum::<f64>()
+            / n as f64
+    };
+    assert_eq!(seen[0], at(7));
+    assert_ne!(seen[0], at(0));
+    // Without kept states the S-step labels the N samples alone.
+    let mut other = PolicyLearner::new(d.dx, d.du, config.policy().clone()).unwrap();
+    other.train_task_steps(&data, 50).unwrap();
+    let (_, alone) = refine(&mut other, Vec::new(), &mut Vec::new());
+    assert_eq!(alone.len(), n * d.horizon);
+}
