@@ -8,4 +8,4 @@ cargo bench -p smtgps-sim --bench env_steps -- --measurement-time 3
 cargo bench -p smtgps-shared --bench lqr -- --measurement-time 3
 cargo bench -p smtgps-shared --bench dynamics -- --measurement-time 3
 cargo bench -p smtgps-shared --bench policy -- --measurement-time 3
-cargo bench -p smtgps-shared --bench handoff
+cargo bench -p smtgps-wire --bench handoff

@@ -93,10 +93,8 @@ pub struct RunConfig {
 
 impl RunConfig {
     fn validate(&self, conditions: usize) -> Result<(), ParamError> {
-        // One rule for `run.name` and `--run`: the wire's.
-        if let Err(crate::wire::WireError::RunName { reason, .. }) =
-            crate::wire::RunName::new(&self.name)
-        {
+        // One rule for `run.name` and `--run` (the wire's `RunName` applies it too).
+        if let Err(reason) = check_run_name(&self.name) {
             return Err(ParamError::new(
                 "name",
                 &self.name,
@@ -236,7 +234,7 @@ pub struct PipelineConfig {
 
 impl PipelineConfig {
     fn validate(&self) -> Result<(), ParamError> {
-        let max = crate::wire::MAX_SAMPLERS;
+        let max = MAX_SAMPLERS;
         if self.samplers == 0 || self.samplers > max {
             return Err(ParamError::new(
                 "samplers",
@@ -337,6 +335,34 @@ macro_rules! common_section {
             Config::Peg(c) => &c.$field,
         }
     };
+}
+
+/// Sampler processes a run can have (`pipeline.samplers`, and every channel's room for them).
+pub const MAX_SAMPLERS: usize = 12;
+
+/// The longest run name.
+pub const MAX_RUN_NAME: usize = 64;
+
+/// The rule for a run name (`run.name`, `--run`, the scope of every service name
+/// `smtgps/<run>/<channel>`): 1–64 characters of `A-Z a-z 0-9 . _ -`, not `.` or `..`. A `/`
+/// is refused so that two runs can never share a service name. Err gives the reason.
+pub fn check_run_name(name: &str) -> Result<(), &'static str> {
+    if name.is_empty() {
+        return Err("it is empty");
+    }
+    if name.len() > MAX_RUN_NAME {
+        return Err("it is longer than 64 characters");
+    }
+    if name == "." || name == ".." {
+        return Err("it is a path component");
+    }
+    if !name
+        .bytes()
+        .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'))
+    {
+        return Err("it has a character other than A-Z a-z 0-9 . _ -");
+    }
+    Ok(())
 }
 
 /// `text` with the `seed` key of its `[run]` section set to `seed`, its comment and every

@@ -1,4 +1,5 @@
-//! The library every smtgps process links.
+//! The maths every smtgps process links, free of I/O: the processes' channels are the
+//! `smtgps-wire` crate (processes/wire), which lays its payloads out as these types.
 //!
 //! - [`config`]: the experiment configuration files (TOML), validated with errors that name the
 //!   key and the file.
@@ -30,4 +31,3 @@ pub mod rng;
 pub mod search;
 pub mod shape;
 pub mod trajectory;
-pub mod wire;

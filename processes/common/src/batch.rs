@@ -2,7 +2,7 @@
 //! them: ordered by sample index whatever the arrival order, duplicates ignored.
 
 use smtgps_shared::shape::Shape;
-use smtgps_shared::wire::TrajectorySlices;
+use smtgps_wire::TrajectorySlices;
 
 use crate::StageId;
 

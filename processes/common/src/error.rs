@@ -10,7 +10,7 @@ pub enum ProcessError {
     Config(#[from] smtgps_shared::config::ConfigError),
     /// A channel failed.
     #[error("wire: {0}")]
-    Wire(#[from] smtgps_shared::wire::WireError),
+    Wire(#[from] smtgps_wire::WireError),
     /// Building the environment or the initial controller failed.
     #[error(transparent)]
     Experiment(#[from] smtgps_shared::experiment::ExperimentError),

@@ -21,6 +21,6 @@ pub use worker::{
 pub type StageId = (u32, u32);
 
 /// `Control` phase-change targets read from a message: (phase, task, iteration).
-pub fn control_target(c: &smtgps_shared::wire::Control) -> StageId {
+pub fn control_target(c: &smtgps_wire::Control) -> StageId {
     (c.task, c.iteration)
 }

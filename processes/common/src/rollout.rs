@@ -9,8 +9,8 @@ use smtgps_shared::cost::Cost;
 use smtgps_shared::ilqr::RolloutId;
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::{Actor, RolloutError, TrajectoryBuffers, rollout_into};
-use smtgps_shared::wire::ControllerSlices;
 use smtgps_sim::env::Environment;
+use smtgps_wire::ControllerSlices;
 
 /// A local linear-Gaussian controller over the slices of a received `controller` message.
 #[derive(Debug, Clone, Copy)]
@@ -69,7 +69,7 @@ mod tests {
     use smtgps_shared::controller::LinearGaussianController;
     use smtgps_shared::experiment::{make_cost, make_env};
     use smtgps_shared::ilqr::{RolloutId, sample_rollout};
-    use smtgps_shared::wire::{
+    use smtgps_wire::{
         ControllerSlices, controller_len, split_controller, split_trajectory_mut, trajectory_len,
     };
     use std::path::Path;

@@ -9,8 +9,8 @@ use iceoryx2::prelude::{
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::wire::{Heartbeat, ProcessState, Publisher, Role, WireError, WireNode};
 use smtgps_sim::env::Environment;
+use smtgps_wire::{Heartbeat, ProcessState, Publisher, Role, WireError, WireNode};
 
 use crate::error::ProcessError;
 
@@ -211,7 +211,7 @@ pub fn wait_any(
     timeout: Duration,
 ) -> Result<(), ProcessError> {
     let err = |what: &str, e: &dyn core::fmt::Debug| ProcessError::Wait(format!("{what}: {e:?}"));
-    let ws = smtgps_shared::wire::waitset()?;
+    let ws = smtgps_wire::waitset()?;
     let fds: Vec<Fd<'_>> = sources.iter().map(|s| Fd(s.file_descriptor())).collect();
     let mut guards = Vec::with_capacity(fds.len());
     for fd in &fds {

@@ -18,7 +18,7 @@ use smtgps_shared::config::Config;
 use smtgps_shared::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::wire::{
+use smtgps_wire::{
     Channel, Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status,
     TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder, dynamics_len,
 };
@@ -256,7 +256,7 @@ mod tests {
     use smtgps_process::rollout::rollout_noise;
     use smtgps_shared::experiment::{initial_controller, make_cost};
     use smtgps_shared::ilqr::{RolloutId, sample_rollout};
-    use smtgps_shared::wire::{SCHEMA_VERSION, split_trajectory};
+    use smtgps_wire::{SCHEMA_VERSION, split_trajectory};
     use std::path::Path;
 
     #[test]
@@ -327,7 +327,7 @@ mod tests {
         }
         assert!(f.poll().is_none());
         let go = Control {
-            command: smtgps_shared::wire::ControlCommand::SetPhase as u32,
+            command: smtgps_wire::ControlCommand::SetPhase as u32,
             phase: Phase::LocalOptimisation as u32,
             task: 0,
             iteration: 0,

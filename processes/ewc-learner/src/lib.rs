@@ -5,7 +5,7 @@
 //! successful ones (D_m, targets clipped to the actuator limits) with the EWC term of every
 //! earlier task (`[policy] mode`: smtgps, or policy1 with λ = 0), in a background thread so its
 //! heartbeat goes on, and publishes the policy (θ, normalisation, variance; see
-//! `smtgps_shared::wire::policy`) on `policy` and the task's diagonal Fisher on `fisher`.
+//! `smtgps_wire::policy`) on `policy` and the task's diagonal Fisher on `fisher`.
 //!
 //! A repeated go-ahead for a task already trained re-publishes the stored result.
 
@@ -23,12 +23,12 @@ use smtgps_shared::ilqr::IlqrConfig;
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Trajectory;
-use smtgps_shared::wire::policy::{policy_len, policy_parts};
-use smtgps_shared::wire::{
+use smtgps_sim::env::Environment;
+use smtgps_wire::policy::{policy_len, policy_parts};
+use smtgps_wire::{
     Channel, Control, ControllerSlices, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role,
     Status, TrajectorySlices, WireError, WireNodeBuilder,
 };
-use smtgps_sim::env::Environment;
 
 mod s_step;
 pub use s_step::train_task;
@@ -312,7 +312,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut config = load_config(&args.config)?;
     let mut core = Learner::new(&config)?;
     let shape = core.shape();
-    let layout = smtgps_shared::wire::policy::policy_layout(&config, shape)?;
+    let layout = smtgps_wire::policy::policy_layout(&config, shape)?;
     let epoch = args.epoch;
     let node = WireNodeBuilder::new(&args.run, Role::EwcLearner)
         .cleanup_dead_nodes(false)

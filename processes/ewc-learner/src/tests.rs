@@ -3,7 +3,7 @@
 use super::*;
 use smtgps_shared::experiment::{make_cost, make_env};
 use smtgps_shared::ilqr::solve_condition;
-use smtgps_shared::wire::{ControlCommand, split_controller};
+use smtgps_wire::{ControlCommand, split_controller};
 use std::path::Path;
 
 #[test]
@@ -53,7 +53,7 @@ fn buffers_the_iteration_trains_on_its_successes_and_republishes() {
             .with_task(0)
             .with_iteration(k)
             .with_sample(s as u32);
-        let sl = smtgps_shared::wire::split_trajectory(&p, shape).unwrap();
+        let sl = smtgps_wire::split_trajectory(&p, shape).unwrap();
         // Duplicates and an older iteration are ignored.
         core.on_trajectory(&h, &sl);
         core.on_trajectory(&h, &sl);

@@ -22,11 +22,11 @@ use smtgps_shared::experiment::{fresh_start, make_cost, make_env, starting_contr
 use smtgps_shared::ilqr::{RolloutId, c_step};
 use smtgps_shared::local_loop::{LocalLoop, SampleOutcome};
 use smtgps_shared::shape::Shape;
-use smtgps_shared::wire::{
+use smtgps_sim::env::Environment;
+use smtgps_wire::{
     Channel, Control, DynamicsSlices, Expect, FLAG_EVALUATION, Header, ProcessState, Role, Status,
     TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder, controller_len,
 };
-use smtgps_sim::env::Environment;
 
 /// The optimiser's state, free of I/O.
 pub struct Optimiser {
@@ -276,7 +276,7 @@ fn log_rejection(e: WireError) -> Result<(), ProcessError> {
 }
 
 fn publish(
-    out: &smtgps_shared::wire::SlicePublisher,
+    out: &smtgps_wire::SlicePublisher,
     shape: Shape,
     step: Step<'_>,
 ) -> Result<(), ProcessError> {

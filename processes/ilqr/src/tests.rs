@@ -3,7 +3,7 @@
 use super::*;
 use smtgps_shared::dynamics::{GmmPrior, fit_dynamics};
 use smtgps_shared::ilqr::sample_rollout;
-use smtgps_shared::wire::{split_dynamics, split_trajectory};
+use smtgps_wire::{split_dynamics, split_trajectory};
 use std::path::Path;
 
 #[test]

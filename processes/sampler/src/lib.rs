@@ -21,13 +21,13 @@ use smtgps_shared::experiment::{make_cost, make_env};
 use smtgps_shared::policy::GlobalPolicy;
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Actor;
-use smtgps_shared::wire::policy::{policy_from_payload, policy_layout, policy_len};
-use smtgps_shared::wire::{
+use smtgps_sim::env::Environment;
+use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
+use smtgps_wire::{
     ANY_SAMPLER, Channel, Control, ControllerKind, Expect, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
     Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, WireError,
     WireNodeBuilder, trajectory_len,
 };
-use smtgps_sim::env::Environment;
 
 /// Whether a request is for this sampler.
 pub fn addressed_to(req: &RolloutRequest, instance: u32) -> bool {

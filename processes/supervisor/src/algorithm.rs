@@ -10,7 +10,7 @@ use std::time::Instant;
 use smtgps_process::ProcessError;
 use smtgps_shared::ilqr::IlqrConfig;
 use smtgps_shared::local_loop::{LocalLoop, SampleOutcome, Verdict};
-use smtgps_shared::wire::{
+use smtgps_wire::{
     ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
 };
 

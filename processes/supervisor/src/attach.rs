@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use smtgps_process::{ParentWatch, ProcessError, process_alive};
-use smtgps_shared::wire::MAX_SAMPLERS;
+use smtgps_wire::MAX_SAMPLERS;
 
 use crate::pool::worker_dir;
 use crate::status::{RunStatus, read_status};

@@ -83,7 +83,7 @@ impl CleanReport {
 /// that no live supervisor holds (the lock of a live run is held, so it stays).
 pub fn clean() -> Result<CleanReport, smtgps_process::ProcessError> {
     smtgps_process::quiet_iceoryx();
-    let r = smtgps_shared::wire::cleanup_dead_nodes()?;
+    let r = smtgps_wire::cleanup_dead_nodes()?;
     let mut report = CleanReport {
         nodes: r.cleaned,
         failed: r.failed,

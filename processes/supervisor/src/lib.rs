@@ -49,12 +49,12 @@ use smtgps_process::{ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::wire::policy::policy_layout;
-use smtgps_shared::wire::{
+use smtgps_sim::env::Environment;
+use smtgps_wire::policy::policy_layout;
+use smtgps_wire::{
     Control, Heartbeat, Publisher, RolloutRequest, RunName, SliceSubscriber, Subscriber,
     TaskAssignment, WireNode, new_run_epoch,
 };
-use smtgps_sim::env::Environment;
 
 use algorithm::drive;
 use plan::Batch;
@@ -178,10 +178,10 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .unwrap_or_else(|| config.run().name.clone());
     RunName::new(&run_name)?;
     let n_samplers = opts.samplers.unwrap_or(config.pipeline().samplers);
-    if n_samplers == 0 || n_samplers > smtgps_shared::wire::MAX_SAMPLERS {
+    if n_samplers == 0 || n_samplers > smtgps_wire::MAX_SAMPLERS {
         return Err(ProcessError::Usage(format!(
             "--samplers {n_samplers}: must be in 1..={}",
-            smtgps_shared::wire::MAX_SAMPLERS
+            smtgps_wire::MAX_SAMPLERS
         )));
     }
     let bin_dir = worker_dir(opts.bin_dir.as_deref())?;

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
-use smtgps_shared::wire::{ControllerKind, RolloutRequest};
+use smtgps_wire::{ControllerKind, RolloutRequest};
 
 /// Splits `samples` into one contiguous share per sampler (sizes differ by at most one; empty
 /// shares are left out).
@@ -60,11 +60,7 @@ struct Entry {
 /// Rollouts in flight at most: half a trajectory subscriber's queue, so that a consumer that
 /// falls a little behind does not lose the oldest (iceoryx2's safe overflow).
 pub fn window() -> usize {
-    (smtgps_shared::wire::Channel::Trajectory
-        .limits()
-        .subscriber_buffer
-        / 2)
-    .max(1)
+    (smtgps_wire::Channel::Trajectory.limits().subscriber_buffer / 2).max(1)
 }
 
 /// One batch of rollouts the supervisor waits for: (task, iteration), the controller kind and
@@ -275,7 +271,7 @@ impl Batch {
         flags: u32,
         outcome: Outcome,
     ) -> bool {
-        let eval = smtgps_shared::wire::FLAG_EVALUATION;
+        let eval = smtgps_wire::FLAG_EVALUATION;
         if task != self.task || iteration != self.iteration || (flags & eval) != (self.flags & eval)
         {
             return false;
@@ -480,7 +476,7 @@ mod tests {
     #[test]
     fn evaluation_batches_have_one_condition_per_sample() {
         let t0 = Instant::now();
-        let flags = smtgps_shared::wire::FLAG_EVALUATION | smtgps_shared::wire::FLAG_NOISELESS;
+        let flags = smtgps_wire::FLAG_EVALUATION | smtgps_wire::FLAG_NOISELESS;
         let mut b = Batch::new(
             2,
             0,
@@ -500,12 +496,6 @@ mod tests {
         assert!(reqs.iter().all(|r| r.is_global()));
         // A training result of the same ids is not an evaluation result.
         assert!(!b.record(2, 0, 0, 0, ok()));
-        assert!(b.record(
-            2,
-            0,
-            0,
-            flags | smtgps_shared::wire::FLAG_GLOBAL_POLICY,
-            ok()
-        ));
+        assert!(b.record(2, 0, 0, flags | smtgps_wire::FLAG_GLOBAL_POLICY, ok()));
     }
 }

@@ -8,7 +8,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use smtgps_process::ProcessError;
-use smtgps_shared::wire::{Control, ControlCommand, ProcessState, Role, cleanup_dead_nodes};
+use smtgps_wire::{Control, ControlCommand, ProcessState, Role, cleanup_dead_nodes};
 
 use crate::Supervisor;
 use crate::startup::interrupted;

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use smtgps_process::{ProcessError, StageId, is_shutdown, wait_any};
 use smtgps_shared::local_loop::SampleOutcome;
-use smtgps_shared::wire::{
+use smtgps_wire::{
     Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, WireError,
 };
 

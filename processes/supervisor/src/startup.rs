@@ -13,8 +13,8 @@ use smtgps_shared::config::Config;
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::policy::MlpLayout;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::wire::policy::policy_len;
-use smtgps_shared::wire::{
+use smtgps_wire::policy::policy_len;
+use smtgps_wire::{
     Channel, Control, Expect, Heartbeat, Role, RolloutRequest, TaskAssignment, WireError, WireNode,
     cleanup_dead_nodes,
 };

@@ -153,7 +153,7 @@ impl Supervisor {
                 restarts: self
                     .restarts
                     .iter()
-                    .find(|(i, _)| w.role == smtgps_shared::wire::Role::Sampler && *i == w.instance)
+                    .find(|(i, _)| w.role == smtgps_wire::Role::Sampler && *i == w.instance)
                     .map_or(0, |(_, n)| *n),
             })
             .collect();

@@ -28,7 +28,7 @@
 //!
 //! **`[f64]` payloads** (`trajectory`, `dynamics`, `controller`, `policy`, `fisher`,
 //! `policy-linearisation`): message encoding `smtgps-header-f64le`, the 64-byte wire
-//! [`Header`](smtgps_shared::wire::Header) then the payload, all little-endian:
+//! [`Header`](smtgps_wire::Header) then the payload, all little-endian:
 //!
 //! | offset | field | type |
 //! |---|---|---|
@@ -48,7 +48,7 @@
 //! | 56 | len | u64 |
 //! | 64 | payload | `len` × f64 |
 //!
-//! The payload's parts are laid end to end, each flat row-major (`shared/src/wire/layout.rs`):
+//! The payload's parts are laid end to end, each flat row-major (`processes/wire/src/layout.rs`):
 //! trajectory xs (T, dX), us (T, dU), costs (T); controller and policy-linearisation gain
 //! (T, dU, dX), bias (T, dU), covar, chol_covar, inv_covar (T, dU, dU each); dynamics fm
 //! (T, dX, dX+dU), fv (T, dX), dynsig (T, dX, dX), x0mu (dX), x0sigma (dX, dX); policy and
@@ -63,12 +63,12 @@
 //!
 //! # Never slowing the job
 //!
-//! Every service is opened with safe overflow (`shared/src/wire/service.rs`): a publisher never
+//! Every service is opened with safe overflow (`processes/wire/src/service.rs`): a publisher never
 //! waits for a subscriber. When a tap's queue is full, iceoryx2 drops the oldest message *of
 //! that tap's queue* and the send goes on; the publisher's data segment has room for every
 //! subscriber's full queue and borrowed samples, so a loan never fails for want of a slow
 //! subscriber; a notification to a listener whose socket is full is a warning (silenced), not
-//! an error. The channels' limits leave room for [`MAX_TAPS`](smtgps_shared::wire::MAX_TAPS)
+//! an error. The channels' limits leave room for [`MAX_TAPS`](smtgps_wire::MAX_TAPS)
 //! taps. The test `a_tap_that_never_reads_neither_blocks_nor_fails_the_publisher` of [`live`]
 //! checks it.
 

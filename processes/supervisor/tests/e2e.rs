@@ -1062,7 +1062,7 @@ fn finished(child: std::process::Child) -> (bool, String, String) {
 /// `smtgps mcap info` reads both; and the run's results equal the same run's without a tap.
 #[test]
 fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
-    use smtgps_shared::wire::Channel;
+    use smtgps_wire::Channel;
     if !workers_present() {
         return;
     }
@@ -1233,7 +1233,7 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
         .unwrap();
     let (h, p) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
     assert_eq!(h.shape(), shape);
-    let tr = smtgps_shared::wire::split_trajectory(&p, shape).unwrap();
+    let tr = smtgps_wire::split_trajectory(&p, shape).unwrap();
     assert!(tr.costs.iter().all(|c| c.is_finite()));
 
     // `smtgps mcap info` prints the channels and counts of both files.

@@ -345,6 +345,60 @@ pub(crate) fn positive(name: &'static str, value: f64) -> Result<(), LqrError> {
     }
 }
 
+impl ControllerRef<'_> {
+    /// An owned copy.
+    pub fn to_owned(&self) -> LinearGaussianController {
+        LinearGaussianController {
+            shape: self.shape,
+            gain: self.gain.to_vec(),
+            bias: self.bias.to_vec(),
+            covar: self.covar.to_vec(),
+            chol_covar: self.chol_covar.to_vec(),
+            inv_covar: self.inv_covar.to_vec(),
+        }
+    }
+
+    /// Copies into an existing owned controller, reusing its allocations.
+    pub fn write_into(&self, dst: &mut LinearGaussianController) {
+        dst.shape = self.shape;
+        assign(&mut dst.gain, self.gain);
+        assign(&mut dst.bias, self.bias);
+        assign(&mut dst.covar, self.covar);
+        assign(&mut dst.chol_covar, self.chol_covar);
+        assign(&mut dst.inv_covar, self.inv_covar);
+    }
+}
+
+impl DynamicsRef<'_> {
+    /// An owned copy.
+    pub fn to_owned(&self) -> LinearGaussianDynamics {
+        LinearGaussianDynamics {
+            shape: self.shape,
+            fm: self.fm.to_vec(),
+            fv: self.fv.to_vec(),
+            dynsig: self.dynsig.to_vec(),
+            x0mu: self.x0mu.to_vec(),
+            x0sigma: self.x0sigma.to_vec(),
+        }
+    }
+
+    /// Copies into existing owned dynamics, reusing their allocations.
+    pub fn write_into(&self, dst: &mut LinearGaussianDynamics) {
+        dst.shape = self.shape;
+        assign(&mut dst.fm, self.fm);
+        assign(&mut dst.fv, self.fv);
+        assign(&mut dst.dynsig, self.dynsig);
+        assign(&mut dst.x0mu, self.x0mu);
+        assign(&mut dst.x0sigma, self.x0sigma);
+    }
+}
+
+/// Replaces the contents of `dst` with `src` (one memcpy; reuses the allocation).
+fn assign(dst: &mut Vec<f64>, src: &[f64]) {
+    dst.clear();
+    dst.extend_from_slice(src);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -3,7 +3,7 @@
 //! [module docs](super) for the layout).
 
 use serde_json::{Map, Value};
-use smtgps_shared::wire::{
+use smtgps_wire::{
     Control, ControlCommand, ControllerKind, FLAG_EVALUATION, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
     FixedMessage, Header, Heartbeat, Phase, Role, RolloutRequest, TaskAssignment,
 };
@@ -355,7 +355,7 @@ impl JsonMessage for RolloutRequest {
             flag(
                 "any_sampler",
                 "any sampler may take it",
-                self.sampler == smtgps_shared::wire::ANY_SAMPLER,
+                self.sampler == smtgps_wire::ANY_SAMPLER,
             ),
             int("flags", "FLAG_* bits", self.flags),
             flag(
@@ -442,7 +442,7 @@ pub const HEADER_FLAGS: [(&str, u32); 3] = [
 mod tests {
     use super::*;
     use smtgps_shared::shape::Shape;
-    use smtgps_shared::wire::{ControlCommand, MessageKind, SCHEMA_VERSION};
+    use smtgps_wire::{ControlCommand, MessageKind, SCHEMA_VERSION};
 
     #[test]
     fn the_header_fields_have_the_structs_offsets_and_fill_64_bytes() {
@@ -540,7 +540,7 @@ mod tests {
         assert_eq!(v["state_name"], "busy");
         assert_eq!(v["seq"], 41);
         let r = RolloutRequest {
-            sampler: smtgps_shared::wire::ANY_SAMPLER,
+            sampler: smtgps_wire::ANY_SAMPLER,
             flags: FLAG_EVALUATION,
             ..Default::default()
         };

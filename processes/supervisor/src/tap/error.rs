@@ -46,7 +46,7 @@ pub enum TapError {
     },
     /// A channel failed.
     #[error("wire: {0}")]
-    Wire(#[from] smtgps_shared::wire::WireError),
+    Wire(#[from] smtgps_wire::WireError),
     /// A file could not be read or written.
     #[error("{path}: {source}")]
     Io {

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use iceoryx2::prelude::{CallbackProgression, WaitSet, WaitSetGuard, ipc};
 use iceoryx2::waitset::WaitSetAttachmentError;
-use smtgps_shared::wire::{
+use smtgps_wire::{
     Channel, Control, Expect, Heartbeat, MAX_TAPS, Role, RolloutRequest, RunName, SliceSubscriber,
     Subscriber, TaskAssignment, WireError, WireNode, WireNodeBuilder,
 };
@@ -554,7 +554,7 @@ fn receive_loop(
     let waiting = |what: &str, e: &dyn core::fmt::Debug| {
         TapError::Internal(format!("the tap's wait set: {what}: {e:?}"))
     };
-    let ws = smtgps_shared::wire::waitset()?;
+    let ws = smtgps_wire::waitset()?;
     let mut guards = Vec::with_capacity(ports.len());
     for p in ports {
         guards.push(
@@ -621,7 +621,7 @@ mod tests {
     use crate::tap::encode::decode_slice;
     use crate::tap::info::info_file;
     use smtgps_shared::shape::Shape;
-    use smtgps_shared::wire::{
+    use smtgps_wire::{
         ControlCommand, Header, Publisher, SlicePublisher, WireNodeBuilder, trajectory_len,
     };
 

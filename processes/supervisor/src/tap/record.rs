@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::io::{Seek, Write};
 
 use mcap::records::Metadata;
-use smtgps_shared::wire::{
+use smtgps_wire::{
     Channel, Control, Header, Heartbeat, PayloadClass, RolloutRequest, RunName, TaskAssignment,
 };
 
@@ -181,7 +181,7 @@ pub(crate) mod tests {
     use crate::tap::schema::{SLICE_ENCODING, SLICE_SCHEMA_ENCODING};
     use crate::tap::stats::StopReason;
     use smtgps_shared::shape::Shape;
-    use smtgps_shared::wire::{
+    use smtgps_wire::{
         Control, ControlCommand, Heartbeat, MessageKind, SCHEMA_VERSION, TaskAssignment,
         trajectory_len,
     };

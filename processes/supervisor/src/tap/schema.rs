@@ -3,7 +3,7 @@
 //! self-describing JSON layout for the `[f64]` payloads (see the [module docs](super)).
 
 use serde_json::{Value, json};
-use smtgps_shared::wire::{
+use smtgps_wire::{
     Channel, Control, Heartbeat, Layout, PayloadClass, RolloutRequest, SCHEMA_VERSION,
     TaskAssignment,
 };

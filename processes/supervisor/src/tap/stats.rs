@@ -22,9 +22,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
-use smtgps_shared::wire::{
-    Channel, FLAG_GLOBAL_POLICY, Header, Heartbeat, RolloutRequest, SCHEMA_VERSION,
-};
+use smtgps_wire::{Channel, FLAG_GLOBAL_POLICY, Header, Heartbeat, RolloutRequest, SCHEMA_VERSION};
 
 /// The name of the metadata record a tap writes when it finishes.
 pub const METADATA_NAME: &str = "smtgps.tap";
@@ -307,7 +305,7 @@ mod tests {
     #[test]
     fn the_ledger_counts_requested_rollouts_that_no_trajectory_answers() {
         use smtgps_shared::shape::Shape;
-        use smtgps_shared::wire::{FLAG_EVALUATION, FLAG_NOISELESS};
+        use smtgps_wire::{FLAG_EVALUATION, FLAG_NOISELESS};
         let mut l = RolloutLedger::default();
         let req = |task, iteration, begin, end, flags| RolloutRequest {
             task,

@@ -20,7 +20,7 @@ use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
-use crate::shape::Shape;
+use smtgps_shared::shape::Shape;
 
 use super::channel::Channel;
 use super::error::WireError;
@@ -533,7 +533,7 @@ impl<M: FixedMessage> SynchronousMultiplexing for Subscriber<M> {}
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::wire::layout::trajectory_len;
+    use crate::layout::trajectory_len;
 
     fn good(shape: Shape) -> Header {
         let mut h = Header::new(shape);

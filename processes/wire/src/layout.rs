@@ -13,11 +13,11 @@
 //! The policy linearisation of MDGPS uses the controller layout. Lengths are computed with
 //! checked arithmetic: dimensions read from a header can never overflow into a wrong length.
 
-use crate::controller::LinearGaussianController;
-use crate::dynamics::LinearGaussianDynamics;
-use crate::lqr::ControllerMut;
-use crate::shape::Shape;
-use crate::trajectory::{Trajectory, TrajectoryBuffers};
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::dynamics::LinearGaussianDynamics;
+use smtgps_shared::lqr::ControllerMut;
+use smtgps_shared::shape::Shape;
+use smtgps_shared::trajectory::{Trajectory, TrajectoryBuffers};
 
 use super::error::WireError;
 use super::header::MessageKind;
@@ -226,18 +226,6 @@ impl TrajectorySlices<'_> {
     }
 }
 
-impl TrajectoryBuffers<'_> {
-    /// Copies an owned trajectory of the same shape in (one memcpy per field).
-    pub fn copy_from(&mut self, src: &Trajectory) -> Result<(), WireError> {
-        check_shape("trajectory", src.shape, self.shape)?;
-        let [xs, us, costs] = trajectory_parts(src)?;
-        self.xs.copy_from_slice(xs);
-        self.us.copy_from_slice(us);
-        self.costs.copy_from_slice(costs);
-        Ok(())
-    }
-}
-
 fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), WireError> {
     for (part, g, e) in [
         ("T", got.t, expected.t),
@@ -256,6 +244,37 @@ fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), 
     Ok(())
 }
 
+/// Copies an owned value of the same shape into a mutable payload view (one memcpy per field):
+/// for writing an owned trajectory or controller into a loaned sample.
+pub trait CopyIn<T> {
+    /// Copies `src` in; a shape other than the view's is a [`WireError::Layout`].
+    fn copy_from(&mut self, src: &T) -> Result<(), WireError>;
+}
+
+impl CopyIn<Trajectory> for TrajectoryBuffers<'_> {
+    fn copy_from(&mut self, src: &Trajectory) -> Result<(), WireError> {
+        check_shape("trajectory", src.shape, self.shape)?;
+        let [xs, us, costs] = trajectory_parts(src)?;
+        self.xs.copy_from_slice(xs);
+        self.us.copy_from_slice(us);
+        self.costs.copy_from_slice(costs);
+        Ok(())
+    }
+}
+
+impl CopyIn<LinearGaussianController> for ControllerMut<'_> {
+    fn copy_from(&mut self, src: &LinearGaussianController) -> Result<(), WireError> {
+        check_shape("controller", src.shape, self.shape)?;
+        let [gain, bias, covar, chol, inv] = controller_parts(src)?;
+        self.gain.copy_from_slice(gain);
+        self.bias.copy_from_slice(bias);
+        self.covar.copy_from_slice(covar);
+        self.chol_covar.copy_from_slice(chol);
+        self.inv_covar.copy_from_slice(inv);
+        Ok(())
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Controller
 
@@ -266,7 +285,7 @@ fn controller_parts_len(shape: Shape) -> [usize; 5] {
 
 /// A controller payload (or a policy linearisation), read in place: the LQR's own view, so a
 /// received controller feeds `lqr::update` without conversion.
-pub type ControllerSlices<'a> = crate::lqr::ControllerRef<'a>;
+pub type ControllerSlices<'a> = smtgps_shared::lqr::ControllerRef<'a>;
 
 /// Splits a controller payload of `shape` into K, k, covar, chol, inv (no copy).
 pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, WireError> {
@@ -308,44 +327,6 @@ pub fn controller_parts(c: &LinearGaussianController) -> Result<[&[f64]; 5], Wir
     Ok([&c.gain, &c.bias, &c.covar, &c.chol_covar, &c.inv_covar])
 }
 
-impl ControllerSlices<'_> {
-    /// An owned copy.
-    pub fn to_owned(&self) -> LinearGaussianController {
-        LinearGaussianController {
-            shape: self.shape,
-            gain: self.gain.to_vec(),
-            bias: self.bias.to_vec(),
-            covar: self.covar.to_vec(),
-            chol_covar: self.chol_covar.to_vec(),
-            inv_covar: self.inv_covar.to_vec(),
-        }
-    }
-
-    /// Copies into an existing owned controller, reusing its allocations.
-    pub fn write_into(&self, dst: &mut LinearGaussianController) {
-        dst.shape = self.shape;
-        assign(&mut dst.gain, self.gain);
-        assign(&mut dst.bias, self.bias);
-        assign(&mut dst.covar, self.covar);
-        assign(&mut dst.chol_covar, self.chol_covar);
-        assign(&mut dst.inv_covar, self.inv_covar);
-    }
-}
-
-impl ControllerMut<'_> {
-    /// Copies an owned controller of the same shape in (one memcpy per field).
-    pub fn copy_from(&mut self, src: &LinearGaussianController) -> Result<(), WireError> {
-        check_shape("controller", src.shape, self.shape)?;
-        let [gain, bias, covar, chol, inv] = controller_parts(src)?;
-        self.gain.copy_from_slice(gain);
-        self.bias.copy_from_slice(bias);
-        self.covar.copy_from_slice(covar);
-        self.chol_covar.copy_from_slice(chol);
-        self.inv_covar.copy_from_slice(inv);
-        Ok(())
-    }
-}
-
 // ---------------------------------------------------------------------------------------------
 // Dynamics
 
@@ -356,7 +337,7 @@ fn dynamics_parts_len(shape: Shape) -> [usize; 5] {
 
 /// A dynamics payload, read in place: the LQR's own view, so received dynamics feed
 /// `lqr::update` without conversion.
-pub type DynamicsSlices<'a> = crate::lqr::DynamicsRef<'a>;
+pub type DynamicsSlices<'a> = smtgps_shared::lqr::DynamicsRef<'a>;
 
 /// A dynamics payload, written in place.
 #[derive(Debug, PartialEq)]
@@ -412,30 +393,6 @@ pub fn dynamics_parts(d: &LinearGaussianDynamics) -> Result<[&[f64]; 5], WireErr
     check("dynamics", "x0mu", d.x0mu.len(), e)?;
     check("dynamics", "x0sigma", d.x0sigma.len(), f)?;
     Ok([&d.fm, &d.fv, &d.dynsig, &d.x0mu, &d.x0sigma])
-}
-
-impl DynamicsSlices<'_> {
-    /// An owned copy.
-    pub fn to_owned(&self) -> LinearGaussianDynamics {
-        LinearGaussianDynamics {
-            shape: self.shape,
-            fm: self.fm.to_vec(),
-            fv: self.fv.to_vec(),
-            dynsig: self.dynsig.to_vec(),
-            x0mu: self.x0mu.to_vec(),
-            x0sigma: self.x0sigma.to_vec(),
-        }
-    }
-
-    /// Copies into existing owned dynamics, reusing their allocations.
-    pub fn write_into(&self, dst: &mut LinearGaussianDynamics) {
-        dst.shape = self.shape;
-        assign(&mut dst.fm, self.fm);
-        assign(&mut dst.fv, self.fv);
-        assign(&mut dst.dynsig, self.dynsig);
-        assign(&mut dst.x0mu, self.x0mu);
-        assign(&mut dst.x0sigma, self.x0sigma);
-    }
 }
 
 impl DynamicsSlicesMut<'_> {

@@ -27,7 +27,7 @@ use super::header::MessageKind;
 /// The fixed processes of a run: supervisor, dynamics-fitter, ilqr, ewc-learner.
 pub const FIXED_PROCESSES: usize = 4;
 /// Samplers every channel has room for.
-pub const MAX_SAMPLERS: usize = 12;
+pub const MAX_SAMPLERS: usize = smtgps_shared::config::MAX_SAMPLERS;
 /// Taps (extra subscribers on any channel) every channel has room for.
 pub const MAX_TAPS: usize = 4;
 /// Ports a restarted process may need while its dead predecessor's are still registered.
@@ -43,7 +43,7 @@ const SUBSCRIBERS_WITHOUT_SAMPLERS: usize = FIXED_PROCESSES + MAX_TAPS + SPARE_P
 const SINGLE_PRODUCER: usize = 1 + SPARE_PORTS;
 
 /// The longest run name.
-pub const MAX_RUN_NAME: usize = 64;
+pub const MAX_RUN_NAME: usize = smtgps_shared::config::MAX_RUN_NAME;
 
 /// One channel of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -234,25 +234,10 @@ impl RunName {
     /// Validates a run name: 1–64 characters of `A-Z a-z 0-9 . _ -`, not `.` or `..`. A `/`
     /// is refused so that two runs can never share a service name.
     pub fn new(name: &str) -> Result<Self, WireError> {
-        let refuse = |reason| WireError::RunName {
+        smtgps_shared::config::check_run_name(name).map_err(|reason| WireError::RunName {
             name: name.to_string(),
             reason,
-        };
-        if name.is_empty() {
-            return Err(refuse("it is empty"));
-        }
-        if name.len() > MAX_RUN_NAME {
-            return Err(refuse("it is longer than 64 characters"));
-        }
-        if name == "." || name == ".." {
-            return Err(refuse("it is a path component"));
-        }
-        if !name
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'))
-        {
-            return Err(refuse("it has a character other than A-Z a-z 0-9 . _ -"));
-        }
+        })?;
         Ok(RunName(name.to_string()))
     }
 

@@ -317,8 +317,8 @@ mod tests {
     use core::time::Duration;
 
     use super::*;
-    use crate::shape::Shape;
-    use crate::wire::{Control, ControlCommand, Expect, Role, WireNodeBuilder};
+    use crate::{Control, ControlCommand, Expect, Role, WireNodeBuilder};
+    use smtgps_shared::shape::Shape;
 
     fn exists(run: &str, channel: Channel, pattern: MessagingPattern) -> bool {
         let name = ServiceName::new(&format!("smtgps/{run}/{channel}")).unwrap();

@@ -2,7 +2,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::shape::Shape;
+use smtgps_shared::shape::Shape;
 
 /// The wire schema of this build. Bump it with any change to a header, a message struct, a
 /// payload layout or a channel's limits: processes of different schemas then refuse each other's

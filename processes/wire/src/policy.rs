@@ -2,9 +2,9 @@
 //! `[θ | normalisation scale (dO) | normalisation bias (dO) | variance (dU)]`, with the layer
 //! sizes `[dX, hidden…, dU]` known to every process from the shared config.
 
-use crate::config::Config;
-use crate::policy::{Features, GlobalPolicy, MlpLayout, Normalization, PolicyError};
-use crate::shape::Shape;
+use smtgps_shared::config::Config;
+use smtgps_shared::policy::{Features, GlobalPolicy, MlpLayout, Normalization, PolicyError};
+use smtgps_shared::shape::Shape;
 
 /// The policy network's layout from the config's `[policy] hidden` and the run's shape.
 pub fn policy_layout(config: &Config, shape: Shape) -> Result<MlpLayout, PolicyError> {
@@ -61,7 +61,7 @@ pub fn policy_from_payload(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::policy::{PolicyConfig, PolicyLearner};
+    use smtgps_shared::policy::{PolicyConfig, PolicyLearner};
 
     #[test]
     fn policy_round_trips_through_the_payload() {

@@ -20,9 +20,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 
-use crate::controller::LinearGaussianController;
-use crate::dynamics::LinearGaussianDynamics;
-use crate::trajectory::Trajectory;
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::dynamics::LinearGaussianDynamics;
+use smtgps_shared::trajectory::Trajectory;
 
 use super::channel::{Channel, PayloadClass};
 use super::error::WireError;
@@ -31,8 +31,8 @@ use super::layout::{self, DynamicsSlicesMut, Layout};
 use super::message::FixedMessage;
 use super::node::WireNode;
 use super::service::{self as svc, EVENT_SENT};
-use crate::lqr::ControllerMut;
-use crate::trajectory::TrajectoryBuffers;
+use smtgps_shared::lqr::ControllerMut;
+use smtgps_shared::trajectory::TrajectoryBuffers;
 
 fn notifier(node: &WireNode, channel: Channel) -> Result<Notifier<ipc::Service>, WireError> {
     svc::event_service(node, channel)?

@@ -15,10 +15,10 @@ use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::dynamics::LinearGaussianDynamics;
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Trajectory;
-use smtgps_shared::wire::{
-    self, Channel, Control, ControlCommand, Expect, FixedMessage, Header, Heartbeat, MAX_SAMPLERS,
-    MAX_TAPS, MessageKind, Phase, Received, Role, RolloutRequest, SCHEMA_VERSION, SliceSubscriber,
-    Status, Subscriber, TaskAssignment, WireError, WireNode, WireNodeBuilder,
+use smtgps_wire::{
+    Channel, Control, ControlCommand, CopyIn, Expect, FixedMessage, Header, Heartbeat,
+    MAX_SAMPLERS, MAX_TAPS, MessageKind, Phase, Received, Role, RolloutRequest, SCHEMA_VERSION,
+    SliceSubscriber, Status, Subscriber, TaskAssignment, WireError, WireNode, WireNodeBuilder,
 };
 
 const SHAPE: Shape = Shape {
@@ -118,7 +118,7 @@ fn check_header(h: &Header, channel: Channel, len: usize, task: u32, sample: u32
     assert_eq!((h.task, h.iteration, h.sample), (task, 7, sample));
     assert_eq!(
         (h.producer, h.condition, h.flags),
-        (3, 2, wire::FLAG_NOISELESS)
+        (3, 2, smtgps_wire::FLAG_NOISELESS)
     );
     assert_eq!(h.status(), Some(Status::Ok));
     assert_eq!(h.shape(), SHAPE);
@@ -132,7 +132,7 @@ fn header(task: u32, sample: u32) -> Header {
         .with_sample(sample)
         .with_producer(3)
         .with_condition(2)
-        .with_flags(wire::FLAG_NOISELESS)
+        .with_flags(smtgps_wire::FLAG_NOISELESS)
 }
 
 /// Each big payload through its real channel, publisher and subscriber on two nodes: bitwise
@@ -148,11 +148,17 @@ fn big_payloads_round_trip_bitwise_in_place() {
 
     // trajectory: written in place into the loan
     let p = tx
-        .slice_publisher(Channel::Trajectory, EPOCH, wire::trajectory_len(SHAPE))
+        .slice_publisher(
+            Channel::Trajectory,
+            EPOCH,
+            smtgps_wire::trajectory_len(SHAPE),
+        )
         .unwrap();
     let s = rx.slice_subscriber(Channel::Trajectory, expect).unwrap();
     let tr = trajectory(1);
-    let mut loan = p.loan(header(1, 4), wire::trajectory_len(SHAPE)).unwrap();
+    let mut loan = p
+        .loan(header(1, 4), smtgps_wire::trajectory_len(SHAPE))
+        .unwrap();
     assert!(in_shared_memory(loan.payload().as_ptr()));
     loan.trajectory_mut().unwrap().copy_from(&tr).unwrap();
     assert_eq!(loan.send().unwrap(), 1);
@@ -160,7 +166,7 @@ fn big_payloads_round_trip_bitwise_in_place() {
     check_header(
         m.header(),
         Channel::Trajectory,
-        wire::trajectory_len(SHAPE),
+        smtgps_wire::trajectory_len(SHAPE),
         1,
         4,
     );
@@ -181,13 +187,19 @@ fn big_payloads_round_trip_bitwise_in_place() {
     // controller, and the policy linearisation in the same layout
     for channel in [Channel::Controller, Channel::PolicyLinearisation] {
         let p = tx
-            .slice_publisher(channel, EPOCH, wire::controller_len(SHAPE))
+            .slice_publisher(channel, EPOCH, smtgps_wire::controller_len(SHAPE))
             .unwrap();
         let s = rx.slice_subscriber(channel, expect).unwrap();
         let c = controller(10);
         p.send_controller(header(2, 0), &c).unwrap();
         let m = receive_one(&s);
-        check_header(m.header(), channel, wire::controller_len(SHAPE), 2, 0);
+        check_header(
+            m.header(),
+            channel,
+            smtgps_wire::controller_len(SHAPE),
+            2,
+            0,
+        );
         assert!(in_shared_memory(m.payload().as_ptr()));
         let v = m.controller().unwrap();
         assert!(same_bits(v.gain, &c.gain) && same_bits(v.bias, &c.bias));
@@ -197,7 +209,7 @@ fn big_payloads_round_trip_bitwise_in_place() {
 
     // dynamics
     let p = tx
-        .slice_publisher(Channel::Dynamics, EPOCH, wire::dynamics_len(SHAPE))
+        .slice_publisher(Channel::Dynamics, EPOCH, smtgps_wire::dynamics_len(SHAPE))
         .unwrap();
     let s = rx.slice_subscriber(Channel::Dynamics, expect).unwrap();
     let d = dynamics(20);
@@ -206,7 +218,7 @@ fn big_payloads_round_trip_bitwise_in_place() {
     check_header(
         m.header(),
         Channel::Dynamics,
-        wire::dynamics_len(SHAPE),
+        smtgps_wire::dynamics_len(SHAPE),
         3,
         0,
     );
@@ -243,7 +255,7 @@ fn bad_messages_are_rejected_named_counted_and_skipped() {
     let run = run_name("reject");
     let tx = node(&run, Role::Other);
     let rx = node(&run, Role::Other);
-    let n = wire::trajectory_len(SHAPE);
+    let n = smtgps_wire::trajectory_len(SHAPE);
     let p = tx.slice_publisher(Channel::Trajectory, EPOCH, n).unwrap();
     let s = rx
         .slice_subscriber(
@@ -285,10 +297,10 @@ fn bad_messages_are_rejected_named_counted_and_skipped() {
         ),
         (
             Header {
-                len: wire::trajectory_len(other) as u64,
+                len: smtgps_wire::trajectory_len(other) as u64,
                 ..good.with_shape(other)
             },
-            bits(6, wire::trajectory_len(other)),
+            bits(6, smtgps_wire::trajectory_len(other)),
         ),
         (
             Header {
@@ -411,7 +423,7 @@ fn service_of_another_schema_is_refused() {
     let name = ServiceName::new(&format!("smtgps/{run}/dynamics")).unwrap();
     let attrs = AttributeSpecifier::new()
         .define(
-            &AttributeKey::try_from(wire::service::SCHEMA_ATTRIBUTE).unwrap(),
+            &AttributeKey::try_from(smtgps_wire::service::SCHEMA_ATTRIBUTE).unwrap(),
             &AttributeValue::try_from("999").unwrap(),
         )
         .unwrap();
@@ -481,7 +493,7 @@ fn samplers_and_taps_fit_on_every_channel() {
     }
     for t in &taps {
         for c in Channel::ALL {
-            if c.payload() == wire::PayloadClass::Slice {
+            if c.payload() == smtgps_wire::PayloadClass::Slice {
                 add(t, c);
             }
         }
@@ -511,8 +523,12 @@ fn samplers_and_taps_fit_on_every_channel() {
     let traj_pubs: Vec<_> = samplers
         .iter()
         .map(|s| {
-            s.slice_publisher(Channel::Trajectory, EPOCH, wire::trajectory_len(SHAPE))
-                .unwrap()
+            s.slice_publisher(
+                Channel::Trajectory,
+                EPOCH,
+                smtgps_wire::trajectory_len(SHAPE),
+            )
+            .unwrap()
         })
         .collect();
     let heartbeat_pubs: Vec<_> = fixed
@@ -558,7 +574,7 @@ fn samplers_and_taps_fit_on_every_channel() {
     req_pub
         .send(RolloutRequest {
             sample_end: 5,
-            sampler: wire::ANY_SAMPLER,
+            sampler: smtgps_wire::ANY_SAMPLER,
             ..Default::default()
         })
         .unwrap();
@@ -666,7 +682,7 @@ fn waitset_wakes_on_the_right_channel() {
     let b = rx.subscriber::<Control>(None).unwrap();
     let tx = node(&run, Role::Other);
     let p = tx.publisher::<Control>(EPOCH).unwrap();
-    let ws = wire::waitset().unwrap();
+    let ws = smtgps_wire::waitset().unwrap();
     let ga = ws.attach_notification(&a).unwrap();
     let gb = ws.attach_notification(&b).unwrap();
     p.send(Control {
@@ -816,7 +832,7 @@ fn child_entry() {
             let n = node(run, Role::Sampler);
             let s = n.subscriber::<Control>(None).unwrap();
             let _p = n.slice_publisher(Channel::Trajectory, EPOCH, 64).unwrap();
-            let ws = wire::waitset().unwrap();
+            let ws = smtgps_wire::waitset().unwrap();
             let _guard = ws.attach_notification(&s).unwrap();
             let idle = |_| iceoryx2::prelude::CallbackProgression::Continue;
             let _ = ws.wait_and_process_once_with_timeout(idle, Duration::ZERO);
@@ -884,7 +900,11 @@ fn stale_services_of_a_killed_process_do_not_block_a_new_run() {
     let m = ts.receive_timeout(WAIT).unwrap().expect("task message");
     assert_eq!(m.task, 1, "not the dead process's history");
     let tp = n
-        .slice_publisher(Channel::Trajectory, EPOCH, wire::trajectory_len(SHAPE))
+        .slice_publisher(
+            Channel::Trajectory,
+            EPOCH,
+            smtgps_wire::trajectory_len(SHAPE),
+        )
         .unwrap();
     tp.send_trajectory(header(0, 9), &trajectory(9)).unwrap();
     let m = receive_one(&trs);
@@ -912,7 +932,7 @@ fn sigint_still_ends_a_process_blocked_in_wait() {
     let status = status.expect("the child ended on SIGINT within 10 s");
     assert_eq!(status.signal(), Some(2), "{status:?}");
     // the next node creation cleans its leftovers
-    let _ = wire::cleanup_dead_nodes().unwrap();
+    let _ = smtgps_wire::cleanup_dead_nodes().unwrap();
 }
 
 /// A process that starts late gets the latest state message (history 1) once the publisher
@@ -923,7 +943,11 @@ fn late_subscriber_gets_the_latest_controller_after_refresh() {
     let run = run_name("late");
     let tx = node(&run, Role::Ilqr);
     let p = tx
-        .slice_publisher(Channel::Controller, EPOCH, wire::controller_len(SHAPE))
+        .slice_publisher(
+            Channel::Controller,
+            EPOCH,
+            smtgps_wire::controller_len(SHAPE),
+        )
         .unwrap();
     p.send_controller(header(0, 1), &controller(1)).unwrap();
     p.send_controller(header(0, 2), &controller(2)).unwrap();

@@ -8,9 +8,9 @@
 //! - [`message`] — the fixed-size messages ([`TaskAssignment`], [`RolloutRequest`], [`Control`],
 //!   [`Heartbeat`]).
 //! - [`layout`] — payload lengths from (T, dX, dU) and zero-copy split views, matching the field
-//!   order of [`Trajectory`](crate::trajectory::Trajectory),
-//!   [`LinearGaussianController`](crate::controller::LinearGaussianController) and
-//!   [`LinearGaussianDynamics`](crate::dynamics::LinearGaussianDynamics).
+//!   order of [`Trajectory`](smtgps_shared::trajectory::Trajectory),
+//!   [`LinearGaussianController`](smtgps_shared::controller::LinearGaussianController) and
+//!   [`LinearGaussianDynamics`](smtgps_shared::dynamics::LinearGaussianDynamics).
 //! - [`node`] — [`WireNode`] / [`WireNodeBuilder`] (signal handling disabled: see its docs for
 //!   Ctrl-C), [`cleanup_dead_nodes`], [`waitset`].
 //! - [`publish`] — [`SlicePublisher`] (loan in place, or one memcpy per field), [`Publisher`].
@@ -23,9 +23,9 @@
 //! ```no_run
 //! use std::time::Duration;
 //! use smtgps_shared::shape::Shape;
-//! use smtgps_shared::wire::{Channel, Expect, Header, Role, WireNode, trajectory_len};
+//! use smtgps_wire::{Channel, Expect, Header, Role, WireNode, trajectory_len};
 //!
-//! # fn main() -> Result<(), smtgps_shared::wire::WireError> {
+//! # fn main() -> Result<(), smtgps_wire::WireError> {
 //! let shape = Shape::new(100, 2, 1);
 //! let epoch = 42;
 //! // sampler 3
@@ -74,9 +74,9 @@ pub use header::{
     Status, new_run_epoch,
 };
 pub use layout::{
-    ControllerSlices, DynamicsSlices, DynamicsSlicesMut, Layout, TrajectorySlices, controller_len,
-    dynamics_len, split_controller, split_controller_mut, split_dynamics, split_dynamics_mut,
-    split_trajectory, split_trajectory_mut, trajectory_len,
+    ControllerSlices, CopyIn, DynamicsSlices, DynamicsSlicesMut, Layout, TrajectorySlices,
+    controller_len, dynamics_len, split_controller, split_controller_mut, split_dynamics,
+    split_dynamics_mut, split_trajectory, split_trajectory_mut, trajectory_len,
 };
 pub use message::{
     ANY_SAMPLER, Control, ControlCommand, ControllerKind, FixedMessage, Heartbeat, Phase,

@@ -52,9 +52,7 @@ use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use smtgps_shared::shape::Shape;
-use smtgps_shared::wire::{
-    self, Channel, Expect, Header, Role, SlicePublisher, SliceSubscriber, WireNode,
-};
+use smtgps_wire::{Channel, Expect, Header, Role, SlicePublisher, SliceSubscriber, WireNode};
 
 const PEER_ENV: &str = "SMTGPS_HANDOFF_PEER";
 /// `Header::iteration` of the message that stops the peer.
@@ -104,10 +102,10 @@ fn main() -> Result<()> {
     let (t, dx, du) = (peg.t, peg.dx, peg.du);
     let sizes: [(&str, usize); 5] = [
         ("8 B", 1),
-        ("trajectory", wire::trajectory_len(peg)),
+        ("trajectory", smtgps_wire::trajectory_len(peg)),
         ("K, k, C", t * du * dx + t * du + t * du * du),
-        ("controller", wire::controller_len(peg)),
-        ("dynamics", wire::dynamics_len(peg)),
+        ("controller", smtgps_wire::controller_len(peg)),
+        ("dynamics", smtgps_wire::dynamics_len(peg)),
     ];
     let run = format!("handoff{}", std::process::id());
     let mut results = Vec::new();
@@ -195,7 +193,7 @@ struct Ends {
 }
 
 fn ends(node: &WireNode, send_on: Channel, receive_on: Channel, mode: Mode) -> Result<Ends> {
-    let max = wire::dynamics_len(Shape::new(100, 26, 7));
+    let max = smtgps_wire::dynamics_len(Shape::new(100, 26, 7));
     let mut out = node.slice_publisher(send_on, 1, max)?;
     out.set_wakeup(mode.wakes());
     let inbox = node.slice_subscriber(receive_on, Expect::any())?;
@@ -209,7 +207,7 @@ fn next(
     mode: Mode,
     timeout: Duration,
     want: Option<(u32, u32)>,
-) -> Result<Option<wire::Received>> {
+) -> Result<Option<smtgps_wire::Received>> {
     let deadline = Instant::now() + timeout;
     loop {
         if let Some(m) = e.inbox.receive()? {
