@@ -1,17 +1,19 @@
 //! What every smtgps process shares (docs/design.md §2): the worker command line ([`WorkerArgs`]),
-//! the error type ([`ProcessError`]), heartbeats ([`Heartbeats`]), a bounded multi-channel wait
-//! ([`wait_any`]), the
+//! the error type ([`ProcessError`]), heartbeats ([`Heartbeats`]), a worker's inboxes on one
+//! WaitSet for the life of its loop ([`Waiter`], [`drain`], [`log_rejection`]), the
 //! per-iteration sample buffer of the consumers ([`IterationBatch`]), and rollouts written in
 //! place into a loaned trajectory ([`rollout`]).
 
 pub mod batch;
 pub mod cli_check;
 pub mod error;
+pub mod inbox;
 pub mod rollout;
 pub mod worker;
 
 pub use batch::IterationBatch;
 pub use error::ProcessError;
+pub use inbox::{Flow, Inbox, Waiter, drain, drain_control, drain_slices, log_rejection};
 pub use worker::{
     ComputeClock, Heartbeats, ParentWatch, WorkerArgs, install_ctrlc, is_shutdown, load_config,
     process_alive, quiet_iceoryx, shape_of, wait_any,

@@ -11,8 +11,8 @@ use std::time::Duration;
 
 use smtgps_process::batch::Offer;
 use smtgps_process::{
-    Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown,
-    load_config, shape_of, wait_any,
+    Flow, Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs,
+    drain, drain_control, drain_slices, is_shutdown, load_config, shape_of,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
@@ -20,8 +20,11 @@ use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
 use smtgps_wire::{
     Channel, Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status,
-    TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder, dynamics_len,
+    TaskAssignment, TrajectorySlices, WireNodeBuilder, dynamics_len,
 };
+
+/// The name this worker logs under.
+const WHO: &str = "smtgps-dynamics-fitter";
 
 /// The fitter's state, free of I/O.
 pub struct Fitter {
@@ -148,15 +151,6 @@ impl Fitter {
     }
 }
 
-fn log_rejection(e: WireError) -> Result<(), ProcessError> {
-    if e.is_rejection() {
-        eprintln!("smtgps-dynamics-fitter: rejected a message: {e}");
-        Ok(())
-    } else {
-        Err(e.into())
-    }
-}
-
 /// Runs the fitter until a Shutdown control message or Ctrl-C.
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
@@ -182,42 +176,33 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut fitter = Fitter::new(config, shape);
     let mut clock = smtgps_process::ComputeClock::default();
     let parent = ParentWatch::new();
-    'main: loop {
+    let waitset = smtgps_wire::waitset()?;
+    let waiter = Waiter::attach(&waitset, &[&tasks, &control, &trajectories])?;
+    loop {
         if is_shutdown() {
             break;
         }
         if parent.gone() {
-            eprintln!("smtgps-dynamics-fitter: the supervisor is gone; exiting");
+            eprintln!("{WHO}: the supervisor is gone; exiting");
             break;
         }
-        wait_any(&[&tasks, &control, &trajectories], hb.until_next())?;
-        tasks.drain_wakeups()?;
-        control.drain_wakeups()?;
-        trajectories.drain_wakeups()?;
-        loop {
-            match tasks.receive() {
-                Ok(Some(t)) => fitter.on_task(t.task),
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
-            }
-        }
-        loop {
-            match trajectories.receive() {
-                Ok(Some(m)) => {
-                    let tr = m.trajectory()?;
-                    fitter.on_trajectory(m.header(), &tr);
-                }
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
-            }
-        }
-        loop {
-            match control.receive() {
-                Ok(Some(c)) if c.is_shutdown() => break 'main,
-                Ok(Some(c)) => fitter.on_control(&c),
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
-            }
+        waiter.wait(hb.until_next())?;
+        drain(WHO, &tasks, |t| {
+            fitter.on_task(t.task);
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(WHO, &trajectories, |m| {
+            let tr = m.trajectory()?;
+            fitter.on_trajectory(m.header(), &tr);
+            Ok(Flow::Continue)
+        })?;
+        // The go-ahead after the samples: a fit starts on what has arrived.
+        let control_flow = drain_control(WHO, &control, |c| {
+            fitter.on_control(&c);
+            Ok(())
+        })?;
+        if control_flow == Flow::Stop {
+            break;
         }
         let fitting = fitter.will_fit();
         if fitting {
@@ -234,7 +219,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 out.send_dynamics(h, d)?;
             }
             Some(Output::Failed((task, iteration), e)) => {
-                eprintln!("smtgps-dynamics-fitter: task {task}, iteration {iteration}: {e}");
+                eprintln!("{WHO}: task {task}, iteration {iteration}: {e}");
                 let h = Header::new(shape)
                     .with_task(task)
                     .with_iteration(iteration)

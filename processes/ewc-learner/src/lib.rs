@@ -13,8 +13,8 @@ use std::sync::mpsc::{self, RecvTimeoutError};
 use std::time::Duration;
 
 use smtgps_process::{
-    Heartbeats, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of,
-    wait_any,
+    Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain_control,
+    drain_slices, is_shutdown, load_config, shape_of,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
@@ -27,11 +27,14 @@ use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_len, policy_parts};
 use smtgps_wire::{
     Channel, Control, ControllerSlices, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role,
-    Status, TrajectorySlices, WireError, WireNodeBuilder,
+    Status, TrajectorySlices, WireNodeBuilder,
 };
 
 mod s_step;
 pub use s_step::train_task;
+
+/// The name this worker logs under.
+const WHO: &str = "smtgps-ewc-learner";
 
 /// A trained task, as published.
 #[derive(Debug, Clone, PartialEq)]
@@ -290,15 +293,6 @@ impl Learner {
     }
 }
 
-fn log_rejection(e: WireError) -> Result<(), ProcessError> {
-    if e.is_rejection() {
-        eprintln!("smtgps-ewc-learner: rejected a message: {e}");
-        Ok(())
-    } else {
-        Err(e.into())
-    }
-}
-
 type Job = mpsc::Receiver<(
     StageId,
     PolicyLearner,
@@ -344,12 +338,12 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 policy_out.send_vector(h, &t.policy)?;
                 fisher_out.send_vector(h, &t.fisher)?;
                 eprintln!(
-                    "smtgps-ewc-learner: task {} trained on {} points (iteration {}), loss {:.4}",
+                    "{WHO}: task {} trained on {} points (iteration {}), loss {:.4}",
                     t.id.0, t.points, t.id.1, t.loss
                 );
             }
             Poll::Failed((task, iteration), e) => {
-                eprintln!("smtgps-ewc-learner: task {task}: training failed: {e}");
+                eprintln!("{WHO}: task {task}: training failed: {e}");
                 let h = Header::new(shape)
                     .with_task(task)
                     .with_iteration(iteration)
@@ -363,75 +357,69 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     if let (Some(path), Some(task)) = (&args.resume_from, args.resume_task) {
         let learner = PolicyLearner::load(path, Some(layout.sizes()))?;
         eprintln!(
-            "smtgps-ewc-learner: resumed from {} (trained up to task {task})",
+            "{WHO}: resumed from {} (trained up to task {task})",
             path.display()
         );
         publish(core.resume(learner, task))?;
     }
     let parent = ParentWatch::new();
-    'main: loop {
+    let waitset = smtgps_wire::waitset()?;
+    let waiter = Waiter::attach(&waitset, &[&control, &trajectories, &controllers])?;
+    loop {
         if is_shutdown() {
             break;
         }
         if parent.gone() {
-            eprintln!("smtgps-ewc-learner: the supervisor is gone; exiting");
+            eprintln!("{WHO}: the supervisor is gone; exiting");
             break;
         }
         match &job {
             // While training, block on the training thread's result (bounded by the heartbeat
             // period); nothing else is needed until the policy is out.
-            Some(rx) => match rx.recv_timeout(hb.until_next()) {
-                Ok((id, learner, points, result, took)) => {
-                    job = None;
-                    clock.total += took;
-                    let p = core.finish(id, learner, points, result);
-                    let trained = matches!(p, Poll::Publish(_));
-                    publish(p)?;
-                    if trained && let Some(dir) = &args.out {
-                        // The checkpoint of the task boundary: a run can be resumed from it.
-                        let path = dir.join(format!("learner-after-task{}.bin", id.0 + 1));
-                        if let Err(e) = core.save(&path) {
-                            eprintln!("smtgps-ewc-learner: checkpoint {}: {e}", path.display());
+            Some(rx) => {
+                match rx.recv_timeout(hb.until_next()) {
+                    Ok((id, learner, points, result, took)) => {
+                        job = None;
+                        clock.total += took;
+                        let p = core.finish(id, learner, points, result);
+                        let trained = matches!(p, Poll::Publish(_));
+                        publish(p)?;
+                        if trained && let Some(dir) = &args.out {
+                            // The checkpoint of the task boundary: a run can be resumed from it.
+                            let path = dir.join(format!("learner-after-task{}.bin", id.0 + 1));
+                            if let Err(e) = core.save(&path) {
+                                eprintln!("{WHO}: checkpoint {}: {e}", path.display());
+                            }
                         }
                     }
+                    Err(RecvTimeoutError::Timeout) => {}
+                    Err(RecvTimeoutError::Disconnected) => {
+                        return Err(ProcessError::Internal(
+                            "the training thread panicked".into(),
+                        ));
+                    }
                 }
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => {
-                    return Err(ProcessError::Internal(
-                        "the training thread panicked".into(),
-                    ));
-                }
-            },
-            None => wait_any(&[&control, &trajectories, &controllers], hb.until_next())?,
-        }
-        control.drain_wakeups()?;
-        trajectories.drain_wakeups()?;
-        controllers.drain_wakeups()?;
-        loop {
-            match controllers.receive() {
-                Ok(Some(m)) if m.header().is_ok() => {
-                    let h = *m.header();
-                    core.on_controller((h.task, h.iteration), &m.controller()?);
-                }
-                Ok(Some(_)) => {}
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
+                waiter.drain_wakeups()?;
             }
+            None => waiter.wait(hb.until_next())?,
         }
-        loop {
-            match trajectories.receive() {
-                Ok(Some(m)) => core.on_trajectory(m.header(), &m.trajectory()?),
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
+        drain_slices(WHO, &controllers, |m| {
+            if m.header().is_ok() {
+                let h = *m.header();
+                core.on_controller((h.task, h.iteration), &m.controller()?);
             }
-        }
-        loop {
-            match control.receive() {
-                Ok(Some(c)) if c.is_shutdown() => break 'main,
-                Ok(Some(c)) => core.on_control(&c),
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
-            }
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(WHO, &trajectories, |m| {
+            core.on_trajectory(m.header(), &m.trajectory()?);
+            Ok(Flow::Continue)
+        })?;
+        let control_flow = drain_control(WHO, &control, |c| {
+            core.on_control(&c);
+            Ok(())
+        })?;
+        if control_flow == Flow::Stop {
+            break;
         }
         match core.poll() {
             Poll::Train(id, mut learner, data, controller) => {

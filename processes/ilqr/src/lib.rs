@@ -12,8 +12,8 @@ use std::time::Duration;
 
 use smtgps_process::batch::Offer;
 use smtgps_process::{
-    Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown,
-    load_config, shape_of, wait_any,
+    Flow, Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs,
+    drain, drain_control, drain_slices, is_shutdown, load_config, shape_of,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
@@ -25,8 +25,11 @@ use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::{
     Channel, Control, DynamicsSlices, Expect, FLAG_EVALUATION, Header, ProcessState, Role, Status,
-    TaskAssignment, TrajectorySlices, WireError, WireNodeBuilder, controller_len,
+    TaskAssignment, TrajectorySlices, WireNodeBuilder, controller_len,
 };
+
+/// The name this worker logs under.
+const WHO: &str = "smtgps-ilqr";
 
 /// The optimiser's state, free of I/O.
 pub struct Optimiser {
@@ -266,15 +269,6 @@ impl Optimiser {
     }
 }
 
-fn log_rejection(e: WireError) -> Result<(), ProcessError> {
-    if e.is_rejection() {
-        eprintln!("smtgps-ilqr: rejected a message: {e}");
-        Ok(())
-    } else {
-        Err(e.into())
-    }
-}
-
 fn publish(
     out: &smtgps_wire::SlicePublisher,
     shape: Shape,
@@ -328,59 +322,36 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut waiting = None;
     let mut clock = smtgps_process::ComputeClock::default();
     let parent = ParentWatch::new();
-    'main: loop {
+    let waitset = smtgps_wire::waitset()?;
+    let waiter = Waiter::attach(&waitset, &[&tasks, &control, &trajectories, &dynamics])?;
+    loop {
         if is_shutdown() {
             break;
         }
         if parent.gone() {
-            eprintln!("smtgps-ilqr: the supervisor is gone; exiting");
+            eprintln!("{WHO}: the supervisor is gone; exiting");
             break;
         }
-        wait_any(
-            &[&tasks, &control, &trajectories, &dynamics],
-            hb.until_next(),
-        )?;
-        tasks.drain_wakeups()?;
-        control.drain_wakeups()?;
-        trajectories.drain_wakeups()?;
-        dynamics.drain_wakeups()?;
-        loop {
-            match control.receive() {
-                Ok(Some(c)) if c.is_shutdown() => break 'main,
-                Ok(Some(_)) => {}
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
-            }
+        waiter.wait(hb.until_next())?;
+        if drain_control(WHO, &control, |_| Ok(()))? == Flow::Stop {
+            break;
         }
-        loop {
-            match tasks.receive() {
-                Ok(Some(t)) => {
-                    let t0 = std::time::Instant::now();
-                    let step = opt.on_task(t.task, t.condition as usize)?;
-                    clock.total += t0.elapsed();
-                    publish(&out, shape, step)?;
-                }
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
-            }
-        }
-        loop {
-            match trajectories.receive() {
-                Ok(Some(m)) => {
-                    let tr = m.trajectory()?;
-                    opt.on_trajectory(m.header(), &tr);
-                }
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
-            }
-        }
-        loop {
-            match dynamics.receive() {
-                Ok(Some(m)) => waiting = Some(m),
-                Ok(None) => break,
-                Err(e) => log_rejection(e)?,
-            }
-        }
+        drain(WHO, &tasks, |t| {
+            let t0 = std::time::Instant::now();
+            let step = opt.on_task(t.task, t.condition as usize)?;
+            clock.total += t0.elapsed();
+            publish(&out, shape, step)?;
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(WHO, &trajectories, |m| {
+            let tr = m.trajectory()?;
+            opt.on_trajectory(m.header(), &tr);
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(WHO, &dynamics, |m| {
+            waiting = Some(m);
+            Ok(Flow::Continue)
+        })?;
         if let Some(m) = &waiting {
             let h = *m.header();
             let id = (h.task, h.iteration);

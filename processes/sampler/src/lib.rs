@@ -12,8 +12,8 @@ use std::time::Duration;
 
 use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
 use smtgps_process::{
-    Heartbeats, ParentWatch, ProcessError, StageId, WorkerArgs, is_shutdown, load_config, shape_of,
-    wait_any,
+    Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain, drain_control,
+    drain_slices, is_shutdown, load_config, shape_of,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
@@ -25,8 +25,8 @@ use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{
     ANY_SAMPLER, Channel, Control, ControllerKind, Expect, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
-    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, WireError,
-    WireNodeBuilder, trajectory_len,
+    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, WireNodeBuilder,
+    trajectory_len,
 };
 
 /// Whether a request is for this sampler.
@@ -185,15 +185,6 @@ impl Roller {
     }
 }
 
-fn log_rejection(who: &str, e: WireError) -> Result<(), ProcessError> {
-    if e.is_rejection() {
-        eprintln!("{who}: rejected a message: {e}");
-        Ok(())
-    } else {
-        Err(e.into())
-    }
-}
-
 /// Fault injection for tests, from `SMTGPS_TEST_SAMPLER_FAULT=<instance>:<exit|drop>:<n>[;…]`:
 /// sampler `instance` exits abruptly (`exit`) after n rollouts, or silently drops every n-th
 /// rollout it runs (`drop`), so the supervisor's re-requests can be tested end to end.
@@ -263,7 +254,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut policy: Option<(u32, GlobalPolicy)> = None;
     let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
     let parent = ParentWatch::new();
-    'main: loop {
+    let waitset = smtgps_wire::waitset()?;
+    let waiter = Waiter::attach(&waitset, &[&requests, &control, &controllers, &policies])?;
+    loop {
         if is_shutdown() {
             break;
         }
@@ -271,71 +264,35 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             eprintln!("smtgps-sampler: the supervisor is gone; exiting");
             break;
         }
-        wait_any(
-            &[&requests, &control, &controllers, &policies],
-            hb.until_next(),
-        )?;
-        requests.drain_wakeups()?;
-        control.drain_wakeups()?;
-        controllers.drain_wakeups()?;
-        policies.drain_wakeups()?;
-        loop {
-            match control.receive() {
-                Ok(Some(c)) => {
-                    if c.is_shutdown() {
-                        break 'main;
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => log_rejection(&who, e)?,
-            }
+        waiter.wait(hb.until_next())?;
+        if drain_control(&who, &control, |_| Ok(()))? == Flow::Stop {
+            break;
         }
-        loop {
-            match controllers.receive() {
-                Ok(Some(m)) => {
-                    let h = *m.header();
-                    let newer = held.as_ref().is_none_or(|c| {
-                        (h.task, h.iteration) >= (c.header().task, c.header().iteration)
-                    });
-                    if h.is_ok() && newer {
-                        held = Some(m);
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => log_rejection(&who, e)?,
+        drain_slices(&who, &controllers, |m| {
+            let h = *m.header();
+            let newer = held
+                .as_ref()
+                .is_none_or(|c| (h.task, h.iteration) >= (c.header().task, c.header().iteration));
+            if h.is_ok() && newer {
+                held = Some(m);
             }
-        }
-        loop {
-            match policies.receive() {
-                Ok(Some(m)) => {
-                    let task = m.header().task;
-                    if m.header().is_ok() && policy.as_ref().is_none_or(|(t, _)| task >= *t) {
-                        policy = Some((
-                            task,
-                            policy_from_payload(
-                                config.policy().features,
-                                shape.dx,
-                                &layout,
-                                m.vector()?,
-                            )?,
-                        ));
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => log_rejection(&who, e)?,
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(&who, &policies, |m| {
+            let task = m.header().task;
+            if m.header().is_ok() && policy.as_ref().is_none_or(|(t, _)| task >= *t) {
+                let features = config.policy().features;
+                let p = policy_from_payload(features, shape.dx, &layout, m.vector()?)?;
+                policy = Some((task, p));
             }
-        }
-        loop {
-            match requests.receive() {
-                Ok(Some(r)) => {
-                    if addressed_to(&r, args.instance) {
-                        pending.push_back(r);
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => log_rejection(&who, e)?,
+            Ok(Flow::Continue)
+        })?;
+        drain(&who, &requests, |r| {
+            if addressed_to(&r, args.instance) {
+                pending.push_back(r);
             }
-        }
+            Ok(Flow::Continue)
+        })?;
         let held_id = held
             .as_ref()
             .map(|c| (c.header().task, c.header().iteration));

@@ -5,7 +5,7 @@
 
 use std::time::{Duration, Instant};
 
-use smtgps_process::{ProcessError, StageId, is_shutdown, wait_any};
+use smtgps_process::{ProcessError, StageId, is_shutdown, log_rejection, wait_any};
 use smtgps_shared::local_loop::SampleOutcome;
 use smtgps_wire::{
     Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, WireError,
@@ -15,14 +15,12 @@ use crate::Supervisor;
 use crate::plan::{self, Batch, Outcome};
 use crate::pool::Worker;
 
+/// The workers' rule ([`log_rejection`]), with the rejections counted for `timings.md`.
 fn rejection(e: WireError, rejected: &mut u64) -> Result<(), ProcessError> {
     if e.is_rejection() {
         *rejected += 1;
-        eprintln!("smtgps: rejected a message: {e}");
-        Ok(())
-    } else {
-        Err(e.into())
     }
+    log_rejection("smtgps", e)
 }
 
 impl Supervisor {

@@ -1,0 +1,153 @@
+//! A worker's inboxes: one WaitSet for the life of its loop, the wake-ups of every subscriber
+//! drained after each wait, and every waiting message handed to a handler with rejections
+//! logged and skipped (the same rule in every worker).
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::prelude::{CallbackProgression, SynchronousMultiplexing, ipc};
+use iceoryx2::waitset::{WaitSet, WaitSetGuard};
+use smtgps_wire::{FixedMessage, Received, SliceSubscriber, Subscriber, WireError};
+
+use crate::error::ProcessError;
+
+/// A subscriber a [`Waiter`] watches: its event listener is the file descriptor the WaitSet
+/// waits on, and its wake-ups are drained after each wait.
+pub trait Inbox: SynchronousMultiplexing + Debug {
+    /// Consumes the pending wake-ups (not the messages).
+    fn drain_wakeups(&self) -> Result<(), WireError>;
+}
+
+impl<M: FixedMessage> Inbox for Subscriber<M> {
+    fn drain_wakeups(&self) -> Result<(), WireError> {
+        Subscriber::drain_wakeups(self)
+    }
+}
+
+impl Inbox for SliceSubscriber {
+    fn drain_wakeups(&self) -> Result<(), WireError> {
+        SliceSubscriber::drain_wakeups(self)
+    }
+}
+
+/// One WaitSet with every inbox attached once, for the life of a worker's loop (create the
+/// WaitSet with [`smtgps_wire::waitset`] beside it).
+pub struct Waiter<'w, 'a> {
+    waitset: &'w WaitSet<ipc::Service>,
+    inboxes: Vec<&'a dyn Inbox>,
+    _guards: Vec<WaitSetGuard<'w, 'a, ipc::Service>>,
+}
+
+impl<'w, 'a> Waiter<'w, 'a> {
+    /// Attaches every inbox's notifications to `waitset`.
+    pub fn attach(
+        waitset: &'w WaitSet<ipc::Service>,
+        inboxes: &[&'a dyn Inbox],
+    ) -> Result<Self, ProcessError> {
+        let mut guards = Vec::with_capacity(inboxes.len());
+        for inbox in inboxes {
+            guards.push(
+                waitset
+                    .attach_notification(*inbox)
+                    .map_err(|e| ProcessError::Wait(format!("waitset attach: {e:?}")))?,
+            );
+        }
+        Ok(Self {
+            waitset,
+            inboxes: inboxes.to_vec(),
+            _guards: guards,
+        })
+    }
+
+    /// Blocks until any inbox has a wake-up or `timeout` passes (no sleep, no spin), then
+    /// drains every inbox's wake-ups, so that a message arriving while the caller receives
+    /// leaves a fresh wake-up for the next wait.
+    pub fn wait(&self, timeout: Duration) -> Result<(), ProcessError> {
+        self.waitset
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+            .map_err(|e| ProcessError::Wait(format!("waitset wait: {e:?}")))?;
+        self.drain_wakeups()
+    }
+
+    /// Drains every inbox's wake-ups without waiting (a worker that blocked on something else).
+    pub fn drain_wakeups(&self) -> Result<(), ProcessError> {
+        for inbox in &self.inboxes {
+            inbox.drain_wakeups()?;
+        }
+        Ok(())
+    }
+}
+
+/// What a handler tells [`drain`]: go on, or stop (the worker's loop ends: a shutdown).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    Continue,
+    Stop,
+}
+
+/// A rejected message (another run's epoch, a foreign schema, a malformed payload) is logged
+/// under the worker's name `who` and skipped; any other receive error is returned.
+pub fn log_rejection(who: &str, e: WireError) -> Result<(), ProcessError> {
+    if e.is_rejection() {
+        eprintln!("{who}: rejected a message: {e}");
+        Ok(())
+    } else {
+        Err(e.into())
+    }
+}
+
+/// Hands every message waiting on `inbox` to `handle` until it is empty or `handle` says
+/// [`Flow::Stop`] (returned).
+pub fn drain<M: FixedMessage>(
+    who: &str,
+    inbox: &Subscriber<M>,
+    mut handle: impl FnMut(M) -> Result<Flow, ProcessError>,
+) -> Result<Flow, ProcessError> {
+    loop {
+        match inbox.receive() {
+            Ok(Some(m)) => {
+                if handle(m)? == Flow::Stop {
+                    return Ok(Flow::Stop);
+                }
+            }
+            Ok(None) => return Ok(Flow::Continue),
+            Err(e) => log_rejection(who, e)?,
+        }
+    }
+}
+
+/// [`drain`] for a slice channel: each payload is handed over in place.
+pub fn drain_slices(
+    who: &str,
+    inbox: &SliceSubscriber,
+    mut handle: impl FnMut(Received) -> Result<Flow, ProcessError>,
+) -> Result<Flow, ProcessError> {
+    loop {
+        match inbox.receive() {
+            Ok(Some(m)) => {
+                if handle(m)? == Flow::Stop {
+                    return Ok(Flow::Stop);
+                }
+            }
+            Ok(None) => return Ok(Flow::Continue),
+            Err(e) => log_rejection(who, e)?,
+        }
+    }
+}
+
+/// Drains the control inbox: [`Flow::Stop`] on a shutdown, and `other` sees every other
+/// control message.
+pub fn drain_control(
+    who: &str,
+    inbox: &Subscriber<smtgps_wire::Control>,
+    mut other: impl FnMut(smtgps_wire::Control) -> Result<(), ProcessError>,
+) -> Result<Flow, ProcessError> {
+    drain(who, inbox, |c| {
+        if c.is_shutdown() {
+            Ok(Flow::Stop)
+        } else {
+            other(c)?;
+            Ok(Flow::Continue)
+        }
+    })
+}
