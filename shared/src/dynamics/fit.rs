@@ -236,6 +236,8 @@ impl StepWork {
     }
 }
 
+/// Fits step t into `out`: the samples' joint Gaussian over [x_t; u_t; x_{t+1}], with the
+/// step's prior if any, regularised and conditioned on xu.
 #[allow(clippy::too_many_arguments)]
 fn fit_step(
     x: &[f64],
@@ -248,7 +250,23 @@ fn fit_step(
     w: &mut StepWork,
     out: &mut LinearGaussianDynamics,
 ) -> Result<(), DynamicsError> {
-    let (dx, nxu, d) = (shape.dx, shape.n(), shape.d());
+    sample_moments(x, u, shape, n, t, w);
+    let d = shape.d();
+    let nf = n as f64;
+    match prior {
+        Some(p) => apply_prior(&p, nf, d, w),
+        None => w.sigma.iter_mut().for_each(|v| *v /= nf),
+    }
+    regularize_xu(options, shape.n(), d, &mut w.sigma);
+    conditional_covariance(shape, t, w, out)?;
+    conditional_mean(shape, t, w, out);
+    Ok(())
+}
+
+/// The points y_s = [x_t; u_t; x_{t+1}] of the N samples, their mean μ̂ into `w.mean`, the
+/// points centred, and N S = Σ_s (y_s − μ̂)(y_s − μ̂)ᵀ into `w.sigma`.
+fn sample_moments(x: &[f64], u: &[f64], shape: Shape, n: usize, t: usize, w: &mut StepWork) {
+    let d = shape.d();
     let nf = n as f64;
     for s in 0..n {
         transition_point(x, u, shape, s, t, &mut w.ys[s * d..(s + 1) * d]);
@@ -266,7 +284,6 @@ fn fit_step(
             *y -= m;
         }
     }
-    // N S = Σ_s (y_s − μ̂)(y_s − μ̂)ᵀ.
     let centred = MatRef::from_column_major_slice(&w.ys, d, n);
     triangular_matmul(
         MatMut::from_column_major_slice_mut(&mut w.sigma, d, d),
@@ -281,45 +298,60 @@ fn fit_step(
     );
     clear_upper_simd_state();
     mirror_lower(&mut w.sigma, d);
-    // Σ = (N S + Φ + (N m/(N + m)) δ δᵀ) / (N + n0), δ = μ̂ − μ0.
-    if let Some(p) = prior {
-        let c = nf * p.m / (nf + p.m);
-        let denom = nf + p.n0;
-        for a in 0..d {
-            let da = w.mean[a] - p.mu0[a];
-            for b in 0..d {
-                let db = w.mean[b] - p.mu0[b];
-                let i = a * d + b;
-                w.sigma[i] = (w.sigma[i] + p.phi[i] + c * da * db) / denom;
-            }
+}
+
+/// Σ = (N S + Φ + (N m/(N + m)) δ δᵀ) / (N + n0) with δ = μ̂ − μ0, in place of N S in
+/// `w.sigma`, then made exactly symmetric.
+fn apply_prior(p: &StepPrior<'_>, nf: f64, d: usize, w: &mut StepWork) {
+    let c = nf * p.m / (nf + p.m);
+    let denom = nf + p.n0;
+    for a in 0..d {
+        let da = w.mean[a] - p.mu0[a];
+        for b in 0..d {
+            let db = w.mean[b] - p.mu0[b];
+            let i = a * d + b;
+            w.sigma[i] = (w.sigma[i] + p.phi[i] + c * da * db) / denom;
         }
-        // Φ from the prior is symmetric to rounding; make Σ exactly symmetric.
-        for a in 0..d {
-            for b in a + 1..d {
-                let v = 0.5 * (w.sigma[a * d + b] + w.sigma[b * d + a]);
-                w.sigma[a * d + b] = v;
-                w.sigma[b * d + a] = v;
-            }
-        }
-    } else {
-        w.sigma.iter_mut().for_each(|v| *v /= nf);
     }
+    // Φ from the prior is symmetric to rounding; make Σ exactly symmetric.
+    for a in 0..d {
+        for b in a + 1..d {
+            let v = 0.5 * (w.sigma[a * d + b] + w.sigma[b * d + a]);
+            w.sigma[a * d + b] = v;
+            w.sigma[b * d + a] = v;
+        }
+    }
+}
+
+/// Adds the regularisation to the xu block (the first `nxu` rows and columns) of the D × D
+/// `sigma`, as `options` says.
+fn regularize_xu(options: &FitOptions, nxu: usize, d: usize, sigma: &mut [f64]) {
     let reg = options.regularization;
     match options.xu_regularization {
         XuRegularization::Identity => {
             for j in 0..nxu {
-                w.sigma[j * d + j] += reg;
+                sigma[j * d + j] += reg;
             }
         }
         XuRegularization::ConstantBlock => {
             for a in 0..nxu {
                 for b in 0..nxu {
-                    w.sigma[a * d + b] += reg;
+                    sigma[a * d + b] += reg;
                 }
             }
         }
     }
-    // Σ_xu,xu = L Lᵀ.
+}
+
+/// Σ_xu,xu = L Lᵀ into `w.xu_factor`, Z = L⁻¹ Σ_xu,x' into `w.z`, and
+/// Σ_dyn = Σ_x'x' − Zᵀ Z into `out` at t.
+fn conditional_covariance(
+    shape: Shape,
+    t: usize,
+    w: &mut StepWork,
+    out: &mut LinearGaussianDynamics,
+) -> Result<(), DynamicsError> {
+    let (dx, nxu, d) = (shape.dx, shape.n(), shape.d());
     for a in 0..nxu {
         w.xu[a * nxu..(a + 1) * nxu].copy_from_slice(&w.sigma[a * d..a * d + nxu]);
     }
@@ -359,6 +391,14 @@ fn fit_step(
             dynsig[a * dx + b] = sxx - 0.5 * (w.zz[a * dx + b] + w.zz[b * dx + a]);
         }
     }
+    Ok(())
+}
+
+/// F = (L⁻ᵀ Z)ᵀ and f = μ̂_x' − F μ̂_xu into `out` at t, from the factor L in `w.xu_factor`
+/// and Z in `w.z`.
+fn conditional_mean(shape: Shape, t: usize, w: &StepWork, out: &mut LinearGaussianDynamics) {
+    let (dx, nxu) = (shape.dx, shape.n());
+    let l = MatRef::from_column_major_slice(&w.xu_factor, nxu, nxu);
     // Fᵀ = L⁻ᵀ Z: F (dX, n) row-major is Fᵀ (n × dX) column-major, solved in place in the output.
     let fm = &mut out.fm[t * dx * nxu..(t + 1) * dx * nxu];
     fm.copy_from_slice(&w.z);
@@ -368,14 +408,12 @@ fn fit_step(
         Par::Seq,
     );
     clear_upper_simd_state();
-    // f = μ̂_x' − F μ̂_xu.
     let fv = &mut out.fv[t * dx..(t + 1) * dx];
     for a in 0..dx {
         let row = &fm[a * nxu..(a + 1) * nxu];
         let pred: f64 = row.iter().zip(&w.mean[..nxu]).map(|(f, m)| f * m).sum();
         fv[a] = w.mean[nxu + a] - pred;
     }
-    Ok(())
 }
 
 /// x0mu = mean of x_0; x0sigma = diag(max(var x_0, initial_state_var)), plus, with a prior,

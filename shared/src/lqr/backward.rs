@@ -289,145 +289,179 @@ impl BackwardWorkspace {
         max_ent_traj: f64,
         out: &mut ControllerMut<'_>,
     ) -> Result<(), SweepFailure> {
-        let Shape { t: horizon, dx, du } = self.shape;
+        let horizon = self.shape.t;
         let n = self.shape.n();
         // C / (η + m) + η / (η + m) PKL; a multiplication by 1 / (η + m) instead of the
         // reference's division (≤ 1 ulp apart, and it vectorises).
         let scale = 1.0 / (eta + max_ent_traj);
         let weight = eta * scale;
-        let mut stack_buf = MemStack::new(&mut self.stack);
-        let stack = &mut stack_buf;
 
         for t in (0..horizon).rev() {
-            // The (augmented) cost.
-            let cm = &cost.cm[t * n * n..(t + 1) * n * n];
-            let cv = &cost.cv[t * n..(t + 1) * n];
-            if self.has_reference {
-                let pkl = &self.pkl_m[t * n * n..(t + 1) * n * n];
-                let pklv = &self.pkl_v[t * n..(t + 1) * n];
-                for ((q, &c), &p) in self.qtt.iter_mut().zip(cm).zip(pkl) {
-                    *q = c * scale + weight * p;
-                }
-                for ((q, &c), &p) in self.qt.iter_mut().zip(cv).zip(pklv) {
-                    *q = c * scale + weight * p;
-                }
-            } else {
-                self.qtt.copy_from_slice(cm);
-                self.qt.copy_from_slice(cv);
-            }
-
-            // The value of the next step through the dynamics.
+            self.augment_cost(cost, t, scale, weight);
             if t + 1 < horizon {
-                let fm = mat(&dynamics.fm[t * dx * n..(t + 1) * dx * n], dx, n);
-                let fv = mat(&dynamics.fv[t * dx..(t + 1) * dx], dx, 1);
-                let vxx = mat(&self.vxx, dx, dx);
-                let mut vf = mat_mut(&mut self.vf, dx, n);
-                matmul(vf.rb_mut(), Accum::Replace, vxx, fm, 1.0, Par::Seq);
-                matmul(
-                    mat_mut(&mut self.qtt, n, n),
-                    Accum::Add,
-                    fm.transpose(),
-                    vf.rb(),
-                    1.0,
-                    Par::Seq,
-                );
-                self.vnext.copy_from_slice(&self.vx);
-                let mut vnext = mat_mut(&mut self.vnext, dx, 1);
-                matmul(vnext.rb_mut(), Accum::Add, vxx, fv, 1.0, Par::Seq);
-                matmul(
-                    mat_mut(&mut self.qt, n, 1),
-                    Accum::Add,
-                    fm.transpose(),
-                    vnext.rb(),
-                    1.0,
-                    Par::Seq,
-                );
+                self.add_next_value(dynamics, t);
             }
             symmetrise(&mut self.qtt, n);
-            let qtt = mat(&self.qtt, n, n);
-            let qt = mat(&self.qt, n, 1);
+            self.solve_gains(t, out)?;
+            self.set_covariance(t, out)?;
+            self.update_value(t, out)?;
+        }
+        Ok(())
+    }
 
-            // Q_uu = L Lᵀ.
-            copy_block(&mut self.chol_q, &self.qtt, n, (dx, dx), (du, du));
-            let mut chol_q = mat_mut(&mut self.chol_q, du, du);
-            if cholesky_in_place(
-                chol_q.rb_mut(),
-                Default::default(),
-                Par::Seq,
-                stack,
-                Default::default(),
-            )
-            .is_err()
-            {
-                return Err(SweepFailure::NotPositiveDefinite(t));
+    /// Q_t, q_t ← the cost at t, scaled and plus `weight` times PKL_t, PKLv_t when there is a
+    /// reference; the cost alone otherwise.
+    fn augment_cost(&mut self, cost: &CostRef<'_>, t: usize, scale: f64, weight: f64) {
+        let n = self.shape.n();
+        let cm = &cost.cm[t * n * n..(t + 1) * n * n];
+        let cv = &cost.cv[t * n..(t + 1) * n];
+        if self.has_reference {
+            let pkl = &self.pkl_m[t * n * n..(t + 1) * n * n];
+            let pklv = &self.pkl_v[t * n..(t + 1) * n];
+            for ((q, &c), &p) in self.qtt.iter_mut().zip(cm).zip(pkl) {
+                *q = c * scale + weight * p;
             }
-            let l = chol_q.rb();
+            for ((q, &c), &p) in self.qt.iter_mut().zip(cv).zip(pklv) {
+                *q = c * scale + weight * p;
+            }
+        } else {
+            self.qtt.copy_from_slice(cm);
+            self.qt.copy_from_slice(cv);
+        }
+    }
 
-            // K = −Q_uu⁻¹ Q_ux, k = −Q_uu⁻¹ q_u.
-            let mut gain = mat_mut(&mut out.gain[t * du * dx..(t + 1) * du * dx], du, dx);
-            copy_negated(gain.rb_mut(), qtt.submatrix(dx, 0, du, dx));
-            solve_lower_triangular_in_place(l, gain.rb_mut(), Par::Seq);
-            solve_upper_triangular_in_place(l.transpose(), gain.rb_mut(), Par::Seq);
-            let mut bias = mat_mut(&mut out.bias[t * du..(t + 1) * du], du, 1);
-            copy_negated(bias.rb_mut(), qt.submatrix(dx, 0, du, 1));
-            solve_lower_triangular_in_place(l, bias.rb_mut(), Par::Seq);
-            solve_upper_triangular_in_place(l.transpose(), bias.rb_mut(), Par::Seq);
+    /// Q_t += Fᵀ V' F and q_t += Fᵀ (v' + V' f): the value of the next step through the
+    /// dynamics at t.
+    fn add_next_value(&mut self, dynamics: &DynamicsRef<'_>, t: usize) {
+        let Shape { dx, .. } = self.shape;
+        let n = self.shape.n();
+        let fm = mat(&dynamics.fm[t * dx * n..(t + 1) * dx * n], dx, n);
+        let fv = mat(&dynamics.fv[t * dx..(t + 1) * dx], dx, 1);
+        let vxx = mat(&self.vxx, dx, dx);
+        let mut vf = mat_mut(&mut self.vf, dx, n);
+        matmul(vf.rb_mut(), Accum::Replace, vxx, fm, 1.0, Par::Seq);
+        matmul(
+            mat_mut(&mut self.qtt, n, n),
+            Accum::Add,
+            fm.transpose(),
+            vf.rb(),
+            1.0,
+            Par::Seq,
+        );
+        self.vnext.copy_from_slice(&self.vx);
+        let mut vnext = mat_mut(&mut self.vnext, dx, 1);
+        matmul(vnext.rb_mut(), Accum::Add, vxx, fv, 1.0, Par::Seq);
+        matmul(
+            mat_mut(&mut self.qt, n, 1),
+            Accum::Add,
+            fm.transpose(),
+            vnext.rb(),
+            1.0,
+            Par::Seq,
+        );
+    }
 
-            // C = Q_uu⁻¹, its upper Cholesky factor, and C⁻¹ = Q_uu.
-            let range = t * du * du..(t + 1) * du * du;
-            let covar_slice = &mut out.covar[range.clone()];
-            {
-                let mut covar = mat_mut(covar_slice, du, du);
-                covar.fill(0.0);
-                for i in 0..du {
-                    covar[(i, i)] = 1.0;
-                }
-                solve_lower_triangular_in_place(l, covar.rb_mut(), Par::Seq);
-                solve_upper_triangular_in_place(l.transpose(), covar.rb_mut(), Par::Seq);
-            }
-            symmetrise(covar_slice, du);
-            self.chol_c.copy_from_slice(covar_slice);
-            let mut chol_c = mat_mut(&mut self.chol_c, du, du);
-            if cholesky_in_place(
-                chol_c.rb_mut(),
-                Default::default(),
-                Par::Seq,
-                stack,
-                Default::default(),
-            )
-            .is_err()
-            {
-                return Err(SweepFailure::NotPositiveDefinite(t));
-            }
-            let mut upper = mat_mut(&mut out.chol_covar[range.clone()], du, du);
+    /// Q_uu = L Lᵀ into `chol_q`, then K = −Q_uu⁻¹ Q_ux and k = −Q_uu⁻¹ q_u into `out` at t.
+    fn solve_gains(&mut self, t: usize, out: &mut ControllerMut<'_>) -> Result<(), SweepFailure> {
+        let Shape { dx, du, .. } = self.shape;
+        let n = self.shape.n();
+        let qtt = mat(&self.qtt, n, n);
+        let qt = mat(&self.qt, n, 1);
+        copy_block(&mut self.chol_q, &self.qtt, n, (dx, dx), (du, du));
+        let mut chol_q = mat_mut(&mut self.chol_q, du, du);
+        if cholesky_in_place(
+            chol_q.rb_mut(),
+            Default::default(),
+            Par::Seq,
+            MemStack::new(&mut self.stack),
+            Default::default(),
+        )
+        .is_err()
+        {
+            return Err(SweepFailure::NotPositiveDefinite(t));
+        }
+        let l = chol_q.rb();
+        let mut gain = mat_mut(&mut out.gain[t * du * dx..(t + 1) * du * dx], du, dx);
+        copy_negated(gain.rb_mut(), qtt.submatrix(dx, 0, du, dx));
+        solve_lower_triangular_in_place(l, gain.rb_mut(), Par::Seq);
+        solve_upper_triangular_in_place(l.transpose(), gain.rb_mut(), Par::Seq);
+        let mut bias = mat_mut(&mut out.bias[t * du..(t + 1) * du], du, 1);
+        copy_negated(bias.rb_mut(), qt.submatrix(dx, 0, du, 1));
+        solve_lower_triangular_in_place(l, bias.rb_mut(), Par::Seq);
+        solve_upper_triangular_in_place(l.transpose(), bias.rb_mut(), Par::Seq);
+        Ok(())
+    }
+
+    /// C = Q_uu⁻¹ from the factor in `chol_q`, its upper Cholesky factor, and C⁻¹ = Q_uu, into
+    /// `out` at t.
+    fn set_covariance(
+        &mut self,
+        t: usize,
+        out: &mut ControllerMut<'_>,
+    ) -> Result<(), SweepFailure> {
+        let Shape { dx, du, .. } = self.shape;
+        let n = self.shape.n();
+        let l = mat(&self.chol_q, du, du);
+        let range = t * du * du..(t + 1) * du * du;
+        let covar_slice = &mut out.covar[range.clone()];
+        {
+            let mut covar = mat_mut(covar_slice, du, du);
+            covar.fill(0.0);
             for i in 0..du {
-                for j in 0..du {
-                    upper[(i, j)] = if j >= i { chol_c[(j, i)] } else { 0.0 };
-                }
+                covar[(i, i)] = 1.0;
             }
-            copy_block(&mut out.inv_covar[range], &self.qtt, n, (dx, dx), (du, du));
+            solve_lower_triangular_in_place(l, covar.rb_mut(), Par::Seq);
+            solve_upper_triangular_in_place(l.transpose(), covar.rb_mut(), Par::Seq);
+        }
+        symmetrise(covar_slice, du);
+        self.chol_c.copy_from_slice(covar_slice);
+        let mut chol_c = mat_mut(&mut self.chol_c, du, du);
+        if cholesky_in_place(
+            chol_c.rb_mut(),
+            Default::default(),
+            Par::Seq,
+            MemStack::new(&mut self.stack),
+            Default::default(),
+        )
+        .is_err()
+        {
+            return Err(SweepFailure::NotPositiveDefinite(t));
+        }
+        let mut upper = mat_mut(&mut out.chol_covar[range.clone()], du, du);
+        for i in 0..du {
+            for j in 0..du {
+                upper[(i, j)] = if j >= i { chol_c[(j, i)] } else { 0.0 };
+            }
+        }
+        copy_block(&mut out.inv_covar[range], &self.qtt, n, (dx, dx), (du, du));
+        Ok(())
+    }
 
-            // V = Q_xx + Q_xu K, v = q_x + Q_xu k.
-            let gain = gain.rb();
-            let bias = bias.rb();
-            let q_xu = qtt.submatrix(0, dx, dx, du);
-            copy_block(&mut self.vxx, &self.qtt, n, (0, 0), (dx, dx));
-            let mut vxx = mat_mut(&mut self.vxx, dx, dx);
-            matmul(vxx.rb_mut(), Accum::Add, q_xu, gain, 1.0, Par::Seq);
-            self.vx.copy_from_slice(&self.qt[..dx]);
-            let mut vx = mat_mut(&mut self.vx, dx, 1);
-            matmul(vx.rb_mut(), Accum::Add, q_xu, bias, 1.0, Par::Seq);
-            symmetrise(&mut self.vxx, dx);
-            if !all_finite(&self.vxx) || !all_finite(&self.vx) {
-                return Err(SweepFailure::Overflow("value function V, v", t));
-            }
-            if !all_finite(&out.gain[t * du * dx..(t + 1) * du * dx])
-                || !all_finite(&out.bias[t * du..(t + 1) * du])
-                || !all_finite(&out.covar[t * du * du..(t + 1) * du * du])
-                || !all_finite(&out.chol_covar[t * du * du..(t + 1) * du * du])
-            {
-                return Err(SweepFailure::Overflow("controller K, k, C", t));
-            }
+    /// V = Q_xx + Q_xu K and v = q_x + Q_xu k from the gains in `out` at t, V symmetrised;
+    /// an error if they or the controller at t are not finite.
+    fn update_value(&mut self, t: usize, out: &ControllerMut<'_>) -> Result<(), SweepFailure> {
+        let Shape { dx, du, .. } = self.shape;
+        let n = self.shape.n();
+        let qtt = mat(&self.qtt, n, n);
+        let gain = mat(&out.gain[t * du * dx..(t + 1) * du * dx], du, dx);
+        let bias = mat(&out.bias[t * du..(t + 1) * du], du, 1);
+        let q_xu = qtt.submatrix(0, dx, dx, du);
+        copy_block(&mut self.vxx, &self.qtt, n, (0, 0), (dx, dx));
+        let mut vxx = mat_mut(&mut self.vxx, dx, dx);
+        matmul(vxx.rb_mut(), Accum::Add, q_xu, gain, 1.0, Par::Seq);
+        self.vx.copy_from_slice(&self.qt[..dx]);
+        let mut vx = mat_mut(&mut self.vx, dx, 1);
+        matmul(vx.rb_mut(), Accum::Add, q_xu, bias, 1.0, Par::Seq);
+        symmetrise(&mut self.vxx, dx);
+        if !all_finite(&self.vxx) || !all_finite(&self.vx) {
+            return Err(SweepFailure::Overflow("value function V, v", t));
+        }
+        if !all_finite(&out.gain[t * du * dx..(t + 1) * du * dx])
+            || !all_finite(&out.bias[t * du..(t + 1) * du])
+            || !all_finite(&out.covar[t * du * du..(t + 1) * du * du])
+            || !all_finite(&out.chol_covar[t * du * du..(t + 1) * du * du])
+        {
+            return Err(SweepFailure::Overflow("controller K, k, C", t));
         }
         Ok(())
     }

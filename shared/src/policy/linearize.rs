@@ -24,6 +24,26 @@ impl GlobalPolicy {
         samples: &[Trajectory],
         ridge: f64,
     ) -> Result<LinearGaussianController, PolicyError> {
+        let (t_len, dx, du) = self.check_linearize_inputs(samples, ridge)?;
+        let shape = Shape::new(t_len, dx, du);
+        let mut out = LinearGaussianController::zero(shape, 1.0);
+        let mut w = RegressionWork::new(samples.len(), dx, du);
+        for t in 0..t_len {
+            self.joint_moments(samples, t, &mut w);
+            w.fit_gain(ridge, t, &mut out)?;
+            self.fit_covariance(t, &mut w, &mut out)?;
+        }
+        Ok(out)
+    }
+
+    /// (T, dX, dU) of the linearisation, after checking that `samples` is not empty, that every
+    /// sample has the policy's input dimension, one horizon and finite states, and that `ridge`
+    /// is finite and ≥ 0.
+    fn check_linearize_inputs(
+        &self,
+        samples: &[Trajectory],
+        ridge: f64,
+    ) -> Result<(usize, usize, usize), PolicyError> {
         let first = samples
             .first()
             .ok_or(PolicyError::Empty { what: "samples" })?;
@@ -57,114 +77,178 @@ impl GlobalPolicy {
                 reason: format!("= {ridge}, expected finite and ≥ 0"),
             });
         }
-        let shape = Shape::new(t_len, dx, du);
-        let mut out = LinearGaussianController::zero(shape, 1.0);
-        let n = samples.len();
-        let d = dx + du;
-        let mut pts = vec![0.0; n * d];
-        let mut mean = vec![0.0; d];
-        let mut cov = vec![0.0; d * d];
-        let mut l_xx = vec![0.0; dx * dx];
-        let mut kt = vec![0.0; dx * du]; // K̄ᵀ, (dX, dU) row-major
-        let mut s = vec![0.0; du * du];
-        let mut l_s = vec![0.0; du * du];
-        for t in 0..t_len {
-            for (i, sample) in samples.iter().enumerate() {
-                let row = &mut pts[i * d..(i + 1) * d];
-                row[..dx].copy_from_slice(sample.x(t));
-                let (x, u) = row.split_at_mut(dx);
-                self.mean_action(x, u);
-            }
-            mean.fill(0.0);
-            for row in pts.chunks_exact(d) {
-                mean.iter_mut().zip(row).for_each(|(m, v)| *m += v);
-            }
-            mean.iter_mut().for_each(|m| *m /= n as f64);
-            cov.fill(0.0);
-            for row in pts.chunks_exact(d) {
-                for i in 0..d {
-                    let di = row[i] - mean[i];
-                    for j in 0..=i {
-                        cov[i * d + j] += di * (row[j] - mean[j]);
-                    }
-                }
-            }
-            for i in 0..d {
-                for j in 0..=i {
-                    let v = cov[i * d + j] / n as f64;
-                    cov[i * d + j] = v;
-                    cov[j * d + i] = v;
-                }
-            }
-            // Cholesky of Σ_xx + ρ I.
-            for i in 0..dx {
-                for j in 0..dx {
-                    l_xx[i * dx + j] = cov[i * d + j] + if i == j { ridge } else { 0.0 };
-                }
-            }
-            if !cholesky_lower(&mut l_xx, dx) {
-                return Err(PolicyError::Linearization {
-                    t,
-                    reason: "Σ_xx + ridge·I is not positive definite (raise the ridge)",
-                });
-            }
-            // (Σ_xx + ρI) K̄ᵀ = Σ_xu.
-            for i in 0..dx {
-                for k in 0..du {
-                    kt[i * du + k] = cov[i * d + dx + k];
-                }
-            }
-            cholesky_solve(&l_xx, dx, &mut kt, du);
-            let gain = &mut out.gain[t * du * dx..(t + 1) * du * dx];
-            for k in 0..du {
-                for i in 0..dx {
-                    gain[k * dx + i] = kt[i * du + k];
-                }
-            }
-            for k in 0..du {
-                let kx: f64 = (0..dx).map(|i| gain[k * dx + i] * mean[i]).sum();
-                out.bias[t * du + k] = mean[dx + k] - kx;
-            }
-            // S̄ = diag(var) + Σ_uu − K̄ Σ_xu.
-            for a in 0..du {
-                for b in 0..du {
-                    let kxu: f64 = (0..dx)
-                        .map(|i| gain[a * dx + i] * cov[i * d + dx + b])
-                        .sum();
-                    s[a * du + b] = cov[(dx + a) * d + dx + b] - kxu;
-                }
-            }
-            for a in 0..du {
-                for b in 0..a {
-                    let v = 0.5 * (s[a * du + b] + s[b * du + a]);
-                    s[a * du + b] = v;
-                    s[b * du + a] = v;
-                }
-                s[a * du + a] += self.variance()[a];
-            }
-            l_s.copy_from_slice(&s);
-            if !cholesky_lower(&mut l_s, du) {
-                return Err(PolicyError::Linearization {
-                    t,
-                    reason: "S̄ is not positive definite",
-                });
-            }
-            let o = t * du * du;
-            out.covar[o..o + du * du].copy_from_slice(&s);
-            // Upper factor U = Lᵀ, so S̄ = Uᵀ U.
-            for a in 0..du {
-                for b in 0..du {
-                    out.chol_covar[o + a * du + b] = l_s[b * du + a];
-                }
-            }
-            let inv = &mut out.inv_covar[o..o + du * du];
-            inv.fill(0.0);
-            for a in 0..du {
-                inv[a * du + a] = 1.0;
-            }
-            cholesky_solve(&l_s, du, inv, du);
+        Ok((t_len, dx, du))
+    }
+
+    /// The mean and the covariance (divided by N) of the pairs (x_{n,t}, μθ(x_{n,t})) at t,
+    /// into `w`.
+    fn joint_moments(&mut self, samples: &[Trajectory], t: usize, w: &mut RegressionWork) {
+        let (n, dx, d) = (w.n, w.dx, w.dx + w.du);
+        let RegressionWork { pts, mean, cov, .. } = w;
+        for (i, sample) in samples.iter().enumerate() {
+            let row = &mut pts[i * d..(i + 1) * d];
+            row[..dx].copy_from_slice(sample.x(t));
+            let (x, u) = row.split_at_mut(dx);
+            self.mean_action(x, u);
         }
-        Ok(out)
+        mean.fill(0.0);
+        for row in pts.chunks_exact(d) {
+            mean.iter_mut().zip(row).for_each(|(m, v)| *m += v);
+        }
+        mean.iter_mut().for_each(|m| *m /= n as f64);
+        cov.fill(0.0);
+        for row in pts.chunks_exact(d) {
+            for i in 0..d {
+                let di = row[i] - mean[i];
+                for j in 0..=i {
+                    cov[i * d + j] += di * (row[j] - mean[j]);
+                }
+            }
+        }
+        for i in 0..d {
+            for j in 0..=i {
+                let v = cov[i * d + j] / n as f64;
+                cov[i * d + j] = v;
+                cov[j * d + i] = v;
+            }
+        }
+    }
+
+    /// S̄ = diag(policy variance) + Σ_uu − K̄ Σ_xu from the moments in `w` and the gain already
+    /// in `out` at t, and its upper Cholesky factor and inverse, into `out` at t.
+    fn fit_covariance(
+        &self,
+        t: usize,
+        w: &mut RegressionWork,
+        out: &mut LinearGaussianController,
+    ) -> Result<(), PolicyError> {
+        let (dx, du, d) = (w.dx, w.du, w.dx + w.du);
+        let RegressionWork { cov, s, l_s, .. } = w;
+        let gain = &out.gain[t * du * dx..(t + 1) * du * dx];
+        // S̄ = diag(var) + Σ_uu − K̄ Σ_xu.
+        for a in 0..du {
+            for b in 0..du {
+                let kxu: f64 = (0..dx)
+                    .map(|i| gain[a * dx + i] * cov[i * d + dx + b])
+                    .sum();
+                s[a * du + b] = cov[(dx + a) * d + dx + b] - kxu;
+            }
+        }
+        for a in 0..du {
+            for b in 0..a {
+                let v = 0.5 * (s[a * du + b] + s[b * du + a]);
+                s[a * du + b] = v;
+                s[b * du + a] = v;
+            }
+            s[a * du + a] += self.variance()[a];
+        }
+        l_s.copy_from_slice(s);
+        if !cholesky_lower(l_s, du) {
+            return Err(PolicyError::Linearization {
+                t,
+                reason: "S̄ is not positive definite",
+            });
+        }
+        let o = t * du * du;
+        out.covar[o..o + du * du].copy_from_slice(s);
+        // Upper factor U = Lᵀ, so S̄ = Uᵀ U.
+        for a in 0..du {
+            for b in 0..du {
+                out.chol_covar[o + a * du + b] = l_s[b * du + a];
+            }
+        }
+        let inv = &mut out.inv_covar[o..o + du * du];
+        inv.fill(0.0);
+        for a in 0..du {
+            inv[a * du + a] = 1.0;
+        }
+        cholesky_solve(l_s, du, inv, du);
+        Ok(())
+    }
+}
+
+/// Buffers of one regression linearisation, reused across the time steps.
+struct RegressionWork {
+    /// Number of samples, state and action dimensions.
+    n: usize,
+    dx: usize,
+    du: usize,
+    /// (N, dX + dU) row-major: x and μθ(x) of each sample.
+    pts: Vec<f64>,
+    /// Their mean, (dX + dU), and covariance, (dX + dU, dX + dU).
+    mean: Vec<f64>,
+    cov: Vec<f64>,
+    /// Lower Cholesky factor of Σ_xx + ρ I, (dX, dX).
+    l_xx: Vec<f64>,
+    /// K̄ᵀ, (dX, dU) row-major.
+    kt: Vec<f64>,
+    /// S̄ and its lower Cholesky factor, (dU, dU).
+    s: Vec<f64>,
+    l_s: Vec<f64>,
+}
+
+impl RegressionWork {
+    fn new(n: usize, dx: usize, du: usize) -> Self {
+        let d = dx + du;
+        Self {
+            n,
+            dx,
+            du,
+            pts: vec![0.0; n * d],
+            mean: vec![0.0; d],
+            cov: vec![0.0; d * d],
+            l_xx: vec![0.0; dx * dx],
+            kt: vec![0.0; dx * du],
+            s: vec![0.0; du * du],
+            l_s: vec![0.0; du * du],
+        }
+    }
+
+    /// K̄ = Σ_ux (Σ_xx + ρ I)⁻¹ and k̄ = μ_u − K̄ μ_x from the moments, into `out` at t.
+    fn fit_gain(
+        &mut self,
+        ridge: f64,
+        t: usize,
+        out: &mut LinearGaussianController,
+    ) -> Result<(), PolicyError> {
+        let (dx, du, d) = (self.dx, self.du, self.dx + self.du);
+        let RegressionWork {
+            mean,
+            cov,
+            l_xx,
+            kt,
+            ..
+        } = self;
+        // Cholesky of Σ_xx + ρ I.
+        for i in 0..dx {
+            for j in 0..dx {
+                l_xx[i * dx + j] = cov[i * d + j] + if i == j { ridge } else { 0.0 };
+            }
+        }
+        if !cholesky_lower(l_xx, dx) {
+            return Err(PolicyError::Linearization {
+                t,
+                reason: "Σ_xx + ridge·I is not positive definite (raise the ridge)",
+            });
+        }
+        // (Σ_xx + ρI) K̄ᵀ = Σ_xu.
+        for i in 0..dx {
+            for k in 0..du {
+                kt[i * du + k] = cov[i * d + dx + k];
+            }
+        }
+        cholesky_solve(l_xx, dx, kt, du);
+        let gain = &mut out.gain[t * du * dx..(t + 1) * du * dx];
+        for k in 0..du {
+            for i in 0..dx {
+                gain[k * dx + i] = kt[i * du + k];
+            }
+        }
+        for k in 0..du {
+            let kx: f64 = (0..dx).map(|i| gain[k * dx + i] * mean[i]).sum();
+            out.bias[t * du + k] = mean[dx + k] - kx;
+        }
+        Ok(())
     }
 }
 

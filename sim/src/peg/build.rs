@@ -58,128 +58,11 @@ impl Scene {
         q: &[f64; NUM_JOINTS],
         qd: &[f64; NUM_JOINTS],
     ) -> Scene {
-        let integration_parameters = IntegrationParameters {
-            dt: params.physics_dt as f32,
-            num_solver_iterations: params.solver_iterations,
-            static_contact_softness: SpringCoefficients::new(
-                params.contact_natural_frequency as f32,
-                params.contact_damping_ratio as f32,
-            ),
-            contact_recycling: params.contact_recycling,
-            ..IntegrationParameters::default()
-        };
-        let mut world = PhysicsWorld {
-            gravity: v3(params.gravity),
-            integration_parameters,
-            ..PhysicsWorld::default()
-        };
-
+        let mut world = new_world(params);
         build_table(params, &mut world);
-
-        // The arm, placed at its initial pose (the multibody's forward kinematics below
-        // overwrites these poses with the same values).
-        let frames = kinematics::link_frames(params, base, q);
-        let base_body = world.bodies.insert(
-            RigidBodyBuilder::fixed().translation(v3(kinematics::base_world(params, base))),
-        );
-        let offsets = kinematics::joint_offsets(params);
-        let mut links = [base_body; NUM_JOINTS];
-        let mut joints = Vec::with_capacity(NUM_JOINTS);
-        let mut parent = base_body;
-        for i in 0..NUM_JOINTS {
-            let mprops = MassProperties::new(
-                v3(params.link_coms[i]),
-                params.link_masses[i] as f32,
-                v3(params.link_inertias[i]),
-            );
-            let body = RigidBodyBuilder::dynamic()
-                .pose(Pose::from_parts(
-                    v3(frames.origins[i]),
-                    quat(&frames.rotations[i]),
-                ))
-                .additional_mass_properties(mprops)
-                .can_sleep(false);
-            let link = world.bodies.insert(body);
-            let mut joint = RevoluteJointBuilder::new(v3(JOINT_AXES[i]))
-                .local_anchor1(v3(offsets[i]))
-                .local_anchor2(Vector::ZERO)
-                .contacts_enabled(false);
-            if params.is_limited(i) {
-                let [lo, hi] = params.joint_ranges[i];
-                joint = joint.limits([lo as f32, hi as f32]);
-            }
-            let handle = world
-                .multibody_joints
-                .insert(parent, link, joint, true)
-                // Invariant: `link` is a fresh body, so the chain never closes a loop.
-                .expect("a fresh link always joins the chain");
-            joints.push(handle);
-            links[i] = link;
-            parent = link;
-        }
-        // Invariant: exactly NUM_JOINTS joints were pushed above.
-        let joints: [MultibodyJointHandle; NUM_JOINTS] = joints.try_into().expect("7 joints");
-
-        // The peg: a cylinder (parry's cylinders lie along y) turned onto the tool z axis, its
-        // edges rounded by `peg_edge_radius` (outer length and radius stay the nominal ones).
-        let peg_pose = Pose::from_parts(
-            Vector::new(params.tool_length as f32, 0.0, 0.0),
-            Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2),
-        );
-        let half = (0.5 * params.peg_length) as f32;
-        let radius = params.peg_radius as f32;
-        let edge = params.peg_edge_radius as f32;
-        let peg_shape = if edge > 0.0 {
-            ColliderBuilder::round_cylinder(half - edge, radius - edge, edge)
-        } else {
-            ColliderBuilder::cylinder(half, radius)
-        };
-        let peg = world.colliders.insert_with_parent(
-            peg_shape
-                .position(peg_pose)
-                .mass_properties(peg_mass_properties(params))
-                .friction(0.0)
-                .friction_combine_rule(CoefficientCombineRule::Min)
-                .restitution(0.0)
-                .collision_groups(InteractionGroups::new(
-                    PEG_GROUP,
-                    TABLE_GROUP,
-                    InteractionTestMode::And,
-                )),
-            links[NUM_JOINTS - 1],
-            &mut world.bodies,
-        );
-
-        // Fix the root, set the initial joint state, damping and armature.
-        let mut link_ids = [0; NUM_JOINTS];
-        let mut dofs = [0; NUM_JOINTS];
-        {
-            let (mb, _) = world
-                .multibody_joints
-                .get_mut(joints[0])
-                // Invariant: the handle was just returned by `insert`.
-                .expect("joint 0 exists");
-            // Resolves the fixed root (until then the multibody counts 6 extra free DoFs).
-            mb.forward_kinematics(&world.bodies, true);
-            debug_assert_eq!(mb.ndofs(), NUM_JOINTS);
-            for (i, link) in mb.links().skip(1).enumerate() {
-                link_ids[i] = link.link_id();
-                dofs[i] = link.assembly_id();
-            }
-            let mut disp = [0.0f32; NUM_JOINTS];
-            for i in 0..NUM_JOINTS {
-                disp[dofs[i]] = q[i] as f32;
-            }
-            mb.apply_displacements(&disp);
-            for i in 0..NUM_JOINTS {
-                mb.damping_mut()[dofs[i]] = params.damping[i] as f32;
-                mb.armature_mut()[dofs[i]] = params.armature as f32;
-                mb.generalized_velocity_mut()[dofs[i]] = qd[i] as f32;
-            }
-            mb.forward_kinematics(&world.bodies, true);
-            mb.update_rigid_bodies(&mut world.bodies, true);
-        }
-
+        let (links, joints) = build_arm(params, base, q, &mut world);
+        let peg = attach_peg(params, links[NUM_JOINTS - 1], &mut world);
+        let (link_ids, dofs) = init_joints(params, joints[0], q, qd, &mut world);
         Scene {
             world,
             links,
@@ -259,6 +142,158 @@ fn peg_mass_properties(params: &PegParams) -> MassProperties {
         m as f32,
         Vector::new(perp as f32, axial as f32, perp as f32),
     )
+}
+
+/// An empty world with the parameters' substep, solver iterations, contact softness and
+/// recycling, and gravity.
+fn new_world(params: &PegParams) -> PhysicsWorld {
+    let integration_parameters = IntegrationParameters {
+        dt: params.physics_dt as f32,
+        num_solver_iterations: params.solver_iterations,
+        static_contact_softness: SpringCoefficients::new(
+            params.contact_natural_frequency as f32,
+            params.contact_damping_ratio as f32,
+        ),
+        contact_recycling: params.contact_recycling,
+        ..IntegrationParameters::default()
+    };
+    PhysicsWorld {
+        gravity: v3(params.gravity),
+        integration_parameters,
+        ..PhysicsWorld::default()
+    }
+}
+
+/// The arm: a fixed base at condition offset `base` and the seven links joined by revolute
+/// multibody joints, placed at the pose of the angles `q` (the multibody's forward kinematics
+/// in [`init_joints`] overwrites these poses with the same values).
+fn build_arm(
+    params: &PegParams,
+    base: [f64; 2],
+    q: &[f64; NUM_JOINTS],
+    world: &mut PhysicsWorld,
+) -> (
+    [RigidBodyHandle; NUM_JOINTS],
+    [MultibodyJointHandle; NUM_JOINTS],
+) {
+    let frames = kinematics::link_frames(params, base, q);
+    let base_body = world
+        .bodies
+        .insert(RigidBodyBuilder::fixed().translation(v3(kinematics::base_world(params, base))));
+    let offsets = kinematics::joint_offsets(params);
+    let mut links = [base_body; NUM_JOINTS];
+    let mut joints = Vec::with_capacity(NUM_JOINTS);
+    let mut parent = base_body;
+    for i in 0..NUM_JOINTS {
+        let mprops = MassProperties::new(
+            v3(params.link_coms[i]),
+            params.link_masses[i] as f32,
+            v3(params.link_inertias[i]),
+        );
+        let body = RigidBodyBuilder::dynamic()
+            .pose(Pose::from_parts(
+                v3(frames.origins[i]),
+                quat(&frames.rotations[i]),
+            ))
+            .additional_mass_properties(mprops)
+            .can_sleep(false);
+        let link = world.bodies.insert(body);
+        let mut joint = RevoluteJointBuilder::new(v3(JOINT_AXES[i]))
+            .local_anchor1(v3(offsets[i]))
+            .local_anchor2(Vector::ZERO)
+            .contacts_enabled(false);
+        if params.is_limited(i) {
+            let [lo, hi] = params.joint_ranges[i];
+            joint = joint.limits([lo as f32, hi as f32]);
+        }
+        let handle = world
+            .multibody_joints
+            .insert(parent, link, joint, true)
+            // Invariant: `link` is a fresh body, so the chain never closes a loop.
+            .expect("a fresh link always joins the chain");
+        joints.push(handle);
+        links[i] = link;
+        parent = link;
+    }
+    // Invariant: exactly NUM_JOINTS joints were pushed above.
+    let joints: [MultibodyJointHandle; NUM_JOINTS] = joints.try_into().expect("7 joints");
+    (links, joints)
+}
+
+/// The peg collider on link `last`: a cylinder (parry's cylinders lie along y) turned onto the
+/// tool z axis, its edges rounded by `peg_edge_radius` (outer length and radius stay the
+/// nominal ones).
+fn attach_peg(
+    params: &PegParams,
+    last: RigidBodyHandle,
+    world: &mut PhysicsWorld,
+) -> ColliderHandle {
+    let peg_pose = Pose::from_parts(
+        Vector::new(params.tool_length as f32, 0.0, 0.0),
+        Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2),
+    );
+    let half = (0.5 * params.peg_length) as f32;
+    let radius = params.peg_radius as f32;
+    let edge = params.peg_edge_radius as f32;
+    let peg_shape = if edge > 0.0 {
+        ColliderBuilder::round_cylinder(half - edge, radius - edge, edge)
+    } else {
+        ColliderBuilder::cylinder(half, radius)
+    };
+    world.colliders.insert_with_parent(
+        peg_shape
+            .position(peg_pose)
+            .mass_properties(peg_mass_properties(params))
+            .friction(0.0)
+            .friction_combine_rule(CoefficientCombineRule::Min)
+            .restitution(0.0)
+            .collision_groups(InteractionGroups::new(
+                PEG_GROUP,
+                TABLE_GROUP,
+                InteractionTestMode::And,
+            )),
+        last,
+        &mut world.bodies,
+    )
+}
+
+/// Fixes the multibody's root (`first` is its first joint), sets the joint angles `q`,
+/// velocities `qd`, damping and armature, and updates the link poses. Returns each joint's
+/// link index inside the multibody and its degree of freedom.
+fn init_joints(
+    params: &PegParams,
+    first: MultibodyJointHandle,
+    q: &[f64; NUM_JOINTS],
+    qd: &[f64; NUM_JOINTS],
+    world: &mut PhysicsWorld,
+) -> ([usize; NUM_JOINTS], [usize; NUM_JOINTS]) {
+    let mut link_ids = [0; NUM_JOINTS];
+    let mut dofs = [0; NUM_JOINTS];
+    let (mb, _) = world
+        .multibody_joints
+        .get_mut(first)
+        // Invariant: the handle was just returned by `insert`.
+        .expect("joint 0 exists");
+    // Resolves the fixed root (until then the multibody counts 6 extra free DoFs).
+    mb.forward_kinematics(&world.bodies, true);
+    debug_assert_eq!(mb.ndofs(), NUM_JOINTS);
+    for (i, link) in mb.links().skip(1).enumerate() {
+        link_ids[i] = link.link_id();
+        dofs[i] = link.assembly_id();
+    }
+    let mut disp = [0.0f32; NUM_JOINTS];
+    for i in 0..NUM_JOINTS {
+        disp[dofs[i]] = q[i] as f32;
+    }
+    mb.apply_displacements(&disp);
+    for i in 0..NUM_JOINTS {
+        mb.damping_mut()[dofs[i]] = params.damping[i] as f32;
+        mb.armature_mut()[dofs[i]] = params.armature as f32;
+        mb.generalized_velocity_mut()[dofs[i]] = qd[i] as f32;
+    }
+    mb.forward_kinematics(&world.bodies, true);
+    mb.update_rigid_bodies(&mut world.bodies, true);
+    (link_ids, dofs)
 }
 
 /// The table: a floor slab under the hole and four walls around it, all on one fixed body.

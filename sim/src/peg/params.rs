@@ -207,6 +207,14 @@ impl PegParams {
     /// Checks every parameter; the error names the offending key as written in a config
     /// (`torque_limit[3]`, `joint_ranges[1]`, `hole_half_width`, ...).
     pub fn validate(&self) -> Result<(), ParamError> {
+        self.validate_solver()?;
+        self.validate_arm()?;
+        self.validate_peg_and_hole()?;
+        self.validate_task()
+    }
+
+    /// The time discretisation, the solver and contact settings, and gravity.
+    fn validate_solver(&self) -> Result<(), ParamError> {
         positive("physics_dt", self.physics_dt)?;
         at_least_one("substeps", self.substeps)?;
         at_least_one("horizon", self.horizon)?;
@@ -216,60 +224,76 @@ impl PegParams {
         for (i, g) in self.gravity.iter().enumerate() {
             finite(&format!("gravity[{i}]"), *g)?;
         }
+        Ok(())
+    }
+
+    /// The base position, every joint and link, the armature and the arm's lengths.
+    fn validate_arm(&self) -> Result<(), ParamError> {
         for (i, b) in self.base_position.iter().enumerate() {
             finite(&format!("base_position[{i}]"), *b)?;
         }
         for i in 0..NUM_JOINTS {
-            non_negative(&format!("damping[{i}]"), self.damping[i])?;
-            positive(&format!("torque_limit[{i}]"), self.torque_limit[i])?;
-            let [lo, hi] = self.joint_ranges[i];
-            for (j, b) in [lo, hi].iter().enumerate() {
-                if b.is_nan() {
-                    return Err(ParamError::new(
-                        format!("joint_ranges[{i}][{j}]"),
-                        b,
-                        "must be a number (use -inf and inf for an unlimited joint)",
-                    ));
-                }
-            }
-            let unlimited = lo == f64::NEG_INFINITY && hi == f64::INFINITY;
-            if !unlimited && (!lo.is_finite() || !hi.is_finite()) {
-                return Err(ParamError::new(
-                    format!("joint_ranges[{i}]"),
-                    format!("[{lo}, {hi}]"),
-                    "must be two finite bounds, or [-inf, inf] for an unlimited joint",
-                ));
-            }
-            if lo > hi {
-                return Err(ParamError::new(
-                    format!("joint_ranges[{i}]"),
-                    format!("[{lo}, {hi}]"),
-                    "lower bound must be <= upper bound",
-                ));
-            }
-            let q = self.x0_q[i];
-            finite(&format!("x0_q[{i}]"), q)?;
-            if q < lo || q > hi {
-                return Err(ParamError::new(
-                    format!("x0_q[{i}]"),
-                    q,
-                    format!("must lie in joint_ranges[{i}] = [{lo}, {hi}]"),
-                ));
-            }
-            positive(&format!("link_masses[{i}]"), self.link_masses[i])?;
-            for k in 0..3 {
-                finite(&format!("link_coms[{i}][{k}]"), self.link_coms[i][k])?;
-                positive(
-                    &format!("link_inertias[{i}][{k}]"),
-                    self.link_inertias[i][k],
-                )?;
-            }
+            self.validate_joint(i)?;
         }
         non_negative("armature", self.armature)?;
         positive("shoulder_offset", self.shoulder_offset)?;
         positive("upper_arm_length", self.upper_arm_length)?;
         positive("forearm_length", self.forearm_length)?;
-        positive("tool_length", self.tool_length)?;
+        positive("tool_length", self.tool_length)
+    }
+
+    /// Joint `i`'s damping, torque limit, range and initial angle, and its link's mass, centre
+    /// of mass and inertia.
+    fn validate_joint(&self, i: usize) -> Result<(), ParamError> {
+        non_negative(&format!("damping[{i}]"), self.damping[i])?;
+        positive(&format!("torque_limit[{i}]"), self.torque_limit[i])?;
+        let [lo, hi] = self.joint_ranges[i];
+        for (j, b) in [lo, hi].iter().enumerate() {
+            if b.is_nan() {
+                return Err(ParamError::new(
+                    format!("joint_ranges[{i}][{j}]"),
+                    b,
+                    "must be a number (use -inf and inf for an unlimited joint)",
+                ));
+            }
+        }
+        let unlimited = lo == f64::NEG_INFINITY && hi == f64::INFINITY;
+        if !unlimited && (!lo.is_finite() || !hi.is_finite()) {
+            return Err(ParamError::new(
+                format!("joint_ranges[{i}]"),
+                format!("[{lo}, {hi}]"),
+                "must be two finite bounds, or [-inf, inf] for an unlimited joint",
+            ));
+        }
+        if lo > hi {
+            return Err(ParamError::new(
+                format!("joint_ranges[{i}]"),
+                format!("[{lo}, {hi}]"),
+                "lower bound must be <= upper bound",
+            ));
+        }
+        let q = self.x0_q[i];
+        finite(&format!("x0_q[{i}]"), q)?;
+        if q < lo || q > hi {
+            return Err(ParamError::new(
+                format!("x0_q[{i}]"),
+                q,
+                format!("must lie in joint_ranges[{i}] = [{lo}, {hi}]"),
+            ));
+        }
+        positive(&format!("link_masses[{i}]"), self.link_masses[i])?;
+        for k in 0..3 {
+            finite(&format!("link_coms[{i}][{k}]"), self.link_coms[i][k])?;
+            positive(
+                &format!("link_inertias[{i}][{k}]"),
+                self.link_inertias[i][k],
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The peg's size, density and edge rounding, and the hole and table around it.
+    fn validate_peg_and_hole(&self) -> Result<(), ParamError> {
         positive("peg_length", self.peg_length)?;
         positive("peg_radius", self.peg_radius)?;
         positive("peg_density", self.peg_density)?;
@@ -312,6 +336,11 @@ impl PegParams {
                 format!("must be > hole_half_width = {}", self.hole_half_width),
             ));
         }
+        Ok(())
+    }
+
+    /// The targets, the success threshold and the training conditions.
+    fn validate_task(&self) -> Result<(), ParamError> {
         for (p, t) in self.targets.iter().enumerate() {
             for (k, v) in t.iter().enumerate() {
                 finite(&format!("targets[{p}][{k}]"), *v)?;
