@@ -229,6 +229,186 @@ pub fn run_mdgps_sequential(
     Ok(())
 }
 
+/// The conditions an MDGPS loop runs on: for each, its index into `env.conditions`, the task
+/// id that seeds its rollouts and prior, its start state and its cost.
+struct Conditions {
+    order: Vec<usize>,
+    ids: Vec<u64>,
+    states: Vec<Vec<f64>>,
+    costs: Vec<Box<dyn crate::cost::Cost>>,
+}
+
+impl Conditions {
+    fn of(config: &Config, tasks: &[usize]) -> Self {
+        let all = config.conditions();
+        let order: Vec<usize> = tasks.iter().map(|&m| config.run().task_order[m]).collect();
+        let states: Vec<Vec<f64>> = order.iter().map(|&c| all[c].clone()).collect();
+        Self {
+            ids: tasks.iter().map(|&m| m as u64).collect(),
+            costs: states.iter().map(|c| make_cost(config, c)).collect(),
+            order,
+            states,
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.order.len()
+    }
+}
+
+/// One condition's iteration: its N samples and the dynamics and cost expansion fitted to them.
+struct Sampled {
+    samples: Vec<Trajectory>,
+    dynamics: LinearGaussianDynamics,
+    expansion: CostExpansion,
+}
+
+/// The starting controllers (from `start` for one task, else each condition's configured
+/// start), the trajectories every S-step also labels, and the first iteration's number.
+fn starting_point(
+    config: &Config,
+    env: &mut dyn smtgps_sim::env::Environment,
+    run_seed: u64,
+    conds: &Conditions,
+    start: Option<Start>,
+) -> Result<(Vec<LinearGaussianController>, Vec<Trajectory>, usize), MdgpsError> {
+    match start {
+        Some(s) if conds.len() == 1 => Ok((vec![s.controller], s.states, s.first_iteration)),
+        Some(_) => Err(MdgpsError::Options(
+            "a given start is for one task only".into(),
+        )),
+        None => {
+            let mut controllers = Vec::with_capacity(conds.len());
+            for (m, c) in conds.states.iter().enumerate() {
+                controllers.push(starting_controller(config, env, c, run_seed, conds.ids[m])?);
+            }
+            Ok((controllers, Vec::new(), 0))
+        }
+    }
+}
+
+/// Steps 1-2 for condition m: N samples of `controller` seeded at `iteration`, the dynamics
+/// fitted to them with the condition's prior, and the cost expanded around them.
+#[allow(clippy::too_many_arguments)]
+fn sample_and_fit(
+    config: &Config,
+    env: &mut dyn smtgps_sim::env::Environment,
+    conds: &Conditions,
+    m: usize,
+    controller: &LinearGaussianController,
+    prior: &mut crate::dynamics::GmmPrior,
+    run_seed: u64,
+    iteration: usize,
+    noise: &mut Vec<f64>,
+) -> Result<Sampled, MdgpsError> {
+    let ilqr = config.ilqr();
+    let shape = controller.shape;
+    let mut samples = Vec::with_capacity(ilqr.samples);
+    for j in 0..ilqr.samples as u64 {
+        let id = RolloutId {
+            run_seed,
+            task: conds.ids[m],
+            iteration: iteration as u64,
+            sample: j,
+        };
+        samples.push(sample_rollout(
+            env,
+            &conds.states[m],
+            controller,
+            conds.costs[m].as_ref(),
+            ilqr.noise_smoothing,
+            id,
+            noise,
+        )?);
+    }
+    let xs: Vec<f64> = samples.iter().flat_map(|t| t.xs.iter().copied()).collect();
+    let us: Vec<f64> = samples.iter().flat_map(|t| t.us.iter().copied()).collect();
+    let fit = config.dynamics().fit_options();
+    let dynamics = fit_dynamics(&xs, &us, shape, samples.len(), prior, &fit)?;
+    let expansion = CostExpansion::around_samples(
+        conds.costs[m].as_ref(),
+        shape,
+        samples.iter().map(|t| (&t.xs[..], &t.us[..])),
+    );
+    Ok(Sampled {
+        samples,
+        dynamics,
+        expansion,
+    })
+}
+
+/// Step 3: the step multiplier after the last C-step, from the improvement it predicted under
+/// the previous fit against the one the new fit sees.
+fn adjusted_step(
+    step_mult: f64,
+    previous: Option<&Previous>,
+    controller: &LinearGaussianController,
+    now: &Sampled,
+    options: &MdgpsOptions,
+) -> Result<f64, MdgpsError> {
+    let Some(p) = previous else {
+        return Ok(step_mult);
+    };
+    let before = expected_cost(&p.dynamics, &p.expansion, &p.controller)?;
+    let predicted = expected_cost(&p.dynamics, &p.expansion, controller)?;
+    let actual = expected_cost(&now.dynamics, &now.expansion, controller)?;
+    Ok(next_step_mult(
+        step_mult,
+        before - predicted,
+        before - actual,
+        options.min_step_mult,
+        options.max_step_mult,
+    ))
+}
+
+/// The policy alone on condition m after an S-step, beside the iteration's samples.
+fn condition_report(
+    env: &mut dyn smtgps_sim::env::Environment,
+    conds: &Conditions,
+    m: usize,
+    policy: &mut crate::policy::GlobalPolicy,
+    sampled: &Sampled,
+    step_mult: f64,
+) -> Result<ConditionReport, MdgpsError> {
+    let tr = rollout_actor(env, &conds.states[m], policy, None, conds.costs[m].as_ref())?;
+    let x = tr.final_state();
+    let s = &sampled.samples;
+    Ok(ConditionReport {
+        condition: conds.order[m],
+        mean_cost: s.iter().map(Trajectory::total_cost).sum::<f64>() / s.len() as f64,
+        successes: s.iter().filter(|t| env.is_success(t.final_state())).count(),
+        policy_error: env.goal_error(x),
+        policy_success: env.is_success(x),
+        step_mult,
+    })
+}
+
+/// Step 5: each condition's C-step against the policy linearised at its samples, bounded by
+/// KL ≤ `eps[m]`; `etas` carries each condition's η to its next iteration.
+fn c_steps(
+    learner: &PolicyLearner,
+    sampled: &[Sampled],
+    etas: &mut [f64],
+    eps: &[f64],
+) -> Result<Vec<LinearGaussianController>, MdgpsError> {
+    let policy = learner.policy();
+    let mut next = Vec::with_capacity(sampled.len());
+    for (m, s) in sampled.iter().enumerate() {
+        let reference = policy.linearize_jacobian(&s.samples)?;
+        let step = update(
+            &s.dynamics,
+            &s.expansion,
+            &reference,
+            etas[m],
+            eps[m],
+            &LqrOptions::default(),
+        )?;
+        etas[m] = step.next_eta;
+        next.push(step.controller);
+    }
+    Ok(next)
+}
+
 /// The MDGPS loop on the tasks `tasks` (positions in `run.task_order`; each seeds its rollouts
 /// and prior as that task), from their starting controllers or, for one task, from `start`.
 /// Returns the final controllers and the last S-step's data.
@@ -243,100 +423,49 @@ fn mdgps_on(
 ) -> Result<(Vec<LinearGaussianController>, TaskData), MdgpsError> {
     options.validate()?;
     let ilqr = config.ilqr();
-    let all = config.conditions();
-    let order: Vec<usize> = tasks.iter().map(|&m| config.run().task_order[m]).collect();
-    let ids: Vec<u64> = tasks.iter().map(|&m| m as u64).collect();
-    let conds: Vec<Vec<f64>> = order.iter().map(|&c| all[c].clone()).collect();
-    let costs: Vec<_> = conds.iter().map(|c| make_cost(config, c)).collect();
+    let conds = Conditions::of(config, tasks);
+    let n = conds.len();
     let limits = config.action_limits();
     let mut env = make_env(config)?;
-    let mut controllers = Vec::with_capacity(conds.len());
-    let first_iteration = start.as_ref().map_or(0, |s| s.first_iteration);
-    let mut kept: Vec<Trajectory> = Vec::new();
-    match start {
-        Some(s) if conds.len() == 1 => {
-            controllers.push(s.controller);
-            kept = s.states;
-        }
-        Some(_) => {
-            return Err(MdgpsError::Options(
-                "a given start is for one task only".into(),
-            ));
-        }
-        None => {
-            for (m, c) in conds.iter().enumerate() {
-                controllers.push(starting_controller(
-                    config,
-                    env.as_mut(),
-                    c,
-                    run_seed,
-                    ids[m],
-                )?);
-            }
-        }
-    }
+    let (mut controllers, kept, first_iteration) =
+        starting_point(config, env.as_mut(), run_seed, &conds, start)?;
     // A policy trained before (on earlier tasks) is linearised as it is; an untrained one first
     // catches up with the initial controllers.
     let untrained = learner.normalization().is_none();
     let shape = controllers[0].shape;
-    let mut priors: Vec<_> = (0..conds.len())
-        .map(|m| config.dynamics().prior_for_task(run_seed, ids[m]))
+    let mut priors: Vec<_> = (0..n)
+        .map(|m| config.dynamics().prior_for_task(run_seed, conds.ids[m]))
         .collect();
-    let fit = config.dynamics().fit_options();
-    let mut etas = vec![ilqr.initial_eta; conds.len()];
-    let mut step_mults = vec![1.0; conds.len()];
-    let mut previous: Vec<Option<Previous>> = (0..conds.len()).map(|_| None).collect();
+    let mut etas = vec![ilqr.initial_eta; n];
+    let mut step_mults = vec![1.0; n];
+    let mut previous: Vec<Option<Previous>> = (0..n).map(|_| None).collect();
     let mut noise = Vec::new();
     let mut last_data = None;
     for it in 0..options.iterations {
-        // 1-2: samples, dynamics and cost expansions of every condition.
-        let mut samples: Vec<Vec<Trajectory>> = Vec::with_capacity(conds.len());
-        let mut fitted = Vec::with_capacity(conds.len());
-        for (m, c) in conds.iter().enumerate() {
-            let mut s = Vec::with_capacity(ilqr.samples);
-            for j in 0..ilqr.samples as u64 {
-                let id = RolloutId {
-                    run_seed,
-                    task: ids[m],
-                    iteration: (first_iteration + it) as u64,
-                    sample: j,
-                };
-                s.push(sample_rollout(
-                    env.as_mut(),
-                    c,
-                    &controllers[m],
-                    costs[m].as_ref(),
-                    ilqr.noise_smoothing,
-                    id,
-                    &mut noise,
-                )?);
-            }
-            let xs: Vec<f64> = s.iter().flat_map(|t| t.xs.iter().copied()).collect();
-            let us: Vec<f64> = s.iter().flat_map(|t| t.us.iter().copied()).collect();
-            let dynamics = fit_dynamics(&xs, &us, shape, s.len(), &mut priors[m], &fit)?;
-            let expansion = CostExpansion::around_samples(
-                costs[m].as_ref(),
-                shape,
-                s.iter().map(|t| (&t.xs[..], &t.us[..])),
-            );
-            samples.push(s);
-            fitted.push((dynamics, expansion));
+        // 1-3: samples, dynamics and cost expansions of every condition; the step adjustment.
+        let mut sampled = Vec::with_capacity(n);
+        for m in 0..n {
+            let s = sample_and_fit(
+                config,
+                env.as_mut(),
+                &conds,
+                m,
+                &controllers[m],
+                &mut priors[m],
+                run_seed,
+                first_iteration + it,
+                &mut noise,
+            )?;
+            step_mults[m] = adjusted_step(
+                step_mults[m],
+                previous[m].as_ref(),
+                &controllers[m],
+                &s,
+                options,
+            )?;
+            sampled.push(s);
         }
-        // 3: the step adjustment from the last C-step's predicted and achieved improvement.
-        for m in 0..conds.len() {
-            if let Some(p) = &previous[m] {
-                let before = expected_cost(&p.dynamics, &p.expansion, &p.controller)?;
-                let predicted = expected_cost(&p.dynamics, &p.expansion, &controllers[m])?;
-                let actual = expected_cost(&fitted[m].0, &fitted[m].1, &controllers[m])?;
-                step_mults[m] = next_step_mult(
-                    step_mults[m],
-                    before - predicted,
-                    before - actual,
-                    options.min_step_mult,
-                    options.max_step_mult,
-                );
-            }
-        }
+        let samples: Vec<Vec<Trajectory>> = sampled.iter().map(|s| s.samples.clone()).collect();
         // 4: on the first iteration the policy first catches up with the initial controllers.
         if it == 0 && untrained {
             s_step(
@@ -348,24 +477,13 @@ fn mdgps_on(
             )?;
         }
         // 5: the C-steps against the policy's linearisation around each condition's samples.
-        let policy = learner.policy();
-        let mut next = Vec::with_capacity(conds.len());
-        for m in 0..conds.len() {
-            let reference = policy.linearize_jacobian(&samples[m])?;
-            let eps = ilqr.epsilon(shape.t) * step_mults[m];
-            let (dynamics, expansion) = &fitted[m];
-            let step = update(
-                dynamics,
-                expansion,
-                &reference,
-                etas[m],
-                eps,
-                &LqrOptions::default(),
-            )?;
-            etas[m] = step.next_eta;
-            next.push(step.controller);
-        }
-        // 6: the S-step: the policy imitates the new controllers at the samples' states.
+        let eps: Vec<f64> = step_mults
+            .iter()
+            .map(|m| ilqr.epsilon(shape.t) * m)
+            .collect();
+        let next = c_steps(learner, &sampled, &mut etas, &eps)?;
+        // 6: the S-step: the policy imitates the new controllers at the samples' states (and
+        // at the kept ones).
         let with_kept: Vec<Vec<Trajectory>>;
         let labelled = if kept.is_empty() {
             &samples
@@ -381,33 +499,20 @@ fn mdgps_on(
             options.policy_steps,
         )?);
         let mut policy = learner.policy();
-        let mut reports = Vec::with_capacity(conds.len());
-        for (m, new) in next.into_iter().enumerate() {
-            let tr = rollout_actor(
+        let mut reports = Vec::with_capacity(n);
+        for (m, (new, s)) in next.into_iter().zip(sampled).enumerate() {
+            reports.push(condition_report(
                 env.as_mut(),
-                &conds[m],
+                &conds,
+                m,
                 &mut policy,
-                None,
-                costs[m].as_ref(),
-            )?;
-            let x = tr.final_state();
-            reports.push(ConditionReport {
-                condition: order[m],
-                mean_cost: samples[m].iter().map(Trajectory::total_cost).sum::<f64>()
-                    / samples[m].len() as f64,
-                successes: samples[m]
-                    .iter()
-                    .filter(|s| env.is_success(s.final_state()))
-                    .count(),
-                policy_error: env.goal_error(x),
-                policy_success: env.is_success(x),
-                step_mult: step_mults[m],
-            });
-            let (dynamics, expansion) = fitted[m].clone();
+                &s,
+                step_mults[m],
+            )?);
             previous[m] = Some(Previous {
                 controller: std::mem::replace(&mut controllers[m], new),
-                dynamics,
-                expansion,
+                dynamics: s.dynamics,
+                expansion: s.expansion,
             });
         }
         observe(&IterationReport {

@@ -27,7 +27,7 @@ use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_len, policy_parts};
 use smtgps_wire::{
     Channel, Control, ControllerSlices, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role,
-    Status, TrajectorySlices, WireNodeBuilder,
+    SlicePublisher, Status, TrajectorySlices, WireNodeBuilder,
 };
 
 mod s_step;
@@ -293,13 +293,95 @@ impl Learner {
     }
 }
 
-type Job = mpsc::Receiver<(
+/// Where a trained policy and its Fisher information go.
+struct Outputs<'a> {
+    shape: Shape,
+    policy_len: usize,
+    policy: &'a SlicePublisher,
+    fisher: &'a SlicePublisher,
+}
+
+impl Outputs<'_> {
+    /// Publishes a finished training (policy and Fisher) or its failure (an empty policy with
+    /// status Failed); anything else sends nothing.
+    fn publish(&self, p: Poll) -> Result<(), ProcessError> {
+        match p {
+            Poll::Publish(t) => {
+                let h = Header::new(self.shape)
+                    .with_task(t.id.0)
+                    .with_iteration(t.id.1);
+                self.policy.send_vector(h, &t.policy)?;
+                self.fisher.send_vector(h, &t.fisher)?;
+                eprintln!(
+                    "{WHO}: task {} trained on {} points (iteration {}), loss {:.4}",
+                    t.id.0, t.points, t.id.1, t.loss
+                );
+            }
+            Poll::Failed((task, iteration), e) => {
+                eprintln!("{WHO}: task {task}: training failed: {e}");
+                let h = Header::new(self.shape)
+                    .with_task(task)
+                    .with_iteration(iteration)
+                    .with_status(Status::Failed);
+                self.policy.send_vector(h, &vec![0.0; self.policy_len])?;
+            }
+            Poll::Nothing | Poll::Train(..) => {}
+        }
+        Ok(())
+    }
+}
+
+/// A learner restarted with `--resume-from` takes the checkpoint's state (trained up to
+/// `--resume-task`), to be published as that task's policy.
+fn resumed(
+    core: &mut Learner,
+    args: &WorkerArgs,
+    sizes: &[usize],
+) -> Result<Option<Poll>, ProcessError> {
+    let (Some(path), Some(task)) = (&args.resume_from, args.resume_task) else {
+        return Ok(None);
+    };
+    let learner = PolicyLearner::load(path, Some(sizes))?;
+    eprintln!(
+        "{WHO}: resumed from {} (trained up to task {task})",
+        path.display()
+    );
+    Ok(Some(core.resume(learner, task)))
+}
+
+/// The training thread's result, if it arrives within `timeout`.
+fn finished(rx: &Job, timeout: Duration) -> Result<Option<JobResult>, ProcessError> {
+    match rx.recv_timeout(timeout) {
+        Ok(r) => Ok(Some(r)),
+        Err(RecvTimeoutError::Timeout) => Ok(None),
+        Err(RecvTimeoutError::Disconnected) => Err(ProcessError::Internal(
+            "the training thread panicked".into(),
+        )),
+    }
+}
+
+/// The checkpoint of the task boundary after task `task` was trained: a run can be resumed
+/// from it (a failed write is reported, not fatal).
+fn checkpoint(core: &Learner, args: &WorkerArgs, task: u32) {
+    if let Some(dir) = &args.out {
+        let path = dir.join(format!("learner-after-task{}.bin", task + 1));
+        if let Err(e) = core.save(&path) {
+            eprintln!("{WHO}: checkpoint {}: {e}", path.display());
+        }
+    }
+}
+
+type Job = mpsc::Receiver<JobResult>;
+
+/// What the training thread sends back: the stage, the learner, the points trained on, the
+/// report and the time it took.
+type JobResult = (
     StageId,
     PolicyLearner,
     usize,
     Result<TaskReport, PolicyError>,
     Duration,
-)>;
+);
 
 /// Runs the learner until a Shutdown control message or Ctrl-C.
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
@@ -331,36 +413,15 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     hb.send(ProcessState::Idle)?;
     let mut job: Option<Job> = None;
     let mut clock = smtgps_process::ComputeClock::default();
-    let publish = |p: Poll| -> Result<(), ProcessError> {
-        match p {
-            Poll::Publish(t) => {
-                let h = Header::new(shape).with_task(t.id.0).with_iteration(t.id.1);
-                policy_out.send_vector(h, &t.policy)?;
-                fisher_out.send_vector(h, &t.fisher)?;
-                eprintln!(
-                    "{WHO}: task {} trained on {} points (iteration {}), loss {:.4}",
-                    t.id.0, t.points, t.id.1, t.loss
-                );
-            }
-            Poll::Failed((task, iteration), e) => {
-                eprintln!("{WHO}: task {task}: training failed: {e}");
-                let h = Header::new(shape)
-                    .with_task(task)
-                    .with_iteration(iteration)
-                    .with_status(Status::Failed);
-                policy_out.send_vector(h, &vec![0.0; policy_len(&layout)])?;
-            }
-            Poll::Nothing | Poll::Train(..) => {}
-        }
-        Ok(())
+    let outputs = Outputs {
+        shape,
+        policy_len: policy_len(&layout),
+        policy: &policy_out,
+        fisher: &fisher_out,
     };
-    if let (Some(path), Some(task)) = (&args.resume_from, args.resume_task) {
-        let learner = PolicyLearner::load(path, Some(layout.sizes()))?;
-        eprintln!(
-            "{WHO}: resumed from {} (trained up to task {task})",
-            path.display()
-        );
-        publish(core.resume(learner, task))?;
+    let publish = |p: Poll| outputs.publish(p);
+    if let Some(p) = resumed(&mut core, args, layout.sizes())? {
+        publish(p)?;
     }
     let parent = ParentWatch::new();
     let waitset = smtgps_wire::waitset()?;
@@ -377,26 +438,14 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             // While training, block on the training thread's result (bounded by the heartbeat
             // period); nothing else is needed until the policy is out.
             Some(rx) => {
-                match rx.recv_timeout(hb.until_next()) {
-                    Ok((id, learner, points, result, took)) => {
-                        job = None;
-                        clock.total += took;
-                        let p = core.finish(id, learner, points, result);
-                        let trained = matches!(p, Poll::Publish(_));
-                        publish(p)?;
-                        if trained && let Some(dir) = &args.out {
-                            // The checkpoint of the task boundary: a run can be resumed from it.
-                            let path = dir.join(format!("learner-after-task{}.bin", id.0 + 1));
-                            if let Err(e) = core.save(&path) {
-                                eprintln!("{WHO}: checkpoint {}: {e}", path.display());
-                            }
-                        }
-                    }
-                    Err(RecvTimeoutError::Timeout) => {}
-                    Err(RecvTimeoutError::Disconnected) => {
-                        return Err(ProcessError::Internal(
-                            "the training thread panicked".into(),
-                        ));
+                if let Some((id, learner, points, result, took)) = finished(rx, hb.until_next())? {
+                    job = None;
+                    clock.total += took;
+                    let p = core.finish(id, learner, points, result);
+                    let trained = matches!(p, Poll::Publish(_));
+                    publish(p)?;
+                    if trained {
+                        checkpoint(&core, args, id.0);
                     }
                 }
                 waiter.drain_wakeups()?;

@@ -185,6 +185,19 @@ impl Roller {
     }
 }
 
+/// Applies the injected fault (if any) to the `rollouts`-th rollout: exits the process, or
+/// says the rollout is dropped.
+fn dropped_by(fault: Option<Fault>, rollouts: u64, who: &str) -> bool {
+    match fault {
+        Some(Fault::ExitAfter(n)) if rollouts > n => {
+            eprintln!("{who}: injected fault: exiting");
+            std::process::exit(3);
+        }
+        Some(Fault::DropEvery(n)) => rollouts.is_multiple_of(n),
+        _ => false,
+    }
+}
+
 /// Fault injection for tests, from `SMTGPS_TEST_SAMPLER_FAULT=<instance>:<exit|drop>:<n>[;…]`:
 /// sampler `instance` exits abruptly (`exit`) after n rollouts, or silently drops every n-th
 /// rollout it runs (`drop`), so the supervisor's re-requests can be tested end to end.
@@ -305,13 +318,8 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 Readiness::Run => {
                     for s in req.sample_begin..req.sample_end {
                         rollouts += 1;
-                        match fault {
-                            Some(Fault::ExitAfter(n)) if rollouts > n => {
-                                eprintln!("{who}: injected fault: exiting");
-                                std::process::exit(3);
-                            }
-                            Some(Fault::DropEvery(n)) if rollouts.is_multiple_of(n) => continue,
-                            _ => {}
+                        if dropped_by(fault, rollouts, &who) {
+                            continue;
                         }
                         if req.is_global() {
                             let Some((_, p)) = policy.as_mut() else { break };

@@ -157,13 +157,70 @@ impl Supervisor {
     }
 }
 
-/// Runs the main job (see the module docs) and writes the run directory.
 ///
 /// Nothing in the run directory is touched before the run's services are created: a start
 /// refused (a live run of this name, a service left half-created by a killed run) or
 /// interrupted by Ctrl-C loses no data. After that, whatever ends the run — Ctrl-C while the
 /// workers start or later, a failure — shuts every spawned worker down before the services are
 /// dropped.
+/// Recovery after a lost worker: every worker restarts on a new epoch (the old one's messages
+/// are then rejected) and the run resumes after the last task its results hold, as
+/// `smtgps run --resume` would; the current task is redone, with the same seeds. Returns the
+/// new supervisor and the results already done; the old one's rejections add to `rejected`.
+fn restart(
+    mut sup: Supervisor,
+    lost: &str,
+    dir: &std::path::Path,
+    shape: Shape,
+    layout: &smtgps_shared::policy::MlpLayout,
+    rejected: &mut u64,
+) -> Result<(Supervisor, Vec<TaskResult>), ProcessError> {
+    let n = sup.timings.recoveries + 1;
+    let max = sup.config.pipeline().max_restarts;
+    eprintln!("\nsmtgps: {lost}; restarting every worker (restart {n} of {max})");
+    let took = sup.shutdown();
+    sup.timings.shutdown += took;
+    *rejected += sup.rejected_total();
+    let _ = std::fs::remove_dir_all(attach::claims_dir(&sup.spawn.run, sup.spawn.epoch));
+    // With the tasks added while it ran (`smtgps task add`).
+    let config = sup.config.clone();
+    let (rows, resume) = startup::recovery_point(dir, &config, layout)?;
+    match &resume {
+        Some((file, task)) => eprintln!(
+            "smtgps: resuming after task {} from {}",
+            task + 1,
+            file.display()
+        ),
+        None => eprintln!("smtgps: starting again from the first task"),
+    }
+    std::thread::sleep(Duration::from_millis(config.pipeline().restart_backoff_ms));
+    interrupted("restarting the workers")?;
+    let spawn = Spawn {
+        epoch: new_run_epoch(),
+        resume,
+        ..sup.spawn.clone()
+    };
+    let mut timings = std::mem::take(&mut sup.timings);
+    timings.recoveries = n;
+    let mut next = startup::open_supervisor(&config, shape, layout, spawn)?;
+    next.timings = timings;
+    Ok((next, rows))
+}
+
+/// The hold test of the last checkpoint's policy (`[pipeline] hold_starts`), appended to
+/// `results.md`; none without starts or a checkpoint.
+fn hold_tests(config: &Config, dir: &std::path::Path) -> Result<Vec<hold::Hold>, ProcessError> {
+    match hold::last_checkpoint(dir, config.run().task_order.len()) {
+        Some(checkpoint) if !config.pipeline().hold_starts.is_empty() => {
+            let holds = hold::hold_test(config, &checkpoint)?;
+            results::append(dir, "results.md", &hold::hold_md(&holds))?;
+            Ok(holds)
+        }
+        _ => Ok(Vec::new()),
+    }
+}
+
+/// Runs the main job (see the module docs) and writes the run directory.
 pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     let start = Instant::now();
     smtgps_process::quiet_iceoryx();
@@ -239,37 +296,8 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
             );
             break Err(ProcessError::WorkerLost(why));
         }
-        // Recovery: every worker restarts on a new epoch (the old one's messages are then
-        // rejected) and the run resumes after the last task its results hold, as
-        // `smtgps run --resume` would; the current task is redone, with the same seeds.
-        let n = sup.timings.recoveries + 1;
-        eprintln!("\nsmtgps: {lost}; restarting every worker (restart {n} of {max})");
-        let took = sup.shutdown();
-        sup.timings.shutdown += took;
-        rejected += sup.rejected_total();
-        let _ = std::fs::remove_dir_all(attach::claims_dir(&run_name, sup.spawn.epoch));
-        // With the tasks added while it ran (`smtgps task add`).
-        let config = sup.config.clone();
-        let (rows, resume) = startup::recovery_point(&dir, &config, &layout)?;
-        match &resume {
-            Some((file, task)) => eprintln!(
-                "smtgps: resuming after task {} from {}",
-                task + 1,
-                file.display()
-            ),
-            None => eprintln!("smtgps: starting again from the first task"),
-        }
-        std::thread::sleep(Duration::from_millis(config.pipeline().restart_backoff_ms));
-        interrupted("restarting the workers")?;
-        let spawn = Spawn {
-            epoch: new_run_epoch(),
-            resume,
-            ..sup.spawn.clone()
-        };
-        let mut timings = std::mem::take(&mut sup.timings);
-        timings.recoveries = n;
-        sup = startup::open_supervisor(&config, shape, &layout, spawn)?;
-        sup.timings = timings;
+        let (next, rows) = restart(sup, lost, &dir, shape, &layout, &mut rejected)?;
+        sup = next;
         done = rows;
     };
     sup.timings.total = start.elapsed();
@@ -287,15 +315,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     sup.timings.rejected = rejected + sup.rejected_total();
     let rows = result?;
     sup.timings.compute = read_compute(&dir);
-    let config = sup.config.clone();
-    let holds = match hold::last_checkpoint(&dir, config.run().task_order.len()) {
-        Some(checkpoint) if !config.pipeline().hold_starts.is_empty() => {
-            let holds = hold::hold_test(&config, &checkpoint)?;
-            results::append(&dir, "results.md", &hold::hold_md(&holds))?;
-            holds
-        }
-        _ => Vec::new(),
-    };
+    let holds = hold_tests(&sup.config, &dir)?;
     results::write(
         &dir,
         "timings.md",

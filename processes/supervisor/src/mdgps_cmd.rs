@@ -82,8 +82,6 @@ pub fn run(
         last = r.conditions.clone();
     };
     if sequential {
-        let order = config.run().task_order.clone();
-        let conditions = config.conditions();
         let mut env = make_env(&config)?;
         run_mdgps_sequential(
             &config,
@@ -91,33 +89,7 @@ pub fn run(
             run_seed,
             &options,
             observe,
-            |m, learner| {
-                learner.save(&dir.join(format!("learner-after-task{}.bin", m + 1)))?;
-                let mut policy = learner.policy();
-                let mut ok = 0;
-                for (i, &c) in order[..=m].iter().enumerate() {
-                    let cost = make_cost(&config, &conditions[c]);
-                    let tr = rollout_actor(
-                        env.as_mut(),
-                        &conditions[c],
-                        &mut policy,
-                        None,
-                        cost.as_ref(),
-                    )?;
-                    let x = tr.final_state();
-                    let (e, yes) = (env.goal_error(x), env.is_success(x));
-                    ok += usize::from(yes);
-                    let _ = writeln!(seq, "{m},{i},{c},{e:.6},{}", if yes { "yes" } else { "no" });
-                }
-                eprintln!(
-                    "mdgps (sequential): after task {}, the policy alone succeeds on {ok} of {}",
-                    m + 1,
-                    m + 1
-                );
-                std::fs::write(dir.join("results.csv"), &seq)
-                    .map_err(|e| MdgpsError::Options(e.to_string()))?;
-                Ok(())
-            },
+            |m, learner| after_task(&config, env.as_mut(), m, learner, &dir, &mut seq),
         )?;
     } else {
         run_mdgps(&config, &mut learner, run_seed, &options, observe)?;
@@ -126,26 +98,13 @@ pub fn run(
     if !sequential {
         learner.save(&dir.join(format!("learner-after-task{tasks}.bin")))?;
     }
-    let mut md = format!(
-        "# smtgps MDGPS baseline\n\nSeed {run_seed}, conditions {:?} trained together, {} iterations of {} samples each, {} Adam steps per S-step, {:.1} s.\n\
-         The policy alone after the last iteration (noiseless):\n\n| condition | final goal error | success | local successes | step multiplier |\n|---|---|---|---|---|\n",
-        config.run().task_order,
-        options.iterations,
+    let md = summary_md(
+        &config,
+        &options,
         samples,
-        options.policy_steps,
-        start.elapsed().as_secs_f64()
+        start.elapsed().as_secs_f64(),
+        &last,
     );
-    for c in &last {
-        let _ = writeln!(
-            md,
-            "| {} | {:.4} | {} | {}/{samples} | {:.2} |",
-            c.condition,
-            c.policy_error,
-            if c.policy_success { "yes" } else { "no" },
-            c.successes,
-            c.step_mult
-        );
-    }
     std::fs::write(dir.join("results.md"), md).context("results.md")?;
     let ok = last.iter().filter(|c| c.policy_success).count();
     println!(
@@ -156,4 +115,67 @@ pub fn run(
         dir.display()
     );
     Ok(())
+}
+
+/// `results.md`: the run's settings and the policy alone on each condition after the last
+/// iteration.
+fn summary_md(
+    config: &Config,
+    options: &MdgpsOptions,
+    samples: usize,
+    seconds: f64,
+    last: &[smtgps_shared::mdgps::ConditionReport],
+) -> String {
+    let mut md = format!(
+        "# smtgps MDGPS baseline\n\nSeed {}, conditions {:?} trained together, {} iterations of {} samples each, {} Adam steps per S-step, {seconds:.1} s.\n\
+         The policy alone after the last iteration (noiseless):\n\n| condition | final goal error | success | local successes | step multiplier |\n|---|---|---|---|---|\n",
+        config.run().seed,
+        config.run().task_order,
+        options.iterations,
+        samples,
+        options.policy_steps,
+    );
+    for c in last {
+        let _ = writeln!(
+            md,
+            "| {} | {:.4} | {} | {}/{samples} | {:.2} |",
+            c.condition,
+            c.policy_error,
+            if c.policy_success { "yes" } else { "no" },
+            c.successes,
+            c.step_mult
+        );
+    }
+    md
+}
+
+/// After task m of a sequential run: its checkpoint, and the policy alone on every task so far
+/// (a row of `results.csv` each, rewritten whole).
+fn after_task(
+    config: &Config,
+    env: &mut dyn smtgps_sim::env::Environment,
+    m: usize,
+    learner: &PolicyLearner,
+    dir: &Path,
+    seq: &mut String,
+) -> Result<(), MdgpsError> {
+    learner.save(&dir.join(format!("learner-after-task{}.bin", m + 1)))?;
+    let order = &config.run().task_order;
+    let conditions = config.conditions();
+    let mut policy = learner.policy();
+    let mut ok = 0;
+    for (i, &c) in order[..=m].iter().enumerate() {
+        let cost = make_cost(config, &conditions[c]);
+        let tr = rollout_actor(env, &conditions[c], &mut policy, None, cost.as_ref())?;
+        let x = tr.final_state();
+        let (e, yes) = (env.goal_error(x), env.is_success(x));
+        ok += usize::from(yes);
+        let _ = writeln!(seq, "{m},{i},{c},{e:.6},{}", if yes { "yes" } else { "no" });
+    }
+    eprintln!(
+        "mdgps (sequential): after task {}, the policy alone succeeds on {ok} of {}",
+        m + 1,
+        m + 1
+    );
+    std::fs::write(dir.join("results.csv"), &*seq).map_err(|e| MdgpsError::Options(e.to_string()))
 }
