@@ -9,13 +9,7 @@
 //!
 //! A repeated go-ahead for a task already trained re-publishes the stored result.
 
-use std::sync::mpsc::{self, RecvTimeoutError};
-use std::time::Duration;
-
-use smtgps_process::{
-    Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain_control,
-    drain_slices, is_shutdown, load_config, shape_of,
-};
+use smtgps_process::{ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::experiment::make_env;
@@ -24,13 +18,12 @@ use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Trajectory;
 use smtgps_sim::env::Environment;
-use smtgps_wire::policy::{policy_len, policy_parts};
-use smtgps_wire::{
-    Channel, Control, ControllerSlices, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role,
-    SlicePublisher, Status, TrajectorySlices, WireNodeBuilder,
-};
+use smtgps_wire::policy::policy_parts;
+use smtgps_wire::{Control, ControllerSlices, FLAG_EVALUATION, Header, Phase, TrajectorySlices};
 
+mod run;
 mod s_step;
+pub use run::run;
 pub use s_step::train_task;
 
 /// The name this worker logs under.
@@ -291,218 +284,6 @@ impl Learner {
             None => Ok(()),
         }
     }
-}
-
-/// Where a trained policy and its Fisher information go.
-struct Outputs<'a> {
-    shape: Shape,
-    policy_len: usize,
-    policy: &'a SlicePublisher,
-    fisher: &'a SlicePublisher,
-}
-
-impl Outputs<'_> {
-    /// Publishes a finished training (policy and Fisher) or its failure (an empty policy with
-    /// status Failed); anything else sends nothing.
-    fn publish(&self, p: Poll) -> Result<(), ProcessError> {
-        match p {
-            Poll::Publish(t) => {
-                let h = Header::new(self.shape)
-                    .with_task(t.id.0)
-                    .with_iteration(t.id.1);
-                self.policy.send_vector(h, &t.policy)?;
-                self.fisher.send_vector(h, &t.fisher)?;
-                eprintln!(
-                    "{WHO}: task {} trained on {} points (iteration {}), loss {:.4}",
-                    t.id.0, t.points, t.id.1, t.loss
-                );
-            }
-            Poll::Failed((task, iteration), e) => {
-                eprintln!("{WHO}: task {task}: training failed: {e}");
-                let h = Header::new(self.shape)
-                    .with_task(task)
-                    .with_iteration(iteration)
-                    .with_status(Status::Failed);
-                self.policy.send_vector(h, &vec![0.0; self.policy_len])?;
-            }
-            Poll::Nothing | Poll::Train(..) => {}
-        }
-        Ok(())
-    }
-}
-
-/// A learner restarted with `--resume-from` takes the checkpoint's state (trained up to
-/// `--resume-task`), to be published as that task's policy.
-fn resumed(
-    core: &mut Learner,
-    args: &WorkerArgs,
-    sizes: &[usize],
-) -> Result<Option<Poll>, ProcessError> {
-    let (Some(path), Some(task)) = (&args.resume_from, args.resume_task) else {
-        return Ok(None);
-    };
-    let learner = PolicyLearner::load(path, Some(sizes))?;
-    eprintln!(
-        "{WHO}: resumed from {} (trained up to task {task})",
-        path.display()
-    );
-    Ok(Some(core.resume(learner, task)))
-}
-
-/// The training thread's result, if it arrives within `timeout`.
-fn finished(rx: &Job, timeout: Duration) -> Result<Option<JobResult>, ProcessError> {
-    match rx.recv_timeout(timeout) {
-        Ok(r) => Ok(Some(r)),
-        Err(RecvTimeoutError::Timeout) => Ok(None),
-        Err(RecvTimeoutError::Disconnected) => Err(ProcessError::Internal(
-            "the training thread panicked".into(),
-        )),
-    }
-}
-
-/// The checkpoint of the task boundary after task `task` was trained: a run can be resumed
-/// from it (a failed write is reported, not fatal).
-fn checkpoint(core: &Learner, args: &WorkerArgs, task: u32) {
-    if let Some(dir) = &args.out {
-        let path = dir.join(format!("learner-after-task{}.bin", task + 1));
-        if let Err(e) = core.save(&path) {
-            eprintln!("{WHO}: checkpoint {}: {e}", path.display());
-        }
-    }
-}
-
-type Job = mpsc::Receiver<JobResult>;
-
-/// What the training thread sends back: the stage, the learner, the points trained on, the
-/// report and the time it took.
-type JobResult = (
-    StageId,
-    PolicyLearner,
-    usize,
-    Result<TaskReport, PolicyError>,
-    Duration,
-);
-
-/// Runs the learner until a Shutdown control message or Ctrl-C.
-pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
-    let mut config = load_config(&args.config)?;
-    let mut core = Learner::new(&config)?;
-    let shape = core.shape();
-    let layout = smtgps_wire::policy::policy_layout(&config, shape)?;
-    let epoch = args.epoch;
-    let node = WireNodeBuilder::new(&args.run, Role::EwcLearner)
-        .cleanup_dead_nodes(false)
-        .open_only(true)
-        .create()?;
-    let control = node.subscriber::<Control>(Some(epoch))?;
-    let trajectories = node.slice_subscriber(
-        Channel::Trajectory,
-        Expect::shape(shape).with_run_epoch(epoch),
-    )?;
-    let controllers = node.slice_subscriber(
-        Channel::Controller,
-        Expect::shape(shape).with_run_epoch(epoch),
-    )?;
-    let policy_out = node.slice_publisher(Channel::Policy, epoch, policy_len(&layout))?;
-    let fisher_out = node.slice_publisher(Channel::Fisher, epoch, layout.n_params())?;
-    let mut hb = Heartbeats::new(
-        &node,
-        epoch,
-        Duration::from_millis(config.pipeline().heartbeat_ms),
-    )?;
-    hb.send(ProcessState::Idle)?;
-    let mut job: Option<Job> = None;
-    let mut clock = smtgps_process::ComputeClock::default();
-    let outputs = Outputs {
-        shape,
-        policy_len: policy_len(&layout),
-        policy: &policy_out,
-        fisher: &fisher_out,
-    };
-    let publish = |p: Poll| outputs.publish(p);
-    if let Some(p) = resumed(&mut core, args, layout.sizes())? {
-        publish(p)?;
-    }
-    let parent = ParentWatch::new();
-    let waitset = smtgps_wire::waitset()?;
-    let waiter = Waiter::attach(&waitset, &[&control, &trajectories, &controllers])?;
-    loop {
-        if is_shutdown() {
-            break;
-        }
-        if parent.gone() {
-            eprintln!("{WHO}: the supervisor is gone; exiting");
-            break;
-        }
-        match &job {
-            // While training, block on the training thread's result (bounded by the heartbeat
-            // period); nothing else is needed until the policy is out.
-            Some(rx) => {
-                if let Some((id, learner, points, result, took)) = finished(rx, hb.until_next())? {
-                    job = None;
-                    clock.total += took;
-                    let p = core.finish(id, learner, points, result);
-                    let trained = matches!(p, Poll::Publish(_));
-                    publish(p)?;
-                    if trained {
-                        checkpoint(&core, args, id.0);
-                    }
-                }
-                waiter.drain_wakeups()?;
-            }
-            None => waiter.wait(hb.until_next())?,
-        }
-        drain_slices(WHO, &controllers, |m| {
-            if m.header().is_ok() {
-                let h = *m.header();
-                core.on_controller((h.task, h.iteration), &m.controller()?);
-            }
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(WHO, &trajectories, |m| {
-            core.on_trajectory(m.header(), &m.trajectory()?);
-            Ok(Flow::Continue)
-        })?;
-        let control_flow = drain_control(WHO, &control, |c| {
-            core.on_control(&c);
-            Ok(())
-        })?;
-        if control_flow == Flow::Stop {
-            break;
-        }
-        match core.poll() {
-            Poll::Train(id, mut learner, data, controller) => {
-                let points = data.len();
-                hb.send(ProcessState::Busy)?;
-                if id.0 as usize >= config.run().task_order.len() {
-                    // A task added while the job runs (`smtgps task add`): its condition is in
-                    // the run's config file now.
-                    config = load_config(&args.config)?;
-                }
-                let (tx, rx) = mpsc::channel();
-                let config = config.clone();
-                std::thread::spawn(move || {
-                    let t0 = std::time::Instant::now();
-                    let r = train_task(&config, &mut learner, &data, &controller, id.0);
-                    let _ = tx.send((id, *learner, points, r, t0.elapsed()));
-                });
-                job = Some(rx);
-            }
-            p => publish(p)?,
-        }
-        if hb.until_next().is_zero() {
-            // A sampler that (re)started late gets the latest policy from the history.
-            policy_out.refresh()?;
-        }
-        hb.tick(if job.is_some() {
-            ProcessState::Busy
-        } else {
-            ProcessState::Idle
-        })?;
-    }
-    let _ = hb.send(ProcessState::Stopping);
-    clock.write(args, Role::EwcLearner);
-    Ok(())
 }
 
 #[cfg(test)]
