@@ -45,7 +45,7 @@ use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::wrap_angle as wrap;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
+use smtgps_shared::ilqr::{RolloutId, sample_rollout, sample_rollouts, solve_condition};
 use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData, train_task_relabelled};
 use smtgps_shared::trajectory::{Actor, Trajectory, rollout_actor};
 
@@ -399,24 +399,21 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             }
             None => r.controller.clone(),
         };
-        let mut noise = Vec::new();
-        for j in 0..k.collect {
-            let id = RolloutId {
-                run_seed: seed,
-                task: task as u64,
-                iteration: r.iterations.len() as u64 - 1,
-                sample: ilqr.samples as u64 + j,
-            };
-            samples.push(sample_rollout(
-                env.as_mut(),
-                &cond,
-                &collector,
-                cost.as_ref(),
-                ilqr.noise_smoothing,
-                id,
-                &mut noise,
-            )?);
-        }
+        let first = RolloutId {
+            run_seed: seed,
+            task: task as u64,
+            iteration: r.iterations.len() as u64 - 1,
+            sample: ilqr.samples as u64,
+        };
+        samples.extend(sample_rollouts(
+            env.as_mut(),
+            &cond,
+            &collector,
+            cost.as_ref(),
+            ilqr.noise_smoothing,
+            first,
+            k.collect as usize,
+        )?);
         let good: Vec<Trajectory> = samples
             .iter()
             .filter(|s| ilqr.succeeds(env.as_ref(), &s.xs, d.dx))

@@ -25,7 +25,7 @@ use std::path::PathBuf;
 use smtgps_shared::config::{Config, override_run_seed};
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{RolloutId, rollout_noise, sample_rollout, solve_condition};
+use smtgps_shared::ilqr::{RolloutId, rollout_noise, sample_rollouts, solve_condition};
 use smtgps_shared::mdgps::{MdgpsOptions, Start, refine_coupled};
 use smtgps_shared::policy::{
     PolicyLearner, RelabelTask, TaskData, relabel_round, train_task_relabelled,
@@ -76,8 +76,6 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
             |_| {},
         )?;
         let k = r.iterations.len() as u64 - 1;
-        let mut samples: Vec<Trajectory> = r.samples.clone();
-        let mut noise = Vec::new();
         // The extra D_m rollouts with the controller's covariance × COLLECT_SCALE (labels are
         // the controller's own, precision unchanged).
         let scale = knob("COLLECT_SCALE", 1.0f64);
@@ -86,23 +84,22 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
             .chol_covar
             .iter_mut()
             .for_each(|c| *c *= scale.sqrt());
-        for j in 0..collect as u64 {
-            let id = RolloutId {
-                run_seed: seed,
-                task: task as u64,
-                iteration: k,
-                sample: ilqr.samples as u64 + j,
-            };
-            samples.push(sample_rollout(
-                env.as_mut(),
-                &cond,
-                &collector,
-                cost.as_ref(),
-                ilqr.noise_smoothing,
-                id,
-                &mut noise,
-            )?);
-        }
+        let first = RolloutId {
+            run_seed: seed,
+            task: task as u64,
+            iteration: k,
+            sample: ilqr.samples as u64,
+        };
+        let mut samples: Vec<Trajectory> = r.samples.clone();
+        samples.extend(sample_rollouts(
+            env.as_mut(),
+            &cond,
+            &collector,
+            cost.as_ref(),
+            ilqr.noise_smoothing,
+            first,
+            collect,
+        )?);
         let good: Vec<Trajectory> = samples
             .into_iter()
             .filter(|s| ilqr.succeeds(env.as_ref(), &s.xs, d.dx))

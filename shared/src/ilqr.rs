@@ -362,6 +362,37 @@ pub fn sample_rollout(
     rollout(env, condition, controller, Some(noise), cost)
 }
 
+/// `count` rollouts of `controller` from `first` on: samples first.sample, first.sample + 1,
+/// …, each seeded as [`sample_rollout`] seeds it.
+pub fn sample_rollouts(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    controller: &LinearGaussianController,
+    cost: &dyn Cost,
+    noise_smoothing: f64,
+    first: RolloutId,
+    count: usize,
+) -> Result<Vec<Trajectory>, RolloutError> {
+    let mut noise = Vec::new();
+    (0..count as u64)
+        .map(|j| {
+            let id = RolloutId {
+                sample: first.sample + j,
+                ..first
+            };
+            sample_rollout(
+                env,
+                condition,
+                controller,
+                cost,
+                noise_smoothing,
+                id,
+                &mut noise,
+            )
+        })
+        .collect()
+}
+
 /// The exploration noise of rollout `ids`: smoothed standard-normal rows (T × dU) drawn from the
 /// rollout's own seeded stream, written into `noise` (resized to T·dU).
 pub fn rollout_noise(shape: Shape, noise_smoothing: f64, ids: RolloutId, noise: &mut Vec<f64>) {

@@ -24,7 +24,7 @@ use crate::controller::LinearGaussianController;
 use crate::cost::expansion::CostExpansion;
 use crate::dynamics::{DynamicsError, LinearGaussianDynamics, fit_dynamics};
 use crate::experiment::{ExperimentError, make_cost, make_env, starting_controller};
-use crate::ilqr::{RolloutId, sample_rollout};
+use crate::ilqr::{RolloutId, sample_rollouts};
 use crate::lqr::{LqrError, LqrOptions, forward, update};
 use crate::policy::{PolicyError, PolicyLearner, TaskData};
 use crate::trajectory::{RolloutError, Trajectory, rollout_actor};
@@ -299,28 +299,24 @@ fn sample_and_fit(
     prior: &mut crate::dynamics::GmmPrior,
     run_seed: u64,
     iteration: usize,
-    noise: &mut Vec<f64>,
 ) -> Result<Sampled, MdgpsError> {
     let ilqr = config.ilqr();
     let shape = controller.shape;
-    let mut samples = Vec::with_capacity(ilqr.samples);
-    for j in 0..ilqr.samples as u64 {
-        let id = RolloutId {
-            run_seed,
-            task: conds.ids[m],
-            iteration: iteration as u64,
-            sample: j,
-        };
-        samples.push(sample_rollout(
-            env,
-            &conds.states[m],
-            controller,
-            conds.costs[m].as_ref(),
-            ilqr.noise_smoothing,
-            id,
-            noise,
-        )?);
-    }
+    let first = RolloutId {
+        run_seed,
+        task: conds.ids[m],
+        iteration: iteration as u64,
+        sample: 0,
+    };
+    let samples = sample_rollouts(
+        env,
+        &conds.states[m],
+        controller,
+        conds.costs[m].as_ref(),
+        ilqr.noise_smoothing,
+        first,
+        ilqr.samples,
+    )?;
     let xs: Vec<f64> = samples.iter().flat_map(|t| t.xs.iter().copied()).collect();
     let us: Vec<f64> = samples.iter().flat_map(|t| t.us.iter().copied()).collect();
     let fit = config.dynamics().fit_options();
@@ -439,7 +435,6 @@ fn mdgps_on(
     let mut etas = vec![ilqr.initial_eta; n];
     let mut step_mults = vec![1.0; n];
     let mut previous: Vec<Option<Previous>> = (0..n).map(|_| None).collect();
-    let mut noise = Vec::new();
     let mut last_data = None;
     for it in 0..options.iterations {
         // 1-3: samples, dynamics and cost expansions of every condition; the step adjustment.
@@ -454,7 +449,6 @@ fn mdgps_on(
                 &mut priors[m],
                 run_seed,
                 first_iteration + it,
-                &mut noise,
             )?;
             step_mults[m] = adjusted_step(
                 step_mults[m],

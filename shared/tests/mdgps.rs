@@ -7,9 +7,10 @@ use std::path::Path;
 
 use smtgps_shared::config::Config;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{RolloutId, sample_rollout};
+use smtgps_shared::ilqr::{RolloutId, sample_rollouts};
 use smtgps_shared::mdgps::{MdgpsOptions, Start, refine_coupled};
 use smtgps_shared::policy::{PolicyLearner, TaskData};
+use smtgps_shared::trajectory::Trajectory;
 
 fn small_config() -> Config {
     let shipped = std::fs::read_to_string(
@@ -36,27 +37,28 @@ fn a_refinement_starts_from_its_controller_labels_the_kept_states_and_keeps_the_
     let seed = config.run().seed;
     let start = starting_controller(&config, env.as_mut(), &cond, seed, 0).unwrap();
     let n = config.ilqr().samples;
-    let mut noise = Vec::new();
-    let kept: Vec<_> = (0..3u64)
-        .map(|j| {
-            let id = RolloutId {
-                run_seed: seed,
-                task: 0,
-                iteration: 0,
-                sample: j,
-            };
-            sample_rollout(
-                env.as_mut(),
-                &cond,
-                &start,
-                cost.as_ref(),
-                config.ilqr().noise_smoothing,
-                id,
-                &mut noise,
-            )
-            .unwrap()
-        })
-        .collect();
+    // `count` rollouts of the start controller seeded at `iteration`.
+    let rollouts = |iteration: u64, count: usize| -> Vec<Trajectory> {
+        let mut env = make_env(&config).unwrap();
+        let first = RolloutId {
+            run_seed: seed,
+            task: 0,
+            iteration,
+            sample: 0,
+        };
+        let smoothing = config.ilqr().noise_smoothing;
+        sample_rollouts(
+            env.as_mut(),
+            &cond,
+            &start,
+            cost.as_ref(),
+            smoothing,
+            first,
+            count,
+        )
+        .unwrap()
+    };
+    let kept = rollouts(0, 3);
     let d = env.dims();
     let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone()).unwrap();
     let data = TaskData::from_samples(&kept, &start).unwrap();
@@ -101,30 +103,8 @@ fn a_refinement_starts_from_its_controller_labels_the_kept_states_and_keeps_the_
     // The first iteration's samples are the given controller's, seeded at iteration 7: their
     // mean cost is that of those rollouts, not of iteration 0's.
     let at = |iteration: u64| {
-        let mut noise = Vec::new();
-        let mut env = make_env(&config).unwrap();
-        (0..n as u64)
-            .map(|j| {
-                let id = RolloutId {
-                    run_seed: seed,
-                    task: 0,
-                    iteration,
-                    sample: j,
-                };
-                sample_rollout(
-                    env.as_mut(),
-                    &cond,
-                    &start,
-                    cost.as_ref(),
-                    config.ilqr().noise_smoothing,
-                    id,
-                    &mut noise,
-                )
-                .unwrap()
-                .total_cost()
-            })
-            .sum::<f64>()
-            / n as f64
+        let r = rollouts(iteration, n);
+        r.iter().map(Trajectory::total_cost).sum::<f64>() / n as f64
     };
     assert_eq!(seen[0], at(7));
     assert_ne!(seen[0], at(0));

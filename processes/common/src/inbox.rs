@@ -96,15 +96,15 @@ pub fn log_rejection(who: &str, e: WireError) -> Result<(), ProcessError> {
     }
 }
 
-/// Hands every message waiting on `inbox` to `handle` until it is empty or `handle` says
-/// [`Flow::Stop`] (returned).
-pub fn drain<M: FixedMessage>(
+/// Hands every message `receive` yields to `handle` until it yields none or `handle` says
+/// [`Flow::Stop`] (returned); rejections are logged and skipped.
+fn drain_with<T>(
     who: &str,
-    inbox: &Subscriber<M>,
-    mut handle: impl FnMut(M) -> Result<Flow, ProcessError>,
+    mut receive: impl FnMut() -> Result<Option<T>, WireError>,
+    mut handle: impl FnMut(T) -> Result<Flow, ProcessError>,
 ) -> Result<Flow, ProcessError> {
     loop {
-        match inbox.receive() {
+        match receive() {
             Ok(Some(m)) => {
                 if handle(m)? == Flow::Stop {
                     return Ok(Flow::Stop);
@@ -116,23 +116,23 @@ pub fn drain<M: FixedMessage>(
     }
 }
 
+/// Hands every message waiting on `inbox` to `handle` until it is empty or `handle` says
+/// [`Flow::Stop`] (returned).
+pub fn drain<M: FixedMessage>(
+    who: &str,
+    inbox: &Subscriber<M>,
+    handle: impl FnMut(M) -> Result<Flow, ProcessError>,
+) -> Result<Flow, ProcessError> {
+    drain_with(who, || inbox.receive(), handle)
+}
+
 /// [`drain`] for a slice channel: each payload is handed over in place.
 pub fn drain_slices(
     who: &str,
     inbox: &SliceSubscriber,
-    mut handle: impl FnMut(Received) -> Result<Flow, ProcessError>,
+    handle: impl FnMut(Received) -> Result<Flow, ProcessError>,
 ) -> Result<Flow, ProcessError> {
-    loop {
-        match inbox.receive() {
-            Ok(Some(m)) => {
-                if handle(m)? == Flow::Stop {
-                    return Ok(Flow::Stop);
-                }
-            }
-            Ok(None) => return Ok(Flow::Continue),
-            Err(e) => log_rejection(who, e)?,
-        }
-    }
+    drain_with(who, || inbox.receive(), handle)
 }
 
 /// Drains the control inbox: [`Flow::Stop`] on a shutdown, and `other` sees every other

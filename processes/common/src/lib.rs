@@ -16,7 +16,7 @@ pub use error::ProcessError;
 pub use inbox::{Flow, Inbox, Waiter, drain, drain_control, drain_slices, log_rejection};
 pub use worker::{
     ComputeClock, Heartbeats, ParentWatch, WorkerArgs, install_ctrlc, is_shutdown, load_config,
-    process_alive, quiet_iceoryx, shape_of, wait_any,
+    process_alive, quiet_iceoryx, shape_of, wait_any, worker_node,
 };
 
 /// (task, iteration) as one ordered key.

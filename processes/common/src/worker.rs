@@ -10,7 +10,7 @@ use iceoryx2::prelude::{
 use smtgps_shared::config::Config;
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
-use smtgps_wire::{Heartbeat, ProcessState, Publisher, Role, WireError, WireNode};
+use smtgps_wire::{Heartbeat, ProcessState, Publisher, Role, WireError, WireNode, WireNodeBuilder};
 
 use crate::error::ProcessError;
 
@@ -39,6 +39,16 @@ pub struct WorkerArgs {
     /// The ewc-learner: the last task the checkpoint was trained on (0-based).
     #[arg(long)]
     pub resume_task: Option<u32>,
+}
+
+/// The worker's node in its run: role `role`, instance `args.instance`, opening the services the
+/// supervisor created (never creating them) and leaving dead nodes to the supervisor.
+pub fn worker_node(args: &WorkerArgs, role: Role) -> Result<WireNode, ProcessError> {
+    Ok(WireNodeBuilder::new(&args.run, role)
+        .instance(args.instance)
+        .cleanup_dead_nodes(false)
+        .open_only(true)
+        .create()?)
 }
 
 /// Loads the config file.
@@ -86,6 +96,19 @@ impl ParentWatch {
         } else {
             std::os::unix::process::parent_id() != self.pid
         }
+    }
+
+    /// Whether a worker's loop ends now: Ctrl-C ([`is_shutdown`]), or the supervisor gone
+    /// (said on stderr under the worker's name `who`).
+    pub fn should_stop(&self, who: &str) -> bool {
+        if is_shutdown() {
+            return true;
+        }
+        if self.gone() {
+            eprintln!("{who}: the supervisor is gone; exiting");
+            return true;
+        }
+        false
     }
 }
 

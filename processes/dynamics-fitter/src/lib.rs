@@ -12,7 +12,7 @@ use std::time::Duration;
 use smtgps_process::batch::Offer;
 use smtgps_process::{
     Flow, Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs,
-    drain, drain_control, drain_slices, is_shutdown, load_config, shape_of,
+    drain, drain_control, drain_slices, load_config, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
@@ -20,7 +20,7 @@ use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
 use smtgps_wire::{
     Channel, Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status,
-    TaskAssignment, TrajectorySlices, WireNodeBuilder, dynamics_len,
+    TaskAssignment, TrajectorySlices, dynamics_len,
 };
 
 /// The name this worker logs under.
@@ -156,10 +156,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
     let shape = shape_of(make_env(&config)?.as_ref());
     let epoch = args.epoch;
-    let node = WireNodeBuilder::new(&args.run, Role::DynamicsFitter)
-        .cleanup_dead_nodes(false)
-        .open_only(true)
-        .create()?;
+    let node = worker_node(args, Role::DynamicsFitter)?;
     let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;
     let trajectories = node.slice_subscriber(
@@ -179,11 +176,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let waitset = smtgps_wire::waitset()?;
     let waiter = Waiter::attach(&waitset, &[&tasks, &control, &trajectories])?;
     loop {
-        if is_shutdown() {
-            break;
-        }
-        if parent.gone() {
-            eprintln!("{WHO}: the supervisor is gone; exiting");
+        if parent.should_stop(WHO) {
             break;
         }
         waiter.wait(hb.until_next())?;

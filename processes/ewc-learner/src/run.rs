@@ -6,14 +6,12 @@ use std::time::Duration;
 
 use smtgps_process::{
     Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain_control,
-    drain_slices, is_shutdown, load_config,
+    drain_slices, load_config, worker_node,
 };
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::policy::policy_len;
-use smtgps_wire::{
-    Channel, Control, Expect, Header, ProcessState, Role, SlicePublisher, Status, WireNodeBuilder,
-};
+use smtgps_wire::{Channel, Control, Expect, Header, ProcessState, Role, SlicePublisher, Status};
 
 use crate::{Learner, Poll, WHO, train_task};
 
@@ -114,10 +112,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let shape = core.shape();
     let layout = smtgps_wire::policy::policy_layout(&config, shape)?;
     let epoch = args.epoch;
-    let node = WireNodeBuilder::new(&args.run, Role::EwcLearner)
-        .cleanup_dead_nodes(false)
-        .open_only(true)
-        .create()?;
+    let node = worker_node(args, Role::EwcLearner)?;
     let control = node.subscriber::<Control>(Some(epoch))?;
     let trajectories = node.slice_subscriber(
         Channel::Trajectory,
@@ -151,11 +146,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let waitset = smtgps_wire::waitset()?;
     let waiter = Waiter::attach(&waitset, &[&control, &trajectories, &controllers])?;
     loop {
-        if is_shutdown() {
-            break;
-        }
-        if parent.gone() {
-            eprintln!("{WHO}: the supervisor is gone; exiting");
+        if parent.should_stop(WHO) {
             break;
         }
         match &job {

@@ -13,7 +13,7 @@ use std::time::Duration;
 use smtgps_process::batch::Offer;
 use smtgps_process::{
     Flow, Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs,
-    drain, drain_control, drain_slices, is_shutdown, load_config, shape_of,
+    drain, drain_control, drain_slices, load_config, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
@@ -25,7 +25,7 @@ use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::{
     Channel, Control, DynamicsSlices, Expect, FLAG_EVALUATION, Header, ProcessState, Role, Status,
-    TaskAssignment, TrajectorySlices, WireNodeBuilder, controller_len,
+    TaskAssignment, TrajectorySlices, controller_len,
 };
 
 /// The name this worker logs under.
@@ -301,10 +301,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut opt = Optimiser::new(config)?.with_config_path(&args.config);
     let shape = opt.shape();
     let epoch = args.epoch;
-    let node = WireNodeBuilder::new(&args.run, Role::Ilqr)
-        .cleanup_dead_nodes(false)
-        .open_only(true)
-        .create()?;
+    let node = worker_node(args, Role::Ilqr)?;
     let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;
     let trajectories = node.slice_subscriber(
@@ -325,11 +322,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let waitset = smtgps_wire::waitset()?;
     let waiter = Waiter::attach(&waitset, &[&tasks, &control, &trajectories, &dynamics])?;
     loop {
-        if is_shutdown() {
-            break;
-        }
-        if parent.gone() {
-            eprintln!("{WHO}: the supervisor is gone; exiting");
+        if parent.should_stop(WHO) {
             break;
         }
         waiter.wait(hb.until_next())?;

@@ -13,7 +13,7 @@ use std::time::Duration;
 use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
 use smtgps_process::{
     Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain, drain_control,
-    drain_slices, is_shutdown, load_config, shape_of,
+    drain_slices, load_config, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
@@ -25,8 +25,7 @@ use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{
     ANY_SAMPLER, Channel, Control, ControllerKind, Expect, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
-    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, WireNodeBuilder,
-    trajectory_len,
+    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, trajectory_len,
 };
 
 /// Whether a request is for this sampler.
@@ -235,11 +234,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let shape = roller.shape();
     let layout = policy_layout(&config, shape)?;
     let epoch = args.epoch;
-    let node = WireNodeBuilder::new(&args.run, Role::Sampler)
-        .instance(args.instance)
-        .cleanup_dead_nodes(false)
-        .open_only(true)
-        .create()?;
+    let node = worker_node(args, Role::Sampler)?;
     let requests = node.subscriber::<RolloutRequest>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;
     let controllers = node.slice_subscriber(
@@ -270,11 +265,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let waitset = smtgps_wire::waitset()?;
     let waiter = Waiter::attach(&waitset, &[&requests, &control, &controllers, &policies])?;
     loop {
-        if is_shutdown() {
-            break;
-        }
-        if parent.gone() {
-            eprintln!("smtgps-sampler: the supervisor is gone; exiting");
+        if parent.should_stop("smtgps-sampler") {
             break;
         }
         waiter.wait(hb.until_next())?;

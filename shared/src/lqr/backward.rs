@@ -369,17 +369,7 @@ impl BackwardWorkspace {
         let qt = mat(&self.qt, n, 1);
         copy_block(&mut self.chol_q, &self.qtt, n, (dx, dx), (du, du));
         let mut chol_q = mat_mut(&mut self.chol_q, du, du);
-        if cholesky_in_place(
-            chol_q.rb_mut(),
-            Default::default(),
-            Par::Seq,
-            MemStack::new(&mut self.stack),
-            Default::default(),
-        )
-        .is_err()
-        {
-            return Err(SweepFailure::NotPositiveDefinite(t));
-        }
+        factor(chol_q.rb_mut(), &mut self.stack, t)?;
         let l = chol_q.rb();
         let mut gain = mat_mut(&mut out.gain[t * du * dx..(t + 1) * du * dx], du, dx);
         copy_negated(gain.rb_mut(), qtt.submatrix(dx, 0, du, dx));
@@ -416,17 +406,7 @@ impl BackwardWorkspace {
         symmetrise(covar_slice, du);
         self.chol_c.copy_from_slice(covar_slice);
         let mut chol_c = mat_mut(&mut self.chol_c, du, du);
-        if cholesky_in_place(
-            chol_c.rb_mut(),
-            Default::default(),
-            Par::Seq,
-            MemStack::new(&mut self.stack),
-            Default::default(),
-        )
-        .is_err()
-        {
-            return Err(SweepFailure::NotPositiveDefinite(t));
-        }
+        factor(chol_c.rb_mut(), &mut self.stack, t)?;
         let mut upper = mat_mut(&mut out.chol_covar[range.clone()], du, du);
         for i in 0..du {
             for j in 0..du {
@@ -582,4 +562,17 @@ pub(crate) fn all_finite(a: &[f64]) -> bool {
     }
     let tail: f64 = chunks.remainder().iter().map(|&v| v * 0.0).sum();
     lanes.iter().sum::<f64>() + tail == 0.0
+}
+/// The Cholesky factor L Lᵀ of `m` in place (its lower triangle); at step t, a matrix that is
+/// not positive definite is [`SweepFailure::NotPositiveDefinite`].
+fn factor(m: MatMut<'_, f64>, stack: &mut MemBuffer, t: usize) -> Result<(), SweepFailure> {
+    cholesky_in_place(
+        m,
+        Default::default(),
+        Par::Seq,
+        MemStack::new(stack),
+        Default::default(),
+    )
+    .map(|_| ())
+    .map_err(|_| SweepFailure::NotPositiveDefinite(t))
 }

@@ -239,17 +239,26 @@ mod tests {
     use crate::trajectory::rollout;
     use smtgps_sim::pendulum::{Pendulum, PendulumParams};
 
-    #[test]
-    fn no_rounds_is_the_plain_s_step_and_rounds_add_one_anchor() {
-        let mut env = Pendulum::new(PendulumParams::default()).unwrap();
+    /// The pendulum from 0.5 rad, its cost, and a PD teacher u = −(3 + slope · t) θ − θ̇ + bias · t.
+    fn pendulum_case(
+        slope: f64,
+        bias: f64,
+    ) -> (Pendulum, PendulumCost, [f64; 2], LinearGaussianController) {
+        let env = Pendulum::new(PendulumParams::default()).unwrap();
         let cost = PendulumCost::new(PendulumCostParams::default());
-        let cond = [0.5, 0.0];
         let shape = Shape::new(100, 2, 1);
         let mut teacher = LinearGaussianController::zero(shape, 0.1);
         for t in 0..shape.t {
-            teacher.gain[t * 2] = -3.0;
+            teacher.gain[t * 2] = -3.0 - slope * t as f64;
             teacher.gain[t * 2 + 1] = -1.0;
+            teacher.bias[t] = bias * t as f64;
         }
+        (env, cost, [0.5, 0.0], teacher)
+    }
+
+    #[test]
+    fn no_rounds_is_the_plain_s_step_and_rounds_add_one_anchor() {
+        let (mut env, cost, cond, teacher) = pendulum_case(0.0, 0.0);
         let sample = rollout(&mut env, &cond, &teacher, None, &cost).unwrap();
         let data = TaskData::from_samples(&[sample], &teacher).unwrap();
         let config = PolicyConfig {
@@ -304,16 +313,8 @@ mod tests {
 
     #[test]
     fn a_state_on_the_controllers_path_is_labelled_at_its_own_step() {
-        let mut env = Pendulum::new(PendulumParams::default()).unwrap();
-        let cost = PendulumCost::new(PendulumCostParams::default());
-        let cond = [0.5, 0.0];
-        let shape = Shape::new(100, 2, 1);
-        let mut teacher = LinearGaussianController::zero(shape, 0.1);
-        for t in 0..shape.t {
-            teacher.gain[t * 2] = -3.0 - t as f64;
-            teacher.gain[t * 2 + 1] = -1.0;
-            teacher.bias[t] = 0.1 * t as f64;
-        }
+        let (mut env, cost, cond, teacher) = pendulum_case(1.0, 0.1);
+        let shape = teacher.shape;
         let path = rollout(&mut env, &cond, &teacher, None, &cost).unwrap();
         let data = TaskData::from_samples(std::slice::from_ref(&path), &teacher).unwrap();
         let config = PolicyConfig {
