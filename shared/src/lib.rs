@@ -29,5 +29,6 @@ pub mod pi2;
 pub mod policy;
 pub mod rng;
 pub mod search;
+pub mod sequence;
 pub mod shape;
 pub mod trajectory;

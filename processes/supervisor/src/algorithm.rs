@@ -9,7 +9,8 @@ use std::time::Instant;
 
 use smtgps_process::ProcessError;
 use smtgps_shared::ilqr::IlqrConfig;
-use smtgps_shared::local_loop::{LocalLoop, SampleOutcome, Verdict};
+use smtgps_shared::local_loop::{SampleOutcome, Verdict};
+use smtgps_shared::sequence::{Next, Sequence};
 use smtgps_wire::{
     ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
 };
@@ -33,23 +34,8 @@ struct Task {
     n: u32,
 }
 
-/// What one task's local loop returned.
-#[derive(Debug, Clone, Copy)]
-struct Local {
-    /// The iteration whose controller succeeded, if one did.
-    solved_at: Option<u32>,
-    /// The last iteration run (0 if none ran).
-    last_iteration: u32,
-    /// Its mean cost (NaN if no iteration ran).
-    cost: f64,
-    /// Its mean final goal error (NaN if no iteration ran).
-    goal_error: f64,
-    /// Its successful rollouts (0 if no iteration ran).
-    successes: usize,
-}
-
-/// Runs every task of `run.task_order` and writes the results files after each; returns one
-/// row per task.
+/// Runs every task of `run.task_order` as [`Sequence`] orders the steps and writes the results
+/// files after each; returns one row per task.
 pub(crate) fn drive(
     sup: &mut Supervisor,
     dir: &Path,
@@ -58,114 +44,213 @@ pub(crate) fn drive(
     let ilqr = sup.config.ilqr().clone();
     let n = ilqr.samples as u32;
     let collect = sup.config.pipeline().collect_samples as u32;
-    let header = |config: &smtgps_shared::config::Config| {
-        format!(
-            "Environment {}, seed {}, mode {:?}, task order {:?} (condition indices), N = {}, collect_samples = {}, policy steps per task = {}.",
-            config.environment(),
-            config.run().seed,
-            config.policy().mode,
-            config.run().task_order,
-            n,
-            collect,
-            config.policy().steps_per_task
-        )
-    };
     let mut rows: Vec<TaskResult> = done;
-    let mut have_policy = false;
     if !rows.is_empty() {
         // A resumed run: the learner publishes its checkpoint's policy on start.
         wait_for_resumed_policy(sup, rows.len() as u32 - 1)?;
-        have_policy = true;
     }
-    let mut order = Vec::new();
-    let mut m = rows.len();
+    let tasks = sup.config.run().task_order.len();
+    let mut seq = Sequence::new(&ilqr, sup.config.search().retry_after, tasks, rows.len());
+    let mut batch = None;
+    let mut train_points = 0;
+    let mut global = Vec::new();
     loop {
+        let next = seq.next();
+        let m = seq.task();
         // Tasks added while the job runs (`smtgps task add`) are learned after the ones before.
-        adopt_added_tasks(sup);
-        order.clone_from(&sup.config.run().task_order);
-        let Some(&condition) = order.get(m) else {
-            break;
-        };
-        let task = m as u32;
-        let t = Task {
-            m,
-            of: order.len(),
-            id: task,
-            condition,
-            n,
-        };
-        let assignment = TaskAssignment {
-            task,
-            condition: condition as u32,
-            samples_per_iteration: n,
-            max_iterations: ilqr.max_iterations as u32,
-            run_seed: sup.config.run().seed,
-            ..Default::default()
-        };
-        sup.current_task = Some(assignment);
-        sup.tasks.send(assignment)?;
-        let Local {
-            solved_at,
-            last_iteration: iters,
-            cost: local_cost,
-            goal_error: local_err,
-            successes: local_succ,
-        } = local_loop(sup, t, &ilqr)?;
-        let mut train_points = 0;
-        if let Some(k) = solved_at {
-            train_points = collect_and_train(sup, t, k, collect, local_succ)?;
-            have_policy = true;
-        } else {
-            sup.progress(
-                &format!(
-                    "task {}/{}: the local controller did not succeed in {} iterations; the policy is not trained on it",
-                    m + 1,
-                    order.len(),
-                    ilqr.max_iterations
-                ),
-                false,
-            );
+        if matches!(next, Next::Finished) || seq.local().reports().is_empty() {
+            adopt_added_tasks(sup);
+            seq.set_tasks(sup.config.run().task_order.len());
         }
-        let mut global = Vec::new();
-        let policy_task = sup.latest_policy.map(|p| (p.0).0);
-        if have_policy && let Some(pt) = policy_task {
-            let t0 = Instant::now();
-            global = evaluate(sup, pt, &order[..=m])?;
-            sup.timings.evaluation += t0.elapsed();
+        let order = sup.config.run().task_order.clone();
+        let t = match order.get(m) {
+            Some(&condition) => Task {
+                m,
+                of: order.len(),
+                id: m as u32,
+                condition,
+                n,
+            },
+            None => break,
+        };
+        match seq.next() {
+            Next::Finished => break,
+            Next::Sample { iteration, .. } => {
+                if iteration == 0 && seq.local().reports().is_empty() {
+                    start_task(sup, t, &ilqr)?;
+                    train_points = 0;
+                    global.clear();
+                }
+                let (b, judged) = sample(sup, t, iteration as u32)?;
+                batch = Some(b);
+                let verdict = seq.sampled(&judged);
+                if let Some(r) = seq.last() {
+                    sup.progress(
+                        &format!(
+                            "task {}/{} (condition {}) iteration {iteration}: mean cost {:.3}, final goal error {:.4}, successes {}/{n}",
+                            m + 1,
+                            order.len(),
+                            t.condition,
+                            r.mean_cost,
+                            r.mean_goal_error,
+                            r.successes
+                        ),
+                        false,
+                    );
+                }
+                if verdict == Verdict::OutOfIterations {
+                    sup.progress(
+                        &format!(
+                            "task {}/{}: the local controller did not succeed in {} iterations; the policy is not trained on it",
+                            m + 1,
+                            order.len(),
+                            ilqr.max_iterations
+                        ),
+                        false,
+                    );
+                }
+            }
+            Next::Improve { iteration, .. } => {
+                let b = batch
+                    .take()
+                    .ok_or_else(|| ProcessError::Internal("no samples to fit".into()))?;
+                fit_and_step(sup, t.id, iteration as u32, b)?;
+                seq.improved(None, f64::NAN);
+            }
+            Next::CollectAndTrain { iteration, .. } => {
+                let successes = seq.last().map_or(0, |r| r.successes);
+                train_points = collect_and_train(sup, t, iteration as u32, collect, successes)?;
+                seq.trained();
+            }
+            Next::Evaluate { .. } => {
+                if let Some(pt) = sup.latest_policy.map(|p| (p.0).0) {
+                    let t0 = Instant::now();
+                    global = evaluate(sup, pt, &order[..=m])?;
+                    sup.timings.evaluation += t0.elapsed();
+                }
+                seq.evaluated();
+            }
+            Next::TaskDone { .. } => {
+                let row = task_row(sup, t, &seq, train_points, std::mem::take(&mut global));
+                rows.push(row);
+                write_results(sup, dir, &rows, collect)?;
+                seq.task_done();
+            }
         }
-        let ok = global.iter().filter(|e| e.success).count();
-        sup.progress(
-            &format!(
-                "task {}/{} (condition {condition}): local {} after {} iteration(s), mean cost {local_cost:.3}; global policy succeeds on {ok}/{} tasks so far",
-                m + 1,
-                order.len(),
-                if solved_at.is_some() { "solved" } else { "NOT solved" },
-                iters + 1,
-                m + 1
-            ),
-            true,
-        );
-        rows.push(TaskResult {
-            task: m,
-            condition,
-            iterations: iters as usize + 1,
-            solved: solved_at.is_some(),
-            local_cost,
-            local_goal_error: local_err,
-            local_successes: local_succ,
-            samples: n as usize,
-            train_points: train_points * sup.env.dims().horizon,
-            global,
-        });
-        results::write(dir, "results.csv", &results::results_csv(&rows))?;
-        results::write(
-            dir,
-            "results.md",
-            &results::results_md(&rows, &header(&sup.config)),
-        )?;
-        m += 1;
     }
     Ok(rows)
+}
+
+/// Task `t` begins: its assignment goes out (the workers reset for it).
+fn start_task(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<(), ProcessError> {
+    let assignment = TaskAssignment {
+        task: t.id,
+        condition: t.condition as u32,
+        samples_per_iteration: t.n,
+        max_iterations: ilqr.max_iterations as u32,
+        run_seed: sup.config.run().seed,
+        ..Default::default()
+    };
+    sup.current_task = Some(assignment);
+    sup.tasks.send(assignment)?;
+    Ok(())
+}
+
+/// Iteration k of task `t` (protocol step 2): N rollouts of the local controller, as the local
+/// loop judges them; a rollout that failed in its sampler stops the run.
+fn sample(
+    sup: &mut Supervisor,
+    t: Task,
+    k: u32,
+) -> Result<(Batch, Vec<SampleOutcome>), ProcessError> {
+    let t0 = Instant::now();
+    let batch = Batch::new(
+        t.id,
+        k,
+        ControllerKind::Local,
+        0,
+        (0..t.n).map(|s| (s, t.condition as u32)),
+        t0,
+    );
+    let batch = sup.run_batch(batch)?;
+    sup.timings.sampling += t0.elapsed();
+    let outcomes: Vec<Outcome> = batch.outcomes().into_iter().filter_map(|o| o.2).collect();
+    if let Some(i) = outcomes.iter().position(|o| o.failed) {
+        return Err(ProcessError::StageFailed(format!(
+            "task {}, iteration {k}: rollout {i} failed in the sampler (see its message above)",
+            t.id
+        )));
+    }
+    let judged: Vec<SampleOutcome> = outcomes
+        .iter()
+        .map(|o| SampleOutcome {
+            cost: o.cost,
+            goal_error: o.goal_error,
+            succeeded: o.held,
+        })
+        .collect();
+    Ok((batch, judged))
+}
+
+/// Task `t`'s row of the results, with its progress line.
+fn task_row(
+    sup: &mut Supervisor,
+    t: Task,
+    seq: &Sequence,
+    train_points: usize,
+    global: Vec<Evaluation>,
+) -> TaskResult {
+    let (iters, cost, goal_error, successes) = seq.last().map_or((0, f64::NAN, f64::NAN, 0), |r| {
+        (r.iteration, r.mean_cost, r.mean_goal_error, r.successes)
+    });
+    let solved = seq.solved_at().is_some();
+    let ok = global.iter().filter(|e| e.success).count();
+    sup.progress(
+        &format!(
+            "task {}/{} (condition {}): local {} after {} iteration(s), mean cost {cost:.3}; global policy succeeds on {ok}/{} tasks so far",
+            t.m + 1,
+            t.of,
+            t.condition,
+            if solved { "solved" } else { "NOT solved" },
+            iters + 1,
+            t.m + 1
+        ),
+        true,
+    );
+    TaskResult {
+        task: t.m,
+        condition: t.condition,
+        iterations: iters + 1,
+        solved,
+        local_cost: cost,
+        local_goal_error: goal_error,
+        local_successes: successes,
+        samples: t.n as usize,
+        train_points: train_points * sup.env.dims().horizon,
+        global,
+    }
+}
+
+/// `results.csv` and `results.md` with every row so far.
+fn write_results(
+    sup: &Supervisor,
+    dir: &Path,
+    rows: &[TaskResult],
+    collect: u32,
+) -> Result<(), ProcessError> {
+    let config = &sup.config;
+    let header = format!(
+        "Environment {}, seed {}, mode {:?}, task order {:?} (condition indices), N = {}, collect_samples = {collect}, policy steps per task = {}.",
+        config.environment(),
+        config.run().seed,
+        config.policy().mode,
+        config.run().task_order,
+        config.ilqr().samples,
+        config.policy().steps_per_task
+    );
+    results::write(dir, "results.csv", &results::results_csv(rows))?;
+    results::write(dir, "results.md", &results::results_md(rows, &header))?;
+    Ok(())
 }
 
 /// Takes in the tasks `smtgps task add` appended to the run's config since the last look: the
@@ -188,85 +273,6 @@ fn adopt_added_tasks(sup: &mut Supervisor) {
         Ok(None) => {}
         Err(why) => eprintln!("\nsmtgps: {why}"),
     }
-}
-
-/// The local loop of task `t` (protocol step 2): per iteration k, N rollouts of the local
-/// controller; until it succeeds (or the iterations run out), a dynamics fit and an LQR step.
-fn local_loop(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<Local, ProcessError> {
-    let Task {
-        m,
-        of,
-        id: task,
-        condition,
-        n,
-    } = t;
-    let mut local = LocalLoop::new(ilqr).with_retry_after(sup.config.search().retry_after);
-    let solved_at = loop {
-        let k = local.iteration() as u32;
-        let t0 = Instant::now();
-        let batch = Batch::new(
-            task,
-            k,
-            ControllerKind::Local,
-            0,
-            (0..n).map(|s| (s, condition as u32)),
-            t0,
-        );
-        let batch = sup.run_batch(batch)?;
-        sup.timings.sampling += t0.elapsed();
-        let outcomes: Vec<Outcome> = batch.outcomes().into_iter().filter_map(|o| o.2).collect();
-        if let Some(i) = outcomes.iter().position(|o| o.failed) {
-            return Err(ProcessError::StageFailed(format!(
-                "task {task}, iteration {k}: rollout {i} failed in the sampler (see its message above)"
-            )));
-        }
-        let judged: Vec<SampleOutcome> = outcomes
-            .iter()
-            .map(|o| SampleOutcome {
-                cost: o.cost,
-                goal_error: o.goal_error,
-                succeeded: o.held,
-            })
-            .collect();
-        let verdict = local.record(&judged);
-        if let Some(r) = local.last() {
-            sup.progress(
-                &format!(
-                    "task {}/{} (condition {condition}) iteration {k}: mean cost {:.3}, final goal error {:.4}, successes {}/{n}",
-                    m + 1,
-                    of,
-                    r.mean_cost,
-                    r.mean_goal_error,
-                    r.successes
-                ),
-                false,
-            );
-        }
-        match verdict {
-            Verdict::Solved => break Some(k),
-            Verdict::OutOfIterations => break None,
-            Verdict::Step => {
-                fit_and_step(sup, task, k, batch)?;
-                local.stepped(None, f64::NAN);
-            }
-        }
-    };
-    let (last_iteration, cost, goal_error, successes) =
-        local.last().map_or((0, f64::NAN, f64::NAN, 0), |r| {
-            (
-                r.iteration as u32,
-                r.mean_cost,
-                r.mean_goal_error,
-                r.successes,
-            )
-        });
-    Ok(Local {
-        solved_at,
-        last_iteration,
-        cost,
-        goal_error,
-        successes,
-    })
 }
 
 /// Waits for the resumed learner's policy of `task` (bounded by the start-up timeout).

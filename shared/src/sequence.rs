@@ -1,0 +1,315 @@
+//! Algorithm 2 as an I/O-free state machine (the outer loop; each task's inner loop is a
+//! [`LocalLoop`]): it says what comes next — an iteration's samples, a fit and C-step, D_m and
+//! the S-step, the policy's evaluation, the end of a task — and is told when each is done. It
+//! owns the order of the steps and when a step is skipped (an unsolved task is not trained on,
+//! and nothing is evaluated before a policy exists), so every driver (the supervisor over the
+//! worker processes, a single-process loop) runs the same sequence.
+
+use crate::ilqr::{IlqrConfig, IterationReport};
+use crate::local_loop::{LocalLoop, SampleOutcome, Verdict};
+
+/// What the driver does next.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Next {
+    /// Task `task`'s N rollouts of its local controller at `iteration` (samples 0..N).
+    Sample { task: usize, iteration: usize },
+    /// A dynamics fit on those samples and a C-step: the controller of `iteration` + 1 (with a
+    /// fresh start if `fresh_start` names its attempt).
+    Improve {
+        task: usize,
+        iteration: usize,
+        fresh_start: Option<usize>,
+    },
+    /// D_m: the `collect_samples` more rollouts of the controller solved at `iteration`
+    /// (samples N..N + collect), then the S-step on the successful ones.
+    CollectAndTrain { task: usize, iteration: usize },
+    /// The global policy (last trained on task `policy_task`) alone on every task 0..=`task`.
+    Evaluate { task: usize, policy_task: usize },
+    /// Task `task` is over: the driver writes its results and calls [`Sequence::task_done`].
+    TaskDone { task: usize },
+    /// Every task of the order is done.
+    Finished,
+}
+
+#[derive(Debug, Clone)]
+enum Phase {
+    Local,
+    Improve(Option<usize>),
+    Train(usize),
+    Evaluate,
+    Done,
+}
+
+/// Algorithm 2's position: the task, its local loop, and the phase within the task.
+#[derive(Debug, Clone)]
+pub struct Sequence {
+    ilqr: IlqrConfig,
+    retry_after: usize,
+    tasks: usize,
+    task: usize,
+    local: LocalLoop,
+    phase: Phase,
+    /// The task the policy was last trained on (None: no policy yet).
+    policy_task: Option<usize>,
+    /// The iteration task `task` was solved at, if it was.
+    solved_at: Option<usize>,
+}
+
+impl Sequence {
+    /// At task `first` of `tasks` (`first` > 0: a resumed run, whose policy was trained up to
+    /// task `first` − 1), under `[ilqr]` and `[search] retry_after`.
+    pub fn new(ilqr: &IlqrConfig, retry_after: usize, tasks: usize, first: usize) -> Self {
+        Sequence {
+            ilqr: ilqr.clone(),
+            retry_after,
+            tasks,
+            task: first,
+            local: LocalLoop::new(ilqr).with_retry_after(retry_after),
+            phase: Phase::Local,
+            policy_task: first.checked_sub(1),
+            solved_at: None,
+        }
+    }
+
+    /// The order grew to `tasks` (tasks added while the job runs are learned after the ones
+    /// before).
+    pub fn set_tasks(&mut self, tasks: usize) {
+        self.tasks = self.tasks.max(tasks);
+    }
+
+    /// What comes next.
+    pub fn next(&self) -> Next {
+        let task = self.task;
+        if task >= self.tasks {
+            return Next::Finished;
+        }
+        match self.phase {
+            Phase::Local => Next::Sample {
+                task,
+                iteration: self.local.iteration(),
+            },
+            Phase::Improve(fresh_start) => Next::Improve {
+                task,
+                iteration: self.local.iteration(),
+                fresh_start,
+            },
+            Phase::Train(iteration) => Next::CollectAndTrain { task, iteration },
+            Phase::Evaluate => match self.policy_task {
+                Some(policy_task) => Next::Evaluate { task, policy_task },
+                None => Next::TaskDone { task },
+            },
+            Phase::Done => Next::TaskDone { task },
+        }
+    }
+
+    /// The current iteration's samples: the local loop's verdict decides what follows.
+    pub fn sampled(&mut self, outcomes: &[SampleOutcome]) -> Verdict {
+        let verdict = self.local.record(outcomes);
+        self.phase = match verdict {
+            Verdict::Step => Phase::Improve(self.local.fresh_start()),
+            Verdict::Solved => {
+                self.solved_at = Some(self.local.iteration());
+                Phase::Train(self.local.iteration())
+            }
+            Verdict::OutOfIterations => Phase::Evaluate,
+        };
+        verdict
+    }
+
+    /// The fit and C-step were taken (with the step's KL, if bounded, and η).
+    pub fn improved(&mut self, kl: Option<f64>, eta: f64) {
+        self.local.stepped(kl, eta);
+        self.phase = Phase::Local;
+    }
+
+    /// The S-step of the current task is done: the policy is now task `task`'s.
+    pub fn trained(&mut self) {
+        self.policy_task = Some(self.task);
+        self.phase = Phase::Evaluate;
+    }
+
+    /// The policy was evaluated.
+    pub fn evaluated(&mut self) {
+        self.phase = Phase::Done;
+    }
+
+    /// The current task's results are out: on to the next task.
+    pub fn task_done(&mut self) {
+        self.task += 1;
+        self.local = LocalLoop::new(&self.ilqr).with_retry_after(self.retry_after);
+        self.phase = Phase::Local;
+        self.solved_at = None;
+    }
+
+    /// The current task.
+    pub fn task(&self) -> usize {
+        self.task
+    }
+
+    /// The iteration the current task was solved at, if it was.
+    pub fn solved_at(&self) -> Option<usize> {
+        self.solved_at
+    }
+
+    /// The current task's local loop (its iteration reports).
+    pub fn local(&self) -> &LocalLoop {
+        &self.local
+    }
+
+    /// The last iteration's report of the current task.
+    pub fn last(&self) -> Option<&IterationReport> {
+        self.local.last()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ilqr(max_iterations: usize) -> IlqrConfig {
+        IlqrConfig {
+            max_iterations,
+            min_iterations: 0,
+            success_fraction: 1.0,
+            ..IlqrConfig::default()
+        }
+    }
+
+    fn outcomes(succeed: bool) -> Vec<SampleOutcome> {
+        vec![
+            SampleOutcome {
+                cost: 1.0,
+                goal_error: 0.1,
+                succeeded: succeed,
+            };
+            3
+        ]
+    }
+
+    /// Drives `seq` with each task's iterations succeeding from `solve_at[task]` on (None:
+    /// never), and returns every step it asked for.
+    fn drive(seq: &mut Sequence, solve_at: &[Option<usize>]) -> Vec<Next> {
+        let mut steps = Vec::new();
+        loop {
+            let next = seq.next();
+            steps.push(next);
+            match next {
+                Next::Sample { task, iteration } => {
+                    let ok = solve_at[task].is_some_and(|k| iteration >= k);
+                    seq.sampled(&outcomes(ok));
+                }
+                Next::Improve { .. } => seq.improved(None, 1.0),
+                Next::CollectAndTrain { .. } => seq.trained(),
+                Next::Evaluate { .. } => seq.evaluated(),
+                Next::TaskDone { .. } => seq.task_done(),
+                Next::Finished => return steps,
+            }
+        }
+    }
+
+    #[test]
+    fn a_solved_task_is_trained_and_evaluated_and_an_unsolved_one_is_not_trained() {
+        let mut seq = Sequence::new(&ilqr(3), 0, 3, 0);
+        let steps = drive(&mut seq, &[None, Some(1), None]);
+        use Next::*;
+        let sample = |task, iteration| Sample { task, iteration };
+        let improve = |task, iteration| Improve {
+            task,
+            iteration,
+            fresh_start: None,
+        };
+        assert_eq!(
+            steps,
+            vec![
+                // Task 0 never succeeds: three iterations, no training, and nothing to evaluate.
+                sample(0, 0),
+                improve(0, 0),
+                sample(0, 1),
+                improve(0, 1),
+                sample(0, 2),
+                TaskDone { task: 0 },
+                // Task 1 succeeds at iteration 1: D_m, the S-step, then the evaluation.
+                sample(1, 0),
+                improve(1, 0),
+                sample(1, 1),
+                CollectAndTrain {
+                    task: 1,
+                    iteration: 1
+                },
+                Evaluate {
+                    task: 1,
+                    policy_task: 1
+                },
+                TaskDone { task: 1 },
+                // Task 2 fails, but a policy exists: it is evaluated (still task 1's).
+                sample(2, 0),
+                improve(2, 0),
+                sample(2, 1),
+                improve(2, 1),
+                sample(2, 2),
+                Evaluate {
+                    task: 2,
+                    policy_task: 1
+                },
+                TaskDone { task: 2 },
+                Finished,
+            ]
+        );
+    }
+
+    #[test]
+    fn a_resumed_sequence_starts_at_its_task_with_the_earlier_policy_and_grows() {
+        let mut seq = Sequence::new(&ilqr(2), 0, 2, 1);
+        assert_eq!(
+            seq.next(),
+            Next::Sample {
+                task: 1,
+                iteration: 0
+            }
+        );
+        seq.sampled(&outcomes(false));
+        seq.improved(None, 1.0);
+        seq.sampled(&outcomes(false));
+        assert_eq!(
+            seq.next(),
+            Next::Evaluate {
+                task: 1,
+                policy_task: 0
+            }
+        );
+        seq.evaluated();
+        seq.task_done();
+        assert_eq!(seq.next(), Next::Finished);
+        seq.set_tasks(3);
+        assert_eq!(
+            seq.next(),
+            Next::Sample {
+                task: 2,
+                iteration: 0
+            }
+        );
+    }
+
+    #[test]
+    fn a_stalled_loop_asks_for_a_fresh_start() {
+        let mut seq = Sequence::new(&ilqr(5), 2, 1, 0);
+        seq.sampled(&outcomes(false));
+        assert!(matches!(
+            seq.next(),
+            Next::Improve {
+                fresh_start: None,
+                ..
+            }
+        ));
+        seq.improved(None, 1.0);
+        seq.sampled(&outcomes(false));
+        assert_eq!(
+            seq.next(),
+            Next::Improve {
+                task: 0,
+                iteration: 1,
+                fresh_start: Some(1)
+            }
+        );
+    }
+}
