@@ -612,6 +612,133 @@ impl Restarts<'_> {
     }
 }
 
+/// One condition's local optimiser between iterations (lines 4–7 of Algorithm 2): the local
+/// controller p_m, the η its next dual search starts from, the task's GMM prior (seeded from
+/// (run seed, task)) and the last dynamics fitted. Every driver of the local loop (the
+/// single-process [`solve_condition`], the in-process Algorithm 2) samples and improves
+/// through it.
+pub struct LocalState {
+    /// The current local controller.
+    pub controller: LinearGaussianController,
+    /// The η the next dual search starts from.
+    pub eta: f64,
+    /// The last dynamics fitted (None before the first fit).
+    pub dynamics: Option<LinearGaussianDynamics>,
+    prior: GmmPrior,
+    fit_options: FitOptions,
+    run_seed: u64,
+    task: u64,
+}
+
+impl LocalState {
+    /// Task `task`'s optimiser from `initial`.
+    pub fn new(
+        initial: LinearGaussianController,
+        config: &IlqrConfig,
+        dynamics_config: &DynamicsConfig,
+        run_seed: u64,
+        task: u64,
+    ) -> Self {
+        LocalState {
+            controller: initial,
+            eta: config.initial_eta,
+            dynamics: None,
+            prior: dynamics_config.prior_for_task(run_seed, task),
+            fit_options: dynamics_config.fit_options(),
+            run_seed,
+            task,
+        }
+    }
+
+    /// Iteration `iteration`'s N rollouts of the controller (samples 0..N).
+    pub fn sample(
+        &self,
+        env: &mut dyn Environment,
+        condition: &[f64],
+        cost: &dyn Cost,
+        config: &IlqrConfig,
+        iteration: usize,
+    ) -> Result<Vec<Trajectory>, IlqrError> {
+        let mut noise = Vec::new();
+        (0..config.samples)
+            .map(|sample| {
+                let id = RolloutId {
+                    run_seed: self.run_seed,
+                    task: self.task,
+                    iteration: iteration as u64,
+                    sample: sample as u64,
+                };
+                sample_rollout(
+                    env,
+                    condition,
+                    &self.controller,
+                    cost,
+                    config.noise_smoothing,
+                    id,
+                    &mut noise,
+                )
+                .map_err(|source| IlqrError::Rollout {
+                    iteration,
+                    sample,
+                    source,
+                })
+            })
+            .collect()
+    }
+
+    /// The fit on iteration `iteration`'s `samples` and the C-step (lines 5–7): the controller
+    /// is then the step's. Returns the step.
+    pub fn improve(
+        &mut self,
+        env: &mut dyn Environment,
+        condition: &[f64],
+        cost: &dyn Cost,
+        config: &IlqrConfig,
+        samples: &[Trajectory],
+        iteration: usize,
+    ) -> Result<StepOutcome, IlqrError> {
+        let shape = self.controller.shape;
+        let (t_len, dx, du) = (shape.t, shape.dx, shape.du);
+        let n = samples.len();
+        let mut xs = vec![0.0; n * t_len * dx];
+        let mut us = vec![0.0; n * t_len * du];
+        for (i, s) in samples.iter().enumerate() {
+            xs[i * t_len * dx..(i + 1) * t_len * dx].copy_from_slice(&s.xs);
+            us[i * t_len * du..(i + 1) * t_len * du].copy_from_slice(&s.us);
+        }
+        let fitted = fit_dynamics(&xs, &us, shape, n, &mut self.prior, &self.fit_options)
+            .map_err(|source| IlqrError::Dynamics { iteration, source })?;
+        let views: Vec<(&[f64], &[f64])> = samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
+        let ids = RolloutId {
+            run_seed: self.run_seed,
+            task: self.task,
+            iteration: iteration as u64,
+            sample: 0,
+        };
+        let step = c_step(
+            env,
+            condition,
+            cost,
+            &fitted,
+            &views,
+            &self.controller,
+            self.eta,
+            config,
+            ids,
+        )?;
+        self.eta = step.next_eta;
+        self.controller = step.controller.clone();
+        self.dynamics = Some(fitted);
+        Ok(step)
+    }
+
+    /// A stalled loop's fresh start: the controller is `fresh`, and η starts over.
+    pub fn start_afresh(&mut self, fresh: LinearGaussianController, config: &IlqrConfig) {
+        self.controller = fresh;
+        self.eta = config.initial_eta;
+    }
+}
+
 /// [`solve_condition`] with fresh starts of a stalled loop.
 #[allow(clippy::too_many_arguments)]
 pub fn solve_condition_restarting(
@@ -626,44 +753,11 @@ pub fn solve_condition_restarting(
     restarts: &mut Restarts<'_>,
     mut progress: impl FnMut(&IterationReport),
 ) -> Result<ConditionResult, IlqrError> {
-    let shape = initial.shape;
-    let (t_len, dx, du) = (shape.t, shape.dx, shape.du);
-    let n = config.samples;
-    let mut prior = dynamics_config.prior_for_task(run_seed, task);
-    let fit_options = dynamics_config.fit_options();
-    let mut controller = initial;
-    let mut eta = config.initial_eta;
+    let mut state = LocalState::new(initial, config, dynamics_config, run_seed, task);
     let mut local = LocalLoop::new(config).with_retry_after(restarts.after);
-    let mut noise = Vec::new();
-    let mut xs = vec![0.0; n * t_len * dx];
-    let mut us = vec![0.0; n * t_len * du];
-    let mut dynamics = None;
     loop {
         let iteration = local.iteration();
-        let mut samples = Vec::with_capacity(n);
-        for sample in 0..n {
-            let id = RolloutId {
-                run_seed,
-                task,
-                iteration: iteration as u64,
-                sample: sample as u64,
-            };
-            let traj = sample_rollout(
-                env,
-                condition,
-                &controller,
-                cost,
-                config.noise_smoothing,
-                id,
-                &mut noise,
-            )
-            .map_err(|source| IlqrError::Rollout {
-                iteration,
-                sample,
-                source,
-            })?;
-            samples.push(traj);
-        }
+        let samples = state.sample(env, condition, cost, config, iteration)?;
         let outcomes: Vec<SampleOutcome> = samples
             .iter()
             .map(|s| SampleOutcome::of(&*env, config, &s.xs, &s.costs))
@@ -675,53 +769,24 @@ pub fn solve_condition_restarting(
                     progress(r);
                 }
                 return Ok(ConditionResult {
-                    controller,
+                    controller: state.controller,
                     samples,
                     iterations: local.into_reports(),
                     succeeded: verdict == Verdict::Solved,
-                    dynamics,
+                    dynamics: state.dynamics,
                 });
             }
         }
-        for (i, s) in samples.iter().enumerate() {
-            xs[i * t_len * dx..(i + 1) * t_len * dx].copy_from_slice(&s.xs);
-            us[i * t_len * du..(i + 1) * t_len * du].copy_from_slice(&s.us);
-        }
-        let fitted = fit_dynamics(&xs, &us, shape, n, &mut prior, &fit_options)
-            .map_err(|source| IlqrError::Dynamics { iteration, source })?;
-        let views: Vec<(&[f64], &[f64])> = samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
-        let ids = RolloutId {
-            run_seed,
-            task,
-            iteration: iteration as u64,
-            sample: 0,
-        };
-        let step = c_step(
-            env,
-            condition,
-            cost,
-            &fitted,
-            &views,
-            &controller,
-            eta,
-            config,
-            ids,
-        )?;
+        let step = state.improve(env, condition, cost, config, &samples, iteration)?;
         local.stepped(step.kl, step.eta);
         if let Some(r) = local.last() {
             progress(r);
         }
-        eta = step.next_eta;
-        let fresh = match local.fresh_start() {
-            Some(attempt) => (restarts.start)(env, attempt)?,
-            None => None,
-        };
-        controller = step.controller;
-        if let Some(c) = fresh {
-            controller = c;
-            eta = config.initial_eta;
+        if let Some(attempt) = local.fresh_start()
+            && let Some(c) = (restarts.start)(env, attempt)?
+        {
+            state.start_afresh(c, config);
         }
-        dynamics = Some(fitted);
     }
 }
 

@@ -14,6 +14,7 @@
 //! - [`rng`]: the seeded random streams every rollout draws from.
 //! - [`search`]: the global search over whole trajectories (cross-entropy) before the C-step.
 
+pub mod algorithm2;
 pub mod config;
 pub mod controller;
 pub mod cost;

@@ -321,6 +321,34 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             results[0].0
         );
     }
+    // And the whole of Algorithm 2 in one process (shared::algorithm2) gives the policy's
+    // noiseless final errors of every row, to the digits results.csv prints.
+    let d = env.dims();
+    let mut learner =
+        smtgps_shared::policy::PolicyLearner::new(d.dx, d.du, cfg.policy().clone()).unwrap();
+    let outcomes =
+        smtgps_shared::algorithm2::run_algorithm2(&cfg, &mut learner, 0, |_, _| {}).unwrap();
+    let global: Vec<(String, String, String)> = results[0]
+        .0
+        .lines()
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .filter(|f| f.len() > 8 && f[3] == "global")
+        .map(|f| (f[0].to_string(), f[7].to_string(), f[8].to_string()))
+        .collect();
+    let mine: Vec<(String, String, String)> = outcomes
+        .iter()
+        .flat_map(|o| {
+            o.policy.iter().map(move |(e, ok)| {
+                let yes = if *ok { "yes" } else { "no" };
+                (o.task.to_string(), format!("{e:.6}"), yes.to_string())
+            })
+        })
+        .collect();
+    assert!(!mine.is_empty());
+    assert_eq!(
+        global, mine,
+        "the in-process Algorithm 2 against the processes"
+    );
     eprintln!("three short runs in {:.1} s", start.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,0 +1,188 @@
+//! Algorithm 2 in one process: the [`Sequence`] driven by library calls, the same steps the
+//! supervisor drives through the worker processes (its rollouts, fits, C-steps, D_m and S-steps
+//! are seeded alike, so the two give the same local controllers, policies and final errors).
+//! It serves studies and tests that want the whole method without processes.
+
+use thiserror::Error;
+
+use crate::config::Config;
+use crate::experiment::{ExperimentError, fresh_start, make_cost, make_env, starting_controller};
+use crate::ilqr::{IlqrError, IterationReport, LocalState, RolloutId, sample_rollouts};
+use crate::local_loop::SampleOutcome;
+use crate::policy::{PolicyError, PolicyLearner, TaskData, train_task_relabelled};
+use crate::sequence::{Next, Sequence};
+use crate::trajectory::{RolloutError, Trajectory, rollout_actor};
+
+/// What can stop the in-process Algorithm 2.
+#[derive(Debug, Error)]
+pub enum Algorithm2Error {
+    #[error(transparent)]
+    Experiment(#[from] ExperimentError),
+    #[error("local loop: {0}")]
+    Local(#[from] IlqrError),
+    #[error("rollout: {0}")]
+    Rollout(#[from] RolloutError),
+    #[error("policy: {0}")]
+    Policy(#[from] PolicyError),
+}
+
+/// One task's outcome.
+#[derive(Debug, Clone)]
+pub struct TaskOutcome {
+    /// m, its place in `run.task_order`.
+    pub task: usize,
+    /// Its condition index.
+    pub condition: usize,
+    /// The iteration its local controller succeeded at, if it did.
+    pub solved_at: Option<usize>,
+    /// One report per iteration of its local loop.
+    pub iterations: Vec<IterationReport>,
+    /// The successful samples of D_m (0 if the task was not solved).
+    pub train_samples: usize,
+    /// The policy alone after this task, noiseless, on every task 0..=m: (final goal error,
+    /// success); empty while there is no policy.
+    pub policy: Vec<(f64, bool)>,
+}
+
+/// Runs Algorithm 2 on `config`'s tasks, training `learner` (fresh, or trained on tasks before
+/// `first` when resuming); `after_task` sees each task's outcome and the learner after it.
+pub fn run_algorithm2(
+    config: &Config,
+    learner: &mut PolicyLearner,
+    first: usize,
+    mut after_task: impl FnMut(&TaskOutcome, &PolicyLearner),
+) -> Result<Vec<TaskOutcome>, Algorithm2Error> {
+    let ilqr = config.ilqr().clone();
+    let seed = config.run().seed;
+    let order = config.run().task_order.clone();
+    let conditions = config.conditions();
+    let limits = config.action_limits();
+    let relabel = config.policy().relabel();
+    let mut env = make_env(config)?;
+    let dx = env.dims().dx;
+    let mut seq = Sequence::new(&ilqr, config.search().retry_after, order.len(), first);
+    let mut out = Vec::new();
+    let mut state: Option<LocalState> = None;
+    let mut samples: Vec<Trajectory> = Vec::new();
+    let mut train_samples = 0;
+    let mut policy = Vec::new();
+    loop {
+        let next = seq.next();
+        let m = seq.task();
+        let Some(&ci) = order.get(m) else { break };
+        let cond = &conditions[ci];
+        let cost = make_cost(config, cond);
+        match next {
+            Next::Finished => break,
+            Next::Sample { iteration, .. } => {
+                if state.is_none() {
+                    let init = starting_controller(config, env.as_mut(), cond, seed, m as u64)?;
+                    state = Some(LocalState::new(
+                        init,
+                        &ilqr,
+                        config.dynamics(),
+                        seed,
+                        m as u64,
+                    ));
+                }
+                let s = state.as_ref().expect("set above");
+                samples = s.sample(env.as_mut(), cond, cost.as_ref(), &ilqr, iteration)?;
+                let outcomes: Vec<SampleOutcome> = samples
+                    .iter()
+                    .map(|t| SampleOutcome::of(env.as_ref(), &ilqr, &t.xs, &t.costs))
+                    .collect();
+                seq.sampled(&outcomes);
+            }
+            Next::Improve {
+                iteration,
+                fresh_start: fresh,
+                ..
+            } => {
+                let s = state.as_mut().expect("sampled before");
+                let step = s.improve(
+                    env.as_mut(),
+                    cond,
+                    cost.as_ref(),
+                    &ilqr,
+                    &samples,
+                    iteration,
+                )?;
+                seq.improved(step.kl, step.eta);
+                if let Some(attempt) = fresh
+                    && let Some(c) =
+                        fresh_start(config, env.as_mut(), cond, seed, m as u64, attempt)?
+                {
+                    s.start_afresh(c, &ilqr);
+                }
+            }
+            Next::CollectAndTrain { iteration, .. } => {
+                let s = state.as_ref().expect("sampled before");
+                let first = RolloutId {
+                    run_seed: seed,
+                    task: m as u64,
+                    iteration: iteration as u64,
+                    sample: ilqr.samples as u64,
+                };
+                let collect = config.pipeline().collect_samples;
+                let extra = sample_rollouts(
+                    env.as_mut(),
+                    cond,
+                    &s.controller,
+                    cost.as_ref(),
+                    ilqr.noise_smoothing,
+                    first,
+                    collect,
+                )?;
+                let good: Vec<Trajectory> = samples
+                    .iter()
+                    .chain(&extra)
+                    .filter(|t| ilqr.succeeds(env.as_ref(), &t.xs, dx))
+                    .cloned()
+                    .collect();
+                train_samples = good.len();
+                let mut data = TaskData::from_samples(&good, &s.controller)?;
+                data.clip_targets(&limits)?;
+                train_task_relabelled(
+                    learner,
+                    &data,
+                    env.as_mut(),
+                    cond,
+                    cost.as_ref(),
+                    &s.controller,
+                    &limits,
+                    &relabel,
+                    seed,
+                    m as u64,
+                )?;
+                seq.trained();
+            }
+            Next::Evaluate { .. } => {
+                let mut actor = learner.policy();
+                policy.clear();
+                for &cj in &order[..=m] {
+                    let c = &conditions[cj];
+                    let cost = make_cost(config, c);
+                    let tr = rollout_actor(env.as_mut(), c, &mut actor, None, cost.as_ref())?;
+                    let x = tr.final_state();
+                    policy.push((env.goal_error(x), env.is_success(x)));
+                }
+                seq.evaluated();
+            }
+            Next::TaskDone { .. } => {
+                let outcome = TaskOutcome {
+                    task: m,
+                    condition: ci,
+                    solved_at: seq.solved_at(),
+                    iterations: seq.local().reports().to_vec(),
+                    train_samples: std::mem::take(&mut train_samples),
+                    policy: std::mem::take(&mut policy),
+                };
+                after_task(&outcome, learner);
+                out.push(outcome);
+                state = None;
+                seq.task_done();
+            }
+        }
+    }
+    Ok(out)
+}
