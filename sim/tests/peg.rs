@@ -126,6 +126,12 @@ fn simulated_masses_are_the_link_masses_plus_the_peg() {
 
 // ---------------------------------------------------------------- kinematics
 
+/// A rotation's matrix as rows.
+fn rows(r: &nalgebra::Rotation3<f64>) -> [[f64; 3]; 3] {
+    let m = r.matrix();
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+}
+
 fn assert_pose_close(
     what: &str,
     got_t: [f64; 3],
@@ -161,8 +167,8 @@ fn check_kinematics_against_rapier(env: &PegArm, base: [f64; 2], tol: f64) -> f6
             &format!("link {i} at q = {q:?}"),
             poses[i].translation,
             poses[i].rotation,
-            frames.origins[i],
-            frames.rotations[i],
+            frames.origins[i].into(),
+            rows(&frames.rotations[i]),
             tol,
         );
     }
@@ -258,8 +264,8 @@ fn jacobian_and_hessian_match_finite_differences() {
         }
         // The points agree with the link-frame construction.
         let ends = kinematics::peg_ends(&p, &kinematics::link_frames(&p, base, &q));
-        assert_eq!(e.points[..3], ends[0]);
-        assert_eq!(e.points[3..], ends[1]);
+        assert_eq!(&e.points[..3], ends[0].as_slice());
+        assert_eq!(&e.points[3..], ends[1].as_slice());
     }
 }
 

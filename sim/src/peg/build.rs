@@ -8,7 +8,9 @@
 
 use rapier3d::prelude::*;
 
-use super::kinematics::{self, JOINT_AXES, Mat3, Vec3};
+use nalgebra::Rotation3;
+
+use super::kinematics::{self, JOINT_AXES};
 use super::params::{NUM_JOINTS, PegParams};
 
 /// Collision group of the peg.
@@ -18,17 +20,16 @@ const TABLE_GROUP: Group = Group::GROUP_2;
 /// Thickness of the table slab under the hole floor, m.
 const FLOOR_THICKNESS: f64 = 0.1;
 
-fn v3(v: Vec3) -> Vector {
+fn v3(v: impl Into<[f64; 3]>) -> Vector {
+    let v: [f64; 3] = v.into();
     Vector::new(v[0] as f32, v[1] as f32, v[2] as f32)
 }
 
 /// A rotation matrix (columns = frame axes) as a quaternion.
-fn quat(m: &Mat3) -> Rotation {
-    let cols = glamx::Mat3::from_cols(
-        glamx::Vec3::new(m[0][0] as f32, m[1][0] as f32, m[2][0] as f32),
-        glamx::Vec3::new(m[0][1] as f32, m[1][1] as f32, m[2][1] as f32),
-        glamx::Vec3::new(m[0][2] as f32, m[1][2] as f32, m[2][2] as f32),
-    );
+fn quat(r: &Rotation3<f64>) -> Rotation {
+    let m = r.matrix();
+    let col = |c: usize| glamx::Vec3::new(m[(0, c)] as f32, m[(1, c)] as f32, m[(2, c)] as f32);
+    let cols = glamx::Mat3::from_cols(col(0), col(1), col(2));
     Rotation::from_mat3(&cols).normalize()
 }
 
@@ -305,7 +306,7 @@ fn build_table(params: &PegParams, world: &mut PhysicsWorld) {
     let depth = params.table_top_z - params.hole_floor_z;
     let wall_z = 0.5 * (params.table_top_z + params.hole_floor_z);
     // (centre, half extents) of each box.
-    let boxes: [(Vec3, Vec3); 5] = [
+    let boxes: [([f64; 3], [f64; 3]); 5] = [
         // floor
         (
             [cx, cy, params.hole_floor_z - 0.5 * FLOOR_THICKNESS],

@@ -9,15 +9,17 @@
 //! tool point) is `o_6 + R_6 · (tool_length, 0, 0)` and the peg runs along `R_6`'s z axis;
 //! end-effector point 0 is its bottom end (local z = -peg_length/2), point 1 its top end.
 
+use nalgebra::{Matrix3, Rotation3, Vector3};
+
 use super::params::{NUM_JOINTS, PegParams};
 
 /// 3-vector.
-pub type Vec3 = [f64; 3];
-/// Row-major 3 × 3 matrix.
-pub type Mat3 = [[f64; 3]; 3];
+pub type Vec3 = Vector3<f64>;
+/// 3 × 3 matrix (indexed `m[(row, column)]`).
+pub type Mat3 = Matrix3<f64>;
 
 /// Joint axes in the parent link's frame (also in the link's own frame).
-pub const JOINT_AXES: [Vec3; NUM_JOINTS] = [
+pub const JOINT_AXES: [[f64; 3]; NUM_JOINTS] = [
     [0.0, 0.0, 1.0],
     [0.0, 1.0, 0.0],
     [1.0, 0.0, 0.0],
@@ -31,23 +33,23 @@ pub const JOINT_AXES: [Vec3; NUM_JOINTS] = [
 /// base position).
 pub fn joint_offsets(p: &PegParams) -> [Vec3; NUM_JOINTS] {
     [
-        [0.0, 0.0, 0.0],
-        [p.shoulder_offset, 0.0, 0.0],
-        [0.0, 0.0, 0.0],
-        [p.upper_arm_length, 0.0, 0.0],
-        [0.0, 0.0, 0.0],
-        [p.forearm_length, 0.0, 0.0],
-        [0.0, 0.0, 0.0],
+        Vec3::zeros(),
+        Vec3::new(p.shoulder_offset, 0.0, 0.0),
+        Vec3::zeros(),
+        Vec3::new(p.upper_arm_length, 0.0, 0.0),
+        Vec3::zeros(),
+        Vec3::new(p.forearm_length, 0.0, 0.0),
+        Vec3::zeros(),
     ]
 }
 
 /// World position of the arm base (the shoulder-pan joint) for condition offset `base`.
 pub fn base_world(p: &PegParams, base: [f64; 2]) -> Vec3 {
-    [
+    Vec3::new(
         p.base_position[0] + base[0],
         p.base_position[1] + base[1],
         p.base_position[2],
-    ]
+    )
 }
 
 /// Poses of every link frame in world coordinates.
@@ -56,7 +58,7 @@ pub struct LinkFrames {
     /// Origin of link i (the position of joint i).
     pub origins: [Vec3; NUM_JOINTS],
     /// Rotation of link i (columns are the link's x, y, z axes in world coordinates).
-    pub rotations: [Mat3; NUM_JOINTS],
+    pub rotations: [Rotation3<f64>; NUM_JOINTS],
     /// World direction of joint i's axis.
     pub axes: [Vec3; NUM_JOINTS],
     /// World position of the peg's centre (the tool point).
@@ -74,84 +76,52 @@ pub struct EePoints {
     pub hess: [[[f64; NUM_JOINTS]; NUM_JOINTS]; 6],
 }
 
-fn add(a: Vec3, b: Vec3) -> Vec3 {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
-fn sub(a: Vec3, b: Vec3) -> Vec3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn scale(a: Vec3, s: f64) -> Vec3 {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-
-fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-fn mat_vec(m: &Mat3, v: Vec3) -> Vec3 {
-    [
-        m[0][0] * v[0] + m[0][1] * v[1] + m[0][2] * v[2],
-        m[1][0] * v[0] + m[1][1] * v[1] + m[1][2] * v[2],
-        m[2][0] * v[0] + m[2][1] * v[1] + m[2][2] * v[2],
-    ]
-}
-
-fn mat_mul(a: &Mat3, b: &Mat3) -> Mat3 {
-    let mut out = [[0.0; 3]; 3];
-    for (i, row) in out.iter_mut().enumerate() {
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
-        }
-    }
-    out
-}
-
-/// Rotation by `angle` about the unit vector `axis` (Rodrigues' formula).
-pub fn axis_angle(axis: Vec3, angle: f64) -> Mat3 {
+/// Rotation by `angle` about the unit vector `axis` (Rodrigues' formula, written out so that
+/// every entry is the same sum of products as before nalgebra).
+pub fn axis_angle(axis: [f64; 3], angle: f64) -> Mat3 {
     let [x, y, z] = axis;
     let (s, c) = angle.sin_cos();
     let t = 1.0 - c;
-    [
-        [c + x * x * t, x * y * t - z * s, x * z * t + y * s],
-        [y * x * t + z * s, c + y * y * t, y * z * t - x * s],
-        [z * x * t - y * s, z * y * t + x * s, c + z * z * t],
-    ]
+    Mat3::new(
+        c + x * x * t,
+        x * y * t - z * s,
+        x * z * t + y * s,
+        y * x * t + z * s,
+        c + y * y * t,
+        y * z * t - x * s,
+        z * x * t - y * s,
+        z * y * t + x * s,
+        c + z * z * t,
+    )
 }
 
 /// World poses of all link frames, the joint axes and the tool point at joint angles `q`.
 pub fn link_frames(params: &PegParams, base: [f64; 2], q: &[f64; NUM_JOINTS]) -> LinkFrames {
     let offsets = joint_offsets(params);
-    let mut rot: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let mut rot = Mat3::identity();
     let mut origin = base_world(params, base);
     let mut frames = LinkFrames {
-        origins: [[0.0; 3]; NUM_JOINTS],
-        rotations: [rot; NUM_JOINTS],
-        axes: [[0.0; 3]; NUM_JOINTS],
-        tool: [0.0; 3],
+        origins: [Vec3::zeros(); NUM_JOINTS],
+        rotations: [Rotation3::identity(); NUM_JOINTS],
+        axes: [Vec3::zeros(); NUM_JOINTS],
+        tool: Vec3::zeros(),
     };
     for i in 0..NUM_JOINTS {
-        origin = add(origin, mat_vec(&rot, offsets[i]));
-        frames.axes[i] = mat_vec(&rot, JOINT_AXES[i]);
-        rot = mat_mul(&rot, &axis_angle(JOINT_AXES[i], q[i]));
+        origin += rot * offsets[i];
+        frames.axes[i] = rot * Vec3::from(JOINT_AXES[i]);
+        rot *= axis_angle(JOINT_AXES[i], q[i]);
         frames.origins[i] = origin;
-        frames.rotations[i] = rot;
+        frames.rotations[i] = Rotation3::from_matrix_unchecked(rot);
     }
-    frames.tool = add(origin, mat_vec(&rot, [params.tool_length, 0.0, 0.0]));
+    frames.tool = origin + rot * Vec3::new(params.tool_length, 0.0, 0.0);
     frames
 }
 
 /// The two peg end points from the link frames: `[bottom, top]`.
 pub fn peg_ends(params: &PegParams, frames: &LinkFrames) -> [Vec3; 2] {
-    let r = &frames.rotations[NUM_JOINTS - 1];
-    let z = [r[0][2], r[1][2], r[2][2]];
+    let z: Vec3 = frames.rotations[NUM_JOINTS - 1].matrix().column(2).into();
     let h = 0.5 * params.peg_length;
-    [sub(frames.tool, scale(z, h)), add(frames.tool, scale(z, h))]
+    [frames.tool - z * h, frames.tool + z * h]
 }
 
 /// Points and Jacobian only (what the environment needs every step).
@@ -165,11 +135,11 @@ pub(crate) fn points_and_jacobian(
     let mut points = [0.0; 6];
     let mut jac = [[0.0; NUM_JOINTS]; 6];
     for (m, p) in ends.iter().enumerate() {
-        points[3 * m..3 * m + 3].copy_from_slice(p);
+        points[3 * m..3 * m + 3].copy_from_slice(p.as_slice());
         for (j, (axis, origin)) in frames.axes.iter().zip(&frames.origins).enumerate() {
-            let col = cross(*axis, sub(*p, *origin));
-            for (row, v) in jac[3 * m..3 * m + 3].iter_mut().zip(col) {
-                row[j] = v;
+            let col = axis.cross(&(p - origin));
+            for (row, v) in jac[3 * m..3 * m + 3].iter_mut().zip(col.iter()) {
+                row[j] = *v;
             }
         }
     }
@@ -190,18 +160,18 @@ pub fn ee_points(params: &PegParams, base: [f64; 2], q: &[f64; NUM_JOINTS]) -> E
         hess: [[[0.0; NUM_JOINTS]; NUM_JOINTS]; 6],
     };
     for (m, p) in ends.iter().enumerate() {
-        out.points[3 * m..3 * m + 3].copy_from_slice(p);
+        out.points[3 * m..3 * m + 3].copy_from_slice(p.as_slice());
         for k in 0..NUM_JOINTS {
-            let lever = sub(*p, frames.origins[k]);
-            let col = cross(frames.axes[k], lever);
-            for (row, v) in out.jac[3 * m..3 * m + 3].iter_mut().zip(col) {
-                row[k] = v;
+            let lever = p - frames.origins[k];
+            let col = frames.axes[k].cross(&lever);
+            for (row, v) in out.jac[3 * m..3 * m + 3].iter_mut().zip(col.iter()) {
+                row[k] = *v;
             }
             for (j, axis) in frames.axes.iter().enumerate().take(k + 1) {
-                let h = cross(*axis, col);
-                for (block, v) in out.hess[3 * m..3 * m + 3].iter_mut().zip(h) {
-                    block[j][k] = v;
-                    block[k][j] = v;
+                let h = axis.cross(&col);
+                for (block, v) in out.hess[3 * m..3 * m + 3].iter_mut().zip(h.iter()) {
+                    block[j][k] = *v;
+                    block[k][j] = *v;
                 }
             }
         }
