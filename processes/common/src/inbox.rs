@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::{CallbackProgression, SynchronousMultiplexing, ipc};
 use iceoryx2::waitset::{WaitSet, WaitSetGuard};
-use smtgps_wire::{FixedMessage, Received, SliceSubscriber, Subscriber, WireError};
+use smtgps_wire::{FixedMessage, Received, SliceChannel, SliceSubscriber, Subscriber, WireError};
 
 use crate::error::ProcessError;
 
@@ -24,7 +24,7 @@ impl<M: FixedMessage> Inbox for Subscriber<M> {
     }
 }
 
-impl Inbox for SliceSubscriber {
+impl<C: SliceChannel> Inbox for SliceSubscriber<C> {
     fn drain_wakeups(&self) -> Result<(), WireError> {
         SliceSubscriber::drain_wakeups(self)
     }
@@ -127,10 +127,10 @@ pub fn drain<M: FixedMessage>(
 }
 
 /// [`drain`] for a slice channel: each payload is handed over in place.
-pub fn drain_slices(
+pub fn drain_slices<C: SliceChannel>(
     who: &str,
-    inbox: &SliceSubscriber,
-    handle: impl FnMut(Received) -> Result<Flow, ProcessError>,
+    inbox: &SliceSubscriber<C>,
+    handle: impl FnMut(Received<C>) -> Result<Flow, ProcessError>,
 ) -> Result<Flow, ProcessError> {
     drain_with(who, || inbox.receive(), handle)
 }

@@ -20,7 +20,7 @@ use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
 use smtgps_wire::{
     Channel, Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status,
-    TaskAssignment, TrajectorySlices, dynamics_len,
+    TaskAssignment, TrajectorySlices, dynamics_len, slice,
 };
 
 /// The name this worker logs under.
@@ -159,10 +159,8 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let node = worker_node(args, Role::DynamicsFitter)?;
     let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;
-    let trajectories = node.slice_subscriber(
-        Channel::Trajectory,
-        Expect::shape(shape).with_run_epoch(epoch),
-    )?;
+    let trajectories =
+        node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
     let out = node.slice_publisher(Channel::Dynamics, epoch, dynamics_len(shape))?;
     let mut hb = Heartbeats::new(
         &node,

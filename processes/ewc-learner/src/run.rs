@@ -11,7 +11,9 @@ use smtgps_process::{
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::policy::policy_len;
-use smtgps_wire::{Channel, Control, Expect, Header, ProcessState, Role, SlicePublisher, Status};
+use smtgps_wire::{
+    Channel, Control, Expect, Header, ProcessState, Role, SlicePublisher, Status, slice,
+};
 
 use crate::{Learner, Poll, WHO, train_task};
 
@@ -114,14 +116,10 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let epoch = args.epoch;
     let node = worker_node(args, Role::EwcLearner)?;
     let control = node.subscriber::<Control>(Some(epoch))?;
-    let trajectories = node.slice_subscriber(
-        Channel::Trajectory,
-        Expect::shape(shape).with_run_epoch(epoch),
-    )?;
-    let controllers = node.slice_subscriber(
-        Channel::Controller,
-        Expect::shape(shape).with_run_epoch(epoch),
-    )?;
+    let trajectories =
+        node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
+    let controllers =
+        node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
     let policy_out = node.slice_publisher(Channel::Policy, epoch, policy_len(&layout))?;
     let fisher_out = node.slice_publisher(Channel::Fisher, epoch, layout.n_params())?;
     let mut hb = Heartbeats::new(

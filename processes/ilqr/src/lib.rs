@@ -25,7 +25,7 @@ use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::{
     Channel, Control, DynamicsSlices, Expect, FLAG_EVALUATION, Header, ProcessState, Role, Status,
-    TaskAssignment, TrajectorySlices, controller_len,
+    TaskAssignment, TrajectorySlices, controller_len, slice,
 };
 
 /// The name this worker logs under.
@@ -304,14 +304,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let node = worker_node(args, Role::Ilqr)?;
     let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;
-    let trajectories = node.slice_subscriber(
-        Channel::Trajectory,
-        Expect::shape(shape).with_run_epoch(epoch),
-    )?;
-    let dynamics = node.slice_subscriber(
-        Channel::Dynamics,
-        Expect::shape(shape).with_run_epoch(epoch),
-    )?;
+    let trajectories =
+        node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
+    let dynamics = node.inbox::<slice::Dynamics>(Expect::shape(shape).with_run_epoch(epoch))?;
     let out = node.slice_publisher(Channel::Controller, epoch, controller_len(shape))?;
     let mut hb = Heartbeats::new(&node, epoch, period)?;
     hb.send(ProcessState::Idle)?;

@@ -25,7 +25,8 @@ use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{
     ANY_SAMPLER, Channel, Control, ControllerKind, Expect, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
-    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, trajectory_len,
+    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, slice,
+    trajectory_len,
 };
 
 /// Whether a request is for this sampler.
@@ -237,12 +238,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let node = worker_node(args, Role::Sampler)?;
     let requests = node.subscriber::<RolloutRequest>(Some(epoch))?;
     let control = node.subscriber::<Control>(Some(epoch))?;
-    let controllers = node.slice_subscriber(
-        Channel::Controller,
-        Expect::shape(shape).with_run_epoch(epoch),
-    )?;
-    let policies = node.slice_subscriber(
-        Channel::Policy,
+    let controllers =
+        node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
+    let policies = node.inbox::<slice::Policy>(
         Expect::shape(shape)
             .with_run_epoch(epoch)
             .with_vector_len(policy_len(&layout)),
@@ -258,7 +256,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     );
     let mut rollouts = 0u64;
     let mut clock = smtgps_process::ComputeClock::default();
-    let mut held: Option<Received> = None;
+    let mut held: Option<Received<slice::Controller>> = None;
     let mut policy: Option<(u32, GlobalPolicy)> = None;
     let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
     let parent = ParentWatch::new();
@@ -286,7 +284,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             let task = m.header().task;
             if m.header().is_ok() && policy.as_ref().is_none_or(|(t, _)| task >= *t) {
                 let features = config.policy().features;
-                let p = policy_from_payload(features, shape.dx, &layout, m.vector()?)?;
+                let p = policy_from_payload(features, shape.dx, &layout, m.vector())?;
                 policy = Some((task, p));
             }
             Ok(Flow::Continue)

@@ -53,7 +53,7 @@ use smtgps_sim::env::Environment;
 use smtgps_wire::policy::policy_layout;
 use smtgps_wire::{
     Control, Heartbeat, Publisher, RolloutRequest, RunName, SliceSubscriber, Subscriber,
-    TaskAssignment, WireNode, new_run_epoch,
+    TaskAssignment, WireNode, new_run_epoch, slice,
 };
 
 use algorithm::drive;
@@ -109,12 +109,12 @@ struct Supervisor {
     tasks: Publisher<TaskAssignment>,
     requests: Publisher<RolloutRequest>,
     control: Publisher<Control>,
-    trajectories: SliceSubscriber,
+    trajectories: SliceSubscriber<slice::Trajectory>,
     heartbeats: Subscriber<Heartbeat>,
-    controllers: SliceSubscriber,
-    dynamics: SliceSubscriber,
-    policies: SliceSubscriber,
-    fishers: SliceSubscriber,
+    controllers: SliceSubscriber<slice::Controller>,
+    dynamics: SliceSubscriber<slice::Dynamics>,
+    policies: SliceSubscriber<slice::Policy>,
+    fishers: SliceSubscriber<slice::Fisher>,
     batch: Option<Batch>,
     latest_controller: Option<(StageId, u32, Instant)>,
     latest_dynamics: Option<(StageId, u32, Instant)>,
@@ -134,7 +134,7 @@ struct Supervisor {
     status_failed: bool,
     /// Held so that the channel's services exist for the whole run.
     #[allow(dead_code)]
-    linearisation: SliceSubscriber,
+    linearisation: SliceSubscriber<slice::PolicyLinearisation>,
     /// The supervisor's node (its ports above keep it alive too).
     #[allow(dead_code)]
     node: WireNode,

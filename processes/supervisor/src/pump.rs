@@ -5,10 +5,11 @@
 
 use std::time::{Duration, Instant};
 
-use smtgps_process::{ProcessError, StageId, is_shutdown, log_rejection, wait_any};
+use smtgps_process::{Inbox, ProcessError, StageId, is_shutdown, log_rejection, wait_any};
 use smtgps_shared::local_loop::SampleOutcome;
 use smtgps_wire::{
-    Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, WireError,
+    Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, SliceChannel,
+    SliceSubscriber, WireError, slice,
 };
 
 use crate::Supervisor;
@@ -21,6 +22,26 @@ fn rejection(e: WireError, rejected: &mut u64) -> Result<(), ProcessError> {
         *rejected += 1;
     }
     log_rejection("smtgps", e)
+}
+
+/// The latest (stage, status, arrival) of a stage's results: every waiting message of `inbox`
+/// replaces `slot`.
+fn latest<C: SliceChannel>(
+    inbox: &SliceSubscriber<C>,
+    slot: &mut Option<(StageId, u32, Instant)>,
+    now: Instant,
+    rejected: &mut u64,
+) -> Result<(), ProcessError> {
+    loop {
+        match inbox.receive() {
+            Ok(Some(m)) => {
+                let h = m.header();
+                *slot = Some(((h.task, h.iteration), h.status, now));
+            }
+            Ok(None) => return Ok(()),
+            Err(e) => rejection(e, rejected)?,
+        }
+    }
 }
 
 impl Supervisor {
@@ -52,7 +73,7 @@ impl Supervisor {
         Ok(())
     }
 
-    fn outcome(&self, m: &Received) -> Result<Outcome, ProcessError> {
+    fn outcome(&self, m: &Received<slice::Trajectory>) -> Result<Outcome, ProcessError> {
         let tr = m.trajectory()?;
         let s = tr.shape;
         let xf = &tr.xs[(s.t - 1) * s.dx..s.t * s.dx];
@@ -83,13 +104,14 @@ impl Supervisor {
             ],
             timeout,
         )?;
-        for d in [
+        let inboxes: [&dyn Inbox; 5] = [
             &self.trajectories,
             &self.controllers,
             &self.dynamics,
             &self.policies,
             &self.fishers,
-        ] {
+        ];
+        for d in inboxes {
             d.drain_wakeups()?;
         }
         self.heartbeats.drain_wakeups()?;
@@ -135,22 +157,15 @@ impl Supervisor {
                 Err(e) => rejection(e, &mut self.rejected)?,
             }
         }
-        for (sub, slot) in [
-            (&self.controllers, &mut self.latest_controller),
-            (&self.dynamics, &mut self.latest_dynamics),
-            (&self.policies, &mut self.latest_policy),
-        ] {
-            loop {
-                match sub.receive() {
-                    Ok(Some(m)) => {
-                        let h = m.header();
-                        *slot = Some(((h.task, h.iteration), h.status, now));
-                    }
-                    Ok(None) => break,
-                    Err(e) => rejection(e, &mut self.rejected)?,
-                }
-            }
-        }
+        let rejected = &mut self.rejected;
+        latest(
+            &self.controllers,
+            &mut self.latest_controller,
+            now,
+            rejected,
+        )?;
+        latest(&self.dynamics, &mut self.latest_dynamics, now, rejected)?;
+        latest(&self.policies, &mut self.latest_policy, now, rejected)?;
         loop {
             match self.fishers.receive() {
                 Ok(Some(_)) => {}

@@ -15,8 +15,8 @@ use smtgps_shared::policy::MlpLayout;
 use smtgps_shared::shape::Shape;
 use smtgps_wire::policy::policy_len;
 use smtgps_wire::{
-    Channel, Control, Expect, Heartbeat, Role, RolloutRequest, TaskAssignment, WireError, WireNode,
-    cleanup_dead_nodes,
+    Control, Expect, Heartbeat, Role, RolloutRequest, TaskAssignment, WireError, WireNode,
+    cleanup_dead_nodes, slice,
 };
 
 use crate::pool::{Spawn, Workers};
@@ -170,17 +170,17 @@ fn create_supervisor(
     let node = WireNode::new(&spawn.run, Role::Supervisor)?;
     let ex = Expect::shape(shape).with_run_epoch(epoch);
     // Every channel's services exist before any worker starts (the workers only open them).
-    let linearisation = node.slice_subscriber(Channel::PolicyLinearisation, ex)?;
+    let linearisation = node.inbox::<slice::PolicyLinearisation>(ex)?;
     let sup = Supervisor {
         tasks: node.publisher::<TaskAssignment>(epoch)?,
         requests: node.publisher::<RolloutRequest>(epoch)?,
         control: node.publisher::<Control>(epoch)?,
-        trajectories: node.slice_subscriber(Channel::Trajectory, ex)?,
+        trajectories: node.inbox::<slice::Trajectory>(ex)?,
         heartbeats: node.subscriber::<Heartbeat>(Some(epoch))?,
-        controllers: node.slice_subscriber(Channel::Controller, ex)?,
-        dynamics: node.slice_subscriber(Channel::Dynamics, ex)?,
-        policies: node.slice_subscriber(Channel::Policy, ex.with_vector_len(policy_len(layout)))?,
-        fishers: node.slice_subscriber(Channel::Fisher, ex)?,
+        controllers: node.inbox::<slice::Controller>(ex)?,
+        dynamics: node.inbox::<slice::Dynamics>(ex)?,
+        policies: node.inbox::<slice::Policy>(ex.with_vector_len(policy_len(layout)))?,
+        fishers: node.inbox::<slice::Fisher>(ex)?,
         workers: Workers(Vec::new()),
         batch: None,
         latest_controller: None,

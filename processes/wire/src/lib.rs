@@ -84,4 +84,7 @@ pub use message::{
 };
 pub use node::{CleanupReport, WireNode, WireNodeBuilder, cleanup_dead_nodes, waitset};
 pub use publish::{Loan, Publisher, SlicePublisher};
-pub use subscribe::{Expect, Received, Rejections, SliceSubscriber, Subscriber, validate};
+pub use subscribe::{
+    AnyChannel, Expect, Received, Rejections, SliceChannel, SliceSubscriber, Subscriber,
+    TypedChannel, slice, validate,
+};

@@ -32,7 +32,7 @@ use super::channel::{Channel, RunName};
 use super::error::WireError;
 use super::message::{FixedMessage, Role};
 use super::publish::{Publisher, SlicePublisher};
-use super::subscribe::{Expect, SliceSubscriber, Subscriber};
+use super::subscribe::{Expect, SliceSubscriber, Subscriber, TypedChannel};
 
 /// What [`cleanup_dead_nodes`] found and removed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -216,13 +216,20 @@ impl WireNode {
         SlicePublisher::new(self, channel, run_epoch, initial_len)
     }
 
-    /// A subscriber on a slice channel that hands out only messages matching `expect`.
+    /// A subscriber on a slice channel chosen at run time that hands out only messages matching
+    /// `expect` (their accessors check the channel's layout).
     pub fn slice_subscriber(
         &self,
         channel: Channel,
         expect: Expect,
     ) -> Result<SliceSubscriber, WireError> {
         SliceSubscriber::new(self, channel, expect)
+    }
+
+    /// A subscriber on slice channel `C` (a [`slice`](crate::slice) type) that hands out only
+    /// messages matching `expect`, each with `C`'s accessor alone.
+    pub fn inbox<C: TypedChannel>(&self, expect: Expect) -> Result<SliceSubscriber<C>, WireError> {
+        SliceSubscriber::new(self, C::CHANNEL, expect)
     }
 
     /// A publisher of fixed-size messages `M` on `M::CHANNEL`.

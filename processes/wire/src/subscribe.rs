@@ -13,6 +13,7 @@
 
 use core::cell::Cell;
 use core::time::Duration;
+use std::marker::PhantomData;
 use std::time::Instant;
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
@@ -227,18 +228,83 @@ fn wait_on(
     }
 }
 
-/// A subscriber of `[f64]` payloads on one slice channel.
+/// A slice channel known at compile time: its subscribers hand out [`Received`] messages with
+/// only that channel's accessor, so reading a trajectory as a controller does not compile.
+/// [`AnyChannel`] is the channel chosen at run time (a tap), whose messages carry every
+/// accessor, each checked against the channel's layout.
+///
+/// ```
+/// # use smtgps_wire::{Received, WireError, slice};
+/// fn cost(m: &Received<slice::Trajectory>) -> Result<f64, WireError> {
+///     Ok(m.trajectory()?.total_cost())
+/// }
+/// ```
+/// ```compile_fail
+/// # use smtgps_wire::{Received, WireError, slice};
+/// fn cost(m: &Received<slice::Trajectory>) -> Result<f64, WireError> {
+///     Ok(m.controller()?.gain[0]) // a trajectory has no controller accessor
+/// }
+/// ```
+pub trait SliceChannel: std::fmt::Debug {}
+
+/// A slice channel as a type (the [`slice`] types): its [`Channel`].
+pub trait TypedChannel: SliceChannel {
+    /// The channel.
+    const CHANNEL: Channel;
+}
+
+/// A slice channel chosen at run time.
+#[derive(Debug, Clone, Copy)]
+pub struct AnyChannel;
+
+impl SliceChannel for AnyChannel {}
+
+/// The slice channels as types.
+pub mod slice {
+    use super::{Channel, SliceChannel, TypedChannel};
+
+    macro_rules! slice_channel {
+        ($name:ident, $doc:literal) => {
+            #[doc = $doc]
+            #[derive(Debug, Clone, Copy)]
+            pub struct $name;
+            impl SliceChannel for $name {}
+            impl TypedChannel for $name {
+                const CHANNEL: Channel = Channel::$name;
+            }
+        };
+    }
+    slice_channel!(Trajectory, "`trajectory`: rollouts (xs, us, costs).");
+    slice_channel!(Controller, "`controller`: linear-Gaussian controllers.");
+    slice_channel!(Dynamics, "`dynamics`: fitted linear-Gaussian dynamics.");
+    slice_channel!(
+        Policy,
+        "`policy`: the global policy's parameters (a vector)."
+    );
+    slice_channel!(
+        Fisher,
+        "`fisher`: a task's diagonal Fisher information (a vector)."
+    );
+    slice_channel!(
+        PolicyLinearisation,
+        "`policy-linearisation`: the policy's linearisation (a vector)."
+    );
+}
+
+/// A subscriber of `[f64]` payloads on one slice channel (`C`: the channel as a type, or
+/// [`AnyChannel`]).
 #[derive(Debug)]
-pub struct SliceSubscriber {
+pub struct SliceSubscriber<C: SliceChannel = AnyChannel> {
     channel: Channel,
     layout: Layout,
     expect: Expect,
     subscriber: IoxSubscriber<ipc::Service, [f64], Header>,
     listener: Listener<ipc::Service>,
     rejections: Cell<Rejections>,
+    kind: PhantomData<fn() -> C>,
 }
 
-impl SliceSubscriber {
+impl<C: SliceChannel> SliceSubscriber<C> {
     pub(crate) fn new(
         node: &WireNode,
         channel: Channel,
@@ -258,6 +324,7 @@ impl SliceSubscriber {
             subscriber,
             listener,
             rejections: Cell::new(Rejections::default()),
+            kind: PhantomData,
         })
     }
 
@@ -291,7 +358,7 @@ impl SliceSubscriber {
     ///
     /// At most `Channel::limits().subscriber_borrowed` guards can be held at once (iceoryx2
     /// then refuses to receive more); copy out (`to_owned` / `write_into`) what must be kept.
-    pub fn receive(&self) -> Result<Option<Received>, WireError> {
+    pub fn receive(&self) -> Result<Option<Received<C>>, WireError> {
         let Some(sample) = self
             .subscriber
             .receive()
@@ -314,6 +381,7 @@ impl SliceSubscriber {
             channel: self.channel,
             layout: self.layout,
             sample,
+            kind: PhantomData,
         }))
     }
 
@@ -331,7 +399,7 @@ impl SliceSubscriber {
     }
 
     /// [`wait`](Self::wait), then [`receive`](Self::receive).
-    pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<Received>, WireError> {
+    pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<Received<C>>, WireError> {
         if self.wait(timeout)? {
             self.receive()
         } else {
@@ -346,23 +414,24 @@ impl SliceSubscriber {
     }
 }
 
-impl FileDescriptorBased for SliceSubscriber {
+impl<C: SliceChannel> FileDescriptorBased for SliceSubscriber<C> {
     fn file_descriptor(&self) -> &FileDescriptor {
         self.listener.file_descriptor()
     }
 }
 
-impl SynchronousMultiplexing for SliceSubscriber {}
+impl<C: SliceChannel> SynchronousMultiplexing for SliceSubscriber<C> {}
 
 /// A received, checked slice message, read in place in shared memory.
 #[derive(Debug)]
-pub struct Received {
+pub struct Received<C: SliceChannel = AnyChannel> {
     channel: Channel,
     layout: Layout,
     sample: Sample<ipc::Service, [f64], Header>,
+    kind: PhantomData<fn() -> C>,
 }
 
-impl Received {
+impl<C: SliceChannel> Received<C> {
     /// The channel it came on.
     pub fn channel(&self) -> Channel {
         self.channel
@@ -383,7 +452,7 @@ impl Received {
         self.sample.payload()
     }
 
-    fn expect_layout(&self, layout: Layout) -> Result<(), WireError> {
+    pub(crate) fn expect_layout(&self, layout: Layout) -> Result<(), WireError> {
         if self.layout == layout {
             Ok(())
         } else {
@@ -394,7 +463,9 @@ impl Received {
             })
         }
     }
+}
 
+impl Received<AnyChannel> {
     /// The payload as a trajectory (xs, us, costs), in place.
     pub fn trajectory(&self) -> Result<TrajectorySlices<'_>, WireError> {
         self.expect_layout(Layout::Trajectory)?;
@@ -419,6 +490,39 @@ impl Received {
         Ok(self.payload())
     }
 }
+
+impl Received<slice::Trajectory> {
+    /// The payload as a trajectory (xs, us, costs), in place.
+    pub fn trajectory(&self) -> Result<TrajectorySlices<'_>, WireError> {
+        layout::split_trajectory(self.payload(), self.shape())
+    }
+}
+
+impl Received<slice::Controller> {
+    /// The payload as a controller (K, k, covar, chol, inv), in place.
+    pub fn controller(&self) -> Result<ControllerSlices<'_>, WireError> {
+        layout::split_controller(self.payload(), self.shape())
+    }
+}
+
+impl Received<slice::Dynamics> {
+    /// The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), in place.
+    pub fn dynamics(&self) -> Result<DynamicsSlices<'_>, WireError> {
+        layout::split_dynamics(self.payload(), self.shape())
+    }
+}
+
+macro_rules! vector_accessor {
+    ($($c:ident),*) => {$(
+        impl Received<slice::$c> {
+            /// The payload as a vector (θ, diag F, a linearisation), in place.
+            pub fn vector(&self) -> &[f64] {
+                self.payload()
+            }
+        }
+    )*};
+}
+vector_accessor!(Policy, Fisher, PolicyLinearisation);
 
 /// A subscriber of fixed-size messages `M` on `M::CHANNEL`.
 #[derive(Debug)]
