@@ -19,8 +19,8 @@ use smtgps_shared::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::shape::Shape;
 use smtgps_wire::{
-    Channel, Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status,
-    TaskAssignment, TrajectorySlices, dynamics_len, slice,
+    Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status, TaskAssignment,
+    TrajectorySlices, dynamics_len, slice,
 };
 
 /// The name this worker logs under.
@@ -161,7 +161,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let control = node.subscriber::<Control>(Some(epoch))?;
     let trajectories =
         node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let out = node.slice_publisher(Channel::Dynamics, epoch, dynamics_len(shape))?;
+    let out = node.outbox::<slice::Dynamics>(epoch, dynamics_len(shape))?;
     let mut hb = Heartbeats::new(
         &node,
         epoch,

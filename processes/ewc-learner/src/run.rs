@@ -11,9 +11,7 @@ use smtgps_process::{
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::policy::policy_len;
-use smtgps_wire::{
-    Channel, Control, Expect, Header, ProcessState, Role, SlicePublisher, Status, slice,
-};
+use smtgps_wire::{Control, Expect, Header, ProcessState, Role, SlicePublisher, Status, slice};
 
 use crate::{Learner, Poll, WHO, train_task};
 
@@ -21,8 +19,8 @@ use crate::{Learner, Poll, WHO, train_task};
 struct Outputs<'a> {
     shape: Shape,
     policy_len: usize,
-    policy: &'a SlicePublisher,
-    fisher: &'a SlicePublisher,
+    policy: &'a SlicePublisher<slice::Policy>,
+    fisher: &'a SlicePublisher<slice::Fisher>,
 }
 
 impl Outputs<'_> {
@@ -120,8 +118,8 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
     let controllers =
         node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let policy_out = node.slice_publisher(Channel::Policy, epoch, policy_len(&layout))?;
-    let fisher_out = node.slice_publisher(Channel::Fisher, epoch, layout.n_params())?;
+    let policy_out = node.outbox::<slice::Policy>(epoch, policy_len(&layout))?;
+    let fisher_out = node.outbox::<slice::Fisher>(epoch, layout.n_params())?;
     let mut hb = Heartbeats::new(
         &node,
         epoch,

@@ -24,7 +24,7 @@ use smtgps_shared::local_loop::{LocalLoop, SampleOutcome};
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::{
-    Channel, Control, DynamicsSlices, Expect, FLAG_EVALUATION, Header, ProcessState, Role, Status,
+    Control, DynamicsSlices, Expect, FLAG_EVALUATION, Header, ProcessState, Role, Status,
     TaskAssignment, TrajectorySlices, controller_len, slice,
 };
 
@@ -270,7 +270,7 @@ impl Optimiser {
 }
 
 fn publish(
-    out: &smtgps_wire::SlicePublisher,
+    out: &smtgps_wire::SlicePublisher<slice::Controller>,
     shape: Shape,
     step: Step<'_>,
 ) -> Result<(), ProcessError> {
@@ -307,7 +307,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let trajectories =
         node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
     let dynamics = node.inbox::<slice::Dynamics>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let out = node.slice_publisher(Channel::Controller, epoch, controller_len(shape))?;
+    let out = node.outbox::<slice::Controller>(epoch, controller_len(shape))?;
     let mut hb = Heartbeats::new(&node, epoch, period)?;
     hb.send(ProcessState::Idle)?;
     // Dynamics that came before their samples were complete wait here (in place).

@@ -24,9 +24,8 @@ use smtgps_shared::trajectory::Actor;
 use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{
-    ANY_SAMPLER, Channel, Control, ControllerKind, Expect, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
-    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, slice,
-    trajectory_len,
+    ANY_SAMPLER, Control, ControllerKind, Expect, FLAG_GLOBAL_POLICY, FLAG_NOISELESS, Header,
+    ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, slice, trajectory_len,
 };
 
 /// Whether a request is for this sampler.
@@ -135,7 +134,7 @@ impl Roller {
         req: &RolloutRequest,
         sample: u32,
         actor: &mut dyn Actor,
-        out: &SlicePublisher,
+        out: &SlicePublisher<slice::Trajectory>,
     ) -> Result<(), ProcessError> {
         let global = req.is_global();
         let flags = req.flags | if global { FLAG_GLOBAL_POLICY } else { 0 };
@@ -245,7 +244,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             .with_run_epoch(epoch)
             .with_vector_len(policy_len(&layout)),
     )?;
-    let out = node.slice_publisher(Channel::Trajectory, epoch, trajectory_len(shape))?;
+    let out = node.outbox::<slice::Trajectory>(epoch, trajectory_len(shape))?;
     let period = Duration::from_millis(config.pipeline().heartbeat_ms);
     let mut hb = Heartbeats::new(&node, epoch, period)?;
     hb.send(ProcessState::Idle)?;

@@ -216,6 +216,16 @@ impl WireNode {
         SlicePublisher::new(self, channel, run_epoch, initial_len)
     }
 
+    /// A publisher on slice channel `C` (a [`slice`](crate::slice) type), with `C`'s send and
+    /// loan accessors alone.
+    pub fn outbox<C: TypedChannel>(
+        &self,
+        run_epoch: u64,
+        initial_len: usize,
+    ) -> Result<SlicePublisher<C>, WireError> {
+        SlicePublisher::new(self, C::CHANNEL, run_epoch, initial_len)
+    }
+
     /// A subscriber on a slice channel chosen at run time that hands out only messages matching
     /// `expect` (their accessors check the channel's layout).
     pub fn slice_subscriber(

@@ -11,6 +11,7 @@
 //! `send` delivers the message and then notifies the channel's event service, which wakes every
 //! subscriber blocked in [`SliceSubscriber::wait`](super::SliceSubscriber::wait).
 
+use core::marker::PhantomData;
 use core::mem::MaybeUninit;
 
 use iceoryx2::port::notifier::Notifier;
@@ -31,6 +32,7 @@ use super::layout::{self, DynamicsSlicesMut, Layout};
 use super::message::FixedMessage;
 use super::node::WireNode;
 use super::service::{self as svc, EVENT_SENT};
+use super::subscribe::{AnyChannel, SliceChannel, slice};
 use smtgps_shared::lqr::ControllerMut;
 use smtgps_shared::trajectory::TrajectoryBuffers;
 
@@ -49,21 +51,37 @@ fn notify(notifier: &Notifier<ipc::Service>, channel: Channel) -> Result<(), Wir
         .map_err(|e| WireError::iceoryx(Some(channel), "notify", e))
 }
 
-/// A publisher of `[f64]` payloads on one slice channel.
+/// A publisher of `[f64]` payloads on one slice channel (`C`: the channel as a type, from
+/// [`WireNode::outbox`], with that channel's send and loan accessors alone; or [`AnyChannel`],
+/// from [`WireNode::slice_publisher`], with every accessor checked against the channel's layout).
+///
+/// ```
+/// # use smtgps_wire::{Header, SlicePublisher, WireError, slice};
+/// fn send(out: &SlicePublisher<slice::Policy>, h: Header, theta: &[f64]) -> Result<usize, WireError> {
+///     out.send_vector(h, theta)
+/// }
+/// ```
+/// ```compile_fail
+/// # use smtgps_wire::{Header, SlicePublisher, WireError, slice};
+/// fn send(out: &SlicePublisher<slice::Trajectory>, h: Header, theta: &[f64]) -> Result<usize, WireError> {
+///     out.send_vector(h, theta) // a trajectory channel takes no vector
+/// }
+/// ```
 ///
 /// Keep it alive as long as its messages matter: dropping a publisher withdraws the messages
 /// it sent that subscribers have not received yet (they live in its data segment).
 #[derive(Debug)]
-pub struct SlicePublisher {
+pub struct SlicePublisher<C: SliceChannel = AnyChannel> {
     channel: Channel,
     layout: Layout,
     run_epoch: u64,
     publisher: IoxPublisher<ipc::Service, [f64], Header>,
     notifier: Notifier<ipc::Service>,
     wake: bool,
+    kind: PhantomData<fn() -> C>,
 }
 
-impl SlicePublisher {
+impl<C: SliceChannel> SlicePublisher<C> {
     pub(crate) fn new(
         node: &WireNode,
         channel: Channel,
@@ -87,6 +105,7 @@ impl SlicePublisher {
             publisher,
             notifier,
             wake: true,
+            kind: PhantomData,
         })
     }
 
@@ -151,7 +170,7 @@ impl SlicePublisher {
     /// `run_epoch` and `len` are stamped here; `len` must be the layout's length for the
     /// header's (T, dX, dU), except on vector channels). Write the payload in place, then
     /// [`Loan::send`].
-    pub fn loan(&self, header: Header, len: usize) -> Result<Loan<'_>, WireError> {
+    pub fn loan(&self, header: Header, len: usize) -> Result<Loan<'_, C>, WireError> {
         let sample = self.loan_uninit(header, len)?.write_from_fn(|_| 0.0);
         Ok(Loan {
             sample,
@@ -198,15 +217,13 @@ impl SlicePublisher {
         self.finish(sample)
     }
 
-    /// Sends an owned trajectory (its shape overrides the header's dimensions).
-    pub fn send_trajectory(&self, header: Header, tr: &Trajectory) -> Result<usize, WireError> {
+    fn put_trajectory(&self, header: Header, tr: &Trajectory) -> Result<usize, WireError> {
         self.expect_layout(Layout::Trajectory)?;
         let parts = layout::trajectory_parts(tr)?;
         self.send_parts(header.with_shape(tr.shape), &parts)
     }
 
-    /// Sends an owned controller (on `controller` or `policy-linearisation`).
-    pub fn send_controller(
+    fn put_controller(
         &self,
         header: Header,
         c: &LinearGaussianController,
@@ -216,19 +233,13 @@ impl SlicePublisher {
         self.send_parts(header.with_shape(c.shape), &parts)
     }
 
-    /// Sends owned dynamics.
-    pub fn send_dynamics(
-        &self,
-        header: Header,
-        d: &LinearGaussianDynamics,
-    ) -> Result<usize, WireError> {
+    fn put_dynamics(&self, header: Header, d: &LinearGaussianDynamics) -> Result<usize, WireError> {
         self.expect_layout(Layout::Dynamics)?;
         let parts = layout::dynamics_parts(d)?;
         self.send_parts(header.with_shape(d.shape), &parts)
     }
 
-    /// Sends a vector (θ on `policy`, diag F on `fisher`).
-    pub fn send_vector(&self, header: Header, v: &[f64]) -> Result<usize, WireError> {
+    fn put_vector(&self, header: Header, v: &[f64]) -> Result<usize, WireError> {
         self.expect_layout(Layout::Vector)?;
         self.send_parts(header, &[v])
     }
@@ -281,12 +292,12 @@ pub(crate) fn slice_layout(channel: Channel, requested: &'static str) -> Result<
 
 /// A loaned sample in shared memory, its payload initialised (zeros) and writable in place.
 #[derive(Debug)]
-pub struct Loan<'p> {
+pub struct Loan<'p, C: SliceChannel = AnyChannel> {
     sample: SampleMut<ipc::Service, [f64], Header>,
-    publisher: &'p SlicePublisher,
+    publisher: &'p SlicePublisher<C>,
 }
 
-impl Loan<'_> {
+impl<C: SliceChannel> Loan<'_, C> {
     /// The header (already stamped).
     pub fn header(&self) -> &Header {
         self.sample.user_header()
@@ -312,22 +323,19 @@ impl Loan<'_> {
         self.sample.payload_mut()
     }
 
-    /// The payload as a trajectory (xs, us, costs), writable in place.
-    pub fn trajectory_mut(&mut self) -> Result<TrajectoryBuffers<'_>, WireError> {
+    fn as_trajectory(&mut self) -> Result<TrajectoryBuffers<'_>, WireError> {
         self.publisher.expect_layout(Layout::Trajectory)?;
         let shape = self.header().shape();
         layout::split_trajectory_mut(self.sample.payload_mut(), shape)
     }
 
-    /// The payload as a controller (K, k, covar, chol, inv), writable in place.
-    pub fn controller_mut(&mut self) -> Result<ControllerMut<'_>, WireError> {
+    fn as_controller(&mut self) -> Result<ControllerMut<'_>, WireError> {
         self.publisher.expect_layout(Layout::Controller)?;
         let shape = self.header().shape();
         layout::split_controller_mut(self.sample.payload_mut(), shape)
     }
 
-    /// The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), writable in place.
-    pub fn dynamics_mut(&mut self) -> Result<DynamicsSlicesMut<'_>, WireError> {
+    fn as_dynamics(&mut self) -> Result<DynamicsSlicesMut<'_>, WireError> {
         self.publisher.expect_layout(Layout::Dynamics)?;
         let shape = self.header().shape();
         layout::split_dynamics_mut(self.sample.payload_mut(), shape)
@@ -339,6 +347,51 @@ impl Loan<'_> {
         self.publisher.finish(self.sample)
     }
 }
+
+/// The checked accessors of a channel chosen at run time, and each typed channel's own.
+macro_rules! publisher_methods {
+    ($c:ty; $($method:ident($put:ident, $arg:ty), $doc:literal;)*) => {
+        impl SlicePublisher<$c> {$(
+            #[doc = $doc]
+            pub fn $method(&self, header: Header, value: $arg) -> Result<usize, WireError> {
+                self.$put(header, value)
+            }
+        )*}
+    };
+}
+macro_rules! loan_methods {
+    ($c:ty; $($method:ident($as:ident) -> $view:ty, $doc:literal;)*) => {
+        impl Loan<'_, $c> {$(
+            #[doc = $doc]
+            pub fn $method(&mut self) -> Result<$view, WireError> {
+                self.$as()
+            }
+        )*}
+    };
+}
+
+publisher_methods!(AnyChannel;
+    send_trajectory(put_trajectory, &Trajectory), "Sends an owned trajectory (its shape overrides the header's dimensions); checked against the channel's layout.";
+    send_controller(put_controller, &LinearGaussianController), "Sends an owned controller (on `controller` or `policy-linearisation`); checked against the channel's layout.";
+    send_dynamics(put_dynamics, &LinearGaussianDynamics), "Sends owned dynamics; checked against the channel's layout.";
+    send_vector(put_vector, &[f64]), "Sends a vector (θ on `policy`, diag F on `fisher`); checked against the channel's layout.";
+);
+publisher_methods!(slice::Trajectory; send_trajectory(put_trajectory, &Trajectory), "Sends an owned trajectory (its shape overrides the header's dimensions).";);
+publisher_methods!(slice::Controller; send_controller(put_controller, &LinearGaussianController), "Sends an owned controller.";);
+publisher_methods!(slice::PolicyLinearisation; send_controller(put_controller, &LinearGaussianController), "Sends the policy's linearisation (a controller).";);
+publisher_methods!(slice::Dynamics; send_dynamics(put_dynamics, &LinearGaussianDynamics), "Sends owned dynamics.";);
+publisher_methods!(slice::Policy; send_vector(put_vector, &[f64]), "Sends the policy's parameters θ.";);
+publisher_methods!(slice::Fisher; send_vector(put_vector, &[f64]), "Sends a task's diagonal Fisher information.";);
+
+loan_methods!(AnyChannel;
+    trajectory_mut(as_trajectory) -> TrajectoryBuffers<'_>, "The payload as a trajectory (xs, us, costs), writable in place; checked against the channel's layout.";
+    controller_mut(as_controller) -> ControllerMut<'_>, "The payload as a controller (K, k, covar, chol, inv), writable in place; checked against the channel's layout.";
+    dynamics_mut(as_dynamics) -> DynamicsSlicesMut<'_>, "The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), writable in place; checked against the channel's layout.";
+);
+loan_methods!(slice::Trajectory; trajectory_mut(as_trajectory) -> TrajectoryBuffers<'_>, "The payload as a trajectory (xs, us, costs), writable in place.";);
+loan_methods!(slice::Controller; controller_mut(as_controller) -> ControllerMut<'_>, "The payload as a controller (K, k, covar, chol, inv), writable in place.";);
+loan_methods!(slice::PolicyLinearisation; controller_mut(as_controller) -> ControllerMut<'_>, "The payload as a controller, writable in place.";);
+loan_methods!(slice::Dynamics; dynamics_mut(as_dynamics) -> DynamicsSlicesMut<'_>, "The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), writable in place.";);
 
 /// A publisher of fixed-size messages `M` on `M::CHANNEL` (like [`SlicePublisher`], keep it
 /// alive while its messages matter).

@@ -287,7 +287,7 @@ pub mod slice {
     );
     slice_channel!(
         PolicyLinearisation,
-        "`policy-linearisation`: the policy's linearisation (a vector)."
+        "`policy-linearisation`: the policy's linearisation (a linear-Gaussian controller)."
     );
 }
 
@@ -498,12 +498,17 @@ impl Received<slice::Trajectory> {
     }
 }
 
-impl Received<slice::Controller> {
-    /// The payload as a controller (K, k, covar, chol, inv), in place.
-    pub fn controller(&self) -> Result<ControllerSlices<'_>, WireError> {
-        layout::split_controller(self.payload(), self.shape())
-    }
+macro_rules! controller_accessor {
+    ($($c:ident),*) => {$(
+        impl Received<slice::$c> {
+            /// The payload as a controller (K, k, covar, chol, inv), in place.
+            pub fn controller(&self) -> Result<ControllerSlices<'_>, WireError> {
+                layout::split_controller(self.payload(), self.shape())
+            }
+        }
+    )*};
 }
+controller_accessor!(Controller, PolicyLinearisation);
 
 impl Received<slice::Dynamics> {
     /// The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), in place.
@@ -515,14 +520,14 @@ impl Received<slice::Dynamics> {
 macro_rules! vector_accessor {
     ($($c:ident),*) => {$(
         impl Received<slice::$c> {
-            /// The payload as a vector (θ, diag F, a linearisation), in place.
+            /// The payload as a vector (θ, diag F), in place.
             pub fn vector(&self) -> &[f64] {
                 self.payload()
             }
         }
     )*};
 }
-vector_accessor!(Policy, Fisher, PolicyLinearisation);
+vector_accessor!(Policy, Fisher);
 
 /// A subscriber of fixed-size messages `M` on `M::CHANNEL`.
 #[derive(Debug)]
