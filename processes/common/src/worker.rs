@@ -176,6 +176,13 @@ impl Heartbeats {
         })
     }
 
+    /// A worker's heartbeats every `period`, the first (Idle) sent at once.
+    pub fn start(node: &WireNode, epoch: u64, period: Duration) -> Result<Self, WireError> {
+        let mut hb = Self::new(node, epoch, period)?;
+        hb.send(ProcessState::Idle)?;
+        Ok(hb)
+    }
+
     /// Sends a heartbeat now.
     pub fn send(&mut self, state: ProcessState) -> Result<(), WireError> {
         self.seq += 1;

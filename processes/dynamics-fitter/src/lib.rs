@@ -162,12 +162,8 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let trajectories =
         node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
     let out = node.outbox::<slice::Dynamics>(epoch, dynamics_len(shape))?;
-    let mut hb = Heartbeats::new(
-        &node,
-        epoch,
-        Duration::from_millis(config.pipeline().heartbeat_ms),
-    )?;
-    hb.send(ProcessState::Idle)?;
+    let period = Duration::from_millis(config.pipeline().heartbeat_ms);
+    let mut hb = Heartbeats::start(&node, epoch, period)?;
     let mut fitter = Fitter::new(config, shape);
     let mut clock = smtgps_process::ComputeClock::default();
     let parent = ParentWatch::new();

@@ -120,12 +120,8 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
     let policy_out = node.outbox::<slice::Policy>(epoch, policy_len(&layout))?;
     let fisher_out = node.outbox::<slice::Fisher>(epoch, layout.n_params())?;
-    let mut hb = Heartbeats::new(
-        &node,
-        epoch,
-        Duration::from_millis(config.pipeline().heartbeat_ms),
-    )?;
-    hb.send(ProcessState::Idle)?;
+    let period = Duration::from_millis(config.pipeline().heartbeat_ms);
+    let mut hb = Heartbeats::start(&node, epoch, period)?;
     let mut job: Option<Job> = None;
     let mut clock = smtgps_process::ComputeClock::default();
     let outputs = Outputs {

@@ -308,8 +308,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
     let dynamics = node.inbox::<slice::Dynamics>(Expect::shape(shape).with_run_epoch(epoch))?;
     let out = node.outbox::<slice::Controller>(epoch, controller_len(shape))?;
-    let mut hb = Heartbeats::new(&node, epoch, period)?;
-    hb.send(ProcessState::Idle)?;
+    let mut hb = Heartbeats::start(&node, epoch, period)?;
     // Dynamics that came before their samples were complete wait here (in place).
     let mut waiting = None;
     let mut clock = smtgps_process::ComputeClock::default();

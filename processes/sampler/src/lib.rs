@@ -246,8 +246,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     )?;
     let out = node.outbox::<slice::Trajectory>(epoch, trajectory_len(shape))?;
     let period = Duration::from_millis(config.pipeline().heartbeat_ms);
-    let mut hb = Heartbeats::new(&node, epoch, period)?;
-    hb.send(ProcessState::Idle)?;
+    let mut hb = Heartbeats::start(&node, epoch, period)?;
 
     let fault = fault_for(
         std::env::var("SMTGPS_TEST_SAMPLER_FAULT").ok().as_deref(),
