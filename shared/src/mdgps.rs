@@ -130,7 +130,7 @@ pub fn next_step_mult(current: f64, predicted: f64, actual: f64, lo: f64, hi: f6
 /// condition's controller's action (clipped to the limits) and weighted by its precision.
 fn s_step(
     learner: &mut PolicyLearner,
-    samples: &[Vec<Trajectory>],
+    samples: &[&[Trajectory]],
     controllers: &[LinearGaussianController],
     limits: &[f64],
     steps: usize,
@@ -459,7 +459,7 @@ fn mdgps_on(
             )?;
             sampled.push(s);
         }
-        let samples: Vec<Vec<Trajectory>> = sampled.iter().map(|s| s.samples.clone()).collect();
+        let samples: Vec<&[Trajectory]> = sampled.iter().map(|s| &s.samples[..]).collect();
         // 4: on the first iteration the policy first catches up with the initial controllers.
         if it == 0 && untrained {
             s_step(
@@ -478,16 +478,16 @@ fn mdgps_on(
         let next = c_steps(learner, &sampled, &mut etas, &eps)?;
         // 6: the S-step: the policy imitates the new controllers at the samples' states (and
         // at the kept ones).
-        let with_kept: Vec<Vec<Trajectory>>;
+        let with_kept: Vec<Trajectory>;
         let labelled = if kept.is_empty() {
-            &samples
+            samples
         } else {
-            with_kept = vec![samples[0].iter().chain(&kept).cloned().collect()];
-            &with_kept
+            with_kept = samples[0].iter().chain(&kept).cloned().collect();
+            vec![&with_kept[..]]
         };
         last_data = Some(s_step(
             learner,
-            labelled,
+            &labelled,
             &next,
             &limits,
             options.policy_steps,
