@@ -263,6 +263,7 @@ fn coupled_solve(
                 / samples.len() as f64,
             mean_goal_error: 0.0,
             successes,
+            noiseless_goal_error: None,
             kl: None,
             eta: None,
         });

@@ -91,7 +91,9 @@ pub fn run_algorithm2(
                     .iter()
                     .map(|t| SampleOutcome::of(env.as_ref(), &ilqr, &t.xs, &t.costs))
                     .collect();
-                seq.sampled(&outcomes);
+                let noiseless =
+                    s.noiseless_outcome(env.as_mut(), cond, cost.as_ref(), &ilqr, iteration)?;
+                seq.sampled_with_noiseless(&outcomes, noiseless);
             }
             Next::Improve {
                 iteration,

@@ -54,6 +54,11 @@ pub struct IlqrConfig {
     /// A sample succeeds when the environment's test holds at its final state and at the
     /// `hold_steps` states before it (0: the paper's test at T alone).
     pub hold_steps: usize,
+    /// The controller has succeeded only if its noiseless rollout (the mean, u = K x + k)
+    /// also passes the success test, beside `success_fraction` of its samples (false: the
+    /// samples alone, the paper's rule). A controller whose noise carries its samples home
+    /// while its mean stops short is a teacher the deterministic policy cannot imitate.
+    pub noiseless_success: bool,
     /// The C-step's optimiser.
     pub optimizer: Optimizer,
     /// PI²: ε, the KL bound of the sample weights per step.
@@ -106,6 +111,7 @@ impl Default for IlqrConfig {
             eta_ladder: [-6.0, 3.0],
             evaluation_rollouts: 5,
             hold_steps: 0,
+            noiseless_success: false,
             optimizer: Optimizer::Lqr,
             pi2_kl_threshold: 1.0,
             pi2_covariance_damping: 2.0,
@@ -324,6 +330,9 @@ pub struct IterationReport {
     pub mean_goal_error: f64,
     /// How many of the samples succeeded.
     pub successes: usize,
+    /// The goal error of the controller's noiseless rollout, where it was run
+    /// (`noiseless_success`).
+    pub noiseless_goal_error: Option<f64>,
     /// The KL of the step taken after sampling (None on the last, successful, iteration).
     pub kl: Option<f64>,
     /// The η of that step.
@@ -686,6 +695,29 @@ impl LocalState {
             .collect()
     }
 
+    /// The outcome of the controller's noiseless rollout (u = K x + k), if `config` asks for
+    /// it (`noiseless_success`); it is not one of the iteration's samples (the fit never sees it).
+    pub fn noiseless_outcome(
+        &self,
+        env: &mut dyn Environment,
+        condition: &[f64],
+        cost: &dyn Cost,
+        config: &IlqrConfig,
+        iteration: usize,
+    ) -> Result<Option<SampleOutcome>, IlqrError> {
+        if !config.noiseless_success {
+            return Ok(None);
+        }
+        let tr = rollout(env, condition, &self.controller, None, cost).map_err(|source| {
+            IlqrError::Rollout {
+                iteration,
+                sample: config.samples,
+                source,
+            }
+        })?;
+        Ok(Some(SampleOutcome::of(&*env, config, &tr.xs, &tr.costs)))
+    }
+
     /// The fit on iteration `iteration`'s `samples` and the C-step (lines 5–7): the controller
     /// is then the step's. Returns the step.
     pub fn improve(
@@ -762,7 +794,8 @@ pub fn solve_condition_restarting(
             .iter()
             .map(|s| SampleOutcome::of(&*env, config, &s.xs, &s.costs))
             .collect();
-        match local.record(&outcomes) {
+        let noiseless = state.noiseless_outcome(env, condition, cost, config, iteration)?;
+        match local.record_with_noiseless(&outcomes, noiseless) {
             Verdict::Step => {}
             verdict => {
                 if let Some(r) = local.last() {

@@ -99,8 +99,19 @@ impl LocalLoop {
     }
 
     /// Records the current iteration's samples and decides. An empty set counts as no
-    /// success (its means are NaN).
+    /// success (its means are NaN). Under `noiseless_success` this is no success either: the
+    /// controller's noiseless rollout is missing (see [`Self::record_with_noiseless`]).
     pub fn record(&mut self, outcomes: &[SampleOutcome]) -> Verdict {
+        self.record_with_noiseless(outcomes, None)
+    }
+
+    /// [`Self::record`] with the outcome of the controller's noiseless rollout, which
+    /// `[ilqr] noiseless_success` requires to succeed as well (otherwise it is only reported).
+    pub fn record_with_noiseless(
+        &mut self,
+        outcomes: &[SampleOutcome],
+        noiseless: Option<SampleOutcome>,
+    ) -> Verdict {
         let n = outcomes.len();
         let mean = |f: fn(&SampleOutcome) -> f64| outcomes.iter().map(f).sum::<f64>() / n as f64;
         let successes = outcomes.iter().filter(|o| o.succeeded).count();
@@ -109,12 +120,14 @@ impl LocalLoop {
             mean_cost: mean(|o| o.cost),
             mean_goal_error: mean(|o| o.goal_error),
             successes,
+            noiseless_goal_error: noiseless.map(|o| o.goal_error),
             kl: None,
             eta: None,
         });
         self.fresh = None;
         let since_start = self.iteration - self.started_at;
-        if n > 0 && self.config.done(since_start, successes, n) {
+        let mean_ok = !self.config.noiseless_success || noiseless.is_some_and(|o| o.succeeded);
+        if n > 0 && mean_ok && self.config.done(since_start, successes, n) {
             return Verdict::Solved;
         }
         if self.iteration + 1 >= self.config.max_iterations {
@@ -240,5 +253,47 @@ mod tests {
         // No samples: never a success.
         let mut l = LocalLoop::new(&config);
         assert_eq!(l.record(&[]), Verdict::Step);
+    }
+
+    #[test]
+    fn under_noiseless_success_the_mean_rollout_must_succeed_too() {
+        let config = IlqrConfig {
+            max_iterations: 3,
+            noiseless_success: true,
+            ..IlqrConfig::default()
+        };
+        let mean = |succeeded| SampleOutcome {
+            cost: 1.0,
+            goal_error: if succeeded { 0.01 } else { 0.14 },
+            succeeded,
+        };
+        let mut l = LocalLoop::new(&config);
+        // Every sample succeeds, the mean stops short: step on; it is reported.
+        assert_eq!(
+            l.record_with_noiseless(&outcomes(5, 5), Some(mean(false))),
+            Verdict::Step
+        );
+        assert_eq!(l.last().unwrap().noiseless_goal_error, Some(0.14));
+        l.stepped(None, 1.0);
+        // Without the mean rollout the rule cannot hold.
+        assert_eq!(l.record(&outcomes(5, 5)), Verdict::Step);
+        l.stepped(None, 1.0);
+        assert_eq!(
+            l.record_with_noiseless(&outcomes(5, 5), Some(mean(true))),
+            Verdict::Solved
+        );
+        // The samples still have to succeed.
+        let mut l = LocalLoop::new(&config);
+        assert_eq!(
+            l.record_with_noiseless(&outcomes(5, 4), Some(mean(true))),
+            Verdict::Step
+        );
+        // Off (the paper's rule), the mean is only reported.
+        let mut l = LocalLoop::new(&IlqrConfig::default());
+        assert_eq!(
+            l.record_with_noiseless(&outcomes(5, 5), Some(mean(false))),
+            Verdict::Solved
+        );
+        assert_eq!(l.last().unwrap().noiseless_goal_error, Some(0.14));
     }
 }

@@ -104,7 +104,17 @@ impl Sequence {
 
     /// The current iteration's samples: the local loop's verdict decides what follows.
     pub fn sampled(&mut self, outcomes: &[SampleOutcome]) -> Verdict {
-        let verdict = self.local.record(outcomes);
+        self.sampled_with_noiseless(outcomes, None)
+    }
+
+    /// [`Self::sampled`] with the outcome of the controller's noiseless rollout (see
+    /// [`LocalLoop::record_with_noiseless`]).
+    pub fn sampled_with_noiseless(
+        &mut self,
+        outcomes: &[SampleOutcome],
+        noiseless: Option<SampleOutcome>,
+    ) -> Verdict {
+        let verdict = self.local.record_with_noiseless(outcomes, noiseless);
         self.phase = match verdict {
             Verdict::Step => Phase::Improve(self.local.fresh_start()),
             Verdict::Solved => {

@@ -83,17 +83,24 @@ pub(crate) fn drive(
                 }
                 let (b, judged) = sample(sup, t, iteration as u32)?;
                 batch = Some(b);
-                let verdict = seq.sampled(&judged);
+                let noiseless = if ilqr.noiseless_success {
+                    Some(sample_noiseless(sup, t, iteration as u32)?)
+                } else {
+                    None
+                };
+                let verdict = seq.sampled_with_noiseless(&judged, noiseless);
                 if let Some(r) = seq.last() {
                     sup.progress(
                         &format!(
-                            "task {}/{} (condition {}) iteration {iteration}: mean cost {:.3}, final goal error {:.4}, successes {}/{n}",
+                            "task {}/{} (condition {}) iteration {iteration}: mean cost {:.3}, final goal error {:.4}, successes {}/{n}{}",
                             m + 1,
                             order.len(),
                             t.condition,
                             r.mean_cost,
                             r.mean_goal_error,
-                            r.successes
+                            r.successes,
+                            r.noiseless_goal_error
+                                .map_or(String::new(), |e| format!(", noiseless {e:.4}"))
                         ),
                         false,
                     );
@@ -190,6 +197,33 @@ fn sample(
         })
         .collect();
     Ok((batch, judged))
+}
+
+/// The noiseless rollout of iteration k's local controller (`[ilqr] noiseless_success`), as the
+/// local loop judges it. Flagged as an evaluation, so neither the fit nor D_m takes it.
+fn sample_noiseless(sup: &mut Supervisor, t: Task, k: u32) -> Result<SampleOutcome, ProcessError> {
+    let t0 = Instant::now();
+    let batch = Batch::new(
+        t.id,
+        k,
+        ControllerKind::Local,
+        FLAG_EVALUATION | FLAG_NOISELESS,
+        std::iter::once((0, t.condition as u32)),
+        t0,
+    );
+    let batch = sup.run_batch(batch)?;
+    sup.timings.sampling += t0.elapsed();
+    match batch.outcomes().first().and_then(|o| o.2) {
+        Some(o) if !o.failed => Ok(SampleOutcome {
+            cost: o.cost,
+            goal_error: o.goal_error,
+            succeeded: o.held,
+        }),
+        _ => Err(ProcessError::StageFailed(format!(
+            "task {}, iteration {k}: the local controller's noiseless rollout failed in the sampler (see its message above)",
+            t.id
+        ))),
+    }
 }
 
 /// Task `t`'s row of the results, with its progress line.

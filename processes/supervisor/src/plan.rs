@@ -262,7 +262,8 @@ impl Batch {
         }
     }
 
-    /// Records a result; false if it is not of this batch or a duplicate.
+    /// Records a result; false if it is not of this batch or a duplicate. A result is of this
+    /// batch when its task, iteration, evaluation flag and controller (local or global) are.
     pub fn record(
         &mut self,
         task: u32,
@@ -272,8 +273,14 @@ impl Batch {
         outcome: Outcome,
     ) -> bool {
         let eval = smtgps_wire::FLAG_EVALUATION;
-        if task != self.task || iteration != self.iteration || (flags & eval) != (self.flags & eval)
-        {
+        let global = smtgps_wire::FLAG_GLOBAL_POLICY;
+        let want = (self.flags & eval)
+            | if self.kind == ControllerKind::Global {
+                global
+            } else {
+                0
+            };
+        if task != self.task || iteration != self.iteration || (flags & (eval | global)) != want {
             return false;
         }
         match self.entries.get_mut(&sample) {
@@ -496,6 +503,12 @@ mod tests {
         assert!(reqs.iter().all(|r| r.is_global()));
         // A training result of the same ids is not an evaluation result.
         assert!(!b.record(2, 0, 0, 0, ok()));
+        // Nor is a local controller's noiseless rollout (`noiseless_success`) of the same ids.
+        assert!(!b.record(2, 0, 0, flags, ok()));
         assert!(b.record(2, 0, 0, flags | smtgps_wire::FLAG_GLOBAL_POLICY, ok()));
+        // And a local evaluation batch takes its own, not the global policy's.
+        let mut l = Batch::new(2, 0, ControllerKind::Local, flags, [(0, 0)], t0);
+        assert!(!l.record(2, 0, 0, flags | smtgps_wire::FLAG_GLOBAL_POLICY, ok()));
+        assert!(l.record(2, 0, 0, flags, ok()));
     }
 }
