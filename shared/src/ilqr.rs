@@ -1,6 +1,7 @@
 //! The trajectory-centric loop for one task condition (lines 3–8 of Algorithm 2): sample N
 //! rollouts of the local controller, fit linear-Gaussian dynamics with the GMM prior, and take a
-//! KL-bounded LQR step, until the controller's samples succeed or K iterations pass.
+//! C-step (by default KL-bounded LQR; [`crate::local_optimizer`] has every optimiser), until the
+//! controller's samples succeed or K iterations pass.
 //!
 //! The C-step of SMT-GPS is unconstrained (eq. 5); the bound KL(p_new ‖ p_prev) ≤ ε against the
 //! previous controller (ε = kl_step · T) only keeps each step where the fitted dynamics are valid.
@@ -15,9 +16,11 @@ use crate::dynamics::{
     DynamicsError, FitOptions, GmmPrior, LinearGaussianDynamics, PriorOptions, fit_dynamics,
 };
 use crate::local_loop::{LocalLoop, SampleOutcome, Verdict};
-use crate::lqr::{DynamicsRef, LqrError, LqrOptions, backward, backward_unconstrained, update};
+pub use crate::local_optimizer::StepOutcome;
+use crate::local_optimizer::StepProblem;
+use crate::lqr::{DynamicsRef, LqrError, backward_unconstrained};
 use crate::noise::smoothed_noise;
-use crate::pi2::{Pi2Error, Pi2Params, pi2_step};
+use crate::pi2::{Pi2Error, Pi2Params};
 use crate::rng::Rng;
 use crate::shape::Shape;
 use crate::trajectory::{RolloutError, Trajectory, rollout};
@@ -69,7 +72,8 @@ pub struct IlqrConfig {
     pub pi2_min_temperature: f64,
 }
 
-/// The C-step's optimiser (the paper's local policy optimiser: iLQR or PI²).
+/// The C-step's optimiser (the paper's local policy optimiser: iLQR or PI²); each value is one
+/// [`crate::local_optimizer::LocalOptimizer`], built by [`IlqrConfig::local_optimizer`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Optimizer {
@@ -423,25 +427,8 @@ pub struct RolloutId {
     pub sample: u64,
 }
 
-/// What one C-step chose.
-#[derive(Debug, Clone)]
-pub struct StepOutcome {
-    /// The next controller.
-    pub controller: LinearGaussianController,
-    /// KL(p_new ‖ p_prev) of a `kl-bound` step (None for `best-eta`).
-    pub kl: Option<f64>,
-    /// The η the controller was computed at (for `best-eta`, NaN when no candidate beat the
-    /// current controller and it was kept).
-    pub eta: f64,
-    /// The η the next dual search starts from.
-    pub next_eta: f64,
-}
-
-/// Seeds of the `best-eta` scoring rollouts: a stream apart from the iterations' samples.
-const EVALUATION_STREAM: u64 = 1 << 40;
-
-/// One C-step of the local loop (line 7 of Algorithm 2) by `config.optimizer`: a PI² step
-/// on the samples, or an LQR step under `config.step_rule`, given the
+/// One C-step of the local loop (line 7 of Algorithm 2) by the optimiser of `config`
+/// ([`IlqrConfig::local_optimizer`]: `optimizer`, and `step_rule` for the LQR), given the
 /// dynamics fitted to an iteration's samples (`samples`: each one's states and actions). The
 /// `best-eta` rule rolls candidates out in `env` at `condition`, seeded from `ids` (run seed,
 /// task, iteration), so it is reproducible wherever it runs.
@@ -457,113 +444,15 @@ pub fn c_step<'a>(
     config: &IlqrConfig,
     ids: RolloutId,
 ) -> Result<StepOutcome, IlqrError> {
-    let dynamics = dynamics.into();
-    let shape = controller.shape;
-    let iteration = ids.iteration as usize;
-    let far = !samples
-        .iter()
-        .any(|(xs, _)| xs.len() >= shape.dx && env.is_success(&xs[xs.len() - shape.dx..]));
-    if config.optimizer == Optimizer::Pi2 || (config.optimizer == Optimizer::Pi2Lqr && far) {
-        let next = pi2_step(samples, cost, controller, &config.pi2())
-            .map_err(|source| IlqrError::Pi2 { iteration, source })?;
-        return Ok(StepOutcome {
-            controller: next,
-            kl: None,
-            eta: f64::NAN,
-            next_eta: eta,
-        });
-    }
-    let options = LqrOptions::default();
-    let lqr = |source| IlqrError::Lqr { iteration, source };
-    match config.step_rule {
-        StepRule::KlBound => {
-            let expansion = CostExpansion::around_samples(cost, shape, samples.iter().copied());
-            let step = update(
-                dynamics,
-                &expansion,
-                controller,
-                eta,
-                config.epsilon(shape.t),
-                &options,
-            )
-            .map_err(lqr)?;
-            Ok(StepOutcome {
-                controller: step.controller,
-                kl: Some(step.kl),
-                eta: step.eta,
-                next_eta: step.next_eta,
-            })
-        }
-        StepRule::BestEta => {
-            let rollout_err = |sample: usize| {
-                move |source| IlqrError::Rollout {
-                    iteration,
-                    sample,
-                    source,
-                }
-            };
-            let nominal =
-                rollout(env, condition, controller, None, cost).map_err(rollout_err(0))?;
-            let expansion =
-                CostExpansion::around_samples(cost, shape, [(&nominal.xs[..], &nominal.us[..])]);
-            let mut noise = Vec::new();
-            let mut score = |env: &mut dyn Environment, c: &LinearGaussianController| {
-                let mut total = 0.0;
-                for j in 0..config.evaluation_rollouts {
-                    let id = RolloutId {
-                        iteration: EVALUATION_STREAM | ids.iteration,
-                        sample: j as u64,
-                        ..ids
-                    };
-                    let tr = sample_rollout(
-                        env,
-                        condition,
-                        c,
-                        cost,
-                        config.noise_smoothing,
-                        id,
-                        &mut noise,
-                    )
-                    .map_err(rollout_err(j))?;
-                    total += tr.total_cost();
-                }
-                Ok::<f64, IlqrError>(total / config.evaluation_rollouts as f64)
-            };
-            let mut best_score = score(env, controller)?;
-            let mut best: Option<(f64, LinearGaussianController)> = None;
-            let [lo, hi] = config.eta_ladder;
-            let rungs = ((hi - lo) * 2.0).round() as usize;
-            for r in 0..=rungs {
-                let eta_r = 10f64.powf(lo + 0.5 * r as f64);
-                // A rung whose Q_uu is not positive definite at any η below 1e16 is skipped.
-                let Ok(b) = backward(dynamics, &expansion, controller, eta_r, &options) else {
-                    continue;
-                };
-                let mut candidate = controller.clone();
-                candidate.gain.copy_from_slice(&b.controller.gain);
-                candidate.bias.copy_from_slice(&b.controller.bias);
-                let sc = score(env, &candidate)?;
-                if sc < best_score {
-                    best_score = sc;
-                    best = Some((b.info.eta, candidate));
-                }
-            }
-            Ok(match best {
-                Some((eta_used, controller)) => StepOutcome {
-                    controller,
-                    kl: None,
-                    eta: eta_used,
-                    next_eta: eta_used,
-                },
-                None => StepOutcome {
-                    controller: controller.clone(),
-                    kl: None,
-                    eta: f64::NAN,
-                    next_eta: eta,
-                },
-            })
-        }
-    }
+    let mut problem = StepProblem {
+        env,
+        condition,
+        cost,
+        dynamics: dynamics.into(),
+        samples,
+        ids,
+    };
+    config.local_optimizer().step(&mut problem, controller, eta)
 }
 
 /// Runs the loop on one condition from `initial` and reports every iteration to `progress`.

@@ -11,6 +11,8 @@
 //! - [`experiment`]: an experiment's environment, cost and initial controller from its config.
 //! - [`noise`]: the smoothed exploration noise of a rollout.
 //! - [`ilqr`]: the sample → fit → optimise loop for one task condition.
+//! - [`local_optimizer`]: the C-step's optimisers (KL-bounded and best-η LQR, PI², PI² then
+//!   LQR) behind one trait.
 //! - [`rng`]: the seeded random streams every rollout draws from.
 //! - [`search`]: the global search over whole trajectories (cross-entropy) before the C-step.
 
@@ -23,6 +25,7 @@ pub mod dynamics;
 pub mod experiment;
 pub mod ilqr;
 pub mod local_loop;
+pub mod local_optimizer;
 pub mod lqr;
 pub mod mdgps;
 pub mod noise;

@@ -49,12 +49,14 @@ pub fn run(config_path: &Path, only: Option<usize>) -> anyhow::Result<bool> {
             &mut fresh,
             |r| {
                 println!(
-                    "  iter {:>3}  mean cost {:>12.3}  mean goal error {:>8.4}  successes {}/{}{}",
+                    "  iter {:>3}  mean cost {:>12.3}  mean goal error {:>8.4}  successes {}/{}{}{}",
                     r.iteration,
                     r.mean_cost,
                     r.mean_goal_error,
                     r.successes,
                     ilqr.samples,
+                    r.noiseless_goal_error
+                        .map_or(String::new(), |e| format!("  noiseless {e:>8.4}")),
                     match (r.kl, r.eta) {
                         (Some(kl), Some(eta)) => format!("  KL {kl:>8.3}  η {eta:.3e}"),
                         _ => String::new(),
