@@ -262,6 +262,12 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             stderr.contains("iteration 0"),
             "no progress line:\n{stderr}"
         );
+        // The shipped `[ilqr] noiseless_success`: every iteration's noiseless rollout is run
+        // and reported (the single-process loop below runs it too, and must agree).
+        assert!(
+            stderr.contains(", noiseless "),
+            "no noiseless rollout reported:\n{stderr}"
+        );
         if fault.is_some() {
             assert!(stderr.contains("restarted as smtgps-sampler 1"), "{stderr}");
             assert!(!timings.contains("samplers restarted: 0;"), "{timings}");

@@ -1,0 +1,95 @@
+//! MDGPS learns (issue 12): `mdgps::run_mdgps` on two conditions of the shipped peg config, at
+//! a test's size, trains a global policy that alone (noiselessly) succeeds from both, where the
+//! untrained policy succeeds from neither.
+//!
+//! The peg, not the pendulum: on `configs/pendulum.toml` (conditions 0 and 1), in every
+//! setting tried (seeds 1–3, 20–50 iterations, 500–4000 Adam steps per S-step, kl_step 0.2–8,
+//! 5–20 samples, the search's start or the zero controller), the policy alone succeeded after
+//! one iteration and failed after the next, holding both conditions for at most four iterations
+//! in a row, so a final check there would pass or fail by chance.
+
+use std::path::Path;
+
+use smtgps_shared::config::Config;
+use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::mdgps::{MdgpsOptions, run_mdgps};
+use smtgps_shared::policy::PolicyLearner;
+use smtgps_shared::trajectory::rollout_actor;
+
+/// The shipped peg config on conditions 0 and 1, with a [64, 64] policy (shipped: [256, 256]).
+fn small_peg_config() -> Config {
+    let shipped =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/peg.toml"))
+            .expect("shipped config");
+    let mut text = shipped;
+    for (from, to) in [
+        ("task_order = [0, 1, 2, 3]", "task_order = [0, 1]"),
+        ("hidden = [256, 256]", "hidden = [64, 64]"),
+    ] {
+        assert!(text.contains(from), "{from} not in the shipped config");
+        text = text.replace(from, to);
+    }
+    Config::parse(&text, Path::new("peg-small.toml")).expect("config")
+}
+
+/// The learner's policy alone, noiseless, from each condition of the run: (condition, final
+/// goal error, success).
+fn policy_alone(config: &Config, learner: &PolicyLearner) -> Vec<(usize, f64, bool)> {
+    let mut env = make_env(config).expect("env");
+    let conditions = config.conditions();
+    let mut policy = learner.policy();
+    let mut out = Vec::new();
+    for &c in &config.run().task_order {
+        let cost = make_cost(config, &conditions[c]);
+        let tr = rollout_actor(
+            env.as_mut(),
+            &conditions[c],
+            &mut policy,
+            None,
+            cost.as_ref(),
+        )
+        .expect("policy rollout");
+        let x = tr.final_state();
+        out.push((c, env.goal_error(x), env.is_success(x)));
+    }
+    out
+}
+
+/// 15 MDGPS iterations (5 samples per condition each, 1000 Adam steps per S-step, the step
+/// multiplier in [0.5, 3] as `smtgps mdgps`) from the untrained policy, which fails from both
+/// conditions (measured final distances 0.653 and 0.668 m; success: < 0.06 m). Measured (seed
+/// 1): the policy alone first succeeds on condition 0 after the 8th iteration and on both
+/// after the 11th, and stays so through the 15th; final distances 0.0100 m and 0.0142 m (run on
+/// to 20 iterations, it loses condition 0 after the 16th and the 20th).
+/// (Seeds 2, 4, 5 also end on both; seed 3's C-step fails in its 13th iteration, Q_uu not
+/// positive definite.) About 11 s in release beside other jobs.
+#[test]
+fn mdgps_trains_a_policy_that_inserts_the_peg_from_both_conditions() {
+    let config = small_peg_config();
+    let d = make_env(&config).expect("env").dims();
+    let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone()).expect("learner");
+    let untrained = policy_alone(&config, &learner);
+    assert!(
+        untrained.iter().all(|&(_, _, ok)| !ok),
+        "the untrained policy already succeeds: {untrained:?}"
+    );
+    let options = MdgpsOptions {
+        iterations: 15,
+        policy_steps: 1000,
+        min_step_mult: 0.5,
+        max_step_mult: 3.0,
+    };
+    let mut iterations = 0;
+    let controllers = run_mdgps(&config, &mut learner, config.run().seed, &options, |_| {
+        iterations += 1;
+    })
+    .expect("MDGPS runs");
+    assert_eq!((iterations, controllers.len()), (15, 2));
+    let trained = policy_alone(&config, &learner);
+    for (c, error, ok) in trained {
+        assert!(
+            ok,
+            "condition {c}: the trained policy alone ends {error:.4} m from the target"
+        );
+    }
+}
