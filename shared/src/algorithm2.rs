@@ -8,7 +8,8 @@ use thiserror::Error;
 use crate::config::Config;
 use crate::experiment::{ExperimentError, fresh_start, make_cost, make_env, starting_controller};
 use crate::ilqr::{IlqrError, IterationReport, LocalState, RolloutId, sample_rollouts};
-use crate::local_loop::SampleOutcome;
+use crate::local_loop::{SampleOutcome, Verdict};
+use crate::observe::{At, Event, Observer};
 use crate::policy::{PolicyError, PolicyLearner, TaskData, train_task_relabelled};
 use crate::sequence::{Next, Sequence};
 use crate::trajectory::{RolloutError, Trajectory, rollout_actor};
@@ -45,11 +46,13 @@ pub struct TaskOutcome {
 }
 
 /// Runs Algorithm 2 on `config`'s tasks, training `learner` (fresh, or trained on tasks before
-/// `first` when resuming); `after_task` sees each task's outcome and the learner after it.
+/// `first` when resuming); `observer` sees the same events the supervisor reports (and so the
+/// same progress lines), `after_task` each task's outcome and the learner after it.
 pub fn run_algorithm2(
     config: &Config,
     learner: &mut PolicyLearner,
     first: usize,
+    observer: &mut dyn Observer,
     mut after_task: impl FnMut(&TaskOutcome, &PolicyLearner),
 ) -> Result<Vec<TaskOutcome>, Algorithm2Error> {
     let ilqr = config.ilqr().clone();
@@ -72,6 +75,11 @@ pub fn run_algorithm2(
         let Some(&ci) = order.get(m) else { break };
         let cond = &conditions[ci];
         let cost = make_cost(config, cond);
+        let at = At {
+            task: m,
+            of: order.len(),
+            condition: ci,
+        };
         match next {
             Next::Finished => break,
             Next::Sample { iteration, .. } => {
@@ -93,7 +101,20 @@ pub fn run_algorithm2(
                     .collect();
                 let noiseless =
                     s.noiseless_outcome(env.as_mut(), cond, cost.as_ref(), &ilqr, iteration)?;
-                seq.sampled_with_noiseless(&outcomes, noiseless);
+                let verdict = seq.sampled_with_noiseless(&outcomes, noiseless);
+                if let Some(report) = seq.last() {
+                    observer.observe(&Event::Sampled {
+                        at,
+                        report,
+                        samples: ilqr.samples,
+                    });
+                }
+                if verdict == Verdict::OutOfIterations {
+                    observer.observe(&Event::OutOfIterations {
+                        at,
+                        max_iterations: ilqr.max_iterations,
+                    });
+                }
             }
             Next::Improve {
                 iteration,
@@ -142,6 +163,11 @@ pub fn run_algorithm2(
                     .cloned()
                     .collect();
                 train_samples = good.len();
+                observer.observe(&Event::Training {
+                    at,
+                    iteration,
+                    samples: train_samples,
+                });
                 let mut data = TaskData::from_samples(&good, &s.controller)?;
                 data.clip_targets(&limits)?;
                 train_task_relabelled(
@@ -179,6 +205,12 @@ pub fn run_algorithm2(
                     train_samples: std::mem::take(&mut train_samples),
                     policy: std::mem::take(&mut policy),
                 };
+                observer.observe(&Event::TaskDone {
+                    at,
+                    solved: outcome.solved_at.is_some(),
+                    last: outcome.iterations.last(),
+                    policy_successes: outcome.policy.iter().filter(|p| p.1).count(),
+                });
                 after_task(&outcome, learner);
                 out.push(outcome);
                 state = None;

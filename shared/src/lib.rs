@@ -29,6 +29,7 @@ pub mod local_optimizer;
 pub mod lqr;
 pub mod mdgps;
 pub mod noise;
+pub mod observe;
 pub mod pi2;
 pub mod policy;
 pub mod rng;

@@ -10,6 +10,7 @@ use std::time::Instant;
 use smtgps_process::ProcessError;
 use smtgps_shared::ilqr::IlqrConfig;
 use smtgps_shared::local_loop::{SampleOutcome, Verdict};
+use smtgps_shared::observe::{At, Event};
 use smtgps_shared::sequence::{Next, Sequence};
 use smtgps_wire::{
     ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
@@ -32,6 +33,17 @@ struct Task {
     condition: usize,
     /// N, the samples per iteration.
     n: u32,
+}
+
+impl Task {
+    /// Where the task's events happen.
+    fn at(&self) -> At {
+        At {
+            task: self.m,
+            of: self.of,
+            condition: self.condition,
+        }
+    }
 }
 
 /// Runs every task of `run.task_order` as [`Sequence`] orders the steps and writes the results
@@ -89,32 +101,18 @@ pub(crate) fn drive(
                     None
                 };
                 let verdict = seq.sampled_with_noiseless(&judged, noiseless);
-                if let Some(r) = seq.last() {
-                    sup.progress(
-                        &format!(
-                            "task {}/{} (condition {}) iteration {iteration}: mean cost {:.3}, final goal error {:.4}, successes {}/{n}{}",
-                            m + 1,
-                            order.len(),
-                            t.condition,
-                            r.mean_cost,
-                            r.mean_goal_error,
-                            r.successes,
-                            r.noiseless_goal_error
-                                .map_or(String::new(), |e| format!(", noiseless {e:.4}"))
-                        ),
-                        false,
-                    );
+                if let Some(report) = seq.last() {
+                    sup.observe(&Event::Sampled {
+                        at: t.at(),
+                        report,
+                        samples: n as usize,
+                    });
                 }
                 if verdict == Verdict::OutOfIterations {
-                    sup.progress(
-                        &format!(
-                            "task {}/{}: the local controller did not succeed in {} iterations; the policy is not trained on it",
-                            m + 1,
-                            order.len(),
-                            ilqr.max_iterations
-                        ),
-                        false,
-                    );
+                    sup.observe(&Event::OutOfIterations {
+                        at: t.at(),
+                        max_iterations: ilqr.max_iterations,
+                    });
                 }
             }
             Next::Improve { iteration, .. } => {
@@ -238,19 +236,12 @@ fn task_row(
         (r.iteration, r.mean_cost, r.mean_goal_error, r.successes)
     });
     let solved = seq.solved_at().is_some();
-    let ok = global.iter().filter(|e| e.success).count();
-    sup.progress(
-        &format!(
-            "task {}/{} (condition {}): local {} after {} iteration(s), mean cost {cost:.3}; global policy succeeds on {ok}/{} tasks so far",
-            t.m + 1,
-            t.of,
-            t.condition,
-            if solved { "solved" } else { "NOT solved" },
-            iters + 1,
-            t.m + 1
-        ),
-        true,
-    );
+    sup.observe(&Event::TaskDone {
+        at: t.at(),
+        solved,
+        last: seq.last(),
+        policy_successes: global.iter().filter(|e| e.success).count(),
+    });
     TaskResult {
         task: t.m,
         condition: t.condition,
@@ -382,11 +373,10 @@ fn collect_and_train(
     local_successes: usize,
 ) -> Result<usize, ProcessError> {
     let Task {
-        m,
-        of,
         id: task,
         condition,
         n,
+        ..
     } = t;
     let mut train_points = 0;
     // D_m: the iteration's N samples and `collect` more of the same controller.
@@ -419,14 +409,11 @@ fn collect_and_train(
     train_points += local_successes;
     sup.timings.collect += t0.elapsed();
     let t1 = Instant::now();
-    sup.progress(
-        &format!(
-            "task {}/{}: local controller solved at iteration {k}; training the global policy on {train_points} samples",
-            m + 1,
-            of
-        ),
-        false,
-    );
+    sup.observe(&Event::Training {
+        at: t.at(),
+        iteration: k as usize,
+        samples: train_points,
+    });
     sup.run_stage(Phase::PolicyTraining, (task, k), all, &[Role::EwcLearner], |s| {
         match s.latest_policy {
             Some(((t, _), st, _)) if t == task => Some(stage_result(

@@ -176,6 +176,7 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
     let pid = std::process::id();
     let start = Instant::now();
     let mut results = Vec::new();
+    let mut first_stderr = String::new();
     // One sampler; three; three of which one drops every 4th rollout (re-requested after the
     // request timeout) and another dies after 6 rollouts (restarted; meanwhile its share goes
     // to the others).
@@ -273,6 +274,9 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             assert!(!timings.contains("samplers restarted: 0;"), "{timings}");
             assert!(!timings.contains("Rollouts re-requested: 0;"), "{timings}");
         }
+        if first_stderr.is_empty() {
+            first_stderr = stderr.to_string();
+        }
         results.push((csv, md));
     }
     assert_eq!(
@@ -332,8 +336,20 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
     let d = env.dims();
     let mut learner =
         smtgps_shared::policy::PolicyLearner::new(d.dx, d.du, cfg.policy().clone()).unwrap();
+    let mut lines = Vec::new();
+    let mut observer = |e: &smtgps_shared::observe::Event<'_>| lines.push(e.line());
     let outcomes =
-        smtgps_shared::algorithm2::run_algorithm2(&cfg, &mut learner, 0, |_, _| {}).unwrap();
+        smtgps_shared::algorithm2::run_algorithm2(&cfg, &mut learner, 0, &mut observer, |_, _| {})
+            .unwrap();
+    // Its progress lines are the processes' own, in the same order.
+    let printed: Vec<&str> = first_stderr
+        .lines()
+        .filter(|l| l.starts_with("task "))
+        .collect();
+    assert_eq!(
+        printed, lines,
+        "the in-process progress lines against the processes'"
+    );
     let global: Vec<(String, String, String)> = results[0]
         .0
         .lines()
