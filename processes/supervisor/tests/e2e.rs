@@ -346,6 +346,7 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
         .lines()
         .filter(|l| l.starts_with("task "))
         .collect();
+    assert!(lines.len() > 4, "{lines:?}");
     assert_eq!(
         printed, lines,
         "the in-process progress lines against the processes'"
