@@ -6,13 +6,15 @@
 use thiserror::Error;
 
 use crate::config::Config;
+use crate::cost::Cost;
 use crate::experiment::{ExperimentError, fresh_start, make_cost, make_env, starting_controller};
 use crate::ilqr::{IlqrError, IterationReport, LocalState, RolloutId, sample_rollouts};
-use crate::local_loop::{SampleOutcome, Verdict};
-use crate::observe::{At, Event, Observer};
+use crate::local_loop::SampleOutcome;
+use crate::observe::{At, Event, Observer, report_sampled};
 use crate::policy::{PolicyError, PolicyLearner, TaskData, train_task_relabelled};
 use crate::sequence::{Next, Sequence};
 use crate::trajectory::{RolloutError, Trajectory, rollout_actor};
+use smtgps_sim::env::Environment;
 
 /// What can stop the in-process Algorithm 2.
 #[derive(Debug, Error)]
@@ -59,10 +61,7 @@ pub fn run_algorithm2(
     let seed = config.run().seed;
     let order = config.run().task_order.clone();
     let conditions = config.conditions();
-    let limits = config.action_limits();
-    let relabel = config.policy().relabel();
     let mut env = make_env(config)?;
-    let dx = env.dims().dx;
     let mut seq = Sequence::new(&ilqr, config.search().retry_after, order.len(), first);
     let mut out = Vec::new();
     let mut state: Option<LocalState> = None;
@@ -102,19 +101,8 @@ pub fn run_algorithm2(
                 let noiseless =
                     s.noiseless_outcome(env.as_mut(), cond, cost.as_ref(), &ilqr, iteration)?;
                 let verdict = seq.sampled_with_noiseless(&outcomes, noiseless);
-                if let Some(report) = seq.last() {
-                    observer.observe(&Event::Sampled {
-                        at,
-                        report,
-                        samples: ilqr.samples,
-                    });
-                }
-                if verdict == Verdict::OutOfIterations {
-                    observer.observe(&Event::OutOfIterations {
-                        at,
-                        max_iterations: ilqr.max_iterations,
-                    });
-                }
+                let (n, max) = (ilqr.samples, ilqr.max_iterations);
+                report_sampled(observer, at, &seq, verdict, n, max);
             }
             Next::Improve {
                 iteration,
@@ -140,60 +128,19 @@ pub fn run_algorithm2(
             }
             Next::CollectAndTrain { iteration, .. } => {
                 let s = state.as_ref().expect("sampled before");
-                let first = RolloutId {
-                    run_seed: seed,
-                    task: m as u64,
-                    iteration: iteration as u64,
-                    sample: ilqr.samples as u64,
-                };
-                let collect = config.pipeline().collect_samples;
-                let extra = sample_rollouts(
-                    env.as_mut(),
-                    cond,
-                    &s.controller,
-                    cost.as_ref(),
-                    ilqr.noise_smoothing,
-                    first,
-                    collect,
-                )?;
-                let good: Vec<Trajectory> = samples
-                    .iter()
-                    .chain(&extra)
-                    .filter(|t| ilqr.succeeds(env.as_ref(), &t.xs, dx))
-                    .cloned()
-                    .collect();
-                train_samples = good.len();
-                observer.observe(&Event::Training {
-                    at,
+                let d_m = TaskStep {
+                    config,
+                    task: at,
+                    condition: cond,
+                    cost: cost.as_ref(),
                     iteration,
-                    samples: train_samples,
-                });
-                let mut data = TaskData::from_samples(&good, &s.controller)?;
-                data.clip_targets(&limits)?;
-                train_task_relabelled(
-                    learner,
-                    &data,
-                    env.as_mut(),
-                    cond,
-                    cost.as_ref(),
-                    &s.controller,
-                    &limits,
-                    &relabel,
-                    seed,
-                    m as u64,
-                )?;
+                };
+                train_samples =
+                    collect_and_train(&d_m, env.as_mut(), learner, s, &samples, observer)?;
                 seq.trained();
             }
             Next::Evaluate { .. } => {
-                let mut actor = learner.policy();
-                policy.clear();
-                for &cj in &order[..=m] {
-                    let c = &conditions[cj];
-                    let cost = make_cost(config, c);
-                    let tr = rollout_actor(env.as_mut(), c, &mut actor, None, cost.as_ref())?;
-                    let x = tr.final_state();
-                    policy.push((env.goal_error(x), env.is_success(x)));
-                }
+                policy = evaluate_policy(config, env.as_mut(), learner, &order[..=m])?;
                 seq.evaluated();
             }
             Next::TaskDone { .. } => {
@@ -219,4 +166,94 @@ pub fn run_algorithm2(
         }
     }
     Ok(out)
+}
+
+/// Task `task`'s D_m step: at its solved `iteration`, on `condition` with `cost`.
+struct TaskStep<'a> {
+    config: &'a Config,
+    task: At,
+    condition: &'a [f64],
+    cost: &'a dyn Cost,
+    iteration: usize,
+}
+
+/// D_m, the solved iteration's `samples` and `collect_samples` more of the controller, its
+/// successful rollouts labelled by it and trained on (with the config's relabelling). Returns
+/// the successful rollouts' count.
+fn collect_and_train(
+    step: &TaskStep<'_>,
+    env: &mut dyn Environment,
+    learner: &mut PolicyLearner,
+    state: &LocalState,
+    samples: &[Trajectory],
+    observer: &mut dyn Observer,
+) -> Result<usize, Algorithm2Error> {
+    let config = step.config;
+    let ilqr = config.ilqr();
+    let seed = config.run().seed;
+    let m = step.task.task as u64;
+    let first = RolloutId {
+        run_seed: seed,
+        task: m,
+        iteration: step.iteration as u64,
+        sample: ilqr.samples as u64,
+    };
+    let extra = sample_rollouts(
+        env,
+        step.condition,
+        &state.controller,
+        step.cost,
+        ilqr.noise_smoothing,
+        first,
+        config.pipeline().collect_samples,
+    )?;
+    let dx = env.dims().dx;
+    let good: Vec<Trajectory> = samples
+        .iter()
+        .chain(&extra)
+        .filter(|t| ilqr.succeeds(&*env, &t.xs, dx))
+        .cloned()
+        .collect();
+    observer.observe(&Event::Training {
+        at: step.task,
+        iteration: step.iteration,
+        samples: good.len(),
+    });
+    let limits = config.action_limits();
+    let mut data = TaskData::from_samples(&good, &state.controller)?;
+    data.clip_targets(&limits)?;
+    train_task_relabelled(
+        learner,
+        &data,
+        env,
+        step.condition,
+        step.cost,
+        &state.controller,
+        &limits,
+        &config.policy().relabel(),
+        seed,
+        m,
+    )?;
+    Ok(good.len())
+}
+
+/// The policy alone, noiseless, on each of `tasks` (condition indices): (final goal error,
+/// success).
+fn evaluate_policy(
+    config: &Config,
+    env: &mut dyn Environment,
+    learner: &PolicyLearner,
+    tasks: &[usize],
+) -> Result<Vec<(f64, bool)>, Algorithm2Error> {
+    let conditions = config.conditions();
+    let mut actor = learner.policy();
+    let mut policy = Vec::with_capacity(tasks.len());
+    for &cj in tasks {
+        let c = &conditions[cj];
+        let cost = make_cost(config, c);
+        let tr = rollout_actor(env, c, &mut actor, None, cost.as_ref())?;
+        let x = tr.final_state();
+        policy.push((env.goal_error(x), env.is_success(x)));
+    }
+    Ok(policy)
 }

@@ -4,6 +4,8 @@
 //! so their progress lines are one definition ([`Event::line`]) and a test can hold them equal.
 
 use crate::ilqr::IterationReport;
+use crate::local_loop::Verdict;
+use crate::sequence::Sequence;
 
 /// Where in the run an event happened: task m (0-based) of `of`, at condition `condition`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -111,6 +113,28 @@ pub trait Observer {
 impl<F: FnMut(&Event<'_>)> Observer for F {
     fn observe(&mut self, event: &Event<'_>) {
         self(event)
+    }
+}
+
+/// The events of an iteration `seq` just judged (with `verdict`): its report, and the end of
+/// the local loop if it ran out of iterations. Both drivers report an iteration through this.
+pub fn report_sampled(
+    observer: &mut dyn Observer,
+    at: At,
+    seq: &Sequence,
+    verdict: Verdict,
+    samples: usize,
+    max_iterations: usize,
+) {
+    if let Some(report) = seq.last() {
+        observer.observe(&Event::Sampled {
+            at,
+            report,
+            samples,
+        });
+    }
+    if verdict == Verdict::OutOfIterations {
+        observer.observe(&Event::OutOfIterations { at, max_iterations });
     }
 }
 

@@ -9,8 +9,8 @@ use std::time::Instant;
 
 use smtgps_process::ProcessError;
 use smtgps_shared::ilqr::IlqrConfig;
-use smtgps_shared::local_loop::{SampleOutcome, Verdict};
-use smtgps_shared::observe::{At, Event};
+use smtgps_shared::local_loop::SampleOutcome;
+use smtgps_shared::observe::{At, Event, Observer, report_sampled};
 use smtgps_shared::sequence::{Next, Sequence};
 use smtgps_wire::{
     ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
@@ -101,19 +101,8 @@ pub(crate) fn drive(
                     None
                 };
                 let verdict = seq.sampled_with_noiseless(&judged, noiseless);
-                if let Some(report) = seq.last() {
-                    sup.observe(&Event::Sampled {
-                        at: t.at(),
-                        report,
-                        samples: n as usize,
-                    });
-                }
-                if verdict == Verdict::OutOfIterations {
-                    sup.observe(&Event::OutOfIterations {
-                        at: t.at(),
-                        max_iterations: ilqr.max_iterations,
-                    });
-                }
+                let max = ilqr.max_iterations;
+                report_sampled(sup, t.at(), &seq, verdict, n as usize, max);
             }
             Next::Improve { iteration, .. } => {
                 let b = batch

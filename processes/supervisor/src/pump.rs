@@ -195,11 +195,6 @@ impl Supervisor {
         self.top_up(now)
     }
 
-    /// A driver's event, as its progress line.
-    pub(crate) fn observe(&mut self, event: &smtgps_shared::observe::Event<'_>) {
-        self.progress(&event.line(), event.ends_task());
-    }
-
     pub(crate) fn progress(&mut self, line: &str, end: bool) {
         self.last_progress = line.to_string();
         self.refresh_status(true);
@@ -270,5 +265,12 @@ impl Supervisor {
         };
         self.batch = None;
         result
+    }
+}
+
+/// The supervisor shows a driver's events as their progress lines.
+impl smtgps_shared::observe::Observer for Supervisor {
+    fn observe(&mut self, event: &smtgps_shared::observe::Event<'_>) {
+        self.progress(&event.line(), event.ends_task());
     }
 }
