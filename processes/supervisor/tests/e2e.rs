@@ -1215,12 +1215,15 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
     let cfg = smtgps_shared::config::Config::load(&config).unwrap();
     let n = cfg.ilqr().samples;
     let csv = std::fs::read_to_string(tapped.join("results.csv")).unwrap();
-    let local: usize = csv
+    let iterations: usize = csv
         .lines()
         .map(|l| l.split(',').collect::<Vec<_>>())
         .filter(|r| r.get(3) == Some(&"local"))
-        .map(|r| r[4].parse::<usize>().unwrap() * n)
+        .map(|r| r[4].parse::<usize>().unwrap())
         .sum();
+    // N samples per iteration, and under `noiseless_success` the controller's noiseless rollout.
+    let per_iteration = n + usize::from(cfg.ilqr().noiseless_success);
+    let local = iterations * per_iteration;
     let tasks = cfg.run().task_order.len();
     let p = cfg.pipeline();
     let rollouts = local
