@@ -135,6 +135,14 @@ fn min_time(f: &mut dyn FnMut(), runs: usize) -> Duration {
         .unwrap_or_default()
 }
 
+/// Where the reference timings printed beside ours come from (they are figures recorded once,
+/// not measured in this run).
+const REFERENCE_SOURCE: &str = "Reference timings: the GPS reference code (cbfinn/gps 82fa6cc, \
+numpy with OpenBLAS, 1 thread, min of 7) on its cases, as recorded in \
+../shared/reference/README.md for a 2-core machine of this kind; they were not measured in this \
+run or side by side with it. A side-by-side run of the reference on this machine (reported in issue 13) measured the \
+arm's LQR backward pass 20x slower than ours, against the 26x these figures give.";
+
 fn main() {
     let problems: Vec<Problem> = [
         load("lqr_arm", [Some(20.8), Some(135.0), Some(2.9), Some(12.2)]),
@@ -190,6 +198,7 @@ fn main() {
         );
     }
 
+    println!("\n{REFERENCE_SOURCE}");
     println!("\nmin of 100 single calls (single-threaded) vs the reference's 1-thread min of 7:");
     for p in &problems {
         for ((name, mut op), reference) in operations(p).into_iter().zip(p.reference_ms) {
