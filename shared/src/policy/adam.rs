@@ -50,23 +50,89 @@ impl Adam {
 
     /// One step: m ← β1 m + (1−β1) g, v ← β2 v + (1−β2) g², θ ← θ − lr m̂ / (√v̂ + ε) with
     /// m̂ = m / (1 − β1^t), v̂ = v / (1 − β2^t).
+    ///
+    /// On x86-64 CPUs with AVX-512 or AVX2 the same per-element arithmetic runs in wider
+    /// registers. Each element's operations and their order are the same (IEEE-exact: no
+    /// contraction into fused multiply-adds), so θ is bit-identical on every path.
     pub fn update(&mut self, theta: &mut [f64], grad: &[f64]) {
         self.step += 1;
-        let AdamParams {
-            lr,
-            beta1,
-            beta2,
-            eps,
-        } = self.params;
         let t = self.step.min(i32::MAX as u64) as i32;
-        let c1 = 1.0 / (1.0 - beta1.powi(t));
-        let c2 = 1.0 / (1.0 - beta2.powi(t));
-        for (((th, g), m), v) in theta.iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
-            *m = beta1 * *m + (1.0 - beta1) * g;
-            *v = beta2 * *v + (1.0 - beta2) * g * g;
-            *th -= lr * (*m * c1) / ((*v * c2).sqrt() + eps);
+        let p = self.params;
+        let c = Corrections {
+            c1: 1.0 / (1.0 - p.beta1.powi(t)),
+            c2: 1.0 / (1.0 - p.beta2.powi(t)),
+        };
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F (checked just above).
+                unsafe { update_avx512(p, c, theta, grad, &mut self.m, &mut self.v) };
+                return;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above).
+                unsafe { update_avx2(p, c, theta, grad, &mut self.m, &mut self.v) };
+                return;
+            }
         }
+        update_elements(p, c, theta, grad, &mut self.m, &mut self.v);
     }
+}
+
+/// The bias corrections 1 / (1 − β1^t) and 1 / (1 − β2^t) of one step.
+#[derive(Debug, Clone, Copy)]
+struct Corrections {
+    c1: f64,
+    c2: f64,
+}
+
+/// The per-element update, inlined into each instruction-set variant below.
+#[inline(always)]
+fn update_elements(
+    p: AdamParams,
+    c: Corrections,
+    theta: &mut [f64],
+    grad: &[f64],
+    m: &mut [f64],
+    v: &mut [f64],
+) {
+    let AdamParams {
+        lr,
+        beta1,
+        beta2,
+        eps,
+    } = p;
+    for (((th, g), m), v) in theta.iter_mut().zip(grad).zip(m).zip(v) {
+        *m = beta1 * *m + (1.0 - beta1) * g;
+        *v = beta2 * *v + (1.0 - beta2) * g * g;
+        *th -= lr * (*m * c.c1) / ((*v * c.c2).sqrt() + eps);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn update_avx512(
+    p: AdamParams,
+    c: Corrections,
+    theta: &mut [f64],
+    grad: &[f64],
+    m: &mut [f64],
+    v: &mut [f64],
+) {
+    update_elements(p, c, theta, grad, m, v);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn update_avx2(
+    p: AdamParams,
+    c: Corrections,
+    theta: &mut [f64],
+    grad: &[f64],
+    m: &mut [f64],
+    v: &mut [f64],
+) {
+    update_elements(p, c, theta, grad, m, v);
 }
 
 #[cfg(test)]
@@ -80,6 +146,29 @@ mod tests {
         a.update(&mut theta, &[3.0, -0.5]);
         assert!((theta[0] - (1.0 - 1e-3)).abs() < 1e-9);
         assert!((theta[1] - (1.0 + 1e-3)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn every_instruction_set_path_gives_the_generic_bits() {
+        let n = 1037;
+        let grad: Vec<f64> = (0..n)
+            .map(|i| ((i * 7919) % 1000) as f64 / 97.0 - 5.0)
+            .collect();
+        let mut a = Adam::new(AdamParams::default(), n);
+        let mut theta: Vec<f64> = (0..n).map(|i| (i as f64).sin()).collect();
+        let (mut m, mut v, mut generic) = (vec![0.0; n], vec![0.0; n], theta.clone());
+        for step in 1..=5 {
+            a.update(&mut theta, &grad);
+            let p = AdamParams::default();
+            let c = Corrections {
+                c1: 1.0 / (1.0 - p.beta1.powi(step)),
+                c2: 1.0 / (1.0 - p.beta2.powi(step)),
+            };
+            update_elements(p, c, &mut generic, &grad, &mut m, &mut v);
+        }
+        let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&theta), bits(&generic));
+        assert_eq!((bits(&a.m), bits(&a.v)), (bits(&m), bits(&v)));
     }
 
     #[test]
