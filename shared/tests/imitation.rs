@@ -5,9 +5,9 @@
 //! the policy does not reproduce alone (it does after the later tasks: README, Status).
 
 use std::f64::consts::PI;
-use std::path::Path;
+mod shipped;
 
-use smtgps_shared::config::Config;
+use shipped::shipped_config;
 use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
 use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
 use smtgps_shared::policy::{PolicyConfig, PolicyLearner, TaskData};
@@ -15,25 +15,20 @@ use smtgps_shared::trajectory::rollout_actor;
 
 #[test]
 fn policy_trained_on_ilqr_samples_swings_up_alone() {
-    let shipped = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"),
-    )
-    .expect("shipped config");
-    let mut text = shipped.clone();
-    for (from, to) in [
-        ("angle = \"wrapped\"", "angle = \"unwrapped\""),
-        ("final_multiplier = 20.0", "final_multiplier = 1000.0"),
-        ("hold_window = 40 ", "hold_window = 1 "),
-        ("min_iterations = 10 ", "min_iterations = 0 "),
-        ("kind = \"cem\"", "kind = \"none\""),
-        ("samples = 10 ", "samples = 5 "),
-        ("step_rule = \"best-eta\"", "step_rule = \"kl-bound\""),
-        ("hold_steps = 20", "hold_steps = 0"),
-    ] {
-        assert!(text.contains(from), "{from} not in the shipped config");
-        text = text.replace(from, to);
-    }
-    let config = Config::parse(&text, Path::new("pendulum-eq18.toml")).expect("config");
+    let config = shipped_config(
+        "pendulum.toml",
+        &[
+            ("angle = \"wrapped\"", "angle = \"unwrapped\""),
+            ("final_multiplier = 20.0", "final_multiplier = 1000.0"),
+            ("hold_window = 40 ", "hold_window = 1 "),
+            ("min_iterations = 10 ", "min_iterations = 0 "),
+            ("kind = \"cem\"", "kind = \"none\""),
+            ("samples = 10 ", "samples = 5 "),
+            ("step_rule = \"best-eta\"", "step_rule = \"kl-bound\""),
+            ("hold_steps = 20", "hold_steps = 0"),
+        ],
+        "pendulum-eq18.toml",
+    );
     let mut env = make_env(&config).unwrap();
     let index = 0; // θ0 = 0.55π
     let cond = config.conditions()[index].clone();

@@ -3,8 +3,9 @@
 //! keeps the learner's anchors as they were, and its rollouts are seeded after the given
 //! iteration (so none repeats one of the solve's).
 
-use std::path::Path;
+mod shipped;
 
+use shipped::shipped_config;
 use smtgps_shared::config::Config;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::ilqr::{RolloutId, sample_rollouts};
@@ -13,19 +14,14 @@ use smtgps_shared::policy::{PolicyLearner, TaskData};
 use smtgps_shared::trajectory::Trajectory;
 
 fn small_config() -> Config {
-    let shipped = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"),
+    shipped_config(
+        "pendulum.toml",
+        &[
+            ("kind = \"cem\"", "kind = \"none\""),
+            ("hidden = [100, 100]", "hidden = [8]"),
+        ],
+        "pendulum-small.toml",
     )
-    .expect("shipped config");
-    let mut text = shipped;
-    for (from, to) in [
-        ("kind = \"cem\"", "kind = \"none\""),
-        ("hidden = [100, 100]", "hidden = [8]"),
-    ] {
-        assert!(text.contains(from), "{from} not in the shipped config");
-        text = text.replace(from, to);
-    }
-    Config::parse(&text, Path::new("pendulum-small.toml")).expect("config")
 }
 
 #[test]

@@ -8,8 +8,9 @@
 //! one iteration and failed after the next, holding both conditions for at most four iterations
 //! in a row, so a final check there would pass or fail by chance.
 
-use std::path::Path;
+mod shipped;
 
+use shipped::shipped_config;
 use smtgps_shared::config::Config;
 use smtgps_shared::experiment::{make_cost, make_env};
 use smtgps_shared::mdgps::{MdgpsOptions, run_mdgps};
@@ -18,18 +19,14 @@ use smtgps_shared::trajectory::rollout_actor;
 
 /// The shipped peg config on conditions 0 and 1, with a [64, 64] policy (shipped: [256, 256]).
 fn small_peg_config() -> Config {
-    let shipped =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/peg.toml"))
-            .expect("shipped config");
-    let mut text = shipped;
-    for (from, to) in [
-        ("task_order = [0, 1, 2, 3]", "task_order = [0, 1]"),
-        ("hidden = [256, 256]", "hidden = [64, 64]"),
-    ] {
-        assert!(text.contains(from), "{from} not in the shipped config");
-        text = text.replace(from, to);
-    }
-    Config::parse(&text, Path::new("peg-small.toml")).expect("config")
+    shipped_config(
+        "peg.toml",
+        &[
+            ("task_order = [0, 1, 2, 3]", "task_order = [0, 1]"),
+            ("hidden = [256, 256]", "hidden = [64, 64]"),
+        ],
+        "peg-small.toml",
+    )
 }
 
 /// The learner's policy alone, noiseless, from each condition of the run: (condition, final
