@@ -61,7 +61,7 @@ pub fn make_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
 
 /// The cost `[search]` scores its candidates with at `condition`: [`make_cost`]'s under
 /// `cost = "training"`; under `"running"` the same without the final emphasis (final multiplier
-/// 1, applied to the last state only).
+/// 1, applied to the last state only, and no precision term).
 pub fn make_search_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
     if config.search().cost == SearchCost::Training {
         return make_cost(config, condition);
@@ -70,6 +70,7 @@ pub fn make_search_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
         Config::Pendulum(c) => Box::new(PendulumCost::new(PendulumCostParams {
             final_multiplier: 1.0,
             hold_window: 1,
+            hold_l1: 0.0,
             ..c.cost.clone()
         })),
         Config::Peg(c) => {
@@ -245,17 +246,19 @@ mod tests {
             let s = summarise_mean_rollout(&config, env.as_mut(), &ctrl, i).unwrap();
             assert!(!s.success, "a zero-torque pendulum cannot stand up: {s:?}");
             // The action cost is zero, so the total is Σ_t ½ m_t (wrap(θ)² + 0.1 θ̇²) (the
-            // shipped wrapped angle term; m_t = 20 over the last 40 states, 1 before).
+            // shipped wrapped angle term; m_t = 20 over the last 40 states, 1 before), plus
+            // l1 √(α + wrap(θ)²) over those 40 states.
             let cost = PendulumCost::new(match &config {
                 Config::Pendulum(c) => c.cost.clone(),
                 _ => unreachable!(),
             });
+            let (l1, alpha) = (cost.params.hold_l1, cost.params.l1_alpha);
             let by_hand: f64 = (0..100)
                 .map(|t| {
                     let x = s.trajectory.x(t);
                     let th = crate::cost::wrap_angle(x[0]);
-                    let m = if t >= 60 { 20.0 } else { 1.0 };
-                    0.5 * m * (th * th + 0.1 * x[1] * x[1])
+                    let (m, l) = if t >= 60 { (20.0, l1) } else { (1.0, 0.0) };
+                    0.5 * m * (th * th + 0.1 * x[1] * x[1]) + l * (alpha + th * th).sqrt()
                 })
                 .sum();
             assert!(
@@ -275,6 +278,8 @@ mod tests {
         };
         pend.cost.hold_window = 20;
         pend.cost.final_multiplier = 10.0;
+        pend.cost.hold_l1 = 0.5;
+        pend.cost.l1_alpha = 0.01;
         let x = [0.3, -0.5];
         let u = [0.7];
         for kind in [SearchCost::Training, SearchCost::Running] {
@@ -282,15 +287,22 @@ mod tests {
             let config = Config::Pendulum(pend.clone());
             let train = make_cost(&config, &[0.5, 0.0]);
             let search = make_search_cost(&config, &[0.5, 0.0]);
-            // ½ w_u u² + ½ (w_x θ² + w_v θ̇²) × the multiplier: 10 over the last 20 states.
-            let by_hand = |m: f64| 0.5e-3 * 0.49 + 0.5 * m * (0.09 + 0.1 * 0.25);
+            // ½ w_u u² + ½ (w_x θ² + w_v θ̇²) × the multiplier, and l1 √(α + θ²) = 0.5 · √0.1,
+            // over the last 20 states.
+            let by_hand = |m: f64, l1: f64| {
+                0.5e-3 * 0.49 + 0.5 * m * (0.09 + 0.1 * 0.25) + l1 * 0.1f64.sqrt()
+            };
             for to_go in [0, 19, 20, 99] {
-                let m = if to_go < 20 { 10.0 } else { 1.0 };
-                assert!((train.value(&x, &u, to_go) - by_hand(m)).abs() < 1e-12);
-                let expect = if kind == SearchCost::Running { 1.0 } else { m };
+                let (m, l1) = if to_go < 20 { (10.0, 0.5) } else { (1.0, 0.0) };
+                assert!((train.value(&x, &u, to_go) - by_hand(m, l1)).abs() < 1e-12);
+                let expect = if kind == SearchCost::Running {
+                    (1.0, 0.0)
+                } else {
+                    (m, l1)
+                };
                 let got = search.value(&x, &u, to_go);
                 assert!(
-                    (got - by_hand(expect)).abs() < 1e-12,
+                    (got - by_hand(expect.0, expect.1)).abs() < 1e-12,
                     "{kind:?} {to_go}: {got}"
                 );
             }

@@ -122,6 +122,41 @@ mod tests {
     }
 
     #[test]
+    fn the_precision_term_matches_its_closed_form_and_finite_differences() {
+        let mut r = Rng::new(11);
+        for angle in [AngleTerm::Unwrapped, AngleTerm::Wrapped] {
+            let p = PendulumCostParams {
+                angle,
+                hold_window: 3,
+                hold_l1: 2.0,
+                l1_alpha: 1e-2,
+                ..PendulumCostParams::default()
+            };
+            let cost = PendulumCost::new(p.clone());
+            let plain = PendulumCost::new(PendulumCostParams {
+                hold_l1: 0.0,
+                ..p.clone()
+            });
+            for _ in 0..50 {
+                let x = [r.uniform_in(-3.0, 3.0), r.uniform_in(-8.0, 8.0)];
+                let u = [r.uniform_in(-3.0, 3.0)];
+                for to_go in [0, 2, 3] {
+                    let extra = if to_go < 3 {
+                        2.0 * (1e-2 + wrap_angle(x[0]).powi(2)).sqrt()
+                    } else {
+                        0.0
+                    };
+                    let v = cost.value(&x, &u, to_go) - plain.value(&x, &u, to_go);
+                    assert!((v - extra).abs() < 1e-12, "{angle:?} to_go {to_go}");
+                    // The unwrapped and wrapped a′ = 1, a″ = 0: exact derivatives.
+                    let e = max_derivative_error(&cost, &x, &u, to_go);
+                    assert!(e < 1e-5, "error {e} at {x:?} {u:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn the_hold_window_multiplies_the_last_h_steps_only() {
         let p = PendulumCostParams {
             final_multiplier: 10.0,

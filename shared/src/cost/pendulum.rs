@@ -5,6 +5,11 @@
 //! kink at the bottom), or the chord 2 sin(θ/2) (periodic and smooth: ½ a² = 1 − cos θ), whose
 //! second derivative is taken in the Gauss-Newton form w_x a′² = w_x cos²(θ/2) ≥ 0 so that the
 //! LQR's cost Hessian stays positive semi-definite (docs/design.md §5).
+//!
+//! Over the hold window an optional precision term `hold_l1` · √(α + a²) is added (the
+//! √-part of the GPS reference's ℓ12 penalty, eq. 19's ℓ12 applied to the angle): the quadratic
+//! term is flat at upright, so a controller that ends 0.01 rad off pays almost nothing for it;
+//! the √-term's slope is about `hold_l1` from a few √α away on, and asks for precision.
 
 use serde::Deserialize;
 
@@ -53,6 +58,10 @@ pub struct PendulumCostParams {
     /// H: the multiplier applies at the last H states x_{T−H+1} … x_T (1: the last only,
     /// eq. 18), a window in which the pendulum must already hold upright.
     pub hold_window: usize,
+    /// l1 of the precision term l1 √(α + a²) at each of the hold window's states (0: none).
+    pub hold_l1: f64,
+    /// α of that term: it is smooth within about √α of upright.
+    pub l1_alpha: f64,
 }
 
 impl Default for PendulumCostParams {
@@ -64,6 +73,8 @@ impl Default for PendulumCostParams {
             w_v: 0.1,
             final_multiplier: 1.0,
             hold_window: 1,
+            hold_l1: 0.0,
+            l1_alpha: 1e-5,
         }
     }
 }
@@ -75,6 +86,8 @@ impl PendulumCostParams {
         non_negative("w_x", self.w_x)?;
         non_negative("w_v", self.w_v)?;
         positive("final_multiplier", self.final_multiplier)?;
+        non_negative("hold_l1", self.hold_l1)?;
+        positive("l1_alpha", self.l1_alpha)?;
         if self.hold_window == 0 {
             return Err(ParamError::new(
                 "hold_window",
@@ -107,6 +120,15 @@ impl PendulumCost {
             1.0
         }
     }
+
+    /// The precision term's l1 at a step with `to_go` steps after it.
+    fn precision_l1(&self, to_go: usize) -> f64 {
+        if to_go < self.params.hold_window {
+            self.params.hold_l1
+        } else {
+            0.0
+        }
+    }
 }
 
 impl Cost for PendulumCost {
@@ -118,7 +140,12 @@ impl Cost for PendulumCost {
         let p = &self.params;
         let m = self.state_scale(to_go);
         let (a, _) = p.angle.residual(x[0]);
-        0.5 * p.w_u * u[0] * u[0] + 0.5 * m * (p.w_x * a * a + p.w_v * x[1] * x[1])
+        let mut v = 0.5 * p.w_u * u[0] * u[0] + 0.5 * m * (p.w_x * a * a + p.w_v * x[1] * x[1]);
+        let l1 = self.precision_l1(to_go);
+        if l1 > 0.0 {
+            v += l1 * (p.l1_alpha + a * a).sqrt();
+        }
+        v
     }
 
     fn derivatives(&self, x: &[f64], u: &[f64], to_go: usize, out: &mut CostDerivatives) {
@@ -134,5 +161,13 @@ impl Cost for PendulumCost {
         out.lxx[0] = m * p.w_x * da * da;
         out.lxx[3] = m * p.w_v;
         out.luu[0] = p.w_u;
+        let l1 = self.precision_l1(to_go);
+        if l1 > 0.0 {
+            // d/dθ l1 √(α + a²) = l1 a a′ / r; its second derivative l1 α a′² / r³ ≥ 0 (the
+            // a″ part left out, as in the quadratic term's Gauss-Newton form).
+            let r = (p.l1_alpha + a * a).sqrt();
+            out.lx[0] += l1 * a * da / r;
+            out.lxx[0] += l1 * p.l1_alpha * da * da / (r * r * r);
+        }
     }
 }
