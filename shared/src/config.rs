@@ -575,12 +575,14 @@ mod tests {
             panic!("not a pendulum config");
         };
         assert_eq!(c.env, PendulumParams::default());
-        // Eq. 18 with a hold window: the state terms × 20 over the last 40 states.
+        // Eq. 18 with a hold window: the state terms × 20 over the last 40 states, and the
+        // precision term √(α + θ²) there.
         assert_eq!(
             c.cost,
             PendulumCostParams {
                 final_multiplier: 20.0,
                 hold_window: 40,
+                hold_l1: 1.0,
                 ..PendulumCostParams::default()
             }
         );
@@ -591,7 +593,7 @@ mod tests {
             PolicyConfig {
                 features: crate::policy::Features::AngleTrig,
                 input_scale: vec![1.0, 1.0, 0.125],
-                ewc_lambda: 0.0,
+                ewc_lambda: 0.1,
                 relabel_rounds: 5,
                 lr_final_fraction: 0.1,
                 ..PolicyConfig::default()

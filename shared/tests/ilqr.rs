@@ -175,7 +175,8 @@ fn guessed_dynamics_controller_holds_the_initial_state() {
 /// upright over their last 20 steps) swings up from 0.7π AND holds, with each optimiser: the
 /// final controller's mean rollout is within 0.1π of upright from step 80 or earlier to the end
 /// of the horizon. `change` adjusts the shipped `[ilqr]` for the optimiser; `plain_cost` takes
-/// eq. 18 as written (final multiplier 1 at x_T only, the search on the same cost).
+/// eq. 18 as written (final multiplier 1 at x_T only, no precision term, the search on the same
+/// cost).
 fn swings_up_and_holds_from_0_7_pi(plain_cost: bool, change: impl Fn(&mut IlqrConfig)) -> usize {
     let mut config = config("pendulum.toml");
     if plain_cost {
@@ -184,6 +185,7 @@ fn swings_up_and_holds_from_0_7_pi(plain_cost: bool, change: impl Fn(&mut IlqrCo
         };
         c.cost.final_multiplier = 1.0;
         c.cost.hold_window = 1;
+        c.cost.hold_l1 = 0.0;
         c.search.cost = smtgps_shared::search::SearchCost::Training;
     }
     let mut ilqr = config.ilqr().clone();

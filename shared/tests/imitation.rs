@@ -21,6 +21,7 @@ fn policy_trained_on_ilqr_samples_swings_up_alone() {
             ("angle = \"wrapped\"", "angle = \"unwrapped\""),
             ("final_multiplier = 20.0", "final_multiplier = 1000.0"),
             ("hold_window = 40 ", "hold_window = 1 "),
+            ("hold_l1 = 1.0", "hold_l1 = 0.0"),
             ("min_iterations = 10 ", "min_iterations = 0 "),
             ("kind = \"cem\"", "kind = \"none\""),
             ("samples = 10 ", "samples = 5 "),

@@ -58,8 +58,10 @@ fn short_config(dir: &Path) -> PathBuf {
         .replace("collect_samples = 60", "collect_samples = 10")
         .replace("noisy_evaluations = 50", "noisy_evaluations = 4")
         .replace("request_timeout_ms = 2000", "request_timeout_ms = 200")
-        // Eq. 18 without the hold window, so that gymnasium's cost is exactly 2 × ours (below).
-        .replace("final_multiplier = 20.0", "final_multiplier = 1.0");
+        // Eq. 18 without the hold window's emphasis or precision term, so that gymnasium's cost
+        // is exactly 2 × ours (below).
+        .replace("final_multiplier = 20.0", "final_multiplier = 1.0")
+        .replace("hold_l1 = 1.0", "hold_l1 = 0.0");
     assert_ne!(short, text);
     let path = dir.join("pendulum-short.toml");
     std::fs::write(&path, short).unwrap();
