@@ -19,27 +19,93 @@ pub struct EwcAnchor {
 
 /// Σ_i (λ_i/2) Σ_j (F_ij + φ_i) (θ_j − θ_ij)²; adds its gradient to `grad`
 /// if given. Anchors with λ_i = 0 are skipped.
+///
+/// The gradient is added element by element, anchor after anchor; each anchor's sum runs over
+/// [`LANES`] interleaved partial sums, added in order at the end, so that one pass over the
+/// parameters vectorises. On x86-64 CPUs with AVX-512 or AVX2 that pass runs in wider registers
+/// with the same per-element arithmetic (no fused multiply-adds), so the gradient and the value
+/// are bit-identical on every path.
 pub fn ewc_penalty(theta: &[f64], anchors: &[EwcAnchor], mut grad: Option<&mut [f64]>) -> f64 {
     let mut value = 0.0;
     for a in anchors.iter().filter(|a| a.lambda != 0.0) {
-        let mut sum = 0.0;
-        match grad.as_deref_mut() {
-            Some(g) => {
-                for (((g, t), t0), f) in g.iter_mut().zip(theta).zip(&a.theta).zip(&a.fisher) {
-                    let fd = (f + a.floor) * (t - t0);
-                    sum += fd * (t - t0);
-                    *g += a.lambda * fd;
-                }
-            }
-            None => {
-                for ((t, t0), f) in theta.iter().zip(&a.theta).zip(&a.fisher) {
-                    sum += (f + a.floor) * (t - t0) * (t - t0);
-                }
-            }
-        }
+        let sum = match grad.as_deref_mut() {
+            Some(g) => penalise(theta, a, g),
+            None => weighted_squares(theta, a),
+        };
         value += 0.5 * a.lambda * sum;
     }
     value
+}
+
+/// Partial sums of an anchor's Σ_j (F_j + φ) (θ_j − θ_ij)².
+const LANES: usize = 8;
+
+/// Adds anchor `a`'s gradient λ (F + φ) ⊙ (θ − θ_a) to `g`; returns Σ_j (F_j + φ) (θ_j − θ_aj)².
+fn penalise(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { penalise_avx512(theta, a, g) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { penalise_avx2(theta, a, g) };
+        }
+    }
+    penalise_elements(theta, a, g)
+}
+
+/// [`penalise`]'s pass, inlined into each instruction-set variant below.
+#[inline(always)]
+fn penalise_elements(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 {
+    let n = theta
+        .len()
+        .min(a.theta.len())
+        .min(a.fisher.len())
+        .min(g.len());
+    let whole = n - n % LANES;
+    let (lambda, floor) = (a.lambda, a.floor);
+    let mut lanes = [0.0; LANES];
+    for (((t, t0), f), g) in theta[..whole]
+        .chunks_exact(LANES)
+        .zip(a.theta[..whole].chunks_exact(LANES))
+        .zip(a.fisher[..whole].chunks_exact(LANES))
+        .zip(g[..whole].chunks_exact_mut(LANES))
+    {
+        for l in 0..LANES {
+            let d = t[l] - t0[l];
+            let fd = (f[l] + floor) * d;
+            g[l] += lambda * fd;
+            lanes[l] += fd * d;
+        }
+    }
+    let mut tail = 0.0;
+    for j in whole..n {
+        let d = theta[j] - a.theta[j];
+        let fd = (a.fisher[j] + floor) * d;
+        g[j] += lambda * fd;
+        tail += fd * d;
+    }
+    lanes.iter().sum::<f64>() + tail
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn penalise_avx512(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 {
+    penalise_elements(theta, a, g)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn penalise_avx2(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 {
+    penalise_elements(theta, a, g)
+}
+
+/// Σ_j (F_j + φ) (θ_j − θ_aj)², summed as [`penalise`] sums it.
+fn weighted_squares(theta: &[f64], a: &EwcAnchor) -> f64 {
+    let mut scratch = vec![0.0; theta.len()];
+    penalise_elements(theta, a, &mut scratch)
 }
 
 #[cfg(test)]
@@ -70,5 +136,53 @@ mod tests {
         }
         // A zero-Fisher parameter is held by the floor alone.
         assert!(grad[0] > 0.0);
+    }
+
+    #[test]
+    fn every_path_gives_the_plain_gradient_bits_and_the_sum_to_rounding() {
+        let n = 1003; // not a multiple of the lanes
+        let a = EwcAnchor {
+            theta: (0..n).map(|j| (j as f64 * 0.11).cos()).collect(),
+            fisher: (0..n).map(|j| (j % 7) as f64 * 0.5).collect(),
+            lambda: 0.3,
+            floor: 0.1,
+        };
+        let theta: Vec<f64> = (0..n).map(|j| (j as f64 * 0.37).sin()).collect();
+        let start: Vec<f64> = (0..n).map(|j| j as f64 * 1e-3).collect();
+        // The element-by-element form, summed in order.
+        let mut plain_g = start.clone();
+        let mut plain = 0.0;
+        for j in 0..n {
+            let fd = (a.fisher[j] + a.floor) * (theta[j] - a.theta[j]);
+            plain_g[j] += a.lambda * fd;
+            plain += fd * (theta[j] - a.theta[j]);
+        }
+        let mut g = start.clone();
+        let v = penalise_elements(&theta, &a, &mut g);
+        assert!((v - plain).abs() < 1e-12 * plain, "{v} vs {plain}");
+        assert_eq!(bits(&g), bits(&plain_g));
+        assert_eq!(weighted_squares(&theta, &a).to_bits(), v.to_bits());
+        let mut dispatched = start.clone();
+        assert_eq!(penalise(&theta, &a, &mut dispatched).to_bits(), v.to_bits());
+        assert_eq!(bits(&dispatched), bits(&g));
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                let mut wide = start.clone();
+                // SAFETY: the CPU supports AVX-512F (checked just above).
+                let w = unsafe { penalise_avx512(&theta, &a, &mut wide) };
+                assert_eq!((w.to_bits(), bits(&wide)), (v.to_bits(), bits(&g)));
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                let mut wide = start.clone();
+                // SAFETY: the CPU supports AVX2 (checked just above).
+                let w = unsafe { penalise_avx2(&theta, &a, &mut wide) };
+                assert_eq!((w.to_bits(), bits(&wide)), (v.to_bits(), bits(&g)));
+            }
+        }
+    }
+
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
     }
 }
