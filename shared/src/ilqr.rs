@@ -189,7 +189,7 @@ impl IlqrConfig {
 
     /// ε = kl_step · T, the KL bound of one step.
     pub fn epsilon(&self, t_len: usize) -> f64 {
-        self.kl_step * t_len as f64
+        crate::local_optimizer::kl_bound(self.kl_step, t_len)
     }
 
     /// Whether the loop stops after an iteration with `successes` of `n` samples succeeding.

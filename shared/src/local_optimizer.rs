@@ -142,6 +142,11 @@ pub struct KlBoundLqr {
     pub options: LqrOptions,
 }
 
+/// ε = kl_step · T, the KL bound of one C-step over a horizon of `t_len` steps.
+pub fn kl_bound(kl_step: f64, t_len: usize) -> f64 {
+    kl_step * t_len as f64
+}
+
 impl KlBoundLqr {
     /// From `[ilqr]`: `kl_step`, the default LQR options.
     pub fn new(config: &IlqrConfig) -> Self {
@@ -162,7 +167,7 @@ impl LocalOptimizer for KlBoundLqr {
         let shape = controller.shape;
         let expansion =
             CostExpansion::around_samples(problem.cost, shape, problem.samples.iter().copied());
-        let epsilon = self.kl_step * shape.t as f64;
+        let epsilon = kl_bound(self.kl_step, shape.t);
         let step = update(
             problem.dynamics,
             &expansion,
