@@ -250,23 +250,9 @@ fn coupled_solve(
             .iter()
             .filter(|s| env.is_success(s.final_state()))
             .count();
-        let policy_final = if learner.normalization().is_some() {
-            let tr = rollout_actor(env, cond, &mut learner.policy(), None, cost)?;
-            Some(tr.final_state()[0])
-        } else {
-            None
-        };
+        let policy_final = policy_final_angle(env, cond, cost, learner)?;
         let policy_ok = policy_final.is_some_and(|th| wrap(th).abs() < 0.1 * PI);
-        iterations.push(smtgps_shared::ilqr::IterationReport {
-            iteration: it,
-            mean_cost: samples.iter().map(Trajectory::total_cost).sum::<f64>()
-                / samples.len() as f64,
-            mean_goal_error: 0.0,
-            successes,
-            noiseless_goal_error: None,
-            kl: None,
-            eta: None,
-        });
+        iterations.push(iteration_report(it, &samples, successes));
         if k.verbose {
             println!(
                 "      iteration {it}: local successes {successes}/{}, mean cost {:.1}, policy θ_T {}",
@@ -296,13 +282,7 @@ fn coupled_solve(
             shape,
             samples.iter().map(|s| (&s.xs[..], &s.us[..])),
         );
-        let reference = if learner.normalization().is_some() {
-            learner
-                .policy()
-                .linearize(&samples, smtgps_shared::policy::DEFAULT_RIDGE)?
-        } else {
-            controller.clone()
-        };
+        let reference = kl_reference(learner, &samples, &controller)?;
         let step = update(
             &fitted,
             &expansion,
@@ -323,6 +303,54 @@ fn coupled_solve(
         iterations,
         succeeded: false,
         dynamics: None,
+    })
+}
+
+/// The policy's noiseless final angle θ_T on `cond`, once it has been trained (None before).
+fn policy_final_angle(
+    env: &mut dyn smtgps_sim::env::Environment,
+    cond: &[f64],
+    cost: &dyn smtgps_shared::cost::Cost,
+    learner: &PolicyLearner,
+) -> Result<Option<f64>> {
+    Ok(if learner.normalization().is_some() {
+        let tr = rollout_actor(env, cond, &mut learner.policy(), None, cost)?;
+        Some(tr.final_state()[0])
+    } else {
+        None
+    })
+}
+
+/// The report of coupled iteration `it`: its samples' mean cost and `successes`.
+fn iteration_report(
+    it: usize,
+    samples: &[Trajectory],
+    successes: usize,
+) -> smtgps_shared::ilqr::IterationReport {
+    smtgps_shared::ilqr::IterationReport {
+        iteration: it,
+        mean_cost: samples.iter().map(Trajectory::total_cost).sum::<f64>() / samples.len() as f64,
+        mean_goal_error: 0.0,
+        successes,
+        noiseless_goal_error: None,
+        kl: None,
+        eta: None,
+    }
+}
+
+/// What the C-step's KL bound is taken against: the policy's linearisation around `samples`
+/// once it has been trained, else the current `controller`.
+fn kl_reference(
+    learner: &PolicyLearner,
+    samples: &[Trajectory],
+    controller: &LinearGaussianController,
+) -> Result<LinearGaussianController> {
+    Ok(if learner.normalization().is_some() {
+        learner
+            .policy()
+            .linearize(samples, smtgps_shared::policy::DEFAULT_RIDGE)?
+    } else {
+        controller.clone()
     })
 }
 
@@ -390,56 +418,20 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             )?
         };
         previous = Some(r.controller.clone());
-        let mut samples: Vec<Trajectory> = r.samples.clone();
-        let collector = match knob::<f64>("COLLECT_VAR") {
-            Some(v) => {
-                let mut c = LinearGaussianController::zero(r.controller.shape, v);
-                c.gain.copy_from_slice(&r.controller.gain);
-                c.bias.copy_from_slice(&r.controller.bias);
-                c
-            }
-            None => r.controller.clone(),
-        };
         let first = RolloutId {
             run_seed: seed,
             task: task as u64,
             iteration: r.iterations.len() as u64 - 1,
             sample: ilqr.samples as u64,
         };
-        samples.extend(sample_rollouts(
-            env.as_mut(),
-            &cond,
-            &collector,
-            cost.as_ref(),
-            ilqr.noise_smoothing,
-            first,
-            k.collect as usize,
-        )?);
+        let samples = collect_samples(&ilqr, env.as_mut(), &cond, cost.as_ref(), &r, first, k)?;
         let good: Vec<Trajectory> = samples
             .iter()
             .filter(|s| ilqr.succeeds(env.as_ref(), &s.xs, d.dx))
             .cloned()
             .collect();
         if k.verbose {
-            let upright_from = samples
-                .iter()
-                .map(|s| {
-                    (0..d.horizon)
-                        .rev()
-                        .take_while(|&t| wrap(s.x(t)[0]).abs() < 0.1 * PI)
-                        .last()
-                        .unwrap_or(d.horizon) as f64
-                })
-                .sum::<f64>()
-                / samples.len() as f64;
-            println!(
-                "  task {task} (θ0 {:.2}π): local solved {} after {} iterations, D_m {}/{}, upright from step {upright_from:.1} on average",
-                cond[0] / PI,
-                r.succeeded,
-                r.iterations.len(),
-                good.len(),
-                samples.len()
-            );
+            print_task_summary(task, &cond, &r, &good, &samples, d.horizon);
         }
         if good.is_empty() {
             continue;
@@ -471,41 +463,132 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         } else {
             learner.train_task(&data)?;
         }
-        let mut actor = Observed {
-            policy: learner.policy(),
-            obs: k.obs,
-            horizon: d.horizon,
-            row: Vec::new(),
-        };
-        solved = 0;
-        let mut line = String::new();
-        for &cj in &order[..=task] {
-            let c = &conditions[cj];
-            let cost = make_cost(&config, c);
-            let tr = rollout_actor(env.as_mut(), c, &mut actor, None, cost.as_ref())?;
-            let th = wrap(tr.final_state()[0]);
-            solved += (th.abs() < 0.1 * PI) as usize;
-            line += &format!(" θ_T {:+.3}π", th / PI);
-        }
-        if k.verbose {
-            println!(
-                "    policy after task {task}: {solved}/{} ({line} )",
-                task + 1
-            );
-            let mut hold = String::new();
-            for th0 in [0.02, 0.05, -0.05] {
-                let c = [th0 * PI, 0.0];
-                let cost = make_cost(&config, &c);
-                let tr = rollout_actor(env.as_mut(), &c, &mut actor, None, cost.as_ref())?;
-                let worst = (0..d.horizon)
-                    .map(|t| wrap(tr.x(t)[0]).abs())
-                    .fold(0.0, f64::max);
-                hold += &format!(" from {th0}π: max |θ| {:.2}π;", worst / PI);
-            }
-            println!("    hold test (policy started near upright, at rest):{hold}");
-        }
+        solved = evaluate_policy(&config, env.as_mut(), &learner, &order[..=task], k)?;
     }
     Ok(solved)
+}
+
+/// The solved task's samples plus `COLLECT` extra rollouts of its controller (with C = v · I
+/// under `COLLECT_VAR=v`), the first of them `first`.
+fn collect_samples(
+    ilqr: &smtgps_shared::ilqr::IlqrConfig,
+    env: &mut dyn smtgps_sim::env::Environment,
+    cond: &[f64],
+    cost: &dyn smtgps_shared::cost::Cost,
+    r: &smtgps_shared::ilqr::ConditionResult,
+    first: RolloutId,
+    k: &Knobs,
+) -> Result<Vec<Trajectory>> {
+    let mut samples: Vec<Trajectory> = r.samples.clone();
+    let collector = match knob::<f64>("COLLECT_VAR") {
+        Some(v) => {
+            let mut c = LinearGaussianController::zero(r.controller.shape, v);
+            c.gain.copy_from_slice(&r.controller.gain);
+            c.bias.copy_from_slice(&r.controller.bias);
+            c
+        }
+        None => r.controller.clone(),
+    };
+    samples.extend(sample_rollouts(
+        env,
+        cond,
+        &collector,
+        cost,
+        ilqr.noise_smoothing,
+        first,
+        k.collect as usize,
+    )?);
+    Ok(samples)
+}
+
+/// Prints the `VERBOSE` line of task `task`: its local result, D_m's share of the samples and
+/// the step from which the samples stay upright, on average.
+fn print_task_summary(
+    task: usize,
+    cond: &[f64],
+    r: &smtgps_shared::ilqr::ConditionResult,
+    good: &[Trajectory],
+    samples: &[Trajectory],
+    horizon: usize,
+) {
+    let upright_from = samples
+        .iter()
+        .map(|s| {
+            (0..horizon)
+                .rev()
+                .take_while(|&t| wrap(s.x(t)[0]).abs() < 0.1 * PI)
+                .last()
+                .unwrap_or(horizon) as f64
+        })
+        .sum::<f64>()
+        / samples.len() as f64;
+    println!(
+        "  task {task} (θ0 {:.2}π): local solved {} after {} iterations, D_m {}/{}, upright from step {upright_from:.1} on average",
+        cond[0] / PI,
+        r.succeeded,
+        r.iterations.len(),
+        good.len(),
+        samples.len()
+    );
+}
+
+/// How many of `tasks` (indices into the conditions, the last the one just learned) the policy
+/// alone solves; under `VERBOSE` prints them and the hold test.
+fn evaluate_policy(
+    config: &Config,
+    env: &mut dyn smtgps_sim::env::Environment,
+    learner: &PolicyLearner,
+    tasks: &[usize],
+    k: &Knobs,
+) -> Result<usize> {
+    let conditions = config.conditions();
+    let task = tasks.len() - 1;
+    let horizon = env.dims().horizon;
+    let mut actor = Observed {
+        policy: learner.policy(),
+        obs: k.obs,
+        horizon,
+        row: Vec::new(),
+    };
+    let mut solved = 0;
+    let mut line = String::new();
+    for &cj in tasks {
+        let c = &conditions[cj];
+        let cost = make_cost(config, c);
+        let tr = rollout_actor(env, c, &mut actor, None, cost.as_ref())?;
+        let th = wrap(tr.final_state()[0]);
+        solved += (th.abs() < 0.1 * PI) as usize;
+        line += &format!(" θ_T {:+.3}π", th / PI);
+    }
+    if k.verbose {
+        println!(
+            "    policy after task {task}: {solved}/{} ({line} )",
+            task + 1
+        );
+        print_hold_test(config, env, &mut actor, horizon)?;
+    }
+    Ok(solved)
+}
+
+/// Prints the hold test: the policy started near upright, at rest, and its largest |θ|.
+fn print_hold_test(
+    config: &Config,
+    env: &mut dyn smtgps_sim::env::Environment,
+    actor: &mut Observed,
+    horizon: usize,
+) -> Result<()> {
+    let mut hold = String::new();
+    for th0 in [0.02, 0.05, -0.05] {
+        let c = [th0 * PI, 0.0];
+        let cost = make_cost(config, &c);
+        let tr = rollout_actor(env, &c, actor, None, cost.as_ref())?;
+        let worst = (0..horizon)
+            .map(|t| wrap(tr.x(t)[0]).abs())
+            .fold(0.0, f64::max);
+        hold += &format!(" from {th0}π: max |θ| {:.2}π;", worst / PI);
+    }
+    println!("    hold test (policy started near upright, at rest):{hold}");
+    Ok(())
 }
 
 fn main() -> Result<()> {

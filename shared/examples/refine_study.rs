@@ -24,13 +24,17 @@ use std::path::PathBuf;
 
 use smtgps_shared::config::{Config, override_run_seed};
 use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::cost::Cost;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{RolloutId, rollout_noise, sample_rollouts, solve_condition};
+use smtgps_shared::ilqr::{
+    ConditionResult, RolloutId, rollout_noise, sample_rollouts, solve_condition,
+};
 use smtgps_shared::mdgps::{MdgpsOptions, Start, refine_coupled};
 use smtgps_shared::policy::{
-    PolicyLearner, RelabelTask, TaskData, relabel_round, train_task_relabelled,
+    GlobalPolicy, PolicyLearner, RelabelTask, TaskData, relabel_round, train_task_relabelled,
 };
 use smtgps_shared::trajectory::{Trajectory, rollout_actor};
+use smtgps_sim::env::{Dims, Environment};
 
 type Result<T> = std::result::Result<T, Box<dyn Error>>;
 
@@ -47,14 +51,12 @@ type Row = (f64, bool, usize);
 fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
     let seed = config.run().seed;
     let refine = knob("REFINE", 0usize);
-    let refine_steps = knob("REFINE_STEPS", 1000usize);
     let noisy = knob("NOISY", 20usize);
     let mut env = make_env(config)?;
     let d = env.dims();
     let ilqr = config.ilqr().clone();
     let limits = config.action_limits();
     let relabel = config.policy().relabel();
-    let collect = config.pipeline().collect_samples;
     let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone())?;
     let conditions = config.conditions();
     let order = config.run().task_order.clone();
@@ -75,40 +77,7 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
             task as u64,
             |_| {},
         )?;
-        let k = r.iterations.len() as u64 - 1;
-        // The extra D_m rollouts with the controller's covariance × COLLECT_SCALE (labels are
-        // the controller's own, precision unchanged).
-        let scale = knob("COLLECT_SCALE", 1.0f64);
-        let mut collector = r.controller.clone();
-        collector
-            .chol_covar
-            .iter_mut()
-            .for_each(|c| *c *= scale.sqrt());
-        let first = RolloutId {
-            run_seed: seed,
-            task: task as u64,
-            iteration: k,
-            sample: ilqr.samples as u64,
-        };
-        let mut samples: Vec<Trajectory> = r.samples.clone();
-        samples.extend(sample_rollouts(
-            env.as_mut(),
-            &cond,
-            &collector,
-            cost.as_ref(),
-            ilqr.noise_smoothing,
-            first,
-            collect,
-        )?);
-        let good: Vec<Trajectory> = samples
-            .into_iter()
-            .filter(|s| ilqr.succeeds(env.as_ref(), &s.xs, d.dx))
-            .collect();
-        if good.is_empty() {
-            return Err(format!("task {task}: no successful sample for D_m").into());
-        }
-        let mut data = TaskData::from_samples(&good, &r.controller)?;
-        data.clip_targets(&limits)?;
+        let (good, data) = collect_task_data(config, env.as_mut(), &cond, cost.as_ref(), &r, task)?;
         train_task_relabelled(
             &mut learner,
             &data,
@@ -123,77 +92,188 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
         )?;
         let mut teacher = r.controller.clone();
         if refine > 0 {
-            // The anchor just set is task m's own: drop it for the refinement, which trains on
-            // task m, and set it again after.
-            let options = MdgpsOptions {
-                iterations: refine,
-                policy_steps: refine_steps,
-                min_step_mult: 0.5,
-                max_step_mult: 3.0,
-            };
-            let mut anchors = learner.anchors().to_vec();
-            anchors.pop();
-            let mut fresh = PolicyLearner::new(d.dx, d.du, config.policy().clone())?;
-            fresh.set_normalization(learner.normalization().cloned().ok_or("no normalisation")?)?;
-            fresh.set_theta(learner.theta())?;
-            for a in anchors {
-                fresh.push_anchor(a)?;
-            }
-            let (c, refined) = refine_coupled(
-                config,
-                &mut fresh,
-                seed,
-                &options,
-                task,
-                Start {
-                    controller: r.controller.clone(),
-                    first_iteration: r.iterations.len(),
-                    states: if knob("REFINE_KEEP", 0usize) == 1 {
-                        good.clone()
-                    } else {
-                        Vec::new()
-                    },
-                },
-                |it| {
-                    if verbose {
-                        let c = &it.conditions[0];
-                        println!(
-                            "    refine {}: local {}/{} cost {:.1}, policy {:.4} m",
-                            it.iteration, c.successes, ilqr.samples, c.mean_cost, c.policy_error
-                        );
-                    }
-                },
-            )?;
-            let merged = if knob("REFINE_KEEP", 0usize) == 1 {
-                refined
-            } else {
-                TaskData::merged(&[&data, &refined])?
-            };
-            fresh.train_task_steps(&merged, 0)?;
-            learner = fresh;
+            let (refined, c) = refine_task(config, &learner, &r, &good, &data, task, verbose)?;
+            learner = refined;
             teacher = c;
         }
         teachers.push(teacher);
         datasets.push(data.clone());
         if verbose {
-            let mut line = String::new();
-            let mut policy = learner.policy();
-            for &cj in &order[..=task] {
-                let c = &conditions[cj];
-                let cost = make_cost(config, c);
-                let tr = rollout_actor(env.as_mut(), c, &mut policy, None, cost.as_ref())?;
-                line += &format!(" {:.3}", env.goal_error(tr.final_state()));
-            }
-            println!(
-                "  task {task}: local solved {} at iteration {k}, D_m {}; policy errors{line}",
-                r.succeeded,
-                good.len()
-            );
+            print_task_line(
+                config,
+                env.as_mut(),
+                &learner,
+                &order[..=task],
+                &r,
+                good.len(),
+            )?;
         }
     }
     if std::env::var("JOINT").is_ok_and(|v| v == "1") {
         learner = joint(config, env.as_mut(), &datasets, &teachers, verbose)?;
     }
+    evaluate(config, env.as_mut(), &learner, &mut teachers, noisy)
+}
+
+/// Task `task`'s D_m: the solved controller's samples plus `collect_samples` extra rollouts
+/// (the controller's covariance × `COLLECT_SCALE`), the successful ones labelled by the
+/// controller, targets clipped to the action limits; returns (the successful samples, D_m).
+fn collect_task_data(
+    config: &Config,
+    env: &mut dyn Environment,
+    cond: &[f64],
+    cost: &dyn Cost,
+    r: &ConditionResult,
+    task: usize,
+) -> Result<(Vec<Trajectory>, TaskData)> {
+    let seed = config.run().seed;
+    let d = env.dims();
+    let ilqr = config.ilqr();
+    let limits = config.action_limits();
+    let collect = config.pipeline().collect_samples;
+    let k = r.iterations.len() as u64 - 1;
+    // The extra D_m rollouts with the controller's covariance × COLLECT_SCALE (labels are
+    // the controller's own, precision unchanged).
+    let scale = knob("COLLECT_SCALE", 1.0f64);
+    let mut collector = r.controller.clone();
+    collector
+        .chol_covar
+        .iter_mut()
+        .for_each(|c| *c *= scale.sqrt());
+    let first = RolloutId {
+        run_seed: seed,
+        task: task as u64,
+        iteration: k,
+        sample: ilqr.samples as u64,
+    };
+    let mut samples: Vec<Trajectory> = r.samples.clone();
+    samples.extend(sample_rollouts(
+        env,
+        cond,
+        &collector,
+        cost,
+        ilqr.noise_smoothing,
+        first,
+        collect,
+    )?);
+    let good: Vec<Trajectory> = samples
+        .into_iter()
+        .filter(|s| ilqr.succeeds(&*env, &s.xs, d.dx))
+        .collect();
+    if good.is_empty() {
+        return Err(format!("task {task}: no successful sample for D_m").into());
+    }
+    let mut data = TaskData::from_samples(&good, &r.controller)?;
+    data.clip_targets(&limits)?;
+    Ok((good, data))
+}
+
+/// `REFINE` coupled MDGPS iterations on task `task` from its solved controller, on a copy of
+/// `learner` without the task's own anchor; returns (the refined learner, the refined teacher).
+fn refine_task(
+    config: &Config,
+    learner: &PolicyLearner,
+    r: &ConditionResult,
+    good: &[Trajectory],
+    data: &TaskData,
+    task: usize,
+    verbose: bool,
+) -> Result<(PolicyLearner, LinearGaussianController)> {
+    let seed = config.run().seed;
+    let shape = r.controller.shape;
+    let samples = config.ilqr().samples;
+    // The anchor just set is task m's own: drop it for the refinement, which trains on
+    // task m, and set it again after.
+    let options = MdgpsOptions {
+        iterations: knob("REFINE", 0usize),
+        policy_steps: knob("REFINE_STEPS", 1000usize),
+        min_step_mult: 0.5,
+        max_step_mult: 3.0,
+    };
+    let mut anchors = learner.anchors().to_vec();
+    anchors.pop();
+    let mut fresh = PolicyLearner::new(shape.dx, shape.du, config.policy().clone())?;
+    fresh.set_normalization(learner.normalization().cloned().ok_or("no normalisation")?)?;
+    fresh.set_theta(learner.theta())?;
+    for a in anchors {
+        fresh.push_anchor(a)?;
+    }
+    let (c, refined) = refine_coupled(
+        config,
+        &mut fresh,
+        seed,
+        &options,
+        task,
+        Start {
+            controller: r.controller.clone(),
+            first_iteration: r.iterations.len(),
+            states: if knob("REFINE_KEEP", 0usize) == 1 {
+                good.to_vec()
+            } else {
+                Vec::new()
+            },
+        },
+        |it| {
+            if verbose {
+                let c = &it.conditions[0];
+                println!(
+                    "    refine {}: local {}/{} cost {:.1}, policy {:.4} m",
+                    it.iteration, c.successes, samples, c.mean_cost, c.policy_error
+                );
+            }
+        },
+    )?;
+    let merged = if knob("REFINE_KEEP", 0usize) == 1 {
+        refined
+    } else {
+        TaskData::merged(&[data, &refined])?
+    };
+    fresh.train_task_steps(&merged, 0)?;
+    Ok((fresh, c))
+}
+
+/// Prints the `VERBOSE` line of the last of `tasks` (indices into the conditions): its local
+/// result, its D_m size and the policy's noiseless final error on every task so far.
+fn print_task_line(
+    config: &Config,
+    env: &mut dyn Environment,
+    learner: &PolicyLearner,
+    tasks: &[usize],
+    r: &ConditionResult,
+    good: usize,
+) -> Result<()> {
+    let conditions = config.conditions();
+    let task = tasks.len() - 1;
+    let k = r.iterations.len() as u64 - 1;
+    let mut line = String::new();
+    let mut policy = learner.policy();
+    for &cj in tasks {
+        let c = &conditions[cj];
+        let cost = make_cost(config, c);
+        let tr = rollout_actor(env, c, &mut policy, None, cost.as_ref())?;
+        line += &format!(" {:.3}", env.goal_error(tr.final_state()));
+    }
+    println!(
+        "  task {task}: local solved {} at iteration {k}, D_m {good}; policy errors{line}",
+        r.succeeded
+    );
+    Ok(())
+}
+
+/// After the last task, per task: the policy's noiseless and `noisy` noisy rollouts (with a
+/// `TRACE` of a failed noiseless one) and the teacher's noiseless final error.
+fn evaluate(
+    config: &Config,
+    env: &mut dyn Environment,
+    learner: &PolicyLearner,
+    teachers: &mut [LinearGaussianController],
+    noisy: usize,
+) -> Result<(Vec<Row>, Vec<f64>)> {
+    let seed = config.run().seed;
+    let d = env.dims();
+    let ilqr = config.ilqr();
+    let conditions = config.conditions();
+    let order = &config.run().task_order;
     let mut policy = learner.policy();
     let mut rows = Vec::new();
     let mut teacher_errors = Vec::new();
@@ -202,45 +282,10 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
     for (task, &ci) in order.iter().enumerate() {
         let c = &conditions[ci];
         let cost = make_cost(config, c);
-        let tr = rollout_actor(env.as_mut(), c, &mut policy, None, cost.as_ref())?;
+        let tr = rollout_actor(env, c, &mut policy, None, cost.as_ref())?;
         let x = tr.final_state();
         if std::env::var("TRACE").is_ok_and(|v| v == "1") && !env.is_success(x) {
-            // The peg's bottom and top points against their targets over the last steps.
-            let targets = [0.0, 0.3, -0.5, 0.0, 0.3, -0.2];
-            for t in [
-                d.horizon - 30,
-                d.horizon - 20,
-                d.horizon - 10,
-                d.horizon - 1,
-            ] {
-                let p = &tr.x(t)[14..20];
-                let off: Vec<String> = p
-                    .iter()
-                    .zip(targets)
-                    .map(|(a, b)| format!("{:+.4}", a - b))
-                    .collect();
-                println!(
-                    "    task {task} t {t}: bottom {} top {}",
-                    off[..3].join(" "),
-                    off[3..].join(" ")
-                );
-            }
-            // The policy's action at the last state, and the teacher's at its clock step and at
-            // every tenth step (u = K_τ x + k_τ).
-            let x = tr.x(d.horizon - 1);
-            let fmt = |u: &[f64]| {
-                u.iter()
-                    .map(|v| format!("{v:+.1}"))
-                    .collect::<Vec<_>>()
-                    .join(" ")
-            };
-            let mut u = vec![0.0; d.du];
-            policy.act(x, None, &mut u);
-            println!("      policy u {}", fmt(&u));
-            for tau in (0..d.horizon).step_by(10).chain([d.horizon - 1]) {
-                teachers[task].action(tau, x, None, &mut u);
-                println!("      teacher τ {tau} u {}", fmt(&u));
-            }
+            print_trace(&tr, task, d, &mut policy, &teachers[task]);
         }
         let mut wins = 0;
         for j in 0..noisy as u64 {
@@ -251,14 +296,61 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
                 sample: j,
             };
             rollout_noise(shape, ilqr.noise_smoothing, id, &mut noise);
-            let tr = rollout_actor(env.as_mut(), c, &mut policy, Some(&noise), cost.as_ref())?;
+            let tr = rollout_actor(env, c, &mut policy, Some(&noise), cost.as_ref())?;
             wins += env.is_success(tr.final_state()) as usize;
         }
         rows.push((env.goal_error(x), env.is_success(x), wins));
-        let tr = rollout_actor(env.as_mut(), c, &mut teachers[task], None, cost.as_ref())?;
+        let tr = rollout_actor(env, c, &mut teachers[task], None, cost.as_ref())?;
         teacher_errors.push(env.goal_error(tr.final_state()));
     }
     Ok((rows, teacher_errors))
+}
+
+/// Prints the `TRACE` of task `task`'s failed rollout `tr`: the peg's points against their
+/// targets over the last steps, and the policy's and the teacher's actions at the last state.
+fn print_trace(
+    tr: &Trajectory,
+    task: usize,
+    d: Dims,
+    policy: &mut GlobalPolicy,
+    teacher: &LinearGaussianController,
+) {
+    // The peg's bottom and top points against their targets over the last steps.
+    let targets = [0.0, 0.3, -0.5, 0.0, 0.3, -0.2];
+    for t in [
+        d.horizon - 30,
+        d.horizon - 20,
+        d.horizon - 10,
+        d.horizon - 1,
+    ] {
+        let p = &tr.x(t)[14..20];
+        let off: Vec<String> = p
+            .iter()
+            .zip(targets)
+            .map(|(a, b)| format!("{:+.4}", a - b))
+            .collect();
+        println!(
+            "    task {task} t {t}: bottom {} top {}",
+            off[..3].join(" "),
+            off[3..].join(" ")
+        );
+    }
+    // The policy's action at the last state, and the teacher's at its clock step and at
+    // every tenth step (u = K_τ x + k_τ).
+    let x = tr.x(d.horizon - 1);
+    let fmt = |u: &[f64]| {
+        u.iter()
+            .map(|v| format!("{v:+.1}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let mut u = vec![0.0; d.du];
+    policy.act(x, None, &mut u);
+    println!("      policy u {}", fmt(&u));
+    for tau in (0..d.horizon).step_by(10).chain([d.horizon - 1]) {
+        teacher.action(tau, x, None, &mut u);
+        println!("      teacher τ {tau} u {}", fmt(&u));
+    }
 }
 
 /// The batch bound: a fresh policy trained on every task's D_m at once (`steps_per_task` ×

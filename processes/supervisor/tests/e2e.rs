@@ -184,100 +184,12 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
     // to the others).
     let faulty = "2:drop:4;1:exit:6";
     for (samplers, fault) in [("1", None), ("3", None), ("3", Some(faulty))] {
-        let tag = if fault.is_some() { "f" } else { "" };
-        let run_name = format!("e2e-{pid}-s{samplers}{tag}");
-        let out = dir.join(&run_name);
-        let o = run_with(
-            &config,
-            &[
-                "--run",
-                &run_name,
-                "--samplers",
-                samplers,
-                "--out",
-                out.to_str().unwrap(),
-            ],
-            &dir,
-            fault,
-        );
-        let stderr = String::from_utf8_lossy(&o.stderr);
-        assert!(o.status.success(), "smtgps run failed:\n{stderr}");
-        for f in [
-            "config.toml",
-            "results.md",
-            "results.csv",
-            "timings.md",
-            "learner-after-task1.bin",
-            "learner-after-task2.bin",
-        ] {
-            assert!(out.join(f).is_file(), "{f} missing in {}", out.display());
-        }
-        let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
-        let md = std::fs::read_to_string(out.join("results.md")).unwrap();
-        let timings = std::fs::read_to_string(out.join("timings.md")).unwrap();
-        // The hold test of the shipped [pipeline] hold_starts, one row per start.
-        let hold = md
-            .split("## Hold test")
-            .nth(1)
-            .expect("a hold-test section");
-        assert_eq!(hold.matches("| [0.02, 0.0] |").count(), 1, "{md}");
-        assert_eq!(hold.matches("| [-0.02, 0.0] |").count(), 1, "{md}");
-        assert!(
-            timings.contains(&format!("{samplers} sampler(s)")),
-            "{timings}"
-        );
-        let rows: Vec<Vec<&str>> = csv
-            .lines()
-            .skip(1)
-            .map(|l| l.split(',').collect())
-            .collect();
-        // Task 0: local + 1 global + 1 noisy row; task 1: local + 2 global + 2 noisy rows.
-        assert_eq!(rows.len(), 8, "{csv}");
-        let locals: Vec<_> = rows.iter().filter(|r| r[3] == "local").collect();
-        assert_eq!(locals.len(), 2, "{csv}");
-        for r in &locals {
-            assert_eq!(
-                r[8], "yes",
-                "the local controller of task {} must succeed: {csv}",
-                r[1]
-            );
-            let n = smtgps_shared::config::Config::load(&config)
-                .unwrap()
-                .ilqr()
-                .samples;
-            assert_eq!(r[5], format!("{n}/{n}"), "{csv}");
-        }
-        assert_eq!(rows.iter().filter(|r| r[3] == "global").count(), 3, "{csv}");
-        for r in rows.iter().filter(|r| r[3] == "global-noisy") {
-            assert!(r[5].ends_with("/4"), "4 noisy rollouts per task: {csv}");
-            // The pendulum reports gymnasium's cost: with w_x = 1, w_v = 0.1 and |u| ≤ 2 it is
-            // twice Σ ℓ up to the torque term.
-            let (cost, gym) = (r[6].parse::<f64>().unwrap(), r[9].parse::<f64>().unwrap());
-            assert!((gym - 2.0 * cost).abs() < 1e-3 * cost + 1.0, "{csv}");
-        }
-        for r in &rows {
-            for v in &r[6..8] {
-                assert!(v.parse::<f64>().is_ok_and(f64::is_finite), "{csv}");
-            }
-        }
-        assert!(md.contains("## Global policy alone"), "{md}");
-        assert!(
-            stderr.contains("iteration 0"),
-            "no progress line:\n{stderr}"
-        );
-        // The shipped `[ilqr] noiseless_success`: every iteration's noiseless rollout is run
-        // and reported (the single-process loop below runs it too, and must agree).
-        assert!(
-            stderr.contains(", noiseless "),
-            "no noiseless rollout reported:\n{stderr}"
-        );
-        if fault.is_some() {
-            assert!(stderr.contains("restarted as smtgps-sampler 1"), "{stderr}");
-            assert!(!timings.contains("samplers restarted: 0;"), "{timings}");
-            assert!(!timings.contains("Rollouts re-requested: 0;"), "{timings}");
-        }
+        let (csv, md, timings, stderr) = run_short_job(&config, &dir, pid, samplers, fault);
+        check_hold_test_and_timings(&md, &timings, samplers);
+        check_results_csv(&csv, &config);
+        check_progress_and_faults(&md, &stderr, &timings, fault.is_some());
         if first_stderr.is_empty() {
-            first_stderr = stderr.to_string();
+            first_stderr = stderr;
         }
         results.push((csv, md));
     }
@@ -289,24 +201,155 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
         results[0], results[2],
         "lost rollouts and a dead sampler must not change the results"
     );
-    // The processes reproduce the single-process loop exactly: same iterations, same costs.
     let cfg = smtgps_shared::config::Config::load(&config).unwrap();
     let mut env = smtgps_shared::experiment::make_env(&cfg).unwrap();
+    check_local_rows_in_process(&cfg, env.as_mut(), &results[0].0);
+    check_algorithm2_in_process(&cfg, env.dims(), &first_stderr, &results[0].0);
+    eprintln!("three short runs in {:.1} s", start.elapsed().as_secs_f64());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Runs the short config with `samplers` samplers (and the sampler `fault`, if any), checks
+/// it succeeds and writes every file; returns its (results.csv, results.md, timings.md, stderr).
+fn run_short_job(
+    config: &Path,
+    dir: &Path,
+    pid: u32,
+    samplers: &str,
+    fault: Option<&str>,
+) -> (String, String, String, String) {
+    let tag = if fault.is_some() { "f" } else { "" };
+    let run_name = format!("e2e-{pid}-s{samplers}{tag}");
+    let out = dir.join(&run_name);
+    let o = run_with(
+        config,
+        &[
+            "--run",
+            &run_name,
+            "--samplers",
+            samplers,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        dir,
+        fault,
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "smtgps run failed:\n{stderr}");
+    for f in [
+        "config.toml",
+        "results.md",
+        "results.csv",
+        "timings.md",
+        "learner-after-task1.bin",
+        "learner-after-task2.bin",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing in {}", out.display());
+    }
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    let timings = std::fs::read_to_string(out.join("timings.md")).unwrap();
+    (csv, md, timings, stderr.to_string())
+}
+
+/// Checks results.md's hold test has one row per shipped hold start, and timings.md names
+/// the sampler count.
+fn check_hold_test_and_timings(md: &str, timings: &str, samplers: &str) {
+    // The hold test of the shipped [pipeline] hold_starts, one row per start.
+    let hold = md
+        .split("## Hold test")
+        .nth(1)
+        .expect("a hold-test section");
+    assert_eq!(hold.matches("| [0.02, 0.0] |").count(), 1, "{md}");
+    assert_eq!(hold.matches("| [-0.02, 0.0] |").count(), 1, "{md}");
+    assert!(
+        timings.contains(&format!("{samplers} sampler(s)")),
+        "{timings}"
+    );
+}
+
+/// Checks results.csv of the two-task short run: its rows, successful local controllers with
+/// every sample succeeding, gymnasium's cost of the noisy rows, finite costs and errors.
+fn check_results_csv(csv: &str, config: &Path) {
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    // Task 0: local + 1 global + 1 noisy row; task 1: local + 2 global + 2 noisy rows.
+    assert_eq!(rows.len(), 8, "{csv}");
+    let locals: Vec<_> = rows.iter().filter(|r| r[3] == "local").collect();
+    assert_eq!(locals.len(), 2, "{csv}");
+    for r in &locals {
+        assert_eq!(
+            r[8], "yes",
+            "the local controller of task {} must succeed: {csv}",
+            r[1]
+        );
+        let n = smtgps_shared::config::Config::load(config)
+            .unwrap()
+            .ilqr()
+            .samples;
+        assert_eq!(r[5], format!("{n}/{n}"), "{csv}");
+    }
+    assert_eq!(rows.iter().filter(|r| r[3] == "global").count(), 3, "{csv}");
+    for r in rows.iter().filter(|r| r[3] == "global-noisy") {
+        assert!(r[5].ends_with("/4"), "4 noisy rollouts per task: {csv}");
+        // The pendulum reports gymnasium's cost: with w_x = 1, w_v = 0.1 and |u| ≤ 2 it is
+        // twice Σ ℓ up to the torque term.
+        let (cost, gym) = (r[6].parse::<f64>().unwrap(), r[9].parse::<f64>().unwrap());
+        assert!((gym - 2.0 * cost).abs() < 1e-3 * cost + 1.0, "{csv}");
+    }
+    for r in &rows {
+        for v in &r[6..8] {
+            assert!(v.parse::<f64>().is_ok_and(f64::is_finite), "{csv}");
+        }
+    }
+}
+
+/// Checks results.md has the policy's section, stderr the progress and noiseless lines, and,
+/// under the sampler fault, the restart and the re-requests.
+fn check_progress_and_faults(md: &str, stderr: &str, timings: &str, faulty: bool) {
+    assert!(md.contains("## Global policy alone"), "{md}");
+    assert!(
+        stderr.contains("iteration 0"),
+        "no progress line:\n{stderr}"
+    );
+    // The shipped `[ilqr] noiseless_success`: every iteration's noiseless rollout is run
+    // and reported (the single-process loop below runs it too, and must agree).
+    assert!(
+        stderr.contains(", noiseless "),
+        "no noiseless rollout reported:\n{stderr}"
+    );
+    if faulty {
+        assert!(stderr.contains("restarted as smtgps-sampler 1"), "{stderr}");
+        assert!(!timings.contains("samplers restarted: 0;"), "{timings}");
+        assert!(!timings.contains("Rollouts re-requested: 0;"), "{timings}");
+    }
+}
+
+/// Checks the processes reproduce the single-process loop exactly: every task's local row of
+/// `csv` is the single-process solve's, same iterations, same costs.
+fn check_local_rows_in_process(
+    cfg: &smtgps_shared::config::Config,
+    env: &mut dyn smtgps_sim::env::Environment,
+    csv: &str,
+) {
     for (task, &index) in cfg.run().task_order.iter().enumerate() {
         let cond = cfg.conditions()[index].clone();
-        let cost = smtgps_shared::experiment::make_cost(&cfg, &cond);
+        let cost = smtgps_shared::experiment::make_cost(cfg, &cond);
         let init = smtgps_shared::experiment::starting_controller(
-            &cfg,
-            env.as_mut(),
+            cfg,
+            env,
             &cond,
             cfg.run().seed,
             task as u64,
         )
         .unwrap();
         let mut fresh =
-            smtgps_shared::experiment::restarts(&cfg, &cond, cfg.run().seed, task as u64);
+            smtgps_shared::experiment::restarts(cfg, &cond, cfg.run().seed, task as u64);
         let r = smtgps_shared::ilqr::solve_condition_restarting(
-            env.as_mut(),
+            env,
             &cond,
             cost.as_ref(),
             init,
@@ -327,34 +370,34 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
             last.mean_cost,
             last.mean_goal_error
         );
-        assert!(
-            results[0].0.contains(&row),
-            "{row} not in\n{}",
-            results[0].0
-        );
+        assert!(csv.contains(&row), "{row} not in\n{}", csv);
     }
-    // And the whole of Algorithm 2 in one process (shared::algorithm2) gives the policy's
-    // noiseless final errors of every row, to the digits results.csv prints.
-    let d = env.dims();
+}
+
+/// Checks the whole of Algorithm 2 in one process (shared::algorithm2) prints the processes'
+/// progress lines (`stderr`) and gives the policy's noiseless final errors of every row of
+/// `csv`, to the digits results.csv prints.
+fn check_algorithm2_in_process(
+    cfg: &smtgps_shared::config::Config,
+    d: smtgps_sim::env::Dims,
+    stderr: &str,
+    csv: &str,
+) {
     let mut learner =
         smtgps_shared::policy::PolicyLearner::new(d.dx, d.du, cfg.policy().clone()).unwrap();
     let mut lines = Vec::new();
     let mut observer = |e: &smtgps_shared::observe::Event<'_>| lines.push(e.line());
     let outcomes =
-        smtgps_shared::algorithm2::run_algorithm2(&cfg, &mut learner, 0, &mut observer, |_, _| {})
+        smtgps_shared::algorithm2::run_algorithm2(cfg, &mut learner, 0, &mut observer, |_, _| {})
             .unwrap();
     // Its progress lines are the processes' own, in the same order.
-    let printed: Vec<&str> = first_stderr
-        .lines()
-        .filter(|l| l.starts_with("task "))
-        .collect();
+    let printed: Vec<&str> = stderr.lines().filter(|l| l.starts_with("task ")).collect();
     assert!(lines.len() > 4, "{lines:?}");
     assert_eq!(
         printed, lines,
         "the in-process progress lines against the processes'"
     );
-    let global: Vec<(String, String, String)> = results[0]
-        .0
+    let global: Vec<(String, String, String)> = csv
         .lines()
         .map(|l| l.split(',').collect::<Vec<_>>())
         .filter(|f| f.len() > 8 && f[3] == "global")
@@ -374,8 +417,6 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
         global, mine,
         "the in-process Algorithm 2 against the processes"
     );
-    eprintln!("three short runs in {:.1} s", start.elapsed().as_secs_f64());
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -1115,7 +1156,6 @@ fn finished(child: std::process::Child) -> (bool, String, String) {
 /// `smtgps mcap info` reads both; and the run's results equal the same run's without a tap.
 #[test]
 fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
-    use smtgps_wire::Channel;
     if !workers_present() {
         return;
     }
@@ -1140,26 +1180,63 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
     // Two taps started first (they wait for the run), then the run.
     let run_name = format!("e2e-{pid}-tapped");
     let (full, cut) = (dir.join("full.mcap"), dir.join("cut.mcap"));
-    let tap_all = spawn_tap(&run_name, &full, &["--all"], &dir);
+    let tapped = run_tapped(&config, &dir, &run_name, &full, &cut);
+
+    // The tap changed nothing.
+    assert_eq!(
+        std::fs::read(plain.join("results.csv")).unwrap(),
+        std::fs::read(tapped.join("results.csv")).unwrap(),
+        "a tapped run's results.csv differs from the untapped run's"
+    );
+
+    let cfg = smtgps_shared::config::Config::load(&config).unwrap();
+    let csv = std::fs::read_to_string(tapped.join("results.csv")).unwrap();
+    let rollouts = rollouts_of_run(&cfg, &csv);
+    let trajectories = check_recorded_rollouts(&full, &run_name, &cfg, rollouts);
+    check_mcap_info(&full, &cut, &run_name, trajectories);
+    eprintln!("tap test in {:.1} s", start.elapsed().as_secs_f64());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Starts a tap of every channel into `full` and one of three channels into `cut` (they wait
+/// for the run), then the run `run_name` of `config`; SIGINTs the second tap mid-run and
+/// checks both taps end well; returns the run's output folder.
+fn run_tapped(config: &Path, dir: &Path, run_name: &str, full: &Path, cut: &Path) -> PathBuf {
+    let tap_all = spawn_tap(run_name, full, &["--all"], dir);
     let tap_cut = spawn_tap(
-        &run_name,
-        &cut,
+        run_name,
+        cut,
         &["--channels", "trajectory,heartbeat,control"],
-        &dir,
+        dir,
     );
     let tapped = dir.join("tapped");
     let mut child = Command::new(smtgps())
         .arg("run")
-        .arg(&config)
-        .args(["--run", &run_name, "--out", tapped.to_str().unwrap()])
-        .current_dir(&dir)
+        .arg(config)
+        .args(["--run", run_name, "--out", tapped.to_str().unwrap()])
+        .current_dir(dir)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
     let (rx, reader) = stderr_lines(&mut child);
-    // Mid-run (task 1's training), SIGINT the second tap.
+    interrupt_tap_when_training(&rx, tap_cut);
+    assert!(
+        child.wait().unwrap().success(),
+        "{}",
+        reader.join().unwrap()
+    );
+    wait_for_tap_to_end(tap_all);
+    tapped
+}
+
+/// Mid-run (task 1's training, seen in the run's stderr lines `rx`), SIGINTs `tap_cut` and
+/// checks it ends well, saying it was interrupted.
+fn interrupt_tap_when_training(
+    rx: &std::sync::mpsc::Receiver<String>,
+    tap_cut: std::process::Child,
+) {
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         match rx.recv_timeout(Duration::from_millis(100)) {
@@ -1179,14 +1256,12 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
     let (ok, cut_out, cut_err) = finished(tap_cut);
     assert!(ok, "the interrupted tap failed:\n{cut_err}");
     assert!(cut_out.contains("(interrupted)"), "{cut_out}");
-    assert!(
-        child.wait().unwrap().success(),
-        "{}",
-        reader.join().unwrap()
-    );
+}
 
+/// Checks the tap of every channel exits by itself once the run's processes are gone, well,
+/// saying the run ended, what it lost and that it recorded all 10 channels.
+fn wait_for_tap_to_end(mut tap_all: std::process::Child) {
     // The first tap exits by itself once the run's processes are gone.
-    let mut tap_all = tap_all;
     let ended = Instant::now();
     while tap_all.try_wait().unwrap().is_none() {
         if ended.elapsed() > Duration::from_secs(10) {
@@ -1202,21 +1277,15 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
         "{all_out}"
     );
     assert!(all_err.contains("recording 10 channel(s)"), "{all_err}");
+}
 
-    // The tap changed nothing.
-    assert_eq!(
-        std::fs::read(plain.join("results.csv")).unwrap(),
-        std::fs::read(tapped.join("results.csv")).unwrap(),
-        "a tapped run's results.csv differs from the untapped run's"
-    );
-
+/// How many rollouts the run of `cfg` whose results.csv is `csv` made.
+fn rollouts_of_run(cfg: &smtgps_shared::config::Config, csv: &str) -> usize {
     // Every rollout of the run is in the file (a re-request may add a duplicate), bar a first
     // batch the tap could have been too late for, or counted lost: the run's rollouts are the
     // local iterations' N each, collect_samples per task, and after task m the noiseless and
     // noisy evaluations of the m tasks so far.
-    let cfg = smtgps_shared::config::Config::load(&config).unwrap();
     let n = cfg.ilqr().samples;
-    let csv = std::fs::read_to_string(tapped.join("results.csv")).unwrap();
     let iterations: usize = csv
         .lines()
         .map(|l| l.split(',').collect::<Vec<_>>())
@@ -1228,12 +1297,25 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
     let local = iterations * per_iteration;
     let tasks = cfg.run().task_order.len();
     let p = cfg.pipeline();
-    let rollouts = local
+    local
         + tasks * p.collect_samples
         + (1..=tasks)
             .map(|m| m * (1 + p.noisy_evaluations))
-            .sum::<usize>();
-    let bytes = std::fs::read(&full).unwrap();
+            .sum::<usize>()
+}
+
+/// Checks the MCAP file `full` has every channel of the run `run_name` and every one of its
+/// `rollouts` rollouts (bar a first batch, or counted lost), decodable to the run's shape with
+/// finite costs; returns how many trajectory messages it holds.
+fn check_recorded_rollouts(
+    full: &Path,
+    run_name: &str,
+    cfg: &smtgps_shared::config::Config,
+    rollouts: usize,
+) -> usize {
+    use smtgps_wire::Channel;
+    let n = cfg.ilqr().samples;
+    let bytes = std::fs::read(full).unwrap();
     let summary = mcap::Summary::read(&bytes)
         .unwrap()
         .expect("a summary section");
@@ -1281,7 +1363,7 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
     );
     // A recorded trajectory decodes to the run's (T, dX, dU) with finite costs.
     let shape =
-        smtgps_process::shape_of(smtgps_shared::experiment::make_env(&cfg).unwrap().as_ref());
+        smtgps_process::shape_of(smtgps_shared::experiment::make_env(cfg).unwrap().as_ref());
     let m = mcap::MessageStream::new(&bytes)
         .unwrap()
         .map(Result::unwrap)
@@ -1291,7 +1373,12 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
     assert_eq!(h.shape(), shape);
     let tr = smtgps_wire::split_trajectory(&p, shape).unwrap();
     assert!(tr.costs.iter().all(|c| c.is_finite()));
+    trajectories
+}
 
+/// Checks `smtgps mcap info` prints the channels and counts of both files: `trajectories`
+/// trajectory messages in `full`, and `cut` finished though interrupted, with 3 channels.
+fn check_mcap_info(full: &Path, cut: &Path, run_name: &str, trajectories: usize) {
     // `smtgps mcap info` prints the channels and counts of both files.
     let info = |file: &Path| {
         let o = Command::new(smtgps())
@@ -1302,7 +1389,7 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8_lossy(&o.stdout).to_string()
     };
-    let text = info(&full);
+    let text = info(full);
     let line = text
         .lines()
         .find(|l| l.contains(&format!("smtgps/{run_name}/trajectory ")))
@@ -1312,14 +1399,12 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
         text.contains("summary:   yes") && text.contains("lost:"),
         "{text}"
     );
-    let text = info(&cut);
+    let text = info(cut);
     assert!(
         text.contains("summary:   yes") && text.contains("stopped: interrupted"),
         "{text}"
     );
     assert!(text.contains("channels:  3"), "{text}");
-    eprintln!("tap test in {:.1} s", start.elapsed().as_secs_f64());
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `smtgps task add` while the job runs: a malformed condition is refused with the key and the
@@ -1720,34 +1805,69 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
         ],
     );
     let out = dir.join("results");
-    let experiment = || {
-        let start = Instant::now();
-        let o = Command::new(smtgps())
-            .arg("experiment")
-            .arg("all")
-            .arg("--out")
-            .arg(&out)
-            .arg("--pendulum")
-            .arg(&pendulum)
-            .arg("--peg")
-            .arg(&peg)
-            .arg("--ddpg")
-            .arg(&ddpg)
-            .args(["--seeds", "1", "--peg-seeds", "1", "--fig4-per-task", "3"])
-            .args(["--table3-per-quadrant", "2"])
-            .current_dir(&dir)
-            .stdin(Stdio::null())
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
-        assert!(o.status.success(), "experiment failed: {stderr}");
-        eprintln!("experiment all in {:.1} s", start.elapsed().as_secs_f64());
-        stderr
-    };
+    let experiment = || experiment_all(&dir, &out, [&pendulum, &peg, &ddpg]);
     let first = experiment();
     // Five runs, each made once: SMT-GPS and DDPG on the pendulum, SMT-GPS, Policy1 and MDGPS on
     // the peg.
     assert_eq!(first.matches("made ").count(), 5, "{first}");
+    check_every_experiment_folder(&out);
+    // Fig. 4's CSV: 2 methods × 1 seed × 2 tasks after which × 6 positions (3 per condition).
+    let fig4 = std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap();
+    assert_eq!(fig4.lines().count(), 1 + 2 * 2 * 6, "{fig4}");
+    // Table III: 2 per quadrant = 8 positions, one seed, SMT-GPS and MDGPS.
+    let table3 = std::fs::read_to_string(out.join("table3/table3.csv")).unwrap();
+    assert_eq!(table3.lines().count(), 1 + 2 * 8, "{table3}");
+    assert!(
+        table3.lines().any(|l| l.starts_with("mdgps,1,")),
+        "{table3}"
+    );
+    // Table II: DDPG and SMT-GPS rows after each of the two tasks.
+    let table2 = std::fs::read_to_string(out.join("table2/table2.csv")).unwrap();
+    assert_eq!(table2.lines().count(), 1 + 2 * 2, "{table2}");
+    assert!(out.join("configs/peg-policy1.toml").is_file());
+    let policy1 = std::fs::read_to_string(out.join("configs/peg-policy1.toml")).unwrap();
+    assert!(policy1.contains("mode = \"policy1\""), "{policy1}");
+    // A second call makes nothing and writes the same tables.
+    let second = experiment();
+    assert_eq!(second.matches("made ").count(), 0, "{second}");
+    assert_eq!(second.matches("reused ").count(), 8, "{second}");
+    assert_eq!(
+        std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap(),
+        fig4
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Runs `smtgps experiment all` at tiny sizes in `dir` into `out` with the `[pendulum, peg,
+/// ddpg]` configs, checks it succeeds, and returns its stderr.
+fn experiment_all(dir: &Path, out: &Path, [pendulum, peg, ddpg]: [&Path; 3]) -> String {
+    let start = Instant::now();
+    let o = Command::new(smtgps())
+        .arg("experiment")
+        .arg("all")
+        .arg("--out")
+        .arg(out)
+        .arg("--pendulum")
+        .arg(pendulum)
+        .arg("--peg")
+        .arg(peg)
+        .arg("--ddpg")
+        .arg(ddpg)
+        .args(["--seeds", "1", "--peg-seeds", "1", "--fig4-per-task", "3"])
+        .args(["--table3-per-quadrant", "2"])
+        .current_dir(dir)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(o.status.success(), "experiment failed: {stderr}");
+    eprintln!("experiment all in {:.1} s", start.elapsed().as_secs_f64());
+    stderr
+}
+
+/// Checks every experiment's folder under `out`: every file readable (each SVG an SVG), and
+/// its markdown with the paper's number beside ours, the call's wall time and nothing partial.
+fn check_every_experiment_folder(out: &Path) {
     for (folder, files, paper) in [
         (
             "table2",
@@ -1786,29 +1906,4 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
             "{md}"
         );
     }
-    // Fig. 4's CSV: 2 methods × 1 seed × 2 tasks after which × 6 positions (3 per condition).
-    let fig4 = std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap();
-    assert_eq!(fig4.lines().count(), 1 + 2 * 2 * 6, "{fig4}");
-    // Table III: 2 per quadrant = 8 positions, one seed, SMT-GPS and MDGPS.
-    let table3 = std::fs::read_to_string(out.join("table3/table3.csv")).unwrap();
-    assert_eq!(table3.lines().count(), 1 + 2 * 8, "{table3}");
-    assert!(
-        table3.lines().any(|l| l.starts_with("mdgps,1,")),
-        "{table3}"
-    );
-    // Table II: DDPG and SMT-GPS rows after each of the two tasks.
-    let table2 = std::fs::read_to_string(out.join("table2/table2.csv")).unwrap();
-    assert_eq!(table2.lines().count(), 1 + 2 * 2, "{table2}");
-    assert!(out.join("configs/peg-policy1.toml").is_file());
-    let policy1 = std::fs::read_to_string(out.join("configs/peg-policy1.toml")).unwrap();
-    assert!(policy1.contains("mode = \"policy1\""), "{policy1}");
-    // A second call makes nothing and writes the same tables.
-    let second = experiment();
-    assert_eq!(second.matches("made ").count(), 0, "{second}");
-    assert_eq!(second.matches("reused ").count(), 8, "{second}");
-    assert_eq!(
-        std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap(),
-        fig4
-    );
-    let _ = std::fs::remove_dir_all(&dir);
 }

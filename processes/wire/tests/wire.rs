@@ -272,28 +272,64 @@ fn bad_messages_are_rejected_named_counted_and_skipped() {
         h
     };
     let payload = bits(5, n);
+    let cases = rejected_cases(good, &payload);
+    for (h, data) in &cases {
+        p.send_raw(*h, data).unwrap();
+    }
+    p.send_raw(Header { sample: 42, ..good }, &payload).unwrap();
+    let (errors, received) = receive_past_rejections(&s);
+    check_rejection_errors(&errors, cases.len());
+    let r = s.rejections();
+    assert_eq!(
+        (
+            r.schema_version,
+            r.kind,
+            r.run_epoch,
+            r.dimensions,
+            r.length
+        ),
+        (1, 1, 1, 1, 2)
+    );
+    assert_eq!(s.rejected(), 6);
+    let m = received.expect("the good message after the bad ones");
+    assert_eq!(m.header().sample, 42);
+    assert!(same_bits(m.payload(), &payload));
+
+    // A publisher refuses to send a length that does not fit its header's dimensions.
+    assert!(matches!(
+        p.loan(header(0, 0), n + 1),
+        Err(WireError::Length { .. })
+    ));
+
+    check_fixed_message_rejection(&tx, &rx);
+}
+
+/// One bad trajectory message per reason, made from the `good` header and its `payload`:
+/// schema version, kind, run epoch, dimensions, and a length one too long and one too short.
+fn rejected_cases(good: Header, payload: &[f64]) -> Vec<(Header, Vec<f64>)> {
+    let n = payload.len();
     let other = Shape::new(SHAPE.t, SHAPE.dx + 1, SHAPE.du);
-    let cases: Vec<(Header, Vec<f64>)> = vec![
+    vec![
         (
             Header {
                 schema_version: SCHEMA_VERSION + 1,
                 ..good
             },
-            payload.clone(),
+            payload.to_vec(),
         ),
         (
             Header {
                 kind: MessageKind::Controller.as_u32(),
                 ..good
             },
-            payload.clone(),
+            payload.to_vec(),
         ),
         (
             Header {
                 run_epoch: EPOCH - 1,
                 ..good
             },
-            payload.clone(),
+            payload.to_vec(),
         ),
         (
             Header {
@@ -307,7 +343,7 @@ fn bad_messages_are_rejected_named_counted_and_skipped() {
                 len: n as u64 + 1,
                 ..good
             },
-            payload.clone(),
+            payload.to_vec(),
         ),
         (
             Header {
@@ -316,11 +352,12 @@ fn bad_messages_are_rejected_named_counted_and_skipped() {
             },
             payload[1..].to_vec(),
         ),
-    ];
-    for (h, data) in &cases {
-        p.send_raw(*h, data).unwrap();
-    }
-    p.send_raw(Header { sample: 42, ..good }, &payload).unwrap();
+    ]
+}
+
+/// Receives from `s` until the first good message (bounded by `WAIT`), checking every error
+/// on the way is a rejection; returns (the errors, the good message).
+fn receive_past_rejections(s: &SliceSubscriber) -> (Vec<WireError>, Option<Received>) {
     let mut errors = Vec::new();
     let mut received = None;
     let deadline = Instant::now() + WAIT;
@@ -337,6 +374,11 @@ fn bad_messages_are_rejected_named_counted_and_skipped() {
             }
         }
     }
+    (errors, received)
+}
+
+/// Checks the errors of [`rejected_cases`] name their reasons, in order, one per case.
+fn check_rejection_errors(errors: &[WireError], cases: usize) {
     assert!(
         matches!(errors[0], WireError::SchemaVersion { got, expected, .. } if got == SCHEMA_VERSION + 1 && expected == SCHEMA_VERSION)
     );
@@ -360,30 +402,12 @@ fn bad_messages_are_rejected_named_counted_and_skipped() {
     ));
     assert!(matches!(errors[4], WireError::Length { .. }));
     assert!(matches!(errors[5], WireError::Length { .. }));
-    assert_eq!(errors.len(), cases.len());
-    let r = s.rejections();
-    assert_eq!(
-        (
-            r.schema_version,
-            r.kind,
-            r.run_epoch,
-            r.dimensions,
-            r.length
-        ),
-        (1, 1, 1, 1, 2)
-    );
-    assert_eq!(s.rejected(), 6);
-    let m = received.expect("the good message after the bad ones");
-    assert_eq!(m.header().sample, 42);
-    assert!(same_bits(m.payload(), &payload));
+    assert_eq!(errors.len(), cases);
+}
 
-    // A publisher refuses to send a length that does not fit its header's dimensions.
-    assert!(matches!(
-        p.loan(header(0, 0), n + 1),
-        Err(WireError::Length { .. })
-    ));
-
-    // Fixed-size messages: the same checks on their stamp.
+/// Fixed-size messages: the same checks on their stamp (a bad schema version is refused and
+/// counted, and the next good message still comes through).
+fn check_fixed_message_rejection(tx: &WireNode, rx: &WireNode) {
     let tp = tx.publisher::<TaskAssignment>(EPOCH).unwrap();
     let ts = rx.subscriber::<TaskAssignment>(Some(EPOCH)).unwrap();
     let mut bad = TaskAssignment {
@@ -475,49 +499,8 @@ fn samplers_and_taps_fit_on_every_channel() {
     let fixed = [&sup, &fit, &ilqr, &ewc];
 
     // subscribers, by channel
-    let mut slice_subs: Vec<(Channel, SliceSubscriber)> = Vec::new();
-    let mut add = |n: &WireNode, c: Channel| {
-        slice_subs.push((c, n.slice_subscriber(c, expect).unwrap()));
-    };
-    add(&sup, Channel::Trajectory);
-    add(&sup, Channel::Policy);
-    add(&sup, Channel::Fisher);
-    add(&fit, Channel::Trajectory);
-    add(&ilqr, Channel::Dynamics);
-    add(&ilqr, Channel::PolicyLinearisation);
-    add(&ewc, Channel::Trajectory);
-    add(&ewc, Channel::Controller);
-    for s in &samplers {
-        add(s, Channel::Controller);
-        add(s, Channel::Policy);
-    }
-    for t in &taps {
-        for c in Channel::ALL {
-            if c.payload() == smtgps_wire::PayloadClass::Slice {
-                add(t, c);
-            }
-        }
-    }
-    let mut task_subs: Vec<Subscriber<TaskAssignment>> = Vec::new();
-    let mut request_subs: Vec<Subscriber<RolloutRequest>> = Vec::new();
-    let mut control_subs: Vec<Subscriber<Control>> = Vec::new();
-    let mut heartbeat_subs: Vec<Subscriber<Heartbeat>> = Vec::new();
-    for n in fixed
-        .iter()
-        .copied()
-        .chain(samplers.iter())
-        .chain(taps.iter())
-    {
-        task_subs.push(n.subscriber(Some(EPOCH)).unwrap());
-        control_subs.push(n.subscriber(Some(EPOCH)).unwrap());
-    }
-    for n in samplers.iter().chain(taps.iter()) {
-        request_subs.push(n.subscriber(Some(EPOCH)).unwrap());
-    }
-    heartbeat_subs.push(sup.subscriber(Some(EPOCH)).unwrap());
-    for t in &taps {
-        heartbeat_subs.push(t.subscriber(Some(EPOCH)).unwrap());
-    }
+    let slice_subs = slice_subscribers(fixed, &samplers, &taps, expect);
+    let subs = fixed_subscribers(fixed, &samplers, &taps);
 
     // publishers
     let traj_pubs: Vec<_> = samplers
@@ -586,7 +569,96 @@ fn samplers_and_taps_fit_on_every_channel() {
         })
         .unwrap();
 
-    for (c, s) in &slice_subs {
+    drain_slices(&slice_subs);
+    drain_all(&subs.task, 1);
+    drain_all(&subs.control, 1);
+    drain_all(&subs.request, 1);
+    drain_all(&subs.heartbeat, heartbeat_pubs.len());
+}
+
+/// The slice subscribers of every role's node (`fixed` = supervisor, fitter, iLQR, learner),
+/// each tap on every slice channel, by channel.
+fn slice_subscribers(
+    fixed: [&WireNode; 4],
+    samplers: &[WireNode],
+    taps: &[WireNode],
+    expect: Expect,
+) -> Vec<(Channel, SliceSubscriber)> {
+    let [sup, fit, ilqr, ewc] = fixed;
+    let mut slice_subs: Vec<(Channel, SliceSubscriber)> = Vec::new();
+    let mut add = |n: &WireNode, c: Channel| {
+        slice_subs.push((c, n.slice_subscriber(c, expect).unwrap()));
+    };
+    add(sup, Channel::Trajectory);
+    add(sup, Channel::Policy);
+    add(sup, Channel::Fisher);
+    add(fit, Channel::Trajectory);
+    add(ilqr, Channel::Dynamics);
+    add(ilqr, Channel::PolicyLinearisation);
+    add(ewc, Channel::Trajectory);
+    add(ewc, Channel::Controller);
+    for s in samplers {
+        add(s, Channel::Controller);
+        add(s, Channel::Policy);
+    }
+    for t in taps {
+        for c in Channel::ALL {
+            if c.payload() == smtgps_wire::PayloadClass::Slice {
+                add(t, c);
+            }
+        }
+    }
+    slice_subs
+}
+
+/// The fixed-size messages' subscribers of every node, by message.
+struct FixedSubscribers {
+    task: Vec<Subscriber<TaskAssignment>>,
+    request: Vec<Subscriber<RolloutRequest>>,
+    control: Vec<Subscriber<Control>>,
+    heartbeat: Vec<Subscriber<Heartbeat>>,
+}
+
+/// Task and control subscribers on every node, rollout requests on samplers and taps,
+/// heartbeats on the supervisor and the taps.
+fn fixed_subscribers(
+    fixed: [&WireNode; 4],
+    samplers: &[WireNode],
+    taps: &[WireNode],
+) -> FixedSubscribers {
+    let sup = fixed[0];
+    let mut task_subs: Vec<Subscriber<TaskAssignment>> = Vec::new();
+    let mut request_subs: Vec<Subscriber<RolloutRequest>> = Vec::new();
+    let mut control_subs: Vec<Subscriber<Control>> = Vec::new();
+    let mut heartbeat_subs: Vec<Subscriber<Heartbeat>> = Vec::new();
+    for n in fixed
+        .iter()
+        .copied()
+        .chain(samplers.iter())
+        .chain(taps.iter())
+    {
+        task_subs.push(n.subscriber(Some(EPOCH)).unwrap());
+        control_subs.push(n.subscriber(Some(EPOCH)).unwrap());
+    }
+    for n in samplers.iter().chain(taps.iter()) {
+        request_subs.push(n.subscriber(Some(EPOCH)).unwrap());
+    }
+    heartbeat_subs.push(sup.subscriber(Some(EPOCH)).unwrap());
+    for t in taps {
+        heartbeat_subs.push(t.subscriber(Some(EPOCH)).unwrap());
+    }
+    FixedSubscribers {
+        task: task_subs,
+        request: request_subs,
+        control: control_subs,
+        heartbeat: heartbeat_subs,
+    }
+}
+
+/// Checks every slice subscriber receives its messages (one per sampler on the trajectory
+/// channel, one elsewhere) and nothing more.
+fn drain_slices(slice_subs: &[(Channel, SliceSubscriber)]) {
+    for (c, s) in slice_subs {
         let want = if *c == Channel::Trajectory {
             MAX_SAMPLERS
         } else {
@@ -599,18 +671,16 @@ fn samplers_and_taps_fit_on_every_channel() {
         }
         assert!(s.receive().unwrap().is_none(), "{c}");
     }
-    fn drain_all<M: FixedMessage>(subs: &[Subscriber<M>], want: usize) {
-        for s in subs {
-            for _ in 0..want {
-                s.receive_timeout(WAIT).unwrap().expect("message");
-            }
-            assert_eq!(s.rejected(), 0);
+}
+
+/// Checks every subscriber of `subs` receives `want` messages, none rejected.
+fn drain_all<M: FixedMessage>(subs: &[Subscriber<M>], want: usize) {
+    for s in subs {
+        for _ in 0..want {
+            s.receive_timeout(WAIT).unwrap().expect("message");
         }
+        assert_eq!(s.rejected(), 0);
     }
-    drain_all(&task_subs, 1);
-    drain_all(&control_subs, 1);
-    drain_all(&request_subs, 1);
-    drain_all(&heartbeat_subs, heartbeat_pubs.len());
 }
 
 /// `wait` sleeps on the event service until a message sent from another thread (another node)
