@@ -723,11 +723,20 @@ fn list_and_status_show_a_live_run_and_then_its_end() {
         if let Some(line) = out
             .lines()
             .find(|l| l.starts_with(&format!("{run_name}\t")))
-            && line.contains("ewc-learner-0")
-            && line.contains("sampler-1")
         {
+            // Every process registers its node on its own schedule: wait for all of them
+            // (a loaded machine registered the ilqr last), then check them below.
             seen = line.to_string();
-            break;
+            let all = [
+                "supervisor-0",
+                "dynamics-fitter-0",
+                "ilqr-0",
+                "ewc-learner-0",
+                "sampler-1",
+            ];
+            if all.iter().all(|p| line.contains(p)) {
+                break;
+            }
         }
         std::thread::sleep(Duration::from_millis(50));
     }
