@@ -1,0 +1,195 @@
+//! One condition's MDGPS state, free of I/O: its local controller p_m, the dual variable η, the
+//! step multiplier, and what the last C-step left for the next step adjustment (the controller
+//! that drew the samples and the fit to them). Steps 2-3 and 4 of Algorithm 1 (module docs of [`super`]) are its methods;
+//! the single-process loop and a driver over the worker processes hold one per condition.
+
+use crate::controller::LinearGaussianController;
+use crate::cost::expansion::CostExpansion;
+use crate::dynamics::LinearGaussianDynamics;
+use crate::lqr::{LqrError, LqrOptions, forward, update};
+
+use super::MdgpsError;
+
+/// The expected cost of `controller` under linear-Gaussian `dynamics` and the quadratic
+/// `expansion`: Σ_t ½ μ_tᵀ C_t μ_t + c_tᵀ μ_t + cc_t + ½ tr(C_t Σ_t), from the forward pass's
+/// marginals N(μ_t, Σ_t) (the reference's `estimate_cost`).
+pub fn expected_cost(
+    dynamics: &LinearGaussianDynamics,
+    expansion: &CostExpansion,
+    controller: &LinearGaussianController,
+) -> Result<f64, LqrError> {
+    let m = forward(dynamics, controller)?;
+    let (t_len, n) = (expansion.shape.t, expansion.shape.n());
+    let mut total = 0.0;
+    for t in 0..t_len {
+        total += expansion.value(t, &m.mu[t * n..(t + 1) * n]);
+        let cm = &expansion.cm[t * n * n..(t + 1) * n * n];
+        let sigma = &m.sigma[t * n * n..(t + 1) * n * n];
+        total += 0.5 * cm.iter().zip(sigma).map(|(c, s)| c * s).sum::<f64>();
+    }
+    Ok(total)
+}
+
+/// The step multiplier after a C-step that predicted `predicted` and achieved `actual`
+/// improvement: mult = predicted / (2 max(1e-4, predicted − actual)) clipped to [0.1, 5], times
+/// the current multiplier, kept in [lo, hi].
+pub fn next_step_mult(current: f64, predicted: f64, actual: f64, lo: f64, hi: f64) -> f64 {
+    let mult = (predicted / (2.0 * (predicted - actual).max(1e-4))).clamp(0.1, 5.0);
+    (mult * current).clamp(lo, hi)
+}
+
+/// A fit: the dynamics and cost expansion of one iteration's samples.
+#[derive(Debug, Clone)]
+struct Fit {
+    dynamics: LinearGaussianDynamics,
+    expansion: CostExpansion,
+}
+
+/// One condition's controller, η, step multiplier and last fits (see the module docs).
+#[derive(Debug, Clone)]
+pub struct ConditionState {
+    controller: LinearGaussianController,
+    eta: f64,
+    step_mult: f64,
+    /// The controller that drew the last iteration's samples, with their fit.
+    previous: Option<(LinearGaussianController, Fit)>,
+    /// This iteration's fit, from [`Self::fitted`] until the C-step.
+    fit: Option<Fit>,
+}
+
+impl ConditionState {
+    /// From the condition's starting controller, with η = `initial_eta` and multiplier 1.
+    pub fn new(controller: LinearGaussianController, initial_eta: f64) -> Self {
+        ConditionState {
+            controller,
+            eta: initial_eta,
+            step_mult: 1.0,
+            previous: None,
+            fit: None,
+        }
+    }
+
+    /// The local controller p_m: the one to sample before the C-step, the new one after it.
+    pub fn controller(&self) -> &LinearGaussianController {
+        &self.controller
+    }
+
+    /// The step multiplier of the coming (or last) C-step.
+    pub fn step_mult(&self) -> f64 {
+        self.step_mult
+    }
+
+    /// Steps 2-3: this iteration's fit to the samples of [`Self::controller`]. The step
+    /// multiplier follows the improvement the last C-step predicted under the previous fit
+    /// against the one this fit sees ([`next_step_mult`], kept in [lo, hi]); returns it.
+    pub fn fitted(
+        &mut self,
+        dynamics: LinearGaussianDynamics,
+        expansion: CostExpansion,
+        lo: f64,
+        hi: f64,
+    ) -> Result<f64, LqrError> {
+        if let Some((old, p)) = &self.previous {
+            let before = expected_cost(&p.dynamics, &p.expansion, old)?;
+            let predicted = expected_cost(&p.dynamics, &p.expansion, &self.controller)?;
+            let actual = expected_cost(&dynamics, &expansion, &self.controller)?;
+            self.step_mult =
+                next_step_mult(self.step_mult, before - predicted, before - actual, lo, hi);
+        }
+        self.fit = Some(Fit {
+            dynamics,
+            expansion,
+        });
+        Ok(self.step_mult)
+    }
+
+    /// Step 4: the C-step on this iteration's fit, minimising the expected cost subject to
+    /// KL(p_m ‖ π̄_m) ≤ `epsilon` · step multiplier, with π̄_m = `reference` (the policy
+    /// linearised at the condition's samples), η carried to the next C-step. The new controller
+    /// replaces the current one, which is kept with the fit for the next adjustment.
+    pub fn c_step(
+        &mut self,
+        reference: &LinearGaussianController,
+        epsilon: f64,
+    ) -> Result<&LinearGaussianController, MdgpsError> {
+        let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
+        let step = update(
+            &fit.dynamics,
+            &fit.expansion,
+            reference,
+            self.eta,
+            epsilon * self.step_mult,
+            &LqrOptions::default(),
+        )?;
+        self.eta = step.next_eta;
+        let old = std::mem::replace(&mut self.controller, step.controller);
+        self.previous = Some((old, fit));
+        Ok(&self.controller)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::shape::Shape;
+
+    #[test]
+    fn the_step_multiplier_follows_the_gps_rule() {
+        // Achieved what was predicted: mult = p / (2 · 1e-4) clipped to 5.
+        assert_eq!(next_step_mult(1.0, 2.0, 2.0, 0.5, 3.0), 3.0);
+        // Achieved half: mult = 2 / (2 · 1) = 1.
+        assert_eq!(next_step_mult(1.0, 2.0, 1.0, 0.5, 3.0), 1.0);
+        // Got worse: mult = 1 / (2 · 3) clipped to ≥ 0.1 → 1/6, kept ≥ 0.5.
+        assert_eq!(next_step_mult(1.0, 1.0, -2.0, 0.5, 3.0), 0.5);
+        assert!((next_step_mult(2.0, 1.0, -2.0, 0.1, 3.0) - 2.0 / 6.0).abs() < 1e-12);
+    }
+
+    /// x' = x + u from x0 = 1 exactly, cost ½ x² + ½ u² per step, over 4 steps.
+    fn scalar_problem() -> (LinearGaussianDynamics, CostExpansion) {
+        let shape = Shape::new(4, 1, 1);
+        let mut dynamics = LinearGaussianDynamics::zeros(shape);
+        for t in 0..4 {
+            dynamics.fm[t * 2] = 1.0;
+            dynamics.fm[t * 2 + 1] = 1.0;
+        }
+        dynamics.x0mu[0] = 1.0;
+        let mut expansion = CostExpansion::zeros(shape);
+        for t in 0..4 {
+            expansion.cm[t * 4] = 1.0;
+            expansion.cm[t * 4 + 3] = 1.0;
+        }
+        (dynamics, expansion)
+    }
+
+    #[test]
+    fn expected_cost_of_a_deterministic_scalar_system_matches_its_rollout() {
+        // u = −0.5 x: x_t = 0.5^t.
+        let (dynamics, expansion) = scalar_problem();
+        let mut controller = LinearGaussianController::zero(dynamics.shape, 1e-12);
+        controller.gain.iter_mut().for_each(|k| *k = -0.5);
+        let got = expected_cost(&dynamics, &expansion, &controller).unwrap();
+        let want: f64 = (0..4).map(|t| 0.5f64.powi(2 * t) * (0.5 + 0.125)).sum();
+        // The 1e-12 action variance adds ½ · 1e-12 per step and its propagation.
+        assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+    }
+
+    #[test]
+    fn a_c_step_needs_its_fit_lowers_the_expected_cost_and_adapts_the_next_step() {
+        let (dynamics, expansion) = scalar_problem();
+        let start = LinearGaussianController::zero(dynamics.shape, 1.0);
+        let mut state = ConditionState::new(start.clone(), 1.0);
+        assert!(state.c_step(&start, 1.0).is_err(), "no fit yet");
+        // The first fit has nothing to compare with: the multiplier stays 1.
+        let first = state.fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0);
+        assert_eq!(first.unwrap(), 1.0);
+        let before = expected_cost(&dynamics, &expansion, &start).unwrap();
+        let new = state.c_step(&start, 1.0).unwrap().clone();
+        let after = expected_cost(&dynamics, &expansion, &new).unwrap();
+        assert!(after < before, "{after} vs {before}");
+        assert_eq!(state.controller(), &new);
+        // The same exact model again: achieved = predicted, so the multiplier grows to its cap.
+        let mult = state.fitted(dynamics, expansion, 0.5, 3.0).unwrap();
+        assert_eq!(mult, 3.0);
+        assert_eq!(state.step_mult(), 3.0);
+    }
+}
