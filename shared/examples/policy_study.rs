@@ -28,9 +28,6 @@
 //!   PD swing-up-and-hold controller (C = v · I; with v = 0.001 its samples succeed at once and
 //!   it is the task's local controller): not part of any algorithm, a yardstick for what the
 //!   learner does with local controllers that hold the pendulum upright
-//! - `COUPLED=1` replace the task's iLQR loop by an MDGPS-style one (not Algorithm 2: the C-step
-//!   is bounded by KL to the policy's linearisation and the policy trains every iteration,
-//!   `COUPLED_STEPS` Adam steps, bound `COUPLED_KL` · T)
 //! - `DAGGER=r` after a task's training, `r` rounds of: policy rollouts on the task (the
 //!   noiseless one and `DAGGER_NOISY` with the policy's noise × `DAGGER_SCALE`, defaults 10, 1), relabelled with the
 //!   local controller and added to the task's data, then training again
@@ -45,7 +42,7 @@ use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::wrap_angle as wrap;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{RolloutId, sample_rollout, sample_rollouts, solve_condition};
+use smtgps_shared::ilqr::{RolloutId, sample_rollouts, solve_condition};
 use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData, train_task_relabelled};
 use smtgps_shared::trajectory::{Actor, Trajectory, rollout_actor};
 
@@ -189,169 +186,7 @@ struct Knobs {
     local_success: Option<f64>,
     local_max_speed: f64,
     heuristic_var: Option<f64>,
-    coupled: bool,
-    coupled_steps: usize,
-    coupled_eps: f64,
     obs: Observation,
-}
-
-/// An MDGPS-style inner loop for one task (NOT Algorithm 2, which keeps the C-step free of the
-/// policy): each iteration samples the local controller, fits the dynamics, takes the C-step
-/// with KL(p ‖ π̄) ≤ ε against the policy's linearisation π̄ around the samples, and trains the
-/// policy (with the EWC term of the earlier tasks) on the samples' states with the new
-/// controller's actions; it stops once the local controller's samples succeed and the policy
-/// alone does too.
-#[allow(clippy::too_many_arguments)]
-fn coupled_solve(
-    config: &Config,
-    env: &mut dyn smtgps_sim::env::Environment,
-    cond: &[f64],
-    cost: &dyn smtgps_shared::cost::Cost,
-    init: LinearGaussianController,
-    learner: &mut PolicyLearner,
-    seed: u64,
-    task: usize,
-    k: &Knobs,
-) -> Result<smtgps_shared::ilqr::ConditionResult> {
-    use smtgps_shared::cost::expansion::CostExpansion;
-    use smtgps_shared::dynamics::fit_dynamics;
-    use smtgps_shared::lqr::{LqrOptions, update};
-    let ilqr = config.ilqr();
-    let shape = init.shape;
-    let mut prior = config.dynamics().prior_for_task(seed, task as u64);
-    let fit = config.dynamics().fit_options();
-    let eps = k.coupled_eps * shape.t as f64;
-    let limits = config.action_limits();
-    let mut controller = init;
-    let mut eta = ilqr.initial_eta;
-    let mut noise = Vec::new();
-    let mut iterations = Vec::new();
-    let mut samples = Vec::new();
-    for it in 0..ilqr.max_iterations {
-        samples.clear();
-        for j in 0..ilqr.samples as u64 {
-            let id = RolloutId {
-                run_seed: seed,
-                task: task as u64,
-                iteration: it as u64,
-                sample: j,
-            };
-            samples.push(sample_rollout(
-                env,
-                cond,
-                &controller,
-                cost,
-                ilqr.noise_smoothing,
-                id,
-                &mut noise,
-            )?);
-        }
-        let successes = samples
-            .iter()
-            .filter(|s| env.is_success(s.final_state()))
-            .count();
-        let policy_final = policy_final_angle(env, cond, cost, learner)?;
-        let policy_ok = policy_final.is_some_and(|th| wrap(th).abs() < 0.1 * PI);
-        iterations.push(iteration_report(it, &samples, successes));
-        if k.verbose {
-            println!(
-                "      iteration {it}: local successes {successes}/{}, mean cost {:.1}, policy θ_T {}",
-                samples.len(),
-                iterations[it].mean_cost,
-                policy_final.map_or("-".into(), |t| format!("{:+.3}π", wrap(t) / PI))
-            );
-        }
-        if successes == samples.len() && policy_ok {
-            return Ok(smtgps_shared::ilqr::ConditionResult {
-                controller,
-                samples: samples.clone(),
-                iterations,
-                succeeded: true,
-                dynamics: None,
-            });
-        }
-        let mut xs = Vec::new();
-        let mut us = Vec::new();
-        for s in &samples {
-            xs.extend_from_slice(&s.xs);
-            us.extend_from_slice(&s.us);
-        }
-        let fitted = fit_dynamics(&xs, &us, shape, samples.len(), &mut prior, &fit)?;
-        let expansion = CostExpansion::around_samples(
-            cost,
-            shape,
-            samples.iter().map(|s| (&s.xs[..], &s.us[..])),
-        );
-        let reference = kl_reference(learner, &samples, &controller)?;
-        let step = update(
-            &fitted,
-            &expansion,
-            &reference,
-            eta,
-            eps,
-            &LqrOptions::default(),
-        )?;
-        eta = step.next_eta;
-        controller = step.controller;
-        let mut data = TaskData::from_samples(&samples, &controller)?;
-        data.clip_targets(&limits)?;
-        learner.train(&data, k.coupled_steps)?;
-    }
-    Ok(smtgps_shared::ilqr::ConditionResult {
-        controller,
-        samples,
-        iterations,
-        succeeded: false,
-        dynamics: None,
-    })
-}
-
-/// The policy's noiseless final angle θ_T on `cond`, once it has been trained (None before).
-fn policy_final_angle(
-    env: &mut dyn smtgps_sim::env::Environment,
-    cond: &[f64],
-    cost: &dyn smtgps_shared::cost::Cost,
-    learner: &PolicyLearner,
-) -> Result<Option<f64>> {
-    Ok(if learner.normalization().is_some() {
-        let tr = rollout_actor(env, cond, &mut learner.policy(), None, cost)?;
-        Some(tr.final_state()[0])
-    } else {
-        None
-    })
-}
-
-/// The report of coupled iteration `it`: its samples' mean cost and `successes`.
-fn iteration_report(
-    it: usize,
-    samples: &[Trajectory],
-    successes: usize,
-) -> smtgps_shared::ilqr::IterationReport {
-    smtgps_shared::ilqr::IterationReport {
-        iteration: it,
-        mean_cost: samples.iter().map(Trajectory::total_cost).sum::<f64>() / samples.len() as f64,
-        mean_goal_error: 0.0,
-        successes,
-        noiseless_goal_error: None,
-        kl: None,
-        eta: None,
-    }
-}
-
-/// What the C-step's KL bound is taken against: the policy's linearisation around `samples`
-/// once it has been trained, else the current `controller`.
-fn kl_reference(
-    learner: &PolicyLearner,
-    samples: &[Trajectory],
-    controller: &LinearGaussianController,
-) -> Result<LinearGaussianController> {
-    Ok(if learner.normalization().is_some() {
-        learner
-            .policy()
-            .linearize(samples, smtgps_shared::policy::DEFAULT_RIDGE)?
-    } else {
-        controller.clone()
-    })
 }
 
 /// One seed of Algorithm 2; returns how many tasks the policy alone solves after the last.
@@ -392,31 +227,17 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         if let Some(var) = k.heuristic_var {
             init = heuristic_controller(init.shape, &cond, var);
         }
-        let r = if k.coupled {
-            coupled_solve(
-                &config,
-                local_env.as_mut(),
-                &cond,
-                cost.as_ref(),
-                init,
-                &mut learner,
-                seed,
-                task,
-                k,
-            )?
-        } else {
-            solve_condition(
-                local_env.as_mut(),
-                &cond,
-                cost.as_ref(),
-                init,
-                &ilqr,
-                config.dynamics(),
-                seed,
-                task as u64,
-                |_| {},
-            )?
-        };
+        let r = solve_condition(
+            local_env.as_mut(),
+            &cond,
+            cost.as_ref(),
+            init,
+            &ilqr,
+            config.dynamics(),
+            seed,
+            task as u64,
+            |_| {},
+        )?;
         previous = Some(r.controller.clone());
         let first = RolloutId {
             run_seed: seed,
@@ -630,9 +451,6 @@ fn main() -> Result<()> {
         local_success: knob("LOCAL_SUCCESS"),
         local_max_speed: knob("LOCAL_MAX_SPEED").unwrap_or(f64::INFINITY),
         heuristic_var: knob("HEURISTIC_VAR"),
-        coupled: knob::<u8>("COUPLED").unwrap_or(0) > 0,
-        coupled_steps: knob("COUPLED_STEPS").unwrap_or(500),
-        coupled_eps: knob("COUPLED_KL").unwrap_or(1.0),
         obs: Observation {
             trig: obs.starts_with("trig"),
             time: obs.ends_with("+time"),
