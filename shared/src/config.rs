@@ -11,6 +11,7 @@ use thiserror::Error;
 
 use crate::cost::PendulumCostParams;
 use crate::ilqr::{DynamicsConfig, IlqrConfig};
+use crate::mdgps::{MdgpsConfig, MdgpsOptions};
 use crate::policy::PolicyConfig;
 use crate::search::SearchConfig;
 use smtgps_sim::params::{ParamError, non_negative, positive};
@@ -299,6 +300,9 @@ pub struct Experiment<E, C> {
     pub policy: PolicyConfig,
     /// `[pipeline]`.
     pub pipeline: PipelineConfig,
+    /// `[mdgps]` (optional: see [`MdgpsConfig`]).
+    #[serde(default)]
+    pub mdgps: MdgpsConfig,
 }
 
 impl<E, C> Experiment<E, C> {
@@ -317,6 +321,7 @@ impl<E, C> Experiment<E, C> {
         self.dynamics.validate().map_err(inv("dynamics"))?;
         validate_policy(&self.policy).map_err(inv("policy"))?;
         self.pipeline.validate().map_err(inv("pipeline"))?;
+        self.mdgps.validate().map_err(inv("mdgps"))?;
         self.run.validate(conditions).map_err(inv("run"))
     }
 }
@@ -495,6 +500,16 @@ impl Config {
         common_section!(self, pipeline)
     }
 
+    /// `[mdgps]`.
+    pub fn mdgps(&self) -> &MdgpsConfig {
+        common_section!(self, mdgps)
+    }
+
+    /// Algorithm 1's options: `[mdgps]`, its iterations defaulting to `[ilqr] max_iterations`.
+    pub fn mdgps_options(&self) -> MdgpsOptions {
+        self.mdgps().options(self.ilqr().max_iterations)
+    }
+
     /// The actuator limits per action dimension (±max_torque, ±torque_limit): the policy's
     /// imitation targets are clipped to them.
     pub fn action_limits(&self) -> Vec<f64> {
@@ -644,8 +659,11 @@ mod tests {
             );
         }
         let text = PENDULUM.replace("mode = \"smtgps\"", "mode = \"mdgps\"");
-        let e = parse(&text).unwrap_err().to_string();
-        assert!(e.contains("mdgps"), "{e}");
+        assert_eq!(parse(&text).unwrap().policy().mode, Mode::Mdgps);
+        let e = parse(&PENDULUM.replace("mode = \"smtgps\"", "mode = \"batch\""))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("batch") && e.contains("mdgps"), "{e}");
         // In words: the value and the rule, no empty value and no debug text.
         let e = parse(&PENDULUM.replace("lr = 1e-3", "lr = -0.001"))
             .unwrap_err()
@@ -654,6 +672,41 @@ mod tests {
             e.ends_with("policy.lr = -0.001: expected finite and > 0"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_mdgps_section_may_be_left_out_and_is_checked() {
+        // Left out: the defaults, its iterations those of [ilqr].
+        let without = PENDULUM.split("\n[mdgps]").next().unwrap_or(PENDULUM);
+        assert!(!without.contains("policy_steps"));
+        let c = parse(without).unwrap();
+        let o = c.mdgps_options();
+        assert_eq!(o.iterations, c.ilqr().max_iterations);
+        assert_eq!(
+            (o.policy_steps, o.min_step_mult, o.max_step_mult),
+            (2000, 0.5, 3.0)
+        );
+        let with = |section: &str| format!("{without}\n[mdgps]\n{section}\n");
+        let c = parse(&with("iterations = 7\npolicy_steps = 300")).unwrap();
+        assert_eq!(c.mdgps_options().iterations, 7);
+        assert_eq!(c.mdgps_options().policy_steps, 300);
+        for (section, key) in [
+            ("iterations = 0", "mdgps.iterations"),
+            ("policy_steps = 0", "mdgps.policy_steps"),
+            ("min_step_mult = 0.0", "mdgps.min_step_mult"),
+            (
+                "min_step_mult = 2.0\nmax_step_mult = 1.0",
+                "mdgps.max_step_mult",
+            ),
+        ] {
+            let e = parse(&with(section)).unwrap_err();
+            assert!(
+                matches!(&e, ConfigError::Invalid { key: k, .. } if k == key),
+                "{section} -> {e}"
+            );
+        }
+        let e = parse(&with("step = 1")).unwrap_err().to_string();
+        assert!(e.contains("step"), "{e}");
     }
 
     #[test]

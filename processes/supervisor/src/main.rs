@@ -169,12 +169,12 @@ enum Command {
         /// The run directory (default: runs/RUN-mdgps).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Iterations (default: ilqr.max_iterations).
+        /// Iterations (default: mdgps.iterations, else ilqr.max_iterations).
         #[arg(long)]
         iterations: Option<usize>,
-        /// Adam steps per S-step.
-        #[arg(long, default_value_t = 2000)]
-        policy_steps: usize,
+        /// Adam steps per S-step (default: mdgps.policy_steps, 2000).
+        #[arg(long)]
+        policy_steps: Option<usize>,
         /// The tasks in sequence instead (SMT-GPS with MDGPS's coupled C-step): each task's
         /// condition alone, the S-steps with the EWC term of the earlier tasks, a checkpoint
         /// and an evaluation on every task so far after each.

@@ -16,14 +16,14 @@ use smtgps_shared::policy::PolicyLearner;
 use smtgps_shared::trajectory::rollout_actor;
 
 /// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per
-/// S-step, `iterations` iterations, by default `ilqr.max_iterations`) into `out` (default
+/// S-step and `iterations` iterations override `[mdgps]`) into `out` (default
 /// `runs/<run.name>-mdgps`).
 pub fn run(
     config_path: &Path,
     seed: Option<u64>,
     out: Option<PathBuf>,
     iterations: Option<usize>,
-    policy_steps: usize,
+    policy_steps: Option<usize>,
     sequential: bool,
 ) -> anyhow::Result<()> {
     let text =
@@ -40,11 +40,11 @@ pub fn run(
     std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
     std::fs::write(dir.join("config.toml"), &text)
         .with_context(|| dir.join("config.toml").display().to_string())?;
+    let defaults = config.mdgps_options();
     let options = MdgpsOptions {
-        iterations: iterations.unwrap_or(config.ilqr().max_iterations),
-        policy_steps,
-        min_step_mult: 0.5,
-        max_step_mult: 3.0,
+        iterations: iterations.unwrap_or(defaults.iterations),
+        policy_steps: policy_steps.unwrap_or(defaults.policy_steps),
+        ..defaults
     };
     let env = make_env(&config)?;
     let d = env.dims();

@@ -53,6 +53,7 @@ impl PolicyLearner {
         w.0.push(match c.mode {
             Mode::Smtgps => 0,
             Mode::Policy1 => 1,
+            Mode::Mdgps => 2,
         });
         w.u64(c.seed);
         w.0.push(c.features.to_byte());
@@ -240,6 +241,7 @@ fn read_config(
     let mode = match r.u8("mode")? {
         0 => Mode::Smtgps,
         1 => Mode::Policy1,
+        2 => Mode::Mdgps,
         m => return Err(corrupt("mode", &format!("unknown mode byte {m}"))),
     };
     let seed = r.u64("seed")?;

@@ -15,8 +15,10 @@ use crate::policy::mlp::{Activation, MlpLayout, Workspace};
 use crate::policy::normalize::Normalization;
 use crate::rng::{Rng, mix_seed};
 
-/// Which learner: SMT-GPS (EWC anchors weighted by λ_i) or the Policy1 baseline (every λ_i = 0:
-/// plain fine-tuning; the Fisher is still computed and stored, for Fig. 5).
+/// Which method: SMT-GPS (EWC anchors weighted by λ_i), the Policy1 baseline (every λ_i = 0:
+/// plain fine-tuning; the Fisher is still computed and stored, for Fig. 5), or the MDGPS
+/// baseline (Algorithm 1: every condition at once, `smtgps run` drives `shared::mdgps`; it
+/// leaves no anchors).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
@@ -24,6 +26,8 @@ pub enum Mode {
     Smtgps,
     /// λ_i = 0 for every task.
     Policy1,
+    /// Algorithm 1 (λ_i = 0 should an anchor be set).
+    Mdgps,
 }
 
 /// The learner's settings (docs/design.md §6 defaults), which are also the config's `[policy]`
@@ -379,7 +383,7 @@ impl PolicyLearner {
     /// `ewc_lambda`.
     pub fn lambda_for_task(&self, task: usize) -> f64 {
         match self.config.mode {
-            Mode::Policy1 => 0.0,
+            Mode::Policy1 | Mode::Mdgps => 0.0,
             Mode::Smtgps => self
                 .config
                 .task_lambdas
