@@ -5,7 +5,10 @@
 //!
 //! Each task has its own prior, seeded by `DynamicsConfig::prior_for_task` as in `solve_condition`; each
 //! (task, iteration) is fitted once (a repeated go-ahead re-publishes the stored fit, so the
-//! prior sees exactly the single-process sequence of fits).
+//! prior sees exactly the single-process sequence of fits). Under Algorithm 2 the tasks come
+//! one after another and an earlier task's messages are stale; under MDGPS
+//! (`[policy] mode = "mdgps"`) every condition is a task of its own, all at once, each with its
+//! prior, its latest iteration's samples and its last fit.
 
 use std::time::Duration;
 
@@ -26,17 +29,23 @@ use smtgps_wire::{
 /// The name this worker logs under.
 const WHO: &str = "smtgps-dynamics-fitter";
 
+/// One task's prior, the samples of its latest iteration and its last fit.
+struct TaskFit {
+    prior: GmmPrior,
+    batch: Option<IterationBatch>,
+    last: Option<(StageId, Result<LinearGaussianDynamics, String>)>,
+}
+
 /// The fitter's state, free of I/O.
 pub struct Fitter {
     config: Config,
     shape: Shape,
     n: usize,
     fit_options: FitOptions,
-    task: Option<u32>,
-    prior: Option<GmmPrior>,
-    batch: Option<IterationBatch>,
+    /// Every condition at once (MDGPS), else one task after another.
+    all_at_once: bool,
+    tasks: std::collections::BTreeMap<u32, TaskFit>,
     go: Option<StageId>,
-    last: Option<(StageId, Result<LinearGaussianDynamics, String>)>,
 }
 
 /// What the fitter has to publish.
@@ -54,29 +63,35 @@ impl Fitter {
         Fitter {
             n: config.ilqr().samples,
             fit_options: config.dynamics().fit_options(),
+            all_at_once: config.policy().mode == smtgps_shared::policy::Mode::Mdgps,
             config,
             shape,
-            task: None,
-            prior: None,
-            batch: None,
+            tasks: std::collections::BTreeMap::new(),
             go: None,
-            last: None,
         }
     }
 
+    /// Whether messages of `task` are taken: a new task gets its prior (under Algorithm 2 it
+    /// replaces the earlier ones, whose messages are stale from then on).
     fn ensure_task(&mut self, task: u32) -> bool {
-        match self.task {
-            Some(t) if t == task => true,
-            Some(t) if t > task => false,
-            _ => {
-                let prior = self.config.dynamics();
-                self.prior = Some(prior.prior_for_task(self.config.run().seed, u64::from(task)));
-                self.task = Some(task);
-                self.batch = None;
-                self.go = None;
-                true
-            }
+        if self.tasks.contains_key(&task) {
+            return true;
         }
+        if !self.all_at_once {
+            if self.tasks.keys().any(|&t| t > task) {
+                return false;
+            }
+            self.tasks.clear();
+            self.go = None;
+        }
+        let prior = self.config.dynamics();
+        let fit = TaskFit {
+            prior: prior.prior_for_task(self.config.run().seed, u64::from(task)),
+            batch: None,
+            last: None,
+        };
+        self.tasks.insert(task, fit);
+        true
     }
 
     /// A task assignment.
@@ -84,7 +99,7 @@ impl Fitter {
         self.ensure_task(task);
     }
 
-    /// A trajectory (training samples 0..N of the current task are kept).
+    /// A trajectory (training samples 0..N of each task's latest iteration are kept).
     pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) -> Offer {
         if h.flags & FLAG_EVALUATION != 0 || !h.is_ok() {
             return Offer::Outside;
@@ -92,13 +107,17 @@ impl Fitter {
         if !self.ensure_task(h.task) {
             return Offer::Outside;
         }
+        let (shape, n) = (self.shape, self.n);
+        let Some(task) = self.tasks.get_mut(&h.task) else {
+            return Offer::Outside;
+        };
         let id = (h.task, h.iteration);
-        match &self.batch {
+        match &task.batch {
             Some(b) if b.id > id => return Offer::Outside,
             Some(b) if b.id == id => {}
-            _ => self.batch = Some(IterationBatch::new(id, self.shape, self.n)),
+            _ => task.batch = Some(IterationBatch::new(id, shape, n)),
         }
-        self.batch
+        task.batch
             .as_mut()
             .map_or(Offer::Outside, |b| b.offer(id, h.sample, tr))
     }
@@ -113,11 +132,12 @@ impl Fitter {
     /// Whether [`poll`](Self::poll) would fit now (not re-publish): a long call ahead.
     pub fn will_fit(&self) -> bool {
         self.go.is_some_and(|go| {
-            self.last.as_ref().is_none_or(|(id, _)| *id != go)
-                && self
-                    .batch
-                    .as_ref()
-                    .is_some_and(|b| b.id == go && b.is_complete())
+            self.tasks.get(&go.0).is_some_and(|t| {
+                t.last.as_ref().is_none_or(|(id, _)| *id != go)
+                    && t.batch
+                        .as_ref()
+                        .is_some_and(|b| b.id == go && b.is_complete())
+            })
         })
     }
 
@@ -125,25 +145,26 @@ impl Fitter {
     /// go-ahead); None while there is nothing to publish.
     pub fn poll(&mut self) -> Option<Output<'_>> {
         let go = self.go?;
-        if self.last.as_ref().is_none_or(|(id, _)| *id != go) {
-            let batch = self
+        let (shape, n) = (self.shape, self.n);
+        let task = self.tasks.get_mut(&go.0)?;
+        if task.last.as_ref().is_none_or(|(id, _)| *id != go) {
+            let batch = task
                 .batch
                 .as_ref()
                 .filter(|b| b.id == go && b.is_complete())?;
-            let prior = self.prior.as_mut()?;
             let fit = fit_dynamics(
                 &batch.xs,
                 &batch.us,
-                self.shape,
-                self.n,
-                prior,
+                shape,
+                n,
+                &mut task.prior,
                 &self.fit_options,
             )
             .map_err(|e| e.to_string());
-            self.last = Some((go, fit));
+            task.last = Some((go, fit));
         }
         self.go = None;
-        match &self.last {
+        match &task.last {
             Some((id, Ok(d))) => Some(Output::Dynamics(*id, d)),
             Some((id, Err(e))) => Some(Output::Failed(*id, e)),
             None => None,

@@ -21,6 +21,7 @@ use smtgps_sim::env::Environment;
 use smtgps_wire::policy::policy_parts;
 use smtgps_wire::{Control, ControllerSlices, FLAG_EVALUATION, Header, Phase, TrajectorySlices};
 
+pub mod mdgps;
 mod run;
 mod s_step;
 pub use run::run;

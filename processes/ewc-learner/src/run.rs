@@ -105,9 +105,13 @@ type JobResult = (
     Duration,
 );
 
-/// Runs the learner until a Shutdown control message or Ctrl-C.
+/// Runs the learner until a Shutdown control message or Ctrl-C (under
+/// `[policy] mode = "mdgps"`, Algorithm 1's S-steps: [`crate::mdgps`]).
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut config = load_config(&args.config)?;
+    if config.policy().mode == smtgps_shared::policy::Mode::Mdgps {
+        return crate::mdgps::run(args, config);
+    }
     let mut core = Learner::new(&config)?;
     let shape = core.shape();
     let layout = smtgps_wire::policy::policy_layout(&config, shape)?;

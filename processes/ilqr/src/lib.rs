@@ -269,6 +269,8 @@ impl Optimiser {
     }
 }
 
+pub mod mdgps;
+
 fn publish(
     out: &smtgps_wire::SlicePublisher<slice::Controller>,
     shape: Shape,
@@ -294,9 +296,13 @@ fn publish(
     Ok(())
 }
 
-/// Runs the optimiser until a Shutdown control message or Ctrl-C.
+/// Runs the optimiser until a Shutdown control message or Ctrl-C (under
+/// `[policy] mode = "mdgps"`, the optimiser of every condition: [`mdgps`]).
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
+    if config.policy().mode == smtgps_shared::policy::Mode::Mdgps {
+        return mdgps::run(args, config);
+    }
     let period = Duration::from_millis(config.pipeline().heartbeat_ms);
     let mut opt = Optimiser::new(config)?.with_config_path(&args.config);
     let shape = opt.shape();

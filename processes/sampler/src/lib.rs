@@ -5,7 +5,10 @@
 //! results do not depend on how many samplers share the work.
 //!
 //! A request waits until the controller (or policy) it names has arrived; a request for an
-//! older one than the sampler holds is stale (the stage is over) and dropped.
+//! older one than the sampler holds is stale (the stage is over) and dropped. Under MDGPS
+//! (`[policy] mode = "mdgps"`) the conditions take turns: the ilqr publishes the controller of
+//! the condition sampled next, the sampler holds the latest one received whatever its
+//! (task, iteration), and a request for another waits ([`Order::Latest`]).
 
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -44,12 +47,42 @@ pub enum Readiness {
     Drop,
 }
 
+/// How the local controllers of a run follow each other.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Order {
+    /// In (task, iteration) order (Algorithm 2): an older one than the sampler holds is stale.
+    Ascending,
+    /// Condition by condition, each published again before it is sampled (Algorithm 1): the
+    /// latest one received is held, and nothing is stale.
+    Latest,
+}
+
+impl Order {
+    /// The order of `config`'s method.
+    pub fn of(config: &Config) -> Self {
+        match config.policy().mode {
+            smtgps_shared::policy::Mode::Mdgps => Order::Latest,
+            _ => Order::Ascending,
+        }
+    }
+
+    /// Whether a controller of `id` replaces the one of `held`.
+    pub fn replaces(self, id: StageId, held: Option<StageId>) -> bool {
+        match self {
+            Order::Ascending => held.is_none_or(|h| id >= h),
+            Order::Latest => true,
+        }
+    }
+}
+
 /// Readiness of `req` when the sampler holds the local controller `controller` and the policy
-/// trained after task `policy`.
+/// trained after task `policy` (under MDGPS: after iteration `policy`), its controllers
+/// following each other in `order`.
 pub fn readiness(
     req: &RolloutRequest,
     controller: Option<StageId>,
     policy: Option<u32>,
+    order: Order,
 ) -> Readiness {
     if req.sample_end < req.sample_begin {
         return Readiness::Drop;
@@ -57,7 +90,9 @@ pub fn readiness(
     match ControllerKind::from_u32(req.controller) {
         Some(ControllerKind::Local) => match controller {
             Some(id) if id == (req.task, req.iteration) => Readiness::Run,
-            Some(id) if id > (req.task, req.iteration) => Readiness::Drop,
+            Some(id) if id > (req.task, req.iteration) && order == Order::Ascending => {
+                Readiness::Drop
+            }
             _ => Readiness::Wait,
         },
         Some(ControllerKind::Global) => match policy {
@@ -255,6 +290,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut rollouts = 0u64;
     let mut clock = smtgps_process::ComputeClock::default();
     let mut held: Option<Received<slice::Controller>> = None;
+    let order = Order::of(&config);
     let mut policy: Option<(u32, GlobalPolicy)> = None;
     let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
     let parent = ParentWatch::new();
@@ -270,10 +306,10 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         }
         drain_slices(&who, &controllers, |m| {
             let h = *m.header();
-            let newer = held
+            let held_id = held
                 .as_ref()
-                .is_none_or(|c| (h.task, h.iteration) >= (c.header().task, c.header().iteration));
-            if h.is_ok() && newer {
+                .map(|c| (c.header().task, c.header().iteration));
+            if h.is_ok() && order.replaces((h.task, h.iteration), held_id) {
                 held = Some(m);
             }
             Ok(Flow::Continue)
@@ -299,7 +335,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         let policy_task = policy.as_ref().map(|(t, _)| *t);
         let mut keep = VecDeque::new();
         while let Some(req) = pending.pop_front() {
-            match readiness(&req, held_id, policy_task) {
+            match readiness(&req, held_id, policy_task, order) {
                 Readiness::Wait => keep.push_back(req),
                 Readiness::Drop => {}
                 Readiness::Run => {
@@ -377,20 +413,39 @@ mod tests {
 
     #[test]
     fn a_request_waits_for_its_controller_and_stale_ones_are_dropped() {
+        const A: Order = Order::Ascending;
         let r = req(1, 2, ControllerKind::Local, 0);
-        assert_eq!(readiness(&r, None, None), Readiness::Wait);
-        assert_eq!(readiness(&r, Some((1, 1)), None), Readiness::Wait);
-        assert_eq!(readiness(&r, Some((0, 9)), None), Readiness::Wait);
-        assert_eq!(readiness(&r, Some((1, 2)), None), Readiness::Run);
-        assert_eq!(readiness(&r, Some((1, 3)), None), Readiness::Drop);
-        assert_eq!(readiness(&r, Some((2, 0)), None), Readiness::Drop);
+        assert_eq!(readiness(&r, None, None, A), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 1)), None, A), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((0, 9)), None, A), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 2)), None, A), Readiness::Run);
+        assert_eq!(readiness(&r, Some((1, 3)), None, A), Readiness::Drop);
+        assert_eq!(readiness(&r, Some((2, 0)), None, A), Readiness::Drop);
         let g = req(1, 0, ControllerKind::Global, 0);
-        assert_eq!(readiness(&g, Some((1, 2)), None), Readiness::Wait);
-        assert_eq!(readiness(&g, None, Some(0)), Readiness::Wait);
-        assert_eq!(readiness(&g, None, Some(1)), Readiness::Run);
-        assert_eq!(readiness(&g, None, Some(2)), Readiness::Drop);
+        assert_eq!(readiness(&g, Some((1, 2)), None, A), Readiness::Wait);
+        assert_eq!(readiness(&g, None, Some(0), A), Readiness::Wait);
+        assert_eq!(readiness(&g, None, Some(1), A), Readiness::Run);
+        assert_eq!(readiness(&g, None, Some(2), A), Readiness::Drop);
         let mut bad = r;
         bad.controller = 7;
-        assert_eq!(readiness(&bad, Some((1, 2)), None), Readiness::Drop);
+        assert_eq!(readiness(&bad, Some((1, 2)), None, A), Readiness::Drop);
+    }
+
+    #[test]
+    fn under_mdgps_the_latest_controller_is_held_and_nothing_is_stale() {
+        const L: Order = Order::Latest;
+        // Condition 1's controller of iteration 2, while the sampler holds condition 3's.
+        let r = req(1, 2, ControllerKind::Local, 0);
+        assert_eq!(readiness(&r, Some((3, 2)), None, L), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 3)), None, L), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 2)), None, L), Readiness::Run);
+        // Published again before it is sampled, an older (task, iteration) replaces a newer.
+        assert!(L.replaces((1, 2), Some((3, 2))));
+        assert!(!Order::Ascending.replaces((1, 2), Some((3, 2))));
+        assert!(Order::Ascending.replaces((3, 2), Some((1, 2))));
+        // Policies still come in order (MDGPS numbers them by iteration).
+        let g = req(1, 0, ControllerKind::Global, 0);
+        assert_eq!(readiness(&g, None, Some(2), L), Readiness::Drop);
+        assert_eq!(readiness(&g, None, Some(1), L), Readiness::Run);
     }
 }

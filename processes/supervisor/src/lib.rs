@@ -33,6 +33,8 @@ pub mod attach;
 pub mod experiment;
 pub mod hold;
 pub mod jobs;
+mod mdgps_driver;
+pub mod mdgps_log;
 pub mod plan;
 mod pool;
 mod pump;
@@ -265,6 +267,13 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     let mut sup = startup::open_supervisor(&config, shape, &layout, spawn)?;
     interrupted("creating the run's services")?;
 
+    let mdgps = config.policy().mode == smtgps_shared::policy::Mode::Mdgps;
+    if mdgps && opts.resume {
+        return Err(ProcessError::Usage(
+            "--resume: an MDGPS run ([policy] mode = \"mdgps\") cannot be resumed; start it again"
+                .into(),
+        ));
+    }
     let done = if opts.resume {
         let (rows, checkpoint, task) = startup::resume_point(&dir, &config, &layout)?;
         sup.spawn.resume = Some((checkpoint, task));
@@ -283,12 +292,22 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
             if sup.timings.recoveries == 0 {
                 sup.timings.startup = start.elapsed();
             }
-            drive(&mut sup, &dir, done.clone())
+            if mdgps {
+                mdgps_driver::drive(&mut sup, &dir)
+            } else {
+                drive(&mut sup, &dir, done.clone())
+            }
         });
         let max = config.pipeline().max_restarts;
         let Err(ProcessError::WorkerLost(lost)) = &result else {
             break result;
         };
+        if mdgps {
+            let why = format!(
+                "{lost}; an MDGPS run does not recover a lost worker (it keeps no checkpoint between iterations): start it again"
+            );
+            break Err(ProcessError::WorkerLost(why));
+        }
         if sup.timings.recoveries >= max {
             let why = format!(
                 "{lost} (past [pipeline] max_restarts = {max}); continue the run with `smtgps run {} --resume`",

@@ -5,7 +5,6 @@
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::Context;
 use smtgps_shared::config::{Config, override_run_seed};
@@ -14,6 +13,7 @@ use smtgps_shared::experiment::make_env;
 use smtgps_shared::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
 use smtgps_shared::policy::PolicyLearner;
 use smtgps_shared::trajectory::rollout_actor;
+use smtgps_supervisor::mdgps_log::MdgpsLog;
 
 /// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per
 /// S-step and `iterations` iterations override `[mdgps]`) into `out` (default
@@ -49,38 +49,10 @@ pub fn run(
     let env = make_env(&config)?;
     let d = env.dims();
     let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone())?;
-    let start = Instant::now();
-    let mut csv = String::from(
-        "iteration,condition,mean_cost,successes,samples,policy_final_error,policy_success,step_mult\n",
-    );
     let samples = config.ilqr().samples;
-    let mut last = Vec::new();
+    let mut log = MdgpsLog::new(&dir, samples);
     let mut seq = String::from("after_task,task,condition,final_goal_error,success\n");
-    let observe = |r: &smtgps_shared::mdgps::IterationReport| {
-        for c in &r.conditions {
-            let _ = writeln!(
-                csv,
-                "{},{},{:.6},{},{samples},{:.6},{},{:.4}",
-                r.iteration,
-                c.condition,
-                c.mean_cost,
-                c.successes,
-                c.policy_error,
-                if c.policy_success { "yes" } else { "no" },
-                c.step_mult
-            );
-        }
-        let ok = r.conditions.iter().filter(|c| c.policy_success).count();
-        eprintln!(
-            "mdgps iteration {} ({:.0} s): local successes {:?} of {samples}; the policy alone succeeds on {ok} of {}",
-            r.iteration,
-            start.elapsed().as_secs_f64(),
-            r.conditions.iter().map(|c| c.successes).collect::<Vec<_>>(),
-            r.conditions.len()
-        );
-        let _ = std::fs::write(dir.join("mdgps.csv"), &csv);
-        last = r.conditions.clone();
-    };
+    let observe = |r: &smtgps_shared::mdgps::IterationReport| log.observe(r);
     if sequential {
         let mut env = make_env(&config)?;
         run_mdgps_sequential(
@@ -98,55 +70,16 @@ pub fn run(
     if !sequential {
         learner.save(&dir.join(format!("learner-after-task{tasks}.bin")))?;
     }
-    let md = summary_md(
-        &config,
-        &options,
-        samples,
-        start.elapsed().as_secs_f64(),
-        &last,
-    );
-    std::fs::write(dir.join("results.md"), md).context("results.md")?;
-    let ok = last.iter().filter(|c| c.policy_success).count();
+    log.write_summary(&config, &options).context("results.md")?;
+    let ok = log.last().iter().filter(|c| c.policy_success).count();
     println!(
         "smtgps mdgps: {} iterations in {:.1} s; the policy alone succeeds on {ok} of {}; results in {}",
         options.iterations,
-        start.elapsed().as_secs_f64(),
-        last.len(),
+        log.seconds(),
+        log.last().len(),
         dir.display()
     );
     Ok(())
-}
-
-/// `results.md`: the run's settings and the policy alone on each condition after the last
-/// iteration.
-fn summary_md(
-    config: &Config,
-    options: &MdgpsOptions,
-    samples: usize,
-    seconds: f64,
-    last: &[smtgps_shared::mdgps::ConditionReport],
-) -> String {
-    let mut md = format!(
-        "# smtgps MDGPS baseline\n\nSeed {}, conditions {:?} trained together, {} iterations of {} samples each, {} Adam steps per S-step, {seconds:.1} s.\n\
-         The policy alone after the last iteration (noiseless):\n\n| condition | final goal error | success | local successes | step multiplier |\n|---|---|---|---|---|\n",
-        config.run().seed,
-        config.run().task_order,
-        options.iterations,
-        samples,
-        options.policy_steps,
-    );
-    for c in last {
-        let _ = writeln!(
-            md,
-            "| {} | {:.4} | {} | {}/{samples} | {:.2} |",
-            c.condition,
-            c.policy_error,
-            if c.policy_success { "yes" } else { "no" },
-            c.successes,
-            c.step_mult
-        );
-    }
-    md
 }
 
 /// After task m of a sequential run: its checkpoint, and the policy alone on every task so far

@@ -62,7 +62,12 @@ impl Supervisor {
         Ok(())
     }
 
-    fn send_control(&self, phase: Phase, task: u32, iteration: u32) -> Result<(), ProcessError> {
+    pub(crate) fn send_control(
+        &self,
+        phase: Phase,
+        task: u32,
+        iteration: u32,
+    ) -> Result<(), ProcessError> {
         self.control.send(Control {
             command: ControlCommand::SetPhase as u32,
             phase: phase as u32,

@@ -154,6 +154,9 @@ pub enum Phase {
     Evaluation = 4,
     /// Done.
     Finished = 5,
+    /// MDGPS (Algorithm 1): the first S-step, on every condition's samples labelled with its
+    /// starting controller, before the first C-step linearises the policy.
+    CatchUp = 6,
 }
 
 impl Phase {
@@ -166,6 +169,7 @@ impl Phase {
             3 => Phase::PolicyTraining,
             4 => Phase::Evaluation,
             5 => Phase::Finished,
+            6 => Phase::CatchUp,
             _ => return None,
         })
     }

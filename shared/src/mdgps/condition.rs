@@ -6,7 +6,7 @@
 use crate::controller::LinearGaussianController;
 use crate::cost::expansion::CostExpansion;
 use crate::dynamics::LinearGaussianDynamics;
-use crate::lqr::{LqrError, LqrOptions, forward, update};
+use crate::lqr::{ControllerRef, LqrError, LqrOptions, forward, update};
 
 use super::MdgpsError;
 
@@ -107,12 +107,13 @@ impl ConditionState {
     /// KL(p_m ‖ π̄_m) ≤ `epsilon` · step multiplier, with π̄_m = `reference` (the policy
     /// linearised at the condition's samples), η carried to the next C-step. The new controller
     /// replaces the current one, which is kept with the fit for the next adjustment.
-    pub fn c_step(
+    pub fn c_step<'a>(
         &mut self,
-        reference: &LinearGaussianController,
+        reference: impl Into<ControllerRef<'a>>,
         epsilon: f64,
     ) -> Result<&LinearGaussianController, MdgpsError> {
         let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
+        let reference: ControllerRef<'_> = reference.into();
         let step = update(
             &fit.dynamics,
             &fit.expansion,

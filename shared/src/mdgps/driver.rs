@@ -200,13 +200,9 @@ fn s_step(
         with_kept = samples[0].iter().chain(kept).cloned().collect();
         vec![&with_kept[..]]
     };
-    let mut parts = Vec::with_capacity(labelled.len());
-    for (s, c) in labelled.iter().zip(states) {
-        let mut d = TaskData::from_samples(s, c.controller())?;
-        d.clip_targets(limits)?;
-        parts.push(d);
-    }
-    let data = TaskData::merged(&parts.iter().collect::<Vec<_>>())?;
+    let controllers: Vec<_> = states.iter().map(ConditionState::controller).collect();
+    let n = labelled.len();
+    let data = super::s_step_data(&labelled, &controllers[..n], limits)?;
     learner.train(&data, steps)?;
     Ok(data)
 }

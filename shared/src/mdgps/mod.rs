@@ -171,6 +171,32 @@ impl MdgpsConfig {
     }
 }
 
+/// The S-step's data: every condition's `samples` (in condition order), each state labelled
+/// with its condition's controller's action (clipped to the actuator `limits`) and weighted by
+/// its precision. Every driver trains on this, so that they train on the same points.
+pub fn s_step_data(
+    samples: &[&[crate::trajectory::Trajectory]],
+    controllers: &[&crate::controller::LinearGaussianController],
+    limits: &[f64],
+) -> Result<crate::policy::TaskData, MdgpsError> {
+    if samples.len() != controllers.len() {
+        return Err(MdgpsError::Options(format!(
+            "{} conditions' samples but {} controllers",
+            samples.len(),
+            controllers.len()
+        )));
+    }
+    let mut parts = Vec::with_capacity(samples.len());
+    for (s, c) in samples.iter().zip(controllers) {
+        let mut d = crate::policy::TaskData::from_samples(s, c)?;
+        d.clip_targets(limits)?;
+        parts.push(d);
+    }
+    Ok(crate::policy::TaskData::merged(
+        &parts.iter().collect::<Vec<_>>(),
+    )?)
+}
+
 /// One condition's state after an iteration.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ConditionReport {

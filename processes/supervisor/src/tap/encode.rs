@@ -267,6 +267,7 @@ fn phase_name(v: u32) -> &'static str {
         Some(Phase::PolicyTraining) => "policy-training",
         Some(Phase::Evaluation) => "evaluation",
         Some(Phase::Finished) => "finished",
+        Some(Phase::CatchUp) => "catch-up",
         None => "unknown",
     }
 }

@@ -1,0 +1,403 @@
+//! The ewc-learner process under MDGPS (`[policy] mode = "mdgps"`, Algorithm 1): it keeps every
+//! condition's samples of its latest iteration and its latest local controller, and
+//! - on `SetPhase(CatchUp, 0, 0)` trains the untrained policy on every condition's samples of
+//!   iteration 0 labelled with the starting controllers (`[mdgps] policy_steps` Adam steps);
+//! - on `SetPhase(LocalOptimisation, m, k)` publishes the policy linearised at condition m's
+//!   samples of iteration k (`policy-linearisation (m, k)`), the C-step's reference;
+//! - on `SetPhase(PolicyTraining, 0, k)` takes the S-step of iteration k: every condition's
+//!   samples of iteration k labelled with its new controller (k + 1), and publishes the policy
+//!   as version k (`policy`, task = iteration = k), its checkpoint written as the one after the
+//!   last task (as `smtgps mdgps` writes it).
+//!
+//! The data and the training are `shared::mdgps`'s ([`s_step_data`]), so the policy equals the
+//! single-process loop's bit for bit. Training runs on a thread of its own, so the heartbeat
+//! goes on; a repeated go-ahead re-publishes its stored result.
+
+use std::collections::BTreeMap;
+
+use smtgps_process::{ProcessError, StageId, shape_of};
+use smtgps_shared::config::Config;
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::experiment::make_env;
+use smtgps_shared::mdgps::s_step_data;
+use smtgps_shared::policy::{PolicyLearner, TaskData};
+use smtgps_shared::shape::Shape;
+use smtgps_shared::trajectory::Trajectory;
+use smtgps_wire::policy::policy_parts;
+use smtgps_wire::{Control, ControllerSlices, FLAG_EVALUATION, Header, Phase, TrajectorySlices};
+
+/// Which training a go-ahead asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Training {
+    /// The first S-step, on the starting controllers.
+    CatchUp,
+    /// The S-step of iteration k.
+    Iteration(u32),
+}
+
+/// What [`MdgpsLearner::poll`] asks the shell to do.
+#[derive(Debug)]
+pub enum Poll {
+    /// Nothing.
+    Nothing,
+    /// Train `learner` on `data` for `steps` Adam steps, then hand it back to
+    /// [`MdgpsLearner::finish`].
+    Train(Training, Box<PolicyLearner>, TaskData, usize),
+    /// Publish the policy linearised at (task, iteration)'s samples.
+    Linearised(StageId, LinearGaussianController),
+    /// Publish the policy of iteration k (its payload).
+    Policy(u32, Vec<f64>),
+    /// A go-ahead could not be served: publish a failure of (task, iteration).
+    Failed(StageId, String),
+}
+
+/// One condition's samples of its latest iteration (None: not in yet).
+type Samples = (u32, Vec<Option<Trajectory>>);
+
+/// The learner's state under MDGPS, free of I/O.
+pub struct MdgpsLearner {
+    shape: Shape,
+    n: usize,
+    conditions: u32,
+    limits: Vec<f64>,
+    steps: usize,
+    learner: Option<PolicyLearner>,
+    samples: BTreeMap<u32, Samples>,
+    controllers: BTreeMap<u32, (StageId, LinearGaussianController)>,
+    linearise: Option<StageId>,
+    train: Option<Training>,
+    caught_up: bool,
+    trained: Option<(u32, Vec<f64>)>,
+}
+
+impl MdgpsLearner {
+    /// From the config.
+    pub fn new(config: &Config) -> Result<Self, ProcessError> {
+        let shape = shape_of(make_env(config)?.as_ref());
+        let learner = PolicyLearner::new(shape.dx, shape.du, config.policy().clone())?;
+        Ok(MdgpsLearner {
+            shape,
+            n: config.ilqr().samples,
+            conditions: config.run().task_order.len() as u32,
+            limits: config.action_limits(),
+            steps: config.mdgps_options().policy_steps,
+            caught_up: learner.normalization().is_some(),
+            learner: Some(learner),
+            samples: BTreeMap::new(),
+            controllers: BTreeMap::new(),
+            linearise: None,
+            train: None,
+            trained: None,
+        })
+    }
+
+    /// The run's shape.
+    pub fn shape(&self) -> Shape {
+        self.shape
+    }
+
+    /// The learner, when it is not training.
+    pub fn learner(&self) -> Option<&PolicyLearner> {
+        self.learner.as_ref()
+    }
+
+    /// A local controller: each condition's latest is kept (copied: it is needed after newer
+    /// messages arrive).
+    pub fn on_controller(&mut self, id: StageId, c: &ControllerSlices<'_>) {
+        self.controllers.insert(id.0, (id, c.to_owned()));
+    }
+
+    /// A trajectory: samples 0..N of each condition's latest iteration are kept.
+    pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) {
+        if h.flags & FLAG_EVALUATION != 0 || !h.is_ok() || h.sample as usize >= self.n {
+            return;
+        }
+        let n = self.n;
+        let entry = self
+            .samples
+            .entry(h.task)
+            .or_insert_with(|| (h.iteration, vec![None; n]));
+        if entry.0 > h.iteration {
+            return;
+        }
+        if entry.0 < h.iteration {
+            *entry = (h.iteration, vec![None; n]);
+        }
+        let slot = &mut entry.1[h.sample as usize];
+        if slot.is_none() {
+            *slot = Some(tr.to_owned());
+        }
+    }
+
+    /// A control message: a go-ahead.
+    pub fn on_control(&mut self, c: &Control) {
+        if c.sets_phase(Phase::LocalOptimisation) {
+            self.linearise = Some((c.task, c.iteration));
+        } else if c.sets_phase(Phase::CatchUp) {
+            self.train = Some(Training::CatchUp);
+        } else if c.sets_phase(Phase::PolicyTraining) {
+            self.train = Some(Training::Iteration(c.iteration));
+        }
+    }
+
+    /// Condition `task`'s complete samples of `iteration`, if they are in.
+    fn complete(&self, task: u32, iteration: u32) -> Option<Vec<Trajectory>> {
+        match self.samples.get(&task) {
+            Some((k, v)) if *k == iteration && v.iter().all(Option::is_some) => {
+                Some(v.iter().flatten().cloned().collect())
+            }
+            _ => None,
+        }
+    }
+
+    /// Every condition's samples of `iteration`, labelled with its controller of
+    /// `labels`: the S-step's data, once everything is in.
+    fn data(&self, iteration: u32, labels: u32) -> Option<Result<TaskData, String>> {
+        let mut samples = Vec::with_capacity(self.conditions as usize);
+        let mut controllers = Vec::with_capacity(self.conditions as usize);
+        for m in 0..self.conditions {
+            samples.push(self.complete(m, iteration)?);
+            match self.controllers.get(&m) {
+                Some((id, c)) if *id == (m, labels) => controllers.push(c),
+                _ => return None,
+            }
+        }
+        let samples: Vec<&[Trajectory]> = samples.iter().map(|s| &s[..]).collect();
+        Some(s_step_data(&samples, &controllers, &self.limits).map_err(|e| e.to_string()))
+    }
+
+    /// The next thing to do.
+    pub fn poll(&mut self) -> Poll {
+        if self.learner.is_none() {
+            return Poll::Nothing; // training
+        }
+        if let Some(t) = self.train {
+            let (iteration, labels) = match t {
+                Training::CatchUp if self.caught_up => {
+                    self.train = None;
+                    return Poll::Nothing;
+                }
+                Training::CatchUp => (0, 0),
+                Training::Iteration(k) => {
+                    if let Some((v, p)) = &self.trained
+                        && *v >= k
+                    {
+                        self.train = None;
+                        return Poll::Policy(*v, p.clone());
+                    }
+                    (k, k + 1)
+                }
+            };
+            match self.data(iteration, labels) {
+                Some(Ok(data)) => {
+                    self.train = None;
+                    let learner = self.learner.take().map(Box::new);
+                    if let Some(l) = learner {
+                        return Poll::Train(t, l, data, self.steps);
+                    }
+                }
+                Some(Err(e)) => {
+                    self.train = None;
+                    return Poll::Failed((0, iteration), e);
+                }
+                None => {}
+            }
+        }
+        if let Some(id) = self.linearise
+            && self.caught_up
+            && let (Some(samples), Some(learner)) = (self.complete(id.0, id.1), &self.learner)
+        {
+            self.linearise = None;
+            return match learner.policy().linearize_jacobian(&samples) {
+                Ok(c) => Poll::Linearised(id, c),
+                Err(e) => Poll::Failed(id, e.to_string()),
+            };
+        }
+        Poll::Nothing
+    }
+
+    /// Training `t` ended with `learner`: what to publish (nothing after the catch-up).
+    pub fn finish(
+        &mut self,
+        t: Training,
+        learner: PolicyLearner,
+        result: Result<(), String>,
+    ) -> Poll {
+        self.learner = Some(learner);
+        match (t, result) {
+            (_, Err(e)) => {
+                let k = match t {
+                    Training::CatchUp => 0,
+                    Training::Iteration(k) => k,
+                };
+                Poll::Failed((0, k), e)
+            }
+            (Training::CatchUp, Ok(())) => {
+                self.caught_up = true;
+                Poll::Nothing
+            }
+            (Training::Iteration(k), Ok(())) => {
+                self.caught_up = true;
+                let payload = self
+                    .learner
+                    .as_ref()
+                    .map(|l| policy_parts(&l.policy()).concat())
+                    .unwrap_or_default();
+                self.trained = Some((k, payload.clone()));
+                Poll::Policy(k, payload)
+            }
+        }
+    }
+}
+
+/// What the training thread sends back: the training, the learner, its result and its time.
+type Done = (
+    Training,
+    PolicyLearner,
+    Result<(), String>,
+    std::time::Duration,
+);
+
+/// The MDGPS loop of the learner process (see the module docs), until a Shutdown control
+/// message or Ctrl-C.
+pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), ProcessError> {
+    use smtgps_process::{
+        Flow, Heartbeats, ParentWatch, Waiter, drain_control, drain_slices, worker_node,
+    };
+    use smtgps_wire::policy::{policy_layout, policy_len};
+    use smtgps_wire::{Expect, ProcessState, Role, Status, controller_len, slice};
+    use std::sync::mpsc;
+    let mut core = MdgpsLearner::new(&config)?;
+    let shape = core.shape();
+    let layout = policy_layout(&config, shape)?;
+    let epoch = args.epoch;
+    let node = worker_node(args, Role::EwcLearner)?;
+    let control = node.subscriber::<Control>(Some(epoch))?;
+    let expect = || Expect::shape(shape).with_run_epoch(epoch);
+    let trajectories = node.inbox::<slice::Trajectory>(expect())?;
+    let controllers = node.inbox::<slice::Controller>(expect())?;
+    let policy_out = node.outbox::<slice::Policy>(epoch, policy_len(&layout))?;
+    let linear_out = node.outbox::<slice::PolicyLinearisation>(epoch, controller_len(shape))?;
+    let period = std::time::Duration::from_millis(config.pipeline().heartbeat_ms);
+    let mut hb = Heartbeats::start(&node, epoch, period)?;
+    let mut job: Option<mpsc::Receiver<Done>> = None;
+    let mut clock = smtgps_process::ComputeClock::default();
+    let checkpoint = args.out.as_ref().map(|d| {
+        d.join(format!(
+            "learner-after-task{}.bin",
+            config.run().task_order.len()
+        ))
+    });
+    let publish = |p: Poll| -> Result<(), ProcessError> {
+        match p {
+            Poll::Linearised((task, iteration), c) => {
+                let h = Header::new(shape).with_task(task).with_iteration(iteration);
+                linear_out.send_controller(h, &c)?;
+            }
+            Poll::Policy(k, payload) => {
+                let h = Header::new(shape).with_task(k).with_iteration(k);
+                policy_out.send_vector(h, &payload)?;
+            }
+            Poll::Failed((task, iteration), e) => {
+                eprintln!("{}: task {task}, iteration {iteration}: {e}", crate::WHO);
+                let h = Header::new(shape)
+                    .with_task(task)
+                    .with_iteration(iteration)
+                    .with_status(Status::Failed);
+                policy_out.send_vector(h, &vec![0.0; policy_len(&layout)])?;
+                linear_out.send_parts(h, &[&vec![0.0; controller_len(shape)]])?;
+            }
+            Poll::Nothing | Poll::Train(..) => {}
+        }
+        Ok(())
+    };
+    let parent = ParentWatch::new();
+    let waitset = smtgps_wire::waitset()?;
+    let waiter = Waiter::attach(&waitset, &[&control, &trajectories, &controllers])?;
+    loop {
+        if parent.should_stop(crate::WHO) {
+            break;
+        }
+        match &job {
+            Some(rx) => {
+                match rx.recv_timeout(hb.until_next()) {
+                    Ok((t, learner, result, took)) => {
+                        job = None;
+                        clock.total += took;
+                        let p = core.finish(t, learner, result);
+                        if let (Poll::Policy(..), Some(path), Some(l)) =
+                            (&p, &checkpoint, core.learner())
+                            && let Err(e) = l.save(path)
+                        {
+                            eprintln!("{}: checkpoint {}: {e}", crate::WHO, path.display());
+                        }
+                        publish(p)?;
+                    }
+                    Err(mpsc::RecvTimeoutError::Timeout) => {}
+                    Err(mpsc::RecvTimeoutError::Disconnected) => {
+                        return Err(ProcessError::Internal(
+                            "the training thread panicked".into(),
+                        ));
+                    }
+                }
+                waiter.drain_wakeups()?;
+            }
+            None => waiter.wait(hb.until_next())?,
+        }
+        drain_slices(crate::WHO, &controllers, |m| {
+            if m.header().is_ok() {
+                let h = *m.header();
+                core.on_controller((h.task, h.iteration), &m.controller()?);
+            }
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(crate::WHO, &trajectories, |m| {
+            core.on_trajectory(m.header(), &m.trajectory()?);
+            Ok(Flow::Continue)
+        })?;
+        let flow = drain_control(crate::WHO, &control, |c| {
+            core.on_control(&c);
+            Ok(())
+        })?;
+        if flow == Flow::Stop {
+            break;
+        }
+        loop {
+            match core.poll() {
+                Poll::Nothing => break,
+                Poll::Train(t, mut learner, data, steps) => {
+                    hb.send(ProcessState::Busy)?;
+                    let (tx, rx) = mpsc::channel();
+                    std::thread::spawn(move || {
+                        let t0 = std::time::Instant::now();
+                        let r = learner
+                            .train(&data, steps)
+                            .map(|_| ())
+                            .map_err(|e| e.to_string());
+                        let _ = tx.send((t, *learner, r, t0.elapsed()));
+                    });
+                    job = Some(rx);
+                    break;
+                }
+                p => {
+                    let t0 = std::time::Instant::now();
+                    publish(p)?;
+                    clock.total += t0.elapsed();
+                }
+            }
+        }
+        if hb.until_next().is_zero() {
+            // A sampler that (re)started late gets the latest policy from the history.
+            policy_out.refresh()?;
+        }
+        let state = if job.is_some() {
+            ProcessState::Busy
+        } else {
+            ProcessState::Idle
+        };
+        hb.tick(state)?;
+    }
+    let _ = hb.send(ProcessState::Stopping);
+    clock.write(args, Role::EwcLearner);
+    Ok(())
+}

@@ -1,0 +1,264 @@
+//! The ilqr process under MDGPS (`[policy] mode = "mdgps"`, Algorithm 1): every condition is a
+//! task of its own, all at once, each with one [`ConditionState`] (`shared::mdgps`, the state
+//! the single-process loop holds too). A task assignment publishes that condition's current
+//! controller (its starting one the first time), so that the samplers hold it while it is
+//! sampled. When both the dynamics and the policy's linearisation of (task, iteration) are in,
+//! and the iteration's N samples, the optimiser takes the condition's step adjustment and C-step
+//! and publishes the controller of (task, iteration + 1); a repeated request re-publishes it.
+
+use std::collections::BTreeMap;
+
+use smtgps_process::batch::Offer;
+use smtgps_process::{IterationBatch, ProcessError, StageId, shape_of};
+use smtgps_shared::config::Config;
+use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::cost::Cost;
+use smtgps_shared::cost::expansion::CostExpansion;
+use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
+use smtgps_shared::mdgps::{ConditionState, MdgpsOptions};
+use smtgps_shared::shape::Shape;
+use smtgps_sim::env::Environment;
+use smtgps_wire::{ControllerSlices, DynamicsSlices, FLAG_EVALUATION, Header, TrajectorySlices};
+
+use crate::Step;
+
+/// One condition: its cost, its state, the iteration its controller is of, and the samples of
+/// that iteration.
+struct Condition {
+    cost: Box<dyn Cost>,
+    state: ConditionState,
+    iteration: u32,
+    batch: Option<IterationBatch>,
+}
+
+/// The optimiser of every condition, free of I/O.
+pub struct MdgpsOptimiser {
+    config: Config,
+    env: Box<dyn Environment>,
+    shape: Shape,
+    n: usize,
+    epsilon: f64,
+    options: MdgpsOptions,
+    conditions: BTreeMap<u32, Condition>,
+}
+
+impl MdgpsOptimiser {
+    /// From the config.
+    pub fn new(config: Config) -> Result<Self, ProcessError> {
+        let env = make_env(&config)?;
+        let shape = shape_of(env.as_ref());
+        Ok(MdgpsOptimiser {
+            n: config.ilqr().samples,
+            epsilon: config.ilqr().epsilon(shape.t),
+            options: config.mdgps_options(),
+            shape,
+            env,
+            config,
+            conditions: BTreeMap::new(),
+        })
+    }
+
+    /// The run's (T, dX, dU).
+    pub fn shape(&self) -> Shape {
+        self.shape
+    }
+
+    /// A task assignment: task `task` (condition `condition`) is sampled next. Returns its
+    /// current controller to publish, made from the `[controller]` (or `[search]`) start the
+    /// first time, as the single-process loop makes it.
+    pub fn on_task(&mut self, task: u32, condition: usize) -> Result<Step<'_>, ProcessError> {
+        if !self.conditions.contains_key(&task) {
+            let conditions = self.config.conditions();
+            let Some(cond) = conditions.get(condition) else {
+                return Err(ProcessError::BadRequest(format!(
+                    "task {task} names condition {condition}; the config has {}",
+                    conditions.len()
+                )));
+            };
+            let seed = self.config.run().seed;
+            let start =
+                starting_controller(&self.config, self.env.as_mut(), cond, seed, u64::from(task))?;
+            let initial_eta = self.config.ilqr().initial_eta;
+            self.conditions.insert(
+                task,
+                Condition {
+                    cost: make_cost(&self.config, cond),
+                    state: ConditionState::new(start, initial_eta),
+                    iteration: 0,
+                    batch: None,
+                },
+            );
+        }
+        Ok(match self.conditions.get(&task) {
+            Some(c) => Step::Controller((task, c.iteration), c.state.controller()),
+            None => Step::NotReady,
+        })
+    }
+
+    /// A trajectory: samples 0..N of the iteration of a condition's current controller are
+    /// kept.
+    pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) -> Offer {
+        if h.flags & FLAG_EVALUATION != 0 || !h.is_ok() {
+            return Offer::Outside;
+        }
+        let (shape, n) = (self.shape, self.n);
+        let Some(c) = self.conditions.get_mut(&h.task) else {
+            return Offer::Outside;
+        };
+        let id = (h.task, h.iteration);
+        if h.iteration != c.iteration {
+            return Offer::Outside;
+        }
+        if c.batch.as_ref().is_none_or(|b| b.id != id) {
+            c.batch = Some(IterationBatch::new(id, shape, n));
+        }
+        c.batch
+            .as_mut()
+            .map_or(Offer::Outside, |b| b.offer(id, h.sample, tr))
+    }
+
+    /// Whether the step of `id` can be taken now (its samples are in) or was taken already.
+    pub fn ready_for(&self, id: StageId) -> bool {
+        self.conditions.get(&id.0).is_some_and(|c| {
+            c.iteration == id.1 + 1
+                || (c.iteration == id.1
+                    && c.batch
+                        .as_ref()
+                        .is_some_and(|b| b.id == id && b.is_complete()))
+        })
+    }
+
+    /// The dynamics and the policy's linearisation of `id` (views over the received messages):
+    /// the condition's step adjustment and C-step (a repeated one re-publishes its result).
+    pub fn on_step(
+        &mut self,
+        id: StageId,
+        dynamics: &DynamicsSlices<'_>,
+        reference: ControllerSlices<'_>,
+    ) -> Step<'_> {
+        if !self.ready_for(id) {
+            return Step::NotReady;
+        }
+        let (epsilon, options) = (self.epsilon, self.options);
+        let shape = self.shape;
+        let Some(c) = self.conditions.get_mut(&id.0) else {
+            return Step::NotReady;
+        };
+        if c.iteration == id.1 {
+            let Some(batch) = c.batch.as_ref() else {
+                return Step::NotReady;
+            };
+            let expansion = CostExpansion::around_samples(
+                c.cost.as_ref(),
+                shape,
+                (0..batch.len()).map(|i| batch.sample(i)),
+            );
+            let (lo, hi) = (options.min_step_mult, options.max_step_mult);
+            let step = c
+                .state
+                .fitted(dynamics.to_owned(), expansion, lo, hi)
+                .map_err(|e| e.to_string())
+                .and_then(|_| {
+                    c.state
+                        .c_step(reference, epsilon)
+                        .map(|_| ())
+                        .map_err(|e| e.to_string())
+                });
+            if let Err(e) = step {
+                return Step::Failed(id, e);
+            }
+            c.iteration += 1;
+            c.batch = None;
+        }
+        Step::Controller((id.0, c.iteration), c.state.controller())
+    }
+
+    /// The current controller of `task`, if it has one.
+    pub fn controller(&self, task: u32) -> Option<(StageId, &LinearGaussianController)> {
+        self.conditions
+            .get(&task)
+            .map(|c| ((task, c.iteration), c.state.controller()))
+    }
+}
+
+/// The MDGPS loop of the ilqr process (see the module docs), until a Shutdown control message
+/// or Ctrl-C.
+pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), ProcessError> {
+    use smtgps_process::{
+        Flow, Heartbeats, ParentWatch, Waiter, drain, drain_control, drain_slices, worker_node,
+    };
+    use smtgps_wire::{Control, Expect, ProcessState, Role, TaskAssignment, controller_len, slice};
+    let period = std::time::Duration::from_millis(config.pipeline().heartbeat_ms);
+    let mut opt = MdgpsOptimiser::new(config)?;
+    let shape = opt.shape();
+    let epoch = args.epoch;
+    let node = worker_node(args, Role::Ilqr)?;
+    let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
+    let control = node.subscriber::<Control>(Some(epoch))?;
+    let expect = || Expect::shape(shape).with_run_epoch(epoch);
+    let trajectories = node.inbox::<slice::Trajectory>(expect())?;
+    let dynamics = node.inbox::<slice::Dynamics>(expect())?;
+    let linearisations = node.inbox::<slice::PolicyLinearisation>(expect())?;
+    let out = node.outbox::<slice::Controller>(epoch, controller_len(shape))?;
+    let mut hb = Heartbeats::start(&node, epoch, period)?;
+    // The dynamics and the linearisation of a step wait here (in place) until both are in.
+    let mut waiting_dynamics = None;
+    let mut waiting_reference = None;
+    let mut clock = smtgps_process::ComputeClock::default();
+    let parent = ParentWatch::new();
+    let waitset = smtgps_wire::waitset()?;
+    let inputs: [&dyn smtgps_process::Inbox; 5] =
+        [&tasks, &control, &trajectories, &dynamics, &linearisations];
+    let waiter = Waiter::attach(&waitset, &inputs)?;
+    loop {
+        if parent.should_stop(crate::WHO) {
+            break;
+        }
+        waiter.wait(hb.until_next())?;
+        if drain_control(crate::WHO, &control, |_| Ok(()))? == Flow::Stop {
+            break;
+        }
+        drain(crate::WHO, &tasks, |t| {
+            let step = opt.on_task(t.task, t.condition as usize)?;
+            crate::publish(&out, shape, step)?;
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(crate::WHO, &trajectories, |m| {
+            opt.on_trajectory(m.header(), &m.trajectory()?);
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(crate::WHO, &dynamics, |m| {
+            waiting_dynamics = Some(m);
+            Ok(Flow::Continue)
+        })?;
+        drain_slices(crate::WHO, &linearisations, |m| {
+            waiting_reference = Some(m);
+            Ok(Flow::Continue)
+        })?;
+        if let (Some(d), Some(r)) = (&waiting_dynamics, &waiting_reference) {
+            let (hd, hr) = (*d.header(), *r.header());
+            let id = (hd.task, hd.iteration);
+            if !hd.is_ok() || !hr.is_ok() {
+                // The supervisor sees the failure on its own channel.
+                waiting_dynamics = None;
+                waiting_reference = None;
+            } else if (hr.task, hr.iteration) == id && opt.ready_for(id) {
+                hb.send(ProcessState::Busy)?;
+                let t0 = std::time::Instant::now();
+                let step = opt.on_step(id, &d.dynamics()?, r.controller()?);
+                clock.total += t0.elapsed();
+                crate::publish(&out, shape, step)?;
+                waiting_dynamics = None;
+                waiting_reference = None;
+            }
+        }
+        if hb.until_next().is_zero() {
+            // A sampler that attached late gets the latest controller from the history.
+            out.refresh()?;
+        }
+        hb.tick(ProcessState::Idle)?;
+    }
+    let _ = hb.send(ProcessState::Stopping);
+    clock.write(args, Role::Ilqr);
+    Ok(())
+}

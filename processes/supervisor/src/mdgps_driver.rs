@@ -1,0 +1,242 @@
+//! Algorithm 1 (MDGPS, `[policy] mode = "mdgps"`) as the supervisor drives it through the
+//! workers, in the order of `shared::mdgps::Schedule`, the order the single-process loop keeps:
+//! - a condition's samples: its task assignment (the ilqr publishes the condition's current
+//!   controller, which the samplers then hold), then its N rollouts;
+//! - the catch-up: `SetPhase(CatchUp)`, the learner trains on the starting controllers;
+//! - a condition's C-step: `SetPhase(LocalOptimisation, m, k)`; the fitter publishes
+//!   `dynamics (m, k)`, the learner `policy-linearisation (m, k)`, and the ilqr, from both,
+//!   `controller (m, k + 1)`;
+//! - the S-step: `SetPhase(PolicyTraining, 0, k)`; the learner publishes the policy of
+//!   iteration k;
+//! - the report: the policy alone (noiseless) on every condition.
+//!
+//! It writes `mdgps.csv` and `results.md` as `smtgps mdgps` does ([`MdgpsLog`]), and the
+//! learner writes the last checkpoint, so the two drivers' runs can be compared file by file.
+//! The step multiplier stays in the ilqr, so its column is empty here.
+
+use std::path::Path;
+use std::time::Instant;
+
+use smtgps_process::ProcessError;
+use smtgps_shared::mdgps::{ConditionReport, IterationReport, Next, Schedule};
+use smtgps_wire::{
+    ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
+};
+
+use crate::Supervisor;
+use crate::mdgps_log::MdgpsLog;
+use crate::plan::{Batch, Outcome};
+use crate::results::{Evaluation, TaskResult};
+
+/// One condition's samples of its latest iteration, as the report needs them.
+#[derive(Debug, Clone, Copy, Default)]
+struct Sampled {
+    mean_cost: f64,
+    successes: usize,
+}
+
+/// Ok when a stage's result has status Ok, else the stage failed with `failure`.
+fn ok_or(status: u32, failure: String) -> Result<(), ProcessError> {
+    if Status::from_u32(status) == Some(Status::Ok) {
+        Ok(())
+    } else {
+        Err(ProcessError::StageFailed(failure))
+    }
+}
+
+/// Condition m's N rollouts of its controller of iteration k.
+fn sample(sup: &mut Supervisor, m: u32, k: u32, condition: u32) -> Result<Sampled, ProcessError> {
+    let t0 = Instant::now();
+    let n = sup.config.ilqr().samples as u32;
+    let assignment = TaskAssignment {
+        task: m,
+        condition,
+        samples_per_iteration: n,
+        max_iterations: sup.config.mdgps_options().iterations as u32,
+        run_seed: sup.config.run().seed,
+        ..Default::default()
+    };
+    sup.current_task = Some(assignment);
+    sup.tasks.send(assignment)?;
+    let batch = Batch::new(
+        m,
+        k,
+        ControllerKind::Local,
+        0,
+        (0..n).map(|s| (s, condition)),
+        t0,
+    );
+    let batch = sup.run_batch(batch)?;
+    sup.timings.sampling += t0.elapsed();
+    let outcomes: Vec<Outcome> = batch.outcomes().into_iter().filter_map(|o| o.2).collect();
+    if let Some(i) = outcomes.iter().position(|o| o.failed) {
+        return Err(ProcessError::StageFailed(format!(
+            "condition {m}, iteration {k}: rollout {i} failed in the sampler (see its message above)"
+        )));
+    }
+    let total: f64 = outcomes.iter().map(|o| o.cost).sum();
+    Ok(Sampled {
+        mean_cost: total / outcomes.len() as f64,
+        successes: outcomes.iter().filter(|o| o.success).count(),
+    })
+}
+
+/// Condition m's C-step of iteration k: its fit, the policy's linearisation, the new controller.
+fn c_step(sup: &mut Supervisor, m: u32, k: u32, condition: u32) -> Result<(), ProcessError> {
+    let t0 = Instant::now();
+    let n = sup.config.ilqr().samples as u32;
+    let inputs = Batch::new(
+        m,
+        k,
+        ControllerKind::Local,
+        0,
+        (0..n).map(|s| (s, condition)),
+        t0,
+    )
+    .settled();
+    let responsible = [Role::DynamicsFitter, Role::Ilqr, Role::EwcLearner];
+    sup.run_stage(Phase::LocalOptimisation, (m, k), inputs, &responsible, |s| {
+        if let Some((id, st, _)) = s.latest_dynamics
+            && id == (m, k)
+            && Status::from_u32(st) != Some(Status::Ok)
+        {
+            return Some(Err(ProcessError::StageFailed(format!(
+                "the dynamics fit of condition {m}, iteration {k} failed (see smtgps-dynamics-fitter's message)"
+            ))));
+        }
+        match s.latest_controller {
+            Some((id, st, _)) if id == (m, k + 1) => Some(ok_or(
+                st,
+                format!("the C-step of condition {m}, iteration {k} failed (see smtgps-ilqr's and smtgps-ewc-learner's messages)"),
+            )),
+            _ => None,
+        }
+    })?;
+    sup.timings.lqr += t0.elapsed();
+    Ok(())
+}
+
+/// The S-step of iteration k (the learner publishes the policy as version k).
+fn train(sup: &mut Supervisor, k: u32) -> Result<(), ProcessError> {
+    let t0 = Instant::now();
+    let inputs = Batch::new(0, k, ControllerKind::Local, 0, std::iter::empty(), t0).settled();
+    sup.run_stage(
+        Phase::PolicyTraining,
+        (0, k),
+        inputs,
+        &[Role::EwcLearner],
+        |s| match s.latest_policy {
+            Some(((v, _), st, _)) if v == k => Some(ok_or(
+                st,
+                format!("the S-step of iteration {k} failed (see smtgps-ewc-learner's message)"),
+            )),
+            _ => None,
+        },
+    )?;
+    sup.timings.training += t0.elapsed();
+    Ok(())
+}
+
+/// The policy of iteration k alone, noiseless, on every condition of `order`.
+fn evaluate(
+    sup: &mut Supervisor,
+    k: u32,
+    order: &[usize],
+) -> Result<Vec<Evaluation>, ProcessError> {
+    let t0 = Instant::now();
+    let batch = Batch::new(
+        k,
+        0,
+        ControllerKind::Global,
+        FLAG_EVALUATION | FLAG_NOISELESS,
+        order.iter().enumerate().map(|(j, &c)| (j as u32, c as u32)),
+        t0,
+    );
+    let batch = sup.run_batch(batch)?;
+    sup.timings.evaluation += t0.elapsed();
+    Ok(batch
+        .outcomes()
+        .into_iter()
+        .filter_map(|(j, c, o)| {
+            o.map(|o| Evaluation {
+                task: j as usize,
+                condition: c as usize,
+                cost: o.cost,
+                goal_error: o.goal_error,
+                success: o.success && !o.failed,
+                benchmark: o.benchmark,
+                noisy: None,
+            })
+        })
+        .collect())
+}
+
+/// Runs Algorithm 1 on every condition of `run.task_order` (see the module docs); returns one
+/// row per condition, the last holding the final policy's evaluation on every condition.
+pub(crate) fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessError> {
+    let config = sup.config.clone();
+    let options = config.mdgps_options();
+    let order = config.run().task_order.clone();
+    let n = config.ilqr().samples;
+    let mut log = MdgpsLog::new(dir, n);
+    let mut schedule = Schedule::new(order.len(), options.iterations, true);
+    let mut sampled = vec![Sampled::default(); order.len()];
+    let mut global = Vec::new();
+    loop {
+        match schedule.next() {
+            Next::Sample {
+                condition: m,
+                iteration: k,
+            } => sampled[m] = sample(sup, m as u32, k as u32, order[m] as u32)?,
+            Next::CatchUp => sup.send_control(Phase::CatchUp, 0, 0)?,
+            Next::CStep {
+                condition: m,
+                iteration: k,
+            } => c_step(sup, m as u32, k as u32, order[m] as u32)?,
+            Next::Train { iteration: k } => train(sup, k as u32)?,
+            Next::Report { iteration: k } => {
+                global = evaluate(sup, k as u32, &order)?;
+                let conditions = global
+                    .iter()
+                    .zip(&sampled)
+                    .map(|(e, s)| ConditionReport {
+                        condition: e.condition,
+                        mean_cost: s.mean_cost,
+                        successes: s.successes,
+                        policy_error: e.goal_error,
+                        policy_success: e.success,
+                        step_mult: f64::NAN,
+                    })
+                    .collect();
+                log.observe(&IterationReport {
+                    iteration: k,
+                    conditions,
+                });
+            }
+            Next::Finished => break,
+        }
+        schedule.done();
+    }
+    log.write_summary(&config, &options).map_err(|e| {
+        ProcessError::Internal(format!("{}: {e}", dir.join("results.md").display()))
+    })?;
+    let rows = order.len();
+    Ok((0..rows)
+        .map(|m| TaskResult {
+            task: m,
+            condition: order[m],
+            iterations: options.iterations,
+            solved: sampled[m].successes == n,
+            local_cost: sampled[m].mean_cost,
+            local_goal_error: f64::NAN,
+            local_successes: sampled[m].successes,
+            samples: n,
+            train_points: n * sup.env.dims().horizon,
+            global: if m + 1 == rows {
+                std::mem::take(&mut global)
+            } else {
+                Vec::new()
+            },
+        })
+        .collect())
+}
