@@ -339,4 +339,109 @@ mod tests {
         f.on_control(&go);
         assert!(matches!(f.poll(), Some(Output::Dynamics((0, 0), d)) if d == &want));
     }
+
+    /// N rollouts of condition `c`'s initial controller as task `task`, iteration 0.
+    fn rollouts(
+        config: &Config,
+        c: usize,
+        task: u64,
+    ) -> Vec<smtgps_shared::trajectory::Trajectory> {
+        let mut env = make_env(config).unwrap();
+        let cond = config.conditions()[c].clone();
+        let cost = make_cost(config, &cond);
+        let ctrl = initial_controller(config, env.as_mut(), &cond).unwrap();
+        let mut noise = Vec::new();
+        (0..config.ilqr().samples as u64)
+            .map(|sample| {
+                let id = RolloutId {
+                    run_seed: config.run().seed,
+                    task,
+                    iteration: 0,
+                    sample,
+                };
+                sample_rollout(
+                    env.as_mut(),
+                    &cond,
+                    &ctrl,
+                    cost.as_ref(),
+                    2.0,
+                    id,
+                    &mut noise,
+                )
+                .unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn under_mdgps_every_condition_keeps_its_prior_samples_and_fit() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml");
+        let text = std::fs::read_to_string(path).unwrap();
+        let shape = shape_of(
+            make_env(&Config::parse(&text, Path::new("p.toml")).unwrap())
+                .unwrap()
+                .as_ref(),
+        );
+        let offer =
+            |f: &mut Fitter, task: u32, samples: &[smtgps_shared::trajectory::Trajectory]| {
+                for (i, tr) in samples.iter().enumerate() {
+                    let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
+                    let h = Header {
+                        schema_version: SCHEMA_VERSION,
+                        ..Header::new(shape).with_task(task).with_sample(i as u32)
+                    };
+                    f.on_trajectory(&h, &split_trajectory(&p, shape).unwrap());
+                }
+            };
+        let go = |task: u32| Control {
+            command: smtgps_wire::ControlCommand::SetPhase as u32,
+            phase: Phase::LocalOptimisation as u32,
+            task,
+            ..Default::default()
+        };
+        for mdgps in [false, true] {
+            let mode = if mdgps {
+                "mode = \"mdgps\""
+            } else {
+                "mode = \"smtgps\""
+            };
+            let config = Config::parse(
+                &text.replace("mode = \"smtgps\"", mode),
+                Path::new("p.toml"),
+            )
+            .unwrap();
+            let (s0, s1) = (rollouts(&config, 0, 0), rollouts(&config, 1, 1));
+            let mut f = Fitter::new(config.clone(), shape);
+            // Both conditions' samples in, task 1's first; then the go-ahead of task 0.
+            offer(&mut f, 1, &s1);
+            offer(&mut f, 0, &s0);
+            f.on_control(&go(0));
+            let got = f.poll().map(|o| match o {
+                Output::Dynamics(id, d) => (id, d.clone()),
+                Output::Failed(_, e) => panic!("{e}"),
+            });
+            if !mdgps {
+                // Algorithm 2: task 0 came after task 1, so its messages are stale.
+                assert!(got.is_none());
+                continue;
+            }
+            for (task, samples, fitted) in [(0u32, &s0, got), (1, &s1, None)] {
+                let fitted = fitted.or_else(|| {
+                    f.on_control(&go(task));
+                    f.poll().map(|o| match o {
+                        Output::Dynamics(id, d) => (id, d.clone()),
+                        Output::Failed(_, e) => panic!("{e}"),
+                    })
+                });
+                let xs: Vec<f64> = samples.iter().flat_map(|t| t.xs.clone()).collect();
+                let us: Vec<f64> = samples.iter().flat_map(|t| t.us.clone()).collect();
+                let mut prior = config
+                    .dynamics()
+                    .prior_for_task(config.run().seed, u64::from(task));
+                let fit = config.dynamics().fit_options();
+                let want = fit_dynamics(&xs, &us, shape, samples.len(), &mut prior, &fit).unwrap();
+                assert_eq!(fitted, Some(((task, 0), want)), "task {task}");
+            }
+        }
+    }
 }

@@ -401,3 +401,129 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     clock.write(args, Role::EwcLearner);
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use smtgps_shared::experiment::{make_cost, starting_controller};
+    use smtgps_shared::ilqr::{RolloutId, sample_rollouts};
+    use smtgps_wire::{ControlCommand, split_controller, split_trajectory};
+    use std::path::Path;
+
+    fn config() -> Config {
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
+        )
+        .unwrap()
+        .replace("mode = \"smtgps\"", "mode = \"mdgps\"")
+        .replace("task_order = [0, 1, 2, 3]", "task_order = [0, 1]")
+        .replace("kind = \"cem\"", "kind = \"none\"")
+        .replace("policy_steps = 2000", "policy_steps = 20");
+        Config::parse(&text, Path::new("mdgps.toml")).unwrap()
+    }
+
+    fn go(phase: Phase, task: u32, iteration: u32) -> Control {
+        Control {
+            command: ControlCommand::SetPhase as u32,
+            phase: phase as u32,
+            task,
+            iteration,
+            ..Default::default()
+        }
+    }
+
+    /// Condition m's starting controller and its N samples of iteration `k`.
+    fn condition(config: &Config, m: usize, k: u64) -> (LinearGaussianController, Vec<Trajectory>) {
+        let mut env = make_env(config).unwrap();
+        let cond = config.conditions()[config.run().task_order[m]].clone();
+        let seed = config.run().seed;
+        let c = starting_controller(config, env.as_mut(), &cond, seed, m as u64).unwrap();
+        let cost = make_cost(config, &cond);
+        let first = RolloutId {
+            run_seed: seed,
+            task: m as u64,
+            iteration: k,
+            sample: 0,
+        };
+        let smoothing = config.ilqr().noise_smoothing;
+        let n = config.ilqr().samples;
+        let s = sample_rollouts(env.as_mut(), &cond, &c, cost.as_ref(), smoothing, first, n);
+        (c, s.unwrap())
+    }
+
+    fn give(core: &mut MdgpsLearner, id: StageId, c: &LinearGaussianController, s: &[Trajectory]) {
+        let shape = core.shape();
+        let cp: Vec<f64> = [&c.gain[..], &c.bias, &c.covar, &c.chol_covar, &c.inv_covar].concat();
+        core.on_controller(id, &split_controller(&cp, shape).unwrap());
+        for (i, tr) in s.iter().enumerate() {
+            let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
+            let h = Header::new(shape)
+                .with_task(id.0)
+                .with_iteration(id.1)
+                .with_sample(i as u32);
+            core.on_trajectory(&h, &split_trajectory(&p, shape).unwrap());
+        }
+    }
+
+    #[test]
+    fn catches_up_on_every_condition_linearises_after_it_and_republishes_its_s_step() {
+        let config = config();
+        let mut core = MdgpsLearner::new(&config).unwrap();
+        let (c0, s0) = condition(&config, 0, 0);
+        let (c1, s1) = condition(&config, 1, 0);
+        give(&mut core, (0, 0), &c0, &s0);
+        // The catch-up needs every condition; a linearisation waits for the catch-up.
+        core.on_control(&go(Phase::CatchUp, 0, 0));
+        core.on_control(&go(Phase::LocalOptimisation, 0, 0));
+        assert!(matches!(core.poll(), Poll::Nothing));
+        give(&mut core, (1, 0), &c1, &s1);
+        let Poll::Train(Training::CatchUp, mut learner, data, steps) = core.poll() else {
+            panic!("should catch up");
+        };
+        // The single-process loop's data: both conditions, labelled with their controllers.
+        let want = s_step_data(&[&s0, &s1], &[&c0, &c1], &config.action_limits()).unwrap();
+        assert_eq!(data, want);
+        assert_eq!(steps, 20);
+        assert!(matches!(core.poll(), Poll::Nothing), "training");
+        learner.train(&data, steps).unwrap();
+        let trained = (*learner).clone();
+        assert!(matches!(
+            core.finish(Training::CatchUp, *learner, Ok(())),
+            Poll::Nothing
+        ));
+        // Now the linearisation: the trained policy's Jacobian at condition 0's samples.
+        let Poll::Linearised(id, lin) = core.poll() else {
+            panic!("should linearise");
+        };
+        assert_eq!(id, (0, 0));
+        assert_eq!(lin, trained.policy().linearize_jacobian(&s0).unwrap());
+        // The S-step of iteration 0 needs both new controllers (iteration 1).
+        core.on_control(&go(Phase::PolicyTraining, 0, 0));
+        assert!(matches!(core.poll(), Poll::Nothing));
+        let shape = core.shape();
+        let cp: Vec<f64> = [
+            &lin.gain[..],
+            &lin.bias,
+            &lin.covar,
+            &lin.chol_covar,
+            &lin.inv_covar,
+        ]
+        .concat();
+        for m in 0..2 {
+            core.on_controller((m, 1), &split_controller(&cp, shape).unwrap());
+        }
+        let Poll::Train(Training::Iteration(0), learner, data, _) = core.poll() else {
+            panic!("should train the S-step");
+        };
+        let want = s_step_data(&[&s0, &s1], &[&lin, &lin], &config.action_limits()).unwrap();
+        assert_eq!(data, want);
+        let Poll::Policy(0, payload) = core.finish(Training::Iteration(0), *learner, Ok(())) else {
+            panic!("should publish version 0");
+        };
+        // A repeated go-ahead re-publishes it; the catch-up is not taken twice.
+        core.on_control(&go(Phase::PolicyTraining, 0, 0));
+        assert!(matches!(core.poll(), Poll::Policy(0, p) if p == payload));
+        core.on_control(&go(Phase::CatchUp, 0, 0));
+        assert!(matches!(core.poll(), Poll::Nothing));
+    }
+}

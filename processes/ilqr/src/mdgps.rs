@@ -262,3 +262,91 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     clock.write(args, Role::Ilqr);
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use smtgps_shared::dynamics::fit_dynamics;
+    use smtgps_shared::ilqr::{RolloutId, sample_rollouts};
+    use smtgps_shared::trajectory::Trajectory;
+    use smtgps_wire::split_trajectory;
+    use std::path::Path;
+
+    #[test]
+    fn steps_each_condition_from_its_fit_and_reference_as_the_condition_state_does() {
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
+        )
+        .unwrap()
+        .replace("mode = \"smtgps\"", "mode = \"mdgps\"")
+        .replace("kind = \"cem\"", "kind = \"none\"");
+        let config = Config::parse(&text, Path::new("mdgps.toml")).unwrap();
+        let mut opt = MdgpsOptimiser::new(config.clone()).unwrap();
+        let shape = opt.shape();
+        // Condition 2 (task 1) first: conditions need not come in order.
+        let Ok(Step::Controller(id, start)) = opt.on_task(1, 2) else {
+            panic!("a new condition gets its starting controller");
+        };
+        assert_eq!(id, (1, 0));
+        let start = start.clone();
+        assert!(!opt.ready_for((1, 0)), "no samples yet");
+        let mut env = make_env(&config).unwrap();
+        let cond = config.conditions()[2].clone();
+        let cost = make_cost(&config, &cond);
+        let first = RolloutId {
+            run_seed: config.run().seed,
+            task: 1,
+            iteration: 0,
+            sample: 0,
+        };
+        let (n, smoothing) = (config.ilqr().samples, config.ilqr().noise_smoothing);
+        let samples: Vec<Trajectory> = sample_rollouts(
+            env.as_mut(),
+            &cond,
+            &start,
+            cost.as_ref(),
+            smoothing,
+            first,
+            n,
+        )
+        .unwrap();
+        for (i, tr) in samples.iter().enumerate() {
+            let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
+            let h = Header::new(shape)
+                .with_task(1)
+                .with_iteration(0)
+                .with_sample(i as u32);
+            opt.on_trajectory(&h, &split_trajectory(&p, shape).unwrap());
+        }
+        assert!(opt.ready_for((1, 0)) && !opt.ready_for((0, 0)));
+        let xs: Vec<f64> = samples.iter().flat_map(|t| t.xs.clone()).collect();
+        let us: Vec<f64> = samples.iter().flat_map(|t| t.us.clone()).collect();
+        let mut prior = config.dynamics().prior_for_task(config.run().seed, 1);
+        let fit = config.dynamics().fit_options();
+        let dynamics = fit_dynamics(&xs, &us, shape, n, &mut prior, &fit).unwrap();
+        // The reference: the start itself (any controller of the shape will do).
+        let Step::Controller(id, got) = opt.on_step((1, 0), &(&dynamics).into(), (&start).into())
+        else {
+            panic!("should step");
+        };
+        assert_eq!(id, (1, 1));
+        let got = got.clone();
+        let mut want = ConditionState::new(start.clone(), config.ilqr().initial_eta);
+        let expansion = CostExpansion::around_samples(
+            cost.as_ref(),
+            shape,
+            samples.iter().map(|t| (&t.xs[..], &t.us[..])),
+        );
+        want.fitted(dynamics.clone(), expansion, 0.5, 3.0).unwrap();
+        let eps = config.ilqr().epsilon(shape.t);
+        assert_eq!(&got, want.c_step(&start, eps).unwrap());
+        // A repeated step re-publishes; the assignment now names iteration 1.
+        let again = opt.on_step((1, 0), &(&dynamics).into(), (&start).into());
+        assert!(matches!(again, Step::Controller((1, 1), c) if *c == got));
+        assert!(matches!(opt.on_task(1, 2), Ok(Step::Controller((1, 1), _))));
+        assert!(matches!(
+            opt.on_task(0, 9),
+            Err(ProcessError::BadRequest(_))
+        ));
+    }
+}

@@ -1916,3 +1916,79 @@ fn check_every_experiment_folder(out: &Path) {
         );
     }
 }
+
+/// `mdgps.csv` without its last column (the step multiplier, which only the single-process
+/// loop reports).
+fn without_step_mult(csv: &str) -> String {
+    csv.lines()
+        .map(|l| l.rsplit_once(',').map_or(l, |(head, _)| head))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// MDGPS (Algorithm 1) through the worker processes (`[policy] mode = "mdgps"`) trains the
+/// same policy, bit for bit, as `smtgps mdgps` in one process, with one sampler or three (one
+/// of which drops rollouts), and reports the same iterations.
+#[test]
+fn mdgps_through_the_workers_equals_the_single_process_loop() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("mdgps");
+    let config = short_variant(
+        &dir,
+        "pendulum-mdgps.toml",
+        &[
+            ("mode = \"smtgps\"", "mode = \"mdgps\""),
+            ("\niterations = 50 ", "\niterations = 3 "),
+            ("policy_steps = 2000", "policy_steps = 200"),
+        ],
+    );
+    let pid = std::process::id();
+    let lib = dir.join("lib");
+    let o = Command::new(smtgps())
+        .arg("mdgps")
+        .arg(&config)
+        .arg("--out")
+        .arg(&lib)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
+    let lib_csv = String::from_utf8(read(&lib, "mdgps.csv")).unwrap();
+    // 3 iterations × 2 conditions, every one with its step multiplier.
+    assert_eq!(lib_csv.lines().count(), 1 + 6, "{lib_csv}");
+    assert!(
+        lib_csv.lines().skip(1).all(|l| !l.ends_with(',')),
+        "{lib_csv}"
+    );
+    for (samplers, fault) in [("1", None), ("3", Some("2:drop:4"))] {
+        let out = dir.join(format!("proc-{samplers}"));
+        let run_name = format!("e2e-mdgps-{pid}-{samplers}");
+        let args = ["--run", &run_name, "--samplers", samplers, "--out"];
+        let o = run_with(
+            &config,
+            &[&args[..], &[out.to_str().unwrap()]].concat(),
+            &dir,
+            fault,
+        );
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{stderr}");
+        assert_eq!(
+            read(&out, "learner-after-task2.bin"),
+            read(&lib, "learner-after-task2.bin"),
+            "{samplers} sampler(s): the policy differs from the single-process loop's"
+        );
+        let csv = String::from_utf8(read(&out, "mdgps.csv")).unwrap();
+        assert_eq!(without_step_mult(&csv), without_step_mult(&lib_csv));
+        assert!(stderr.contains("mdgps iteration 2"), "{stderr}");
+        let md = String::from_utf8(read(&out, "results.md")).unwrap();
+        assert!(md.starts_with("# smtgps MDGPS baseline"), "{md}");
+    }
+    // An MDGPS run is not resumable: the refusal says so.
+    let o = run(&config, &["--resume", "--out", "proc-1"], &dir);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("MDGPS") && e.contains("resumed"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
