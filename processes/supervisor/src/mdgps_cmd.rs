@@ -52,7 +52,7 @@ pub fn run(
     let samples = config.ilqr().samples;
     let mut log = MdgpsLog::new(&dir, samples);
     let mut seq = String::from("after_task,task,condition,final_goal_error,success\n");
-    let observe = |r: &smtgps_shared::mdgps::IterationReport| log.observe(r);
+    let observe = |r: &smtgps_shared::mdgps::IterationReport| eprintln!("{}", log.observe(r));
     if sequential {
         let mut env = make_env(&config)?;
         run_mdgps_sequential(

@@ -208,10 +208,11 @@ pub(crate) fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>,
                         step_mult: f64::NAN,
                     })
                     .collect();
-                log.observe(&IterationReport {
+                let line = log.observe(&IterationReport {
                     iteration: k,
                     conditions,
                 });
+                sup.progress(&line, true);
             }
             Next::Finished => break,
         }

@@ -42,8 +42,8 @@ impl MdgpsLog {
         }
     }
 
-    /// One iteration: its rows of `mdgps.csv` (the file rewritten) and its progress line.
-    pub fn observe(&mut self, r: &IterationReport) {
+    /// One iteration: its rows of `mdgps.csv` (the file rewritten); returns its progress line.
+    pub fn observe(&mut self, r: &IterationReport) -> String {
         let samples = self.samples;
         for c in &r.conditions {
             let _ = writeln!(
@@ -59,7 +59,7 @@ impl MdgpsLog {
             );
         }
         let ok = r.conditions.iter().filter(|c| c.policy_success).count();
-        eprintln!(
+        let line = format!(
             "mdgps iteration {} ({:.0} s): local successes {:?} of {samples}; the policy alone succeeds on {ok} of {}",
             r.iteration,
             self.start.elapsed().as_secs_f64(),
@@ -68,6 +68,7 @@ impl MdgpsLog {
         );
         let _ = std::fs::write(self.dir.join("mdgps.csv"), &self.csv);
         self.last = r.conditions.clone();
+        line
     }
 
     /// Every condition after the last iteration.
