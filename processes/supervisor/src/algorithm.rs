@@ -307,11 +307,38 @@ fn wait_for_resumed_policy(sup: &mut Supervisor, task: u32) -> Result<(), Proces
 }
 
 /// Ok when a stage's result has status Ok, else the stage failed with `failure`.
-fn stage_result(status: u32, failure: String) -> Result<(), ProcessError> {
+pub(crate) fn stage_result(status: u32, failure: String) -> Result<(), ProcessError> {
     if Status::from_u32(status) == Some(Status::Ok) {
         Ok(())
     } else {
         Err(ProcessError::StageFailed(failure))
+    }
+}
+
+/// Whether the fit-and-step stage of `id` = (m, k) is over: its dynamics failed, or the
+/// controller of (m, k + 1) came (Ok or failed). `what` names the stage's unit ("task",
+/// "condition"), `step` the step, and `see` the workers whose messages tell more.
+pub(crate) fn step_done(
+    s: &Supervisor,
+    id: (u32, u32),
+    what: &str,
+    [step, see]: [&str; 2],
+) -> Option<Result<(), ProcessError>> {
+    let (m, k) = id;
+    if let Some((did, st, _)) = s.latest_dynamics
+        && did == id
+        && Status::from_u32(st) != Some(Status::Ok)
+    {
+        return Some(Err(ProcessError::StageFailed(format!(
+            "the dynamics fit of {what} {m}, iteration {k} failed (see smtgps-dynamics-fitter's message)"
+        ))));
+    }
+    match s.latest_controller {
+        Some((cid, st, _)) if cid == (m, k + 1) => Some(stage_result(
+            st,
+            format!("the {step} of {what} {m}, iteration {k} failed (see {see})"),
+        )),
+        _ => None,
     }
 }
 
@@ -320,23 +347,13 @@ fn stage_result(status: u32, failure: String) -> Result<(), ProcessError> {
 fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result<(), ProcessError> {
     let t1 = Instant::now();
     let responsible = [Role::DynamicsFitter, Role::Ilqr];
-    sup.run_stage(Phase::LocalOptimisation, (task, k), batch, &responsible, |s| {
-        if let Some((id, st, _)) = s.latest_dynamics
-            && id == (task, k)
-            && Status::from_u32(st) != Some(Status::Ok)
-        {
-            return Some(Err(ProcessError::StageFailed(format!(
-                "the dynamics fit of task {task}, iteration {k} failed (see smtgps-dynamics-fitter's message)"
-            ))));
-        }
-        match s.latest_controller {
-            Some((id, st, _)) if id == (task, k + 1) => Some(stage_result(
-                st,
-                format!("the LQR step of task {task}, iteration {k} failed (see smtgps-ilqr's message)"),
-            )),
-            _ => None,
-        }
-    })?;
+    sup.run_stage(
+        Phase::LocalOptimisation,
+        (task, k),
+        batch,
+        &responsible,
+        |s| step_done(s, (task, k), "task", ["LQR step", "smtgps-ilqr's message"]),
+    )?;
     let t_ctrl = sup
         .latest_controller
         .map(|c| c.2)

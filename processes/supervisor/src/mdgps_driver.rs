@@ -19,11 +19,10 @@ use std::time::Instant;
 
 use smtgps_process::ProcessError;
 use smtgps_shared::mdgps::{ConditionReport, IterationReport, Next, Schedule};
-use smtgps_wire::{
-    ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
-};
+use smtgps_wire::{ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, TaskAssignment};
 
 use crate::Supervisor;
+use crate::algorithm::{stage_result, step_done};
 use crate::mdgps_log::MdgpsLog;
 use crate::plan::{Batch, Outcome};
 use crate::results::{Evaluation, TaskResult};
@@ -33,15 +32,6 @@ use crate::results::{Evaluation, TaskResult};
 struct Sampled {
     mean_cost: f64,
     successes: usize,
-}
-
-/// Ok when a stage's result has status Ok, else the stage failed with `failure`.
-fn ok_or(status: u32, failure: String) -> Result<(), ProcessError> {
-    if Status::from_u32(status) == Some(Status::Ok) {
-        Ok(())
-    } else {
-        Err(ProcessError::StageFailed(failure))
-    }
 }
 
 /// Condition m's N rollouts of its controller of iteration k.
@@ -95,23 +85,16 @@ fn c_step(sup: &mut Supervisor, m: u32, k: u32, condition: u32) -> Result<(), Pr
     )
     .settled();
     let responsible = [Role::DynamicsFitter, Role::Ilqr, Role::EwcLearner];
-    sup.run_stage(Phase::LocalOptimisation, (m, k), inputs, &responsible, |s| {
-        if let Some((id, st, _)) = s.latest_dynamics
-            && id == (m, k)
-            && Status::from_u32(st) != Some(Status::Ok)
-        {
-            return Some(Err(ProcessError::StageFailed(format!(
-                "the dynamics fit of condition {m}, iteration {k} failed (see smtgps-dynamics-fitter's message)"
-            ))));
-        }
-        match s.latest_controller {
-            Some((id, st, _)) if id == (m, k + 1) => Some(ok_or(
-                st,
-                format!("the C-step of condition {m}, iteration {k} failed (see smtgps-ilqr's and smtgps-ewc-learner's messages)"),
-            )),
-            _ => None,
-        }
-    })?;
+    sup.run_stage(
+        Phase::LocalOptimisation,
+        (m, k),
+        inputs,
+        &responsible,
+        |s| {
+            let see = "smtgps-ilqr's and smtgps-ewc-learner's messages";
+            step_done(s, (m, k), "condition", ["C-step", see])
+        },
+    )?;
     sup.timings.lqr += t0.elapsed();
     Ok(())
 }
@@ -126,7 +109,7 @@ fn train(sup: &mut Supervisor, k: u32) -> Result<(), ProcessError> {
         inputs,
         &[Role::EwcLearner],
         |s| match s.latest_policy {
-            Some(((v, _), st, _)) if v == k => Some(ok_or(
+            Some(((v, _), st, _)) if v == k => Some(stage_result(
                 st,
                 format!("the S-step of iteration {k} failed (see smtgps-ewc-learner's message)"),
             )),
