@@ -258,6 +258,92 @@ type Done = (
     std::time::Duration,
 );
 
+/// Where the learner's results go.
+struct Outputs {
+    shape: Shape,
+    policy_len: usize,
+    policy: smtgps_wire::SlicePublisher<smtgps_wire::slice::Policy>,
+    linearisation: smtgps_wire::SlicePublisher<smtgps_wire::slice::PolicyLinearisation>,
+}
+
+impl Outputs {
+    /// Publishes a linearisation, a policy, or a failure (on both channels); nothing else.
+    fn publish(&self, p: Poll) -> Result<(), ProcessError> {
+        let shape = self.shape;
+        match p {
+            Poll::Linearised((task, iteration), c) => {
+                let h = Header::new(shape).with_task(task).with_iteration(iteration);
+                self.linearisation.send_controller(h, &c)?;
+            }
+            Poll::Policy(k, payload) => {
+                let h = Header::new(shape).with_task(k).with_iteration(k);
+                self.policy.send_vector(h, &payload)?;
+            }
+            Poll::Failed((task, iteration), e) => {
+                eprintln!("{}: task {task}, iteration {iteration}: {e}", crate::WHO);
+                let h = Header::new(shape)
+                    .with_task(task)
+                    .with_iteration(iteration)
+                    .with_status(smtgps_wire::Status::Failed);
+                self.policy.send_vector(h, &vec![0.0; self.policy_len])?;
+                let len = smtgps_wire::controller_len(shape);
+                self.linearisation.send_parts(h, &[&vec![0.0; len]])?;
+            }
+            Poll::Nothing | Poll::Train(..) => {}
+        }
+        Ok(())
+    }
+}
+
+/// Serves `core`'s go-aheads until it has nothing to do or starts a training (returned: the
+/// channel its thread answers on).
+fn serve(
+    core: &mut MdgpsLearner,
+    out: &Outputs,
+    clock: &mut smtgps_process::ComputeClock,
+) -> Result<Option<std::sync::mpsc::Receiver<Done>>, ProcessError> {
+    loop {
+        match core.poll() {
+            Poll::Nothing => return Ok(None),
+            Poll::Train(t, mut learner, data, steps) => {
+                let (tx, rx) = std::sync::mpsc::channel();
+                std::thread::spawn(move || {
+                    let t0 = std::time::Instant::now();
+                    let r = learner
+                        .train(&data, steps)
+                        .map(|_| ())
+                        .map_err(|e| e.to_string());
+                    let _ = tx.send((t, *learner, r, t0.elapsed()));
+                });
+                return Ok(Some(rx));
+            }
+            p => {
+                let t0 = std::time::Instant::now();
+                out.publish(p)?;
+                clock.total += t0.elapsed();
+            }
+        }
+    }
+}
+
+/// A training that ended: its result published, and after an S-step the checkpoint written
+/// as the one after the last task (a failed write is reported, not fatal).
+fn finished(
+    core: &mut MdgpsLearner,
+    out: &Outputs,
+    done: Done,
+    checkpoint: Option<&std::path::Path>,
+) -> Result<(), ProcessError> {
+    let (t, learner, result, _) = done;
+    let p = core.finish(t, learner, result);
+    if let (Poll::Policy(..), Some(path), Some(l)) = (&p, checkpoint, core.learner())
+        && let Err(e) = l.save(path)
+    {
+        eprintln!("{}: checkpoint {}: {e}", crate::WHO, path.display());
+    }
+    out.publish(p)
+}
+
 /// The MDGPS loop of the learner process (see the module docs), until a Shutdown control
 /// message or Ctrl-C.
 pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), ProcessError> {
@@ -265,8 +351,8 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
         Flow, Heartbeats, ParentWatch, Waiter, drain_control, drain_slices, worker_node,
     };
     use smtgps_wire::policy::{policy_layout, policy_len};
-    use smtgps_wire::{Expect, ProcessState, Role, Status, controller_len, slice};
-    use std::sync::mpsc;
+    use smtgps_wire::{Expect, ProcessState, Role, controller_len, slice};
+    use std::sync::mpsc::RecvTimeoutError;
     let mut core = MdgpsLearner::new(&config)?;
     let shape = core.shape();
     let layout = policy_layout(&config, shape)?;
@@ -276,41 +362,21 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     let expect = || Expect::shape(shape).with_run_epoch(epoch);
     let trajectories = node.inbox::<slice::Trajectory>(expect())?;
     let controllers = node.inbox::<slice::Controller>(expect())?;
-    let policy_out = node.outbox::<slice::Policy>(epoch, policy_len(&layout))?;
-    let linear_out = node.outbox::<slice::PolicyLinearisation>(epoch, controller_len(shape))?;
+    let out = Outputs {
+        shape,
+        policy_len: policy_len(&layout),
+        policy: node.outbox::<slice::Policy>(epoch, policy_len(&layout))?,
+        linearisation: node.outbox::<slice::PolicyLinearisation>(epoch, controller_len(shape))?,
+    };
     let period = std::time::Duration::from_millis(config.pipeline().heartbeat_ms);
     let mut hb = Heartbeats::start(&node, epoch, period)?;
-    let mut job: Option<mpsc::Receiver<Done>> = None;
+    let mut job: Option<std::sync::mpsc::Receiver<Done>> = None;
     let mut clock = smtgps_process::ComputeClock::default();
-    let checkpoint = args.out.as_ref().map(|d| {
-        d.join(format!(
-            "learner-after-task{}.bin",
-            config.run().task_order.len()
-        ))
-    });
-    let publish = |p: Poll| -> Result<(), ProcessError> {
-        match p {
-            Poll::Linearised((task, iteration), c) => {
-                let h = Header::new(shape).with_task(task).with_iteration(iteration);
-                linear_out.send_controller(h, &c)?;
-            }
-            Poll::Policy(k, payload) => {
-                let h = Header::new(shape).with_task(k).with_iteration(k);
-                policy_out.send_vector(h, &payload)?;
-            }
-            Poll::Failed((task, iteration), e) => {
-                eprintln!("{}: task {task}, iteration {iteration}: {e}", crate::WHO);
-                let h = Header::new(shape)
-                    .with_task(task)
-                    .with_iteration(iteration)
-                    .with_status(Status::Failed);
-                policy_out.send_vector(h, &vec![0.0; policy_len(&layout)])?;
-                linear_out.send_parts(h, &[&vec![0.0; controller_len(shape)]])?;
-            }
-            Poll::Nothing | Poll::Train(..) => {}
-        }
-        Ok(())
-    };
+    let tasks = config.run().task_order.len();
+    let checkpoint = args
+        .out
+        .as_ref()
+        .map(|d| d.join(format!("learner-after-task{tasks}.bin")));
     let parent = ParentWatch::new();
     let waitset = smtgps_wire::waitset()?;
     let waiter = Waiter::attach(&waitset, &[&control, &trajectories, &controllers])?;
@@ -321,20 +387,13 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
         match &job {
             Some(rx) => {
                 match rx.recv_timeout(hb.until_next()) {
-                    Ok((t, learner, result, took)) => {
+                    Ok(done) => {
                         job = None;
-                        clock.total += took;
-                        let p = core.finish(t, learner, result);
-                        if let (Poll::Policy(..), Some(path), Some(l)) =
-                            (&p, &checkpoint, core.learner())
-                            && let Err(e) = l.save(path)
-                        {
-                            eprintln!("{}: checkpoint {}: {e}", crate::WHO, path.display());
-                        }
-                        publish(p)?;
+                        clock.total += done.3;
+                        finished(&mut core, &out, done, checkpoint.as_deref())?;
                     }
-                    Err(mpsc::RecvTimeoutError::Timeout) => {}
-                    Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    Err(RecvTimeoutError::Timeout) => {}
+                    Err(RecvTimeoutError::Disconnected) => {
                         return Err(ProcessError::Internal(
                             "the training thread panicked".into(),
                         ));
@@ -362,33 +421,15 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
         if flow == Flow::Stop {
             break;
         }
-        loop {
-            match core.poll() {
-                Poll::Nothing => break,
-                Poll::Train(t, mut learner, data, steps) => {
-                    hb.send(ProcessState::Busy)?;
-                    let (tx, rx) = mpsc::channel();
-                    std::thread::spawn(move || {
-                        let t0 = std::time::Instant::now();
-                        let r = learner
-                            .train(&data, steps)
-                            .map(|_| ())
-                            .map_err(|e| e.to_string());
-                        let _ = tx.send((t, *learner, r, t0.elapsed()));
-                    });
-                    job = Some(rx);
-                    break;
-                }
-                p => {
-                    let t0 = std::time::Instant::now();
-                    publish(p)?;
-                    clock.total += t0.elapsed();
-                }
+        if job.is_none() {
+            job = serve(&mut core, &out, &mut clock)?;
+            if job.is_some() {
+                hb.send(ProcessState::Busy)?;
             }
         }
         if hb.until_next().is_zero() {
             // A sampler that (re)started late gets the latest policy from the history.
-            policy_out.refresh()?;
+            out.policy.refresh()?;
         }
         let state = if job.is_some() {
             ProcessState::Busy

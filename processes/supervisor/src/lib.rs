@@ -222,6 +222,26 @@ fn hold_tests(config: &Config, dir: &std::path::Path) -> Result<Vec<hold::Hold>,
     }
 }
 
+/// The sampler processes of a run of `config` under `opts`, once the options are checked
+/// (`--samplers` in range; no `--resume` of an MDGPS run, which keeps no checkpoint between
+/// iterations).
+fn checked_samplers(opts: &RunOptions, config: &Config) -> Result<usize, ProcessError> {
+    let n = opts.samplers.unwrap_or(config.pipeline().samplers);
+    if n == 0 || n > smtgps_wire::MAX_SAMPLERS {
+        return Err(ProcessError::Usage(format!(
+            "--samplers {n}: must be in 1..={}",
+            smtgps_wire::MAX_SAMPLERS
+        )));
+    }
+    if opts.resume && config.policy().mode == smtgps_shared::policy::Mode::Mdgps {
+        return Err(ProcessError::Usage(
+            "--resume: an MDGPS run ([policy] mode = \"mdgps\") cannot be resumed; start it again"
+                .into(),
+        ));
+    }
+    Ok(n)
+}
+
 /// Runs the main job (see the module docs) and writes the run directory.
 pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     let start = Instant::now();
@@ -236,13 +256,8 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .clone()
         .unwrap_or_else(|| config.run().name.clone());
     RunName::new(&run_name)?;
-    let n_samplers = opts.samplers.unwrap_or(config.pipeline().samplers);
-    if n_samplers == 0 || n_samplers > smtgps_wire::MAX_SAMPLERS {
-        return Err(ProcessError::Usage(format!(
-            "--samplers {n_samplers}: must be in 1..={}",
-            smtgps_wire::MAX_SAMPLERS
-        )));
-    }
+    let n_samplers = checked_samplers(opts, &config)?;
+    let mdgps = config.policy().mode == smtgps_shared::policy::Mode::Mdgps;
     let bin_dir = worker_dir(opts.bin_dir.as_deref())?;
     let dir = opts
         .out
@@ -267,13 +282,6 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     let mut sup = startup::open_supervisor(&config, shape, &layout, spawn)?;
     interrupted("creating the run's services")?;
 
-    let mdgps = config.policy().mode == smtgps_shared::policy::Mode::Mdgps;
-    if mdgps && opts.resume {
-        return Err(ProcessError::Usage(
-            "--resume: an MDGPS run ([policy] mode = \"mdgps\") cannot be resumed; start it again"
-                .into(),
-        ));
-    }
     let done = if opts.resume {
         let (rows, checkpoint, task) = startup::resume_point(&dir, &config, &layout)?;
         sup.spawn.resume = Some((checkpoint, task));
