@@ -182,4 +182,35 @@ fn main() {
             report.esteps
         );
     }
+    // The EM over its clusters on 2 threads (`[pipeline] threads = 2`): the same numbers.
+    println!(
+        "\nmin of 7, GMM prior update + fit on 1 and on 2 threads (the same fit, bit for bit):"
+    );
+    for p in &problems {
+        smtgps_shared::parallel::set_threads(1);
+        let one = fit_bits(p);
+        let (wall1, _) = min_of_7(&mut || p.prior_and_fit(), 5);
+        smtgps_shared::parallel::set_threads(2);
+        let two = fit_bits(p);
+        let (wall2, _) = min_of_7(&mut || p.prior_and_fit(), 5);
+        smtgps_shared::parallel::set_threads(1);
+        let (ms1, ms2) = (wall1.as_secs_f64() * 1e3, wall2.as_secs_f64() * 1e3);
+        println!(
+            "{:>13}: 1 thread {ms1:8.3} ms   2 threads {ms2:8.3} ms   ratio {:.2}   identical: {}",
+            p.name,
+            ms2 / ms1,
+            if one == two { "yes" } else { "NO" }
+        );
+    }
+}
+
+/// The bits of the fit after a fresh prior update.
+fn fit_bits(p: &Problem) -> Vec<u64> {
+    let prior = p.fresh_prior();
+    let d = fit(&p.x, &p.u, p.shape, p.n, Some(&prior), &p.fit_options).expect("fit");
+    d.fm.iter()
+        .chain(&d.fv)
+        .chain(&d.dynsig)
+        .map(|v| v.to_bits())
+        .collect()
 }

@@ -231,6 +231,15 @@ pub struct PipelineConfig {
     pub max_restarts: usize,
     /// Wait before each restart (ms).
     pub restart_backoff_ms: u64,
+    /// Threads each process's maths may use (1 ..= 64; left out: 1). The results are the same
+    /// for any count: only work split into parts computed as on one thread is spread (the
+    /// dynamics prior's EM over its clusters, the fit over its time steps).
+    #[serde(default = "one")]
+    pub threads: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl PipelineConfig {
@@ -253,6 +262,13 @@ impl PipelineConfig {
             if v == 0 {
                 return Err(ParamError::new(key, 0, "must be >= 1"));
             }
+        }
+        if self.threads == 0 || self.threads > 64 {
+            return Err(ParamError::new(
+                "threads",
+                self.threads,
+                "must be in 1..=64",
+            ));
         }
         if let Some(bad) = self.hold_starts.iter().flatten().find(|v| !v.is_finite()) {
             return Err(ParamError::new(
@@ -632,6 +648,7 @@ mod tests {
         for (from, to, key) in [
             ("samplers = 2", "samplers = 0", "pipeline.samplers"),
             ("samplers = 2", "samplers = 13", "pipeline.samplers"),
+            ("threads = 2 ", "threads = 0 ", "pipeline.threads"),
             (
                 "heartbeat_ms = 100",
                 "heartbeat_ms = 0",

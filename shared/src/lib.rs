@@ -30,6 +30,7 @@ pub mod lqr;
 pub mod mdgps;
 pub mod noise;
 pub mod observe;
+pub mod parallel;
 pub mod pi2;
 pub mod policy;
 pub mod rng;

@@ -637,3 +637,50 @@ fn em_recovers_a_known_two_component_mixture() {
         }
     }
 }
+
+/// `[pipeline] threads`: the prior's EM (over its clusters) and the fit (over its time steps)
+/// give the same bits on 1 thread and on 2, on a case large enough to be split.
+#[test]
+fn the_prior_and_the_fit_are_the_same_on_one_thread_and_on_two() {
+    let mut rng = Normal::new(5);
+    let sys = System::random(20, 6, 0.05, &mut rng);
+    let (t, n) = (100, 10);
+    let batches: Vec<_> = (0..2).map(|_| sys.simulate(n, t, &mut rng)).collect();
+    let run = |threads: usize| {
+        smtgps_shared::parallel::set_threads(threads);
+        let mut prior = GmmPrior::new(PriorOptions::default(), 7);
+        let fits: Vec<_> = batches
+            .iter()
+            .map(|(xs, us)| {
+                fit_dynamics(xs, us, sys.shape(t), n, &mut prior, &FitOptions::default())
+                    .expect("fit")
+            })
+            .collect();
+        smtgps_shared::parallel::set_threads(1);
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let gmm = prior.gmm();
+        let model = [bits(gmm.mu()), bits(gmm.sigma()), bits(gmm.logmass())];
+        (fits, model, *prior.last_report().expect("report"))
+    };
+    let (one, model_one, report) = run(1);
+    let (two, model_two, _) = run(2);
+    // Big enough to be split: K clusters of D² · points multiply-adds each.
+    let d = 2 * 20 + 6;
+    assert!(
+        report.clusters > 1 && d * d * report.points >= 1 << 20,
+        "{report:?}"
+    );
+    assert_eq!(model_one, model_two, "the GMM differs");
+    for (a, b) in one.iter().zip(&two) {
+        let bits = |d: &LinearGaussianDynamics| {
+            d.fm.iter()
+                .chain(&d.fv)
+                .chain(&d.dynsig)
+                .chain(&d.x0mu)
+                .chain(&d.x0sigma)
+                .map(|x| x.to_bits())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(a), bits(b), "the fit differs");
+    }
+}

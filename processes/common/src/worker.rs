@@ -53,7 +53,9 @@ pub fn worker_node(args: &WorkerArgs, role: Role) -> Result<WireNode, ProcessErr
 
 /// Loads the config file.
 pub fn load_config(path: &Path) -> Result<Config, ProcessError> {
-    Ok(Config::load(path)?)
+    let config = Config::load(path)?;
+    smtgps_shared::parallel::set_threads(config.pipeline().threads);
+    Ok(config)
 }
 
 /// (T, dX, dU) of an environment.

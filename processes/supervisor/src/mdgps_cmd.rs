@@ -34,6 +34,7 @@ pub fn run(
         None => text,
     };
     let config = Config::parse(&text, config_path)?;
+    smtgps_shared::parallel::set_threads(config.pipeline().threads);
     let run_seed = config.run().seed;
     let dir =
         out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-mdgps", config.run().name)));

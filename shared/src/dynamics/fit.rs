@@ -171,23 +171,57 @@ pub fn fit_with_priors(
     }
 
     let mut out = LinearGaussianDynamics::zeros(shape);
-    let mut w = StepWork::new(shape, n);
-    for t in 0..tt - 1 {
-        let prior_t = steps.map(|sp| StepPrior {
-            mu0: &sp.mu0[t * d..(t + 1) * d],
-            phi: &sp.phi[t * d * d..(t + 1) * d * d],
-            m: sp.m[t],
-            n0: sp.n0[t],
-        });
-        fit_step(x, u, shape, n, t, prior_t, options, &mut w, &mut out)?;
-        let ok = out.fm[t * dx * nxu..(t + 1) * dx * nxu]
-            .iter()
-            .chain(&out.fv[t * dx..(t + 1) * dx])
-            .chain(&out.dynsig[t * dx * dx..(t + 1) * dx * dx])
-            .all(|v| v.is_finite());
-        if !ok {
-            return Err(DynamicsError::FitNotFinite { t });
+    let fit_steps = |range: std::ops::Range<usize>, out: &mut LinearGaussianDynamics| {
+        let mut w = StepWork::new(shape, n);
+        for t in range {
+            let prior_t = steps.map(|sp| StepPrior {
+                mu0: &sp.mu0[t * d..(t + 1) * d],
+                phi: &sp.phi[t * d * d..(t + 1) * d * d],
+                m: sp.m[t],
+                n0: sp.n0[t],
+            });
+            fit_step(x, u, shape, n, t, prior_t, options, &mut w, out)?;
+            let ok = out.fm[t * dx * nxu..(t + 1) * dx * nxu]
+                .iter()
+                .chain(&out.fv[t * dx..(t + 1) * dx])
+                .chain(&out.dynsig[t * dx * dx..(t + 1) * dx * dx])
+                .all(|v| v.is_finite());
+            if !ok {
+                return Err(DynamicsError::FitNotFinite { t });
+            }
         }
+        Ok(())
+    };
+    let parts = crate::parallel::threads().min(tt - 1);
+    let per_part = (tt - 1).div_ceil(parts.max(1));
+    if crate::parallel::worth_splitting(parts, per_part * (d * d * n + nxu * nxu * nxu)) {
+        // Each run of steps on its own, into its own copy, then the runs copied in step order:
+        // the same numbers, and the same (first failing step's) error, as on one thread.
+        use rayon::prelude::*;
+        let ranges: Vec<_> = (0..parts)
+            .map(|p| p * per_part..((p + 1) * per_part).min(tt - 1))
+            .collect();
+        let fitted: Vec<_> = crate::parallel::pool().install(|| {
+            ranges
+                .par_iter()
+                .map(|r| {
+                    let mut part = LinearGaussianDynamics::zeros(shape);
+                    fit_steps(r.clone(), &mut part).map(|()| part)
+                })
+                .collect()
+        });
+        for (r, part) in ranges.into_iter().zip(fitted) {
+            let part = part?;
+            for (dst, src, len) in [
+                (&mut out.fm, &part.fm, dx * nxu),
+                (&mut out.fv, &part.fv, dx),
+                (&mut out.dynsig, &part.dynsig, dx * dx),
+            ] {
+                dst[r.start * len..r.end * len].copy_from_slice(&src[r.start * len..r.end * len]);
+            }
+        }
+    } else {
+        fit_steps(0..tt - 1, &mut out)?;
     }
     initial_state(x, shape, n, x0_prior, options, &mut out);
     Ok(out)

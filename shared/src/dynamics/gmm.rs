@@ -602,28 +602,23 @@ impl Gmm {
         );
         clear_upper_simd_state();
         // Covariances: Σ_i = Σ_n w_ni (y_n − μ_i)(y_n − μ_i)ᵀ + reg I, as B Bᵀ with the columns
-        // of B = √w_ni (y_n − μ_i).
-        for i in 0..k {
-            let mu = &self.mu[i * d..(i + 1) * d];
-            let weights = &w.weights[i * n..(i + 1) * n];
-            centre_weighted(data, mu, weights, &mut w.diff);
-            let b = MatRef::from_column_major_slice(&w.diff, d, n);
-            let sigma = &mut self.sigma[i * d * d..(i + 1) * d * d];
-            triangular_matmul(
-                MatMut::from_column_major_slice_mut(sigma, d, d),
-                BlockStructure::TriangularLower,
-                Accum::Replace,
-                b,
-                BlockStructure::Rectangular,
-                b.transpose(),
-                BlockStructure::Rectangular,
-                1.0,
-                Par::Seq,
-            );
-            clear_upper_simd_state();
-            mirror_lower(sigma, d);
-            for j in 0..d {
-                sigma[j * d + j] += regularization;
+        // of B = √w_ni (y_n − μ_i); each cluster on its own (the same numbers on any thread).
+        let sigmas = self.sigma[..k * d * d].chunks_mut(d * d);
+        let parts = sigmas.zip(self.mu.chunks(d)).zip(w.weights.chunks(n));
+        if crate::parallel::worth_splitting(k, d * d * n) {
+            use rayon::prelude::*;
+            let parts: Vec<_> = parts.collect();
+            crate::parallel::pool().install(|| {
+                parts.into_par_iter().for_each_init(
+                    || vec![0.0; d * n],
+                    |diff, ((sigma, mu), weights)| {
+                        weighted_covariance(data, mu, weights, regularization, diff, sigma)
+                    },
+                )
+            });
+        } else {
+            for ((sigma, mu), weights) in parts {
+                weighted_covariance(data, mu, weights, regularization, &mut w.diff, sigma);
             }
         }
     }
@@ -677,6 +672,36 @@ impl Gmm {
     }
 }
 
+/// Σ = Σ_n w_n (y_n − μ)(y_n − μ)ᵀ + reg I into `sigma` (D × D), with D·N scratch in `diff`.
+fn weighted_covariance(
+    data: &[f64],
+    mu: &[f64],
+    weights: &[f64],
+    regularization: f64,
+    diff: &mut [f64],
+    sigma: &mut [f64],
+) {
+    let d = mu.len();
+    centre_weighted(data, mu, weights, diff);
+    let b = MatRef::from_column_major_slice(&diff[..d * weights.len()], d, weights.len());
+    triangular_matmul(
+        MatMut::from_column_major_slice_mut(sigma, d, d),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        b,
+        BlockStructure::Rectangular,
+        b.transpose(),
+        BlockStructure::Rectangular,
+        1.0,
+        Par::Seq,
+    );
+    clear_upper_simd_state();
+    mirror_lower(sigma, d);
+    for j in 0..d {
+        sigma[j * d + j] += regularization;
+    }
+}
+
 /// Borrowed view of a fitted mixture's parameters and cached factors.
 #[derive(Clone, Copy)]
 pub(crate) struct ClusterFactors<'a> {
@@ -700,23 +725,47 @@ pub(crate) fn log_densities_into(
     out: &mut [f64],
 ) {
     let d = f.d;
-    let constant = -0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
-    let diff = &mut diff[..d * m];
-    let white = &mut white[..d * m];
-    for i in 0..f.k {
-        let mu = &f.mu[i * d..(i + 1) * d];
-        centre(points, mu, diff);
-        let l_inv = MatRef::from_column_major_slice(&f.chol_inv[i * d * d..(i + 1) * d * d], d, d);
-        matmul(
-            MatMut::from_column_major_slice_mut(white, d, m),
-            Accum::Replace,
-            l_inv,
-            MatRef::from_column_major_slice(diff, d, m),
-            1.0,
-            Par::Seq,
-        );
-        clear_upper_simd_state();
-        let base = constant - f.half_logdet[i];
-        log_density_from_white(white, d, base, f.logmass[i], &mut out[i * m..(i + 1) * m]);
+    let out = &mut out[..f.k * m];
+    if crate::parallel::worth_splitting(f.k, d * d * m) {
+        // Each cluster's column on its own (scratch per task): the same numbers as below.
+        use rayon::prelude::*;
+        crate::parallel::pool().install(|| {
+            out.par_chunks_mut(m).enumerate().for_each_init(
+                || (vec![0.0; d * m], vec![0.0; d * m]),
+                |(diff, white), (i, col)| cluster_log_density(f, i, points, diff, white, col),
+            )
+        });
+        return;
     }
+    for (i, col) in out.chunks_mut(m).enumerate() {
+        cluster_log_density(f, i, points, &mut diff[..d * m], &mut white[..d * m], col);
+    }
+}
+
+/// Cluster i's column of [`log_densities_into`]: log π_i + log N(y_p; μ_i, Σ_i) for every point
+/// into `out` (M entries), with D·M entries of scratch in `diff` and `white`.
+fn cluster_log_density(
+    f: ClusterFactors<'_>,
+    i: usize,
+    points: &[f64],
+    diff: &mut [f64],
+    white: &mut [f64],
+    out: &mut [f64],
+) {
+    let (d, m) = (f.d, out.len());
+    let constant = -0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln();
+    let mu = &f.mu[i * d..(i + 1) * d];
+    centre(points, mu, diff);
+    let l_inv = MatRef::from_column_major_slice(&f.chol_inv[i * d * d..(i + 1) * d * d], d, d);
+    matmul(
+        MatMut::from_column_major_slice_mut(white, d, m),
+        Accum::Replace,
+        l_inv,
+        MatRef::from_column_major_slice(diff, d, m),
+        1.0,
+        Par::Seq,
+    );
+    clear_upper_simd_state();
+    let base = constant - f.half_logdet[i];
+    log_density_from_white(white, d, base, f.logmass[i], out);
 }
