@@ -110,6 +110,7 @@ pub(crate) struct Job {
 pub(crate) enum Method {
     Smtgps,
     Policy1,
+    Mdgps,
 }
 
 impl Method {
@@ -117,12 +118,14 @@ impl Method {
         match self {
             Method::Smtgps => "smtgps",
             Method::Policy1 => "policy1",
+            Method::Mdgps => "mdgps",
         }
     }
     pub fn label(self) -> &'static str {
         match self {
             Method::Smtgps => "SMT-GPS",
             Method::Policy1 => "Policy1",
+            Method::Mdgps => "MDGPS",
         }
     }
 }

@@ -1,7 +1,8 @@
 //! Table III: the peg's global policy at the 120 held-out positions (30 in each quadrant of the
 //! square the training conditions span): mean final distance, mean cost and success rate, of
-//! SMT-GPS after its last task and of MDGPS (every condition trained at once, `smtgps mdgps`)
-//! after its last iteration, beside the paper's two rows.
+//! SMT-GPS after its last task and of MDGPS (every condition trained at once: `smtgps run` with
+//! `[policy] mode = "mdgps"`, through the same worker processes) after its last iteration,
+//! beside the paper's two rows.
 
 use std::fmt::Write as _;
 use std::time::Instant;
@@ -50,14 +51,15 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
     let dir = job.folder("table3")?;
     let s = &job.settings;
     let (path, text, config) = job.peg_config(Method::Smtgps)?;
+    let (mdgps_path, mdgps_text, _) = job.peg_config(Method::Mdgps)?;
     let order = config.run().task_order.clone();
     let positions = held_out(&training_offsets(&config), s.table3_per_quadrant);
     let tasks = order.len();
-    let cfg = (path, text);
-    let measure = |command: &'static str, name: &str| {
+    let measure = |method: Method, cfg: &(std::path::PathBuf, String)| {
         over_seeds(s.peg_seeds, |seed| -> anyhow::Result<Vec<Outcome>> {
-            let run = job.ensure_run(command, name, &cfg, seed)?;
-            job.bar.set_message(format!("table3: {name} seed {seed}"));
+            let run = job.peg_run(method, cfg, seed)?;
+            job.bar
+                .set_message(format!("table3: peg-{} seed {seed}", method.key()));
             let ckpt = crate::hold::last_checkpoint(&run, tasks)
                 .with_context(|| format!("{}: no checkpoint", run.display()))?;
             let out = evaluate(&config, &ckpt, &positions, s.threads())?;
@@ -68,15 +70,13 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
     let smtgps = Algorithm {
         key: "smtgps",
         label: "SMT-GPS",
-        seeds: measure("run", "peg-smtgps"),
+        seeds: measure(Method::Smtgps, &(path, text)),
     };
     let mdgps = Algorithm {
         key: "mdgps",
         label: "MDGPS",
         seeds: if smtgps.seeds.partial.is_none() {
-            // MDGPS runs in-process on one thread: make the seeds side by side.
-            job.prefetch("mdgps", "peg-mdgps", &cfg, s.peg_seeds);
-            measure("mdgps", "peg-mdgps")
+            measure(Method::Mdgps, &(mdgps_path, mdgps_text))
         } else {
             Progress {
                 done: Vec::new(),
