@@ -150,20 +150,23 @@ fn start_task(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<(), Pr
     Ok(())
 }
 
-/// Iteration k of task `t` (protocol step 2): N rollouts of the local controller, as the local
-/// loop judges them; a rollout that failed in its sampler stops the run.
-fn sample(
+/// Samples 0..`n` of (`task`, `k`)'s local controller from `condition`, with their outcomes in
+/// sample order; a rollout that failed in its sampler stops the run (`what` names the task or
+/// condition in the message).
+pub(crate) fn local_rollouts(
     sup: &mut Supervisor,
-    t: Task,
-    k: u32,
-) -> Result<(Batch, Vec<SampleOutcome>), ProcessError> {
+    (task, k): (u32, u32),
+    condition: u32,
+    n: u32,
+    what: &str,
+) -> Result<(Batch, Vec<Outcome>), ProcessError> {
     let t0 = Instant::now();
     let batch = Batch::new(
-        t.id,
+        task,
         k,
         ControllerKind::Local,
         0,
-        (0..t.n).map(|s| (s, t.condition as u32)),
+        (0..n).map(|s| (s, condition)),
         t0,
     );
     let batch = sup.run_batch(batch)?;
@@ -171,10 +174,20 @@ fn sample(
     let outcomes: Vec<Outcome> = batch.outcomes().into_iter().filter_map(|o| o.2).collect();
     if let Some(i) = outcomes.iter().position(|o| o.failed) {
         return Err(ProcessError::StageFailed(format!(
-            "task {}, iteration {k}: rollout {i} failed in the sampler (see its message above)",
-            t.id
+            "{what} {task}, iteration {k}: rollout {i} failed in the sampler (see its message above)"
         )));
     }
+    Ok((batch, outcomes))
+}
+
+/// Iteration k of task `t` (protocol step 2): N rollouts of the local controller, as the local
+/// loop judges them; a rollout that failed in its sampler stops the run.
+fn sample(
+    sup: &mut Supervisor,
+    t: Task,
+    k: u32,
+) -> Result<(Batch, Vec<SampleOutcome>), ProcessError> {
+    let (batch, outcomes) = local_rollouts(sup, (t.id, k), t.condition as u32, t.n, "task")?;
     let judged: Vec<SampleOutcome> = outcomes
         .iter()
         .map(|o| SampleOutcome {

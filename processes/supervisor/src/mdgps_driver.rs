@@ -22,9 +22,9 @@ use smtgps_shared::mdgps::{ConditionReport, IterationReport, Next, Schedule};
 use smtgps_wire::{ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, TaskAssignment};
 
 use crate::Supervisor;
-use crate::algorithm::{stage_result, step_done};
+use crate::algorithm::{local_rollouts, stage_result, step_done};
 use crate::mdgps_log::MdgpsLog;
-use crate::plan::{Batch, Outcome};
+use crate::plan::Batch;
 use crate::results::{Evaluation, TaskResult};
 
 /// One condition's samples of its latest iteration, as the report needs them.
@@ -36,7 +36,6 @@ struct Sampled {
 
 /// Condition m's N rollouts of its controller of iteration k.
 fn sample(sup: &mut Supervisor, m: u32, k: u32, condition: u32) -> Result<Sampled, ProcessError> {
-    let t0 = Instant::now();
     let n = sup.config.ilqr().samples as u32;
     let assignment = TaskAssignment {
         task: m,
@@ -48,22 +47,7 @@ fn sample(sup: &mut Supervisor, m: u32, k: u32, condition: u32) -> Result<Sample
     };
     sup.current_task = Some(assignment);
     sup.tasks.send(assignment)?;
-    let batch = Batch::new(
-        m,
-        k,
-        ControllerKind::Local,
-        0,
-        (0..n).map(|s| (s, condition)),
-        t0,
-    );
-    let batch = sup.run_batch(batch)?;
-    sup.timings.sampling += t0.elapsed();
-    let outcomes: Vec<Outcome> = batch.outcomes().into_iter().filter_map(|o| o.2).collect();
-    if let Some(i) = outcomes.iter().position(|o| o.failed) {
-        return Err(ProcessError::StageFailed(format!(
-            "condition {m}, iteration {k}: rollout {i} failed in the sampler (see its message above)"
-        )));
-    }
+    let (_, outcomes) = local_rollouts(sup, (m, k), condition, n, "condition")?;
     let total: f64 = outcomes.iter().map(|o| o.cost).sum();
     Ok(Sampled {
         mean_cost: total / outcomes.len() as f64,
