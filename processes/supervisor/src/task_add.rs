@@ -66,6 +66,11 @@ pub fn with_condition(
     doc["run"]["task_order"] = Item::Value(Value::Array(order));
     let new_text = doc.to_string();
     let config = Config::parse(&new_text, file).map_err(|e| refuse(e.to_string()))?;
+    if config.policy().mode == smtgps_shared::policy::Mode::Mdgps {
+        return Err(refuse(
+            "an MDGPS run ([policy] mode = \"mdgps\") trains every condition from its start, so none can be added to it".into(),
+        ));
+    }
     Ok((new_text, config, Added { condition, task }))
 }
 
@@ -183,5 +188,12 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("conditions[4][0]"), "{e}");
+        // An MDGPS run trains every condition from its start: none is added.
+        let mdgps = text.replace("mode = \"smtgps\"", "mode = \"mdgps\"");
+        assert_ne!(mdgps, text);
+        let e = with_condition(&mdgps, &[0.6, 0.0], &path)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("MDGPS") && e.contains("run goes on"), "{e}");
     }
 }
