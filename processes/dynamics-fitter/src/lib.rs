@@ -257,33 +257,10 @@ mod tests {
         let config =
             Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"))
                 .unwrap();
-        let mut env = make_env(&config).unwrap();
-        let shape = shape_of(env.as_ref());
-        let cond = config.conditions()[0].clone();
-        let cost = make_cost(&config, &cond);
-        let ctrl = initial_controller(&config, env.as_mut(), &cond).unwrap();
+        let shape = shape_of(make_env(&config).unwrap().as_ref());
         let n = config.ilqr().samples;
+        let samples = rollouts(&config, 0, 0);
         let mut noise = Vec::new();
-        let samples: Vec<_> = (0..n)
-            .map(|s| {
-                let id = RolloutId {
-                    run_seed: config.run().seed,
-                    task: 0,
-                    iteration: 0,
-                    sample: s as u64,
-                };
-                sample_rollout(
-                    env.as_mut(),
-                    &cond,
-                    &ctrl,
-                    cost.as_ref(),
-                    2.0,
-                    id,
-                    &mut noise,
-                )
-                .unwrap()
-            })
-            .collect();
         rollout_noise(shape, 2.0, 1, 0, 0, 0, &mut noise);
         // The reference: the fit solve_condition makes.
         let mut xs = Vec::new();
