@@ -456,6 +456,17 @@ fn evaluate(
     policy_task: u32,
     tasks: &[usize],
 ) -> Result<Vec<Evaluation>, ProcessError> {
+    let r = sup.config.pipeline().noisy_evaluations as u32;
+    evaluate_with(sup, policy_task, tasks, r)
+}
+
+/// [`evaluate`] with `r` rollouts per task with the policy's own noise (0: noiseless only).
+pub(crate) fn evaluate_with(
+    sup: &mut Supervisor,
+    policy_task: u32,
+    tasks: &[usize],
+    r: u32,
+) -> Result<Vec<Evaluation>, ProcessError> {
     let now = Instant::now();
     let noiseless = Batch::new(
         policy_task,
@@ -466,7 +477,6 @@ fn evaluate(
         now,
     );
     let noiseless = sup.run_batch(noiseless)?;
-    let r = sup.config.pipeline().noisy_evaluations as u32;
     let mut noisy = Vec::new();
     if r > 0 {
         let batch = Batch::new(

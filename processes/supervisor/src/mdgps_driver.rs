@@ -19,13 +19,13 @@ use std::time::Instant;
 
 use smtgps_process::ProcessError;
 use smtgps_shared::mdgps::{ConditionReport, IterationReport, Next, Schedule};
-use smtgps_wire::{ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, TaskAssignment};
+use smtgps_wire::{ControllerKind, Phase, Role, TaskAssignment};
 
 use crate::Supervisor;
-use crate::algorithm::{local_rollouts, stage_result, step_done};
+use crate::algorithm::{evaluate_with, local_rollouts, stage_result, step_done};
 use crate::mdgps_log::MdgpsLog;
 use crate::plan::Batch;
-use crate::results::{Evaluation, TaskResult};
+use crate::results::TaskResult;
 
 /// One condition's samples of its latest iteration, as the report needs them.
 #[derive(Debug, Clone, Copy, Default)]
@@ -104,40 +104,6 @@ fn train(sup: &mut Supervisor, k: u32) -> Result<(), ProcessError> {
     Ok(())
 }
 
-/// The policy of iteration k alone, noiseless, on every condition of `order`.
-fn evaluate(
-    sup: &mut Supervisor,
-    k: u32,
-    order: &[usize],
-) -> Result<Vec<Evaluation>, ProcessError> {
-    let t0 = Instant::now();
-    let batch = Batch::new(
-        k,
-        0,
-        ControllerKind::Global,
-        FLAG_EVALUATION | FLAG_NOISELESS,
-        order.iter().enumerate().map(|(j, &c)| (j as u32, c as u32)),
-        t0,
-    );
-    let batch = sup.run_batch(batch)?;
-    sup.timings.evaluation += t0.elapsed();
-    Ok(batch
-        .outcomes()
-        .into_iter()
-        .filter_map(|(j, c, o)| {
-            o.map(|o| Evaluation {
-                task: j as usize,
-                condition: c as usize,
-                cost: o.cost,
-                goal_error: o.goal_error,
-                success: o.success && !o.failed,
-                benchmark: o.benchmark,
-                noisy: None,
-            })
-        })
-        .collect())
-}
-
 /// Runs Algorithm 1 on every condition of `run.task_order` (see the module docs); returns one
 /// row per condition, the last holding the final policy's evaluation on every condition.
 pub(crate) fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>, ProcessError> {
@@ -162,7 +128,10 @@ pub(crate) fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>,
             } => c_step(sup, m as u32, k as u32, order[m] as u32)?,
             Next::Train { iteration: k } => train(sup, k as u32)?,
             Next::Report { iteration: k } => {
-                global = evaluate(sup, k as u32, &order)?;
+                // The policy of iteration k alone, noiseless, on every condition.
+                let t0 = Instant::now();
+                global = evaluate_with(sup, k as u32, &order, 0)?;
+                sup.timings.evaluation += t0.elapsed();
                 let conditions = global
                     .iter()
                     .zip(&sampled)
