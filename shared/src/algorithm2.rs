@@ -64,13 +64,14 @@ pub fn run_algorithm2(
     let mut env = make_env(config)?;
     let mut seq = Sequence::new(&ilqr, config.search().retry_after, order.len(), first);
     let mut out = Vec::new();
-    let mut state: Option<LocalState> = None;
+    // The local loop's state and the task it is for.
+    let mut state: Option<(usize, LocalState)> = None;
     let mut samples: Vec<Trajectory> = Vec::new();
     let mut train_samples = 0;
     let mut policy = Vec::new();
     loop {
         let next = seq.next();
-        let m = seq.task();
+        let Some(m) = next.task() else { break };
         let Some(&ci) = order.get(m) else { break };
         let cond = &conditions[ci];
         let cost = make_cost(config, cond);
@@ -82,17 +83,12 @@ pub fn run_algorithm2(
         match next {
             Next::Finished => break,
             Next::Sample { iteration, .. } => {
-                if state.is_none() {
+                if state.as_ref().is_none_or(|(task, _)| *task != m) {
                     let init = starting_controller(config, env.as_mut(), cond, seed, m as u64)?;
-                    state = Some(LocalState::new(
-                        init,
-                        &ilqr,
-                        config.dynamics(),
-                        seed,
-                        m as u64,
-                    ));
+                    let s = LocalState::new(init, &ilqr, config.dynamics(), seed, m as u64);
+                    state = Some((m, s));
                 }
-                let s = state.as_ref().expect("set above");
+                let (_, s) = state.as_ref().expect("set above");
                 samples = s.sample(env.as_mut(), cond, cost.as_ref(), &ilqr, iteration)?;
                 let outcomes: Vec<SampleOutcome> = samples
                     .iter()
@@ -109,7 +105,7 @@ pub fn run_algorithm2(
                 fresh_start: fresh,
                 ..
             } => {
-                let s = state.as_mut().expect("sampled before");
+                let (_, s) = state.as_mut().expect("sampled before");
                 let step = s.improve(
                     env.as_mut(),
                     cond,
@@ -127,7 +123,7 @@ pub fn run_algorithm2(
                 }
             }
             Next::CollectAndTrain { iteration, .. } => {
-                let s = state.as_ref().expect("sampled before");
+                let (_, s) = state.as_ref().expect("sampled before");
                 let d_m = TaskStep {
                     config,
                     task: at,
@@ -144,11 +140,12 @@ pub fn run_algorithm2(
                 seq.evaluated();
             }
             Next::TaskDone { .. } => {
+                let (local, solved_at) = seq.ending(m);
                 let outcome = TaskOutcome {
                     task: m,
                     condition: ci,
-                    solved_at: seq.solved_at(),
-                    iterations: seq.local().reports().to_vec(),
+                    solved_at,
+                    iterations: local.reports().to_vec(),
                     train_samples: std::mem::take(&mut train_samples),
                     policy: std::mem::take(&mut policy),
                 };
@@ -160,7 +157,6 @@ pub fn run_algorithm2(
                 });
                 after_task(&outcome, learner);
                 out.push(outcome);
-                state = None;
                 seq.task_done();
             }
         }

@@ -4,6 +4,14 @@
 //! owns the order of the steps and when a step is skipped (an unsolved task is not trained on,
 //! and nothing is evaluated before a policy exists), so every driver (the supervisor over the
 //! worker processes, a single-process loop) runs the same sequence.
+//!
+//! The S-step of task m and the local loop of task m + 1 do not depend on each other (the local
+//! loop never reads the global policy), so the sequence lets them overlap: after
+//! [`Next::CollectAndTrain`] of task m comes task m + 1's local loop, and only when that loop
+//! is over (solved or out of iterations) come task m's [`Next::Evaluate`] and
+//! [`Next::TaskDone`], then task m + 1's own training. A driver over processes trains task m
+//! while the next task samples, fits and steps; a driver in one process trains at once. Every
+//! result is the same as in the strict order; only the place of task m's report moves.
 
 use crate::ilqr::{IlqrConfig, IterationReport};
 use crate::local_loop::{LocalLoop, SampleOutcome, Verdict};
@@ -21,7 +29,9 @@ pub enum Next {
         fresh_start: Option<usize>,
     },
     /// D_m: the `collect_samples` more rollouts of the controller solved at `iteration`
-    /// (samples N..N + collect), then the S-step on the successful ones.
+    /// (samples N..N + collect), then the S-step on the successful ones. The driver may let the
+    /// S-step run on while the steps that follow (the next task's local loop) go on; it must
+    /// be finished by this task's [`Next::Evaluate`].
     CollectAndTrain { task: usize, iteration: usize },
     /// The global policy (last trained on task `policy_task`) alone on every task 0..=`task`.
     Evaluate { task: usize, policy_task: usize },
@@ -31,6 +41,20 @@ pub enum Next {
     Finished,
 }
 
+impl Next {
+    /// The task the step belongs to (None for [`Next::Finished`]).
+    pub fn task(&self) -> Option<usize> {
+        match *self {
+            Next::Sample { task, .. }
+            | Next::Improve { task, .. }
+            | Next::CollectAndTrain { task, .. }
+            | Next::Evaluate { task, .. }
+            | Next::TaskDone { task } => Some(task),
+            Next::Finished => None,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 enum Phase {
     Local,
@@ -38,6 +62,15 @@ enum Phase {
     Train(usize),
     Evaluate,
     Done,
+}
+
+/// A trained task whose evaluation and end wait for the next task's local loop.
+#[derive(Debug, Clone)]
+struct Trained {
+    task: usize,
+    local: LocalLoop,
+    solved_at: Option<usize>,
+    evaluated: bool,
 }
 
 /// Algorithm 2's position: the task, its local loop, and the phase within the task.
@@ -53,6 +86,8 @@ pub struct Sequence {
     policy_task: Option<usize>,
     /// The iteration task `task` was solved at, if it was.
     solved_at: Option<usize>,
+    /// The task trained last, until its end (see the module docs).
+    trained: Option<Trained>,
 }
 
 impl Sequence {
@@ -68,6 +103,7 @@ impl Sequence {
             phase: Phase::Local,
             policy_task: first.checked_sub(1),
             solved_at: None,
+            trained: None,
         }
     }
 
@@ -77,8 +113,27 @@ impl Sequence {
         self.tasks = self.tasks.max(tasks);
     }
 
+    /// The trained task whose turn it is: once the current task's local loop is over, or when
+    /// there is no task after it.
+    fn trained_due(&self) -> Option<&Trained> {
+        let local_over = !matches!(self.phase, Phase::Local | Phase::Improve(_));
+        self.trained
+            .as_ref()
+            .filter(|_| local_over || self.task >= self.tasks)
+    }
+
     /// What comes next.
     pub fn next(&self) -> Next {
+        if let Some(t) = self.trained_due() {
+            return if t.evaluated {
+                Next::TaskDone { task: t.task }
+            } else {
+                Next::Evaluate {
+                    task: t.task,
+                    policy_task: t.task,
+                }
+            };
+        }
         let task = self.task;
         if task >= self.tasks {
             return Next::Finished;
@@ -132,26 +187,46 @@ impl Sequence {
         self.phase = Phase::Local;
     }
 
-    /// The S-step of the current task is done: the policy is now task `task`'s.
+    /// The S-step of the current task is done or under way: the policy is (or will be, by
+    /// this task's evaluation) task `task`'s, and the next task's local loop may begin.
     pub fn trained(&mut self) {
         self.policy_task = Some(self.task);
-        self.phase = Phase::Evaluate;
+        let local = std::mem::replace(
+            &mut self.local,
+            LocalLoop::new(&self.ilqr).with_retry_after(self.retry_after),
+        );
+        self.trained = Some(Trained {
+            task: self.task,
+            local,
+            solved_at: self.solved_at.take(),
+            evaluated: false,
+        });
+        self.task += 1;
+        self.phase = Phase::Local;
     }
 
-    /// The policy was evaluated.
+    /// The policy was evaluated (the step [`Self::next`] asked for).
     pub fn evaluated(&mut self) {
-        self.phase = Phase::Done;
+        let due = self.trained_due().is_some();
+        match &mut self.trained {
+            Some(t) if due => t.evaluated = true,
+            _ => self.phase = Phase::Done,
+        }
     }
 
-    /// The current task's results are out: on to the next task.
+    /// The task [`Self::next`] said was done has its results out: on to what follows.
     pub fn task_done(&mut self) {
+        if self.trained_due().is_some() {
+            self.trained = None;
+            return;
+        }
         self.task += 1;
         self.local = LocalLoop::new(&self.ilqr).with_retry_after(self.retry_after);
         self.phase = Phase::Local;
         self.solved_at = None;
     }
 
-    /// The current task.
+    /// The current task: the one whose local loop runs (or ran last).
     pub fn task(&self) -> usize {
         self.task
     }
@@ -169,6 +244,15 @@ impl Sequence {
     /// The last iteration's report of the current task.
     pub fn last(&self) -> Option<&IterationReport> {
         self.local.last()
+    }
+
+    /// The local loop and solved iteration of `task`, the one a [`Next::Evaluate`] or
+    /// [`Next::TaskDone`] names: the trained task waiting for its end, or the current one.
+    pub fn ending(&self, task: usize) -> (&LocalLoop, Option<usize>) {
+        match &self.trained {
+            Some(t) if t.task == task => (&t.local, t.solved_at),
+            _ => (&self.local, self.solved_at),
+        }
     }
 }
 
@@ -238,7 +322,8 @@ mod tests {
                 improve(0, 1),
                 sample(0, 2),
                 TaskDone { task: 0 },
-                // Task 1 succeeds at iteration 1: D_m, the S-step, then the evaluation.
+                // Task 1 succeeds at iteration 1: D_m and the S-step; task 2's local loop
+                // runs beside the S-step, then task 1 is evaluated and ends.
                 sample(1, 0),
                 improve(1, 0),
                 sample(1, 1),
@@ -246,17 +331,17 @@ mod tests {
                     task: 1,
                     iteration: 1
                 },
+                sample(2, 0),
+                improve(2, 0),
+                sample(2, 1),
+                improve(2, 1),
+                sample(2, 2),
                 Evaluate {
                     task: 1,
                     policy_task: 1
                 },
                 TaskDone { task: 1 },
                 // Task 2 fails, but a policy exists: it is evaluated (still task 1's).
-                sample(2, 0),
-                improve(2, 0),
-                sample(2, 1),
-                improve(2, 1),
-                sample(2, 2),
                 Evaluate {
                     task: 2,
                     policy_task: 1
@@ -264,6 +349,82 @@ mod tests {
                 TaskDone { task: 2 },
                 Finished,
             ]
+        );
+    }
+
+    #[test]
+    fn a_trained_task_ends_after_the_next_tasks_local_loop_and_the_last_at_once() {
+        let mut seq = Sequence::new(&ilqr(3), 0, 2, 0);
+        let steps = drive(&mut seq, &[Some(0), Some(1)]);
+        use Next::*;
+        let sample = |task, iteration| Sample { task, iteration };
+        assert_eq!(
+            steps,
+            vec![
+                sample(0, 0),
+                CollectAndTrain {
+                    task: 0,
+                    iteration: 0
+                },
+                // Task 1's local loop beside task 0's S-step.
+                sample(1, 0),
+                Improve {
+                    task: 1,
+                    iteration: 0,
+                    fresh_start: None
+                },
+                sample(1, 1),
+                Evaluate {
+                    task: 0,
+                    policy_task: 0
+                },
+                TaskDone { task: 0 },
+                CollectAndTrain {
+                    task: 1,
+                    iteration: 1
+                },
+                // No task after the last: its evaluation and end follow its training.
+                Evaluate {
+                    task: 1,
+                    policy_task: 1
+                },
+                TaskDone { task: 1 },
+                Finished,
+            ]
+        );
+        assert!(steps.iter().all(|s| s.task().is_some() == (*s != Finished)));
+    }
+
+    #[test]
+    fn a_task_ends_with_its_own_local_loop_while_the_next_one_runs() {
+        let mut seq = Sequence::new(&ilqr(3), 0, 2, 0);
+        seq.sampled(&outcomes(false));
+        seq.improved(None, 1.0);
+        seq.sampled(&outcomes(true));
+        assert_eq!(seq.solved_at(), Some(1));
+        seq.trained();
+        // Task 1 runs; task 0's reports and solved iteration are kept for its end.
+        assert_eq!(seq.task(), 1);
+        assert!(seq.local().reports().is_empty());
+        assert_eq!(seq.solved_at(), None);
+        seq.sampled(&outcomes(true));
+        assert_eq!(seq.local().reports().len(), 1);
+        let (local, solved) = seq.ending(0);
+        assert_eq!((local.reports().len(), solved), (2, Some(1)));
+        let (local, solved) = seq.ending(1);
+        assert_eq!((local.reports().len(), solved), (1, Some(0)));
+        // A task added while the last one trains runs beside its S-step too.
+        let mut seq = Sequence::new(&ilqr(3), 0, 1, 0);
+        seq.sampled(&outcomes(true));
+        seq.trained();
+        assert!(matches!(seq.next(), Next::Evaluate { task: 0, .. }));
+        seq.set_tasks(2);
+        assert_eq!(
+            seq.next(),
+            Next::Sample {
+                task: 1,
+                iteration: 0
+            }
         );
     }
 

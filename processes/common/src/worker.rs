@@ -10,7 +10,9 @@ use iceoryx2::prelude::{
 use smtgps_shared::config::Config;
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
-use smtgps_wire::{Heartbeat, ProcessState, Publisher, Role, WireError, WireNode, WireNodeBuilder};
+use smtgps_wire::{
+    Heartbeat, Phase, ProcessState, Publisher, Role, WireError, WireNode, WireNodeBuilder,
+};
 
 use crate::error::ProcessError;
 
@@ -163,6 +165,8 @@ pub struct Heartbeats {
     period: Duration,
     seq: u64,
     last: Option<Instant>,
+    /// The stage every heartbeat names while Busy on it.
+    stage: Option<(Phase, u32, u32)>,
 }
 
 impl Heartbeats {
@@ -175,6 +179,7 @@ impl Heartbeats {
             period,
             seq: 0,
             last: None,
+            stage: None,
         })
     }
 
@@ -189,12 +194,16 @@ impl Heartbeats {
     pub fn send(&mut self, state: ProcessState) -> Result<(), WireError> {
         self.seq += 1;
         self.last = Some(Instant::now());
+        let (phase, task, iteration) = self.stage.unwrap_or((Phase::Idle, 0, 0));
         self.publisher.send(Heartbeat {
             pid: std::process::id(),
             role: self.role as u32,
             instance: self.instance,
             state: state as u32,
             seq: self.seq,
+            busy_phase: phase as u32,
+            busy_task: task,
+            busy_iteration: iteration,
             ..Default::default()
         })?;
         Ok(())
@@ -206,6 +215,12 @@ impl Heartbeats {
             Some(t) if t.elapsed() < self.period => Ok(()),
             _ => self.send(state),
         }
+    }
+
+    /// The stage (phase, task, iteration) the heartbeats name from now on (None: none); a
+    /// supervisor reads it from a Busy heartbeat as "this stage's inputs are all here".
+    pub fn set_stage(&mut self, stage: Option<(Phase, u32, u32)>) {
+        self.stage = stage;
     }
 
     /// Time until the next heartbeat is due.

@@ -11,7 +11,9 @@ use smtgps_process::{
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::policy::policy_len;
-use smtgps_wire::{Control, Expect, Header, ProcessState, Role, SlicePublisher, Status, slice};
+use smtgps_wire::{
+    Control, Expect, Header, Phase, ProcessState, Role, SlicePublisher, Status, slice,
+};
 
 use crate::{Learner, Poll, WHO, train_task};
 
@@ -151,6 +153,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             Some(rx) => {
                 if let Some((id, learner, points, result, took)) = finished(rx, hb.until_next())? {
                     job = None;
+                    hb.set_stage(None);
                     clock.total += took;
                     let p = core.finish(id, learner, points, result);
                     let trained = matches!(p, Poll::Publish(_));
@@ -184,6 +187,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         match core.poll() {
             Poll::Train(id, mut learner, data, controller) => {
                 let points = data.len();
+                // Every heartbeat while training names the stage: the supervisor reads it as
+                // "all of D_m is here" and lets the next task begin.
+                hb.set_stage(Some((Phase::PolicyTraining, id.0, id.1)));
                 hb.send(ProcessState::Busy)?;
                 if id.0 as usize >= config.run().task_order.len() {
                     // A task added while the job runs (`smtgps task add`): its condition is in

@@ -66,9 +66,11 @@ pub(crate) fn drive(
     let mut batch = None;
     let mut train_points = 0;
     let mut global = Vec::new();
+    // The S-step under way beside the next task's local loop: (task, iteration).
+    let mut training: Option<(u32, u32)> = None;
     loop {
         let next = seq.next();
-        let m = seq.task();
+        let Some(m) = next.task() else { break };
         // Tasks added while the job runs (`smtgps task add`) are learned after the ones before.
         if matches!(next, Next::Finished) || seq.local().reports().is_empty() {
             adopt_added_tasks(sup);
@@ -90,8 +92,6 @@ pub(crate) fn drive(
             Next::Sample { iteration, .. } => {
                 if iteration == 0 && seq.local().reports().is_empty() {
                     start_task(sup, t, &ilqr)?;
-                    train_points = 0;
-                    global.clear();
                 }
                 let (b, judged) = sample(sup, t, iteration as u32)?;
                 batch = Some(b);
@@ -114,9 +114,14 @@ pub(crate) fn drive(
             Next::CollectAndTrain { iteration, .. } => {
                 let successes = seq.last().map_or(0, |r| r.successes);
                 train_points = collect_and_train(sup, t, iteration as u32, collect, successes)?;
+                training = Some((t.id, iteration as u32));
                 seq.trained();
             }
-            Next::Evaluate { .. } => {
+            Next::Evaluate { policy_task, .. } => {
+                if let Some(id) = training.take() {
+                    debug_assert_eq!(id.0 as usize, policy_task);
+                    wait_for_training(sup, id)?;
+                }
                 if let Some(pt) = sup.latest_policy.map(|p| (p.0).0) {
                     let t0 = Instant::now();
                     global = evaluate(sup, pt, &order[..=m])?;
@@ -125,7 +130,11 @@ pub(crate) fn drive(
                 seq.evaluated();
             }
             Next::TaskDone { .. } => {
-                let row = task_row(sup, t, &seq, train_points, std::mem::take(&mut global));
+                let (points, evaluated) = (
+                    std::mem::take(&mut train_points),
+                    std::mem::take(&mut global),
+                );
+                let row = task_row(sup, t, &seq, points, evaluated);
                 rows.push(row);
                 write_results(sup, dir, &rows, collect)?;
                 seq.task_done();
@@ -234,14 +243,16 @@ fn task_row(
     train_points: usize,
     global: Vec<Evaluation>,
 ) -> TaskResult {
-    let (iters, cost, goal_error, successes) = seq.last().map_or((0, f64::NAN, f64::NAN, 0), |r| {
+    let (local, solved_at) = seq.ending(t.m);
+    let last = local.last();
+    let (iters, cost, goal_error, successes) = last.map_or((0, f64::NAN, f64::NAN, 0), |r| {
         (r.iteration, r.mean_cost, r.mean_goal_error, r.successes)
     });
-    let solved = seq.solved_at().is_some();
+    let solved = solved_at.is_some();
     sup.observe(&Event::TaskDone {
         at: t.at(),
         solved,
-        last: seq.last(),
+        last,
         policy_successes: global.iter().filter(|e| e.success).count(),
     });
     TaskResult {
@@ -383,7 +394,10 @@ fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result
 
 /// Task `t` solved at iteration `k` (protocol step 3): D_m, the iteration's N samples
 /// (`local_successes` of them successful) and `collect` more of the same controller, then the
-/// global policy trained on it. Returns the successful samples of D_m.
+/// go-ahead to train the global policy on it. Returns once the learner holds all of D_m (it
+/// is busy training on it, or done), so the samplers may move on: the S-step goes on beside
+/// the next task's local loop, and [`wait_for_training`] waits for its policy. Returns the
+/// successful samples of D_m.
 fn collect_and_train(
     sup: &mut Supervisor,
     t: Task,
@@ -433,19 +447,54 @@ fn collect_and_train(
         iteration: k as usize,
         samples: train_points,
     });
-    sup.run_stage(Phase::PolicyTraining, (task, k), all, &[Role::EwcLearner], |s| {
-        match s.latest_policy {
-            Some(((t, _), st, _)) if t == task => Some(stage_result(
-                st,
-                format!(
-                    "training the global policy on task {task} failed (see smtgps-ewc-learner's message)"
-                ),
-            )),
-            _ => None,
-        }
-    })?;
+    sup.run_stage(
+        Phase::PolicyTraining,
+        (task, k),
+        all,
+        &[Role::EwcLearner],
+        |s| {
+            let learner_busy_on_it = s.workers.0.iter().any(|w| {
+                w.role == Role::EwcLearner && w.busy_on == Some((Phase::PolicyTraining, task, k))
+            });
+            match training_result(s, task) {
+                None if learner_busy_on_it => Some(Ok(())),
+                r => r,
+            }
+        },
+    )?;
     sup.timings.training += t1.elapsed();
     Ok(train_points)
+}
+
+/// The outcome of training on task `task`, once its policy (or its failure) is in.
+fn training_result(sup: &Supervisor, task: u32) -> Option<Result<(), ProcessError>> {
+    match sup.latest_policy {
+        Some(((t, _), st, _)) if t == task => Some(stage_result(
+            st,
+            format!(
+                "training the global policy on task {task} failed (see smtgps-ewc-learner's message)"
+            ),
+        )),
+        _ => None,
+    }
+}
+
+/// Waits for the S-step of (task, iteration), under way since [`collect_and_train`], to publish
+/// its policy. Its inputs are all with the learner, so nothing is re-requested from the
+/// samplers (they hold the next task's controller); an idle learner is given the go-ahead again
+/// (it re-publishes a result it holds).
+fn wait_for_training(sup: &mut Supervisor, (task, k): (u32, u32)) -> Result<(), ProcessError> {
+    let t0 = Instant::now();
+    let nothing = Batch::new(task, k, ControllerKind::Local, 0, std::iter::empty(), t0).settled();
+    let r = sup.run_stage(
+        Phase::PolicyTraining,
+        (task, k),
+        nothing,
+        &[Role::EwcLearner],
+        |s| training_result(s, task),
+    );
+    sup.timings.training += t0.elapsed();
+    r
 }
 
 /// The global policy trained after task `policy_task` on each of `tasks` (their conditions):

@@ -8,7 +8,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use smtgps_process::ProcessError;
-use smtgps_wire::{Control, ControlCommand, ProcessState, Role, cleanup_dead_nodes};
+use smtgps_wire::{Control, ControlCommand, Phase, ProcessState, Role, cleanup_dead_nodes};
 
 use crate::Supervisor;
 use crate::startup::interrupted;
@@ -56,6 +56,8 @@ pub(crate) struct Worker {
     pub(crate) last_beat: Option<Instant>,
     /// The [`ProcessState`] of its latest heartbeat.
     pub(crate) state: Option<ProcessState>,
+    /// The stage its latest heartbeat says it is busy on.
+    pub(crate) busy_on: Option<(Phase, u32, u32)>,
     pub(crate) alive: bool,
 }
 
@@ -82,6 +84,7 @@ impl Worker {
             spawned: Instant::now(),
             last_beat: None,
             state: Some(ProcessState::Starting),
+            busy_on: None,
             alive: true,
         }
     }
@@ -97,6 +100,7 @@ impl Worker {
             spawned: now,
             last_beat: Some(now),
             state: Some(ProcessState::Idle),
+            busy_on: None,
             alive: true,
         }
     }

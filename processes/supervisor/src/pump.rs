@@ -147,6 +147,7 @@ impl Supervisor {
                     {
                         w.last_beat = Some(now);
                         w.state = hb.sender_state();
+                        w.busy_on = hb.busy_on();
                     } else if hb.sender_role() == Some(Role::Sampler)
                         && hb.sender_state() != Some(ProcessState::Stopping)
                         && !self.workers.0.iter().any(|w| w.pid == hb.pid)

@@ -230,12 +230,15 @@ pub(crate) fn resume_point(
     layout: &smtgps_shared::policy::MlpLayout,
 ) -> Result<(Vec<crate::results::TaskResult>, PathBuf, u32), ProcessError> {
     let tasks = config.run().task_order.len();
-    let Some(n) = (1..=tasks)
+    // A task's checkpoint is written when its S-step ends, its results row when its report is
+    // out (after the next task's local loop): the run resumes after the last task with both.
+    let reported = results_rows(dir)?;
+    let Some(n) = (1..=tasks.min(reported))
         .rev()
         .find(|n| dir.join(format!("learner-after-task{n}.bin")).is_file())
     else {
         return Err(ProcessError::Usage(format!(
-            "--resume: {} holds no checkpoint (learner-after-taskN.bin); start the run without --resume",
+            "--resume: {} holds no checkpoint (learner-after-taskN.bin) of a task its results.csv reports; start the run without --resume",
             dir.display()
         )));
     };
@@ -259,19 +262,24 @@ pub(crate) fn recovery_point(
     config: &Config,
     layout: &smtgps_shared::policy::MlpLayout,
 ) -> Result<(Vec<crate::results::TaskResult>, Option<Resume>), ProcessError> {
-    let csv = dir.join("results.csv");
-    let n = match std::fs::read_to_string(&csv) {
-        Ok(text) => crate::results::parse_results_csv(&text)
-            .map_err(|e| ProcessError::Internal(format!("{}: {e}", csv.display())))?
-            .len(),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
-        Err(e) => return Err(ProcessError::io(csv.display(), e)),
-    };
+    let n = results_rows(dir)?;
     if n == 0 {
         return Ok((Vec::new(), None));
     }
     let (rows, checkpoint) = resume_at(dir, config, layout, n, "restart")?;
     Ok((rows, Some((checkpoint, n as u32 - 1))))
+}
+
+/// How many task rows the run's `results.csv` holds (0 when there is none yet).
+fn results_rows(dir: &Path) -> Result<usize, ProcessError> {
+    let csv = dir.join("results.csv");
+    match std::fs::read_to_string(&csv) {
+        Ok(text) => Ok(crate::results::parse_results_csv(&text)
+            .map_err(|e| ProcessError::Usage(format!("{}: {e}", csv.display())))?
+            .len()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
+        Err(e) => Err(ProcessError::io(csv.display(), e)),
+    }
 }
 
 /// The results rows of tasks 1..=n and the checkpoint after task n, checked: the checkpoint loads

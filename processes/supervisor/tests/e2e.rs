@@ -1042,9 +1042,18 @@ fn worker_pid(status: &Path, worker: &str, ready: impl Fn(&str) -> bool) -> u32 
     }
 }
 
-/// `kill -9` of a fixed worker (here the dynamics-fitter in task 1, then the ewc-learner in task
-/// 2, then the restarted run's ilqr in task 2) restarts every worker and resumes the run after its last finished task: the run ends with
-/// the results of an undisturbed run, byte for byte.
+/// Whether the run directory's `results.csv` holds task `task`'s rows (1-based): the task is
+/// reported, which comes after the next task's local loop (its S-step runs beside that loop).
+fn reported(run_dir: &Path, task: usize) -> bool {
+    let prefix = format!("{},", task - 1);
+    std::fs::read_to_string(run_dir.join("results.csv"))
+        .is_ok_and(|t| t.lines().any(|l| l.starts_with(&prefix)))
+}
+
+/// `kill -9` of a fixed worker (here the dynamics-fitter in task 1, then the ewc-learner once
+/// task 1 is reported, training task 2, then the restarted run's ilqr in task 2) restarts every
+/// worker and resumes the run after its last reported task: the run ends with the results of an
+/// undisturbed run, byte for byte.
 #[test]
 fn a_killed_fitter_learner_or_ilqr_restarts_the_run_with_the_undisturbed_results() {
     if !workers_present() {
@@ -1073,7 +1082,8 @@ fn a_killed_fitter_learner_or_ilqr_restarts_the_run_with_the_undisturbed_results
     };
     let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| reached(s, 1, 2));
     kill9(fitter);
-    let learner = worker_pid(&status, "smtgps-ewc-learner", |s| reached(s, 2, 1));
+    let hit_dir = dir.join("runs").join(&hit);
+    let learner = worker_pid(&status, "smtgps-ewc-learner", |_| reported(&hit_dir, 1));
     let old_ilqr = worker_pid(&status, "smtgps-ilqr", |_| true);
     kill9(learner);
     // Then the ilqr of the restarted run, in task 2.
@@ -1203,6 +1213,7 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
     let rollouts = rollouts_of_run(&cfg, &csv);
     let trajectories = check_recorded_rollouts(&full, &run_name, &cfg, rollouts);
     check_mcap_info(&full, &cut, &run_name, trajectories);
+    check_training_overlaps_the_next_task(&full, &run_name);
     eprintln!("tap test in {:.1} s", start.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -1383,6 +1394,49 @@ fn check_recorded_rollouts(
     let tr = smtgps_wire::split_trajectory(&p, shape).unwrap();
     assert!(tr.costs.iter().all(|c| c.is_finite()));
     trajectories
+}
+
+/// Checks in the recording `full` that task 1's S-step ran beside task 2's local loop: task 2's
+/// assignment went out before task 1's policy came (in the strict order it follows the policy),
+/// and the learner's heartbeats said it was busy training task 1 before that policy. (The tap
+/// stamps each message as it drains its channel, so two messages microseconds apart on two
+/// channels may be stamped in either order.)
+fn check_training_overlaps_the_next_task(full: &Path, run_name: &str) {
+    let bytes = std::fs::read(full).unwrap();
+    let topic = |c: &str| format!("smtgps/{run_name}/{c}");
+    let (mut busy, mut assigned, mut policy) = (None, None, None);
+    let mut beside = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let t = m.log_time;
+        let json = || serde_json::from_slice::<serde_json::Value>(&m.data).unwrap();
+        if m.channel.topic == topic("heartbeat") && busy.is_none() {
+            let v = json();
+            if v["role_name"] == "ewc-learner"
+                && v["busy_phase_name"] == "policy-training"
+                && v["busy_task"] == 0
+            {
+                busy = Some(t);
+            }
+        } else if m.channel.topic == topic("task") && assigned.is_none() && json()["task"] == 1 {
+            assigned = Some(t);
+        } else if m.channel.topic == topic("policy") && policy.is_none() {
+            let (h, _) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
+            if h.task == 0 {
+                policy = Some(t);
+            }
+        } else if m.channel.topic == topic("trajectory") && busy.is_some() && policy.is_none() {
+            let (h, _) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
+            beside += usize::from(h.task == 1);
+        }
+    }
+    let (busy, assigned, policy) = (busy.unwrap(), assigned.unwrap(), policy.unwrap());
+    assert!(
+        busy < policy && assigned < policy,
+        "learner busy on task 1 at {busy} ns, task 2 assigned at {assigned} ns, task 1's policy \
+         at {policy} ns: the S-step did not overlap task 2"
+    );
+    eprintln!("{beside} rollouts of task 2 recorded while task 1 trained");
 }
 
 /// Checks `smtgps mcap info` prints the channels and counts of both files: `trajectories`
@@ -1607,9 +1661,11 @@ fn past_the_restart_limit_the_run_stops_and_resumes() {
     let name = format!("e2e-limit-{pid}");
     let (mut job, log) = spawn_logged(&config, &name, &dir);
     let status = dir.join("runs").join(&name).join("status.json");
-    let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| reached(s, 2, 1));
+    // Once task 1 is reported: its checkpoint and its rows are both there to resume from.
+    let name_dir = dir.join("runs").join(&name);
+    let learner = worker_pid(&status, "smtgps-ewc-learner", |_| reported(&name_dir, 1));
     let k = Command::new("kill")
-        .args(["-9", &fitter.to_string()])
+        .args(["-9", &learner.to_string()])
         .status()
         .unwrap();
     assert!(k.success());

@@ -329,6 +329,14 @@ pub struct Heartbeat {
     pub state: u32,
     /// Increments with every heartbeat of the process.
     pub seq: u64,
+    /// While Busy on a stage: its [`Phase`] as u32 ([`Phase::Idle`], 0, otherwise).
+    pub busy_phase: u32,
+    /// While Busy on a stage: its task index.
+    pub busy_task: u32,
+    /// While Busy on a stage: its iteration.
+    pub busy_iteration: u32,
+    /// Zero (keeps the layout free of padding).
+    pub reserved: u32,
 }
 fixed_message!(Heartbeat, Channel::Heartbeat, MessageKind::Heartbeat);
 
@@ -341,6 +349,16 @@ impl Heartbeat {
     /// The sender's state (None: a value no [`ProcessState`] has).
     pub fn sender_state(&self) -> Option<ProcessState> {
         ProcessState::from_u32(self.state)
+    }
+
+    /// The stage (phase, task, iteration) the sender is busy on, if it is busy on one.
+    pub fn busy_on(&self) -> Option<(Phase, u32, u32)> {
+        match (self.sender_state(), Phase::from_u32(self.busy_phase)) {
+            (Some(ProcessState::Busy), Some(p)) if p != Phase::Idle => {
+                Some((p, self.busy_task, self.busy_iteration))
+            }
+            _ => None,
+        }
     }
 
     /// Whether it comes from instance `instance` of `role`.

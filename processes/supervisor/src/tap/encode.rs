@@ -427,6 +427,26 @@ impl JsonMessage for Heartbeat {
                 "increments with every heartbeat of the process",
                 self.seq,
             ),
+            int(
+                "busy_phase",
+                "while busy on a stage: its Phase as u32 (0 otherwise)",
+                self.busy_phase,
+            ),
+            named(
+                "busy_phase_name",
+                "the busy stage's phase name",
+                phase_name(self.busy_phase),
+            ),
+            int(
+                "busy_task",
+                "while busy on a stage: its task",
+                self.busy_task,
+            ),
+            int(
+                "busy_iteration",
+                "while busy on a stage: its iteration",
+                self.busy_iteration,
+            ),
         ]);
         f
     }
@@ -534,12 +554,23 @@ mod tests {
             role: Role::Sampler as u32,
             state: 2,
             seq: 41,
+            busy_phase: Phase::PolicyTraining as u32,
+            busy_task: 2,
+            busy_iteration: 7,
             ..Default::default()
         };
         let v: Value = serde_json::from_slice(&fixed_json(&hb)).unwrap();
         assert_eq!(v["role_name"], "sampler");
         assert_eq!(v["state_name"], "busy");
         assert_eq!(v["seq"], 41);
+        assert_eq!(v["busy_phase_name"], "policy-training");
+        assert_eq!(
+            (v["busy_task"].clone(), v["busy_iteration"].clone()),
+            (2.into(), 7.into())
+        );
+        assert_eq!(hb.busy_on(), Some((Phase::PolicyTraining, 2, 7)));
+        let idle = Heartbeat { state: 1, ..hb };
+        assert_eq!(idle.busy_on(), None, "only a Busy heartbeat names a stage");
         let r = RolloutRequest {
             sampler: smtgps_wire::ANY_SAMPLER,
             flags: FLAG_EVALUATION,
