@@ -69,8 +69,14 @@ pub fn run_algorithm2(
     let mut samples: Vec<Trajectory> = Vec::new();
     let mut train_samples = 0;
     let mut policy = Vec::new();
+    // A D_m collected whose S-step waits until the policy is next needed: the sequence puts
+    // the previous task's evaluation and end after it (see `Sequence`).
+    let mut deferred: Option<DeferredStep> = None;
     loop {
         let next = seq.next();
+        if let Some(d) = deferred.take_if(|d| next.task().is_none_or(|t| t >= d.task)) {
+            d.train(config, env.as_mut(), learner)?;
+        }
         let Some(m) = next.task() else { break };
         let Some(&ci) = order.get(m) else { break };
         let cond = &conditions[ci];
@@ -131,8 +137,9 @@ pub fn run_algorithm2(
                     cost: cost.as_ref(),
                     iteration,
                 };
-                train_samples =
-                    collect_and_train(&d_m, env.as_mut(), learner, s, &samples, observer)?;
+                let (good, step) = collect(&d_m, env.as_mut(), s, &samples, observer)?;
+                train_samples = good;
+                deferred = Some(step);
                 seq.trained();
             }
             Next::Evaluate { .. } => {
@@ -173,17 +180,48 @@ struct TaskStep<'a> {
     iteration: usize,
 }
 
+/// A task's D_m, labelled, with what its S-step needs.
+struct DeferredStep {
+    task: usize,
+    condition: Vec<f64>,
+    controller: crate::controller::LinearGaussianController,
+    data: TaskData,
+}
+
+impl DeferredStep {
+    /// The S-step on the data (with the config's relabelling).
+    fn train(
+        self,
+        config: &Config,
+        env: &mut dyn Environment,
+        learner: &mut PolicyLearner,
+    ) -> Result<(), Algorithm2Error> {
+        let cost = make_cost(config, &self.condition);
+        train_task_relabelled(
+            learner,
+            &self.data,
+            env,
+            &self.condition,
+            cost.as_ref(),
+            &self.controller,
+            &config.action_limits(),
+            &config.policy().relabel(),
+            config.run().seed,
+            self.task as u64,
+        )?;
+        Ok(())
+    }
+}
+
 /// D_m, the solved iteration's `samples` and `collect_samples` more of the controller, its
-/// successful rollouts labelled by it and trained on (with the config's relabelling). Returns
-/// the successful rollouts' count.
-fn collect_and_train(
+/// successful rollouts labelled by it: the successful rollouts' count and the S-step to take.
+fn collect(
     step: &TaskStep<'_>,
     env: &mut dyn Environment,
-    learner: &mut PolicyLearner,
     state: &LocalState,
     samples: &[Trajectory],
     observer: &mut dyn Observer,
-) -> Result<usize, Algorithm2Error> {
+) -> Result<(usize, DeferredStep), Algorithm2Error> {
     let config = step.config;
     let ilqr = config.ilqr();
     let seed = config.run().seed;
@@ -215,22 +253,15 @@ fn collect_and_train(
         iteration: step.iteration,
         samples: good.len(),
     });
-    let limits = config.action_limits();
     let mut data = TaskData::from_samples(&good, &state.controller)?;
-    data.clip_targets(&limits)?;
-    train_task_relabelled(
-        learner,
-        &data,
-        env,
-        step.condition,
-        step.cost,
-        &state.controller,
-        &limits,
-        &config.policy().relabel(),
-        seed,
-        m,
-    )?;
-    Ok(good.len())
+    data.clip_targets(&config.action_limits())?;
+    let deferred = DeferredStep {
+        task: step.task.task,
+        condition: step.condition.to_vec(),
+        controller: state.controller.clone(),
+        data,
+    };
+    Ok((good.len(), deferred))
 }
 
 /// The policy alone, noiseless, on each of `tasks` (condition indices): (final goal error,

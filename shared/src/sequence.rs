@@ -5,13 +5,15 @@
 //! and nothing is evaluated before a policy exists), so every driver (the supervisor over the
 //! worker processes, a single-process loop) runs the same sequence.
 //!
-//! The S-step of task m and the local loop of task m + 1 do not depend on each other (the local
-//! loop never reads the global policy), so the sequence lets them overlap: after
-//! [`Next::CollectAndTrain`] of task m comes task m + 1's local loop, and only when that loop
-//! is over (solved or out of iterations) come task m's [`Next::Evaluate`] and
-//! [`Next::TaskDone`], then task m + 1's own training. A driver over processes trains task m
-//! while the next task samples, fits and steps; a driver in one process trains at once. Every
-//! result is the same as in the strict order; only the place of task m's report moves.
+//! The S-step of task m, the local loop of task m + 1 and the evaluation of an earlier policy do
+//! not depend on each other (the local loop never reads the global policy), so the sequence
+//! lets them overlap: after [`Next::CollectAndTrain`] of task m comes task m + 1's local loop;
+//! then, if task m + 1 is solved, its D_m and S-step, and only then task m's [`Next::Evaluate`]
+//! and [`Next::TaskDone`] (if it is not solved, task m's end comes as soon as its loop is
+//! over). A driver over processes trains task m while the next task samples, fits and steps,
+//! and evaluates task m's policy while it trains task m + 1; a driver in one process may train
+//! when the policy is next needed. Every result is the same as in the strict order; only the
+//! place of task m's report moves.
 
 use crate::ilqr::{IlqrConfig, IterationReport};
 use crate::local_loop::{LocalLoop, SampleOutcome, Verdict};
@@ -30,8 +32,9 @@ pub enum Next {
     },
     /// D_m: the `collect_samples` more rollouts of the controller solved at `iteration`
     /// (samples N..N + collect), then the S-step on the successful ones. The driver may let the
-    /// S-step run on while the steps that follow (the next task's local loop) go on; it must
-    /// be finished by this task's [`Next::Evaluate`].
+    /// S-step run on while the steps that follow go on (the previous task's evaluation, the
+    /// next task's local loop); it must be finished by this task's [`Next::Evaluate`], and the
+    /// previous task's S-step by this one's start.
     CollectAndTrain { task: usize, iteration: usize },
     /// The global policy (last trained on task `policy_task`) alone on every task 0..=`task`.
     Evaluate { task: usize, policy_task: usize },
@@ -86,8 +89,8 @@ pub struct Sequence {
     policy_task: Option<usize>,
     /// The iteration task `task` was solved at, if it was.
     solved_at: Option<usize>,
-    /// The task trained last, until its end (see the module docs).
-    trained: Option<Trained>,
+    /// The tasks trained but not yet ended, oldest first (at most two; see the module docs).
+    trained: Vec<Trained>,
 }
 
 impl Sequence {
@@ -103,7 +106,7 @@ impl Sequence {
             phase: Phase::Local,
             policy_task: first.checked_sub(1),
             solved_at: None,
-            trained: None,
+            trained: Vec::new(),
         }
     }
 
@@ -113,13 +116,13 @@ impl Sequence {
         self.tasks = self.tasks.max(tasks);
     }
 
-    /// The trained task whose turn it is: once the current task's local loop is over, or when
-    /// there is no task after it.
+    /// The trained task whose turn it is: the oldest, once a later task is trained too, the
+    /// current task's loop ended unsolved, or there is no task after it.
     fn trained_due(&self) -> Option<&Trained> {
-        let local_over = !matches!(self.phase, Phase::Local | Phase::Improve(_));
+        let unsolved_over = matches!(self.phase, Phase::Evaluate | Phase::Done);
         self.trained
-            .as_ref()
-            .filter(|_| local_over || self.task >= self.tasks)
+            .first()
+            .filter(|_| self.trained.len() > 1 || unsolved_over || self.task >= self.tasks)
     }
 
     /// What comes next.
@@ -195,7 +198,7 @@ impl Sequence {
             &mut self.local,
             LocalLoop::new(&self.ilqr).with_retry_after(self.retry_after),
         );
-        self.trained = Some(Trained {
+        self.trained.push(Trained {
             task: self.task,
             local,
             solved_at: self.solved_at.take(),
@@ -208,7 +211,7 @@ impl Sequence {
     /// The policy was evaluated (the step [`Self::next`] asked for).
     pub fn evaluated(&mut self) {
         let due = self.trained_due().is_some();
-        match &mut self.trained {
+        match self.trained.first_mut() {
             Some(t) if due => t.evaluated = true,
             _ => self.phase = Phase::Done,
         }
@@ -217,7 +220,7 @@ impl Sequence {
     /// The task [`Self::next`] said was done has its results out: on to what follows.
     pub fn task_done(&mut self) {
         if self.trained_due().is_some() {
-            self.trained = None;
+            self.trained.remove(0);
             return;
         }
         self.task += 1;
@@ -247,11 +250,11 @@ impl Sequence {
     }
 
     /// The local loop and solved iteration of `task`, the one a [`Next::Evaluate`] or
-    /// [`Next::TaskDone`] names: the trained task waiting for its end, or the current one.
+    /// [`Next::TaskDone`] names: a trained task waiting for its end, or the current one.
     pub fn ending(&self, task: usize) -> (&LocalLoop, Option<usize>) {
-        match &self.trained {
-            Some(t) if t.task == task => (&t.local, t.solved_at),
-            _ => (&self.local, self.solved_at),
+        match self.trained.iter().find(|t| t.task == task) {
+            Some(t) => (&t.local, t.solved_at),
+            None => (&self.local, self.solved_at),
         }
     }
 }
@@ -353,7 +356,7 @@ mod tests {
     }
 
     #[test]
-    fn a_trained_task_ends_after_the_next_tasks_local_loop_and_the_last_at_once() {
+    fn a_trained_task_ends_after_the_next_tasks_s_step_and_the_last_at_once() {
         let mut seq = Sequence::new(&ilqr(3), 0, 2, 0);
         let steps = drive(&mut seq, &[Some(0), Some(1)]);
         use Next::*;
@@ -374,15 +377,16 @@ mod tests {
                     fresh_start: None
                 },
                 sample(1, 1),
+                // Task 1's D_m and S-step, then task 0's evaluation beside that S-step.
+                CollectAndTrain {
+                    task: 1,
+                    iteration: 1
+                },
                 Evaluate {
                     task: 0,
                     policy_task: 0
                 },
                 TaskDone { task: 0 },
-                CollectAndTrain {
-                    task: 1,
-                    iteration: 1
-                },
                 // No task after the last: its evaluation and end follow its training.
                 Evaluate {
                     task: 1,
@@ -393,6 +397,38 @@ mod tests {
             ]
         );
         assert!(steps.iter().all(|s| s.task().is_some() == (*s != Finished)));
+    }
+
+    #[test]
+    fn each_task_ends_after_the_next_ones_s_step_has_begun() {
+        let mut seq = Sequence::new(&ilqr(3), 0, 3, 0);
+        let steps = drive(&mut seq, &[Some(0), Some(0), Some(0)]);
+        use Next::*;
+        let (c, e, d) = (
+            |task| CollectAndTrain { task, iteration: 0 },
+            |task| Evaluate {
+                task,
+                policy_task: task,
+            },
+            |task| TaskDone { task },
+        );
+        let s = |task| Sample { task, iteration: 0 };
+        let want = vec![
+            s(0),
+            c(0),
+            s(1),
+            c(1),
+            e(0),
+            d(0),
+            s(2),
+            c(2),
+            e(1),
+            d(1),
+            e(2),
+            d(2),
+            Finished,
+        ];
+        assert_eq!(steps, want);
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! The learner's loop: its channels, the training thread, the policy and Fisher it publishes,
 //! its checkpoints and its resume.
 
-use std::sync::mpsc::{self, RecvTimeoutError};
+use std::sync::mpsc::{self, TryRecvError};
 use std::time::Duration;
 
 use smtgps_process::{
@@ -73,12 +73,15 @@ fn resumed(
     Ok(Some(core.resume(learner, task)))
 }
 
-/// The training thread's result, if it arrives within `timeout`.
-fn finished(rx: &Job, timeout: Duration) -> Result<Option<JobResult>, ProcessError> {
-    match rx.recv_timeout(timeout) {
+/// How often the loop looks for the training thread's result while it also takes in messages.
+const TRAINING_POLL: Duration = Duration::from_millis(5);
+
+/// The training thread's result, if it is there.
+fn finished(rx: &Job) -> Result<Option<JobResult>, ProcessError> {
+    match rx.try_recv() {
         Ok(r) => Ok(Some(r)),
-        Err(RecvTimeoutError::Timeout) => Ok(None),
-        Err(RecvTimeoutError::Disconnected) => Err(ProcessError::Internal(
+        Err(TryRecvError::Empty) => Ok(None),
+        Err(TryRecvError::Disconnected) => Err(ProcessError::Internal(
             "the training thread panicked".into(),
         )),
     }
@@ -148,10 +151,12 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             break;
         }
         match &job {
-            // While training, block on the training thread's result (bounded by the heartbeat
-            // period); nothing else is needed until the policy is out.
+            // While training, the next task's trajectories keep coming (its D_m may come
+            // whole before the training ends): wake on them as when idle, and look for the
+            // training's result every few milliseconds.
             Some(rx) => {
-                if let Some((id, learner, points, result, took)) = finished(rx, hb.until_next())? {
+                waiter.wait(hb.until_next().min(TRAINING_POLL))?;
+                if let Some((id, learner, points, result, took)) = finished(rx)? {
                     job = None;
                     hb.set_stage(None);
                     clock.total += took;
@@ -162,7 +167,6 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                         checkpoint(&core, args, id.0);
                     }
                 }
-                waiter.drain_wakeups()?;
             }
             None => waiter.wait(hb.until_next())?,
         }

@@ -75,13 +75,13 @@ impl Order {
     }
 }
 
-/// Readiness of `req` when the sampler holds the local controller `controller` and the policy
-/// trained after task `policy` (under MDGPS: after iteration `policy`), its controllers
-/// following each other in `order`.
+/// Readiness of `req` when the sampler holds the local controller `controller` and the
+/// policies trained after the tasks `policies` (ascending; under MDGPS: after those
+/// iterations), its controllers following each other in `order`.
 pub fn readiness(
     req: &RolloutRequest,
     controller: Option<StageId>,
-    policy: Option<u32>,
+    policies: &[u32],
     order: Order,
 ) -> Readiness {
     if req.sample_end < req.sample_begin {
@@ -95,9 +95,9 @@ pub fn readiness(
             }
             _ => Readiness::Wait,
         },
-        Some(ControllerKind::Global) => match policy {
-            Some(m) if m == req.task => Readiness::Run,
-            Some(m) if m > req.task => Readiness::Drop,
+        Some(ControllerKind::Global) => match policies.first() {
+            _ if policies.contains(&req.task) => Readiness::Run,
+            Some(&oldest) if oldest > req.task => Readiness::Drop,
             _ => Readiness::Wait,
         },
         None => Readiness::Drop,
@@ -219,6 +219,17 @@ impl Roller {
     }
 }
 
+/// Keeps `policy`, trained after `task`, among the newest two of `held` (ascending by task; a
+/// policy of a held task replaces it, as a re-publication does).
+fn hold_policy<P>(held: &mut Vec<(u32, P)>, task: u32, policy: P) {
+    held.retain(|(t, _)| *t != task);
+    held.push((task, policy));
+    held.sort_by_key(|(t, _)| *t);
+    if held.len() > 2 {
+        held.remove(0);
+    }
+}
+
 /// Applies the injected fault (if any) to the `rollouts`-th rollout: exits the process, or
 /// says the rollout is dropped.
 fn dropped_by(fault: Option<Fault>, rollouts: u64, who: &str) -> bool {
@@ -274,7 +285,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let control = node.subscriber::<Control>(Some(epoch))?;
     let controllers =
         node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let policies = node.inbox::<slice::Policy>(
+    let policy_inbox = node.inbox::<slice::Policy>(
         Expect::shape(shape)
             .with_run_epoch(epoch)
             .with_vector_len(policy_len(&layout)),
@@ -291,11 +302,16 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut clock = smtgps_process::ComputeClock::default();
     let mut held: Option<Received<slice::Controller>> = None;
     let order = Order::of(&config);
-    let mut policy: Option<(u32, GlobalPolicy)> = None;
+    // The newest two policies, oldest first: a task's policy is evaluated while the learner
+    // trains the next one (docs/design.md §2), which may come out meanwhile.
+    let mut policies: Vec<(u32, GlobalPolicy)> = Vec::new();
     let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
     let parent = ParentWatch::new();
     let waitset = smtgps_wire::waitset()?;
-    let waiter = Waiter::attach(&waitset, &[&requests, &control, &controllers, &policies])?;
+    let waiter = Waiter::attach(
+        &waitset,
+        &[&requests, &control, &controllers, &policy_inbox],
+    )?;
     loop {
         if parent.should_stop("smtgps-sampler") {
             break;
@@ -314,12 +330,12 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             }
             Ok(Flow::Continue)
         })?;
-        drain_slices(&who, &policies, |m| {
+        drain_slices(&who, &policy_inbox, |m| {
             let task = m.header().task;
-            if m.header().is_ok() && policy.as_ref().is_none_or(|(t, _)| task >= *t) {
+            if m.header().is_ok() && policies.last().is_none_or(|(t, _)| task >= *t) {
                 let features = config.policy().features;
                 let p = policy_from_payload(features, shape.dx, &layout, m.vector())?;
-                policy = Some((task, p));
+                hold_policy(&mut policies, task, p);
             }
             Ok(Flow::Continue)
         })?;
@@ -332,10 +348,10 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         let held_id = held
             .as_ref()
             .map(|c| (c.header().task, c.header().iteration));
-        let policy_task = policy.as_ref().map(|(t, _)| *t);
+        let policy_tasks: Vec<u32> = policies.iter().map(|(t, _)| *t).collect();
         let mut keep = VecDeque::new();
         while let Some(req) = pending.pop_front() {
-            match readiness(&req, held_id, policy_task, order) {
+            match readiness(&req, held_id, &policy_tasks, order) {
                 Readiness::Wait => keep.push_back(req),
                 Readiness::Drop => {}
                 Readiness::Run => {
@@ -345,7 +361,8 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                             continue;
                         }
                         if req.is_global() {
-                            let Some((_, p)) = policy.as_mut() else { break };
+                            let held = policies.iter_mut().find(|(t, _)| *t == req.task);
+                            let Some((_, p)) = held else { break };
                             clock.measure(|| roller.run_one(&req, s, p, &out))?;
                         } else {
                             let Some(c) = held.as_ref() else { break };
@@ -415,20 +432,38 @@ mod tests {
     fn a_request_waits_for_its_controller_and_stale_ones_are_dropped() {
         const A: Order = Order::Ascending;
         let r = req(1, 2, ControllerKind::Local, 0);
-        assert_eq!(readiness(&r, None, None, A), Readiness::Wait);
-        assert_eq!(readiness(&r, Some((1, 1)), None, A), Readiness::Wait);
-        assert_eq!(readiness(&r, Some((0, 9)), None, A), Readiness::Wait);
-        assert_eq!(readiness(&r, Some((1, 2)), None, A), Readiness::Run);
-        assert_eq!(readiness(&r, Some((1, 3)), None, A), Readiness::Drop);
-        assert_eq!(readiness(&r, Some((2, 0)), None, A), Readiness::Drop);
+        assert_eq!(readiness(&r, None, &[], A), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 1)), &[], A), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((0, 9)), &[], A), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 2)), &[], A), Readiness::Run);
+        assert_eq!(readiness(&r, Some((1, 3)), &[], A), Readiness::Drop);
+        assert_eq!(readiness(&r, Some((2, 0)), &[], A), Readiness::Drop);
         let g = req(1, 0, ControllerKind::Global, 0);
-        assert_eq!(readiness(&g, Some((1, 2)), None, A), Readiness::Wait);
-        assert_eq!(readiness(&g, None, Some(0), A), Readiness::Wait);
-        assert_eq!(readiness(&g, None, Some(1), A), Readiness::Run);
-        assert_eq!(readiness(&g, None, Some(2), A), Readiness::Drop);
+        assert_eq!(readiness(&g, Some((1, 2)), &[], A), Readiness::Wait);
+        assert_eq!(readiness(&g, None, &[0], A), Readiness::Wait);
+        assert_eq!(readiness(&g, None, &[1], A), Readiness::Run);
+        assert_eq!(readiness(&g, None, &[2], A), Readiness::Drop);
+        // Task 1's policy is still held beside task 2's (its evaluation runs while task 2
+        // trains); one older than every held policy is stale.
+        assert_eq!(readiness(&g, None, &[1, 2], A), Readiness::Run);
+        assert_eq!(readiness(&g, None, &[0, 2], A), Readiness::Wait);
+        assert_eq!(readiness(&g, None, &[2, 3], A), Readiness::Drop);
         let mut bad = r;
         bad.controller = 7;
-        assert_eq!(readiness(&bad, Some((1, 2)), None, A), Readiness::Drop);
+        assert_eq!(readiness(&bad, Some((1, 2)), &[], A), Readiness::Drop);
+    }
+
+    #[test]
+    fn the_newest_two_policies_are_held_in_task_order() {
+        let mut held = Vec::new();
+        hold_policy(&mut held, 0, 'a');
+        hold_policy(&mut held, 1, 'b');
+        assert_eq!(held, vec![(0, 'a'), (1, 'b')]);
+        // A re-publication replaces; a third task pushes out the oldest.
+        hold_policy(&mut held, 1, 'c');
+        assert_eq!(held, vec![(0, 'a'), (1, 'c')]);
+        hold_policy(&mut held, 2, 'd');
+        assert_eq!(held, vec![(1, 'c'), (2, 'd')]);
     }
 
     #[test]
@@ -436,16 +471,16 @@ mod tests {
         const L: Order = Order::Latest;
         // Condition 1's controller of iteration 2, while the sampler holds condition 3's.
         let r = req(1, 2, ControllerKind::Local, 0);
-        assert_eq!(readiness(&r, Some((3, 2)), None, L), Readiness::Wait);
-        assert_eq!(readiness(&r, Some((1, 3)), None, L), Readiness::Wait);
-        assert_eq!(readiness(&r, Some((1, 2)), None, L), Readiness::Run);
+        assert_eq!(readiness(&r, Some((3, 2)), &[], L), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 3)), &[], L), Readiness::Wait);
+        assert_eq!(readiness(&r, Some((1, 2)), &[], L), Readiness::Run);
         // Published again before it is sampled, an older (task, iteration) replaces a newer.
         assert!(L.replaces((1, 2), Some((3, 2))));
         assert!(!Order::Ascending.replaces((1, 2), Some((3, 2))));
         assert!(Order::Ascending.replaces((3, 2), Some((1, 2))));
         // Policies still come in order (MDGPS numbers them by iteration).
         let g = req(1, 0, ControllerKind::Global, 0);
-        assert_eq!(readiness(&g, None, Some(2), L), Readiness::Drop);
-        assert_eq!(readiness(&g, None, Some(1), L), Readiness::Run);
+        assert_eq!(readiness(&g, None, &[2], L), Readiness::Drop);
+        assert_eq!(readiness(&g, None, &[1], L), Readiness::Run);
     }
 }

@@ -113,20 +113,20 @@ pub(crate) fn drive(
             }
             Next::CollectAndTrain { iteration, .. } => {
                 let successes = seq.last().map_or(0, |r| r.successes);
-                train_points = collect_and_train(sup, t, iteration as u32, collect, successes)?;
-                training = Some((t.id, iteration as u32));
+                let k = iteration as u32;
+                let previous = training.take();
+                train_points = collect_and_train(sup, t, k, collect, successes, previous)?;
+                training = Some((t.id, k));
                 seq.trained();
             }
             Next::Evaluate { policy_task, .. } => {
-                if let Some(id) = training.take() {
-                    debug_assert_eq!(id.0 as usize, policy_task);
+                // The policy of `policy_task` is in unless its S-step is the one under way.
+                if let Some(id) = training.take_if(|(task, _)| *task as usize == policy_task) {
                     wait_for_training(sup, id)?;
                 }
-                if let Some(pt) = sup.latest_policy.map(|p| (p.0).0) {
-                    let t0 = Instant::now();
-                    global = evaluate(sup, pt, &order[..=m])?;
-                    sup.timings.evaluation += t0.elapsed();
-                }
+                let t0 = Instant::now();
+                global = evaluate(sup, policy_task as u32, &order[..=m])?;
+                sup.timings.evaluation += t0.elapsed();
                 seq.evaluated();
             }
             Next::TaskDone { .. } => {
@@ -393,17 +393,19 @@ fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result
 }
 
 /// Task `t` solved at iteration `k` (protocol step 3): D_m, the iteration's N samples
-/// (`local_successes` of them successful) and `collect` more of the same controller, then the
-/// go-ahead to train the global policy on it. Returns once the learner holds all of D_m (it
+/// (`local_successes` of them successful) and `collect` more of the same controller; then,
+/// once the `previous` task's S-step (if one is under way) has published its policy, the
+/// go-ahead to train the global policy on D_m. Returns once the learner holds all of D_m (it
 /// is busy training on it, or done), so the samplers may move on: the S-step goes on beside
-/// the next task's local loop, and [`wait_for_training`] waits for its policy. Returns the
-/// successful samples of D_m.
+/// the previous task's evaluation and the next task's local loop, and [`wait_for_training`]
+/// waits for its policy. Returns the successful samples of D_m.
 fn collect_and_train(
     sup: &mut Supervisor,
     t: Task,
     k: u32,
     collect: u32,
     local_successes: usize,
+    previous: Option<(u32, u32)>,
 ) -> Result<usize, ProcessError> {
     let Task {
         id: task,
@@ -441,6 +443,9 @@ fn collect_and_train(
     }
     train_points += local_successes;
     sup.timings.collect += t0.elapsed();
+    if let Some(id) = previous {
+        wait_for_training(sup, id)?;
+    }
     let t1 = Instant::now();
     sup.observe(&Event::Training {
         at: t.at(),

@@ -15,16 +15,19 @@
 //!    as `solve_condition` does. Not yet successful: `control SetPhase(LocalOptimisation, m, k)`
 //!    → the fitter publishes `dynamics (m, k)` → ilqr publishes `controller (m, k+1)`.
 //! 3. Successful at k: request `collect_samples` more rollouts of the same controller (samples
-//!    N.. of (m, k)), then `control SetPhase(PolicyTraining, m, k)` → the learner, once it
-//!    holds all of D_m, trains on the successful ones; its heartbeats name the stage
-//!    (Busy on (PolicyTraining, m, k)) while it does, then it publishes `policy` and
-//!    `fisher` (m). That Busy heartbeat lets task m + 1 begin (step 2): the S-step of task m
-//!    runs beside task m + 1's local loop, which does not use the policy.
-//! 4. Once task m + 1's local loop is over (or at once after the last task), wait for task m's
-//!    policy and evaluate it on every task so far: noiselessly (task m, iteration 0, sample j
-//!    = the task evaluated, flags EVALUATION | NOISELESS, controller Global), then with its own
-//!    noise, `noisy_evaluations` = R rollouts per task (iteration 1, samples j·R .. (j + 1)·R,
-//!    flags EVALUATION); task m's results rows follow, then task m + 1's step 3.
+//!    N.. of (m, k)); wait for task m − 1's policy if its S-step is still under way; then
+//!    `control SetPhase(PolicyTraining, m, k)` → the learner, once it holds all of D_m, trains
+//!    on the successful ones; its heartbeats name the stage (Busy on (PolicyTraining, m, k))
+//!    while it does, then it publishes `policy` and `fisher` (m). That Busy heartbeat lets the
+//!    run go on (steps 4 and 2): the S-step of task m runs beside task m − 1's evaluation and
+//!    task m + 1's local loop, neither of which uses the policy being trained.
+//! 4. Evaluate task m − 1's policy on every task up to m − 1 (after step 3 of task m, or once
+//!    task m's loop ends unsolved; the last task's own policy at once after its step 3):
+//!    noiselessly (task m − 1, iteration 0, sample j = the task evaluated, flags EVALUATION |
+//!    NOISELESS, controller Global), then with its own noise, `noisy_evaluations` = R rollouts
+//!    per task (iteration 1, samples j·R .. (j + 1)·R, flags EVALUATION); the samplers hold
+//!    the newest two policies, so task m's coming out meanwhile changes nothing. Its results
+//!    rows follow.
 //! 5. `control Shutdown`; every worker exits.
 //!
 //! Nothing is assumed delivered (docs/design.md §9): rollouts not answered in `request_timeout_ms` are

@@ -4,7 +4,7 @@
 //!   (Algorithm 2) through the worker processes (see the `smtgps_supervisor` library docs);
 //!   writes `runs/<run name>/` (config.toml, results.md, results.csv, timings.md).
 //! - `smtgps bench <config> [--repeat n] [--samplers N]`: the pipeline's wall time, stage times
-//!   and the share of wall time outside stage compute.
+//!   and how many computations ran at once.
 //! - `smtgps status --run NAME [--out DIR]`: a run's live view.
 //! - `smtgps sampler --run NAME [--out DIR]`: one more sampler process joins a running job.
 //! - `smtgps task add --run NAME [--out DIR] VALUES…`: a new task condition for a running job.
@@ -64,7 +64,7 @@ enum Command {
         resume: bool,
     },
     /// Benchmark the pipeline: run the main job `--repeat` times (scratch run directories) and
-    /// print the wall time, the stage times and the share outside stage compute.
+    /// print the wall time, the stage times and how many computations ran at once.
     #[command(after_help = "Example: smtgps bench configs/peg.toml --repeat 3 --samplers 2")]
     Bench {
         /// The experiment's config file.
@@ -426,8 +426,6 @@ fn bench_main(config: PathBuf, repeat: usize, samplers: Option<usize>) -> anyhow
             .map(|c| c.pipeline().samplers)
             .unwrap_or(1)
     });
-    let critical = t.critical_compute(n).as_secs_f64();
-    let total = t.total.as_secs_f64();
     println!(
         "pipeline on {}: {} tasks, {} run(s): wall time min {:.2} s, median {:.2} s",
         config.display(),
@@ -447,9 +445,9 @@ fn bench_main(config: PathBuf, repeat: usize, samplers: Option<usize>) -> anyhow
         t.evaluation.as_secs_f64() * 1e3
     );
     println!(
-        "outside stage compute: {:.1} % of the wall time ({:.1} % without the process start-up)",
-        100.0 * (total - critical).max(0.0) / total,
-        100.0 * (total - t.startup.as_secs_f64() - critical).max(0.0) / total
+        "last run: every worker's compute {:.2} s ({n} sampler(s)), {:.2}× the wall time (computations at once)",
+        t.worker_compute().as_secs_f64(),
+        t.busy_cores()
     );
     Ok(())
 }

@@ -133,19 +133,17 @@ pub struct Timings {
 }
 
 impl Timings {
-    /// Compute on the critical path: fitter + ilqr + learner, plus the samplers' total divided
-    /// by their number (they work in parallel on disjoint shares).
-    pub fn critical_compute(&self, samplers: usize) -> Duration {
-        let mut fixed = Duration::ZERO;
-        let mut sampling = Duration::ZERO;
-        for (name, d) in &self.compute {
-            if name.starts_with("sampler") {
-                sampling += *d;
-            } else {
-                fixed += *d;
-            }
-        }
-        fixed + sampling / samplers.max(1) as u32
+    /// Every worker's reported compute, summed.
+    pub fn worker_compute(&self) -> Duration {
+        self.compute.iter().map(|(_, d)| *d).sum()
+    }
+
+    /// The workers' summed compute over the wall time from the start to the last result: how
+    /// many computations ran at once on average (the stages overlap, so this, not a sum of stage
+    /// times, says how well the machine is used). Each worker clocks its computations in wall
+    /// time, so computations waiting for a core count too: past the core count, they queue.
+    pub fn busy_cores(&self) -> f64 {
+        self.worker_compute().as_secs_f64() / self.total.as_secs_f64().max(1e-9)
     }
 }
 
@@ -402,21 +400,15 @@ pub fn timings_md(t: &Timings, samplers: usize) -> String {
         for (name, d) in &t.compute {
             let _ = writeln!(s, "| {name} | {} |", ms(*d));
         }
-        let critical = t.critical_compute(samplers);
-        let total = t.total.as_secs_f64().max(1e-9);
-        let outside = t.total.saturating_sub(critical).as_secs_f64();
-        let after_start = t
-            .total
-            .saturating_sub(t.startup)
-            .saturating_sub(critical)
-            .as_secs_f64();
         let _ = writeln!(
             s,
-            "\nCompute on the critical path (fitter + ilqr + learner + samplers / {samplers}): {} ms. \
-             Outside stage compute: {:.1} % of the wall time ({:.1} % without the process start-up).",
-            ms(critical),
-            100.0 * outside / total,
-            100.0 * after_start / total
+            "\nEvery worker's compute ({samplers} sampler(s)): {} ms in all, {:.2}× the wall time \
+             (computations running at once, on average; each clocked in wall time, so past the \
+             core count they wait for a core). The S-step of a task runs beside the next task's \
+             local loop and the previous task's evaluation, so \"policy training\" above counts \
+             only the time the run waited for it.",
+            ms(t.worker_compute()),
+            t.busy_cores()
         );
     }
     s

@@ -1396,47 +1396,60 @@ fn check_recorded_rollouts(
     trajectories
 }
 
-/// Checks in the recording `full` that task 1's S-step ran beside task 2's local loop: task 2's
+/// Checks in the recording `full` that the S-steps ran beside the other stages: task 2's
 /// assignment went out before task 1's policy came (in the strict order it follows the policy),
-/// and the learner's heartbeats said it was busy training task 1 before that policy. (The tap
-/// stamps each message as it drains its channel, so two messages microseconds apart on two
-/// channels may be stamped in either order.)
+/// and task 1's policy was evaluated while task 2 trained (after the learner's heartbeats said
+/// it was busy training task 2, before task 2's policy). The tap stamps each message as it
+/// drains its channel, so two messages microseconds apart on two channels may be stamped in
+/// either order; these are tens of milliseconds apart.
 fn check_training_overlaps_the_next_task(full: &Path, run_name: &str) {
+    use smtgps_supervisor::tap::encode::decode_slice;
     let bytes = std::fs::read(full).unwrap();
     let topic = |c: &str| format!("smtgps/{run_name}/{c}");
-    let (mut busy, mut assigned, mut policy) = (None, None, None);
-    let mut beside = 0;
+    let mut busy = [None, None];
+    let mut policy = [None, None];
+    let mut assigned = None;
+    let (mut beside, mut evaluated_beside) = (0, 0);
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         let t = m.log_time;
         let json = || serde_json::from_slice::<serde_json::Value>(&m.data).unwrap();
-        if m.channel.topic == topic("heartbeat") && busy.is_none() {
+        if m.channel.topic == topic("heartbeat") {
             let v = json();
-            if v["role_name"] == "ewc-learner"
-                && v["busy_phase_name"] == "policy-training"
-                && v["busy_task"] == 0
-            {
-                busy = Some(t);
+            if v["role_name"] == "ewc-learner" && v["busy_phase_name"] == "policy-training" {
+                let task = v["busy_task"].as_u64().unwrap() as usize;
+                busy[task] = busy[task].or(Some(t));
             }
         } else if m.channel.topic == topic("task") && assigned.is_none() && json()["task"] == 1 {
             assigned = Some(t);
-        } else if m.channel.topic == topic("policy") && policy.is_none() {
-            let (h, _) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
-            if h.task == 0 {
-                policy = Some(t);
+        } else if m.channel.topic == topic("policy") {
+            let task = decode_slice(&m.data).unwrap().0.task as usize;
+            policy[task] = policy[task].or(Some(t));
+        } else if m.channel.topic == topic("trajectory") {
+            let h = decode_slice(&m.data).unwrap().0;
+            let evaluation = h.flags & smtgps_wire::FLAG_EVALUATION != 0;
+            if busy[0].is_some() && policy[0].is_none() && h.task == 1 {
+                beside += 1;
             }
-        } else if m.channel.topic == topic("trajectory") && busy.is_some() && policy.is_none() {
-            let (h, _) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
-            beside += usize::from(h.task == 1);
+            if busy[1].is_some() && policy[1].is_none() && h.task == 0 && evaluation {
+                evaluated_beside += 1;
+            }
         }
     }
-    let (busy, assigned, policy) = (busy.unwrap(), assigned.unwrap(), policy.unwrap());
+    let (assigned, policy_1) = (assigned.unwrap(), policy[0].unwrap());
     assert!(
-        busy < policy && assigned < policy,
-        "learner busy on task 1 at {busy} ns, task 2 assigned at {assigned} ns, task 1's policy \
-         at {policy} ns: the S-step did not overlap task 2"
+        busy[0].unwrap() < policy_1 && assigned < policy_1,
+        "task 2 assigned at {assigned} ns, task 1's policy at {policy_1} ns: the S-step did not \
+         overlap task 2"
     );
-    eprintln!("{beside} rollouts of task 2 recorded while task 1 trained");
+    assert!(
+        evaluated_beside > 0,
+        "no evaluation of task 1's policy while task 2 trained"
+    );
+    eprintln!(
+        "{beside} rollouts of task 2 while task 1 trained; {evaluated_beside} evaluation \
+         rollouts of task 1's policy while task 2 trained"
+    );
 }
 
 /// Checks `smtgps mcap info` prints the channels and counts of both files: `trajectories`

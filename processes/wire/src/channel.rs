@@ -182,7 +182,10 @@ impl Channel {
                 subscriber_buffer: 8,
                 ..base
             },
-            Channel::Controller | Channel::Policy => base,
+            Channel::Controller => base,
+            // A task's policy is evaluated while the next one trains: a sampler (re)started
+            // meanwhile gets both from the history.
+            Channel::Policy => Limits { history: 2, ..base },
             // Requests are re-sent when not answered (docs/design.md §9): no history, a deep queue so
             // that a whole batch addressed to one sampler fits.
             Channel::RolloutRequest => Limits {
