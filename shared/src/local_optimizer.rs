@@ -193,6 +193,41 @@ impl LocalOptimizer for KlBoundLqr {
 /// Seeds of the `best-eta` scoring rollouts: a stream apart from the iterations' samples.
 const EVALUATION_STREAM: u64 = 1 << 40;
 
+/// The η of every rung of the ladder [lo, hi] (decades), lowest first: 10^lo, 10^(lo + ½), …,
+/// 10^hi.
+pub fn eta_rungs([lo, hi]: [f64; 2]) -> impl Iterator<Item = f64> {
+    let rungs = ((hi - lo) * 2.0).round() as usize;
+    (0..=rungs).map(move |r| 10f64.powf(lo + 0.5 * r as f64))
+}
+
+/// The `best-eta` score of `c`: the mean cost of `rollouts` noisy rollouts from `condition`
+/// (smoothed by `noise_smoothing`), seeded from `ids`' run seed, task and iteration in a stream
+/// of their own (samples 0..rollouts), so every candidate of a step meets the same noise.
+#[allow(clippy::too_many_arguments)]
+pub fn rollout_score(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    cost: &dyn Cost,
+    c: &LinearGaussianController,
+    noise_smoothing: f64,
+    ids: RolloutId,
+    rollouts: usize,
+    noise: &mut Vec<f64>,
+) -> Result<f64, (usize, RolloutError)> {
+    let mut total = 0.0;
+    for j in 0..rollouts {
+        let id = RolloutId {
+            iteration: EVALUATION_STREAM | ids.iteration,
+            sample: j as u64,
+            ..ids
+        };
+        let tr = sample_rollout(env, condition, c, cost, noise_smoothing, id, noise)
+            .map_err(|e| (j, e))?;
+        total += tr.total_cost();
+    }
+    Ok(total / rollouts as f64)
+}
+
 /// A trust-region search on the system itself: one backward pass per η of the ladder
 /// 10^lo, 10^(lo + ½), …, 10^hi around the controller's noiseless rollout, each candidate (its
 /// K and k with the current C) scored by the mean cost of `evaluation_rollouts` noisy rollouts
@@ -221,41 +256,25 @@ impl BestEtaLqr {
         }
     }
 
-    /// The η of every rung of the ladder, lowest first.
-    fn rungs(&self) -> impl Iterator<Item = f64> + use<> {
-        let [lo, hi] = self.eta_ladder;
-        let rungs = ((hi - lo) * 2.0).round() as usize;
-        (0..=rungs).map(move |r| 10f64.powf(lo + 0.5 * r as f64))
-    }
-
-    /// The mean cost of `c`'s evaluation rollouts (seeded from the problem's run seed, task and
-    /// iteration in [`EVALUATION_STREAM`]); `noise` is their buffer.
+    /// The mean cost of `c`'s evaluation rollouts ([`rollout_score`]); `noise` is their
+    /// buffer.
     fn score(
         &self,
         problem: &mut StepProblem<'_>,
         c: &LinearGaussianController,
         noise: &mut Vec<f64>,
     ) -> Result<f64, IlqrError> {
-        let mut total = 0.0;
-        for j in 0..self.evaluation_rollouts {
-            let id = RolloutId {
-                iteration: EVALUATION_STREAM | problem.ids.iteration,
-                sample: j as u64,
-                ..problem.ids
-            };
-            let tr = sample_rollout(
-                problem.env,
-                problem.condition,
-                c,
-                problem.cost,
-                self.noise_smoothing,
-                id,
-                noise,
-            )
-            .map_err(problem.rollout_error(j))?;
-            total += tr.total_cost();
-        }
-        Ok(total / self.evaluation_rollouts as f64)
+        rollout_score(
+            problem.env,
+            problem.condition,
+            problem.cost,
+            c,
+            self.noise_smoothing,
+            problem.ids,
+            self.evaluation_rollouts,
+            noise,
+        )
+        .map_err(|(j, e)| problem.rollout_error(j)(e))
     }
 }
 
@@ -282,7 +301,7 @@ impl LocalOptimizer for BestEtaLqr {
         let mut noise = Vec::new();
         let mut best_score = self.score(problem, controller, &mut noise)?;
         let mut best: Option<(f64, LinearGaussianController)> = None;
-        for eta_r in self.rungs() {
+        for eta_r in eta_rungs(self.eta_ladder) {
             // A rung whose Q_uu is not positive definite at any η below 1e16 is skipped.
             let Ok(b) = backward(
                 problem.dynamics,
@@ -420,7 +439,7 @@ mod tests {
             eta_ladder: [-1.0, 1.0],
             ..IlqrConfig::default()
         };
-        let rungs: Vec<f64> = BestEtaLqr::new(&config).rungs().collect();
+        let rungs: Vec<f64> = eta_rungs(BestEtaLqr::new(&config).eta_ladder).collect();
         let want: Vec<f64> = [-1.0, -0.5, 0.0, 0.5, 1.0]
             .iter()
             .map(|e| 10f64.powf(*e))

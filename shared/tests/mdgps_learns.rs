@@ -1,12 +1,12 @@
-//! MDGPS learns (issue 12): `mdgps::run_mdgps` on two conditions of the shipped peg config, at
-//! a test's size, trains a global policy that alone (noiselessly) succeeds from both, where the
-//! untrained policy succeeds from neither.
+//! MDGPS learns (issue 12): `mdgps::run_mdgps` at a test's size trains a global policy that
+//! alone (noiselessly) succeeds from two conditions trained together, where the untrained
+//! policy succeeds from neither: on the shipped peg config, and on the shipped pendulum config.
 //!
-//! The peg, not the pendulum: on `configs/pendulum.toml` (conditions 0 and 1), in every
-//! setting tried (seeds 1–3, 20–50 iterations, 500–4000 Adam steps per S-step, kl_step 0.2–8,
-//! 5–20 samples, the search's start or the zero controller), the policy alone succeeded after
-//! one iteration and failed after the next, holding both conditions for at most four iterations
-//! in a row, so a final check there would pass or fail by chance.
+//! On the pendulum the C-step follows the config's `[ilqr] step_rule = "best-eta"`. With the
+//! dual search instead (seeds 1–3, 20–50 iterations, 500–4000 Adam steps per S-step, kl_step
+//! 0.2–16, 5–20 samples, the search's start or the zero controller), the local controllers kept
+//! losing their successes and the policy alone held both conditions for at most a few
+//! iterations in a row.
 
 mod shipped;
 
@@ -89,4 +89,54 @@ fn mdgps_trains_a_policy_that_inserts_the_peg_from_both_conditions() {
             "condition {c}: the trained policy alone ends {error:.4} m from the target"
         );
     }
+}
+
+/// The shipped pendulum config on conditions 0 and 1 (0.55π and 0.7π).
+fn two_pendulum_conditions() -> Config {
+    shipped_config(
+        "pendulum.toml",
+        &[("task_order = [0, 1, 2, 3]", "task_order = [0, 1]")],
+        "pendulum-two.toml",
+    )
+}
+
+/// 30 MDGPS iterations (10 samples per condition, 2000 Adam steps per S-step, best-η C-steps
+/// against the policy's linearisation) from the untrained policy. Measured, the policy alone on
+/// both conditions after each iteration, seeds 1–5: every seed ends on both, having held both
+/// for the last 17, 5, 2, 21 and 19 iterations (seed 1 first holds both after the 2nd, and from
+/// the 14th on). About 8 s in release.
+#[test]
+fn mdgps_trains_a_policy_that_swings_up_from_both_pendulum_conditions() {
+    let config = two_pendulum_conditions();
+    let d = make_env(&config).expect("env").dims();
+    let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone()).expect("learner");
+    let untrained = policy_alone(&config, &learner);
+    assert!(
+        untrained.iter().all(|&(_, _, ok)| !ok),
+        "the untrained policy already succeeds: {untrained:?}"
+    );
+    let options = MdgpsOptions {
+        iterations: 30,
+        policy_steps: 2000,
+        min_step_mult: 0.5,
+        max_step_mult: 3.0,
+    };
+    let mut both = Vec::new();
+    run_mdgps(&config, &mut learner, config.run().seed, &options, |r| {
+        both.push(r.conditions.iter().all(|c| c.policy_success));
+    })
+    .expect("MDGPS runs");
+    assert_eq!(both.len(), 30);
+    let trained = policy_alone(&config, &learner);
+    for (c, error, ok) in trained {
+        assert!(
+            ok,
+            "condition {c}: the trained policy alone ends {error:.4} rad from upright"
+        );
+    }
+    let held = both.iter().rev().take_while(|&&b| b).count();
+    assert!(
+        held >= 10,
+        "both held only for the last {held} iterations: {both:?}"
+    );
 }

@@ -4,7 +4,9 @@
 //! controller (its starting one the first time), so that the samplers hold it while it is
 //! sampled. When both the dynamics and the policy's linearisation of (task, iteration) are in,
 //! and the iteration's N samples, the optimiser takes the condition's step adjustment and C-step
-//! and publishes the controller of (task, iteration + 1); a repeated request re-publishes it.
+//! (by `[ilqr] step_rule`; the best-η rule rates its candidates by rollouts in this process's
+//! own environment) and publishes the controller of (task, iteration + 1); a repeated request
+//! re-publishes it.
 
 use std::collections::BTreeMap;
 
@@ -15,7 +17,8 @@ use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::cost::expansion::CostExpansion;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::mdgps::{ConditionState, MdgpsOptions};
+use smtgps_shared::ilqr::RolloutId;
+use smtgps_shared::mdgps::{ConditionState, MdgpsOptions, OnSystem};
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::{ControllerSlices, DynamicsSlices, FLAG_EVALUATION, Header, TrajectorySlices};
@@ -25,6 +28,8 @@ use crate::Step;
 /// One condition: its cost, its state, the iteration its controller is of, and the samples of
 /// that iteration.
 struct Condition {
+    /// Its initial state (the best-η C-step rates candidates from it).
+    condition: Vec<f64>,
     cost: Box<dyn Cost>,
     state: ConditionState,
     iteration: u32,
@@ -82,6 +87,7 @@ impl MdgpsOptimiser {
             self.conditions.insert(
                 task,
                 Condition {
+                    condition: cond.clone(),
                     cost: make_cost(&self.config, cond),
                     state: ConditionState::new(start, initial_eta),
                     iteration: 0,
@@ -140,7 +146,8 @@ impl MdgpsOptimiser {
             return Step::NotReady;
         }
         let (epsilon, options) = (self.epsilon, self.options);
-        let shape = self.shape;
+        let (shape, run_seed) = (self.shape, self.config.run().seed);
+        let ilqr = self.config.ilqr();
         let Some(c) = self.conditions.get_mut(&id.0) else {
             return Step::NotReady;
         };
@@ -159,8 +166,19 @@ impl MdgpsOptimiser {
                 .fitted(dynamics.to_owned(), expansion, lo, hi)
                 .map_err(|e| e.to_string())
                 .and_then(|_| {
+                    let system = OnSystem {
+                        env: self.env.as_mut(),
+                        condition: &c.condition,
+                        cost: c.cost.as_ref(),
+                        ids: RolloutId {
+                            run_seed,
+                            task: u64::from(id.0),
+                            iteration: u64::from(id.1),
+                            sample: 0,
+                        },
+                    };
                     c.state
-                        .c_step(reference, epsilon)
+                        .c_step_configured(reference, ilqr, epsilon, system)
                         .map(|_| ())
                         .map_err(|e| e.to_string())
                 });
@@ -339,7 +357,19 @@ mod tests {
         );
         want.fitted(dynamics.clone(), expansion, 0.5, 3.0).unwrap();
         let eps = config.ilqr().epsilon(shape.t);
-        assert_eq!(&got, want.c_step(&start, eps).unwrap());
+        // The pendulum's step rule is best-eta: the step rates its candidates by rollouts.
+        assert_eq!(
+            config.ilqr().step_rule,
+            smtgps_shared::ilqr::StepRule::BestEta
+        );
+        let system = OnSystem {
+            env: env.as_mut(),
+            condition: &cond,
+            cost: cost.as_ref(),
+            ids: first,
+        };
+        let stepped = want.c_step_configured(&start, config.ilqr(), eps, system);
+        assert_eq!(&got, stepped.unwrap());
         // A repeated step re-publishes; the assignment now names iteration 1.
         let again = opt.on_step((1, 0), &(&dynamics).into(), (&start).into());
         assert!(matches!(again, Step::Controller((1, 1), c) if *c == got));

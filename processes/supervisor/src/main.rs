@@ -157,7 +157,8 @@ enum Command {
     },
     /// Run the MDGPS batch baseline in-process: every condition of the config from the start,
     /// each iteration sampling every local controller, training the policy on all of them and
-    /// taking each C-step KL-bounded against the policy's linearisation (step size adapted);
+    /// taking each C-step against the policy's linearisation (KL-bounded with the step size
+    /// adapted, or by `[ilqr] step_rule = "best-eta"`);
     /// writes mdgps.csv, results.md and the trained policy into runs/RUN-mdgps.
     #[command(after_help = "Example: smtgps mdgps configs/peg.toml --seed 2")]
     Mdgps {

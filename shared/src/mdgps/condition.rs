@@ -8,6 +8,11 @@ use crate::cost::expansion::CostExpansion;
 use crate::dynamics::LinearGaussianDynamics;
 use crate::lqr::{ControllerRef, LqrError, LqrOptions, forward, update};
 
+use crate::cost::Cost;
+use crate::ilqr::{IlqrConfig, RolloutId, StepRule};
+use crate::local_optimizer::{eta_rungs, rollout_score};
+use smtgps_sim::env::Environment;
+
 use super::MdgpsError;
 
 /// The expected cost of `controller` under linear-Gaussian `dynamics` and the quadratic
@@ -129,6 +134,100 @@ impl ConditionState {
     }
 }
 
+/// The system a `best-eta` C-step rates its candidates on.
+pub struct OnSystem<'a> {
+    /// The environment the candidates are rolled out in.
+    pub env: &'a mut dyn Environment,
+    /// The condition (initial state) of the rollouts.
+    pub condition: &'a [f64],
+    /// The condition's cost.
+    pub cost: &'a dyn Cost,
+    /// Run seed, the condition's task and the iteration: they seed the rating rollouts.
+    pub ids: RolloutId,
+}
+
+impl ConditionState {
+    /// Step 4 by `ilqr.step_rule`: `kl-bound`, [`Self::c_step`] with ε = `epsilon` (the
+    /// reference's dual search, the step multiplier applied); `best-eta`,
+    /// [`Self::c_step_best_eta`] over `ilqr.eta_ladder`, each candidate rated by the mean cost
+    /// of `ilqr.evaluation_rollouts` noisy rollouts on `system` ([`rollout_score`], common
+    /// noise), as SMT-GPS's best-η step rates its own.
+    pub fn c_step_configured<'a>(
+        &mut self,
+        reference: impl Into<ControllerRef<'a>>,
+        ilqr: &IlqrConfig,
+        epsilon: f64,
+        system: OnSystem<'_>,
+    ) -> Result<&LinearGaussianController, MdgpsError> {
+        match ilqr.step_rule {
+            StepRule::KlBound => self.c_step(reference, epsilon),
+            StepRule::BestEta => {
+                let OnSystem {
+                    env,
+                    condition,
+                    cost,
+                    ids,
+                } = system;
+                let mut noise = Vec::new();
+                let (smoothing, rollouts) = (ilqr.noise_smoothing, ilqr.evaluation_rollouts);
+                let rate = |c: &LinearGaussianController| {
+                    rollout_score(
+                        &mut *env, condition, cost, c, smoothing, ids, rollouts, &mut noise,
+                    )
+                    .map_err(|(_, e)| MdgpsError::Rollout(e))
+                };
+                self.c_step_best_eta(reference, eta_rungs(ilqr.eta_ladder), rate)
+            }
+        }
+    }
+
+    /// Step 4 by the `best-eta` rule (`[ilqr] step_rule`) instead of the dual search: one LQR
+    /// backward pass on this iteration's fit per η of `etas`, each minimising the expected
+    /// cost − η log π̄_m (π̄_m = `reference`), its K and k kept with the current C; `score`
+    /// rates a controller on the system itself (lower is better), and the best candidate
+    /// replaces the current controller only if it rates better. η is the chosen candidate's
+    /// (unchanged when the controller is kept); the step multiplier is not used.
+    pub fn c_step_best_eta<'a>(
+        &mut self,
+        reference: impl Into<ControllerRef<'a>>,
+        etas: impl IntoIterator<Item = f64>,
+        mut score: impl FnMut(&LinearGaussianController) -> Result<f64, MdgpsError>,
+    ) -> Result<&LinearGaussianController, MdgpsError> {
+        let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
+        let reference: ControllerRef<'_> = reference.into();
+        let mut best = (score(&self.controller)?, None);
+        for eta in etas {
+            // A rung whose Q_uu is not positive definite at any η below 1e16 is skipped.
+            let Ok(b) = crate::lqr::backward(
+                &fit.dynamics,
+                &fit.expansion,
+                reference,
+                eta,
+                &LqrOptions::default(),
+            ) else {
+                continue;
+            };
+            let mut candidate = self.controller.clone();
+            candidate.gain.copy_from_slice(&b.controller.gain);
+            candidate.bias.copy_from_slice(&b.controller.bias);
+            let rated = score(&candidate)?;
+            if rated < best.0 {
+                best = (rated, Some((b.info.eta, candidate)));
+            }
+        }
+        let new = match best.1 {
+            Some((eta, candidate)) => {
+                self.eta = eta;
+                candidate
+            }
+            None => self.controller.clone(),
+        };
+        let old = std::mem::replace(&mut self.controller, new);
+        self.previous = Some((old, fit));
+        Ok(&self.controller)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -172,6 +271,50 @@ mod tests {
         let want: f64 = (0..4).map(|t| 0.5f64.powi(2 * t) * (0.5 + 0.125)).sum();
         // The 1e-12 action variance adds ½ · 1e-12 per step and its propagation.
         assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+    }
+
+    #[test]
+    fn a_best_eta_step_takes_the_best_rated_rung_and_keeps_the_controller_when_none_is_better() {
+        let (dynamics, expansion) = scalar_problem();
+        let start = LinearGaussianController::zero(dynamics.shape, 1.0);
+        let rate = |c: &LinearGaussianController| {
+            expected_cost(&dynamics, &expansion, c).map_err(MdgpsError::from)
+        };
+        let mut state = ConditionState::new(start.clone(), 1.0);
+        assert!(
+            state.c_step_best_eta(&start, [1.0], rate).is_err(),
+            "no fit yet"
+        );
+        state
+            .fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0)
+            .unwrap();
+        // Rated by the exact model: the smallest η (nearest the unconstrained LQR) wins.
+        let etas = [1e-6, 1e-2, 1.0, 1e2];
+        let new = state.c_step_best_eta(&start, etas, rate).unwrap().clone();
+        let (before, after) = (rate(&start).unwrap(), rate(&new).unwrap());
+        assert!(after < before, "{after} vs {before}");
+        let at = |eta: f64| {
+            let b =
+                crate::lqr::backward(&dynamics, &expansion, &start, eta, &LqrOptions::default());
+            let mut c = start.clone();
+            c.gain.copy_from_slice(&b.as_ref().unwrap().controller.gain);
+            c.bias.copy_from_slice(&b.unwrap().controller.bias);
+            rate(&c).unwrap()
+        };
+        assert!(etas.iter().all(|&e| after <= at(e)), "not the best rung");
+        // K and k move, C stays the current one.
+        assert_eq!(new.covar, start.covar);
+        // A rating that finds every candidate worse keeps the controller.
+        state
+            .fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0)
+            .unwrap();
+        let mut calls = 0;
+        let worse = |_: &LinearGaussianController| {
+            calls += 1;
+            Ok(if calls == 1 { 0.0 } else { 1.0 })
+        };
+        let kept = state.c_step_best_eta(&start, etas, worse).unwrap().clone();
+        assert_eq!(kept, new);
     }
 
     #[test]

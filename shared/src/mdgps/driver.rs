@@ -11,7 +11,8 @@ use crate::policy::{PolicyLearner, TaskData};
 use crate::trajectory::{Trajectory, rollout_actor};
 
 use super::{
-    ConditionReport, ConditionState, IterationReport, MdgpsError, MdgpsOptions, Next, Schedule,
+    ConditionReport, ConditionState, IterationReport, MdgpsError, MdgpsOptions, Next, OnSystem,
+    Schedule,
 };
 
 /// Runs MDGPS on every condition of `config.run().task_order` at once, training `learner`;
@@ -295,9 +296,23 @@ fn mdgps_on(
                     options.policy_steps,
                 )?;
             }
-            Next::CStep { condition: m, .. } => {
+            Next::CStep {
+                condition: m,
+                iteration,
+            } => {
                 let reference = learner.policy().linearize_jacobian(&samples[m])?;
-                states[m].c_step(&reference, epsilon)?;
+                let system = OnSystem {
+                    env: env.as_mut(),
+                    condition: &conds.states[m],
+                    cost: conds.costs[m].as_ref(),
+                    ids: RolloutId {
+                        run_seed,
+                        task: conds.ids[m],
+                        iteration: (first_iteration + iteration) as u64,
+                        sample: 0,
+                    },
+                };
+                states[m].c_step_configured(&reference, ilqr, epsilon, system)?;
             }
             Next::Train { .. } => {
                 let steps = options.policy_steps;

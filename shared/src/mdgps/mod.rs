@@ -7,7 +7,11 @@
 //!    [0.1, 5], the step multiplier kept in [min_step_mult, max_step_mult]),
 //! 4. C-step: each p_m minimises its cost subject to KL(p_m ‖ π̄_m) ≤ kl_step · step_mult · T,
 //!    with π̄_m the policy linearised at the condition's samples (its Jacobian; the same dual search as
-//!    SMT-GPS's C-step, against the policy instead of the previous controller),
+//!    SMT-GPS's C-step, against the policy instead of the previous controller). Under
+//!    `[ilqr] step_rule = "best-eta"` (the pendulum's) the η of the Lagrangian cost − η log π̄_m
+//!    is picked as SMT-GPS's best-η step picks it instead: one backward pass per rung of
+//!    `eta_ladder`, the candidates rated by noisy rollouts on the system, the current
+//!    controller kept unless one rates better (the step multiplier is then not used),
 //! 5. S-step: trains π_θ on every condition's samples at once, each state labelled with the new
 //!    local controller's action u = K_t x + k_t (no EWC term: nothing is sequential).
 //!
@@ -33,7 +37,7 @@ mod condition;
 mod driver;
 mod schedule;
 
-pub use condition::{ConditionState, expected_cost, next_step_mult};
+pub use condition::{ConditionState, OnSystem, expected_cost, next_step_mult};
 pub use driver::{Start, refine_coupled, run_mdgps, run_mdgps_sequential};
 pub use schedule::{Next, Schedule};
 
