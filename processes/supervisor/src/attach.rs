@@ -182,6 +182,7 @@ mod tests {
                     alive,
                     heartbeat_age_ms: None,
                     restarts: 0,
+                    busy_on: None,
                 })
                 .chain([WorkerStatus {
                     name: "smtgps-ilqr".into(),
@@ -191,6 +192,7 @@ mod tests {
                     alive: true,
                     heartbeat_age_ms: None,
                     restarts: 0,
+                    busy_on: None,
                 }])
                 .collect(),
             run_restarts: 0,

@@ -36,6 +36,10 @@ pub struct WorkerStatus {
     pub heartbeat_age_ms: Option<u64>,
     /// How often its instance was restarted.
     pub restarts: usize,
+    /// The stage its last heartbeat said it was busy on, e.g. `policy-training task 2,
+    /// iteration 9` (tasks from 1; None: not busy on a named stage).
+    #[serde(default)]
+    pub busy_on: Option<String>,
 }
 
 /// The run's state.
@@ -79,7 +83,7 @@ impl RunStatus {
             }
         );
         s.push_str(&format!(
-            "task {}/{}; last: {}\nupdated {:.1} s ago; restarts of the whole run: {}\n\nworker\tpid\talive\tlast heartbeat\trestarts\n",
+            "task {}/{}; last: {}\nupdated {:.1} s ago; restarts of the whole run: {}\n\nworker\tpid\talive\tlast heartbeat\trestarts\tbusy on\n",
             self.task,
             self.tasks,
             if self.progress.is_empty() {
@@ -92,13 +96,14 @@ impl RunStatus {
         ));
         for w in &self.workers {
             s.push_str(&format!(
-                "{}\t{}\t{}\t{}\t{}\n",
+                "{}\t{}\t{}\t{}\t{}\t{}\n",
                 w.name,
                 w.pid,
                 if w.alive { "yes" } else { "no" },
                 w.heartbeat_age_ms
                     .map_or("none yet".to_string(), |a| format!("{a} ms ago")),
-                w.restarts
+                w.restarts,
+                w.busy_on.as_deref().unwrap_or("-")
             ));
         }
         s
@@ -155,6 +160,9 @@ impl Supervisor {
                     .iter()
                     .find(|(i, _)| w.role == smtgps_wire::Role::Sampler && *i == w.instance)
                     .map_or(0, |(_, n)| *n),
+                busy_on: w.busy_on.map(|(phase, task, iteration)| {
+                    format!("{} task {}, iteration {iteration}", phase.name(), task + 1)
+                }),
             })
             .collect();
         RunStatus {
@@ -219,6 +227,7 @@ mod tests {
                 alive: true,
                 heartbeat_age_ms: Some(40),
                 restarts: 1,
+                busy_on: Some("policy-training task 2, iteration 9".into()),
             }],
             run_restarts: 2,
         };
@@ -234,7 +243,7 @@ mod tests {
             "{t}"
         );
         assert!(
-            t.contains("smtgps-sampler 0 (pid 5)\t5\tyes\t40 ms ago\t1"),
+            t.contains("smtgps-sampler 0 (pid 5)\t5\tyes\t40 ms ago\t1\tpolicy-training task 2, iteration 9"),
             "{t}"
         );
         assert!(s.text(false, 12_500).contains("no process of it is alive"));

@@ -173,6 +173,19 @@ impl Phase {
             _ => return None,
         })
     }
+
+    /// Its name in logs, status and recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Idle => "idle",
+            Phase::LocalOptimisation => "local-optimisation",
+            Phase::Collect => "collect",
+            Phase::PolicyTraining => "policy-training",
+            Phase::Evaluation => "evaluation",
+            Phase::Finished => "finished",
+            Phase::CatchUp => "catch-up",
+        }
+    }
 }
 
 /// What a [`Control`] message asks.

@@ -260,16 +260,7 @@ pub fn fixed_json<M: JsonMessage>(m: &M) -> Vec<u8> {
 }
 
 fn phase_name(v: u32) -> &'static str {
-    match Phase::from_u32(v) {
-        Some(Phase::Idle) => "idle",
-        Some(Phase::LocalOptimisation) => "local-optimisation",
-        Some(Phase::Collect) => "collect",
-        Some(Phase::PolicyTraining) => "policy-training",
-        Some(Phase::Evaluation) => "evaluation",
-        Some(Phase::Finished) => "finished",
-        Some(Phase::CatchUp) => "catch-up",
-        None => "unknown",
-    }
+    Phase::from_u32(v).map_or("unknown", Phase::name)
 }
 
 fn state_name(v: u32) -> &'static str {
