@@ -52,6 +52,29 @@ fn policy_alone(config: &Config, learner: &PolicyLearner) -> Vec<(usize, f64, bo
     out
 }
 
+/// A fresh learner for `config`, whose policy alone succeeds from none of its conditions.
+fn untrained_learner(config: &Config) -> PolicyLearner {
+    let d = make_env(config).expect("env").dims();
+    let learner = PolicyLearner::new(d.dx, d.du, config.policy().clone()).expect("learner");
+    let untrained = policy_alone(config, &learner);
+    assert!(
+        untrained.iter().all(|&(_, _, ok)| !ok),
+        "the untrained policy already succeeds: {untrained:?}"
+    );
+    learner
+}
+
+/// `iterations` iterations of `policy_steps` Adam steps per S-step, the step multiplier in
+/// [0.5, 3] as `smtgps mdgps`.
+fn options(iterations: usize, policy_steps: usize) -> MdgpsOptions {
+    MdgpsOptions {
+        iterations,
+        policy_steps,
+        min_step_mult: 0.5,
+        max_step_mult: 3.0,
+    }
+}
+
 /// 15 MDGPS iterations (5 samples per condition each, 1000 Adam steps per S-step, the step
 /// multiplier in [0.5, 3] as `smtgps mdgps`) from the untrained policy, which fails from both
 /// conditions (measured final distances 0.653 and 0.668 m; success: < 0.06 m). Measured (seed
@@ -63,19 +86,8 @@ fn policy_alone(config: &Config, learner: &PolicyLearner) -> Vec<(usize, f64, bo
 #[test]
 fn mdgps_trains_a_policy_that_inserts_the_peg_from_both_conditions() {
     let config = small_peg_config();
-    let d = make_env(&config).expect("env").dims();
-    let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone()).expect("learner");
-    let untrained = policy_alone(&config, &learner);
-    assert!(
-        untrained.iter().all(|&(_, _, ok)| !ok),
-        "the untrained policy already succeeds: {untrained:?}"
-    );
-    let options = MdgpsOptions {
-        iterations: 15,
-        policy_steps: 1000,
-        min_step_mult: 0.5,
-        max_step_mult: 3.0,
-    };
+    let mut learner = untrained_learner(&config);
+    let options = options(15, 1000);
     let mut iterations = 0;
     let controllers = run_mdgps(&config, &mut learner, config.run().seed, &options, |_| {
         iterations += 1;
@@ -108,19 +120,8 @@ fn two_pendulum_conditions() -> Config {
 #[test]
 fn mdgps_trains_a_policy_that_swings_up_from_both_pendulum_conditions() {
     let config = two_pendulum_conditions();
-    let d = make_env(&config).expect("env").dims();
-    let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone()).expect("learner");
-    let untrained = policy_alone(&config, &learner);
-    assert!(
-        untrained.iter().all(|&(_, _, ok)| !ok),
-        "the untrained policy already succeeds: {untrained:?}"
-    );
-    let options = MdgpsOptions {
-        iterations: 30,
-        policy_steps: 2000,
-        min_step_mult: 0.5,
-        max_step_mult: 3.0,
-    };
+    let mut learner = untrained_learner(&config);
+    let options = options(30, 2000);
     let mut both = Vec::new();
     run_mdgps(&config, &mut learner, config.run().seed, &options, |r| {
         both.push(r.conditions.iter().all(|c| c.policy_success));

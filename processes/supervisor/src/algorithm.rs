@@ -2,7 +2,9 @@
 //! task of `run.task_order`, the local loop (rollouts of the local controller, then a dynamics
 //! fit and an LQR step, until the controller succeeds or the iterations run out), then D_m
 //! collected and the global policy trained on it, then the global policy evaluated on every
-//! task so far; `results.csv` and `results.md` are rewritten after each task.
+//! task so far; `results.csv` and `results.md` are rewritten after each task. The steps come
+//! in [`Sequence`]'s order, which lets a task's training run in the learner beside the next
+//! task's local loop and the previous task's evaluation (its module docs).
 
 use std::path::Path;
 use std::time::Instant;
