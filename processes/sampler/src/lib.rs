@@ -230,6 +230,16 @@ fn hold_policy<P>(held: &mut Vec<(u32, P)>, task: u32, policy: P) {
     }
 }
 
+/// The tasks of the (at most two) held policies, ascending, without allocating: the array and
+/// how many of it are held.
+fn held_tasks<P>(held: &[(u32, P)]) -> ([u32; 2], usize) {
+    let mut tasks = [0; 2];
+    for (slot, (t, _)) in tasks.iter_mut().zip(held) {
+        *slot = *t;
+    }
+    (tasks, held.len().min(2))
+}
+
 /// Applies the injected fault (if any) to the `rollouts`-th rollout: exits the process, or
 /// says the rollout is dropped.
 fn dropped_by(fault: Option<Fault>, rollouts: u64, who: &str) -> bool {
@@ -348,10 +358,10 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         let held_id = held
             .as_ref()
             .map(|c| (c.header().task, c.header().iteration));
-        let policy_tasks: Vec<u32> = policies.iter().map(|(t, _)| *t).collect();
+        let (tasks, n_held) = held_tasks(&policies);
         let mut keep = VecDeque::new();
         while let Some(req) = pending.pop_front() {
-            match readiness(&req, held_id, &policy_tasks, order) {
+            match readiness(&req, held_id, &tasks[..n_held], order) {
                 Readiness::Wait => keep.push_back(req),
                 Readiness::Drop => {}
                 Readiness::Run => {
@@ -464,6 +474,8 @@ mod tests {
         assert_eq!(held, vec![(0, 'a'), (1, 'c')]);
         hold_policy(&mut held, 2, 'd');
         assert_eq!(held, vec![(1, 'c'), (2, 'd')]);
+        assert_eq!(held_tasks(&held), ([1, 2], 2));
+        assert_eq!(held_tasks(&held[..1]), ([1, 0], 1));
     }
 
     #[test]
