@@ -13,6 +13,8 @@ pub struct GlobalPolicy {
     d_state: usize,
     layout: MlpLayout,
     theta: Vec<f64>,
+    /// θ's weights transposed (`MlpLayout::transposed_weights`), for the fast single-point pass.
+    transposed: Vec<f64>,
     normalization: Normalization,
     variance: Vec<f64>,
     std: Vec<f64>,
@@ -96,6 +98,7 @@ impl GlobalPolicy {
             d_state,
             a: vec![0.0; width],
             b: vec![0.0; width],
+            transposed: layout.transposed_weights(&theta),
             layout,
             theta,
             normalization,
@@ -143,8 +146,14 @@ impl GlobalPolicy {
     pub fn mean_action(&mut self, x: &[f64], u: &mut [f64]) {
         self.features.map(x, &mut self.phi);
         self.normalization.apply(&self.phi, &mut self.obs);
-        self.layout
-            .forward_one(&self.theta, &self.obs, u, &mut self.a, &mut self.b);
+        self.layout.forward_one_transposed(
+            &self.theta,
+            &self.transposed,
+            &self.obs,
+            u,
+            &mut self.a,
+            &mut self.b,
+        );
     }
 
     /// u = μθ(x) + Σ^{1/2} ξ (Σ diagonal) written into `u` (dU); the mean action where `xi` is

@@ -62,17 +62,44 @@ pub(crate) fn data_term(
     value * inv
 }
 
-/// wd · ½ ‖θ‖²; adds wd · θ to `grad` if given.
+/// Partial sums of ‖θ‖² in [`weight_decay_term`].
+const LANES: usize = 8;
+
+/// wd · ½ ‖θ‖²; adds wd · θ to `grad` if given, in the same pass.
+///
+/// ‖θ‖² is summed in eight interleaved partial sums, then those in order, so that the pass
+/// vectorises (one running sum waits on each addition; it took a third of the peg learner's
+/// own time). The gradient's arithmetic is one product and one sum per entry either way.
 pub fn weight_decay_term(theta: &[f64], weight_decay: f64, grad: Option<&mut [f64]>) -> f64 {
     if weight_decay == 0.0 {
         return 0.0;
     }
-    if let Some(g) = grad {
-        for (g, t) in g.iter_mut().zip(theta) {
-            *g += weight_decay * t;
+    let mut lanes = [0.0_f64; LANES];
+    let whole = theta.len() - theta.len() % LANES;
+    let (body, tail) = theta.split_at(whole);
+    match grad {
+        Some(g) => {
+            let (g_body, g_tail) = g.split_at_mut(whole.min(g.len()));
+            for (t, g) in body.chunks_exact(LANES).zip(g_body.chunks_exact_mut(LANES)) {
+                for ((lane, t), g) in lanes.iter_mut().zip(t).zip(g) {
+                    *g += weight_decay * t;
+                    *lane += t * t;
+                }
+            }
+            for (g, t) in g_tail.iter_mut().zip(tail) {
+                *g += weight_decay * t;
+            }
+        }
+        None => {
+            for t in body.chunks_exact(LANES) {
+                for (lane, t) in lanes.iter_mut().zip(t) {
+                    *lane += t * t;
+                }
+            }
         }
     }
-    0.5 * weight_decay * theta.iter().map(|t| t * t).sum::<f64>()
+    let squares = lanes.iter().sum::<f64>() + tail.iter().map(|t| t * t).sum::<f64>();
+    0.5 * weight_decay * squares
 }
 
 /// The loss of eq. 6 over a set of points, as a reusable function of θ.
@@ -118,6 +145,41 @@ impl Objective<'_> {
                 weight_decay: weight_decay_term(theta, self.weight_decay, None),
                 ewc: ewc_penalty(theta, self.anchors, None),
             },
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weight_decay_matches_its_definition_and_adds_the_same_gradient_bits() {
+        let mut rng = crate::rng::Rng::new(5);
+        for n in [0, 1, 7, 8, 9, 1003] {
+            let mut theta = vec![0.0; n];
+            rng.fill_normal(&mut theta);
+            let mut grad = vec![0.0; n];
+            rng.fill_normal(&mut grad);
+            let want_grad: Vec<u64> = grad
+                .iter()
+                .zip(&theta)
+                .map(|(g, t)| (g + 0.3 * t).to_bits())
+                .collect();
+            let plain = 0.5 * 0.3 * theta.iter().map(|t| t * t).sum::<f64>();
+            let value = weight_decay_term(&theta, 0.3, Some(&mut grad));
+            assert!(
+                (value - plain).abs() <= 1e-13 * plain.max(1.0),
+                "{n}: {value} vs {plain}"
+            );
+            assert_eq!(
+                grad.iter().map(|g| g.to_bits()).collect::<Vec<_>>(),
+                want_grad
+            );
+            assert_eq!(
+                weight_decay_term(&theta, 0.3, None).to_bits(),
+                value.to_bits()
+            );
         }
     }
 }

@@ -250,6 +250,64 @@ impl MlpLayout {
         out[..self.n_outputs()].copy_from_slice(&cur[..self.n_outputs()]);
     }
 
+    /// Every layer's W_lᵀ ((in × out) row-major), the layers one after another: the layout
+    /// [`Self::forward_one_transposed`] reads.
+    pub fn transposed_weights(&self, theta: &[f64]) -> Vec<f64> {
+        let mut wt = Vec::with_capacity(self.n_params());
+        for l in 0..self.n_layers() {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let w = &theta[self.weight_range(l)];
+            for j in 0..n_in {
+                wt.extend((0..n_out).map(|i| w[i * n_in + j]));
+            }
+        }
+        wt
+    }
+
+    /// [`Self::forward_one`] with the weights read from `wt` ([`Self::transposed_weights`] of
+    /// `theta`; the biases from `theta`), bit for bit the same numbers. Each unit's sum runs over
+    /// the inputs in the same order, with the same roundings (a product, then a sum: no fused
+    /// multiply-add), starting where `f64`'s `Sum` starts; only the units are taken side by side,
+    /// so the loop vectorises instead of waiting on one running sum.
+    pub fn forward_one_transposed(
+        &self,
+        theta: &[f64],
+        wt: &[f64],
+        input: &[f64],
+        out: &mut [f64],
+        a: &mut [f64],
+        b: &mut [f64],
+    ) {
+        let start: f64 = std::iter::empty::<f64>().sum();
+        let n_in = self.sizes[0];
+        a[..n_in].copy_from_slice(&input[..n_in]);
+        let (mut cur, mut next) = (a, b);
+        let last = self.n_layers() - 1;
+        let mut offset = 0;
+        for l in 0..=last {
+            let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
+            let w = &wt[offset..offset + n_in * n_out];
+            offset += n_in * n_out;
+            let sums = &mut next[..n_out];
+            sums.fill(start);
+            for (x, column) in cur[..n_in].iter().zip(w.chunks_exact(n_out)) {
+                for (s, w) in sums.iter_mut().zip(column) {
+                    *s += w * x;
+                }
+            }
+            for (s, bias) in sums.iter_mut().zip(&theta[self.bias_range(l)]) {
+                let z = bias + *s;
+                *s = if l < last {
+                    self.activation.apply(z)
+                } else {
+                    z
+                };
+            }
+            std::mem::swap(&mut cur, &mut next);
+        }
+        out[..self.n_outputs()].copy_from_slice(&cur[..self.n_outputs()]);
+    }
+
     /// Batched forward pass over the first `rows` rows of `ws.input` (see [`Workspace`]);
     /// afterwards [`Workspace::output`] holds μθ for each row and the hidden activations are kept
     /// for [`Self::backward`].
@@ -477,6 +535,44 @@ mod tests {
                     (fd - grad[i]).abs() < 1e-6 * (1.0 + fd.abs()),
                     "{i}: {fd} vs {}",
                     grad[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn transposed_single_point_pass_is_bit_identical_to_the_row_pass() {
+        // The reference is forward_one's running sum per unit; the transposed pass must give
+        // the same bits (signs of zero included) for every activation and width.
+        for (sizes, activation) in [
+            (&[26, 256, 256, 7][..], Activation::Relu),
+            (&[3, 100, 100, 1][..], Activation::Relu),
+            (&[5, 9, 3][..], Activation::LeakyRelu),
+            (&[4, 7, 2][..], Activation::Softplus),
+            (&[4, 7, 6, 2][..], Activation::Tanh),
+        ] {
+            let l = MlpLayout::with_activation(sizes, activation).unwrap();
+            let mut rng = Rng::new(11);
+            let theta = l.init(&mut rng, 0.3);
+            let wt = l.transposed_weights(&theta);
+            let width = l.max_width();
+            let (mut a, mut b) = (vec![0.0; width], vec![0.0; width]);
+            let (mut c, mut d) = (vec![0.0; width], vec![0.0; width]);
+            let mut input = vec![0.0; sizes[0]];
+            for trial in 0..20 {
+                rng.fill_normal(&mut input);
+                if trial % 4 == 0 {
+                    input[0] = 0.0;
+                    input[sizes[0] - 1] = -0.0;
+                }
+                let (mut want, mut got) = (vec![0.0; l.n_outputs()], vec![0.0; l.n_outputs()]);
+                l.forward_one(&theta, &input, &mut want, &mut a, &mut b);
+                l.forward_one_transposed(&theta, &wt, &input, &mut got, &mut c, &mut d);
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&want),
+                    bits(&got),
+                    "{sizes:?} {activation:?} trial {trial}"
                 );
             }
         }
