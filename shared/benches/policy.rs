@@ -1,10 +1,14 @@
 //! Policy learner throughput: Adam steps per second of the 26-100-100-7 net at batch 25, and
-//! one task's training (5000 steps on 500 peg-shaped points with 3 earlier EWC anchors).
+//! one task's training (5000 steps on 500 peg-shaped points with 3 earlier EWC anchors); then
+//! the single-point pass a sampler runs at every control step, on the peg's 26-256-256-7 net:
+//! the running sum per unit (`forward_one`) against the units side by side over transposed
+//! weights (`forward_one_transposed`, what `GlobalPolicy` runs; the same bits), with the ratio.
 
-use std::time::Duration;
+use std::hint::black_box;
+use std::time::{Duration, Instant};
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use smtgps_shared::policy::{EwcAnchor, PolicyConfig, PolicyLearner, TaskData};
+use smtgps_shared::policy::{EwcAnchor, MlpLayout, PolicyConfig, PolicyLearner, TaskData};
 use smtgps_shared::rng::Rng;
 
 const DX: usize = 26;
@@ -76,6 +80,56 @@ fn bench(c: &mut Criterion) {
         b.iter(|| learner.fisher(&data).expect("fisher"))
     });
     group.finish();
+    single_point_pass();
+}
+
+/// The min over 20 rounds of 1000 single-point passes, per pass.
+fn min_per_pass(mut pass: impl FnMut()) -> Duration {
+    (0..20)
+        .map(|_| {
+            let t0 = Instant::now();
+            for _ in 0..1000 {
+                pass();
+            }
+            t0.elapsed() / 1000
+        })
+        .min()
+        .unwrap_or_default()
+}
+
+fn single_point_pass() {
+    let layout = MlpLayout::new(&[DX, 256, 256, DU]).expect("layout");
+    let mut rng = Rng::new(7);
+    let theta = layout.init(&mut rng, 0.05);
+    let transposed = layout.transposed_weights(&theta);
+    let mut input = vec![0.0; DX];
+    rng.fill_normal(&mut input);
+    let width = layout.max_width();
+    let (mut a, mut b, mut out) = (vec![0.0; width], vec![0.0; width], vec![0.0; DU]);
+    let rows = min_per_pass(|| {
+        layout.forward_one(&theta, black_box(&input), &mut out, &mut a, &mut b);
+        black_box(&out);
+    });
+    let columns = min_per_pass(|| {
+        layout.forward_one_transposed(
+            &theta,
+            &transposed,
+            black_box(&input),
+            &mut out,
+            &mut a,
+            &mut b,
+        );
+        black_box(&out);
+    });
+    println!(
+        "single-point pass, 26-256-256-7 (min of 20 × 1000): running sums {:.1} µs, \
+         transposed {:.1} µs, {:.1}× faster (100 control steps: {:.2} ms against {:.2} ms)",
+        rows.as_secs_f64() * 1e6,
+        columns.as_secs_f64() * 1e6,
+        rows.as_secs_f64() / columns.as_secs_f64(),
+        columns.as_secs_f64() * 1e5,
+        rows.as_secs_f64() * 1e5,
+    );
 }
 
 criterion_group!(benches, bench);

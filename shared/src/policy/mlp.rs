@@ -61,6 +61,22 @@ impl Activation {
         }
     }
 
+    /// δ ← δ ⊙ σ′ at the outputs `a`, one activation's loop each (the choice made once, so
+    /// the loop vectorises); the same products as [`Self::derivative_from_output`] per entry.
+    pub fn mask(self, delta: &mut [f64], a: &[f64]) {
+        fn each(delta: &mut [f64], a: &[f64], derivative: impl Fn(f64) -> f64) {
+            for (d, &a) in delta.iter_mut().zip(a) {
+                *d *= derivative(a);
+            }
+        }
+        match self {
+            Self::Relu => each(delta, a, |a| Self::Relu.derivative_from_output(a)),
+            Self::LeakyRelu => each(delta, a, |a| Self::LeakyRelu.derivative_from_output(a)),
+            Self::Softplus => each(delta, a, |a| Self::Softplus.derivative_from_output(a)),
+            Self::Tanh => each(delta, a, |a| Self::Tanh.derivative_from_output(a)),
+        }
+    }
+
     /// σ′(z) from a = σ(z).
     pub fn derivative_from_output(self, a: f64) -> f64 {
         match self {
@@ -290,11 +306,7 @@ impl MlpLayout {
             offset += n_in * n_out;
             let sums = &mut next[..n_out];
             sums.fill(start);
-            for (x, column) in cur[..n_in].iter().zip(w.chunks_exact(n_out)) {
-                for (s, w) in sums.iter_mut().zip(column) {
-                    *s += w * x;
-                }
-            }
+            accumulate_columns(sums, w, &cur[..n_in]);
             for (s, bias) in sums.iter_mut().zip(&theta[self.bias_range(l)]) {
                 let z = bias + *s;
                 *s = if l < last {
@@ -371,12 +383,10 @@ impl MlpLayout {
                     1.0,
                     Par::Seq,
                 );
-                for (d, a) in ws.delta_next[..rows * n_in]
-                    .iter_mut()
-                    .zip(&ws.acts[l][..rows * n_in])
-                {
-                    *d *= self.activation.derivative_from_output(*a);
-                }
+                self.activation.mask(
+                    &mut ws.delta_next[..rows * n_in],
+                    &ws.acts[l][..rows * n_in],
+                );
                 std::mem::swap(&mut ws.delta, &mut ws.delta_next);
             }
         }
@@ -413,12 +423,10 @@ impl MlpLayout {
             1.0,
             Par::Seq,
         );
-        for (d, a) in ws.delta_next[..rows * n_in]
-            .iter_mut()
-            .zip(&ws.acts[l][..rows * n_in])
-        {
-            *d *= self.activation.derivative_from_output(*a);
-        }
+        self.activation.mask(
+            &mut ws.delta_next[..rows * n_in],
+            &ws.acts[l][..rows * n_in],
+        );
         std::mem::swap(&mut ws.delta, &mut ws.delta_next);
     }
 }
@@ -479,6 +487,48 @@ impl Workspace {
     pub fn output_grad_mut(&mut self, rows: usize) -> &mut [f64] {
         self.output_and_grad_mut(rows).1
     }
+}
+
+/// sums_i += w_ji · x_j for j = 0, 1, … in order (`w` (in × out) row-major, out = `sums.len()`),
+/// in the widest registers the CPU has; each sum's operations and their order are the same on
+/// every path (IEEE-exact: a product, then a sum, no fused multiply-add).
+fn accumulate_columns(sums: &mut [f64], w: &[f64], x: &[f64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            unsafe { accumulate_columns_avx512(sums, w, x) };
+            return;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { accumulate_columns_avx2(sums, w, x) };
+            return;
+        }
+    }
+    accumulate_columns_elements(sums, w, x);
+}
+
+/// [`accumulate_columns`]' loop, inlined into each instruction-set variant.
+#[inline(always)]
+fn accumulate_columns_elements(sums: &mut [f64], w: &[f64], x: &[f64]) {
+    for (x, column) in x.iter().zip(w.chunks_exact(sums.len())) {
+        for (s, w) in sums.iter_mut().zip(column) {
+            *s += w * x;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn accumulate_columns_avx512(sums: &mut [f64], w: &[f64], x: &[f64]) {
+    accumulate_columns_elements(sums, w, x);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn accumulate_columns_avx2(sums: &mut [f64], w: &[f64], x: &[f64]) {
+    accumulate_columns_elements(sums, w, x);
 }
 
 #[cfg(test)]
