@@ -75,6 +75,35 @@ impl Problem {
         prior
     }
 
+    /// Multiply-adds of the matrix products of [`Self::prior_and_fit`] as the code computes
+    /// them, from its EM report (K clusters, N points, e E-steps) in D dimensions:
+    /// - the EM: its initial covariances from the labels, D² N / 2; per E-step each cluster's
+    ///   Cholesky factor and triangular inverse, D³ / 3, and whitening of every point, D² N; per
+    ///   M-step (one fewer) the means, D N, and the lower triangle of each covariance, D² N / 2;
+    /// - the step priors: every sample's point at every step through every cluster, K D² per
+    ///   point, and Φ_t = Σ_i w_ti Σ_i, D² K per step;
+    /// - the fit at each step: the samples' moments, D² n / 2, the factor of the (x, u) block,
+    ///   n_xu³ / 6, two triangular solves, n_xu² dX, and Zᵀ Z, dX² n_xu.
+    ///
+    /// Everything elementwise is left out, so it is a floor.
+    fn madds(&self, report: &smtgps_shared::dynamics::EmReport) -> f64 {
+        let (k, n, e) = (
+            report.clusters as f64,
+            report.points as f64,
+            report.esteps as f64,
+        );
+        let d = self.shape.d() as f64;
+        let (dx, nxu) = (self.shape.dx as f64, self.shape.n() as f64);
+        let (steps, samples) = ((self.shape.t - 1) as f64, self.n as f64);
+        let em = d * d * n / 2.0
+            + e * k * (d * d * d / 3.0 + d * d * n)
+            + (e - 1.0).max(0.0) * k * (d * n + d * d * n / 2.0);
+        let step_priors = steps * samples * k * d * d + steps * d * d * k;
+        let fit = steps
+            * (d * d * samples / 2.0 + nxu * nxu * nxu / 6.0 + nxu * nxu * dx + dx * dx * nxu);
+        em + step_priors + fit
+    }
+
     /// Prior update (EM from scratch) + fit: what the reference's timing measures.
     fn prior_and_fit(&self) {
         let prior = self.fresh_prior();
@@ -164,10 +193,13 @@ fn main() {
     println!(
         "\nmin of 7 (single-threaded), GMM prior update + fit, vs the reference's 1-thread min:"
     );
+    let peak = support::peak_madds_per_second();
+    let mut floors = Vec::new();
     for p in &problems {
         let (wall, cpu) = min_of_7(&mut || p.prior_and_fit(), 5);
         let ms = wall.as_secs_f64() * 1e3;
         let report = *p.fresh_prior().last_report().expect("report");
+        floors.push(support::floor_note(p.madds(&report), peak, ms));
         let cpu = cpu.map_or(String::new(), |c| {
             format!("  (thread CPU {:.3} ms)", c.as_secs_f64() * 1e3)
         });
@@ -181,6 +213,15 @@ fn main() {
             report.points,
             report.esteps
         );
+    }
+    println!(
+        "\nfloors: the matrix products of the prior update and fit (the EM's Cholesky factors, \
+         triangular inverses, whitening products, means and covariances; the step priors' \
+         densities and Φ; each step's moments, factor, solves and Zᵀ Z; the elementwise work \
+         left out), at the peak of a 256³ product on one thread:"
+    );
+    for (p, floor) in problems.iter().zip(&floors) {
+        println!("{:>13}: {floor}", p.name);
     }
     // The EM over its clusters on 2 threads (`[pipeline] threads = 2`): the same numbers.
     println!(

@@ -167,6 +167,13 @@ fn main() {
         return; // profiling (or listing) one benchmark: no summary
     }
 
+    // The floor of each backward pass: its counted products at this machine's peak.
+    let peak = support::peak_madds_per_second();
+    println!(
+        "\nfloors: the matrix products of one backward pass (PKL of the reference, Fᵀ V F, \
+         Fᵀ (v + V f), the gains' and covariance's Cholesky factors and triangular solves, V and v; \
+         the elementwise work left out), at the peak of a 256³ product on one thread"
+    );
     // A workspace reused across passes, as the dual search does (no allocation per pass).
     for p in &problems {
         let options = LqrOptions::default();
@@ -185,10 +192,11 @@ fn main() {
                 .expect("backward");
         };
         let t = min_time(&mut op, 100);
+        let ms = t.as_secs_f64() * 1e3;
         println!(
-            "{:>9} backward (reused workspace): {:.3} ms",
+            "{:>9} backward (reused workspace): {ms:.3} ms; {}",
             p.name,
-            t.as_secs_f64() * 1e3
+            support::floor_note(backward_madds(p.dynamics.shape), peak, ms)
         );
     }
 
@@ -211,4 +219,20 @@ fn main() {
             }
         }
     }
+}
+
+/// Multiply-adds of the matrix products of one backward pass of `shape`, as
+/// `BackwardWorkspace` computes them: per step PKL_t from the reference (K̄ᵀ C̄⁻¹, its products
+/// with K̄ and k̄), Fᵀ V' F and Fᵀ (v' + V' f) (all steps but the last), the Cholesky factors of
+/// Q_uu and C, the triangular solves for K, k and C, and V = Q_xx + Q_xu K, v = q_x + Q_xu k.
+/// Scaling, copies and symmetrising are left out, so this is a floor.
+fn backward_madds(shape: Shape) -> f64 {
+    let (t, dx, du) = (shape.t as f64, shape.dx as f64, shape.du as f64);
+    let n = dx + du;
+    let reference = dx * du * du + dx * du * dx + du * du * dx + dx * du + du * du;
+    let next_value = dx * dx * n + n * dx * n + dx * dx + n * dx;
+    let gains = du * du * du / 6.0 + du * du * dx + du * du;
+    let covariance = du * du * du + du * du * du / 6.0;
+    let value = dx * du * dx + dx * du;
+    t * (reference + gains + covariance + value) + (t - 1.0) * next_value
 }

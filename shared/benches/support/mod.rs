@@ -6,3 +6,50 @@ numpy with OpenBLAS, 1 thread, min of 7) on its cases, as recorded in \
 ../shared/reference/README.md for a 2-core machine of this kind; they were not measured in this \
 run or side by side with it. A side-by-side run of the reference on this machine (reported in issue 13) measured the \
 arm's LQR backward pass 20x slower than ours, against the 26x these figures give.";
+
+/// Multiply-adds per second of one dense f64 matrix product (256 × 256 × 256 with faer on one
+/// thread, the best of 20): what this machine does at best on the products the floors count.
+#[allow(dead_code)]
+pub fn peak_madds_per_second() -> f64 {
+    use faer::linalg::matmul::matmul;
+    use faer::{Accum, Mat, Par};
+    let n = 256;
+    let a = Mat::<f64>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 11) as f64 * 0.1);
+    let b = Mat::<f64>::from_fn(n, n, |i, j| ((i * 5 + j) % 13) as f64 * 0.1);
+    let mut c = Mat::<f64>::zeros(n, n);
+    let best = (0..20)
+        .map(|_| {
+            let t0 = std::time::Instant::now();
+            matmul(
+                c.as_mut(),
+                Accum::Replace,
+                a.as_ref(),
+                b.as_ref(),
+                1.0,
+                Par::Seq,
+            );
+            std::hint::black_box(&c);
+            t0.elapsed()
+        })
+        .min()
+        .unwrap_or_default();
+    (n * n * n) as f64 / best.as_secs_f64().max(1e-12)
+}
+
+/// "floor F ms (M million multiply-adds at P G/s), measured = R× the floor": the time the
+/// counted products would take at the measured peak, beside the time measured.
+#[allow(dead_code)]
+pub fn floor_note(madds: f64, peak: f64, measured_ms: f64) -> String {
+    let floor_ms = madds / peak * 1e3;
+    let floor = if floor_ms < 0.1 {
+        format!("{:.2} µs", floor_ms * 1e3)
+    } else {
+        format!("{floor_ms:.3} ms")
+    };
+    format!(
+        "floor {floor} ({:.3} M multiply-adds at {:.1} G/s), measured {:.1}× the floor",
+        madds / 1e6,
+        peak / 1e9,
+        measured_ms / floor_ms
+    )
+}
