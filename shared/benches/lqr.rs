@@ -12,7 +12,7 @@ mod common;
 
 mod support;
 use std::hint::black_box;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use support::REFERENCE_SOURCE;
 
 use common::Case;
@@ -125,18 +125,6 @@ fn operations(p: &Problem) -> [Operation<'_>; 4] {
 
 /// Min over `runs` timed single calls (the reference's figures are the min of 7; more runs
 /// make the min robust on a busy machine).
-fn min_time(f: &mut dyn FnMut(), runs: usize) -> Duration {
-    f(); // warm caches and allocator
-    (0..runs)
-        .map(|_| {
-            let start = Instant::now();
-            f();
-            start.elapsed()
-        })
-        .min()
-        .unwrap_or_default()
-}
-
 fn main() {
     let problems: Vec<Problem> = [
         load("lqr_arm", [Some(20.8), Some(135.0), Some(2.9), Some(12.2)]),
@@ -191,7 +179,7 @@ fn main() {
                 )
                 .expect("backward");
         };
-        let t = min_time(&mut op, 100);
+        let t = support::min_time(&mut op, 100, 1);
         let ms = t.as_secs_f64() * 1e3;
         println!(
             "{:>9} backward (reused workspace): {ms:.3} ms; {}",
@@ -204,7 +192,7 @@ fn main() {
     println!("\nmin of 100 single calls (single-threaded) vs the reference's 1-thread min of 7:");
     for p in &problems {
         for ((name, mut op), reference) in operations(p).into_iter().zip(p.reference_ms) {
-            let t = min_time(&mut op, 100);
+            let t = support::min_time(&mut op, 100, 1);
             let ms = t.as_secs_f64() * 1e3;
             match reference {
                 Some(r) => println!(

@@ -4,8 +4,9 @@
 //! the running sum per unit (`forward_one`) against the units side by side over transposed
 //! weights (`forward_one_transposed`, what `GlobalPolicy` runs; the same bits), with the ratio.
 
+mod support;
 use std::hint::black_box;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use smtgps_shared::policy::{EwcAnchor, MlpLayout, PolicyConfig, PolicyLearner, TaskData};
@@ -83,20 +84,6 @@ fn bench(c: &mut Criterion) {
     single_point_pass();
 }
 
-/// The min over 20 rounds of 1000 single-point passes, per pass.
-fn min_per_pass(mut pass: impl FnMut()) -> Duration {
-    (0..20)
-        .map(|_| {
-            let t0 = Instant::now();
-            for _ in 0..1000 {
-                pass();
-            }
-            t0.elapsed() / 1000
-        })
-        .min()
-        .unwrap_or_default()
-}
-
 fn single_point_pass() {
     let layout = MlpLayout::new(&[DX, 256, 256, DU]).expect("layout");
     let mut rng = Rng::new(7);
@@ -106,21 +93,29 @@ fn single_point_pass() {
     rng.fill_normal(&mut input);
     let width = layout.max_width();
     let (mut a, mut b, mut out) = (vec![0.0; width], vec![0.0; width], vec![0.0; DU]);
-    let rows = min_per_pass(|| {
-        layout.forward_one(&theta, black_box(&input), &mut out, &mut a, &mut b);
-        black_box(&out);
-    });
-    let columns = min_per_pass(|| {
-        layout.forward_one_transposed(
-            &theta,
-            &transposed,
-            black_box(&input),
-            &mut out,
-            &mut a,
-            &mut b,
-        );
-        black_box(&out);
-    });
+    let rows = support::min_time(
+        &mut || {
+            layout.forward_one(&theta, black_box(&input), &mut out, &mut a, &mut b);
+            black_box(&out);
+        },
+        20,
+        1000,
+    );
+    let columns = support::min_time(
+        &mut || {
+            layout.forward_one_transposed(
+                &theta,
+                &transposed,
+                black_box(&input),
+                &mut out,
+                &mut a,
+                &mut b,
+            );
+            black_box(&out);
+        },
+        20,
+        1000,
+    );
     println!(
         "single-point pass, 26-256-256-7 (min of 20 × 1000): running sums {:.1} µs, \
          transposed {:.1} µs, {:.1}× faster (100 control steps: {:.2} ms against {:.2} ms)",

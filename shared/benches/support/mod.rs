@@ -1,6 +1,7 @@
 //! Shared by the benches that print the GPS reference code's timings beside ours.
 /// Where the reference timings printed beside ours come from (they are figures recorded once,
 /// not measured in this run).
+#[allow(dead_code)]
 pub const REFERENCE_SOURCE: &str = "Reference timings: the GPS reference code (cbfinn/gps 82fa6cc, \
 numpy with OpenBLAS, 1 thread, min of 7) on its cases, as recorded in \
 ../shared/reference/README.md for a 2-core machine of this kind; they were not measured in this \
@@ -52,4 +53,21 @@ pub fn floor_note(madds: f64, peak: f64, measured_ms: f64) -> String {
         peak / 1e9,
         measured_ms / floor_ms
     )
+}
+
+/// The best of `runs` timings of `inner` calls of `f`, per call, after one call to warm caches
+/// and the allocator.
+#[allow(dead_code)]
+pub fn min_time(f: &mut dyn FnMut(), runs: usize, inner: usize) -> std::time::Duration {
+    f();
+    (0..runs)
+        .map(|_| {
+            let start = std::time::Instant::now();
+            for _ in 0..inner {
+                f();
+            }
+            start.elapsed() / inner.max(1) as u32
+        })
+        .min()
+        .unwrap_or_default()
 }
