@@ -335,6 +335,131 @@ fn ewc_keeps_the_first_task_where_fine_tuning_forgets_it() {
     }
 }
 
+/// The functional anchor folded into the data (`PolicyLearner::functional_data`) is the sum of
+/// the imitation term and β times the pull to the previous network, up to a constant in θ: at
+/// three different θ, L(blended) − L(D) − β L(targets μ_prev, same P) takes one value. The
+/// pull's targets are computed here point by point with `forward_one` at the anchor's θ, apart
+/// from the learner's batched pass.
+#[test]
+fn the_functional_anchor_is_the_imitation_term_plus_beta_times_the_pull() {
+    let mut rng = Rng::new(7);
+    let a = random_data(&mut rng, 3, 2, 30, false);
+    let b = random_data(&mut rng, 3, 2, 300, false);
+    let beta = 0.7;
+    let cfg = PolicyConfig {
+        hidden: vec![6, 5],
+        init_std: 0.4,
+        steps_per_task: 50,
+        batch_size: 10,
+        lwf_lambda: beta,
+        seed: 3,
+        ..Default::default()
+    };
+    let mut l = PolicyLearner::new(3, 2, cfg.clone()).unwrap();
+    assert!(
+        l.functional_data(&a).unwrap().is_none(),
+        "no previous network yet"
+    );
+    l.train_task(&a).unwrap();
+    let blended = l.functional_data(&b).unwrap().expect("β > 0 after a task");
+    // μ_prev at b's points, one at a time.
+    let layout = l.layout().clone();
+    let previous = l.anchors()[0].theta.clone();
+    let obs = l.normalized(&b);
+    let mut prev_targets = Vec::new();
+    let (mut out, mut s1, mut s2) = (
+        vec![0.0; 2],
+        vec![0.0; layout.max_width()],
+        vec![0.0; layout.max_width()],
+    );
+    for o in obs.chunks_exact(layout.n_inputs()) {
+        layout.forward_one(&previous, o, &mut out, &mut s1, &mut s2);
+        prev_targets.extend_from_slice(&out);
+    }
+    let pull = TaskData::new(3, 2, b.obs.clone(), prev_targets, b.precision.clone()).unwrap();
+    let mut offsets = Vec::new();
+    for k in 0..3 {
+        let mut theta = l.theta().to_vec();
+        for (i, t) in theta.iter_mut().enumerate() {
+            *t += 0.05 * k as f64 * ((i * 7 + k) as f64).sin();
+        }
+        let mut probe = l.clone();
+        probe.set_theta(&theta).unwrap();
+        let data = |d: &TaskData| probe.loss(d, None).unwrap().data;
+        offsets.push(data(&blended) - data(&b) - beta * data(&pull));
+    }
+    for o in &offsets[1..] {
+        assert!(
+            (o - offsets[0]).abs() < 1e-9 * offsets[0].abs().max(1.0),
+            "{offsets:?}"
+        );
+    }
+    // Policy1 and β = 0 train on the data as it is.
+    let mut p1 = PolicyLearner::new(
+        3,
+        2,
+        PolicyConfig {
+            mode: Mode::Policy1,
+            ..cfg.clone()
+        },
+    )
+    .unwrap();
+    p1.train_task(&a).unwrap();
+    assert!(p1.functional_data(&b).unwrap().is_none());
+    let mut zero = PolicyLearner::new(
+        3,
+        2,
+        PolicyConfig {
+            lwf_lambda: 0.0,
+            ..cfg
+        },
+    )
+    .unwrap();
+    zero.train_task(&a).unwrap();
+    assert!(zero.functional_data(&b).unwrap().is_none());
+}
+
+/// Task A: sin 3x on [−2, 1]; task B: sin 3x + 1 on [−1, 2], so the two disagree by 1 where
+/// they overlap. Fine-tuning on B moves the overlap to B's targets and forgets A there; the
+/// functional anchor (β = 1) keeps the net near A's outputs on B's own inputs, using B's points
+/// only: A's error after B falls by more than half, and B pays for it on the overlap.
+#[test]
+fn the_functional_anchor_reduces_forgetting_on_shared_states() {
+    let a = toy_task(-2.0, 1.0, |x| (3.0 * x).sin(), 150);
+    let b = toy_task(-1.0, 2.0, |x| (3.0 * x).sin() + 1.0, 150);
+    for seed in [1, 2] {
+        let run = |lwf_lambda| {
+            let cfg = PolicyConfig {
+                hidden: vec![32, 32],
+                init_std: 0.3,
+                weight_decay: 0.0,
+                lr: 3e-3,
+                steps_per_task: 3000,
+                ewc_lambda: 0.0,
+                lwf_lambda,
+                seed,
+                ..Default::default()
+            };
+            let mut l = PolicyLearner::new(1, 1, cfg).unwrap();
+            l.set_normalization(Normalization::identity(1)).unwrap();
+            l.train_task(&a).unwrap();
+            let a0 = mse(&l, &a);
+            l.train_task(&b).unwrap();
+            (a0, mse(&l, &a), mse(&l, &b))
+        };
+        let (a0, a_ft, b_ft) = run(0.0);
+        let (a0_lwf, a_lwf, b_lwf) = run(1.0);
+        println!(
+            "seed {seed}: A after A {a0:.2e}; after B: A {a_lwf:.3} (LwF) vs {a_ft:.3} (none), B {b_lwf:.3} vs {b_ft:.3}"
+        );
+        assert_eq!(a0, a0_lwf, "task A trains alike");
+        assert!(a0 < 1e-2, "A is learned: {a0}");
+        assert!(a_ft > 0.3, "fine-tuning forgets A on the overlap: {a_ft}");
+        assert!(a_lwf < 0.5 * a_ft, "the anchor keeps A: {a_lwf} vs {a_ft}");
+        assert!(b_lwf > b_ft, "and B pays on the overlap: {b_lwf} vs {b_ft}");
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // State file.
 

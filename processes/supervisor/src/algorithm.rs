@@ -562,6 +562,7 @@ pub(crate) fn evaluate_with(
             cost: o.cost,
             goal_error: o.goal_error,
             success: o.success && !o.failed,
+            held: o.held && !o.failed,
             benchmark: o.benchmark,
             noisy: NoisyEvaluation::of(&mine),
         });

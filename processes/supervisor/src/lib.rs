@@ -46,6 +46,7 @@ pub mod plan;
 mod pool;
 mod pump;
 pub mod results;
+pub mod retention;
 mod startup;
 pub mod status;
 pub mod tap;

@@ -198,6 +198,15 @@ enum Command {
         #[arg(long)]
         condition: Option<usize>,
     },
+    /// Print the retention matrix of finished runs (after task j, which of tasks 1..j the
+    /// policy alone holds), one line per run, with ACC, BWT, the lower triangle and the causes
+    /// of the failures, then their totals: e.g. over the run directories of several seeds.
+    #[command(after_help = "Example: smtgps retention runs/pend-s1 runs/pend-s2 runs/pend-s3")]
+    Retention {
+        /// Run directories (each with its results.csv).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -254,6 +263,7 @@ fn main() -> ExitCode {
             repeat,
             samplers,
         } => bench_main(config, repeat, samplers),
+        Command::Retention { dirs } => retention_main(&dirs),
         Command::List => {
             print!(
                 "{}",
@@ -378,8 +388,13 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
     let ok = s
         .rows
         .last()
-        .map(|r| r.global.iter().filter(|e| e.success).count())
+        .map(|r| r.global.iter().filter(|e| e.held).count())
         .unwrap_or(0);
+    let failed = s.rows.iter().filter(|r| !r.solved).count();
+    print!(
+        "{}",
+        smtgps_supervisor::retention::Retention::of(&s.rows).text()
+    );
     let held = if s.holds.is_empty() {
         String::new()
     } else {
@@ -390,12 +405,35 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
         )
     };
     println!(
-        "smtgps: {} tasks in {:.2} s; the global policy alone succeeds on {ok} of {} tasks{held}; results in {}",
+        "smtgps: {} tasks in {:.2} s; the global policy alone succeeds on {ok} of {} tasks (the hold test), the local controllers failed on {failed}{held}; results in {}",
         s.rows.len(),
         s.timings.total.as_secs_f64(),
         s.rows.len(),
         s.dir.display()
     );
+    Ok(())
+}
+
+fn retention_main(dirs: &[PathBuf]) -> anyhow::Result<()> {
+    use anyhow::Context as _;
+    let mut runs = Vec::new();
+    for dir in dirs {
+        let path = dir.join("results.csv");
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "{}: cannot read it (is {} a finished run directory?)",
+                path.display(),
+                dir.display()
+            )
+        })?;
+        let rows = smtgps_supervisor::results::parse_results_csv(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        runs.push((
+            dir.display().to_string(),
+            smtgps_supervisor::retention::Retention::of(&rows),
+        ));
+    }
+    print!("{}", smtgps_supervisor::retention::table(&runs));
     Ok(())
 }
 

@@ -23,8 +23,12 @@ pub struct Evaluation {
     pub cost: f64,
     /// Final goal error.
     pub goal_error: f64,
-    /// Success of the final state.
+    /// Success of the final state (the paper's test).
     pub success: bool,
+    /// The hold test: the success test holds at the final state and at the `[ilqr] hold_steps`
+    /// states before it (the local controllers' own test; with `hold_steps = 0` it is
+    /// `success`). The retention matrix counts this one.
+    pub held: bool,
     /// The environment's benchmark cost of the rollout (gymnasium's for the pendulum).
     pub benchmark: Option<f64>,
     /// The same policy over `[pipeline] noisy_evaluations` rollouts with its own noise.
@@ -162,15 +166,18 @@ fn opt(v: Option<f64>) -> String {
 /// `results.csv`: one row per local controller and per global evaluation. Controller `global`
 /// is the policy's noiseless rollout; `global-noisy` its rollouts with its own noise (successes
 /// k/n, mean cost and final error, success = all n succeed). `benchmark_cost` is the
-/// environment's benchmark cost (gymnasium's Pendulum-v1 cost; empty for the arm).
+/// environment's benchmark cost (gymnasium's Pendulum-v1 cost; empty for the arm). `success` is
+/// the final state's test (the paper's); `held`, on `global` rows, the hold test (that test at
+/// the final state and the `[ilqr] hold_steps` states before it), which the retention matrix
+/// counts. A local row's `success` is the local loop's own verdict, which holds already.
 pub fn results_csv(rows: &[TaskResult]) -> String {
     let mut s = String::from(
-        "after_task,task,condition,controller,iterations,successes,cost,final_goal_error,success,benchmark_cost\n",
+        "after_task,task,condition,controller,iterations,successes,cost,final_goal_error,success,benchmark_cost,held\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},local,{},{}/{},{},{},{},",
+            "{},{},{},local,{},{}/{},{},{},{},,",
             r.task,
             r.task,
             r.condition,
@@ -184,19 +191,20 @@ pub fn results_csv(rows: &[TaskResult]) -> String {
         for e in &r.global {
             let _ = writeln!(
                 s,
-                "{},{},{},global,,,{},{},{},{}",
+                "{},{},{},global,,,{},{},{},{},{}",
                 r.task,
                 e.task,
                 e.condition,
                 f(e.cost),
                 f(e.goal_error),
                 yes(e.success),
-                opt(e.benchmark)
+                opt(e.benchmark),
+                yes(e.held)
             );
             if let Some(n) = &e.noisy {
                 let _ = writeln!(
                     s,
-                    "{},{},{},global-noisy,,{}/{},{},{},{},{}",
+                    "{},{},{},global-noisy,,{}/{},{},{},{},{},",
                     r.task,
                     e.task,
                     e.condition,
@@ -241,8 +249,10 @@ pub fn parse_results_csv(text: &str) -> Result<Vec<TaskResult>, String> {
     for (i, line) in text.lines().enumerate().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
         let bad = |e: String| format!("line {}: {e}", i + 1);
-        if f.len() != 10 {
-            return Err(bad(format!("{} fields, expected 10", f.len())));
+        // Files written before the `held` column have 10 fields; their rows read as held
+        // wherever they succeed.
+        if f.len() != 10 && f.len() != 11 {
+            return Err(bad(format!("{} fields, expected 11", f.len())));
         }
         let (after, task, condition) = (
             int(f[0], "after_task").map_err(bad)?,
@@ -277,6 +287,7 @@ pub fn parse_results_csv(text: &str) -> Result<Vec<TaskResult>, String> {
                         cost: num(f[6], "cost").map_err(bad)?,
                         goal_error: num(f[7], "final_goal_error").map_err(bad)?,
                         success: f[8] == "yes",
+                        held: f.get(10).map_or(f[8], |h| *h) == "yes",
                         benchmark: opt(f[9]).map_err(bad)?,
                         noisy: None,
                     });
@@ -353,15 +364,26 @@ pub fn results_md(rows: &[TaskResult], header: &str) -> String {
             );
         }
     }
-    if let Some(last) = rows.last() {
-        let ok = last.global.iter().filter(|e| e.success).count();
-        let _ = writeln!(
-            s,
-            "\nAfter the last task the global policy alone succeeds on {ok} of {} tasks.",
-            last.global.len().max(rows.len())
-        );
+    if !rows.is_empty() {
+        let _ = writeln!(s, "\n{}", verdict(rows));
+        s.push_str(&crate::retention::Retention::of(rows).markdown());
     }
     s
+}
+
+/// The closing verdict on the global policy: on how many tasks it alone passes the hold test
+/// after the last task, and on how many the local controllers failed.
+pub fn verdict(rows: &[TaskResult]) -> String {
+    let Some(last) = rows.last() else {
+        return "No task has been reported.".into();
+    };
+    let ok = last.global.iter().filter(|e| e.held).count();
+    let failed = rows.iter().filter(|r| !r.solved).count();
+    format!(
+        "After the last task the global policy alone succeeds on {ok} of {} tasks (the hold test); the local controllers failed on {failed} of {} tasks.",
+        last.global.len().max(rows.len()),
+        rows.len()
+    )
 }
 
 /// `timings.md`.
@@ -453,6 +475,7 @@ mod tests {
                 cost: 13.0,
                 goal_error: 0.02,
                 success: true,
+                held: true,
                 benchmark: Some(3.0),
                 noisy: NoisyEvaluation::of(&[
                     Outcome {
@@ -477,16 +500,16 @@ mod tests {
         let csv = results_csv(&rows);
         assert_eq!(csv.lines().count(), 4);
         assert!(
-            csv.contains("0,0,2,local,7,5/5,12.500000,0.010000,yes,\n"),
+            csv.contains("0,0,2,local,7,5/5,12.500000,0.010000,yes,,\n"),
             "{csv}"
         );
         assert!(
-            csv.contains("0,0,2,global,,,13.000000,0.020000,yes,3.000000\n"),
+            csv.contains("0,0,2,global,,,13.000000,0.020000,yes,3.000000,yes\n"),
             "{csv}"
         );
         // Means over the two noisy rollouts; one of two succeeds.
         assert!(
-            csv.contains("0,0,2,global-noisy,,1/2,15.000000,0.040000,no,5.000000\n"),
+            csv.contains("0,0,2,global-noisy,,1/2,15.000000,0.040000,no,5.000000,\n"),
             "{csv}"
         );
         // It reads back into the same rows, the points trained on excepted.

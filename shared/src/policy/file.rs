@@ -1,18 +1,18 @@
 //! The learner's state file: everything needed to continue training or to run the policy.
 //!
-//! # Format (version 4)
+//! # Format (version 5; version 4, without lwf_lambda, is read with lwf_lambda = 0)
 //! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
 //!
 //! | field            | encoding                                                        |
 //! |------------------|-----------------------------------------------------------------|
 //! | magic            | the 8 bytes `SMTGPSPL`                                          |
-//! | version          | u32 = 4                                                         |
+//! | version          | u32 = 5                                                         |
 //! | layer sizes      | u64 count, then count × u64                                     |
 //! | mode             | u8: 0 SMT-GPS, 1 Policy1                                        |
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest) |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda (version 5) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -36,7 +36,9 @@ use crate::policy::relabel::RelabelTime;
 /// The first 8 bytes of a policy state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 4;
+pub const FORMAT_VERSION: u32 = 5;
+/// The oldest format version this build reads.
+pub const OLDEST_VERSION: u32 = 4;
 
 impl PolicyLearner {
     /// The state as bytes (see the module documentation for the format).
@@ -68,6 +70,7 @@ impl PolicyLearner {
         w.f64(c.relabel_noise);
         w.u64(c.relabel_steps as u64);
         w.0.push(c.relabel_time.to_byte());
+        w.f64(c.lwf_lambda);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -150,7 +153,7 @@ impl PolicyLearner {
             pos: MAGIC.len(),
         };
         let version = u32::from_le_bytes(r.array::<4>("version")?);
-        if version != FORMAT_VERSION {
+        if !(OLDEST_VERSION..=FORMAT_VERSION).contains(&version) {
             return Err(PolicyError::UnsupportedVersion {
                 found: version,
                 supported: FORMAT_VERSION,
@@ -160,7 +163,7 @@ impl PolicyLearner {
         let layout = MlpLayout::new(&sizes)
             .map_err(|e| corrupt("layer sizes", &format!("{sizes:?}: {e}")))?;
         let (n_params, d_in, du) = (layout.n_params(), layout.n_inputs(), layout.n_outputs());
-        let (config, d_state) = read_config(&mut r, &sizes, d_in)?;
+        let (config, d_state) = read_config(&mut r, &sizes, d_in, version)?;
         let normalization = match r.u8("normalization flag")? {
             0 => None,
             1 => Some(Normalization {
@@ -237,6 +240,7 @@ fn read_config(
     r: &mut Reader<'_>,
     sizes: &[usize],
     d_in: usize,
+    version: u32,
 ) -> Result<(PolicyConfig, usize), PolicyError> {
     let mode = match r.u8("mode")? {
         0 => Mode::Smtgps,
@@ -260,6 +264,11 @@ fn read_config(
     let relabel_steps = r.usize("relabel_steps")?;
     let relabel_time = RelabelTime::from_byte(r.u8("relabel_time")?)
         .ok_or_else(|| corrupt("relabel_time", "unknown relabel-time byte"))?;
+    let lwf_lambda = if version >= 5 {
+        r.f64("lwf_lambda")?
+    } else {
+        0.0
+    };
     if features.dim(d_state) != d_in {
         return Err(corrupt(
             "state dimension",
@@ -301,6 +310,7 @@ fn read_config(
         relabel_noise,
         relabel_steps,
         relabel_time,
+        lwf_lambda,
     };
     config
         .validate()

@@ -89,6 +89,14 @@ pub struct PolicyConfig {
     pub relabel_steps: usize,
     /// Which step of the local controller labels a visited state (`clock` or `nearest`).
     pub relabel_time: crate::policy::RelabelTime,
+    /// β of the functional anchor (Learning without Forgetting, Li & Hoiem; 0: none, the
+    /// paper's form). While task m trains, each of its points o also pulls the network towards
+    /// the previous network's action there: the data term becomes
+    /// ½ (u* − μθ(o))ᵀ P (u* − μθ(o)) + (β/2) (μ_prev(o) − μθ(o))ᵀ P (μ_prev(o) − μθ(o)),
+    /// μ_prev the network θ_{m−1} left by the task before (its anchor's θ). Only the current
+    /// task's points are used. Under Policy1 and MDGPS it is 0 whatever the config says.
+    #[serde(default)]
+    pub lwf_lambda: f64,
 }
 
 impl Default for PolicyConfig {
@@ -119,6 +127,7 @@ impl Default for PolicyConfig {
             relabel_noise: 10.0,
             relabel_steps: 1000,
             relabel_time: crate::policy::RelabelTime::Clock,
+            lwf_lambda: 0.0,
         }
     }
 }
@@ -161,6 +170,12 @@ impl PolicyConfig {
             return bad(
                 "relabel_noise",
                 format!("= {}, expected finite and ≥ 0", self.relabel_noise),
+            );
+        }
+        if !(self.lwf_lambda.is_finite() && self.lwf_lambda >= 0.0) {
+            return bad(
+                "lwf_lambda",
+                format!("= {}, expected finite and ≥ 0", self.lwf_lambda),
             );
         }
         if !(self.fisher_floor.is_finite() && self.fisher_floor >= 0.0) {
@@ -393,6 +408,51 @@ impl PolicyLearner {
         }
     }
 
+    /// β of the functional anchor in the next training call: `lwf_lambda` under SMT-GPS once a
+    /// task has left its network, else 0.
+    pub fn lwf_weight(&self) -> f64 {
+        match (self.config.mode, self.anchors.is_empty()) {
+            (Mode::Smtgps, false) => self.config.lwf_lambda,
+            _ => 0.0,
+        }
+    }
+
+    /// `data` with the functional anchor folded in (`None` when β = 0: the data as it is).
+    /// Since ½ eᵀPe + (β/2) dᵀPd with e = u* − μ and d = μ_prev − μ equals
+    /// ((1+β)/2) (ū − μ)ᵀ P (ū − μ) + a constant, for ū = (u* + β μ_prev)/(1 + β), training on
+    /// targets ū with precisions (1 + β) P has the gradient of the sum of both terms.
+    pub fn functional_data(&self, data: &TaskData) -> Result<Option<TaskData>, PolicyError> {
+        let beta = self.lwf_weight();
+        let Some(previous) = self.anchors.last().filter(|_| beta > 0.0) else {
+            return Ok(None);
+        };
+        self.check_data(data)?;
+        let obs = self.normalized(data);
+        let (d_in, du, n) = (self.layout.n_inputs(), data.du, data.len());
+        let chunk = n.clamp(1, 256);
+        let mut ws = Workspace::new(&self.layout, chunk);
+        let mut targets = Vec::with_capacity(n * du);
+        for start in (0..n).step_by(chunk) {
+            let rows = chunk.min(n - start);
+            ws.input_mut(rows)
+                .copy_from_slice(&obs[start * d_in..(start + rows) * d_in]);
+            self.layout.forward(&previous.theta, &mut ws, rows);
+            let mine = &data.targets[start * du..(start + rows) * du];
+            targets.extend(
+                mine.iter()
+                    .zip(ws.output(rows))
+                    .map(|(u, p)| (u + beta * p) / (1.0 + beta)),
+            );
+        }
+        Ok(Some(TaskData {
+            d_obs: data.d_obs,
+            du,
+            obs: data.obs.clone(),
+            targets,
+            precision: data.precision.iter().map(|p| (1.0 + beta) * p).collect(),
+        }))
+    }
+
     /// The global policy π_θ as it stands (a copy, for samplers); identity normalisation and
     /// variance 1 before the first training.
     pub fn policy(&self) -> GlobalPolicy {
@@ -475,6 +535,11 @@ impl PolicyLearner {
         }
         self.policy_variance = data.policy_variance();
         let obs = self.normalized(data);
+        let functional = self.functional_data(data)?;
+        let (data_targets, data_precision) = match &functional {
+            Some(f) => (f.targets.as_slice(), f.precision.as_slice()),
+            None => (data.targets.as_slice(), data.precision.as_slice()),
+        };
         let (d_in, du) = (self.layout.n_inputs(), data.du);
         let n = data.len();
         let batch = self.config.batch_size.min(n);
@@ -497,9 +562,9 @@ impl PolicyLearner {
                 for (r, &j) in order[pos..pos + batch].iter().enumerate() {
                     input[r * d_in..(r + 1) * d_in].copy_from_slice(&obs[j * d_in..(j + 1) * d_in]);
                     targets[r * du..(r + 1) * du]
-                        .copy_from_slice(&data.targets[j * du..(j + 1) * du]);
+                        .copy_from_slice(&data_targets[j * du..(j + 1) * du]);
                     precision[r * du * du..(r + 1) * du * du]
-                        .copy_from_slice(&data.precision[j * du * du..(j + 1) * du * du]);
+                        .copy_from_slice(&data_precision[j * du * du..(j + 1) * du * du]);
                 }
             }
             pos += batch;
