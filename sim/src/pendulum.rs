@@ -191,6 +191,7 @@ impl Environment for Pendulum {
         let (theta, theta_dot) = Self::next_state(&self.params, self.theta, self.theta_dot, u[0]);
         self.theta = theta;
         self.theta_dot = theta_dot;
+        crate::counter::count_step();
         Ok(())
     }
 

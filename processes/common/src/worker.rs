@@ -303,6 +303,31 @@ impl ComputeClock {
     }
 }
 
+/// The phase of the samplers' rollouts of the local controllers: the C-step's samples, their
+/// noiseless checks (`[ilqr] noiseless_success`) and D_m.
+pub const PHASE_LOCAL: &str = "local-controller-rollouts";
+/// The phase of the rollouts of the global policy that only report results (the samplers'
+/// evaluations and the supervisor's hold test).
+pub const PHASE_EVALUATION: &str = "evaluation";
+/// The phase of the ilqr's own rollouts: the global search and the step selection.
+pub const PHASE_OPTIMIZER: &str = "search-and-step-selection";
+/// The phase of the learner's own rollouts: relabelling.
+pub const PHASE_RELABEL: &str = "relabelling";
+
+/// Writes the environment steps this worker took, by phase, to
+/// `<run dir>/steps-<role>-<instance>.txt` (one `phase<TAB>count` line each) when it exits, so
+/// the supervisor can report what the run cost in trials (docs/design.md §4). Errors are
+/// reported, not fatal.
+pub fn write_steps(args: &WorkerArgs, role: Role, phases: &[(&str, u64)]) {
+    if let Some(dir) = &args.out {
+        let path = dir.join(format!("steps-{}-{}.txt", role.name(), args.instance));
+        let text: String = phases.iter().map(|(p, n)| format!("{p}\t{n}\n")).collect();
+        if let Err(e) = std::fs::write(&path, text) {
+            eprintln!("{}: {}: {e}", role.name(), path.display());
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -440,6 +440,14 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     }
     let _ = hb.send(ProcessState::Stopping);
     clock.write(args, Role::EwcLearner);
+    smtgps_process::write_steps(
+        args,
+        Role::EwcLearner,
+        &[(
+            smtgps_process::PHASE_RELABEL,
+            smtgps_sim::counter::steps_taken(),
+        )],
+    );
     Ok(())
 }
 

@@ -368,6 +368,14 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     }
     let _ = hb.send(ProcessState::Stopping);
     clock.write(args, Role::Ilqr);
+    smtgps_process::write_steps(
+        args,
+        Role::Ilqr,
+        &[(
+            smtgps_process::PHASE_OPTIMIZER,
+            smtgps_sim::counter::steps_taken(),
+        )],
+    );
     Ok(())
 }
 

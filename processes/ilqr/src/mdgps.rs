@@ -278,6 +278,14 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     }
     let _ = hb.send(ProcessState::Stopping);
     clock.write(args, Role::Ilqr);
+    smtgps_process::write_steps(
+        args,
+        Role::Ilqr,
+        &[(
+            smtgps_process::PHASE_OPTIMIZER,
+            smtgps_sim::counter::steps_taken(),
+        )],
+    );
     Ok(())
 }
 

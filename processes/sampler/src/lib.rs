@@ -27,8 +27,9 @@ use smtgps_shared::trajectory::Actor;
 use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{
-    ANY_SAMPLER, Control, ControllerKind, Expect, FLAG_GLOBAL_POLICY, FLAG_NOISELESS, Header,
-    ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, slice, trajectory_len,
+    ANY_SAMPLER, Control, ControllerKind, Expect, FLAG_EVALUATION, FLAG_GLOBAL_POLICY,
+    FLAG_NOISELESS, Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status,
+    slice, trajectory_len,
 };
 
 /// Whether a request is for this sampler.
@@ -309,6 +310,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         args.instance,
     );
     let mut rollouts = 0u64;
+    // Environment steps of the global policy's evaluation rollouts (the rest are the local
+    // controllers').
+    let mut evaluation_steps = 0u64;
     let mut clock = smtgps_process::ComputeClock::default();
     let mut held: Option<Received<slice::Controller>> = None;
     let order = Order::of(&config);
@@ -370,6 +374,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                         if dropped_by(fault, rollouts, &who) {
                             continue;
                         }
+                        let before = smtgps_sim::counter::steps_taken();
                         if req.is_global() {
                             let held = policies.iter_mut().find(|(t, _)| *t == req.task);
                             let Some((_, p)) = held else { break };
@@ -378,6 +383,12 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                             let Some(c) = held.as_ref() else { break };
                             let mut actor = SliceController(c.controller()?);
                             clock.measure(|| roller.run_one(&req, s, &mut actor, &out))?;
+                        }
+                        // The local controllers' noiseless checks are flagged as evaluations
+                        // too (neither the fit nor D_m takes them), but the C-step's success
+                        // rule reads them: they cost learning steps.
+                        if req.is_global() && req.flags & FLAG_EVALUATION != 0 {
+                            evaluation_steps += smtgps_sim::counter::steps_taken() - before;
                         }
                         hb.tick(ProcessState::Busy)?;
                     }
@@ -393,6 +404,15 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     }
     let _ = hb.send(ProcessState::Stopping);
     clock.write(args, Role::Sampler);
+    let all = smtgps_sim::counter::steps_taken();
+    smtgps_process::write_steps(
+        args,
+        Role::Sampler,
+        &[
+            (smtgps_process::PHASE_LOCAL, all - evaluation_steps),
+            (smtgps_process::PHASE_EVALUATION, evaluation_steps),
+        ],
+    );
     Ok(())
 }
 

@@ -71,7 +71,7 @@ use plan::Batch;
 use pool::{Spawn, Workers};
 pub use pool::{WORKERS, worker_dir};
 use results::{TaskResult, Timings};
-use startup::{interrupted, read_compute};
+use startup::{interrupted, read_compute, read_steps};
 
 /// What `smtgps run` was asked.
 #[derive(Debug, Clone)]
@@ -350,7 +350,14 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     sup.timings.rejected = rejected + sup.rejected_total();
     let rows = result?;
     sup.timings.compute = read_compute(&dir);
+    sup.timings.steps = read_steps(&dir);
+    let own = smtgps_sim::counter::steps_taken();
     let holds = hold_tests(&sup.config, &dir)?;
+    sup.timings.steps.push((
+        "supervisor".into(),
+        smtgps_process::PHASE_EVALUATION.into(),
+        smtgps_sim::counter::steps_taken() - own,
+    ));
     results::write(
         &dir,
         "timings.md",

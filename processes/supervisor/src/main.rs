@@ -404,6 +404,17 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
             s.holds.len()
         )
     };
+    let (learn, evaluate) = s.timings.learning_and_evaluation_steps();
+    println!(
+        "environment steps: {learn} to learn ({} a task), {evaluate} to evaluate; by phase: {}",
+        learn / s.rows.len().max(1) as u64,
+        s.timings
+            .steps_by_phase()
+            .iter()
+            .map(|(p, n)| format!("{p} {n}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     println!(
         "smtgps: {} tasks in {:.2} s; the global policy alone succeeds on {ok} of {} tasks (the hold test), the local controllers failed on {failed}{held}; results in {}",
         s.rows.len(),

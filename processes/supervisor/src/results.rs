@@ -134,9 +134,38 @@ pub struct Timings {
     pub rejected: u64,
     /// Compute time each worker reported (`compute-<role>-<instance>.txt`), by role name.
     pub compute: Vec<(String, Duration)>,
+    /// Environment steps each process took, by phase (`steps-<role>-<instance>.txt`, and the
+    /// supervisor's own hold test): (process, phase, steps).
+    pub steps: Vec<(String, String, u64)>,
 }
 
 impl Timings {
+    /// Environment steps spent learning (every phase but the evaluation) and evaluating.
+    pub fn learning_and_evaluation_steps(&self) -> (u64, u64) {
+        let eval = smtgps_process::PHASE_EVALUATION;
+        let (mut learn, mut evaluate) = (0, 0);
+        for (_, phase, n) in &self.steps {
+            if phase == eval {
+                evaluate += n;
+            } else {
+                learn += n;
+            }
+        }
+        (learn, evaluate)
+    }
+
+    /// Environment steps by phase, summed over the processes, in the order first seen.
+    pub fn steps_by_phase(&self) -> Vec<(String, u64)> {
+        let mut out: Vec<(String, u64)> = Vec::new();
+        for (_, phase, n) in &self.steps {
+            match out.iter_mut().find(|(p, _)| p == phase) {
+                Some((_, total)) => *total += n,
+                None => out.push((phase.clone(), *n)),
+            }
+        }
+        out
+    }
+
     /// Every worker's reported compute, summed.
     pub fn worker_compute(&self) -> Duration {
         self.compute.iter().map(|(_, d)| *d).sum()
@@ -417,6 +446,21 @@ pub fn timings_md(t: &Timings, samplers: usize) -> String {
         "\nRollouts re-requested: {}; stage go-aheads re-sent: {}; samplers restarted: {}; runs restarted (every worker, after a lost one): {}; messages rejected: {}.",
         t.rerequests, t.resends, t.restarts, t.recoveries, t.rejected
     );
+    if !t.steps.is_empty() {
+        let (learn, evaluate) = t.learning_and_evaluation_steps();
+        let _ = writeln!(
+            s,
+            "\nEnvironment steps (each a control step of the simulator, counted where it is taken; on a \
+             robot each is a real one): {learn} to learn, {evaluate} to evaluate (results only).\n\n\
+             | process | phase | steps |\n|---|---|---|"
+        );
+        for (who, phase, n) in &t.steps {
+            let _ = writeln!(s, "| {who} | {phase} | {n} |");
+        }
+        for (phase, n) in t.steps_by_phase() {
+            let _ = writeln!(s, "| all | {phase} | {n} |");
+        }
+    }
     if !t.compute.is_empty() {
         s.push_str("\nCompute time reported by each worker:\n\n| worker | ms |\n|---|---|\n");
         for (name, d) in &t.compute {

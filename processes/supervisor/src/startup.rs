@@ -325,7 +325,7 @@ fn is_run_file(name: &str) -> bool {
         name,
         "config.toml" | "results.md" | "results.csv" | "timings.md" | "status.json"
     ) || (name.starts_with("learner-after-task") && name.ends_with(".bin"))
-        || (name.starts_with("compute-") && name.ends_with(".txt"))
+        || ((name.starts_with("compute-") || name.starts_with("steps-")) && name.ends_with(".txt"))
 }
 
 /// Moves an earlier run's files out of `dir` into `dir/previous-N` (the first free N), so that
@@ -388,6 +388,33 @@ pub(crate) fn read_compute(dir: &Path) -> Vec<(String, Duration)> {
             && let Ok(ns) = text.trim().parse::<u64>()
         {
             out.push((who.to_string(), Duration::from_nanos(ns)));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The environment steps the workers wrote into the run directory (`steps-<worker>.txt`, one
+/// `phase<TAB>count` line each), as (worker, phase, steps), sorted.
+pub(crate) fn read_steps(dir: &Path) -> Vec<(String, String, u64)> {
+    let mut out = Vec::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if let Some(who) = name
+            .strip_prefix("steps-")
+            .and_then(|n| n.strip_suffix(".txt"))
+            && let Ok(text) = std::fs::read_to_string(e.path())
+        {
+            for line in text.lines() {
+                if let Some((phase, n)) = line.split_once('\t')
+                    && let Ok(n) = n.trim().parse::<u64>()
+                {
+                    out.push((who.to_string(), phase.to_string(), n));
+                }
+            }
         }
     }
     out.sort();

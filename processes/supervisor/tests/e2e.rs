@@ -188,6 +188,9 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
         check_hold_test_and_timings(&md, &timings, samplers);
         check_results_csv(&csv, &config);
         check_progress_and_faults(&md, &stderr, &timings, fault.is_some());
+        if fault.is_none() {
+            check_step_counts(&timings, &csv, &config);
+        }
         if first_stderr.is_empty() {
             first_stderr = stderr;
         }
@@ -305,6 +308,68 @@ fn check_results_csv(csv: &str, config: &Path) {
             assert!(v.parse::<f64>().is_ok_and(f64::is_finite), "{csv}");
         }
     }
+}
+
+/// Checks timings.md's environment steps (counted in each process's simulators) against the
+/// arithmetic of the config and the iterations results.csv reports, T − 1 steps a rollout:
+/// - the local controllers: per task, its iterations × (N samples + the noiseless check), and
+///   `collect_samples` more for D_m;
+/// - relabelling: per task, `relabel_rounds` × (`relabel_rollouts` + the noiseless one);
+/// - evaluation: after task j, each of tasks 1..j once noiselessly and `noisy_evaluations`
+///   times, and the hold test's starts once each;
+/// - the search and step selection: at least the cross-entropy search's population × rounds
+///   per task (the step selection's rollouts come on top, as many as its ladder needs);
+/// - rollouts re-requested after a timeout ran twice, and count twice.
+fn check_step_counts(timings: &str, csv: &str, config: &Path) {
+    let cfg = smtgps_shared::config::Config::load(config).unwrap();
+    let phase = |name: &str| -> u64 {
+        timings
+            .lines()
+            .find_map(|l| l.strip_prefix(&format!("| all | {name} | ")))
+            .and_then(|v| v.trim_end_matches(" |").parse().ok())
+            .unwrap_or_else(|| panic!("no steps of {name} in timings.md:\n{timings}"))
+    };
+    let steps = smtgps_shared::experiment::make_env(&cfg)
+        .unwrap()
+        .dims()
+        .horizon as u64
+        - 1;
+    let (ilqr, policy, pipeline, search) = (cfg.ilqr(), cfg.policy(), cfg.pipeline(), cfg.search());
+    let iterations: Vec<u64> = csv
+        .lines()
+        .filter(|l| l.split(',').nth(3) == Some("local"))
+        .map(|l| l.split(',').nth(4).unwrap().parse().unwrap())
+        .collect();
+    let tasks = iterations.len() as u64;
+    let noiseless = u64::from(ilqr.noiseless_success);
+    let local: u64 = iterations
+        .iter()
+        .map(|k| k * (ilqr.samples as u64 + noiseless) + pipeline.collect_samples as u64)
+        .sum();
+    let relabel = tasks * policy.relabel_rounds as u64 * (policy.relabel_rollouts as u64 + 1);
+    assert_eq!(phase("relabelling"), relabel * steps, "{timings}");
+    let evaluated = tasks * (tasks + 1) / 2 * (1 + pipeline.noisy_evaluations as u64);
+    let eval = evaluated + pipeline.hold_starts.len() as u64;
+    // A rollout re-requested after the short config's 200 ms timeout was slow, not lost (no
+    // fault here): the samplers ran it twice, and both runs count.
+    let again: u64 = timings
+        .split("Rollouts re-requested: ")
+        .nth(1)
+        .and_then(|t| t.split(';').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no re-request count in timings.md:\n{timings}"));
+    assert_eq!(
+        phase("local-controller-rollouts") + phase("evaluation"),
+        (local + eval + again) * steps,
+        "{timings}"
+    );
+    assert!(
+        phase("local-controller-rollouts") >= local * steps,
+        "{timings}"
+    );
+    assert!(phase("evaluation") >= eval * steps, "{timings}");
+    let searched = tasks * (search.population * search.rounds * search.restarts) as u64 * steps;
+    assert!(phase("search-and-step-selection") >= searched, "{timings}");
 }
 
 /// Checks results.md has the policy's section, stderr the progress and noiseless lines, and,

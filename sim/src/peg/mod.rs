@@ -234,6 +234,7 @@ impl Environment for PegArm {
         for _ in 0..self.params.substeps {
             scene.substep(&tau);
         }
+        crate::counter::count_step();
         self.refresh_state()
     }
 
