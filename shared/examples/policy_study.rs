@@ -32,7 +32,11 @@
 //!   noiseless one and `DAGGER_NOISY` with the policy's noise × `DAGGER_SCALE`, defaults 10, 1), relabelled with the
 //!   local controller and added to the task's data, then training again
 //! - `COLLECT` extra rollouts of the solved controller for D_m (default the config's
-//!   `pipeline.collect_samples`); `VERBOSE=1` per-task detail and a hold test of the policy
+//!   `pipeline.collect_samples`); `VERBOSE=1` per-task detail, the teacher's state, gains,
+//!   label and precision at a few steps of its first sample, and a hold test of the policy
+//! - `AUGMENT=c`, `AUGMENT_STD=s_θ,s_θ̇`: c perturbed copies of D_m labelled by the local
+//!   controller's feedback (`TaskData::perturbed`)
+//! - `DROP_LAST=d`: leave out D_m's labels of the last d steps of every sample
 
 use std::error::Error;
 use std::f64::consts::PI;
@@ -253,12 +257,55 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             .collect();
         if k.verbose {
             print_task_summary(task, &cond, &r, &good, &samples, d.horizon);
+            let c = &r.controller;
+            for t in [50, 60, 70, 80, 90, 99] {
+                let x = good[0].x(t);
+                let mut u = [0.0];
+                c.action(t, x, None, &mut u);
+                println!(
+                    "    teacher t {t}: x [{:+.3}, {:+.3}], K [{:+.2}, {:+.2}], u* {:+.3}, P {:.3e}",
+                    x[0],
+                    x[1],
+                    c.gain[t * 2],
+                    c.gain[t * 2 + 1],
+                    u[0],
+                    c.inv_covar[t]
+                );
+            }
         }
         if good.is_empty() {
             continue;
         }
         let mut data = TaskData::from_samples(&good, &r.controller)?;
+        if let (Some(copies), Some(std)) =
+            (knob::<usize>("AUGMENT"), std::env::var("AUGMENT_STD").ok())
+        {
+            let std: Vec<f64> = std.split(',').map(|v| v.parse().unwrap()).collect();
+            let mut rng = smtgps_shared::rng::Rng::new(seed ^ 0xA06);
+            let extra = TaskData::perturbed(&good, &r.controller, &std, copies, &mut rng)?;
+            data = TaskData::merged(&[&data, &extra])?;
+        }
         data.clip_targets(&limits)?;
+        if let Some(drop) = knob::<usize>("DROP_LAST") {
+            // Keep the points at t < T − drop of every sample (sample-major, T points each).
+            let (t_len, dx, du) = (d.horizon, data.d_obs, data.du);
+            let keep: Vec<usize> = (0..data.len())
+                .filter(|i| i % t_len < t_len - drop)
+                .collect();
+            data = TaskData::new(
+                dx,
+                du,
+                keep.iter()
+                    .flat_map(|&i| data.obs[i * dx..(i + 1) * dx].to_vec())
+                    .collect(),
+                keep.iter()
+                    .flat_map(|&i| data.targets[i * du..(i + 1) * du].to_vec())
+                    .collect(),
+                keep.iter()
+                    .flat_map(|&i| data.precision[i * du * du..(i + 1) * du * du].to_vec())
+                    .collect(),
+            )?;
+        }
         let data = k.obs.map(data, d.horizon)?;
         all.push(data.clone());
         if k.joint {

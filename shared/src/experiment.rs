@@ -48,7 +48,9 @@ pub fn make_env(config: &Config) -> Result<Box<dyn Environment>, ExperimentError
 /// The cost of the experiment at `condition` (the arm's cost depends on its base offset).
 pub fn make_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
     match config {
-        Config::Pendulum(c) => Box::new(PendulumCost::new(c.cost.clone())),
+        Config::Pendulum(c) => {
+            Box::new(PendulumCost::new(c.cost.clone()).with_limit(c.env.max_torque))
+        }
         Config::Peg(c) => {
             let base = [
                 condition.first().copied().unwrap_or(0.0),
@@ -67,12 +69,15 @@ pub fn make_search_cost(config: &Config, condition: &[f64]) -> Box<dyn Cost> {
         return make_cost(config, condition);
     }
     match config {
-        Config::Pendulum(c) => Box::new(PendulumCost::new(PendulumCostParams {
-            final_multiplier: 1.0,
-            hold_window: 1,
-            hold_l1: 0.0,
-            ..c.cost.clone()
-        })),
+        Config::Pendulum(c) => Box::new(
+            PendulumCost::new(PendulumCostParams {
+                final_multiplier: 1.0,
+                hold_window: 1,
+                hold_l1: 0.0,
+                ..c.cost.clone()
+            })
+            .with_limit(c.env.max_torque),
+        ),
         Config::Peg(c) => {
             let mut peg = c.clone();
             peg.cost.final_multiplier = 1.0;

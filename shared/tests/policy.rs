@@ -778,6 +778,41 @@ fn training_steps_do_not_allocate() {
     assert_eq!(few, many, "allocations: 10 steps {few}, 1010 steps {many}");
 }
 
+/// Perturbed points: each copy's states move by δ of the given spread (0 in a dimension with
+/// std 0), the label is the controller's u = K_t x' + k_t at the moved state (checked by hand
+/// with the gains below), the precision that of step t; copies are independent draws.
+#[test]
+fn perturbed_points_carry_the_controllers_feedback() {
+    let shape = Shape::new(3, 2, 1);
+    let mut c = LinearGaussianController::zero(shape, 0.25);
+    c.gain = vec![1.0, 0.0, 0.0, 1.0, 1.0, 1.0];
+    c.bias = vec![0.0, 1.0, 2.0];
+    let traj = Trajectory {
+        shape,
+        xs: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+        us: vec![0.0; 3],
+        costs: vec![0.0; 3],
+    };
+    let mut rng = Rng::new(9);
+    let data =
+        TaskData::perturbed(std::slice::from_ref(&traj), &c, &[0.5, 0.0], 2, &mut rng).unwrap();
+    assert_eq!(data.len(), 6);
+    for p in 0..6 {
+        let (t, x) = (p % 3, &data.obs[p * 2..p * 2 + 2]);
+        assert_eq!(x[1], traj.xs[t * 2 + 1], "std 0 leaves θ̇ as it was");
+        let want = c.gain[t * 2] * x[0] + c.gain[t * 2 + 1] * x[1] + c.bias[t];
+        assert!((data.targets[p] - want).abs() < 1e-12);
+    }
+    assert_ne!(data.obs[0], traj.xs[0]);
+    assert_ne!(
+        data.obs[0], data.obs[6],
+        "the two copies are different draws"
+    );
+    assert_eq!(data.precision, vec![4.0; 6]);
+    assert!(TaskData::perturbed(std::slice::from_ref(&traj), &c, &[0.5], 1, &mut rng).is_err());
+    assert!(TaskData::perturbed(&[traj], &c, &[0.5, 0.5], 0, &mut rng).is_err());
+}
+
 #[test]
 fn dataset_from_samples_and_controller() {
     let shape = Shape::new(3, 2, 1);

@@ -1950,9 +1950,9 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
     let out = dir.join("results");
     let experiment = || experiment_all(&dir, &out, [&pendulum, &peg, &ddpg]);
     let first = experiment();
-    // Five runs, each made once: SMT-GPS and DDPG on the pendulum, SMT-GPS, Policy1 and MDGPS on
-    // the peg.
-    assert_eq!(first.matches("made ").count(), 5, "{first}");
+    // Six runs, each made once: SMT-GPS, Policy1 (the retention table's) and DDPG on the
+    // pendulum, SMT-GPS, Policy1 and MDGPS on the peg.
+    assert_eq!(first.matches("made ").count(), 6, "{first}");
     check_every_experiment_folder(&out);
     // Fig. 4's CSV: 2 methods × 1 seed × 2 tasks after which × 6 positions (3 per condition).
     let fig4 = std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap();
@@ -1970,10 +1970,13 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
     assert!(out.join("configs/peg-policy1.toml").is_file());
     let policy1 = std::fs::read_to_string(out.join("configs/peg-policy1.toml")).unwrap();
     assert!(policy1.contains("mode = \"policy1\""), "{policy1}");
+    // Retention: 2 methods × 2 environments × 1 seed × the 3 entries of 2 tasks' triangle.
+    let retention = std::fs::read_to_string(out.join("retention/retention.csv")).unwrap();
+    assert_eq!(retention.lines().count(), 1 + 2 * 2 * 3, "{retention}");
     // A second call makes nothing and writes the same tables.
     let second = experiment();
     assert_eq!(second.matches("made ").count(), 0, "{second}");
-    assert_eq!(second.matches("reused ").count(), 8, "{second}");
+    assert_eq!(second.matches("reused ").count(), 12, "{second}");
     assert_eq!(
         std::fs::read_to_string(out.join("fig4/fig4.csv")).unwrap(),
         fig4
@@ -2030,6 +2033,11 @@ fn check_every_experiment_folder(out: &Path) {
             "fails in some areas",
         ),
         ("fig5", &["fig5.csv", "fig5.md", "fig5.svg"][..], "Policy1"),
+        (
+            "retention",
+            &["retention.csv", "retention.md"][..],
+            "Table II",
+        ),
     ] {
         for f in files {
             let p = out.join(folder).join(f);

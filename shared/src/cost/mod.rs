@@ -72,6 +72,47 @@ mod tests {
         }
     }
 
+    /// The over-limit penalty: its value by hand, zero within the limit, and its derivatives
+    /// against finite differences on both sides (away from the kink at |u| = u_max).
+    #[test]
+    fn the_over_limit_penalty_matches_its_closed_form_and_finite_differences() {
+        let p = PendulumCostParams {
+            w_limit: 10.0,
+            ..unwrapped()
+        };
+        let cost = PendulumCost::new(p.clone()).with_limit(2.0);
+        let plain = PendulumCost::new(PendulumCostParams { w_limit: 0.0, ..p });
+        let x = [0.3, -0.7];
+        for (u, excess) in [(0.5, 0.0), (-1.9, 0.0), (3.5, 1.5), (-6.0, -4.0)] {
+            let extra = cost.value(&x, &[u], 5) - plain.value(&x, &[u], 5);
+            assert!(
+                (extra - 0.5 * 10.0 * excess * excess).abs() < 1e-12,
+                "{u}: {extra}"
+            );
+        }
+        // Without a limit (`new`), the penalty never applies.
+        assert_eq!(
+            PendulumCost::new(PendulumCostParams {
+                w_limit: 10.0,
+                ..unwrapped()
+            })
+            .value(&x, &[50.0], 5),
+            plain.value(&x, &[50.0], 5)
+        );
+        let mut r = Rng::new(11);
+        for _ in 0..50 {
+            let x = [r.uniform_in(-7.0, 7.0), r.uniform_in(-8.0, 8.0)];
+            let u = [r.uniform_in(-6.0, 6.0)];
+            if (u[0].abs() - 2.0).abs() < 1e-3 {
+                continue;
+            }
+            for to_go in [1, 0] {
+                let e = max_derivative_error(&cost, &x, &u, to_go);
+                assert!(e < 1e-6, "error {e} at {x:?} {u:?}");
+            }
+        }
+    }
+
     #[test]
     fn periodic_angle_terms_match_closed_forms_and_finite_differences() {
         let mut r = Rng::new(5);

@@ -62,6 +62,14 @@ pub struct PendulumCostParams {
     pub hold_l1: f64,
     /// α of that term: it is smooth within about √α of upright.
     pub l1_alpha: f64,
+    /// w_lim of a penalty ½ w_lim (|u| − u_max)₊² on the commanded torque beyond the actuator
+    /// limit u_max (`env.max_torque`; 0: none, the paper's eq. 18). The environment clips the
+    /// torque, so beyond the limit the command has no effect, the fitted dynamics see none,
+    /// and without this term the LQR's commands drift to tens of N·m in the hold window: the
+    /// local controller then acts bang-bang through the clip, and its labels u* = K x + k,
+    /// clipped, carry no feedback for the policy to learn (docs/design.md §6, ninth round).
+    #[serde(default)]
+    pub w_limit: f64,
 }
 
 impl Default for PendulumCostParams {
@@ -75,6 +83,7 @@ impl Default for PendulumCostParams {
             hold_window: 1,
             hold_l1: 0.0,
             l1_alpha: 1e-5,
+            w_limit: 0.0,
         }
     }
 }
@@ -88,6 +97,7 @@ impl PendulumCostParams {
         positive("final_multiplier", self.final_multiplier)?;
         non_negative("hold_l1", self.hold_l1)?;
         positive("l1_alpha", self.l1_alpha)?;
+        non_negative("w_limit", self.w_limit)?;
         if self.hold_window == 0 {
             return Err(ParamError::new(
                 "hold_window",
@@ -104,12 +114,28 @@ impl PendulumCostParams {
 pub struct PendulumCost {
     /// Its weights.
     pub params: PendulumCostParams,
+    /// u_max of the over-limit penalty (∞: none).
+    pub limit: f64,
 }
 
 impl PendulumCost {
-    /// A cost with the given weights.
+    /// A cost with the given weights and no actuator limit.
     pub fn new(params: PendulumCostParams) -> Self {
-        Self { params }
+        Self {
+            params,
+            limit: f64::INFINITY,
+        }
+    }
+
+    /// The same with the actuator limit u_max of the `w_limit` penalty.
+    pub fn with_limit(self, limit: f64) -> Self {
+        Self { limit, ..self }
+    }
+
+    /// (|u| − u_max)₊ · sign(u): the command's excess over the limit, signed.
+    fn excess(&self, u: f64) -> f64 {
+        let over = (u.abs() - self.limit).max(0.0);
+        over.copysign(u)
     }
 
     /// The state terms' multiplier at a step with `to_go` steps after it.
@@ -145,6 +171,10 @@ impl Cost for PendulumCost {
         if l1 > 0.0 {
             v += l1 * (p.l1_alpha + a * a).sqrt();
         }
+        if p.w_limit > 0.0 {
+            let e = self.excess(u[0]);
+            v += 0.5 * p.w_limit * e * e;
+        }
         v
     }
 
@@ -161,6 +191,13 @@ impl Cost for PendulumCost {
         out.lxx[0] = m * p.w_x * da * da;
         out.lxx[3] = m * p.w_v;
         out.luu[0] = p.w_u;
+        if p.w_limit > 0.0 {
+            let e = self.excess(u[0]);
+            out.lu[0] += p.w_limit * e;
+            if e != 0.0 {
+                out.luu[0] += p.w_limit;
+            }
+        }
         let l1 = self.precision_l1(to_go);
         if l1 > 0.0 {
             // d/dθ l1 √(α + a²) = l1 a a′ / r; its second derivative l1 α a′² / r³ ≥ 0 (the

@@ -118,6 +118,77 @@ impl TaskData {
         Self::from_samples_at(samples, controller, |t, _| t)
     }
 
+    /// The data without the points at the ascending indices `drop` (`None` if none is left).
+    pub fn without(&self, drop: &[usize]) -> Option<Self> {
+        let (d_obs, du) = (self.d_obs, self.du);
+        let mut skip = drop.iter().peekable();
+        let mut kept = Self {
+            d_obs,
+            du,
+            obs: Vec::new(),
+            targets: Vec::new(),
+            precision: Vec::new(),
+        };
+        for i in 0..self.len() {
+            if skip.peek() == Some(&&i) {
+                skip.next();
+                continue;
+            }
+            kept.obs
+                .extend_from_slice(&self.obs[i * d_obs..(i + 1) * d_obs]);
+            kept.targets
+                .extend_from_slice(&self.targets[i * du..(i + 1) * du]);
+            kept.precision
+                .extend_from_slice(&self.precision[i * du * du..(i + 1) * du * du]);
+        }
+        (!kept.is_empty()).then_some(kept)
+    }
+
+    /// Points near D_m that no rollout visited, labelled by the local controller's feedback: for
+    /// each sample τ and each of `copies` copies, every state x_t displaced by δ ~ N(0, diag
+    /// `std`²) (one draw per state and copy from `rng`) and labelled u* = K_t (x_t + δ) + k_t,
+    /// P = C_t⁻¹. The linear-Gaussian controller defines its action at every state, and near its
+    /// own samples that action is the feedback the optimiser fitted there; so these points show
+    /// the policy the slope K_t of the teacher around its tube, which D_m alone (samples whose
+    /// noise is small) cannot. They cost no environment step. Ordered copy-major, then as
+    /// [`Self::from_samples`].
+    pub fn perturbed(
+        samples: &[Trajectory],
+        controller: &LinearGaussianController,
+        std: &[f64],
+        copies: usize,
+        rng: &mut crate::rng::Rng,
+    ) -> Result<Self, PolicyError> {
+        let dx = controller.shape.dx;
+        if std.len() != dx {
+            return Err(PolicyError::Dimension {
+                what: "perturbation std (one per state dimension dX)",
+                expected: dx,
+                got: std.len(),
+            });
+        }
+        if copies == 0 || samples.is_empty() {
+            return Err(PolicyError::Empty {
+                what: "perturbed copies",
+            });
+        }
+        let mut moved = Vec::with_capacity(copies * samples.len());
+        let mut delta = vec![0.0; dx];
+        for _ in 0..copies {
+            for s in samples {
+                let mut m = s.clone();
+                for x in m.xs.chunks_exact_mut(dx) {
+                    rng.fill_normal(&mut delta);
+                    for ((x, d), sd) in x.iter_mut().zip(&delta).zip(std) {
+                        *x += d * sd;
+                    }
+                }
+                moved.push(m);
+            }
+        }
+        Self::from_samples(&moved, controller)
+    }
+
     /// [`Self::from_samples`] with each state x_t labelled at the controller's step
     /// `step(t, x_t)` instead of t: u* = K_τ x_t + k_τ, P = C_τ⁻¹ with τ = step(t, x_t) (< T).
     pub fn from_samples_at(

@@ -1,6 +1,6 @@
 //! The learner's state file: everything needed to continue training or to run the policy.
 //!
-//! # Format (version 5; version 4, without lwf_lambda, is read with lwf_lambda = 0)
+//! # Format (version 5; version 4, without lwf_lambda and relabel_radius, is read with both 0)
 //! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
 //!
 //! | field            | encoding                                                        |
@@ -12,7 +12,7 @@
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda (version 5) |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -71,6 +71,7 @@ impl PolicyLearner {
         w.u64(c.relabel_steps as u64);
         w.0.push(c.relabel_time.to_byte());
         w.f64(c.lwf_lambda);
+        w.f64(c.relabel_radius);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -264,10 +265,10 @@ fn read_config(
     let relabel_steps = r.usize("relabel_steps")?;
     let relabel_time = RelabelTime::from_byte(r.u8("relabel_time")?)
         .ok_or_else(|| corrupt("relabel_time", "unknown relabel-time byte"))?;
-    let lwf_lambda = if version >= 5 {
-        r.f64("lwf_lambda")?
+    let (lwf_lambda, relabel_radius) = if version >= 5 {
+        (r.f64("lwf_lambda")?, r.f64("relabel_radius")?)
     } else {
-        0.0
+        (0.0, 0.0)
     };
     if features.dim(d_state) != d_in {
         return Err(corrupt(
@@ -311,6 +312,7 @@ fn read_config(
         relabel_steps,
         relabel_time,
         lwf_lambda,
+        relabel_radius,
     };
     config
         .validate()

@@ -89,6 +89,15 @@ pub struct PolicyConfig {
     pub relabel_steps: usize,
     /// Which step of the local controller labels a visited state (`clock` or `nearest`).
     pub relabel_time: crate::policy::RelabelTime,
+    /// The radius of the relabelling's trust region, in the policy's normalised inputs (0: keep
+    /// every visited state). A visited state is relabelled only if it lies within this distance
+    /// of the local controller's own noiseless path at the step that labels it: the
+    /// linear-Gaussian controller's action K_t x + k_t is the optimiser's feedback only near the
+    /// states it was fitted on, and far from them it is a linear extrapolation that can point
+    /// anywhere (a policy that falls early gets labels for the controller's late, upright
+    /// states).
+    #[serde(default)]
+    pub relabel_radius: f64,
     /// β of the functional anchor (Learning without Forgetting, Li & Hoiem; 0: none, the
     /// paper's form). While task m trains, each of its points o also pulls the network towards
     /// the previous network's action there: the data term becomes
@@ -128,6 +137,7 @@ impl Default for PolicyConfig {
             relabel_steps: 1000,
             relabel_time: crate::policy::RelabelTime::Clock,
             lwf_lambda: 0.0,
+            relabel_radius: 0.0,
         }
     }
 }
@@ -170,6 +180,12 @@ impl PolicyConfig {
             return bad(
                 "relabel_noise",
                 format!("= {}, expected finite and ≥ 0", self.relabel_noise),
+            );
+        }
+        if !(self.relabel_radius.is_finite() && self.relabel_radius >= 0.0) {
+            return bad(
+                "relabel_radius",
+                format!("= {}, expected finite and ≥ 0", self.relabel_radius),
             );
         }
         if !(self.lwf_lambda.is_finite() && self.lwf_lambda >= 0.0) {
@@ -223,6 +239,7 @@ impl PolicyConfig {
             rollouts: self.relabel_rollouts,
             noise_scale: self.relabel_noise,
             steps: self.relabel_steps,
+            radius: self.relabel_radius,
         }
     }
 

@@ -65,6 +65,9 @@ pub struct Relabel {
     pub noise_scale: f64,
     /// Adam steps of each round's training on the grown data.
     pub steps: usize,
+    /// The trust region's radius in the policy's normalised inputs (0: every visited state;
+    /// see `PolicyConfig::relabel_radius`).
+    pub radius: f64,
 }
 
 /// Seeds of the relabelling rollouts: a stream apart from the local loop's.
@@ -155,13 +158,34 @@ pub fn relabel_round(
         };
         visited.push(rollout_actor(env, condition, &mut policy, xi, cost)?);
     }
-    let mut extra = match relabel.time {
-        RelabelTime::Clock => TaskData::from_samples(&visited, controller)?,
-        RelabelTime::Nearest => {
+    let mut far = Vec::new();
+    let mut extra = match (relabel.time, relabel.radius > 0.0) {
+        (RelabelTime::Clock, false) => TaskData::from_samples(&visited, controller)?,
+        (time, _) => {
             let mut path = NominalPath::of(learner, env, condition, controller, cost)?;
-            TaskData::from_samples_at(&visited, controller, |_, x| path.nearest(x))?
+            let r2 = relabel.radius * relabel.radius;
+            let mut point = 0;
+            TaskData::from_samples_at(&visited, controller, |t, x| {
+                let (tau, d2) = match time {
+                    RelabelTime::Clock => (t, path.distance2(x, t)),
+                    RelabelTime::Nearest => path.nearest(x),
+                };
+                if relabel.radius > 0.0 && d2 > r2 {
+                    far.push(point);
+                }
+                point += 1;
+                tau
+            })?
         }
     };
+    if !far.is_empty() {
+        let Some(kept) = extra.without(&far) else {
+            return Err(PolicyError::Empty {
+                what: "relabelled states within relabel_radius of the local controller's path",
+            });
+        };
+        extra = kept;
+    }
     extra.clip_targets(limits)?;
     Ok(extra)
 }
@@ -210,8 +234,8 @@ impl NominalPath {
         })
     }
 
-    /// The first step τ minimising ‖n(φ(x)) − n(φ(x̄_τ))‖.
-    fn nearest(&mut self, x: &[f64]) -> usize {
+    /// The first step τ minimising ‖n(φ(x)) − n(φ(x̄_τ))‖, and that distance squared.
+    fn nearest(&mut self, x: &[f64]) -> (usize, f64) {
         self.features.map(x, &mut self.phi);
         self.normalization.apply(&self.phi, &mut self.z);
         let z = &self.z;
@@ -226,7 +250,18 @@ impl NominalPath {
                 best = (t, d);
             }
         }
-        best.0
+        best
+    }
+
+    /// ‖n(φ(x)) − n(φ(x̄_t))‖²: the distance of x from the path's state at step t.
+    fn distance2(&mut self, x: &[f64], t: usize) -> f64 {
+        self.features.map(x, &mut self.phi);
+        self.normalization.apply(&self.phi, &mut self.z);
+        let row = &self.points[t * self.dim..(t + 1) * self.dim];
+        row.iter()
+            .zip(self.z.iter())
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum()
     }
 }
 
@@ -275,6 +310,7 @@ mod tests {
             rollouts: 3,
             noise_scale: 1.0,
             steps: 10,
+            radius: 0.0,
         };
         let r = train_task_relabelled(
             &mut none,
@@ -311,6 +347,70 @@ mod tests {
         assert!(relabelled.anchors()[0].fisher.iter().all(|f| f.is_finite()));
     }
 
+    /// With a trust region, every relabelled point lies within the radius of the controller's
+    /// noiseless path at its step (checked against that path rolled out here), the policy's
+    /// noisy rollouts lose points that the unbounded round keeps, and a radius no rollout
+    /// reaches keeps them all.
+    #[test]
+    fn the_trust_region_keeps_only_states_near_the_controllers_path() {
+        let (mut env, cost, cond, teacher) = pendulum_case(1.0, 0.1);
+        let path = rollout(&mut env, &cond, &teacher, None, &cost).unwrap();
+        let data = TaskData::from_samples(std::slice::from_ref(&path), &teacher).unwrap();
+        let config = PolicyConfig {
+            hidden: vec![4],
+            steps_per_task: 5,
+            ..PolicyConfig::default()
+        };
+        let mut learner = PolicyLearner::new(2, 1, config).unwrap();
+        learner.train(&data, 5).unwrap();
+        let task = RelabelTask {
+            condition: &cond,
+            cost: &cost,
+            controller: &teacher,
+            task: 0,
+        };
+        let round = |env: &mut Pendulum, radius: f64| {
+            let relabel = Relabel {
+                time: RelabelTime::Clock,
+                rounds: 1,
+                rollouts: 6,
+                noise_scale: 3.0,
+                steps: 1,
+                radius,
+            };
+            relabel_round(&learner, env, &task, &[2.0], &relabel, 1, 0).unwrap()
+        };
+        let all = round(&mut env, 0.0);
+        let huge = round(&mut env, 1e9);
+        assert_eq!(all, huge);
+        let radius = 0.2;
+        let near = round(&mut env, radius);
+        assert!(near.len() < all.len(), "{} of {}", near.len(), all.len());
+        assert!(!near.is_empty());
+        // Each kept point, found among all of the round's points (which are sample-major, T a
+        // sample), is within the radius of the path's state at its step.
+        let norm = learner.normalization().unwrap().clone();
+        let features = learner.config().features;
+        let n = |x: &[f64]| {
+            let mut phi = vec![0.0; features.dim(2)];
+            features.map(x, &mut phi);
+            let mut z = phi.clone();
+            norm.apply(&phi, &mut z);
+            z
+        };
+        let t_len = teacher.shape.t;
+        let mut j = 0;
+        for i in 0..all.len() {
+            if j < near.len() && all.obs[i * 2..i * 2 + 2] == near.obs[j * 2..j * 2 + 2] {
+                let (a, b) = (n(&all.obs[i * 2..i * 2 + 2]), n(path.x(i % t_len)));
+                let d: f64 = a.iter().zip(&b).map(|(a, b)| (a - b) * (a - b)).sum();
+                assert!(d.sqrt() <= radius + 1e-12, "point {i}: {}", d.sqrt());
+                j += 1;
+            }
+        }
+        assert_eq!(j, near.len(), "the kept points are a subsequence of all");
+    }
+
     #[test]
     fn a_state_on_the_controllers_path_is_labelled_at_its_own_step() {
         let (mut env, cost, cond, teacher) = pendulum_case(1.0, 0.1);
@@ -328,7 +428,7 @@ mod tests {
         // The path's own states map to their own steps (the pendulum falls from 0.5 rad, so
         // its states are distinct).
         for t in 0..shape.t {
-            assert_eq!(nominal.nearest(path.x(t)), t);
+            assert_eq!(nominal.nearest(path.x(t)), (t, 0.0));
         }
         // Every state of the path visited at step 0 is labelled with the controller's step
         // for that state, not with step 0.
@@ -338,7 +438,7 @@ mod tests {
             stalled.xs[t * 2..t * 2 + 2].copy_from_slice(&x);
         }
         let matched =
-            TaskData::from_samples_at(&[stalled.clone()], &teacher, |_, x| nominal.nearest(x))
+            TaskData::from_samples_at(&[stalled.clone()], &teacher, |_, x| nominal.nearest(x).0)
                 .unwrap();
         let clock = TaskData::from_samples(&[stalled], &teacher).unwrap();
         let mut want = [0.0];

@@ -1,4 +1,4 @@
-//! `smtgps experiment table2|table3|fig4|fig5|all --out DIR`: the paper's results regenerated
+//! `smtgps experiment table2|table3|fig4|fig5|retention|all --out DIR`: the paper's results regenerated
 //! (docs/design.md §7). Each experiment makes the runs it needs with this executable's own
 //! commands (`smtgps run` through the worker processes, `smtgps ddpg`, `smtgps mdgps`), evaluates their
 //! checkpoints in-process, and writes into `DIR/<experiment>/`: a CSV, a markdown table with the
@@ -13,6 +13,7 @@ mod fig4;
 mod fig5;
 mod plot;
 mod positions;
+mod retention;
 mod runs;
 mod stats;
 mod table2;
@@ -39,6 +40,9 @@ pub enum Which {
     Fig4,
     /// Fig. 5: peg, Fisher differences F_i − F_4 in the second hidden layer.
     Fig5,
+    /// The retention matrix per seed (after task j, tasks 1..j), SMT-GPS and Policy1 on both
+    /// environments, with ACC, BWT and the causes of the failures.
+    Retention,
     /// All four.
     All,
 }
@@ -332,11 +336,18 @@ pub fn run(settings: Settings) -> anyhow::Result<()> {
             Which::Table3 => 4 * s.peg_seeds,
             Which::Fig4 => 2 * s.peg_seeds * 5,
             Which::Fig5 => 2 * s.peg_seeds,
+            Which::Retention => 2 * (s.seeds + s.peg_seeds),
             Which::All => 0,
         }
     };
     let chosen: Vec<Which> = if all {
-        vec![Which::Fig4, Which::Fig5, Which::Table3, Which::Table2]
+        vec![
+            Which::Fig4,
+            Which::Fig5,
+            Which::Table3,
+            Which::Table2,
+            Which::Retention,
+        ]
     } else {
         vec![which]
     };
@@ -358,6 +369,7 @@ pub fn run(settings: Settings) -> anyhow::Result<()> {
             Which::Table3 => table3::run(&job),
             Which::Fig4 => fig4::run(&job),
             Which::Fig5 => fig5::run(&job),
+            Which::Retention => retention::run(&job),
             Which::All => Ok(None),
         }?;
         if let Some(p) = r {
