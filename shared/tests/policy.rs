@@ -281,6 +281,19 @@ fn toy_task(lo: f64, hi: f64, f: fn(f64) -> f64, n: usize) -> TaskData {
     TaskData::new(1, 1, obs, targets, vec![1.0; n]).unwrap()
 }
 
+/// The toy tasks' learner: a [1, 32, 32, 1] net, no weight decay, 3000 steps at lr 3e-3.
+fn toy_config(seed: u64) -> PolicyConfig {
+    PolicyConfig {
+        hidden: vec![32, 32],
+        init_std: 0.3,
+        weight_decay: 0.0,
+        lr: 3e-3,
+        steps_per_task: 3000,
+        seed,
+        ..Default::default()
+    }
+}
+
 fn mse(learner: &PolicyLearner, data: &TaskData) -> f64 {
     2.0 * learner.loss(data, None).unwrap().data
 }
@@ -297,15 +310,9 @@ fn ewc_keeps_the_first_task_where_fine_tuning_forgets_it() {
     for seed in [1, 2] {
         let run = |mode| {
             let cfg = PolicyConfig {
-                hidden: vec![32, 32],
-                init_std: 0.3,
-                weight_decay: 0.0,
-                lr: 3e-3,
-                steps_per_task: 3000,
                 mode,
                 ewc_lambda: 300.0,
-                seed,
-                ..Default::default()
+                ..toy_config(seed)
             };
             let mut l = PolicyLearner::new(1, 1, cfg).unwrap();
             l.set_normalization(Normalization::identity(1)).unwrap();
@@ -430,15 +437,9 @@ fn the_functional_anchor_reduces_forgetting_on_shared_states() {
     for seed in [1, 2] {
         let run = |lwf_lambda| {
             let cfg = PolicyConfig {
-                hidden: vec![32, 32],
-                init_std: 0.3,
-                weight_decay: 0.0,
-                lr: 3e-3,
-                steps_per_task: 3000,
                 ewc_lambda: 0.0,
                 lwf_lambda,
-                seed,
-                ..Default::default()
+                ..toy_config(seed)
             };
             let mut l = PolicyLearner::new(1, 1, cfg).unwrap();
             l.set_normalization(Normalization::identity(1)).unwrap();
@@ -778,11 +779,9 @@ fn training_steps_do_not_allocate() {
     assert_eq!(few, many, "allocations: 10 steps {few}, 1010 steps {many}");
 }
 
-/// Perturbed points: each copy's states move by δ of the given spread (0 in a dimension with
-/// std 0), the label is the controller's u = K_t x' + k_t at the moved state (checked by hand
-/// with the gains below), the precision that of step t; copies are independent draws.
-#[test]
-fn perturbed_points_carry_the_controllers_feedback() {
+/// A (T 3, dX 2, dU 1) controller with gains [1, 0], [0, 1], [1, 1], biases 0, 1, 2 and
+/// C = 0.25, and a sample of it with states [1, 2], [3, 4], [5, 6].
+fn three_step_controller_and_sample() -> (LinearGaussianController, Trajectory) {
     let shape = Shape::new(3, 2, 1);
     let mut c = LinearGaussianController::zero(shape, 0.25);
     c.gain = vec![1.0, 0.0, 0.0, 1.0, 1.0, 1.0];
@@ -793,6 +792,15 @@ fn perturbed_points_carry_the_controllers_feedback() {
         us: vec![0.0; 3],
         costs: vec![0.0; 3],
     };
+    (c, traj)
+}
+
+/// Perturbed points: each copy's states move by δ of the given spread (0 in a dimension with
+/// std 0), the label is the controller's u = K_t x' + k_t at the moved state (checked by hand
+/// with the gains below), the precision that of step t; copies are independent draws.
+#[test]
+fn perturbed_points_carry_the_controllers_feedback() {
+    let (c, traj) = three_step_controller_and_sample();
     let mut rng = Rng::new(9);
     let data =
         TaskData::perturbed(std::slice::from_ref(&traj), &c, &[0.5, 0.0], 2, &mut rng).unwrap();
@@ -815,16 +823,7 @@ fn perturbed_points_carry_the_controllers_feedback() {
 
 #[test]
 fn dataset_from_samples_and_controller() {
-    let shape = Shape::new(3, 2, 1);
-    let mut c = LinearGaussianController::zero(shape, 0.25);
-    c.gain = vec![1.0, 0.0, 0.0, 1.0, 1.0, 1.0];
-    c.bias = vec![0.0, 1.0, 2.0];
-    let traj = Trajectory {
-        shape,
-        xs: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
-        us: vec![0.0; 3],
-        costs: vec![0.0; 3],
-    };
+    let (c, traj) = three_step_controller_and_sample();
     let data = TaskData::from_samples(&[traj.clone(), traj.clone()], &c).unwrap();
     assert_eq!(data.len(), 6);
     assert_eq!(&data.targets[..3], &[1.0, 5.0, 13.0]);

@@ -291,6 +291,13 @@ impl ComputeClock {
         r
     }
 
+    /// [`Self::write`], and the environment steps this process took in one phase
+    /// ([`write_steps`]).
+    pub fn write_with_steps(&self, args: &WorkerArgs, role: Role, phase: &str) {
+        self.write(args, role);
+        write_steps(args, role, &[(phase, smtgps_sim::counter::steps_taken())]);
+    }
+
     /// Writes the total into the run directory (if the worker has one); errors are reported,
     /// not fatal.
     pub fn write(&self, args: &WorkerArgs, role: Role) {

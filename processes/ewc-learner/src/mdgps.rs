@@ -439,15 +439,7 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
         hb.tick(state)?;
     }
     let _ = hb.send(ProcessState::Stopping);
-    clock.write(args, Role::EwcLearner);
-    smtgps_process::write_steps(
-        args,
-        Role::EwcLearner,
-        &[(
-            smtgps_process::PHASE_RELABEL,
-            smtgps_sim::counter::steps_taken(),
-        )],
-    );
+    clock.write_with_steps(args, Role::EwcLearner, smtgps_process::PHASE_RELABEL);
     Ok(())
 }
 

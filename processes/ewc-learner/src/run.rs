@@ -222,14 +222,6 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         })?;
     }
     let _ = hb.send(ProcessState::Stopping);
-    clock.write(args, Role::EwcLearner);
-    smtgps_process::write_steps(
-        args,
-        Role::EwcLearner,
-        &[(
-            smtgps_process::PHASE_RELABEL,
-            smtgps_sim::counter::steps_taken(),
-        )],
-    );
+    clock.write_with_steps(args, Role::EwcLearner, smtgps_process::PHASE_RELABEL);
     Ok(())
 }

@@ -367,15 +367,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         hb.tick(ProcessState::Idle)?;
     }
     let _ = hb.send(ProcessState::Stopping);
-    clock.write(args, Role::Ilqr);
-    smtgps_process::write_steps(
-        args,
-        Role::Ilqr,
-        &[(
-            smtgps_process::PHASE_OPTIMIZER,
-            smtgps_sim::counter::steps_taken(),
-        )],
-    );
+    clock.write_with_steps(args, Role::Ilqr, smtgps_process::PHASE_OPTIMIZER);
     Ok(())
 }
 

@@ -1559,10 +1559,7 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
     let config = short_variant(
         &dir,
         "pendulum-add.toml",
-        &[
-            ("steps_per_task = 400", "steps_per_task = 5000"),
-            ("retry_after = 0", "retry_after = 10"),
-        ],
+        &[("steps_per_task = 400", "steps_per_task = 5000")],
     );
     let name = format!("e2e-add-{}", std::process::id());
     let (mut job, log) = spawn_logged(&config, &name, &dir);
