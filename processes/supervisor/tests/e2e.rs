@@ -281,6 +281,12 @@ fn check_results_csv(csv: &str, config: &Path) {
         .collect();
     // Task 0: local + 1 global + 1 noisy row; task 1: local + 2 global + 2 noisy rows.
     assert_eq!(rows.len(), 8, "{csv}");
+    assert!(csv.starts_with("after_task,") && csv.lines().next().unwrap().ends_with(",held"));
+    assert!(rows.iter().all(|r| r.len() == 11), "{csv}");
+    for r in rows.iter().filter(|r| r[3] == "global") {
+        // Held implies the last state succeeds (the hold test includes it).
+        assert!(r[10] == "no" || r[8] == "yes", "{csv}");
+    }
     let locals: Vec<_> = rows.iter().filter(|r| r[3] == "local").collect();
     assert_eq!(locals.len(), 2, "{csv}");
     for r in &locals {
@@ -376,6 +382,11 @@ fn check_step_counts(timings: &str, csv: &str, config: &Path) {
 /// under the sampler fault, the restart and the re-requests.
 fn check_progress_and_faults(md: &str, stderr: &str, timings: &str, faulty: bool) {
     assert!(md.contains("## Global policy alone"), "{md}");
+    // The retention matrix: a row per task, the scores and the local controllers' verdict.
+    let retention = md.split("## Retention").nth(1).expect("a retention section");
+    assert!(retention.contains("| 2 | `"), "{md}");
+    assert!(retention.contains("lower triangle ") && retention.contains("BWT "), "{md}");
+    assert!(md.contains("the local controllers failed on 0 of 2 tasks"), "{md}");
     assert!(
         stderr.contains("iteration 0"),
         "no progress line:\n{stderr}"
