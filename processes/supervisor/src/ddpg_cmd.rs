@@ -91,6 +91,27 @@ pub fn run(config_path: &Path, seed: Option<u64>, out: Option<PathBuf>) -> anyho
         },
     )
     .map_err(anyhow::Error::msg)?;
+    // Environment steps: the training's own (its transitions, the curve's last count) and
+    // the rest this process took (the evaluations), as the workers write theirs.
+    let learning = curve
+        .borrow()
+        .lines()
+        .last()
+        .and_then(|l| l.split(',').nth(2))
+        .and_then(|v| v.parse::<u64>().ok())
+        .unwrap_or(0);
+    let all = smtgps_sim::counter::steps_taken();
+    let steps = format!(
+        "ddpg-training\t{learning}\n{}\t{}\n",
+        smtgps_process::PHASE_EVALUATION,
+        all.saturating_sub(learning)
+    );
+    std::fs::write(dir.join("steps-ddpg.txt"), steps)
+        .with_context(|| dir.join("steps-ddpg.txt").display().to_string())?;
+    println!(
+        "environment steps: {learning} to learn, {} to evaluate",
+        all.saturating_sub(learning)
+    );
     println!(
         "smtgps ddpg: {} tasks in {:.1} s; results in {}",
         exp.run.task_order.len(),

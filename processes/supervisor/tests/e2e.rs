@@ -383,10 +383,19 @@ fn check_step_counts(timings: &str, csv: &str, config: &Path) {
 fn check_progress_and_faults(md: &str, stderr: &str, timings: &str, faulty: bool) {
     assert!(md.contains("## Global policy alone"), "{md}");
     // The retention matrix: a row per task, the scores and the local controllers' verdict.
-    let retention = md.split("## Retention").nth(1).expect("a retention section");
+    let retention = md
+        .split("## Retention")
+        .nth(1)
+        .expect("a retention section");
     assert!(retention.contains("| 2 | `"), "{md}");
-    assert!(retention.contains("lower triangle ") && retention.contains("BWT "), "{md}");
-    assert!(md.contains("the local controllers failed on 0 of 2 tasks"), "{md}");
+    assert!(
+        retention.contains("lower triangle ") && retention.contains("BWT "),
+        "{md}"
+    );
+    assert!(
+        md.contains("the local controllers failed on 0 of 2 tasks"),
+        "{md}"
+    );
     assert!(
         stderr.contains("iteration 0"),
         "no progress line:\n{stderr}"
@@ -1975,6 +1984,14 @@ fn experiment_all_at_tiny_sizes_writes_every_table_and_figure() {
     // Table II: DDPG and SMT-GPS rows after each of the two tasks.
     let table2 = std::fs::read_to_string(out.join("table2/table2.csv")).unwrap();
     assert_eq!(table2.lines().count(), 1 + 2 * 2, "{table2}");
+    // Each method's environment steps to learn, counted in its runs (one seed each).
+    let table2_md = std::fs::read_to_string(out.join("table2/table2.md")).unwrap();
+    for method in ["SMT-GPS", "DDPG"] {
+        assert!(
+            table2_md.contains(&format!("| {method} | 1 | ")),
+            "{table2_md}"
+        );
+    }
     assert!(out.join("configs/peg-policy1.toml").is_file());
     let policy1 = std::fs::read_to_string(out.join("configs/peg-policy1.toml")).unwrap();
     assert!(policy1.contains("mode = \"policy1\""), "{policy1}");

@@ -127,6 +127,21 @@ fn ddpg_seed(dir: &Path) -> anyhow::Result<Vec<After>> {
         .collect()
 }
 
+/// The environment steps a run spent learning (every phase of its `steps-*.txt` files but the
+/// evaluation), per task; `None` for a run that wrote none (made before they were counted).
+fn learning_steps_per_task(dir: &Path, tasks: usize) -> Option<f64> {
+    let steps = crate::startup::read_steps(dir);
+    if steps.is_empty() {
+        return None;
+    }
+    let learn: u64 = steps
+        .iter()
+        .filter(|(_, phase, _)| phase != smtgps_process::PHASE_EVALUATION)
+        .map(|(_, _, n)| n)
+        .sum();
+    Some(learn as f64 / tasks.max(1) as f64)
+}
+
 /// Runs Table II; returns why it is partial, if it is.
 pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
     let started = Instant::now();
@@ -137,8 +152,10 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
         .run()
         .task_order
         .len();
+    let mut steps: Vec<(&str, f64)> = Vec::new();
     let smt = over_seeds(s.seeds, |seed| {
         let run = job.ensure_run("run", "pendulum-smtgps", &pend, seed)?;
+        steps.extend(learning_steps_per_task(&run, tasks).map(|n| ("smtgps", n)));
         smtgps_seed(&run, tasks)
     });
     let ddpg_cfg = job.plain_config(&s.ddpg, "pendulum-ddpg.toml")?;
@@ -153,7 +170,9 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
                 .map(|r| Ok((csv::num(r, "steps")?, csv::num(r, "return")?, 0.0)))
                 .collect::<anyhow::Result<Vec<_>>>()?;
             curves.push((seed, curve));
-            ddpg_seed(&run)
+            let after = ddpg_seed(&run)?;
+            steps.extend(learning_steps_per_task(&run, after.len()).map(|n| ("ddpg", n)));
+            Ok(after)
         })
     } else {
         super::Progress {
@@ -163,10 +182,30 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
     };
     let partial = smt.partial.clone().or(ddpg.partial.clone());
     std::fs::write(dir.join("table2.csv"), csv(&smt, &ddpg)).context("table2.csv")?;
-    let md = markdown(&smt, &ddpg, tasks) + &job.provenance(started, partial.as_deref());
+    let md = markdown(&smt, &ddpg, tasks)
+        + &steps_markdown(&steps)
+        + &job.provenance(started, partial.as_deref());
     std::fs::write(dir.join("table2.md"), md).context("table2.md")?;
     draw_curves(&dir, &curves)?;
     Ok(partial)
+}
+
+/// The environment steps each method spent learning, per task: mean ± std over its seeds.
+fn steps_markdown(steps: &[(&str, f64)]) -> String {
+    let mut md = String::from(
+        "\n## Environment steps to learn, per task\n\nEvery simulator step each method took to learn (SMT-GPS: the search, the step \
+         selection, the local controllers' rollouts, D_m and relabelling; DDPG: its training transitions), counted where \
+         it was taken, not the evaluations. The paper's point for GPS is few trials.\n\n| method | seeds | steps per task |\n|---|---|---|\n",
+    );
+    for (key, label) in [("smtgps", "SMT-GPS"), ("ddpg", "DDPG")] {
+        let v: Vec<f64> = steps
+            .iter()
+            .filter(|(k, _)| *k == key)
+            .map(|(_, n)| *n)
+            .collect();
+        let _ = writeln!(md, "| {label} | {} | {} |", v.len(), fmt_mean_std(&v, 0));
+    }
+    md
 }
 
 /// One row per (method, seed, task after which).
