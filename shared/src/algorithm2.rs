@@ -43,7 +43,8 @@ pub struct TaskOutcome {
     /// The successful samples of D_m (0 if the task was not solved).
     pub train_samples: usize,
     /// The policy alone after this task, noiseless, on every task 0..=m: (final goal error,
-    /// success); empty while there is no policy.
+    /// the hold test: the success test at x_T and at the `[ilqr] hold_steps` states before it);
+    /// empty while there is no policy.
     pub policy: Vec<(f64, bool)>,
 }
 
@@ -265,7 +266,7 @@ fn collect(
 }
 
 /// The policy alone, noiseless, on each of `tasks` (condition indices): (final goal error,
-/// success).
+/// whether it passes the hold test).
 fn evaluate_policy(
     config: &Config,
     env: &mut dyn Environment,
@@ -280,7 +281,8 @@ fn evaluate_policy(
         let cost = make_cost(config, c);
         let tr = rollout_actor(env, c, &mut actor, None, cost.as_ref())?;
         let x = tr.final_state();
-        policy.push((env.goal_error(x), env.is_success(x)));
+        let held = config.ilqr().succeeds(&*env, &tr.xs, tr.shape.dx);
+        policy.push((env.goal_error(x), held));
     }
     Ok(policy)
 }

@@ -37,7 +37,8 @@ pub enum Event<'a> {
         samples: usize,
     },
     /// The task is done: its local loop's last report, and how many of the tasks so far the
-    /// global policy alone (noiseless) succeeds on.
+    /// global policy alone (noiseless) passes the hold test on (the success test at x_T and at
+    /// the `[ilqr] hold_steps` states before it).
     TaskDone {
         at: At,
         solved: bool,
@@ -86,7 +87,7 @@ impl Event<'_> {
                 last,
                 policy_successes,
             } => format!(
-                "task {}/{} (condition {}): local {} after {} iteration(s), mean cost {:.3}; global policy succeeds on {policy_successes}/{} tasks so far",
+                "task {}/{} (condition {}): local {} after {} iteration(s), mean cost {:.3}; global policy holds on {policy_successes}/{} tasks so far",
                 at.task + 1,
                 at.of,
                 at.condition,
@@ -195,7 +196,7 @@ mod tests {
         };
         assert_eq!(
             done.line(),
-            "task 2/4 (condition 3): local solved after 3 iteration(s), mean cost 12.500; global policy succeeds on 2/2 tasks so far"
+            "task 2/4 (condition 3): local solved after 3 iteration(s), mean cost 12.500; global policy holds on 2/2 tasks so far"
         );
         assert!(done.ends_task());
         let mut seen = Vec::new();

@@ -17,7 +17,7 @@ pub use inbox::{Flow, Inbox, Waiter, drain, drain_control, drain_slices, log_rej
 pub use worker::{
     ComputeClock, Heartbeats, PHASE_EVALUATION, PHASE_LOCAL, PHASE_OPTIMIZER, PHASE_RELABEL,
     ParentWatch, WorkerArgs, install_ctrlc, is_shutdown, load_config, process_alive, quiet_iceoryx,
-    shape_of, wait_any, worker_node, write_steps,
+    say, shape_of, wait_any, worker_node, write_steps,
 };
 
 /// (task, iteration) as one ordered key.

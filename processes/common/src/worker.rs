@@ -310,6 +310,14 @@ impl ComputeClock {
     }
 }
 
+/// Writes `line` and a newline to stderr in one write, so that the lines of the run's
+/// processes, which share the terminal or pipe, never break into each other (`eprintln!`
+/// writes the text and the newline apart, and another process's line can land between them).
+pub fn say(line: &str) {
+    use std::io::Write as _;
+    let _ = std::io::stderr().write_all(format!("{line}\n").as_bytes());
+}
+
 /// The phase of the samplers' rollouts of the local controllers: the C-step's samples, their
 /// noiseless checks (`[ilqr] noiseless_success`) and D_m.
 pub const PHASE_LOCAL: &str = "local-controller-rollouts";

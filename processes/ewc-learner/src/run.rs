@@ -36,10 +36,10 @@ impl Outputs<'_> {
                     .with_iteration(t.id.1);
                 self.policy.send_vector(h, &t.policy)?;
                 self.fisher.send_vector(h, &t.fisher)?;
-                eprintln!(
+                smtgps_process::say(&format!(
                     "{WHO}: task {} trained on {} points (iteration {}), loss {:.4}",
                     t.id.0, t.points, t.id.1, t.loss
-                );
+                ));
             }
             Poll::Failed((task, iteration), e) => {
                 eprintln!("{WHO}: task {task}: training failed: {e}");

@@ -255,7 +255,7 @@ fn task_row(
         at: t.at(),
         solved,
         last,
-        policy_successes: global.iter().filter(|e| e.success).count(),
+        policy_successes: global.iter().filter(|e| e.held).count(),
     });
     TaskResult {
         task: t.m,

@@ -204,11 +204,14 @@ impl Supervisor {
     pub(crate) fn progress(&mut self, line: &str, end: bool) {
         self.last_progress = line.to_string();
         self.refresh_status(true);
-        if self.tty {
-            eprint!("\r\x1b[K{line}{}", if end { "\n" } else { "" });
+        // One write each, so that no worker's line lands inside this one.
+        use std::io::Write as _;
+        let text = if self.tty {
+            format!("\r\x1b[K{line}{}", if end { "\n" } else { "" })
         } else {
-            eprintln!("{line}");
-        }
+            format!("{line}\n")
+        };
+        let _ = std::io::stderr().write_all(text.as_bytes());
     }
 
     /// Requests a batch and waits until every result is in.

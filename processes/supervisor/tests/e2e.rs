@@ -485,8 +485,8 @@ fn check_algorithm2_in_process(
     let global: Vec<(String, String, String)> = csv
         .lines()
         .map(|l| l.split(',').collect::<Vec<_>>())
-        .filter(|f| f.len() > 8 && f[3] == "global")
-        .map(|f| (f[0].to_string(), f[7].to_string(), f[8].to_string()))
+        .filter(|f| f.len() > 10 && f[3] == "global")
+        .map(|f| (f[0].to_string(), f[7].to_string(), f[10].to_string()))
         .collect();
     let mine: Vec<(String, String, String)> = outcomes
         .iter()
