@@ -287,24 +287,12 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         }
         data.clip_targets(&limits)?;
         if let Some(drop) = knob::<usize>("DROP_LAST") {
-            // Keep the points at t < T − drop of every sample (sample-major, T points each).
-            let (t_len, dx, du) = (d.horizon, data.d_obs, data.du);
-            let keep: Vec<usize> = (0..data.len())
-                .filter(|i| i % t_len < t_len - drop)
+            // The points at t ≥ T − drop of every sample (sample-major, T points each).
+            let t_len = d.horizon;
+            let late: Vec<usize> = (0..data.len())
+                .filter(|i| i % t_len >= t_len - drop)
                 .collect();
-            data = TaskData::new(
-                dx,
-                du,
-                keep.iter()
-                    .flat_map(|&i| data.obs[i * dx..(i + 1) * dx].to_vec())
-                    .collect(),
-                keep.iter()
-                    .flat_map(|&i| data.targets[i * du..(i + 1) * du].to_vec())
-                    .collect(),
-                keep.iter()
-                    .flat_map(|&i| data.precision[i * du * du..(i + 1) * du * du].to_vec())
-                    .collect(),
-            )?;
+            data = data.without(&late).ok_or("DROP_LAST leaves no point")?;
         }
         let data = k.obs.map(data, d.horizon)?;
         all.push(data.clone());

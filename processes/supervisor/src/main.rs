@@ -426,25 +426,13 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
 }
 
 fn retention_main(dirs: &[PathBuf]) -> anyhow::Result<()> {
-    use anyhow::Context as _;
-    let mut runs = Vec::new();
-    for dir in dirs {
-        let path = dir.join("results.csv");
-        let text = std::fs::read_to_string(&path).with_context(|| {
-            format!(
-                "{}: cannot read it (is {} a finished run directory?)",
-                path.display(),
-                dir.display()
-            )
-        })?;
-        let rows = smtgps_supervisor::results::parse_results_csv(&text)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        runs.push((
-            dir.display().to_string(),
-            smtgps_supervisor::retention::Retention::of(&rows),
-        ));
-    }
-    print!("{}", smtgps_supervisor::retention::table(&runs));
+    use smtgps_supervisor::retention::{Retention, table};
+    let runs = dirs
+        .iter()
+        .map(|dir| Ok((dir.display().to_string(), Retention::load(dir)?)))
+        .collect::<Result<Vec<_>, String>>()
+        .map_err(anyhow::Error::msg)?;
+    print!("{}", table(&runs));
     Ok(())
 }
 

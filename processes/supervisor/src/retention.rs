@@ -66,6 +66,21 @@ impl Retention {
         }
     }
 
+    /// The matrix of the finished run in `dir` (its `results.csv`); the error names the file.
+    pub fn load(dir: &std::path::Path) -> Result<Self, String> {
+        let path = dir.join("results.csv");
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            format!(
+                "{}: {e} (is {} a finished run directory?)",
+                path.display(),
+                dir.display()
+            )
+        })?;
+        let rows = crate::results::parse_results_csv(&text)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(Self::of(&rows))
+    }
+
     /// T, the tasks so far.
     pub fn tasks(&self) -> usize {
         self.success.len()

@@ -439,12 +439,24 @@ impl PolicyLearner {
     /// ((1+β)/2) (ū − μ)ᵀ P (ū − μ) + a constant, for ū = (u* + β μ_prev)/(1 + β), training on
     /// targets ū with precisions (1 + β) P has the gradient of the sum of both terms.
     pub fn functional_data(&self, data: &TaskData) -> Result<Option<TaskData>, PolicyError> {
-        let beta = self.lwf_weight();
-        let Some(previous) = self.anchors.last().filter(|_| beta > 0.0) else {
-            return Ok(None);
-        };
         self.check_data(data)?;
         let obs = self.normalized(data);
+        Ok(self
+            .functional_targets(data, &obs)
+            .map(|(targets, precision)| TaskData {
+                d_obs: data.d_obs,
+                du: data.du,
+                obs: data.obs.clone(),
+                targets,
+                precision,
+            }))
+    }
+
+    /// The targets ū and precisions (1 + β) P of [`Self::functional_data`], from `data` and its
+    /// normalised inputs `obs` (`None` when β = 0).
+    fn functional_targets(&self, data: &TaskData, obs: &[f64]) -> Option<(Vec<f64>, Vec<f64>)> {
+        let beta = self.lwf_weight();
+        let previous = self.anchors.last().filter(|_| beta > 0.0)?;
         let (d_in, du, n) = (self.layout.n_inputs(), data.du, data.len());
         let chunk = n.clamp(1, 256);
         let mut ws = Workspace::new(&self.layout, chunk);
@@ -461,13 +473,8 @@ impl PolicyLearner {
                     .map(|(u, p)| (u + beta * p) / (1.0 + beta)),
             );
         }
-        Ok(Some(TaskData {
-            d_obs: data.d_obs,
-            du,
-            obs: data.obs.clone(),
-            targets,
-            precision: data.precision.iter().map(|p| (1.0 + beta) * p).collect(),
-        }))
+        let precision = data.precision.iter().map(|p| (1.0 + beta) * p).collect();
+        Some((targets, precision))
     }
 
     /// The global policy π_θ as it stands (a copy, for samplers); identity normalisation and
@@ -552,9 +559,9 @@ impl PolicyLearner {
         }
         self.policy_variance = data.policy_variance();
         let obs = self.normalized(data);
-        let functional = self.functional_data(data)?;
+        let functional = self.functional_targets(data, &obs);
         let (data_targets, data_precision) = match &functional {
-            Some(f) => (f.targets.as_slice(), f.precision.as_slice()),
+            Some((t, p)) => (t.as_slice(), p.as_slice()),
             None => (data.targets.as_slice(), data.precision.as_slice()),
         };
         let (d_in, du) = (self.layout.n_inputs(), data.du);

@@ -234,10 +234,15 @@ impl NominalPath {
         })
     }
 
-    /// The first step τ minimising ‖n(φ(x)) − n(φ(x̄_τ))‖, and that distance squared.
-    fn nearest(&mut self, x: &[f64]) -> (usize, f64) {
+    /// n(φ(x)) into `self.z`: the state as the policy's normalised inputs.
+    fn normalise(&mut self, x: &[f64]) {
         self.features.map(x, &mut self.phi);
         self.normalization.apply(&self.phi, &mut self.z);
+    }
+
+    /// The first step τ minimising ‖n(φ(x)) − n(φ(x̄_τ))‖, and that distance squared.
+    fn nearest(&mut self, x: &[f64]) -> (usize, f64) {
+        self.normalise(x);
         let z = &self.z;
         let mut best = (0, f64::INFINITY);
         for (t, row) in self.points.chunks_exact(self.dim).enumerate() {
@@ -255,8 +260,7 @@ impl NominalPath {
 
     /// ‖n(φ(x)) − n(φ(x̄_t))‖²: the distance of x from the path's state at step t.
     fn distance2(&mut self, x: &[f64], t: usize) -> f64 {
-        self.features.map(x, &mut self.phi);
-        self.normalization.apply(&self.phi, &mut self.z);
+        self.normalise(x);
         let row = &self.points[t * self.dim..(t + 1) * self.dim];
         row.iter()
             .zip(self.z.iter())

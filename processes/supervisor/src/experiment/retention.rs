@@ -51,12 +51,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             let name = format!("{env}-{}", method.key());
             let p = over_seeds(seeds, |seed| {
                 let run = job.ensure_run("run", &name, config, seed)?;
-                let path = run.join("results.csv");
-                let text =
-                    std::fs::read_to_string(&path).with_context(|| path.display().to_string())?;
-                let rows = crate::results::parse_results_csv(&text)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-                Ok(Retention::of(&rows))
+                Retention::load(&run).map_err(anyhow::Error::msg)
             });
             let _ = writeln!(md, "\n## {env}, {}\n", method.label());
             let named: Vec<(String, Retention)> = p
