@@ -319,6 +319,9 @@ pub struct Experiment<E, C> {
     /// `[mdgps]` (optional: see [`MdgpsConfig`]).
     #[serde(default)]
     pub mdgps: MdgpsConfig,
+    /// `[model]` (optional: the learned-model teacher of `[search] kind = "model"`).
+    #[serde(default)]
+    pub model: crate::model::ModelConfig,
 }
 
 impl<E, C> Experiment<E, C> {
@@ -338,6 +341,7 @@ impl<E, C> Experiment<E, C> {
         validate_policy(&self.policy).map_err(inv("policy"))?;
         self.pipeline.validate().map_err(inv("pipeline"))?;
         self.mdgps.validate().map_err(inv("mdgps"))?;
+        self.model.validate().map_err(inv("model"))?;
         self.run.validate(conditions).map_err(inv("run"))
     }
 }
@@ -519,6 +523,11 @@ impl Config {
     /// `[mdgps]`.
     pub fn mdgps(&self) -> &MdgpsConfig {
         common_section!(self, mdgps)
+    }
+
+    /// `[model]`.
+    pub fn model(&self) -> &crate::model::ModelConfig {
+        common_section!(self, model)
     }
 
     /// Algorithm 1's options: `[mdgps]`, its iterations defaulting to `[ilqr] max_iterations`.
@@ -758,6 +767,34 @@ mod tests {
         let text = format!("{PENDULUM}\n[extra]\nx = 1\n");
         let e = parse(&text).unwrap_err().to_string();
         assert!(e.contains("extra"), "{e}");
+    }
+
+    /// `[model]` may be left out (its defaults), and when written its keys and ranges are
+    /// checked like every other section's.
+    #[test]
+    fn the_model_section_is_optional_and_checked() {
+        let c = parse(PENDULUM).unwrap();
+        let text = format!(
+            "{PENDULUM}\n[model]\nobservation = \"angle-trig\"\ninput_scale = [1.0, 1.0, 0.125]\n"
+        );
+        let with = parse(&text).unwrap();
+        assert_eq!(c.model(), &crate::model::ModelConfig::default());
+        assert_eq!(with.model().observation, crate::policy::Features::AngleTrig);
+        assert_eq!(with.model().features, 200, "the rest keep their defaults");
+        let e = parse(&format!("{PENDULUM}\n[model]\nfeatures_count = 3\n")).unwrap_err();
+        assert!(e.to_string().contains("features_count"), "{e}");
+        for (line, key) in [
+            ("plan_limit = 1.5", "model.plan_limit"),
+            ("cem_elites = 400", "model.cem_elites"),
+            ("ridge = 0.0", "model.ridge"),
+            ("input_scale = [1.0, -1.0]", "model.input_scale"),
+        ] {
+            let e = parse(&format!("{PENDULUM}\n[model]\n{line}\n")).unwrap_err();
+            assert!(
+                matches!(&e, ConfigError::Invalid { key: k, .. } if k == key),
+                "{line} -> {e}"
+            );
+        }
     }
 
     #[test]

@@ -27,6 +27,12 @@ pub enum ExperimentError {
     /// The initial controller's LQR failed.
     #[error("initial controller: {0}")]
     Lqr(#[from] LqrError),
+    /// The learned-model teacher failed.
+    #[error("the learned-model teacher: {0}")]
+    Teacher(#[from] crate::model::teacher::TeacherError),
+    /// The thread that ran the search panicked.
+    #[error("the search's thread panicked (a bug: please report it with the config)")]
+    Panicked,
     /// A condition index is out of range.
     #[error("condition {index} does not exist (the config has {count})")]
     Condition {
@@ -168,6 +174,63 @@ pub fn fresh_start(
             )?;
             Ok(Some(found.controller(shape, search.variance)))
         }
+        SearchKind::Model => {
+            let cost = make_search_cost(config, condition);
+            let found = crate::model::teacher::learn_teacher(
+                env,
+                condition,
+                cost.as_ref(),
+                config.ilqr(),
+                &config.action_limits(),
+                config.model(),
+                search.variance,
+                (run_seed, task, attempt),
+            )?;
+            Ok(Some(found.controller))
+        }
+    }
+}
+
+/// [`fresh_start`] on a thread of its own, with an environment of its own made from `config`
+/// (every rollout resets it, so the result is the same bit for bit), while this thread calls
+/// `wait` about every `period`: a worker keeps its heartbeats going through a search that runs
+/// for seconds.
+pub fn fresh_start_beside(
+    config: &Config,
+    condition: &[f64],
+    run_seed: u64,
+    task: u64,
+    attempt: usize,
+    period: std::time::Duration,
+    wait: &mut dyn FnMut(),
+) -> Result<Option<LinearGaussianController>, ExperimentError> {
+    std::thread::scope(|s| {
+        let search = s.spawn(|| {
+            let mut env = make_env(config)?;
+            fresh_start(config, env.as_mut(), condition, run_seed, task, attempt)
+        });
+        let nap = period.min(std::time::Duration::from_millis(20));
+        while !search.is_finished() {
+            wait();
+            std::thread::sleep(nap);
+        }
+        search.join().unwrap_or(Err(ExperimentError::Panicked))
+    })
+}
+
+/// [`starting_controller`] computed as [`fresh_start_beside`] computes a fresh start.
+pub fn starting_controller_beside(
+    config: &Config,
+    env: &mut dyn Environment,
+    condition: &[f64],
+    run_seed: u64,
+    task: u64,
+    period: std::time::Duration,
+    wait: &mut dyn FnMut(),
+) -> Result<LinearGaussianController, ExperimentError> {
+    match fresh_start_beside(config, condition, run_seed, task, 0, period, wait)? {
+        Some(c) => Ok(c),
+        None => initial_controller(config, env, condition),
     }
 }
 

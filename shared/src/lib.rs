@@ -15,6 +15,8 @@
 //!   LQR) behind one trait.
 //! - [`rng`]: the seeded random streams every rollout draws from.
 //! - [`search`]: the global search over whole trajectories (cross-entropy) before the C-step.
+//! - [`model`]: the learned-model teacher: a global model fitted to the task's transitions and
+//!   trajectory optimisation on it, in place of the search on the environment.
 
 pub mod algorithm2;
 pub mod config;
@@ -28,6 +30,7 @@ pub mod local_loop;
 pub mod local_optimizer;
 pub mod lqr;
 pub mod mdgps;
+pub mod model;
 pub mod noise;
 pub mod observe;
 pub mod parallel;

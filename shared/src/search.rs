@@ -31,6 +31,10 @@ pub enum SearchKind {
     None,
     /// The cross-entropy method over open-loop action sequences.
     Cem,
+    /// The learned-model teacher (`[model]`, [`crate::model::teacher`]): trajectory
+    /// optimisation on a model fitted to the task's own transitions, verified on the
+    /// environment; the local loop starts from the linear-Gaussian controller it finds.
+    Model,
 }
 
 /// Which cost the search scores its candidates with.

@@ -18,7 +18,9 @@ use smtgps_process::{
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
-use smtgps_shared::experiment::{fresh_start, make_cost, make_env, starting_controller};
+use smtgps_shared::experiment::{
+    fresh_start_beside, make_cost, make_env, starting_controller_beside,
+};
 use smtgps_shared::ilqr::{RolloutId, c_step};
 use smtgps_shared::local_loop::{LocalLoop, SampleOutcome};
 use smtgps_shared::shape::Shape;
@@ -95,7 +97,13 @@ impl Optimiser {
 
     /// A task assignment: a new task gets its initial controller (iteration 0), which is
     /// returned for publishing; a repeated assignment returns the latest controller again.
-    pub fn on_task(&mut self, task: u32, condition: usize) -> Result<Step<'_>, ProcessError> {
+    /// `wait` is called about every heartbeat period while a search runs.
+    pub fn on_task(
+        &mut self,
+        task: u32,
+        condition: usize,
+        wait: &mut dyn FnMut(),
+    ) -> Result<Step<'_>, ProcessError> {
         match self.task {
             Some((t, _)) if t > task => return Ok(Step::NotReady),
             Some((t, _)) if t == task => {}
@@ -113,12 +121,15 @@ impl Optimiser {
                     )));
                 };
                 let cost = make_cost(&self.config, cond);
-                let init = starting_controller(
+                let period = self.period();
+                let init = starting_controller_beside(
                     &self.config,
                     self.env.as_mut(),
                     cond,
                     self.config.run().seed,
                     u64::from(task),
+                    period,
+                    wait,
                 )?;
                 self.cost = Some(cost);
                 self.controller = Some(((task, 0), init));
@@ -167,8 +178,20 @@ impl Optimiser {
         }
     }
 
-    /// Dynamics of (task, iteration) (a view over the received message): the LQR step.
-    pub fn on_dynamics(&mut self, id: StageId, dynamics: &DynamicsSlices<'_>) -> Step<'_> {
+    /// The heartbeat period.
+    fn period(&self) -> Duration {
+        Duration::from_millis(self.config.pipeline().heartbeat_ms)
+    }
+
+    /// Dynamics of (task, iteration) (a view over the received message): the LQR step, and
+    /// a fresh start from a new search if the loop stalled (`wait` is called about every
+    /// heartbeat period while it runs).
+    pub fn on_dynamics(
+        &mut self,
+        id: StageId,
+        dynamics: &DynamicsSlices<'_>,
+        wait: &mut dyn FnMut(),
+    ) -> Step<'_> {
         let Some((cid, _)) = &self.controller else {
             return Step::NotReady;
         };
@@ -235,13 +258,15 @@ impl Optimiser {
                 self.local.stepped(step.kl, step.eta);
                 let mut controller = step.controller;
                 if let Some(attempt) = retry {
-                    match fresh_start(
+                    let period = self.period();
+                    match fresh_start_beside(
                         &self.config,
-                        self.env.as_mut(),
                         &condition,
                         self.config.run().seed,
                         u64::from(id.0),
                         attempt,
+                        period,
+                        wait,
                     ) {
                         Ok(Some(c)) => {
                             eprintln!(
@@ -331,7 +356,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         }
         drain(WHO, &tasks, |t| {
             let t0 = std::time::Instant::now();
-            let step = opt.on_task(t.task, t.condition as usize)?;
+            let step = opt.on_task(t.task, t.condition as usize, &mut || {
+                let _ = hb.tick(ProcessState::Busy);
+            })?;
             clock.total += t0.elapsed();
             publish(&out, shape, step)?;
             Ok(Flow::Continue)
@@ -354,7 +381,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 hb.send(ProcessState::Busy)?;
                 let d = m.dynamics()?;
                 let t0 = std::time::Instant::now();
-                let step = opt.on_dynamics(id, &d);
+                let step = opt.on_dynamics(id, &d, &mut || {
+                    let _ = hb.tick(ProcessState::Busy);
+                });
                 clock.total += t0.elapsed();
                 publish(&out, shape, step)?;
                 waiting = None;

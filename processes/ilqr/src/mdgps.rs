@@ -16,7 +16,7 @@ use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::cost::expansion::CostExpansion;
-use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
+use smtgps_shared::experiment::{make_cost, make_env, starting_controller_beside};
 use smtgps_shared::ilqr::RolloutId;
 use smtgps_shared::mdgps::{ConditionState, MdgpsOptions, OnSystem};
 use smtgps_shared::shape::Shape;
@@ -71,7 +71,13 @@ impl MdgpsOptimiser {
     /// A task assignment: task `task` (condition `condition`) is sampled next. Returns its
     /// current controller to publish, made from the `[controller]` (or `[search]`) start the
     /// first time, as the single-process loop makes it.
-    pub fn on_task(&mut self, task: u32, condition: usize) -> Result<Step<'_>, ProcessError> {
+    /// `wait` is called about every heartbeat period while a search runs.
+    pub fn on_task(
+        &mut self,
+        task: u32,
+        condition: usize,
+        wait: &mut dyn FnMut(),
+    ) -> Result<Step<'_>, ProcessError> {
         if !self.conditions.contains_key(&task) {
             let conditions = self.config.conditions();
             let Some(cond) = conditions.get(condition) else {
@@ -81,8 +87,16 @@ impl MdgpsOptimiser {
                 )));
             };
             let seed = self.config.run().seed;
-            let start =
-                starting_controller(&self.config, self.env.as_mut(), cond, seed, u64::from(task))?;
+            let period = std::time::Duration::from_millis(self.config.pipeline().heartbeat_ms);
+            let start = starting_controller_beside(
+                &self.config,
+                self.env.as_mut(),
+                cond,
+                seed,
+                u64::from(task),
+                period,
+                wait,
+            )?;
             let initial_eta = self.config.ilqr().initial_eta;
             self.conditions.insert(
                 task,
@@ -237,7 +251,9 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
             break;
         }
         drain(crate::WHO, &tasks, |t| {
-            let step = opt.on_task(t.task, t.condition as usize)?;
+            let step = opt.on_task(t.task, t.condition as usize, &mut || {
+                let _ = hb.tick(ProcessState::Busy);
+            })?;
             crate::publish(&out, shape, step)?;
             Ok(Flow::Continue)
         })?;
@@ -302,7 +318,7 @@ mod tests {
         let mut opt = MdgpsOptimiser::new(config.clone()).unwrap();
         let shape = opt.shape();
         // Condition 2 (task 1) first: conditions need not come in order.
-        let Ok(Step::Controller(id, start)) = opt.on_task(1, 2) else {
+        let Ok(Step::Controller(id, start)) = opt.on_task(1, 2, &mut || {}) else {
             panic!("a new condition gets its starting controller");
         };
         assert_eq!(id, (1, 0));
@@ -373,9 +389,12 @@ mod tests {
         // A repeated step re-publishes; the assignment now names iteration 1.
         let again = opt.on_step((1, 0), &(&dynamics).into(), (&start).into());
         assert!(matches!(again, Step::Controller((1, 1), c) if *c == got));
-        assert!(matches!(opt.on_task(1, 2), Ok(Step::Controller((1, 1), _))));
         assert!(matches!(
-            opt.on_task(0, 9),
+            opt.on_task(1, 2, &mut || {}),
+            Ok(Step::Controller((1, 1), _))
+        ));
+        assert!(matches!(
+            opt.on_task(0, 9, &mut || {}),
             Err(ProcessError::BadRequest(_))
         ));
     }

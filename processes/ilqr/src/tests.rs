@@ -13,7 +13,7 @@ fn one_step_equals_the_single_process_step_and_repeats_republish() {
             .unwrap();
     let mut opt = Optimiser::new(config.clone()).unwrap();
     let shape = opt.shape();
-    let init = match opt.on_task(0, 1).unwrap() {
+    let init = match opt.on_task(0, 1, &mut || {}).unwrap() {
         Step::Controller((0, 0), c) => c.clone(),
         other => panic!("{other:?}"),
     };
@@ -87,7 +87,10 @@ fn one_step_equals_the_single_process_step_and_repeats_republish() {
     ]
     .concat();
     let dslices = split_dynamics(&dpayload, shape).unwrap();
-    assert!(matches!(opt.on_dynamics((0, 0), &dslices), Step::NotReady));
+    assert!(matches!(
+        opt.on_dynamics((0, 0), &dslices, &mut || {}),
+        Step::NotReady
+    ));
     for (s, tr) in samples.iter().enumerate().rev() {
         let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
         let h = Header::new(shape)
@@ -97,21 +100,21 @@ fn one_step_equals_the_single_process_step_and_repeats_republish() {
         opt.on_trajectory(&h, &split_trajectory(&p, shape).unwrap());
     }
     assert!(opt.ready_for((0, 0)));
-    match opt.on_dynamics((0, 0), &dslices) {
+    match opt.on_dynamics((0, 0), &dslices, &mut || {}) {
         Step::Controller((0, 1), c) => assert_eq!(c, &want),
         other => panic!("{other:?}"),
     }
-    match opt.on_dynamics((0, 0), &dslices) {
+    match opt.on_dynamics((0, 0), &dslices, &mut || {}) {
         Step::Controller((0, 1), c) => assert_eq!(c, &want),
         other => panic!("{other:?}"),
     }
     // A repeated assignment re-publishes the latest controller; a new task starts over.
     assert!(matches!(
-        opt.on_task(0, 1).unwrap(),
+        opt.on_task(0, 1, &mut || {}).unwrap(),
         Step::Controller((0, 1), _)
     ));
     assert!(matches!(
-        opt.on_task(1, 2).unwrap(),
+        opt.on_task(1, 2, &mut || {}).unwrap(),
         Step::Controller((1, 0), _)
     ));
 }

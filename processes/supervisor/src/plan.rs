@@ -212,6 +212,13 @@ impl Batch {
         self.entries.values().filter(|e| e.awaiting).count()
     }
 
+    /// Restarts the timeout of every request in flight at `now` (its answer cannot come yet).
+    pub fn hold(&mut self, now: Instant) {
+        for e in self.entries.values_mut().filter(|e| e.awaiting) {
+            e.sent = now;
+        }
+    }
+
     /// Requests again what has not come in `timeout` (or was sent to a sampler not in
     /// `samplers`, e.g. one that died), spread over the live `samplers`.
     pub fn rerequests(

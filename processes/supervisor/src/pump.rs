@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 use smtgps_process::{Inbox, ProcessError, StageId, is_shutdown, log_rejection, wait_any};
 use smtgps_shared::local_loop::SampleOutcome;
 use smtgps_wire::{
-    Control, ControlCommand, Phase, ProcessState, Received, Role, RolloutRequest, SliceChannel,
-    SliceSubscriber, WireError, slice,
+    Control, ControlCommand, ControllerKind, Phase, ProcessState, Received, Role, RolloutRequest,
+    SliceChannel, SliceSubscriber, WireError, slice,
 };
 
 use crate::Supervisor;
@@ -185,7 +185,18 @@ impl Supervisor {
         }
         let samplers = self.live_samplers();
         let timeout = Duration::from_millis(self.pipeline().request_timeout_ms);
+        let waiting_for_controller = self.batch.as_ref().is_some_and(|b| {
+            b.kind == ControllerKind::Local
+                && self
+                    .latest_controller
+                    .is_none_or(|(id, _, _)| id < (b.task, b.iteration))
+        });
         if let Some(b) = &mut self.batch {
+            if waiting_for_controller {
+                // The samplers hold the requests until the controller comes (a search can
+                // take seconds): asking again meanwhile would only make them roll out twice.
+                b.hold(now);
+            }
             let again = b.rerequests(&samplers, timeout, now);
             if !again.is_empty() {
                 self.timings.rerequests += again

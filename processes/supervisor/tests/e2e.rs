@@ -4,6 +4,7 @@
 //! `cargo build --release --workspace` (or `cargo test --release --workspace`). Where they are
 //! absent these tests print a notice and skip.
 
+use smtgps_shared::search::SearchKind;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -374,8 +375,72 @@ fn check_step_counts(timings: &str, csv: &str, config: &Path) {
         "{timings}"
     );
     assert!(phase("evaluation") >= eval * steps, "{timings}");
-    let searched = tasks * (search.population * search.rounds * search.restarts) as u64 * steps;
-    assert!(phase("search-and-step-selection") >= searched, "{timings}");
+    let searched = match search.kind {
+        SearchKind::Cem => tasks * (search.population * search.rounds * search.restarts) as u64,
+        SearchKind::Model => tasks * (cfg.model().random_rollouts as u64 + 1),
+        SearchKind::None => 0,
+    };
+    let search_steps = phase("search-and-step-selection");
+    assert!(search_steps >= searched * steps, "{timings}");
+    assert_eq!(search_steps % steps, 0, "whole rollouts: {timings}");
+}
+
+/// The learned-model teacher (`configs/pendulum-model.toml`, made small): its search runs
+/// for seconds on the ilqr worker, longer than the heartbeat timeout here, and the worker's
+/// heartbeats go on meanwhile (no restart), the samplers wait for its controller without being
+/// asked twice (no re-request, so no rollout runs twice), and every environment step is
+/// counted to the config's arithmetic: the teacher's random and verifying rollouts, then the
+/// local loop's N + 1 and D_m's rollouts, the relabelling and the evaluation.
+#[test]
+fn the_learned_model_teacher_keeps_its_worker_alive_and_counts_its_steps() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("model-teacher");
+    let config = shipped_variant(
+        &dir,
+        "pendulum-model.toml",
+        "model-small.toml",
+        &[
+            ("task_order = [0, 1, 2, 3]", "task_order = [0]"),
+            ("heartbeat_timeout_ms = 5000", "heartbeat_timeout_ms = 1000"),
+            ("steps_per_task = 4000", "steps_per_task = 300"),
+            ("relabel_steps = 1000", "relabel_steps = 100"),
+            ("noisy_evaluations = 50", "noisy_evaluations = 2"),
+            ("cem_population = 300", "cem_population = 100"),
+            ("cem_elites = 40", "cem_elites = 10"),
+            ("starts = 48", "starts = 24"),
+        ],
+    );
+    let out = dir.join("out");
+    let o = run(
+        &config,
+        &[
+            "--run",
+            &format!("model-{}", std::process::id()),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &dir,
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(!stderr.contains("sent no heartbeat"), "{stderr}");
+    let timings = std::fs::read_to_string(out.join("timings.md")).unwrap();
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert!(timings.contains("Rollouts re-requested: 0;"), "{timings}");
+    assert!(
+        timings.contains("runs restarted (every worker, after a lost one): 0"),
+        "{timings}"
+    );
+    // The teacher ran for longer than the heartbeat timeout (else the test shows nothing).
+    let ilqr_ns: u64 = std::fs::read_to_string(out.join("compute-ilqr-0.txt"))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap_or(0);
+    assert!(ilqr_ns > 1_000_000_000, "the teacher took {ilqr_ns} ns");
+    check_step_counts(&timings, &csv, &config);
 }
 
 /// Checks results.md has the policy's section, stderr the progress and noiseless lines, and,
