@@ -11,8 +11,9 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::cost::{Cost, CostDerivatives};
-use crate::model::rff::{RffModel, Scratch, cholesky_lower, cholesky_solve};
+use crate::model::rff::{RffModel, Scratch};
 use crate::noise::smoothed_noise;
+use crate::policy::linearize::{cholesky_lower, cholesky_solve};
 use crate::rng::Rng;
 
 /// A plan on the model.
@@ -291,7 +292,9 @@ fn backward(
         }
         // k = −Q_uu⁻¹ Q_u, K = −Q_uu⁻¹ Q_ux (regularised).
         let mut l = quu_r.clone();
-        cholesky_lower(&mut l, du).ok()?;
+        if !cholesky_lower(&mut l, du) {
+            return None;
+        }
         let mut rhs = vec![0.0; du * (dx + 1)];
         for i in 0..du {
             rhs[i * (dx + 1)] = -qu[i];

@@ -15,6 +15,7 @@
 use thiserror::Error;
 
 use crate::policy::Features;
+use crate::policy::linearize::{cholesky_lower, cholesky_solve};
 use crate::rng::Rng;
 
 /// The model could not be fitted.
@@ -29,12 +30,9 @@ pub enum ModelError {
         /// The transition.
         index: usize,
     },
-    /// The ridge system is not positive definite (a zero or negative `ridge`).
-    #[error("the ridge system is not positive definite at pivot {pivot}; raise [model] ridge")]
-    NotPositiveDefinite {
-        /// The pivot that failed.
-        pivot: usize,
-    },
+    /// The ridge system is not positive definite (numerically: a `ridge` too small).
+    #[error("the model's ridge system is not positive definite; raise [model] ridge")]
+    NotPositiveDefinite,
 }
 
 /// How the model's inputs and features are built.
@@ -159,7 +157,9 @@ impl RffModel {
         for r in 0..d {
             gram[r * d + r] += spec.ridge;
         }
-        cholesky_lower(&mut gram, d)?;
+        if !cholesky_lower(&mut gram, d) {
+            return Err(ModelError::NotPositiveDefinite);
+        }
         cholesky_solve(&gram, d, &mut rhs, dx);
         model.theta = rhs;
         Ok(model)
@@ -378,51 +378,6 @@ impl Scratch {
     }
 }
 
-/// In place: the lower Cholesky factor L of the symmetric positive-definite n × n matrix `m`
-/// (row-major, its lower triangle read), L Lᵀ = m. The upper triangle is left as it was.
-pub fn cholesky_lower(m: &mut [f64], n: usize) -> Result<(), ModelError> {
-    for j in 0..n {
-        let mut diag = m[j * n + j];
-        for k in 0..j {
-            diag -= m[j * n + k] * m[j * n + k];
-        }
-        if !(diag > 0.0 && diag.is_finite()) {
-            return Err(ModelError::NotPositiveDefinite { pivot: j });
-        }
-        let l = diag.sqrt();
-        m[j * n + j] = l;
-        for i in j + 1..n {
-            let mut v = m[i * n + j];
-            for k in 0..j {
-                v -= m[i * n + k] * m[j * n + k];
-            }
-            m[i * n + j] = v / l;
-        }
-    }
-    Ok(())
-}
-
-/// Solves L Lᵀ X = B in place for the `cols` columns of `b` (n × cols, row-major), L the lower
-/// factor from [`cholesky_lower`].
-pub fn cholesky_solve(l: &[f64], n: usize, b: &mut [f64], cols: usize) {
-    for c in 0..cols {
-        for i in 0..n {
-            let mut v = b[i * cols + c];
-            for k in 0..i {
-                v -= l[i * n + k] * b[k * cols + c];
-            }
-            b[i * cols + c] = v / l[i * n + i];
-        }
-        for i in (0..n).rev() {
-            let mut v = b[i * cols + c];
-            for k in i + 1..n {
-                v -= l[k * n + i] * b[k * cols + c];
-            }
-            b[i * cols + c] = v / l[i * n + i];
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -467,21 +422,6 @@ mod tests {
                 .max((cos(a) - a.cos()).abs());
         }
         assert!(worst < 1e-11, "{worst}");
-    }
-
-    #[test]
-    fn cholesky_solves_a_known_system() {
-        // m = [[4, 2], [2, 3]], m x = [2, 1] has x = [0.5, 0].
-        let mut m = vec![4.0, 2.0, 2.0, 3.0];
-        cholesky_lower(&mut m, 2).unwrap();
-        let mut b = vec![2.0, 1.0];
-        cholesky_solve(&m, 2, &mut b, 1);
-        assert!((b[0] - 0.5).abs() < 1e-14 && b[1].abs() < 1e-14, "{b:?}");
-        let mut bad = vec![1.0, 2.0, 2.0, 1.0];
-        assert_eq!(
-            cholesky_lower(&mut bad, 2),
-            Err(ModelError::NotPositiveDefinite { pivot: 1 })
-        );
     }
 
     /// The fit is the ridge solution: at θ̂ the objective ‖Ψθ − Y‖² + λ‖θ‖² on the
