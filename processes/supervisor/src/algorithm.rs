@@ -199,6 +199,13 @@ fn sample(
     k: u32,
 ) -> Result<(Batch, Vec<SampleOutcome>), ProcessError> {
     let (batch, outcomes) = local_rollouts(sup, (t.id, k), t.condition as u32, t.n, "task")?;
+    let benchmarks: Option<Vec<f64>> = outcomes.iter().map(|o| o.benchmark).collect();
+    match benchmarks.filter(|b| !b.is_empty()) {
+        Some(b) => sup
+            .local_benchmark
+            .insert(t.id, b.iter().sum::<f64>() / b.len() as f64),
+        None => sup.local_benchmark.remove(&t.id),
+    };
     let judged: Vec<SampleOutcome> = outcomes
         .iter()
         .map(|o| SampleOutcome {
@@ -264,6 +271,7 @@ fn task_row(
         solved,
         local_cost: cost,
         local_goal_error: goal_error,
+        local_benchmark: sup.local_benchmark.get(&t.id).copied(),
         local_successes: successes,
         samples: t.n as usize,
         train_points: train_points * sup.env.dims().horizon,

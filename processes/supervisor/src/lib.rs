@@ -127,6 +127,10 @@ struct Supervisor {
     fishers: SliceSubscriber<slice::Fisher>,
     batch: Option<Batch>,
     latest_controller: Option<(StageId, u32, Instant)>,
+    /// Per task, the mean benchmark cost of its latest local iteration's samples (where the
+    /// environment has one): the local row's `benchmark_cost` (a task's row is written after
+    /// the next task's loop has begun, so each keeps its own).
+    local_benchmark: std::collections::BTreeMap<u32, f64>,
     latest_dynamics: Option<(StageId, u32, Instant)>,
     latest_policy: Option<(StageId, u32, Instant)>,
     timings: Timings,

@@ -89,6 +89,8 @@ pub struct TaskResult {
     pub local_cost: f64,
     /// Their mean final goal error.
     pub local_goal_error: f64,
+    /// Their mean benchmark cost (gymnasium's for the pendulum; None for the arm).
+    pub local_benchmark: Option<f64>,
     /// How many of the N succeeded.
     pub local_successes: usize,
     /// N.
@@ -198,7 +200,8 @@ fn opt(v: Option<f64>) -> String {
 /// environment's benchmark cost (gymnasium's Pendulum-v1 cost; empty for the arm). `success` is
 /// the final state's test (the paper's); `held`, on `global` rows, the hold test (that test at
 /// the final state and the `[ilqr] hold_steps` states before it), which the retention matrix
-/// counts. A local row's `success` is the local loop's own verdict, which holds already.
+/// counts. A local row's `success` is the local loop's own verdict, which holds already; its
+/// `benchmark_cost` is the mean of its samples' (empty in files written before 2026-12-23).
 pub fn results_csv(rows: &[TaskResult]) -> String {
     let mut s = String::from(
         "after_task,task,condition,controller,iterations,successes,cost,final_goal_error,success,benchmark_cost,held\n",
@@ -206,7 +209,7 @@ pub fn results_csv(rows: &[TaskResult]) -> String {
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},local,{},{}/{},{},{},{},,",
+            "{},{},{},local,{},{}/{},{},{},{},{},",
             r.task,
             r.task,
             r.condition,
@@ -215,7 +218,8 @@ pub fn results_csv(rows: &[TaskResult]) -> String {
             r.samples,
             f(r.local_cost),
             f(r.local_goal_error),
-            yes(r.solved)
+            yes(r.solved),
+            opt(r.local_benchmark)
         );
         for e in &r.global {
             let _ = writeln!(
@@ -298,6 +302,7 @@ pub fn parse_results_csv(text: &str) -> Result<Vec<TaskResult>, String> {
                     solved: f[8] == "yes",
                     local_cost: num(f[6], "cost").map_err(bad)?,
                     local_goal_error: num(f[7], "final_goal_error").map_err(bad)?,
+                    local_benchmark: opt(f[9]).map_err(bad)?,
                     local_successes: k,
                     samples: n,
                     train_points: 0,
@@ -347,11 +352,11 @@ pub fn results_md(rows: &[TaskResult], header: &str) -> String {
     let mut s =
         format!("# smtgps run results\n\n{header}\n\nCosts are positive (lower is better).\n\n");
     s.push_str("## Local controllers (last iteration's samples)\n\n");
-    s.push_str("| task | condition | iterations | solved | successes | mean cost | mean final goal error |\n|---|---|---|---|---|---|---|\n");
+    s.push_str("| task | condition | iterations | solved | successes | mean cost | mean final goal error | mean benchmark |\n|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {}/{} | {} | {} |",
+            "| {} | {} | {} | {} | {}/{} | {} | {} | {} |",
             r.task + 1,
             r.condition,
             r.iterations,
@@ -359,7 +364,8 @@ pub fn results_md(rows: &[TaskResult], header: &str) -> String {
             r.local_successes,
             r.samples,
             f(r.local_cost),
-            f(r.local_goal_error)
+            f(r.local_goal_error),
+            opt(r.local_benchmark)
         );
     }
     s.push_str("\n## Global policy alone after each task\n\n");
@@ -510,6 +516,7 @@ mod tests {
             solved: true,
             local_cost: 12.5,
             local_goal_error: 0.01,
+            local_benchmark: Some(25.0),
             local_successes: 5,
             samples: 5,
             train_points: 500,
@@ -544,7 +551,7 @@ mod tests {
         let csv = results_csv(&rows);
         assert_eq!(csv.lines().count(), 4);
         assert!(
-            csv.contains("0,0,2,local,7,5/5,12.500000,0.010000,yes,,\n"),
+            csv.contains("0,0,2,local,7,5/5,12.500000,0.010000,yes,25.000000,\n"),
             "{csv}"
         );
         assert!(

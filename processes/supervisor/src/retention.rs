@@ -305,6 +305,7 @@ mod tests {
             solved,
             local_cost: 0.0,
             local_goal_error: 0.0,
+            local_benchmark: None,
             local_successes: 0,
             samples: 1,
             train_points: 0,

@@ -184,6 +184,7 @@ fn create_supervisor(
         workers: Workers(Vec::new()),
         batch: None,
         latest_controller: None,
+        local_benchmark: Default::default(),
         latest_dynamics: None,
         latest_policy: None,
         timings: Timings::default(),

@@ -301,6 +301,11 @@ fn check_results_csv(csv: &str, config: &Path) {
             .ilqr()
             .samples;
         assert_eq!(r[5], format!("{n}/{n}"), "{csv}");
+        // Its samples' mean gymnasium cost, beside our own.
+        assert!(
+            r[9].parse::<f64>().is_ok_and(|g| g.is_finite() && g > 0.0),
+            "{csv}"
+        );
     }
     assert_eq!(rows.iter().filter(|r| r[3] == "global").count(), 3, "{csv}");
     for r in rows.iter().filter(|r| r[3] == "global-noisy") {
