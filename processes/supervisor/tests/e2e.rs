@@ -446,6 +446,7 @@ fn the_learned_model_teacher_keeps_its_worker_alive_and_counts_its_steps() {
         .unwrap_or(0);
     assert!(ilqr_ns > 1_000_000_000, "the teacher took {ilqr_ns} ns");
     check_step_counts(&timings, &csv, &config);
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Checks results.md has the policy's section, stderr the progress and noiseless lines, and,
