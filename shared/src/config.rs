@@ -787,6 +787,8 @@ mod tests {
             ("plan_limit = 1.5", "model.plan_limit"),
             ("cem_elites = 400", "model.cem_elites"),
             ("ridge = 0.0", "model.ridge"),
+            ("cem_rounds = 0", "model.cem_rounds"),
+            ("cem_smoothing = -1.0", "model.cem_smoothing"),
             ("input_scale = [1.0, -1.0]", "model.input_scale"),
         ] {
             let e = parse(&format!("{PENDULUM}\n[model]\n{line}\n")).unwrap_err();

@@ -15,7 +15,7 @@ pub mod teacher;
 use serde::Deserialize;
 
 use crate::policy::Features;
-use smtgps_sim::params::{ParamError, positive};
+use smtgps_sim::params::{ParamError, non_negative, positive};
 
 /// `[model]`: the learned-model teacher's settings (used under `[search] kind = "model"`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -103,6 +103,7 @@ impl ModelConfig {
             ("rounds", self.rounds),
             ("cem_population", self.cem_population),
             ("cem_elites", self.cem_elites),
+            ("cem_rounds", self.cem_rounds),
             ("starts", self.starts),
         ] {
             if v == 0 {
@@ -119,6 +120,10 @@ impl ModelConfig {
         positive("length_scale", self.length_scale)?;
         positive("ridge", self.ridge)?;
         positive("cem_spread", self.cem_spread)?;
+        non_negative("cem_smoothing", self.cem_smoothing)?;
+        non_negative("random_smoothing", self.random_smoothing)?;
+        non_negative("ilqr_tolerance", self.ilqr_tolerance)?;
+        positive("prune_ratio", self.prune_ratio)?;
         if !(self.plan_limit > 0.0 && self.plan_limit <= 1.0) {
             return Err(ParamError::new(
                 "plan_limit",
