@@ -36,20 +36,37 @@ pub fn model_rollout(
     us: &[f64],
     limits: &[f64],
 ) -> Plan {
+    let du = model.dims().1;
+    roll(model, cost, x0, us.len() / du, limits, |t, _, u| {
+        u.copy_from_slice(&us[t * du..(t + 1) * du]);
+    })
+}
+
+/// A rollout of T steps on the model from `x0` under `action(t, x_t, u_t)`, which writes u_t;
+/// each action is clipped to ±`limits` (kept clipped in the plan) and costed with its step's
+/// `to_go`.
+fn roll(
+    model: &RffModel,
+    cost: &dyn Cost,
+    x0: &[f64],
+    t_len: usize,
+    limits: &[f64],
+    action: impl Fn(usize, &[f64], &mut [f64]),
+) -> Plan {
     let (dx, du) = model.dims();
-    let t_len = us.len() / du;
     let mut s = Scratch::new(model);
     let mut xs = vec![0.0; t_len * dx];
-    let mut u = us.to_vec();
-    clip(&mut u, limits, du);
+    let mut us = vec![0.0; t_len * du];
     xs[..dx].copy_from_slice(x0);
     let mut delta = vec![0.0; dx];
     let mut total = 0.0;
     for t in 0..t_len {
-        let x = &xs[t * dx..(t + 1) * dx];
-        total += cost.value(x, &u[t * du..(t + 1) * du], t_len - 1 - t);
+        let (x, u) = (&xs[t * dx..(t + 1) * dx], &mut us[t * du..(t + 1) * du]);
+        action(t, x, u);
+        clip(u, limits, du);
+        total += cost.value(x, u, t_len - 1 - t);
         if t + 1 < t_len {
-            model.predict_with(x, &u[t * du..(t + 1) * du], &mut delta, &mut s);
+            model.predict_with(x, u, &mut delta, &mut s);
             for k in 0..dx {
                 xs[(t + 1) * dx + k] = xs[t * dx + k] + delta[k];
             }
@@ -57,7 +74,7 @@ pub fn model_rollout(
     }
     Plan {
         xs,
-        us: u,
+        us,
         cost: total,
     }
 }
@@ -168,40 +185,55 @@ pub struct IlqrSettings {
 /// Step sizes of the line search, tried in order; the first that lowers the cost is taken.
 const STEP_SIZES: [f64; 5] = [1.0, 0.5, 0.2, 0.05, 0.01];
 
-/// The linearisation of the model and the cost along a plan.
+/// The linearisation of the model and the cost along a plan, row-major per step.
 struct Expansion {
     /// A_t = I + ∂Δ/∂x, (T − 1) × dX × dX.
     a: Vec<f64>,
     /// B_t = ∂Δ/∂u, (T − 1) × dX × dU.
     b: Vec<f64>,
-    /// The cost's derivatives per step.
-    cost: Vec<CostDerivatives>,
+    /// ℓ_x, ℓ_u, ℓ_xx, ℓ_uu, ℓ_ux: T × dX, T × dU, T × dX × dX, T × dU × dU, T × dU × dX.
+    lx: Vec<f64>,
+    lu: Vec<f64>,
+    lxx: Vec<f64>,
+    luu: Vec<f64>,
+    lux: Vec<f64>,
 }
 
 fn expand(model: &RffModel, cost: &dyn Cost, plan: &Plan) -> Expansion {
     let (dx, du) = model.dims();
     let t_len = plan.us.len() / du;
     let mut s = Scratch::new(model);
-    let mut a = vec![0.0; (t_len - 1) * dx * dx];
-    let mut b = vec![0.0; (t_len - 1) * dx * du];
+    let mut e = Expansion {
+        a: vec![0.0; (t_len - 1) * dx * dx],
+        b: vec![0.0; (t_len - 1) * dx * du],
+        lx: Vec::with_capacity(t_len * dx),
+        lu: Vec::with_capacity(t_len * du),
+        lxx: Vec::with_capacity(t_len * dx * dx),
+        luu: Vec::with_capacity(t_len * du * du),
+        lux: Vec::with_capacity(t_len * du * dx),
+    };
     let mut delta = vec![0.0; dx];
-    let mut derivs = Vec::with_capacity(t_len);
+    let mut d = CostDerivatives::new(dx, du);
     for t in 0..t_len {
         let (x, u) = (
             &plan.xs[t * dx..(t + 1) * dx],
             &plan.us[t * du..(t + 1) * du],
         );
-        let mut d = CostDerivatives::new(dx, du);
+        d.clear();
         cost.derivatives(x, u, t_len - 1 - t, &mut d);
-        derivs.push(d);
+        e.lx.extend_from_slice(&d.lx);
+        e.lu.extend_from_slice(&d.lu);
+        e.lxx.extend_from_slice(&d.lxx);
+        e.luu.extend_from_slice(&d.luu);
+        e.lux.extend_from_slice(&d.lux);
         if t + 1 < t_len {
-            let at = &mut a[t * dx * dx..(t + 1) * dx * dx];
+            let at = &mut e.a[t * dx * dx..(t + 1) * dx * dx];
             model.jacobian_with(
                 x,
                 u,
                 &mut delta,
                 at,
-                &mut b[t * dx * du..(t + 1) * dx * du],
+                &mut e.b[t * dx * du..(t + 1) * dx * du],
                 &mut s,
             );
             for i in 0..dx {
@@ -209,7 +241,7 @@ fn expand(model: &RffModel, cost: &dyn Cost, plan: &Plan) -> Expansion {
             }
         }
     }
-    Expansion { a, b, cost: derivs }
+    e
 }
 
 /// One backward pass: gains K_t (dU × dX) and steps k_t (dU) for all t, under the box
@@ -238,20 +270,25 @@ fn backward(
     let (mut quu_r, mut qux_r) = (vec![0.0; du * du], vec![0.0; du * dx]);
     let mut va = vec![0.0; dx * dx];
     let mut vb = vec![0.0; dx * du];
+    let mut l = vec![0.0; du * du];
+    let mut rhs = vec![0.0; du * (dx + 1)];
     for t in (0..t_len).rev() {
-        let c = &e.cost[t];
         let g = if gradients { 1.0 } else { 0.0 };
         for i in 0..dx {
-            qx[i] = g * c.lx[i];
+            qx[i] = g * e.lx[t * dx + i];
         }
         for j in 0..du {
-            qu[j] = g * c.lu[j];
+            qu[j] = g * e.lu[t * du + j];
         }
-        qxx.copy_from_slice(&c.lxx);
-        quu.copy_from_slice(&c.luu);
-        qux.copy_from_slice(&c.lux);
-        quu_r.copy_from_slice(&c.luu);
-        qux_r.copy_from_slice(&c.lux);
+        let (luu, lux) = (
+            &e.luu[t * du * du..(t + 1) * du * du],
+            &e.lux[t * du * dx..(t + 1) * du * dx],
+        );
+        qxx.copy_from_slice(&e.lxx[t * dx * dx..(t + 1) * dx * dx]);
+        quu.copy_from_slice(luu);
+        qux.copy_from_slice(lux);
+        quu_r.copy_from_slice(luu);
+        qux_r.copy_from_slice(lux);
         if t + 1 < t_len {
             let a = &e.a[t * dx * dx..(t + 1) * dx * dx];
             let b = &e.b[t * dx * du..(t + 1) * dx * du];
@@ -291,11 +328,10 @@ fn backward(
             }
         }
         // k = −Q_uu⁻¹ Q_u, K = −Q_uu⁻¹ Q_ux (regularised).
-        let mut l = quu_r.clone();
+        l.copy_from_slice(&quu_r);
         if !cholesky_lower(&mut l, du) {
             return None;
         }
-        let mut rhs = vec![0.0; du * (dx + 1)];
         for i in 0..du {
             rhs[i * (dx + 1)] = -qu[i];
             for j in 0..dx {
@@ -362,35 +398,15 @@ fn line_step(
 ) -> Plan {
     let (dx, du) = model.dims();
     let t_len = plan.us.len() / du;
-    let mut s = Scratch::new(model);
-    let mut xs = vec![0.0; t_len * dx];
-    let mut us = vec![0.0; t_len * du];
-    xs[..dx].copy_from_slice(&plan.xs[..dx]);
-    let mut delta = vec![0.0; dx];
-    let mut total = 0.0;
-    for t in 0..t_len {
-        for i in 0..du {
-            let mut u = plan.us[t * du + i] + alpha * step[t * du + i];
+    roll(model, cost, &plan.xs[..dx], t_len, limits, |t, x, u| {
+        for (i, ui) in u.iter_mut().enumerate() {
+            let mut v = plan.us[t * du + i] + alpha * step[t * du + i];
             for j in 0..dx {
-                u += gain[t * du * dx + i * dx + j] * (xs[t * dx + j] - plan.xs[t * dx + j]);
+                v += gain[t * du * dx + i * dx + j] * (x[j] - plan.xs[t * dx + j]);
             }
-            let l = limits.get(i).copied().unwrap_or(f64::INFINITY);
-            us[t * du + i] = u.clamp(-l, l);
+            *ui = v;
         }
-        let (x, u) = (&xs[t * dx..(t + 1) * dx], &us[t * du..(t + 1) * du]);
-        total += cost.value(x, u, t_len - 1 - t);
-        if t + 1 < t_len {
-            model.predict_with(x, u, &mut delta, &mut s);
-            for k in 0..dx {
-                xs[(t + 1) * dx + k] = xs[t * dx + k] + delta[k];
-            }
-        }
-    }
-    Plan {
-        xs,
-        us,
-        cost: total,
-    }
+    })
 }
 
 /// Box-constrained iLQR on the model from the actions `us` (T × dU), |u| ≤ `limits`.
