@@ -9,6 +9,7 @@
 //!   controller, refit, and keep the cheapest controller that succeeds.
 
 pub mod plan;
+pub mod replan;
 pub mod rff;
 pub mod teacher;
 
