@@ -214,7 +214,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
     let ilqr = config.ilqr().clone();
     let limits = config.action_limits();
     let policy_config = config.policy().clone();
-    let relabel = config.policy().relabel(config.ilqr().hold_steps);
+    let relabel = config.policy().relabel();
     let mut learner = PolicyLearner::new(k.obs.dim(), d.du, policy_config.clone())?;
     let conditions = config.conditions();
     let order = config.run().task_order.clone();

@@ -56,7 +56,7 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
     let d = env.dims();
     let ilqr = config.ilqr().clone();
     let limits = config.action_limits();
-    let relabel = config.policy().relabel(config.ilqr().hold_steps);
+    let relabel = config.policy().relabel();
     let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone())?;
     let conditions = config.conditions();
     let order = config.run().task_order.clone();
@@ -365,7 +365,7 @@ fn joint(
 ) -> Result<PolicyLearner> {
     let d = env.dims();
     let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone())?;
-    let relabel = config.policy().relabel(config.ilqr().hold_steps);
+    let relabel = config.policy().relabel();
     let limits = config.action_limits();
     let seed = config.run().seed;
     let mut grown = TaskData::merged(&datasets.iter().collect::<Vec<_>>())?;
@@ -383,7 +383,7 @@ fn joint(
                 controller: &teachers[task],
                 task: task as u64,
             };
-            parts.extend(relabel_round(
+            parts.push(relabel_round(
                 &learner, env, &teacher, &limits, &relabel, seed, round,
             )?);
         }

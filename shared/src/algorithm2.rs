@@ -206,7 +206,7 @@ impl DeferredStep {
             cost.as_ref(),
             &self.controller,
             &config.action_limits(),
-            &config.policy().relabel(config.ilqr().hold_steps),
+            &config.policy().relabel(),
             config.run().seed,
             self.task as u64,
         )?;

@@ -17,7 +17,7 @@ pub fn train_task(
     controller: &LinearGaussianController,
     task: u32,
 ) -> Result<TaskReport, PolicyError> {
-    let relabel = config.policy().relabel(config.ilqr().hold_steps);
+    let relabel = config.policy().relabel();
     if relabel.rounds == 0 {
         return learner.train_task(data);
     }

@@ -9,7 +9,6 @@
 //!   controller, refit, and keep the cheapest controller that succeeds.
 
 pub mod plan;
-pub mod replan;
 pub mod rff;
 pub mod teacher;
 

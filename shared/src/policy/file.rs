@@ -1,19 +1,18 @@
 //! The learner's state file: everything needed to continue training or to run the policy.
 //!
-//! # Format (version 6; version 5 is read without relabel_until_held (false), and version 4
-//! also without lwf_lambda and relabel_radius (0))
+//! # Format (version 5; version 4, without lwf_lambda and relabel_radius, is read with both 0)
 //! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
 //!
 //! | field            | encoding                                                        |
 //! |------------------|-----------------------------------------------------------------|
 //! | magic            | the 8 bytes `SMTGPSPL`                                          |
-//! | version          | u32 = 6                                                         |
+//! | version          | u32 = 5                                                         |
 //! | layer sizes      | u64 count, then count × u64                                     |
 //! | mode             | u8: 0 SMT-GPS, 1 Policy1, 2 MDGPS                               |
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version ≥ 5); u8 relabel_until_held (version 6: 0 or 1) |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -37,7 +36,7 @@ use crate::policy::relabel::RelabelTime;
 /// The first 8 bytes of a policy state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 6;
+pub const FORMAT_VERSION: u32 = 5;
 /// The oldest format version this build reads.
 pub const OLDEST_VERSION: u32 = 4;
 
@@ -73,7 +72,6 @@ impl PolicyLearner {
         w.0.push(c.relabel_time.to_byte());
         w.f64(c.lwf_lambda);
         w.f64(c.relabel_radius);
-        w.0.push(u8::from(c.relabel_until_held));
         for v in [
             c.init_std,
             c.weight_decay,
@@ -272,15 +270,6 @@ fn read_config(
     } else {
         (0.0, 0.0)
     };
-    let relabel_until_held = if version >= 6 {
-        match r.u8("relabel_until_held")? {
-            0 => false,
-            1 => true,
-            _ => return Err(corrupt("relabel_until_held", "expected 0 or 1")),
-        }
-    } else {
-        false
-    };
     if features.dim(d_state) != d_in {
         return Err(corrupt(
             "state dimension",
@@ -324,7 +313,6 @@ fn read_config(
         relabel_time,
         lwf_lambda,
         relabel_radius,
-        relabel_until_held,
     };
     config
         .validate()

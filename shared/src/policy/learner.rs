@@ -106,11 +106,6 @@ pub struct PolicyConfig {
     /// task's points are used. Under Policy1 and MDGPS it is 0 whatever the config says.
     #[serde(default)]
     pub lwf_lambda: f64,
-    /// Relabel only while the policy fails (DAgger's stopping rule): each round first rolls the
-    /// policy out noiselessly, and when that rollout passes the hold test (`[ilqr] hold_steps`)
-    /// the rounds stop there, the policy kept as it is (false: every round runs).
-    #[serde(default)]
-    pub relabel_until_held: bool,
 }
 
 impl Default for PolicyConfig {
@@ -143,7 +138,6 @@ impl Default for PolicyConfig {
             relabel_time: crate::policy::RelabelTime::Clock,
             lwf_lambda: 0.0,
             relabel_radius: 0.0,
-            relabel_until_held: false,
         }
     }
 }
@@ -237,8 +231,8 @@ impl PolicyConfig {
         Ok(())
     }
 
-    /// The relabelling settings, with `hold_steps` the hold test's (`[ilqr] hold_steps`).
-    pub fn relabel(&self, hold_steps: usize) -> crate::policy::Relabel {
+    /// The relabelling settings.
+    pub fn relabel(&self) -> crate::policy::Relabel {
         crate::policy::Relabel {
             time: self.relabel_time,
             rounds: self.relabel_rounds,
@@ -246,7 +240,6 @@ impl PolicyConfig {
             noise_scale: self.relabel_noise,
             steps: self.relabel_steps,
             radius: self.relabel_radius,
-            until_held: self.relabel_until_held.then_some(hold_steps),
         }
     }
 

@@ -7,10 +7,7 @@
 //! the points are added to the task's data, and the policy trains `steps` more Adam steps on
 //! them. The last round's training adds the task's EWC anchor (θ_m, F_m), with the Fisher over
 //! all the points.
-//! With `rounds = 0` this is [`PolicyLearner::train_task`] on D_m. With `until_held`, each
-//! round first rolls the policy out noiselessly and stops the rounds there if that rollout
-//! passes the hold test: DAgger's rule of relabelling only while the learner fails, which
-//! also spends no more environment steps once it holds.
+//! With `rounds = 0` this is [`PolicyLearner::train_task`] on D_m.
 
 use crate::controller::LinearGaussianController;
 use crate::cost::Cost;
@@ -71,9 +68,6 @@ pub struct Relabel {
     /// The trust region's radius in the policy's normalised inputs (0: every visited state;
     /// see `PolicyConfig::relabel_radius`).
     pub radius: f64,
-    /// Stop the rounds once the policy's noiseless rollout passes the hold test over this
-    /// many steps before x_T (`[ilqr] hold_steps`; None: every round runs).
-    pub until_held: Option<usize>,
 }
 
 /// Seeds of the relabelling rollouts: a stream apart from the local loop's.
@@ -108,25 +102,13 @@ pub fn train_task_relabelled(
         task,
     };
     for round in 0..relabel.rounds {
-        let Some(extra) = relabel_round(learner, env, &teacher, limits, relabel, run_seed, round)?
-        else {
-            // The policy holds the task: keep it as it is, and add the anchor.
-            return learner.train_task_steps(&grown, 0);
-        };
+        let extra = relabel_round(learner, env, &teacher, limits, relabel, run_seed, round)?;
         grown = TaskData::merged(&[&grown, &extra])?;
         if round + 1 < relabel.rounds {
             learner.train(&grown, relabel.steps)?;
         }
     }
     learner.train_task_steps(&grown, relabel.steps)
-}
-
-/// Whether states `xs` (T × dX) pass the hold test: the environment's success test at x_T and
-/// at the `hold_steps` states before it.
-fn holds(env: &dyn Environment, xs: &[f64], hold_steps: usize) -> bool {
-    let dx = env.dims().dx;
-    let t_len = xs.len() / dx.max(1);
-    (t_len.saturating_sub(hold_steps + 1)..t_len).all(|t| env.is_success(&xs[t * dx..(t + 1) * dx]))
 }
 
 /// One task's local controller as a labeller: its condition, cost, controller and task index.
@@ -141,8 +123,7 @@ pub struct RelabelTask<'a> {
 /// One round of relabelling: the policy's noiseless rollout and `relabel.rollouts` with its
 /// noise × `noise_scale` on the task's condition, every visited state labelled with the local
 /// controller's action (at the step `relabel.time` picks; clipped to `limits`). Rollouts are
-/// seeded from (run seed, task, round, rollout). None, after the noiseless rollout alone, when
-/// `relabel.until_held` is set and that rollout passes the hold test.
+/// seeded from (run seed, task, round, rollout).
 pub fn relabel_round(
     learner: &PolicyLearner,
     env: &mut dyn Environment,
@@ -151,7 +132,7 @@ pub fn relabel_round(
     relabel: &Relabel,
     run_seed: u64,
     round: usize,
-) -> Result<Option<TaskData>, PolicyError> {
+) -> Result<TaskData, PolicyError> {
     let RelabelTask {
         condition,
         cost,
@@ -176,13 +157,6 @@ pub fn relabel_round(
             Some(&noise[..])
         };
         visited.push(rollout_actor(env, condition, &mut policy, xi, cost)?);
-        if j == 0
-            && relabel
-                .until_held
-                .is_some_and(|h| holds(env, &visited[0].xs, h))
-        {
-            return Ok(None);
-        }
     }
     let mut far = Vec::new();
     let mut extra = match (relabel.time, relabel.radius > 0.0) {
@@ -213,7 +187,7 @@ pub fn relabel_round(
         extra = kept;
     }
     extra.clip_targets(limits)?;
-    Ok(Some(extra))
+    Ok(extra)
 }
 
 /// The local controller's noiseless rollout in the policy's normalised inputs, to find the
@@ -341,7 +315,6 @@ mod tests {
             noise_scale: 1.0,
             steps: 10,
             radius: 0.0,
-            until_held: None,
         };
         let r = train_task_relabelled(
             &mut none,
@@ -408,11 +381,8 @@ mod tests {
                 noise_scale: 3.0,
                 steps: 1,
                 radius,
-                until_held: None,
             };
-            relabel_round(&learner, env, &task, &[2.0], &relabel, 1, 0)
-                .unwrap()
-                .expect("no stopping rule")
+            relabel_round(&learner, env, &task, &[2.0], &relabel, 1, 0).unwrap()
         };
         let all = round(&mut env, 0.0);
         let huge = round(&mut env, 1e9);
