@@ -328,6 +328,42 @@ pub const PHASE_EVALUATION: &str = "evaluation";
 pub const PHASE_OPTIMIZER: &str = "search-and-step-selection";
 /// The phase of the learner's own rollouts: relabelling.
 pub const PHASE_RELABEL: &str = "relabelling";
+/// In a task's ledger: the ilqr's search before the local loop (the cross-entropy method or
+/// the learned-model teacher).
+pub const PHASE_SEARCH: &str = "search";
+/// In a task's ledger: the ilqr's step selection (best-eta's evaluation rollouts).
+pub const PHASE_STEP_SELECTION: &str = "step-selection";
+
+/// Appends `steps` environment steps of `phase` spent on stage `(task, iteration)` to this
+/// worker's ledger `<run dir>/task-steps-<role>-<instance>.tsv` (one
+/// `task<TAB>iteration<TAB>phase<TAB>steps` line), so the supervisor can write each task's
+/// counts into its results row. Call it once the work is done and before publishing its
+/// result. A stage redone after a restart appends its line again, and the reader keeps one
+/// per (task, iteration, phase). Nothing is written for 0 steps; errors are reported, not
+/// fatal.
+pub fn append_task_steps(
+    args: &WorkerArgs,
+    role: Role,
+    (task, iteration): (u32, u32),
+    phase: &str,
+    steps: u64,
+) {
+    use std::io::Write as _;
+    let Some(dir) = &args.out else { return };
+    if steps == 0 {
+        return;
+    }
+    let path = dir.join(format!("task-steps-{}-{}.tsv", role.name(), args.instance));
+    let line = format!("{task}\t{iteration}\t{phase}\t{steps}\n");
+    let written = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .and_then(|mut f| f.write_all(line.as_bytes()));
+    if let Err(e) = written {
+        eprintln!("{}: {}: {e}", role.name(), path.display());
+    }
+}
 
 /// Writes the environment steps this worker took, by phase, to
 /// `<run dir>/steps-<role>-<instance>.txt` (one `phase<TAB>count` line each) when it exits, so

@@ -202,9 +202,20 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 }
                 let (tx, rx) = mpsc::channel();
                 let config = config.clone();
+                let ledger = args.clone();
                 std::thread::spawn(move || {
                     let t0 = std::time::Instant::now();
+                    // Only this thread steps environments in this process meanwhile.
+                    let before = smtgps_sim::counter::steps_taken();
                     let r = train_task(&config, &mut learner, &data, &controller, id.0);
+                    let steps = smtgps_sim::counter::steps_taken() - before;
+                    smtgps_process::append_task_steps(
+                        &ledger,
+                        Role::EwcLearner,
+                        id,
+                        smtgps_process::PHASE_RELABEL,
+                        steps,
+                    );
                     let _ = tx.send((id, *learner, points, r, t0.elapsed()));
                 });
                 job = Some(rx);

@@ -12,8 +12,9 @@ use std::time::Duration;
 
 use smtgps_process::batch::Offer;
 use smtgps_process::{
-    Flow, Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs,
-    drain, drain_control, drain_slices, load_config, shape_of, worker_node,
+    Flow, Heartbeats, IterationBatch, PHASE_SEARCH, PHASE_STEP_SELECTION, ParentWatch,
+    ProcessError, StageId, Waiter, WorkerArgs, append_task_steps, drain, drain_control,
+    drain_slices, load_config, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::controller::LinearGaussianController;
@@ -50,6 +51,10 @@ pub struct Optimiser {
     /// The task's local loop, fed the same sample outcomes as the supervisor's: it says when the
     /// loop has stalled and the step starts afresh (`[search] retry_after`).
     local: LocalLoop,
+    /// Environment steps of the fresh starts since the worker last took this count (the
+    /// ledger's search, apart from the step selection around it); shared, so the count can be
+    /// taken while a step's controller is still borrowed.
+    retry_steps: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 /// The result of a step.
@@ -80,6 +85,7 @@ impl Optimiser {
             cost: None,
             controller: None,
             batch: None,
+            retry_steps: Default::default(),
         })
     }
 
@@ -88,6 +94,11 @@ impl Optimiser {
     pub fn with_config_path(mut self, path: &std::path::Path) -> Self {
         self.config_path = Some(path.to_path_buf());
         self
+    }
+
+    /// The count of the fresh starts' environment steps (see the field).
+    pub fn retry_steps(&self) -> std::sync::Arc<std::sync::atomic::AtomicU64> {
+        self.retry_steps.clone()
     }
 
     /// The run's (T, dX, dU).
@@ -259,7 +270,8 @@ impl Optimiser {
                 let mut controller = step.controller;
                 if let Some(attempt) = retry {
                     let period = self.period();
-                    match fresh_start_beside(
+                    let before = smtgps_sim::counter::steps_taken();
+                    let fresh = fresh_start_beside(
                         &self.config,
                         &condition,
                         self.config.run().seed,
@@ -267,7 +279,11 @@ impl Optimiser {
                         attempt,
                         period,
                         wait,
-                    ) {
+                    );
+                    let taken = smtgps_sim::counter::steps_taken() - before;
+                    self.retry_steps
+                        .fetch_add(taken, std::sync::atomic::Ordering::Relaxed);
+                    match fresh {
                         Ok(Some(c)) => {
                             eprintln!(
                                 "\nsmtgps-ilqr: task {} stalled (no sample succeeded in {} iterations); starting afresh from search attempt {attempt}",
@@ -331,6 +347,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let period = Duration::from_millis(config.pipeline().heartbeat_ms);
     let mut opt = Optimiser::new(config)?.with_config_path(&args.config);
     let shape = opt.shape();
+    let retry_steps = opt.retry_steps();
     let epoch = args.epoch;
     let node = worker_node(args, Role::Ilqr)?;
     let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
@@ -356,10 +373,13 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         }
         drain(WHO, &tasks, |t| {
             let t0 = std::time::Instant::now();
+            let before = smtgps_sim::counter::steps_taken();
             let step = opt.on_task(t.task, t.condition as usize, &mut || {
                 let _ = hb.tick(ProcessState::Busy);
             })?;
             clock.total += t0.elapsed();
+            let steps = smtgps_sim::counter::steps_taken() - before;
+            append_task_steps(args, Role::Ilqr, (t.task, 0), PHASE_SEARCH, steps);
             publish(&out, shape, step)?;
             Ok(Flow::Continue)
         })?;
@@ -381,10 +401,17 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 hb.send(ProcessState::Busy)?;
                 let d = m.dynamics()?;
                 let t0 = std::time::Instant::now();
+                let before = smtgps_sim::counter::steps_taken();
                 let step = opt.on_dynamics(id, &d, &mut || {
                     let _ = hb.tick(ProcessState::Busy);
                 });
                 clock.total += t0.elapsed();
+                // A stalled loop's fresh start is search, the rest step selection.
+                let steps = smtgps_sim::counter::steps_taken() - before;
+                let search = retry_steps.swap(0, std::sync::atomic::Ordering::Relaxed);
+                append_task_steps(args, Role::Ilqr, id, PHASE_SEARCH, search);
+                let selection = steps.saturating_sub(search);
+                append_task_steps(args, Role::Ilqr, id, PHASE_STEP_SELECTION, selection);
                 publish(&out, shape, step)?;
                 waiting = None;
             }

@@ -276,6 +276,7 @@ fn task_row(
         samples: t.n as usize,
         train_points: train_points * sup.env.dims().horizon,
         global,
+        steps: Some(sup.sampled.task(&sup.spawn.out, t.id)),
     }
 }
 

@@ -196,6 +196,8 @@ mod tests {
                 }])
                 .collect(),
             run_restarts: 0,
+            steps_to_learn: Vec::new(),
+            steps_to_evaluate: 0,
         }
     }
 

@@ -49,6 +49,7 @@ pub mod results;
 pub mod retention;
 mod startup;
 pub mod status;
+pub mod steps;
 pub mod tap;
 pub mod task_add;
 
@@ -131,6 +132,8 @@ struct Supervisor {
     /// environment has one): the local row's `benchmark_cost` (a task's row is written after
     /// the next task's loop has begun, so each keeps its own).
     local_benchmark: std::collections::BTreeMap<u32, f64>,
+    /// The samplers' environment steps seen so far, per task and phase (`steps`).
+    sampled: steps::SampledSteps,
     latest_dynamics: Option<(StageId, u32, Instant)>,
     latest_policy: Option<(StageId, u32, Instant)>,
     timings: Timings,
@@ -365,7 +368,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     results::write(
         &dir,
         "timings.md",
-        &results::timings_md(&sup.timings, n_samplers),
+        &(results::timings_md(&sup.timings, n_samplers) + &results::steps_md(&rows)),
     )?;
     Ok(RunSummary {
         dir,

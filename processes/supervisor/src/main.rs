@@ -415,6 +415,30 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
             .collect::<Vec<_>>()
             .join(", ")
     );
+    let per_task: Vec<u64> = s
+        .rows
+        .iter()
+        .filter_map(|r| r.steps.map(|t| t.learning()))
+        .collect();
+    if !per_task.is_empty() {
+        let counted: u64 = per_task.iter().sum();
+        println!(
+            "environment steps to learn, per task: {}{}",
+            per_task
+                .iter()
+                .map(u64::to_string)
+                .collect::<Vec<_>>()
+                .join(" / "),
+            if counted == learn {
+                String::new()
+            } else {
+                format!(
+                    " (they add up to {counted}, the workers' totals to {learn}: a resumed run's \
+                     earlier tasks, or rollouts a killed worker took, are in one count only)"
+                )
+            }
+        );
+    }
     println!(
         "smtgps: {} tasks in {:.2} s; the global policy alone succeeds on {ok} of {} tasks (the hold test), the local controllers failed on {failed}{held}; results in {}",
         s.rows.len(),

@@ -170,6 +170,8 @@ pub(crate) fn drive(sup: &mut Supervisor, dir: &Path) -> Result<Vec<TaskResult>,
             local_successes: sampled[m].successes,
             samples: n,
             train_points: n * sup.env.dims().horizon,
+            // MDGPS trains every condition at once: its steps are counted per run (timings.md).
+            steps: None,
             global: if m + 1 == rows {
                 std::mem::take(&mut global)
             } else {

@@ -125,6 +125,10 @@ impl Supervisor {
             match self.trajectories.receive() {
                 Ok(Some(m)) => {
                     let h = *m.header();
+                    let t_len = m.trajectory().map_or(0, |tr| tr.shape.t);
+                    let n = self.config.ilqr().samples as u32;
+                    self.sampled
+                        .count((h.task, h.iteration, h.sample, h.flags), n, t_len);
                     if self.batch.is_some() {
                         let o = self.outcome(&m)?;
                         if let Some(b) = &mut self.batch {

@@ -99,6 +99,9 @@ pub struct TaskResult {
     pub train_points: usize,
     /// The global policy on tasks 0..=task after training on this one.
     pub global: Vec<Evaluation>,
+    /// The environment steps spent on the task, by phase (None: not counted, in files written
+    /// before 2026-12-24).
+    pub steps: Option<crate::steps::TaskSteps>,
 }
 
 /// Wall time per stage, as the supervisor sees it (request to last result, go-ahead to
@@ -202,14 +205,24 @@ fn opt(v: Option<f64>) -> String {
 /// the final state and the `[ilqr] hold_steps` states before it), which the retention matrix
 /// counts. A local row's `success` is the local loop's own verdict, which holds already; its
 /// `benchmark_cost` is the mean of its samples' (empty in files written before 2026-12-23).
+/// The `steps_*` columns, on local rows, are the environment steps spent on the task by phase
+/// (`crate::steps`): the optimiser's search and step selection, the local controllers' samples,
+/// D_m's extra rollouts, the relabelling, and apart from learning the evaluation after the
+/// task (empty where not counted: MDGPS, and files written before 2026-12-24).
 pub fn results_csv(rows: &[TaskResult]) -> String {
     let mut s = String::from(
-        "after_task,task,condition,controller,iterations,successes,cost,final_goal_error,success,benchmark_cost,held\n",
+        "after_task,task,condition,controller,iterations,successes,cost,final_goal_error,success,benchmark_cost,held,steps_search,steps_selection,steps_samples,steps_dm,steps_relabel,steps_evaluation\n",
     );
     for r in rows {
+        let steps = r.steps.map_or(",,,,,".to_string(), |t| {
+            format!(
+                "{},{},{},{},{},{}",
+                t.search, t.selection, t.samples, t.dm, t.relabel, t.evaluation
+            )
+        });
         let _ = writeln!(
             s,
-            "{},{},{},local,{},{}/{},{},{},{},{},",
+            "{},{},{},local,{},{}/{},{},{},{},{},,{steps}",
             r.task,
             r.task,
             r.condition,
@@ -224,7 +237,7 @@ pub fn results_csv(rows: &[TaskResult]) -> String {
         for e in &r.global {
             let _ = writeln!(
                 s,
-                "{},{},{},global,,,{},{},{},{},{}",
+                "{},{},{},global,,,{},{},{},{},{},,,,,,",
                 r.task,
                 e.task,
                 e.condition,
@@ -237,7 +250,7 @@ pub fn results_csv(rows: &[TaskResult]) -> String {
             if let Some(n) = &e.noisy {
                 let _ = writeln!(
                     s,
-                    "{},{},{},global-noisy,,{}/{},{},{},{},{},",
+                    "{},{},{},global-noisy,,{}/{},{},{},{},{},,,,,,,",
                     r.task,
                     e.task,
                     e.condition,
@@ -282,10 +295,10 @@ pub fn parse_results_csv(text: &str) -> Result<Vec<TaskResult>, String> {
     for (i, line) in text.lines().enumerate().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
         let bad = |e: String| format!("line {}: {e}", i + 1);
-        // Files written before the `held` column have 10 fields; their rows read as held
-        // wherever they succeed.
-        if f.len() != 10 && f.len() != 11 {
-            return Err(bad(format!("{} fields, expected 11", f.len())));
+        // Files written before the `held` column have 10 fields (their rows read as held
+        // wherever they succeed), and before the `steps_*` columns 11.
+        if ![10, 11, 17].contains(&f.len()) {
+            return Err(bad(format!("{} fields, expected 17", f.len())));
         }
         let (after, task, condition) = (
             int(f[0], "after_task").map_err(bad)?,
@@ -307,6 +320,19 @@ pub fn parse_results_csv(text: &str) -> Result<Vec<TaskResult>, String> {
                     samples: n,
                     train_points: 0,
                     global: Vec::new(),
+                    steps: if f.len() == 17 && !f[11].is_empty() {
+                        let n = |i: usize| int(f[i], "steps").map(|v| v as u64);
+                        Some(crate::steps::TaskSteps {
+                            search: n(11).map_err(bad)?,
+                            selection: n(12).map_err(bad)?,
+                            samples: n(13).map_err(bad)?,
+                            dm: n(14).map_err(bad)?,
+                            relabel: n(15).map_err(bad)?,
+                            evaluation: n(16).map_err(bad)?,
+                        })
+                    } else {
+                        None
+                    },
                 });
             }
             kind @ ("global" | "global-noisy") => {
@@ -368,6 +394,9 @@ pub fn results_md(rows: &[TaskResult], header: &str) -> String {
             opt(r.local_benchmark)
         );
     }
+    if rows.iter().any(|r| r.steps.is_some()) {
+        s.push_str(&steps_md(rows));
+    }
     s.push_str("\n## Global policy alone after each task\n\n");
     s.push_str(
         "Noiseless: one rollout of the policy's mean. Noisy: rollouts with the policy's own noise \
@@ -402,6 +431,35 @@ pub fn results_md(rows: &[TaskResult], header: &str) -> String {
     if !rows.is_empty() {
         let _ = writeln!(s, "\n{}", verdict(rows));
         s.push_str(&crate::retention::Retention::of(rows).markdown());
+    }
+    s
+}
+
+/// The table of environment steps per task and phase (`crate::steps`).
+pub fn steps_md(rows: &[TaskResult]) -> String {
+    let mut s = String::from(
+        "\n## Environment steps per task\n\nEach a control step of the simulator, counted where it is taken \
+         (on a robot, each is a real one). To learn: the optimiser's search and step selection, \
+         the local controllers' samples and noiseless checks, D_m's extra rollouts and the \
+         relabelling; the evaluation only reports results.\n\n\
+         | task | search | step selection | samples | D_m | relabelling | to learn | evaluation |\n\
+         |---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        if let Some(t) = r.steps {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                r.task + 1,
+                t.search,
+                t.selection,
+                t.samples,
+                t.dm,
+                t.relabel,
+                t.learning(),
+                t.evaluation
+            );
+        }
     }
     s
 }
@@ -520,6 +578,14 @@ mod tests {
             local_successes: 5,
             samples: 5,
             train_points: 500,
+            steps: Some(crate::steps::TaskSteps {
+                search: 594,
+                selection: 0,
+                samples: 1089,
+                dm: 990,
+                relabel: 1782,
+                evaluation: 5049,
+            }),
             global: vec![Evaluation {
                 task: 0,
                 condition: 2,
@@ -551,16 +617,18 @@ mod tests {
         let csv = results_csv(&rows);
         assert_eq!(csv.lines().count(), 4);
         assert!(
-            csv.contains("0,0,2,local,7,5/5,12.500000,0.010000,yes,25.000000,\n"),
+            csv.contains(
+                "0,0,2,local,7,5/5,12.500000,0.010000,yes,25.000000,,594,0,1089,990,1782,5049\n"
+            ),
             "{csv}"
         );
         assert!(
-            csv.contains("0,0,2,global,,,13.000000,0.020000,yes,3.000000,yes\n"),
+            csv.contains("0,0,2,global,,,13.000000,0.020000,yes,3.000000,yes,,,,,,\n"),
             "{csv}"
         );
         // Means over the two noisy rollouts; one of two succeeds.
         assert!(
-            csv.contains("0,0,2,global-noisy,,1/2,15.000000,0.040000,no,5.000000,\n"),
+            csv.contains("0,0,2,global-noisy,,1/2,15.000000,0.040000,no,5.000000,,,,,,,\n"),
             "{csv}"
         );
         // It reads back into the same rows, the points trained on excepted.
@@ -568,8 +636,20 @@ mod tests {
         back[0].train_points = rows[0].train_points;
         assert_eq!(back, rows);
         assert!(parse_results_csv("h\n0,0,2,global,,,1,2,yes,\n").is_err());
+        // A file from before the steps columns (11 fields) reads with no counts.
+        let old: String = csv
+            .lines()
+            .map(|l| l.split(',').take(11).collect::<Vec<_>>().join(",") + "\n")
+            .collect();
+        let back = parse_results_csv(&old).unwrap();
+        assert_eq!(back[0].steps, None);
+        assert_eq!(back[0].global, rows[0].global);
         let md = results_md(&rows, "pendulum");
         assert!(md.contains("succeeds on 1 of 1 tasks"), "{md}");
+        assert!(
+            md.contains("| 1 | 594 | 0 | 1089 | 990 | 1782 | 4455 | 5049 |"),
+            "{md}"
+        );
         let t = timings_md(&Timings::default(), 2);
         assert!(t.contains("2 sampler(s)"));
     }

@@ -309,6 +309,7 @@ mod tests {
             local_successes: 0,
             samples: 1,
             train_points: 0,
+            steps: None,
             global: held
                 .iter()
                 .enumerate()

@@ -185,6 +185,7 @@ fn create_supervisor(
         batch: None,
         latest_controller: None,
         local_benchmark: Default::default(),
+        sampled: Default::default(),
         latest_dynamics: None,
         latest_policy: None,
         timings: Timings::default(),
@@ -327,6 +328,7 @@ fn is_run_file(name: &str) -> bool {
         "config.toml" | "results.md" | "results.csv" | "timings.md" | "status.json"
     ) || (name.starts_with("learner-after-task") && name.ends_with(".bin"))
         || ((name.starts_with("compute-") || name.starts_with("steps-")) && name.ends_with(".txt"))
+        || (name.starts_with("task-steps-") && name.ends_with(".tsv"))
 }
 
 /// Moves an earlier run's files out of `dir` into `dir/previous-N` (the first free N), so that

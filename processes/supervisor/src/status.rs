@@ -65,6 +65,13 @@ pub struct RunStatus {
     pub workers: Vec<WorkerStatus>,
     /// Restarts of the whole run so far (every worker, after a lost one).
     pub run_restarts: usize,
+    /// Environment steps spent to learn each task so far (tasks in order, from 1), every phase
+    /// counted (`crate::steps`).
+    #[serde(default)]
+    pub steps_to_learn: Vec<u64>,
+    /// Environment steps of the evaluations so far (results only).
+    #[serde(default)]
+    pub steps_to_evaluate: u64,
 }
 
 impl RunStatus {
@@ -94,6 +101,21 @@ impl RunStatus {
             age as f64 / 1e3,
             self.run_restarts
         ));
+        if !self.steps_to_learn.is_empty() {
+            let learn: u64 = self.steps_to_learn.iter().sum();
+            s.insert_str(
+                s.rfind("\n\nworker").unwrap_or(s.len()),
+                &format!(
+                    "\nenvironment steps: {learn} to learn (per task: {}), {} to evaluate",
+                    self.steps_to_learn
+                        .iter()
+                        .map(u64::to_string)
+                        .collect::<Vec<_>>()
+                        .join(" / "),
+                    self.steps_to_evaluate
+                ),
+            );
+        }
         for w in &self.workers {
             s.push_str(&format!(
                 "{}\t{}\t{}\t{}\t{}\t{}\n",
@@ -165,6 +187,7 @@ impl Supervisor {
                 }),
             })
             .collect();
+        let steps = self.sampled.all(&self.spawn.out);
         RunStatus {
             run: self.spawn.run.clone(),
             supervisor_pid: std::process::id(),
@@ -176,6 +199,8 @@ impl Supervisor {
             updated_unix_ms: unix_ms(),
             workers,
             run_restarts: self.timings.recoveries,
+            steps_to_learn: steps.values().map(|t| t.learning()).collect(),
+            steps_to_evaluate: steps.values().map(|t| t.evaluation).sum(),
         }
     }
 
@@ -230,6 +255,8 @@ mod tests {
                 busy_on: Some("policy-training task 2, iteration 9".into()),
             }],
             run_restarts: 2,
+            steps_to_learn: vec![4504, 990],
+            steps_to_evaluate: 297,
         };
         write_status(&dir, &s).unwrap();
         assert_eq!(read_status(&dir).unwrap(), s);
@@ -244,6 +271,12 @@ mod tests {
         );
         assert!(
             t.contains("smtgps-sampler 0 (pid 5)\t5\tyes\t40 ms ago\t1\tpolicy-training task 2, iteration 9"),
+            "{t}"
+        );
+        assert!(
+            t.contains(
+                "restarts of the whole run: 2\nenvironment steps: 5494 to learn (per task: 4504 / 990), 297 to evaluate\n\nworker"
+            ),
             "{t}"
         );
         assert!(s.text(false, 12_500).contains("no process of it is alive"));

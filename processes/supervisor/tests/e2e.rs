@@ -282,8 +282,15 @@ fn check_results_csv(csv: &str, config: &Path) {
         .collect();
     // Task 0: local + 1 global + 1 noisy row; task 1: local + 2 global + 2 noisy rows.
     assert_eq!(rows.len(), 8, "{csv}");
-    assert!(csv.starts_with("after_task,") && csv.lines().next().unwrap().ends_with(",held"));
-    assert!(rows.iter().all(|r| r.len() == 11), "{csv}");
+    assert!(
+        csv.starts_with("after_task,")
+            && csv
+                .lines()
+                .next()
+                .unwrap()
+                .ends_with(",held,steps_search,steps_selection,steps_samples,steps_dm,steps_relabel,steps_evaluation")
+    );
+    assert!(rows.iter().all(|r| r.len() == 17), "{csv}");
     for r in rows.iter().filter(|r| r[3] == "global") {
         // Held implies the last state succeeds (the hold test includes it).
         assert!(r[10] == "no" || r[8] == "yes", "{csv}");
@@ -388,6 +395,66 @@ fn check_step_counts(timings: &str, csv: &str, config: &Path) {
     let search_steps = phase("search-and-step-selection");
     assert!(search_steps >= searched * steps, "{timings}");
     assert_eq!(search_steps % steps, 0, "whole rollouts: {timings}");
+
+    // results.csv's per-task columns: each task's share of the same counts, to the config's
+    // arithmetic, and summed over the tasks the workers' own totals.
+    let per_task: Vec<(u64, [u64; 6])> = csv
+        .lines()
+        .filter(|l| l.split(',').nth(3) == Some("local"))
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            assert_eq!(f.len(), 17, "{l}");
+            let n = |i: usize| -> u64 { f[i].parse().unwrap_or_else(|_| panic!("{l}")) };
+            (n(4), [n(11), n(12), n(13), n(14), n(15), n(16)])
+        })
+        .collect();
+    let mut sums = [0u64; 6];
+    for (m, (k, s)) in per_task.iter().enumerate() {
+        let [search_m, _selection, samples, dm, relabel_m, evaluation] = *s;
+        let m = m as u64;
+        assert!(
+            samples >= k * (ilqr.samples as u64 + noiseless) * steps,
+            "task {m}: {s:?}"
+        );
+        assert!(
+            dm >= pipeline.collect_samples as u64 * steps,
+            "task {m}: {s:?}"
+        );
+        assert_eq!(
+            relabel_m,
+            policy.relabel_rounds as u64 * (policy.relabel_rollouts as u64 + 1) * steps,
+            "task {m}: {s:?}"
+        );
+        assert!(search_m >= searched / tasks * steps, "task {m}: {s:?}");
+        assert!(
+            evaluation >= (m + 1) * (1 + pipeline.noisy_evaluations as u64) * steps,
+            "task {m}: {s:?}"
+        );
+        if again == 0 {
+            assert_eq!(
+                dm,
+                pipeline.collect_samples as u64 * steps,
+                "task {m}: {s:?}"
+            );
+            assert_eq!(
+                samples,
+                k * (ilqr.samples as u64 + noiseless) * steps,
+                "task {m}: {s:?}"
+            );
+        }
+        for (a, b) in sums.iter_mut().zip(s) {
+            *a += b;
+        }
+    }
+    assert_eq!(sums[0] + sums[1], search_steps, "{csv}\n{timings}");
+    assert_eq!(
+        sums[2] + sums[3],
+        phase("local-controller-rollouts"),
+        "{csv}\n{timings}"
+    );
+    assert_eq!(sums[4], phase("relabelling"), "{csv}\n{timings}");
+    let hold = pipeline.hold_starts.len() as u64 * steps;
+    assert_eq!(sums[5] + hold, phase("evaluation"), "{csv}\n{timings}");
 }
 
 /// The learned-model teacher (`configs/pendulum-model.toml`, made small): its search runs
