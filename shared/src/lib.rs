@@ -23,6 +23,7 @@ pub mod config;
 pub mod controller;
 pub mod cost;
 pub mod ddpg;
+pub mod durable;
 pub mod dynamics;
 pub mod experiment;
 pub mod ilqr;

@@ -298,13 +298,15 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
     interrupted("creating the run's services")?;
 
     let done = if opts.resume {
-        let (rows, checkpoint, task) = startup::resume_point(&dir, &config, &layout)?;
-        sup.spawn.resume = Some((checkpoint, task));
+        let (rows, resume) = startup::resume_point(&dir, &config, &layout)?;
+        sup.spawn.resume = resume;
         rows
     } else {
         Vec::new()
     };
-    let abs_dir = startup::prepare_run_dir(&dir, &config_text, !opts.resume)?;
+    // A fresh run, or a resumed one with nothing to continue from, starts in a clean directory.
+    let archive = !opts.resume || sup.spawn.resume.is_none();
+    let abs_dir = startup::prepare_run_dir(&dir, &config_text, archive)?;
     sup.spawn.config = abs_dir.join("config.toml");
     sup.spawn.out = abs_dir;
 

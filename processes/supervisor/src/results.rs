@@ -544,10 +544,12 @@ pub fn timings_md(t: &Timings, samplers: usize) -> String {
     s
 }
 
-/// Writes `name` into `dir`.
+/// Writes `name` into `dir` durably (complete or absent after any crash: a temporary file,
+/// fsync, rename; `smtgps_shared::durable`).
 pub fn write(dir: &Path, name: &str, text: &str) -> Result<(), ProcessError> {
     let path = dir.join(name);
-    std::fs::write(&path, text).map_err(|e| ProcessError::io(path.display(), e))
+    smtgps_shared::durable::write_durably(&path, text.as_bytes())
+        .map_err(|e| ProcessError::io(path.display(), e))
 }
 
 /// Appends `text` to `name` in `dir`.

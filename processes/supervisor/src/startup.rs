@@ -223,26 +223,29 @@ pub(crate) fn prepare_run_dir(
     Ok(abs_dir)
 }
 
-/// Where a resumed run continues: the results rows of the tasks before its last checkpoint, the
-/// checkpoint, and the last task it was trained on. The checkpoint must load with this config's
+/// Where a resumed run continues: the results rows of the tasks before its last checkpoint and
+/// (the checkpoint, the last task it was trained on), or no rows and None when no task has both
+/// yet (the run then starts from the beginning). The checkpoint must load with this config's
 /// network and hold this config's `[policy]` settings; the results must cover those tasks.
 pub(crate) fn resume_point(
     dir: &Path,
     config: &Config,
     layout: &smtgps_shared::policy::MlpLayout,
-) -> Result<(Vec<crate::results::TaskResult>, PathBuf, u32), ProcessError> {
+) -> Result<(Vec<crate::results::TaskResult>, Option<Resume>), ProcessError> {
     let tasks = config.run().task_order.len();
     // A task's checkpoint is written when its S-step ends, its results row when its report is
     // out (after the next task's local loop): the run resumes after the last task with both.
+    // Each file is written durably (complete or absent), so what is there is whole.
     let reported = results_rows(dir)?;
     let Some(n) = (1..=tasks.min(reported))
         .rev()
         .find(|n| dir.join(format!("learner-after-task{n}.bin")).is_file())
     else {
-        return Err(ProcessError::Usage(format!(
-            "--resume: {} holds no checkpoint (learner-after-taskN.bin) of a task its results.csv reports; start the run without --resume",
+        eprintln!(
+            "smtgps: resuming {}: no task has both its checkpoint (learner-after-taskN.bin) and its results row yet, so the run starts from the beginning (the earlier files move to previous-N/)",
             dir.display()
-        )));
+        );
+        return Ok((Vec::new(), None));
     };
     let (rows, checkpoint) = resume_at(dir, config, layout, n, "--resume")?;
     eprintln!(
@@ -250,7 +253,7 @@ pub(crate) fn resume_point(
         dir.display(),
         checkpoint.display()
     );
-    Ok((rows, checkpoint, n as u32 - 1))
+    Ok((rows, Some((checkpoint, n as u32 - 1))))
 }
 
 /// A resumed learner's checkpoint and the last task it was trained on (0-based).

@@ -2297,3 +2297,124 @@ fn mdgps_through_the_workers_equals_the_single_process_loop() {
     assert!(e.contains("MDGPS") && e.contains("resumed"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The supervisor alone, or every process of the run at once (a power cut: `kill -9` of the
+/// process group), killed at moments from the first iteration to the last task's training:
+/// `smtgps run --resume` then continues from the last task whose checkpoint and results row
+/// both exist (from the beginning when there is none yet) and ends with the undisturbed run's
+/// results, checkpoints and tables, byte for byte.
+#[test]
+fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
+    use std::os::unix::process::CommandExt as _;
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("kill-resume");
+    let config = short_variant(
+        &dir,
+        "pendulum-kill-resume.toml",
+        &[("steps_per_task = 400", "steps_per_task = 3000")],
+    );
+    let pid = std::process::id();
+    let calm = format!("e2e-kr-calm-{pid}");
+    let o = run(&config, &["--run", &calm], &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let files = [
+        "results.csv",
+        "results.md",
+        "learner-after-task1.bin",
+        "learner-after-task2.bin",
+    ];
+    let read = |name: &str, f: &str| std::fs::read(dir.join("runs").join(name).join(f)).unwrap();
+    // (task, iteration, whole group): the first iterations (nothing saved yet), the end of
+    // task 1, the second task's loop (task 1 trained beside it), and its last iterations; an
+    // iteration of 0 is the moment task 1's row is written (task 2 then trains: the run
+    // resumes after task 1).
+    for (i, (task, iteration, group)) in [
+        (1, 1, false),
+        (1, 9, true),
+        (2, 3, false),
+        (2, 9, true),
+        (2, 0, false),
+        (2, 0, true),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let name = format!("e2e-kr-{i}-{pid}");
+        let mut job = Command::new(smtgps())
+            .arg("run")
+            .arg(&config)
+            .args(["--run", &name])
+            .current_dir(&dir)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .process_group(0)
+            .spawn()
+            .unwrap();
+        let status = dir.join("runs").join(&name).join("status.json");
+        let moment = format!("task {task} iteration {iteration} (group {group})");
+        let start = Instant::now();
+        let workers: Vec<u32> = loop {
+            let text = std::fs::read_to_string(&status).unwrap_or_default();
+            let now = if iteration == 0 {
+                reported(&dir.join("runs").join(&name), 1)
+            } else {
+                reached(&text, task, iteration)
+            };
+            if now && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) {
+                break v["workers"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .filter_map(|w| w["pid"].as_u64().map(|p| p as u32))
+                    .collect();
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(60),
+                "{moment} never came: {text}"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        let target = if group {
+            format!("-{}", job.id())
+        } else {
+            job.id().to_string()
+        };
+        let k = Command::new("kill")
+            .args(["-9", "--", &target])
+            .status()
+            .unwrap();
+        assert!(k.success(), "{moment}");
+        let _ = job.wait();
+        // The workers see their parent gone and stop (or were killed with it).
+        let start = Instant::now();
+        while workers
+            .iter()
+            .any(|p| Path::new(&format!("/proc/{p}")).exists())
+        {
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "{moment}: workers {workers:?} outlived the supervisor"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let o = run(&config, &["--run", &name, "--resume"], &dir);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{moment}: {stderr}");
+        let from = if iteration == 0 {
+            "after task 1 of 2"
+        } else {
+            "starts from the beginning"
+        };
+        assert!(stderr.contains(from), "{moment}: {stderr}");
+        for f in files {
+            assert!(
+                read(&calm, f) == read(&name, f),
+                "{moment}: {f} differs from the undisturbed run's ({stderr})"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -109,17 +109,13 @@ impl PolicyLearner {
         w.0
     }
 
-    /// Writes the state to `path` (through a temporary file beside it and a rename, so a reader
-    /// never sees half a file).
+    /// Writes the state to `path` durably (`crate::durable`: a temporary file beside it,
+    /// fsync, rename), so a reader never sees half a file, even after a power cut.
     pub fn save(&self, path: &Path) -> Result<(), PolicyError> {
-        let io = |source| PolicyError::Io {
+        crate::durable::write_durably(path, &self.to_bytes()).map_err(|source| PolicyError::Io {
             path: path.to_path_buf(),
             source,
-        };
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
-        std::fs::write(&tmp, self.to_bytes()).map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
+        })
     }
 
     /// Reads a state file written by [`Self::save`]; `expected_sizes` (if given) are the layer
