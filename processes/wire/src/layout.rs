@@ -118,6 +118,13 @@ fn check(
     }
 }
 
+/// The whole payload's length for `shape`, or `usize::MAX` (which no slice of f64 has) where
+/// the dimensions overflow: a splitter then refuses the slice instead of wrapping around to a
+/// length that matches and splitting past its end.
+fn whole(layout: Layout, shape: Shape) -> usize {
+    layout.checked_len(shape).unwrap_or(usize::MAX)
+}
+
 /// Splits `s` at the given part lengths (which must sum to `s.len()`, checked by the caller).
 fn split_parts<const N: usize>(mut s: &[f64], lens: [usize; N]) -> [&[f64]; N] {
     let mut out: [&[f64]; N] = [&[]; N];
@@ -167,7 +174,12 @@ pub struct TrajectorySlices<'a> {
 
 /// Splits a trajectory payload of `shape` into xs, us, costs (no copy).
 pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>, WireError> {
-    check("trajectory", "whole", s.len(), trajectory_len(shape))?;
+    check(
+        "trajectory",
+        "whole",
+        s.len(),
+        whole(Layout::Trajectory, shape),
+    )?;
     let [xs, us, costs] = split_parts(s, trajectory_parts_len(shape));
     Ok(TrajectorySlices {
         shape,
@@ -182,7 +194,12 @@ pub fn split_trajectory_mut(
     s: &mut [f64],
     shape: Shape,
 ) -> Result<TrajectoryBuffers<'_>, WireError> {
-    check("trajectory", "whole", s.len(), trajectory_len(shape))?;
+    check(
+        "trajectory",
+        "whole",
+        s.len(),
+        whole(Layout::Trajectory, shape),
+    )?;
     let [xs, us, costs] = split_parts_mut(s, trajectory_parts_len(shape));
     Ok(TrajectoryBuffers {
         shape,
@@ -289,7 +306,12 @@ pub type ControllerSlices<'a> = smtgps_shared::lqr::ControllerRef<'a>;
 
 /// Splits a controller payload of `shape` into K, k, covar, chol, inv (no copy).
 pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, WireError> {
-    check("controller", "whole", s.len(), controller_len(shape))?;
+    check(
+        "controller",
+        "whole",
+        s.len(),
+        whole(Layout::Controller, shape),
+    )?;
     let [gain, bias, covar, chol_covar, inv_covar] = split_parts(s, controller_parts_len(shape));
     Ok(ControllerSlices {
         shape,
@@ -303,7 +325,12 @@ pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>,
 
 /// Splits a controller payload of `shape` for writing in place.
 pub fn split_controller_mut(s: &mut [f64], shape: Shape) -> Result<ControllerMut<'_>, WireError> {
-    check("controller", "whole", s.len(), controller_len(shape))?;
+    check(
+        "controller",
+        "whole",
+        s.len(),
+        whole(Layout::Controller, shape),
+    )?;
     let [gain, bias, covar, chol_covar, inv_covar] =
         split_parts_mut(s, controller_parts_len(shape));
     Ok(ControllerMut {
@@ -358,7 +385,7 @@ pub struct DynamicsSlicesMut<'a> {
 
 /// Splits a dynamics payload of `shape` into fm, fv, dynsig, x0mu, x0sigma (no copy).
 pub fn split_dynamics(s: &[f64], shape: Shape) -> Result<DynamicsSlices<'_>, WireError> {
-    check("dynamics", "whole", s.len(), dynamics_len(shape))?;
+    check("dynamics", "whole", s.len(), whole(Layout::Dynamics, shape))?;
     let [fm, fv, dynsig, x0mu, x0sigma] = split_parts(s, dynamics_parts_len(shape));
     Ok(DynamicsSlices {
         shape,
@@ -372,7 +399,7 @@ pub fn split_dynamics(s: &[f64], shape: Shape) -> Result<DynamicsSlices<'_>, Wir
 
 /// Splits a dynamics payload of `shape` for writing in place.
 pub fn split_dynamics_mut(s: &mut [f64], shape: Shape) -> Result<DynamicsSlicesMut<'_>, WireError> {
-    check("dynamics", "whole", s.len(), dynamics_len(shape))?;
+    check("dynamics", "whole", s.len(), whole(Layout::Dynamics, shape))?;
     let [fm, fv, dynsig, x0mu, x0sigma] = split_parts_mut(s, dynamics_parts_len(shape));
     Ok(DynamicsSlicesMut {
         shape,
@@ -415,6 +442,27 @@ mod tests {
 
     fn ramp(n: usize) -> Vec<f64> {
         (0..n).map(|i| i as f64).collect()
+    }
+
+    /// Dimensions whose products wrap around to the slice's length (0 here: 2³² · 2³² = 2⁶⁴)
+    /// are refused, not split past the slice's end.
+    #[test]
+    fn dimensions_that_overflow_are_refused() {
+        let big = 1usize << 32;
+        let empty: &[f64] = &[];
+        let mut none: Vec<f64> = Vec::new();
+        // t (dX + dU + 1) = 2⁶⁴ ≡ 0.
+        let s = Shape::new(big, big - 2, 1);
+        assert!(split_trajectory(empty, s).is_err());
+        assert!(split_trajectory_mut(&mut none, s).is_err());
+        // t dU dX + t dU + 3 t dU² with t = 2³², dU = 2³², dX = 0: 2⁶⁴ (1 + 3 · 2³²) ≡ 0.
+        let s = Shape::new(big, 0, big);
+        assert!(split_controller(empty, s).is_err());
+        assert!(split_controller_mut(&mut none, s).is_err());
+        // dX = 2⁶⁴ − 1 ≡ −1, dU = 1: t dX (dX + dU) + t dX + t dX² + dX + dX² ≡ 0 + −t + t + −1 + 1.
+        let s = Shape::new(5, usize::MAX, 1);
+        assert!(split_dynamics(empty, s).is_err());
+        assert!(split_dynamics_mut(&mut none, s).is_err());
     }
 
     #[test]
