@@ -57,8 +57,8 @@ pub enum ProcessError {
         /// Its live nodes.
         live: Vec<String>,
     },
-    /// Ctrl-C.
-    #[error("interrupted (Ctrl-C){}", .0.as_deref().map(|d| format!(" while {d}")).unwrap_or_default())]
+    /// Ctrl-C (or SIGTERM, SIGHUP: the signal is named).
+    #[error("interrupted ({}){}", signal_name(), .0.as_deref().map(|d| format!(" while {d}")).unwrap_or_default())]
     Interrupted(Option<String>),
     /// A worker died or stopped answering, past what the run can absorb.
     #[error("{0}; the run stops")]
@@ -84,5 +84,14 @@ impl ProcessError {
             path: path.to_string(),
             source,
         }
+    }
+}
+
+/// The name of the signal that asked for the shutdown ("Ctrl-C" for SIGINT or none).
+fn signal_name() -> &'static str {
+    match crate::shutdown_signal() {
+        Some(15) => "SIGTERM",
+        Some(1) => "SIGHUP",
+        _ => "Ctrl-C",
     }
 }

@@ -17,8 +17,8 @@ pub use inbox::{Flow, Inbox, Waiter, drain, drain_control, drain_slices, log_rej
 pub use worker::{
     ComputeClock, Heartbeats, PHASE_EVALUATION, PHASE_LOCAL, PHASE_OPTIMIZER, PHASE_RELABEL,
     PHASE_SEARCH, PHASE_STEP_SELECTION, ParentWatch, WorkerArgs, append_task_steps, install_ctrlc,
-    is_shutdown, load_config, process_alive, quiet_iceoryx, say, shape_of, wait_any, worker_node,
-    write_steps,
+    is_shutdown, load_config, process_alive, quiet_iceoryx, say, shape_of, shutdown_signal,
+    wait_any, worker_node, write_steps,
 };
 
 /// (task, iteration) as one ordered key.

@@ -1,7 +1,7 @@
 //! The command line, Ctrl-C, heartbeats and waits of every worker process.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::{
@@ -136,7 +136,13 @@ pub fn process_alive(pid: u32) -> bool {
     r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
 }
 
-static SHUTDOWN: AtomicBool = AtomicBool::new(false);
+/// The number of the signal that asked for the shutdown (0: none yet).
+static SHUTDOWN: std::sync::OnceLock<std::sync::Arc<std::sync::atomic::AtomicUsize>> =
+    std::sync::OnceLock::new();
+
+fn shutdown_flag() -> &'static std::sync::Arc<std::sync::atomic::AtomicUsize> {
+    SHUTDOWN.get_or_init(Default::default)
+}
 
 /// Silences iceoryx2's warnings (e.g. "no config file was loaded": the defaults are what a run
 /// uses) unless `IOX2_LOG_LEVEL` asks for them.
@@ -144,16 +150,30 @@ pub fn quiet_iceoryx() {
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
 }
 
-/// Installs a Ctrl-C (SIGINT/SIGTERM) handler that sets the flag [`is_shutdown`] reads.
+/// Installs handlers of Ctrl-C (SIGINT), SIGTERM and SIGHUP that record the signal for
+/// [`is_shutdown`] and [`shutdown_signal`] (the process then stops at its next check).
 pub fn install_ctrlc() -> Result<(), ProcessError> {
+    use signal_hook::consts::signal::{SIGHUP, SIGINT, SIGTERM};
     quiet_iceoryx();
-    ctrlc::set_handler(|| SHUTDOWN.store(true, Ordering::SeqCst))
-        .map_err(|e| ProcessError::Ctrlc(e.to_string()))
+    for signal in [SIGINT, SIGTERM, SIGHUP] {
+        signal_hook::flag::register_usize(signal, shutdown_flag().clone(), signal as usize)
+            .map_err(|e| ProcessError::Ctrlc(e.to_string()))?;
+    }
+    Ok(())
 }
 
-/// Whether Ctrl-C was pressed.
+/// Whether Ctrl-C (or SIGTERM, SIGHUP) came.
 pub fn is_shutdown() -> bool {
-    SHUTDOWN.load(Ordering::SeqCst)
+    shutdown_signal().is_some()
+}
+
+/// The signal that asked for the shutdown, if one did: a command that stops for it exits with
+/// 128 + its number, as shells expect (130 after Ctrl-C, 143 after SIGTERM).
+pub fn shutdown_signal() -> Option<i32> {
+    match shutdown_flag().load(Ordering::SeqCst) {
+        0 => None,
+        s => i32::try_from(s).ok(),
+    }
 }
 
 /// A process's heartbeat publisher: [`Heartbeats::tick`] sends one when the period is up.

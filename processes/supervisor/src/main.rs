@@ -314,7 +314,11 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::FAILURE
+            // Stopped by a signal: 128 + its number, as shells expect (130 after Ctrl-C).
+            match smtgps_process::shutdown_signal().and_then(|s| u8::try_from(128 + s).ok()) {
+                Some(code) => ExitCode::from(code),
+                None => ExitCode::FAILURE,
+            }
         }
     }
 }

@@ -902,6 +902,13 @@ fn signal_mid_run_shuts_every_worker_down_cleanly(signal: &str, to_group: bool) 
     assert!(start.elapsed() < Duration::from_secs(10), "{stderr}");
     assert!(!o.status.success(), "{stderr}");
     assert!(stderr.contains("interrupted"), "{stderr}");
+    // 128 + the signal's number, as shells expect.
+    let code = match signal {
+        "INT" => 130,
+        "TERM" => 143,
+        other => panic!("no exit status known for SIG{other}"),
+    };
+    assert_eq!(o.status.code(), Some(code), "{stderr}");
     assert!(
         !stderr.contains("killed"),
         "a worker did not exit on Shutdown:\n{stderr}"
