@@ -301,7 +301,12 @@ fn main() -> ExitCode {
             sequential,
         } => mdgps_cmd::run(&config, seed, out, iterations, policy_steps, sequential),
         Command::Experiment(mut settings) => {
-            settings.command = std::env::args().collect::<Vec<_>>().join(" ");
+            // The command as the user would type it (not the binary's path on this machine):
+            // the build's commit names the binary in the provenance.
+            settings.command = std::iter::once("smtgps".to_string())
+                .chain(std::env::args().skip(1))
+                .collect::<Vec<_>>()
+                .join(" ");
             smtgps_supervisor::experiment::run(settings)
         }
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {

@@ -2226,6 +2226,20 @@ fn check_every_experiment_folder(out: &Path) {
             md.contains("Wall time of this call") && !md.contains("Partial"),
             "{md}"
         );
+        // The binary is named by its build's commit, the command as typed (no local path).
+        let commit = String::from_utf8(
+            Command::new("git")
+                .args(["rev-parse", "HEAD"])
+                .output()
+                .unwrap()
+                .stdout,
+        )
+        .unwrap();
+        assert!(
+            md.contains(&format!("- Build: commit `{}`", commit.trim()))
+                && md.contains("- Command: `smtgps experiment "),
+            "{md}"
+        );
     }
 }
 
