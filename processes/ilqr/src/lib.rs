@@ -51,10 +51,6 @@ pub struct Optimiser {
     /// The task's local loop, fed the same sample outcomes as the supervisor's: it says when the
     /// loop has stalled and the step starts afresh (`[search] retry_after`).
     local: LocalLoop,
-    /// Environment steps of the fresh starts since the worker last took this count (the
-    /// ledger's search, apart from the step selection around it); shared, so the count can be
-    /// taken while a step's controller is still borrowed.
-    retry_steps: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 /// The result of a step.
@@ -85,7 +81,6 @@ impl Optimiser {
             cost: None,
             controller: None,
             batch: None,
-            retry_steps: Default::default(),
         })
     }
 
@@ -94,11 +89,6 @@ impl Optimiser {
     pub fn with_config_path(mut self, path: &std::path::Path) -> Self {
         self.config_path = Some(path.to_path_buf());
         self
-    }
-
-    /// The count of the fresh starts' environment steps (see the field).
-    pub fn retry_steps(&self) -> std::sync::Arc<std::sync::atomic::AtomicU64> {
-        self.retry_steps.clone()
     }
 
     /// The run's (T, dX, dU).
@@ -196,11 +186,12 @@ impl Optimiser {
 
     /// Dynamics of (task, iteration) (a view over the received message): the LQR step, and
     /// a fresh start from a new search if the loop stalled (`wait` is called about every
-    /// heartbeat period while it runs).
+    /// heartbeat period while it runs; its environment steps are added to `search_steps`).
     pub fn on_dynamics(
         &mut self,
         id: StageId,
         dynamics: &DynamicsSlices<'_>,
+        search_steps: &mut u64,
         wait: &mut dyn FnMut(),
     ) -> Step<'_> {
         let Some((cid, _)) = &self.controller else {
@@ -280,9 +271,7 @@ impl Optimiser {
                         period,
                         wait,
                     );
-                    let taken = smtgps_sim::counter::steps_taken() - before;
-                    self.retry_steps
-                        .fetch_add(taken, std::sync::atomic::Ordering::Relaxed);
+                    *search_steps += smtgps_sim::counter::steps_taken() - before;
                     match fresh {
                         Ok(Some(c)) => {
                             eprintln!(
@@ -347,7 +336,6 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let period = Duration::from_millis(config.pipeline().heartbeat_ms);
     let mut opt = Optimiser::new(config)?.with_config_path(&args.config);
     let shape = opt.shape();
-    let retry_steps = opt.retry_steps();
     let epoch = args.epoch;
     let node = worker_node(args, Role::Ilqr)?;
     let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
@@ -402,13 +390,13 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                 let d = m.dynamics()?;
                 let t0 = std::time::Instant::now();
                 let before = smtgps_sim::counter::steps_taken();
-                let step = opt.on_dynamics(id, &d, &mut || {
+                let mut search = 0;
+                let step = opt.on_dynamics(id, &d, &mut search, &mut || {
                     let _ = hb.tick(ProcessState::Busy);
                 });
                 clock.total += t0.elapsed();
                 // A stalled loop's fresh start is search, the rest step selection.
                 let steps = smtgps_sim::counter::steps_taken() - before;
-                let search = retry_steps.swap(0, std::sync::atomic::Ordering::Relaxed);
                 append_task_steps(args, Role::Ilqr, id, PHASE_SEARCH, search);
                 let selection = steps.saturating_sub(search);
                 append_task_steps(args, Role::Ilqr, id, PHASE_STEP_SELECTION, selection);

@@ -88,7 +88,7 @@ fn one_step_equals_the_single_process_step_and_repeats_republish() {
     .concat();
     let dslices = split_dynamics(&dpayload, shape).unwrap();
     assert!(matches!(
-        opt.on_dynamics((0, 0), &dslices, &mut || {}),
+        opt.on_dynamics((0, 0), &dslices, &mut 0, &mut || {}),
         Step::NotReady
     ));
     for (s, tr) in samples.iter().enumerate().rev() {
@@ -100,11 +100,11 @@ fn one_step_equals_the_single_process_step_and_repeats_republish() {
         opt.on_trajectory(&h, &split_trajectory(&p, shape).unwrap());
     }
     assert!(opt.ready_for((0, 0)));
-    match opt.on_dynamics((0, 0), &dslices, &mut || {}) {
+    match opt.on_dynamics((0, 0), &dslices, &mut 0, &mut || {}) {
         Step::Controller((0, 1), c) => assert_eq!(c, &want),
         other => panic!("{other:?}"),
     }
-    match opt.on_dynamics((0, 0), &dslices, &mut || {}) {
+    match opt.on_dynamics((0, 0), &dslices, &mut 0, &mut || {}) {
         Step::Controller((0, 1), c) => assert_eq!(c, &want),
         other => panic!("{other:?}"),
     }

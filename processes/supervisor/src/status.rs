@@ -90,7 +90,7 @@ impl RunStatus {
             }
         );
         s.push_str(&format!(
-            "task {}/{}; last: {}\nupdated {:.1} s ago; restarts of the whole run: {}\n\nworker\tpid\talive\tlast heartbeat\trestarts\tbusy on\n",
+            "task {}/{}; last: {}\nupdated {:.1} s ago; restarts of the whole run: {}\n",
             self.task,
             self.tasks,
             if self.progress.is_empty() {
@@ -102,20 +102,15 @@ impl RunStatus {
             self.run_restarts
         ));
         if !self.steps_to_learn.is_empty() {
-            let learn: u64 = self.steps_to_learn.iter().sum();
-            s.insert_str(
-                s.rfind("\n\nworker").unwrap_or(s.len()),
-                &format!(
-                    "\nenvironment steps: {learn} to learn (per task: {}), {} to evaluate",
-                    self.steps_to_learn
-                        .iter()
-                        .map(u64::to_string)
-                        .collect::<Vec<_>>()
-                        .join(" / "),
-                    self.steps_to_evaluate
-                ),
-            );
+            let per_task: Vec<String> = self.steps_to_learn.iter().map(u64::to_string).collect();
+            s.push_str(&format!(
+                "environment steps: {} to learn (per task: {}), {} to evaluate\n",
+                self.steps_to_learn.iter().sum::<u64>(),
+                per_task.join(" / "),
+                self.steps_to_evaluate
+            ));
         }
+        s.push_str("\nworker\tpid\talive\tlast heartbeat\trestarts\tbusy on\n");
         for w in &self.workers {
             s.push_str(&format!(
                 "{}\t{}\t{}\t{}\t{}\t{}\n",

@@ -89,11 +89,7 @@ impl SampledSteps {
 
     /// Task `task`'s steps: these and the workers' ledgers in `dir`.
     pub fn task(&self, dir: &Path, task: u32) -> TaskSteps {
-        let mut s = self.steps.get(&task).copied().unwrap_or_default();
-        if let Some(w) = read_ledgers(dir).get(&task) {
-            s.add(w);
-        }
-        s
+        self.all(dir).remove(&task).unwrap_or_default()
     }
 
     /// Every task's steps so far (these and the workers' ledgers in `dir`), by task.
