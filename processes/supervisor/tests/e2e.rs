@@ -1628,10 +1628,14 @@ fn check_recorded_rollouts(
 
 /// Checks in the recording `full` that the S-steps ran beside the other stages: task 2's
 /// assignment went out before task 1's policy came (in the strict order it follows the policy),
-/// and task 1's policy was evaluated while task 2 trained (after the learner's heartbeats said
-/// it was busy training task 2, before task 2's policy). The tap stamps each message as it
-/// drains its channel, so two messages microseconds apart on two channels may be stamped in
-/// either order; these are tens of milliseconds apart.
+/// and task 1's policy was evaluated while task 2 was under way (after task 2's first rollout,
+/// before task 2's policy; in the strict order the evaluation ends before task 2 begins).
+///
+/// The tap stamps each message as it drains its channel, so two messages a few milliseconds
+/// apart on two channels may be stamped in either order when the tap is slow to run (a loaded
+/// 2-core machine): the evaluation follows the learner's Busy heartbeat by about a millisecond,
+/// so that heartbeat is no anchor for it. The anchors here are hundreds of milliseconds
+/// (a training) to seconds (a local loop) away from what they bound.
 fn check_training_overlaps_the_next_task(full: &Path, run_name: &str) {
     use smtgps_supervisor::tap::encode::decode_slice;
     let bytes = std::fs::read(full).unwrap();
@@ -1639,6 +1643,7 @@ fn check_training_overlaps_the_next_task(full: &Path, run_name: &str) {
     let mut busy = [None, None];
     let mut policy = [None, None];
     let mut assigned = None;
+    let mut task_2_began = false;
     let (mut beside, mut evaluated_beside) = (0, 0);
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
@@ -1657,13 +1662,15 @@ fn check_training_overlaps_the_next_task(full: &Path, run_name: &str) {
             policy[task] = policy[task].or(Some(t));
         } else if m.channel.topic == topic("trajectory") {
             let h = decode_slice(&m.data).unwrap().0;
-            let evaluation = h.flags & smtgps_wire::FLAG_EVALUATION != 0;
+            let global_evaluation = h.flags & smtgps_wire::FLAG_EVALUATION != 0
+                && h.flags & smtgps_wire::FLAG_GLOBAL_POLICY != 0;
             if busy[0].is_some() && policy[0].is_none() && h.task == 1 {
                 beside += 1;
             }
-            if busy[1].is_some() && policy[1].is_none() && h.task == 0 && evaluation {
+            if task_2_began && policy[1].is_none() && h.task == 0 && global_evaluation {
                 evaluated_beside += 1;
             }
+            task_2_began |= h.task == 1;
         }
     }
     let (assigned, policy_1) = (assigned.unwrap(), policy[0].unwrap());
@@ -1674,11 +1681,11 @@ fn check_training_overlaps_the_next_task(full: &Path, run_name: &str) {
     );
     assert!(
         evaluated_beside > 0,
-        "no evaluation of task 1's policy while task 2 trained"
+        "no evaluation of task 1's policy after task 2's first rollout, before task 2's policy"
     );
     eprintln!(
         "{beside} rollouts of task 2 while task 1 trained; {evaluated_beside} evaluation \
-         rollouts of task 1's policy while task 2 trained"
+         rollouts of task 1's policy while task 2 was under way"
     );
 }
 
