@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The retention matrix over seeds (docs/design.md §6): runs `smtgps run CONFIG --seed S` for
-# S = 1..SEEDS with the config's values changed by section.key=value overrides, then prints
-# `smtgps retention` over the runs (per seed: after each task, which tasks hold; ACC, BWT, the
-# lower triangle and the causes of its failures; then the totals).
+# S = 1..SEEDS with the config's values changed by section.key=value overrides (as `--set`),
+# then prints `smtgps retention` over the runs (per seed: after each task, which tasks hold;
+# ACC, BWT, the lower triangle and the causes of its failures; then the totals).
 #
 #   scripts/retention-sweep.sh OUT CONFIG SEEDS [section.key=value ...]
 #   scripts/retention-sweep.sh /tmp/sweep/lwf1 configs/pendulum.toml 10 policy.lwf_lambda=1.0
@@ -17,19 +17,14 @@ out=$1 config=$2 seeds=$3
 shift 3
 bin="$(dirname "$0")/../target/release/smtgps"
 mkdir -p "$out"
+# The resolved config with the overrides, kept beside the runs (each key must exist: a
+# misspelt one is refused with the nearest valid key).
 cfg="$out/config.toml"
-cp "$config" "$cfg"
+sets=()
 for kv in "$@"; do
-  key=${kv%%=*} value=${kv#*=}
-  section=${key%%.*} name=${key#*.}
-  awk -v s="[$section]" -v k="$name" -v v="$value" '
-    /^\[/ { in_s = ($0 == s) }
-    in_s && $0 ~ "^" k "[ ]*=" { sub(/=[^#]*/, "= " v " "); found = 1 }
-    { print }
-    END { if (!found) { print "retention-sweep: no key " k " in section " s > "/dev/stderr"; exit 3 } }
-  ' "$cfg" > "$cfg.new"
-  mv "$cfg.new" "$cfg"
+  sets+=(--set "$kv")
 done
+"$bin" config show "$config" "${sets[@]}" > "$cfg"
 dirs=()
 for s in $(seq 1 "$seeds"); do
   dir="$out/s$s"

@@ -22,7 +22,7 @@
 use std::error::Error;
 use std::path::PathBuf;
 
-use smtgps_shared::config::{Config, override_run_seed};
+use smtgps_shared::config::{Config, Override};
 use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
@@ -413,8 +413,7 @@ fn main() -> Result<()> {
     );
     println!("|---|---|---|---|---|");
     for seed in seeds {
-        let text = override_run_seed(&text, seed).ok_or("no run.seed")?;
-        let config = Config::parse(&text, &path)?;
+        let config = Config::parse_with(&text, &path, &Override::with_seed(&[], Some(seed))?)?;
         let (rows, teachers) = run(&config, verbose)?;
         let fmt = |v: &[f64]| {
             v.iter()

@@ -6,7 +6,7 @@
 //! The C-step of SMT-GPS is unconstrained (eq. 5); the bound KL(p_new ‖ p_prev) ≤ ε against the
 //! previous controller (ε = kl_step · T) only keeps each step where the fitted dynamics are valid.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::controller::LinearGaussianController;
@@ -28,8 +28,8 @@ use smtgps_sim::env::Environment;
 use smtgps_sim::params::{ParamError, non_negative, positive};
 
 /// `[ilqr]`: the loop's settings.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct IlqrConfig {
     /// N, rollouts per iteration.
     pub samples: usize,
@@ -74,7 +74,7 @@ pub struct IlqrConfig {
 
 /// The C-step's optimiser (the paper's local policy optimiser: iLQR or PI²); each value is one
 /// [`crate::local_optimizer::LocalOptimizer`], built by [`IlqrConfig::local_optimizer`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Optimizer {
     /// The LQR backward pass on the fitted dynamics, η chosen by `step_rule`.
@@ -87,7 +87,7 @@ pub enum Optimizer {
 }
 
 /// How the C-step picks the η of its backward pass.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum StepRule {
     /// GPS's dual search: the η whose controller has KL(p_new ‖ p_prev) = kl_step · T
@@ -199,8 +199,8 @@ impl IlqrConfig {
 }
 
 /// `[dynamics]`: the GMM prior and the fit.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct DynamicsConfig {
     /// Upper bound on the GMM's clusters.
     pub max_clusters: usize,

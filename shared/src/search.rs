@@ -12,7 +12,7 @@
 //! Every candidate is seeded from (run seed, task, round, candidate) on a stream of its own, so
 //! the search is reproducible and independent of the iteration streams.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::controller::LinearGaussianController;
 use crate::cost::Cost;
@@ -24,7 +24,7 @@ use smtgps_sim::env::Environment;
 use smtgps_sim::params::{ParamError, non_negative, positive};
 
 /// Which search runs before the local optimiser.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum SearchKind {
     /// No search: the local optimiser starts from `[controller]`'s initial controller.
@@ -38,7 +38,7 @@ pub enum SearchKind {
 }
 
 /// Which cost the search scores its candidates with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum SearchCost {
     /// The local loop's cost, `[cost]` as written.
@@ -50,8 +50,8 @@ pub enum SearchCost {
 }
 
 /// `[search]`: the global search's settings.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct SearchConfig {
     /// Which search.
     pub kind: SearchKind,

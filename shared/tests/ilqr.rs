@@ -283,7 +283,7 @@ fn the_pi2_lqr_hybrid_swings_up_and_holds_from_0_7_pi() {
     // The search's open-loop start does not succeed at T under noise, so the hybrid takes PI²
     // steps first: its path differs from the LQR step's. On eq. 18 as written: under the
     // shipped hold window (× 20 over the last 40 steps) the hybrid's PI² phase does not reach
-    // the hold in 50 iterations from this start (README, Status).
+    // the hold in 50 iterations from this start (docs/notebook.md).
     let hybrid = swings_up_and_holds_from_0_7_pi(true, |c| c.optimizer = Optimizer::Pi2Lqr);
     let lqr = swings_up_and_holds_from_0_7_pi(true, |c| c.optimizer = Optimizer::Lqr);
     assert_ne!(hybrid, lqr, "the hybrid took no PI² step");

@@ -2,7 +2,7 @@
 //! condition, the policy alone swings the pendulum up from that condition. The local loop runs
 //! with eq. 18 on the unwrapped angle (×1000 at T), the zero start and the KL-bounded step: the
 //! settings the shipped config had before its swing-up-and-hold ones, whose single first task
-//! the policy does not reproduce alone (it does after the later tasks: README, Status).
+//! the policy does not reproduce alone (it does after the later tasks: docs/notebook.md).
 
 use std::f64::consts::PI;
 mod shipped;

@@ -5,15 +5,15 @@
 //! The state is x = [θ (unwrapped), θ̇]; success is |wrap(θ_T)| < 0.1π. The load torque
 //! m g l / 2 = 5 exceeds u_max = 2, so the pendulum must swing to get up.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
 use crate::env::{Dims, Environment, SimError, check_action, check_condition, check_state_len};
 use crate::params::{ParamError, non_negative, positive};
 
 /// Every physical and task parameter of the pendulum.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct PendulumParams {
     /// Gravitational acceleration g (m/s²).
     pub gravity: f64,

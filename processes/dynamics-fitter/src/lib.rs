@@ -353,12 +353,7 @@ mod tests {
     #[test]
     fn under_mdgps_every_condition_keeps_its_prior_samples_and_fit() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml");
-        let text = std::fs::read_to_string(path).unwrap();
-        let shape = shape_of(
-            make_env(&Config::parse(&text, Path::new("p.toml")).unwrap())
-                .unwrap()
-                .as_ref(),
-        );
+        let shape = shape_of(make_env(&Config::load(&path).unwrap()).unwrap().as_ref());
         let offer =
             |f: &mut Fitter, task: u32, samples: &[smtgps_shared::trajectory::Trajectory]| {
                 for (i, tr) in samples.iter().enumerate() {
@@ -378,15 +373,11 @@ mod tests {
         };
         for mdgps in [false, true] {
             let mode = if mdgps {
-                "mode = \"mdgps\""
+                "policy.mode=mdgps"
             } else {
-                "mode = \"smtgps\""
+                "policy.mode=smtgps"
             };
-            let config = Config::parse(
-                &text.replace("mode = \"smtgps\"", mode),
-                Path::new("p.toml"),
-            )
-            .unwrap();
+            let config = Config::load_with_sets(&path, &[mode]).unwrap();
             let (s0, s1) = (rollouts(&config, 0, 0), rollouts(&config, 1, 1));
             let mut f = Fitter::new(config.clone(), shape);
             // Both conditions' samples in, task 1's first; then the go-ahead of task 0.

@@ -452,15 +452,16 @@ mod tests {
     use std::path::Path;
 
     fn config() -> Config {
-        let text = std::fs::read_to_string(
+        Config::load_with_sets(
             Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
+            &[
+                "policy.mode=mdgps",
+                "run.task_order=[0, 1]",
+                "search.kind=none",
+                "mdgps.policy_steps=20",
+            ],
         )
         .unwrap()
-        .replace("mode = \"smtgps\"", "mode = \"mdgps\"")
-        .replace("task_order = [0, 1, 2, 3]", "task_order = [0, 1]")
-        .replace("kind = \"cem\"", "kind = \"none\"")
-        .replace("policy_steps = 2000", "policy_steps = 20");
-        Config::parse(&text, Path::new("mdgps.toml")).unwrap()
     }
 
     fn go(phase: Phase, task: u32, iteration: u32) -> Control {

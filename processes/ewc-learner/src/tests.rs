@@ -8,13 +8,11 @@ use std::path::Path;
 
 #[test]
 fn buffers_the_iteration_trains_on_its_successes_and_republishes() {
-    let text = std::fs::read_to_string(
+    let config = Config::load_with_sets(
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
+        &["policy.steps_per_task=50", "pipeline.collect_samples=0"],
     )
-    .unwrap()
-    .replace("steps_per_task = 4000", "steps_per_task = 50")
-    .replace("collect_samples = 60", "collect_samples = 0");
-    let config = Config::parse(&text, Path::new("test.toml")).unwrap();
+    .unwrap();
     let mut env = make_env(&config).unwrap();
     let cond = config.conditions()[0].clone();
     let cost = make_cost(&config, &cond);

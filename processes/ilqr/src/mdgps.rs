@@ -308,13 +308,11 @@ mod tests {
 
     #[test]
     fn steps_each_condition_from_its_fit_and_reference_as_the_condition_state_does() {
-        let text = std::fs::read_to_string(
+        let config = Config::load_with_sets(
             Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
+            &["policy.mode=mdgps", "search.kind=none"],
         )
-        .unwrap()
-        .replace("mode = \"smtgps\"", "mode = \"mdgps\"")
-        .replace("kind = \"cem\"", "kind = \"none\"");
-        let config = Config::parse(&text, Path::new("mdgps.toml")).unwrap();
+        .unwrap();
         let mut opt = MdgpsOptimiser::new(config.clone()).unwrap();
         let shape = opt.shape();
         // Condition 2 (task 1) first: conditions need not come in order.

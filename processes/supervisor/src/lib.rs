@@ -38,6 +38,7 @@
 mod algorithm;
 pub mod attach;
 pub mod experiment;
+pub mod export;
 pub mod hold;
 pub mod jobs;
 mod mdgps_driver;
@@ -87,6 +88,8 @@ pub struct RunOptions {
     pub out: Option<PathBuf>,
     /// Overrides `run.seed` (the run directory's `config.toml` holds the override).
     pub seed: Option<u64>,
+    /// `--set section.key=value` overrides, applied after the file (and before `seed`).
+    pub set: Vec<smtgps_shared::config::Override>,
     /// The directory of the worker binaries (default: this executable's).
     pub bin_dir: Option<PathBuf>,
     /// Continue the run in the run directory from its last checkpoint

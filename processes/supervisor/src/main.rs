@@ -20,6 +20,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{ArgGroup, Parser, Subcommand};
+use smtgps_shared::config::{Config, Override};
 
 mod ddpg_cmd;
 mod ilqr_cmd;
@@ -41,10 +42,16 @@ enum Command {
     /// Run the main job (SMT-GPS through the worker processes) on a config file, e.g.
     /// configs/pendulum.toml. The workers (smtgps-sampler, smtgps-dynamics-fitter, smtgps-ilqr,
     /// smtgps-ewc-learner) must be next to this executable: `cargo build --release --workspace`.
-    #[command(after_help = "Example: smtgps run configs/pendulum.toml --seed 2 --run pend-s2")]
+    #[command(
+        after_help = "Example: smtgps run configs/pendulum.toml --seed 2 --run pend-s2\n         smtgps run configs/peg.toml --set policy.ewc_lambda=10 --set pipeline.samplers=3"
+    )]
     Run {
         /// The experiment's config file.
         config: PathBuf,
+        /// Override one key of the config (repeatable), e.g. --set policy.ewc_lambda=10; the
+        /// run directory's config.toml is the resolved config.
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE", value_parser = parse_set)]
+        set: Vec<Override>,
         /// The run name (default: run.name of the config); scopes the shared-memory services.
         #[arg(long)]
         run: Option<String>,
@@ -131,6 +138,10 @@ enum Command {
         #[arg(long, value_name = "SECONDS", default_value_t = 0)]
         wait: u64,
     },
+    /// Show or check a config file: the resolved config (every key, its value and where it
+    /// came from), or whether it loads.
+    #[command(subcommand)]
+    Config(ConfigCommand),
     /// Change a running job's tasks.
     Task {
         #[command(subcommand)]
@@ -198,6 +209,23 @@ enum Command {
         #[arg(long)]
         condition: Option<usize>,
     },
+    /// Export a run's trained policy (learner-after-taskN.bin) as an F64 safetensors file that
+    /// numpy and gymnasium can run (scripts/gym_eval.py): the MLP's layers, the input
+    /// normalisation, the policy variance, the action limits and the run's metadata.
+    #[command(
+        after_help = "Example: smtgps export runs/default -o pendulum.safetensors\n\
+                      Then: python3 scripts/gym_eval.py pendulum.safetensors"
+    )]
+    Export {
+        /// The run directory (holding config.toml and learner-after-taskK.bin).
+        run: PathBuf,
+        /// The policy after task N (1-based, as in the file names; default: the last there).
+        #[arg(long, value_name = "N")]
+        task: Option<usize>,
+        /// The file to write (replaced if it exists).
+        #[arg(short = 'o', long = "output")]
+        output: PathBuf,
+    },
     /// Print the retention matrix of finished runs (after task j, which of tasks 1..j the
     /// policy alone holds), one line per run, with ACC, BWT, the lower triangle and the causes
     /// of the failures, then their totals: e.g. over the run directories of several seeds.
@@ -207,6 +235,57 @@ enum Command {
         #[arg(required = true)]
         dirs: Vec<PathBuf>,
     },
+}
+
+#[derive(Subcommand)]
+enum ConfigCommand {
+    /// Print the resolved config: every key, its value and where it came from (the built-in
+    /// default, the file or --set), as TOML that `smtgps run` takes as it is.
+    #[command(
+        after_help = "Example: smtgps config show configs/peg.toml --set policy.ewc_lambda=10"
+    )]
+    Show {
+        /// The config file.
+        file: PathBuf,
+        /// Override one key (repeatable), as `smtgps run --set` does.
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE", value_parser = parse_set)]
+        set: Vec<Override>,
+    },
+    /// Check a config file (with any --set): every key known, every value in range.
+    #[command(after_help = "Example: smtgps config check configs/pendulum.toml")]
+    Check {
+        /// The config file.
+        file: PathBuf,
+        /// Override one key (repeatable), as `smtgps run --set` does.
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE", value_parser = parse_set)]
+        set: Vec<Override>,
+    },
+}
+
+/// clap's parser of one `--set section.key=value`.
+fn parse_set(arg: &str) -> Result<Override, String> {
+    Override::parse(arg)
+}
+
+/// `smtgps config show|check`.
+fn config_main(c: ConfigCommand) -> anyhow::Result<()> {
+    match c {
+        ConfigCommand::Show { file, set } => {
+            let (_, text) = Config::load_resolved(&file, &set)?;
+            print!("{text}");
+        }
+        ConfigCommand::Check { file, set } => {
+            let (config, _) = Config::load_resolved(&file, &set)?;
+            println!(
+                "{}: ok ({}, {} tasks, seed {})",
+                file.display(),
+                config.environment(),
+                config.run().task_order.len(),
+                config.run().seed
+            );
+        }
+    }
+    Ok(())
 }
 
 #[derive(Subcommand)]
@@ -244,6 +323,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Run {
             config,
+            set,
             run,
             samplers,
             out,
@@ -255,15 +335,22 @@ fn main() -> ExitCode {
             samplers,
             out,
             seed,
+            set,
             bin_dir: None,
             resume,
         }),
+        Command::Config(c) => config_main(c),
         Command::Bench {
             config,
             repeat,
             samplers,
         } => bench_main(config, repeat, samplers),
         Command::Retention { dirs } => retention_main(&dirs),
+        Command::Export { run, task, output } => {
+            smtgps_supervisor::export::export(&run, task, &output)
+                .map(|e| println!("{}", e.line()))
+                .map_err(|e| anyhow::anyhow!("{e}"))
+        }
         Command::List => {
             print!(
                 "{}",
@@ -481,6 +568,7 @@ fn bench_main(config: PathBuf, repeat: usize, samplers: Option<usize>) -> anyhow
             samplers,
             out: Some(scratch.join(i.to_string())),
             seed: None,
+            set: Vec::new(),
             bin_dir: None,
             resume: false,
         })

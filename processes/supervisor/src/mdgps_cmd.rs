@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use smtgps_shared::config::{Config, override_run_seed};
+use smtgps_shared::config::{Config, Override};
 use smtgps_shared::experiment::make_cost;
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
@@ -26,14 +26,8 @@ pub fn run(
     policy_steps: Option<usize>,
     sequential: bool,
 ) -> anyhow::Result<()> {
-    let text =
-        std::fs::read_to_string(config_path).with_context(|| config_path.display().to_string())?;
-    let text = match seed {
-        Some(s) => override_run_seed(&text, s)
-            .with_context(|| format!("{}: no run.seed to override", config_path.display()))?,
-        None => text,
-    };
-    let config = Config::parse(&text, config_path)?;
+    let overrides = Override::with_seed(&[], seed).map_err(anyhow::Error::msg)?;
+    let (config, text) = Config::load_resolved(config_path, &overrides)?;
     smtgps_shared::parallel::set_threads(config.pipeline().threads);
     let run_seed = config.run().seed;
     let dir =

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use smtgps_process::{ProcessError, is_shutdown};
-use smtgps_shared::config::Config;
+use smtgps_shared::config::{Config, Override};
 use smtgps_shared::experiment::make_env;
 use smtgps_shared::policy::MlpLayout;
 use smtgps_shared::shape::Shape;
@@ -27,31 +27,22 @@ use crate::{RunOptions, Supervisor};
 pub(crate) struct ConfigFile {
     /// The file, canonical.
     pub(crate) path: PathBuf,
-    /// Its text, with a `--seed` override applied (the run directory's `config.toml`).
+    /// The resolved config with the `--set` and `--seed` overrides applied: every key, its
+    /// value and where it came from (the run directory's `config.toml`).
     pub(crate) text: String,
     /// The text, parsed.
     pub(crate) config: Config,
 }
 
-/// Reads and parses `opts.config`, applying `opts.seed`.
+/// Reads and parses `opts.config`, applying `opts.set` and `opts.seed`.
 pub(crate) fn read_config(opts: &RunOptions) -> Result<ConfigFile, ProcessError> {
     let config_path = std::fs::canonicalize(&opts.config)
         .map_err(|e| ProcessError::io(opts.config.display(), e))?;
-    let mut config_text = std::fs::read_to_string(&config_path)
-        .map_err(|e| ProcessError::io(opts.config.display(), e))?;
-    if let Some(seed) = opts.seed {
-        config_text =
-            smtgps_shared::config::override_run_seed(&config_text, seed).ok_or_else(|| {
-                ProcessError::Usage(format!(
-                    "--seed {seed}: {} has no `seed` key in [run] to override",
-                    opts.config.display()
-                ))
-            })?;
-    }
-    let config = Config::parse(&config_text, &opts.config)?;
+    let overrides = Override::with_seed(&opts.set, opts.seed).map_err(ProcessError::Usage)?;
+    let (config, text) = Config::load_resolved(&opts.config, &overrides)?;
     Ok(ConfigFile {
         path: config_path,
-        text: config_text,
+        text,
         config,
     })
 }

@@ -139,9 +139,11 @@ pub fn reload(current: &Config, path: &Path) -> Result<Option<Config>, String> {
 mod tests {
     use super::*;
 
+    /// A run directory's config.toml of the shipped pendulum config: the resolved config.
     fn shipped() -> (String, PathBuf) {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml");
-        (std::fs::read_to_string(&path).unwrap(), path)
+        let (_, text) = Config::load_resolved(&path, &[]).unwrap();
+        (text, path)
     }
 
     #[test]
@@ -159,7 +161,8 @@ mod tests {
         let c = config.conditions();
         assert!((c[4][0] - 0.6 * std::f64::consts::PI).abs() < 1e-12 && c[4][1] == 0.5);
         // Everything else is the file as it was, comments included.
-        assert!(new.contains("# Table I: [θ0 / π, θ̇0 (rad/s)]; θ = 0 is upright."));
+        assert!(new.starts_with("# The resolved config of "));
+        assert!(new.contains("gravity = 10.0  # default"));
         let old = Config::parse(&text, &path).unwrap();
         let dir = std::env::temp_dir().join(format!("smtgps-task-add-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -168,7 +171,9 @@ mod tests {
         assert_eq!(reload(&old, &file).unwrap(), Some(config.clone()));
         assert_eq!(reload(&config, &file).unwrap(), None);
         // Another change than added tasks is refused.
-        std::fs::write(&file, new.replace("samples = 10 ", "samples = 11 ")).unwrap();
+        let changed = new.replace("samples = 10 ", "samples = 11 ");
+        assert_ne!(changed, new);
+        std::fs::write(&file, changed).unwrap();
         assert!(
             reload(&old, &file)
                 .unwrap_err()

@@ -48,25 +48,29 @@ fn scratch(name: &str) -> PathBuf {
 
 /// The shipped pendulum config, shortened: two tasks, short training.
 fn short_config(dir: &Path) -> PathBuf {
-    let text = std::fs::read_to_string(
+    // The resolved shipped config (every key written out, as `smtgps config show` prints it).
+    let (_, text) = smtgps_shared::config::Config::load_resolved(
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml"),
+        &[],
     )
     .unwrap();
-    let short = text
-        .replace("task_order = [0, 1, 2, 3]", "task_order = [0, 1]")
-        .replace("steps_per_task = 4000", "steps_per_task = 400")
-        .replace("relabel_steps = 1000", "relabel_steps = 100")
-        .replace("collect_samples = 60", "collect_samples = 10")
-        .replace("noisy_evaluations = 50", "noisy_evaluations = 4")
-        .replace("request_timeout_ms = 2000", "request_timeout_ms = 200")
-        // Eq. 18 without the hold window's emphasis or precision term, so that gymnasium's cost
-        // is exactly 2 × ours (below).
-        .replace("final_multiplier = 20.0", "final_multiplier = 1.0")
-        .replace("hold_l1 = 1.0", "hold_l1 = 0.0");
-    assert_ne!(short, text);
-    let path = dir.join("pendulum-short.toml");
-    std::fs::write(&path, short).unwrap();
-    path
+    write_replaced(
+        text,
+        "the resolved shipped config",
+        dir.join("pendulum-short.toml"),
+        &[
+            ("task_order = [0, 1, 2, 3]", "task_order = [0, 1]"),
+            ("steps_per_task = 4000", "steps_per_task = 400"),
+            ("relabel_steps = 1000", "relabel_steps = 100"),
+            ("collect_samples = 60", "collect_samples = 10"),
+            ("noisy_evaluations = 50", "noisy_evaluations = 4"),
+            ("request_timeout_ms = 2000", "request_timeout_ms = 200"),
+            // Eq. 18 without the hold window's emphasis or precision term, so that gymnasium's
+            // cost is exactly 2 × ours (below).
+            ("final_multiplier = 20.0", "final_multiplier = 1.0"),
+            ("hold_l1 = 1.0", "hold_l1 = 0.0"),
+        ],
+    )
 }
 
 /// `config` with training long enough (200,000 Adam steps) that a run is surely mid-way when a
@@ -167,6 +171,80 @@ fn run_with(config: &Path, args: &[&str], cwd: &Path, fault: Option<&str>) -> Ou
         .stdin(Stdio::null())
         .output()
         .unwrap()
+}
+
+/// `smtgps config show configs/pendulum.toml` prints the resolved config; run as it is, it gives
+/// byte for byte the results of the full file every key of which the shipped config used to
+/// write out (shared/tests/fixtures/pendulum-full.toml), and `--set` gives what editing the file
+/// gives.
+#[test]
+fn the_shown_config_runs_to_the_results_of_the_full_file_it_replaced() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("config-show");
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let show = |args: &[&str]| {
+        let o = Command::new(smtgps())
+            .args(["config", "show"])
+            .arg(repo.join("configs/pendulum.toml"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let shown = dir.join("shown.toml");
+    std::fs::write(&shown, show(&[])).unwrap();
+    let pid = std::process::id();
+    let results = |config: &Path, name: &str, extra: &[&str]| {
+        let out = dir.join(name);
+        let mut args = vec![
+            "--run".to_string(),
+            format!("e2e-{pid}-{name}"),
+            "--out".into(),
+        ];
+        args.push(out.to_str().unwrap().to_string());
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = run(config, &args, &dir);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read(out.join("results.csv")).unwrap()
+    };
+    let full = repo.join("shared/tests/fixtures/pendulum-full.toml");
+    assert_eq!(
+        results(&shown, "shown", &[]),
+        results(&full, "full", &[]),
+        "the shown config's results.csv differs from the full file's"
+    );
+    // The run directory's config.toml is the resolved config, and a --set is one edit of it.
+    let written = std::fs::read_to_string(dir.join("shown/config.toml")).unwrap();
+    assert!(
+        written.contains("\nheartbeat_ms = 100  # file\n"),
+        "{written}"
+    );
+    let edited = write_replaced(
+        std::fs::read_to_string(&full).unwrap(),
+        "the full pendulum file",
+        dir.join("edited.toml"),
+        &[("task_order = [0, 1, 2, 3]", "task_order = [2]")],
+    );
+    assert_eq!(
+        results(&shown, "set", &["--set", "run.task_order=[2]"]),
+        results(&edited, "edited", &[]),
+    );
+    let written = std::fs::read_to_string(dir.join("set/config.toml")).unwrap();
+    assert!(
+        written.contains("\ntask_order = [2]  # --set\n"),
+        "{written}"
+    );
+    let o = run(&shown, &["--set", "polcy.lr=1"], &dir);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && stderr.contains("did you mean `policy`?"),
+        "{stderr}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -2074,12 +2152,18 @@ fn each_fixed_worker_killed_at_a_seeded_random_moment_changes_nothing() {
 
 /// A shipped config with `replace` applied (each `from` must be in it), written to `dir/file`.
 fn shipped_variant(dir: &Path, shipped: &str, file: &str, replace: &[(&str, &str)]) -> PathBuf {
-    let text = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../configs")
-            .join(shipped),
-    )
-    .unwrap();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../configs")
+        .join(shipped);
+    // The resolved config (every key written out); the DDPG baseline's file has its own
+    // format, every key written.
+    let text = if shipped.contains("ddpg") {
+        std::fs::read_to_string(&path).unwrap()
+    } else {
+        smtgps_shared::config::Config::load_resolved(&path, &[])
+            .unwrap()
+            .1
+    };
     write_replaced(text, shipped, dir.join(file), replace)
 }
 
@@ -2273,7 +2357,7 @@ fn mdgps_through_the_workers_equals_the_single_process_loop() {
         "pendulum-mdgps.toml",
         &[
             ("mode = \"smtgps\"", "mode = \"mdgps\""),
-            ("\niterations = 50 ", "\niterations = 3 "),
+            ("\n[mdgps]\n", "\n[mdgps]\niterations = 3\n"),
             ("policy_steps = 2000", "policy_steps = 200"),
         ],
     );

@@ -6,7 +6,7 @@
 //! in x sit on the joint angles q: ℓ_q = Jᵀ ℓ_p and ℓ_qq = Jᵀ ℓ_pp J + Σ_i ℓ_p,i ∂²p_i/∂q², with the
 //! Jacobian J and Hessian of the kinematics (exact, not Gauss-Newton).
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::{Cost, CostDerivatives};
 use smtgps_sim::params::{ParamError, non_negative, positive};
@@ -17,8 +17,8 @@ const NQ: usize = 7;
 const DX: usize = 26;
 
 /// Weights of eq. 19 ([GPS] peg example values by default).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct PegCostParams {
     /// Scale of the action cost: w_u,j = action_weight / action_gains[j].
     pub action_weight: f64,

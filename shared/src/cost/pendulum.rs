@@ -11,13 +11,13 @@
 //! term is flat at upright, so a controller that ends 0.01 rad off pays almost nothing for it;
 //! the √-term's slope is about `hold_l1` from a few √α away on, and asks for precision.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::{Cost, CostDerivatives};
 use smtgps_sim::params::{ParamError, non_negative, positive};
 
 /// The angle term a(θ) of the pendulum cost; θ = 0 is upright.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum AngleTerm {
     /// a = θ, the state's unwrapped angle (eq. 18 read literally).
@@ -42,8 +42,8 @@ impl AngleTerm {
 }
 
 /// Weights of eq. 18.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct PendulumCostParams {
     /// The angle term a(θ).
     pub angle: AngleTerm,
@@ -67,8 +67,7 @@ pub struct PendulumCostParams {
     /// torque, so beyond the limit the command has no effect, the fitted dynamics see none,
     /// and without this term the LQR's commands drift to tens of N·m in the hold window: the
     /// local controller then acts bang-bang through the clip, and its labels u* = K x + k,
-    /// clipped, carry no feedback for the policy to learn (docs/design.md §6, ninth round).
-    #[serde(default)]
+    /// clipped, carry no feedback for the policy to learn (docs/notebook.md, ninth round).
     pub w_limit: f64,
 }
 

@@ -95,19 +95,16 @@ impl MdgpsOptions {
 /// The config's `[mdgps]` section: Algorithm 1's own settings, for `smtgps mdgps` and for
 /// `smtgps run` under `[policy] mode = "mdgps"`. The section may be left out (files written
 /// before it existed); each key left out takes the default below.
-#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct MdgpsConfig {
     /// Iterations of the whole loop (default: `[ilqr] max_iterations`).
-    #[serde(default)]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub iterations: Option<usize>,
     /// Adam steps of each S-step (2000).
-    #[serde(default = "default_policy_steps")]
     pub policy_steps: usize,
     /// Bounds of the step multiplier (the GPS reference's 0.5 and 3).
-    #[serde(default = "default_min_step_mult")]
     pub min_step_mult: f64,
-    #[serde(default = "default_max_step_mult")]
     pub max_step_mult: f64,
 }
 

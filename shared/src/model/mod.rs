@@ -12,13 +12,13 @@ pub mod plan;
 pub mod rff;
 pub mod teacher;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::policy::Features;
 use smtgps_sim::params::{ParamError, non_negative, positive};
 
 /// `[model]`: the learned-model teacher's settings (used under `[search] kind = "model"`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// The state features φ(x) the model sees ("state" or "angle-trig").

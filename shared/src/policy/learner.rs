@@ -31,9 +31,9 @@ pub enum Mode {
 }
 
 /// The learner's settings (docs/design.md §6 defaults), which are also the config's `[policy]`
-/// section: there every key is required and unknown keys are rejected.
+/// section: a key left out takes its value from [`Default`], an unknown key is rejected.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct PolicyConfig {
     /// Hidden layer widths ([100, 100]); the input is dO and the output dU.
     pub hidden: Vec<usize>,
@@ -96,7 +96,6 @@ pub struct PolicyConfig {
     /// states it was fitted on, and far from them it is a linear extrapolation that can point
     /// anywhere (a policy that falls early gets labels for the controller's late, upright
     /// states).
-    #[serde(default)]
     pub relabel_radius: f64,
     /// β of the functional anchor (Learning without Forgetting, Li & Hoiem; 0: none, the
     /// paper's form). While task m trains, each of its points o also pulls the network towards
@@ -104,7 +103,6 @@ pub struct PolicyConfig {
     /// ½ (u* − μθ(o))ᵀ P (u* − μθ(o)) + (β/2) (μ_prev(o) − μθ(o))ᵀ P (μ_prev(o) − μθ(o)),
     /// μ_prev the network θ_{m−1} left by the task before (its anchor's θ). Only the current
     /// task's points are used. Under Policy1 and MDGPS it is 0 whatever the config says.
-    #[serde(default)]
     pub lwf_lambda: f64,
 }
 

@@ -1,5 +1,6 @@
 //! The shipped configs (`configs/*.toml`) with a test's edits: each `(from, to)` must occur in
-//! the shipped text (so a changed config fails loudly instead of silently testing something else).
+//! the resolved text (every key written out, as `smtgps config show` prints it), so a changed
+//! config fails loudly instead of silently testing something else.
 
 use std::path::Path;
 
@@ -10,7 +11,7 @@ pub fn shipped_config(file: &str, edits: &[(&str, &str)], name: &str) -> Config 
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../configs")
         .join(file);
-    let mut text = std::fs::read_to_string(&path).expect("shipped config");
+    let (_, mut text) = Config::load_resolved(&path, &[]).expect("shipped config");
     for (from, to) in edits {
         assert!(text.contains(from), "{from} not in {}", path.display());
         text = text.replace(from, to);

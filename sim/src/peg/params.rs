@@ -4,17 +4,17 @@
 //! base sits at [`PegParams::base_position`] plus the condition's `[x, y]` offset; the hole is a
 //! square pocket in a table whose top is at [`PegParams::table_top_z`].
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::params::{ParamError, finite, non_negative, positive};
 
 /// Number of arm joints (and of action entries).
 pub const NUM_JOINTS: usize = 7;
 
-/// All parameters of [`super::PegArm`]. Every key is required in a config ([`Default`] holds
-/// the docs/design.md numbers, as `configs/peg.toml` does); unknown keys are an error.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// All parameters of [`super::PegArm`]: the `[env]` of a peg config. [`Default`] holds the
+/// docs/design.md numbers, which a key left out takes; unknown keys are an error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct PegParams {
     // --- time discretisation and solver ---
     /// Physics substep in seconds (0.01, the [GPS] MuJoCo model step).

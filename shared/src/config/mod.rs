@@ -1,11 +1,16 @@
 //! Experiment configuration files (TOML).
 //!
 //! A file names its environment at the top (`environment = "pendulum"` or `"peg"`) and then
-//! has the sections of that experiment: `[run]`, `[env]`, `[cost]`, `[controller]`. Every key
-//! is required (the shipped files in `configs/` hold every default), an unknown key is an error,
-//! and every value is range-checked; each error names the file and the key.
+//! whatever differs from the built-in defaults, in the sections `[run]`, `[env]`, `[cost]`,
+//! `[controller]`, `[search]`, `[ilqr]`, `[dynamics]`, `[policy]`, `[pipeline]`, `[mdgps]` and
+//! `[model]`. Every key has its default in one place, its struct's `Default` (`[env]` and
+//! `[cost]` per environment), taken through `#[serde(default)]`; docs/config.md lists them.
+//! An unknown key is an error that names the nearest valid key, every value is range-checked,
+//! and each error names the file and the key. `--set section.key=value` overrides a key
+//! ([`Override`]); [`Config::resolved_toml`] writes the resolved config back with every key and
+//! where its value came from (a run directory's `config.toml`).
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
@@ -17,6 +22,9 @@ use crate::search::SearchConfig;
 use smtgps_sim::params::{ParamError, non_negative, positive};
 use smtgps_sim::peg::PegParams;
 use smtgps_sim::pendulum::PendulumParams;
+
+mod resolve;
+pub use resolve::{Origin, Override, apply_overrides};
 
 /// A configuration that could not be loaded.
 #[derive(Debug, Error)]
@@ -80,16 +88,28 @@ impl ConfigError {
 }
 
 /// `[run]`: what every experiment has.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
     /// The run's name: it scopes shared-memory services (`smtgps/<name>/<channel>`) and names
     /// the run directory.
     pub name: String,
     /// Seed of every random stream of the run.
     pub seed: u64,
-    /// The order in which the task conditions arrive: indices into `env.conditions`.
+    /// The order in which the task conditions arrive: indices into `env.conditions` (left
+    /// out: every condition, in the order of `env.conditions`).
     pub task_order: Vec<usize>,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            name: "default".to_string(),
+            seed: 1,
+            // Filled with every condition by `Config::parse` when the file leaves it out.
+            task_order: Vec::new(),
+        }
+    }
 }
 
 impl RunConfig {
@@ -124,18 +144,21 @@ impl RunConfig {
     }
 }
 
-/// `[controller]`: the initial local controller, by `kind`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+/// `[controller]`: the initial local controller, by `kind` (left out: `zero` with
+/// `init_var = 1`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum ControllerConfig {
     /// K = 0, k = 0, C = init_var · I.
     Zero {
-        /// Variance of the controller's noise.
+        /// Variance of the controller's noise (left out: 1).
+        #[serde(default = "unit_variance")]
         init_var: f64,
     },
     /// [GPS] `init_lqr`: the LQR holding x0 under guessed dynamics q' = q + dt q̇ + dt² G u.
     GuessedDynamics {
-        /// Variance scale of the controller.
+        /// Variance scale of the controller (left out: 1).
+        #[serde(default = "unit_variance")]
         init_var: f64,
         /// Per-joint gains G (one per action dimension).
         gains: Vec<f64>,
@@ -146,6 +169,19 @@ pub enum ControllerConfig {
         /// Multiplier of the cost at the last step.
         final_weight: f64,
     },
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        ControllerConfig::Zero {
+            init_var: unit_variance(),
+        }
+    }
+}
+
+/// `init_var`'s default.
+fn unit_variance() -> f64 {
+    1.0
 }
 
 impl ControllerConfig {
@@ -196,8 +232,8 @@ fn validate_policy(p: &PolicyConfig) -> Result<(), ParamError> {
 }
 
 /// `[pipeline]`: the processes of `smtgps run` and the timeouts of their protocol.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
     /// Sampler processes (1 ..= 12); results do not depend on it.
     pub samplers: usize,
@@ -234,12 +270,26 @@ pub struct PipelineConfig {
     /// Threads each process's maths may use (1 ..= 64; left out: 1). The results are the same
     /// for any count: only work split into parts computed as on one thread is spread (the
     /// dynamics prior's EM over its clusters, the fit over its time steps).
-    #[serde(default = "one")]
     pub threads: usize,
 }
 
-fn one() -> usize {
-    1
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            samplers: 2,
+            collect_samples: 60,
+            noisy_evaluations: 50,
+            hold_starts: Vec::new(),
+            request_timeout_ms: 2000,
+            stage_timeout_ms: 1000,
+            heartbeat_ms: 100,
+            heartbeat_timeout_ms: 5000,
+            startup_timeout_ms: 10_000,
+            max_restarts: 3,
+            restart_backoff_ms: 200,
+            threads: 1,
+        }
+    }
 }
 
 impl PipelineConfig {
@@ -292,39 +342,49 @@ impl PipelineConfig {
 pub use crate::cost::PegCostParams;
 
 /// One experiment file: the sections every experiment has, around its environment's `[env]`
-/// (parameters `E`) and `[cost]` (weights `C`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+/// (parameters `E`) and `[cost]` (weights `C`). Only `environment` is required: a section or
+/// key left out takes its default (each struct's `Default`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Experiment<E, C> {
+pub struct Experiment<E: Default, C: Default> {
     /// The environment's name, "pendulum" or "peg".
     pub environment: String,
     /// `[run]`.
+    #[serde(default)]
     pub run: RunConfig,
     /// `[env]`.
+    #[serde(default)]
     pub env: E,
     /// `[cost]`.
+    #[serde(default)]
     pub cost: C,
     /// `[controller]`.
+    #[serde(default)]
     pub controller: ControllerConfig,
     /// `[search]`: the global search before the local optimiser.
+    #[serde(default)]
     pub search: SearchConfig,
     /// `[ilqr]`.
+    #[serde(default)]
     pub ilqr: IlqrConfig,
     /// `[dynamics]`.
+    #[serde(default)]
     pub dynamics: DynamicsConfig,
     /// `[policy]`.
+    #[serde(default)]
     pub policy: PolicyConfig,
     /// `[pipeline]`.
+    #[serde(default)]
     pub pipeline: PipelineConfig,
-    /// `[mdgps]` (optional: see [`MdgpsConfig`]).
+    /// `[mdgps]`: Algorithm 1's own settings.
     #[serde(default)]
     pub mdgps: MdgpsConfig,
-    /// `[model]` (optional: the learned-model teacher of `[search] kind = "model"`).
+    /// `[model]`: the learned-model teacher of `[search] kind = "model"`.
     #[serde(default)]
     pub model: crate::model::ModelConfig,
 }
 
-impl<E, C> Experiment<E, C> {
+impl<E: Default, C: Default> Experiment<E, C> {
     /// Validates the sections every experiment has, for dU actions and `conditions` task
     /// conditions; the error names the file and the key.
     fn validate_common(
@@ -390,38 +450,6 @@ pub fn check_run_name(name: &str) -> Result<(), &'static str> {
     Ok(())
 }
 
-/// `text` with the `seed` key of its `[run]` section set to `seed`, its comment and every
-/// other line kept; None if `[run]` has no `seed` line.
-pub fn override_run_seed(text: &str, seed: u64) -> Option<String> {
-    let mut section = String::new();
-    let mut done = false;
-    let mut out = String::with_capacity(text.len() + 8);
-    for line in text.split_inclusive('\n') {
-        let trimmed = line.trim_start();
-        if trimmed.starts_with('[') {
-            section = trimmed
-                .trim_end()
-                .trim_start_matches('[')
-                .split(']')
-                .next()
-                .unwrap_or("")
-                .trim()
-                .to_string();
-        }
-        let key = trimmed.split('=').next().unwrap_or("").trim();
-        if !done && section == "run" && key == "seed" && trimmed.contains('=') {
-            let comment = line.find('#').map_or("", |i| &line[i..]).trim_end();
-            let newline = if line.ends_with('\n') { "\n" } else { "" };
-            let sep = if comment.is_empty() { "" } else { "  " };
-            out.push_str(&format!("seed = {seed}{sep}{comment}{newline}"));
-            done = true;
-        } else {
-            out.push_str(line);
-        }
-    }
-    done.then_some(out)
-}
-
 /// A loaded, validated experiment configuration.
 // Loaded once per process; boxing the larger variant would buy nothing.
 #[allow(clippy::large_enum_variant)]
@@ -446,16 +474,28 @@ impl Config {
 
     /// Parses and validates config text; `file` is used in error messages.
     pub fn parse(text: &str, file: &Path) -> Result<Self, ConfigError> {
+        Self::parse_with(text, file, &[])
+    }
+
+    /// Parses and validates config text with `--set` overrides applied; `file` is used in
+    /// error messages. A key left out takes its default; `run.task_order` left out is every
+    /// condition in order.
+    pub fn parse_with(
+        text: &str,
+        file: &Path,
+        overrides: &[Override],
+    ) -> Result<Self, ConfigError> {
+        let text = &apply_overrides(text, overrides, file)?;
         let parse_err = |e: toml::de::Error| ConfigError::Parse {
             file: file.to_path_buf(),
-            message: e.to_string().trim_end().to_string(),
+            message: resolve::with_suggestion(e.to_string().trim_end().to_string(), text),
         };
         let table: toml::Table = toml::from_str(text).map_err(parse_err)?;
         let kind = table
             .get("environment")
             .and_then(|v| v.as_str())
             .map(str::to_string);
-        let config = match kind.as_deref() {
+        let mut config = match kind.as_deref() {
             Some("pendulum") => Config::Pendulum(toml::from_str(text).map_err(parse_err)?),
             Some("peg") => Config::Peg(toml::from_str(text).map_err(parse_err)?),
             _ => {
@@ -465,8 +505,48 @@ impl Config {
                 });
             }
         };
+        let has_order = table
+            .get("run")
+            .and_then(|r| r.as_table())
+            .is_some_and(|r| r.contains_key("task_order"));
+        if !has_order {
+            let every: Vec<usize> = (0..config.conditions().len()).collect();
+            match &mut config {
+                Config::Pendulum(c) => c.run.task_order = every,
+                Config::Peg(c) => c.run.task_order = every,
+            }
+        }
         config.validate(file)?;
         Ok(config)
+    }
+
+    /// Reads a config file with `--set`-style overrides (`["policy.mode=mdgps", …]`) applied;
+    /// the error says which override or key is wrong.
+    pub fn load_with_sets(path: impl AsRef<Path>, sets: &[&str]) -> Result<Self, String> {
+        let overrides = sets
+            .iter()
+            .map(|s| Override::parse(s))
+            .collect::<Result<Vec<_>, _>>()?;
+        Self::load_resolved(path, &overrides)
+            .map(|(c, _)| c)
+            .map_err(|e| e.to_string())
+    }
+
+    /// Reads a config file, applies the overrides and validates it; returns the config and its
+    /// resolved text (every key, its value and where it came from: what a run directory's
+    /// `config.toml` holds).
+    pub fn load_resolved(
+        path: impl AsRef<Path>,
+        overrides: &[Override],
+    ) -> Result<(Self, String), ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            file: path.to_path_buf(),
+            source,
+        })?;
+        let config = Self::parse_with(&text, path, overrides)?;
+        let resolved = config.resolved_toml(&text, overrides, &path.display().to_string());
+        Ok((config, resolved))
     }
 
     fn validate(&self, file: &Path) -> Result<(), ConfigError> {
@@ -575,26 +655,28 @@ mod seed_tests {
     use super::*;
 
     #[test]
-    fn the_run_seed_is_overridden_in_place() {
-        let text = std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"),
+    fn the_run_seed_is_overridden_and_nothing_else() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let old = Config::parse(&text, &path).unwrap();
+        let set = [Override::parse("run.seed=7").unwrap()];
+        let c = Config::parse_with(&text, &path, &Override::with_seed(&set, Some(42)).unwrap())
+            .unwrap();
+        assert_eq!(c.run().seed, 42, "--seed wins over a --set of run.seed");
+        let mut back = c.clone();
+        if let Config::Pendulum(p) = &mut back {
+            p.run.seed = old.run().seed;
+        }
+        assert_eq!(back, old);
+        assert!(Override::with_seed(&[], Some(u64::MAX)).is_err());
+        // The file without a [run] section: the override makes one.
+        let c = Config::parse_with(
+            "environment = \"peg\"\n",
+            &path,
+            &Override::with_seed(&[], Some(5)).unwrap(),
         )
         .unwrap();
-        let new = override_run_seed(&text, 42).unwrap();
-        let c = Config::parse(&new, Path::new("x.toml")).unwrap();
-        let old = Config::parse(&text, Path::new("x.toml")).unwrap();
-        assert_eq!(c.run().seed, 42);
-        // Nothing else changes: the policy seed and every other line are kept.
-        assert_eq!(c.policy().seed, old.policy().seed);
-        assert_eq!(new.lines().count(), text.lines().count());
-        assert_eq!(
-            new.lines()
-                .zip(text.lines())
-                .filter(|(a, b)| a != b)
-                .count(),
-            1
-        );
-        assert!(override_run_seed("[run]\nname = \"x\"\n[policy]\nseed = 3\n", 1).is_none());
+        assert_eq!(c.run().seed, 5);
     }
 }
 
@@ -603,7 +685,9 @@ mod tests {
     use super::*;
     use crate::policy::Mode;
 
-    const PENDULUM: &str = include_str!("../../configs/pendulum.toml");
+    /// The pendulum experiment with every key written out (what configs/pendulum.toml resolves
+    /// to; shared/tests/config_defaults.rs holds the two equal).
+    const PENDULUM: &str = include_str!("../../tests/fixtures/pendulum-full.toml");
 
     fn parse(text: &str) -> Result<Config, ConfigError> {
         Config::parse(text, Path::new("configs/test.toml"))
@@ -643,14 +727,18 @@ mod tests {
     }
 
     #[test]
-    fn policy_and_pipeline_keys_are_required_and_checked() {
+    fn policy_and_pipeline_keys_take_their_defaults_and_are_checked() {
         let text: String = PENDULUM
             .lines()
-            .filter(|l| !l.starts_with("steps_per_task"))
+            .filter(|l| !l.starts_with("steps_per_task") && !l.starts_with("threads"))
             .map(|l| format!("{l}\n"))
             .collect();
-        let e = parse(&text).unwrap_err().to_string();
-        assert!(e.contains("steps_per_task"), "{e}");
+        let c = parse(&text).unwrap();
+        assert_eq!(
+            c.policy().steps_per_task,
+            PolicyConfig::default().steps_per_task
+        );
+        assert_eq!(c.pipeline().threads, 1);
         let text = PENDULUM.replace("mode = \"smtgps\"", "mode = \"policy1\"");
         let c = parse(&text).unwrap();
         assert_eq!(c.policy().mode, Mode::Policy1);
@@ -737,7 +825,7 @@ mod tests {
 
     #[test]
     fn shipped_peg_config_holds_the_defaults() {
-        let text = include_str!("../../configs/peg.toml");
+        let text = include_str!("../../tests/fixtures/peg-full.toml");
         let Config::Peg(c) = parse(text).expect("shipped config parses") else {
             panic!("not a peg config");
         };
@@ -800,10 +888,27 @@ mod tests {
     }
 
     #[test]
-    fn missing_key_is_named() {
+    fn a_key_or_section_left_out_takes_its_default() {
         let text = PENDULUM.replace("w_v = 0.1\n", "");
-        let e = parse(&text).unwrap_err().to_string();
-        assert!(e.contains("w_v") && e.contains("configs/test.toml"), "{e}");
+        assert_ne!(text, PENDULUM);
+        let c = parse(&text).unwrap();
+        let Config::Pendulum(c) = c else {
+            panic!("not a pendulum config")
+        };
+        assert_eq!(c.cost.w_v, PendulumCostParams::default().w_v);
+        let without_dynamics: String = PENDULUM
+            .split("\n[dynamics]")
+            .next()
+            .map(|head| {
+                let tail = PENDULUM.split("\n[policy]").nth(1).unwrap_or("");
+                format!("{head}\n[policy]{tail}")
+            })
+            .unwrap_or_default();
+        assert!(!without_dynamics.contains("max_clusters"));
+        assert_eq!(
+            parse(&without_dynamics).unwrap().dynamics(),
+            &DynamicsConfig::default()
+        );
     }
 
     #[test]
