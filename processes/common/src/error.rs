@@ -27,7 +27,7 @@ pub enum ProcessError {
     #[error(transparent)]
     Rollout(#[from] smtgps_shared::trajectory::RolloutError),
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{path}: {source}{}", disk_fix(source))]
     Io {
         /// The file.
         path: String,
@@ -84,6 +84,28 @@ impl ProcessError {
             path: path.to_string(),
             source,
         }
+    }
+}
+
+/// What to do about a full or read-only disk, or a directory without write permission (empty
+/// for other errors).
+fn disk_fix(e: &std::io::Error) -> &'static str {
+    const ENOSPC: i32 = 28;
+    const EROFS: i32 = 30;
+    const EDQUOT: i32 = 122;
+    match e.raw_os_error() {
+        Some(ENOSPC | EDQUOT) => {
+            " (the disk is full: free space, then continue the run with `smtgps run … --resume`; \
+             nothing half-written is kept)"
+        }
+        Some(EROFS) => {
+            " (the file system is read-only: choose a writable run directory with --out, or \
+             remount it writable and continue with `smtgps run … --resume`)"
+        }
+        _ if e.kind() == std::io::ErrorKind::PermissionDenied => {
+            " (no permission to write there: choose a writable run directory with --out)"
+        }
+        _ => "",
     }
 }
 

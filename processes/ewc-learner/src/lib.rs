@@ -268,6 +268,16 @@ impl Learner {
 }
 
 impl Learner {
+    /// The stage `id`, trained, fails after all: its checkpoint could not be saved (`why`
+    /// names the file). Its result is dropped, so that a repeated request gets the failure too.
+    pub fn fail_after_training(&mut self, id: StageId, why: String) -> Poll {
+        if self.trained.as_ref().is_some_and(|t| t.id == id) {
+            self.trained = None;
+        }
+        self.failed = Some((id, why.clone()));
+        Poll::Failed(id, why)
+    }
+
     /// Continues from `learner`, a checkpoint trained on tasks up to `task`: its policy is the
     /// stored result of `task`, published now (iteration 0: the checkpoint does not keep it).
     pub fn resume(&mut self, learner: PolicyLearner, task: u32) -> Poll {

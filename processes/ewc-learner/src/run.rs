@@ -38,11 +38,14 @@ impl Outputs<'_> {
                 self.fisher.send_vector(h, &t.fisher)?;
                 smtgps_process::say(&format!(
                     "{WHO}: task {} trained on {} points (iteration {}), loss {:.4}",
-                    t.id.0, t.points, t.id.1, t.loss
+                    t.id.0 + 1,
+                    t.points,
+                    t.id.1,
+                    t.loss
                 ));
             }
             Poll::Failed((task, iteration), e) => {
-                eprintln!("{WHO}: task {task}: training failed: {e}");
+                eprintln!("{WHO}: task {}: training failed: {e}", task + 1);
                 let h = Header::new(self.shape)
                     .with_task(task)
                     .with_iteration(iteration)
@@ -89,13 +92,20 @@ fn finished(rx: &Job) -> Result<Option<JobResult>, ProcessError> {
 
 /// The checkpoint of the task boundary after task `task` was trained: a run can be resumed
 /// from it (a failed write is reported, not fatal).
-fn checkpoint(core: &Learner, args: &WorkerArgs, task: u32) {
-    if let Some(dir) = &args.out {
-        let path = dir.join(format!("learner-after-task{}.bin", task + 1));
-        if let Err(e) = core.save(&path) {
-            eprintln!("{WHO}: checkpoint {}: {e}", path.display());
-        }
-    }
+/// Saves the checkpoint after `task` into the run directory; Err names the file, why it could
+/// not be written and the fix.
+fn checkpoint(core: &Learner, args: &WorkerArgs, task: u32) -> Result<(), String> {
+    let Some(dir) = &args.out else {
+        return Ok(());
+    };
+    let path = dir.join(format!("learner-after-task{}.bin", task + 1));
+    core.save(&path).map_err(|e| {
+        format!(
+            "the checkpoint {} could not be written ({e}); nothing half-written is kept: free \
+             space (or make the run directory writable) and continue with `smtgps run … --resume`",
+            path.display()
+        )
+    })
 }
 
 type Job = mpsc::Receiver<JobResult>;
@@ -160,12 +170,17 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                     job = None;
                     hb.set_stage(None);
                     clock.total += took;
-                    let p = core.finish(id, learner, points, result);
-                    let trained = matches!(p, Poll::Publish(_));
+                    // The checkpoint is on disk before the policy goes out, so the task's results
+                    // row (written once the policy is in) never comes without it; a checkpoint
+                    // that cannot be written fails the stage, which stops the run.
+                    let p = match core.finish(id, learner, points, result) {
+                        Poll::Publish(t) => match checkpoint(&core, args, id.0) {
+                            Ok(()) => Poll::Publish(t),
+                            Err(why) => core.fail_after_training(id, why),
+                        },
+                        other => other,
+                    };
                     publish(p)?;
-                    if trained {
-                        checkpoint(&core, args, id.0);
-                    }
                 }
             }
             None => waiter.wait(hb.until_next())?,

@@ -488,7 +488,8 @@ fn training_result(sup: &Supervisor, task: u32) -> Option<Result<(), ProcessErro
         Some(((t, _), st, _)) if t == task => Some(stage_result(
             st,
             format!(
-                "training the global policy on task {task} failed (see smtgps-ewc-learner's message)"
+                "training the global policy on task {} failed (see smtgps-ewc-learner's message)",
+                task + 1
             ),
         )),
         _ => None,

@@ -139,9 +139,14 @@ pub fn write_status(dir: &Path, status: &RunStatus) -> Result<(), ProcessError> 
     let text = serde_json::to_string_pretty(status)
         .map_err(|e| ProcessError::Internal(format!("status.json: {e}")))?;
     let tmp = dir.join(format!("{STATUS_FILE}.tmp"));
-    std::fs::write(&tmp, text).map_err(|e| ProcessError::io(tmp.display(), e))?;
     let path = dir.join(STATUS_FILE);
-    std::fs::rename(&tmp, &path).map_err(|e| ProcessError::io(path.display(), e))
+    std::fs::write(&tmp, text)
+        .and_then(|()| std::fs::rename(&tmp, &path))
+        .map_err(|e| {
+            // A full disk: the last status stands, no partial copy beside it.
+            let _ = std::fs::remove_file(&tmp);
+            ProcessError::io(path.display(), e)
+        })
 }
 
 /// Reads `status.json` from `dir`.

@@ -2530,3 +2530,299 @@ fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+mod fault_schedule;
+
+/// Runs the seeded fault schedules `seeds` on `config` (in `dir`) beside one undisturbed run;
+/// returns one line per schedule and the schedules that failed (results not identical to the
+/// undisturbed run's, the run not finished, or iceoryx2 nodes or services left behind).
+fn fault_study(config: &Path, dir: &Path, seeds: &[u64]) -> (Vec<String>, Vec<String>) {
+    let pid = std::process::id();
+    let calm_dir = dir.join("calm");
+    let t0 = Instant::now();
+    let o = run(
+        config,
+        &[
+            "--run",
+            &format!("e2e-fs-calm-{pid}"),
+            "--out",
+            calm_dir.to_str().unwrap(),
+        ],
+        dir,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let wall_ms = t0.elapsed().as_millis() as u64;
+    let calm = std::fs::read(calm_dir.join("results.csv")).unwrap();
+    let (mut lines, mut failed) = (Vec::new(), Vec::new());
+    let mut seen_live = false;
+    for &seed in seeds {
+        let plan = fault_schedule::schedule(seed, wall_ms);
+        let name = format!("e2e-fs-{pid}-{seed}");
+        let t = Instant::now();
+        let out = fault_schedule::run_schedule(
+            &smtgps(),
+            config,
+            &name,
+            &dir.join(format!("s{seed}")),
+            &plan,
+            Duration::from_secs(600),
+        );
+        let same = std::fs::read(out.dir.join("results.csv")).ok().as_ref() == Some(&calm);
+        let left = fault_schedule::leftovers(&name);
+        // The check of what is left sees a live run's nodes and services.
+        seen_live |= out.seen_live.iter().any(|n| n.contains("node"))
+            && out.seen_live.iter().any(|n| n.starts_with("service"));
+        let verdict = match (out.finished, same, left.is_empty()) {
+            (true, true, true) => "identical results, nothing left".to_string(),
+            (false, _, _) => format!("the run did not finish (log {})", out.log.display()),
+            (true, false, _) => format!("results.csv DIFFERS (log {})", out.log.display()),
+            (true, true, false) => format!("left behind: {}", left.join(", ")),
+        };
+        let line = format!(
+            "schedule {seed:>2}: {} | {verdict} ({:.1} s)",
+            out.applied.join("; "),
+            t.elapsed().as_secs_f64()
+        );
+        eprintln!("{line}");
+        if !(out.finished && same && left.is_empty()) {
+            failed.push(line.clone());
+        }
+        lines.push(line);
+    }
+    assert!(
+        seen_live,
+        "no schedule saw its live run's nodes and services: the leftover check sees nothing"
+    );
+    let held = seeds.len() - failed.len();
+    eprintln!(
+        "{held} of {} schedules gave the undisturbed results and left nothing (undisturbed run {wall_ms} ms)",
+        seeds.len()
+    );
+    (lines, failed)
+}
+
+/// Three seeded fault schedules on the pendulum (1–3 faults each: kill -9 of a random worker, of
+/// the supervisor, or of the whole process group at a random moment; after the last two the run
+/// goes on with --resume): each ends in the undisturbed run's results.csv and leaves no iceoryx2
+/// node or service of the run. scripts/fault-study.sh runs the study on the peg.
+#[test]
+fn seeded_fault_schedules_end_in_the_undisturbed_results() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("faults");
+    let config = short_variant(
+        &dir,
+        "pendulum-faults.toml",
+        &[("steps_per_task = 400", "steps_per_task = 3000")],
+    );
+    // Seeds whose schedules hold each kind of fault (checked below).
+    let seeds = [1, 4, 5];
+    let kinds: std::collections::HashSet<_> = seeds
+        .iter()
+        .flat_map(|&s| fault_schedule::schedule(s, 1000))
+        .map(|p| std::mem::discriminant(&p.fault))
+        .collect();
+    assert_eq!(kinds.len(), 3, "the seeds' schedules miss a kind of fault");
+    let (_, failed) = fault_study(&config, &dir, &seeds);
+    assert!(failed.is_empty(), "{failed:#?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The fault-injection study: `SMTGPS_FAULT_SCHEDULES` (30) seeded schedules on
+/// `SMTGPS_FAULT_CONFIG` (configs/peg.toml), one line each and the total
+/// (scripts/fault-study.sh).
+#[test]
+#[ignore = "the study (minutes): scripts/fault-study.sh"]
+fn fault_injection_study() {
+    if !workers_present() {
+        return;
+    }
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let config = std::env::var("SMTGPS_FAULT_CONFIG")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| repo.join("configs/peg.toml"));
+    let config = std::fs::canonicalize(&config).unwrap();
+    let n: u64 = std::env::var("SMTGPS_FAULT_SCHEDULES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(30);
+    let dir = std::env::var("SMTGPS_FAULT_OUT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| scratch("fault-study"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let seeds: Vec<u64> = (1..=n).collect();
+    let (lines, failed) = fault_study(&config, &dir, &seeds);
+    std::fs::write(dir.join("study.txt"), lines.join("\n") + "\n").unwrap();
+    assert!(failed.is_empty(), "{failed:#?}");
+}
+
+/// A tmpfs of `size` mounted at `at` (made), with extra mount `options`; None where this
+/// process may not mount (not root, or no CAP_SYS_ADMIN in its container).
+fn mount_tmpfs(at: &Path, size: &str, options: &str) -> Option<Tmpfs> {
+    std::fs::create_dir_all(at).unwrap();
+    let o = Command::new("mount")
+        .args(["-t", "tmpfs", "-o"])
+        .arg(format!("size={size}{options}"))
+        .arg("tmpfs")
+        .arg(at)
+        .output()
+        .ok()?;
+    o.status.success().then(|| Tmpfs(at.to_path_buf()))
+}
+
+/// A mounted tmpfs, unmounted when dropped.
+struct Tmpfs(PathBuf);
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+/// A run directory on a disk that fills up mid-run: the run stops by itself with an error that
+/// names the file and the fix, leaves no partial file (every results file and checkpoint there
+/// loads), and `--resume` once space is back ends in the undisturbed results. A read-only run
+/// directory is refused before any worker starts. Both on a tmpfs the test mounts (skipped,
+/// with a notice, where it may not mount).
+#[test]
+fn a_full_or_read_only_disk_stops_the_run_cleanly_and_resume_continues() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("disk");
+    let Some(ro) = mount_tmpfs(&dir.join("ro"), "1m", ",ro") else {
+        eprintln!("SKIPPED: this process may not mount a tmpfs (needs root with CAP_SYS_ADMIN)");
+        return;
+    };
+    let config = short_variant(
+        &dir,
+        "pendulum-disk.toml",
+        &[("steps_per_task = 400", "steps_per_task = 3000")],
+    );
+    let pid = std::process::id();
+    // Read-only: refused at once, no worker started.
+    let t = Instant::now();
+    let ro_run = ro.0.join("run");
+    let o = run(
+        &config,
+        &[
+            "--run",
+            &format!("e2e-ro-{pid}"),
+            "--out",
+            ro_run.to_str().unwrap(),
+        ],
+        &dir,
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(ro_run.to_str().unwrap()) && stderr.contains("read-only"),
+        "{stderr}"
+    );
+    assert!(
+        !stderr.contains("smtgps-sampler"),
+        "a worker started: {stderr}"
+    );
+    eprintln!(
+        "read-only: refused in {:.2} s: {}",
+        t.elapsed().as_secs_f64(),
+        stderr.trim()
+    );
+    drop(ro);
+
+    let calm = dir.join("calm");
+    let o = run(
+        &config,
+        &[
+            "--run",
+            &format!("e2e-disk-calm-{pid}"),
+            "--out",
+            calm.to_str().unwrap(),
+        ],
+        &dir,
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let disk = mount_tmpfs(&dir.join("disk"), "16m", "").expect("a second tmpfs");
+    let out = disk.0.join("run");
+    let name = format!("e2e-disk-{pid}");
+    let log = dir.join("disk.log");
+    let mut job = Command::new(smtgps())
+        .arg("run")
+        .arg(&config)
+        .args(["--run", &name, "--out", out.to_str().unwrap()])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    // Once task 1 is reported (task 2 then trains), the disk fills up.
+    let start = Instant::now();
+    while !reported(&out, 1) {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "task 1 never came"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let filler = disk.0.join("filler");
+    let fill = Command::new("dd")
+        .args(["if=/dev/zero", "bs=64k"])
+        .arg(format!("of={}", filler.display()))
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(!fill.success(), "dd filled the disk without an error?");
+    let status = loop {
+        if let Some(s) = job.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "the run went on with a full disk"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        !status.success(),
+        "the run finished on a full disk: {stderr}"
+    );
+    assert!(
+        stderr.contains("the disk is full") && stderr.contains(out.to_str().unwrap()),
+        "{stderr}"
+    );
+    for line in stderr.lines().filter(|l| {
+        l.contains("disk is full") || l.contains("checkpoint") || l.starts_with("error")
+    }) {
+        eprintln!("disk full: {line}");
+    }
+    // Nothing half-written: no temporary file, and every checkpoint there loads.
+    for entry in std::fs::read_dir(&out).unwrap() {
+        let p = entry.unwrap().path();
+        let f = p.file_name().unwrap().to_string_lossy().to_string();
+        assert!(!f.ends_with(".tmp"), "{f} left behind");
+        if f.starts_with("learner-after-task") {
+            let bytes = std::fs::read(&p).unwrap();
+            smtgps_shared::policy::PolicyLearner::from_bytes(&bytes, None)
+                .unwrap_or_else(|e| panic!("{f} does not load: {e}"));
+        }
+    }
+    // Space back: --resume ends in the undisturbed results.
+    std::fs::remove_file(&filler).unwrap();
+    let o = run(
+        &config,
+        &["--run", &name, "--out", out.to_str().unwrap(), "--resume"],
+        &dir,
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert_eq!(
+        std::fs::read(out.join("results.csv")).unwrap(),
+        std::fs::read(calm.join("results.csv")).unwrap(),
+        "the resumed run's results differ from the undisturbed run's ({stderr})"
+    );
+    drop(disk);
+    let _ = std::fs::remove_dir_all(&dir);
+}
