@@ -262,6 +262,14 @@ enum ConfigCommand {
     },
 }
 
+/// Whether `file` is a DDPG baseline file (it has a `[ddpg]` table).
+fn is_ddpg_file(file: &std::path::Path) -> bool {
+    std::fs::read_to_string(file)
+        .ok()
+        .and_then(|t| t.parse::<toml_edit::DocumentMut>().ok())
+        .is_some_and(|d| d.contains_key("ddpg"))
+}
+
 /// clap's parser of one `--set section.key=value`.
 fn parse_set(arg: &str) -> Result<Override, String> {
     Override::parse(arg)
@@ -269,6 +277,23 @@ fn parse_set(arg: &str) -> Result<Override, String> {
 
 /// `smtgps config show|check`.
 fn config_main(c: ConfigCommand) -> anyhow::Result<()> {
+    let (ConfigCommand::Show { file, .. } | ConfigCommand::Check { file, .. }) = &c;
+    if is_ddpg_file(file) {
+        // The DDPG baseline's file has its own format, every key written out.
+        let e = smtgps_shared::ddpg::DdpgExperiment::load(file).map_err(anyhow::Error::msg)?;
+        if matches!(c, ConfigCommand::Show { .. }) {
+            anyhow::bail!(
+                "{}: a DDPG baseline file (`smtgps ddpg`) names every key itself: it is its own resolved config",
+                file.display()
+            );
+        }
+        println!(
+            "{}: ok (the DDPG baseline, {} tasks)",
+            file.display(),
+            e.run.task_order.len()
+        );
+        return Ok(());
+    }
     match c {
         ConfigCommand::Show { file, set } => {
             let (_, text) = Config::load_resolved(&file, &set)?;

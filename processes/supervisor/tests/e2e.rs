@@ -238,6 +238,17 @@ fn the_shown_config_runs_to_the_results_of_the_full_file_it_replaced() {
         written.contains("\ntask_order = [2]  # --set\n"),
         "{written}"
     );
+    // The DDPG baseline's own format is checked as such.
+    let o = Command::new(smtgps())
+        .args(["config", "check"])
+        .arg(repo.join("configs/pendulum-ddpg.toml"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success() && stdout.contains("the DDPG baseline"),
+        "{stdout}"
+    );
     let o = run(&shown, &["--set", "polcy.lr=1"], &dir);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(
