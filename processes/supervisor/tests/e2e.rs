@@ -1312,28 +1312,7 @@ fn samplers_started_by_hand_join_a_running_job_and_may_be_killed() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Whether the progress line in a run's `status.json` text is at task `task` (1-based) and
-/// iteration `iteration` or later (a poll may miss the exact line: iterations are fast).
-fn reached(status: &str, task: usize, iteration: usize) -> bool {
-    let Ok(v) = serde_json::from_str::<serde_json::Value>(status) else {
-        return false;
-    };
-    let progress = v["progress"].as_str().unwrap_or("");
-    let number_after = |key: &str| -> Option<usize> {
-        let rest = progress.split(key).nth(1)?;
-        rest.split(|c: char| !c.is_ascii_digit())
-            .next()?
-            .parse()
-            .ok()
-    };
-    match (number_after("task "), number_after("iteration ")) {
-        (Some(t), _) if t > task => true,
-        (Some(t), Some(i)) => t == task && i >= iteration,
-        // "task m/n: local controller solved …" comes after every iteration of task m.
-        (Some(t), None) => t == task && progress.contains("solved"),
-        _ => false,
-    }
-}
+use fault_schedule::reached;
 
 /// The pid of `worker` (e.g. "smtgps-dynamics-fitter") in a run's `status.json` once `ready`
 /// holds for the file's text.
@@ -2564,10 +2543,13 @@ fn fault_study(config: &Path, dir: &Path, seeds: &[u64]) -> (Vec<String>, Vec<St
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let wall_ms = t0.elapsed().as_millis() as u64;
     let calm = std::fs::read(calm_dir.join("results.csv")).unwrap();
+    let points = fault_schedule::progress_points(&String::from_utf8_lossy(&calm));
+    // A delay of up to a tenth of the mean iteration's wall time after the point.
+    let jitter_ms = (wall_ms / points.len().max(1) as u64 / 10).max(1);
     let (mut lines, mut failed) = (Vec::new(), Vec::new());
     let mut seen_live = false;
     for &seed in seeds {
-        let plan = fault_schedule::schedule(seed, wall_ms);
+        let plan = fault_schedule::schedule(seed, &points, jitter_ms);
         let name = format!("e2e-fs-{pid}-{seed}");
         let t = Instant::now();
         let out = fault_schedule::run_schedule(
@@ -2584,6 +2566,7 @@ fn fault_study(config: &Path, dir: &Path, seeds: &[u64]) -> (Vec<String>, Vec<St
         seen_live |= out.seen_live.iter().any(|n| n.contains("node"))
             && out.seen_live.iter().any(|n| n.starts_with("service"));
         let verdict = match (out.finished, same, left.is_empty()) {
+            _ if out.landed == 0 => "no fault landed".to_string(),
             (true, true, true) => "identical results, nothing left".to_string(),
             (false, _, _) => format!("the run did not finish (log {})", out.log.display()),
             (true, false, _) => format!("results.csv DIFFERS (log {})", out.log.display()),
@@ -2595,7 +2578,7 @@ fn fault_study(config: &Path, dir: &Path, seeds: &[u64]) -> (Vec<String>, Vec<St
             t.elapsed().as_secs_f64()
         );
         eprintln!("{line}");
-        if !(out.finished && same && left.is_empty()) {
+        if !(out.finished && same && left.is_empty() && out.landed > 0) {
             failed.push(line.clone());
         }
         lines.push(line);
@@ -2628,10 +2611,13 @@ fn seeded_fault_schedules_end_in_the_undisturbed_results() {
         &[("steps_per_task = 400", "steps_per_task = 3000")],
     );
     // Seeds whose schedules hold each kind of fault (checked below).
-    let seeds = [1, 4, 5];
+    let seeds = [1, 8, 9];
+    let points: Vec<(usize, usize)> = (1..=2)
+        .flat_map(|t| (1..=10).map(move |i| (t, i)))
+        .collect();
     let kinds: std::collections::HashSet<_> = seeds
         .iter()
-        .flat_map(|&s| fault_schedule::schedule(s, 1000))
+        .flat_map(|&s| fault_schedule::schedule(s, &points, 10))
         .map(|p| std::mem::discriminant(&p.fault))
         .collect();
     assert_eq!(kinds.len(), 3, "the seeds' schedules miss a kind of fault");

@@ -1,7 +1,9 @@
 //! Seeded fault schedules for a run of `smtgps run`: from a seed, 1–3 faults at random moments
 //! (kill -9 of a random worker, of the supervisor, or of the run's whole process group), applied
 //! to a live run; after a kill of the supervisor or of the group the run is continued with
-//! `--resume`. The test that uses it checks the final results against an undisturbed run's and
+//! `--resume`. A moment is a point of the run's progress (a task's iteration, as the
+//! undisturbed run went through them) and a delay after it, so that every fault lands in the
+//! run however fast the machine is. The test that uses it checks the final results against an undisturbed run's and
 //! that the run left no iceoryx2 node or service behind.
 
 use std::path::{Path, PathBuf};
@@ -29,10 +31,11 @@ impl Fault {
     }
 }
 
-/// A fault `after_ms` after the start of the run's current part (its first start or its last
-/// `--resume`).
+/// A fault `after_ms` after the run's current part (its first start or its last `--resume`)
+/// reports task `at.0` (1-based) at iteration `at.1` or later.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Planned {
+    pub at: (usize, usize),
     pub after_ms: u64,
     pub fault: Fault,
 }
@@ -55,22 +58,84 @@ impl Stream {
     }
 }
 
-/// The schedule of `seed` for a run whose undisturbed wall time is `wall_ms`: 1–3 faults, each
-/// 5–90 % of that wall time after the start of the part of the run it falls in.
-pub fn schedule(seed: u64, wall_ms: u64) -> Vec<Planned> {
+/// The schedule of `seed` over the progress points `points` (task, iteration) of the
+/// undisturbed run, in order: 1–3 faults, each at a point drawn from them and 0–`jitter_ms`
+/// after it, sorted by point.
+pub fn schedule(seed: u64, points: &[(usize, usize)], jitter_ms: u64) -> Vec<Planned> {
     let mut s = Stream(seed);
     let n = s.range(1, 4);
-    (0..n)
+    let mut plan: Vec<Planned> = (0..n)
         .map(|_| {
-            let after_ms = s.range(wall_ms * 5 / 100, wall_ms * 90 / 100);
+            let at = points[s.range(0, points.len() as u64) as usize];
+            let after_ms = s.range(0, jitter_ms);
             let fault = match s.range(0, 3) {
                 0 => Fault::Worker { pick: s.next() },
                 1 => Fault::Supervisor,
                 _ => Fault::Group,
             };
-            Planned { after_ms, fault }
+            Planned {
+                at,
+                after_ms,
+                fault,
+            }
         })
-        .collect()
+        .collect();
+    plan.sort_by_key(|p| (p.at, p.after_ms));
+    plan
+}
+
+/// The progress points of a finished run's `results.csv`: (task, iteration) for every iteration
+/// of every task's local loop (1-based tasks, iterations 1..=its count), but the last task's
+/// last (the run may end before a fault there lands).
+pub fn progress_points(results_csv: &str) -> Vec<(usize, usize)> {
+    let mut points = Vec::new();
+    for line in results_csv.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() > 4
+            && f[3] == "local"
+            && let (Ok(task), Ok(iterations)) = (f[1].parse::<usize>(), f[4].parse::<usize>())
+        {
+            points.extend((1..=iterations).map(|i| (task + 1, i)));
+        }
+    }
+    points.pop();
+    points
+}
+
+/// Whether the progress line in a run's `status.json` text is at task `task` (1-based) and
+/// iteration `iteration` or later (a poll may miss the exact line: iterations are fast).
+pub fn reached(status: &str, task: usize, iteration: usize) -> bool {
+    let Ok(v) = serde_json::from_str::<serde_json::Value>(status) else {
+        return false;
+    };
+    progress_reached(&v, task, iteration)
+}
+
+fn progress_reached(v: &serde_json::Value, task: usize, iteration: usize) -> bool {
+    let progress = v["progress"].as_str().unwrap_or("");
+    let number_after = |key: &str| -> Option<usize> {
+        let rest = progress.split(key).nth(1)?;
+        rest.split(|c: char| !c.is_ascii_digit())
+            .next()?
+            .parse()
+            .ok()
+    };
+    match (number_after("task "), number_after("iteration ")) {
+        (Some(t), _) if t > task => true,
+        (Some(t), Some(i)) => t == task && i >= iteration,
+        // "task m/n: local controller solved …" comes after every iteration of task m.
+        (Some(t), None) => t == task && progress.contains("solved"),
+        _ => false,
+    }
+}
+
+/// Whether the status.json of `dir` is written by supervisor `pid` and at (task, iteration).
+fn part_reached(dir: &Path, pid: u32, (task, iteration): (usize, usize)) -> bool {
+    let text = std::fs::read_to_string(dir.join("status.json")).unwrap_or_default();
+    let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) else {
+        return false;
+    };
+    v["supervisor_pid"].as_u64() == Some(u64::from(pid)) && progress_reached(&v, task, iteration)
 }
 
 /// What happened to a schedule.
@@ -78,6 +143,8 @@ pub fn schedule(seed: u64, wall_ms: u64) -> Vec<Planned> {
 pub struct Outcome {
     /// One entry per planned fault: what was done, or why it was not (the run ended first).
     pub applied: Vec<String>,
+    /// How many faults were applied.
+    pub landed: usize,
     /// The run directory.
     pub dir: PathBuf,
     /// Whether the last part of the run exited 0.
@@ -151,8 +218,8 @@ fn wait_gone(pids: &[u32], what: &str) {
     }
 }
 
-/// Runs `config` as run `run` in `dir` with the faults of `plan` applied, each as long after the
-/// start of the run's current part as it says; waits for the end (at most `limit`).
+/// Runs `config` as run `run` in `dir` with the faults of `plan` applied, each when the run's
+/// current part reaches its point and its delay after; waits for the end (at most `limit`).
 pub fn run_schedule(
     bin: &Path,
     config: &Path,
@@ -164,16 +231,19 @@ pub fn run_schedule(
     let log = dir.with_extension("log");
     let _ = std::fs::remove_file(&log);
     let mut child = start(bin, config, run, dir, &log, false);
-    let mut part_start = Instant::now();
     let mut applied = Vec::new();
     let mut seen_live = Vec::new();
     for (i, p) in plan.iter().enumerate() {
-        let due = part_start + Duration::from_millis(p.after_ms);
+        // The point in this part of the run (its own supervisor's status), then the delay.
+        let mut due = None;
         let ended = loop {
             if child.try_wait().expect("try_wait").is_some() {
                 break true;
             }
-            if Instant::now() >= due {
+            if due.is_none() && part_reached(dir, child.id(), p.at) {
+                due = Some(Instant::now() + Duration::from_millis(p.after_ms));
+            }
+            if due.is_some_and(|d| Instant::now() >= d) {
                 break false;
             }
             std::thread::sleep(Duration::from_millis(2));
@@ -181,8 +251,10 @@ pub fn run_schedule(
         if ended {
             for q in &plan[i..] {
                 applied.push(format!(
-                    "{} at +{} ms: not applied (the run had ended)",
+                    "{} at task {} iteration {} +{} ms: not applied (the run had ended)",
                     q.fault.name(),
+                    q.at.0,
+                    q.at.1,
                     q.after_ms
                 ));
             }
@@ -198,7 +270,10 @@ pub fn run_schedule(
                     Some(&pid) if kill9(&pid.to_string()) => format!("kill -9 worker {pid}"),
                     _ => "no live worker to kill yet".to_string(),
                 };
-                applied.push(format!("worker at +{} ms: {done}", p.after_ms));
+                applied.push(format!(
+                    "worker at task {} iteration {} +{} ms: {done}",
+                    p.at.0, p.at.1, p.after_ms
+                ));
             }
             Fault::Supervisor | Fault::Group => {
                 let target = if p.fault == Fault::Group {
@@ -210,12 +285,13 @@ pub fn run_schedule(
                 let _ = child.wait();
                 wait_gone(&workers, p.fault.name());
                 applied.push(format!(
-                    "{} at +{} ms: kill -9 {target}, then --resume",
+                    "{} at task {} iteration {} +{} ms: kill -9 {target}, then --resume",
                     p.fault.name(),
+                    p.at.0,
+                    p.at.1,
                     p.after_ms
                 ));
                 child = start(bin, config, run, dir, &log, true);
-                part_start = Instant::now();
             }
         }
     }
@@ -231,9 +307,11 @@ pub fn run_schedule(
         }
         std::thread::sleep(Duration::from_millis(10));
     };
+    let landed = applied.iter().filter(|a| a.contains("kill -9")).count();
     Outcome {
         applied,
         dir: dir.to_path_buf(),
+        landed,
         finished,
         log,
         seen_live,
