@@ -2491,17 +2491,7 @@ fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
         assert!(k.success(), "{moment}");
         let _ = job.wait();
         // The workers see their parent gone and stop (or were killed with it).
-        let start = Instant::now();
-        while workers
-            .iter()
-            .any(|p| Path::new(&format!("/proc/{p}")).exists())
-        {
-            assert!(
-                start.elapsed() < Duration::from_secs(20),
-                "{moment}: workers {workers:?} outlived the supervisor"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        fault_schedule::wait_gone(&workers, &moment, Duration::from_secs(20));
         let o = run(&config, &["--run", &name, "--resume"], &dir);
         let stderr = String::from_utf8_lossy(&o.stderr);
         assert!(o.status.success(), "{moment}: {stderr}");

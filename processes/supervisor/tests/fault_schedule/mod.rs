@@ -203,15 +203,16 @@ fn kill9(target: &str) -> bool {
         .is_ok_and(|s| s.success())
 }
 
-/// Waits until none of `pids` lives (the workers see their parent gone and stop).
-fn wait_gone(pids: &[u32], what: &str) {
+/// Waits (at most `limit`) until none of `pids` lives (the workers see their parent gone and
+/// stop).
+pub fn wait_gone(pids: &[u32], what: &str, limit: Duration) {
     let start = Instant::now();
     while pids
         .iter()
         .any(|p| Path::new(&format!("/proc/{p}")).exists())
     {
         assert!(
-            start.elapsed() < Duration::from_secs(30),
+            start.elapsed() < limit,
             "{what}: workers {pids:?} outlived the supervisor"
         );
         std::thread::sleep(Duration::from_millis(20));
@@ -283,7 +284,7 @@ pub fn run_schedule(
                 };
                 assert!(kill9(&target), "kill -9 {target}");
                 let _ = child.wait();
-                wait_gone(&workers, p.fault.name());
+                wait_gone(&workers, p.fault.name(), Duration::from_secs(30));
                 applied.push(format!(
                     "{} at task {} iteration {} +{} ms: kill -9 {target}, then --resume",
                     p.fault.name(),
