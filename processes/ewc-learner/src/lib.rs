@@ -291,7 +291,13 @@ impl Learner {
     /// `path`, if it is not training.
     pub fn save(&self, path: &std::path::Path) -> Result<(), ProcessError> {
         match &self.learner {
-            Some(l) => Ok(l.save(path)?),
+            // An I/O error keeps its own kind, so that a full or read-only disk says what to do.
+            Some(l) => l.save(path).map_err(|e| match e {
+                smtgps_shared::policy::PolicyError::Io { path, source } => {
+                    ProcessError::io(path.display(), source)
+                }
+                e => e.into(),
+            }),
             None => Ok(()),
         }
     }

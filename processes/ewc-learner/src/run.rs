@@ -90,8 +90,6 @@ fn finished(rx: &Job) -> Result<Option<JobResult>, ProcessError> {
     }
 }
 
-/// The checkpoint of the task boundary after task `task` was trained: a run can be resumed
-/// from it (a failed write is reported, not fatal).
 /// Saves the checkpoint after `task` into the run directory; Err names the file, why it could
 /// not be written and the fix.
 fn checkpoint(core: &Learner, args: &WorkerArgs, task: u32) -> Result<(), String> {
@@ -99,12 +97,14 @@ fn checkpoint(core: &Learner, args: &WorkerArgs, task: u32) -> Result<(), String
         return Ok(());
     };
     let path = dir.join(format!("learner-after-task{}.bin", task + 1));
-    core.save(&path).map_err(|e| {
-        format!(
-            "the checkpoint {} could not be written ({e}); nothing half-written is kept: free \
-             space (or make the run directory writable) and continue with `smtgps run … --resume`",
+    core.save(&path).map_err(|e| match e {
+        // The I/O error names the file and, for a full or read-only disk, what to do.
+        ProcessError::Io { .. } => format!("the checkpoint could not be written: {e}"),
+        e => format!(
+            "the checkpoint {} could not be written ({e}); nothing half-written is kept: \
+             continue with `smtgps run … --resume` once the cause is fixed",
             path.display()
-        )
+        ),
     })
 }
 
