@@ -50,6 +50,7 @@ pub fn worker_node(args: &WorkerArgs, role: Role) -> Result<WireNode, ProcessErr
         .instance(args.instance)
         .cleanup_dead_nodes(false)
         .open_only(true)
+        .mirrored(ParentWatch::new().remote)
         .create()?)
 }
 
@@ -69,16 +70,22 @@ pub fn shape_of(env: &dyn Environment) -> Shape {
 /// Notices when the supervisor is gone — killed with `kill -9` or crashed — so that a worker
 /// never outlives its run. A spawned worker watches its parent; a sampler a user attached
 /// (`smtgps sampler --run`, [`ParentWatch::ATTACHED_ENV`] set) watches the supervisor's pid.
+///
+/// A sampler that joined from another host or domain ([`ParentWatch::ATTACHED_ENV`] =
+/// `remote`) has no supervisor pid it could watch: it stops at the run's shutdown message or at
+/// Ctrl-C.
 #[derive(Debug, Clone, Copy)]
 pub struct ParentWatch {
     pid: u32,
     attached: bool,
+    remote: bool,
 }
 
 impl ParentWatch {
     /// The environment variable the supervisor sets to its pid for the workers it spawns.
     pub const ENV: &'static str = "SMTGPS_SUPERVISOR_PID";
-    /// Set (to 1) for a worker that is not the supervisor's child: it attached to a live run.
+    /// Set (to 1) for a worker that is not the supervisor's child: it attached to a live run;
+    /// `remote` when it joined over a tunnel.
     pub const ATTACHED_ENV: &'static str = "SMTGPS_ATTACHED";
 
     /// Watches the supervisor named by [`ParentWatch::ENV`] (so a supervisor that dies before
@@ -88,14 +95,20 @@ impl ParentWatch {
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or_else(std::os::unix::process::parent_id);
-        let attached = std::env::var_os(Self::ATTACHED_ENV).is_some_and(|v| v == "1");
-        ParentWatch { pid, attached }
+        let attached = std::env::var_os(Self::ATTACHED_ENV);
+        ParentWatch {
+            pid,
+            attached: attached.as_ref().is_some_and(|v| v == "1"),
+            remote: attached.is_some_and(|v| v == "remote"),
+        }
     }
 
     /// True once the supervisor is gone: a spawned worker's parent is no longer the supervisor
     /// (it died and this process was re-parented); an attached worker's supervisor pid is gone.
     pub fn gone(&self) -> bool {
-        if self.attached {
+        if self.remote {
+            false
+        } else if self.attached {
             !process_alive(self.pid)
         } else {
             std::os::unix::process::parent_id() != self.pid
@@ -224,6 +237,7 @@ impl Heartbeats {
             busy_phase: phase as u32,
             busy_task: task,
             busy_iteration: iteration,
+            place: smtgps_wire::domain::place(),
             ..Default::default()
         })?;
         Ok(())

@@ -154,6 +154,7 @@ fn start_task(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<(), Pr
         samples_per_iteration: t.n,
         max_iterations: ilqr.max_iterations as u32,
         run_seed: sup.config.run().seed,
+        config_fingerprint: sup.fingerprint,
         ..Default::default()
     };
     sup.current_task = Some(assignment);
@@ -317,6 +318,7 @@ fn adopt_added_tasks(sup: &mut Supervisor) {
                     conditions.get(c).map_or(&[][..], |v| &v[..])
                 );
             }
+            sup.fingerprint = new.fingerprint();
             sup.config = new;
         }
         Ok(None) => {}

@@ -10,9 +10,14 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::time::{Duration, Instant};
 
-use smtgps_process::{ParentWatch, ProcessError, process_alive};
-use smtgps_wire::MAX_SAMPLERS;
+use smtgps_process::{ParentWatch, ProcessError, is_shutdown, process_alive};
+use smtgps_shared::config::Config;
+use smtgps_wire::service::channel_exists;
+use smtgps_wire::{
+    Channel, MAX_SAMPLERS, Role, RolloutRequest, RunName, TaskAssignment, WireNodeBuilder, domain,
+};
 
 use crate::pool::worker_dir;
 use crate::status::{RunStatus, read_status};
@@ -30,8 +35,11 @@ pub struct AttachPlan {
     pub epoch: u64,
     /// The new sampler's instance: one past every instance the run has seen.
     pub instance: u32,
-    /// The supervisor's pid (the sampler exits when it is gone).
+    /// The supervisor's pid (the sampler exits when it is gone); 0 for a sampler that joins
+    /// from another host or domain, which has no pid to watch.
     pub supervisor: u32,
+    /// Whether it joins from another host or iceoryx2 domain, over a tunnel.
+    pub remote: bool,
 }
 
 /// The plan for joining run `run` whose directory is `dir`, from its status: refused with a
@@ -106,7 +114,13 @@ fn plan_from(
             "run '{run}' already has {live_samplers} samplers, the most a run's channels have room for ({MAX_SAMPLERS})"
         )));
     }
-    let instance = samplers.iter().map(|w| w.instance + 1).max().unwrap_or(0);
+    // Remote samplers take instances of their own (see `remote_instance`).
+    let instance = samplers
+        .iter()
+        .filter(|w| !w.remote)
+        .map(|w| w.instance + 1)
+        .max()
+        .unwrap_or(0);
     Ok(AttachPlan {
         config: dir.join("config.toml"),
         dir: dir.to_path_buf(),
@@ -114,6 +128,7 @@ fn plan_from(
         epoch: status.epoch,
         instance,
         supervisor: status.supervisor_pid,
+        remote: false,
     })
 }
 
@@ -135,8 +150,157 @@ pub fn command(plan: &AttachPlan, bin_dir: Option<&Path>) -> Result<Command, Pro
             &plan.instance.to_string(),
         ])
         .env(ParentWatch::ENV, plan.supervisor.to_string())
-        .env(ParentWatch::ATTACHED_ENV, "1");
+        .env(
+            ParentWatch::ATTACHED_ENV,
+            if plan.remote { "remote" } else { "1" },
+        );
     Ok(cmd)
+}
+
+/// How long a sampler joining over a tunnel waits for the run's services to be mirrored into
+/// its domain and for the run's task assignment.
+pub const JOIN_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// The channels a sampler opens.
+const SAMPLER_CHANNELS: [Channel; 7] = [
+    Channel::Task,
+    Channel::RolloutRequest,
+    Channel::Control,
+    Channel::Controller,
+    Channel::Policy,
+    Channel::Trajectory,
+    Channel::Heartbeat,
+];
+
+/// The instance of a sampler that joins from another host or domain: bit 30 set, the rest
+/// mixed from its place and pid, so that it meets neither the run's own instances (counted
+/// from 0) nor, almost surely, another remote sampler's.
+pub fn remote_instance(place: u32, pid: u32) -> u32 {
+    let mut h = u64::from(place) << 32 | u64::from(pid);
+    // splitmix64's finaliser.
+    h ^= h >> 30;
+    h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h ^= h >> 27;
+    h = h.wrapping_mul(0x94d0_49bb_1331_11eb);
+    h ^= h >> 31;
+    0x4000_0000 | (h as u32 & 0x3fff_ffff)
+}
+
+/// The plan for joining run `run` from another host or iceoryx2 domain, over a tunnel: no
+/// status file to read, so the epoch comes from the run's `task` channel once the tunnel has
+/// mirrored the run's services into this domain, and `config` (a copy of the run directory's
+/// `config.toml`) must load to the run's config (the task assignment carries its
+/// fingerprint). `dir` takes the sampler's own statistics files.
+pub fn plan_remote(
+    run: &str,
+    config: &Path,
+    dir: &Path,
+    timeout: Duration,
+) -> Result<AttachPlan, ProcessError> {
+    let fingerprint = Config::load(config)?.fingerprint();
+    let name = RunName::new(run)?;
+    let place = domain::place();
+    let instance = remote_instance(place, std::process::id());
+    let where_ = match domain::current() {
+        Some(d) => format!("iceoryx2 domain '{d}' of this host"),
+        None => "this host's iceoryx2 domain".into(),
+    };
+    let start = Instant::now();
+    let unreachable = |what: String| {
+        ProcessError::Usage(format!(
+            "run '{run}' is not reachable from {where_}: {what} after {:.0} s. Run a tunnel here \
+             (`smtgps tunnel --run {run} --connect tcp/RUN-HOST:7447`) and one on the run's host \
+             (`smtgps tunnel --run {run} --listen tcp/0.0.0.0:7447`); to join a run of this host \
+             leave out --config",
+            timeout.as_secs_f64()
+        ))
+    };
+    loop {
+        let mut missing = Vec::new();
+        for c in SAMPLER_CHANNELS {
+            if !channel_exists(&name, c)? {
+                missing.push(c.name());
+            }
+        }
+        if missing.is_empty() {
+            break;
+        }
+        if is_shutdown() {
+            return Err(ProcessError::Interrupted(Some(
+                "joining over the tunnel".into(),
+            )));
+        }
+        if start.elapsed() > timeout {
+            return Err(unreachable(format!("no {} service", missing.join(", "))));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let node = WireNodeBuilder::new(run, Role::Tap)
+        .instance(instance)
+        .cleanup_dead_nodes(false)
+        .open_only(true)
+        .mirrored(true)
+        .create()?;
+    // The epoch and the config's fingerprint come with the task assignment and with every
+    // rollout request: an assignment sent before the tunnel was up is lost, requests keep
+    // coming.
+    let tasks = node.subscriber::<TaskAssignment>(None)?;
+    let requests = node.subscriber::<RolloutRequest>(None)?;
+    loop {
+        let heard = newest(&tasks, |t| (t.stamp.run_epoch, t.config_fingerprint))
+            .transpose()
+            .or_else(|| {
+                newest(&requests, |r| (r.stamp.run_epoch, r.config_fingerprint)).transpose()
+            });
+        match heard.transpose() {
+            Ok(Some((epoch, run_fingerprint))) if run_fingerprint == fingerprint => {
+                return Ok(AttachPlan {
+                    config: config.to_path_buf(),
+                    dir: dir.to_path_buf(),
+                    run: run.to_string(),
+                    epoch,
+                    instance,
+                    supervisor: 0,
+                    remote: true,
+                });
+            }
+            Ok(Some((_, run_fingerprint))) => {
+                return Err(ProcessError::Usage(format!(
+                    "{} is not run '{run}''s config (fingerprint {fingerprint:016x}, the run's \
+                     {run_fingerprint:016x}): copy the run directory's config.toml from the \
+                     run's host and pass that",
+                    config.display()
+                )));
+            }
+            Ok(None) => {}
+            // A message of another build: refused, the next one may be the run's.
+            Err(e) if e.is_rejection() => eprintln!("smtgps: {e}"),
+            Err(e) => return Err(e.into()),
+        }
+        if is_shutdown() {
+            return Err(ProcessError::Interrupted(Some(
+                "joining over the tunnel".into(),
+            )));
+        }
+        if start.elapsed() > timeout {
+            return Err(unreachable(
+                "no task assignment or rollout request came".into(),
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// What the newest message waiting on `sub` says (by `what`), if one waits.
+fn newest<M: smtgps_wire::FixedMessage, T>(
+    sub: &smtgps_wire::Subscriber<M>,
+    what: impl Fn(&M) -> T,
+) -> Result<Option<T>, smtgps_wire::WireError> {
+    let mut last = None;
+    while let Some(m) = sub.receive()? {
+        last = Some(what(&m));
+    }
+    Ok(last)
 }
 
 /// Becomes the sampler of `plan` (returns only on failure).
@@ -145,10 +309,11 @@ pub fn exec(plan: &AttachPlan) -> ProcessError {
     match command(plan, None) {
         Ok(mut cmd) => {
             eprintln!(
-                "smtgps: joining run '{}' as smtgps-sampler {} (pid {})",
+                "smtgps: joining run '{}' as smtgps-sampler {} (pid {}{})",
                 plan.run,
                 plan.instance,
-                std::process::id()
+                std::process::id(),
+                if plan.remote { ", remote" } else { "" }
             );
             let e = cmd.exec();
             ProcessError::io("smtgps-sampler", e)
@@ -183,6 +348,8 @@ mod tests {
                     heartbeat_age_ms: None,
                     restarts: 0,
                     busy_on: None,
+                    remote: false,
+                    rollouts: 0,
                 })
                 .chain([WorkerStatus {
                     name: "smtgps-ilqr".into(),
@@ -193,6 +360,8 @@ mod tests {
                     heartbeat_age_ms: None,
                     restarts: 0,
                     busy_on: None,
+                    remote: false,
+                    rollouts: 0,
                 }])
                 .collect(),
             run_restarts: 0,
@@ -231,6 +400,19 @@ mod tests {
                 .instance,
             0
         );
+    }
+
+    #[test]
+    fn remote_instances_stay_clear_of_the_runs_own_and_of_each_other() {
+        let mut seen = std::collections::BTreeSet::new();
+        for place in [1u32, 2, 0xdead_beef] {
+            for pid in 1..200u32 {
+                let i = remote_instance(place, pid);
+                assert!((0x4000_0000..0x8000_0000).contains(&i), "{i:#x}");
+                assert_ne!(i, smtgps_wire::ANY_SAMPLER);
+                assert!(seen.insert(i), "({place}, {pid}) repeats {i:#x}");
+            }
+        }
     }
 
     #[test]

@@ -20,7 +20,11 @@ pub struct LiveProcess {
 pub fn live_runs() -> BTreeMap<String, Vec<LiveProcess>> {
     smtgps_process::quiet_iceoryx();
     let mut runs: BTreeMap<String, Vec<LiveProcess>> = BTreeMap::new();
-    let _ = Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
+    // A bad SMTGPS_DOMAIN is reported by the first node the command makes.
+    let Ok(config) = smtgps_wire::domain::config() else {
+        return runs;
+    };
+    let _ = Node::<ipc::Service>::list(config, |state| {
         if let NodeState::Alive(view) = &state
             && let Some(d) = view.details()
             && let Some((run, process)) = split_node_name(d.name().as_str())

@@ -53,6 +53,8 @@ pub mod status;
 pub mod steps;
 pub mod tap;
 pub mod task_add;
+#[cfg(feature = "remote")]
+pub mod tunnel;
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -119,6 +121,8 @@ struct Supervisor {
     /// the services below are dropped.
     workers: Workers,
     config: Config,
+    /// `config.fingerprint()`, stamped on every task assignment and rollout request.
+    fingerprint: u64,
     env: Box<dyn Environment>,
     tasks: Publisher<TaskAssignment>,
     requests: Publisher<RolloutRequest>,

@@ -6,7 +6,8 @@
 //! - `smtgps bench <config> [--repeat n] [--samplers N]`: the pipeline's wall time, stage times
 //!   and how many computations ran at once.
 //! - `smtgps status --run NAME [--out DIR]`: a run's live view.
-//! - `smtgps sampler --run NAME [--out DIR]`: one more sampler process joins a running job.
+//! - `smtgps sampler --run NAME [--out DIR] [--config FILE]`: one more sampler process joins a
+//!   running job (with --config: from another host, over `smtgps tunnel`).
 //! - `smtgps task add --run NAME [--out DIR] VALUES…`: a new task condition for a running job.
 //! - `smtgps list`: the jobs running on this host.
 //! - `smtgps clean`: removes what dead runs left behind.
@@ -33,6 +34,10 @@ mod mdgps_cmd;
     about = "Sequential Multi-Task Guided Policy Search"
 )]
 struct Cli {
+    /// The iceoryx2 domain to work in (also SMTGPS_DOMAIN): processes of two domains do not
+    /// see each other's shared memory, as if on two hosts; `smtgps tunnel` joins them.
+    #[arg(long, global = true, value_name = "NAME")]
+    domain: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -104,14 +109,49 @@ enum Command {
     /// Start one more sampler process that joins a running job: it gets a share of the rollouts
     /// from the next request on; stopping it (Ctrl-C, kill -9) costs only speed. The results
     /// equal the undisturbed run's.
-    #[command(after_help = "Example: smtgps sampler --run default")]
+    ///
+    /// On another host (or iceoryx2 domain), with a tunnel on each side, give --config the run
+    /// directory's config.toml copied from the run's host: the sampler then joins over the
+    /// tunnel.
+    #[command(
+        after_help = "Example: smtgps sampler --run default\n         smtgps sampler --run default --config run-config.toml   (from another host, over smtgps tunnel)"
+    )]
     Sampler {
         /// The running job's run name.
         #[arg(long)]
         run: String,
-        /// Its run directory (default: runs/RUN).
+        /// Its run directory (default: runs/RUN); for a sampler joining from another host, where
+        /// it writes its own statistics.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Join from another host or domain, over a tunnel: the run's config (its run
+        /// directory's config.toml, copied here).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Join this host's iceoryx2 domain to another host's over Zenoh, for one run's services
+    /// (smtgps/RUN/*): samplers there then serve the run here. Run one on each host. Needs the
+    /// build with the `remote` feature (README: Samplers on other machines). The link assumes
+    /// trusted peers and a trusted network.
+    #[command(
+        after_help = "Example: smtgps tunnel --run default --listen tcp/0.0.0.0:7447        (the run's host)\n         smtgps tunnel --run default --connect tcp/10.0.0.1:7447     (the sampler's host)"
+    )]
+    Tunnel {
+        /// The run whose services cross.
+        #[arg(long)]
+        run: String,
+        /// A Zenoh config file (JSON5); --connect and --listen are added to it.
+        #[arg(long, value_name = "PATH")]
+        zenoh_config: Option<PathBuf>,
+        /// A Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.1:7447.
+        #[arg(long, value_name = "ENDPOINT")]
+        connect: Vec<String>,
+        /// A Zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+        #[arg(long, value_name = "ENDPOINT")]
+        listen: Vec<String>,
+        /// Milliseconds between two rounds of discovery and propagation.
+        #[arg(long, value_name = "MS", default_value_t = 1)]
+        poll: u64,
     },
     /// Record a live run's channels into an MCAP file (like `ros2 bag record`) until the run
     /// ends or Ctrl-C; the file is finished either way. Prints what it recorded and lost.
@@ -345,6 +385,16 @@ enum McapCommand {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Some(d) = &cli.domain {
+        if let Err(e) = smtgps_wire::domain::check_name(d) {
+            eprintln!("error: --domain: {e}");
+            return ExitCode::FAILURE;
+        }
+        // Read by this process's first node and inherited by every worker it spawns. Set
+        // before any thread starts (clap has parsed; nothing else runs yet).
+        // SAFETY: single-threaded at this point.
+        unsafe { std::env::set_var(smtgps_wire::domain::DOMAIN_ENV, d) };
+    }
     let result = match cli.command {
         Command::Run {
             config,
@@ -384,7 +434,14 @@ fn main() -> ExitCode {
             Ok(())
         }
         Command::Status { run, out } => status_main(&run, out),
-        Command::Sampler { run, out } => sampler_main(&run, out),
+        Command::Sampler { run, out, config } => sampler_main(&run, out, config),
+        Command::Tunnel {
+            run,
+            zenoh_config,
+            connect,
+            listen,
+            poll,
+        } => tunnel_main(run, zenoh_config, connect, listen, poll),
         Command::Clean => smtgps_supervisor::jobs::clean()
             .map(|r| print!("{}", r.text()))
             .map_err(flat),
@@ -495,11 +552,55 @@ fn task_add_main(run: &str, out: Option<PathBuf>, values: &[f64]) -> anyhow::Res
     Ok(())
 }
 
-fn sampler_main(run: &str, out: Option<PathBuf>) -> anyhow::Result<()> {
+#[cfg(feature = "remote")]
+fn tunnel_main(
+    run: String,
+    zenoh_config: Option<PathBuf>,
+    connect: Vec<String>,
+    listen: Vec<String>,
+    poll_ms: u64,
+) -> anyhow::Result<()> {
+    smtgps_process::install_ctrlc()?;
+    let opts = smtgps_supervisor::tunnel::TunnelOptions {
+        run,
+        zenoh_config,
+        connect,
+        listen,
+        poll_ms,
+    };
+    smtgps_supervisor::tunnel::run(&opts).map_err(flat)
+}
+
+#[cfg(not(feature = "remote"))]
+fn tunnel_main(
+    _run: String,
+    _zenoh_config: Option<PathBuf>,
+    _connect: Vec<String>,
+    _listen: Vec<String>,
+    _poll_ms: u64,
+) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "this smtgps was built without the `remote` feature; build it with \
+         `cargo build --release --workspace --features smtgps-supervisor/remote` (about 12 \
+         minutes more: zenoh)"
+    )
+}
+
+fn sampler_main(run: &str, out: Option<PathBuf>, config: Option<PathBuf>) -> anyhow::Result<()> {
     use smtgps_supervisor::{attach, jobs};
     let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(run));
-    let live = jobs::live_runs().contains_key(run);
-    let plan = attach::plan(run, &dir, live).map_err(flat)?;
+    let plan = match config {
+        Some(config) => {
+            smtgps_process::install_ctrlc()?;
+            std::fs::create_dir_all(&dir)
+                .map_err(|e| flat(smtgps_process::ProcessError::io(dir.display(), e)))?;
+            attach::plan_remote(run, &config, &dir, attach::JOIN_TIMEOUT).map_err(flat)?
+        }
+        None => {
+            let live = jobs::live_runs().contains_key(run);
+            attach::plan(run, &dir, live).map_err(flat)?
+        }
+    };
     Err(flat(attach::exec(&plan)))
 }
 

@@ -43,6 +43,7 @@ fn sample(sup: &mut Supervisor, m: u32, k: u32, condition: u32) -> Result<Sample
         samples_per_iteration: n,
         max_iterations: sup.config.mdgps_options().iterations as u32,
         run_seed: sup.config.run().seed,
+        config_fingerprint: sup.fingerprint,
         ..Default::default()
     };
     sup.current_task = Some(assignment);

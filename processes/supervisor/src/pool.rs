@@ -58,6 +58,11 @@ pub(crate) struct Worker {
     pub(crate) state: Option<ProcessState>,
     /// The stage its latest heartbeat says it is busy on.
     pub(crate) busy_on: Option<(Phase, u32, u32)>,
+    /// Where its heartbeats come from ([`smtgps_wire::domain::place`]): another host or domain
+    /// than the supervisor's for a sampler that joined over a tunnel.
+    pub(crate) place: u32,
+    /// The trajectories of it the supervisor received (samplers).
+    pub(crate) rollouts: u64,
     pub(crate) alive: bool,
 }
 
@@ -85,14 +90,20 @@ impl Worker {
             last_beat: None,
             state: Some(ProcessState::Starting),
             busy_on: None,
+            place: smtgps_wire::domain::place(),
+            rollouts: 0,
             alive: true,
         }
     }
 
-    /// A sampler a user started by hand, known from its first heartbeat.
-    pub(crate) fn attached(instance: u32, pid: u32, now: Instant) -> Self {
+    /// A sampler a user started by hand, known from its first heartbeat, sent from `place`.
+    pub(crate) fn attached(instance: u32, pid: u32, place: u32, now: Instant) -> Self {
+        let remote = place != smtgps_wire::domain::place();
         Worker {
-            name: format!("smtgps-sampler {instance} (pid {pid}, attached)"),
+            name: format!(
+                "smtgps-sampler {instance} (pid {pid}, {})",
+                if remote { "remote" } else { "attached" }
+            ),
             role: Role::Sampler,
             instance,
             child: None,
@@ -101,12 +112,21 @@ impl Worker {
             last_beat: Some(now),
             state: Some(ProcessState::Idle),
             busy_on: None,
+            place,
+            rollouts: 0,
             alive: true,
         }
     }
 
+    /// Whether it runs on another host or in another iceoryx2 domain (joined over a tunnel):
+    /// its pid means nothing here, and only its heartbeats say it is alive.
+    pub(crate) fn remote(&self) -> bool {
+        self.place != smtgps_wire::domain::place()
+    }
+
     /// Whether the process still runs; `Err` says why it does not.
     fn running(&mut self) -> Result<(), String> {
+        let remote = self.remote();
         match &mut self.child {
             Some(child) => match child.try_wait() {
                 Ok(None) => Ok(()),
@@ -114,7 +134,7 @@ impl Worker {
                 Err(e) => Err(format!("cannot be waited for: {e}")),
             },
             None if self.state == Some(ProcessState::Stopping) => Err("stopped".into()),
-            None if smtgps_process::process_alive(self.pid) => Ok(()),
+            None if remote || smtgps_process::process_alive(self.pid) => Ok(()),
             None => Err("is gone".into()),
         }
     }

@@ -57,7 +57,10 @@ impl Supervisor {
 
     fn send_requests(&self, reqs: &[RolloutRequest]) -> Result<(), ProcessError> {
         for r in reqs {
-            self.requests.send(*r)?;
+            self.requests.send(RolloutRequest {
+                config_fingerprint: self.fingerprint,
+                ..*r
+            })?;
         }
         Ok(())
     }
@@ -129,6 +132,13 @@ impl Supervisor {
                     let n = self.config.ilqr().samples as u32;
                     self.sampled
                         .count((h.task, h.iteration, h.sample, h.flags), n, t_len);
+                    if let Some(w) =
+                        self.workers.0.iter_mut().find(|w| {
+                            w.alive && w.role == Role::Sampler && w.instance == h.producer
+                        })
+                    {
+                        w.rollouts += 1;
+                    }
                     if self.batch.is_some() {
                         let o = self.outcome(&m)?;
                         if let Some(b) = &mut self.batch {
@@ -154,11 +164,16 @@ impl Supervisor {
                         w.busy_on = hb.busy_on();
                     } else if hb.sender_role() == Some(Role::Sampler)
                         && hb.sender_state() != Some(ProcessState::Stopping)
-                        && !self.workers.0.iter().any(|w| w.pid == hb.pid)
+                        && !self
+                            .workers
+                            .0
+                            .iter()
+                            .any(|w| w.pid == hb.pid && w.place == hb.place)
                     {
-                        // A sampler started by hand (`smtgps sampler --run`): it gets a
-                        // share of the rollouts from the next request on.
-                        let w = Worker::attached(hb.instance, hb.pid, now);
+                        // A sampler started by hand (`smtgps sampler --run`), here or on
+                        // another host over a tunnel: it gets a share of the rollouts from the
+                        // next request on.
+                        let w = Worker::attached(hb.instance, hb.pid, hb.place, now);
                         eprintln!("\nsmtgps: {} joined the run", w.name);
                         self.workers.0.push(w);
                     }

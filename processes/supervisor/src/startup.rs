@@ -190,6 +190,7 @@ fn create_supervisor(
         status_failed: false,
         env: make_env(config)?,
         config: config.clone(),
+        fingerprint: config.fingerprint(),
         linearisation,
         node,
     };

@@ -40,6 +40,12 @@ pub struct WorkerStatus {
     /// iteration 9` (tasks from 1; None: not busy on a named stage).
     #[serde(default)]
     pub busy_on: Option<String>,
+    /// Whether it runs on another host or iceoryx2 domain (a sampler joined over a tunnel).
+    #[serde(default)]
+    pub remote: bool,
+    /// The trajectories of it received (samplers; 0 for the others).
+    #[serde(default)]
+    pub rollouts: u64,
 }
 
 /// The run's state.
@@ -110,16 +116,27 @@ impl RunStatus {
                 self.steps_to_evaluate
             ));
         }
-        s.push_str("\nworker\tpid\talive\tlast heartbeat\trestarts\tbusy on\n");
+        let remote = self.workers.iter().filter(|w| w.alive && w.remote).count();
+        if remote > 0 {
+            s.push_str(&format!(
+                "remote samplers: {remote} (over a tunnel, from another host or domain)\n"
+            ));
+        }
+        s.push_str("\nworker\tpid\talive\tlast heartbeat\trestarts\trollouts\tbusy on\n");
         for w in &self.workers {
             s.push_str(&format!(
-                "{}\t{}\t{}\t{}\t{}\t{}\n",
+                "{}\t{}\t{}\t{}\t{}\t{}\t{}\n",
                 w.name,
-                w.pid,
+                if w.remote {
+                    format!("{} (remote)", w.pid)
+                } else {
+                    w.pid.to_string()
+                },
                 if w.alive { "yes" } else { "no" },
                 w.heartbeat_age_ms
                     .map_or("none yet".to_string(), |a| format!("{a} ms ago")),
                 w.restarts,
+                w.rollouts,
                 w.busy_on.as_deref().unwrap_or("-")
             ));
         }
@@ -185,6 +202,8 @@ impl Supervisor {
                 busy_on: w.busy_on.map(|(phase, task, iteration)| {
                     format!("{} task {}, iteration {iteration}", phase.name(), task + 1)
                 }),
+                remote: w.remote(),
+                rollouts: w.rollouts,
             })
             .collect();
         let steps = self.sampled.all(&self.spawn.out);
@@ -253,6 +272,8 @@ mod tests {
                 heartbeat_age_ms: Some(40),
                 restarts: 1,
                 busy_on: Some("policy-training task 2, iteration 9".into()),
+                remote: false,
+                rollouts: 3,
             }],
             run_restarts: 2,
             steps_to_learn: vec![4504, 990],
@@ -270,9 +291,16 @@ mod tests {
             "{t}"
         );
         assert!(
-            t.contains("smtgps-sampler 0 (pid 5)\t5\tyes\t40 ms ago\t1\tpolicy-training task 2, iteration 9"),
+            t.contains("smtgps-sampler 0 (pid 5)\t5\tyes\t40 ms ago\t1\t3\tpolicy-training task 2, iteration 9"),
             "{t}"
         );
+        assert!(!t.contains("remote"), "{t}");
+        // A remote sampler is counted apart and marked.
+        let mut remote = s.clone();
+        remote.workers[0].remote = true;
+        let rt = remote.text(true, 12_500);
+        assert!(rt.contains("remote samplers: 1 "), "{rt}");
+        assert!(rt.contains("\t5 (remote)\tyes"), "{rt}");
         assert!(
             t.contains(
                 "restarts of the whole run: 2\nenvironment steps: 5494 to learn (per task: 4504 / 990), 297 to evaluate\n\nworker"

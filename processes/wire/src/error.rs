@@ -196,6 +196,10 @@ pub enum WireError {
         /// iceoryx2's error.
         detail: String,
     },
+
+    /// The iceoryx2 domain (`SMTGPS_DOMAIN`) cannot be used; the text says why and the fix.
+    #[error("{0}")]
+    Config(String),
 }
 
 impl WireError {

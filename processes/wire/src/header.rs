@@ -7,7 +7,7 @@ use smtgps_shared::shape::Shape;
 /// The wire schema of this build. Bump it with any change to a header, a message struct, a
 /// payload layout or a channel's limits: processes of different schemas then refuse each other's
 /// services and messages with an error that says so, instead of misreading them.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// A fresh run epoch for a (re)start of a run: the wall clock in nanoseconds mixed with the
 /// process id, so two starts never share one. The supervisor picks it and hands it to the

@@ -18,6 +18,8 @@
 //!   `wait`), [`Subscriber`].
 //! - [`service`] — the one place the services are opened (`open_or_create`, explicit limits, the
 //!   schema attribute).
+//! - [`domain`] — the iceoryx2 domain of a process (`SMTGPS_DOMAIN`): which shared memory it
+//!   sees, and the one iceoryx2 config every node uses.
 //! - [`error`] — [`WireError`].
 //!
 //! ```no_run
@@ -54,6 +56,7 @@
 //! ```
 
 pub mod channel;
+pub mod domain;
 pub mod error;
 pub mod header;
 pub mod layout;

@@ -69,6 +69,9 @@ pub struct TaskAssignment {
     pub max_iterations: u32,
     /// The run seed every rollout's stream is derived from.
     pub run_seed: u64,
+    /// The run config's fingerprint (`Config::fingerprint`): a sampler joining from another
+    /// host checks that its config file is the run's.
+    pub config_fingerprint: u64,
 }
 fixed_message!(TaskAssignment, Channel::Task, MessageKind::Task);
 
@@ -119,6 +122,10 @@ pub struct RolloutRequest {
     pub sampler: u32,
     /// `FLAG_*` bits of [`header`](super::header) (noiseless, evaluation).
     pub flags: u32,
+    /// The run config's fingerprint, as in [`TaskAssignment::config_fingerprint`]: requests
+    /// keep coming (a lost one is sent again), so a sampler joining over a tunnel learns the
+    /// run's epoch and checks its config from the first one it gets.
+    pub config_fingerprint: u64,
 }
 fixed_message!(
     RolloutRequest,
@@ -348,8 +355,10 @@ pub struct Heartbeat {
     pub busy_task: u32,
     /// While Busy on a stage: its iteration.
     pub busy_iteration: u32,
-    /// Zero (keeps the layout free of padding).
-    pub reserved: u32,
+    /// Where the sender runs: [`domain::place`](super::domain::place), a fingerprint of its host
+    /// name and iceoryx2 domain. A heartbeat of another place than the supervisor's is from a
+    /// remote process (over a tunnel), whose pid means nothing here.
+    pub place: u32,
 }
 fixed_message!(Heartbeat, Channel::Heartbeat, MessageKind::Heartbeat);
 

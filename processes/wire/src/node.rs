@@ -57,7 +57,7 @@ const CLEANUP_WAIT: Duration = Duration::from_millis(500);
 pub fn cleanup_dead_nodes() -> Result<CleanupReport, WireError> {
     let mut dead = Vec::new();
     let mut report = CleanupReport::default();
-    Node::<ipc::Service>::list(Config::global_config(), |state| {
+    Node::<ipc::Service>::list(super::domain::config()?, |state| {
         match state {
             NodeState::Alive(_) => report.alive += 1,
             NodeState::Dead(view) => dead.push(view),
@@ -94,6 +94,7 @@ pub struct WireNodeBuilder {
     instance: u32,
     cleanup: bool,
     open_only: bool,
+    mirrored: bool,
 }
 
 impl WireNodeBuilder {
@@ -105,6 +106,7 @@ impl WireNodeBuilder {
             instance: 0,
             cleanup: true,
             open_only: false,
+            mirrored: false,
         }
     }
 
@@ -130,6 +132,16 @@ impl WireNodeBuilder {
         self
     }
 
+    /// Whether the run's services in this domain are mirrors that a tunnel made (default
+    /// false): a sampler joining from another host opens them without the schema attribute,
+    /// which iceoryx2's link does not carry over. Every message's schema version is still
+    /// checked, so a process of another build is refused all the same. Only with
+    /// [`WireNodeBuilder::open_only`].
+    pub fn mirrored(mut self, mirrored: bool) -> Self {
+        self.mirrored = mirrored;
+        self
+    }
+
     /// Cleans up dead nodes, then creates the node, named `smtgps/<run>/<role>-<instance>`,
     /// with signal handling disabled.
     pub fn create(self) -> Result<WireNode, WireError> {
@@ -143,6 +155,7 @@ impl WireNodeBuilder {
         let node_name =
             NodeName::new(&name).map_err(|e| WireError::iceoryx(None, "node name", e))?;
         let node = NodeBuilder::new()
+            .config(super::domain::config()?)
             .name(&node_name)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
@@ -154,6 +167,7 @@ impl WireNodeBuilder {
             instance: self.instance,
             cleanup,
             open_only: self.open_only,
+            mirrored: self.mirrored,
         })
     }
 }
@@ -167,6 +181,7 @@ pub struct WireNode {
     instance: u32,
     cleanup: CleanupReport,
     open_only: bool,
+    mirrored: bool,
 }
 
 impl WireNode {
@@ -193,6 +208,11 @@ impl WireNode {
     /// Whether the node only opens services (see [`WireNodeBuilder::open_only`]).
     pub fn opens_only(&self) -> bool {
         self.open_only
+    }
+
+    /// Whether it opens a tunnel's mirrors (see [`WireNodeBuilder::mirrored`]).
+    pub fn mirrored(&self) -> bool {
+        self.mirrored
     }
 
     /// What the clean-up before the node's creation found.

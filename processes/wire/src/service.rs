@@ -23,7 +23,7 @@ use iceoryx2::service::builder::publish_subscribe::{
 };
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
-use super::channel::Channel;
+use super::channel::{Channel, RunName};
 use super::error::WireError;
 use super::header::{Header, SCHEMA_VERSION};
 use super::node::WireNode;
@@ -70,7 +70,8 @@ fn incompatible(
     detail: String,
 ) -> WireError {
     let got = existing_schema(node, channel, pattern);
-    if got != Some(SCHEMA_VERSION) {
+    // A tunnel's mirror has no schema attribute to tell by: the cause is iceoryx2's.
+    if got != Some(SCHEMA_VERSION) && !node.mirrored() {
         WireError::ServiceSchema {
             channel,
             run: node.run().to_string(),
@@ -223,10 +224,18 @@ macro_rules! with_limits {
 }
 
 /// Opens the service of `builder` (open-only nodes) or opens or creates it, with the channel's
-/// schema `verifier`, mapping a failure with `$open_only_error` or `$open_or_create_error`.
+/// schema `verifier` (not for the services a tunnel mirrored, see
+/// [`WireNodeBuilder::mirrored`](super::WireNodeBuilder::mirrored)), mapping a failure with
+/// `$open_only_error` or `$open_or_create_error`.
 macro_rules! open_builder {
     ($builder:expr, $node:expr, $channel:expr, $verifier:expr, $open_only_error:ident, $open_or_create_error:ident) => {
-        if $node.opens_only() {
+        if $node.opens_only() && $node.mirrored() {
+            // A tunnel's mirror carries no attributes: every message's schema is still checked.
+            let _ = &$verifier;
+            $builder
+                .open()
+                .map_err(|e| $open_only_error($node, $channel, e))
+        } else if $node.opens_only() {
             $builder
                 .open_with_attributes(&$verifier)
                 .map_err(|e| $open_only_error($node, $channel, e))
@@ -279,10 +288,26 @@ pub(crate) fn fixed_service<M: super::message::FixedMessage>(
     )
 }
 
+/// Whether the data and the event service of `channel` of run `run` exist in this process's
+/// iceoryx2 domain (a sampler joining over a tunnel waits for the tunnel to mirror them).
+pub fn channel_exists(run: &RunName, channel: Channel) -> Result<bool, WireError> {
+    let name = ServiceName::new(&run.service_name(channel))
+        .map_err(|e| WireError::iceoryx(Some(channel), "service name", e))?;
+    let config = crate::domain::config()?;
+    for pattern in [MessagingPattern::PublishSubscribe, MessagingPattern::Event] {
+        let exists = ipc::Service::does_exist(&name, config, pattern)
+            .map_err(|e| WireError::iceoryx(Some(channel), "Service::does_exist", e))?;
+        if !exists {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
 /// The event id a publisher's send notifies with.
 pub(crate) const EVENT_SENT: usize = 1;
 /// The largest event id of a channel's event service.
-const EVENT_ID_MAX: usize = 15;
+pub(crate) const EVENT_ID_MAX: usize = 15;
 
 /// Opens (or, unless the node is open-only, creates) the event service of a channel (the same
 /// name as its data service).
@@ -322,7 +347,7 @@ mod tests {
 
     fn exists(run: &str, channel: Channel, pattern: MessagingPattern) -> bool {
         let name = ServiceName::new(&format!("smtgps/{run}/{channel}")).unwrap();
-        ipc::Service::does_exist(&name, Config::global_config(), pattern).unwrap()
+        ipc::Service::does_exist(&name, crate::domain::config().unwrap(), pattern).unwrap()
     }
 
     #[test]

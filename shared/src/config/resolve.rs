@@ -139,6 +139,18 @@ impl Origin {
 }
 
 impl Config {
+    /// A 64-bit fingerprint (FNV-1a) of [`Config::to_toml`]: equal for configs that load to
+    /// the same values, whatever their files' comments, order or omitted defaults. A process
+    /// that joins a run from another host checks with it that it has the run's config.
+    pub fn fingerprint(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in self.to_toml().bytes() {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        h
+    }
+
     /// The config as TOML: every key with its value, in the structs' order. Parsing it gives
     /// this config back.
     pub fn to_toml(&self) -> String {

@@ -308,6 +308,11 @@ impl JsonMessage for TaskAssignment {
                 "the run seed (u64 as a decimal string)",
                 self.run_seed,
             ),
+            big(
+                "config_fingerprint",
+                "the run config's fingerprint (u64 as a decimal string)",
+                self.config_fingerprint,
+            ),
         ]);
         f
     }
@@ -359,6 +364,11 @@ impl JsonMessage for RolloutRequest {
                 "evaluation",
                 "FLAG_EVALUATION: an evaluation rollout",
                 self.flags & FLAG_EVALUATION != 0,
+            ),
+            big(
+                "config_fingerprint",
+                "the run config's fingerprint (u64 as a decimal string)",
+                self.config_fingerprint,
             ),
         ]);
         f
@@ -437,6 +447,11 @@ impl JsonMessage for Heartbeat {
                 "busy_iteration",
                 "while busy on a stage: its iteration",
                 self.busy_iteration,
+            ),
+            int(
+                "place",
+                "where the sender runs: a fingerprint of its host and iceoryx2 domain",
+                self.place,
             ),
         ]);
         f
