@@ -149,9 +149,14 @@ enum Command {
         /// A Zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
         #[arg(long, value_name = "ENDPOINT")]
         listen: Vec<String>,
-        /// Milliseconds between two rounds of discovery and propagation.
+        /// Milliseconds between two rounds of propagation.
         #[arg(long, value_name = "MS", default_value_t = 1)]
         poll: u64,
+        /// Print the iceoryx2 config file for running iceoryx2's own `iox2-link-tunnel-zenoh`
+        /// instead (this domain, and mirrors with every channel's limits), and exit. Needs no
+        /// `remote` build.
+        #[arg(long)]
+        iceoryx2_config: bool,
     },
     /// Record a live run's channels into an MCAP file (like `ros2 bag record`) until the run
     /// ends or Ctrl-C; the file is finished either way. Prints what it recorded and lost.
@@ -436,11 +441,16 @@ fn main() -> ExitCode {
         Command::Status { run, out } => status_main(&run, out),
         Command::Sampler { run, out, config } => sampler_main(&run, out, config),
         Command::Tunnel {
+            iceoryx2_config: true,
+            ..
+        } => iceoryx2_config_main(),
+        Command::Tunnel {
             run,
             zenoh_config,
             connect,
             listen,
             poll,
+            iceoryx2_config: false,
         } => tunnel_main(run, zenoh_config, connect, listen, poll),
         Command::Clean => smtgps_supervisor::jobs::clean()
             .map(|r| print!("{}", r.text()))
@@ -548,6 +558,21 @@ fn task_add_main(run: &str, out: Option<PathBuf>, values: &[f64]) -> anyhow::Res
     println!(
         "smtgps: condition {values:?} queued into run '{run}' as condition {} (task {}); it is learned after the tasks before it",
         added.condition, added.task
+    );
+    Ok(())
+}
+
+fn iceoryx2_config_main() -> anyhow::Result<()> {
+    let config = smtgps_wire::domain::tunnel_config().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let text = toml::to_string(&config)
+        .map_err(|e| anyhow::anyhow!("the iceoryx2 config does not serialise: {e}"))?;
+    print!(
+        "# iceoryx2 config for `iox2-link-tunnel-zenoh` beside smtgps ({}): save it as\n\
+         # config/iceoryx2.toml in the directory the tunnel starts in (or\n\
+         # ~/.config/iceoryx2/iceoryx2.toml); written by `smtgps tunnel --iceoryx2-config`.\n{text}",
+        smtgps_wire::domain::current().map_or("the default domain".to_string(), |d| format!(
+            "domain '{d}'"
+        ))
     );
     Ok(())
 }

@@ -4,8 +4,8 @@
 //! It embeds iceoryx2's link tunnel (`iceoryx2-link-tunnel` over
 //! `iceoryx2-integrations-zenoh-link-carrier`): the run's services of this domain are offered
 //! to the peers, and theirs are mirrored here, so a sampler on another host opens the run's
-//! services as if it ran beside the supervisor (docs/design.md §9). Every round it discovers
-//! services and moves what was published, then sleeps `poll`. Only `smtgps/NAME/*` crosses,
+//! services as if it ran beside the supervisor (docs/design.md §9). Every round it moves what
+//! was published, then sleeps `poll`; every [`DISCOVERY_PERIOD`] it also looks for new services. Only `smtgps/NAME/*` crosses,
 //! as `iox2-link-tunnel-zenoh --allow 'smtgps/NAME/*'` would do.
 //!
 //! Upstream calls the link a prototype that assumes trusted peers and a trusted network:
@@ -20,6 +20,10 @@ use iceoryx2_link::Link;
 use iceoryx2_link_tunnel::Tunnel;
 use smtgps_process::{ProcessError, is_shutdown};
 use smtgps_wire::{RunName, domain};
+
+/// How often the tunnel looks for new services on either side (what was published moves every
+/// poll).
+pub const DISCOVERY_PERIOD: Duration = Duration::from_millis(50);
 
 /// What `smtgps tunnel` is started with.
 #[derive(Debug, Clone)]
@@ -111,8 +115,18 @@ pub fn run(opts: &TunnelOptions) -> Result<(), ProcessError> {
     );
     let poll = Duration::from_millis(opts.poll_ms.max(1));
     let mut warned = false;
+    let mut last_discovery: Option<std::time::Instant> = None;
     while !is_shutdown() {
-        let discovered = link.discover().map_err(|e| format!("discovery: {e:?}"));
+        // Discovery (listing services here and there) costs milliseconds; what was published
+        // moves every round.
+        let discovered = if last_discovery.is_none_or(|t| t.elapsed() >= DISCOVERY_PERIOD) {
+            last_discovery = Some(std::time::Instant::now());
+            link.discover()
+                .map(|_| ())
+                .map_err(|e| format!("discovery: {e:?}"))
+        } else {
+            Ok(())
+        };
         let moved = link.propagate().map_err(|e| format!("propagation: {e:?}"));
         // A failing round is said once, and the tunnel goes on: a peer may come back.
         match (discovered, moved) {
