@@ -103,6 +103,12 @@ impl ParentWatch {
         }
     }
 
+    /// Whether this worker was started by a user (`smtgps sampler --run`), here or from
+    /// another host, rather than spawned by the supervisor.
+    pub fn attached(&self) -> bool {
+        self.attached || self.remote
+    }
+
     /// True once the supervisor is gone: a spawned worker's parent is no longer the supervisor
     /// (it died and this process was re-parented); an attached worker's supervisor pid is gone.
     pub fn gone(&self) -> bool {

@@ -15,8 +15,8 @@ use std::time::Duration;
 
 use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
 use smtgps_process::{
-    Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain, drain_control,
-    drain_slices, load_config, shape_of, worker_node,
+    Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain, drain_slices,
+    load_config, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
@@ -29,7 +29,7 @@ use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{
     ANY_SAMPLER, Control, ControllerKind, Expect, FLAG_EVALUATION, FLAG_GLOBAL_POLICY,
     FLAG_NOISELESS, Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status,
-    slice, trajectory_len,
+    TaskAssignment, slice, trajectory_len,
 };
 
 /// Whether a request is for this sampler.
@@ -290,21 +290,9 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut roller = Roller::new(&config, args.instance)?.with_config_path(&args.config);
     let shape = roller.shape();
     let layout = policy_layout(&config, shape)?;
-    let epoch = args.epoch;
+    let mut epoch = args.epoch;
     let node = worker_node(args, Role::Sampler)?;
-    let requests = node.subscriber::<RolloutRequest>(Some(epoch))?;
-    let control = node.subscriber::<Control>(Some(epoch))?;
-    let controllers =
-        node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let policy_inbox = node.inbox::<slice::Policy>(
-        Expect::shape(shape)
-            .with_run_epoch(epoch)
-            .with_vector_len(policy_len(&layout)),
-    )?;
-    let out = node.outbox::<slice::Trajectory>(epoch, trajectory_len(shape))?;
     let period = Duration::from_millis(config.pipeline().heartbeat_ms);
-    let mut hb = Heartbeats::start(&node, epoch, period)?;
-
     let fault = fault_for(
         std::env::var("SMTGPS_TEST_SAMPLER_FAULT").ok().as_deref(),
         args.instance,
@@ -314,95 +302,136 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     // controllers').
     let mut evaluation_steps = 0u64;
     let mut clock = smtgps_process::ComputeClock::default();
-    let mut held: Option<Received<slice::Controller>> = None;
     let order = Order::of(&config);
-    // The newest two policies, oldest first: a task's policy is evaluated while the learner
-    // trains the next one (docs/design.md §2), which may come out meanwhile.
-    let mut policies: Vec<(u32, GlobalPolicy)> = Vec::new();
-    let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
     let parent = ParentWatch::new();
-    let waitset = smtgps_wire::waitset()?;
-    let waiter = Waiter::attach(
-        &waitset,
-        &[&requests, &control, &controllers, &policy_inbox],
-    )?;
+    // One round per run epoch: a sampler a user attached rejoins the run when it restarts on a
+    // new epoch (`control Restart`); a spawned one is spawned again.
     loop {
-        if parent.should_stop("smtgps-sampler") {
-            break;
-        }
-        waiter.wait(hb.until_next())?;
-        if drain_control(&who, &control, |_| Ok(()))? == Flow::Stop {
-            break;
-        }
-        drain_slices(&who, &controllers, |m| {
-            let h = *m.header();
-            let held_id = held
-                .as_ref()
-                .map(|c| (c.header().task, c.header().iteration));
-            if h.is_ok() && order.replaces((h.task, h.iteration), held_id) {
-                held = Some(m);
-            }
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(&who, &policy_inbox, |m| {
-            let task = m.header().task;
-            if m.header().is_ok() && policies.last().is_none_or(|(t, _)| task >= *t) {
-                let features = config.policy().features;
-                let p = policy_from_payload(features, shape.dx, &layout, m.vector())?;
-                hold_policy(&mut policies, task, p);
-            }
-            Ok(Flow::Continue)
-        })?;
-        drain(&who, &requests, |r| {
-            if addressed_to(&r, args.instance) {
-                pending.push_back(r);
-            }
-            Ok(Flow::Continue)
-        })?;
-        let held_id = held
-            .as_ref()
-            .map(|c| (c.header().task, c.header().iteration));
-        let (tasks, n_held) = held_tasks(&policies);
-        let mut keep = VecDeque::new();
-        while let Some(req) = pending.pop_front() {
-            match readiness(&req, held_id, &tasks[..n_held], order) {
-                Readiness::Wait => keep.push_back(req),
-                Readiness::Drop => {}
-                Readiness::Run => {
-                    for s in req.sample_begin..req.sample_end {
-                        rollouts += 1;
-                        if dropped_by(fault, rollouts, &who) {
-                            continue;
+        let restart = {
+            let requests = node.subscriber::<RolloutRequest>(Some(epoch))?;
+            let control = node.subscriber::<Control>(Some(epoch))?;
+            let controllers =
+                node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
+            let policy_inbox = node.inbox::<slice::Policy>(
+                Expect::shape(shape)
+                    .with_run_epoch(epoch)
+                    .with_vector_len(policy_len(&layout)),
+            )?;
+            let out = node.outbox::<slice::Trajectory>(epoch, trajectory_len(shape))?;
+            let mut hb = Heartbeats::start(&node, epoch, period)?;
+            let mut held: Option<Received<slice::Controller>> = None;
+            // The newest two policies, oldest first: a task's policy is evaluated while the
+            // learner trains the next one (docs/design.md §2), which may come out meanwhile.
+            let mut policies: Vec<(u32, GlobalPolicy)> = Vec::new();
+            let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
+            let waitset = smtgps_wire::waitset()?;
+            let waiter = Waiter::attach(
+                &waitset,
+                &[&requests, &control, &controllers, &policy_inbox],
+            )?;
+            let mut restart = false;
+            loop {
+                if parent.should_stop("smtgps-sampler") {
+                    break;
+                }
+                waiter.wait(hb.until_next())?;
+                let flow = drain(&who, &control, |c| {
+                    if c.is_shutdown() {
+                        restart = c.is_restart();
+                        Ok(Flow::Stop)
+                    } else {
+                        Ok(Flow::Continue)
+                    }
+                })?;
+                if flow == Flow::Stop {
+                    break;
+                }
+                drain_slices(&who, &controllers, |m| {
+                    let h = *m.header();
+                    let held_id = held
+                        .as_ref()
+                        .map(|c| (c.header().task, c.header().iteration));
+                    if h.is_ok() && order.replaces((h.task, h.iteration), held_id) {
+                        held = Some(m);
+                    }
+                    Ok(Flow::Continue)
+                })?;
+                drain_slices(&who, &policy_inbox, |m| {
+                    let task = m.header().task;
+                    if m.header().is_ok() && policies.last().is_none_or(|(t, _)| task >= *t) {
+                        let features = config.policy().features;
+                        let p = policy_from_payload(features, shape.dx, &layout, m.vector())?;
+                        hold_policy(&mut policies, task, p);
+                    }
+                    Ok(Flow::Continue)
+                })?;
+                drain(&who, &requests, |r| {
+                    if addressed_to(&r, args.instance) {
+                        pending.push_back(r);
+                    }
+                    Ok(Flow::Continue)
+                })?;
+                let held_id = held
+                    .as_ref()
+                    .map(|c| (c.header().task, c.header().iteration));
+                let (tasks, n_held) = held_tasks(&policies);
+                let mut keep = VecDeque::new();
+                while let Some(req) = pending.pop_front() {
+                    match readiness(&req, held_id, &tasks[..n_held], order) {
+                        Readiness::Wait => keep.push_back(req),
+                        Readiness::Drop => {}
+                        Readiness::Run => {
+                            for s in req.sample_begin..req.sample_end {
+                                rollouts += 1;
+                                if dropped_by(fault, rollouts, &who) {
+                                    continue;
+                                }
+                                let before = smtgps_sim::counter::steps_taken();
+                                if req.is_global() {
+                                    let held = policies.iter_mut().find(|(t, _)| *t == req.task);
+                                    let Some((_, p)) = held else { break };
+                                    clock.measure(|| roller.run_one(&req, s, p, &out))?;
+                                } else {
+                                    let Some(c) = held.as_ref() else { break };
+                                    let mut actor = SliceController(c.controller()?);
+                                    clock.measure(|| roller.run_one(&req, s, &mut actor, &out))?;
+                                }
+                                // The local controllers' noiseless checks are flagged as evaluations
+                                // too (neither the fit nor D_m takes them), but the C-step's success
+                                // rule reads them: they cost learning steps.
+                                if req.is_global() && req.flags & FLAG_EVALUATION != 0 {
+                                    evaluation_steps += smtgps_sim::counter::steps_taken() - before;
+                                }
+                                hb.tick(ProcessState::Busy)?;
+                            }
                         }
-                        let before = smtgps_sim::counter::steps_taken();
-                        if req.is_global() {
-                            let held = policies.iter_mut().find(|(t, _)| *t == req.task);
-                            let Some((_, p)) = held else { break };
-                            clock.measure(|| roller.run_one(&req, s, p, &out))?;
-                        } else {
-                            let Some(c) = held.as_ref() else { break };
-                            let mut actor = SliceController(c.controller()?);
-                            clock.measure(|| roller.run_one(&req, s, &mut actor, &out))?;
-                        }
-                        // The local controllers' noiseless checks are flagged as evaluations
-                        // too (neither the fit nor D_m takes them), but the C-step's success
-                        // rule reads them: they cost learning steps.
-                        if req.is_global() && req.flags & FLAG_EVALUATION != 0 {
-                            evaluation_steps += smtgps_sim::counter::steps_taken() - before;
-                        }
-                        hb.tick(ProcessState::Busy)?;
                     }
                 }
+                pending = keep;
+                hb.tick(if pending.is_empty() {
+                    ProcessState::Idle
+                } else {
+                    ProcessState::Busy
+                })?;
             }
+            let _ = hb.send(ProcessState::Stopping);
+            restart
+        };
+        if !(restart && parent.attached()) {
+            break;
         }
-        pending = keep;
-        hb.tick(if pending.is_empty() {
-            ProcessState::Idle
-        } else {
-            ProcessState::Busy
-        })?;
+        let pipeline = config.pipeline();
+        let limit =
+            Duration::from_millis(pipeline.startup_timeout_ms + pipeline.restart_backoff_ms)
+                .max(Duration::from_secs(30));
+        match next_epoch(&node, epoch, &parent, limit)? {
+            Some(next) => {
+                eprintln!("{who}: the run restarted; rejoining it on its new epoch");
+                epoch = next;
+            }
+            None => break,
+        }
     }
-    let _ = hb.send(ProcessState::Stopping);
     clock.write(args, Role::Sampler);
     let all = smtgps_sim::counter::steps_taken();
     smtgps_process::write_steps(
@@ -414,6 +443,50 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         ],
     );
     Ok(())
+}
+
+/// The epoch the run restarted on after `old`: from the first task assignment or rollout
+/// request of another epoch (None: the supervisor or Ctrl-C stopped the wait, or none came
+/// within `limit`, which is said).
+fn next_epoch(
+    node: &smtgps_wire::WireNode,
+    old: u64,
+    parent: &ParentWatch,
+    limit: Duration,
+) -> Result<Option<u64>, ProcessError> {
+    let tasks = node.subscriber::<TaskAssignment>(None)?;
+    let requests = node.subscriber::<RolloutRequest>(None)?;
+    let start = std::time::Instant::now();
+    let who = "smtgps-sampler";
+    loop {
+        let mut found = None;
+        drain(who, &tasks, |t| {
+            if t.stamp.run_epoch != old {
+                found = Some(t.stamp.run_epoch);
+            }
+            Ok(Flow::Continue)
+        })?;
+        drain(who, &requests, |r| {
+            if r.stamp.run_epoch != old {
+                found = Some(r.stamp.run_epoch);
+            }
+            Ok(Flow::Continue)
+        })?;
+        if found.is_some() {
+            return Ok(found);
+        }
+        if parent.should_stop(who) {
+            return Ok(None);
+        }
+        if start.elapsed() > limit {
+            eprintln!(
+                "{who}: the run did not come back within {} s of its restart; exiting",
+                limit.as_secs()
+            );
+            return Ok(None);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 #[cfg(test)]

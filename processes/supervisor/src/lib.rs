@@ -202,7 +202,7 @@ fn restart(
     let n = sup.timings.recoveries + 1;
     let max = sup.config.pipeline().max_restarts;
     eprintln!("\nsmtgps: {lost}; restarting every worker (restart {n} of {max})");
-    let took = sup.shutdown();
+    let took = sup.shutdown(true);
     sup.timings.shutdown += took;
     *rejected += sup.rejected_total();
     let _ = std::fs::remove_dir_all(attach::claims_dir(&sup.spawn.run, sup.spawn.epoch));
@@ -352,7 +352,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         done = rows;
     };
     sup.timings.total = start.elapsed();
-    let took = sup.shutdown();
+    let took = sup.shutdown(false);
     sup.timings.shutdown += took;
     let _ = std::fs::remove_dir_all(attach::claims_dir(&run_name, sup.spawn.epoch));
     let state = match &result {

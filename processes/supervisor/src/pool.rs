@@ -318,10 +318,17 @@ impl Supervisor {
         Ok(())
     }
 
-    pub(crate) fn shutdown(&mut self) -> Duration {
+    /// Stops every worker: at the run's end, or (`restart`) before the run restarts on a new
+    /// epoch, which attached samplers then rejoin.
+    pub(crate) fn shutdown(&mut self, restart: bool) -> Duration {
         let start = Instant::now();
+        let command = if restart {
+            ControlCommand::Restart
+        } else {
+            ControlCommand::Shutdown
+        };
         let _ = self.control.send(Control {
-            command: ControlCommand::Shutdown as u32,
+            command: command as u32,
             ..Default::default()
         });
         let deadline = start + Duration::from_secs(5);

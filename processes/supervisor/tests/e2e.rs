@@ -1314,6 +1314,92 @@ fn samplers_started_by_hand_join_a_running_job_and_may_be_killed() {
 
 use fault_schedule::reached;
 
+#[test]
+fn a_sampler_started_by_hand_rejoins_the_run_when_it_restarts() {
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("rejoin");
+    let config = short_variant(
+        &dir,
+        "pendulum-rejoin.toml",
+        &[
+            ("samplers = 2", "samplers = 1"),
+            ("steps_per_task = 400", "steps_per_task = 10000"),
+        ],
+    );
+    let pid = std::process::id();
+    let calm = format!("e2e-rejoin-calm-{pid}");
+    let o = run(&config, &["--run", &calm], &dir);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let name = format!("e2e-rejoin-{pid}");
+    let (mut job, log) = spawn_logged(&config, &name, &dir);
+    let status = dir.join("runs").join(&name).join("status.json");
+    let _ = worker_pid(&status, "smtgps-sampler 0", |s| s.contains("iteration 1"));
+    let sampler_log = dir.join("rejoin-sampler.log");
+    let mut sampler = Command::new(smtgps())
+        .args(["sampler", "--run", &name])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&sampler_log).unwrap())
+        .spawn()
+        .unwrap();
+    let joins = || {
+        std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .matches("attached) joined the run")
+            .count()
+    };
+    let start = Instant::now();
+    while joins() < 1 {
+        assert!(start.elapsed() < Duration::from_secs(30), "never joined");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // A lost fitter restarts the run on a new epoch: the attached sampler rejoins it.
+    let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |_| true);
+    assert!(
+        Command::new("kill")
+            .args(["-9", &fitter.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    while joins() < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "the attached sampler did not rejoin:\n{}\n{}",
+            std::fs::read_to_string(&log).unwrap_or_default(),
+            std::fs::read_to_string(&sampler_log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(job.wait().unwrap().success());
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert!(stderr.contains("restarting every worker"), "{stderr}");
+    assert!(sampler.wait().unwrap().success(), "the sampler failed");
+    let said = std::fs::read_to_string(&sampler_log).unwrap();
+    assert!(said.contains("rejoining it on its new epoch"), "{said}");
+    // It worked in the new epoch (the status lists the new supervisor's workers only).
+    let end: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&status).unwrap()).unwrap();
+    let rollouts: u64 = end["workers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|w| w["name"].as_str().is_some_and(|n| n.contains("attached")))
+        .map(|w| w["rollouts"].as_u64().unwrap_or(0))
+        .sum();
+    eprintln!("the rejoined sampler ran {rollouts} rollouts after the restart");
+    assert!(rollouts > 0, "{end}");
+    let csv = |name: &str| {
+        std::fs::read_to_string(dir.join("runs").join(name).join("results.csv")).unwrap()
+    };
+    assert_eq!(csv(&calm), csv(&name), "the restart changed the results");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The pid of `worker` (e.g. "smtgps-dynamics-fitter") in a run's `status.json` once `ready`
 /// holds for the file's text.
 fn worker_pid(status: &Path, worker: &str, ready: impl Fn(&str) -> bool) -> u32 {

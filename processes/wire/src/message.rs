@@ -203,6 +203,10 @@ pub enum ControlCommand {
     SetPhase = 1,
     /// Finish what is in hand, release every port and exit.
     Shutdown = 2,
+    /// The run restarts on a new epoch after a lost worker: a worker the supervisor spawned
+    /// exits as at [`ControlCommand::Shutdown`] (it is spawned again); a sampler a user
+    /// attached rejoins the new epoch.
+    Restart = 3,
 }
 
 impl ControlCommand {
@@ -211,6 +215,7 @@ impl ControlCommand {
         match v {
             1 => Some(ControlCommand::SetPhase),
             2 => Some(ControlCommand::Shutdown),
+            3 => Some(ControlCommand::Restart),
             _ => None,
         }
     }
@@ -245,9 +250,17 @@ impl Control {
         Phase::from_u32(self.phase)
     }
 
-    /// Whether this is a shutdown.
+    /// Whether this is a shutdown: the end of the run, or its restart on a new epoch.
     pub fn is_shutdown(&self) -> bool {
-        self.command() == Some(ControlCommand::Shutdown)
+        matches!(
+            self.command(),
+            Some(ControlCommand::Shutdown | ControlCommand::Restart)
+        )
+    }
+
+    /// Whether the run restarts on a new epoch (see [`ControlCommand::Restart`]).
+    pub fn is_restart(&self) -> bool {
+        self.command() == Some(ControlCommand::Restart)
     }
 
     /// Whether this sets the phase `phase`.

@@ -386,6 +386,7 @@ impl JsonMessage for Control {
         let command = match ControlCommand::from_u32(self.command) {
             Some(ControlCommand::SetPhase) => "set-phase",
             Some(ControlCommand::Shutdown) => "shutdown",
+            Some(ControlCommand::Restart) => "restart",
             None => "unknown",
         };
         f.extend([
