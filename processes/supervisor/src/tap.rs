@@ -27,7 +27,7 @@
 //! The u64 `run_epoch` and `run_seed` are decimal strings (JavaScript numbers cannot hold them).
 //!
 //! **`[f64]` payloads** (`trajectory`, `dynamics`, `controller`, `policy`, `fisher`,
-//! `policy-linearisation`): message encoding `smtgps-header-f64le`, the 64-byte wire
+//! `policy-linearisation`): message encoding `smtgps-header-f64le`, the 72-byte wire
 //! [`Header`](smtgps_wire::Header) then the payload, all little-endian:
 //!
 //! | offset | field | type |
@@ -46,7 +46,8 @@
 //! | 48 | producer | u32 |
 //! | 52 | condition | u32 |
 //! | 56 | len | u64 |
-//! | 64 | payload | `len` × f64 |
+//! | 64 | sent_unix_ns (the send time, ns since the Unix epoch) | u64 |
+//! | 72 | payload | `len` × f64 |
 //!
 //! The payload's parts are laid end to end, each flat row-major (`processes/wire/src/layout.rs`):
 //! trajectory xs (T, dX), us (T, dU), costs (T); controller and policy-linearisation gain

@@ -103,9 +103,9 @@ pub const FLAG_NOISELESS: u32 = 1 << 1;
 /// [`Header::flags`]: an evaluation rollout (not a training sample).
 pub const FLAG_EVALUATION: u32 = 1 << 2;
 
-/// The user header of every `[f64]` payload (64 bytes, `#[repr(C)]`).
+/// The user header of every `[f64]` payload (72 bytes, `#[repr(C)]`).
 ///
-/// `schema_version`, `kind`, `run_epoch` and `len` are stamped by the publisher
+/// `schema_version`, `kind`, `run_epoch`, `len` and `sent_unix_ns` are stamped by the publisher
 /// ([`SlicePublisher`](super::SlicePublisher)); the others are the caller's. A subscriber checks
 /// the stamped fields and (T, dX, dU) before it hands the payload out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
@@ -142,6 +142,17 @@ pub struct Header {
     pub condition: u32,
     /// Payload length in f64.
     pub len: u64,
+    /// When it was sent: the publisher's wall clock, ns since the Unix epoch (0: not stamped).
+    /// A tap records it as the message's MCAP publish time; across hosts it is the sending
+    /// host's clock.
+    pub sent_unix_ns: u64,
+}
+
+/// The wall clock now, ns since the Unix epoch (0 if the clock is before it).
+pub fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 impl Header {
@@ -236,11 +247,12 @@ mod tests {
     use super::*;
 
     #[test]
-    fn header_is_64_bytes_with_fixed_offsets() {
-        assert_eq!(core::mem::size_of::<Header>(), 64);
+    fn header_is_72_bytes_with_fixed_offsets() {
+        assert_eq!(core::mem::size_of::<Header>(), 72);
         assert_eq!(core::mem::align_of::<Header>(), 8);
         assert_eq!(core::mem::offset_of!(Header, run_epoch), 8);
         assert_eq!(core::mem::offset_of!(Header, len), 56);
+        assert_eq!(core::mem::offset_of!(Header, sent_unix_ns), 64);
     }
 
     #[test]

@@ -74,7 +74,7 @@ pub use channel::{
 pub use error::WireError;
 pub use header::{
     FLAG_EVALUATION, FLAG_GLOBAL_POLICY, FLAG_NOISELESS, Header, MessageKind, SCHEMA_VERSION,
-    Status, new_run_epoch,
+    Status, new_run_epoch, unix_ns,
 };
 pub use layout::{
     ControllerSlices, CopyIn, DynamicsSlices, DynamicsSlicesMut, Layout, TrajectorySlices,

@@ -23,6 +23,8 @@ pub struct Stamp {
     pub kind: u32,
     /// The run epoch of the producer.
     pub run_epoch: u64,
+    /// When it was sent: the publisher's wall clock, ns since the Unix epoch (0: not stamped).
+    pub sent_unix_ns: u64,
 }
 
 /// A fixed-size message of one channel.

@@ -267,7 +267,11 @@ impl<C: SliceChannel> SlicePublisher<C> {
         }
     }
 
-    fn finish(&self, sample: SampleMut<ipc::Service, [f64], Header>) -> Result<usize, WireError> {
+    fn finish(
+        &self,
+        mut sample: SampleMut<ipc::Service, [f64], Header>,
+    ) -> Result<usize, WireError> {
+        sample.user_header_mut().sent_unix_ns = super::header::unix_ns();
         let reached = sample
             .send()
             .map_err(|e| WireError::iceoryx(Some(self.channel), "send", e))?;
@@ -436,6 +440,7 @@ impl<M: FixedMessage> Publisher<M> {
         stamp.schema_version = SCHEMA_VERSION;
         stamp.kind = M::KIND.as_u32();
         stamp.run_epoch = self.run_epoch;
+        stamp.sent_unix_ns = super::header::unix_ns();
         self.send_raw(msg, true)
     }
 

@@ -1,5 +1,5 @@
 //! The bytes of one recorded message: fixed-size messages as JSON objects, `[f64]` payloads as
-//! the 64-byte [`Header`] followed by the payload as little-endian f64 (see the
+//! the 72-byte [`Header`] followed by the payload as little-endian f64 (see the
 //! [module docs](super) for the layout).
 
 use serde_json::{Map, Value};
@@ -12,7 +12,7 @@ use super::error::TapError;
 use super::record::Body;
 
 /// Bytes of the header in front of a recorded payload.
-pub const HEADER_BYTES: usize = 64;
+pub const HEADER_BYTES: usize = 72;
 
 /// The type of a header field.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,7 +43,7 @@ impl FieldType {
 
 /// The header's fields in byte order: (name, type, byte offset). The same order and offsets as
 /// the `#[repr(C)]` [`Header`] (checked by a test).
-pub const HEADER_FIELDS: [(&str, FieldType, usize); 14] = [
+pub const HEADER_FIELDS: [(&str, FieldType, usize); 15] = [
     ("schema_version", FieldType::U32, 0),
     ("kind", FieldType::U32, 4),
     ("run_epoch", FieldType::U64, 8),
@@ -58,10 +58,11 @@ pub const HEADER_FIELDS: [(&str, FieldType, usize); 14] = [
     ("producer", FieldType::U32, 48),
     ("condition", FieldType::U32, 52),
     ("len", FieldType::U64, 56),
+    ("sent_unix_ns", FieldType::U64, 64),
 ];
 
 /// The header's field values in [`HEADER_FIELDS`] order.
-fn header_values(h: &Header) -> [u64; 14] {
+fn header_values(h: &Header) -> [u64; 15] {
     [
         h.schema_version.into(),
         h.kind.into(),
@@ -77,6 +78,7 @@ fn header_values(h: &Header) -> [u64; 14] {
         h.producer.into(),
         h.condition.into(),
         h.len,
+        h.sent_unix_ns,
     ]
 }
 
@@ -105,7 +107,7 @@ pub fn decode_slice(bytes: &[u8]) -> Result<(Header, Vec<f64>), TapError> {
             bytes.len()
         )));
     }
-    let mut v = [0u64; 14];
+    let mut v = [0u64; 15];
     for (slot, (_, ty, offset)) in v.iter_mut().zip(HEADER_FIELDS) {
         let field = &bytes[offset..offset + ty.size()];
         *slot = match ty {
@@ -129,6 +131,7 @@ pub fn decode_slice(bytes: &[u8]) -> Result<(Header, Vec<f64>), TapError> {
         producer: u32_at(11),
         condition: u32_at(12),
         len: v[13],
+        sent_unix_ns: v[14],
     };
     let body = &bytes[HEADER_BYTES..];
     if !body.len().is_multiple_of(8) || (body.len() / 8) as u64 != header.len {
@@ -244,6 +247,11 @@ fn stamp_fields<M: FixedMessage>(m: &M) -> Vec<JsonField> {
             "run_epoch",
             "the run epoch of the producer (u64 as a decimal string)",
             s.run_epoch,
+        ),
+        big(
+            "sent_unix_ns",
+            "when it was sent, ns since the Unix epoch (u64 as a decimal string; 0: not stamped)",
+            s.sent_unix_ns,
         ),
     ]
 }
@@ -473,7 +481,7 @@ mod tests {
     use smtgps_wire::{ControlCommand, MessageKind, SCHEMA_VERSION};
 
     #[test]
-    fn the_header_fields_have_the_structs_offsets_and_fill_64_bytes() {
+    fn the_header_fields_have_the_structs_offsets_and_fill_the_header() {
         use core::mem::offset_of;
         let offsets = [
             offset_of!(Header, schema_version),

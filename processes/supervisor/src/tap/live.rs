@@ -832,6 +832,13 @@ mod tests {
             let m = m.unwrap();
             assert!(m.log_time >= last_time, "log times go forward");
             last_time = m.log_time;
+            // The publish time is the publisher's own stamp, taken before the tap received it.
+            assert!(
+                m.publish_time > 0 && m.publish_time <= m.log_time,
+                "publish {} log {}",
+                m.publish_time,
+                m.log_time
+            );
             if m.channel.topic == format!("smtgps/{run}/trajectory") {
                 let (h, p) = decode_slice(&m.data).unwrap();
                 assert_eq!(h.run_epoch, 5);

@@ -25,8 +25,11 @@ pub const CHUNK_BYTES: u64 = 256 * 1024;
 pub struct Record {
     /// The channel.
     pub channel: Channel,
-    /// Receive time, ns since the Unix epoch (the MCAP log and publish time).
+    /// Receive time, ns since the Unix epoch (the MCAP log time).
     pub time_ns: u64,
+    /// Send time, ns since the Unix epoch, from the message's own stamp (the MCAP publish
+    /// time; 0: not stamped, the receive time stands in).
+    pub sent_ns: u64,
     /// The message.
     pub body: Body,
 }
@@ -67,6 +70,7 @@ impl Record {
         Record {
             channel: M::CHANNEL,
             time_ns,
+            sent_ns: msg.stamp().sent_unix_ns,
             body: msg.body(),
         }
     }
@@ -76,6 +80,7 @@ impl Record {
         Record {
             channel,
             time_ns,
+            sent_ns: header.sent_unix_ns,
             body: Body::Encoded(encode_slice(header, payload)),
         }
     }
@@ -135,8 +140,9 @@ impl<W: Write + Seek> Recorder<W> {
         })
     }
 
-    /// Writes `record` on its channel (log time = publish time = its receive time; sequence =
-    /// its index on the channel). A channel the recorder was not made with is an error.
+    /// Writes `record` on its channel (log time = its receive time, publish time = its send
+    /// time, the receive time where the message has none; sequence = its index on the
+    /// channel). A channel the recorder was not made with is an error.
     pub fn write(&mut self, record: &Record) -> Result<(), TapError> {
         let Some((id, seq)) = self.channels.get_mut(&record.channel) else {
             return Err(TapError::Internal(format!(
@@ -148,7 +154,11 @@ impl<W: Write + Seek> Recorder<W> {
             channel_id: *id,
             sequence: *seq,
             log_time: record.time_ns,
-            publish_time: record.time_ns,
+            publish_time: if record.sent_ns > 0 {
+                record.sent_ns
+            } else {
+                record.time_ns
+            },
         };
         *seq = seq.wrapping_add(1);
         self.writer
@@ -344,6 +354,61 @@ pub(crate) mod tests {
         let m = mcap::read::metadata(&bytes, &meta[0]).unwrap();
         assert_eq!(m.metadata["lost"], "3");
         assert_eq!(m.metadata["stopped"], "interrupted");
+    }
+
+    #[test]
+    fn the_publish_time_is_the_messages_send_time_and_the_log_time_its_receive_time() {
+        use smtgps_wire::Stamp;
+        let run = RunName::new("unit-run").unwrap();
+        let mut rec = Recorder::new(
+            Cursor::new(Vec::new()),
+            "mem",
+            &run,
+            &[Channel::Heartbeat, Channel::Trajectory],
+        )
+        .unwrap();
+        let sent = Heartbeat {
+            stamp: Stamp {
+                sent_unix_ns: 1_000,
+                ..Stamp::default()
+            },
+            ..Heartbeat::default()
+        };
+        rec.write(&Record::fixed(&sent, 1_500)).unwrap();
+        rec.write(&Record::fixed(&Heartbeat::default(), 2_000))
+            .unwrap();
+        let shape = Shape::new(1, 1, 1);
+        let header = Header {
+            sent_unix_ns: 2_500,
+            len: trajectory_len(shape) as u64,
+            ..Header::new(shape)
+        };
+        let payload = vec![0.5; trajectory_len(shape)];
+        rec.write(&Record::slice(
+            Channel::Trajectory,
+            &header,
+            &payload,
+            3_000,
+        ))
+        .unwrap();
+        let summary = TapSummary::new("unit-run", "mem".into(), &Channel::ALL, 0);
+        let bytes = rec.finish(&summary).unwrap().into_inner();
+        let times: Vec<(u64, u64)> = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .map(|m| m.map(|m| (m.publish_time, m.log_time)).unwrap())
+            .collect();
+        // An unstamped message (0) takes its receive time.
+        assert_eq!(times, [(1_000, 1_500), (2_000, 2_000), (2_500, 3_000)]);
+        let (h, _) = decode_slice(
+            &mcap::MessageStream::new(&bytes)
+                .unwrap()
+                .nth(2)
+                .unwrap()
+                .unwrap()
+                .data,
+        )
+        .unwrap();
+        assert_eq!(h.sent_unix_ns, 2_500);
     }
 
     #[test]

@@ -14,7 +14,7 @@ use super::encode::{HEADER_BYTES, HEADER_FIELDS, HEADER_FLAGS, JsonMessage};
 pub const JSON_ENCODING: &str = "json";
 /// The schema encoding of the fixed-size channels.
 pub const JSON_SCHEMA_ENCODING: &str = "jsonschema";
-/// The message encoding of the `[f64]` channels: the 64-byte header, then the payload as
+/// The message encoding of the `[f64]` channels: the 72-byte header, then the payload as
 /// little-endian f64.
 pub const SLICE_ENCODING: &str = "smtgps-header-f64le";
 /// The schema encoding of the `[f64]` channels: a JSON object naming the header's fields and
@@ -211,9 +211,9 @@ mod tests {
                         (SLICE_SCHEMA_ENCODING, SLICE_ENCODING),
                         "{c}"
                     );
-                    assert_eq!(v["header"]["size"], 64, "{c}");
-                    assert_eq!(v["header"]["fields"].as_array().unwrap().len(), 14, "{c}");
-                    assert_eq!(v["payload"]["offset"], 64, "{c}");
+                    assert_eq!(v["header"]["size"], 72, "{c}");
+                    assert_eq!(v["header"]["fields"].as_array().unwrap().len(), 15, "{c}");
+                    assert_eq!(v["payload"]["offset"], 72, "{c}");
                 }
             }
             names.push(s.name);
