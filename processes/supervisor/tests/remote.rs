@@ -218,6 +218,19 @@ impl Setup {
         )
     }
 
+    /// Waits until the run's status shows rollouts of the remote sampler.
+    fn wait_for_remote_work(&self, out: &Path) {
+        let start = Instant::now();
+        while remote_rollouts(out) == 0 {
+            assert!(
+                start.elapsed() < Duration::from_secs(120),
+                "the remote sampler never worked:\n{}",
+                self.logs()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
     fn domain_a(&self) -> &str {
         &self.domain_a
     }
@@ -291,15 +304,7 @@ fn killing_the_remote_domains_tunnel_mid_run_leaves_the_results_unchanged() {
     let out = s.dir.join("a");
     let log = s.dir.join("run.log");
     let job = s.start_run(&log);
-    let start = Instant::now();
-    while remote_rollouts(&out) == 0 {
-        assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "the remote sampler never worked:\n{}",
-            s.logs()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    s.wait_for_remote_work(&out);
     let _ = s.tunnel_b.0.kill();
     let _ = s.tunnel_b.0.wait();
     eprintln!(
@@ -311,4 +316,56 @@ fn killing_the_remote_domains_tunnel_mid_run_leaves_the_results_unchanged() {
     let results = std::fs::read_to_string(out.join("results.csv")).unwrap();
     assert_eq!(results, s.reference, "results differ after the tunnel died");
     let _ = &s.tunnel_a;
+}
+
+#[test]
+fn a_remote_sampler_rejoins_the_run_when_it_restarts() {
+    let s = setup("rejoin", &["policy.steps_per_task=20000"]);
+    let out = s.dir.join("a");
+    let log = s.dir.join("run.log");
+    let job = s.start_run(&log);
+    s.wait_for_remote_work(&out);
+    // A lost fitter restarts the run on a new epoch; the remote sampler rejoins it.
+    let fitter = status(&out)
+        .and_then(|st| {
+            st["workers"].as_array().and_then(|ws| {
+                ws.iter()
+                    .find(|w| {
+                        w["alive"] == true
+                            && w["name"]
+                                .as_str()
+                                .is_some_and(|n| n.starts_with("smtgps-dynamics-fitter"))
+                    })
+                    .and_then(|w| w["pid"].as_u64())
+            })
+        })
+        .expect("the fitter's pid");
+    assert!(
+        Command::new("kill")
+            .args(["-9", &fitter.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let status_end = wait_for(job, Duration::from_secs(300), "the run", &log);
+    assert!(status_end.success(), "{}", s.logs());
+    let run_log = std::fs::read_to_string(&log).unwrap();
+    assert!(run_log.contains("restarting every worker"), "{run_log}");
+    assert_eq!(
+        run_log.matches("remote) joined the run").count(),
+        2,
+        "{}",
+        s.logs()
+    );
+    let sampler = std::fs::read_to_string(s.dir.join("sampler-b.log")).unwrap();
+    assert!(
+        sampler.contains("rejoining it on its new epoch"),
+        "{sampler}"
+    );
+    assert!(
+        remote_rollouts(&out) > 0,
+        "no remote work after the restart"
+    );
+    let results = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(results, s.reference, "results differ after the restart");
 }
