@@ -320,7 +320,11 @@ fn killing_the_remote_domains_tunnel_mid_run_leaves_the_results_unchanged() {
 
 #[test]
 fn a_remote_sampler_rejoins_the_run_when_it_restarts() {
-    let s = setup("rejoin", &["policy.steps_per_task=20000"]);
+    // Four tasks: the run is surely mid-way once the remote sampler has worked.
+    let s = setup(
+        "rejoin",
+        &["policy.steps_per_task=20000", "run.task_order=[0, 1, 2, 3]"],
+    );
     let out = s.dir.join("a");
     let log = s.dir.join("run.log");
     let job = s.start_run(&log);
