@@ -7,7 +7,10 @@ use std::time::Duration;
 
 use iceoryx2::prelude::{CallbackProgression, SynchronousMultiplexing, ipc};
 use iceoryx2::waitset::{WaitSet, WaitSetGuard};
-use smtgps_wire::{FixedMessage, Received, SliceChannel, SliceSubscriber, Subscriber, WireError};
+use smtgps_wire::{
+    FixedMessage, Received, RolloutRequest, SliceChannel, SliceSubscriber, Subscriber,
+    TaskAssignment, WireError, WireNode,
+};
 
 use crate::error::ProcessError;
 
@@ -133,6 +136,49 @@ pub fn drain_slices<C: SliceChannel>(
     handle: impl FnMut(Received<C>) -> Result<Flow, ProcessError>,
 ) -> Result<Flow, ProcessError> {
     drain_with(who, || inbox.receive(), handle)
+}
+
+/// What a run is heard saying from outside its epoch: its task assignments and rollout requests,
+/// of any epoch. A sampler that joins from another host, or rejoins a restarted run, learns the
+/// run's epoch and config fingerprint from them (an assignment may be lost before a tunnel is
+/// up; requests keep coming).
+pub struct RunHeard {
+    tasks: Subscriber<TaskAssignment>,
+    requests: Subscriber<RolloutRequest>,
+}
+
+impl RunHeard {
+    /// Subscribes `node` to its run's task assignments and rollout requests.
+    pub fn new(node: &WireNode) -> Result<Self, ProcessError> {
+        Ok(RunHeard {
+            tasks: node.subscriber::<TaskAssignment>(None)?,
+            requests: node.subscriber::<RolloutRequest>(None)?,
+        })
+    }
+
+    /// (epoch, config fingerprint) of the newest waiting message whose epoch `wanted` accepts
+    /// (a task assignment before a request); rejections are logged under `who` and skipped.
+    pub fn newest(
+        &self,
+        who: &str,
+        wanted: impl Fn(u64) -> bool,
+    ) -> Result<Option<(u64, u64)>, ProcessError> {
+        let mut task = None;
+        drain(who, &self.tasks, |t| {
+            if wanted(t.stamp.run_epoch) {
+                task = Some((t.stamp.run_epoch, t.config_fingerprint));
+            }
+            Ok(Flow::Continue)
+        })?;
+        let mut request = None;
+        drain(who, &self.requests, |r| {
+            if wanted(r.stamp.run_epoch) {
+                request = Some((r.stamp.run_epoch, r.config_fingerprint));
+            }
+            Ok(Flow::Continue)
+        })?;
+        Ok(task.or(request))
+    }
 }
 
 /// Drains the control inbox: [`Flow::Stop`] on a shutdown, and `other` sees every other

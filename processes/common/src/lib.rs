@@ -13,7 +13,7 @@ pub mod worker;
 
 pub use batch::IterationBatch;
 pub use error::ProcessError;
-pub use inbox::{Flow, Inbox, Waiter, drain, drain_control, drain_slices, log_rejection};
+pub use inbox::{Flow, Inbox, RunHeard, Waiter, drain, drain_control, drain_slices, log_rejection};
 pub use worker::{
     ComputeClock, Heartbeats, PHASE_EVALUATION, PHASE_LOCAL, PHASE_OPTIMIZER, PHASE_RELABEL,
     PHASE_SEARCH, PHASE_STEP_SELECTION, ParentWatch, WorkerArgs, append_task_steps, install_ctrlc,

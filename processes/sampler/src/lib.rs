@@ -15,8 +15,8 @@ use std::time::Duration;
 
 use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
 use smtgps_process::{
-    Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain, drain_slices,
-    load_config, shape_of, worker_node,
+    Flow, Heartbeats, ParentWatch, ProcessError, RunHeard, StageId, Waiter, WorkerArgs, drain,
+    drain_slices, load_config, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
@@ -29,7 +29,7 @@ use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{
     ANY_SAMPLER, Control, ControllerKind, Expect, FLAG_EVALUATION, FLAG_GLOBAL_POLICY,
     FLAG_NOISELESS, Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status,
-    TaskAssignment, slice, trajectory_len,
+    slice, trajectory_len,
 };
 
 /// Whether a request is for this sampler.
@@ -454,26 +454,12 @@ fn next_epoch(
     parent: &ParentWatch,
     limit: Duration,
 ) -> Result<Option<u64>, ProcessError> {
-    let tasks = node.subscriber::<TaskAssignment>(None)?;
-    let requests = node.subscriber::<RolloutRequest>(None)?;
+    let heard = RunHeard::new(node)?;
     let start = std::time::Instant::now();
     let who = "smtgps-sampler";
     loop {
-        let mut found = None;
-        drain(who, &tasks, |t| {
-            if t.stamp.run_epoch != old {
-                found = Some(t.stamp.run_epoch);
-            }
-            Ok(Flow::Continue)
-        })?;
-        drain(who, &requests, |r| {
-            if r.stamp.run_epoch != old {
-                found = Some(r.stamp.run_epoch);
-            }
-            Ok(Flow::Continue)
-        })?;
-        if found.is_some() {
-            return Ok(found);
+        if let Some((epoch, _)) = heard.newest(who, |e| e != old)? {
+            return Ok(Some(epoch));
         }
         if parent.should_stop(who) {
             return Ok(None);

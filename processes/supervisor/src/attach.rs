@@ -12,12 +12,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use smtgps_process::{ParentWatch, ProcessError, is_shutdown, process_alive};
+use smtgps_process::{ParentWatch, ProcessError, RunHeard, is_shutdown, process_alive};
 use smtgps_shared::config::Config;
 use smtgps_wire::service::channel_exists;
-use smtgps_wire::{
-    Channel, MAX_SAMPLERS, Role, RolloutRequest, RunName, TaskAssignment, WireNodeBuilder, domain,
-};
+use smtgps_wire::{Channel, MAX_SAMPLERS, Role, RunName, WireNodeBuilder, domain};
 
 use crate::pool::worker_dir;
 use crate::status::{RunStatus, read_status};
@@ -244,16 +242,10 @@ pub fn plan_remote(
     // The epoch and the config's fingerprint come with the task assignment and with every
     // rollout request: an assignment sent before the tunnel was up is lost, requests keep
     // coming.
-    let tasks = node.subscriber::<TaskAssignment>(None)?;
-    let requests = node.subscriber::<RolloutRequest>(None)?;
+    let heard = RunHeard::new(&node)?;
     loop {
-        let heard = newest(&tasks, |t| (t.stamp.run_epoch, t.config_fingerprint))
-            .transpose()
-            .or_else(|| {
-                newest(&requests, |r| (r.stamp.run_epoch, r.config_fingerprint)).transpose()
-            });
-        match heard.transpose() {
-            Ok(Some((epoch, run_fingerprint))) if run_fingerprint == fingerprint => {
+        match heard.newest("smtgps", |_| true)? {
+            Some((epoch, run_fingerprint)) if run_fingerprint == fingerprint => {
                 return Ok(AttachPlan {
                     config: config.to_path_buf(),
                     dir: dir.to_path_buf(),
@@ -264,7 +256,7 @@ pub fn plan_remote(
                     remote: true,
                 });
             }
-            Ok(Some((_, run_fingerprint))) => {
+            Some((_, run_fingerprint)) => {
                 return Err(ProcessError::Usage(format!(
                     "{} is not run '{run}''s config (fingerprint {fingerprint:016x}, the run's \
                      {run_fingerprint:016x}): copy the run directory's config.toml from the \
@@ -272,10 +264,7 @@ pub fn plan_remote(
                     config.display()
                 )));
             }
-            Ok(None) => {}
-            // A message of another build: refused, the next one may be the run's.
-            Err(e) if e.is_rejection() => eprintln!("smtgps: {e}"),
-            Err(e) => return Err(e.into()),
+            None => {}
         }
         if is_shutdown() {
             return Err(ProcessError::Interrupted(Some(
@@ -289,18 +278,6 @@ pub fn plan_remote(
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-}
-
-/// What the newest message waiting on `sub` says (by `what`), if one waits.
-fn newest<M: smtgps_wire::FixedMessage, T>(
-    sub: &smtgps_wire::Subscriber<M>,
-    what: impl Fn(&M) -> T,
-) -> Result<Option<T>, smtgps_wire::WireError> {
-    let mut last = None;
-    while let Some(m) = sub.receive()? {
-        last = Some(what(&m));
-    }
-    Ok(last)
 }
 
 /// Becomes the sampler of `plan` (returns only on failure).
