@@ -8,7 +8,7 @@ use thiserror::Error;
 use crate::config::Config;
 use crate::cost::Cost;
 use crate::experiment::{ExperimentError, fresh_start, make_cost, make_env, starting_controller};
-use crate::ilqr::{IlqrError, IterationReport, LocalState, RolloutId, sample_rollouts};
+use crate::ilqr::{IlqrError, IterationReport, LocalState, RolloutId, collect_rollouts};
 use crate::local_loop::SampleOutcome;
 use crate::observe::{At, Event, Observer, report_sampled};
 use crate::policy::{PolicyError, PolicyLearner, TaskData, train_task_relabelled};
@@ -233,7 +233,7 @@ fn collect(
         iteration: step.iteration as u64,
         sample: ilqr.samples as u64,
     };
-    let extra = sample_rollouts(
+    let extra = collect_rollouts(
         env,
         step.condition,
         &state.controller,
@@ -241,6 +241,7 @@ fn collect(
         ilqr.noise_smoothing,
         first,
         config.pipeline().collect_samples,
+        config.pipeline().collect_noise,
     )?;
     let dx = env.dims().dx;
     let good: Vec<Trajectory> = samples

@@ -406,6 +406,41 @@ pub fn sample_rollouts(
         .collect()
 }
 
+/// D_m's extra rollouts: [`sample_rollouts`] with each rollout's noise multiplied by `scale`
+/// (`[pipeline] collect_noise`; 1: the same rollouts, 0: the controller's mean). The labels stay
+/// the controller's own, so a larger scale spreads D_m around its path while it steers.
+#[allow(clippy::too_many_arguments)]
+pub fn collect_rollouts(
+    env: &mut dyn Environment,
+    condition: &[f64],
+    controller: &LinearGaussianController,
+    cost: &dyn Cost,
+    noise_smoothing: f64,
+    first: RolloutId,
+    count: usize,
+    scale: f64,
+) -> Result<Vec<Trajectory>, RolloutError> {
+    let mut noise = Vec::new();
+    (0..count as u64)
+        .map(|j| {
+            let id = RolloutId {
+                sample: first.sample + j,
+                ..first
+            };
+            rollout_noise(controller.shape, noise_smoothing, id, &mut noise);
+            scale_noise(&mut noise, scale);
+            rollout(env, condition, controller, Some(&noise), cost)
+        })
+        .collect()
+}
+
+/// Multiplies a rollout's noise by `scale` (exactly unchanged at 1, as the samplers rely on).
+pub fn scale_noise(noise: &mut [f64], scale: f64) {
+    if scale != 1.0 {
+        noise.iter_mut().for_each(|v| *v *= scale);
+    }
+}
+
 /// The exploration noise of rollout `ids`: smoothed standard-normal rows (T × dU) drawn from the
 /// rollout's own seeded stream, written into `noise` (resized to T·dU).
 pub fn rollout_noise(shape: Shape, noise_smoothing: f64, ids: RolloutId, noise: &mut Vec<f64>) {

@@ -288,3 +288,62 @@ fn the_pi2_lqr_hybrid_swings_up_and_holds_from_0_7_pi() {
     let lqr = swings_up_and_holds_from_0_7_pi(true, |c| c.optimizer = Optimizer::Lqr);
     assert_ne!(hybrid, lqr, "the hybrid took no PI² step");
 }
+
+/// D_m's extra rollouts (`[pipeline] collect_noise`): scale 1 gives exactly the iteration's
+/// seeded samples, scale 0 the controller's noiseless rollout, and at scale s the first
+/// action's deviation from the controller's mean is s times the one at scale 1 (a zero
+/// controller with a small covariance, so no action reaches the torque limit).
+#[test]
+fn collect_rollouts_scale_the_samples_noise_and_only_it() {
+    use smtgps_shared::ilqr::{RolloutId, collect_rollouts, sample_rollouts};
+    use smtgps_shared::trajectory::rollout;
+    let config = config("pendulum.toml");
+    let mut env = make_env(&config).unwrap();
+    let cond = config.conditions()[1].clone();
+    let cost = make_cost(&config, &cond);
+    let d = env.dims();
+    let controller = LinearGaussianController::zero(Shape::new(d.horizon, d.dx, d.du), 1e-4);
+    let first = RolloutId {
+        run_seed: 7,
+        task: 1,
+        iteration: 2,
+        sample: 10,
+    };
+    let smoothing = config.ilqr().noise_smoothing;
+    let mut at = |scale: f64| {
+        collect_rollouts(
+            env.as_mut(),
+            &cond,
+            &controller,
+            cost.as_ref(),
+            smoothing,
+            first,
+            3,
+            scale,
+        )
+        .unwrap()
+    };
+    let (one, zero, three) = (at(1.0), at(0.0), at(3.0));
+    let samples = sample_rollouts(
+        env.as_mut(),
+        &cond,
+        &controller,
+        cost.as_ref(),
+        smoothing,
+        first,
+        3,
+    )
+    .unwrap();
+    let mean = rollout(env.as_mut(), &cond, &controller, None, cost.as_ref()).unwrap();
+    for j in 0..3 {
+        assert_eq!(one[j].us, samples[j].us, "scale 1 is the seeded sample {j}");
+        assert_eq!(zero[j].us, mean.us, "scale 0 is the controller's mean");
+        let (u1, u3) = (one[j].u(0)[0], three[j].u(0)[0]);
+        assert!(u1.abs() > 1e-4 && u1.abs() < 0.1, "sample {j}: u_0 = {u1}");
+        assert!(
+            (u3 - 3.0 * u1).abs() < 1e-12,
+            "sample {j}: {u3} against 3 × {u1}"
+        );
+    }
+    assert_ne!(one[0].us, one[1].us, "each rollout has its own noise");
+}

@@ -21,6 +21,7 @@ use smtgps_process::{
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::ilqr::scale_noise;
 use smtgps_shared::policy::GlobalPolicy;
 use smtgps_shared::shape::Shape;
 use smtgps_shared::trajectory::Actor;
@@ -115,6 +116,10 @@ pub struct Roller {
     smoothing: f64,
     instance: u32,
     noise: Vec<f64>,
+    /// N: a local controller's samples from N on are D_m's extra rollouts.
+    collect_from: u32,
+    /// `[pipeline] collect_noise`: the noise multiplier of those rollouts.
+    collect_noise: f64,
     /// The run's config file, read again for a condition added while the job runs.
     config_path: Option<std::path::PathBuf>,
 }
@@ -134,6 +139,8 @@ impl Roller {
             smoothing: config.ilqr().noise_smoothing,
             instance,
             noise: Vec::new(),
+            collect_from: config.ilqr().samples as u32,
+            collect_noise: config.pipeline().collect_noise,
             config_path: None,
         })
     }
@@ -203,6 +210,9 @@ impl Roller {
                 u64::from(sample),
                 &mut self.noise,
             );
+            if !global && sample >= self.collect_from {
+                scale_noise(&mut self.noise, self.collect_noise);
+            }
             Some(&self.noise[..])
         };
         let mut loan = out.loan(header, trajectory_len(self.shape))?;

@@ -240,6 +240,11 @@ pub struct PipelineConfig {
     /// Extra rollouts of a task's successful local controller collected into D_m (sample indices
     /// N .. N + collect_samples of the successful iteration); 0: only the iteration's N.
     pub collect_samples: usize,
+    /// Multiplier of the controller's noise in those extra rollouts (1: the controller's own
+    /// covariance). Larger values spread D_m over a tube around the local controller's path
+    /// while the controller keeps steering, so every visited state is labelled on the
+    /// controller's own clock (noise injected into the supervisor, DART; Laskey et al. 2017).
+    pub collect_noise: f64,
     /// Rollouts of the global policy with its own noise per task in each evaluation, beside
     /// the noiseless one (the paper's 50; 0: noiseless only). Their success rate, mean cost and
     /// mean final error go into the results.
@@ -278,6 +283,7 @@ impl Default for PipelineConfig {
         Self {
             samplers: 2,
             collect_samples: 60,
+            collect_noise: 1.0,
             noisy_evaluations: 50,
             hold_starts: Vec::new(),
             request_timeout_ms: 2000,
@@ -318,6 +324,13 @@ impl PipelineConfig {
                 "threads",
                 self.threads,
                 "must be in 1..=64",
+            ));
+        }
+        if !(self.collect_noise.is_finite() && self.collect_noise >= 0.0) {
+            return Err(ParamError::new(
+                "collect_noise",
+                self.collect_noise,
+                "must be a finite number >= 0",
             ));
         }
         if let Some(bad) = self.hold_starts.iter().flatten().find(|v| !v.is_finite()) {
@@ -746,6 +759,16 @@ mod tests {
             ("samplers = 2", "samplers = 0", "pipeline.samplers"),
             ("samplers = 2", "samplers = 13", "pipeline.samplers"),
             ("threads = 2 ", "threads = 0 ", "pipeline.threads"),
+            (
+                "samplers = 2",
+                "samplers = 2\ncollect_noise = -1.0",
+                "pipeline.collect_noise",
+            ),
+            (
+                "samplers = 2",
+                "samplers = 2\ncollect_noise = nan",
+                "pipeline.collect_noise",
+            ),
             (
                 "heartbeat_ms = 100",
                 "heartbeat_ms = 0",
