@@ -386,24 +386,16 @@ pub fn sample_rollouts(
     first: RolloutId,
     count: usize,
 ) -> Result<Vec<Trajectory>, RolloutError> {
-    let mut noise = Vec::new();
-    (0..count as u64)
-        .map(|j| {
-            let id = RolloutId {
-                sample: first.sample + j,
-                ..first
-            };
-            sample_rollout(
-                env,
-                condition,
-                controller,
-                cost,
-                noise_smoothing,
-                id,
-                &mut noise,
-            )
-        })
-        .collect()
+    collect_rollouts(
+        env,
+        condition,
+        controller,
+        cost,
+        noise_smoothing,
+        first,
+        count,
+        1.0,
+    )
 }
 
 /// D_m's extra rollouts: [`sample_rollouts`] with each rollout's noise multiplied by `scale`

@@ -896,6 +896,7 @@ mod tests {
         assert!(e.to_string().contains("features_count"), "{e}");
         for (line, key) in [
             ("plan_limit = 1.5", "model.plan_limit"),
+            ("plan_limit_share = -0.1", "model.plan_limit_share"),
             ("cem_elites = 400", "model.cem_elites"),
             ("ridge = 0.0", "model.ridge"),
             ("cem_rounds = 0", "model.cem_rounds"),

@@ -41,6 +41,10 @@ pub struct ModelConfig {
     pub refine: usize,
     /// The planner's action limits, × the actuator's (below 1 leaves the feedback room).
     pub plan_limit: f64,
+    /// With `plan_limit` < 1: each round also plans at the full limits, and the plan within
+    /// `plan_limit` is taken only when its model cost is at most (1 + this) × the full-limit
+    /// plan's; otherwise the full-limit plan is (0: always the plan within `plan_limit`).
+    pub plan_limit_share: f64,
     /// The cross-entropy method on the model: candidates per round, elites, rounds, the initial
     /// spread (× the limit), the smoothing σ (steps) and the share of the old mean kept.
     pub cem_population: usize,
@@ -79,6 +83,7 @@ impl Default for ModelConfig {
             rounds: 15,
             refine: 3,
             plan_limit: 1.0,
+            plan_limit_share: 0.0,
             cem_population: 300,
             cem_elites: 40,
             cem_rounds: 6,
@@ -124,6 +129,7 @@ impl ModelConfig {
         non_negative("random_smoothing", self.random_smoothing)?;
         non_negative("ilqr_tolerance", self.ilqr_tolerance)?;
         positive("prune_ratio", self.prune_ratio)?;
+        non_negative("plan_limit_share", self.plan_limit_share)?;
         if !(self.plan_limit > 0.0 && self.plan_limit <= 1.0) {
             return Err(ParamError::new(
                 "plan_limit",

@@ -6,6 +6,9 @@
 //!    iLQR from `starts` generic sequences, the CEM's best and the last plan; take the cheapest
 //!    plan (x̄, ū) and its time-varying LQR gains K_t on the model. The teacher is the
 //!    linear-Gaussian controller u = ū_t + K_t (x − x̄_t), i.e. K_t and k_t = ū_t − K_t x̄_t.
+//!    With `plan_limit` < 1 and `plan_limit_share` > 0 the round plans twice, within
+//!    `plan_limit` and at the full limits, and keeps the first unless it costs more than
+//!    (1 + share) × the second on the model.
 //! 3. Execute it once, noiselessly, on the environment: the only environment steps of a round.
 //!    Its transitions join the data. It is verified when it passes the local loop's success
 //!    test (x_T and the `hold_steps` states before it).
@@ -60,6 +63,9 @@ pub enum TeacherError {
 pub struct TeacherRound {
     /// The plan's cost on the model.
     pub model_cost: f64,
+    /// The full-limit plan's cost on the model, when the round planned at both limits
+    /// (`plan_limit_share`); the round's plan is the full-limit one when the two are equal.
+    pub full_limit_cost: Option<f64>,
     /// The executed teacher's cost on the environment.
     pub cost: f64,
     /// Whether it passed the success test.
@@ -149,6 +155,9 @@ pub fn learn_teacher(
     let plan_limits: Vec<f64> = (0..du)
         .map(|j| limits.get(j).copied().unwrap_or(f64::INFINITY) * config.plan_limit)
         .collect();
+    let full_limits: Vec<f64> = (0..du)
+        .map(|j| limits.get(j).copied().unwrap_or(f64::INFINITY))
+        .collect();
     let spec = RffSpec {
         dx: shape.dx,
         du,
@@ -212,21 +221,33 @@ pub fn learn_teacher(
             .filter(|b| b.0)
             .map(|b| b.3.us.clone())
             .or_else(|| last.as_ref().map(|p| p.us.clone()));
-        let mut means = vec![vec![0.0; t_len * du]];
-        means.extend(seed_plan.clone());
-        let found = cross_entropy_on_model(
-            &model,
-            cost,
-            &x0,
-            &means,
-            &plan_limits,
-            &cem,
-            mix_seed(stream, &[round as u64], 2),
-        );
-        let mut starts = starting_sequences(t_len, du, &plan_limits, config.starts, &mut rng);
-        starts.extend(seed_plan);
-        starts.push(found.us);
-        let plan = ilqr_from_starts(&model, cost, &x0, &starts, &plan_limits, &ilqr_settings);
+        let two = config.plan_limit < 1.0 && config.plan_limit_share > 0.0;
+        let mut plan_at = |bounds: &[f64], salt: u64| {
+            let mut means = vec![vec![0.0; t_len * du]];
+            means.extend(seed_plan.clone());
+            let found = cross_entropy_on_model(
+                &model,
+                cost,
+                &x0,
+                &means,
+                bounds,
+                &cem,
+                mix_seed(stream, &[round as u64], salt),
+            );
+            let mut starts = starting_sequences(t_len, du, bounds, config.starts, &mut rng);
+            starts.extend(seed_plan.clone());
+            starts.push(found.us);
+            ilqr_from_starts(&model, cost, &x0, &starts, bounds, &ilqr_settings)
+        };
+        let mut plan = plan_at(&plan_limits, 2);
+        let mut full_limit_cost = None;
+        if two {
+            let full = plan_at(&full_limits, 3);
+            full_limit_cost = Some(full.cost);
+            if plan.cost > (1.0 + config.plan_limit_share) * full.cost {
+                plan = full;
+            }
+        }
         let gain = lqr_gains(&model, cost, &plan).ok_or(TeacherError::Gains { round })?;
         let controller = plan_controller(&plan, &gain, shape, variance);
         let tr = rollout(env, condition, &controller, None, cost)?;
@@ -235,6 +256,7 @@ pub fn learn_teacher(
         let outcome = SampleOutcome::of(env, ilqr, &tr.xs, &tr.costs);
         rounds.push(TeacherRound {
             model_cost: plan.cost,
+            full_limit_cost,
             cost: outcome.cost,
             succeeded: outcome.succeeded,
             steps,
@@ -273,35 +295,49 @@ mod tests {
     use crate::experiment::{make_env, make_search_cost};
     use std::path::Path;
 
+    /// The teacher of the π start (condition 3) under `config`, C = 1e-4 I, seeds (1, 3, 0).
+    fn pi_teacher(config: &Config, env: &mut dyn Environment) -> Teacher {
+        let cond = config.conditions()[3].clone();
+        let cost = make_search_cost(config, &cond);
+        let (limits, ilqr) = (config.action_limits(), config.ilqr());
+        learn_teacher(
+            env,
+            &cond,
+            cost.as_ref(),
+            ilqr,
+            &limits,
+            config.model(),
+            1e-4,
+            (1, 3, 0),
+        )
+        .unwrap()
+    }
+
+    /// A shipped pendulum config's settings.
+    fn shipped(name: &str) -> crate::config::PendulumConfig {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs")
+            .join(name);
+        match Config::load(path).expect("shipped config") {
+            Config::Pendulum(p) => p,
+            _ => panic!("{name} is a pendulum config"),
+        }
+    }
+
     /// The teacher is exactly the controller it claims: rolled out again it reproduces its
     /// verified cost, and it takes (random_rollouts + rounds run) × (T − 1) steps, as counted by
     /// the environment itself.
     #[test]
     fn the_pendulum_teacher_swings_up_within_a_thousand_steps() {
-        let config =
-            Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/pendulum.toml"))
-                .expect("shipped config");
-        let Config::Pendulum(mut p) = config else {
-            panic!("pendulum")
-        };
+        let mut p = shipped("pendulum.toml");
         p.model.observation = crate::policy::Features::AngleTrig;
         p.model.input_scale = vec![1.0, 1.0, 0.125];
         let config = Config::Pendulum(p);
         let mut env = make_env(&config).unwrap();
+        let before = smtgps_sim::counter::steps_taken();
+        let t = pi_teacher(&config, env.as_mut());
         let cond = config.conditions()[3].clone();
         let cost = make_search_cost(&config, &cond);
-        let before = smtgps_sim::counter::steps_taken();
-        let t = learn_teacher(
-            env.as_mut(),
-            &cond,
-            cost.as_ref(),
-            config.ilqr(),
-            &config.action_limits(),
-            config.model(),
-            1e-4,
-            (1, 3, 0),
-        )
-        .unwrap();
         let counted = smtgps_sim::counter::steps_taken() - before;
         assert!(t.verified, "{:?}", t.rounds);
         assert_eq!(t.steps, (1 + t.rounds.len()) * 99);
@@ -310,5 +346,41 @@ mod tests {
         assert!(t.steps <= 1000, "{} steps: {:?}", t.steps, t.rounds);
         let again = rollout(env.as_mut(), &cond, &t.controller, None, cost.as_ref()).unwrap();
         assert_eq!(again.total_cost(), t.cost);
+    }
+
+    /// `plan_limit_share`: within half the torque the π start needs several swings, so each
+    /// round's plan within the limit costs far more on the model than the full-limit plan, and
+    /// with a share of 5 % every round takes the full-limit plan; with a share no plan can
+    /// exceed, every round keeps the plan within the limit. Without a share nothing is planned
+    /// at the full limits.
+    #[test]
+    fn the_plan_within_the_limit_is_kept_only_within_its_share_of_the_full_limit_cost() {
+        let mut p = shipped("pendulum-model.toml");
+        p.model.plan_limit = 0.5;
+        p.model.rounds = 1;
+        p.model.starts = 8;
+        p.model.cem_population = 60;
+        p.model.cem_elites = 10;
+        p.model.ilqr_iterations = 30;
+        let teacher_with = |share: f64| {
+            let mut p = p.clone();
+            p.model.plan_limit_share = share;
+            let config = Config::Pendulum(p);
+            pi_teacher(&config, make_env(&config).unwrap().as_mut())
+        };
+        for r in &teacher_with(0.0).rounds {
+            assert_eq!(r.full_limit_cost, None);
+        }
+        for r in &teacher_with(0.05).rounds {
+            let full = r.full_limit_cost.expect("planned at both limits");
+            assert_eq!(r.model_cost, full, "{r:?}: the full-limit plan is taken");
+        }
+        for r in &teacher_with(1e9).rounds {
+            let full = r.full_limit_cost.expect("planned at both limits");
+            assert!(
+                r.model_cost > 1.05 * full,
+                "{r:?}: the plan within the limit is kept"
+            );
+        }
     }
 }
