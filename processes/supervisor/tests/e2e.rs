@@ -143,8 +143,9 @@ fn stderr_lines(
 
 /// `smtgps run <config> --run <name>` in the background, stdout discarded, stderr to `stderr`.
 fn spawn_run(config: &Path, run_name: &str, cwd: &Path, stderr: Stdio) -> std::process::Child {
-    Command::new(smtgps())
-        .arg("run")
+    let mut cmd = Command::new(smtgps());
+    sigint_as_in_a_terminal(&mut cmd);
+    cmd.arg("run")
         .arg(config)
         .args(["--run", run_name])
         .current_dir(cwd)
@@ -153,6 +154,21 @@ fn spawn_run(config: &Path, run_name: &str, cwd: &Path, stderr: Stdio) -> std::p
         .stderr(stderr)
         .spawn()
         .unwrap()
+}
+
+/// Gives `cmd`'s process SIGINT's default action, as a command started from a terminal has it.
+/// A test harness started in the background by a non-interactive shell inherits SIGINT
+/// ignored, and an ignored signal stays ignored across exec: a Ctrl-C sent before the child
+/// installs its handler would then be lost instead of ending it.
+fn sigint_as_in_a_terminal(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: signal() is async-signal-safe, and nothing else runs between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            Ok(())
+        });
+    }
 }
 
 fn run(config: &Path, args: &[&str], cwd: &Path) -> Output {

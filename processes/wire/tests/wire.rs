@@ -832,7 +832,17 @@ impl Drop for ChildGuard {
 /// Spawns this test binary in child mode `mode` and waits for its "READY" line.
 fn spawn_child(mode: &str, run: &str) -> ChildGuard {
     let exe = std::env::current_exe().expect("test binary");
-    let mut child = Command::new(exe)
+    let mut cmd = Command::new(exe);
+    // SIGINT's default action, as a command started from a terminal has it: a harness started in
+    // the background by a non-interactive shell inherits SIGINT ignored, across exec too.
+    // SAFETY: signal() is async-signal-safe, and nothing else runs between fork and exec.
+    unsafe {
+        std::os::unix::process::CommandExt::pre_exec(&mut cmd, || {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            Ok(())
+        });
+    }
+    let mut child = cmd
         .args(["child_entry", "--exact", "--nocapture", "--test-threads=1"])
         .env(CHILD_ENV, format!("{mode}:{run}"))
         .stdout(Stdio::piped())
