@@ -18,7 +18,9 @@ use support::REFERENCE_SOURCE;
 
 use common::Case;
 use criterion::Criterion;
-use smtgps_shared::dynamics::{FitOptions, GmmOptions, GmmPrior, PriorOptions, StopRule, fit};
+use smtgps_shared::model::dynamics::{
+    FitOptions, GmmOptions, GmmPrior, PriorOptions, StopRule, fit,
+};
 use smtgps_shared::shape::Shape;
 
 struct Problem {
@@ -86,7 +88,7 @@ impl Problem {
     ///   n_xu³ / 6, two triangular solves, n_xu² dX, and Zᵀ Z, dX² n_xu.
     ///
     /// Everything elementwise is left out, so it is a floor.
-    fn madds(&self, report: &smtgps_shared::dynamics::EmReport) -> f64 {
+    fn madds(&self, report: &smtgps_shared::model::dynamics::EmReport) -> f64 {
         let (k, n, e) = (
             report.clusters as f64,
             report.points as f64,

@@ -17,10 +17,10 @@ use support::REFERENCE_SOURCE;
 
 use common::Case;
 use criterion::Criterion;
-use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::expansion::CostExpansion;
-use smtgps_shared::dynamics::LinearGaussianDynamics;
-use smtgps_shared::lqr::{self, BackwardWorkspace, LqrOptions};
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::lqr::{self, BackwardWorkspace, LqrOptions};
+use smtgps_shared::model::dynamics::LinearGaussianDynamics;
 use smtgps_shared::shape::Shape;
 
 struct Problem {

@@ -1,9 +1,9 @@
 //! A saved policy's noiseless rollout on one task of a config, printed every 5 steps:
 //! `policy_rollout CONFIG FILE.bin CONDITION`.
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::local::trajectory::rollout_actor;
+use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::PolicyLearner;
-use smtgps_shared::trajectory::rollout_actor;
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();

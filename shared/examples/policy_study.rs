@@ -43,12 +43,13 @@ use std::f64::consts::PI;
 use std::path::PathBuf;
 
 use smtgps_shared::config::Config;
-use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::wrap_angle as wrap;
-use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{RolloutId, sample_rollouts, solve_condition};
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::ilqr::solve_condition;
+use smtgps_shared::local::rollout::{RolloutId, sample_rollouts};
+use smtgps_shared::local::trajectory::{Actor, Trajectory, rollout_actor};
+use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData, train_task_relabelled};
-use smtgps_shared::trajectory::{Actor, Trajectory, rollout_actor};
 
 /// The environment with a stricter success test for the local optimiser: |θ̇_T| < `max_speed` too.
 struct SlowArrival {
@@ -327,11 +328,11 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
 /// The solved task's samples plus `COLLECT` extra rollouts of its controller (with C = v · I
 /// under `COLLECT_VAR=v`), the first of them `first`.
 fn collect_samples(
-    ilqr: &smtgps_shared::ilqr::IlqrConfig,
+    ilqr: &smtgps_shared::local::config::IlqrConfig,
     env: &mut dyn smtgps_sim::env::Environment,
     cond: &[f64],
     cost: &dyn smtgps_shared::cost::Cost,
-    r: &smtgps_shared::ilqr::ConditionResult,
+    r: &smtgps_shared::local::ilqr::ConditionResult,
     first: RolloutId,
     k: &Knobs,
 ) -> Result<Vec<Trajectory>> {
@@ -362,7 +363,7 @@ fn collect_samples(
 fn print_task_summary(
     task: usize,
     cond: &[f64],
-    r: &smtgps_shared::ilqr::ConditionResult,
+    r: &smtgps_shared::local::ilqr::ConditionResult,
     good: &[Trajectory],
     samples: &[Trajectory],
     horizon: usize,

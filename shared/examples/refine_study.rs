@@ -3,7 +3,7 @@
 //! trained as the pipeline does (relabelling per the config), and then, with `REFINE=r`, `r`
 //! MDGPS iterations on that task alone, from its solved controller: the C-step bounded by KL to
 //! the policy's linearisation, each S-step carrying the earlier tasks' EWC anchors
-//! (`smtgps_shared::mdgps::refine_coupled`). Then the task's anchor is set.
+//! (`smtgps_shared::method::mdgps::refine_coupled`). Then the task's anchor is set.
 //!
 //! ```text
 //! SEEDS=1,2,3 REFINE=5 cargo run --release -p smtgps-shared --example refine_study -- configs/peg.toml
@@ -23,17 +23,16 @@ use std::error::Error;
 use std::path::PathBuf;
 
 use smtgps_shared::config::{Config, Override};
-use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
-use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{
-    ConditionResult, RolloutId, rollout_noise, sample_rollouts, solve_condition,
-};
-use smtgps_shared::mdgps::{MdgpsOptions, Start, refine_coupled};
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::ilqr::{ConditionResult, solve_condition};
+use smtgps_shared::local::rollout::{RolloutId, rollout_noise, sample_rollouts};
+use smtgps_shared::local::trajectory::{Trajectory, rollout_actor};
+use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
+use smtgps_shared::method::mdgps::{MdgpsOptions, Start, refine_coupled};
 use smtgps_shared::policy::{
     GlobalPolicy, PolicyLearner, RelabelTask, TaskData, relabel_round, train_task_relabelled,
 };
-use smtgps_shared::trajectory::{Trajectory, rollout_actor};
 use smtgps_sim::env::{Dims, Environment};
 
 type Result<T> = std::result::Result<T, Box<dyn Error>>;

@@ -2,9 +2,9 @@
 //! environment steps to the teacher, whether it is verified, its gymnasium cost.
 //! `cargo run --release -p smtgps-shared --example teacher_study -- CONFIG SEED...`
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_env, make_search_cost};
-use smtgps_shared::model::teacher::learn_teacher;
-use smtgps_shared::trajectory::rollout;
+use smtgps_shared::local::teacher::learn::learn_teacher;
+use smtgps_shared::local::trajectory::rollout;
+use smtgps_shared::method::experiment::{make_env, make_search_cost};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();

@@ -1,44 +1,31 @@
 //! The maths every smtgps process links, free of I/O: the processes' channels are the
 //! `smtgps-wire` crate (processes/wire), which lays its payloads out as these types.
 //!
-//! - [`config`]: the experiment configuration files (TOML), validated with errors that name the
-//!   key and the file.
+//! The folders follow the paper's steps (docs/design.md §2):
+//!
+//! - [`model`]: the models fitted to samples: linear-Gaussian dynamics with the GMM prior, and
+//!   a global model of a task's transitions.
+//! - [`local`]: the C-step: local controllers, their rollouts and noise, LQR, iLQR, PI², the
+//!   global search, the local loop, the learned-model teacher.
+//! - [`policy`]: the S-step: the global policy, its learner, EWC, the Fisher, relabelling.
+//! - [`method`]: the outer loops: SMT-GPS's sequence (Algorithm 2) and MDGPS (Algorithm 1).
+//! - [`baseline`]: the DDPG baseline.
 //! - [`cost`]: the costs of eq. 18 (pendulum) and eq. 19 (peg), with analytic derivatives, and
 //!   their per-step quadratic expansion consumed by the LQR.
-//! - [`shape`], [`controller`], [`dynamics`], [`lqr`]: the trajectory-centric core (docs/design.md §4),
-//!   laid out as flat row-major `f64` arrays so they can cross process boundaries as slices.
-//! - [`trajectory`]: trajectories and rollouts of a controller in an environment.
-//! - [`experiment`]: an experiment's environment, cost and initial controller from its config.
-//! - [`noise`]: the smoothed exploration noise of a rollout.
-//! - [`ilqr`]: the sample → fit → optimise loop for one task condition.
-//! - [`local_optimizer`]: the C-step's optimisers (KL-bounded and best-η LQR, PI², PI² then
-//!   LQR) behind one trait.
-//! - [`rng`]: the seeded random streams every rollout draws from.
-//! - [`search`]: the global search over whole trajectories (cross-entropy) before the C-step.
-//! - [`model`]: the learned-model teacher: a global model fitted to the task's transitions and
-//!   trajectory optimisation on it, in place of the search on the environment.
+//! - [`config`]: the experiment configuration files (TOML), validated with errors that name the
+//!   key and the file; kept apart from the steps it configures.
+//! - [`rng`], [`shape`], [`parallel`], [`linalg`], [`durable`]: the ground floor (seeded streams,
+//!   array shapes, the thread pool, small dense kernels, files written whole).
 
-pub mod algorithm2;
+pub mod baseline;
 pub mod config;
-pub mod controller;
 pub mod cost;
-pub mod ddpg;
 pub mod durable;
-pub mod dynamics;
-pub mod experiment;
-pub mod ilqr;
-pub mod local_loop;
-pub mod local_optimizer;
-pub mod lqr;
-pub mod mdgps;
+pub mod linalg;
+pub mod local;
+pub mod method;
 pub mod model;
-pub mod noise;
-pub mod observe;
 pub mod parallel;
-pub mod pi2;
 pub mod policy;
 pub mod rng;
-pub mod search;
-pub mod sequence;
 pub mod shape;
-pub mod trajectory;

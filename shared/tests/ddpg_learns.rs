@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use smtgps_shared::ddpg::{DdpgExperiment, Starts, train};
+use smtgps_shared::baseline::ddpg::{DdpgExperiment, Starts, train};
 
 /// The shipped `configs/pendulum-ddpg.toml` at a test's size: one task, training episodes from
 /// gymnasium's random starts, [64, 64] networks, batch 64, 1000 random steps then learning,

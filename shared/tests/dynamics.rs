@@ -3,7 +3,7 @@
 
 use faer::linalg::solvers::DenseSolveCore;
 use faer::{Mat, Side};
-use smtgps_shared::dynamics::{
+use smtgps_shared::model::dynamics::{
     DynamicsError, FitOptions, GmmInit, GmmOptions, GmmPrior, LabelInit, LinearGaussianDynamics,
     PriorOptions, SplitMix64, XuRegularization, fit, fit_dynamics,
 };
@@ -484,7 +484,7 @@ fn wrong_lengths_and_shapes_are_named_errors() {
         "{err:?}"
     );
 
-    let mut gmm = smtgps_shared::dynamics::Gmm::new();
+    let mut gmm = smtgps_shared::model::dynamics::Gmm::new();
     let points = vec![0.5; 10 * 2];
     let err = gmm
         .fit(
@@ -579,7 +579,7 @@ fn em_recovers_a_known_two_component_mixture() {
             }
         }
     }
-    let mut gmm = smtgps_shared::dynamics::Gmm::new();
+    let mut gmm = smtgps_shared::model::dynamics::Gmm::new();
     let report = gmm
         .fit(
             &points,

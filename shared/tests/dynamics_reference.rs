@@ -18,7 +18,7 @@
 mod common;
 
 use common::{Case, max_rel_err};
-use smtgps_shared::dynamics::{
+use smtgps_shared::model::dynamics::{
     EmStop, FitOptions, GmmOptions, GmmPrior, PriorOptions, StopRule, fit,
 };
 use smtgps_shared::shape::Shape;

@@ -4,14 +4,15 @@ use std::f64::consts::PI;
 use std::path::Path;
 
 use smtgps_shared::config::Config;
-use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{
-    GuessedDynamicsInit, IlqrConfig, IlqrError, Optimizer, initial_controller_guessed,
-    solve_condition,
+use smtgps_shared::local::config::{IlqrConfig, Optimizer};
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::error::IlqrError;
+use smtgps_shared::local::ilqr::{
+    GuessedDynamicsInit, initial_controller_guessed, solve_condition,
 };
+use smtgps_shared::local::trajectory::RolloutError;
+use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::RolloutError;
 use smtgps_sim::env::SimError;
 
 fn config(name: &str) -> Config {
@@ -186,7 +187,7 @@ fn swings_up_and_holds_from_0_7_pi(plain_cost: bool, change: impl Fn(&mut IlqrCo
         c.cost.final_multiplier = 1.0;
         c.cost.hold_window = 1;
         c.cost.hold_l1 = 0.0;
-        c.search.cost = smtgps_shared::search::SearchCost::Training;
+        c.search.cost = smtgps_shared::local::search::SearchCost::Training;
     }
     let mut ilqr = config.ilqr().clone();
     change(&mut ilqr);
@@ -214,7 +215,7 @@ fn swings_up_and_holds_from_0_7_pi(plain_cost: bool, change: impl Fn(&mut IlqrCo
         ilqr.optimizer,
         result.iterations.last()
     );
-    let mean = smtgps_shared::trajectory::rollout(
+    let mean = smtgps_shared::local::trajectory::rollout(
         env.as_mut(),
         cond,
         &result.controller,
@@ -295,8 +296,8 @@ fn the_pi2_lqr_hybrid_swings_up_and_holds_from_0_7_pi() {
 /// controller with a small covariance, so no action reaches the torque limit).
 #[test]
 fn collect_rollouts_scale_the_samples_noise_and_only_it() {
-    use smtgps_shared::ilqr::{RolloutId, collect_rollouts, sample_rollouts};
-    use smtgps_shared::trajectory::rollout;
+    use smtgps_shared::local::rollout::{RolloutId, collect_rollouts, sample_rollouts};
+    use smtgps_shared::local::trajectory::rollout;
     let config = config("pendulum.toml");
     let mut env = make_env(&config).unwrap();
     let cond = config.conditions()[1].clone();

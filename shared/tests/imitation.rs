@@ -8,10 +8,11 @@ use std::f64::consts::PI;
 mod shipped;
 
 use shipped::shipped_config;
-use smtgps_shared::experiment::{initial_controller, make_cost, make_env};
-use smtgps_shared::ilqr::{RolloutId, sample_rollout, solve_condition};
+use smtgps_shared::local::ilqr::solve_condition;
+use smtgps_shared::local::rollout::{RolloutId, sample_rollout};
+use smtgps_shared::local::trajectory::rollout_actor;
+use smtgps_shared::method::experiment::{initial_controller, make_cost, make_env};
 use smtgps_shared::policy::{PolicyConfig, PolicyLearner, TaskData};
-use smtgps_shared::trajectory::rollout_actor;
 
 #[test]
 fn policy_trained_on_ilqr_samples_swings_up_alone() {

@@ -2,10 +2,10 @@
 //! infinite-horizon discrete Riccati solution by value iteration, a hand-derived scalar case,
 //! Monte-Carlo estimates of the marginals and of the KL, and the error contracts.
 
-use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::expansion::CostExpansion;
-use smtgps_shared::dynamics::LinearGaussianDynamics;
-use smtgps_shared::lqr::{self, ControllerRef, CostRef, DynamicsRef, LqrError, LqrOptions};
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::lqr::{self, ControllerRef, CostRef, DynamicsRef, LqrError, LqrOptions};
+use smtgps_shared::model::dynamics::LinearGaussianDynamics;
 use smtgps_shared::shape::Shape;
 
 // ---------------------------------------------------------------------------------------------

@@ -7,10 +7,10 @@
 
 mod common;
 use common::{Case, max_rel_err};
-use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::expansion::CostExpansion;
-use smtgps_shared::dynamics::LinearGaussianDynamics;
-use smtgps_shared::lqr::{self, LqrOptions};
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::lqr::{self, LqrOptions};
+use smtgps_shared::model::dynamics::LinearGaussianDynamics;
 use smtgps_shared::shape::Shape;
 
 const TOL: f64 = 1e-9;

@@ -7,11 +7,11 @@ mod shipped;
 
 use shipped::shipped_config;
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::ilqr::{RolloutId, sample_rollouts};
-use smtgps_shared::mdgps::{MdgpsOptions, Start, refine_coupled};
+use smtgps_shared::local::rollout::{RolloutId, sample_rollouts};
+use smtgps_shared::local::trajectory::Trajectory;
+use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
+use smtgps_shared::method::mdgps::{MdgpsOptions, Start, refine_coupled};
 use smtgps_shared::policy::{PolicyLearner, TaskData};
-use smtgps_shared::trajectory::Trajectory;
 
 fn small_config() -> Config {
     shipped_config(

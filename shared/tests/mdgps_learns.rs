@@ -12,10 +12,10 @@ mod shipped;
 
 use shipped::shipped_config;
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_cost, make_env};
-use smtgps_shared::mdgps::{MdgpsOptions, run_mdgps};
+use smtgps_shared::local::trajectory::rollout_actor;
+use smtgps_shared::method::experiment::{make_cost, make_env};
+use smtgps_shared::method::mdgps::{MdgpsOptions, run_mdgps};
 use smtgps_shared::policy::PolicyLearner;
-use smtgps_shared::trajectory::rollout_actor;
 
 /// The shipped peg config on conditions 0 and 1, with a [64, 64] policy (shipped: [256, 256]).
 fn small_peg_config() -> Config {

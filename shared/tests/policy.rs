@@ -5,11 +5,11 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use smtgps_shared::controller::LinearGaussianController;
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::trajectory::Trajectory;
 use smtgps_shared::policy::*;
 use smtgps_shared::rng::Rng;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::Trajectory;
 
 // ---------------------------------------------------------------------------------------------
 // Allocation counting (per thread, so parallel tests do not disturb each other).

@@ -13,19 +13,19 @@ pub enum ProcessError {
     Wire(#[from] smtgps_wire::WireError),
     /// Building the environment or the initial controller failed.
     #[error(transparent)]
-    Experiment(#[from] smtgps_shared::experiment::ExperimentError),
+    Experiment(#[from] smtgps_shared::method::experiment::ExperimentError),
     /// The policy learner failed.
     #[error("policy: {0}")]
     Policy(#[from] smtgps_shared::policy::PolicyError),
     /// The dynamics fit failed.
     #[error("dynamics fit: {0}")]
-    Dynamics(#[from] smtgps_shared::dynamics::DynamicsError),
+    Dynamics(#[from] smtgps_shared::model::dynamics::DynamicsError),
     /// The LQR step failed.
     #[error("LQR: {0}")]
-    Lqr(#[from] smtgps_shared::lqr::LqrError),
+    Lqr(#[from] smtgps_shared::local::lqr::LqrError),
     /// A rollout failed.
     #[error(transparent)]
-    Rollout(#[from] smtgps_shared::trajectory::RolloutError),
+    Rollout(#[from] smtgps_shared::local::trajectory::RolloutError),
     /// A file could not be read or written.
     #[error("{path}: {source}{}", disk_fix(source))]
     Io {

@@ -4,11 +4,11 @@
 //! [`rollout_in_place`] does exactly what `trajectory::rollout_actor` does, step by step, so a
 //! trajectory sampled here is bit-identical to the single-process loop's.
 
-use smtgps_shared::controller::affine_gaussian_action;
 use smtgps_shared::cost::Cost;
-use smtgps_shared::ilqr::RolloutId;
+use smtgps_shared::local::controller::affine_gaussian_action;
+use smtgps_shared::local::rollout::RolloutId;
+use smtgps_shared::local::trajectory::{Actor, RolloutError, TrajectoryBuffers, rollout_into};
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::{Actor, RolloutError, TrajectoryBuffers, rollout_into};
 use smtgps_sim::env::Environment;
 use smtgps_wire::ControllerSlices;
 
@@ -46,7 +46,7 @@ pub fn rollout_noise(
         iteration,
         sample,
     };
-    smtgps_shared::ilqr::rollout_noise(shape, smoothing, id, noise);
+    smtgps_shared::local::rollout::rollout_noise(shape, smoothing, id, noise);
 }
 
 /// Runs `actor` in `env` from `condition` with noise rows `noise` (T × dU) or its mean, writing
@@ -66,9 +66,9 @@ pub fn rollout_in_place(
 mod tests {
     use super::*;
     use smtgps_shared::config::Config;
-    use smtgps_shared::controller::LinearGaussianController;
-    use smtgps_shared::experiment::{make_cost, make_env};
-    use smtgps_shared::ilqr::{RolloutId, sample_rollout};
+    use smtgps_shared::local::controller::LinearGaussianController;
+    use smtgps_shared::local::rollout::{RolloutId, sample_rollout};
+    use smtgps_shared::method::experiment::{make_cost, make_env};
     use smtgps_wire::{
         ControllerSlices, controller_len, split_controller, split_trajectory_mut, trajectory_len,
     };

@@ -18,8 +18,8 @@ use smtgps_process::{
     drain, drain_control, drain_slices, load_config, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
-use smtgps_shared::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
-use smtgps_shared::experiment::make_env;
+use smtgps_shared::method::experiment::make_env;
+use smtgps_shared::model::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::{
     Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status, TaskAssignment,
@@ -247,8 +247,8 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
 mod tests {
     use super::*;
     use smtgps_process::rollout::rollout_noise;
-    use smtgps_shared::experiment::{initial_controller, make_cost};
-    use smtgps_shared::ilqr::{RolloutId, sample_rollout};
+    use smtgps_shared::local::rollout::{RolloutId, sample_rollout};
+    use smtgps_shared::method::experiment::{initial_controller, make_cost};
     use smtgps_wire::{SCHEMA_VERSION, split_trajectory};
     use std::path::Path;
 
@@ -322,7 +322,7 @@ mod tests {
         config: &Config,
         c: usize,
         task: u64,
-    ) -> Vec<smtgps_shared::trajectory::Trajectory> {
+    ) -> Vec<smtgps_shared::local::trajectory::Trajectory> {
         let mut env = make_env(config).unwrap();
         let cond = config.conditions()[c].clone();
         let cost = make_cost(config, &cond);
@@ -354,17 +354,18 @@ mod tests {
     fn under_mdgps_every_condition_keeps_its_prior_samples_and_fit() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/pendulum.toml");
         let shape = shape_of(make_env(&Config::load(&path).unwrap()).unwrap().as_ref());
-        let offer =
-            |f: &mut Fitter, task: u32, samples: &[smtgps_shared::trajectory::Trajectory]| {
-                for (i, tr) in samples.iter().enumerate() {
-                    let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
-                    let h = Header {
-                        schema_version: SCHEMA_VERSION,
-                        ..Header::new(shape).with_task(task).with_sample(i as u32)
-                    };
-                    f.on_trajectory(&h, &split_trajectory(&p, shape).unwrap());
-                }
-            };
+        let offer = |f: &mut Fitter,
+                     task: u32,
+                     samples: &[smtgps_shared::local::trajectory::Trajectory]| {
+            for (i, tr) in samples.iter().enumerate() {
+                let p: Vec<f64> = [&tr.xs[..], &tr.us, &tr.costs].concat();
+                let h = Header {
+                    schema_version: SCHEMA_VERSION,
+                    ..Header::new(shape).with_task(task).with_sample(i as u32)
+                };
+                f.on_trajectory(&h, &split_trajectory(&p, shape).unwrap());
+            }
+        };
         let go = |task: u32| Control {
             command: smtgps_wire::ControlCommand::SetPhase as u32,
             phase: Phase::LocalOptimisation as u32,

@@ -11,12 +11,12 @@
 
 use smtgps_process::{ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
-use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::experiment::make_env;
-use smtgps_shared::ilqr::IlqrConfig;
+use smtgps_shared::local::config::IlqrConfig;
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::trajectory::Trajectory;
+use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::Trajectory;
 use smtgps_sim::env::Environment;
 use smtgps_wire::policy::policy_parts;
 use smtgps_wire::{Control, ControllerSlices, FLAG_EVALUATION, Header, Phase, TrajectorySlices};

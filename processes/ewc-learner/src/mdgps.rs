@@ -17,12 +17,12 @@ use std::collections::BTreeMap;
 
 use smtgps_process::{ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
-use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::experiment::make_env;
-use smtgps_shared::mdgps::s_step_data;
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::trajectory::Trajectory;
+use smtgps_shared::method::experiment::make_env;
+use smtgps_shared::method::mdgps::s_step_data;
 use smtgps_shared::policy::{PolicyLearner, TaskData};
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::Trajectory;
 use smtgps_wire::policy::policy_parts;
 use smtgps_wire::{Control, ControllerSlices, FLAG_EVALUATION, Header, Phase, TrajectorySlices};
 
@@ -446,8 +446,8 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
 #[cfg(test)]
 mod tests {
     use super::*;
-    use smtgps_shared::experiment::{make_cost, starting_controller};
-    use smtgps_shared::ilqr::{RolloutId, sample_rollouts};
+    use smtgps_shared::local::rollout::{RolloutId, sample_rollouts};
+    use smtgps_shared::method::experiment::{make_cost, starting_controller};
     use smtgps_wire::{ControlCommand, split_controller, split_trajectory};
     use std::path::Path;
 

@@ -1,8 +1,8 @@
 //! The S-step the training thread runs: the config's relabelled training of one task.
 
 use smtgps_shared::config::Config;
-use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::{
     PolicyError, PolicyLearner, TaskData, TaskReport, train_task_relabelled,
 };

@@ -1,8 +1,8 @@
 //! Unit tests of the library, in-process.
 
 use super::*;
-use smtgps_shared::experiment::{make_cost, make_env};
-use smtgps_shared::ilqr::solve_condition;
+use smtgps_shared::local::ilqr::solve_condition;
+use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_wire::{ControlCommand, split_controller};
 use std::path::Path;
 
@@ -17,7 +17,8 @@ fn buffers_the_iteration_trains_on_its_successes_and_republishes() {
     let cond = config.conditions()[0].clone();
     let cost = make_cost(&config, &cond);
     let init =
-        smtgps_shared::experiment::starting_controller(&config, env.as_mut(), &cond, 1, 0).unwrap();
+        smtgps_shared::method::experiment::starting_controller(&config, env.as_mut(), &cond, 1, 0)
+            .unwrap();
     let r = solve_condition(
         env.as_mut(),
         &cond,

@@ -17,13 +17,14 @@ use smtgps_process::{
     drain_slices, load_config, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
-use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
-use smtgps_shared::experiment::{
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::ilqr::c_step;
+use smtgps_shared::local::rollout::RolloutId;
+use smtgps_shared::local::task_loop::{LocalLoop, SampleOutcome};
+use smtgps_shared::method::experiment::{
     fresh_start_beside, make_cost, make_env, starting_controller_beside,
 };
-use smtgps_shared::ilqr::{RolloutId, c_step};
-use smtgps_shared::local_loop::{LocalLoop, SampleOutcome};
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::{

@@ -13,12 +13,12 @@ use std::collections::BTreeMap;
 use smtgps_process::batch::Offer;
 use smtgps_process::{IterationBatch, ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
-use smtgps_shared::controller::LinearGaussianController;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::cost::expansion::CostExpansion;
-use smtgps_shared::experiment::{make_cost, make_env, starting_controller_beside};
-use smtgps_shared::ilqr::RolloutId;
-use smtgps_shared::mdgps::{ConditionState, MdgpsOptions, OnSystem};
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::rollout::RolloutId;
+use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller_beside};
+use smtgps_shared::method::mdgps::{ConditionState, MdgpsOptions, OnSystem};
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::{ControllerSlices, DynamicsSlices, FLAG_EVALUATION, Header, TrajectorySlices};
@@ -300,9 +300,9 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
 #[cfg(test)]
 mod tests {
     use super::*;
-    use smtgps_shared::dynamics::fit_dynamics;
-    use smtgps_shared::ilqr::{RolloutId, sample_rollouts};
-    use smtgps_shared::trajectory::Trajectory;
+    use smtgps_shared::local::rollout::{RolloutId, sample_rollouts};
+    use smtgps_shared::local::trajectory::Trajectory;
+    use smtgps_shared::model::dynamics::fit_dynamics;
     use smtgps_wire::split_trajectory;
     use std::path::Path;
 
@@ -374,7 +374,7 @@ mod tests {
         // The pendulum's step rule is best-eta: the step rates its candidates by rollouts.
         assert_eq!(
             config.ilqr().step_rule,
-            smtgps_shared::ilqr::StepRule::BestEta
+            smtgps_shared::local::config::StepRule::BestEta
         );
         let system = OnSystem {
             env: env.as_mut(),

@@ -1,8 +1,8 @@
 //! Unit tests of the library, in-process.
 
 use super::*;
-use smtgps_shared::dynamics::{GmmPrior, fit_dynamics};
-use smtgps_shared::ilqr::sample_rollout;
+use smtgps_shared::local::rollout::sample_rollout;
+use smtgps_shared::model::dynamics::{GmmPrior, fit_dynamics};
 use smtgps_wire::{split_dynamics, split_trajectory};
 use std::path::Path;
 

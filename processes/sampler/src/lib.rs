@@ -20,11 +20,11 @@ use smtgps_process::{
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
-use smtgps_shared::experiment::{make_cost, make_env};
-use smtgps_shared::ilqr::scale_noise;
+use smtgps_shared::local::rollout::scale_noise;
+use smtgps_shared::local::trajectory::Actor;
+use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::GlobalPolicy;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::Actor;
 use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{

@@ -10,10 +10,10 @@ use std::path::Path;
 use std::time::Instant;
 
 use smtgps_process::ProcessError;
-use smtgps_shared::ilqr::IlqrConfig;
-use smtgps_shared::local_loop::SampleOutcome;
-use smtgps_shared::observe::{At, Event, Observer, report_sampled};
-use smtgps_shared::sequence::{Next, Sequence};
+use smtgps_shared::local::config::IlqrConfig;
+use smtgps_shared::local::task_loop::SampleOutcome;
+use smtgps_shared::method::observe::{At, Event, Observer, report_sampled};
+use smtgps_shared::method::sequence::{Next, Sequence};
 use smtgps_wire::{
     ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
 };

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use smtgps_shared::ddpg::{DdpgExperiment, train};
+use smtgps_shared::baseline::ddpg::{DdpgExperiment, train};
 
 /// Runs `config_path` (seed overridden by `seed`) and writes `ddpg-curve.csv`,
 /// `ddpg-results.csv` and `ddpg-results.md` into `out` (default `runs/<run.name>`).

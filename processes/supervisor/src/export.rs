@@ -38,7 +38,7 @@ use std::path::{Path, PathBuf};
 use safetensors::tensor::{Dtype, TensorView};
 use serde_json::json;
 use smtgps_shared::config::{Config, ConfigError};
-use smtgps_shared::experiment::make_env;
+use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::policy::{GlobalPolicy, PolicyError, PolicyLearner};
 use thiserror::Error;
 

@@ -10,9 +10,9 @@ use std::path::{Path, PathBuf};
 
 use smtgps_process::ProcessError;
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::local::trajectory::rollout_actor;
+use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::{GlobalPolicy, PolicyLearner};
-use smtgps_shared::trajectory::rollout_actor;
 
 /// One start of the hold test.
 #[derive(Debug, Clone, PartialEq)]

@@ -6,8 +6,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_cost, make_env, restarts, starting_controller};
-use smtgps_shared::ilqr::solve_condition_restarting;
+use smtgps_shared::local::ilqr::solve_condition_restarting;
+use smtgps_shared::method::experiment::{make_cost, make_env, restarts, starting_controller};
 
 /// Solves each condition of `config_path` (all in task order, or only `only`) and prints a line
 /// per iteration.

@@ -61,7 +61,7 @@ use std::time::{Duration, Instant};
 
 use smtgps_process::{ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::make_env;
+use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::policy::policy_layout;

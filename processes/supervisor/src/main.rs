@@ -325,7 +325,8 @@ fn config_main(c: ConfigCommand) -> anyhow::Result<()> {
     let (ConfigCommand::Show { file, .. } | ConfigCommand::Check { file, .. }) = &c;
     if is_ddpg_file(file) {
         // The DDPG baseline's file has its own format, every key written out.
-        let e = smtgps_shared::ddpg::DdpgExperiment::load(file).map_err(anyhow::Error::msg)?;
+        let e = smtgps_shared::baseline::ddpg::DdpgExperiment::load(file)
+            .map_err(anyhow::Error::msg)?;
         if matches!(c, ConfigCommand::Show { .. }) {
             anyhow::bail!(
                 "{}: a DDPG baseline file (`smtgps ddpg`) names every key itself: it is its own resolved config",

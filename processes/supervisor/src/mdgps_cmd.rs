@@ -1,5 +1,5 @@
 //! `smtgps mdgps`: the MDGPS batch baseline on every condition of a config at once, in-process
-//! (`smtgps_shared::mdgps`); writes its iterations, a summary and the trained policy (as the
+//! (`smtgps_shared::method::mdgps`); writes its iterations, a summary and the trained policy (as the
 //! checkpoint after the last task, so the experiments evaluate it as they do a sequential run's)
 //! into the run directory.
 
@@ -8,11 +8,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use smtgps_shared::config::{Config, Override};
-use smtgps_shared::experiment::make_cost;
-use smtgps_shared::experiment::make_env;
-use smtgps_shared::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
+use smtgps_shared::local::trajectory::rollout_actor;
+use smtgps_shared::method::experiment::make_cost;
+use smtgps_shared::method::experiment::make_env;
+use smtgps_shared::method::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
 use smtgps_shared::policy::PolicyLearner;
-use smtgps_shared::trajectory::rollout_actor;
 use smtgps_supervisor::mdgps_log::MdgpsLog;
 
 /// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per
@@ -47,7 +47,8 @@ pub fn run(
     let samples = config.ilqr().samples;
     let mut log = MdgpsLog::new(&dir, samples);
     let mut seq = String::from("after_task,task,condition,final_goal_error,success\n");
-    let observe = |r: &smtgps_shared::mdgps::IterationReport| eprintln!("{}", log.observe(r));
+    let observe =
+        |r: &smtgps_shared::method::mdgps::IterationReport| eprintln!("{}", log.observe(r));
     if sequential {
         let mut env = make_env(&config)?;
         run_mdgps_sequential(

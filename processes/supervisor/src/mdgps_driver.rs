@@ -18,7 +18,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use smtgps_process::ProcessError;
-use smtgps_shared::mdgps::{ConditionReport, IterationReport, Next, Schedule};
+use smtgps_shared::method::mdgps::{ConditionReport, IterationReport, Next, Schedule};
 use smtgps_wire::{ControllerKind, Phase, Role, TaskAssignment};
 
 use crate::Supervisor;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use smtgps_shared::config::Config;
-use smtgps_shared::mdgps::{ConditionReport, IterationReport, MdgpsOptions};
+use smtgps_shared::method::mdgps::{ConditionReport, IterationReport, MdgpsOptions};
 
 /// The log of one MDGPS run.
 #[derive(Debug)]

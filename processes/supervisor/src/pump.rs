@@ -6,7 +6,7 @@
 use std::time::{Duration, Instant};
 
 use smtgps_process::{Inbox, ProcessError, StageId, is_shutdown, log_rejection, wait_any};
-use smtgps_shared::local_loop::SampleOutcome;
+use smtgps_shared::local::task_loop::SampleOutcome;
 use smtgps_wire::{
     Control, ControlCommand, ControllerKind, Phase, ProcessState, Received, Role, RolloutRequest,
     SliceChannel, SliceSubscriber, WireError, slice,
@@ -308,8 +308,8 @@ impl Supervisor {
 }
 
 /// The supervisor shows a driver's events as their progress lines.
-impl smtgps_shared::observe::Observer for Supervisor {
-    fn observe(&mut self, event: &smtgps_shared::observe::Event<'_>) {
+impl smtgps_shared::method::observe::Observer for Supervisor {
+    fn observe(&mut self, event: &smtgps_shared::method::observe::Event<'_>) {
         self.progress(&event.line(), event.ends_task());
     }
 }

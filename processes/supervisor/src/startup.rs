@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use smtgps_process::{ProcessError, is_shutdown};
 use smtgps_shared::config::{Config, Override};
-use smtgps_shared::experiment::make_env;
+use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::policy::MlpLayout;
 use smtgps_shared::shape::Shape;
 use smtgps_wire::policy::policy_len;

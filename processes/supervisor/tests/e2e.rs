@@ -4,7 +4,7 @@
 //! `cargo build --release --workspace` (or `cargo test --release --workspace`). Where they are
 //! absent these tests print a notice and skip.
 
-use smtgps_shared::search::SearchKind;
+use smtgps_shared::local::search::SearchKind;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -311,7 +311,7 @@ fn short_pendulum_run_writes_identical_results_with_one_and_three_samplers() {
         "lost rollouts and a dead sampler must not change the results"
     );
     let cfg = smtgps_shared::config::Config::load(&config).unwrap();
-    let mut env = smtgps_shared::experiment::make_env(&cfg).unwrap();
+    let mut env = smtgps_shared::method::experiment::make_env(&cfg).unwrap();
     check_local_rows_in_process(&cfg, env.as_mut(), &results[0].0);
     check_algorithm2_in_process(&cfg, env.dims(), &first_stderr, &results[0].0);
     eprintln!("three short runs in {:.1} s", start.elapsed().as_secs_f64());
@@ -453,7 +453,7 @@ fn check_step_counts(timings: &str, csv: &str, config: &Path) {
             .and_then(|v| v.trim_end_matches(" |").parse().ok())
             .unwrap_or_else(|| panic!("no steps of {name} in timings.md:\n{timings}"))
     };
-    let steps = smtgps_shared::experiment::make_env(&cfg)
+    let steps = smtgps_shared::method::experiment::make_env(&cfg)
         .unwrap()
         .dims()
         .horizon as u64
@@ -665,8 +665,8 @@ fn check_local_rows_in_process(
 ) {
     for (task, &index) in cfg.run().task_order.iter().enumerate() {
         let cond = cfg.conditions()[index].clone();
-        let cost = smtgps_shared::experiment::make_cost(cfg, &cond);
-        let init = smtgps_shared::experiment::starting_controller(
+        let cost = smtgps_shared::method::experiment::make_cost(cfg, &cond);
+        let init = smtgps_shared::method::experiment::starting_controller(
             cfg,
             env,
             &cond,
@@ -675,8 +675,8 @@ fn check_local_rows_in_process(
         )
         .unwrap();
         let mut fresh =
-            smtgps_shared::experiment::restarts(cfg, &cond, cfg.run().seed, task as u64);
-        let r = smtgps_shared::ilqr::solve_condition_restarting(
+            smtgps_shared::method::experiment::restarts(cfg, &cond, cfg.run().seed, task as u64);
+        let r = smtgps_shared::local::ilqr::solve_condition_restarting(
             env,
             &cond,
             cost.as_ref(),
@@ -714,10 +714,15 @@ fn check_algorithm2_in_process(
     let mut learner =
         smtgps_shared::policy::PolicyLearner::new(d.dx, d.du, cfg.policy().clone()).unwrap();
     let mut lines = Vec::new();
-    let mut observer = |e: &smtgps_shared::observe::Event<'_>| lines.push(e.line());
-    let outcomes =
-        smtgps_shared::algorithm2::run_algorithm2(cfg, &mut learner, 0, &mut observer, |_, _| {})
-            .unwrap();
+    let mut observer = |e: &smtgps_shared::method::observe::Event<'_>| lines.push(e.line());
+    let outcomes = smtgps_shared::method::algorithm2::run_algorithm2(
+        cfg,
+        &mut learner,
+        0,
+        &mut observer,
+        |_, _| {},
+    )
+    .unwrap();
     // Its progress lines are the processes' own, in the same order.
     let printed: Vec<&str> = stderr.lines().filter(|l| l.starts_with("task ")).collect();
     assert!(lines.len() > 4, "{lines:?}");
@@ -1782,8 +1787,11 @@ fn check_recorded_rollouts(
         distinct.len()
     );
     // A recorded trajectory decodes to the run's (T, dX, dU) with finite costs.
-    let shape =
-        smtgps_process::shape_of(smtgps_shared::experiment::make_env(cfg).unwrap().as_ref());
+    let shape = smtgps_process::shape_of(
+        smtgps_shared::method::experiment::make_env(cfg)
+            .unwrap()
+            .as_ref(),
+    );
     let m = mcap::MessageStream::new(&bytes)
         .unwrap()
         .map(Result::unwrap)
@@ -1966,14 +1974,19 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
     assert_eq!(run_config.run().task_order, [0, 1, 4]);
     // Its local loop through the processes, fresh start included, is the in-process loop's.
     let cond = run_config.conditions()[4].clone();
-    let mut env = smtgps_shared::experiment::make_env(&run_config).unwrap();
-    let cost = smtgps_shared::experiment::make_cost(&run_config, &cond);
+    let mut env = smtgps_shared::method::experiment::make_env(&run_config).unwrap();
+    let cost = smtgps_shared::method::experiment::make_cost(&run_config, &cond);
     let seed = run_config.run().seed;
-    let init =
-        smtgps_shared::experiment::starting_controller(&run_config, env.as_mut(), &cond, seed, 2)
-            .unwrap();
-    let mut fresh = smtgps_shared::experiment::restarts(&run_config, &cond, seed, 2);
-    let r = smtgps_shared::ilqr::solve_condition_restarting(
+    let init = smtgps_shared::method::experiment::starting_controller(
+        &run_config,
+        env.as_mut(),
+        &cond,
+        seed,
+        2,
+    )
+    .unwrap();
+    let mut fresh = smtgps_shared::method::experiment::restarts(&run_config, &cond, seed, 2);
+    let r = smtgps_shared::local::ilqr::solve_condition_restarting(
         env.as_mut(),
         &cond,
         cost.as_ref(),

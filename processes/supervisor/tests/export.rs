@@ -14,11 +14,11 @@ use std::process::{Command, Stdio};
 use safetensors::SafeTensors;
 use safetensors::tensor::Dtype;
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::local::trajectory::rollout_actor;
+use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::{
     Activation, Features, GlobalPolicy, Normalization, PolicyConfig, PolicyLearner, TaskData,
 };
-use smtgps_shared::trajectory::rollout_actor;
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")

@@ -13,11 +13,11 @@
 //! The policy linearisation of MDGPS uses the controller layout. Lengths are computed with
 //! checked arithmetic: dimensions read from a header can never overflow into a wrong length.
 
-use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::dynamics::LinearGaussianDynamics;
-use smtgps_shared::lqr::ControllerMut;
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::lqr::ControllerMut;
+use smtgps_shared::local::trajectory::{Trajectory, TrajectoryBuffers};
+use smtgps_shared::model::dynamics::LinearGaussianDynamics;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::{Trajectory, TrajectoryBuffers};
 
 use super::error::WireError;
 use super::header::MessageKind;
@@ -302,7 +302,7 @@ fn controller_parts_len(shape: Shape) -> [usize; 5] {
 
 /// A controller payload (or a policy linearisation), read in place: the LQR's own view, so a
 /// received controller feeds `lqr::update` without conversion.
-pub type ControllerSlices<'a> = smtgps_shared::lqr::ControllerRef<'a>;
+pub type ControllerSlices<'a> = smtgps_shared::local::lqr::ControllerRef<'a>;
 
 /// Splits a controller payload of `shape` into K, k, covar, chol, inv (no copy).
 pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, WireError> {
@@ -364,7 +364,7 @@ fn dynamics_parts_len(shape: Shape) -> [usize; 5] {
 
 /// A dynamics payload, read in place: the LQR's own view, so received dynamics feed
 /// `lqr::update` without conversion.
-pub type DynamicsSlices<'a> = smtgps_shared::lqr::DynamicsRef<'a>;
+pub type DynamicsSlices<'a> = smtgps_shared::local::lqr::DynamicsRef<'a>;
 
 /// A dynamics payload, written in place.
 #[derive(Debug, PartialEq)]

@@ -8,9 +8,9 @@
 //! - [`message`] — the fixed-size messages ([`TaskAssignment`], [`RolloutRequest`], [`Control`],
 //!   [`Heartbeat`]).
 //! - [`layout`] — payload lengths from (T, dX, dU) and zero-copy split views, matching the field
-//!   order of [`Trajectory`](smtgps_shared::trajectory::Trajectory),
-//!   [`LinearGaussianController`](smtgps_shared::controller::LinearGaussianController) and
-//!   [`LinearGaussianDynamics`](smtgps_shared::dynamics::LinearGaussianDynamics).
+//!   order of [`Trajectory`](smtgps_shared::local::trajectory::Trajectory),
+//!   [`LinearGaussianController`](smtgps_shared::local::controller::LinearGaussianController) and
+//!   [`LinearGaussianDynamics`](smtgps_shared::model::dynamics::LinearGaussianDynamics).
 //! - [`node`] — [`WireNode`] / [`WireNodeBuilder`] (signal handling disabled: see its docs for
 //!   Ctrl-C), [`cleanup_dead_nodes`], [`waitset`].
 //! - [`publish`] — [`SlicePublisher`] (loan in place, or one memcpy per field), [`Publisher`].

@@ -21,9 +21,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 
-use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::dynamics::LinearGaussianDynamics;
-use smtgps_shared::trajectory::Trajectory;
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::trajectory::Trajectory;
+use smtgps_shared::model::dynamics::LinearGaussianDynamics;
 
 use super::channel::{Channel, PayloadClass};
 use super::error::WireError;
@@ -33,8 +33,8 @@ use super::message::FixedMessage;
 use super::node::WireNode;
 use super::service::{self as svc, EVENT_SENT};
 use super::subscribe::{AnyChannel, SliceChannel, slice};
-use smtgps_shared::lqr::ControllerMut;
-use smtgps_shared::trajectory::TrajectoryBuffers;
+use smtgps_shared::local::lqr::ControllerMut;
+use smtgps_shared::local::trajectory::TrajectoryBuffers;
 
 fn notifier(node: &WireNode, channel: Channel) -> Result<Notifier<ipc::Service>, WireError> {
     svc::event_service(node, channel)?

@@ -11,10 +11,10 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use smtgps_shared::controller::LinearGaussianController;
-use smtgps_shared::dynamics::LinearGaussianDynamics;
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::local::trajectory::Trajectory;
+use smtgps_shared::model::dynamics::LinearGaussianDynamics;
 use smtgps_shared::shape::Shape;
-use smtgps_shared::trajectory::Trajectory;
 use smtgps_wire::{
     Channel, Control, ControlCommand, CopyIn, Expect, FixedMessage, Header, Heartbeat,
     MAX_SAMPLERS, MAX_TAPS, MessageKind, Phase, Received, Role, RolloutRequest, SCHEMA_VERSION,

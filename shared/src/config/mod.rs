@@ -15,14 +15,16 @@ use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 use crate::cost::PendulumCostParams;
-use crate::ilqr::{DynamicsConfig, IlqrConfig};
-use crate::mdgps::{MdgpsConfig, MdgpsOptions};
+use crate::local::config::IlqrConfig;
+use crate::local::search::SearchConfig;
+use crate::model::dynamics::DynamicsConfig;
 use crate::policy::PolicyConfig;
-use crate::search::SearchConfig;
+use mdgps::{MdgpsConfig, MdgpsOptions};
 use smtgps_sim::params::{ParamError, non_negative, positive};
 use smtgps_sim::peg::PegParams;
 use smtgps_sim::pendulum::PendulumParams;
 
+pub mod mdgps;
 mod resolve;
 pub use resolve::{Origin, Override, apply_overrides};
 
@@ -394,7 +396,7 @@ pub struct Experiment<E: Default, C: Default> {
     pub mdgps: MdgpsConfig,
     /// `[model]`: the learned-model teacher of `[search] kind = "model"`.
     #[serde(default)]
-    pub model: crate::model::ModelConfig,
+    pub model: crate::local::teacher::ModelConfig,
 }
 
 impl<E: Default, C: Default> Experiment<E, C> {
@@ -619,7 +621,7 @@ impl Config {
     }
 
     /// `[model]`.
-    pub fn model(&self) -> &crate::model::ModelConfig {
+    pub fn model(&self) -> &crate::local::teacher::ModelConfig {
         common_section!(self, model)
     }
 
@@ -889,7 +891,7 @@ mod tests {
             "{PENDULUM}\n[model]\nobservation = \"angle-trig\"\ninput_scale = [1.0, 1.0, 0.125]\n"
         );
         let with = parse(&text).unwrap();
-        assert_eq!(c.model(), &crate::model::ModelConfig::default());
+        assert_eq!(c.model(), &crate::local::teacher::ModelConfig::default());
         assert_eq!(with.model().observation, crate::policy::Features::AngleTrig);
         assert_eq!(with.model().features, 200, "the rest keep their defaults");
         let e = parse(&format!("{PENDULUM}\n[model]\nfeatures_count = 3\n")).unwrap_err();

@@ -14,8 +14,8 @@
 
 use thiserror::Error;
 
-use crate::policy::Features;
-use crate::policy::linearize::{cholesky_lower, cholesky_solve};
+use crate::linalg::{cholesky_lower, cholesky_solve};
+use crate::model::features::Features;
 use crate::rng::Rng;
 
 /// The model could not be fitted.

@@ -1,8 +1,8 @@
 //! The training points of one task: observations o, target actions u* and target precisions P.
 
-use crate::controller::LinearGaussianController;
+use crate::local::controller::LinearGaussianController;
+use crate::local::trajectory::Trajectory;
 use crate::policy::error::{PolicyError, check_finite};
-use crate::trajectory::Trajectory;
 
 /// The points (o_j, u*_j, P_j) the global policy is trained on for one task (or several tasks
 /// merged with [`TaskData::merged`]).

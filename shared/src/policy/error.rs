@@ -9,7 +9,7 @@ use thiserror::Error;
 pub enum PolicyError {
     /// A rollout of the policy (for relabelling) failed.
     #[error("policy rollout for relabelling: {0}")]
-    Rollout(#[from] crate::trajectory::RolloutError),
+    Rollout(#[from] crate::local::trajectory::RolloutError),
     /// A configuration value is out of range.
     #[error("policy config: {field} {reason}")]
     Config {

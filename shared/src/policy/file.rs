@@ -24,10 +24,10 @@
 
 use std::path::Path;
 
+use crate::model::features::Features;
 use crate::policy::adam::Adam;
 use crate::policy::error::PolicyError;
 use crate::policy::ewc::EwcAnchor;
-use crate::policy::features::Features;
 use crate::policy::learner::{Mode, PolicyConfig, PolicyLearner};
 use crate::policy::mlp::{Activation, MlpLayout};
 use crate::policy::normalize::Normalization;

@@ -1,7 +1,7 @@
 //! The global policy π_θ(u|o) = N(μθ(o), Σ) as a controller a sampler can run.
 
+use crate::model::features::Features;
 use crate::policy::error::PolicyError;
-use crate::policy::features::Features;
 use crate::policy::mlp::MlpLayout;
 use crate::policy::normalize::Normalization;
 
@@ -168,7 +168,7 @@ impl GlobalPolicy {
     }
 }
 
-impl crate::trajectory::Actor for GlobalPolicy {
+impl crate::local::trajectory::Actor for GlobalPolicy {
     fn dims(&self) -> (Option<usize>, usize, usize) {
         (None, self.d_state, self.layout.n_outputs())
     }

@@ -3,11 +3,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::model::features::Features;
 use crate::policy::adam::{Adam, AdamParams};
 use crate::policy::data::TaskData;
 use crate::policy::error::PolicyError;
 use crate::policy::ewc::{EwcAnchor, ewc_penalty};
-use crate::policy::features::Features;
 use crate::policy::fisher::fisher_diagonal;
 use crate::policy::global::GlobalPolicy;
 use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};

@@ -9,13 +9,13 @@
 //! all the points.
 //! With `rounds = 0` this is [`PolicyLearner::train_task`] on D_m.
 
-use crate::controller::LinearGaussianController;
 use crate::cost::Cost;
-use crate::ilqr::{RolloutId, rollout_noise};
+use crate::local::controller::LinearGaussianController;
+use crate::local::rollout::{RolloutId, rollout_noise};
+use crate::local::trajectory::rollout_actor;
 use crate::policy::data::TaskData;
 use crate::policy::error::PolicyError;
 use crate::policy::learner::{PolicyLearner, TaskReport};
-use crate::trajectory::rollout_actor;
 use smtgps_sim::env::Environment;
 
 /// The step of the local controller that labels a visited state.
@@ -273,9 +273,9 @@ impl NominalPath {
 mod tests {
     use super::*;
     use crate::cost::{PendulumCost, PendulumCostParams};
+    use crate::local::trajectory::rollout;
     use crate::policy::PolicyConfig;
     use crate::shape::Shape;
-    use crate::trajectory::rollout;
     use smtgps_sim::pendulum::{Pendulum, PendulumParams};
 
     /// The pendulum from 0.5 rad, its cost, and a PD teacher u = −(3 + slope · t) θ − θ̇ + bias · t.

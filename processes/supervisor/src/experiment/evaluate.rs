@@ -7,9 +7,9 @@ use std::path::Path;
 
 use anyhow::Context;
 use smtgps_shared::config::Config;
-use smtgps_shared::experiment::{make_cost, make_env};
+use smtgps_shared::local::trajectory::rollout_actor;
+use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::PolicyLearner;
-use smtgps_shared::trajectory::rollout_actor;
 
 use super::positions::Position;
 

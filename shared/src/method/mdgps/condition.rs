@@ -1,0 +1,345 @@
+//! One condition's MDGPS state, free of I/O: its local controller p_m, the dual variable η, the
+//! step multiplier, and what the last C-step left for the next step adjustment (the controller
+//! that drew the samples and the fit to them). Steps 2-3 and 4 of Algorithm 1 (module docs of [`super`]) are its methods;
+//! the single-process loop and a driver over the worker processes hold one per condition.
+
+use crate::cost::expansion::CostExpansion;
+use crate::local::controller::LinearGaussianController;
+use crate::local::lqr::{ControllerRef, LqrError, LqrOptions, forward, update};
+use crate::model::dynamics::LinearGaussianDynamics;
+
+use crate::cost::Cost;
+use crate::local::config::{IlqrConfig, StepRule};
+use crate::local::optimizer::{eta_rungs, rollout_score};
+use crate::local::rollout::RolloutId;
+use smtgps_sim::env::Environment;
+
+use super::MdgpsError;
+
+/// The expected cost of `controller` under linear-Gaussian `dynamics` and the quadratic
+/// `expansion`: Σ_t ½ μ_tᵀ C_t μ_t + c_tᵀ μ_t + cc_t + ½ tr(C_t Σ_t), from the forward pass's
+/// marginals N(μ_t, Σ_t) (the reference's `estimate_cost`).
+pub fn expected_cost(
+    dynamics: &LinearGaussianDynamics,
+    expansion: &CostExpansion,
+    controller: &LinearGaussianController,
+) -> Result<f64, LqrError> {
+    let m = forward(dynamics, controller)?;
+    let (t_len, n) = (expansion.shape.t, expansion.shape.n());
+    let mut total = 0.0;
+    for t in 0..t_len {
+        total += expansion.value(t, &m.mu[t * n..(t + 1) * n]);
+        let cm = &expansion.cm[t * n * n..(t + 1) * n * n];
+        let sigma = &m.sigma[t * n * n..(t + 1) * n * n];
+        total += 0.5 * cm.iter().zip(sigma).map(|(c, s)| c * s).sum::<f64>();
+    }
+    Ok(total)
+}
+
+/// The step multiplier after a C-step that predicted `predicted` and achieved `actual`
+/// improvement: mult = predicted / (2 max(1e-4, predicted − actual)) clipped to [0.1, 5], times
+/// the current multiplier, kept in [lo, hi].
+pub fn next_step_mult(current: f64, predicted: f64, actual: f64, lo: f64, hi: f64) -> f64 {
+    let mult = (predicted / (2.0 * (predicted - actual).max(1e-4))).clamp(0.1, 5.0);
+    (mult * current).clamp(lo, hi)
+}
+
+/// A fit: the dynamics and cost expansion of one iteration's samples.
+#[derive(Debug, Clone)]
+struct Fit {
+    dynamics: LinearGaussianDynamics,
+    expansion: CostExpansion,
+}
+
+/// One condition's controller, η, step multiplier and last fits (see the module docs).
+#[derive(Debug, Clone)]
+pub struct ConditionState {
+    controller: LinearGaussianController,
+    eta: f64,
+    step_mult: f64,
+    /// The controller that drew the last iteration's samples, with their fit.
+    previous: Option<(LinearGaussianController, Fit)>,
+    /// This iteration's fit, from [`Self::fitted`] until the C-step.
+    fit: Option<Fit>,
+}
+
+impl ConditionState {
+    /// From the condition's starting controller, with η = `initial_eta` and multiplier 1.
+    pub fn new(controller: LinearGaussianController, initial_eta: f64) -> Self {
+        ConditionState {
+            controller,
+            eta: initial_eta,
+            step_mult: 1.0,
+            previous: None,
+            fit: None,
+        }
+    }
+
+    /// The local controller p_m: the one to sample before the C-step, the new one after it.
+    pub fn controller(&self) -> &LinearGaussianController {
+        &self.controller
+    }
+
+    /// The step multiplier of the coming (or last) C-step.
+    pub fn step_mult(&self) -> f64 {
+        self.step_mult
+    }
+
+    /// Steps 2-3: this iteration's fit to the samples of [`Self::controller`]. The step
+    /// multiplier follows the improvement the last C-step predicted under the previous fit
+    /// against the one this fit sees ([`next_step_mult`], kept in [lo, hi]); returns it.
+    pub fn fitted(
+        &mut self,
+        dynamics: LinearGaussianDynamics,
+        expansion: CostExpansion,
+        lo: f64,
+        hi: f64,
+    ) -> Result<f64, LqrError> {
+        if let Some((old, p)) = &self.previous {
+            let before = expected_cost(&p.dynamics, &p.expansion, old)?;
+            let predicted = expected_cost(&p.dynamics, &p.expansion, &self.controller)?;
+            let actual = expected_cost(&dynamics, &expansion, &self.controller)?;
+            self.step_mult =
+                next_step_mult(self.step_mult, before - predicted, before - actual, lo, hi);
+        }
+        self.fit = Some(Fit {
+            dynamics,
+            expansion,
+        });
+        Ok(self.step_mult)
+    }
+
+    /// Step 4: the C-step on this iteration's fit, minimising the expected cost subject to
+    /// KL(p_m ‖ π̄_m) ≤ `epsilon` · step multiplier, with π̄_m = `reference` (the policy
+    /// linearised at the condition's samples), η carried to the next C-step. The new controller
+    /// replaces the current one, which is kept with the fit for the next adjustment.
+    pub fn c_step<'a>(
+        &mut self,
+        reference: impl Into<ControllerRef<'a>>,
+        epsilon: f64,
+    ) -> Result<&LinearGaussianController, MdgpsError> {
+        let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
+        let reference: ControllerRef<'_> = reference.into();
+        let step = update(
+            &fit.dynamics,
+            &fit.expansion,
+            reference,
+            self.eta,
+            epsilon * self.step_mult,
+            &LqrOptions::default(),
+        )?;
+        self.eta = step.next_eta;
+        let old = std::mem::replace(&mut self.controller, step.controller);
+        self.previous = Some((old, fit));
+        Ok(&self.controller)
+    }
+}
+
+/// The system a `best-eta` C-step rates its candidates on.
+pub struct OnSystem<'a> {
+    /// The environment the candidates are rolled out in.
+    pub env: &'a mut dyn Environment,
+    /// The condition (initial state) of the rollouts.
+    pub condition: &'a [f64],
+    /// The condition's cost.
+    pub cost: &'a dyn Cost,
+    /// Run seed, the condition's task and the iteration: they seed the rating rollouts.
+    pub ids: RolloutId,
+}
+
+impl ConditionState {
+    /// Step 4 by `ilqr.step_rule`: `kl-bound`, [`Self::c_step`] with ε = `epsilon` (the
+    /// reference's dual search, the step multiplier applied); `best-eta`,
+    /// [`Self::c_step_best_eta`] over `ilqr.eta_ladder`, each candidate rated by the mean cost
+    /// of `ilqr.evaluation_rollouts` noisy rollouts on `system` ([`rollout_score`], common
+    /// noise), as SMT-GPS's best-η step rates its own.
+    pub fn c_step_configured<'a>(
+        &mut self,
+        reference: impl Into<ControllerRef<'a>>,
+        ilqr: &IlqrConfig,
+        epsilon: f64,
+        system: OnSystem<'_>,
+    ) -> Result<&LinearGaussianController, MdgpsError> {
+        match ilqr.step_rule {
+            StepRule::KlBound => self.c_step(reference, epsilon),
+            StepRule::BestEta => {
+                let OnSystem {
+                    env,
+                    condition,
+                    cost,
+                    ids,
+                } = system;
+                let mut noise = Vec::new();
+                let (smoothing, rollouts) = (ilqr.noise_smoothing, ilqr.evaluation_rollouts);
+                let rate = |c: &LinearGaussianController| {
+                    rollout_score(
+                        &mut *env, condition, cost, c, smoothing, ids, rollouts, &mut noise,
+                    )
+                    .map_err(|(_, e)| MdgpsError::Rollout(e))
+                };
+                self.c_step_best_eta(reference, eta_rungs(ilqr.eta_ladder), rate)
+            }
+        }
+    }
+
+    /// Step 4 by the `best-eta` rule (`[ilqr] step_rule`) instead of the dual search: one LQR
+    /// backward pass on this iteration's fit per η of `etas`, each minimising the expected
+    /// cost − η log π̄_m (π̄_m = `reference`), its K and k kept with the current C; `score`
+    /// rates a controller on the system itself (lower is better), and the best candidate
+    /// replaces the current controller only if it rates better. η is the chosen candidate's
+    /// (unchanged when the controller is kept); the step multiplier is not used.
+    pub fn c_step_best_eta<'a>(
+        &mut self,
+        reference: impl Into<ControllerRef<'a>>,
+        etas: impl IntoIterator<Item = f64>,
+        mut score: impl FnMut(&LinearGaussianController) -> Result<f64, MdgpsError>,
+    ) -> Result<&LinearGaussianController, MdgpsError> {
+        let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
+        let reference: ControllerRef<'_> = reference.into();
+        let mut best = (score(&self.controller)?, None);
+        for eta in etas {
+            // A rung whose Q_uu is not positive definite at any η below 1e16 is skipped.
+            let Ok(b) = crate::local::lqr::backward(
+                &fit.dynamics,
+                &fit.expansion,
+                reference,
+                eta,
+                &LqrOptions::default(),
+            ) else {
+                continue;
+            };
+            let mut candidate = self.controller.clone();
+            candidate.gain.copy_from_slice(&b.controller.gain);
+            candidate.bias.copy_from_slice(&b.controller.bias);
+            let rated = score(&candidate)?;
+            if rated < best.0 {
+                best = (rated, Some((b.info.eta, candidate)));
+            }
+        }
+        let new = match best.1 {
+            Some((eta, candidate)) => {
+                self.eta = eta;
+                candidate
+            }
+            None => self.controller.clone(),
+        };
+        let old = std::mem::replace(&mut self.controller, new);
+        self.previous = Some((old, fit));
+        Ok(&self.controller)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::shape::Shape;
+
+    #[test]
+    fn the_step_multiplier_follows_the_gps_rule() {
+        // Achieved what was predicted: mult = p / (2 · 1e-4) clipped to 5.
+        assert_eq!(next_step_mult(1.0, 2.0, 2.0, 0.5, 3.0), 3.0);
+        // Achieved half: mult = 2 / (2 · 1) = 1.
+        assert_eq!(next_step_mult(1.0, 2.0, 1.0, 0.5, 3.0), 1.0);
+        // Got worse: mult = 1 / (2 · 3) clipped to ≥ 0.1 → 1/6, kept ≥ 0.5.
+        assert_eq!(next_step_mult(1.0, 1.0, -2.0, 0.5, 3.0), 0.5);
+        assert!((next_step_mult(2.0, 1.0, -2.0, 0.1, 3.0) - 2.0 / 6.0).abs() < 1e-12);
+    }
+
+    /// x' = x + u from x0 = 1 exactly, cost ½ x² + ½ u² per step, over 4 steps.
+    fn scalar_problem() -> (LinearGaussianDynamics, CostExpansion) {
+        let shape = Shape::new(4, 1, 1);
+        let mut dynamics = LinearGaussianDynamics::zeros(shape);
+        for t in 0..4 {
+            dynamics.fm[t * 2] = 1.0;
+            dynamics.fm[t * 2 + 1] = 1.0;
+        }
+        dynamics.x0mu[0] = 1.0;
+        let mut expansion = CostExpansion::zeros(shape);
+        for t in 0..4 {
+            expansion.cm[t * 4] = 1.0;
+            expansion.cm[t * 4 + 3] = 1.0;
+        }
+        (dynamics, expansion)
+    }
+
+    #[test]
+    fn expected_cost_of_a_deterministic_scalar_system_matches_its_rollout() {
+        // u = −0.5 x: x_t = 0.5^t.
+        let (dynamics, expansion) = scalar_problem();
+        let mut controller = LinearGaussianController::zero(dynamics.shape, 1e-12);
+        controller.gain.iter_mut().for_each(|k| *k = -0.5);
+        let got = expected_cost(&dynamics, &expansion, &controller).unwrap();
+        let want: f64 = (0..4).map(|t| 0.5f64.powi(2 * t) * (0.5 + 0.125)).sum();
+        // The 1e-12 action variance adds ½ · 1e-12 per step and its propagation.
+        assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+    }
+
+    #[test]
+    fn a_best_eta_step_takes_the_best_rated_rung_and_keeps_the_controller_when_none_is_better() {
+        let (dynamics, expansion) = scalar_problem();
+        let start = LinearGaussianController::zero(dynamics.shape, 1.0);
+        let rate = |c: &LinearGaussianController| {
+            expected_cost(&dynamics, &expansion, c).map_err(MdgpsError::from)
+        };
+        let mut state = ConditionState::new(start.clone(), 1.0);
+        assert!(
+            state.c_step_best_eta(&start, [1.0], rate).is_err(),
+            "no fit yet"
+        );
+        state
+            .fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0)
+            .unwrap();
+        // Rated by the exact model: the smallest η (nearest the unconstrained LQR) wins.
+        let etas = [1e-6, 1e-2, 1.0, 1e2];
+        let new = state.c_step_best_eta(&start, etas, rate).unwrap().clone();
+        let (before, after) = (rate(&start).unwrap(), rate(&new).unwrap());
+        assert!(after < before, "{after} vs {before}");
+        let at = |eta: f64| {
+            let b = crate::local::lqr::backward(
+                &dynamics,
+                &expansion,
+                &start,
+                eta,
+                &LqrOptions::default(),
+            );
+            let mut c = start.clone();
+            c.gain.copy_from_slice(&b.as_ref().unwrap().controller.gain);
+            c.bias.copy_from_slice(&b.unwrap().controller.bias);
+            rate(&c).unwrap()
+        };
+        assert!(etas.iter().all(|&e| after <= at(e)), "not the best rung");
+        // K and k move, C stays the current one.
+        assert_eq!(new.covar, start.covar);
+        // A rating that finds every candidate worse keeps the controller.
+        state
+            .fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0)
+            .unwrap();
+        let mut calls = 0;
+        let worse = |_: &LinearGaussianController| {
+            calls += 1;
+            Ok(if calls == 1 { 0.0 } else { 1.0 })
+        };
+        let kept = state.c_step_best_eta(&start, etas, worse).unwrap().clone();
+        assert_eq!(kept, new);
+    }
+
+    #[test]
+    fn a_c_step_needs_its_fit_lowers_the_expected_cost_and_adapts_the_next_step() {
+        let (dynamics, expansion) = scalar_problem();
+        let start = LinearGaussianController::zero(dynamics.shape, 1.0);
+        let mut state = ConditionState::new(start.clone(), 1.0);
+        assert!(state.c_step(&start, 1.0).is_err(), "no fit yet");
+        // The first fit has nothing to compare with: the multiplier stays 1.
+        let first = state.fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0);
+        assert_eq!(first.unwrap(), 1.0);
+        let before = expected_cost(&dynamics, &expansion, &start).unwrap();
+        let new = state.c_step(&start, 1.0).unwrap().clone();
+        let after = expected_cost(&dynamics, &expansion, &new).unwrap();
+        assert!(after < before, "{after} vs {before}");
+        assert_eq!(state.controller(), &new);
+        // The same exact model again: achieved = predicted, so the multiplier grows to its cap.
+        let mult = state.fitted(dynamics, expansion, 0.5, 3.0).unwrap();
+        assert_eq!(mult, 3.0);
+        assert_eq!(state.step_mult(), 3.0);
+    }
+}
