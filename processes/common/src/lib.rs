@@ -4,10 +4,15 @@
 //! per-iteration sample buffer of the consumers ([`IterationBatch`]), and rollouts written in
 //! place into a loaned trajectory ([`rollout`]).
 
+/// The commit this build was made from (`git rev-parse HEAD` of the checkout, "unknown"
+/// outside one): the provenance the experiments and the exported policy record.
+pub const COMMIT: &str = env!("SMTGPS_COMMIT");
+
 pub mod batch;
 pub mod cli_check;
 pub mod error;
 pub mod inbox;
+pub mod jobs;
 pub mod rollout;
 pub mod worker;
 

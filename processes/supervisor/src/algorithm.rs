@@ -19,8 +19,8 @@ use smtgps_wire::{
 };
 
 use crate::Supervisor;
-use crate::plan::{Batch, Outcome};
-use crate::results::{self, Evaluation, NoisyEvaluation, TaskResult};
+use crate::plan::Batch;
+use smtgps_outputs::results::{self, Evaluation, NoisyEvaluation, Outcome, TaskResult};
 
 /// One task of the order, as the phases below need it.
 #[derive(Debug, Clone, Copy)]
@@ -299,7 +299,11 @@ fn write_results(
         config.policy().steps_per_task
     );
     results::write(dir, "results.csv", &results::results_csv(rows))?;
-    results::write(dir, "results.md", &results::results_md(rows, &header))?;
+    let mut md = results::results_md(rows, &header);
+    if !rows.is_empty() {
+        md.push_str(&smtgps_outputs::retention::Retention::of(rows).markdown());
+    }
+    results::write(dir, "results.md", &md)?;
     Ok(())
 }
 

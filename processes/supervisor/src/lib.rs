@@ -37,21 +37,12 @@
 
 mod algorithm;
 pub mod attach;
-pub mod experiment;
-pub mod export;
-pub mod hold;
-pub mod jobs;
 mod mdgps_driver;
-pub mod mdgps_log;
 pub mod plan;
 mod pool;
 mod pump;
-pub mod results;
-pub mod retention;
 mod startup;
 pub mod status;
-pub mod steps;
-pub mod tap;
 pub mod task_add;
 #[cfg(feature = "remote")]
 pub mod tunnel;
@@ -74,8 +65,11 @@ use algorithm::drive;
 use plan::Batch;
 use pool::{Spawn, Workers};
 pub use pool::{WORKERS, worker_dir};
-use results::{TaskResult, Timings};
-use startup::{interrupted, read_compute, read_steps};
+use smtgps_outputs::files::{read_compute, read_steps};
+use smtgps_outputs::hold;
+use smtgps_outputs::results::{self, TaskResult, Timings};
+use smtgps_outputs::steps;
+use startup::interrupted;
 
 /// What `smtgps run` was asked.
 #[derive(Debug, Clone)]

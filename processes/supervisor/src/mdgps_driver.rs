@@ -23,9 +23,9 @@ use smtgps_wire::{ControllerKind, Phase, Role, TaskAssignment};
 
 use crate::Supervisor;
 use crate::algorithm::{evaluate_with, local_rollouts, stage_result, step_done};
-use crate::mdgps_log::MdgpsLog;
 use crate::plan::Batch;
-use crate::results::TaskResult;
+use smtgps_outputs::mdgps_log::MdgpsLog;
+use smtgps_outputs::results::TaskResult;
 
 /// One condition's samples of its latest iteration, as the report needs them.
 #[derive(Debug, Clone, Copy, Default)]

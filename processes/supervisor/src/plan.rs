@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
+use smtgps_outputs::results::Outcome;
 use smtgps_wire::{ControllerKind, RolloutRequest};
 
 /// Splits `samples` into one contiguous share per sampler (sizes differ by at most one; empty
@@ -25,24 +26,6 @@ pub fn split(samples: Range<u32>, samplers: &[u32]) -> Vec<(u32, Range<u32>)> {
         }
     }
     out
-}
-
-/// The outcome of one rollout as the supervisor reads it (in place) from its message.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Outcome {
-    /// Σ ℓ.
-    pub cost: f64,
-    /// Goal error of the final state.
-    pub goal_error: f64,
-    /// Whether the final state succeeds (the paper's test).
-    pub success: bool,
-    /// Whether the local loop counts it a success: the test also holds over the last
-    /// `ilqr.hold_steps` states.
-    pub held: bool,
-    /// Whether the rollout itself failed.
-    pub failed: bool,
-    /// The environment's benchmark cost of the rollout (gymnasium's for the pendulum).
-    pub benchmark: Option<f64>,
 }
 
 #[derive(Debug, Clone)]

@@ -13,8 +13,9 @@ use smtgps_wire::{
 };
 
 use crate::Supervisor;
-use crate::plan::{self, Batch, Outcome};
+use crate::plan::{self, Batch};
 use crate::pool::Worker;
+use smtgps_outputs::results::Outcome;
 
 /// The workers' rule ([`log_rejection`]), with the rejections counted for `timings.md`.
 fn rejection(e: WireError, rejected: &mut u64) -> Result<(), ProcessError> {

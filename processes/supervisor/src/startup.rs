@@ -20,8 +20,8 @@ use smtgps_wire::{
 };
 
 use crate::pool::{Spawn, Workers};
-use crate::results::Timings;
 use crate::{RunOptions, Supervisor};
+use smtgps_outputs::results::Timings;
 
 /// The config file of a run, as read.
 pub(crate) struct ConfigFile {
@@ -111,7 +111,7 @@ pub(crate) fn wait_for_earlier_runs(run_name: &str, config: &Config) -> Result<(
 
 /// Refuses to start a run whose name a live run already uses.
 fn refuse_live_run(run: &str) -> Result<(), ProcessError> {
-    match crate::jobs::live_runs().remove(run) {
+    match smtgps_process::jobs::live_runs().remove(run) {
         None => Ok(()),
         Some(procs) => Err(ProcessError::AlreadyRunning {
             run: run.to_string(),
@@ -223,7 +223,7 @@ pub(crate) fn resume_point(
     dir: &Path,
     config: &Config,
     layout: &smtgps_shared::policy::MlpLayout,
-) -> Result<(Vec<crate::results::TaskResult>, Option<Resume>), ProcessError> {
+) -> Result<(Vec<smtgps_outputs::results::TaskResult>, Option<Resume>), ProcessError> {
     let tasks = config.run().task_order.len();
     // A task's checkpoint is written when its S-step ends, its results row when its report is
     // out (after the next task's local loop): the run resumes after the last task with both.
@@ -258,7 +258,7 @@ pub(crate) fn recovery_point(
     dir: &Path,
     config: &Config,
     layout: &smtgps_shared::policy::MlpLayout,
-) -> Result<(Vec<crate::results::TaskResult>, Option<Resume>), ProcessError> {
+) -> Result<(Vec<smtgps_outputs::results::TaskResult>, Option<Resume>), ProcessError> {
     let n = results_rows(dir)?;
     if n == 0 {
         return Ok((Vec::new(), None));
@@ -271,7 +271,7 @@ pub(crate) fn recovery_point(
 fn results_rows(dir: &Path) -> Result<usize, ProcessError> {
     let csv = dir.join("results.csv");
     match std::fs::read_to_string(&csv) {
-        Ok(text) => Ok(crate::results::parse_results_csv(&text)
+        Ok(text) => Ok(smtgps_outputs::results::parse_results_csv(&text)
             .map_err(|e| ProcessError::Usage(format!("{}: {e}", csv.display())))?
             .len()),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
@@ -287,7 +287,7 @@ fn resume_at(
     layout: &smtgps_shared::policy::MlpLayout,
     n: usize,
     what: &str,
-) -> Result<(Vec<crate::results::TaskResult>, PathBuf), ProcessError> {
+) -> Result<(Vec<smtgps_outputs::results::TaskResult>, PathBuf), ProcessError> {
     let checkpoint = dir.join(format!("learner-after-task{n}.bin"));
     let refuse = |why: String| {
         ProcessError::Usage(format!(
@@ -304,7 +304,7 @@ fn resume_at(
     }
     let csv = dir.join("results.csv");
     let text = std::fs::read_to_string(&csv).map_err(|e| ProcessError::io(csv.display(), e))?;
-    let mut rows = crate::results::parse_results_csv(&text)
+    let mut rows = smtgps_outputs::results::parse_results_csv(&text)
         .map_err(|e| ProcessError::Usage(format!("{what}: {}: {e}", csv.display())))?;
     rows.retain(|r| r.task < n);
     if rows.len() != n || rows.iter().enumerate().any(|(i, r)| r.task != i) {
@@ -369,50 +369,6 @@ pub(crate) fn mark_stopped(dir: &Path, why: &ProcessError) {
         "\n**The run stopped before its end: {why}.** The rows above are the tasks it finished.\n"
     ));
     let _ = std::fs::write(&path, text);
-}
-
-/// The `<prefix><worker>.txt` files of the run directory: (worker, contents), sorted.
-fn worker_files(dir: &Path, prefix: &str) -> Vec<(String, String)> {
-    let mut out = Vec::new();
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return out;
-    };
-    for e in entries.flatten() {
-        let name = e.file_name().to_string_lossy().to_string();
-        if let Some(who) = name
-            .strip_prefix(prefix)
-            .and_then(|n| n.strip_suffix(".txt"))
-            && let Ok(text) = std::fs::read_to_string(e.path())
-        {
-            out.push((who.to_string(), text));
-        }
-    }
-    out.sort();
-    out
-}
-
-/// The compute times the workers wrote into the run directory, by file name.
-pub(crate) fn read_compute(dir: &Path) -> Vec<(String, Duration)> {
-    worker_files(dir, "compute-")
-        .into_iter()
-        .filter_map(|(who, text)| Some((who, Duration::from_nanos(text.trim().parse().ok()?))))
-        .collect()
-}
-
-/// The environment steps the workers wrote into the run directory (`steps-<worker>.txt`, one
-/// `phase<TAB>count` line each), as (worker, phase, steps), sorted.
-pub(crate) fn read_steps(dir: &Path) -> Vec<(String, String, u64)> {
-    let mut out = Vec::new();
-    for (who, text) in worker_files(dir, "steps-") {
-        for line in text.lines() {
-            if let Some((phase, n)) = line.split_once('\t')
-                && let Ok(n) = n.trim().parse::<u64>()
-            {
-                out.push((who.clone(), phase.to_string(), n));
-            }
-        }
-    }
-    out
 }
 
 /// The error of a Ctrl-C noticed while `doing` (start-up steps check it between steps).

@@ -72,7 +72,7 @@ pub struct RunStatus {
     /// Restarts of the whole run so far (every worker, after a lost one).
     pub run_restarts: usize,
     /// Environment steps spent to learn each task so far (tasks in order, from 1), every phase
-    /// counted (`crate::steps`).
+    /// counted (`smtgps_outputs::steps`).
     #[serde(default)]
     pub steps_to_learn: Vec<u64>,
     /// Environment steps of the evaluations so far (results only).

@@ -7,13 +7,13 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use smtgps_outputs::mdgps_log::MdgpsLog;
 use smtgps_shared::config::{Config, Override};
 use smtgps_shared::local::trajectory::rollout_actor;
 use smtgps_shared::method::experiment::make_cost;
 use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::method::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
 use smtgps_shared::policy::PolicyLearner;
-use smtgps_supervisor::mdgps_log::MdgpsLog;
 
 /// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per
 /// S-step and `iterations` iterations override `[mdgps]`) into `out` (default

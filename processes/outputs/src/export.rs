@@ -418,7 +418,7 @@ fn metadata(
         ("dt", dt.to_string()),
         ("conditions", json!(config.conditions()).to_string()),
         ("task_order", json!(config.run().task_order).to_string()),
-        ("smtgps_commit", env!("SMTGPS_COMMIT").to_string()),
+        ("smtgps_commit", smtgps_process::COMMIT.to_string()),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
@@ -539,7 +539,7 @@ mod tests {
         assert_eq!(conditions[3], [std::f64::consts::PI, 0.0]);
         let params: serde_json::Value = serde_json::from_str(&m["environment_params"]).unwrap();
         assert_eq!(params["max_speed"], 8.0);
-        assert_eq!(m["smtgps_commit"], env!("SMTGPS_COMMIT"));
+        assert_eq!(m["smtgps_commit"], smtgps_process::COMMIT);
 
         // The same bytes every time (the crate's metadata map has a random order), keys sorted.
         for _ in 0..4 {

@@ -11,10 +11,10 @@ use smtgps_wire::{
     Channel, Control, Header, Heartbeat, PayloadClass, RolloutRequest, RunName, TaskAssignment,
 };
 
-use super::encode::{JsonMessage, encode_slice, fixed_json};
-use super::error::TapError;
-use super::schema::channel_schema;
-use super::stats::{METADATA_NAME, TapSummary};
+use crate::encode::{JsonMessage, encode_slice, fixed_json};
+use crate::error::TapError;
+use crate::schema::channel_schema;
+use crate::stats::{METADATA_NAME, TapSummary};
 
 /// The uncompressed size at which a chunk is closed: small enough that a tap killed with
 /// SIGKILL loses little (every closed chunk is readable), large enough to compress well.
@@ -187,9 +187,9 @@ pub(crate) mod tests {
     use std::sync::Arc;
 
     use super::*;
-    use crate::tap::encode::decode_slice;
-    use crate::tap::schema::{SLICE_ENCODING, SLICE_SCHEMA_ENCODING};
-    use crate::tap::stats::StopReason;
+    use crate::encode::decode_slice;
+    use crate::schema::{SLICE_ENCODING, SLICE_SCHEMA_ENCODING};
+    use crate::stats::StopReason;
     use smtgps_shared::shape::Shape;
     use smtgps_wire::{
         Control, ControlCommand, Heartbeat, MessageKind, SCHEMA_VERSION, TaskAssignment,

@@ -1769,7 +1769,7 @@ fn check_recorded_rollouts(
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         if m.channel.topic.ends_with("/trajectory") {
-            let (h, _) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
+            let (h, _) = smtgps_tap::encode::decode_slice(&m.data).unwrap();
             distinct.insert((h.task, h.iteration, h.sample, h.condition, h.flags));
         }
     }
@@ -1797,7 +1797,7 @@ fn check_recorded_rollouts(
         .map(Result::unwrap)
         .find(|m| m.channel.topic.ends_with("/trajectory"))
         .unwrap();
-    let (h, p) = smtgps_supervisor::tap::encode::decode_slice(&m.data).unwrap();
+    let (h, p) = smtgps_tap::encode::decode_slice(&m.data).unwrap();
     assert_eq!(h.shape(), shape);
     let tr = smtgps_wire::split_trajectory(&p, shape).unwrap();
     assert!(tr.costs.iter().all(|c| c.is_finite()));
@@ -1815,7 +1815,7 @@ fn check_recorded_rollouts(
 /// so that heartbeat is no anchor for it. The anchors here are hundreds of milliseconds
 /// (a training) to seconds (a local loop) away from what they bound.
 fn check_training_overlaps_the_next_task(full: &Path, run_name: &str) {
-    use smtgps_supervisor::tap::encode::decode_slice;
+    use smtgps_tap::encode::decode_slice;
     let bytes = std::fs::read(full).unwrap();
     let topic = |c: &str| format!("smtgps/{run_name}/{c}");
     let mut busy = [None, None];

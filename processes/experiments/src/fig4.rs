@@ -7,11 +7,11 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use super::evaluate::{Outcome, evaluate, in_group, success_rate};
-use super::plot::{Mark, Panel, Series, draw};
-use super::positions::{Position, around, training_offsets};
-use super::stats::{fmt_mean_std, mean_std};
-use super::{Job, Method, over_seeds};
+use crate::evaluate::{Outcome, evaluate, in_group, success_rate};
+use crate::plot::{Mark, Panel, Series, draw};
+use crate::positions::{Position, around, training_offsets};
+use crate::stats::{fmt_mean_std, mean_std};
+use crate::{Job, Method, over_seeds};
 
 const METHODS: [Method; 2] = [Method::Smtgps, Method::Policy1];
 
@@ -57,7 +57,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
                     method.label()
                 ));
                 // A task whose local controller failed trains nothing: the policy is the one before.
-                let ckpt = crate::hold::last_checkpoint(&run, n)
+                let ckpt = smtgps_outputs::hold::last_checkpoint(&run, n)
                     .with_context(|| format!("{}: no checkpoint up to task {n}", run.display()))?;
                 after.push(evaluate(&config, &ckpt, &positions, s.threads())?);
                 job.bar.inc(1);

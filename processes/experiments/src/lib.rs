@@ -273,7 +273,7 @@ impl Job {
         let mut s = format!(
             "\n## Provenance\n\n- Command: `{}`\n- Build: commit `{}`\n- Configs: `{}` (copied into `configs/`)\n- Wall time of this call: {:.0} s on {} threads (runs it found complete in `runs/` were made by an earlier call and are not counted; each run's log beside its directory has its own times)\n",
             self.settings.command,
-            env!("SMTGPS_COMMIT"),
+            smtgps_process::COMMIT,
             self.settings.out.join("configs").display(),
             started.elapsed().as_secs_f64(),
             self.settings.threads

@@ -244,7 +244,7 @@ enum Command {
     /// numbers, SVG figures and its provenance into OUT/<experiment>/; the runs it makes live in
     /// OUT/runs/ and are reused when complete. Ctrl-C leaves partial, readable outputs.
     #[command(after_help = "Example: smtgps experiment fig4 --out results")]
-    Experiment(smtgps_supervisor::experiment::Settings),
+    Experiment(smtgps_experiments::Settings),
     /// Run the trajectory-centric loop (sample, fit, LQR step) on each task condition alone.
     #[command(after_help = "Example: smtgps ilqr configs/pendulum.toml --condition 1")]
     Ilqr {
@@ -428,14 +428,14 @@ fn main() -> ExitCode {
         } => bench_main(config, repeat, samplers),
         Command::Retention { dirs } => retention_main(&dirs),
         Command::Export { run, task, output } => {
-            smtgps_supervisor::export::export(&run, task, &output)
+            smtgps_outputs::export::export(&run, task, &output)
                 .map(|e| println!("{}", e.line()))
                 .map_err(|e| anyhow::anyhow!("{e}"))
         }
         Command::List => {
             print!(
                 "{}",
-                smtgps_supervisor::jobs::list_text(&smtgps_supervisor::jobs::live_runs())
+                smtgps_process::jobs::list_text(&smtgps_process::jobs::live_runs())
             );
             Ok(())
         }
@@ -453,7 +453,7 @@ fn main() -> ExitCode {
             poll,
             iceoryx2_config: false,
         } => tunnel_main(run, zenoh_config, connect, listen, poll),
-        Command::Clean => smtgps_supervisor::jobs::clean()
+        Command::Clean => smtgps_process::jobs::clean()
             .map(|r| print!("{}", r.text()))
             .map_err(flat),
         Command::Tap {
@@ -468,7 +468,7 @@ fn main() -> ExitCode {
         } => task_add_main(&run, out, &values),
         Command::Mcap {
             command: McapCommand::Info { file },
-        } => smtgps_supervisor::tap::info_file(&file)
+        } => smtgps_tap::info_file(&file)
             .map(|i| print!("{}", i.text(&file.display().to_string())))
             .map_err(tap_flat),
         Command::Ddpg { config, seed, out } => ddpg_cmd::run(&config, seed, out),
@@ -487,7 +487,7 @@ fn main() -> ExitCode {
                 .chain(std::env::args().skip(1))
                 .collect::<Vec<_>>()
                 .join(" ");
-            smtgps_supervisor::experiment::run(settings)
+            smtgps_experiments::run(settings)
         }
         Command::Ilqr { config, condition } => match ilqr_cmd::run(&config, condition) {
             Ok(true) => Ok(()),
@@ -514,8 +514,8 @@ fn flat(e: smtgps_process::ProcessError) -> anyhow::Error {
     anyhow::anyhow!("{e}")
 }
 
-/// A [`smtgps_supervisor::tap::TapError`] as one message (see [`flat`]).
-fn tap_flat(e: smtgps_supervisor::tap::TapError) -> anyhow::Error {
+/// A [`smtgps_tap::TapError`] as one message (see [`flat`]).
+fn tap_flat(e: smtgps_tap::TapError) -> anyhow::Error {
     anyhow::anyhow!("{e}")
 }
 
@@ -526,7 +526,7 @@ fn tap_main(
     all: bool,
     wait: u64,
 ) -> anyhow::Result<()> {
-    use smtgps_supervisor::tap;
+    use smtgps_tap as tap;
     let channels = tap::parse_channels(channels, all).map_err(tap_flat)?;
     smtgps_process::install_ctrlc()?;
     let opts = tap::TapOptions {
@@ -541,7 +541,8 @@ fn tap_main(
 }
 
 fn status_main(run: &str, out: Option<PathBuf>) -> anyhow::Result<()> {
-    use smtgps_supervisor::{jobs, status};
+    use smtgps_process::jobs;
+    use smtgps_supervisor::status;
     let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(run));
     let s = status::read_status(&dir).map_err(|e| {
         anyhow::anyhow!("{e}\n(no status of run '{run}' in {}: is the name right, or was it started with --out?)", dir.display())
@@ -552,7 +553,8 @@ fn status_main(run: &str, out: Option<PathBuf>) -> anyhow::Result<()> {
 }
 
 fn task_add_main(run: &str, out: Option<PathBuf>, values: &[f64]) -> anyhow::Result<()> {
-    use smtgps_supervisor::{jobs, task_add};
+    use smtgps_process::jobs;
+    use smtgps_supervisor::task_add;
     let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(run));
     let live = jobs::live_runs().contains_key(run);
     let added = task_add::add(run, &dir, live, values).map_err(flat)?;
@@ -613,7 +615,8 @@ fn tunnel_main(
 }
 
 fn sampler_main(run: &str, out: Option<PathBuf>, config: Option<PathBuf>) -> anyhow::Result<()> {
-    use smtgps_supervisor::{attach, jobs};
+    use smtgps_process::jobs;
+    use smtgps_supervisor::attach;
     let dir = out.unwrap_or_else(|| PathBuf::from("runs").join(run));
     let plan = match config {
         Some(config) => {
@@ -641,7 +644,7 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
     let failed = s.rows.iter().filter(|r| !r.solved).count();
     print!(
         "{}",
-        smtgps_supervisor::retention::Retention::of(&s.rows).text()
+        smtgps_outputs::retention::Retention::of(&s.rows).text()
     );
     let held = if s.holds.is_empty() {
         String::new()
@@ -698,7 +701,7 @@ fn run_main(opts: smtgps_supervisor::RunOptions) -> anyhow::Result<()> {
 }
 
 fn retention_main(dirs: &[PathBuf]) -> anyhow::Result<()> {
-    use smtgps_supervisor::retention::{Retention, table};
+    use smtgps_outputs::retention::{Retention, table};
     let runs = dirs
         .iter()
         .map(|dir| Ok((dir.display().to_string(), Retention::load(dir)?)))

@@ -8,8 +8,8 @@ use smtgps_wire::{
     FixedMessage, Header, Heartbeat, Phase, Role, RolloutRequest, TaskAssignment,
 };
 
-use super::error::TapError;
-use super::record::Body;
+use crate::error::TapError;
+use crate::record::Body;
 
 /// Bytes of the header in front of a recorded payload.
 pub const HEADER_BYTES: usize = 72;

@@ -9,8 +9,8 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use smtgps_shared::policy::PolicyLearner;
 
-use super::plot::{Mark, Panel, Series, draw};
-use super::{Job, Method, over_seeds};
+use crate::plot::{Mark, Panel, Series, draw};
+use crate::{Job, Method, over_seeds};
 
 const METHODS: [Method; 2] = [Method::Smtgps, Method::Policy1];
 /// The figure draws each bin of this many consecutive weights as its largest-magnitude value.
@@ -68,7 +68,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
         tasks = config.run().task_order.len();
         let p = over_seeds(job.settings.peg_seeds, |seed| {
             let run = job.peg_run(method, &(path.clone(), text.clone()), seed)?;
-            let ckpt = crate::hold::last_checkpoint(&run, tasks)
+            let ckpt = smtgps_outputs::hold::last_checkpoint(&run, tasks)
                 .with_context(|| format!("{}: no checkpoint", run.display()))?;
             let learner =
                 PolicyLearner::load(&ckpt, None).with_context(|| ckpt.display().to_string())?;
@@ -129,7 +129,7 @@ fn markdown(results: &Results, tasks: usize) -> String {
         if v.is_empty() {
             return "–".into();
         }
-        let (m, s) = super::stats::mean_std(v);
+        let (m, s) = crate::stats::mean_std(v);
         format!("{m:.3e} ± {s:.1e}")
     };
     let mut md = format!(

@@ -25,11 +25,11 @@ use smtgps_wire::{
     Subscriber, TaskAssignment, WireError, WireNode, WireNodeBuilder,
 };
 
-use super::encode::JsonMessage;
-use super::error::TapError;
-use super::record::{Record, Recorder};
-use super::stats::{HeartbeatGaps, RolloutLedger, StopReason, TapSummary};
-use crate::jobs::LiveProcess;
+use crate::encode::JsonMessage;
+use crate::error::TapError;
+use crate::record::{Record, Recorder};
+use crate::stats::{HeartbeatGaps, RolloutLedger, StopReason, TapSummary};
+use smtgps_process::jobs::LiveProcess;
 
 /// How often the tap checks that the run is still live.
 const LIVENESS_PERIOD: Duration = Duration::from_millis(200);
@@ -84,7 +84,9 @@ pub fn parse_channels(names: &[String], all: bool) -> Result<Vec<Channel>, TapEr
 
 /// The run's live processes: (those other than taps, the taps).
 fn run_processes(run: &str) -> (Vec<LiveProcess>, Vec<LiveProcess>) {
-    let procs = crate::jobs::live_runs().remove(run).unwrap_or_default();
+    let procs = smtgps_process::jobs::live_runs()
+        .remove(run)
+        .unwrap_or_default();
     procs
         .into_iter()
         .partition(|p| !p.name.starts_with(&format!("{}-", Role::Tap.name())))
@@ -618,8 +620,8 @@ mod tests {
     use std::sync::atomic::{AtomicBool, Ordering};
 
     use super::*;
-    use crate::tap::encode::decode_slice;
-    use crate::tap::info::info_file;
+    use crate::encode::decode_slice;
+    use crate::info::info_file;
     use smtgps_shared::shape::Shape;
     use smtgps_wire::{
         ControlCommand, Header, Publisher, SlicePublisher, WireNodeBuilder, trajectory_len,

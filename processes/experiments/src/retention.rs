@@ -11,8 +11,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use super::{Job, Method, over_seeds};
-use crate::retention::{Retention, table};
+use crate::{Job, Method, over_seeds};
+use smtgps_outputs::retention::{Retention, table};
 
 /// Runs the retention experiment; returns why it is partial, if it is.
 pub fn run(job: &Job) -> anyhow::Result<Option<String>> {

@@ -10,7 +10,23 @@ use std::time::Duration;
 
 use smtgps_process::ProcessError;
 
-use crate::plan::Outcome;
+/// The outcome of one rollout as the supervisor reads it (in place) from its message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Outcome {
+    /// Σ ℓ.
+    pub cost: f64,
+    /// Goal error of the final state.
+    pub goal_error: f64,
+    /// Whether the final state succeeds (the paper's test).
+    pub success: bool,
+    /// Whether the local loop counts it a success: the test also holds over the last
+    /// `ilqr.hold_steps` states.
+    pub held: bool,
+    /// Whether the rollout itself failed.
+    pub failed: bool,
+    /// The environment's benchmark cost of the rollout (gymnasium's for the pendulum).
+    pub benchmark: Option<f64>,
+}
 
 /// The global policy on one task, after training on a later (or the same) task.
 #[derive(Debug, Clone, PartialEq)]
@@ -430,7 +446,6 @@ pub fn results_md(rows: &[TaskResult], header: &str) -> String {
     }
     if !rows.is_empty() {
         let _ = writeln!(s, "\n{}", verdict(rows));
-        s.push_str(&crate::retention::Retention::of(rows).markdown());
     }
     s
 }

@@ -9,10 +9,10 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use super::evaluate::{Outcome, evaluate, in_group, success_rate};
-use super::positions::{Position, held_out, training_offsets};
-use super::stats::{fmt_mean_std, mean_std};
-use super::{Job, Method, Progress, over_seeds};
+use crate::evaluate::{Outcome, evaluate, in_group, success_rate};
+use crate::positions::{Position, held_out, training_offsets};
+use crate::stats::{fmt_mean_std, mean_std};
+use crate::{Job, Method, Progress, over_seeds};
 
 /// The quadrants in the order `held_out` draws them.
 const QUADRANTS: [&str; 4] = [
@@ -60,7 +60,7 @@ pub fn run(job: &Job) -> anyhow::Result<Option<String>> {
             let run = job.peg_run(method, cfg, seed)?;
             job.bar
                 .set_message(format!("table3: peg-{} seed {seed}", method.key()));
-            let ckpt = crate::hold::last_checkpoint(&run, tasks)
+            let ckpt = smtgps_outputs::hold::last_checkpoint(&run, tasks)
                 .with_context(|| format!("{}: no checkpoint", run.display()))?;
             let out = evaluate(&config, &ckpt, &positions, s.threads())?;
             job.bar.inc(1);

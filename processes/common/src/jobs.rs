@@ -18,7 +18,7 @@ pub struct LiveProcess {
 
 /// The live smtgps processes on this host, by run name (sorted).
 pub fn live_runs() -> BTreeMap<String, Vec<LiveProcess>> {
-    smtgps_process::quiet_iceoryx();
+    crate::quiet_iceoryx();
     let mut runs: BTreeMap<String, Vec<LiveProcess>> = BTreeMap::new();
     // A bad SMTGPS_DOMAIN is reported by the first node the command makes.
     let Ok(config) = smtgps_wire::domain::config() else {
@@ -85,8 +85,8 @@ impl CleanReport {
 
 /// Removes what dead runs left: dead nodes' iceoryx2 resources, and the lock files of run names
 /// that no live supervisor holds (the lock of a live run is held, so it stays).
-pub fn clean() -> Result<CleanReport, smtgps_process::ProcessError> {
-    smtgps_process::quiet_iceoryx();
+pub fn clean() -> Result<CleanReport, crate::ProcessError> {
+    crate::quiet_iceoryx();
     let r = smtgps_wire::cleanup_dead_nodes()?;
     let mut report = CleanReport {
         nodes: r.cleaned,

@@ -11,7 +11,7 @@ use smtgps_shared::local::trajectory::rollout_actor;
 use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::PolicyLearner;
 
-use super::positions::Position;
+use crate::positions::Position;
 
 /// The outcome at one position.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -8,7 +8,7 @@ use smtgps_wire::{
     TaskAssignment,
 };
 
-use super::encode::{HEADER_BYTES, HEADER_FIELDS, HEADER_FLAGS, JsonMessage};
+use crate::encode::{HEADER_BYTES, HEADER_FIELDS, HEADER_FLAGS, JsonMessage};
 
 /// The message encoding of the fixed-size channels.
 pub const JSON_ENCODING: &str = "json";

@@ -9,10 +9,10 @@ use std::time::Instant;
 
 use anyhow::Context;
 
-use super::csv::{self, Row};
-use super::plot::{Mark, Panel, Series, draw};
-use super::stats::fmt_mean_std;
-use super::{Job, over_seeds};
+use crate::csv::{self, Row};
+use crate::plot::{Mark, Panel, Series, draw};
+use crate::stats::fmt_mean_std;
+use crate::{Job, over_seeds};
 
 /// The paper's Table II: (average loss, final θ) per task, DDPG then SMT-GPS. It prints rewards
 /// (negative); we print costs (positive).
@@ -130,7 +130,7 @@ fn ddpg_seed(dir: &Path) -> anyhow::Result<Vec<After>> {
 /// The environment steps a run spent learning (every phase of its `steps-*.txt` files but the
 /// evaluation), per task; `None` for a run that wrote none (made before they were counted).
 fn learning_steps_per_task(dir: &Path, tasks: usize) -> Option<f64> {
-    let steps = crate::startup::read_steps(dir);
+    let steps = smtgps_outputs::files::read_steps(dir);
     if steps.is_empty() {
         return None;
     }

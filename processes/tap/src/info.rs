@@ -9,8 +9,8 @@ use std::path::Path;
 use mcap::read::{ChunkFlattener, Options};
 use mcap::records::Record as McapRecord;
 
-use super::error::TapError;
-use super::stats::METADATA_NAME;
+use crate::error::TapError;
+use crate::stats::METADATA_NAME;
 
 /// One channel of a file.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -317,7 +317,7 @@ fn scan(bytes: &[u8], name: &str) -> Result<McapInfo, TapError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tap::record::tests::sample_file;
+    use crate::record::tests::sample_file;
 
     #[test]
     fn info_counts_channels_messages_and_time_span_and_reports_the_lost_count() {
