@@ -186,6 +186,15 @@ pub fn is_shutdown() -> bool {
     shutdown_signal().is_some()
 }
 
+/// The error of a Ctrl-C noticed while `doing` (start-up steps check it between steps).
+pub fn interrupted(doing: &str) -> Result<(), crate::ProcessError> {
+    if is_shutdown() {
+        Err(crate::ProcessError::Interrupted(Some(doing.to_string())))
+    } else {
+        Ok(())
+    }
+}
+
 /// The signal that asked for the shutdown, if one did: a command that stops for it exits with
 /// 128 + its number, as shells expect (130 after Ctrl-C, 143 after SIGTERM).
 pub fn shutdown_signal() -> Option<i32> {

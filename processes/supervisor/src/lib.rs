@@ -69,7 +69,7 @@ use smtgps_outputs::files::{read_compute, read_steps};
 use smtgps_outputs::hold;
 use smtgps_outputs::results::{self, TaskResult, Timings};
 use smtgps_outputs::steps;
-use startup::interrupted;
+use smtgps_process::worker::interrupted;
 
 /// What `smtgps run` was asked.
 #[derive(Debug, Clone)]

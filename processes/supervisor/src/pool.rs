@@ -11,7 +11,7 @@ use smtgps_process::ProcessError;
 use smtgps_wire::{Control, ControlCommand, Phase, ProcessState, Role, cleanup_dead_nodes};
 
 use crate::Supervisor;
-use crate::startup::interrupted;
+use smtgps_process::worker::interrupted;
 
 /// The worker binaries, by role.
 pub const WORKERS: [(&str, Role); 4] = [

@@ -8,7 +8,8 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use smtgps_process::{ProcessError, is_shutdown};
+use smtgps_process::ProcessError;
+use smtgps_process::worker::interrupted;
 use smtgps_shared::config::{Config, Override};
 use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::policy::MlpLayout;
@@ -369,13 +370,4 @@ pub(crate) fn mark_stopped(dir: &Path, why: &ProcessError) {
         "\n**The run stopped before its end: {why}.** The rows above are the tasks it finished.\n"
     ));
     let _ = std::fs::write(&path, text);
-}
-
-/// The error of a Ctrl-C noticed while `doing` (start-up steps check it between steps).
-pub(crate) fn interrupted(doing: &str) -> Result<(), ProcessError> {
-    if is_shutdown() {
-        Err(ProcessError::Interrupted(Some(doing.to_string())))
-    } else {
-        Ok(())
-    }
 }

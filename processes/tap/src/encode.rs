@@ -9,7 +9,6 @@ use smtgps_wire::{
 };
 
 use crate::error::TapError;
-use crate::record::Body;
 
 /// Bytes of the header in front of a recorded payload.
 pub const HEADER_BYTES: usize = 72;
@@ -220,6 +219,23 @@ fn flag(name: &'static str, description: &'static str, v: bool) -> JsonField {
         description,
         value: Value::from(v),
     }
+}
+
+/// A message as received: a `[f64]` message already encoded (header + little-endian f64: a
+/// copy out of shared memory), or a fixed-size message, encoded as JSON only when it is written
+/// (on the tap's writer thread, not in its receiving loop).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Body {
+    /// The recorded bytes of a `[f64]` message.
+    Encoded(Vec<u8>),
+    /// A `task` message.
+    Task(TaskAssignment),
+    /// A `rollout-request` message.
+    Request(RolloutRequest),
+    /// A `control` message.
+    Control(Control),
+    /// A `heartbeat` message.
+    Heartbeat(Heartbeat),
 }
 
 /// A fixed-size message the tap records as JSON.

@@ -7,11 +7,9 @@ use std::collections::BTreeMap;
 use std::io::{Seek, Write};
 
 use mcap::records::Metadata;
-use smtgps_wire::{
-    Channel, Control, Header, Heartbeat, PayloadClass, RolloutRequest, RunName, TaskAssignment,
-};
+use smtgps_wire::{Channel, Header, PayloadClass, RunName};
 
-use crate::encode::{JsonMessage, encode_slice, fixed_json};
+use crate::encode::{Body, JsonMessage, encode_slice, fixed_json};
 use crate::error::TapError;
 use crate::schema::channel_schema;
 use crate::stats::{METADATA_NAME, TapSummary};
@@ -32,23 +30,6 @@ pub struct Record {
     pub sent_ns: u64,
     /// The message.
     pub body: Body,
-}
-
-/// A message as received: a `[f64]` message already encoded (header + little-endian f64: a
-/// copy out of shared memory), or a fixed-size message, encoded as JSON only when it is written
-/// (on the tap's writer thread, not in its receiving loop).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Body {
-    /// The recorded bytes of a `[f64]` message.
-    Encoded(Vec<u8>),
-    /// A `task` message.
-    Task(TaskAssignment),
-    /// A `rollout-request` message.
-    Request(RolloutRequest),
-    /// A `control` message.
-    Control(Control),
-    /// A `heartbeat` message.
-    Heartbeat(Heartbeat),
 }
 
 impl Body {

@@ -18,6 +18,11 @@ use iceoryx2::prelude::{FileName, Path as IoxPath, SemanticString};
 
 use super::error::WireError;
 
+/// The event id a publisher's send notifies with.
+pub(crate) const EVENT_SENT: usize = 1;
+/// The largest event id of a channel's event service.
+pub(crate) const EVENT_ID_MAX: usize = 15;
+
 /// The environment variable naming the domain (unset or empty: iceoryx2's default domain).
 pub const DOMAIN_ENV: &str = "SMTGPS_DOMAIN";
 
@@ -104,7 +109,7 @@ pub fn tunnel_config() -> Result<Config, WireError> {
     e.max_notifiers = most(|l| l.max_publishers);
     e.max_listeners = most(|l| l.max_subscribers);
     e.max_nodes = most(|l| l.max_nodes);
-    e.event_id_max_value = super::service::EVENT_ID_MAX;
+    e.event_id_max_value = EVENT_ID_MAX;
     e.deadline = None;
     e.notifier_created_event = None;
     e.notifier_dropped_event = None;
@@ -174,7 +179,7 @@ mod tests {
             assert!(e.max_notifiers >= l.max_publishers && e.max_listeners >= l.max_subscribers);
         }
         assert!(p.enable_safe_overflow);
-        assert_eq!(e.event_id_max_value, crate::service::EVENT_ID_MAX);
+        assert_eq!(e.event_id_max_value, EVENT_ID_MAX);
     }
 
     #[test]

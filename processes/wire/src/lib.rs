@@ -64,12 +64,12 @@ pub mod message;
 pub mod node;
 pub mod policy;
 pub mod publish;
+pub mod run_name;
 pub mod service;
 pub mod subscribe;
 
 pub use channel::{
-    Channel, FIXED_PROCESSES, Limits, MAX_NODES, MAX_SAMPLERS, MAX_TAPS, PayloadClass, RunName,
-    SPARE_PORTS,
+    Channel, FIXED_PROCESSES, Limits, MAX_NODES, MAX_SAMPLERS, MAX_TAPS, PayloadClass, SPARE_PORTS,
 };
 pub use error::WireError;
 pub use header::{
@@ -87,6 +87,7 @@ pub use message::{
 };
 pub use node::{CleanupReport, WireNode, WireNodeBuilder, cleanup_dead_nodes, waitset};
 pub use publish::{Loan, Publisher, SlicePublisher};
+pub use run_name::RunName;
 pub use subscribe::{
     AnyChannel, Expect, Received, Rejections, SliceChannel, SliceSubscriber, Subscriber,
     TypedChannel, slice, validate,

@@ -28,11 +28,9 @@ use core::time::Duration;
 use iceoryx2::node::NodeState;
 use iceoryx2::prelude::*;
 
-use super::channel::{Channel, RunName};
 use super::error::WireError;
-use super::message::{FixedMessage, Role};
-use super::publish::{Publisher, SlicePublisher};
-use super::subscribe::{Expect, SliceSubscriber, Subscriber, TypedChannel};
+use super::message::Role;
+use super::run_name::RunName;
 
 /// What [`cleanup_dead_nodes`] found and removed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -223,55 +221,5 @@ impl WireNode {
     /// The underlying iceoryx2 node (for tools; processes use the port factories below).
     pub fn node(&self) -> &Node<ipc::Service> {
         &self.node
-    }
-
-    /// A publisher on a slice channel, its data segment sized for `initial_len` f64 (it grows
-    /// by powers of two for longer payloads), stamping `run_epoch` into every header.
-    pub fn slice_publisher(
-        &self,
-        channel: Channel,
-        run_epoch: u64,
-        initial_len: usize,
-    ) -> Result<SlicePublisher, WireError> {
-        SlicePublisher::new(self, channel, run_epoch, initial_len)
-    }
-
-    /// A publisher on slice channel `C` (a [`slice`](crate::slice) type), with `C`'s send and
-    /// loan accessors alone.
-    pub fn outbox<C: TypedChannel>(
-        &self,
-        run_epoch: u64,
-        initial_len: usize,
-    ) -> Result<SlicePublisher<C>, WireError> {
-        SlicePublisher::new(self, C::CHANNEL, run_epoch, initial_len)
-    }
-
-    /// A subscriber on a slice channel chosen at run time that hands out only messages matching
-    /// `expect` (their accessors check the channel's layout).
-    pub fn slice_subscriber(
-        &self,
-        channel: Channel,
-        expect: Expect,
-    ) -> Result<SliceSubscriber, WireError> {
-        SliceSubscriber::new(self, channel, expect)
-    }
-
-    /// A subscriber on slice channel `C` (a [`slice`](crate::slice) type) that hands out only
-    /// messages matching `expect`, each with `C`'s accessor alone.
-    pub fn inbox<C: TypedChannel>(&self, expect: Expect) -> Result<SliceSubscriber<C>, WireError> {
-        SliceSubscriber::new(self, C::CHANNEL, expect)
-    }
-
-    /// A publisher of fixed-size messages `M` on `M::CHANNEL`.
-    pub fn publisher<M: FixedMessage>(&self, run_epoch: u64) -> Result<Publisher<M>, WireError> {
-        Publisher::new(self, run_epoch)
-    }
-
-    /// A subscriber of fixed-size messages `M`; `run_epoch` None accepts every epoch.
-    pub fn subscriber<M: FixedMessage>(
-        &self,
-        run_epoch: Option<u64>,
-    ) -> Result<Subscriber<M>, WireError> {
-        Subscriber::new(self, run_epoch)
     }
 }

@@ -25,14 +25,15 @@ use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::trajectory::Trajectory;
 use smtgps_shared::model::dynamics::LinearGaussianDynamics;
 
-use super::channel::{Channel, PayloadClass};
+use super::channel::Channel;
+use super::domain::EVENT_SENT;
 use super::error::WireError;
 use super::header::{Header, SCHEMA_VERSION, Status};
 use super::layout::{self, DynamicsSlicesMut, Layout};
 use super::message::FixedMessage;
 use super::node::WireNode;
-use super::service::{self as svc, EVENT_SENT};
-use super::subscribe::{AnyChannel, SliceChannel, slice};
+use super::service as svc;
+use super::subscribe::{AnyChannel, SliceChannel, TypedChannel, slice, slice_layout};
 use smtgps_shared::local::lqr::ControllerMut;
 use smtgps_shared::local::trajectory::TrajectoryBuffers;
 
@@ -282,18 +283,6 @@ impl<C: SliceChannel> SlicePublisher<C> {
     }
 }
 
-/// The layout of a slice channel, or the error for a fixed-size one.
-pub(crate) fn slice_layout(channel: Channel, requested: &'static str) -> Result<Layout, WireError> {
-    match (channel.payload(), Layout::of(channel.kind())) {
-        (PayloadClass::Slice, Some(layout)) => Ok(layout),
-        _ => Err(WireError::PayloadClass {
-            channel,
-            carries: "fixed-size messages",
-            requested,
-        }),
-    }
-}
-
 /// A loaned sample in shared memory, its payload initialised (zeros) and writable in place.
 #[derive(Debug)]
 pub struct Loan<'p, C: SliceChannel = AnyChannel> {
@@ -470,5 +459,34 @@ impl<M: FixedMessage> Publisher<M> {
             .update_connections()
             .map_err(|e| WireError::iceoryx(Some(M::CHANNEL), "update_connections", e))?;
         notify(&self.notifier, M::CHANNEL)
+    }
+}
+
+/// A node's publishers.
+impl WireNode {
+    /// A publisher on a slice channel, its data segment sized for `initial_len` f64 (it grows
+    /// by powers of two for longer payloads), stamping `run_epoch` into every header.
+    pub fn slice_publisher(
+        &self,
+        channel: Channel,
+        run_epoch: u64,
+        initial_len: usize,
+    ) -> Result<SlicePublisher, WireError> {
+        SlicePublisher::new(self, channel, run_epoch, initial_len)
+    }
+
+    /// A publisher on slice channel `C` (a [`slice`](crate::slice) type), with `C`'s send and
+    /// loan accessors alone.
+    pub fn outbox<C: TypedChannel>(
+        &self,
+        run_epoch: u64,
+        initial_len: usize,
+    ) -> Result<SlicePublisher<C>, WireError> {
+        SlicePublisher::new(self, C::CHANNEL, run_epoch, initial_len)
+    }
+
+    /// A publisher of fixed-size messages `M` on `M::CHANNEL`.
+    pub fn publisher<M: FixedMessage>(&self, run_epoch: u64) -> Result<Publisher<M>, WireError> {
+        Publisher::new(self, run_epoch)
     }
 }

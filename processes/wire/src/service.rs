@@ -23,10 +23,12 @@ use iceoryx2::service::builder::publish_subscribe::{
 };
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
-use super::channel::{Channel, RunName};
+use super::channel::Channel;
+use super::domain::EVENT_ID_MAX;
 use super::error::WireError;
 use super::header::{Header, SCHEMA_VERSION};
 use super::node::WireNode;
+use super::run_name::RunName;
 
 /// The service attribute holding the creator's schema version.
 pub const SCHEMA_ATTRIBUTE: &str = "smtgps.schema";
@@ -303,11 +305,6 @@ pub fn channel_exists(run: &RunName, channel: Channel) -> Result<bool, WireError
     }
     Ok(true)
 }
-
-/// The event id a publisher's send notifies with.
-pub(crate) const EVENT_SENT: usize = 1;
-/// The largest event id of a channel's event service.
-pub(crate) const EVENT_ID_MAX: usize = 15;
 
 /// Opens (or, unless the node is open-only, creates) the event service of a channel (the same
 /// name as its data service).

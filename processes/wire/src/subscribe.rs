@@ -23,13 +23,12 @@ use iceoryx2::sample::Sample;
 
 use smtgps_shared::shape::Shape;
 
-use super::channel::Channel;
+use super::channel::{Channel, PayloadClass};
 use super::error::WireError;
 use super::header::{Header, SCHEMA_VERSION};
 use super::layout::{self, ControllerSlices, DynamicsSlices, Layout, TrajectorySlices};
 use super::message::FixedMessage;
 use super::node::WireNode;
-use super::publish::slice_layout;
 use super::service as svc;
 
 /// What a slice subscriber accepts.
@@ -638,6 +637,45 @@ impl<M: FixedMessage> FileDescriptorBased for Subscriber<M> {
 }
 
 impl<M: FixedMessage> SynchronousMultiplexing for Subscriber<M> {}
+
+/// The layout of a slice channel, or the error for a fixed-size one.
+pub(crate) fn slice_layout(channel: Channel, requested: &'static str) -> Result<Layout, WireError> {
+    match (channel.payload(), Layout::of(channel.kind())) {
+        (PayloadClass::Slice, Some(layout)) => Ok(layout),
+        _ => Err(WireError::PayloadClass {
+            channel,
+            carries: "fixed-size messages",
+            requested,
+        }),
+    }
+}
+
+/// A node's subscribers.
+impl WireNode {
+    /// A subscriber on a slice channel chosen at run time that hands out only messages matching
+    /// `expect` (their accessors check the channel's layout).
+    pub fn slice_subscriber(
+        &self,
+        channel: Channel,
+        expect: Expect,
+    ) -> Result<SliceSubscriber, WireError> {
+        SliceSubscriber::new(self, channel, expect)
+    }
+
+    /// A subscriber on slice channel `C` (a [`slice`](crate::slice) type) that hands out only
+    /// messages matching `expect`, each with `C`'s accessor alone.
+    pub fn inbox<C: TypedChannel>(&self, expect: Expect) -> Result<SliceSubscriber<C>, WireError> {
+        SliceSubscriber::new(self, C::CHANNEL, expect)
+    }
+
+    /// A subscriber of fixed-size messages `M`; `run_epoch` None accepts every epoch.
+    pub fn subscriber<M: FixedMessage>(
+        &self,
+        run_epoch: Option<u64>,
+    ) -> Result<Subscriber<M>, WireError> {
+        Subscriber::new(self, run_epoch)
+    }
+}
 
 #[cfg(test)]
 mod tests {
