@@ -22,5 +22,5 @@ out="$(cd "$out" && pwd)"
 cd "$root"
 cargo build --release --workspace
 SMTGPS_FAULT_CONFIG="$config" SMTGPS_FAULT_SCHEDULES="$schedules" SMTGPS_FAULT_OUT="$out" \
-  cargo test --release -p smtgps-supervisor --test e2e fault_injection_study -- --ignored --nocapture \
+  cargo test --release -p smtgps --test e2e fault_injection_study -- --ignored --nocapture \
   2>&1 | grep -E '^schedule|schedules gave|panicked|test result'

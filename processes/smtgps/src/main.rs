@@ -609,7 +609,7 @@ fn tunnel_main(
 ) -> anyhow::Result<()> {
     anyhow::bail!(
         "this smtgps was built without the `remote` feature; build it with \
-         `cargo build --release --workspace --features smtgps-supervisor/remote` (about 12 \
+         `cargo build --release --workspace --features smtgps/remote` (about 12 \
          minutes more: zenoh)"
     )
 }

@@ -613,7 +613,7 @@ fn gymnasium_pendulum_finds_smtgps_own_evaluation() {
 
 /// A finished run's export against its own results.csv and smtgps's evaluation at full
 /// precision, side by side: `SMTGPS_EXPORT_CHECK_RUN=/tmp/exp-s1 cargo test --release -p
-/// smtgps-supervisor --test export -- --ignored --nocapture`.
+/// smtgps --test export -- --ignored --nocapture`.
 #[test]
 #[ignore = "needs a finished run: SMTGPS_EXPORT_CHECK_RUN=<run dir>"]
 fn a_finished_run_matches_gymnasium() {

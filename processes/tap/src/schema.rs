@@ -131,7 +131,7 @@ fn vector_note(channel: Channel) -> &'static str {
         Channel::Policy => {
             "the global policy: [theta | normalisation scale (dO) | normalisation bias (dO) | \
              variance (dU)], the network's sizes from the run's config [policy] \
-             (shared/src/wire/policy.rs)"
+             (processes/wire/src/policy.rs)"
         }
         Channel::Fisher => "the diagonal Fisher information of the task, theta's length",
         _ => "",

@@ -8,7 +8,7 @@
 //! loopback TCP. Build with the `remote` feature and run:
 //!
 //! ```sh
-//! cargo run --release --features remote -p smtgps-supervisor --example tunnel_rtt [-- N [POLL_MS]]
+//! cargo run --release --features remote -p smtgps --example tunnel_rtt [-- N [POLL_MS]]
 //! ```
 
 use std::path::PathBuf;
