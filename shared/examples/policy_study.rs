@@ -46,10 +46,12 @@ use smtgps_shared::config::Config;
 use smtgps_shared::cost::wrap_angle as wrap;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::ilqr::solve_condition;
-use smtgps_shared::local::rollout::{RolloutId, sample_rollouts};
+use smtgps_shared::local::rollout::{RolloutId, TaskEnv, TaskId, sample_rollouts};
 use smtgps_shared::local::trajectory::{Actor, Trajectory, rollout_actor};
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData, train_task_relabelled};
+use smtgps_shared::policy::{
+    GlobalPolicy, PolicyLearner, RelabelTask, TaskData, train_task_relabelled,
+};
 
 /// The environment with a stricter success test for the local optimiser: |θ̇_T| < `max_speed` too.
 struct SlowArrival {
@@ -233,14 +235,18 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             init = heuristic_controller(init.shape, &cond, var);
         }
         let r = solve_condition(
-            local_env.as_mut(),
-            &cond,
-            cost.as_ref(),
+            &mut TaskEnv {
+                env: local_env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
             init,
             &ilqr,
             config.dynamics(),
-            seed,
-            task as u64,
+            TaskId {
+                run_seed: seed,
+                task: task as u64,
+            },
             |_| {},
         )?;
         previous = Some(r.controller.clone());
@@ -309,13 +315,15 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
                 &mut learner,
                 &data,
                 env.as_mut(),
-                &cond,
-                cost.as_ref(),
-                &r.controller,
+                &RelabelTask {
+                    condition: &cond,
+                    cost: cost.as_ref(),
+                    controller: &r.controller,
+                    task: task as u64,
+                },
                 &limits,
                 &relabel,
                 seed,
-                task as u64,
             )?;
         } else {
             learner.train_task(&data)?;
@@ -347,10 +355,12 @@ fn collect_samples(
         None => r.controller.clone(),
     };
     samples.extend(sample_rollouts(
-        env,
-        cond,
+        &mut TaskEnv {
+            env,
+            condition: cond,
+            cost,
+        },
         &collector,
-        cost,
         ilqr.noise_smoothing,
         first,
         k.collect as usize,

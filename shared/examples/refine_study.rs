@@ -26,7 +26,7 @@ use smtgps_shared::config::{Config, Override};
 use smtgps_shared::cost::Cost;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::ilqr::{ConditionResult, solve_condition};
-use smtgps_shared::local::rollout::{RolloutId, rollout_noise, sample_rollouts};
+use smtgps_shared::local::rollout::{RolloutId, TaskEnv, TaskId, rollout_noise, sample_rollouts};
 use smtgps_shared::local::trajectory::{Trajectory, rollout_actor};
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::method::mdgps::{MdgpsOptions, Start, refine_coupled};
@@ -66,14 +66,18 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
         let cost = make_cost(config, &cond);
         let init = starting_controller(config, env.as_mut(), &cond, seed, task as u64)?;
         let r = solve_condition(
-            env.as_mut(),
-            &cond,
-            cost.as_ref(),
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
             init,
             &ilqr,
             config.dynamics(),
-            seed,
-            task as u64,
+            TaskId {
+                run_seed: seed,
+                task: task as u64,
+            },
             |_| {},
         )?;
         let (good, data) = collect_task_data(config, env.as_mut(), &cond, cost.as_ref(), &r, task)?;
@@ -81,13 +85,15 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
             &mut learner,
             &data,
             env.as_mut(),
-            &cond,
-            cost.as_ref(),
-            &r.controller,
+            &RelabelTask {
+                condition: &cond,
+                cost: cost.as_ref(),
+                controller: &r.controller,
+                task: task as u64,
+            },
             &limits,
             &relabel,
             seed,
-            task as u64,
         )?;
         let mut teacher = r.controller.clone();
         if refine > 0 {
@@ -147,10 +153,12 @@ fn collect_task_data(
     };
     let mut samples: Vec<Trajectory> = r.samples.clone();
     samples.extend(sample_rollouts(
-        env,
-        cond,
+        &mut TaskEnv {
+            env,
+            condition: cond,
+            cost,
+        },
         &collector,
-        cost,
         ilqr.noise_smoothing,
         first,
         collect,

@@ -2,6 +2,7 @@
 //! environment steps to the teacher, whether it is verified, its gymnasium cost.
 //! `cargo run --release -p smtgps-shared --example teacher_study -- CONFIG SEED...`
 use smtgps_shared::config::Config;
+use smtgps_shared::local::rollout::TaskEnv;
 use smtgps_shared::local::teacher::learn::learn_teacher;
 use smtgps_shared::local::trajectory::rollout;
 use smtgps_shared::method::experiment::{make_env, make_search_cost};
@@ -18,9 +19,11 @@ fn main() {
             let cost = make_search_cost(&config, &cond);
             let t0 = std::time::Instant::now();
             let t = learn_teacher(
-                env.as_mut(),
-                &cond,
-                cost.as_ref(),
+                &mut TaskEnv {
+                    env: env.as_mut(),
+                    condition: &cond,
+                    cost: cost.as_ref(),
+                },
                 config.ilqr(),
                 &config.action_limits(),
                 config.model(),

@@ -1,5 +1,6 @@
 //! The trajectory-centric loop end to end on the pendulum, and its error paths.
 
+use smtgps_shared::local::rollout::{TaskEnv, TaskId};
 use std::f64::consts::PI;
 use std::path::Path;
 
@@ -37,14 +38,18 @@ fn pendulum_swing_up_succeeds_on_all_four_conditions() {
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 30;
         let result = solve_condition(
-            env.as_mut(),
-            cond,
-            cost.as_ref(),
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: cond,
+                cost: cost.as_ref(),
+            },
             init,
             &ilqr,
             config.dynamics(),
-            config.run().seed,
-            task as u64,
+            TaskId {
+                run_seed: config.run().seed,
+                task: task as u64,
+            },
             |_| {},
         )
         .unwrap();
@@ -77,14 +82,18 @@ fn the_loop_is_deterministic_per_seed() {
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 3;
         solve_condition(
-            env.as_mut(),
-            cond,
-            cost.as_ref(),
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: cond,
+                cost: cost.as_ref(),
+            },
             init,
             &ilqr,
             config.dynamics(),
-            seed,
-            0,
+            TaskId {
+                run_seed: seed,
+                task: 0,
+            },
             |_| {},
         )
         .unwrap()
@@ -105,14 +114,18 @@ fn a_nan_controller_is_a_named_error() {
     let mut init = LinearGaussianController::zero(Shape::new(100, 2, 1), 1.0);
     init.bias[10] = f64::NAN;
     let err = solve_condition(
-        env.as_mut(),
-        cond,
-        cost.as_ref(),
+        &mut TaskEnv {
+            env: env.as_mut(),
+            condition: cond,
+            cost: cost.as_ref(),
+        },
         init,
         config.ilqr(),
         config.dynamics(),
-        1,
-        0,
+        TaskId {
+            run_seed: 1,
+            task: 0,
+        },
         |_| {},
     )
     .unwrap_err();
@@ -198,14 +211,18 @@ fn swings_up_and_holds_from_0_7_pi(plain_cost: bool, change: impl Fn(&mut IlqrCo
     let seed = config.run().seed;
     let init = starting_controller(&config, env.as_mut(), cond, seed, 1).unwrap();
     let result = solve_condition(
-        env.as_mut(),
-        cond,
-        cost.as_ref(),
+        &mut TaskEnv {
+            env: env.as_mut(),
+            condition: cond,
+            cost: cost.as_ref(),
+        },
         init,
         &ilqr,
         config.dynamics(),
-        seed,
-        1,
+        TaskId {
+            run_seed: seed,
+            task: 1,
+        },
         |_| {},
     )
     .unwrap();
@@ -260,14 +277,18 @@ fn the_pi2_step_lowers_the_cost_of_its_samples() {
     let init = starting_controller(&config, env.as_mut(), cond, seed, 1).unwrap();
     let mut costs = Vec::new();
     let result = solve_condition(
-        env.as_mut(),
-        cond,
-        cost.as_ref(),
+        &mut TaskEnv {
+            env: env.as_mut(),
+            condition: cond,
+            cost: cost.as_ref(),
+        },
         init.clone(),
         &ilqr,
         config.dynamics(),
-        seed,
-        1,
+        TaskId {
+            run_seed: seed,
+            task: 1,
+        },
         |r| costs.push(r.mean_cost),
     )
     .unwrap();
@@ -296,7 +317,7 @@ fn the_pi2_lqr_hybrid_swings_up_and_holds_from_0_7_pi() {
 /// controller with a small covariance, so no action reaches the torque limit).
 #[test]
 fn collect_rollouts_scale_the_samples_noise_and_only_it() {
-    use smtgps_shared::local::rollout::{RolloutId, collect_rollouts, sample_rollouts};
+    use smtgps_shared::local::rollout::{RolloutId, TaskEnv, collect_rollouts, sample_rollouts};
     use smtgps_shared::local::trajectory::rollout;
     let config = config("pendulum.toml");
     let mut env = make_env(&config).unwrap();
@@ -313,10 +334,12 @@ fn collect_rollouts_scale_the_samples_noise_and_only_it() {
     let smoothing = config.ilqr().noise_smoothing;
     let mut at = |scale: f64| {
         collect_rollouts(
-            env.as_mut(),
-            &cond,
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
             &controller,
-            cost.as_ref(),
             smoothing,
             first,
             3,
@@ -326,10 +349,12 @@ fn collect_rollouts_scale_the_samples_noise_and_only_it() {
     };
     let (one, zero, three) = (at(1.0), at(0.0), at(3.0));
     let samples = sample_rollouts(
-        env.as_mut(),
-        &cond,
+        &mut TaskEnv {
+            env: env.as_mut(),
+            condition: &cond,
+            cost: cost.as_ref(),
+        },
         &controller,
-        cost.as_ref(),
         smoothing,
         first,
         3,

@@ -9,7 +9,7 @@ mod shipped;
 
 use shipped::shipped_config;
 use smtgps_shared::local::ilqr::solve_condition;
-use smtgps_shared::local::rollout::{RolloutId, sample_rollout};
+use smtgps_shared::local::rollout::{RolloutId, TaskEnv, TaskId, sample_rollout};
 use smtgps_shared::local::trajectory::rollout_actor;
 use smtgps_shared::method::experiment::{initial_controller, make_cost, make_env};
 use smtgps_shared::policy::{PolicyConfig, PolicyLearner, TaskData};
@@ -38,14 +38,18 @@ fn policy_trained_on_ilqr_samples_swings_up_alone() {
     let init = initial_controller(&config, env.as_mut(), &cond).unwrap();
     let ilqr = config.ilqr();
     let result = solve_condition(
-        env.as_mut(),
-        &cond,
-        cost.as_ref(),
+        &mut TaskEnv {
+            env: env.as_mut(),
+            condition: &cond,
+            cost: cost.as_ref(),
+        },
         init,
         ilqr,
         config.dynamics(),
-        config.run().seed,
-        0,
+        TaskId {
+            run_seed: config.run().seed,
+            task: 0,
+        },
         |_| {},
     )
     .unwrap();
@@ -61,10 +65,12 @@ fn policy_trained_on_ilqr_samples_swings_up_alone() {
             sample: j,
         };
         let s = sample_rollout(
-            env.as_mut(),
-            &cond,
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
             &result.controller,
-            cost.as_ref(),
             ilqr.noise_smoothing,
             id,
             &mut noise,

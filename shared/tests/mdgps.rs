@@ -7,7 +7,7 @@ mod shipped;
 
 use shipped::shipped_config;
 use smtgps_shared::config::Config;
-use smtgps_shared::local::rollout::{RolloutId, sample_rollouts};
+use smtgps_shared::local::rollout::{RolloutId, TaskEnv, sample_rollouts};
 use smtgps_shared::local::trajectory::Trajectory;
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::method::mdgps::{MdgpsOptions, Start, refine_coupled};
@@ -44,10 +44,12 @@ fn a_refinement_starts_from_its_controller_labels_the_kept_states_and_keeps_the_
         };
         let smoothing = config.ilqr().noise_smoothing;
         sample_rollouts(
-            env.as_mut(),
-            &cond,
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
             &start,
-            cost.as_ref(),
             smoothing,
             first,
             count,

@@ -5,7 +5,7 @@
 //! trajectory sampled here is bit-identical to the single-process loop's.
 
 use smtgps_shared::cost::Cost;
-use smtgps_shared::local::controller::affine_gaussian_action;
+use smtgps_shared::local::controller::{Gains, affine_gaussian_action};
 use smtgps_shared::local::rollout::RolloutId;
 use smtgps_shared::local::trajectory::{Actor, RolloutError, TrajectoryBuffers, rollout_into};
 use smtgps_shared::shape::Shape;
@@ -25,7 +25,13 @@ impl Actor for SliceController<'_> {
     /// u = K_t x + k_t + cholᵀ ξ, the arithmetic of `LinearGaussianController::action`.
     fn act(&mut self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
         let c = &self.0;
-        affine_gaussian_action(c.shape, c.gain, c.bias, c.chol_covar, t, x, xi, u);
+        let gains = Gains {
+            shape: c.shape,
+            gain: c.gain,
+            bias: c.bias,
+            chol: c.chol_covar,
+        };
+        affine_gaussian_action(gains, t, x, xi, u);
     }
 }
 
@@ -67,7 +73,7 @@ mod tests {
     use super::*;
     use smtgps_shared::config::Config;
     use smtgps_shared::local::controller::LinearGaussianController;
-    use smtgps_shared::local::rollout::{RolloutId, sample_rollout};
+    use smtgps_shared::local::rollout::{RolloutId, TaskEnv, sample_rollout};
     use smtgps_shared::method::experiment::{make_cost, make_env};
     use smtgps_wire::{
         ControllerSlices, controller_len, split_controller, split_trajectory_mut, trajectory_len,
@@ -97,8 +103,18 @@ mod tests {
             sample: 4,
         };
         let mut noise = Vec::new();
-        let want =
-            sample_rollout(env.as_mut(), &cond, &c, cost.as_ref(), 2.0, id, &mut noise).unwrap();
+        let want = sample_rollout(
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
+            &c,
+            2.0,
+            id,
+            &mut noise,
+        )
+        .unwrap();
         // The controller as it lies in a message.
         let mut payload = Vec::with_capacity(controller_len(shape));
         for part in [&c.gain, &c.bias, &c.covar, &c.chol_covar, &c.inv_covar] {

@@ -247,7 +247,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
 mod tests {
     use super::*;
     use smtgps_process::rollout::rollout_noise;
-    use smtgps_shared::local::rollout::{RolloutId, sample_rollout};
+    use smtgps_shared::local::rollout::{RolloutId, TaskEnv, sample_rollout};
     use smtgps_shared::method::experiment::{initial_controller, make_cost};
     use smtgps_wire::{SCHEMA_VERSION, split_trajectory};
     use std::path::Path;
@@ -337,10 +337,12 @@ mod tests {
                     sample,
                 };
                 sample_rollout(
-                    env.as_mut(),
-                    &cond,
+                    &mut TaskEnv {
+                        env: env.as_mut(),
+                        condition: &cond,
+                        cost: cost.as_ref(),
+                    },
                     &ctrl,
-                    cost.as_ref(),
                     2.0,
                     id,
                     &mut noise,

@@ -446,7 +446,7 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
 #[cfg(test)]
 mod tests {
     use super::*;
-    use smtgps_shared::local::rollout::{RolloutId, sample_rollouts};
+    use smtgps_shared::local::rollout::{RolloutId, TaskEnv, sample_rollouts};
     use smtgps_shared::method::experiment::{make_cost, starting_controller};
     use smtgps_wire::{ControlCommand, split_controller, split_trajectory};
     use std::path::Path;
@@ -489,7 +489,17 @@ mod tests {
         };
         let smoothing = config.ilqr().noise_smoothing;
         let n = config.ilqr().samples;
-        let s = sample_rollouts(env.as_mut(), &cond, &c, cost.as_ref(), smoothing, first, n);
+        let s = sample_rollouts(
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
+            &c,
+            smoothing,
+            first,
+            n,
+        );
         (c, s.unwrap())
     }
 

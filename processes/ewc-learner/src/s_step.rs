@@ -4,7 +4,7 @@ use smtgps_shared::config::Config;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::{
-    PolicyError, PolicyLearner, TaskData, TaskReport, train_task_relabelled,
+    PolicyError, PolicyLearner, RelabelTask, TaskData, TaskReport, train_task_relabelled,
 };
 
 /// The S-step of task `task` (run on the training thread): `train_task_relabelled` with the
@@ -37,12 +37,14 @@ pub fn train_task(
         learner,
         data,
         env.as_mut(),
-        &condition,
-        cost.as_ref(),
-        controller,
+        &RelabelTask {
+            condition: &condition,
+            cost: cost.as_ref(),
+            controller,
+            task: u64::from(task),
+        },
         &config.action_limits(),
         &relabel,
         config.run().seed,
-        u64::from(task),
     )
 }

@@ -2,6 +2,7 @@
 
 use super::*;
 use smtgps_shared::local::ilqr::solve_condition;
+use smtgps_shared::local::rollout::{TaskEnv, TaskId};
 use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_wire::{ControlCommand, split_controller};
 use std::path::Path;
@@ -20,14 +21,18 @@ fn buffers_the_iteration_trains_on_its_successes_and_republishes() {
         smtgps_shared::method::experiment::starting_controller(&config, env.as_mut(), &cond, 1, 0)
             .unwrap();
     let r = solve_condition(
-        env.as_mut(),
-        &cond,
-        cost.as_ref(),
+        &mut TaskEnv {
+            env: env.as_mut(),
+            condition: &cond,
+            cost: cost.as_ref(),
+        },
         init,
         config.ilqr(),
         config.dynamics(),
-        1,
-        0,
+        TaskId {
+            run_seed: 1,
+            task: 0,
+        },
         |_| {},
     )
     .unwrap();

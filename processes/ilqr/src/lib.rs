@@ -20,7 +20,7 @@ use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::ilqr::c_step;
-use smtgps_shared::local::rollout::RolloutId;
+use smtgps_shared::local::rollout::{RolloutId, TaskEnv};
 use smtgps_shared::local::task_loop::{LocalLoop, SampleOutcome};
 use smtgps_shared::method::experiment::{
     fresh_start_beside, make_cost, make_env, starting_controller_beside,
@@ -244,9 +244,11 @@ impl Optimiser {
         debug_assert_eq!(self.local.iteration(), id.1 as usize);
         self.local.record(&outcomes);
         match c_step(
-            self.env.as_mut(),
-            &condition,
-            cost.as_ref(),
+            &mut TaskEnv {
+                env: self.env.as_mut(),
+                condition: &condition,
+                cost: cost.as_ref(),
+            },
             *dynamics,
             &samples,
             controller,

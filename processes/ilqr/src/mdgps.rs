@@ -300,7 +300,7 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
 #[cfg(test)]
 mod tests {
     use super::*;
-    use smtgps_shared::local::rollout::{RolloutId, sample_rollouts};
+    use smtgps_shared::local::rollout::{RolloutId, TaskEnv, sample_rollouts};
     use smtgps_shared::local::trajectory::Trajectory;
     use smtgps_shared::model::dynamics::fit_dynamics;
     use smtgps_wire::split_trajectory;
@@ -333,10 +333,12 @@ mod tests {
         };
         let (n, smoothing) = (config.ilqr().samples, config.ilqr().noise_smoothing);
         let samples: Vec<Trajectory> = sample_rollouts(
-            env.as_mut(),
-            &cond,
+            &mut TaskEnv {
+                env: env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
             &start,
-            cost.as_ref(),
             smoothing,
             first,
             n,

@@ -31,10 +31,12 @@ fn one_step_equals_the_single_process_step_and_repeats_republish() {
                 sample: s as u64,
             };
             sample_rollout(
-                env.as_mut(),
-                &cond,
+                &mut TaskEnv {
+                    env: env.as_mut(),
+                    condition: &cond,
+                    cost: cost.as_ref(),
+                },
                 &init,
-                cost.as_ref(),
                 2.0,
                 id,
                 &mut noise,
@@ -66,9 +68,11 @@ fn one_step_equals_the_single_process_step_and_repeats_republish() {
         sample: 0,
     };
     let want = c_step(
-        env.as_mut(),
-        &cond,
-        cost.as_ref(),
+        &mut TaskEnv {
+            env: env.as_mut(),
+            condition: &cond,
+            cost: cost.as_ref(),
+        },
         &dynamics,
         &views,
         &init,

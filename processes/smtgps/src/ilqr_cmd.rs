@@ -1,6 +1,7 @@
 //! `smtgps ilqr`: the trajectory-centric loop alone on each task condition, printing the cost
 //! per iteration and the final state (no global policy).
 
+use smtgps_shared::local::rollout::{TaskEnv, TaskId};
 use std::path::Path;
 use std::time::Instant;
 
@@ -37,17 +38,7 @@ pub fn run(config_path: &Path, only: Option<usize>) -> anyhow::Result<bool> {
         );
         let start = Instant::now();
         let mut fresh = restarts(&config, cond, config.run().seed, task as u64);
-        let result = solve_condition_restarting(
-            env.as_mut(),
-            cond,
-            cost.as_ref(),
-            init,
-            ilqr,
-            config.dynamics(),
-            config.run().seed,
-            task as u64,
-            &mut fresh,
-            |r| {
+        let result = solve_condition_restarting(&mut TaskEnv { env: env.as_mut(), condition: cond, cost: cost.as_ref() }, init, ilqr, config.dynamics(), TaskId { run_seed: config.run().seed, task: task as u64 }, &mut fresh, |r| {
                 println!(
                     "  iter {:>3}  mean cost {:>12.3}  mean goal error {:>8.4}  successes {}/{}{}{}",
                     r.iteration,
@@ -62,8 +53,7 @@ pub fn run(config_path: &Path, only: Option<usize>) -> anyhow::Result<bool> {
                         _ => String::new(),
                     }
                 )
-            },
-        )
+            })
         .with_context(|| format!("condition {index}"))?;
         let xf = result
             .samples

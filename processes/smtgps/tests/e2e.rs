@@ -4,6 +4,7 @@
 //! `cargo build --release --workspace` (or `cargo test --release --workspace`). Where they are
 //! absent these tests print a notice and skip.
 
+use smtgps_shared::local::rollout::{TaskEnv, TaskId};
 use smtgps_shared::local::search::SearchKind;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -677,14 +678,18 @@ fn check_local_rows_in_process(
         let mut fresh =
             smtgps_shared::method::experiment::restarts(cfg, &cond, cfg.run().seed, task as u64);
         let r = smtgps_shared::local::ilqr::solve_condition_restarting(
-            env,
-            &cond,
-            cost.as_ref(),
+            &mut TaskEnv {
+                env,
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
             init,
             cfg.ilqr(),
             cfg.dynamics(),
-            cfg.run().seed,
-            task as u64,
+            TaskId {
+                run_seed: cfg.run().seed,
+                task: task as u64,
+            },
             &mut fresh,
             |_| {},
         )
@@ -1987,14 +1992,18 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
     .unwrap();
     let mut fresh = smtgps_shared::method::experiment::restarts(&run_config, &cond, seed, 2);
     let r = smtgps_shared::local::ilqr::solve_condition_restarting(
-        env.as_mut(),
-        &cond,
-        cost.as_ref(),
+        &mut TaskEnv {
+            env: env.as_mut(),
+            condition: &cond,
+            cost: cost.as_ref(),
+        },
         init,
         run_config.ilqr(),
         run_config.dynamics(),
-        seed,
-        2,
+        TaskId {
+            run_seed: seed,
+            task: 2,
+        },
         &mut fresh,
         |_| {},
     )

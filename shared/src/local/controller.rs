@@ -51,33 +51,46 @@ impl LinearGaussianController {
 
     /// u = K_t x + k_t + chol(C_t)ᵀ ξ, written into `u` (dU); the mean action where `xi` is None.
     pub fn action(&self, t: usize, x: &[f64], xi: Option<&[f64]>, u: &mut [f64]) {
-        affine_gaussian_action(
-            self.shape,
-            &self.gain,
-            &self.bias,
-            &self.chol_covar,
-            t,
-            x,
-            xi,
-            u,
-        );
+        let gains = Gains {
+            shape: self.shape,
+            gain: &self.gain,
+            bias: &self.bias,
+            chol: &self.chol_covar,
+        };
+        affine_gaussian_action(gains, t, x, xi, u);
     }
 }
 
-/// u = K_t x + k_t + chol_tᵀ ξ over flat controller arrays (`gain` (T, dU, dX), `bias` (T, dU),
-/// upper `chol` (T, dU, dU)), so an owned controller and one read in place from a shared-memory
-/// message compute the same action bit for bit.
-#[allow(clippy::too_many_arguments)]
+/// The flat arrays an action reads: `gain` K (T, dU, dX), `bias` k (T, dU) and the upper
+/// Cholesky factor `chol` of Σ (T, dU, dU), of an owned controller or of one read in place from
+/// a shared-memory message.
+#[derive(Debug, Clone, Copy)]
+pub struct Gains<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
+    /// K.
+    pub gain: &'a [f64],
+    /// k.
+    pub bias: &'a [f64],
+    /// chol(Σ), upper.
+    pub chol: &'a [f64],
+}
+
+/// u = K_t x + k_t + chol_tᵀ ξ over flat controller arrays, so an owned controller and one read
+/// in place from a shared-memory message compute the same action bit for bit.
 pub fn affine_gaussian_action(
-    shape: Shape,
-    gain: &[f64],
-    bias: &[f64],
-    chol: &[f64],
+    gains: Gains<'_>,
     t: usize,
     x: &[f64],
     xi: Option<&[f64]>,
     u: &mut [f64],
 ) {
+    let Gains {
+        shape,
+        gain,
+        bias,
+        chol,
+    } = gains;
     let (dx, du) = (shape.dx, shape.du);
     let gain = &gain[t * du * dx..(t + 1) * du * dx];
     let bias = &bias[t * du..(t + 1) * du];

@@ -6,16 +6,15 @@
 //! The C-step of SMT-GPS is unconstrained (eq. 5); the bound KL(p_new ‖ p_prev) ≤ ε against the
 //! previous controller (ε = kl_step · T) only keeps each step where the fitted dynamics are valid.
 
-use crate::cost::Cost;
 use crate::cost::expansion::CostExpansion;
 use crate::local::config::IlqrConfig;
 use crate::local::controller::LinearGaussianController;
 use crate::local::error::IlqrError;
 use crate::local::lqr::{DynamicsRef, LqrError, backward_unconstrained};
 use crate::local::optimizer::{StepOutcome, StepProblem};
-use crate::local::rollout::{RolloutId, sample_rollout};
+use crate::local::rollout::{RolloutId, TaskEnv, TaskId, sample_rollout};
 use crate::local::task_loop::{IterationReport, LocalLoop, SampleOutcome, Verdict};
-use crate::local::trajectory::{Trajectory, rollout};
+use crate::local::trajectory::Trajectory;
 use crate::model::dynamics::{
     DynamicsConfig, FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics,
 };
@@ -43,11 +42,8 @@ pub struct ConditionResult {
 /// dynamics fitted to an iteration's samples (`samples`: each one's states and actions). The
 /// `best-eta` rule rolls candidates out in `env` at `condition`, seeded from `ids` (run seed,
 /// task, iteration), so it is reproducible wherever it runs.
-#[allow(clippy::too_many_arguments)]
 pub fn c_step<'a>(
-    env: &mut dyn Environment,
-    condition: &[f64],
-    cost: &dyn Cost,
+    task: &mut TaskEnv<'_>,
     dynamics: impl Into<DynamicsRef<'a>>,
     samples: &[(&[f64], &[f64])],
     controller: &LinearGaussianController,
@@ -56,9 +52,9 @@ pub fn c_step<'a>(
     ids: RolloutId,
 ) -> Result<StepOutcome, IlqrError> {
     let mut problem = StepProblem {
-        env,
-        condition,
-        cost,
+        env: &mut *task.env,
+        condition: task.condition,
+        cost: task.cost,
         dynamics: dynamics.into(),
         samples,
         ids,
@@ -67,28 +63,21 @@ pub fn c_step<'a>(
 }
 
 /// Runs the loop on one condition from `initial` and reports every iteration to `progress`.
-#[allow(clippy::too_many_arguments)]
 pub fn solve_condition(
-    env: &mut dyn Environment,
-    condition: &[f64],
-    cost: &dyn Cost,
+    task: &mut TaskEnv<'_>,
     initial: LinearGaussianController,
     config: &IlqrConfig,
     dynamics_config: &DynamicsConfig,
-    run_seed: u64,
-    task: u64,
+    id: TaskId,
     progress: impl FnMut(&IterationReport),
 ) -> Result<ConditionResult, IlqrError> {
     let mut never = Restarts::never();
     solve_condition_restarting(
-        env,
-        condition,
-        cost,
+        task,
         initial,
         config,
         dynamics_config,
-        run_seed,
-        task,
+        id,
         &mut never,
         progress,
     )
@@ -135,8 +124,7 @@ pub struct LocalState {
     pub dynamics: Option<LinearGaussianDynamics>,
     prior: GmmPrior,
     fit_options: FitOptions,
-    run_seed: u64,
-    task: u64,
+    id: TaskId,
 }
 
 impl LocalState {
@@ -145,43 +133,32 @@ impl LocalState {
         initial: LinearGaussianController,
         config: &IlqrConfig,
         dynamics_config: &DynamicsConfig,
-        run_seed: u64,
-        task: u64,
+        id: TaskId,
     ) -> Self {
         LocalState {
             controller: initial,
             eta: config.initial_eta,
             dynamics: None,
-            prior: dynamics_config.prior_for_task(run_seed, task),
+            prior: dynamics_config.prior_for_task(id.run_seed, id.task),
             fit_options: dynamics_config.fit_options(),
-            run_seed,
-            task,
+            id,
         }
     }
 
     /// Iteration `iteration`'s N rollouts of the controller (samples 0..N).
     pub fn sample(
         &self,
-        env: &mut dyn Environment,
-        condition: &[f64],
-        cost: &dyn Cost,
+        task: &mut TaskEnv<'_>,
         config: &IlqrConfig,
         iteration: usize,
     ) -> Result<Vec<Trajectory>, IlqrError> {
         let mut noise = Vec::new();
         (0..config.samples)
             .map(|sample| {
-                let id = RolloutId {
-                    run_seed: self.run_seed,
-                    task: self.task,
-                    iteration: iteration as u64,
-                    sample: sample as u64,
-                };
+                let id = self.id.rollout(iteration as u64, sample as u64);
                 sample_rollout(
-                    env,
-                    condition,
+                    task,
                     &self.controller,
-                    cost,
                     config.noise_smoothing,
                     id,
                     &mut noise,
@@ -199,32 +176,30 @@ impl LocalState {
     /// it (`noiseless_success`); it is not one of the iteration's samples (the fit never sees it).
     pub fn noiseless_outcome(
         &self,
-        env: &mut dyn Environment,
-        condition: &[f64],
-        cost: &dyn Cost,
+        task: &mut TaskEnv<'_>,
         config: &IlqrConfig,
         iteration: usize,
     ) -> Result<Option<SampleOutcome>, IlqrError> {
         if !config.noiseless_success {
             return Ok(None);
         }
-        let tr = rollout(env, condition, &self.controller, None, cost).map_err(|source| {
-            IlqrError::Rollout {
+        let tr = task
+            .rollout(&self.controller, None)
+            .map_err(|source| IlqrError::Rollout {
                 iteration,
                 sample: config.samples,
                 source,
-            }
-        })?;
-        Ok(Some(SampleOutcome::of(&*env, config, &tr.xs, &tr.costs)))
+            })?;
+        Ok(Some(SampleOutcome::of(
+            &*task.env, config, &tr.xs, &tr.costs,
+        )))
     }
 
     /// The fit on iteration `iteration`'s `samples` and the C-step (lines 5–7): the controller
     /// is then the step's. Returns the step.
     pub fn improve(
         &mut self,
-        env: &mut dyn Environment,
-        condition: &[f64],
-        cost: &dyn Cost,
+        task: &mut TaskEnv<'_>,
         config: &IlqrConfig,
         samples: &[Trajectory],
         iteration: usize,
@@ -241,16 +216,9 @@ impl LocalState {
         let fitted = fit_dynamics(&xs, &us, shape, n, &mut self.prior, &self.fit_options)
             .map_err(|source| IlqrError::Dynamics { iteration, source })?;
         let views: Vec<(&[f64], &[f64])> = samples.iter().map(|s| (&s.xs[..], &s.us[..])).collect();
-        let ids = RolloutId {
-            run_seed: self.run_seed,
-            task: self.task,
-            iteration: iteration as u64,
-            sample: 0,
-        };
+        let ids = self.id.rollout(iteration as u64, 0);
         let step = c_step(
-            env,
-            condition,
-            cost,
+            task,
             &fitted,
             &views,
             &self.controller,
@@ -272,29 +240,25 @@ impl LocalState {
 }
 
 /// [`solve_condition`] with fresh starts of a stalled loop.
-#[allow(clippy::too_many_arguments)]
 pub fn solve_condition_restarting(
-    env: &mut dyn Environment,
-    condition: &[f64],
-    cost: &dyn Cost,
+    task: &mut TaskEnv<'_>,
     initial: LinearGaussianController,
     config: &IlqrConfig,
     dynamics_config: &DynamicsConfig,
-    run_seed: u64,
-    task: u64,
+    id: TaskId,
     restarts: &mut Restarts<'_>,
     mut progress: impl FnMut(&IterationReport),
 ) -> Result<ConditionResult, IlqrError> {
-    let mut state = LocalState::new(initial, config, dynamics_config, run_seed, task);
+    let mut state = LocalState::new(initial, config, dynamics_config, id);
     let mut local = LocalLoop::new(config).with_retry_after(restarts.after);
     loop {
         let iteration = local.iteration();
-        let samples = state.sample(env, condition, cost, config, iteration)?;
+        let samples = state.sample(task, config, iteration)?;
         let outcomes: Vec<SampleOutcome> = samples
             .iter()
-            .map(|s| SampleOutcome::of(&*env, config, &s.xs, &s.costs))
+            .map(|s| SampleOutcome::of(&*task.env, config, &s.xs, &s.costs))
             .collect();
-        let noiseless = state.noiseless_outcome(env, condition, cost, config, iteration)?;
+        let noiseless = state.noiseless_outcome(task, config, iteration)?;
         match local.record_with_noiseless(&outcomes, noiseless) {
             Verdict::Step => {}
             verdict => {
@@ -310,13 +274,13 @@ pub fn solve_condition_restarting(
                 });
             }
         }
-        let step = state.improve(env, condition, cost, config, &samples, iteration)?;
+        let step = state.improve(task, config, &samples, iteration)?;
         local.stepped(step.kl, step.eta);
         if let Some(r) = local.last() {
             progress(r);
         }
         if let Some(attempt) = local.fresh_start()
-            && let Some(c) = (restarts.start)(env, attempt)?
+            && let Some(c) = (restarts.start)(&mut *task.env, attempt)?
         {
             state.start_afresh(c, config);
         }

@@ -20,7 +20,7 @@ use crate::local::controller::LinearGaussianController;
 use crate::local::error::IlqrError;
 use crate::local::lqr::{DynamicsRef, LqrError, LqrOptions, backward, update};
 use crate::local::pi2::{Pi2Error, Pi2Params, pi2_step};
-use crate::local::rollout::{RolloutId, sample_rollout};
+use crate::local::rollout::{RolloutId, TaskEnv, sample_rollout};
 use crate::local::trajectory::{RolloutError, rollout};
 use smtgps_sim::env::Environment;
 
@@ -200,11 +200,8 @@ pub fn eta_rungs([lo, hi]: [f64; 2]) -> impl Iterator<Item = f64> {
 /// The `best-eta` score of `c`: the mean cost of `rollouts` noisy rollouts from `condition`
 /// (smoothed by `noise_smoothing`), seeded from `ids`' run seed, task and iteration in a stream
 /// of their own (samples 0..rollouts), so every candidate of a step meets the same noise.
-#[allow(clippy::too_many_arguments)]
 pub fn rollout_score(
-    env: &mut dyn Environment,
-    condition: &[f64],
-    cost: &dyn Cost,
+    task: &mut TaskEnv<'_>,
     c: &LinearGaussianController,
     noise_smoothing: f64,
     ids: RolloutId,
@@ -218,8 +215,7 @@ pub fn rollout_score(
             sample: j as u64,
             ..ids
         };
-        let tr = sample_rollout(env, condition, c, cost, noise_smoothing, id, noise)
-            .map_err(|e| (j, e))?;
+        let tr = sample_rollout(task, c, noise_smoothing, id, noise).map_err(|e| (j, e))?;
         total += tr.total_cost();
     }
     Ok(total / rollouts as f64)
@@ -261,10 +257,13 @@ impl BestEtaLqr {
         c: &LinearGaussianController,
         noise: &mut Vec<f64>,
     ) -> Result<f64, IlqrError> {
+        let mut task = TaskEnv {
+            env: &mut *problem.env,
+            condition: problem.condition,
+            cost: problem.cost,
+        };
         rollout_score(
-            problem.env,
-            problem.condition,
-            problem.cost,
+            &mut task,
             c,
             self.noise_smoothing,
             problem.ids,

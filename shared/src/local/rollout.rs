@@ -10,54 +10,80 @@ use crate::rng::Rng;
 use crate::shape::Shape;
 use smtgps_sim::env::Environment;
 
+/// A task condition on its system: the environment, the initial state x0 (`condition`) and the
+/// cost ℓ that scores every rollout from it.
+pub struct TaskEnv<'a> {
+    /// The environment the rollouts run in.
+    pub env: &'a mut dyn Environment,
+    /// x0.
+    pub condition: &'a [f64],
+    /// ℓ.
+    pub cost: &'a dyn Cost,
+}
+
+impl TaskEnv<'_> {
+    /// One rollout of `controller` with exploration noise `noise` (None: its mean).
+    pub fn rollout(
+        &mut self,
+        controller: &LinearGaussianController,
+        noise: Option<&[f64]>,
+    ) -> Result<Trajectory, RolloutError> {
+        rollout(self.env, self.condition, controller, noise, self.cost)
+    }
+}
+
+/// The task a run is learning, which seeds its rollouts with their iteration and sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct TaskId {
+    /// The run's seed.
+    pub run_seed: u64,
+    /// Task index (position in the arrival order).
+    pub task: u64,
+}
+
+impl TaskId {
+    /// Rollout `sample` of `iteration`.
+    pub fn rollout(self, iteration: u64, sample: u64) -> RolloutId {
+        RolloutId {
+            run_seed: self.run_seed,
+            task: self.task,
+            iteration,
+            sample,
+        }
+    }
+}
+
 /// Draws the `sample`-th rollout of an iteration: seeded from (run seed, task, iteration,
 /// sample), so it does not depend on which process or thread runs it.
-#[allow(clippy::too_many_arguments)]
 pub fn sample_rollout(
-    env: &mut dyn Environment,
-    condition: &[f64],
+    task: &mut TaskEnv<'_>,
     controller: &LinearGaussianController,
-    cost: &dyn Cost,
     noise_smoothing: f64,
     ids: RolloutId,
     noise: &mut Vec<f64>,
 ) -> Result<Trajectory, RolloutError> {
     rollout_noise(controller.shape, noise_smoothing, ids, noise);
-    rollout(env, condition, controller, Some(noise), cost)
+    task.rollout(controller, Some(noise))
 }
 
 /// `count` rollouts of `controller` from `first` on: samples first.sample, first.sample + 1,
 /// …, each seeded as [`sample_rollout`] seeds it.
 pub fn sample_rollouts(
-    env: &mut dyn Environment,
-    condition: &[f64],
+    task: &mut TaskEnv<'_>,
     controller: &LinearGaussianController,
-    cost: &dyn Cost,
     noise_smoothing: f64,
     first: RolloutId,
     count: usize,
 ) -> Result<Vec<Trajectory>, RolloutError> {
-    collect_rollouts(
-        env,
-        condition,
-        controller,
-        cost,
-        noise_smoothing,
-        first,
-        count,
-        1.0,
-    )
+    collect_rollouts(task, controller, noise_smoothing, first, count, 1.0)
 }
 
 /// D_m's extra rollouts: [`sample_rollouts`] with each rollout's noise multiplied by `scale`
 /// (`[pipeline] collect_noise`; 1: the same rollouts, 0: the controller's mean). The labels stay
 /// the controller's own, so a larger scale spreads D_m around its path while it steers.
-#[allow(clippy::too_many_arguments)]
 pub fn collect_rollouts(
-    env: &mut dyn Environment,
-    condition: &[f64],
+    task: &mut TaskEnv<'_>,
     controller: &LinearGaussianController,
-    cost: &dyn Cost,
     noise_smoothing: f64,
     first: RolloutId,
     count: usize,
@@ -72,7 +98,7 @@ pub fn collect_rollouts(
             };
             rollout_noise(controller.shape, noise_smoothing, id, &mut noise);
             scale_noise(&mut noise, scale);
-            rollout(env, condition, controller, Some(&noise), cost)
+            task.rollout(controller, Some(&noise))
         })
         .collect()
 }

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::cost::Cost;
 use crate::local::controller::LinearGaussianController;
 use crate::local::noise::smoothed_noise;
+use crate::local::rollout::{TaskEnv, TaskId};
 use crate::local::trajectory::{RolloutError, rollout};
 use crate::rng::{Rng, mix_seed};
 use crate::shape::Shape;
@@ -159,30 +160,24 @@ const SEARCH_STREAM: u64 = 0x5EA2_C4F1_0000_0001;
 /// is clipped to them, so the sequence is what the actuator can do). `best_per_round` follows
 /// the search that won; `rollouts` counts them all.
 pub fn cross_entropy(
-    env: &mut dyn Environment,
-    condition: &[f64],
-    cost: &dyn Cost,
+    task: &mut TaskEnv<'_>,
     limits: &[f64],
     config: &SearchConfig,
-    run_seed: u64,
-    task: u64,
+    id: TaskId,
 ) -> Result<SearchResult, RolloutError> {
-    cross_entropy_attempt(env, condition, cost, limits, config, run_seed, task, 0)
+    cross_entropy_attempt(task, limits, config, id, 0)
 }
 
 /// [`cross_entropy`] for a stalled local loop's `attempt`-th fresh start (0: the first search):
 /// its searches take the streams after the earlier attempts' (`attempt` × `restarts` on).
-#[allow(clippy::too_many_arguments)]
 pub fn cross_entropy_attempt(
-    env: &mut dyn Environment,
-    condition: &[f64],
-    cost: &dyn Cost,
+    on: &mut TaskEnv<'_>,
     limits: &[f64],
     config: &SearchConfig,
-    run_seed: u64,
-    task: u64,
+    id: TaskId,
     attempt: usize,
 ) -> Result<SearchResult, RolloutError> {
+    let TaskId { run_seed, task } = id;
     let mut best: Option<SearchResult> = None;
     for r in 0..config.restarts {
         let restart = attempt * config.restarts + r;
@@ -192,7 +187,7 @@ pub fn cross_entropy_attempt(
         } else {
             mix_seed(run_seed, &[task, restart as u64], SEARCH_STREAM)
         };
-        let found = search_once(env, condition, cost, limits, config, stream, task)?;
+        let found = search_once(on.env, on.condition, on.cost, limits, config, stream, task)?;
         best = Some(match best {
             Some(b) if b.cost <= found.cost => b,
             _ => found,
@@ -286,7 +281,16 @@ mod tests {
             ..SearchConfig::default()
         };
         let run = |env: &mut Pendulum, seed| {
-            cross_entropy(env, &cond, &cost, &[2.0], &config, seed, 0).unwrap()
+            let mut task = TaskEnv {
+                env,
+                condition: &cond,
+                cost: &cost,
+            };
+            let id = TaskId {
+                run_seed: seed,
+                task: 0,
+            };
+            cross_entropy(&mut task, &[2.0], &config, id).unwrap()
         };
         let a = run(&mut env, 1);
         let zero = LinearGaussianController::zero(Shape::new(100, 2, 1), 1.0);
@@ -310,7 +314,16 @@ mod tests {
             restarts: 3,
             ..config.clone()
         };
-        let b = cross_entropy(&mut env, &cond, &cost, &[2.0], &three, 1, 0).unwrap();
+        let mut task = TaskEnv {
+            env: &mut env,
+            condition: &cond,
+            cost: &cost,
+        };
+        let id = TaskId {
+            run_seed: 1,
+            task: 0,
+        };
+        let b = cross_entropy(&mut task, &[2.0], &three, id).unwrap();
         assert!(b.cost <= a.cost);
         assert_eq!(b.rollouts, 960);
     }

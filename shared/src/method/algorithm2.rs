@@ -9,7 +9,7 @@ use crate::config::Config;
 use crate::cost::Cost;
 use crate::local::error::IlqrError;
 use crate::local::ilqr::LocalState;
-use crate::local::rollout::{RolloutId, collect_rollouts};
+use crate::local::rollout::{RolloutId, TaskEnv, TaskId, collect_rollouts};
 use crate::local::task_loop::IterationReport;
 use crate::local::task_loop::SampleOutcome;
 use crate::local::trajectory::{RolloutError, Trajectory, rollout_actor};
@@ -18,7 +18,7 @@ use crate::method::experiment::{
 };
 use crate::method::observe::{At, Event, Observer, report_sampled};
 use crate::method::sequence::{Next, Sequence};
-use crate::policy::{PolicyError, PolicyLearner, TaskData, train_task_relabelled};
+use crate::policy::{PolicyError, PolicyLearner, RelabelTask, TaskData, train_task_relabelled};
 use smtgps_sim::env::Environment;
 
 /// What can stop the in-process Algorithm 2.
@@ -97,17 +97,30 @@ pub fn run_algorithm2(
             Next::Sample { iteration, .. } => {
                 if state.as_ref().is_none_or(|(task, _)| *task != m) {
                     let init = starting_controller(config, env.as_mut(), cond, seed, m as u64)?;
-                    let s = LocalState::new(init, &ilqr, config.dynamics(), seed, m as u64);
+                    let id = TaskId {
+                        run_seed: seed,
+                        task: m as u64,
+                    };
+                    let s = LocalState::new(init, &ilqr, config.dynamics(), id);
                     state = Some((m, s));
                 }
                 let (_, s) = state.as_ref().expect("set above");
-                samples = s.sample(env.as_mut(), cond, cost.as_ref(), &ilqr, iteration)?;
+                let mut task = TaskEnv {
+                    env: env.as_mut(),
+                    condition: cond,
+                    cost: cost.as_ref(),
+                };
+                samples = s.sample(&mut task, &ilqr, iteration)?;
                 let outcomes: Vec<SampleOutcome> = samples
                     .iter()
                     .map(|t| SampleOutcome::of(env.as_ref(), &ilqr, &t.xs, &t.costs))
                     .collect();
-                let noiseless =
-                    s.noiseless_outcome(env.as_mut(), cond, cost.as_ref(), &ilqr, iteration)?;
+                let mut task = TaskEnv {
+                    env: env.as_mut(),
+                    condition: cond,
+                    cost: cost.as_ref(),
+                };
+                let noiseless = s.noiseless_outcome(&mut task, &ilqr, iteration)?;
                 let verdict = seq.sampled_with_noiseless(&outcomes, noiseless);
                 let (n, max) = (ilqr.samples, ilqr.max_iterations);
                 report_sampled(observer, at, &seq, verdict, n, max);
@@ -118,14 +131,12 @@ pub fn run_algorithm2(
                 ..
             } => {
                 let (_, s) = state.as_mut().expect("sampled before");
-                let step = s.improve(
-                    env.as_mut(),
-                    cond,
-                    cost.as_ref(),
-                    &ilqr,
-                    &samples,
-                    iteration,
-                )?;
+                let mut task = TaskEnv {
+                    env: env.as_mut(),
+                    condition: cond,
+                    cost: cost.as_ref(),
+                };
+                let step = s.improve(&mut task, &ilqr, &samples, iteration)?;
                 seq.improved(step.kl, step.eta);
                 if let Some(attempt) = fresh
                     && let Some(c) =
@@ -207,13 +218,15 @@ impl DeferredStep {
             learner,
             &self.data,
             env,
-            &self.condition,
-            cost.as_ref(),
-            &self.controller,
+            &RelabelTask {
+                condition: &self.condition,
+                cost: cost.as_ref(),
+                controller: &self.controller,
+                task: self.task as u64,
+            },
             &config.action_limits(),
             &config.policy().relabel(),
             config.run().seed,
-            self.task as u64,
         )?;
         Ok(())
     }
@@ -238,11 +251,14 @@ fn collect(
         iteration: step.iteration as u64,
         sample: ilqr.samples as u64,
     };
+    let mut task = TaskEnv {
+        env: &mut *env,
+        condition: step.condition,
+        cost: step.cost,
+    };
     let extra = collect_rollouts(
-        env,
-        step.condition,
+        &mut task,
         &state.controller,
-        step.cost,
         ilqr.noise_smoothing,
         first,
         config.pipeline().collect_samples,

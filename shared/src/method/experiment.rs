@@ -7,6 +7,7 @@ use crate::cost::{Cost, PegCost, PendulumCost, PendulumCostParams};
 use crate::local::controller::LinearGaussianController;
 use crate::local::ilqr::{GuessedDynamicsInit, initial_controller_guessed};
 use crate::local::lqr::LqrError;
+use crate::local::rollout::{TaskEnv, TaskId};
 use crate::local::search::{SearchCost, SearchKind, cross_entropy_attempt};
 use crate::local::trajectory::{RolloutError, Trajectory, rollout};
 use crate::shape::Shape;
@@ -162,24 +163,25 @@ pub fn fresh_start(
             let d = env.dims();
             let shape = Shape::new(d.horizon, d.dx, d.du);
             let cost = make_search_cost(config, condition);
-            let found = cross_entropy_attempt(
+            let mut on = TaskEnv {
                 env,
                 condition,
-                cost.as_ref(),
-                &config.action_limits(),
-                search,
-                run_seed,
-                task,
-                attempt,
-            )?;
+                cost: cost.as_ref(),
+            };
+            let id = TaskId { run_seed, task };
+            let found =
+                cross_entropy_attempt(&mut on, &config.action_limits(), search, id, attempt)?;
             Ok(Some(found.controller(shape, search.variance)))
         }
         SearchKind::Model => {
             let cost = make_search_cost(config, condition);
-            let found = crate::local::teacher::learn::learn_teacher(
+            let mut on = TaskEnv {
                 env,
                 condition,
-                cost.as_ref(),
+                cost: cost.as_ref(),
+            };
+            let found = crate::local::teacher::learn::learn_teacher(
+                &mut on,
                 config.ilqr(),
                 &config.action_limits(),
                 config.model(),

@@ -73,36 +73,26 @@ pub struct Relabel {
 /// Seeds of the relabelling rollouts: a stream apart from the local loop's.
 const RELABEL_STREAM: u64 = 2 << 40;
 
-/// Trains task `task` at `condition`: `steps_per_task` Adam steps on D_m (`data`), then
+/// Trains on `teacher`'s task: `steps_per_task` Adam steps on D_m (`data`), then
 /// `relabel.rounds` rounds of relabelled policy rollouts, each followed by `relabel.steps` steps
 /// on the grown data; the last adds the anchor. Rollouts are seeded from (run seed, task, round,
 /// rollout).
-#[allow(clippy::too_many_arguments)]
 pub fn train_task_relabelled(
     learner: &mut PolicyLearner,
     data: &TaskData,
     env: &mut dyn Environment,
-    condition: &[f64],
-    cost: &dyn Cost,
-    controller: &LinearGaussianController,
+    teacher: &RelabelTask<'_>,
     limits: &[f64],
     relabel: &Relabel,
     run_seed: u64,
-    task: u64,
 ) -> Result<TaskReport, PolicyError> {
     if relabel.rounds == 0 {
         return learner.train_task(data);
     }
     learner.train(data, learner.config().steps_per_task)?;
     let mut grown = data.clone();
-    let teacher = RelabelTask {
-        condition,
-        cost,
-        controller,
-        task,
-    };
     for round in 0..relabel.rounds {
-        let extra = relabel_round(learner, env, &teacher, limits, relabel, run_seed, round)?;
+        let extra = relabel_round(learner, env, teacher, limits, relabel, run_seed, round)?;
         grown = TaskData::merged(&[&grown, &extra])?;
         if round + 1 < relabel.rounds {
             learner.train(&grown, relabel.steps)?;
@@ -320,13 +310,15 @@ mod tests {
             &mut none,
             &data,
             &mut env,
-            &cond,
-            &cost,
-            &teacher,
+            &RelabelTask {
+                condition: &cond,
+                cost: &cost,
+                controller: &teacher,
+                task: 0,
+            },
             &[2.0],
             &off,
             1,
-            0,
         )
         .unwrap();
         assert_eq!(none, plain);
@@ -337,13 +329,15 @@ mod tests {
             &mut relabelled,
             &data,
             &mut env,
-            &cond,
-            &cost,
-            &teacher,
+            &RelabelTask {
+                condition: &cond,
+                cost: &cost,
+                controller: &teacher,
+                task: 0,
+            },
             &[2.0],
             &on,
             1,
-            0,
         )
         .unwrap();
         assert_eq!(relabelled.anchors().len(), 1);

@@ -22,10 +22,10 @@
 // Row-major matrix arithmetic by index reads as the maths it writes out.
 #![allow(clippy::needless_range_loop)]
 
-use crate::cost::Cost;
 use crate::local::config::IlqrConfig;
 use crate::local::controller::LinearGaussianController;
 use crate::local::noise::smoothed_noise;
+use crate::local::rollout::TaskEnv;
 use crate::local::task_loop::SampleOutcome;
 use crate::local::teacher::ModelConfig;
 use crate::local::teacher::plan::{
@@ -135,17 +135,16 @@ pub fn plan_controller(
 
 /// Runs the loop at `condition` (module docs): `cost` scores plans and executions, `ilqr` gives
 /// the success test, `limits` the actuator's bounds, `variance` the teacher's C = variance · I.
-#[allow(clippy::too_many_arguments)]
 pub fn learn_teacher(
-    env: &mut dyn Environment,
-    condition: &[f64],
-    cost: &dyn Cost,
+    task: &mut TaskEnv<'_>,
     ilqr: &IlqrConfig,
     limits: &[f64],
     config: &ModelConfig,
     variance: f64,
     seeds: (u64, u64, usize),
 ) -> Result<Teacher, TeacherError> {
+    let env: &mut dyn Environment = &mut *task.env;
+    let (condition, cost) = (task.condition, task.cost);
     let (run_seed, task, attempt) = seeds;
     let d = env.dims();
     let shape = Shape::new(d.horizon, d.dx, d.du);
@@ -300,17 +299,12 @@ mod tests {
         let cond = config.conditions()[3].clone();
         let cost = make_search_cost(config, &cond);
         let (limits, ilqr) = (config.action_limits(), config.ilqr());
-        learn_teacher(
+        let mut task = TaskEnv {
             env,
-            &cond,
-            cost.as_ref(),
-            ilqr,
-            &limits,
-            config.model(),
-            1e-4,
-            (1, 3, 0),
-        )
-        .unwrap()
+            condition: &cond,
+            cost: cost.as_ref(),
+        };
+        learn_teacher(&mut task, ilqr, &limits, config.model(), 1e-4, (1, 3, 0)).unwrap()
     }
 
     /// A shipped pendulum config's settings.

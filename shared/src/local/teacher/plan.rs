@@ -250,7 +250,6 @@ fn expand(model: &RffModel, cost: &dyn Cost, plan: &Plan) -> Expansion {
 /// Levenberg–Marquardt term μ on V_xx (Q_uu + μ BᵀB, Q_ux + μ BᵀA). `gradients = false` drops
 /// the first-order terms (ℓ_x, ℓ_u): then K_t are the time-varying LQR gains about the plan.
 /// None when a Q_uu is not positive definite.
-#[allow(clippy::too_many_arguments)]
 fn backward(
     e: &Expansion,
     plan: &Plan,
@@ -386,7 +385,6 @@ fn backward(
 
 /// The plan's new actions under step size α: u_t = ū_t + α k_t + K_t (x_t − x̄_t), clipped to
 /// the box, on the model.
-#[allow(clippy::too_many_arguments)]
 fn line_step(
     model: &RffModel,
     cost: &dyn Cost,

@@ -11,7 +11,7 @@ use crate::model::dynamics::LinearGaussianDynamics;
 use crate::cost::Cost;
 use crate::local::config::{IlqrConfig, StepRule};
 use crate::local::optimizer::{eta_rungs, rollout_score};
-use crate::local::rollout::RolloutId;
+use crate::local::rollout::{RolloutId, TaskEnv};
 use smtgps_sim::env::Environment;
 
 use super::MdgpsError;
@@ -171,11 +171,14 @@ impl ConditionState {
                 } = system;
                 let mut noise = Vec::new();
                 let (smoothing, rollouts) = (ilqr.noise_smoothing, ilqr.evaluation_rollouts);
+                let mut task = TaskEnv {
+                    env,
+                    condition,
+                    cost,
+                };
                 let rate = |c: &LinearGaussianController| {
-                    rollout_score(
-                        &mut *env, condition, cost, c, smoothing, ids, rollouts, &mut noise,
-                    )
-                    .map_err(|(_, e)| MdgpsError::Rollout(e))
+                    rollout_score(&mut task, c, smoothing, ids, rollouts, &mut noise)
+                        .map_err(|(_, e)| MdgpsError::Rollout(e))
                 };
                 self.c_step_best_eta(reference, eta_rungs(ilqr.eta_ladder), rate)
             }

@@ -4,7 +4,7 @@
 use crate::config::Config;
 use crate::cost::expansion::CostExpansion;
 use crate::local::controller::LinearGaussianController;
-use crate::local::rollout::{RolloutId, sample_rollouts};
+use crate::local::rollout::{RolloutId, TaskEnv, sample_rollouts};
 use crate::local::trajectory::{Trajectory, rollout_actor};
 use crate::method::experiment::{make_cost, make_env, starting_controller};
 use crate::model::dynamics::{LinearGaussianDynamics, fit_dynamics};
@@ -141,9 +141,9 @@ fn starting_point(
     }
 }
 
-/// Steps 1-2 for condition m: N samples of `controller` seeded at `iteration`, the dynamics
-/// fitted to them with the condition's prior, and the cost expanded around them.
-#[allow(clippy::too_many_arguments)]
+/// Steps 1-2 for condition m: N samples of `controller` from `first` on (run seed, the
+/// condition's task id, the iteration), the dynamics fitted to them with the condition's prior,
+/// and the cost expanded around them.
 fn sample_and_fit(
     config: &Config,
     env: &mut dyn smtgps_sim::env::Environment,
@@ -151,22 +151,18 @@ fn sample_and_fit(
     m: usize,
     controller: &LinearGaussianController,
     prior: &mut crate::model::dynamics::GmmPrior,
-    run_seed: u64,
-    iteration: usize,
+    first: RolloutId,
 ) -> Result<(Vec<Trajectory>, LinearGaussianDynamics, CostExpansion), MdgpsError> {
     let ilqr = config.ilqr();
     let shape = controller.shape;
-    let first = RolloutId {
-        run_seed,
-        task: conds.ids[m],
-        iteration: iteration as u64,
-        sample: 0,
+    let mut task = TaskEnv {
+        env,
+        condition: &conds.states[m],
+        cost: conds.costs[m].as_ref(),
     };
     let samples = sample_rollouts(
-        env,
-        &conds.states[m],
+        &mut task,
         controller,
-        conds.costs[m].as_ref(),
         ilqr.noise_smoothing,
         first,
         ilqr.samples,
@@ -272,6 +268,12 @@ fn mdgps_on(
                 condition: m,
                 iteration,
             } => {
+                let first = RolloutId {
+                    run_seed,
+                    task: conds.ids[m],
+                    iteration: (first_iteration + iteration) as u64,
+                    sample: 0,
+                };
                 let (s, dynamics, expansion) = sample_and_fit(
                     config,
                     env.as_mut(),
@@ -279,8 +281,7 @@ fn mdgps_on(
                     m,
                     states[m].controller(),
                     &mut priors[m],
-                    run_seed,
-                    first_iteration + iteration,
+                    first,
                 )?;
                 let (lo, hi) = (options.min_step_mult, options.max_step_mult);
                 states[m].fitted(dynamics, expansion, lo, hi)?;

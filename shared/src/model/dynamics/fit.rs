@@ -180,7 +180,8 @@ pub fn fit_with_priors(
                 m: sp.m[t],
                 n0: sp.n0[t],
             });
-            fit_step(x, u, shape, n, t, prior_t, options, &mut w, out)?;
+            let samples = Samples { x, u, shape, n };
+            fit_step(samples, t, prior_t, options, &mut w, out)?;
             let ok = out.fm[t * dx * nxu..(t + 1) * dx * nxu]
                 .iter()
                 .chain(&out.fv[t * dx..(t + 1) * dx])
@@ -270,20 +271,26 @@ impl StepWork {
     }
 }
 
-/// Fits step t into `out`: the samples' joint Gaussian over [x_t; u_t; x_{t+1}], with the
-/// step's prior if any, regularised and conditioned on xu.
-#[allow(clippy::too_many_arguments)]
-fn fit_step(
-    x: &[f64],
-    u: &[f64],
+/// The N samples a fit reads: states `x` (N, T, dX) and actions `u` (N, T, dU), row-major.
+#[derive(Clone, Copy)]
+struct Samples<'a> {
+    x: &'a [f64],
+    u: &'a [f64],
     shape: Shape,
     n: usize,
+}
+
+/// Fits step t into `out`: the samples' joint Gaussian over [x_t; u_t; x_{t+1}], with the
+/// step's prior if any, regularised and conditioned on xu.
+fn fit_step(
+    samples: Samples<'_>,
     t: usize,
     prior: Option<StepPrior<'_>>,
     options: &FitOptions,
     w: &mut StepWork,
     out: &mut LinearGaussianDynamics,
 ) -> Result<(), DynamicsError> {
+    let Samples { x, u, shape, n } = samples;
     sample_moments(x, u, shape, n, t, w);
     let d = shape.d();
     let nf = n as f64;
