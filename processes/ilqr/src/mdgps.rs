@@ -42,7 +42,6 @@ pub struct MdgpsOptimiser {
     env: Box<dyn Environment>,
     shape: Shape,
     n: usize,
-    epsilon: f64,
     options: MdgpsOptions,
     conditions: BTreeMap<u32, Condition>,
 }
@@ -54,7 +53,6 @@ impl MdgpsOptimiser {
         let shape = shape_of(env.as_ref());
         Ok(MdgpsOptimiser {
             n: config.ilqr().samples,
-            epsilon: config.ilqr().epsilon(shape.t),
             options: config.mdgps_options(),
             shape,
             env,
@@ -159,7 +157,7 @@ impl MdgpsOptimiser {
         if !self.ready_for(id) {
             return Step::NotReady;
         }
-        let (epsilon, options) = (self.epsilon, self.options);
+        let options = self.options;
         let (shape, run_seed) = (self.shape, self.config.run().seed);
         let ilqr = self.config.ilqr();
         let Some(c) = self.conditions.get_mut(&id.0) else {
@@ -192,7 +190,7 @@ impl MdgpsOptimiser {
                         },
                     };
                     c.state
-                        .c_step_configured(reference, ilqr, epsilon, system)
+                        .c_step(reference, ilqr, system)
                         .map(|_| ())
                         .map_err(|e| e.to_string())
                 });
@@ -372,7 +370,6 @@ mod tests {
             samples.iter().map(|t| (&t.xs[..], &t.us[..])),
         );
         want.fitted(dynamics.clone(), expansion, 0.5, 3.0).unwrap();
-        let eps = config.ilqr().epsilon(shape.t);
         // The pendulum's step rule is best-eta: the step rates its candidates by rollouts.
         assert_eq!(
             config.ilqr().step_rule,
@@ -384,7 +381,7 @@ mod tests {
             cost: cost.as_ref(),
             ids: first,
         };
-        let stepped = want.c_step_configured(&start, config.ilqr(), eps, system);
+        let stepped = want.c_step(&start, config.ilqr(), system);
         assert_eq!(&got, stepped.unwrap());
         // A repeated step re-publishes; the assignment now names iteration 1.
         let again = opt.on_step((1, 0), &(&dynamics).into(), (&start).into());

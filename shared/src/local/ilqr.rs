@@ -58,6 +58,9 @@ pub fn c_step<'a>(
         dynamics: dynamics.into(),
         samples,
         ids,
+        reference: None,
+        expansion: None,
+        step_mult: 1.0,
     };
     config.local_optimizer().step(&mut problem, controller, eta)
 }

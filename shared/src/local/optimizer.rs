@@ -18,7 +18,7 @@ use crate::cost::expansion::CostExpansion;
 use crate::local::config::{IlqrConfig, kl_bound};
 use crate::local::controller::LinearGaussianController;
 use crate::local::error::IlqrError;
-use crate::local::lqr::{DynamicsRef, LqrError, LqrOptions, backward, update};
+use crate::local::lqr::{ControllerRef, DynamicsRef, LqrError, LqrOptions, backward, update};
 use crate::local::pi2::{Pi2Error, Pi2Params, pi2_step};
 use crate::local::rollout::{RolloutId, TaskEnv, sample_rollout};
 use crate::local::trajectory::{RolloutError, rollout};
@@ -54,6 +54,16 @@ pub struct StepProblem<'a> {
     pub samples: &'a [(&'a [f64], &'a [f64])],
     /// Run seed, task and iteration: they seed the step's own rollouts (`sample` is unused).
     pub ids: RolloutId,
+    /// What the LQR steps' KL is measured against: None, the controller being stepped
+    /// (SMT-GPS: KL(p_new ‖ p_prev)); Some, another controller (MDGPS: the global policy
+    /// linearised at the samples, π̄, so KL(p_new ‖ π̄)).
+    pub reference: Option<ControllerRef<'a>>,
+    /// The cost expanded around the samples, where the caller has it already (MDGPS's step
+    /// adjustment needs it); None: the LQR steps expand it themselves (`kl-bound` around the
+    /// samples, `best-eta` around the controller's noiseless rollout).
+    pub expansion: Option<&'a CostExpansion>,
+    /// The multiplier of ε (MDGPS's step adjustment; 1 for SMT-GPS).
+    pub step_mult: f64,
 }
 
 impl StepProblem<'_> {
@@ -162,13 +172,24 @@ impl LocalOptimizer for KlBoundLqr {
         eta: f64,
     ) -> Result<StepOutcome, IlqrError> {
         let shape = controller.shape;
-        let expansion =
-            CostExpansion::around_samples(problem.cost, shape, problem.samples.iter().copied());
-        let epsilon = kl_bound(self.kl_step, shape.t);
+        let around_samples;
+        let expansion = match problem.expansion {
+            Some(given) => given,
+            None => {
+                around_samples = CostExpansion::around_samples(
+                    problem.cost,
+                    shape,
+                    problem.samples.iter().copied(),
+                );
+                &around_samples
+            }
+        };
+        let epsilon = kl_bound(self.kl_step, shape.t) * problem.step_mult;
+        let reference = problem.reference.unwrap_or_else(|| controller.into());
         let step = update(
             problem.dynamics,
-            &expansion,
-            controller,
+            expansion,
+            reference,
             eta,
             epsilon,
             &self.options,
@@ -195,6 +216,55 @@ const EVALUATION_STREAM: u64 = 1 << 40;
 pub fn eta_rungs([lo, hi]: [f64; 2]) -> impl Iterator<Item = f64> {
     let rungs = ((hi - lo) * 2.0).round() as usize;
     (0..=rungs).map(move |r| 10f64.powf(lo + 0.5 * r as f64))
+}
+
+/// The `best-η` rule's candidates: one LQR backward pass on `dynamics` and `expansion` per η,
+/// each minimising the expected cost − η log `reference`.
+pub struct EtaLadder<'a> {
+    /// The fitted dynamics.
+    pub dynamics: DynamicsRef<'a>,
+    /// The cost's expansion.
+    pub expansion: &'a CostExpansion,
+    /// The KL reference (the controller itself, or MDGPS's π̄).
+    pub reference: ControllerRef<'a>,
+    /// The backward pass's settings.
+    pub options: &'a LqrOptions,
+}
+
+impl EtaLadder<'_> {
+    /// The best-rated candidate of `etas` (its η and controller: K and k from the backward
+    /// pass, C kept from `controller`), if one rates lower (`score`, lower is better) than
+    /// `controller` itself; None keeps `controller`. A rung whose Q_uu is not positive definite
+    /// at any η below 1e16 is skipped.
+    pub fn best<E>(
+        &self,
+        controller: &LinearGaussianController,
+        etas: impl IntoIterator<Item = f64>,
+        mut score: impl FnMut(&LinearGaussianController) -> Result<f64, E>,
+    ) -> Result<Option<(f64, LinearGaussianController)>, E> {
+        let mut best_score = score(controller)?;
+        let mut best = None;
+        for eta in etas {
+            let Ok(b) = backward(
+                self.dynamics,
+                self.expansion,
+                self.reference,
+                eta,
+                self.options,
+            ) else {
+                continue;
+            };
+            let mut candidate = controller.clone();
+            candidate.gain.copy_from_slice(&b.controller.gain);
+            candidate.bias.copy_from_slice(&b.controller.bias);
+            let rated = score(&candidate)?;
+            if rated < best_score {
+                best_score = rated;
+                best = Some((b.info.eta, candidate));
+            }
+        }
+        Ok(best)
+    }
 }
 
 /// The `best-eta` score of `c`: the mean cost of `rollouts` noisy rollouts from `condition`
@@ -281,42 +351,36 @@ impl LocalOptimizer for BestEtaLqr {
         controller: &LinearGaussianController,
         eta: f64,
     ) -> Result<StepOutcome, IlqrError> {
-        let nominal = rollout(
-            problem.env,
-            problem.condition,
-            controller,
-            None,
-            problem.cost,
-        )
-        .map_err(problem.rollout_error(0))?;
-        let expansion = CostExpansion::around_samples(
-            problem.cost,
-            controller.shape,
-            [(&nominal.xs[..], &nominal.us[..])],
-        );
-        let mut noise = Vec::new();
-        let mut best_score = self.score(problem, controller, &mut noise)?;
-        let mut best: Option<(f64, LinearGaussianController)> = None;
-        for eta_r in eta_rungs(self.eta_ladder) {
-            // A rung whose Q_uu is not positive definite at any η below 1e16 is skipped.
-            let Ok(b) = backward(
-                problem.dynamics,
-                &expansion,
-                controller,
-                eta_r,
-                &self.options,
-            ) else {
-                continue;
-            };
-            let mut candidate = controller.clone();
-            candidate.gain.copy_from_slice(&b.controller.gain);
-            candidate.bias.copy_from_slice(&b.controller.bias);
-            let sc = self.score(problem, &candidate, &mut noise)?;
-            if sc < best_score {
-                best_score = sc;
-                best = Some((b.info.eta, candidate));
+        let around_nominal;
+        let expansion = match problem.expansion {
+            Some(given) => given,
+            None => {
+                let nominal = rollout(
+                    problem.env,
+                    problem.condition,
+                    controller,
+                    None,
+                    problem.cost,
+                )
+                .map_err(problem.rollout_error(0))?;
+                around_nominal = CostExpansion::around_samples(
+                    problem.cost,
+                    controller.shape,
+                    [(&nominal.xs[..], &nominal.us[..])],
+                );
+                &around_nominal
             }
-        }
+        };
+        let rungs = EtaLadder {
+            dynamics: problem.dynamics,
+            expansion,
+            reference: problem.reference.unwrap_or_else(|| controller.into()),
+            options: &self.options,
+        };
+        let mut noise = Vec::new();
+        let best = rungs.best(controller, eta_rungs(self.eta_ladder), |c| {
+            self.score(problem, c, &mut noise)
+        })?;
         Ok(match best {
             Some((eta_used, controller)) => StepOutcome {
                 controller,

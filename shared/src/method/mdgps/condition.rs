@@ -5,13 +5,14 @@
 
 use crate::cost::expansion::CostExpansion;
 use crate::local::controller::LinearGaussianController;
-use crate::local::lqr::{ControllerRef, LqrError, LqrOptions, forward, update};
+use crate::local::lqr::{ControllerRef, LqrError, forward};
 use crate::model::dynamics::LinearGaussianDynamics;
 
 use crate::cost::Cost;
-use crate::local::config::{IlqrConfig, StepRule};
-use crate::local::optimizer::{eta_rungs, rollout_score};
-use crate::local::rollout::{RolloutId, TaskEnv};
+use crate::local::config::IlqrConfig;
+use crate::local::error::IlqrError;
+use crate::local::optimizer::StepProblem;
+use crate::local::rollout::RolloutId;
 use smtgps_sim::env::Environment;
 
 use super::MdgpsError;
@@ -108,31 +109,6 @@ impl ConditionState {
         });
         Ok(self.step_mult)
     }
-
-    /// Step 4: the C-step on this iteration's fit, minimising the expected cost subject to
-    /// KL(p_m ‖ π̄_m) ≤ `epsilon` · step multiplier, with π̄_m = `reference` (the policy
-    /// linearised at the condition's samples), η carried to the next C-step. The new controller
-    /// replaces the current one, which is kept with the fit for the next adjustment.
-    pub fn c_step<'a>(
-        &mut self,
-        reference: impl Into<ControllerRef<'a>>,
-        epsilon: f64,
-    ) -> Result<&LinearGaussianController, MdgpsError> {
-        let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
-        let reference: ControllerRef<'_> = reference.into();
-        let step = update(
-            &fit.dynamics,
-            &fit.expansion,
-            reference,
-            self.eta,
-            epsilon * self.step_mult,
-            &LqrOptions::default(),
-        )?;
-        self.eta = step.next_eta;
-        let old = std::mem::replace(&mut self.controller, step.controller);
-        self.previous = Some((old, fit));
-        Ok(&self.controller)
-    }
 }
 
 /// The system a `best-eta` C-step rates its candidates on.
@@ -148,85 +124,48 @@ pub struct OnSystem<'a> {
 }
 
 impl ConditionState {
-    /// Step 4 by `ilqr.step_rule`: `kl-bound`, [`Self::c_step`] with ε = `epsilon` (the
-    /// reference's dual search, the step multiplier applied); `best-eta`,
-    /// [`Self::c_step_best_eta`] over `ilqr.eta_ladder`, each candidate rated by the mean cost
-    /// of `ilqr.evaluation_rollouts` noisy rollouts on `system` ([`rollout_score`], common
-    /// noise), as SMT-GPS's best-η step rates its own.
-    pub fn c_step_configured<'a>(
+    /// Step 4, the C-step on this iteration's fit by SMT-GPS's own LQR step
+    /// ([`IlqrConfig::lqr_optimizer`], by `ilqr.step_rule`) with the KL measured against π̄_m =
+    /// `reference` (the policy linearised at the condition's samples) and ε × the step
+    /// multiplier: `kl-bound` minimises the expected cost subject to KL(p_m ‖ π̄_m) ≤ ε, `best-eta`
+    /// takes the best of the η ladder's candidates (the expected cost − η log π̄_m), rated by
+    /// rollouts on `system`. η is carried to the next C-step; the new controller replaces the
+    /// current one, which is kept with the fit for the next adjustment.
+    pub fn c_step<'a>(
         &mut self,
         reference: impl Into<ControllerRef<'a>>,
         ilqr: &IlqrConfig,
-        epsilon: f64,
         system: OnSystem<'_>,
     ) -> Result<&LinearGaussianController, MdgpsError> {
-        match ilqr.step_rule {
-            StepRule::KlBound => self.c_step(reference, epsilon),
-            StepRule::BestEta => {
-                let OnSystem {
-                    env,
-                    condition,
-                    cost,
-                    ids,
-                } = system;
-                let mut noise = Vec::new();
-                let (smoothing, rollouts) = (ilqr.noise_smoothing, ilqr.evaluation_rollouts);
-                let mut task = TaskEnv {
-                    env,
-                    condition,
-                    cost,
-                };
-                let rate = |c: &LinearGaussianController| {
-                    rollout_score(&mut task, c, smoothing, ids, rollouts, &mut noise)
-                        .map_err(|(_, e)| MdgpsError::Rollout(e))
-                };
-                self.c_step_best_eta(reference, eta_rungs(ilqr.eta_ladder), rate)
-            }
-        }
-    }
-
-    /// Step 4 by the `best-eta` rule (`[ilqr] step_rule`) instead of the dual search: one LQR
-    /// backward pass on this iteration's fit per η of `etas`, each minimising the expected
-    /// cost − η log π̄_m (π̄_m = `reference`), its K and k kept with the current C; `score`
-    /// rates a controller on the system itself (lower is better), and the best candidate
-    /// replaces the current controller only if it rates better. η is the chosen candidate's
-    /// (unchanged when the controller is kept); the step multiplier is not used.
-    pub fn c_step_best_eta<'a>(
-        &mut self,
-        reference: impl Into<ControllerRef<'a>>,
-        etas: impl IntoIterator<Item = f64>,
-        mut score: impl FnMut(&LinearGaussianController) -> Result<f64, MdgpsError>,
-    ) -> Result<&LinearGaussianController, MdgpsError> {
         let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
-        let reference: ControllerRef<'_> = reference.into();
-        let mut best = (score(&self.controller)?, None);
-        for eta in etas {
-            // A rung whose Q_uu is not positive definite at any η below 1e16 is skipped.
-            let Ok(b) = crate::local::lqr::backward(
-                &fit.dynamics,
-                &fit.expansion,
-                reference,
-                eta,
-                &LqrOptions::default(),
-            ) else {
-                continue;
+        let OnSystem {
+            env,
+            condition,
+            cost,
+            ids,
+        } = system;
+        let step = {
+            let mut problem = StepProblem {
+                env,
+                condition,
+                cost,
+                dynamics: (&fit.dynamics).into(),
+                samples: &[],
+                ids,
+                reference: Some(reference.into()),
+                expansion: Some(&fit.expansion),
+                step_mult: self.step_mult,
             };
-            let mut candidate = self.controller.clone();
-            candidate.gain.copy_from_slice(&b.controller.gain);
-            candidate.bias.copy_from_slice(&b.controller.bias);
-            let rated = score(&candidate)?;
-            if rated < best.0 {
-                best = (rated, Some((b.info.eta, candidate)));
-            }
-        }
-        let new = match best.1 {
-            Some((eta, candidate)) => {
-                self.eta = eta;
-                candidate
-            }
-            None => self.controller.clone(),
+            ilqr.lqr_optimizer()
+                .step(&mut problem, &self.controller, self.eta)
+                .map_err(|e| match e {
+                    IlqrError::Lqr { source, .. } => MdgpsError::Lqr(source),
+                    IlqrError::Rollout { source, .. } => MdgpsError::Rollout(source),
+                    other => MdgpsError::Options(other.to_string()),
+                })?
         };
-        let old = std::mem::replace(&mut self.controller, new);
+        self.eta = step.next_eta;
+        let old = std::mem::replace(&mut self.controller, step.controller);
         self.previous = Some((old, fit));
         Ok(&self.controller)
     }
@@ -278,65 +217,92 @@ mod tests {
     }
 
     #[test]
-    fn a_best_eta_step_takes_the_best_rated_rung_and_keeps_the_controller_when_none_is_better() {
+    fn the_eta_ladder_takes_the_best_rated_rung_and_keeps_the_controller_when_none_is_better() {
+        use crate::local::lqr::LqrOptions;
+        use crate::local::optimizer::EtaLadder;
         let (dynamics, expansion) = scalar_problem();
         let start = LinearGaussianController::zero(dynamics.shape, 1.0);
-        let rate = |c: &LinearGaussianController| {
-            expected_cost(&dynamics, &expansion, c).map_err(MdgpsError::from)
+        let rate = |c: &LinearGaussianController| expected_cost(&dynamics, &expansion, c);
+        let options = LqrOptions::default();
+        let ladder = EtaLadder {
+            dynamics: (&dynamics).into(),
+            expansion: &expansion,
+            reference: (&start).into(),
+            options: &options,
         };
-        let mut state = ConditionState::new(start.clone(), 1.0);
-        assert!(
-            state.c_step_best_eta(&start, [1.0], rate).is_err(),
-            "no fit yet"
-        );
-        state
-            .fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0)
-            .unwrap();
         // Rated by the exact model: the smallest η (nearest the unconstrained LQR) wins.
         let etas = [1e-6, 1e-2, 1.0, 1e2];
-        let new = state.c_step_best_eta(&start, etas, rate).unwrap().clone();
+        let (eta, new) = ladder
+            .best(&start, etas, rate)
+            .unwrap()
+            .expect("a better rung");
         let (before, after) = (rate(&start).unwrap(), rate(&new).unwrap());
         assert!(after < before, "{after} vs {before}");
         let at = |eta: f64| {
-            let b = crate::local::lqr::backward(
-                &dynamics,
-                &expansion,
-                &start,
-                eta,
-                &LqrOptions::default(),
-            );
+            let b = crate::local::lqr::backward(&dynamics, &expansion, &start, eta, &options);
             let mut c = start.clone();
             c.gain.copy_from_slice(&b.as_ref().unwrap().controller.gain);
             c.bias.copy_from_slice(&b.unwrap().controller.bias);
             rate(&c).unwrap()
         };
         assert!(etas.iter().all(|&e| after <= at(e)), "not the best rung");
+        assert_eq!(after, at(eta), "the η returned is the rung taken");
         // K and k move, C stays the current one.
         assert_eq!(new.covar, start.covar);
         // A rating that finds every candidate worse keeps the controller.
-        state
-            .fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0)
-            .unwrap();
         let mut calls = 0;
         let worse = |_: &LinearGaussianController| {
             calls += 1;
-            Ok(if calls == 1 { 0.0 } else { 1.0 })
+            Ok::<_, LqrError>(if calls == 1 { 0.0 } else { 1.0 })
         };
-        let kept = state.c_step_best_eta(&start, etas, worse).unwrap().clone();
-        assert_eq!(kept, new);
+        assert!(ladder.best(&start, etas, worse).unwrap().is_none());
     }
 
     #[test]
     fn a_c_step_needs_its_fit_lowers_the_expected_cost_and_adapts_the_next_step() {
         let (dynamics, expansion) = scalar_problem();
         let start = LinearGaussianController::zero(dynamics.shape, 1.0);
+        // The `kl-bound` step with ε = kl_step · T = 1; it rolls nothing out, so the system
+        // it is given (a pendulum) is never stepped.
+        let ilqr = IlqrConfig {
+            kl_step: 0.25,
+            ..IlqrConfig::default()
+        };
+        let mut env = smtgps_sim::pendulum::Pendulum::new(Default::default()).unwrap();
+        let cost = crate::cost::PendulumCost::new(Default::default());
+        let ids = RolloutId {
+            run_seed: 1,
+            task: 0,
+            iteration: 0,
+            sample: 0,
+        };
+        fn system<'a>(
+            env: &'a mut dyn Environment,
+            cost: &'a dyn Cost,
+            ids: RolloutId,
+        ) -> OnSystem<'a> {
+            OnSystem {
+                env,
+                condition: &[0.0, 0.0],
+                cost,
+                ids,
+            }
+        }
         let mut state = ConditionState::new(start.clone(), 1.0);
-        assert!(state.c_step(&start, 1.0).is_err(), "no fit yet");
+        assert!(
+            state
+                .c_step(&start, &ilqr, system(&mut env, &cost, ids))
+                .is_err(),
+            "no fit yet"
+        );
         // The first fit has nothing to compare with: the multiplier stays 1.
         let first = state.fitted(dynamics.clone(), expansion.clone(), 0.5, 3.0);
         assert_eq!(first.unwrap(), 1.0);
         let before = expected_cost(&dynamics, &expansion, &start).unwrap();
-        let new = state.c_step(&start, 1.0).unwrap().clone();
+        let new = state
+            .c_step(&start, &ilqr, system(&mut env, &cost, ids))
+            .unwrap()
+            .clone();
         let after = expected_cost(&dynamics, &expansion, &new).unwrap();
         assert!(after < before, "{after} vs {before}");
         assert_eq!(state.controller(), &new);

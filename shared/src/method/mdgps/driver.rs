@@ -248,7 +248,6 @@ fn mdgps_on(
     let mut env = make_env(config)?;
     let (controllers, kept, first_iteration) =
         starting_point(config, env.as_mut(), run_seed, &conds, start)?;
-    let epsilon = ilqr.epsilon(controllers[0].shape.t);
     let mut states: Vec<ConditionState> = controllers
         .into_iter()
         .map(|c| ConditionState::new(c, ilqr.initial_eta))
@@ -313,7 +312,7 @@ fn mdgps_on(
                         sample: 0,
                     },
                 };
-                states[m].c_step_configured(&reference, ilqr, epsilon, system)?;
+                states[m].c_step(&reference, ilqr, system)?;
             }
             Next::Train { .. } => {
                 let steps = options.policy_steps;
