@@ -436,7 +436,7 @@ fn open_ports(
 /// if the run is not found. Once recording has started, a failure still finishes the file with
 /// what was recorded, then is returned.
 pub fn tap(opts: &TapOptions, stop: &dyn Fn() -> bool) -> Result<TapSummary, TapError> {
-    let run = RunName::new(&opts.run)?;
+    let run = RunName::new(&opts.run).map_err(smtgps_wire::WireError::from)?;
     if opts.channels.is_empty() {
         return Err(TapError::Usage("no channel to record".to_string()));
     }

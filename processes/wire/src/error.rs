@@ -8,20 +8,14 @@
 
 use thiserror::Error;
 
-use super::channel::Channel;
-use super::header::MessageKind;
+use smtgps_message::{Channel, MessageError, MessageKind};
 
 /// Errors of the wire layer.
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
 pub enum WireError {
-    /// A run name that cannot scope service names.
-    #[error("run name {name:?} is not usable: {reason} (use 1-64 characters of A-Z a-z 0-9 . _ -)")]
-    RunName {
-        /// The name given.
-        name: String,
-        /// Why it was refused.
-        reason: &'static str,
-    },
+    /// A payload that does not fit its layout, or a run name that cannot scope a service.
+    #[error(transparent)]
+    Message(#[from] MessageError),
 
     /// A slice port was requested on a channel of fixed-size messages, or the other way round.
     #[error("channel `{channel}` carries {carries}; a port for {requested} was requested")]
@@ -171,19 +165,6 @@ pub enum WireError {
         payload: usize,
         /// The length the layout requires (None: dimensions too large to compute one).
         expected: Option<usize>,
-    },
-
-    /// A slice or an owned value does not have the length its layout requires.
-    #[error("{layout} layout: `{part}` has {got} f64, the shape needs {expected}")]
-    Layout {
-        /// The layout (trajectory, controller, dynamics, vector).
-        layout: &'static str,
-        /// The part (`whole`, `xs`, `gain`, ...).
-        part: &'static str,
-        /// Its length.
-        got: usize,
-        /// The length required.
-        expected: usize,
     },
 
     /// An iceoryx2 call failed.

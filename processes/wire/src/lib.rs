@@ -55,39 +55,29 @@
 //! # }
 //! ```
 
-pub mod channel;
 pub mod domain;
 pub mod error;
-pub mod header;
-pub mod layout;
-pub mod message;
 pub mod node;
-pub mod policy;
 pub mod publish;
-pub mod run_name;
 pub mod service;
 pub mod subscribe;
 
-pub use channel::{
-    Channel, FIXED_PROCESSES, Limits, MAX_NODES, MAX_SAMPLERS, MAX_TAPS, PayloadClass, SPARE_PORTS,
+pub use smtgps_message::{
+    ANY_SAMPLER, Channel, Control, ControlCommand, ControllerKind, ControllerSlices, CopyIn,
+    DynamicsSlices, DynamicsSlicesMut, FIXED_PROCESSES, FLAG_EVALUATION, FLAG_GLOBAL_POLICY,
+    FLAG_NOISELESS, FixedMessage, Header, Heartbeat, Layout, Limits, MAX_NODES, MAX_SAMPLERS,
+    MAX_TAPS, MessageError, MessageKind, PayloadClass, Phase, ProcessState, Role, RolloutRequest,
+    RunName, SCHEMA_VERSION, SPARE_PORTS, Stamp, Status, TaskAssignment, TrajectorySlices,
+    controller_len, dynamics_len, new_run_epoch, split_controller, split_controller_mut,
+    split_dynamics, split_dynamics_mut, split_trajectory, split_trajectory_mut, trajectory_len,
+    unix_ns,
 };
+/// The messages' modules, under the names the wire layer has always given them.
+pub use smtgps_message::{channel, header, layout, message, policy, run_name};
+
 pub use error::WireError;
-pub use header::{
-    FLAG_EVALUATION, FLAG_GLOBAL_POLICY, FLAG_NOISELESS, Header, MessageKind, SCHEMA_VERSION,
-    Status, new_run_epoch, unix_ns,
-};
-pub use layout::{
-    ControllerSlices, CopyIn, DynamicsSlices, DynamicsSlicesMut, Layout, TrajectorySlices,
-    controller_len, dynamics_len, split_controller, split_controller_mut, split_dynamics,
-    split_dynamics_mut, split_trajectory, split_trajectory_mut, trajectory_len,
-};
-pub use message::{
-    ANY_SAMPLER, Control, ControlCommand, ControllerKind, FixedMessage, Heartbeat, Phase,
-    ProcessState, Role, RolloutRequest, Stamp, TaskAssignment,
-};
 pub use node::{CleanupReport, WireNode, WireNodeBuilder, cleanup_dead_nodes, waitset};
 pub use publish::{Loan, Publisher, SlicePublisher};
-pub use run_name::RunName;
 pub use subscribe::{
     AnyChannel, Expect, Received, Rejections, SliceChannel, SliceSubscriber, Subscriber,
     TypedChannel, slice, validate,

@@ -319,19 +319,28 @@ impl<C: SliceChannel> Loan<'_, C> {
     fn as_trajectory(&mut self) -> Result<TrajectoryBuffers<'_>, WireError> {
         self.publisher.expect_layout(Layout::Trajectory)?;
         let shape = self.header().shape();
-        layout::split_trajectory_mut(self.sample.payload_mut(), shape)
+        Ok(layout::split_trajectory_mut(
+            self.sample.payload_mut(),
+            shape,
+        )?)
     }
 
     fn as_controller(&mut self) -> Result<ControllerMut<'_>, WireError> {
         self.publisher.expect_layout(Layout::Controller)?;
         let shape = self.header().shape();
-        layout::split_controller_mut(self.sample.payload_mut(), shape)
+        Ok(layout::split_controller_mut(
+            self.sample.payload_mut(),
+            shape,
+        )?)
     }
 
     fn as_dynamics(&mut self) -> Result<DynamicsSlicesMut<'_>, WireError> {
         self.publisher.expect_layout(Layout::Dynamics)?;
         let shape = self.header().shape();
-        layout::split_dynamics_mut(self.sample.payload_mut(), shape)
+        Ok(layout::split_dynamics_mut(
+            self.sample.payload_mut(),
+            shape,
+        )?)
     }
 
     /// Sends the sample and wakes the channel's waiting subscribers. Returns the number of

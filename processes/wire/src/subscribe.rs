@@ -468,19 +468,19 @@ impl Received<AnyChannel> {
     /// The payload as a trajectory (xs, us, costs), in place.
     pub fn trajectory(&self) -> Result<TrajectorySlices<'_>, WireError> {
         self.expect_layout(Layout::Trajectory)?;
-        layout::split_trajectory(self.payload(), self.shape())
+        Ok(layout::split_trajectory(self.payload(), self.shape())?)
     }
 
     /// The payload as a controller (K, k, covar, chol, inv), in place.
     pub fn controller(&self) -> Result<ControllerSlices<'_>, WireError> {
         self.expect_layout(Layout::Controller)?;
-        layout::split_controller(self.payload(), self.shape())
+        Ok(layout::split_controller(self.payload(), self.shape())?)
     }
 
     /// The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), in place.
     pub fn dynamics(&self) -> Result<DynamicsSlices<'_>, WireError> {
         self.expect_layout(Layout::Dynamics)?;
-        layout::split_dynamics(self.payload(), self.shape())
+        Ok(layout::split_dynamics(self.payload(), self.shape())?)
     }
 
     /// The payload as a vector (θ, diag F), in place.
@@ -493,7 +493,7 @@ impl Received<AnyChannel> {
 impl Received<slice::Trajectory> {
     /// The payload as a trajectory (xs, us, costs), in place.
     pub fn trajectory(&self) -> Result<TrajectorySlices<'_>, WireError> {
-        layout::split_trajectory(self.payload(), self.shape())
+        Ok(layout::split_trajectory(self.payload(), self.shape())?)
     }
 }
 
@@ -502,7 +502,7 @@ macro_rules! controller_accessor {
         impl Received<slice::$c> {
             /// The payload as a controller (K, k, covar, chol, inv), in place.
             pub fn controller(&self) -> Result<ControllerSlices<'_>, WireError> {
-                layout::split_controller(self.payload(), self.shape())
+                Ok(layout::split_controller(self.payload(), self.shape())?)
             }
         }
     )*};
@@ -512,7 +512,7 @@ controller_accessor!(Controller, PolicyLinearisation);
 impl Received<slice::Dynamics> {
     /// The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), in place.
     pub fn dynamics(&self) -> Result<DynamicsSlices<'_>, WireError> {
-        layout::split_dynamics(self.payload(), self.shape())
+        Ok(layout::split_dynamics(self.payload(), self.shape())?)
     }
 }
 

@@ -19,8 +19,8 @@ use smtgps_shared::local::trajectory::{Trajectory, TrajectoryBuffers};
 use smtgps_shared::model::dynamics::LinearGaussianDynamics;
 use smtgps_shared::shape::Shape;
 
-use super::error::WireError;
 use super::header::MessageKind;
+use crate::error::MessageError;
 
 /// The layout of a slice payload.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -105,11 +105,11 @@ fn check(
     part: &'static str,
     got: usize,
     expected: usize,
-) -> Result<(), WireError> {
+) -> Result<(), MessageError> {
     if got == expected {
         Ok(())
     } else {
-        Err(WireError::Layout {
+        Err(MessageError::Layout {
             layout,
             part,
             got,
@@ -173,7 +173,7 @@ pub struct TrajectorySlices<'a> {
 }
 
 /// Splits a trajectory payload of `shape` into xs, us, costs (no copy).
-pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>, WireError> {
+pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>, MessageError> {
     check(
         "trajectory",
         "whole",
@@ -193,7 +193,7 @@ pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>,
 pub fn split_trajectory_mut(
     s: &mut [f64],
     shape: Shape,
-) -> Result<TrajectoryBuffers<'_>, WireError> {
+) -> Result<TrajectoryBuffers<'_>, MessageError> {
     check(
         "trajectory",
         "whole",
@@ -210,7 +210,7 @@ pub fn split_trajectory_mut(
 }
 
 /// The fields of an owned trajectory in layout order, after checking their lengths.
-pub fn trajectory_parts(tr: &Trajectory) -> Result<[&[f64]; 3], WireError> {
+pub fn trajectory_parts(tr: &Trajectory) -> Result<[&[f64]; 3], MessageError> {
     let [a, b, c] = trajectory_parts_len(tr.shape);
     check("trajectory", "xs", tr.xs.len(), a)?;
     check("trajectory", "us", tr.us.len(), b)?;
@@ -243,14 +243,14 @@ impl TrajectorySlices<'_> {
     }
 }
 
-fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), WireError> {
+fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), MessageError> {
     for (part, g, e) in [
         ("T", got.t, expected.t),
         ("dX", got.dx, expected.dx),
         ("dU", got.du, expected.du),
     ] {
         if g != e {
-            return Err(WireError::Layout {
+            return Err(MessageError::Layout {
                 layout,
                 part,
                 got: g,
@@ -264,12 +264,12 @@ fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), 
 /// Copies an owned value of the same shape into a mutable payload view (one memcpy per field):
 /// for writing an owned trajectory or controller into a loaned sample.
 pub trait CopyIn<T> {
-    /// Copies `src` in; a shape other than the view's is a [`WireError::Layout`].
-    fn copy_from(&mut self, src: &T) -> Result<(), WireError>;
+    /// Copies `src` in; a shape other than the view's is a [`MessageError::Layout`].
+    fn copy_from(&mut self, src: &T) -> Result<(), MessageError>;
 }
 
 impl CopyIn<Trajectory> for TrajectoryBuffers<'_> {
-    fn copy_from(&mut self, src: &Trajectory) -> Result<(), WireError> {
+    fn copy_from(&mut self, src: &Trajectory) -> Result<(), MessageError> {
         check_shape("trajectory", src.shape, self.shape)?;
         let [xs, us, costs] = trajectory_parts(src)?;
         self.xs.copy_from_slice(xs);
@@ -280,7 +280,7 @@ impl CopyIn<Trajectory> for TrajectoryBuffers<'_> {
 }
 
 impl CopyIn<LinearGaussianController> for ControllerMut<'_> {
-    fn copy_from(&mut self, src: &LinearGaussianController) -> Result<(), WireError> {
+    fn copy_from(&mut self, src: &LinearGaussianController) -> Result<(), MessageError> {
         check_shape("controller", src.shape, self.shape)?;
         let [gain, bias, covar, chol, inv] = controller_parts(src)?;
         self.gain.copy_from_slice(gain);
@@ -305,7 +305,7 @@ fn controller_parts_len(shape: Shape) -> [usize; 5] {
 pub type ControllerSlices<'a> = smtgps_shared::local::lqr::ControllerRef<'a>;
 
 /// Splits a controller payload of `shape` into K, k, covar, chol, inv (no copy).
-pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, WireError> {
+pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, MessageError> {
     check(
         "controller",
         "whole",
@@ -324,7 +324,10 @@ pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>,
 }
 
 /// Splits a controller payload of `shape` for writing in place.
-pub fn split_controller_mut(s: &mut [f64], shape: Shape) -> Result<ControllerMut<'_>, WireError> {
+pub fn split_controller_mut(
+    s: &mut [f64],
+    shape: Shape,
+) -> Result<ControllerMut<'_>, MessageError> {
     check(
         "controller",
         "whole",
@@ -344,7 +347,7 @@ pub fn split_controller_mut(s: &mut [f64], shape: Shape) -> Result<ControllerMut
 }
 
 /// The fields of an owned controller in layout order, after checking their lengths.
-pub fn controller_parts(c: &LinearGaussianController) -> Result<[&[f64]; 5], WireError> {
+pub fn controller_parts(c: &LinearGaussianController) -> Result<[&[f64]; 5], MessageError> {
     let [a, b, s, _, _] = controller_parts_len(c.shape);
     check("controller", "gain", c.gain.len(), a)?;
     check("controller", "bias", c.bias.len(), b)?;
@@ -384,7 +387,7 @@ pub struct DynamicsSlicesMut<'a> {
 }
 
 /// Splits a dynamics payload of `shape` into fm, fv, dynsig, x0mu, x0sigma (no copy).
-pub fn split_dynamics(s: &[f64], shape: Shape) -> Result<DynamicsSlices<'_>, WireError> {
+pub fn split_dynamics(s: &[f64], shape: Shape) -> Result<DynamicsSlices<'_>, MessageError> {
     check("dynamics", "whole", s.len(), whole(Layout::Dynamics, shape))?;
     let [fm, fv, dynsig, x0mu, x0sigma] = split_parts(s, dynamics_parts_len(shape));
     Ok(DynamicsSlices {
@@ -398,7 +401,10 @@ pub fn split_dynamics(s: &[f64], shape: Shape) -> Result<DynamicsSlices<'_>, Wir
 }
 
 /// Splits a dynamics payload of `shape` for writing in place.
-pub fn split_dynamics_mut(s: &mut [f64], shape: Shape) -> Result<DynamicsSlicesMut<'_>, WireError> {
+pub fn split_dynamics_mut(
+    s: &mut [f64],
+    shape: Shape,
+) -> Result<DynamicsSlicesMut<'_>, MessageError> {
     check("dynamics", "whole", s.len(), whole(Layout::Dynamics, shape))?;
     let [fm, fv, dynsig, x0mu, x0sigma] = split_parts_mut(s, dynamics_parts_len(shape));
     Ok(DynamicsSlicesMut {
@@ -412,7 +418,7 @@ pub fn split_dynamics_mut(s: &mut [f64], shape: Shape) -> Result<DynamicsSlicesM
 }
 
 /// The fields of owned dynamics in layout order, after checking their lengths.
-pub fn dynamics_parts(d: &LinearGaussianDynamics) -> Result<[&[f64]; 5], WireError> {
+pub fn dynamics_parts(d: &LinearGaussianDynamics) -> Result<[&[f64]; 5], MessageError> {
     let [a, b, c, e, f] = dynamics_parts_len(d.shape);
     check("dynamics", "fm", d.fm.len(), a)?;
     check("dynamics", "fv", d.fv.len(), b)?;
@@ -424,7 +430,7 @@ pub fn dynamics_parts(d: &LinearGaussianDynamics) -> Result<[&[f64]; 5], WireErr
 
 impl DynamicsSlicesMut<'_> {
     /// Copies owned dynamics of the same shape in (one memcpy per field).
-    pub fn copy_from(&mut self, src: &LinearGaussianDynamics) -> Result<(), WireError> {
+    pub fn copy_from(&mut self, src: &LinearGaussianDynamics) -> Result<(), MessageError> {
         check_shape("dynamics", src.shape, self.shape)?;
         let [fm, fv, dynsig, x0mu, x0sigma] = dynamics_parts(src)?;
         self.fm.copy_from_slice(fm);
@@ -502,7 +508,7 @@ mod tests {
         assert_eq!(back, s);
         assert!(matches!(
             split_dynamics(&s[1..], shape),
-            Err(WireError::Layout { .. })
+            Err(MessageError::Layout { .. })
         ));
     }
 
@@ -513,7 +519,7 @@ mod tests {
         let mut m = split_controller_mut(&mut buf, Shape::new(3, 2, 2)).unwrap();
         assert!(matches!(
             m.copy_from(&c),
-            Err(WireError::Layout { part: "dU", .. })
+            Err(MessageError::Layout { part: "dU", .. })
         ));
     }
 }

@@ -3,7 +3,7 @@
 use core::fmt;
 
 use crate::channel::Channel;
-use crate::error::WireError;
+use crate::error::MessageError;
 
 /// A validated run name: the scope of every service name (`smtgps/<run>/<channel>`).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -15,8 +15,8 @@ impl RunName {
 
     /// Validates a run name: 1–64 characters of `A-Z a-z 0-9 . _ -`, not `.` or `..`. A `/`
     /// is refused so that two runs can never share a service name.
-    pub fn new(name: &str) -> Result<Self, WireError> {
-        smtgps_shared::config::check_run_name(name).map_err(|reason| WireError::RunName {
+    pub fn new(name: &str) -> Result<Self, MessageError> {
+        smtgps_shared::config::check_run_name(name).map_err(|reason| MessageError::RunName {
             name: name.to_string(),
             reason,
         })?;
@@ -49,7 +49,10 @@ mod tests {
         assert!(RunName::new("default").is_ok());
         assert!(RunName::new("peg-2024_01.a").is_ok());
         for bad in ["", "a/b", "..", "with space", &"x".repeat(65)] {
-            assert!(matches!(RunName::new(bad), Err(WireError::RunName { .. })));
+            assert!(matches!(
+                RunName::new(bad),
+                Err(MessageError::RunName { .. })
+            ));
         }
         let run = RunName::new("r1").unwrap();
         assert_eq!(
