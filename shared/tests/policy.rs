@@ -894,3 +894,72 @@ fn only_relu_gives_a_dead_unit_zero_fisher() {
         }
     }
 }
+
+/// The MAS importance Ω_k = mean over points of |∂‖μθ(o)‖²/∂θ_k|, against central finite
+/// differences of ‖μθ(o)‖² computed point by point with `forward_one` (a tanh net, so no kink
+/// lies within the step).
+#[test]
+fn mas_importance_matches_finite_differences_point_by_point() {
+    let mut rng = Rng::new(11);
+    let layout = MlpLayout::with_activation(&[3, 5, 4, 2], Activation::Tanh).unwrap();
+    let theta = layout.init(&mut rng, 0.6);
+    let obs: Vec<f64> = (0..6 * 3).map(|_| rng.normal()).collect();
+    let got = mas_importance(&layout, &theta, &obs);
+    let width = layout.max_width();
+    let (mut out, mut s1, mut s2) = (vec![0.0; 2], vec![0.0; width], vec![0.0; width]);
+    let mut sq_norm = |theta: &[f64], o: &[f64]| {
+        layout.forward_one(theta, o, &mut out, &mut s1, &mut s2);
+        out.iter().map(|m| m * m).sum::<f64>()
+    };
+    let h = 1e-6;
+    for k in 0..layout.n_params() {
+        let mut fd = 0.0;
+        for o in obs.chunks_exact(3) {
+            let mut up = theta.clone();
+            up[k] += h;
+            let mut down = theta.clone();
+            down[k] -= h;
+            fd += ((sq_norm(&up, o) - sq_norm(&down, o)) / (2.0 * h)).abs();
+        }
+        fd /= 6.0;
+        assert!(
+            (got[k] - fd).abs() <= 1e-7 + 1e-6 * fd,
+            "parameter {k}: {} vs finite differences {fd}",
+            got[k]
+        );
+    }
+    assert!(got.iter().all(|v| *v >= 0.0));
+}
+
+/// The two tasks of `ewc_keeps_the_first_task_where_fine_tuning_forgets_it` with MAS as the
+/// anchors' importance (`[policy] importance = "mas"`): it too keeps task A where fine-tuning
+/// (λ = 0) forgets it, and the anchor stores Ω, not the Fisher.
+#[test]
+fn mas_keeps_the_first_task_where_fine_tuning_forgets_it() {
+    let a = toy_task(-2.0, -1.0, |x| (3.0 * x).sin(), 100);
+    let b = toy_task(1.0, 2.0, |x| (3.0 * x).cos() + 2.0, 100);
+    for seed in [1, 2] {
+        let run = |mode, importance| {
+            let cfg = PolicyConfig {
+                mode,
+                ewc_lambda: 300.0,
+                importance,
+                ..toy_config(seed)
+            };
+            let mut l = PolicyLearner::new(1, 1, cfg).unwrap();
+            l.set_normalization(Normalization::identity(1)).unwrap();
+            l.train_task(&a).unwrap();
+            let omega = l.mas(&a).unwrap();
+            let stored = l.anchors()[0].fisher.clone();
+            l.train_task(&b).unwrap();
+            (mse(&l, &a), mse(&l, &b), omega, stored)
+        };
+        let (a_mas, b_mas, omega, stored) = run(Mode::Smtgps, Importance::Mas);
+        let (a_ft, _, _, _) = run(Mode::Policy1, Importance::Mas);
+        println!("seed {seed}: A after B {a_mas:.2e} (MAS) vs {a_ft:.2e} (λ = 0); B {b_mas:.2e}");
+        assert_eq!(stored, omega, "the anchor holds Ω");
+        assert!(a_ft > 0.1, "fine-tuning forgets A: {a_ft}");
+        assert!(a_mas * 5.0 < a_ft, "MAS keeps A: {a_mas} vs {a_ft}");
+        assert!(b_mas < 1e-2, "B is still learned: {b_mas}");
+    }
+}

@@ -2,7 +2,7 @@
 //! the top of `shared/src/policy/file.rs` alone (not from the writer's code) parses a trained
 //! learner's file to its last byte and finds the learner's own values in every field.
 
-use smtgps_shared::policy::{PolicyConfig, PolicyLearner, TaskData};
+use smtgps_shared::policy::{Importance, PolicyConfig, PolicyLearner, TaskData};
 
 /// Reads little-endian fields from the front of a byte slice.
 struct Fields<'a>(&'a [u8]);
@@ -43,6 +43,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
         fisher_floor: 0.01,
         relabel_radius: 0.3,
         lwf_lambda: 0.125,
+        importance: Importance::Mas,
         input_scale: vec![2.0, 0.5],
         input_offset: vec![0.1, -0.2],
         seed: 42,
@@ -58,7 +59,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
 
     let mut r = Fields(&bytes);
     assert_eq!(r.bytes(8), b"SMTGPSPL", "magic");
-    assert_eq!(r.u32(), 5, "version");
+    assert_eq!(r.u32(), 6, "version");
     let count = r.u64() as usize;
     let sizes: Vec<usize> = (0..count).map(|_| r.u64() as usize).collect();
     assert_eq!(sizes, [2, 7, 5, 1], "layer sizes");
@@ -79,6 +80,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
     assert_eq!(r.u8(), 0, "relabel_time: clock");
     assert_eq!(r.f64(), 0.125, "lwf_lambda");
     assert_eq!(r.f64(), 0.3, "relabel_radius");
+    assert_eq!(r.u8(), 1, "importance: mas");
     // Hyperparameters.
     let h: Vec<f64> = (0..7).map(|_| r.f64()).collect();
     assert_eq!(
@@ -117,4 +119,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
     }
     assert_eq!(learner.anchors()[1].lambda, 2.0, "task_lambdas apply");
     assert!(r.0.is_empty(), "{} bytes follow the anchors", r.0.len());
+    // And back: the importance is what the loaded learner's next anchor takes.
+    let loaded = PolicyLearner::from_bytes(&bytes, None).unwrap();
+    assert_eq!(loaded.config().importance, Importance::Mas);
 }

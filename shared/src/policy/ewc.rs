@@ -3,6 +3,36 @@
 //! (0 in the paper's form) keeps parameters whose Fisher on D_i is exactly 0 (ReLU units dead
 //! on every point of D_i, docs/design.md §6) from moving freely.
 
+/// What an anchor's per-parameter weight F_i measures (`[policy] importance`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Importance {
+    /// The diagonal Fisher at θ_i on D_i (the paper's EWC).
+    #[default]
+    Fisher,
+    /// Memory Aware Synapses: the mean |∂‖μθ‖²/∂θ| on D_i ([`crate::policy::mas`]).
+    Mas,
+}
+
+impl Importance {
+    /// Its byte in the learner's state file.
+    pub fn to_byte(self) -> u8 {
+        match self {
+            Importance::Fisher => 0,
+            Importance::Mas => 1,
+        }
+    }
+
+    /// The importance of a state file's byte.
+    pub fn from_byte(b: u8) -> Option<Self> {
+        match b {
+            0 => Some(Importance::Fisher),
+            1 => Some(Importance::Mas),
+            _ => None,
+        }
+    }
+}
+
 /// What task i leaves behind for later tasks: its trained parameters θ_i, the diagonal of its
 /// Fisher information F_i at θ_i (same order as θ, see [`crate::policy::mlp`]) and its weight λ_i.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,6 +1,7 @@
 //! The learner's state file: everything needed to continue training or to run the policy.
 //!
-//! # Format (version 5; version 4, without lwf_lambda and relabel_radius, is read with both 0)
+//! # Format (version 6; version 5, without importance, is read as `fisher`; version 4, also
+//! without lwf_lambda and relabel_radius, with both 0)
 //! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
 //!
 //! | field            | encoding                                                        |
@@ -12,7 +13,7 @@
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5) |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5); u8 importance (0 fisher, 1 mas; version 6) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -27,7 +28,7 @@ use std::path::Path;
 use crate::model::features::Features;
 use crate::policy::adam::Adam;
 use crate::policy::error::PolicyError;
-use crate::policy::ewc::EwcAnchor;
+use crate::policy::ewc::{EwcAnchor, Importance};
 use crate::policy::learner::{Mode, PolicyConfig, PolicyLearner};
 use crate::policy::mlp::{Activation, MlpLayout};
 use crate::policy::normalize::Normalization;
@@ -36,7 +37,7 @@ use crate::policy::relabel::RelabelTime;
 /// The first 8 bytes of a policy state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 5;
+pub const FORMAT_VERSION: u32 = 6;
 /// The oldest format version this build reads.
 pub const OLDEST_VERSION: u32 = 4;
 
@@ -72,6 +73,7 @@ impl PolicyLearner {
         w.0.push(c.relabel_time.to_byte());
         w.f64(c.lwf_lambda);
         w.f64(c.relabel_radius);
+        w.0.push(c.importance.to_byte());
         for v in [
             c.init_std,
             c.weight_decay,
@@ -266,6 +268,12 @@ fn read_config(
     } else {
         (0.0, 0.0)
     };
+    let importance = if version >= 6 {
+        Importance::from_byte(r.u8("importance")?)
+            .ok_or_else(|| corrupt("importance", "unknown importance byte"))?
+    } else {
+        Importance::Fisher
+    };
     if features.dim(d_state) != d_in {
         return Err(corrupt(
             "state dimension",
@@ -309,6 +317,7 @@ fn read_config(
         relabel_time,
         lwf_lambda,
         relabel_radius,
+        importance,
     };
     config
         .validate()

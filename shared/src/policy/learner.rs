@@ -7,10 +7,12 @@ use crate::model::features::Features;
 use crate::policy::adam::{Adam, AdamParams};
 use crate::policy::data::TaskData;
 use crate::policy::error::PolicyError;
+use crate::policy::ewc::Importance;
 use crate::policy::ewc::{EwcAnchor, ewc_penalty};
 use crate::policy::fisher::fisher_diagonal;
 use crate::policy::global::GlobalPolicy;
 use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};
+use crate::policy::mas::mas_importance;
 use crate::policy::mlp::{Activation, MlpLayout, Workspace};
 use crate::policy::normalize::Normalization;
 use crate::rng::{Rng, mix_seed};
@@ -104,6 +106,9 @@ pub struct PolicyConfig {
     /// μ_prev the network θ_{m−1} left by the task before (its anchor's θ). Only the current
     /// task's points are used. Under Policy1 and MDGPS it is 0 whatever the config says.
     pub lwf_lambda: f64,
+    /// What each anchor's per-parameter weight measures: `fisher` (diag F at θ_i on D_i, the
+    /// paper's EWC) or `mas` (Memory Aware Synapses: the mean |∂‖μθ‖²/∂θ| on D_i).
+    pub importance: Importance,
 }
 
 impl Default for PolicyConfig {
@@ -136,6 +141,7 @@ impl Default for PolicyConfig {
             relabel_time: crate::policy::RelabelTime::Clock,
             lwf_lambda: 0.0,
             relabel_radius: 0.0,
+            importance: Importance::Fisher,
         }
     }
 }
@@ -507,7 +513,10 @@ impl PolicyLearner {
         let train = self.train(data, steps)?;
         let task = self.anchors.len();
         let lambda = self.lambda_for_task(task);
-        let fisher = self.fisher(data)?;
+        let fisher = match self.config.importance {
+            Importance::Fisher => self.fisher(data)?,
+            Importance::Mas => self.mas(data)?,
+        };
         let loss = self.loss(data, None)?;
         let floor = self.config.fisher_floor * fisher.iter().fold(0.0, |m: f64, f| m.max(*f));
         self.anchors.push(EwcAnchor {
@@ -665,6 +674,13 @@ impl PolicyLearner {
             &obs,
             &data.precision,
         ))
+    }
+
+    /// The MAS importance Ω at the current θ over `data`'s points (see [`mas_importance`]).
+    pub fn mas(&self, data: &TaskData) -> Result<Vec<f64>, PolicyError> {
+        self.check_data(data)?;
+        let obs = self.normalized(data);
+        Ok(mas_importance(&self.layout, &self.theta, &obs))
     }
 
     /// `data`'s observations through the normalisation (identity if none is set yet).
