@@ -5,7 +5,7 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::{
-    CallbackProgression, FileDescriptor, FileDescriptorBased, SynchronousMultiplexing,
+    CallbackProgression, FileDescriptor, FileDescriptorBased, SynchronousMultiplexing, WaitSet, ipc,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::shape::Shape;
@@ -298,16 +298,18 @@ impl FileDescriptorBased for Fd<'_> {
 
 impl SynchronousMultiplexing for Fd<'_> {}
 
-/// Blocks until any of `sources` (subscribers) has a wake-up or `timeout` passes, on an
-/// iceoryx2 WaitSet with signal handling disabled: no sleep, no spin. The caller then drains
-/// every source's wake-ups *first* and receives everything after, so a message that arrives in
-/// between leaves a fresh wake-up for the next wait.
+/// Blocks until any of `sources` (subscribers) has a wake-up or `timeout` passes, on the
+/// caller's iceoryx2 WaitSet `ws` (made once by [`smtgps_wire::waitset`], signal handling
+/// disabled): no sleep, no spin. The sources are attached for this wait only, so the caller
+/// may hold them in the same struct as the WaitSet. The caller then drains every source's
+/// wake-ups *first* and receives everything after, so a message that arrives in between leaves
+/// a fresh wake-up for the next wait.
 pub fn wait_any(
+    ws: &WaitSet<ipc::Service>,
     sources: &[&dyn FileDescriptorBased],
     timeout: Duration,
 ) -> Result<(), ProcessError> {
     let err = |what: &str, e: &dyn core::fmt::Debug| ProcessError::Wait(format!("{what}: {e:?}"));
-    let ws = smtgps_wire::waitset()?;
     let fds: Vec<Fd<'_>> = sources.iter().map(|s| Fd(s.file_descriptor())).collect();
     let mut guards = Vec::with_capacity(fds.len());
     for fd in &fds {

@@ -50,6 +50,8 @@ pub mod tunnel;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+use iceoryx2::prelude::{WaitSet, ipc};
+
 use smtgps_process::{ProcessError, StageId, shape_of};
 use smtgps_shared::config::Config;
 use smtgps_shared::method::experiment::make_env;
@@ -156,6 +158,8 @@ struct Supervisor {
     /// The supervisor's node (its ports above keep it alive too).
     #[allow(dead_code)]
     node: WireNode,
+    /// The one WaitSet its pump waits on, made once for the run.
+    waitset: WaitSet<ipc::Service>,
 }
 
 impl Supervisor {

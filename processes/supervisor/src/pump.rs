@@ -103,6 +103,7 @@ impl Supervisor {
         let timeout = timeout.min(Duration::from_millis(self.pipeline().heartbeat_ms));
         self.refresh_status(false);
         wait_any(
+            &self.waitset,
             &[
                 &self.trajectories,
                 &self.heartbeats,

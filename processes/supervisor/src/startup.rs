@@ -194,6 +194,7 @@ fn create_supervisor(
         fingerprint: config.fingerprint(),
         linearisation,
         node,
+        waitset: smtgps_wire::waitset()?,
     };
     Ok(sup)
 }
