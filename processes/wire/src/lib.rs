@@ -62,18 +62,9 @@ pub mod publish;
 pub mod service;
 pub mod subscribe;
 
-pub use smtgps_message::{
-    ANY_SAMPLER, Channel, Control, ControlCommand, ControllerKind, ControllerSlices, CopyIn,
-    DynamicsSlices, DynamicsSlicesMut, FIXED_PROCESSES, FLAG_EVALUATION, FLAG_GLOBAL_POLICY,
-    FLAG_NOISELESS, FixedMessage, Header, Heartbeat, Layout, Limits, MAX_NODES, MAX_SAMPLERS,
-    MAX_TAPS, MessageError, MessageKind, PayloadClass, Phase, ProcessState, Role, RolloutRequest,
-    RunName, SCHEMA_VERSION, SPARE_PORTS, Stamp, Status, TaskAssignment, TrajectorySlices,
-    controller_len, dynamics_len, new_run_epoch, split_controller, split_controller_mut,
-    split_dynamics, split_dynamics_mut, split_trajectory, split_trajectory_mut, trajectory_len,
-    unix_ns,
-};
-/// The messages' modules, under the names the wire layer has always given them.
-pub use smtgps_message::{channel, header, layout, message, policy, run_name};
+/// The messages, their modules and their items, under the paths the wire layer has always
+/// given them (`smtgps_wire::Header`, `smtgps_wire::layout::…`).
+pub use smtgps_message::*;
 
 pub use error::WireError;
 pub use node::{CleanupReport, WireNode, WireNodeBuilder, cleanup_dead_nodes, waitset};
