@@ -77,6 +77,13 @@ pub enum ProcessError {
     Internal(String),
 }
 
+/// A message's own error (a payload off its layout, an unusable run name) is a wire error.
+impl From<smtgps_wire::MessageError> for ProcessError {
+    fn from(e: smtgps_wire::MessageError) -> Self {
+        ProcessError::Wire(e.into())
+    }
+}
+
 impl ProcessError {
     /// An I/O error on `path`.
     pub fn io(path: impl std::fmt::Display, source: std::io::Error) -> Self {

@@ -196,7 +196,7 @@ pub fn plan_remote(
     timeout: Duration,
 ) -> Result<AttachPlan, ProcessError> {
     let fingerprint = Config::load(config)?.fingerprint();
-    let name = RunName::new(run).map_err(smtgps_wire::WireError::from)?;
+    let name = RunName::new(run)?;
     let place = domain::place();
     let instance = remote_instance(place, std::process::id());
     let where_ = match domain::current() {

@@ -275,7 +275,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .run
         .clone()
         .unwrap_or_else(|| config.run().name.clone());
-    RunName::new(&run_name).map_err(smtgps_wire::WireError::from)?;
+    RunName::new(&run_name)?;
     let n_samplers = checked_samplers(opts, &config)?;
     let mdgps = config.policy().mode == smtgps_shared::policy::Mode::Mdgps;
     let bin_dir = worker_dir(opts.bin_dir.as_deref())?;
