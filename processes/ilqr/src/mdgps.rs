@@ -16,7 +16,7 @@ use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::cost::expansion::CostExpansion;
 use smtgps_shared::local::controller::LinearGaussianController;
-use smtgps_shared::local::rollout::RolloutId;
+use smtgps_shared::local::rollout::{RolloutId, TaskEnv};
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller_beside};
 use smtgps_shared::method::mdgps::{ConditionState, MdgpsOptions, OnSystem};
 use smtgps_shared::shape::Shape;
@@ -179,9 +179,11 @@ impl MdgpsOptimiser {
                 .map_err(|e| e.to_string())
                 .and_then(|_| {
                     let system = OnSystem {
-                        env: self.env.as_mut(),
-                        condition: &c.condition,
-                        cost: c.cost.as_ref(),
+                        task: TaskEnv {
+                            env: self.env.as_mut(),
+                            condition: &c.condition,
+                            cost: c.cost.as_ref(),
+                        },
                         ids: RolloutId {
                             run_seed,
                             task: u64::from(id.0),
@@ -376,9 +378,11 @@ mod tests {
             smtgps_shared::local::config::StepRule::BestEta
         );
         let system = OnSystem {
-            env: env.as_mut(),
-            condition: &cond,
-            cost: cost.as_ref(),
+            task: TaskEnv {
+                env: env.as_mut(),
+                condition: &cond,
+                cost: cost.as_ref(),
+            },
             ids: first,
         };
         let stepped = want.c_step(&start, config.ilqr(), system);

@@ -52,9 +52,7 @@ pub fn c_step<'a>(
     ids: RolloutId,
 ) -> Result<StepOutcome, IlqrError> {
     let mut problem = StepProblem {
-        env: &mut *task.env,
-        condition: task.condition,
-        cost: task.cost,
+        task: task.reborrow(),
         dynamics: dynamics.into(),
         samples,
         ids,

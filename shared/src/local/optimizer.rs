@@ -13,7 +13,6 @@
 //! [`IlqrConfig::local_optimizer`] builds the configured one; [`crate::local::ilqr::c_step`] takes one
 //! step with it. A new optimiser is one implementation here and one `[ilqr] optimizer` value.
 
-use crate::cost::Cost;
 use crate::cost::expansion::CostExpansion;
 use crate::local::config::{IlqrConfig, kl_bound};
 use crate::local::controller::LinearGaussianController;
@@ -21,8 +20,7 @@ use crate::local::error::IlqrError;
 use crate::local::lqr::{ControllerRef, DynamicsRef, LqrError, LqrOptions, backward, update};
 use crate::local::pi2::{Pi2Error, Pi2Params, pi2_step};
 use crate::local::rollout::{RolloutId, TaskEnv, sample_rollout};
-use crate::local::trajectory::{RolloutError, rollout};
-use smtgps_sim::env::Environment;
+use crate::local::trajectory::RolloutError;
 
 /// One C-step (line 7 of Algorithm 2): the next local controller from an iteration's samples.
 pub trait LocalOptimizer {
@@ -39,15 +37,11 @@ pub trait LocalOptimizer {
     fn name(&self) -> &'static str;
 }
 
-/// What one C-step sees: the iteration's samples, the dynamics fitted to them, and the system
-/// (environment, condition, cost) for optimisers that roll candidates out.
+/// What one C-step sees: the iteration's samples, the dynamics fitted to them, and the task on
+/// its system (environment, condition, cost) for optimisers that roll candidates out.
 pub struct StepProblem<'a> {
-    /// The environment candidates are rolled out in.
-    pub env: &'a mut dyn Environment,
-    /// The task condition (initial state) of the rollouts.
-    pub condition: &'a [f64],
-    /// The task's cost.
-    pub cost: &'a dyn Cost,
+    /// The task's condition on its system: where candidates are rolled out and scored.
+    pub task: TaskEnv<'a>,
     /// The dynamics fitted to `samples`.
     pub dynamics: DynamicsRef<'a>,
     /// Each sample's states (T × dX) and actions (T × dU), row-major.
@@ -76,7 +70,7 @@ impl StepProblem<'_> {
     pub fn any_sample_succeeds(&self, dx: usize) -> bool {
         self.samples
             .iter()
-            .any(|(xs, _)| xs.len() >= dx && self.env.is_success(&xs[xs.len() - dx..]))
+            .any(|(xs, _)| xs.len() >= dx && self.task.env.is_success(&xs[xs.len() - dx..]))
     }
 
     fn lqr_error(&self) -> impl Fn(LqrError) -> IlqrError + use<> {
@@ -177,7 +171,7 @@ impl LocalOptimizer for KlBoundLqr {
             Some(given) => given,
             None => {
                 around_samples = CostExpansion::around_samples(
-                    problem.cost,
+                    problem.task.cost,
                     shape,
                     problem.samples.iter().copied(),
                 );
@@ -327,13 +321,8 @@ impl BestEtaLqr {
         c: &LinearGaussianController,
         noise: &mut Vec<f64>,
     ) -> Result<f64, IlqrError> {
-        let mut task = TaskEnv {
-            env: &mut *problem.env,
-            condition: problem.condition,
-            cost: problem.cost,
-        };
         rollout_score(
-            &mut task,
+            &mut problem.task,
             c,
             self.noise_smoothing,
             problem.ids,
@@ -355,16 +344,12 @@ impl LocalOptimizer for BestEtaLqr {
         let expansion = match problem.expansion {
             Some(given) => given,
             None => {
-                let nominal = rollout(
-                    problem.env,
-                    problem.condition,
-                    controller,
-                    None,
-                    problem.cost,
-                )
-                .map_err(problem.rollout_error(0))?;
+                let nominal = problem
+                    .task
+                    .rollout(controller, None)
+                    .map_err(problem.rollout_error(0))?;
                 around_nominal = CostExpansion::around_samples(
-                    problem.cost,
+                    problem.task.cost,
                     controller.shape,
                     [(&nominal.xs[..], &nominal.us[..])],
                 );
@@ -421,7 +406,7 @@ impl LocalOptimizer for Pi2Step {
         eta: f64,
     ) -> Result<StepOutcome, IlqrError> {
         let iteration = problem.iteration();
-        let next = pi2_step(problem.samples, problem.cost, controller, &self.params)
+        let next = pi2_step(problem.samples, problem.task.cost, controller, &self.params)
             .map_err(|source: Pi2Error| IlqrError::Pi2 { iteration, source })?;
         Ok(StepOutcome::without_eta(next, eta))
     }

@@ -22,6 +22,16 @@ pub struct TaskEnv<'a> {
 }
 
 impl TaskEnv<'_> {
+    /// The same task, borrowed for a shorter while (a step that holds it beside shorter-lived
+    /// data).
+    pub fn reborrow(&mut self) -> TaskEnv<'_> {
+        TaskEnv {
+            env: &mut *self.env,
+            condition: self.condition,
+            cost: self.cost,
+        }
+    }
+
     /// One rollout of `controller` with exploration noise `noise` (None: its mean).
     pub fn rollout(
         &mut self,

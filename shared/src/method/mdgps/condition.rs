@@ -8,12 +8,10 @@ use crate::local::controller::LinearGaussianController;
 use crate::local::lqr::{ControllerRef, LqrError, forward};
 use crate::model::dynamics::LinearGaussianDynamics;
 
-use crate::cost::Cost;
 use crate::local::config::IlqrConfig;
 use crate::local::error::IlqrError;
 use crate::local::optimizer::StepProblem;
-use crate::local::rollout::RolloutId;
-use smtgps_sim::env::Environment;
+use crate::local::rollout::{RolloutId, TaskEnv};
 
 use super::MdgpsError;
 
@@ -111,15 +109,12 @@ impl ConditionState {
     }
 }
 
-/// The system a `best-eta` C-step rates its candidates on.
+/// The system a `best-eta` C-step rates its candidates on: the condition on its environment,
+/// and the ids (run seed, the condition's task, the iteration) that seed the rating rollouts.
 pub struct OnSystem<'a> {
-    /// The environment the candidates are rolled out in.
-    pub env: &'a mut dyn Environment,
-    /// The condition (initial state) of the rollouts.
-    pub condition: &'a [f64],
-    /// The condition's cost.
-    pub cost: &'a dyn Cost,
-    /// Run seed, the condition's task and the iteration: they seed the rating rollouts.
+    /// The condition, its environment and its cost.
+    pub task: TaskEnv<'a>,
+    /// Run seed, the condition's task and the iteration.
     pub ids: RolloutId,
 }
 
@@ -138,17 +133,10 @@ impl ConditionState {
         system: OnSystem<'_>,
     ) -> Result<&LinearGaussianController, MdgpsError> {
         let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
-        let OnSystem {
-            env,
-            condition,
-            cost,
-            ids,
-        } = system;
+        let OnSystem { mut task, ids } = system;
         let step = {
             let mut problem = StepProblem {
-                env,
-                condition,
-                cost,
+                task: task.reborrow(),
                 dynamics: (&fit.dynamics).into(),
                 samples: &[],
                 ids,
@@ -174,7 +162,9 @@ impl ConditionState {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cost::Cost;
     use crate::shape::Shape;
+    use smtgps_sim::env::Environment;
 
     #[test]
     fn the_step_multiplier_follows_the_gps_rule() {
@@ -282,9 +272,11 @@ mod tests {
             ids: RolloutId,
         ) -> OnSystem<'a> {
             OnSystem {
-                env,
-                condition: &[0.0, 0.0],
-                cost,
+                task: TaskEnv {
+                    env,
+                    condition: &[0.0, 0.0],
+                    cost,
+                },
                 ids,
             }
         }

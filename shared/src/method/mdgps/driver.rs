@@ -302,9 +302,11 @@ fn mdgps_on(
             } => {
                 let reference = learner.policy().linearize_jacobian(&samples[m])?;
                 let system = OnSystem {
-                    env: env.as_mut(),
-                    condition: &conds.states[m],
-                    cost: conds.costs[m].as_ref(),
+                    task: TaskEnv {
+                        env: env.as_mut(),
+                        condition: &conds.states[m],
+                        cost: conds.costs[m].as_ref(),
+                    },
                     ids: RolloutId {
                         run_seed,
                         task: conds.ids[m],
