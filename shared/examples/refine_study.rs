@@ -208,7 +208,6 @@ fn refine_task(
     let (c, refined) = refine_coupled(
         config,
         &mut fresh,
-        seed,
         &options,
         task,
         Start {

@@ -73,7 +73,6 @@ fn a_refinement_starts_from_its_controller_labels_the_kept_states_and_keeps_the_
         refine_coupled(
             &config,
             learner,
-            seed,
             &options,
             0,
             Start {

@@ -89,7 +89,7 @@ fn mdgps_trains_a_policy_that_inserts_the_peg_from_both_conditions() {
     let mut learner = untrained_learner(&config);
     let options = options(15, 1000);
     let mut iterations = 0;
-    let controllers = run_mdgps(&config, &mut learner, config.run().seed, &options, |_| {
+    let controllers = run_mdgps(&config, &mut learner, &options, |_| {
         iterations += 1;
     })
     .expect("MDGPS runs");
@@ -123,7 +123,7 @@ fn mdgps_trains_a_policy_that_swings_up_from_both_pendulum_conditions() {
     let mut learner = untrained_learner(&config);
     let options = options(30, 2000);
     let mut both = Vec::new();
-    run_mdgps(&config, &mut learner, config.run().seed, &options, |r| {
+    run_mdgps(&config, &mut learner, &options, |r| {
         both.push(r.conditions.iter().all(|c| c.policy_success));
     })
     .expect("MDGPS runs");

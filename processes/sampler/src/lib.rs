@@ -62,9 +62,10 @@ pub enum Order {
 impl Order {
     /// The order of `config`'s method.
     pub fn of(config: &Config) -> Self {
-        match config.policy().mode {
-            smtgps_shared::policy::Mode::Mdgps => Order::Latest,
-            _ => Order::Ascending,
+        if smtgps_shared::method::serving(config).all_at_once {
+            Order::Latest
+        } else {
+            Order::Ascending
         }
     }
 

@@ -10,6 +10,7 @@ use anyhow::Context;
 use smtgps_outputs::mdgps_log::MdgpsLog;
 use smtgps_shared::config::{Config, Override};
 use smtgps_shared::local::trajectory::rollout_actor;
+use smtgps_shared::method::drive::DriveError;
 use smtgps_shared::method::experiment::make_cost;
 use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::method::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
@@ -29,7 +30,6 @@ pub fn run(
     let overrides = Override::with_seed(&[], seed).map_err(anyhow::Error::msg)?;
     let (config, text) = Config::load_resolved(config_path, &overrides)?;
     smtgps_shared::parallel::set_threads(config.pipeline().threads);
-    let run_seed = config.run().seed;
     let dir =
         out.unwrap_or_else(|| PathBuf::from("runs").join(format!("{}-mdgps", config.run().name)));
     std::fs::create_dir_all(&dir).with_context(|| dir.display().to_string())?;
@@ -51,16 +51,11 @@ pub fn run(
         |r: &smtgps_shared::method::mdgps::IterationReport| eprintln!("{}", log.observe(r));
     if sequential {
         let mut env = make_env(&config)?;
-        run_mdgps_sequential(
-            &config,
-            &mut learner,
-            run_seed,
-            &options,
-            observe,
-            |m, learner| after_task(&config, env.as_mut(), m, learner, &dir, &mut seq),
-        )?;
+        run_mdgps_sequential(&config, &mut learner, &options, observe, |m, learner| {
+            after_task(&config, env.as_mut(), m, learner, &dir, &mut seq)
+        })?;
     } else {
-        run_mdgps(&config, &mut learner, run_seed, &options, observe)?;
+        run_mdgps(&config, &mut learner, &options, observe)?;
     }
     let tasks = config.run().task_order.len();
     if !sequential {
@@ -87,7 +82,7 @@ fn after_task(
     learner: &PolicyLearner,
     dir: &Path,
     seq: &mut String,
-) -> Result<(), MdgpsError> {
+) -> Result<(), DriveError> {
     learner.save(&dir.join(format!("learner-after-task{}.bin", m + 1)))?;
     let order = &config.run().task_order;
     let conditions = config.conditions();
@@ -106,5 +101,6 @@ fn after_task(
         m + 1,
         m + 1
     );
-    std::fs::write(dir.join("results.csv"), &*seq).map_err(|e| MdgpsError::Options(e.to_string()))
+    std::fs::write(dir.join("results.csv"), &*seq)
+        .map_err(|e| MdgpsError::Options(e.to_string()).into())
 }

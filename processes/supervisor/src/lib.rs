@@ -35,12 +35,12 @@
 //! result does not come in `stage_timeout_ms` gets its go-ahead, its task assignment and its
 //! samples re-sent; every consumer ignores duplicates and re-publishes stored results.
 
-mod algorithm;
 pub mod attach;
-mod mdgps_driver;
+mod drive;
 pub mod plan;
 mod pool;
 mod pump;
+mod serve;
 mod startup;
 pub mod status;
 pub mod task_add;
@@ -63,7 +63,7 @@ use smtgps_wire::{
     TaskAssignment, WireNode, new_run_epoch, slice,
 };
 
-use algorithm::drive;
+use drive::drive;
 use plan::Batch;
 use pool::{Spawn, Workers};
 pub use pool::{WORKERS, worker_dir};
@@ -253,11 +253,12 @@ fn checked_samplers(opts: &RunOptions, config: &Config) -> Result<usize, Process
             smtgps_wire::MAX_SAMPLERS
         )));
     }
-    if opts.resume && config.policy().mode == smtgps_shared::policy::Mode::Mdgps {
-        return Err(ProcessError::Usage(
-            "--resume: an MDGPS run ([policy] mode = \"mdgps\") cannot be resumed; start it again"
-                .into(),
-        ));
+    if opts.resume && !smtgps_shared::method::serving(config).resumes {
+        return Err(ProcessError::Usage(format!(
+            "--resume: a run of {} ([policy] mode = \"{}\") cannot be resumed; start it again",
+            config.policy().mode.label(),
+            config.policy().mode.name()
+        )));
     }
     Ok(n)
 }
@@ -277,7 +278,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .unwrap_or_else(|| config.run().name.clone());
     RunName::new(&run_name)?;
     let n_samplers = checked_samplers(opts, &config)?;
-    let mdgps = config.policy().mode == smtgps_shared::policy::Mode::Mdgps;
+    let resumes = smtgps_shared::method::serving(&config).resumes;
     let bin_dir = worker_dir(opts.bin_dir.as_deref())?;
     let dir = opts
         .out
@@ -322,19 +323,17 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
             if sup.timings.recoveries == 0 {
                 sup.timings.startup = start.elapsed();
             }
-            if mdgps {
-                mdgps_driver::drive(&mut sup, &dir)
-            } else {
-                drive(&mut sup, &dir, done.clone())
-            }
+            drive(&mut sup, &dir, done.clone())
         });
         let max = config.pipeline().max_restarts;
         let Err(ProcessError::WorkerLost(lost)) = &result else {
             break result;
         };
-        if mdgps {
+        if !resumes {
             let why = format!(
-                "{lost}; an MDGPS run does not recover a lost worker (it keeps no checkpoint between iterations): start it again"
+                "{lost}; a run of {} ([policy] mode = \"{}\") does not recover a lost worker (it keeps no checkpoint between iterations): start it again",
+                config.policy().mode.label(),
+                config.policy().mode.name()
             );
             break Err(ProcessError::WorkerLost(why));
         }

@@ -231,6 +231,11 @@ impl Sequence {
         self.solved_at = None;
     }
 
+    /// How many tasks the order has.
+    pub fn tasks(&self) -> usize {
+        self.tasks
+    }
+
     /// The current task: the one whose local loop runs (or ran last).
     pub fn task(&self) -> usize {
         self.task

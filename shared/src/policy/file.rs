@@ -53,11 +53,7 @@ impl PolicyLearner {
             w.u64(*s as u64);
         }
         let c = &self.config;
-        w.0.push(match c.mode {
-            Mode::Smtgps => 0,
-            Mode::Policy1 => 1,
-            Mode::Mdgps => 2,
-        });
+        w.0.push(c.mode.code());
         w.u64(c.seed);
         w.0.push(c.features.to_byte());
         w.u64(self.d_state as u64);
@@ -241,12 +237,9 @@ fn read_config(
     d_in: usize,
     version: u32,
 ) -> Result<(PolicyConfig, usize), PolicyError> {
-    let mode = match r.u8("mode")? {
-        0 => Mode::Smtgps,
-        1 => Mode::Policy1,
-        2 => Mode::Mdgps,
-        m => return Err(corrupt("mode", &format!("unknown mode byte {m}"))),
-    };
+    let byte = r.u8("mode")?;
+    let mode = Mode::from_code(byte)
+        .ok_or_else(|| corrupt("mode", &format!("unknown mode byte {byte}")))?;
     let seed = r.u64("seed")?;
     let features = Features::from_byte(r.u8("features")?)
         .ok_or_else(|| corrupt("features", "unknown features byte"))?;

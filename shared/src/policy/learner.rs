@@ -25,11 +25,48 @@ use crate::rng::{Rng, mix_seed};
 #[serde(rename_all = "lowercase")]
 pub enum Mode {
     /// λ_i from the config.
-    Smtgps,
+    Smtgps = 0,
     /// λ_i = 0 for every task.
-    Policy1,
+    Policy1 = 1,
     /// Algorithm 1 (λ_i = 0 should an anchor be set).
-    Mdgps,
+    Mdgps = 2,
+}
+
+impl Mode {
+    /// Its name in a config (`[policy] mode`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Smtgps => "smtgps",
+            Mode::Policy1 => "policy1",
+            Mode::Mdgps => "mdgps",
+        }
+    }
+
+    /// The method's name in prose.
+    pub fn label(self) -> &'static str {
+        match self {
+            Mode::Smtgps => "SMT-GPS",
+            Mode::Policy1 => "Policy1",
+            Mode::Mdgps => "MDGPS",
+        }
+    }
+
+    /// Its byte in a learner's state file.
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+
+    /// The mode of a state file's byte, if it is one.
+    pub fn from_code(code: u8) -> Option<Self> {
+        [Mode::Smtgps, Mode::Policy1, Mode::Mdgps]
+            .into_iter()
+            .find(|m| m.code() == code)
+    }
+
+    /// Whether a task's S-step leaves its EWC anchor with λ from the config (else λ = 0).
+    pub fn keeps_anchors(self) -> bool {
+        self == Mode::Smtgps
+    }
 }
 
 /// The learner's settings (docs/design.md §6 defaults), which are also the config's `[policy]`
@@ -418,23 +455,23 @@ impl PolicyLearner {
     /// λ_i the anchor of task `task` gets: 0 under Policy1, else `task_lambdas[task]` or
     /// `ewc_lambda`.
     pub fn lambda_for_task(&self, task: usize) -> f64 {
-        match self.config.mode {
-            Mode::Policy1 | Mode::Mdgps => 0.0,
-            Mode::Smtgps => self
-                .config
-                .task_lambdas
-                .get(task)
-                .copied()
-                .unwrap_or(self.config.ewc_lambda),
+        if !self.config.mode.keeps_anchors() {
+            return 0.0;
         }
+        self.config
+            .task_lambdas
+            .get(task)
+            .copied()
+            .unwrap_or(self.config.ewc_lambda)
     }
 
     /// β of the functional anchor in the next training call: `lwf_lambda` under SMT-GPS once a
     /// task has left its network, else 0.
     pub fn lwf_weight(&self) -> f64 {
-        match (self.config.mode, self.anchors.is_empty()) {
-            (Mode::Smtgps, false) => self.config.lwf_lambda,
-            _ => 0.0,
+        if self.config.mode.keeps_anchors() && !self.anchors.is_empty() {
+            self.config.lwf_lambda
+        } else {
+            0.0
         }
     }
 

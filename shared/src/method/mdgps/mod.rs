@@ -37,6 +37,7 @@ pub use crate::config::mdgps::{MdgpsConfig, MdgpsOptions};
 
 mod condition;
 mod driver;
+pub mod method;
 mod schedule;
 
 pub use condition::{ConditionState, OnSystem, expected_cost, next_step_mult};

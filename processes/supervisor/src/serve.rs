@@ -1,19 +1,16 @@
-//! Algorithm 2 as the supervisor drives it (protocol steps 2 to 4 of the crate docs): for each
-//! task of `run.task_order`, the local loop (rollouts of the local controller, then a dynamics
-//! fit and an LQR step, until the controller succeeds or the iterations run out), then D_m
-//! collected and the global policy trained on it, then the global policy evaluated on every
-//! task so far; `results.csv` and `results.md` are rewritten after each task. The steps come
-//! in [`Sequence`]'s order, which lets a task's training run in the learner beside the next
-//! task's local loop and the previous task's evaluation (its module docs).
+//! The steps a driver asks the workers for, one function a request (protocol steps 2 to 4 of
+//! the crate docs): a unit's assignment, its rollouts (and noiseless rollout), a fit and C-step
+//! against the previous controller or the policy, D_m and a task's S-step, the S-step of every
+//! unit at once, the policy's evaluation, and a task's row of the results. [`crate::drive`]
+//! calls them in its method's order.
 
 use std::path::Path;
 use std::time::Instant;
 
 use smtgps_process::ProcessError;
-use smtgps_shared::local::config::IlqrConfig;
 use smtgps_shared::local::task_loop::SampleOutcome;
-use smtgps_shared::method::observe::{At, Event, Observer, report_sampled};
-use smtgps_shared::method::sequence::{Next, Sequence};
+use smtgps_shared::method::observe::{At, Event, Observer};
+use smtgps_shared::method::request::History;
 use smtgps_wire::{
     ControllerKind, FLAG_EVALUATION, FLAG_NOISELESS, Phase, Role, Status, TaskAssignment,
 };
@@ -22,24 +19,24 @@ use crate::Supervisor;
 use crate::plan::Batch;
 use smtgps_outputs::results::{self, Evaluation, NoisyEvaluation, Outcome, TaskResult};
 
-/// One task of the order, as the phases below need it.
+/// One unit of the method (a task of the order, or a condition), as the steps below need it.
 #[derive(Debug, Clone, Copy)]
-struct Task {
+pub(crate) struct Task {
     /// m, its place in the order.
-    m: usize,
+    pub m: usize,
     /// The order's length.
-    of: usize,
+    pub of: usize,
     /// m as the wire carries it.
-    id: u32,
+    pub id: u32,
     /// Its condition index.
-    condition: usize,
+    pub condition: usize,
     /// N, the samples per iteration.
-    n: u32,
+    pub n: u32,
 }
 
 impl Task {
     /// Where the task's events happen.
-    fn at(&self) -> At {
+    pub fn at(&self) -> At {
         At {
             task: self.m,
             of: self.of,
@@ -48,111 +45,18 @@ impl Task {
     }
 }
 
-/// Runs every task of `run.task_order` as [`Sequence`] orders the steps and writes the results
-/// files after each; returns one row per task.
-pub(crate) fn drive(
+/// Unit `t` begins: its assignment goes out (the workers take its condition; the ilqr
+/// publishes its current controller).
+pub(crate) fn assign(
     sup: &mut Supervisor,
-    dir: &Path,
-    done: Vec<TaskResult>,
-) -> Result<Vec<TaskResult>, ProcessError> {
-    let ilqr = sup.config.ilqr().clone();
-    let n = ilqr.samples as u32;
-    let collect = sup.config.pipeline().collect_samples as u32;
-    let mut rows: Vec<TaskResult> = done;
-    if !rows.is_empty() {
-        // A resumed run: the learner publishes its checkpoint's policy on start.
-        wait_for_resumed_policy(sup, rows.len() as u32 - 1)?;
-    }
-    let tasks = sup.config.run().task_order.len();
-    let mut seq = Sequence::new(&ilqr, sup.config.search().retry_after, tasks, rows.len());
-    let mut batch = None;
-    let mut train_points = 0;
-    let mut global = Vec::new();
-    // The S-step under way beside the next task's local loop: (task, iteration).
-    let mut training: Option<(u32, u32)> = None;
-    loop {
-        let next = seq.next();
-        let Some(m) = next.task() else { break };
-        // Tasks added while the job runs (`smtgps task add`) are learned after the ones before.
-        if matches!(next, Next::Finished) || seq.local().reports().is_empty() {
-            adopt_added_tasks(sup);
-            seq.set_tasks(sup.config.run().task_order.len());
-        }
-        let order = sup.config.run().task_order.clone();
-        let t = match order.get(m) {
-            Some(&condition) => Task {
-                m,
-                of: order.len(),
-                id: m as u32,
-                condition,
-                n,
-            },
-            None => break,
-        };
-        match seq.next() {
-            Next::Finished => break,
-            Next::Sample { iteration, .. } => {
-                if iteration == 0 && seq.local().reports().is_empty() {
-                    start_task(sup, t, &ilqr)?;
-                }
-                let (b, judged) = sample(sup, t, iteration as u32)?;
-                batch = Some(b);
-                let noiseless = if ilqr.noiseless_success {
-                    Some(sample_noiseless(sup, t, iteration as u32)?)
-                } else {
-                    None
-                };
-                let verdict = seq.sampled_with_noiseless(&judged, noiseless);
-                let max = ilqr.max_iterations;
-                report_sampled(sup, t.at(), &seq, verdict, n as usize, max);
-            }
-            Next::Improve { iteration, .. } => {
-                let b = batch
-                    .take()
-                    .ok_or_else(|| ProcessError::Internal("no samples to fit".into()))?;
-                fit_and_step(sup, t.id, iteration as u32, b)?;
-                seq.improved(None, f64::NAN);
-            }
-            Next::CollectAndTrain { iteration, .. } => {
-                let successes = seq.last().map_or(0, |r| r.successes);
-                let k = iteration as u32;
-                let previous = training.take();
-                train_points = collect_and_train(sup, t, k, collect, successes, previous)?;
-                training = Some((t.id, k));
-                seq.trained();
-            }
-            Next::Evaluate { policy_task, .. } => {
-                // The policy of `policy_task` is in unless its S-step is the one under way.
-                if let Some(id) = training.take_if(|(task, _)| *task as usize == policy_task) {
-                    wait_for_training(sup, id)?;
-                }
-                let t0 = Instant::now();
-                global = evaluate(sup, policy_task as u32, &order[..=m])?;
-                sup.timings.evaluation += t0.elapsed();
-                seq.evaluated();
-            }
-            Next::TaskDone { .. } => {
-                let (points, evaluated) = (
-                    std::mem::take(&mut train_points),
-                    std::mem::take(&mut global),
-                );
-                let row = task_row(sup, t, &seq, points, evaluated);
-                rows.push(row);
-                write_results(sup, dir, &rows, collect)?;
-                seq.task_done();
-            }
-        }
-    }
-    Ok(rows)
-}
-
-/// Task `t` begins: its assignment goes out (the workers reset for it).
-fn start_task(sup: &mut Supervisor, t: Task, ilqr: &IlqrConfig) -> Result<(), ProcessError> {
+    t: Task,
+    max_iterations: usize,
+) -> Result<(), ProcessError> {
     let assignment = TaskAssignment {
         task: t.id,
         condition: t.condition as u32,
         samples_per_iteration: t.n,
-        max_iterations: ilqr.max_iterations as u32,
+        max_iterations: max_iterations as u32,
         run_seed: sup.config.run().seed,
         config_fingerprint: sup.fingerprint,
         ..Default::default()
@@ -192,14 +96,30 @@ pub(crate) fn local_rollouts(
     Ok((batch, outcomes))
 }
 
-/// Iteration k of task `t` (protocol step 2): N rollouts of the local controller, as the local
-/// loop judges them; a rollout that failed in its sampler stops the run.
-fn sample(
+/// One unit's samples of its latest iteration, as an iteration's report needs them.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Sampled {
+    /// Their mean cost.
+    pub mean_cost: f64,
+    /// How many passed the success test at T.
+    pub successes: usize,
+}
+
+/// Iteration k of unit `t` (protocol step 2; `what` names the unit in messages): N rollouts of
+/// the local controller, as the local loop judges them, and as a report counts them; a rollout
+/// that failed in its sampler stops the run.
+pub(crate) fn sample(
     sup: &mut Supervisor,
     t: Task,
     k: u32,
-) -> Result<(Batch, Vec<SampleOutcome>), ProcessError> {
-    let (batch, outcomes) = local_rollouts(sup, (t.id, k), t.condition as u32, t.n, "task")?;
+    what: &str,
+) -> Result<(Batch, Vec<SampleOutcome>, Sampled), ProcessError> {
+    let (batch, outcomes) = local_rollouts(sup, (t.id, k), t.condition as u32, t.n, what)?;
+    let total: f64 = outcomes.iter().map(|o| o.cost).sum();
+    let sampled = Sampled {
+        mean_cost: total / outcomes.len() as f64,
+        successes: outcomes.iter().filter(|o| o.success).count(),
+    };
     let benchmarks: Option<Vec<f64>> = outcomes.iter().map(|o| o.benchmark).collect();
     match benchmarks.filter(|b| !b.is_empty()) {
         Some(b) => sup
@@ -215,12 +135,16 @@ fn sample(
             succeeded: o.held,
         })
         .collect();
-    Ok((batch, judged))
+    Ok((batch, judged, sampled))
 }
 
 /// The noiseless rollout of iteration k's local controller (`[ilqr] noiseless_success`), as the
 /// local loop judges it. Flagged as an evaluation, so neither the fit nor D_m takes it.
-fn sample_noiseless(sup: &mut Supervisor, t: Task, k: u32) -> Result<SampleOutcome, ProcessError> {
+pub(crate) fn sample_noiseless(
+    sup: &mut Supervisor,
+    t: Task,
+    k: u32,
+) -> Result<SampleOutcome, ProcessError> {
     let t0 = Instant::now();
     let batch = Batch::new(
         t.id,
@@ -245,16 +169,16 @@ fn sample_noiseless(sup: &mut Supervisor, t: Task, k: u32) -> Result<SampleOutco
     }
 }
 
-/// Task `t`'s row of the results, with its progress line.
-fn task_row(
+/// Task `t`'s row of the results (from its local loop's `history`), with its progress line.
+pub(crate) fn task_row(
     sup: &mut Supervisor,
     t: Task,
-    seq: &Sequence,
+    history: Option<History<'_>>,
     train_points: usize,
     global: Vec<Evaluation>,
 ) -> TaskResult {
-    let (local, solved_at) = seq.ending(t.m);
-    let last = local.last();
+    let solved_at = history.and_then(|h| h.solved_at);
+    let last = history.and_then(|h| h.reports.last());
     let (iters, cost, goal_error, successes) = last.map_or((0, f64::NAN, f64::NAN, 0), |r| {
         (r.iteration, r.mean_cost, r.mean_goal_error, r.successes)
     });
@@ -282,7 +206,7 @@ fn task_row(
 }
 
 /// `results.csv` and `results.md` with every row so far.
-fn write_results(
+pub(crate) fn write_results(
     sup: &Supervisor,
     dir: &Path,
     rows: &[TaskResult],
@@ -310,7 +234,7 @@ fn write_results(
 /// Takes in the tasks `smtgps task add` appended to the run's config since the last look: the
 /// supervisor then works on the grown `run.task_order`. Any other change to the file is
 /// reported once per look and ignored.
-fn adopt_added_tasks(sup: &mut Supervisor) {
+pub(crate) fn adopt_added_tasks(sup: &mut Supervisor) {
     match crate::task_add::reload(&sup.config, &sup.spawn.config) {
         Ok(Some(new)) => {
             let before = sup.config.run().task_order.len();
@@ -331,7 +255,7 @@ fn adopt_added_tasks(sup: &mut Supervisor) {
 }
 
 /// Waits for the resumed learner's policy of `task` (bounded by the start-up timeout).
-fn wait_for_resumed_policy(sup: &mut Supervisor, task: u32) -> Result<(), ProcessError> {
+pub(crate) fn wait_for_resumed_policy(sup: &mut Supervisor, task: u32) -> Result<(), ProcessError> {
     let limit = std::time::Duration::from_millis(sup.config.pipeline().startup_timeout_ms);
     let t0 = Instant::now();
     while sup.latest_policy.is_none_or(|p| (p.0).0 != task) {
@@ -385,7 +309,12 @@ pub(crate) fn step_done(
 
 /// Fit and step: dynamics (m, k) from the iteration's rollouts `batch`, then controller
 /// (m, k + 1).
-fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result<(), ProcessError> {
+pub(crate) fn fit_and_step(
+    sup: &mut Supervisor,
+    task: u32,
+    k: u32,
+    batch: Batch,
+) -> Result<(), ProcessError> {
     let t1 = Instant::now();
     let responsible = [Role::DynamicsFitter, Role::Ilqr];
     sup.run_stage(
@@ -416,7 +345,7 @@ fn fit_and_step(sup: &mut Supervisor, task: u32, k: u32, batch: Batch) -> Result
 /// is busy training on it, or done), so the samplers may move on: the S-step goes on beside
 /// the previous task's evaluation and the next task's local loop, and [`wait_for_training`]
 /// waits for its policy. Returns the successful samples of D_m.
-fn collect_and_train(
+pub(crate) fn collect_and_train(
     sup: &mut Supervisor,
     t: Task,
     k: u32,
@@ -506,7 +435,10 @@ fn training_result(sup: &Supervisor, task: u32) -> Option<Result<(), ProcessErro
 /// its policy. Its inputs are all with the learner, so nothing is re-requested from the
 /// samplers (they hold the next task's controller); an idle learner is given the go-ahead again
 /// (it re-publishes a result it holds).
-fn wait_for_training(sup: &mut Supervisor, (task, k): (u32, u32)) -> Result<(), ProcessError> {
+pub(crate) fn wait_for_training(
+    sup: &mut Supervisor,
+    (task, k): (u32, u32),
+) -> Result<(), ProcessError> {
     let t0 = Instant::now();
     let nothing = Batch::new(task, k, ControllerKind::Local, 0, std::iter::empty(), t0).settled();
     let r = sup.run_stage(
@@ -521,19 +453,9 @@ fn wait_for_training(sup: &mut Supervisor, (task, k): (u32, u32)) -> Result<(), 
 }
 
 /// The global policy trained after task `policy_task` on each of `tasks` (their conditions):
-/// one noiseless rollout each (iteration 0, sample j = the task evaluated) and
-/// `noisy_evaluations` with the policy's own noise (iteration 1, samples j·R .. (j+1)·R).
-fn evaluate(
-    sup: &mut Supervisor,
-    policy_task: u32,
-    tasks: &[usize],
-) -> Result<Vec<Evaluation>, ProcessError> {
-    let r = sup.config.pipeline().noisy_evaluations as u32;
-    evaluate_with(sup, policy_task, tasks, r)
-}
-
-/// [`evaluate`] with `r` rollouts per task with the policy's own noise (0: noiseless only).
-pub(crate) fn evaluate_with(
+/// one noiseless rollout each (iteration 0, sample j = the task evaluated) and `r` with the
+/// policy's own noise (iteration 1, samples j·r .. (j+1)·r; 0: noiseless only).
+pub(crate) fn evaluate(
     sup: &mut Supervisor,
     policy_task: u32,
     tasks: &[usize],
@@ -584,4 +506,56 @@ pub(crate) fn evaluate_with(
         });
     }
     Ok(global)
+}
+
+/// Unit m's C-step of iteration k against the policy: its fit, the policy's linearisation, the
+/// new controller (the fitter publishes `dynamics (m, k)`, the learner `policy-linearisation
+/// (m, k)`, and the ilqr, from both, `controller (m, k + 1)`).
+pub(crate) fn c_step(sup: &mut Supervisor, t: Task, k: u32) -> Result<(), ProcessError> {
+    let (m, condition, n) = (t.id, t.condition as u32, t.n);
+    let t0 = Instant::now();
+    let inputs = Batch::new(
+        m,
+        k,
+        ControllerKind::Local,
+        0,
+        (0..n).map(|s| (s, condition)),
+        t0,
+    )
+    .settled();
+    let responsible = [Role::DynamicsFitter, Role::Ilqr, Role::EwcLearner];
+    sup.run_stage(
+        Phase::LocalOptimisation,
+        (m, k),
+        inputs,
+        &responsible,
+        |s| {
+            let see = "smtgps-ilqr's and smtgps-ewc-learner's messages";
+            step_done(s, (m, k), "condition", ["C-step", see])
+        },
+    )?;
+    sup.timings.lqr += t0.elapsed();
+    Ok(())
+}
+
+/// The S-step of iteration k on every unit at once (the learner publishes the policy as
+/// version k).
+pub(crate) fn train_joint(sup: &mut Supervisor, k: u32) -> Result<(), ProcessError> {
+    let t0 = Instant::now();
+    let inputs = Batch::new(0, k, ControllerKind::Local, 0, std::iter::empty(), t0).settled();
+    sup.run_stage(
+        Phase::PolicyTraining,
+        (0, k),
+        inputs,
+        &[Role::EwcLearner],
+        |s| match s.latest_policy {
+            Some(((v, _), st, _)) if v == k => Some(stage_result(
+                st,
+                format!("the S-step of iteration {k} failed (see smtgps-ewc-learner's message)"),
+            )),
+            _ => None,
+        },
+    )?;
+    sup.timings.training += t0.elapsed();
+    Ok(())
 }
