@@ -3,7 +3,7 @@
 //! trained as the pipeline does (relabelling per the config), and then, with `REFINE=r`, `r`
 //! MDGPS iterations on that task alone, from its solved controller: the C-step bounded by KL to
 //! the policy's linearisation, each S-step carrying the earlier tasks' EWC anchors
-//! (`smtgps_shared::method::mdgps::refine_coupled`). Then the task's anchor is set.
+//! (`smtgps_shared::method::inproc::refine_coupled`). Then the task's anchor is set.
 //!
 //! ```text
 //! SEEDS=1,2,3 REFINE=5 cargo run --release -p smtgps-shared --example refine_study -- configs/peg.toml
@@ -28,8 +28,10 @@ use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::ilqr::{ConditionResult, solve_condition};
 use smtgps_shared::local::rollout::{RolloutId, TaskEnv, TaskId, rollout_noise, sample_rollouts};
 use smtgps_shared::local::trajectory::{Trajectory, rollout_actor};
+use smtgps_shared::method::drive::Start;
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::method::mdgps::{MdgpsOptions, Start, refine_coupled};
+use smtgps_shared::method::inproc::refine_coupled;
+use smtgps_shared::method::mdgps::MdgpsOptions;
 use smtgps_shared::policy::{
     GlobalPolicy, PolicyLearner, RelabelTask, TaskData, relabel_round, train_task_relabelled,
 };
@@ -186,7 +188,6 @@ fn refine_task(
     task: usize,
     verbose: bool,
 ) -> Result<(PolicyLearner, LinearGaussianController)> {
-    let seed = config.run().seed;
     let shape = r.controller.shape;
     let samples = config.ilqr().samples;
     // The anchor just set is task m's own: drop it for the refinement, which trains on

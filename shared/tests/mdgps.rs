@@ -1,4 +1,4 @@
-//! A coupled refinement (`mdgps::refine_coupled`) on the shipped pendulum config at a small
+//! A coupled refinement (`inproc::refine_coupled`) on the shipped pendulum config at a small
 //! size: it starts from the controller it is given, its S-steps label the kept states too, it
 //! keeps the learner's anchors as they were, and its rollouts are seeded after the given
 //! iteration (so none repeats one of the solve's).
@@ -9,8 +9,10 @@ use shipped::shipped_config;
 use smtgps_shared::config::Config;
 use smtgps_shared::local::rollout::{RolloutId, TaskEnv, sample_rollouts};
 use smtgps_shared::local::trajectory::Trajectory;
+use smtgps_shared::method::drive::Start;
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::method::mdgps::{MdgpsOptions, Start, refine_coupled};
+use smtgps_shared::method::inproc::refine_coupled;
+use smtgps_shared::method::mdgps::MdgpsOptions;
 use smtgps_shared::policy::{PolicyLearner, TaskData};
 
 fn small_config() -> Config {

@@ -1,4 +1,4 @@
-//! MDGPS learns (issue 12): `mdgps::run_mdgps` at a test's size trains a global policy that
+//! MDGPS learns (issue 12): `inproc::run_mdgps` at a test's size trains a global policy that
 //! alone (noiselessly) succeeds from two conditions trained together, where the untrained
 //! policy succeeds from neither: on the shipped peg config, and on the shipped pendulum config.
 //!
@@ -14,7 +14,8 @@ use shipped::shipped_config;
 use smtgps_shared::config::Config;
 use smtgps_shared::local::trajectory::rollout_actor;
 use smtgps_shared::method::experiment::{make_cost, make_env};
-use smtgps_shared::method::mdgps::{MdgpsOptions, run_mdgps};
+use smtgps_shared::method::inproc::run_mdgps;
+use smtgps_shared::method::mdgps::MdgpsOptions;
 use smtgps_shared::policy::PolicyLearner;
 
 /// The shipped peg config on conditions 0 and 1, with a [64, 64] policy (shipped: [256, 256]).

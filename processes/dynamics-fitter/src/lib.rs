@@ -63,7 +63,7 @@ impl Fitter {
         Fitter {
             n: config.ilqr().samples,
             fit_options: config.dynamics().fit_options(),
-            all_at_once: smtgps_shared::method::serving(&config).all_at_once,
+            all_at_once: smtgps_shared::method::choice::serving(&config).all_at_once,
             config,
             shape,
             tasks: std::collections::BTreeMap::new(),

@@ -124,7 +124,7 @@ type JobResult = (
 /// `[policy] mode = "mdgps"`, Algorithm 1's S-steps: [`crate::mdgps`]).
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let mut config = load_config(&args.config)?;
-    if smtgps_shared::method::serving(&config).all_at_once {
+    if smtgps_shared::method::choice::serving(&config).all_at_once {
         return crate::mdgps::run(args, config);
     }
     let mut core = Learner::new(&config)?;

@@ -333,7 +333,7 @@ fn publish(
 /// `[policy] mode = "mdgps"`, the optimiser of every condition: [`mdgps`]).
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
-    if smtgps_shared::method::serving(&config).all_at_once {
+    if smtgps_shared::method::choice::serving(&config).all_at_once {
         return mdgps::run(args, config);
     }
     let period = Duration::from_millis(config.pipeline().heartbeat_ms);

@@ -62,7 +62,7 @@ pub enum Order {
 impl Order {
     /// The order of `config`'s method.
     pub fn of(config: &Config) -> Self {
-        if smtgps_shared::method::serving(config).all_at_once {
+        if smtgps_shared::method::choice::serving(config).all_at_once {
             Order::Latest
         } else {
             Order::Ascending

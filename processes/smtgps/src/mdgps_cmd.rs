@@ -13,7 +13,8 @@ use smtgps_shared::local::trajectory::rollout_actor;
 use smtgps_shared::method::drive::DriveError;
 use smtgps_shared::method::experiment::make_cost;
 use smtgps_shared::method::experiment::make_env;
-use smtgps_shared::method::mdgps::{MdgpsError, MdgpsOptions, run_mdgps, run_mdgps_sequential};
+use smtgps_shared::method::inproc::{run_mdgps, run_mdgps_sequential};
+use smtgps_shared::method::mdgps::{MdgpsError, MdgpsOptions};
 use smtgps_shared::policy::PolicyLearner;
 
 /// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per

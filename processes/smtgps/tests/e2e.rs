@@ -720,7 +720,7 @@ fn check_algorithm2_in_process(
         smtgps_shared::policy::PolicyLearner::new(d.dx, d.du, cfg.policy().clone()).unwrap();
     let mut lines = Vec::new();
     let mut observer = |e: &smtgps_shared::method::observe::Event<'_>| lines.push(e.line());
-    let outcomes = smtgps_shared::method::algorithm2::run_algorithm2(
+    let outcomes = smtgps_shared::method::inproc::run_algorithm2(
         cfg,
         &mut learner,
         0,

@@ -14,10 +14,11 @@ use smtgps_outputs::mdgps_log::MdgpsLog;
 use smtgps_outputs::results::{Evaluation, TaskResult};
 use smtgps_process::ProcessError;
 use smtgps_shared::local::task_loop::Verdict;
+use smtgps_shared::method::choice;
+use smtgps_shared::method::interface::Method;
 use smtgps_shared::method::mdgps::{ConditionReport, IterationReport};
 use smtgps_shared::method::observe::{Event, Observer};
 use smtgps_shared::method::request::{Against, Close, Done, Fed, Request, Train};
-use smtgps_shared::method::{self, Method};
 use smtgps_wire::Phase;
 
 use crate::Supervisor;
@@ -39,7 +40,7 @@ pub(crate) fn drive(
         // A resumed run: the learner publishes its checkpoint's policy on start.
         serve::wait_for_resumed_policy(sup, rows.len() as u32 - 1)?;
     }
-    let mut method = method::for_config(&sup.config, rows.len(), true);
+    let mut method = choice::for_config(&sup.config, rows.len(), true);
     let word = if method.serving().all_at_once {
         "condition"
     } else {
@@ -207,7 +208,7 @@ pub(crate) fn drive(
 }
 
 /// A method's refusal, which only a driver's own mistake can cause.
-fn internal(e: method::request::MethodError) -> ProcessError {
+fn internal(e: smtgps_shared::method::request::MethodError) -> ProcessError {
     ProcessError::Internal(e.to_string())
 }
 

@@ -253,7 +253,7 @@ fn checked_samplers(opts: &RunOptions, config: &Config) -> Result<usize, Process
             smtgps_wire::MAX_SAMPLERS
         )));
     }
-    if opts.resume && !smtgps_shared::method::serving(config).resumes {
+    if opts.resume && !smtgps_shared::method::choice::serving(config).resumes {
         return Err(ProcessError::Usage(format!(
             "--resume: a run of {} ([policy] mode = \"{}\") cannot be resumed; start it again",
             config.policy().mode.label(),
@@ -278,7 +278,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         .unwrap_or_else(|| config.run().name.clone());
     RunName::new(&run_name)?;
     let n_samplers = checked_samplers(opts, &config)?;
-    let resumes = smtgps_shared::method::serving(&config).resumes;
+    let resumes = smtgps_shared::method::choice::serving(&config).resumes;
     let bin_dir = worker_dir(opts.bin_dir.as_deref())?;
     let dir = opts
         .out

@@ -66,7 +66,7 @@ pub fn with_condition(
     doc["run"]["task_order"] = Item::Value(Value::Array(order));
     let new_text = doc.to_string();
     let config = Config::parse(&new_text, file).map_err(|e| refuse(e.to_string()))?;
-    if !smtgps_shared::method::serving(&config).grows {
+    if !smtgps_shared::method::choice::serving(&config).grows {
         return Err(refuse(format!(
             "a run of {} ([policy] mode = \"{}\") trains every condition from its start, so none can be added to it",
             config.policy().mode.label(),

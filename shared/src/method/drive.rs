@@ -20,10 +20,10 @@ use crate::local::lqr::LqrError;
 use crate::local::rollout::{RolloutId, TaskEnv, TaskId, collect_rollouts, sample_rollouts};
 use crate::local::task_loop::{IterationReport, SampleOutcome, Verdict};
 use crate::local::trajectory::{RolloutError, Trajectory, rollout_actor};
-use crate::method::Method;
 use crate::method::experiment::{
     ExperimentError, fresh_start, make_cost, make_env, starting_controller,
 };
+use crate::method::interface::Method;
 use crate::method::mdgps::{self, ConditionState, MdgpsError, OnSystem};
 use crate::method::observe::{At, Event, Observer};
 use crate::method::request::{Against, Close, Done, Fed, MethodError, Request, Train};
@@ -80,14 +80,26 @@ pub enum Closed<'a> {
     Iteration(&'a mdgps::IterationReport),
 }
 
+/// Where a coupled refinement starts: the task's solved local controller, and the first
+/// iteration number its rollouts are seeded with (after the solve's own iterations, so that
+/// no rollout repeats one of the solve's).
+#[derive(Debug, Clone)]
+pub struct Start {
+    pub controller: LinearGaussianController,
+    pub first_iteration: usize,
+    /// More trajectories whose states every S-step also labels with the new controller (the
+    /// task's D_m, so that a refinement's S-step is not fitted to N samples alone).
+    pub states: Vec<Trajectory>,
+}
+
 /// The units a driven method runs and where they start.
 #[derive(Debug, Clone, Default)]
 pub struct Units {
     /// The positions in `run.task_order` the units stand for (each seeds its rollouts and
     /// prior as that task); empty: every task of the order, in order.
     pub tasks: Vec<usize>,
-    /// Where a single unit starts instead of its configured start ([`mdgps::Start`]).
-    pub start: Option<mdgps::Start>,
+    /// Where a single unit starts instead of its configured start.
+    pub start: Option<Start>,
     /// The S-step's Adam steps when every unit trains at once (`[mdgps] policy_steps`).
     pub joint_steps: usize,
     /// The step multiplier's bounds of a C-step against the policy.
@@ -98,8 +110,8 @@ pub struct Units {
 enum Local {
     Previous(LocalState),
     Policy {
-        state: ConditionState,
-        prior: GmmPrior,
+        state: Box<ConditionState>,
+        prior: Box<GmmPrior>,
     },
 }
 
@@ -324,8 +336,8 @@ impl<'a> Driver<'a> {
         let ilqr = config.ilqr();
         self.locals[unit] = Some(if all_at_once {
             Local::Policy {
-                state: ConditionState::new(init, ilqr.initial_eta),
-                prior: config.dynamics().prior_for_task(seed, m),
+                state: Box::new(ConditionState::new(init, ilqr.initial_eta)),
+                prior: Box::new(config.dynamics().prior_for_task(seed, m)),
             }
         } else {
             let id = TaskId {

@@ -1,5 +1,5 @@
 //! What the drivers of Algorithm 2 report as it runs, and the observers that turn it into
-//! output. The supervisor (through the workers) and [`crate::method::algorithm2::run_algorithm2`] (in
+//! output. The supervisor (through the workers) and [`crate::method::inproc::run_algorithm2`] (in
 //! one process) emit the same [`Event`]s at the same points of the [`crate::method::sequence::Sequence`],
 //! so their progress lines are one definition ([`Event::line`]) and a test can hold them equal.
 

@@ -3,7 +3,7 @@
 //! [`Method`] it is SMT-GPS with one answer changed, which is all a variant of a method needs
 //! (docs/design.md §3, "Adding a method").
 
-use crate::method::Method;
+use crate::method::interface::Method;
 use crate::method::request::{Done, Fed, History, MethodError, Request, Serving};
 use crate::method::smtgps::SmtGps;
 

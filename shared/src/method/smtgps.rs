@@ -4,7 +4,7 @@
 //! anchor left after it.
 
 use crate::local::config::IlqrConfig;
-use crate::method::Method;
+use crate::method::interface::Method;
 use crate::method::request::{
     Against, Close, Done, Fed, History, MethodError, Request, Serving, Train,
 };

@@ -3,7 +3,7 @@
 //! improves each against the policy, trains the policy on all of them, evaluates it and closes
 //! the iteration.
 
-use crate::method::Method;
+use crate::method::interface::Method;
 use crate::method::request::{
     Against, Close, Done, Fed, History, MethodError, Request, Serving, Train,
 };

@@ -36,12 +36,10 @@ use crate::policy::PolicyError;
 pub use crate::config::mdgps::{MdgpsConfig, MdgpsOptions};
 
 mod condition;
-mod driver;
 pub mod method;
 mod schedule;
 
 pub use condition::{ConditionState, OnSystem, expected_cost, next_step_mult};
-pub use driver::{Start, refine_coupled, run_mdgps, run_mdgps_sequential};
 pub use schedule::{Next, Schedule};
 
 /// What can stop an MDGPS run.
@@ -67,7 +65,7 @@ pub enum MdgpsError {
 }
 
 /// Checks MDGPS's options before a run.
-fn check_options(options: &MdgpsOptions) -> Result<(), MdgpsError> {
+pub fn check_options(options: &MdgpsOptions) -> Result<(), MdgpsError> {
     if options.iterations == 0 || options.policy_steps == 0 {
         return Err(MdgpsError::Options(
             "iterations and policy steps must be ≥ 1".into(),

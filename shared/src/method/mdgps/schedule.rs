@@ -1,7 +1,7 @@
 //! Algorithm 1's order of steps as an I/O-free state machine: it says what comes next (a
 //! condition's samples and fit, the first S-step's catch-up, a condition's C-step, the S-step on
 //! every condition, the iteration's report) and is told when it is done. Every MDGPS driver (the
-//! single-process loop of [`super::run_mdgps`], a driver over the worker processes) follows it,
+//! single-process loop of [`crate::method::inproc::run_mdgps`], a driver over the worker processes) follows it,
 //! so they take the same steps in the same order.
 
 /// What the driver does next.

@@ -1,16 +1,51 @@
-//! MDGPS in one process: [`Mdgps`]'s steps served by the one in-process driver
-//! ([`drive`]), each condition a unit with its own [`super::ConditionState`] and prior
-//! (`smtgps mdgps`, the studies and the tests run it).
+//! Each method run in one process over the one in-process driver ([`drive`]): Algorithm 2
+//! (SMT-GPS, and Policy1 through the learner's `[policy] mode`), the same steps the supervisor
+//! drives through the worker processes; MDGPS on every condition at once, a coupled refinement
+//! of one task, and MDGPS's coupling task by task. They serve `smtgps mdgps`, the studies and
+//! the tests that want a whole method without processes.
 
 use crate::config::Config;
 use crate::local::controller::LinearGaussianController;
-use crate::local::trajectory::Trajectory;
-use crate::method::drive::{Closed, DriveError, Units, drive};
-use crate::method::observe::Silent;
+use crate::method::drive::{Closed, DriveError, Start, TaskOutcome, Units, drive};
+use crate::method::mdgps::method::Mdgps;
+use crate::method::mdgps::{IterationReport, MdgpsError, MdgpsOptions, check_options};
+use crate::method::observe::{Observer, Silent};
+use crate::method::smtgps::SmtGps;
 use crate::policy::{PolicyLearner, TaskData};
 
-use super::method::Mdgps;
-use super::{IterationReport, MdgpsError, MdgpsOptions};
+/// What can stop the in-process Algorithm 2.
+pub type Algorithm2Error = DriveError;
+
+/// Runs Algorithm 2 on `config`'s tasks, training `learner` (fresh, or trained on tasks before
+/// `first` when resuming); `observer` sees the same events the supervisor reports (and so the
+/// same progress lines), `after_task` each task's outcome and the learner after it.
+pub fn run_algorithm2(
+    config: &Config,
+    learner: &mut PolicyLearner,
+    first: usize,
+    observer: &mut dyn Observer,
+    mut after_task: impl FnMut(&TaskOutcome, &PolicyLearner),
+) -> Result<Vec<TaskOutcome>, Algorithm2Error> {
+    let tasks = config.run().task_order.len();
+    let retry_after = config.search().retry_after;
+    let mut method = SmtGps::new(config.ilqr(), retry_after, tasks, first);
+    let mut out = Vec::new();
+    drive(
+        &mut method,
+        config,
+        Units::default(),
+        learner,
+        observer,
+        |closed, learner| {
+            if let Closed::Task(outcome) = closed {
+                after_task(outcome, learner);
+                out.push(outcome.clone());
+            }
+            Ok(())
+        },
+    )?;
+    Ok(out)
+}
 
 /// Runs MDGPS on every condition of `config.run().task_order` at once, training `learner`;
 /// reports each iteration to `observe`. Returns the final local controllers.
@@ -22,18 +57,6 @@ pub fn run_mdgps(
 ) -> Result<Vec<LinearGaussianController>, DriveError> {
     let all: Vec<usize> = (0..config.run().task_order.len()).collect();
     Ok(mdgps_on(config, learner, options, &all, None, observe)?.0)
-}
-
-/// Where a coupled refinement starts: the task's solved local controller, and the first
-/// iteration number its rollouts are seeded with (after the solve's own iterations, so that
-/// no rollout repeats one of the solve's).
-#[derive(Debug, Clone)]
-pub struct Start {
-    pub controller: LinearGaussianController,
-    pub first_iteration: usize,
-    /// More trajectories whose states every S-step also labels with the new controller (the
-    /// task's D_m, so that a refinement's S-step is not fitted to N samples alone).
-    pub states: Vec<Trajectory>,
 }
 
 /// A coupled refinement of task `task` (a position in `run.task_order`) after Algorithm 2's
@@ -88,7 +111,7 @@ fn mdgps_on(
     start: Option<Start>,
     mut observe: impl FnMut(&IterationReport),
 ) -> Result<(Vec<LinearGaussianController>, TaskData), DriveError> {
-    super::check_options(options)?;
+    check_options(options)?;
     // A policy trained before (on earlier tasks) is linearised as it is; an untrained one first
     // catches up with the initial controllers.
     let untrained = learner.normalization().is_none();
