@@ -10,11 +10,11 @@ use anyhow::Context;
 use smtgps_outputs::mdgps_log::MdgpsLog;
 use smtgps_shared::config::{Config, Override};
 use smtgps_shared::local::trajectory::rollout_actor;
-use smtgps_shared::method::drive::DriveError;
+use smtgps_shared::method::error::RunError;
 use smtgps_shared::method::experiment::make_cost;
 use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::method::inproc::{run_mdgps, run_mdgps_sequential};
-use smtgps_shared::method::mdgps::{MdgpsError, MdgpsOptions};
+use smtgps_shared::method::mdgps::MdgpsOptions;
 use smtgps_shared::policy::PolicyLearner;
 
 /// Runs MDGPS on `config_path` (seed overridden by `seed`; `policy_steps` Adam steps per
@@ -83,7 +83,7 @@ fn after_task(
     learner: &PolicyLearner,
     dir: &Path,
     seq: &mut String,
-) -> Result<(), DriveError> {
+) -> Result<(), RunError> {
     learner.save(&dir.join(format!("learner-after-task{}.bin", m + 1)))?;
     let order = &config.run().task_order;
     let conditions = config.conditions();
@@ -102,6 +102,5 @@ fn after_task(
         m + 1,
         m + 1
     );
-    std::fs::write(dir.join("results.csv"), &*seq)
-        .map_err(|e| MdgpsError::Options(e.to_string()).into())
+    std::fs::write(dir.join("results.csv"), &*seq).map_err(|e| RunError::Options(e.to_string()))
 }

@@ -29,3 +29,42 @@ pub fn for_config(config: &Config, first: usize, untrained: bool) -> Box<dyn Met
 pub fn serving(config: &Config) -> Serving {
     for_config(config, 0, true).serving()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::method::request::Request;
+    use std::path::Path;
+
+    fn config(mode: &str) -> Config {
+        let text = include_str!("../../../configs/pendulum.toml").replacen(
+            "[policy]\n",
+            &format!("[policy]\nmode = \"{mode}\"\n"),
+            1,
+        );
+        Config::parse(&text, Path::new("configs/pendulum.toml")).expect("shipped config")
+    }
+
+    #[test]
+    fn each_mode_names_its_method_and_the_learner_agrees_on_anchors() {
+        for (mode, name) in [
+            ("smtgps", "smt-gps"),
+            ("policy1", "policy1"),
+            ("mdgps", "mdgps"),
+        ] {
+            let c = config(mode);
+            assert_eq!(c.policy().mode.name(), mode);
+            let m = for_config(&c, 0, true);
+            assert_eq!(m.name(), name);
+            assert_eq!(m.serving(), serving(&c));
+            // The learner's λ rule and the method's serving say the same thing.
+            assert_eq!(
+                m.serving().anchors,
+                c.policy().mode.keeps_anchors(),
+                "{mode}"
+            );
+            assert_eq!(m.units(), c.run().task_order.len());
+            assert_eq!(m.next(), Request::Begin { unit: 0 });
+        }
+    }
+}

@@ -8,49 +8,23 @@
 //! against the previous controller) or a [`ConditionState`] with its own prior (against the
 //! policy linearised at its samples).
 
-use thiserror::Error;
-
 use crate::config::Config;
 use crate::cost::Cost;
 use crate::cost::expansion::CostExpansion;
 use crate::local::controller::LinearGaussianController;
-use crate::local::error::IlqrError;
 use crate::local::ilqr::LocalState;
-use crate::local::lqr::LqrError;
 use crate::local::rollout::{RolloutId, TaskEnv, TaskId, collect_rollouts, sample_rollouts};
 use crate::local::task_loop::{IterationReport, SampleOutcome, Verdict};
-use crate::local::trajectory::{RolloutError, Trajectory, rollout_actor};
-use crate::method::experiment::{
-    ExperimentError, fresh_start, make_cost, make_env, starting_controller,
-};
+use crate::local::trajectory::{Trajectory, rollout_actor};
+use crate::method::error::RunError;
+use crate::method::experiment::{fresh_start, make_cost, make_env, starting_controller};
 use crate::method::interface::Method;
-use crate::method::mdgps::{self, ConditionState, MdgpsError, OnSystem};
+use crate::method::mdgps::{self, ConditionState, OnSystem};
 use crate::method::observe::{At, Event, Observer};
-use crate::method::request::{Against, Close, Done, Fed, MethodError, Request, Train};
-use crate::model::dynamics::{DynamicsError, GmmPrior, fit_dynamics};
-use crate::policy::{PolicyError, PolicyLearner, RelabelTask, TaskData, train_task_relabelled};
+use crate::method::request::{Against, Close, Done, Fed, Request, Train};
+use crate::model::dynamics::{GmmPrior, fit_dynamics};
+use crate::policy::{PolicyLearner, RelabelTask, TaskData, train_task_relabelled};
 use smtgps_sim::env::Environment;
-
-/// What can stop a method driven in this process.
-#[derive(Debug, Error)]
-pub enum DriveError {
-    #[error(transparent)]
-    Experiment(#[from] ExperimentError),
-    #[error("local loop: {0}")]
-    Local(#[from] IlqrError),
-    #[error("rollout: {0}")]
-    Rollout(#[from] RolloutError),
-    #[error("policy: {0}")]
-    Policy(#[from] PolicyError),
-    #[error("dynamics fit: {0}")]
-    Dynamics(#[from] DynamicsError),
-    #[error("LQR: {0}")]
-    Lqr(#[from] LqrError),
-    #[error(transparent)]
-    Mdgps(#[from] MdgpsError),
-    #[error(transparent)]
-    Method(#[from] MethodError),
-}
 
 /// One task's outcome under a method that keeps a local loop per task.
 #[derive(Debug, Clone)]
@@ -108,7 +82,7 @@ pub struct Units {
 
 /// A unit's local state (see the module docs).
 enum Local {
-    Previous(LocalState),
+    Previous(Box<LocalState>),
     Policy {
         state: Box<ConditionState>,
         prior: Box<GmmPrior>,
@@ -169,8 +143,8 @@ pub fn drive(
     units: Units,
     learner: &mut PolicyLearner,
     observer: &mut dyn Observer,
-    mut closed: impl FnMut(Closed<'_>, &PolicyLearner) -> Result<(), DriveError>,
-) -> Result<(Vec<Option<LinearGaussianController>>, Option<TaskData>), DriveError> {
+    mut closed: impl FnMut(Closed<'_>, &PolicyLearner) -> Result<(), RunError>,
+) -> Result<(Vec<Option<LinearGaussianController>>, Option<TaskData>), RunError> {
     let mut d = Driver::new(config, units)?;
     let ilqr = config.ilqr();
     let all_at_once = method.serving().all_at_once;
@@ -259,7 +233,7 @@ fn due(request: Request, task: usize) -> bool {
 }
 
 impl<'a> Driver<'a> {
-    fn new(config: &'a Config, units: Units) -> Result<Self, DriveError> {
+    fn new(config: &'a Config, units: Units) -> Result<Self, RunError> {
         let all = config.conditions();
         let tasks: Vec<usize> = if units.tasks.is_empty() {
             (0..config.run().task_order.len()).collect()
@@ -273,7 +247,7 @@ impl<'a> Driver<'a> {
             Some(s) if n == 1 => (Some(s.controller), s.states, s.first_iteration),
             Some(_) => {
                 let why = "a given start is for one task only";
-                return Err(MdgpsError::Options(why.into()).into());
+                return Err(RunError::Options(why.into()));
             }
             None => (None, Vec::new(), 0),
         };
@@ -326,7 +300,7 @@ impl<'a> Driver<'a> {
     }
 
     /// The unit's local state, from its starting controller (or the given start).
-    fn begin(&mut self, unit: usize, all_at_once: bool) -> Result<(), DriveError> {
+    fn begin(&mut self, unit: usize, all_at_once: bool) -> Result<(), RunError> {
         let config = self.config;
         let (seed, m) = (config.run().seed, self.ids[unit]);
         let init = match self.start.take() {
@@ -344,7 +318,7 @@ impl<'a> Driver<'a> {
                 run_seed: seed,
                 task: m,
             };
-            Local::Previous(LocalState::new(init, ilqr, config.dynamics(), id))
+            Local::Previous(Box::new(LocalState::new(init, ilqr, config.dynamics(), id)))
         });
         Ok(())
     }
@@ -356,11 +330,11 @@ impl<'a> Driver<'a> {
         unit: usize,
         iteration: usize,
         noiseless: bool,
-    ) -> Result<(Vec<SampleOutcome>, Option<SampleOutcome>), DriveError> {
+    ) -> Result<(Vec<SampleOutcome>, Option<SampleOutcome>), RunError> {
         let ilqr = self.config.ilqr();
         let first = self.ids(unit, iteration);
         let local = self.locals.get_mut(unit).and_then(Option::take);
-        let local = local.ok_or_else(|| MdgpsError::Options(format!("unit {unit} not begun")))?;
+        let local = local.ok_or_else(|| RunError::Options(format!("unit {unit} not begun")))?;
         let result = (|| {
             let mut task = self.task_env(unit);
             let samples = match &local {
@@ -376,7 +350,7 @@ impl<'a> Driver<'a> {
                 }
                 _ => None,
             };
-            Ok::<_, DriveError>((samples, noiseless))
+            Ok::<_, RunError>((samples, noiseless))
         })();
         self.locals[unit] = Some(local);
         let (samples, noiseless) = result?;
@@ -421,7 +395,7 @@ impl<'a> Driver<'a> {
         iteration: usize,
         against: Against,
         learner: &PolicyLearner,
-    ) -> Result<(Option<f64>, f64), DriveError> {
+    ) -> Result<(Option<f64>, f64), RunError> {
         let config = self.config;
         let ilqr = config.ilqr();
         let ids = self.ids(unit, iteration);
@@ -446,9 +420,9 @@ impl<'a> Driver<'a> {
                 state.c_step(&reference, ilqr, system)?;
                 Ok((None, f64::NAN))
             }
-            _ => Err(DriveError::Mdgps(MdgpsError::Options(format!(
+            _ => Err(RunError::Options(format!(
                 "unit {unit}: a C-step against {against:?} on a unit begun for the other kind"
-            )))),
+            ))),
         })();
         self.locals[unit] = local;
         result
@@ -466,7 +440,7 @@ impl<'a> Driver<'a> {
             crate::model::dynamics::LinearGaussianDynamics,
             CostExpansion,
         ),
-        DriveError,
+        RunError,
     > {
         let samples = &self.samples[unit];
         let shape = controller.shape;
@@ -489,7 +463,7 @@ impl<'a> Driver<'a> {
         iteration: usize,
         learner: &mut PolicyLearner,
         observer: &mut dyn Observer,
-    ) -> Result<(), DriveError> {
+    ) -> Result<(), RunError> {
         match what {
             Train::Task(unit) => {
                 let (good, deferred) = self.collect(unit, iteration, observer)?;
@@ -514,7 +488,7 @@ impl<'a> Driver<'a> {
 
     /// Every unit's samples (and the kept trajectories, for one unit), each state labelled
     /// with its unit's controller's action (clipped to the limits), weighted by its precision.
-    fn joint_data(&self, kept: &[Trajectory]) -> Result<TaskData, DriveError> {
+    fn joint_data(&self, kept: &[Trajectory]) -> Result<TaskData, RunError> {
         let with_kept: Vec<Trajectory>;
         let labelled: Vec<&[Trajectory]> = if kept.is_empty() {
             self.samples.iter().map(|s| &s[..]).collect()
@@ -524,11 +498,11 @@ impl<'a> Driver<'a> {
         };
         let mut controllers = Vec::with_capacity(labelled.len());
         for (u, local) in self.locals.iter().enumerate().take(labelled.len()) {
-            let why = || MdgpsError::Options(format!("unit {u} trained before it began"));
+            let why = || RunError::Options(format!("unit {u} trained before it began"));
             controllers.push(local.as_ref().ok_or_else(why)?.controller());
         }
         let limits = self.config.action_limits();
-        Ok(mdgps::s_step_data(&labelled, &controllers, &limits)?)
+        mdgps::s_step_data(&labelled, &controllers, &limits)
     }
 
     /// D_m of task `unit`: the solved iteration's samples and `collect_samples` more of its
@@ -538,7 +512,7 @@ impl<'a> Driver<'a> {
         unit: usize,
         iteration: usize,
         observer: &mut dyn Observer,
-    ) -> Result<(usize, Deferred), DriveError> {
+    ) -> Result<(usize, Deferred), RunError> {
         let config = self.config;
         let ilqr = config.ilqr();
         let first = RolloutId {
@@ -547,7 +521,7 @@ impl<'a> Driver<'a> {
         };
         let controller = match &self.locals[unit] {
             Some(l) => l.controller().clone(),
-            None => return Err(MdgpsError::Options(format!("unit {unit} not begun")).into()),
+            None => return Err(RunError::Options(format!("unit {unit} not begun"))),
         };
         let extra = collect_rollouts(
             &mut self.task_env(unit),
@@ -582,11 +556,7 @@ impl<'a> Driver<'a> {
     }
 
     /// A task's S-step on its D_m (with the config's relabelling).
-    fn train_deferred(
-        &mut self,
-        d: Deferred,
-        learner: &mut PolicyLearner,
-    ) -> Result<(), DriveError> {
+    fn train_deferred(&mut self, d: Deferred, learner: &mut PolicyLearner) -> Result<(), RunError> {
         let config = self.config;
         let cost = make_cost(config, &d.condition);
         train_task_relabelled(
@@ -607,7 +577,7 @@ impl<'a> Driver<'a> {
     }
 
     /// The policy alone, noiseless, on units 0..`units`.
-    fn evaluate(&mut self, units: usize, learner: &PolicyLearner) -> Result<(), DriveError> {
+    fn evaluate(&mut self, units: usize, learner: &PolicyLearner) -> Result<(), RunError> {
         let mut actor = learner.policy();
         let mut out = Vec::with_capacity(units);
         for u in 0..units {
@@ -634,8 +604,8 @@ impl<'a> Driver<'a> {
         what: Close,
         observer: &mut dyn Observer,
         learner: &PolicyLearner,
-        closed: &mut impl FnMut(Closed<'_>, &PolicyLearner) -> Result<(), DriveError>,
-    ) -> Result<(), DriveError> {
+        closed: &mut impl FnMut(Closed<'_>, &PolicyLearner) -> Result<(), RunError>,
+    ) -> Result<(), RunError> {
         let evaluation = std::mem::take(&mut self.evaluation);
         match what {
             Close::Unit(unit) => {

@@ -6,15 +6,13 @@
 
 use crate::config::Config;
 use crate::local::controller::LinearGaussianController;
-use crate::method::drive::{Closed, DriveError, Start, TaskOutcome, Units, drive};
+use crate::method::drive::{Closed, Start, TaskOutcome, Units, drive};
+use crate::method::error::RunError;
 use crate::method::mdgps::method::Mdgps;
-use crate::method::mdgps::{IterationReport, MdgpsError, MdgpsOptions, check_options};
+use crate::method::mdgps::{IterationReport, MdgpsOptions, check_options};
 use crate::method::observe::{Observer, Silent};
 use crate::method::smtgps::SmtGps;
 use crate::policy::{PolicyLearner, TaskData};
-
-/// What can stop the in-process Algorithm 2.
-pub type Algorithm2Error = DriveError;
 
 /// Runs Algorithm 2 on `config`'s tasks, training `learner` (fresh, or trained on tasks before
 /// `first` when resuming); `observer` sees the same events the supervisor reports (and so the
@@ -25,7 +23,7 @@ pub fn run_algorithm2(
     first: usize,
     observer: &mut dyn Observer,
     mut after_task: impl FnMut(&TaskOutcome, &PolicyLearner),
-) -> Result<Vec<TaskOutcome>, Algorithm2Error> {
+) -> Result<Vec<TaskOutcome>, RunError> {
     let tasks = config.run().task_order.len();
     let retry_after = config.search().retry_after;
     let mut method = SmtGps::new(config.ilqr(), retry_after, tasks, first);
@@ -54,7 +52,7 @@ pub fn run_mdgps(
     learner: &mut PolicyLearner,
     options: &MdgpsOptions,
     observe: impl FnMut(&IterationReport),
-) -> Result<Vec<LinearGaussianController>, DriveError> {
+) -> Result<Vec<LinearGaussianController>, RunError> {
     let all: Vec<usize> = (0..config.run().task_order.len()).collect();
     Ok(mdgps_on(config, learner, options, &all, None, observe)?.0)
 }
@@ -71,12 +69,12 @@ pub fn refine_coupled(
     task: usize,
     start: Start,
     observe: impl FnMut(&IterationReport),
-) -> Result<(LinearGaussianController, TaskData), DriveError> {
+) -> Result<(LinearGaussianController, TaskData), RunError> {
     let (mut controllers, data) =
         mdgps_on(config, learner, options, &[task], Some(start), observe)?;
     let controller = controllers
         .pop()
-        .ok_or_else(|| MdgpsError::Options("no controller".into()))?;
+        .ok_or_else(|| RunError::Options("no controller".into()))?;
     Ok((controller, data))
 }
 
@@ -90,8 +88,8 @@ pub fn run_mdgps_sequential(
     learner: &mut PolicyLearner,
     options: &MdgpsOptions,
     mut observe: impl FnMut(&IterationReport),
-    mut after_task: impl FnMut(usize, &PolicyLearner) -> Result<(), DriveError>,
-) -> Result<(), DriveError> {
+    mut after_task: impl FnMut(usize, &PolicyLearner) -> Result<(), RunError>,
+) -> Result<(), RunError> {
     for m in 0..config.run().task_order.len() {
         let (_, data) = mdgps_on(config, learner, options, &[m], None, &mut observe)?;
         learner.train_task_steps(&data, 0)?;
@@ -110,7 +108,7 @@ fn mdgps_on(
     tasks: &[usize],
     start: Option<Start>,
     mut observe: impl FnMut(&IterationReport),
-) -> Result<(Vec<LinearGaussianController>, TaskData), DriveError> {
+) -> Result<(Vec<LinearGaussianController>, TaskData), RunError> {
     check_options(options)?;
     // A policy trained before (on earlier tasks) is linearised as it is; an untrained one first
     // catches up with the initial controllers.
@@ -135,7 +133,7 @@ fn mdgps_on(
             Ok(())
         },
     )?;
-    let data = data.ok_or_else(|| MdgpsError::Options("no iteration ran".into()))?;
+    let data = data.ok_or_else(|| RunError::Options("no iteration ran".into()))?;
     let controllers = controllers.into_iter().flatten().collect();
     Ok((controllers, data))
 }

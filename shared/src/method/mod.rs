@@ -12,6 +12,7 @@
 
 pub mod choice;
 pub mod drive;
+pub mod error;
 pub mod experiment;
 pub mod inproc;
 pub mod interface;

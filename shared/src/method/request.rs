@@ -133,6 +133,24 @@ pub struct Serving {
     pub resumes: bool,
 }
 
+impl Serving {
+    /// Units one after another, each task leaving its anchor, the order growing while the job
+    /// runs, a stopped run going on from its last finished task (SMT-GPS).
+    pub const SEQUENTIAL: Serving = Serving {
+        all_at_once: false,
+        anchors: true,
+        grows: true,
+        resumes: true,
+    };
+    /// Every unit at once from the start, no anchors, nothing added, no resume (MDGPS).
+    pub const ALL_AT_ONCE: Serving = Serving {
+        all_at_once: true,
+        anchors: false,
+        grows: false,
+        resumes: false,
+    };
+}
+
 /// A request the method did not make was answered.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{method}: {done} does not answer {request:?}")]

@@ -51,12 +51,7 @@ impl Method for SmtGps {
     }
 
     fn serving(&self) -> Serving {
-        Serving {
-            all_at_once: false,
-            anchors: true,
-            grows: true,
-            resumes: true,
-        }
+        Serving::SEQUENTIAL
     }
 
     fn next(&self) -> Request {

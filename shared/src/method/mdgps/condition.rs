@@ -13,7 +13,7 @@ use crate::local::error::IlqrError;
 use crate::local::optimizer::StepProblem;
 use crate::local::rollout::{RolloutId, TaskEnv};
 
-use super::MdgpsError;
+use crate::method::error::RunError;
 
 /// The expected cost of `controller` under linear-Gaussian `dynamics` and the quadratic
 /// `expansion`: Σ_t ½ μ_tᵀ C_t μ_t + c_tᵀ μ_t + cc_t + ½ tr(C_t Σ_t), from the forward pass's
@@ -131,8 +131,8 @@ impl ConditionState {
         reference: impl Into<ControllerRef<'a>>,
         ilqr: &IlqrConfig,
         system: OnSystem<'_>,
-    ) -> Result<&LinearGaussianController, MdgpsError> {
-        let fit = self.fit.take().ok_or(MdgpsError::NoFit)?;
+    ) -> Result<&LinearGaussianController, RunError> {
+        let fit = self.fit.take().ok_or(RunError::NoFit)?;
         let OnSystem { mut task, ids } = system;
         let step = {
             let mut problem = StepProblem {
@@ -147,9 +147,9 @@ impl ConditionState {
             ilqr.lqr_optimizer()
                 .step(&mut problem, &self.controller, self.eta)
                 .map_err(|e| match e {
-                    IlqrError::Lqr { source, .. } => MdgpsError::Lqr(source),
-                    IlqrError::Rollout { source, .. } => MdgpsError::Rollout(source),
-                    other => MdgpsError::Options(other.to_string()),
+                    IlqrError::Lqr { source, .. } => RunError::Lqr(source),
+                    IlqrError::Rollout { source, .. } => RunError::Rollout(source),
+                    other => RunError::Options(other.to_string()),
                 })?
         };
         self.eta = step.next_eta;

@@ -41,12 +41,7 @@ impl Method for Mdgps {
     }
 
     fn serving(&self) -> Serving {
-        Serving {
-            all_at_once: true,
-            anchors: false,
-            grows: false,
-            resumes: false,
-        }
+        Serving::ALL_AT_ONCE
     }
 
     fn next(&self) -> Request {

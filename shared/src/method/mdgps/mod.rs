@@ -25,13 +25,7 @@
 //! [`ConditionState`] takes steps 2-4 for one condition. [`run_mdgps`] drives them in one
 //! process.
 
-use thiserror::Error;
-
-use crate::local::lqr::LqrError;
-use crate::local::trajectory::RolloutError;
-use crate::method::experiment::ExperimentError;
-use crate::model::dynamics::DynamicsError;
-use crate::policy::PolicyError;
+use crate::method::error::RunError;
 
 pub use crate::config::mdgps::{MdgpsConfig, MdgpsOptions};
 
@@ -42,37 +36,15 @@ mod schedule;
 pub use condition::{ConditionState, OnSystem, expected_cost, next_step_mult};
 pub use schedule::{Next, Schedule};
 
-/// What can stop an MDGPS run.
-#[derive(Debug, Error)]
-pub enum MdgpsError {
-    #[error(transparent)]
-    Experiment(#[from] ExperimentError),
-    #[error("rollout: {0}")]
-    Rollout(#[from] RolloutError),
-    #[error("dynamics fit: {0}")]
-    Dynamics(#[from] DynamicsError),
-    #[error("LQR: {0}")]
-    Lqr(#[from] LqrError),
-    #[error("policy: {0}")]
-    Policy(#[from] PolicyError),
-    #[error("{0}")]
-    Options(String),
-    /// A driver asked for a condition's C-step before giving it the iteration's fit.
-    #[error(
-        "an MDGPS C-step before its iteration's dynamics and cost fit (the schedule's order was not kept)"
-    )]
-    NoFit,
-}
-
 /// Checks MDGPS's options before a run.
-pub fn check_options(options: &MdgpsOptions) -> Result<(), MdgpsError> {
+pub fn check_options(options: &MdgpsOptions) -> Result<(), RunError> {
     if options.iterations == 0 || options.policy_steps == 0 {
-        return Err(MdgpsError::Options(
+        return Err(RunError::Options(
             "iterations and policy steps must be ≥ 1".into(),
         ));
     }
     if !(options.min_step_mult > 0.0 && options.min_step_mult <= options.max_step_mult) {
-        return Err(MdgpsError::Options(format!(
+        return Err(RunError::Options(format!(
             "step multiplier bounds [{}, {}]: expected 0 < min ≤ max",
             options.min_step_mult, options.max_step_mult
         )));
@@ -87,9 +59,9 @@ pub fn s_step_data(
     samples: &[&[crate::local::trajectory::Trajectory]],
     controllers: &[&crate::local::controller::LinearGaussianController],
     limits: &[f64],
-) -> Result<crate::policy::TaskData, MdgpsError> {
+) -> Result<crate::policy::TaskData, RunError> {
     if samples.len() != controllers.len() {
-        return Err(MdgpsError::Options(format!(
+        return Err(RunError::Options(format!(
             "{} conditions' samples but {} controllers",
             samples.len(),
             controllers.len()
