@@ -1,5 +1,7 @@
-//! The supervisor of `smtgps run`: spawns the worker processes, drives Algorithm 2 over
-//! iceoryx2 channels, and writes the run directory.
+//! The supervisor of `smtgps run`: spawns the worker processes, drives the config's method
+//! (`shared::method::interface::Method`: SMT-GPS, Policy1 or MDGPS) over iceoryx2 channels
+//! through its one driver ([`drive`]), and writes the run directory. The protocol below is
+//! SMT-GPS's; MDGPS's requests go through the same steps (docs/design.md §2).
 //!
 //! # Protocol
 //!
