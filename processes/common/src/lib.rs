@@ -14,11 +14,13 @@ pub mod error;
 pub mod inbox;
 pub mod jobs;
 pub mod rollout;
+pub mod runtime;
 pub mod worker;
 
 pub use batch::IterationBatch;
 pub use error::ProcessError;
 pub use inbox::{Flow, Inbox, RunHeard, Waiter, drain, drain_control, drain_slices, log_rejection};
+pub use runtime::{Handler, Input, Runtime, Source, Stopped, run_worker};
 pub use worker::{
     ComputeClock, Heartbeats, PHASE_EVALUATION, PHASE_LOCAL, PHASE_OPTIMIZER, PHASE_RELABEL,
     PHASE_SEARCH, PHASE_STEP_SELECTION, ParentWatch, WorkerArgs, append_task_steps, install_ctrlc,
