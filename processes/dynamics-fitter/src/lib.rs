@@ -14,16 +14,16 @@ use std::time::Duration;
 
 use smtgps_process::batch::Offer;
 use smtgps_process::{
-    Flow, Heartbeats, IterationBatch, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs,
-    drain, drain_control, drain_slices, load_config, shape_of, worker_node,
+    Flow, Handler, Heartbeats, Input, IterationBatch, ProcessError, Runtime, Source, StageId,
+    WorkerArgs, load_config, run_worker, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::method::experiment::make_env;
 use smtgps_shared::model::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::{
-    Control, Expect, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status, TaskAssignment,
-    TrajectorySlices, dynamics_len, slice,
+    Control, FLAG_EVALUATION, Header, Phase, ProcessState, Role, Status, TrajectorySlices,
+    dynamics_len, slice,
 };
 
 /// The name this worker logs under.
@@ -172,59 +172,47 @@ impl Fitter {
     }
 }
 
-/// Runs the fitter until a Shutdown control message or Ctrl-C.
-pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
-    let config = load_config(&args.config)?;
-    let shape = shape_of(make_env(&config)?.as_ref());
-    let epoch = args.epoch;
-    let node = worker_node(args, Role::DynamicsFitter)?;
-    let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
-    let control = node.subscriber::<Control>(Some(epoch))?;
-    let trajectories =
-        node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let out = node.outbox::<slice::Dynamics>(epoch, dynamics_len(shape))?;
-    let period = Duration::from_millis(config.pipeline().heartbeat_ms);
-    let mut hb = Heartbeats::start(&node, epoch, period)?;
-    let mut fitter = Fitter::new(config, shape);
-    let mut clock = smtgps_process::ComputeClock::default();
-    let parent = ParentWatch::new();
-    let waitset = smtgps_wire::waitset()?;
-    let waiter = Waiter::attach(&waitset, &[&tasks, &control, &trajectories])?;
-    loop {
-        if parent.should_stop(WHO) {
-            break;
-        }
-        waiter.wait(hb.until_next())?;
-        drain(WHO, &tasks, |t| {
-            fitter.on_task(t.task);
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(WHO, &trajectories, |m| {
-            let tr = m.trajectory()?;
-            fitter.on_trajectory(m.header(), &tr);
-            Ok(Flow::Continue)
-        })?;
+/// The fitter's loop: what it does with each message, and the fit after each pass.
+struct FitterLoop {
+    fitter: Fitter,
+    shape: Shape,
+    out: smtgps_wire::SlicePublisher<slice::Dynamics>,
+    clock: smtgps_process::ComputeClock,
+}
+
+impl Handler for FitterLoop {
+    fn inputs(&self) -> Vec<Source> {
         // The go-ahead after the samples: a fit starts on what has arrived.
-        let control_flow = drain_control(WHO, &control, |c| {
-            fitter.on_control(&c);
-            Ok(())
-        })?;
-        if control_flow == Flow::Stop {
-            break;
+        vec![Source::Tasks, Source::Trajectories, Source::Control]
+    }
+
+    fn on_input(&mut self, _hb: &mut Heartbeats, input: Input) -> Result<Flow, ProcessError> {
+        match input {
+            Input::Task(t) => self.fitter.on_task(t.task),
+            Input::Trajectory(m) => {
+                self.fitter.on_trajectory(m.header(), &m.trajectory()?);
+            }
+            Input::Control(c) => self.fitter.on_control(&c),
+            _ => {}
         }
-        let fitting = fitter.will_fit();
+        Ok(Flow::Continue)
+    }
+
+    fn on_pass(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
+        let shape = self.shape;
+        let fitting = self.fitter.will_fit();
         if fitting {
             hb.send(ProcessState::Busy)?;
         }
         let t = std::time::Instant::now();
-        let polled = fitter.poll();
+        let polled = self.fitter.poll();
         if fitting {
-            clock.total += t.elapsed();
+            self.clock.total += t.elapsed();
         }
         match polled {
             Some(Output::Dynamics((task, iteration), d)) => {
                 let h = Header::new(shape).with_task(task).with_iteration(iteration);
-                out.send_dynamics(h, d)?;
+                self.out.send_dynamics(h, d)?;
             }
             Some(Output::Failed((task, iteration), e)) => {
                 eprintln!("{WHO}: task {task}, iteration {iteration}: {e}");
@@ -232,14 +220,36 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                     .with_task(task)
                     .with_iteration(iteration)
                     .with_status(Status::Failed);
-                out.send_parts(h, &[&vec![0.0; dynamics_len(shape)]])?;
+                self.out.send_parts(h, &[&vec![0.0; dynamics_len(shape)]])?;
             }
             None => {}
         }
-        hb.tick(ProcessState::Idle)?;
+        Ok(Flow::Continue)
     }
-    let _ = hb.send(ProcessState::Stopping);
-    clock.write(args, Role::DynamicsFitter);
+}
+
+/// Runs the fitter until a Shutdown control message or Ctrl-C.
+pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
+    let config = load_config(&args.config)?;
+    let shape = shape_of(make_env(&config)?.as_ref());
+    let epoch = args.epoch;
+    let node = worker_node(args, Role::DynamicsFitter)?;
+    let heartbeat = Duration::from_millis(config.pipeline().heartbeat_ms);
+    let mut fitter = FitterLoop {
+        out: node.outbox::<slice::Dynamics>(epoch, dynamics_len(shape))?,
+        fitter: Fitter::new(config, shape),
+        shape,
+        clock: smtgps_process::ComputeClock::default(),
+    };
+    let rt = Runtime {
+        who: WHO,
+        node: &node,
+        epoch,
+        shape,
+        heartbeat,
+    };
+    run_worker(rt, &mut fitter)?;
+    fitter.clock.write(args, Role::DynamicsFitter);
     Ok(())
 }
 

@@ -15,7 +15,7 @@
 
 use std::collections::BTreeMap;
 
-use smtgps_process::{ProcessError, StageId, shape_of};
+use smtgps_process::{Flow, Handler, Heartbeats, Input, ProcessError, Source, StageId, shape_of};
 use smtgps_shared::config::Config;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::trajectory::Trajectory;
@@ -24,7 +24,9 @@ use smtgps_shared::method::mdgps::s_step_data;
 use smtgps_shared::policy::{PolicyLearner, TaskData};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::policy::policy_parts;
-use smtgps_wire::{Control, ControllerSlices, FLAG_EVALUATION, Header, Phase, TrajectorySlices};
+use smtgps_wire::{
+    Control, ControllerSlices, FLAG_EVALUATION, Header, Phase, ProcessState, TrajectorySlices,
+};
 
 /// Which training a go-ahead asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -347,100 +349,126 @@ fn finished(
 /// The MDGPS loop of the learner process (see the module docs), until a Shutdown control
 /// message or Ctrl-C.
 pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), ProcessError> {
-    use smtgps_process::{
-        Flow, Heartbeats, ParentWatch, Waiter, drain_control, drain_slices, worker_node,
-    };
+    use smtgps_process::{Runtime, run_worker, worker_node};
     use smtgps_wire::policy::{policy_layout, policy_len};
-    use smtgps_wire::{Expect, ProcessState, Role, controller_len, slice};
-    use std::sync::mpsc::RecvTimeoutError;
-    let mut core = MdgpsLearner::new(&config)?;
+    use smtgps_wire::{Role, controller_len, slice};
+    let core = MdgpsLearner::new(&config)?;
     let shape = core.shape();
     let layout = policy_layout(&config, shape)?;
     let epoch = args.epoch;
     let node = worker_node(args, Role::EwcLearner)?;
-    let control = node.subscriber::<Control>(Some(epoch))?;
-    let expect = || Expect::shape(shape).with_run_epoch(epoch);
-    let trajectories = node.inbox::<slice::Trajectory>(expect())?;
-    let controllers = node.inbox::<slice::Controller>(expect())?;
-    let out = Outputs {
-        shape,
-        policy_len: policy_len(&layout),
-        policy: node.outbox::<slice::Policy>(epoch, policy_len(&layout))?,
-        linearisation: node.outbox::<slice::PolicyLinearisation>(epoch, controller_len(shape))?,
-    };
-    let period = std::time::Duration::from_millis(config.pipeline().heartbeat_ms);
-    let mut hb = Heartbeats::start(&node, epoch, period)?;
-    let mut job: Option<std::sync::mpsc::Receiver<Done>> = None;
-    let mut clock = smtgps_process::ComputeClock::default();
     let tasks = config.run().task_order.len();
-    let checkpoint = args
-        .out
-        .as_ref()
-        .map(|d| d.join(format!("learner-after-task{tasks}.bin")));
-    let parent = ParentWatch::new();
-    let waitset = smtgps_wire::waitset()?;
-    let waiter = Waiter::attach(&waitset, &[&control, &trajectories, &controllers])?;
-    loop {
-        if parent.should_stop(crate::WHO) {
-            break;
-        }
-        match &job {
-            Some(rx) => {
-                match rx.recv_timeout(hb.until_next()) {
-                    Ok(done) => {
-                        job = None;
-                        clock.total += done.3;
-                        finished(&mut core, &out, done, checkpoint.as_deref())?;
-                    }
-                    Err(RecvTimeoutError::Timeout) => {}
-                    Err(RecvTimeoutError::Disconnected) => {
-                        return Err(ProcessError::Internal(
-                            "the training thread panicked".into(),
-                        ));
-                    }
-                }
-                waiter.drain_wakeups()?;
+    let mut learner = MdgpsLoop {
+        core,
+        out: Outputs {
+            shape,
+            policy_len: policy_len(&layout),
+            policy: node.outbox::<slice::Policy>(epoch, policy_len(&layout))?,
+            linearisation: node
+                .outbox::<slice::PolicyLinearisation>(epoch, controller_len(shape))?,
+        },
+        job: None,
+        clock: smtgps_process::ComputeClock::default(),
+        checkpoint: args
+            .out
+            .as_ref()
+            .map(|d| d.join(format!("learner-after-task{tasks}.bin"))),
+    };
+    let rt = Runtime {
+        who: crate::WHO,
+        node: &node,
+        epoch,
+        shape,
+        heartbeat: std::time::Duration::from_millis(config.pipeline().heartbeat_ms),
+    };
+    run_worker(rt, &mut learner)?;
+    learner
+        .clock
+        .write_with_steps(args, Role::EwcLearner, smtgps_process::PHASE_RELABEL);
+    Ok(())
+}
+
+/// How often the loop looks for the training thread's result while it also takes in messages.
+const TRAINING_POLL: std::time::Duration = std::time::Duration::from_millis(5);
+
+/// The learner's loop under MDGPS: the training thread's result looked for after each wait,
+/// the messages taken in, and the go-aheads served after each pass.
+struct MdgpsLoop {
+    core: MdgpsLearner,
+    out: Outputs,
+    /// The training thread's result, while it trains.
+    job: Option<std::sync::mpsc::Receiver<Done>>,
+    clock: smtgps_process::ComputeClock,
+    /// Where the checkpoint after an S-step goes (the one after the last task).
+    checkpoint: Option<std::path::PathBuf>,
+}
+
+impl Handler for MdgpsLoop {
+    fn inputs(&self) -> Vec<Source> {
+        vec![Source::Controllers, Source::Trajectories, Source::Control]
+    }
+
+    fn wait_at_most(&self) -> Option<std::time::Duration> {
+        self.job.as_ref().map(|_| TRAINING_POLL)
+    }
+
+    fn on_wake(&mut self, _hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
+        use std::sync::mpsc::TryRecvError;
+        let Some(rx) = &self.job else {
+            return Ok(Flow::Continue);
+        };
+        match rx.try_recv() {
+            Ok(done) => {
+                self.job = None;
+                self.clock.total += done.3;
+                finished(&mut self.core, &self.out, done, self.checkpoint.as_deref())?;
             }
-            None => waiter.wait(hb.until_next())?,
+            Err(TryRecvError::Empty) => {}
+            Err(TryRecvError::Disconnected) => {
+                return Err(ProcessError::Internal(
+                    "the training thread panicked".into(),
+                ));
+            }
         }
-        drain_slices(crate::WHO, &controllers, |m| {
-            if m.header().is_ok() {
+        Ok(Flow::Continue)
+    }
+
+    fn on_input(&mut self, _hb: &mut Heartbeats, input: Input) -> Result<Flow, ProcessError> {
+        match input {
+            Input::Controller(m) if m.header().is_ok() => {
                 let h = *m.header();
-                core.on_controller((h.task, h.iteration), &m.controller()?);
+                self.core
+                    .on_controller((h.task, h.iteration), &m.controller()?);
             }
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(crate::WHO, &trajectories, |m| {
-            core.on_trajectory(m.header(), &m.trajectory()?);
-            Ok(Flow::Continue)
-        })?;
-        let flow = drain_control(crate::WHO, &control, |c| {
-            core.on_control(&c);
-            Ok(())
-        })?;
-        if flow == Flow::Stop {
-            break;
+            Input::Trajectory(m) => self.core.on_trajectory(m.header(), &m.trajectory()?),
+            Input::Control(c) => self.core.on_control(&c),
+            _ => {}
         }
-        if job.is_none() {
-            job = serve(&mut core, &out, &mut clock)?;
-            if job.is_some() {
+        Ok(Flow::Continue)
+    }
+
+    fn on_pass(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
+        if self.job.is_none() {
+            self.job = serve(&mut self.core, &self.out, &mut self.clock)?;
+            if self.job.is_some() {
                 hb.send(ProcessState::Busy)?;
             }
         }
-        if hb.until_next().is_zero() {
-            // A sampler that (re)started late gets the latest policy from the history.
-            out.policy.refresh()?;
-        }
-        let state = if job.is_some() {
+        Ok(Flow::Continue)
+    }
+
+    fn on_heartbeat(&mut self) -> Result<(), ProcessError> {
+        // A sampler that (re)started late gets the latest policy from the history.
+        Ok(self.out.policy.refresh()?)
+    }
+
+    fn state(&self) -> ProcessState {
+        if self.job.is_some() {
             ProcessState::Busy
         } else {
             ProcessState::Idle
-        };
-        hb.tick(state)?;
+        }
     }
-    let _ = hb.send(ProcessState::Stopping);
-    clock.write_with_steps(args, Role::EwcLearner, smtgps_process::PHASE_RELABEL);
-    Ok(())
 }
 
 #[cfg(test)]

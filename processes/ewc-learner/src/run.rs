@@ -5,27 +5,25 @@ use std::sync::mpsc::{self, TryRecvError};
 use std::time::Duration;
 
 use smtgps_process::{
-    Flow, Heartbeats, ParentWatch, ProcessError, StageId, Waiter, WorkerArgs, drain_control,
-    drain_slices, load_config, worker_node,
+    Flow, Handler, Heartbeats, Input, ProcessError, Runtime, Source, StageId, WorkerArgs,
+    load_config, run_worker, worker_node,
 };
 use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskReport};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::policy::policy_len;
-use smtgps_wire::{
-    Control, Expect, Header, Phase, ProcessState, Role, SlicePublisher, Status, slice,
-};
+use smtgps_wire::{Header, Phase, ProcessState, Role, SlicePublisher, Status, slice};
 
 use crate::{Learner, Poll, WHO, train_task};
 
 /// Where a trained policy and its Fisher information go.
-struct Outputs<'a> {
+struct Outputs {
     shape: Shape,
     policy_len: usize,
-    policy: &'a SlicePublisher<slice::Policy>,
-    fisher: &'a SlicePublisher<slice::Fisher>,
+    policy: SlicePublisher<slice::Policy>,
+    fisher: SlicePublisher<slice::Fisher>,
 }
 
-impl Outputs<'_> {
+impl Outputs {
     /// Publishes a finished training (policy and Fisher) or its failure (an empty policy with
     /// status Failed); anything else sends nothing.
     fn publish(&self, p: Poll) -> Result<(), ProcessError> {
@@ -120,104 +118,92 @@ type JobResult = (
     Duration,
 );
 
-/// Runs the learner until a Shutdown control message or Ctrl-C (under
-/// `[policy] mode = "mdgps"`, Algorithm 1's S-steps: [`crate::mdgps`]).
-pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
-    let mut config = load_config(&args.config)?;
-    if config.policy().mode == smtgps_shared::policy::Mode::Mdgps {
-        return crate::mdgps::run(args, config);
+/// The learner's loop (Algorithm 2): the training thread's result looked for after each wait,
+/// the messages taken in, and a training started (or its result published) after each pass.
+struct LearnerLoop<'a> {
+    args: &'a WorkerArgs,
+    config: smtgps_shared::config::Config,
+    core: Learner,
+    /// The policy sizes, for a resumed checkpoint.
+    sizes: Vec<usize>,
+    outputs: Outputs,
+    /// The training thread's result, while it trains.
+    job: Option<Job>,
+    clock: smtgps_process::ComputeClock,
+}
+
+impl Handler for LearnerLoop<'_> {
+    fn inputs(&self) -> Vec<Source> {
+        vec![Source::Controllers, Source::Trajectories, Source::Control]
     }
-    let mut core = Learner::new(&config)?;
-    let shape = core.shape();
-    let layout = smtgps_wire::policy::policy_layout(&config, shape)?;
-    let epoch = args.epoch;
-    let node = worker_node(args, Role::EwcLearner)?;
-    let control = node.subscriber::<Control>(Some(epoch))?;
-    let trajectories =
-        node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let controllers =
-        node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let policy_out = node.outbox::<slice::Policy>(epoch, policy_len(&layout))?;
-    let fisher_out = node.outbox::<slice::Fisher>(epoch, layout.n_params())?;
-    let period = Duration::from_millis(config.pipeline().heartbeat_ms);
-    let mut hb = Heartbeats::start(&node, epoch, period)?;
-    let mut job: Option<Job> = None;
-    let mut clock = smtgps_process::ComputeClock::default();
-    let outputs = Outputs {
-        shape,
-        policy_len: policy_len(&layout),
-        policy: &policy_out,
-        fisher: &fisher_out,
-    };
-    let publish = |p: Poll| outputs.publish(p);
-    if let Some(p) = resumed(&mut core, args, layout.sizes())? {
-        publish(p)?;
+
+    fn on_start(&mut self, _hb: &mut Heartbeats) -> Result<(), ProcessError> {
+        if let Some(p) = resumed(&mut self.core, self.args, &self.sizes)? {
+            self.outputs.publish(p)?;
+        }
+        Ok(())
     }
-    let parent = ParentWatch::new();
-    let waitset = smtgps_wire::waitset()?;
-    let waiter = Waiter::attach(&waitset, &[&control, &trajectories, &controllers])?;
-    loop {
-        if parent.should_stop(WHO) {
-            break;
+
+    fn wait_at_most(&self) -> Option<Duration> {
+        // While training, the next task's trajectories keep coming (its D_m may come whole
+        // before the training ends): wake on them as when idle, and look for the training's
+        // result every few milliseconds.
+        self.job.as_ref().map(|_| TRAINING_POLL)
+    }
+
+    fn on_wake(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
+        let Some(rx) = &self.job else {
+            return Ok(Flow::Continue);
+        };
+        if let Some((id, learner, points, result, took)) = finished(rx)? {
+            self.job = None;
+            hb.set_stage(None);
+            self.clock.total += took;
+            // The checkpoint is on disk before the policy goes out, so the task's results
+            // row (written once the policy is in) never comes without it; a checkpoint
+            // that cannot be written fails the stage, which stops the run.
+            let p = match self.core.finish(id, learner, points, result) {
+                Poll::Publish(t) => match checkpoint(&self.core, self.args, id.0) {
+                    Ok(()) => Poll::Publish(t),
+                    Err(why) => self.core.fail_after_training(id, why),
+                },
+                other => other,
+            };
+            self.outputs.publish(p)?;
         }
-        match &job {
-            // While training, the next task's trajectories keep coming (its D_m may come
-            // whole before the training ends): wake on them as when idle, and look for the
-            // training's result every few milliseconds.
-            Some(rx) => {
-                waiter.wait(hb.until_next().min(TRAINING_POLL))?;
-                if let Some((id, learner, points, result, took)) = finished(rx)? {
-                    job = None;
-                    hb.set_stage(None);
-                    clock.total += took;
-                    // The checkpoint is on disk before the policy goes out, so the task's results
-                    // row (written once the policy is in) never comes without it; a checkpoint
-                    // that cannot be written fails the stage, which stops the run.
-                    let p = match core.finish(id, learner, points, result) {
-                        Poll::Publish(t) => match checkpoint(&core, args, id.0) {
-                            Ok(()) => Poll::Publish(t),
-                            Err(why) => core.fail_after_training(id, why),
-                        },
-                        other => other,
-                    };
-                    publish(p)?;
-                }
-            }
-            None => waiter.wait(hb.until_next())?,
-        }
-        drain_slices(WHO, &controllers, |m| {
-            if m.header().is_ok() {
+        Ok(Flow::Continue)
+    }
+
+    fn on_input(&mut self, _hb: &mut Heartbeats, input: Input) -> Result<Flow, ProcessError> {
+        match input {
+            Input::Controller(m) if m.header().is_ok() => {
                 let h = *m.header();
-                core.on_controller((h.task, h.iteration), &m.controller()?);
+                self.core
+                    .on_controller((h.task, h.iteration), &m.controller()?);
             }
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(WHO, &trajectories, |m| {
-            core.on_trajectory(m.header(), &m.trajectory()?);
-            Ok(Flow::Continue)
-        })?;
-        let control_flow = drain_control(WHO, &control, |c| {
-            core.on_control(&c);
-            Ok(())
-        })?;
-        if control_flow == Flow::Stop {
-            break;
+            Input::Trajectory(m) => self.core.on_trajectory(m.header(), &m.trajectory()?),
+            Input::Control(c) => self.core.on_control(&c),
+            _ => {}
         }
-        match core.poll() {
+        Ok(Flow::Continue)
+    }
+
+    fn on_pass(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
+        match self.core.poll() {
             Poll::Train(id, mut learner, data, controller) => {
                 let points = data.len();
                 // Every heartbeat while training names the stage: the supervisor reads it as
                 // "all of D_m is here" and lets the next task begin.
                 hb.set_stage(Some((Phase::PolicyTraining, id.0, id.1)));
                 hb.send(ProcessState::Busy)?;
-                if id.0 as usize >= config.run().task_order.len() {
+                if id.0 as usize >= self.config.run().task_order.len() {
                     // A task added while the job runs (`smtgps task add`): its condition is in
                     // the run's config file now.
-                    config = load_config(&args.config)?;
+                    self.config = load_config(&self.args.config)?;
                 }
                 let (tx, rx) = mpsc::channel();
-                let config = config.clone();
-                let ledger = args.clone();
+                let config = self.config.clone();
+                let ledger = self.args.clone();
                 std::thread::spawn(move || {
                     let t0 = std::time::Instant::now();
                     // Only this thread steps environments in this process meanwhile.
@@ -233,21 +219,64 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
                     );
                     let _ = tx.send((id, *learner, points, r, t0.elapsed()));
                 });
-                job = Some(rx);
+                self.job = Some(rx);
             }
-            p => publish(p)?,
+            p => self.outputs.publish(p)?,
         }
-        if hb.until_next().is_zero() {
-            // A sampler that (re)started late gets the latest policy from the history.
-            policy_out.refresh()?;
-        }
-        hb.tick(if job.is_some() {
+        Ok(Flow::Continue)
+    }
+
+    fn on_heartbeat(&mut self) -> Result<(), ProcessError> {
+        // A sampler that (re)started late gets the latest policy from the history.
+        Ok(self.outputs.policy.refresh()?)
+    }
+
+    fn state(&self) -> ProcessState {
+        if self.job.is_some() {
             ProcessState::Busy
         } else {
             ProcessState::Idle
-        })?;
+        }
     }
-    let _ = hb.send(ProcessState::Stopping);
-    clock.write_with_steps(args, Role::EwcLearner, smtgps_process::PHASE_RELABEL);
+}
+
+/// Runs the learner until a Shutdown control message or Ctrl-C (under
+/// `[policy] mode = "mdgps"`, Algorithm 1's S-steps: [`crate::mdgps`]).
+pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
+    let config = load_config(&args.config)?;
+    if config.policy().mode == smtgps_shared::policy::Mode::Mdgps {
+        return crate::mdgps::run(args, config);
+    }
+    let core = Learner::new(&config)?;
+    let shape = core.shape();
+    let layout = smtgps_wire::policy::policy_layout(&config, shape)?;
+    let epoch = args.epoch;
+    let node = worker_node(args, Role::EwcLearner)?;
+    let heartbeat = Duration::from_millis(config.pipeline().heartbeat_ms);
+    let mut learner = LearnerLoop {
+        args,
+        core,
+        sizes: layout.sizes().to_vec(),
+        outputs: Outputs {
+            shape,
+            policy_len: policy_len(&layout),
+            policy: node.outbox::<slice::Policy>(epoch, policy_len(&layout))?,
+            fisher: node.outbox::<slice::Fisher>(epoch, layout.n_params())?,
+        },
+        config,
+        job: None,
+        clock: smtgps_process::ComputeClock::default(),
+    };
+    let rt = Runtime {
+        who: WHO,
+        node: &node,
+        epoch,
+        shape,
+        heartbeat,
+    };
+    run_worker(rt, &mut learner)?;
+    learner
+        .clock
+        .write_with_steps(args, Role::EwcLearner, smtgps_process::PHASE_RELABEL);
     Ok(())
 }

@@ -12,9 +12,9 @@ use std::time::Duration;
 
 use smtgps_process::batch::Offer;
 use smtgps_process::{
-    Flow, Heartbeats, IterationBatch, PHASE_SEARCH, PHASE_STEP_SELECTION, ParentWatch,
-    ProcessError, StageId, Waiter, WorkerArgs, append_task_steps, drain, drain_control,
-    drain_slices, load_config, shape_of, worker_node,
+    Flow, Handler, Heartbeats, Input, IterationBatch, PHASE_SEARCH, PHASE_STEP_SELECTION,
+    ProcessError, Runtime, Source, StageId, WorkerArgs, append_task_steps, load_config, run_worker,
+    shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
@@ -28,8 +28,8 @@ use smtgps_shared::method::experiment::{
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::{
-    Control, DynamicsSlices, Expect, FLAG_EVALUATION, Header, ProcessState, Role, Status,
-    TaskAssignment, TrajectorySlices, controller_len, slice,
+    DynamicsSlices, FLAG_EVALUATION, Header, ProcessState, Role, Status, TrajectorySlices,
+    controller_len, slice,
 };
 
 /// The name this worker logs under.
@@ -329,6 +329,85 @@ fn publish(
     Ok(())
 }
 
+/// The optimiser's loop (Algorithm 2): what it does with each message, and the LQR step once
+/// the waiting dynamics can be used.
+struct IlqrLoop<'a> {
+    args: &'a WorkerArgs,
+    opt: Optimiser,
+    shape: Shape,
+    out: smtgps_wire::SlicePublisher<slice::Controller>,
+    /// Dynamics that came before their samples were complete wait here (in place).
+    waiting: Option<smtgps_wire::Received<slice::Dynamics>>,
+    clock: smtgps_process::ComputeClock,
+}
+
+impl Handler for IlqrLoop<'_> {
+    fn inputs(&self) -> Vec<Source> {
+        vec![
+            Source::Control,
+            Source::Tasks,
+            Source::Trajectories,
+            Source::Dynamics,
+        ]
+    }
+
+    fn on_input(&mut self, hb: &mut Heartbeats, input: Input) -> Result<Flow, ProcessError> {
+        match input {
+            Input::Task(t) => {
+                let t0 = std::time::Instant::now();
+                let before = smtgps_sim::counter::steps_taken();
+                let step = self.opt.on_task(t.task, t.condition as usize, &mut || {
+                    let _ = hb.tick(ProcessState::Busy);
+                })?;
+                self.clock.total += t0.elapsed();
+                let steps = smtgps_sim::counter::steps_taken() - before;
+                append_task_steps(self.args, Role::Ilqr, (t.task, 0), PHASE_SEARCH, steps);
+                publish(&self.out, self.shape, step)?;
+            }
+            Input::Trajectory(m) => {
+                self.opt.on_trajectory(m.header(), &m.trajectory()?);
+            }
+            Input::Dynamics(m) => self.waiting = Some(m),
+            _ => {}
+        }
+        Ok(Flow::Continue)
+    }
+
+    fn on_pass(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
+        let Some(m) = &self.waiting else {
+            return Ok(Flow::Continue);
+        };
+        let h = *m.header();
+        let id = (h.task, h.iteration);
+        if !h.is_ok() {
+            self.waiting = None; // the supervisor sees the failure on `dynamics` itself
+        } else if self.opt.ready_for(id) {
+            hb.send(ProcessState::Busy)?;
+            let d = m.dynamics()?;
+            let t0 = std::time::Instant::now();
+            let before = smtgps_sim::counter::steps_taken();
+            let mut search = 0;
+            let step = self.opt.on_dynamics(id, &d, &mut search, &mut || {
+                let _ = hb.tick(ProcessState::Busy);
+            });
+            self.clock.total += t0.elapsed();
+            // A stalled loop's fresh start is search, the rest step selection.
+            let steps = smtgps_sim::counter::steps_taken() - before;
+            append_task_steps(self.args, Role::Ilqr, id, PHASE_SEARCH, search);
+            let selection = steps.saturating_sub(search);
+            append_task_steps(self.args, Role::Ilqr, id, PHASE_STEP_SELECTION, selection);
+            publish(&self.out, self.shape, step)?;
+            self.waiting = None;
+        }
+        Ok(Flow::Continue)
+    }
+
+    fn on_heartbeat(&mut self) -> Result<(), ProcessError> {
+        // A sampler that attached late gets the latest controller from the history.
+        Ok(self.out.refresh()?)
+    }
+}
+
 /// Runs the optimiser until a Shutdown control message or Ctrl-C (under
 /// `[policy] mode = "mdgps"`, the optimiser of every condition: [`mdgps`]).
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
@@ -336,85 +415,29 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     if config.policy().mode == smtgps_shared::policy::Mode::Mdgps {
         return mdgps::run(args, config);
     }
-    let period = Duration::from_millis(config.pipeline().heartbeat_ms);
-    let mut opt = Optimiser::new(config)?.with_config_path(&args.config);
+    let heartbeat = Duration::from_millis(config.pipeline().heartbeat_ms);
+    let opt = Optimiser::new(config)?.with_config_path(&args.config);
     let shape = opt.shape();
     let epoch = args.epoch;
     let node = worker_node(args, Role::Ilqr)?;
-    let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
-    let control = node.subscriber::<Control>(Some(epoch))?;
-    let trajectories =
-        node.inbox::<slice::Trajectory>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let dynamics = node.inbox::<slice::Dynamics>(Expect::shape(shape).with_run_epoch(epoch))?;
-    let out = node.outbox::<slice::Controller>(epoch, controller_len(shape))?;
-    let mut hb = Heartbeats::start(&node, epoch, period)?;
-    // Dynamics that came before their samples were complete wait here (in place).
-    let mut waiting = None;
-    let mut clock = smtgps_process::ComputeClock::default();
-    let parent = ParentWatch::new();
-    let waitset = smtgps_wire::waitset()?;
-    let waiter = Waiter::attach(&waitset, &[&tasks, &control, &trajectories, &dynamics])?;
-    loop {
-        if parent.should_stop(WHO) {
-            break;
-        }
-        waiter.wait(hb.until_next())?;
-        if drain_control(WHO, &control, |_| Ok(()))? == Flow::Stop {
-            break;
-        }
-        drain(WHO, &tasks, |t| {
-            let t0 = std::time::Instant::now();
-            let before = smtgps_sim::counter::steps_taken();
-            let step = opt.on_task(t.task, t.condition as usize, &mut || {
-                let _ = hb.tick(ProcessState::Busy);
-            })?;
-            clock.total += t0.elapsed();
-            let steps = smtgps_sim::counter::steps_taken() - before;
-            append_task_steps(args, Role::Ilqr, (t.task, 0), PHASE_SEARCH, steps);
-            publish(&out, shape, step)?;
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(WHO, &trajectories, |m| {
-            let tr = m.trajectory()?;
-            opt.on_trajectory(m.header(), &tr);
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(WHO, &dynamics, |m| {
-            waiting = Some(m);
-            Ok(Flow::Continue)
-        })?;
-        if let Some(m) = &waiting {
-            let h = *m.header();
-            let id = (h.task, h.iteration);
-            if !h.is_ok() {
-                waiting = None; // the supervisor sees the failure on `dynamics` itself
-            } else if opt.ready_for(id) {
-                hb.send(ProcessState::Busy)?;
-                let d = m.dynamics()?;
-                let t0 = std::time::Instant::now();
-                let before = smtgps_sim::counter::steps_taken();
-                let mut search = 0;
-                let step = opt.on_dynamics(id, &d, &mut search, &mut || {
-                    let _ = hb.tick(ProcessState::Busy);
-                });
-                clock.total += t0.elapsed();
-                // A stalled loop's fresh start is search, the rest step selection.
-                let steps = smtgps_sim::counter::steps_taken() - before;
-                append_task_steps(args, Role::Ilqr, id, PHASE_SEARCH, search);
-                let selection = steps.saturating_sub(search);
-                append_task_steps(args, Role::Ilqr, id, PHASE_STEP_SELECTION, selection);
-                publish(&out, shape, step)?;
-                waiting = None;
-            }
-        }
-        if hb.until_next().is_zero() {
-            // A sampler that attached late gets the latest controller from the history.
-            out.refresh()?;
-        }
-        hb.tick(ProcessState::Idle)?;
-    }
-    let _ = hb.send(ProcessState::Stopping);
-    clock.write_with_steps(args, Role::Ilqr, smtgps_process::PHASE_OPTIMIZER);
+    let mut ilqr = IlqrLoop {
+        args,
+        opt,
+        shape,
+        out: node.outbox::<slice::Controller>(epoch, controller_len(shape))?,
+        waiting: None,
+        clock: smtgps_process::ComputeClock::default(),
+    };
+    let rt = Runtime {
+        who: WHO,
+        node: &node,
+        epoch,
+        shape,
+        heartbeat,
+    };
+    run_worker(rt, &mut ilqr)?;
+    ilqr.clock
+        .write_with_steps(args, Role::Ilqr, smtgps_process::PHASE_OPTIMIZER);
     Ok(())
 }
 

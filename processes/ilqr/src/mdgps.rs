@@ -11,7 +11,9 @@
 use std::collections::BTreeMap;
 
 use smtgps_process::batch::Offer;
-use smtgps_process::{IterationBatch, ProcessError, StageId, shape_of};
+use smtgps_process::{
+    Flow, Handler, Heartbeats, Input, IterationBatch, ProcessError, Source, StageId, shape_of,
+};
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::cost::expansion::CostExpansion;
@@ -21,7 +23,10 @@ use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller
 use smtgps_shared::method::mdgps::{ConditionState, MdgpsOptions, OnSystem};
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
-use smtgps_wire::{ControllerSlices, DynamicsSlices, FLAG_EVALUATION, Header, TrajectorySlices};
+use smtgps_wire::{
+    ControllerSlices, DynamicsSlices, FLAG_EVALUATION, Header, ProcessState, Received,
+    SlicePublisher, TrajectorySlices, slice,
+};
 
 use crate::Step;
 
@@ -216,85 +221,101 @@ impl MdgpsOptimiser {
 /// The MDGPS loop of the ilqr process (see the module docs), until a Shutdown control message
 /// or Ctrl-C.
 pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), ProcessError> {
-    use smtgps_process::{
-        Flow, Heartbeats, ParentWatch, Waiter, drain, drain_control, drain_slices, worker_node,
-    };
-    use smtgps_wire::{Control, Expect, ProcessState, Role, TaskAssignment, controller_len, slice};
-    let period = std::time::Duration::from_millis(config.pipeline().heartbeat_ms);
-    let mut opt = MdgpsOptimiser::new(config)?;
+    use smtgps_process::{Runtime, run_worker, worker_node};
+    use smtgps_wire::{Role, controller_len};
+    let heartbeat = std::time::Duration::from_millis(config.pipeline().heartbeat_ms);
+    let opt = MdgpsOptimiser::new(config)?;
     let shape = opt.shape();
     let epoch = args.epoch;
     let node = worker_node(args, Role::Ilqr)?;
-    let tasks = node.subscriber::<TaskAssignment>(Some(epoch))?;
-    let control = node.subscriber::<Control>(Some(epoch))?;
-    let expect = || Expect::shape(shape).with_run_epoch(epoch);
-    let trajectories = node.inbox::<slice::Trajectory>(expect())?;
-    let dynamics = node.inbox::<slice::Dynamics>(expect())?;
-    let linearisations = node.inbox::<slice::PolicyLinearisation>(expect())?;
-    let out = node.outbox::<slice::Controller>(epoch, controller_len(shape))?;
-    let mut hb = Heartbeats::start(&node, epoch, period)?;
-    // The dynamics and the linearisation of a step wait here (in place) until both are in.
-    let mut waiting_dynamics = None;
-    let mut waiting_reference = None;
-    let mut clock = smtgps_process::ComputeClock::default();
-    let parent = ParentWatch::new();
-    let waitset = smtgps_wire::waitset()?;
-    let inputs: [&dyn smtgps_process::Inbox; 5] =
-        [&tasks, &control, &trajectories, &dynamics, &linearisations];
-    let waiter = Waiter::attach(&waitset, &inputs)?;
-    loop {
-        if parent.should_stop(crate::WHO) {
-            break;
+    let mut ilqr = MdgpsLoop {
+        opt,
+        shape,
+        out: node.outbox::<slice::Controller>(epoch, controller_len(shape))?,
+        waiting_dynamics: None,
+        waiting_reference: None,
+        clock: smtgps_process::ComputeClock::default(),
+    };
+    let rt = Runtime {
+        who: crate::WHO,
+        node: &node,
+        epoch,
+        shape,
+        heartbeat,
+    };
+    run_worker(rt, &mut ilqr)?;
+    ilqr.clock
+        .write_with_steps(args, Role::Ilqr, smtgps_process::PHASE_OPTIMIZER);
+    Ok(())
+}
+
+/// The optimiser's loop under MDGPS: what it does with each message, and the step once a
+/// condition's dynamics and linearisation are both in.
+struct MdgpsLoop {
+    opt: MdgpsOptimiser,
+    shape: Shape,
+    out: SlicePublisher<slice::Controller>,
+    /// The dynamics of a step wait here (in place) until its linearisation is in too.
+    waiting_dynamics: Option<Received<slice::Dynamics>>,
+    /// The linearisation of a step, waiting (in place) beside its dynamics.
+    waiting_reference: Option<Received<slice::PolicyLinearisation>>,
+    clock: smtgps_process::ComputeClock,
+}
+
+impl Handler for MdgpsLoop {
+    fn inputs(&self) -> Vec<Source> {
+        vec![
+            Source::Tasks,
+            Source::Control,
+            Source::Trajectories,
+            Source::Dynamics,
+            Source::Linearisations,
+        ]
+    }
+
+    fn on_input(&mut self, hb: &mut Heartbeats, input: Input) -> Result<Flow, ProcessError> {
+        match input {
+            Input::Task(t) => {
+                let step = self.opt.on_task(t.task, t.condition as usize, &mut || {
+                    let _ = hb.tick(ProcessState::Busy);
+                })?;
+                crate::publish(&self.out, self.shape, step)?;
+            }
+            Input::Trajectory(m) => {
+                self.opt.on_trajectory(m.header(), &m.trajectory()?);
+            }
+            Input::Dynamics(m) => self.waiting_dynamics = Some(m),
+            Input::Linearisation(m) => self.waiting_reference = Some(m),
+            _ => {}
         }
-        waiter.wait(hb.until_next())?;
-        if drain_control(crate::WHO, &control, |_| Ok(()))? == Flow::Stop {
-            break;
-        }
-        drain(crate::WHO, &tasks, |t| {
-            let step = opt.on_task(t.task, t.condition as usize, &mut || {
-                let _ = hb.tick(ProcessState::Busy);
-            })?;
-            crate::publish(&out, shape, step)?;
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(crate::WHO, &trajectories, |m| {
-            opt.on_trajectory(m.header(), &m.trajectory()?);
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(crate::WHO, &dynamics, |m| {
-            waiting_dynamics = Some(m);
-            Ok(Flow::Continue)
-        })?;
-        drain_slices(crate::WHO, &linearisations, |m| {
-            waiting_reference = Some(m);
-            Ok(Flow::Continue)
-        })?;
-        if let (Some(d), Some(r)) = (&waiting_dynamics, &waiting_reference) {
+        Ok(Flow::Continue)
+    }
+
+    fn on_pass(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
+        if let (Some(d), Some(r)) = (&self.waiting_dynamics, &self.waiting_reference) {
             let (hd, hr) = (*d.header(), *r.header());
             let id = (hd.task, hd.iteration);
             if !hd.is_ok() || !hr.is_ok() {
                 // The supervisor sees the failure on its own channel.
-                waiting_dynamics = None;
-                waiting_reference = None;
-            } else if (hr.task, hr.iteration) == id && opt.ready_for(id) {
+                self.waiting_dynamics = None;
+                self.waiting_reference = None;
+            } else if (hr.task, hr.iteration) == id && self.opt.ready_for(id) {
                 hb.send(ProcessState::Busy)?;
                 let t0 = std::time::Instant::now();
-                let step = opt.on_step(id, &d.dynamics()?, r.controller()?);
-                clock.total += t0.elapsed();
-                crate::publish(&out, shape, step)?;
-                waiting_dynamics = None;
-                waiting_reference = None;
+                let step = self.opt.on_step(id, &d.dynamics()?, r.controller()?);
+                self.clock.total += t0.elapsed();
+                crate::publish(&self.out, self.shape, step)?;
+                self.waiting_dynamics = None;
+                self.waiting_reference = None;
             }
         }
-        if hb.until_next().is_zero() {
-            // A sampler that attached late gets the latest controller from the history.
-            out.refresh()?;
-        }
-        hb.tick(ProcessState::Idle)?;
+        Ok(Flow::Continue)
     }
-    let _ = hb.send(ProcessState::Stopping);
-    clock.write_with_steps(args, Role::Ilqr, smtgps_process::PHASE_OPTIMIZER);
-    Ok(())
+
+    fn on_heartbeat(&mut self) -> Result<(), ProcessError> {
+        // A sampler that attached late gets the latest controller from the history.
+        Ok(self.out.refresh()?)
+    }
 }
 
 #[cfg(test)]

@@ -15,8 +15,8 @@ use std::time::Duration;
 
 use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
 use smtgps_process::{
-    Flow, Heartbeats, ParentWatch, ProcessError, RunHeard, StageId, Waiter, WorkerArgs, drain,
-    drain_slices, load_config, shape_of, worker_node,
+    Flow, Handler, Heartbeats, Input, ParentWatch, ProcessError, RunHeard, Runtime, Source,
+    StageId, WorkerArgs, load_config, run_worker, shape_of, worker_node,
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
@@ -28,9 +28,9 @@ use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::policy::{policy_from_payload, policy_layout, policy_len};
 use smtgps_wire::{
-    ANY_SAMPLER, Control, ControllerKind, Expect, FLAG_EVALUATION, FLAG_GLOBAL_POLICY,
-    FLAG_NOISELESS, Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status,
-    slice, trajectory_len,
+    ANY_SAMPLER, ControllerKind, Expect, FLAG_EVALUATION, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
+    Header, ProcessState, Received, Role, RolloutRequest, SlicePublisher, Status, slice,
+    trajectory_len,
 };
 
 /// Whether a request is for this sampler.
@@ -293,6 +293,144 @@ pub fn fault_for(spec: Option<&str>, instance: u32) -> Option<Fault> {
     })
 }
 
+/// What a sampler's loops of every epoch add up to.
+#[derive(Debug, Default)]
+struct Tally {
+    /// Rollouts run (or dropped by an injected fault).
+    rollouts: u64,
+    /// Environment steps of the global policy's evaluation rollouts (the rest are the local
+    /// controllers').
+    evaluation_steps: u64,
+    clock: smtgps_process::ComputeClock,
+}
+
+/// A sampler's loop in one run epoch: the controller and policies it holds, the requests
+/// waiting for theirs, and the rollouts run after each pass.
+struct SamplerLoop<'a> {
+    who: &'a str,
+    instance: u32,
+    config: &'a Config,
+    layout: &'a smtgps_shared::policy::MlpLayout,
+    roller: &'a mut Roller,
+    order: Order,
+    fault: Option<Fault>,
+    tally: &'a mut Tally,
+    out: SlicePublisher<slice::Trajectory>,
+    /// The latest local controller, read in place.
+    held: Option<Received<slice::Controller>>,
+    /// The newest two policies, oldest first: a task's policy is evaluated while the learner
+    /// trains the next one (docs/design.md §2), which may come out meanwhile.
+    policies: Vec<(u32, GlobalPolicy)>,
+    /// The requests addressed to this sampler whose controller (or policy) has not come.
+    pending: VecDeque<RolloutRequest>,
+}
+
+impl Handler for SamplerLoop<'_> {
+    fn inputs(&self) -> Vec<Source> {
+        vec![
+            Source::Control,
+            Source::Controllers,
+            Source::Policies,
+            Source::Requests,
+        ]
+    }
+
+    fn expect(&self, source: Source, expect: Expect) -> Expect {
+        match source {
+            Source::Policies => expect.with_vector_len(policy_len(self.layout)),
+            _ => expect,
+        }
+    }
+
+    fn on_input(&mut self, _hb: &mut Heartbeats, input: Input) -> Result<Flow, ProcessError> {
+        match input {
+            Input::Controller(m) => {
+                let h = *m.header();
+                let held_id = self
+                    .held
+                    .as_ref()
+                    .map(|c| (c.header().task, c.header().iteration));
+                if h.is_ok() && self.order.replaces((h.task, h.iteration), held_id) {
+                    self.held = Some(m);
+                }
+            }
+            Input::Policy(m) => {
+                let task = m.header().task;
+                if m.header().is_ok() && self.policies.last().is_none_or(|(t, _)| task >= *t) {
+                    let features = self.config.policy().features;
+                    let dx = self.roller.shape().dx;
+                    let p = policy_from_payload(features, dx, self.layout, m.vector())?;
+                    hold_policy(&mut self.policies, task, p);
+                }
+            }
+            Input::Request(r) if addressed_to(&r, self.instance) => self.pending.push_back(r),
+            _ => {}
+        }
+        Ok(Flow::Continue)
+    }
+
+    fn on_pass(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
+        let held_id = self
+            .held
+            .as_ref()
+            .map(|c| (c.header().task, c.header().iteration));
+        let (tasks, n_held) = held_tasks(&self.policies);
+        let mut keep = VecDeque::new();
+        while let Some(req) = self.pending.pop_front() {
+            match readiness(&req, held_id, &tasks[..n_held], self.order) {
+                Readiness::Wait => keep.push_back(req),
+                Readiness::Drop => {}
+                Readiness::Run => self.run_request(&req, hb)?,
+            }
+        }
+        self.pending = keep;
+        Ok(Flow::Continue)
+    }
+
+    fn state(&self) -> ProcessState {
+        if self.pending.is_empty() {
+            ProcessState::Idle
+        } else {
+            ProcessState::Busy
+        }
+    }
+}
+
+impl SamplerLoop<'_> {
+    /// Runs the rollouts of a request whose controller (or policy) is here.
+    fn run_request(
+        &mut self,
+        req: &RolloutRequest,
+        hb: &mut Heartbeats,
+    ) -> Result<(), ProcessError> {
+        for s in req.sample_begin..req.sample_end {
+            self.tally.rollouts += 1;
+            if dropped_by(self.fault, self.tally.rollouts, self.who) {
+                continue;
+            }
+            let before = smtgps_sim::counter::steps_taken();
+            let (roller, out, clock) = (&mut *self.roller, &self.out, &mut self.tally.clock);
+            if req.is_global() {
+                let held = self.policies.iter_mut().find(|(t, _)| *t == req.task);
+                let Some((_, p)) = held else { break };
+                clock.measure(|| roller.run_one(req, s, p, out))?;
+            } else {
+                let Some(c) = self.held.as_ref() else { break };
+                let mut actor = SliceController(c.controller()?);
+                clock.measure(|| roller.run_one(req, s, &mut actor, out))?;
+            }
+            // The local controllers' noiseless checks are flagged as evaluations too
+            // (neither the fit nor D_m takes them), but the C-step's success rule reads
+            // them: they cost learning steps.
+            if req.is_global() && req.flags & FLAG_EVALUATION != 0 {
+                self.tally.evaluation_steps += smtgps_sim::counter::steps_taken() - before;
+            }
+            hb.tick(ProcessState::Busy)?;
+        }
+        Ok(())
+    }
+}
+
 /// Runs the sampler until a Shutdown control message or Ctrl-C.
 pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let config = load_config(&args.config)?;
@@ -302,132 +440,41 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
     let layout = policy_layout(&config, shape)?;
     let mut epoch = args.epoch;
     let node = worker_node(args, Role::Sampler)?;
-    let period = Duration::from_millis(config.pipeline().heartbeat_ms);
+    let heartbeat = Duration::from_millis(config.pipeline().heartbeat_ms);
     let fault = fault_for(
         std::env::var("SMTGPS_TEST_SAMPLER_FAULT").ok().as_deref(),
         args.instance,
     );
-    let mut rollouts = 0u64;
-    // Environment steps of the global policy's evaluation rollouts (the rest are the local
-    // controllers').
-    let mut evaluation_steps = 0u64;
-    let mut clock = smtgps_process::ComputeClock::default();
+    let mut tally = Tally::default();
     let order = Order::of(&config);
     let parent = ParentWatch::new();
-    // One round per run epoch: a sampler a user attached rejoins the run when it restarts on a
+    // One loop per run epoch: a sampler a user attached rejoins the run when it restarts on a
     // new epoch (`control Restart`); a spawned one is spawned again.
     loop {
-        let restart = {
-            let requests = node.subscriber::<RolloutRequest>(Some(epoch))?;
-            let control = node.subscriber::<Control>(Some(epoch))?;
-            let controllers =
-                node.inbox::<slice::Controller>(Expect::shape(shape).with_run_epoch(epoch))?;
-            let policy_inbox = node.inbox::<slice::Policy>(
-                Expect::shape(shape)
-                    .with_run_epoch(epoch)
-                    .with_vector_len(policy_len(&layout)),
-            )?;
-            let out = node.outbox::<slice::Trajectory>(epoch, trajectory_len(shape))?;
-            let mut hb = Heartbeats::start(&node, epoch, period)?;
-            let mut held: Option<Received<slice::Controller>> = None;
-            // The newest two policies, oldest first: a task's policy is evaluated while the
-            // learner trains the next one (docs/design.md §2), which may come out meanwhile.
-            let mut policies: Vec<(u32, GlobalPolicy)> = Vec::new();
-            let mut pending: VecDeque<RolloutRequest> = VecDeque::new();
-            let waitset = smtgps_wire::waitset()?;
-            let waiter = Waiter::attach(
-                &waitset,
-                &[&requests, &control, &controllers, &policy_inbox],
-            )?;
-            let mut restart = false;
-            loop {
-                if parent.should_stop("smtgps-sampler") {
-                    break;
-                }
-                waiter.wait(hb.until_next())?;
-                let flow = drain(&who, &control, |c| {
-                    if c.is_shutdown() {
-                        restart = c.is_restart();
-                        Ok(Flow::Stop)
-                    } else {
-                        Ok(Flow::Continue)
-                    }
-                })?;
-                if flow == Flow::Stop {
-                    break;
-                }
-                drain_slices(&who, &controllers, |m| {
-                    let h = *m.header();
-                    let held_id = held
-                        .as_ref()
-                        .map(|c| (c.header().task, c.header().iteration));
-                    if h.is_ok() && order.replaces((h.task, h.iteration), held_id) {
-                        held = Some(m);
-                    }
-                    Ok(Flow::Continue)
-                })?;
-                drain_slices(&who, &policy_inbox, |m| {
-                    let task = m.header().task;
-                    if m.header().is_ok() && policies.last().is_none_or(|(t, _)| task >= *t) {
-                        let features = config.policy().features;
-                        let p = policy_from_payload(features, shape.dx, &layout, m.vector())?;
-                        hold_policy(&mut policies, task, p);
-                    }
-                    Ok(Flow::Continue)
-                })?;
-                drain(&who, &requests, |r| {
-                    if addressed_to(&r, args.instance) {
-                        pending.push_back(r);
-                    }
-                    Ok(Flow::Continue)
-                })?;
-                let held_id = held
-                    .as_ref()
-                    .map(|c| (c.header().task, c.header().iteration));
-                let (tasks, n_held) = held_tasks(&policies);
-                let mut keep = VecDeque::new();
-                while let Some(req) = pending.pop_front() {
-                    match readiness(&req, held_id, &tasks[..n_held], order) {
-                        Readiness::Wait => keep.push_back(req),
-                        Readiness::Drop => {}
-                        Readiness::Run => {
-                            for s in req.sample_begin..req.sample_end {
-                                rollouts += 1;
-                                if dropped_by(fault, rollouts, &who) {
-                                    continue;
-                                }
-                                let before = smtgps_sim::counter::steps_taken();
-                                if req.is_global() {
-                                    let held = policies.iter_mut().find(|(t, _)| *t == req.task);
-                                    let Some((_, p)) = held else { break };
-                                    clock.measure(|| roller.run_one(&req, s, p, &out))?;
-                                } else {
-                                    let Some(c) = held.as_ref() else { break };
-                                    let mut actor = SliceController(c.controller()?);
-                                    clock.measure(|| roller.run_one(&req, s, &mut actor, &out))?;
-                                }
-                                // The local controllers' noiseless checks are flagged as evaluations
-                                // too (neither the fit nor D_m takes them), but the C-step's success
-                                // rule reads them: they cost learning steps.
-                                if req.is_global() && req.flags & FLAG_EVALUATION != 0 {
-                                    evaluation_steps += smtgps_sim::counter::steps_taken() - before;
-                                }
-                                hb.tick(ProcessState::Busy)?;
-                            }
-                        }
-                    }
-                }
-                pending = keep;
-                hb.tick(if pending.is_empty() {
-                    ProcessState::Idle
-                } else {
-                    ProcessState::Busy
-                })?;
-            }
-            let _ = hb.send(ProcessState::Stopping);
-            restart
+        let mut sampler = SamplerLoop {
+            who: &who,
+            instance: args.instance,
+            config: &config,
+            layout: &layout,
+            roller: &mut roller,
+            order,
+            fault,
+            tally: &mut tally,
+            out: node.outbox::<slice::Trajectory>(epoch, trajectory_len(shape))?,
+            held: None,
+            policies: Vec::new(),
+            pending: VecDeque::new(),
         };
-        if !(restart && parent.attached()) {
+        let rt = Runtime {
+            who: &who,
+            node: &node,
+            epoch,
+            shape,
+            heartbeat,
+        };
+        let stopped = run_worker(rt, &mut sampler)?;
+        drop(sampler);
+        if !(stopped.restart() && parent.attached()) {
             break;
         }
         let pipeline = config.pipeline();
@@ -442,14 +489,14 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             None => break,
         }
     }
-    clock.write(args, Role::Sampler);
+    tally.clock.write(args, Role::Sampler);
     let all = smtgps_sim::counter::steps_taken();
     smtgps_process::write_steps(
         args,
         Role::Sampler,
         &[
-            (smtgps_process::PHASE_LOCAL, all - evaluation_steps),
-            (smtgps_process::PHASE_EVALUATION, evaluation_steps),
+            (smtgps_process::PHASE_LOCAL, all - tally.evaluation_steps),
+            (smtgps_process::PHASE_EVALUATION, tally.evaluation_steps),
         ],
     );
     Ok(())
