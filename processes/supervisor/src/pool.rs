@@ -8,7 +8,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use smtgps_process::ProcessError;
-use smtgps_wire::{Control, ControlCommand, Phase, ProcessState, Role, cleanup_dead_nodes};
+use smtgps_wire::{
+    Control, ControlCommand, NodeLiveness, Phase, ProcessState, Role, cleanup_dead_nodes,
+};
 
 use crate::Supervisor;
 use smtgps_process::worker::interrupted;
@@ -125,7 +127,12 @@ impl Worker {
     }
 
     /// Whether the process still runs; `Err` says why it does not.
-    fn running(&mut self) -> Result<(), String> {
+    ///
+    /// A spawned worker is its child process, waited for. A sampler attached on this host is
+    /// not: iceoryx2's registry of nodes says whether its node (`smtgps/<run>/sampler-<i>`)
+    /// still has its process (dead at once after `kill -9`, whatever became of its pid). A
+    /// remote one's node is on another host, so only its heartbeats say it is alive.
+    fn running(&mut self, run: &str) -> Result<(), String> {
         let remote = self.remote();
         match &mut self.child {
             Some(child) => match child.try_wait() {
@@ -134,8 +141,16 @@ impl Worker {
                 Err(e) => Err(format!("cannot be waited for: {e}")),
             },
             None if self.state == Some(ProcessState::Stopping) => Err("stopped".into()),
-            None if remote || smtgps_process::process_alive(self.pid) => Ok(()),
-            None => Err("is gone".into()),
+            None if remote => Ok(()),
+            None => match smtgps_wire::node_liveness(run, self.role, self.instance) {
+                Ok(NodeLiveness::Alive) => Ok(()),
+                Ok(NodeLiveness::Dead) => Err("is gone (its iceoryx2 node is dead)".into()),
+                // Cleaned up already, or the registry unreadable: the pid decides.
+                Ok(NodeLiveness::Absent) | Err(_) if smtgps_process::process_alive(self.pid) => {
+                    Ok(())
+                }
+                Ok(NodeLiveness::Absent) | Err(_) => Err("is gone".into()),
+            },
         }
     }
 
@@ -224,8 +239,9 @@ impl Supervisor {
         let hb_timeout = Duration::from_millis(self.pipeline().heartbeat_timeout_ms);
         let startup = Duration::from_millis(self.pipeline().startup_timeout_ms);
         let mut dead = Vec::new();
+        let run = self.spawn.run.as_str();
         for w in self.workers.0.iter_mut().filter(|w| w.alive) {
-            let why = match w.running() {
+            let why = match w.running(run) {
                 Err(why) => Some(why),
                 Ok(()) => match w.last_beat {
                     Some(t) if now.duration_since(t) > hb_timeout => Some(format!(
@@ -332,13 +348,14 @@ impl Supervisor {
             ..Default::default()
         });
         let deadline = start + Duration::from_secs(5);
+        let run = self.spawn.run.as_str();
         while Instant::now() < deadline {
             let running = self
                 .workers
                 .0
                 .iter_mut()
                 .filter(|w| w.alive || w.child.is_some())
-                .map(|w| w.running().is_ok())
+                .map(|w| w.running(run).is_ok())
                 .filter(|running| *running)
                 .count();
             if running == 0 {
@@ -361,10 +378,10 @@ impl Supervisor {
             }
         }
         for w in &mut self.workers.0 {
-            if w.child.is_some() && w.running().is_ok() {
+            if w.child.is_some() && w.running(run).is_ok() {
                 eprintln!("smtgps: {} did not exit on Shutdown; killed", w.name);
                 w.kill();
-            } else if w.child.is_none() && w.alive && w.running().is_ok() {
+            } else if w.child.is_none() && w.alive && w.running(run).is_ok() {
                 eprintln!(
                     "smtgps: {} did not exit on Shutdown; it exits when it sees the supervisor gone",
                     w.name

@@ -67,7 +67,10 @@ pub mod subscribe;
 pub use smtgps_message::*;
 
 pub use error::WireError;
-pub use node::{CleanupReport, WireNode, WireNodeBuilder, cleanup_dead_nodes, waitset};
+pub use node::{
+    CleanupReport, NodeLiveness, WireNode, WireNodeBuilder, cleanup_dead_nodes, node_liveness,
+    waitset,
+};
 pub use publish::{Loan, Publisher, SlicePublisher};
 pub use subscribe::{
     AnyChannel, Expect, Received, Rejections, SliceChannel, SliceSubscriber, Subscriber,

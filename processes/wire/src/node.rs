@@ -25,7 +25,7 @@
 
 use core::time::Duration;
 
-use iceoryx2::node::NodeState;
+use iceoryx2::node::{NodeState, NodeView};
 use iceoryx2::prelude::*;
 
 use super::error::WireError;
@@ -73,6 +73,50 @@ pub fn cleanup_dead_nodes() -> Result<CleanupReport, WireError> {
         }
     }
     Ok(report)
+}
+
+/// What iceoryx2's registry of this host's nodes says of one process's node.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NodeLiveness {
+    /// Its process holds it.
+    Alive,
+    /// Its process died (`kill -9` or a crash) and nobody has removed its resources yet.
+    Dead,
+    /// No such node here (never created, left cleanly, or already cleaned up), or its state
+    /// could not be read.
+    Absent,
+}
+
+/// The state of the node of `role` instance `instance` in `run` on this host, from
+/// `Node::list`: a node's process that died is seen dead at once (iceoryx2 reads it from the
+/// node's monitor), whatever became of its pid. A node of another host or domain is Absent.
+pub fn node_liveness(run: &str, role: Role, instance: u32) -> Result<NodeLiveness, WireError> {
+    let name = node_name(&RunName::new(run)?, role, instance);
+    let mut found = NodeLiveness::Absent;
+    Node::<ipc::Service>::list(super::domain::config()?, |state| {
+        let (details, liveness) = match &state {
+            NodeState::Alive(view) => (view.details(), NodeLiveness::Alive),
+            NodeState::Dead(view) => (view.details(), NodeLiveness::Dead),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => {
+                return CallbackProgression::Continue;
+            }
+        };
+        if details.as_ref().is_some_and(|d| d.name().as_str() == name) {
+            found = liveness;
+            // An alive one wins over a dead predecessor of the same name.
+            if liveness == NodeLiveness::Alive {
+                return CallbackProgression::Stop;
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| WireError::iceoryx(None, "Node::list", e))?;
+    Ok(found)
+}
+
+/// The iceoryx2 name of a process's node: `smtgps/<run>/<role>-<instance>`.
+fn node_name(run: &RunName, role: Role, instance: u32) -> String {
+    format!("smtgps/{}/{}-{}", run, role.name(), instance)
 }
 
 /// A [`WaitSet`] built with signal handling disabled (see the module docs); attach
@@ -149,7 +193,7 @@ impl WireNodeBuilder {
         } else {
             CleanupReport::default()
         };
-        let name = format!("smtgps/{}/{}-{}", run, self.role.name(), self.instance);
+        let name = node_name(&run, self.role, self.instance);
         let node_name =
             NodeName::new(&name).map_err(|e| WireError::iceoryx(None, "node name", e))?;
         let node = NodeBuilder::new()

@@ -1042,3 +1042,32 @@ fn late_subscriber_gets_the_latest_controller_after_refresh() {
     assert!(same_bits(m.controller().unwrap().gain, &c.gain));
     assert!(s.receive().unwrap().is_none());
 }
+
+/// iceoryx2's registry of nodes names a live process's node alive, and a node nobody holds
+/// (never created, or dropped) absent.
+#[test]
+fn node_liveness_reads_the_registry_of_nodes() {
+    use smtgps_wire::{NodeLiveness, node_liveness};
+    let run = run_name("liveness");
+    let n = WireNodeBuilder::new(&run, Role::Sampler)
+        .instance(3)
+        .create()
+        .unwrap();
+    assert_eq!(
+        node_liveness(&run, Role::Sampler, 3).unwrap(),
+        NodeLiveness::Alive
+    );
+    assert_eq!(
+        node_liveness(&run, Role::Sampler, 4).unwrap(),
+        NodeLiveness::Absent
+    );
+    assert_eq!(
+        node_liveness(&run, Role::Ilqr, 3).unwrap(),
+        NodeLiveness::Absent
+    );
+    drop(n);
+    assert_eq!(
+        node_liveness(&run, Role::Sampler, 3).unwrap(),
+        NodeLiveness::Absent
+    );
+}
