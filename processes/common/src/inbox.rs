@@ -8,8 +8,8 @@ use std::time::Duration;
 use iceoryx2::prelude::{CallbackProgression, SynchronousMultiplexing, ipc};
 use iceoryx2::waitset::{WaitSet, WaitSetGuard};
 use smtgps_wire::{
-    FixedMessage, Received, RolloutRequest, SliceChannel, SliceSubscriber, Subscriber,
-    TaskAssignment, WireError, WireNode,
+    FixedMessage, RolloutRequest, SliceChannel, SliceSubscriber, Subscriber, TaskAssignment,
+    WireError, WireNode,
 };
 
 use crate::error::ProcessError;
@@ -129,15 +129,6 @@ pub fn drain<M: FixedMessage>(
     drain_with(who, || inbox.receive(), handle)
 }
 
-/// [`drain`] for a slice channel: each payload is handed over in place.
-pub fn drain_slices<C: SliceChannel>(
-    who: &str,
-    inbox: &SliceSubscriber<C>,
-    handle: impl FnMut(Received<C>) -> Result<Flow, ProcessError>,
-) -> Result<Flow, ProcessError> {
-    drain_with(who, || inbox.receive(), handle)
-}
-
 /// What a run is heard saying from outside its epoch: its task assignments and rollout requests,
 /// of any epoch. A sampler that joins from another host, or rejoins a restarted run, learns the
 /// run's epoch and config fingerprint from them (an assignment may be lost before a tunnel is
@@ -179,21 +170,4 @@ impl RunHeard {
         })?;
         Ok(task.or(request))
     }
-}
-
-/// Drains the control inbox: [`Flow::Stop`] on a shutdown, and `other` sees every other
-/// control message.
-pub fn drain_control(
-    who: &str,
-    inbox: &Subscriber<smtgps_wire::Control>,
-    mut other: impl FnMut(smtgps_wire::Control) -> Result<(), ProcessError>,
-) -> Result<Flow, ProcessError> {
-    drain(who, inbox, |c| {
-        if c.is_shutdown() {
-            Ok(Flow::Stop)
-        } else {
-            other(c)?;
-            Ok(Flow::Continue)
-        }
-    })
 }

@@ -1,8 +1,8 @@
-//! What every smtgps process shares (docs/design.md §2): the worker command line ([`WorkerArgs`]),
-//! the error type ([`ProcessError`]), heartbeats ([`Heartbeats`]), a worker's inboxes on one
-//! WaitSet for the life of its loop ([`Waiter`], [`drain`], [`log_rejection`]), the
-//! per-iteration sample buffer of the consumers ([`IterationBatch`]), and rollouts written in
-//! place into a loaned trajectory ([`rollout`]).
+//! What every smtgps process shares (docs/design.md §2): the worker command line
+//! ([`WorkerArgs`]), the error type ([`ProcessError`]), heartbeats ([`Heartbeats`]), the worker
+//! runtime ([`run_worker`] and its [`Handler`]) over a worker's inboxes on one WaitSet
+//! ([`Waiter`], [`drain`], [`log_rejection`]), the per-iteration sample buffer of the consumers
+//! ([`IterationBatch`]), and rollouts written in place into a loaned trajectory ([`rollout`]).
 
 /// The commit this build was made from (`git rev-parse HEAD` of the checkout, "unknown"
 /// outside one): the provenance the experiments and the exported policy record.
@@ -19,7 +19,7 @@ pub mod worker;
 
 pub use batch::IterationBatch;
 pub use error::ProcessError;
-pub use inbox::{Flow, Inbox, RunHeard, Waiter, drain, drain_control, drain_slices, log_rejection};
+pub use inbox::{Flow, Inbox, RunHeard, Waiter, drain, log_rejection};
 pub use runtime::{Handler, Input, Runtime, Source, Stopped, run_worker};
 pub use worker::{
     ComputeClock, Heartbeats, PHASE_EVALUATION, PHASE_LOCAL, PHASE_OPTIMIZER, PHASE_RELABEL,
