@@ -125,6 +125,32 @@ fn whole(layout: Layout, shape: Shape) -> usize {
     layout.checked_len(shape).unwrap_or(usize::MAX)
 }
 
+/// Errors unless a payload of `len` f64 is the whole of `layout` for `shape`.
+fn check_whole(layout: Layout, len: usize, shape: Shape) -> Result<(), MessageError> {
+    check(layout.name(), "whole", len, whole(layout, shape))
+}
+
+/// The named fields of an owned value in layout order, after checking each one's length
+/// against `lens` (the layout's part lengths for the value's shape).
+fn checked_parts<'a, const N: usize>(
+    layout: Layout,
+    fields: [(&'static str, &'a [f64]); N],
+    lens: [usize; N],
+) -> Result<[&'a [f64]; N], MessageError> {
+    for ((part, field), expected) in fields.iter().zip(lens) {
+        check(layout.name(), part, field.len(), expected)?;
+    }
+    Ok(fields.map(|(_, field)| field))
+}
+
+/// Copies each of `src` into the part of `dst` at the same place (one memcpy each; the
+/// lengths were checked by [`checked_parts`] and the view's split).
+fn copy_parts<const N: usize>(dst: [&mut [f64]; N], src: [&[f64]; N]) {
+    for (d, s) in dst.into_iter().zip(src) {
+        d.copy_from_slice(s);
+    }
+}
+
 /// Splits `s` at the given part lengths (which must sum to `s.len()`, checked by the caller).
 fn split_parts<const N: usize>(mut s: &[f64], lens: [usize; N]) -> [&[f64]; N] {
     let mut out: [&[f64]; N] = [&[]; N];
@@ -174,12 +200,7 @@ pub struct TrajectorySlices<'a> {
 
 /// Splits a trajectory payload of `shape` into xs, us, costs (no copy).
 pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>, MessageError> {
-    check(
-        "trajectory",
-        "whole",
-        s.len(),
-        whole(Layout::Trajectory, shape),
-    )?;
+    check_whole(Layout::Trajectory, s.len(), shape)?;
     let [xs, us, costs] = split_parts(s, trajectory_parts_len(shape));
     Ok(TrajectorySlices {
         shape,
@@ -194,12 +215,7 @@ pub fn split_trajectory_mut(
     s: &mut [f64],
     shape: Shape,
 ) -> Result<TrajectoryBuffers<'_>, MessageError> {
-    check(
-        "trajectory",
-        "whole",
-        s.len(),
-        whole(Layout::Trajectory, shape),
-    )?;
+    check_whole(Layout::Trajectory, s.len(), shape)?;
     let [xs, us, costs] = split_parts_mut(s, trajectory_parts_len(shape));
     Ok(TrajectoryBuffers {
         shape,
@@ -211,11 +227,11 @@ pub fn split_trajectory_mut(
 
 /// The fields of an owned trajectory in layout order, after checking their lengths.
 pub fn trajectory_parts(tr: &Trajectory) -> Result<[&[f64]; 3], MessageError> {
-    let [a, b, c] = trajectory_parts_len(tr.shape);
-    check("trajectory", "xs", tr.xs.len(), a)?;
-    check("trajectory", "us", tr.us.len(), b)?;
-    check("trajectory", "costs", tr.costs.len(), c)?;
-    Ok([&tr.xs, &tr.us, &tr.costs])
+    checked_parts(
+        Layout::Trajectory,
+        [("xs", &tr.xs), ("us", &tr.us), ("costs", &tr.costs)],
+        trajectory_parts_len(tr.shape),
+    )
 }
 
 impl TrajectorySlices<'_> {
@@ -262,7 +278,7 @@ fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), 
 }
 
 /// Copies an owned value of the same shape into a mutable payload view (one memcpy per field):
-/// for writing an owned trajectory or controller into a loaned sample.
+/// for writing an owned trajectory, controller or dynamics into a loaned sample.
 pub trait CopyIn<T> {
     /// Copies `src` in; a shape other than the view's is a [`MessageError::Layout`].
     fn copy_from(&mut self, src: &T) -> Result<(), MessageError>;
@@ -271,10 +287,8 @@ pub trait CopyIn<T> {
 impl CopyIn<Trajectory> for TrajectoryBuffers<'_> {
     fn copy_from(&mut self, src: &Trajectory) -> Result<(), MessageError> {
         check_shape("trajectory", src.shape, self.shape)?;
-        let [xs, us, costs] = trajectory_parts(src)?;
-        self.xs.copy_from_slice(xs);
-        self.us.copy_from_slice(us);
-        self.costs.copy_from_slice(costs);
+        let src = trajectory_parts(src)?;
+        copy_parts([&mut *self.xs, &mut *self.us, &mut *self.costs], src);
         Ok(())
     }
 }
@@ -282,12 +296,15 @@ impl CopyIn<Trajectory> for TrajectoryBuffers<'_> {
 impl CopyIn<LinearGaussianController> for ControllerMut<'_> {
     fn copy_from(&mut self, src: &LinearGaussianController) -> Result<(), MessageError> {
         check_shape("controller", src.shape, self.shape)?;
-        let [gain, bias, covar, chol, inv] = controller_parts(src)?;
-        self.gain.copy_from_slice(gain);
-        self.bias.copy_from_slice(bias);
-        self.covar.copy_from_slice(covar);
-        self.chol_covar.copy_from_slice(chol);
-        self.inv_covar.copy_from_slice(inv);
+        let src = controller_parts(src)?;
+        let dst = [
+            &mut *self.gain,
+            &mut *self.bias,
+            &mut *self.covar,
+            &mut *self.chol_covar,
+            &mut *self.inv_covar,
+        ];
+        copy_parts(dst, src);
         Ok(())
     }
 }
@@ -306,12 +323,7 @@ pub type ControllerSlices<'a> = smtgps_shared::local::lqr::ControllerRef<'a>;
 
 /// Splits a controller payload of `shape` into K, k, covar, chol, inv (no copy).
 pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, MessageError> {
-    check(
-        "controller",
-        "whole",
-        s.len(),
-        whole(Layout::Controller, shape),
-    )?;
+    check_whole(Layout::Controller, s.len(), shape)?;
     let [gain, bias, covar, chol_covar, inv_covar] = split_parts(s, controller_parts_len(shape));
     Ok(ControllerSlices {
         shape,
@@ -328,12 +340,7 @@ pub fn split_controller_mut(
     s: &mut [f64],
     shape: Shape,
 ) -> Result<ControllerMut<'_>, MessageError> {
-    check(
-        "controller",
-        "whole",
-        s.len(),
-        whole(Layout::Controller, shape),
-    )?;
+    check_whole(Layout::Controller, s.len(), shape)?;
     let [gain, bias, covar, chol_covar, inv_covar] =
         split_parts_mut(s, controller_parts_len(shape));
     Ok(ControllerMut {
@@ -348,13 +355,17 @@ pub fn split_controller_mut(
 
 /// The fields of an owned controller in layout order, after checking their lengths.
 pub fn controller_parts(c: &LinearGaussianController) -> Result<[&[f64]; 5], MessageError> {
-    let [a, b, s, _, _] = controller_parts_len(c.shape);
-    check("controller", "gain", c.gain.len(), a)?;
-    check("controller", "bias", c.bias.len(), b)?;
-    check("controller", "covar", c.covar.len(), s)?;
-    check("controller", "chol_covar", c.chol_covar.len(), s)?;
-    check("controller", "inv_covar", c.inv_covar.len(), s)?;
-    Ok([&c.gain, &c.bias, &c.covar, &c.chol_covar, &c.inv_covar])
+    checked_parts(
+        Layout::Controller,
+        [
+            ("gain", &c.gain),
+            ("bias", &c.bias),
+            ("covar", &c.covar),
+            ("chol_covar", &c.chol_covar),
+            ("inv_covar", &c.inv_covar),
+        ],
+        controller_parts_len(c.shape),
+    )
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -369,26 +380,12 @@ fn dynamics_parts_len(shape: Shape) -> [usize; 5] {
 /// `lqr::update` without conversion.
 pub type DynamicsSlices<'a> = smtgps_shared::local::lqr::DynamicsRef<'a>;
 
-/// A dynamics payload, written in place.
-#[derive(Debug, PartialEq)]
-pub struct DynamicsSlicesMut<'a> {
-    /// T, dX, dU.
-    pub shape: Shape,
-    /// F_t, (T, dX, dX + dU).
-    pub fm: &'a mut [f64],
-    /// f_t, (T, dX).
-    pub fv: &'a mut [f64],
-    /// Σ_t, (T, dX, dX).
-    pub dynsig: &'a mut [f64],
-    /// Mean of the initial state, (dX).
-    pub x0mu: &'a mut [f64],
-    /// Covariance of the initial state, (dX, dX).
-    pub x0sigma: &'a mut [f64],
-}
+/// A dynamics payload, written in place (the layout of [`DynamicsSlices`]).
+pub type DynamicsSlicesMut<'a> = smtgps_shared::local::lqr::DynamicsMut<'a>;
 
 /// Splits a dynamics payload of `shape` into fm, fv, dynsig, x0mu, x0sigma (no copy).
 pub fn split_dynamics(s: &[f64], shape: Shape) -> Result<DynamicsSlices<'_>, MessageError> {
-    check("dynamics", "whole", s.len(), whole(Layout::Dynamics, shape))?;
+    check_whole(Layout::Dynamics, s.len(), shape)?;
     let [fm, fv, dynsig, x0mu, x0sigma] = split_parts(s, dynamics_parts_len(shape));
     Ok(DynamicsSlices {
         shape,
@@ -405,7 +402,7 @@ pub fn split_dynamics_mut(
     s: &mut [f64],
     shape: Shape,
 ) -> Result<DynamicsSlicesMut<'_>, MessageError> {
-    check("dynamics", "whole", s.len(), whole(Layout::Dynamics, shape))?;
+    check_whole(Layout::Dynamics, s.len(), shape)?;
     let [fm, fv, dynsig, x0mu, x0sigma] = split_parts_mut(s, dynamics_parts_len(shape));
     Ok(DynamicsSlicesMut {
         shape,
@@ -419,25 +416,31 @@ pub fn split_dynamics_mut(
 
 /// The fields of owned dynamics in layout order, after checking their lengths.
 pub fn dynamics_parts(d: &LinearGaussianDynamics) -> Result<[&[f64]; 5], MessageError> {
-    let [a, b, c, e, f] = dynamics_parts_len(d.shape);
-    check("dynamics", "fm", d.fm.len(), a)?;
-    check("dynamics", "fv", d.fv.len(), b)?;
-    check("dynamics", "dynsig", d.dynsig.len(), c)?;
-    check("dynamics", "x0mu", d.x0mu.len(), e)?;
-    check("dynamics", "x0sigma", d.x0sigma.len(), f)?;
-    Ok([&d.fm, &d.fv, &d.dynsig, &d.x0mu, &d.x0sigma])
+    checked_parts(
+        Layout::Dynamics,
+        [
+            ("fm", &d.fm),
+            ("fv", &d.fv),
+            ("dynsig", &d.dynsig),
+            ("x0mu", &d.x0mu),
+            ("x0sigma", &d.x0sigma),
+        ],
+        dynamics_parts_len(d.shape),
+    )
 }
 
-impl DynamicsSlicesMut<'_> {
-    /// Copies owned dynamics of the same shape in (one memcpy per field).
-    pub fn copy_from(&mut self, src: &LinearGaussianDynamics) -> Result<(), MessageError> {
+impl CopyIn<LinearGaussianDynamics> for DynamicsSlicesMut<'_> {
+    fn copy_from(&mut self, src: &LinearGaussianDynamics) -> Result<(), MessageError> {
         check_shape("dynamics", src.shape, self.shape)?;
-        let [fm, fv, dynsig, x0mu, x0sigma] = dynamics_parts(src)?;
-        self.fm.copy_from_slice(fm);
-        self.fv.copy_from_slice(fv);
-        self.dynsig.copy_from_slice(dynsig);
-        self.x0mu.copy_from_slice(x0mu);
-        self.x0sigma.copy_from_slice(x0sigma);
+        let src = dynamics_parts(src)?;
+        let dst = [
+            &mut *self.fm,
+            &mut *self.fv,
+            &mut *self.dynsig,
+            &mut *self.x0mu,
+            &mut *self.x0sigma,
+        ];
+        copy_parts(dst, src);
         Ok(())
     }
 }

@@ -24,7 +24,9 @@ use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::trajectory::Trajectory;
 use smtgps_shared::model::dynamics::LinearGaussianDynamics;
+use smtgps_shared::shape::Shape;
 
+use super::MessageError;
 use super::channel::Channel;
 use super::domain::EVENT_SENT;
 use super::error::WireError;
@@ -316,31 +318,28 @@ impl<C: SliceChannel> Loan<'_, C> {
         self.sample.payload_mut()
     }
 
-    fn as_trajectory(&mut self) -> Result<TrajectoryBuffers<'_>, WireError> {
-        self.publisher.expect_layout(Layout::Trajectory)?;
+    /// The payload split by `split` into its `layout`'s parts, once the channel is checked to
+    /// carry that layout.
+    fn split_as<'s, V>(
+        &'s mut self,
+        layout: Layout,
+        split: fn(&'s mut [f64], Shape) -> Result<V, MessageError>,
+    ) -> Result<V, WireError> {
+        self.publisher.expect_layout(layout)?;
         let shape = self.header().shape();
-        Ok(layout::split_trajectory_mut(
-            self.sample.payload_mut(),
-            shape,
-        )?)
+        Ok(split(self.sample.payload_mut(), shape)?)
+    }
+
+    fn as_trajectory(&mut self) -> Result<TrajectoryBuffers<'_>, WireError> {
+        self.split_as(Layout::Trajectory, layout::split_trajectory_mut)
     }
 
     fn as_controller(&mut self) -> Result<ControllerMut<'_>, WireError> {
-        self.publisher.expect_layout(Layout::Controller)?;
-        let shape = self.header().shape();
-        Ok(layout::split_controller_mut(
-            self.sample.payload_mut(),
-            shape,
-        )?)
+        self.split_as(Layout::Controller, layout::split_controller_mut)
     }
 
     fn as_dynamics(&mut self) -> Result<DynamicsSlicesMut<'_>, WireError> {
-        self.publisher.expect_layout(Layout::Dynamics)?;
-        let shape = self.header().shape();
-        Ok(layout::split_dynamics_mut(
-            self.sample.payload_mut(),
-            shape,
-        )?)
+        self.split_as(Layout::Dynamics, layout::split_dynamics_mut)
     }
 
     /// Sends the sample and wakes the channel's waiting subscribers. Returns the number of

@@ -33,7 +33,8 @@ pub use forward::{forward, forward_into};
 pub use kl::{Kl, KlWorkspace, kl_divergence};
 pub use linearisation::controller_from_covariance;
 pub use view::{
-    ControllerMut, ControllerRef, ControllerRole, CostRef, DynamicsRef, Marginals, MarginalsRef,
+    ControllerMut, ControllerRef, ControllerRole, CostRef, DynamicsMut, DynamicsRef, Marginals,
+    MarginalsRef,
 };
 
 /// Settings of the backward pass and of the dual search; the defaults are the reference code's.

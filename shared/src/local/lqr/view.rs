@@ -220,6 +220,23 @@ impl ControllerMut<'_> {
     }
 }
 
+/// Mutable slices dynamics are written into (same layout as [`DynamicsRef`]).
+#[derive(Debug, PartialEq)]
+pub struct DynamicsMut<'a> {
+    /// T, dX, dU.
+    pub shape: Shape,
+    /// F_t, (T, dX, n).
+    pub fm: &'a mut [f64],
+    /// f_t, (T, dX).
+    pub fv: &'a mut [f64],
+    /// Σ_t, (T, dX, dX).
+    pub dynsig: &'a mut [f64],
+    /// Mean of x_0, (dX).
+    pub x0mu: &'a mut [f64],
+    /// Covariance of x_0, (dX, dX).
+    pub x0sigma: &'a mut [f64],
+}
+
 /// The state-action marginals p(x_t, u_t) = N(μ_t, Σ_t) of a controller under some dynamics.
 ///
 /// `mu` (T, n), `sigma` (T, n, n), z = [x; u].
