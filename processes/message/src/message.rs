@@ -96,6 +96,14 @@ impl ControllerKind {
             _ => None,
         }
     }
+
+    /// Its name in logs and recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerKind::Local => "local",
+            ControllerKind::Global => "global",
+        }
+    }
 }
 
 /// Run rollouts `sample_begin..sample_end` of (task, iteration) (channel `rollout-request`).
@@ -221,6 +229,15 @@ impl ControlCommand {
             _ => None,
         }
     }
+
+    /// Its name in logs and recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            ControlCommand::SetPhase => "set-phase",
+            ControlCommand::Shutdown => "shutdown",
+            ControlCommand::Restart => "restart",
+        }
+    }
 }
 
 /// Phase change or shutdown (channel `control`; the latest is kept in the history).
@@ -344,6 +361,16 @@ impl ProcessState {
             3 => ProcessState::Stopping,
             _ => return None,
         })
+    }
+
+    /// Its name in logs and recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            ProcessState::Starting => "starting",
+            ProcessState::Idle => "idle",
+            ProcessState::Busy => "busy",
+            ProcessState::Stopping => "stopping",
+        }
     }
 }
 

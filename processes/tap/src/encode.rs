@@ -5,7 +5,7 @@
 use serde_json::{Map, Value};
 use smtgps_wire::{
     Control, ControlCommand, ControllerKind, FLAG_EVALUATION, FLAG_GLOBAL_POLICY, FLAG_NOISELESS,
-    FixedMessage, Header, Heartbeat, Phase, Role, RolloutRequest, TaskAssignment,
+    FixedMessage, Header, Heartbeat, Phase, ProcessState, Role, RolloutRequest, TaskAssignment,
 };
 
 use crate::error::TapError;
@@ -288,14 +288,7 @@ fn phase_name(v: u32) -> &'static str {
 }
 
 fn state_name(v: u32) -> &'static str {
-    // ProcessState as u32: Starting 0, Idle 1, Busy 2, Stopping 3.
-    match v {
-        0 => "starting",
-        1 => "idle",
-        2 => "busy",
-        3 => "stopping",
-        _ => "unknown",
-    }
+    ProcessState::from_u32(v).map_or("unknown", ProcessState::name)
 }
 
 impl JsonMessage for TaskAssignment {
@@ -351,11 +344,8 @@ impl JsonMessage for RolloutRequest {
         "Run rollouts sample_begin..sample_end of (task, iteration) (channel `rollout-request`)";
     fn fields(&self) -> Vec<JsonField> {
         let mut f = stamp_fields(self);
-        let controller = match ControllerKind::from_u32(self.controller) {
-            Some(ControllerKind::Local) => "local",
-            Some(ControllerKind::Global) => "global",
-            None => "unknown",
-        };
+        let controller =
+            ControllerKind::from_u32(self.controller).map_or("unknown", ControllerKind::name);
         f.extend([
             int("task", "task index m", self.task),
             int("iteration", "iteration", self.iteration),
@@ -407,12 +397,8 @@ impl JsonMessage for Control {
     const DESCRIPTION: &'static str = "Phase change or shutdown (channel `control`)";
     fn fields(&self) -> Vec<JsonField> {
         let mut f = stamp_fields(self);
-        let command = match ControlCommand::from_u32(self.command) {
-            Some(ControlCommand::SetPhase) => "set-phase",
-            Some(ControlCommand::Shutdown) => "shutdown",
-            Some(ControlCommand::Restart) => "restart",
-            None => "unknown",
-        };
+        let command =
+            ControlCommand::from_u32(self.command).map_or("unknown", ControlCommand::name);
         f.extend([
             int("command", "ControlCommand as u32", self.command),
             named("command_name", "set-phase or shutdown", command),
