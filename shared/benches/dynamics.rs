@@ -17,10 +17,7 @@ use std::time::{Duration, Instant};
 use support::REFERENCE_SOURCE;
 
 use common::Case;
-use criterion::Criterion;
-use smtgps_shared::model::dynamics::{
-    FitOptions, GmmOptions, GmmPrior, PriorOptions, StopRule, fit,
-};
+use smtgps_shared::model::dynamics::{FitOptions, GmmPrior, PriorOptions, fit};
 use smtgps_shared::shape::Shape;
 
 struct Problem {
@@ -40,30 +37,13 @@ fn load(name: &'static str, reference_ms: f64) -> Option<Problem> {
     let c = Case::load(name)?;
     Some(Problem {
         name,
-        shape: Shape::new(
-            c.scalar("T") as usize,
-            c.scalar("dX") as usize,
-            c.scalar("dU") as usize,
-        ),
+        shape: c.dims(),
         n: c.scalar("N") as usize,
         x: c.array("X").to_vec(),
         u: c.array("U").to_vec(),
-        labels: c.array("gmm_cidx").iter().map(|&v| v as usize).collect(),
-        options: PriorOptions {
-            max_clusters: c.scalar("max_clusters") as usize,
-            min_samples_per_cluster: c.scalar("min_samples_per_cluster") as usize,
-            max_samples: c.scalar("max_samples") as usize,
-            strength: c.scalar("strength"),
-            gmm: GmmOptions {
-                stop_rule: StopRule::Reference,
-                ..GmmOptions::default()
-            },
-        },
-        fit_options: FitOptions {
-            regularization: c.scalar("regularization"),
-            initial_state_var: c.scalar("initial_state_var"),
-            ..FitOptions::reference()
-        },
+        labels: c.labels(),
+        options: c.prior_options(),
+        fit_options: c.fit_options(),
         reference_ms,
     })
 }
@@ -150,25 +130,16 @@ fn min_of_7(f: &mut dyn FnMut(), inner: usize) -> (Duration, Option<Duration>) {
 }
 
 fn main() {
-    let problems: Vec<Problem> = [
+    let Some(problems) = support::present([
         load("dyn_arm_N5", 158.0),
         load("dyn_arm_N20", 581.0),
         load("dyn_pend_N5", 162.0),
         load("dyn_pend_N20", 606.0),
-    ]
-    .into_iter()
-    .flatten()
-    .collect();
-    if problems.is_empty() {
-        eprintln!("NOTICE: no reference cases found; nothing to benchmark");
+    ]) else {
         return;
-    }
+    };
 
-    let mut criterion = Criterion::default()
-        .measurement_time(Duration::from_secs(2))
-        .warm_up_time(Duration::from_millis(500))
-        .sample_size(20)
-        .configure_from_args();
+    let mut criterion = support::criterion();
     for p in &problems {
         let mut group = criterion.benchmark_group(format!("dynamics/{}", p.name));
         group.bench_function("prior+fit", |b| b.iter(|| p.prior_and_fit()));

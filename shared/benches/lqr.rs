@@ -12,11 +12,9 @@ mod common;
 
 mod support;
 use std::hint::black_box;
-use std::time::Duration;
 use support::REFERENCE_SOURCE;
 
 use common::Case;
-use criterion::Criterion;
 use smtgps_shared::cost::expansion::CostExpansion;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::lqr::{self, BackwardWorkspace, LqrOptions};
@@ -38,37 +36,12 @@ struct Problem {
 
 fn load(name: &'static str, reference_ms: [Option<f64>; 4]) -> Option<Problem> {
     let c = Case::load(name)?;
-    let shape = Shape::new(
-        c.scalar("T") as usize,
-        c.scalar("dX") as usize,
-        c.scalar("dU") as usize,
-    );
-    let controller = |prefix: &str| LinearGaussianController {
-        shape,
-        gain: c.array(&format!("{prefix}K")).to_vec(),
-        bias: c.array(&format!("{prefix}k")).to_vec(),
-        covar: c.array(&format!("{prefix}pol_covar")).to_vec(),
-        chol_covar: c.array(&format!("{prefix}chol_pol_covar")).to_vec(),
-        inv_covar: c.array(&format!("{prefix}inv_pol_covar")).to_vec(),
-    };
     Some(Problem {
         name,
-        dynamics: LinearGaussianDynamics {
-            shape,
-            fm: c.array("Fm").to_vec(),
-            fv: c.array("fv").to_vec(),
-            dynsig: c.array("dynsig").to_vec(),
-            x0mu: c.array("x0mu").to_vec(),
-            x0sigma: c.array("x0sigma").to_vec(),
-        },
-        cost: CostExpansion {
-            shape,
-            cm: c.array("Cm").to_vec(),
-            cv: c.array("cv").to_vec(),
-            cc: c.array("cc").to_vec(),
-        },
-        previous: controller("prev_"),
-        solution: controller(""),
+        dynamics: c.dynamics(),
+        cost: c.cost(),
+        previous: c.controller("prev_"),
+        solution: c.controller(""),
         eta0: c.scalar("eta0"),
         epsilon: c.scalar("kl_step"),
         reference_ms,
@@ -126,23 +99,14 @@ fn operations(p: &Problem) -> [Operation<'_>; 4] {
 /// Min over `runs` timed single calls (the reference's figures are the min of 7; more runs
 /// make the min robust on a busy machine).
 fn main() {
-    let problems: Vec<Problem> = [
+    let Some(problems) = support::present([
         load("lqr_arm", [Some(20.8), Some(135.0), Some(2.9), Some(12.2)]),
         load("lqr_pend", [Some(11.9), Some(128.0), None, None]),
-    ]
-    .into_iter()
-    .flatten()
-    .collect();
-    if problems.is_empty() {
-        eprintln!("NOTICE: no reference cases found; nothing to benchmark");
+    ]) else {
         return;
-    }
+    };
 
-    let mut criterion = Criterion::default()
-        .measurement_time(Duration::from_secs(2))
-        .warm_up_time(Duration::from_millis(500))
-        .sample_size(20)
-        .configure_from_args();
+    let mut criterion = support::criterion();
     for p in &problems {
         let mut group = criterion.benchmark_group(format!("lqr/{}", p.name));
         for (name, mut op) in operations(p) {

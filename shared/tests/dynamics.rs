@@ -1,6 +1,8 @@
 //! The dynamics fit against independent truths: data simulated here from known linear-Gaussian
 //! systems (a seeded SplitMix64 + Box–Muller written in this file), not the reference code.
 
+mod common;
+
 use faer::linalg::solvers::DenseSolveCore;
 use faer::{Mat, Side};
 use smtgps_shared::model::dynamics::{
@@ -20,11 +22,7 @@ impl Normal {
     }
 
     fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        common::splitmix::next_u64(&mut self.state)
     }
 
     /// Uniform in (0, 1].

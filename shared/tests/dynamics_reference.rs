@@ -4,7 +4,7 @@
 //! EM starts from the reference's own initial labels (`gmm_cidx`), so every stage is compared:
 //! the mixture after EM (and its number of e-steps), the prior (μ0, Φ, m, n0) at every step, and
 //! the fitted F, f, Σ, x0mu, x0sigma. The fit uses the reference's constant-block
-//! regularisation ([`FitOptions::reference`]) and its EM stopping rule.
+//! regularisation (`FitOptions::reference`) and its EM stopping rule.
 //!
 //! Tolerance: 1e-7 relative (the reference README's suggestion), |ours − ref| ≤ 1e-7 ·
 //! max(|ref|, floor), with the floor 1% of the array's largest magnitude: entries below it are
@@ -18,10 +18,7 @@
 mod common;
 
 use common::{Case, max_rel_err};
-use smtgps_shared::model::dynamics::{
-    EmStop, FitOptions, GmmOptions, GmmPrior, PriorOptions, StopRule, fit,
-};
-use smtgps_shared::shape::Shape;
+use smtgps_shared::model::dynamics::{EmStop, GmmPrior, fit};
 
 const TOL: f64 = 1e-7;
 const FLOOR: f64 = 1e-2;
@@ -47,26 +44,13 @@ fn run(name: &str) {
         return;
     };
     println!("{name}: arrays {:?}", case.names());
-    let shape = Shape::new(
-        case.scalar("T") as usize,
-        case.scalar("dX") as usize,
-        case.scalar("dU") as usize,
-    );
+    let shape = case.dims();
     let n = case.scalar("N") as usize;
     let x = case.array("X");
     let u = case.array("U");
-    let labels: Vec<usize> = case.array("gmm_cidx").iter().map(|&v| v as usize).collect();
+    let labels = case.labels();
 
-    let options = PriorOptions {
-        max_clusters: case.scalar("max_clusters") as usize,
-        min_samples_per_cluster: case.scalar("min_samples_per_cluster") as usize,
-        max_samples: case.scalar("max_samples") as usize,
-        strength: case.scalar("strength"),
-        gmm: GmmOptions {
-            stop_rule: StopRule::Reference,
-            ..GmmOptions::default()
-        },
-    };
+    let options = case.prior_options();
     let mut prior = GmmPrior::new(options, 0);
     let report = prior
         .update_with_labels(x, u, shape, n, &labels)
@@ -114,11 +98,7 @@ fn run(name: &str) {
         assert_eq!((one.m, one.n0), (steps.m[t], steps.n0[t]));
     }
 
-    let fit_options = FitOptions {
-        regularization: case.scalar("regularization"),
-        initial_state_var: case.scalar("initial_state_var"),
-        ..FitOptions::reference()
-    };
+    let fit_options = case.fit_options();
     let dynamics = fit(x, u, shape, n, Some(&prior), &fit_options).expect("fit");
     worst = worst.max(err("Fm", &dynamics.fm, case.array("Fm")));
     worst = worst.max(err("fv", &dynamics.fv, case.array("fv")));

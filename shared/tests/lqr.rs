@@ -2,6 +2,8 @@
 //! infinite-horizon discrete Riccati solution by value iteration, a hand-derived scalar case,
 //! Monte-Carlo estimates of the marginals and of the KL, and the error contracts.
 
+mod common;
+
 use smtgps_shared::cost::expansion::CostExpansion;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::lqr::{self, ControllerRef, CostRef, DynamicsRef, LqrError, LqrOptions};
@@ -114,11 +116,7 @@ impl Rng {
     }
 
     fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        common::splitmix::next_u64(&mut self.state)
     }
 
     /// Uniform in (0, 1).

@@ -11,7 +11,6 @@ use smtgps_shared::cost::expansion::CostExpansion;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::lqr::{self, LqrOptions};
 use smtgps_shared::model::dynamics::LinearGaussianDynamics;
-use smtgps_shared::shape::Shape;
 
 const TOL: f64 = 1e-9;
 const FLOOR: f64 = 1e-12;
@@ -26,33 +25,9 @@ struct Problem {
 
 fn load(name: &str) -> Option<Problem> {
     let c = Case::load(name)?;
-    let shape = Shape::new(
-        c.scalar("T") as usize,
-        c.scalar("dX") as usize,
-        c.scalar("dU") as usize,
-    );
-    let dynamics = LinearGaussianDynamics {
-        shape,
-        fm: c.array("Fm").to_vec(),
-        fv: c.array("fv").to_vec(),
-        dynsig: c.array("dynsig").to_vec(),
-        x0mu: c.array("x0mu").to_vec(),
-        x0sigma: c.array("x0sigma").to_vec(),
-    };
-    let cost = CostExpansion {
-        shape,
-        cm: c.array("Cm").to_vec(),
-        cv: c.array("cv").to_vec(),
-        cc: c.array("cc").to_vec(),
-    };
-    let previous = LinearGaussianController {
-        shape,
-        gain: c.array("prev_K").to_vec(),
-        bias: c.array("prev_k").to_vec(),
-        covar: c.array("prev_pol_covar").to_vec(),
-        chol_covar: c.array("prev_chol_pol_covar").to_vec(),
-        inv_covar: c.array("prev_inv_pol_covar").to_vec(),
-    };
+    let dynamics = c.dynamics();
+    let cost = c.cost();
+    let previous = c.controller("prev_");
     let options = LqrOptions {
         del0: c.scalar("del0"),
         min_eta: c.scalar("min_eta"),
@@ -67,6 +42,17 @@ fn load(name: &str) -> Option<Problem> {
         previous,
         options,
     })
+}
+
+/// Asserts `controller` ≈ the case's controller of `prefix` (see [`Case::controller`]), array
+/// by array.
+fn expect_controller(case: &Case, prefix: &str, controller: &LinearGaussianController) {
+    let theirs = |name: &str| format!("{prefix}{name}");
+    expect(case, &theirs("K"), &controller.gain);
+    expect(case, &theirs("k"), &controller.bias);
+    expect(case, &theirs("pol_covar"), &controller.covar);
+    expect(case, &theirs("chol_pol_covar"), &controller.chol_covar);
+    expect(case, &theirs("inv_pol_covar"), &controller.inv_covar);
 }
 
 /// Asserts ours ≈ theirs[key] to TOL and prints the error.
@@ -101,11 +87,7 @@ fn single_backward_pass(name: &str) {
         &p.options,
     )
     .expect("backward pass");
-    expect(c, "bwd_K", &result.controller.gain);
-    expect(c, "bwd_k", &result.controller.bias);
-    expect(c, "bwd_pol_covar", &result.controller.covar);
-    expect(c, "bwd_chol_pol_covar", &result.controller.chol_covar);
-    expect(c, "bwd_inv_pol_covar", &result.controller.inv_covar);
+    expect_controller(c, "bwd_", &result.controller);
     expect_scalar(c, "bwd_eta", result.info.eta);
 }
 
@@ -126,11 +108,7 @@ fn dual_search(name: &str) {
         &p.options,
     )
     .expect("dual search");
-    expect(c, "K", &result.controller.gain);
-    expect(c, "k", &result.controller.bias);
-    expect(c, "pol_covar", &result.controller.covar);
-    expect(c, "chol_pol_covar", &result.controller.chol_covar);
-    expect(c, "inv_pol_covar", &result.controller.inv_covar);
+    expect_controller(c, "", &result.controller);
     expect_scalar(c, "eta", result.eta);
     expect_scalar(c, "kl", result.kl);
     expect(c, "kl_per_t", &result.kl_per_t);
@@ -182,14 +160,7 @@ fn mdgps(name: &str) {
 fn forward_and_kl(name: &str) {
     let Some(p) = load(name) else { return };
     let c = &p.case;
-    let controller = LinearGaussianController {
-        shape: p.dynamics.shape,
-        gain: c.array("K").to_vec(),
-        bias: c.array("k").to_vec(),
-        covar: c.array("pol_covar").to_vec(),
-        chol_covar: c.array("chol_pol_covar").to_vec(),
-        inv_covar: c.array("inv_pol_covar").to_vec(),
-    };
+    let controller = c.controller("");
     let marginals = lqr::forward(&p.dynamics, &controller).expect("forward");
     expect(c, "fwd_mu", &marginals.mu);
     expect(c, "fwd_sigma", &marginals.sigma);

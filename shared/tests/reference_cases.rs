@@ -1,17 +1,14 @@
 //! The reference cases load and have the documented layout.
 mod common;
 use common::Case;
+use smtgps_shared::shape::Shape;
 
 #[test]
 fn reference_cases_have_documented_shapes() {
     let Some(c) = Case::load("lqr_pend") else {
         return;
     };
-    let (t, dx, du) = (
-        c.scalar("T") as usize,
-        c.scalar("dX") as usize,
-        c.scalar("dU") as usize,
-    );
+    let Shape { t, dx, du } = c.dims();
     assert_eq!(c.shape("Fm"), &[t, dx, dx + du]);
     assert_eq!(c.shape("K"), &[t, du, dx]);
     let Some(d) = Case::load("dyn_pend_N5") else {

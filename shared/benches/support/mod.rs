@@ -71,3 +71,26 @@ pub fn min_time(f: &mut dyn FnMut(), runs: usize, inner: usize) -> std::time::Du
         .min()
         .unwrap_or_default()
 }
+
+/// The reference problems that loaded (a `load` gives None for a case that is absent), or None
+/// after a notice when none did.
+#[allow(dead_code)]
+pub fn present<P>(loaded: impl IntoIterator<Item = Option<P>>) -> Option<Vec<P>> {
+    let problems: Vec<P> = loaded.into_iter().flatten().collect();
+    if problems.is_empty() {
+        eprintln!("NOTICE: no reference cases found; nothing to benchmark");
+        return None;
+    }
+    Some(problems)
+}
+
+/// Criterion as the reference benchmarks run it (2 s measurement, 0.5 s warm-up, 20 samples),
+/// then as the command line says.
+#[allow(dead_code)]
+pub fn criterion() -> criterion::Criterion {
+    criterion::Criterion::default()
+        .measurement_time(std::time::Duration::from_secs(2))
+        .warm_up_time(std::time::Duration::from_millis(500))
+        .sample_size(20)
+        .configure_from_args()
+}

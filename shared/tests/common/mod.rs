@@ -5,8 +5,17 @@
 //! returns `None`, and the test returns early; CI has the files, so there the tests always run.
 #![allow(dead_code)]
 
+pub mod splitmix;
+
 use std::collections::HashMap;
 use std::path::PathBuf;
+
+use smtgps_shared::cost::expansion::CostExpansion;
+use smtgps_shared::local::controller::LinearGaussianController;
+use smtgps_shared::model::dynamics::{
+    FitOptions, GmmOptions, LinearGaussianDynamics, PriorOptions, StopRule,
+};
+use smtgps_shared::shape::Shape;
 
 /// Where the reference cases live.
 pub fn reference_dir() -> PathBuf {
@@ -97,6 +106,81 @@ impl Case {
     /// Whether the case has array `name`.
     pub fn has(&self, name: &str) -> bool {
         self.arrays.contains_key(name)
+    }
+
+    /// (T, dX, dU) of the case.
+    pub fn dims(&self) -> Shape {
+        Shape::new(
+            self.scalar("T") as usize,
+            self.scalar("dX") as usize,
+            self.scalar("dU") as usize,
+        )
+    }
+
+    /// The LQR cases' dynamics (`Fm`, `fv`, `dynsig`, `x0mu`, `x0sigma`).
+    pub fn dynamics(&self) -> LinearGaussianDynamics {
+        LinearGaussianDynamics {
+            shape: self.dims(),
+            fm: self.array("Fm").to_vec(),
+            fv: self.array("fv").to_vec(),
+            dynsig: self.array("dynsig").to_vec(),
+            x0mu: self.array("x0mu").to_vec(),
+            x0sigma: self.array("x0sigma").to_vec(),
+        }
+    }
+
+    /// The LQR cases' cost expansion (`Cm`, `cv`, `cc`).
+    pub fn cost(&self) -> CostExpansion {
+        CostExpansion {
+            shape: self.dims(),
+            cm: self.array("Cm").to_vec(),
+            cv: self.array("cv").to_vec(),
+            cc: self.array("cc").to_vec(),
+        }
+    }
+
+    /// A controller of the LQR cases: `{prefix}K`, `{prefix}k`, `{prefix}pol_covar`,
+    /// `{prefix}chol_pol_covar`, `{prefix}inv_pol_covar` (`prev_` for the previous one, `` for
+    /// the dual search's final one).
+    pub fn controller(&self, prefix: &str) -> LinearGaussianController {
+        let part = |name: &str| self.array(&format!("{prefix}{name}")).to_vec();
+        LinearGaussianController {
+            shape: self.dims(),
+            gain: part("K"),
+            bias: part("k"),
+            covar: part("pol_covar"),
+            chol_covar: part("chol_pol_covar"),
+            inv_covar: part("inv_pol_covar"),
+        }
+    }
+
+    /// The dynamics cases' prior options, with the reference's EM stopping rule.
+    pub fn prior_options(&self) -> PriorOptions {
+        PriorOptions {
+            max_clusters: self.scalar("max_clusters") as usize,
+            min_samples_per_cluster: self.scalar("min_samples_per_cluster") as usize,
+            max_samples: self.scalar("max_samples") as usize,
+            strength: self.scalar("strength"),
+            gmm: GmmOptions {
+                stop_rule: StopRule::Reference,
+                ..GmmOptions::default()
+            },
+        }
+    }
+
+    /// The dynamics cases' fit options: the reference's, with the case's regularisation and
+    /// initial-state variance.
+    pub fn fit_options(&self) -> FitOptions {
+        FitOptions {
+            regularization: self.scalar("regularization"),
+            initial_state_var: self.scalar("initial_state_var"),
+            ..FitOptions::reference()
+        }
+    }
+
+    /// The dynamics cases' cluster labels (`gmm_cidx`).
+    pub fn labels(&self) -> Vec<usize> {
+        self.array("gmm_cidx").iter().map(|&v| v as usize).collect()
     }
 
     /// Every array name, sorted.
