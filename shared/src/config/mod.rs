@@ -708,6 +708,19 @@ mod tests {
         Config::parse(text, Path::new("configs/test.toml"))
     }
 
+    /// The error of the shipped pendulum config with `from` replaced by `to`, checked to be
+    /// [`ConfigError::Invalid`] naming `key`.
+    fn invalid_key(from: &str, to: &str, key: &str) -> ConfigError {
+        let text = PENDULUM.replace(from, to);
+        assert_ne!(text, PENDULUM, "{from} not found in the shipped config");
+        let e = parse(&text).unwrap_err();
+        assert!(
+            matches!(&e, ConfigError::Invalid { key: k, .. } if k == key),
+            "{from} -> {e}"
+        );
+        e
+    }
+
     #[test]
     fn shipped_pendulum_config_holds_the_defaults() {
         let Config::Pendulum(c) = parse(PENDULUM).expect("shipped config parses") else {
@@ -789,13 +802,7 @@ mod tests {
                 "policy.steps_per_task",
             ),
         ] {
-            let text = PENDULUM.replace(from, to);
-            assert_ne!(text, PENDULUM, "{from} not found in the shipped config");
-            let e = parse(&text).unwrap_err();
-            assert!(
-                matches!(&e, ConfigError::Invalid { key: k, .. } if k == key),
-                "{from} -> {e}"
-            );
+            invalid_key(from, to, key);
         }
         let text = PENDULUM.replace("mode = \"smtgps\"", "mode = \"mdgps\"");
         assert_eq!(parse(&text).unwrap().policy().mode, Mode::Mdgps);
@@ -962,13 +969,7 @@ mod tests {
                 "env.success_angle_over_pi",
             ),
         ] {
-            let text = PENDULUM.replace(from, to);
-            assert_ne!(text, PENDULUM, "{from} not found in the shipped config");
-            let e = parse(&text).unwrap_err();
-            assert!(
-                matches!(&e, ConfigError::Invalid { key: k, .. } if k == key),
-                "{from} -> {e}"
-            );
+            let e = invalid_key(from, to, key);
             assert!(e.to_string().contains("configs/test.toml"), "{e}");
         }
     }
