@@ -87,6 +87,16 @@ impl FitOptions {
 }
 
 /// Updates the GMM prior with the samples and fits the dynamics to them: the reference's
+/// Errors unless `x` and `u` hold `n` samples of `shape` and there are at least the two a fit
+/// needs.
+fn check_fit_samples(x: &[f64], u: &[f64], shape: Shape, n: usize) -> Result<(), DynamicsError> {
+    check_samples(x, u, shape, n)?;
+    if n < 2 {
+        return Err(DynamicsError::TooFewSamples { n, min: 2 });
+    }
+    Ok(())
+}
+
 /// `update_prior` + `fit` + initial-state estimate, in one call.
 ///
 /// `x` is (n, T, dX) and `u` (n, T, dU), flat row-major. The prior keeps its last
@@ -100,10 +110,7 @@ pub fn fit_dynamics(
     prior: &mut GmmPrior,
     options: &FitOptions,
 ) -> Result<LinearGaussianDynamics, DynamicsError> {
-    check_samples(x, u, shape, n)?;
-    if n < 2 {
-        return Err(DynamicsError::TooFewSamples { n, min: 2 });
-    }
+    check_fit_samples(x, u, shape, n)?;
     options.validate()?;
     prior.update(x, u, shape, n)?;
     fit(x, u, shape, n, Some(prior), options)
@@ -119,10 +126,7 @@ pub fn fit(
     prior: Option<&GmmPrior>,
     options: &FitOptions,
 ) -> Result<LinearGaussianDynamics, DynamicsError> {
-    check_samples(x, u, shape, n)?;
-    if n < 2 {
-        return Err(DynamicsError::TooFewSamples { n, min: 2 });
-    }
+    check_fit_samples(x, u, shape, n)?;
     match prior {
         Some(p) => {
             let steps = p.eval_steps(x, u, shape, n)?;
@@ -143,10 +147,7 @@ pub fn fit_with_priors(
     x0_prior: Option<&InitialStatePrior>,
     options: &FitOptions,
 ) -> Result<LinearGaussianDynamics, DynamicsError> {
-    check_samples(x, u, shape, n)?;
-    if n < 2 {
-        return Err(DynamicsError::TooFewSamples { n, min: 2 });
-    }
+    check_fit_samples(x, u, shape, n)?;
     options.validate()?;
     let (tt, dx, nxu, d) = (shape.t, shape.dx, shape.n(), shape.d());
     if let Some(sp) = steps

@@ -83,7 +83,8 @@ impl PriorOptions {
     }
 }
 
-/// A normal-inverse-Wishart prior for the joint Gaussian of one time step's points.
+/// A normal-inverse-Wishart prior of a Gaussian of D dimensions: of one time step's points, or
+/// of the initial state ([`InitialStatePrior`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct NiwPrior {
     /// Prior mean μ0, (D).
@@ -118,19 +119,10 @@ impl StepPriors {
     }
 }
 
-/// The prior of the initial state: μ0 the mean of x_0 over the kept trajectories,
-/// Φ = m · diag(var x_0), m = n0 = dX · strength (the reference's `initial_state`).
-#[derive(Debug, Clone, PartialEq)]
-pub struct InitialStatePrior {
-    /// μ0, (dX).
-    pub mu0: Vec<f64>,
-    /// Φ, (dX, dX) row-major, diagonal.
-    pub phi: Vec<f64>,
-    /// m.
-    pub m: f64,
-    /// n0.
-    pub n0: f64,
-}
+/// The prior of the initial state, a normal-inverse-Wishart prior of x_0 (D = dX): μ0 the mean
+/// of x_0 over the kept trajectories, Φ = m · diag(var x_0) (diagonal), m = n0 = dX · strength
+/// (the reference's `initial_state`).
+pub type InitialStatePrior = NiwPrior;
 
 /// The GMM prior of one condition: its recent trajectories and the mixture fitted to them.
 pub struct GmmPrior {
