@@ -294,6 +294,13 @@ fn toy_config(seed: u64) -> PolicyConfig {
     }
 }
 
+/// A learner of the toy tasks (1 → 1) with `config`, its inputs left unnormalised.
+fn toy_learner(config: PolicyConfig) -> PolicyLearner {
+    let mut l = PolicyLearner::new(1, 1, config).unwrap();
+    l.set_normalization(Normalization::identity(1)).unwrap();
+    l
+}
+
 fn mse(learner: &PolicyLearner, data: &TaskData) -> f64 {
     2.0 * learner.loss(data, None).unwrap().data
 }
@@ -314,8 +321,7 @@ fn ewc_keeps_the_first_task_where_fine_tuning_forgets_it() {
                 ewc_lambda: 300.0,
                 ..toy_config(seed)
             };
-            let mut l = PolicyLearner::new(1, 1, cfg).unwrap();
-            l.set_normalization(Normalization::identity(1)).unwrap();
+            let mut l = toy_learner(cfg);
             let ra = l.train_task(&a).unwrap();
             let a_after_a = mse(&l, &a);
             let rb = l.train_task(&b).unwrap();
@@ -441,8 +447,7 @@ fn the_functional_anchor_reduces_forgetting_on_shared_states() {
                 lwf_lambda,
                 ..toy_config(seed)
             };
-            let mut l = PolicyLearner::new(1, 1, cfg).unwrap();
-            l.set_normalization(Normalization::identity(1)).unwrap();
+            let mut l = toy_learner(cfg);
             l.train_task(&a).unwrap();
             let a0 = mse(&l, &a);
             l.train_task(&b).unwrap();
@@ -946,8 +951,7 @@ fn mas_keeps_the_first_task_where_fine_tuning_forgets_it() {
                 importance,
                 ..toy_config(seed)
             };
-            let mut l = PolicyLearner::new(1, 1, cfg).unwrap();
-            l.set_normalization(Normalization::identity(1)).unwrap();
+            let mut l = toy_learner(cfg);
             l.train_task(&a).unwrap();
             let omega = l.mas(&a).unwrap();
             let stored = l.anchors()[0].fisher.clone();

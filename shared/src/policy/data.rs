@@ -2,7 +2,7 @@
 
 use crate::local::controller::LinearGaussianController;
 use crate::local::trajectory::Trajectory;
-use crate::policy::error::{PolicyError, check_finite};
+use crate::policy::error::{PolicyError, check_dimensions, check_finite};
 
 /// The points (o_j, u*_j, P_j) the global policy is trained on for one task (or several tasks
 /// merged with [`TaskData::merged`]).
@@ -71,7 +71,7 @@ impl TaskData {
         if n == 0 {
             return Err(PolicyError::Empty { what: "task data" });
         }
-        for (what, len, expected) in [
+        check_dimensions(&[
             ("obs length (N·dO)", self.obs.len(), n * d_obs),
             ("targets length (N·dU)", self.targets.len(), n * du),
             (
@@ -79,15 +79,7 @@ impl TaskData {
                 self.precision.len(),
                 n * du * du,
             ),
-        ] {
-            if len != expected {
-                return Err(PolicyError::Dimension {
-                    what,
-                    expected,
-                    got: len,
-                });
-            }
-        }
+        ])?;
         check_finite("obs", &self.obs, d_obs)?;
         check_finite("targets", &self.targets, du)?;
         check_finite("precision", &self.precision, du * du)?;
@@ -201,7 +193,7 @@ impl TaskData {
         if samples.is_empty() || t_len == 0 {
             return Err(PolicyError::Empty { what: "samples" });
         }
-        for (what, len, expected) in [
+        check_dimensions(&[
             (
                 "controller.gain length (T·dU·dX)",
                 controller.gain.len(),
@@ -217,31 +209,15 @@ impl TaskData {
                 controller.inv_covar.len(),
                 t_len * du * du,
             ),
-        ] {
-            if len != expected {
-                return Err(PolicyError::Dimension {
-                    what,
-                    expected,
-                    got: len,
-                });
-            }
-        }
+        ])?;
         check_finite("controller.gain", &controller.gain, du * dx)?;
         check_finite("controller.bias", &controller.bias, du)?;
         for s in samples {
-            for (what, got, expected) in [
+            check_dimensions(&[
                 ("sample horizon T", s.shape.t, t_len),
                 ("sample state dimension dX", s.shape.dx, dx),
                 ("sample xs length (T·dX)", s.xs.len(), t_len * dx),
-            ] {
-                if got != expected {
-                    return Err(PolicyError::Dimension {
-                        what,
-                        expected,
-                        got,
-                    });
-                }
-            }
+            ])?;
         }
         let n = samples.len() * t_len;
         let mut obs = Vec::with_capacity(n * dx);

@@ -141,6 +141,19 @@ pub enum PolicyError {
     },
 }
 
+/// Checks each `(what, got, expected)` length or dimension in turn: the first that differs is a
+/// [`PolicyError::Dimension`].
+pub(crate) fn check_dimensions(checks: &[(&'static str, usize, usize)]) -> Result<(), PolicyError> {
+    match checks.iter().find(|(_, got, expected)| got != expected) {
+        None => Ok(()),
+        Some(&(what, got, expected)) => Err(PolicyError::Dimension {
+            what,
+            expected,
+            got,
+        }),
+    }
+}
+
 /// Checks that every value of `data` (rows of `width`) is finite, naming the array and point.
 pub(crate) fn check_finite(
     array: &'static str,

@@ -1,7 +1,7 @@
 //! The global policy π_θ(u|o) = N(μθ(o), Σ) as a controller a sampler can run.
 
 use crate::model::features::Features;
-use crate::policy::error::PolicyError;
+use crate::policy::error::{PolicyError, check_dimensions};
 use crate::policy::mlp::MlpLayout;
 use crate::policy::normalize::Normalization;
 
@@ -35,33 +35,25 @@ impl GlobalPolicy {
         normalization: Normalization,
         variance: Vec<f64>,
     ) -> Result<Self, PolicyError> {
-        for (what, expected, got) in [
+        check_dimensions(&[
             (
                 "policy network inputs (the features of the state)",
-                features.dim(d_state),
                 layout.n_inputs(),
+                features.dim(d_state),
             ),
-            ("policy theta length", layout.n_params(), theta.len()),
+            ("policy theta length", theta.len(), layout.n_params()),
             (
                 "policy normalization.scale length",
-                layout.n_inputs(),
                 normalization.scale.len(),
+                layout.n_inputs(),
             ),
             (
                 "policy normalization.bias length",
-                layout.n_inputs(),
                 normalization.bias.len(),
+                layout.n_inputs(),
             ),
-            ("policy variance length", layout.n_outputs(), variance.len()),
-        ] {
-            if expected != got {
-                return Err(PolicyError::Dimension {
-                    what,
-                    expected,
-                    got,
-                });
-            }
-        }
+            ("policy variance length", variance.len(), layout.n_outputs()),
+        ])?;
         crate::policy::error::check_finite("policy theta", &theta, theta.len())?;
         crate::policy::error::check_finite("policy variance", &variance, variance.len())?;
         if let Some(index) = variance.iter().position(|v| *v <= 0.0) {

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::model::features::Features;
 use crate::policy::adam::{Adam, AdamParams};
 use crate::policy::data::TaskData;
-use crate::policy::error::PolicyError;
+use crate::policy::error::{PolicyError, check_dimensions};
 use crate::policy::ewc::Importance;
 use crate::policy::ewc::{EwcAnchor, ewc_penalty};
 use crate::policy::fisher::fisher_diagonal;
@@ -153,14 +153,17 @@ impl PolicyConfig {
         if self.hidden.contains(&0) {
             return bad("hidden", format!("{:?} has a zero width", self.hidden));
         }
-        for (field, v) in [
+        let non_negative = |fields: &[(&'static str, f64)]| match fields
+            .iter()
+            .find(|(_, v)| !(v.is_finite() && *v >= 0.0))
+        {
+            Some(&(field, v)) => bad(field, format!("= {v}, expected finite and ≥ 0")),
+            None => Ok(()),
+        };
+        non_negative(&[
             ("init_std", self.init_std),
             ("weight_decay", self.weight_decay),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return bad(field, format!("= {v}, expected finite and ≥ 0"));
-            }
-        }
+        ])?;
         for (field, v) in [("lr", self.lr), ("eps", self.eps)] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(field, format!("= {v}, expected finite and > 0"));
@@ -180,30 +183,12 @@ impl PolicyConfig {
         if self.batch_size == 0 {
             return bad("batch_size", "= 0, expected ≥ 1".into());
         }
-        if !(self.relabel_noise.is_finite() && self.relabel_noise >= 0.0) {
-            return bad(
-                "relabel_noise",
-                format!("= {}, expected finite and ≥ 0", self.relabel_noise),
-            );
-        }
-        if !(self.relabel_radius.is_finite() && self.relabel_radius >= 0.0) {
-            return bad(
-                "relabel_radius",
-                format!("= {}, expected finite and ≥ 0", self.relabel_radius),
-            );
-        }
-        if !(self.lwf_lambda.is_finite() && self.lwf_lambda >= 0.0) {
-            return bad(
-                "lwf_lambda",
-                format!("= {}, expected finite and ≥ 0", self.lwf_lambda),
-            );
-        }
-        if !(self.fisher_floor.is_finite() && self.fisher_floor >= 0.0) {
-            return bad(
-                "fisher_floor",
-                format!("= {}, expected finite and ≥ 0", self.fisher_floor),
-            );
-        }
+        non_negative(&[
+            ("relabel_noise", self.relabel_noise),
+            ("relabel_radius", self.relabel_radius),
+            ("lwf_lambda", self.lwf_lambda),
+            ("fisher_floor", self.fisher_floor),
+        ])?;
         if let Some(v) = self
             .input_scale
             .iter()
@@ -693,33 +678,23 @@ impl PolicyLearner {
     }
 
     fn check_data(&self, data: &TaskData) -> Result<(), PolicyError> {
-        if data.d_obs != self.d_state {
-            return Err(PolicyError::Dimension {
-                what: "task data dO (the state the features are computed from)",
-                expected: self.d_state,
-                got: data.d_obs,
-            });
-        }
-        if data.du != self.layout.n_outputs() {
-            return Err(PolicyError::Dimension {
-                what: "task data dU (network output)",
-                expected: self.layout.n_outputs(),
-                got: data.du,
-            });
-        }
+        check_dimensions(&[
+            (
+                "task data dO (the state the features are computed from)",
+                data.d_obs,
+                self.d_state,
+            ),
+            (
+                "task data dU (network output)",
+                data.du,
+                self.layout.n_outputs(),
+            ),
+        ])?;
         data.validate()
     }
 
     fn check_param_len(&self, what: &'static str, got: usize) -> Result<(), PolicyError> {
-        let expected = self.layout.n_params();
-        if got != expected {
-            return Err(PolicyError::Dimension {
-                what,
-                expected,
-                got,
-            });
-        }
-        Ok(())
+        check_dimensions(&[(what, got, self.layout.n_params())])
     }
 }
 

@@ -306,40 +306,18 @@ mod tests {
             steps: 10,
             radius: 0.0,
         };
-        let r = train_task_relabelled(
-            &mut none,
-            &data,
-            &mut env,
-            &RelabelTask {
-                condition: &cond,
-                cost: &cost,
-                controller: &teacher,
-                task: 0,
-            },
-            &[2.0],
-            &off,
-            1,
-        )
-        .unwrap();
+        let task = RelabelTask {
+            condition: &cond,
+            cost: &cost,
+            controller: &teacher,
+            task: 0,
+        };
+        let r = train_task_relabelled(&mut none, &data, &mut env, &task, &[2.0], &off, 1).unwrap();
         assert_eq!(none, plain);
         assert_eq!(r.task, 0);
         let mut relabelled = PolicyLearner::new(2, 1, config).unwrap();
         let on = Relabel { rounds: 2, ..off };
-        train_task_relabelled(
-            &mut relabelled,
-            &data,
-            &mut env,
-            &RelabelTask {
-                condition: &cond,
-                cost: &cost,
-                controller: &teacher,
-                task: 0,
-            },
-            &[2.0],
-            &on,
-            1,
-        )
-        .unwrap();
+        train_task_relabelled(&mut relabelled, &data, &mut env, &task, &[2.0], &on, 1).unwrap();
         assert_eq!(relabelled.anchors().len(), 1);
         assert_ne!(relabelled.theta(), plain.theta());
         assert!(relabelled.anchors()[0].fisher.iter().all(|f| f.is_finite()));
