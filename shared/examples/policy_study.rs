@@ -38,6 +38,8 @@
 //!   controller's feedback (`TaskData::perturbed`)
 //! - `DROP_LAST=d`: leave out D_m's labels of the last d steps of every sample
 
+mod support;
+
 use std::error::Error;
 use std::f64::consts::PI;
 use std::path::PathBuf;
@@ -45,13 +47,11 @@ use std::path::PathBuf;
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::wrap_angle as wrap;
 use smtgps_shared::local::controller::LinearGaussianController;
-use smtgps_shared::local::ilqr::solve_condition;
-use smtgps_shared::local::rollout::{RolloutId, TaskEnv, TaskId, sample_rollouts};
+use smtgps_shared::local::rollout::RolloutId;
 use smtgps_shared::local::trajectory::{Actor, Trajectory, rollout_actor};
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
-use smtgps_shared::policy::{
-    GlobalPolicy, PolicyLearner, RelabelTask, TaskData, train_task_relabelled,
-};
+use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, TaskData};
+use support::StudyTask;
 
 /// The environment with a stricter success test for the local optimiser: |θ̇_T| < `max_speed` too.
 struct SlowArrival {
@@ -227,6 +227,11 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
     for (task, &ci) in order.iter().enumerate() {
         let cond = conditions[ci].clone();
         let cost = make_cost(&config, &cond);
+        let study_task = StudyTask {
+            cond: &cond,
+            cost: cost.as_ref(),
+            index: task as u64,
+        };
         let mut init = match (&previous, k.warm) {
             (Some(p), true) => p.clone(),
             _ => starting_controller(&config, env.as_mut(), &cond, seed, task as u64)?,
@@ -234,21 +239,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
         if let Some(var) = k.heuristic_var {
             init = heuristic_controller(init.shape, &cond, var);
         }
-        let r = solve_condition(
-            &mut TaskEnv {
-                env: local_env.as_mut(),
-                condition: &cond,
-                cost: cost.as_ref(),
-            },
-            init,
-            &ilqr,
-            config.dynamics(),
-            TaskId {
-                run_seed: seed,
-                task: task as u64,
-            },
-            |_| {},
-        )?;
+        let r = study_task.solve(&config, local_env.as_mut(), init, seed)?;
         previous = Some(r.controller.clone());
         let first = RolloutId {
             run_seed: seed,
@@ -256,7 +247,7 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             iteration: r.iterations.len() as u64 - 1,
             sample: ilqr.samples as u64,
         };
-        let samples = collect_samples(&ilqr, env.as_mut(), &cond, cost.as_ref(), &r, first, k)?;
+        let samples = collect_samples(&ilqr, env.as_mut(), &study_task, &r, first, k)?;
         let good: Vec<Trajectory> = samples
             .iter()
             .filter(|s| ilqr.succeeds(env.as_ref(), &s.xs, d.dx))
@@ -311,18 +302,12 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
             if k.obs.trig || k.obs.time {
                 return Err("relabelling runs on the policy's own features: use OBS=state".into());
             }
-            train_task_relabelled(
+            study_task.train_relabelled(
+                &config,
                 &mut learner,
                 &data,
                 env.as_mut(),
-                &RelabelTask {
-                    condition: &cond,
-                    cost: cost.as_ref(),
-                    controller: &r.controller,
-                    task: task as u64,
-                },
-                &limits,
-                &relabel,
+                &r.controller,
                 seed,
             )?;
         } else {
@@ -338,13 +323,11 @@ fn run(base: &Config, seed: u64, k: &Knobs) -> Result<usize> {
 fn collect_samples(
     ilqr: &smtgps_shared::local::config::IlqrConfig,
     env: &mut dyn smtgps_sim::env::Environment,
-    cond: &[f64],
-    cost: &dyn smtgps_shared::cost::Cost,
+    task: &StudyTask<'_>,
     r: &smtgps_shared::local::ilqr::ConditionResult,
     first: RolloutId,
     k: &Knobs,
 ) -> Result<Vec<Trajectory>> {
-    let mut samples: Vec<Trajectory> = r.samples.clone();
     let collector = match knob::<f64>("COLLECT_VAR") {
         Some(v) => {
             let mut c = LinearGaussianController::zero(r.controller.shape, v);
@@ -354,18 +337,14 @@ fn collect_samples(
         }
         None => r.controller.clone(),
     };
-    samples.extend(sample_rollouts(
-        &mut TaskEnv {
-            env,
-            condition: cond,
-            cost,
-        },
+    Ok(task.samples_and_more(
+        env,
+        &r.samples,
         &collector,
         ilqr.noise_smoothing,
         first,
         k.collect as usize,
-    )?);
-    Ok(samples)
+    )?)
 }
 
 /// Prints the `VERBOSE` line of task `task`: its local result, D_m's share of the samples and

@@ -19,21 +19,21 @@
 //! Prints per seed, after the last task: every task's noiseless final goal error (and whether it
 //! succeeds), its noisy successes, and the teachers' own noiseless final errors.
 
+mod support;
+
 use std::error::Error;
 use std::path::PathBuf;
 
 use smtgps_shared::config::{Config, Override};
-use smtgps_shared::cost::Cost;
 use smtgps_shared::local::controller::LinearGaussianController;
-use smtgps_shared::local::ilqr::{ConditionResult, solve_condition};
-use smtgps_shared::local::rollout::{RolloutId, TaskEnv, TaskId, rollout_noise, sample_rollouts};
+use smtgps_shared::local::ilqr::ConditionResult;
+use smtgps_shared::local::rollout::{RolloutId, rollout_noise};
 use smtgps_shared::local::trajectory::{Trajectory, rollout_actor};
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::method::mdgps::{MdgpsOptions, Start, refine_coupled};
-use smtgps_shared::policy::{
-    GlobalPolicy, PolicyLearner, RelabelTask, TaskData, relabel_round, train_task_relabelled,
-};
+use smtgps_shared::policy::{GlobalPolicy, PolicyLearner, RelabelTask, TaskData, relabel_round};
 use smtgps_sim::env::{Dims, Environment};
+use support::StudyTask;
 
 type Result<T> = std::result::Result<T, Box<dyn Error>>;
 
@@ -53,9 +53,6 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
     let noisy = knob("NOISY", 20usize);
     let mut env = make_env(config)?;
     let d = env.dims();
-    let ilqr = config.ilqr().clone();
-    let limits = config.action_limits();
-    let relabel = config.policy().relabel();
     let mut learner = PolicyLearner::new(d.dx, d.du, config.policy().clone())?;
     let conditions = config.conditions();
     let order = config.run().task_order.clone();
@@ -64,35 +61,20 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
     for (task, &ci) in order.iter().enumerate() {
         let cond = conditions[ci].clone();
         let cost = make_cost(config, &cond);
+        let study_task = StudyTask {
+            cond: &cond,
+            cost: cost.as_ref(),
+            index: task as u64,
+        };
         let init = starting_controller(config, env.as_mut(), &cond, seed, task as u64)?;
-        let r = solve_condition(
-            &mut TaskEnv {
-                env: env.as_mut(),
-                condition: &cond,
-                cost: cost.as_ref(),
-            },
-            init,
-            &ilqr,
-            config.dynamics(),
-            TaskId {
-                run_seed: seed,
-                task: task as u64,
-            },
-            |_| {},
-        )?;
-        let (good, data) = collect_task_data(config, env.as_mut(), &cond, cost.as_ref(), &r, task)?;
-        train_task_relabelled(
+        let r = study_task.solve(config, env.as_mut(), init, seed)?;
+        let (good, data) = collect_task_data(config, env.as_mut(), &study_task, &r)?;
+        study_task.train_relabelled(
+            config,
             &mut learner,
             &data,
             env.as_mut(),
-            &RelabelTask {
-                condition: &cond,
-                cost: cost.as_ref(),
-                controller: &r.controller,
-                task: task as u64,
-            },
-            &limits,
-            &relabel,
+            &r.controller,
             seed,
         )?;
         let mut teacher = r.controller.clone();
@@ -126,11 +108,10 @@ fn run(config: &Config, verbose: bool) -> Result<(Vec<Row>, Vec<f64>)> {
 fn collect_task_data(
     config: &Config,
     env: &mut dyn Environment,
-    cond: &[f64],
-    cost: &dyn Cost,
+    study_task: &StudyTask<'_>,
     r: &ConditionResult,
-    task: usize,
 ) -> Result<(Vec<Trajectory>, TaskData)> {
+    let task = study_task.index;
     let seed = config.run().seed;
     let d = env.dims();
     let ilqr = config.ilqr();
@@ -147,22 +128,18 @@ fn collect_task_data(
         .for_each(|c| *c *= scale.sqrt());
     let first = RolloutId {
         run_seed: seed,
-        task: task as u64,
+        task,
         iteration: k,
         sample: ilqr.samples as u64,
     };
-    let mut samples: Vec<Trajectory> = r.samples.clone();
-    samples.extend(sample_rollouts(
-        &mut TaskEnv {
-            env,
-            condition: cond,
-            cost,
-        },
+    let samples = study_task.samples_and_more(
+        env,
+        &r.samples,
         &collector,
         ilqr.noise_smoothing,
         first,
         collect,
-    )?);
+    )?;
     let good: Vec<Trajectory> = samples
         .into_iter()
         .filter(|s| ilqr.succeeds(&*env, &s.xs, d.dx))

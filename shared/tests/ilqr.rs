@@ -9,12 +9,12 @@ use smtgps_shared::local::config::{IlqrConfig, Optimizer};
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::error::IlqrError;
 use smtgps_shared::local::ilqr::{
-    GuessedDynamicsInit, initial_controller_guessed, solve_condition,
+    ConditionResult, GuessedDynamicsInit, initial_controller_guessed, solve_condition,
 };
 use smtgps_shared::local::trajectory::RolloutError;
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller};
 use smtgps_shared::shape::Shape;
-use smtgps_sim::env::SimError;
+use smtgps_sim::env::{Environment, SimError};
 
 fn config(name: &str) -> Config {
     Config::load(
@@ -25,6 +25,32 @@ fn config(name: &str) -> Config {
     .expect("shipped config loads")
 }
 
+/// `solve_condition` on condition `cond` of `config` in `env` (the cost the config gives it)
+/// from `init` with `ilqr` and the config's dynamics, seeded by `(run_seed, task)`, reporting
+/// nothing.
+fn solve(
+    config: &Config,
+    env: &mut dyn Environment,
+    cond: &[f64],
+    init: LinearGaussianController,
+    ilqr: &IlqrConfig,
+    (run_seed, task): (u64, u64),
+) -> Result<ConditionResult, IlqrError> {
+    let cost = make_cost(config, cond);
+    solve_condition(
+        &mut TaskEnv {
+            env,
+            condition: cond,
+            cost: cost.as_ref(),
+        },
+        init,
+        ilqr,
+        config.dynamics(),
+        TaskId { run_seed, task },
+        |_| {},
+    )
+}
+
 /// Swing-up from each Table I angle with N = 5 samples per iteration, seeded: every condition
 /// succeeds (|θ_T| < 0.1π on all five samples of the final controller) within 30 iterations.
 #[test]
@@ -32,25 +58,17 @@ fn pendulum_swing_up_succeeds_on_all_four_conditions() {
     let config = config("pendulum.toml");
     let mut env = make_env(&config).unwrap();
     for (task, cond) in config.conditions().iter().enumerate() {
-        let cost = make_cost(&config, cond);
         let init = starting_controller(&config, env.as_mut(), cond, config.run().seed, task as u64)
             .unwrap();
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 30;
-        let result = solve_condition(
-            &mut TaskEnv {
-                env: env.as_mut(),
-                condition: cond,
-                cost: cost.as_ref(),
-            },
+        let result = solve(
+            &config,
+            env.as_mut(),
+            cond,
             init,
             &ilqr,
-            config.dynamics(),
-            TaskId {
-                run_seed: config.run().seed,
-                task: task as u64,
-            },
-            |_| {},
+            (config.run().seed, task as u64),
         )
         .unwrap();
         assert!(
@@ -77,26 +95,10 @@ fn the_loop_is_deterministic_per_seed() {
     let run = |seed: u64| {
         let mut env = make_env(&config).unwrap();
         let cond = &config.conditions()[3];
-        let cost = make_cost(&config, cond);
         let init = starting_controller(&config, env.as_mut(), cond, seed, 0).unwrap();
         let mut ilqr = config.ilqr().clone();
         ilqr.max_iterations = 3;
-        solve_condition(
-            &mut TaskEnv {
-                env: env.as_mut(),
-                condition: cond,
-                cost: cost.as_ref(),
-            },
-            init,
-            &ilqr,
-            config.dynamics(),
-            TaskId {
-                run_seed: seed,
-                task: 0,
-            },
-            |_| {},
-        )
-        .unwrap()
+        solve(&config, env.as_mut(), cond, init, &ilqr, (seed, 0)).unwrap()
     };
     let (a, b, c) = (run(7), run(7), run(8));
     assert_eq!(a.controller, b.controller);
@@ -110,25 +112,9 @@ fn a_nan_controller_is_a_named_error() {
     let config = config("pendulum.toml");
     let mut env = make_env(&config).unwrap();
     let cond = &config.conditions()[0];
-    let cost = make_cost(&config, cond);
     let mut init = LinearGaussianController::zero(Shape::new(100, 2, 1), 1.0);
     init.bias[10] = f64::NAN;
-    let err = solve_condition(
-        &mut TaskEnv {
-            env: env.as_mut(),
-            condition: cond,
-            cost: cost.as_ref(),
-        },
-        init,
-        config.ilqr(),
-        config.dynamics(),
-        TaskId {
-            run_seed: 1,
-            task: 0,
-        },
-        |_| {},
-    )
-    .unwrap_err();
+    let err = solve(&config, env.as_mut(), cond, init, config.ilqr(), (1, 0)).unwrap_err();
     match &err {
         IlqrError::Rollout {
             iteration: 0,
@@ -210,22 +196,7 @@ fn swings_up_and_holds_from_0_7_pi(plain_cost: bool, change: impl Fn(&mut IlqrCo
     let cost = make_cost(&config, cond);
     let seed = config.run().seed;
     let init = starting_controller(&config, env.as_mut(), cond, seed, 1).unwrap();
-    let result = solve_condition(
-        &mut TaskEnv {
-            env: env.as_mut(),
-            condition: cond,
-            cost: cost.as_ref(),
-        },
-        init,
-        &ilqr,
-        config.dynamics(),
-        TaskId {
-            run_seed: seed,
-            task: 1,
-        },
-        |_| {},
-    )
-    .unwrap();
+    let result = solve(&config, env.as_mut(), cond, init, &ilqr, (seed, 1)).unwrap();
     assert!(
         result.succeeded,
         "{:?}: {:?}",
