@@ -190,6 +190,47 @@ fn run_with(config: &Path, args: &[&str], cwd: &Path, fault: Option<&str>) -> Ou
         .unwrap()
 }
 
+/// Asserts that a command succeeded, showing its stderr otherwise.
+fn assert_ran(o: &Output) {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// Runs `config` in `dir` to its end as the run `e2e-<name>-<pid>`, asserting that it
+/// succeeded, and returns that run name.
+fn run_to_end(config: &Path, dir: &Path, name: &str) -> String {
+    let run_name = format!("e2e-{name}-{}", std::process::id());
+    assert_ran(&run(config, &["--run", &run_name], dir));
+    run_name
+}
+
+/// Sends `signal` (`9`, `INT`, `TERM`, …) to `target` (a pid, or `-pgid` for a whole process
+/// group) with kill(1); whether it succeeded.
+fn kill(signal: &str, target: &str) -> bool {
+    Command::new("kill")
+        .args([format!("-{signal}").as_str(), "--", target])
+        .status()
+        .unwrap()
+        .success()
+}
+
+/// `runs/<name>/results.csv` below `dir`, the results of a run of that name.
+fn run_results(dir: &Path, name: &str) -> String {
+    std::fs::read_to_string(dir.join("runs").join(name).join("results.csv")).unwrap()
+}
+
+/// The short pendulum config with one sampler of its own and a long enough training that a
+/// sampler started by hand has time to join, written to `dir/file`.
+fn one_sampler_variant(dir: &Path, file: &str) -> PathBuf {
+    short_variant(
+        dir,
+        file,
+        &[
+            ("samplers = 2", "samplers = 1"),
+            ("steps_per_task = 400", "steps_per_task = 10000"),
+        ],
+    )
+}
+
 /// `smtgps config show configs/pendulum.toml` prints the resolved config; run as it is, it gives
 /// byte for byte the results of the full file every key of which the shipped config used to
 /// write out (shared/tests/fixtures/pendulum-full.toml), and `--set` gives what editing the file
@@ -208,7 +249,7 @@ fn the_shown_config_runs_to_the_results_of_the_full_file_it_replaced() {
             .args(args)
             .output()
             .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_ran(&o);
         String::from_utf8(o.stdout).unwrap()
     };
     let shown = dir.join("shown.toml");
@@ -225,7 +266,7 @@ fn the_shown_config_runs_to_the_results_of_the_full_file_it_replaced() {
         args.extend(extra.iter().map(|s| s.to_string()));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let o = run(config, &args, &dir);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_ran(&o);
         std::fs::read(out.join("results.csv")).unwrap()
     };
     let full = repo.join("shared/tests/fixtures/pendulum-full.toml");
@@ -823,8 +864,7 @@ fn a_killed_run_leaves_nothing_that_stops_the_next_one() {
     let o = run(&config, &["--run", &run_name], &dir);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
-    let csv =
-        std::fs::read_to_string(dir.join("runs").join(&run_name).join("results.csv")).unwrap();
+    let csv = run_results(&dir, &run_name);
     assert_eq!(csv.lines().count(), 9, "{csv}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -906,11 +946,7 @@ fn ctrl_c_during_start_up_leaves_nothing_that_stops_the_next_run() {
                 workers.extend(children(pid).unwrap_or_default());
             }
         }
-        let k = Command::new("kill")
-            .args(["-INT", &pid.to_string()])
-            .status()
-            .unwrap();
-        assert!(k.success());
+        assert!(kill("INT", &pid.to_string()));
         let sent = Instant::now();
         let o = child.wait_with_output().unwrap();
         let took = sent.elapsed();
@@ -943,9 +979,8 @@ fn ctrl_c_during_start_up_leaves_nothing_that_stops_the_next_run() {
     }
     // And the same run name runs to the end.
     let o = run(&config, &["--run", &run_name], &dir);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let csv =
-        std::fs::read_to_string(dir.join("runs").join(&run_name).join("results.csv")).unwrap();
+    assert_ran(&o);
+    let csv = run_results(&dir, &run_name);
     assert_eq!(csv.lines().count(), 9, "{csv}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -1001,11 +1036,7 @@ fn signal_mid_run_shuts_every_worker_down_cleanly(signal: &str, to_group: bool) 
     } else {
         child.id().to_string()
     };
-    let k = Command::new("kill")
-        .args([format!("-{signal}").as_str(), "--", &target])
-        .status()
-        .unwrap();
-    assert!(k.success());
+    assert!(kill(signal, &target));
     let start = Instant::now();
     let status = child.wait().unwrap();
     let stderr = reader.join().unwrap();
@@ -1039,7 +1070,7 @@ fn signal_mid_run_shuts_every_worker_down_cleanly(signal: &str, to_group: bool) 
     // Nothing of the run is left: the same run name starts again at once, in a clean directory
     // (the interrupted run's files moved to previous-1, not mixed in).
     let o = run(&config, &["--run", &run_name], &dir);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     let md = std::fs::read_to_string(run_dir.join("results.md")).unwrap();
     assert!(!md.contains("stopped before its end"), "{md}");
     let old = std::fs::read_to_string(run_dir.join("previous-1").join("results.md")).unwrap();
@@ -1162,11 +1193,7 @@ fn of_two_runs_of_one_name_started_together_the_second_is_refused_every_time() {
             matches!(other.try_wait(), Ok(None)),
             "attempt {attempt}: the other run ended too"
         );
-        let k = Command::new("kill")
-            .args(["-INT", &other.id().to_string()])
-            .status()
-            .unwrap();
-        assert!(k.success());
+        assert!(kill("INT", &other.id().to_string()));
         let _ = other.wait();
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -1187,7 +1214,7 @@ fn a_run_resumed_from_its_checkpoint_ends_with_the_uninterrupted_results() {
         &["--run", &full_name, "--out", full.to_str().unwrap()],
         &dir,
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     // The run as the supervisor's death between tasks 1 and 2 leaves it: task 1's checkpoint
     // and results rows, nothing of task 2.
     std::fs::create_dir_all(&cut).unwrap();
@@ -1250,18 +1277,9 @@ fn samplers_started_by_hand_join_a_running_job_and_may_be_killed() {
         return;
     }
     let dir = scratch("attach");
-    let config = short_variant(
-        &dir,
-        "pendulum-attach.toml",
-        &[
-            ("samplers = 2", "samplers = 1"),
-            ("steps_per_task = 400", "steps_per_task = 10000"),
-        ],
-    );
+    let config = one_sampler_variant(&dir, "pendulum-attach.toml");
     let pid = std::process::id();
-    let alone = format!("e2e-alone-{pid}");
-    let o = run(&config, &["--run", &alone], &dir);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let alone = run_to_end(&config, &dir, "alone");
 
     let joined = format!("e2e-joined-{pid}");
     let (mut job, log) = spawn_logged(&config, &joined, &dir);
@@ -1318,9 +1336,7 @@ fn samplers_started_by_hand_join_a_running_job_and_may_be_killed() {
         "{}",
         String::from_utf8_lossy(&kept.stderr)
     );
-    let csv = |name: &str| {
-        std::fs::read_to_string(dir.join("runs").join(name).join("results.csv")).unwrap()
-    };
+    let csv = |name: &str| run_results(&dir, name);
     assert_eq!(
         csv(&alone),
         csv(&joined),
@@ -1346,18 +1362,9 @@ fn a_sampler_started_by_hand_rejoins_the_run_when_it_restarts() {
         return;
     }
     let dir = scratch("rejoin");
-    let config = short_variant(
-        &dir,
-        "pendulum-rejoin.toml",
-        &[
-            ("samplers = 2", "samplers = 1"),
-            ("steps_per_task = 400", "steps_per_task = 10000"),
-        ],
-    );
+    let config = one_sampler_variant(&dir, "pendulum-rejoin.toml");
     let pid = std::process::id();
-    let calm = format!("e2e-rejoin-calm-{pid}");
-    let o = run(&config, &["--run", &calm], &dir);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let calm = run_to_end(&config, &dir, "rejoin-calm");
 
     let name = format!("e2e-rejoin-{pid}");
     let (mut job, log) = spawn_logged(&config, &name, &dir);
@@ -1385,13 +1392,7 @@ fn a_sampler_started_by_hand_rejoins_the_run_when_it_restarts() {
     }
     // A lost fitter restarts the run on a new epoch: the attached sampler rejoins it.
     let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |_| true);
-    assert!(
-        Command::new("kill")
-            .args(["-9", &fitter.to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
+    assert!(kill("9", &fitter.to_string()));
     while joins() < 2 {
         assert!(
             start.elapsed() < Duration::from_secs(120),
@@ -1419,9 +1420,7 @@ fn a_sampler_started_by_hand_rejoins_the_run_when_it_restarts() {
         .sum();
     eprintln!("the rejoined sampler ran {rollouts} rollouts after the restart");
     assert!(rollouts > 0, "{end}");
-    let csv = |name: &str| {
-        std::fs::read_to_string(dir.join("runs").join(name).join("results.csv")).unwrap()
-    };
+    let csv = |name: &str| run_results(&dir, name);
     assert_eq!(csv(&calm), csv(&name), "the restart changed the results");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -1476,26 +1475,17 @@ fn a_killed_fitter_learner_or_ilqr_restarts_the_run_with_the_undisturbed_results
         &[("steps_per_task = 400", "steps_per_task = 5000")],
     );
     let pid = std::process::id();
-    let calm = format!("e2e-calm-{pid}");
-    let o = run(&config, &["--run", &calm], &dir);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let calm = run_to_end(&config, &dir, "calm");
 
     let hit = format!("e2e-hit-{pid}");
     let (mut job, log) = spawn_logged(&config, &hit, &dir);
     let status = dir.join("runs").join(&hit).join("status.json");
-    let kill9 = |pid: u32| {
-        let k = Command::new("kill")
-            .args(["-9", &pid.to_string()])
-            .status()
-            .unwrap();
-        assert!(k.success());
-    };
     let fitter = worker_pid(&status, "smtgps-dynamics-fitter", |s| reached(s, 1, 2));
-    kill9(fitter);
+    assert!(kill("9", &fitter.to_string()));
     let hit_dir = dir.join("runs").join(&hit);
     let learner = worker_pid(&status, "smtgps-ewc-learner", |_| reported(&hit_dir, 1));
     let old_ilqr = worker_pid(&status, "smtgps-ilqr", |_| true);
-    kill9(learner);
+    assert!(kill("9", &learner.to_string()));
     // Then the ilqr of the restarted run, in task 2.
     let start = Instant::now();
     while !std::fs::read_to_string(&log)
@@ -1517,7 +1507,7 @@ fn a_killed_fitter_learner_or_ilqr_restarts_the_run_with_the_undisturbed_results
         }
         std::thread::sleep(Duration::from_millis(10));
     };
-    kill9(ilqr);
+    assert!(kill("9", &ilqr.to_string()));
     assert!(
         job.wait().unwrap().success(),
         "{}",
@@ -1604,7 +1594,7 @@ fn a_tap_records_a_run_into_an_mcap_file_and_changes_nothing() {
         ],
         &dir,
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
 
     // Two taps started first (they wait for the run), then the run.
     let run_name = format!("e2e-{pid}-tapped");
@@ -1678,11 +1668,7 @@ fn interrupt_tap_when_training(
         }
         assert!(Instant::now() < deadline, "training never started");
     }
-    let k = Command::new("kill")
-        .args(["-INT", &tap_cut.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(k.success());
+    assert!(kill("INT", &tap_cut.id().to_string()));
     let (ok, cut_out, cut_err) = finished(tap_cut);
     assert!(ok, "the interrupted tap failed:\n{cut_err}");
     assert!(cut_out.contains("(interrupted)"), "{cut_out}");
@@ -1882,7 +1868,7 @@ fn check_mcap_info(full: &Path, cut: &Path, run_name: &str, trajectories: usize)
             .arg(file)
             .output()
             .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_ran(&o);
         String::from_utf8_lossy(&o.stdout).to_string()
     };
     let text = info(full);
@@ -1944,7 +1930,7 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
     // 0.6π as the third task stalls from the search's start (no sample succeeds) and is solved
     // after a fresh start (`[search] retry_after`).
     let o = add(&["0.6", "0.0"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     assert!(
         String::from_utf8_lossy(&o.stdout).contains("as condition 4 (task 3)"),
         "{}",
@@ -1953,7 +1939,7 @@ fn a_task_added_while_the_job_runs_is_learned_and_evaluated() {
     assert!(job.wait().unwrap().success());
     let stderr = std::fs::read_to_string(&log).unwrap();
     assert!(stderr.contains("task 3 added: condition 4"), "{stderr}");
-    let csv = std::fs::read_to_string(dir.join("runs").join(&name).join("results.csv")).unwrap();
+    let csv = run_results(&dir, &name);
     let rows: Vec<Vec<&str>> = csv
         .lines()
         .skip(1)
@@ -2051,7 +2037,7 @@ fn the_ddpg_baseline_writes_its_curve_and_evaluations() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     let curve = std::fs::read_to_string(out.join("ddpg-curve.csv")).unwrap();
     // 400 steps per task in 200-step episodes: 2 episodes per task.
     assert_eq!(curve.lines().count(), 1 + 4, "{curve}");
@@ -2094,20 +2080,14 @@ fn past_the_restart_limit_the_run_stops_and_resumes() {
     )
     .unwrap();
     let pid = std::process::id();
-    let calm = format!("e2e-limit-calm-{pid}");
-    let o = run(&calm_config, &["--run", &calm], &dir);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let calm = run_to_end(&calm_config, &dir, "limit-calm");
     let name = format!("e2e-limit-{pid}");
     let (mut job, log) = spawn_logged(&config, &name, &dir);
     let status = dir.join("runs").join(&name).join("status.json");
     // Once task 1 is reported: its checkpoint and its rows are both there to resume from.
     let name_dir = dir.join("runs").join(&name);
     let learner = worker_pid(&status, "smtgps-ewc-learner", |_| reported(&name_dir, 1));
-    let k = Command::new("kill")
-        .args(["-9", &learner.to_string()])
-        .status()
-        .unwrap();
-    assert!(k.success());
+    assert!(kill("9", &learner.to_string()));
     assert!(
         !job.wait().unwrap().success(),
         "the run went on past the limit"
@@ -2125,9 +2105,9 @@ fn past_the_restart_limit_the_run_stops_and_resumes() {
         &["--run", &name, "--resume"],
         &dir,
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     assert_eq!(
-        std::fs::read_to_string(dir.join("runs").join(&calm).join("results.csv")).unwrap(),
+        run_results(&dir, &calm),
         std::fs::read_to_string(run_dir.join("results.csv")).unwrap(),
         "the resumed run's results differ from the undisturbed run's"
     );
@@ -2183,7 +2163,7 @@ fn a_tap_started_late_still_leaves_a_finished_file() {
         .arg(&file)
         .output()
         .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     let text = String::from_utf8_lossy(&o.stdout).to_string();
     assert!(
         text.contains("summary:   yes") && text.contains("channels:  2"),
@@ -2215,11 +2195,8 @@ fn each_fixed_worker_killed_at_a_seeded_random_moment_changes_nothing() {
         &[("steps_per_task = 400", "steps_per_task = 3000")],
     );
     let pid = std::process::id();
-    let calm = format!("e2e-rk-calm-{pid}");
-    let o = run(&config, &["--run", &calm], &dir);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let reference =
-        std::fs::read_to_string(dir.join("runs").join(&calm).join("results.csv")).unwrap();
+    let calm = run_to_end(&config, &dir, "rk-calm");
+    let reference = run_results(&dir, &calm);
     let mut rng = smtgps_shared::rng::Rng::new(20261215);
     for worker in [
         "smtgps-dynamics-fitter",
@@ -2243,19 +2220,14 @@ fn each_fixed_worker_killed_at_a_seeded_random_moment_changes_nothing() {
         );
         // At that iteration or just after it: a 10 ms poll can miss one fast iteration's line.
         let victim = worker_pid(&status, worker, |s| reached(s, task, iteration));
-        let k = Command::new("kill")
-            .args(["-9", &victim.to_string()])
-            .status()
-            .unwrap();
-        assert!(k.success());
+        assert!(kill("9", &victim.to_string()));
         assert!(job.wait().unwrap().success(), "{worker} at {moment}");
         let stderr = std::fs::read_to_string(&log).unwrap();
         assert!(
             stderr.contains(worker) && stderr.contains("restarting every worker (restart 1 of 3)"),
             "{worker} at {moment}: {stderr}"
         );
-        let got =
-            std::fs::read_to_string(dir.join("runs").join(&name).join("results.csv")).unwrap();
+        let got = run_results(&dir, &name);
         assert_eq!(
             got, reference,
             "{worker} killed at {moment} changed the results"
@@ -2484,7 +2456,7 @@ fn mdgps_through_the_workers_equals_the_single_process_loop() {
         .arg(&lib)
         .output()
         .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
     let lib_csv = String::from_utf8(read(&lib, "mdgps.csv")).unwrap();
     // 3 iterations × 2 conditions, every one with its step multiplier.
@@ -2542,9 +2514,7 @@ fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
         &[("steps_per_task = 400", "steps_per_task = 3000")],
     );
     let pid = std::process::id();
-    let calm = format!("e2e-kr-calm-{pid}");
-    let o = run(&config, &["--run", &calm], &dir);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let calm = run_to_end(&config, &dir, "kr-calm");
     let files = [
         "results.csv",
         "results.md",
@@ -2608,11 +2578,7 @@ fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
         } else {
             job.id().to_string()
         };
-        let k = Command::new("kill")
-            .args(["-9", "--", &target])
-            .status()
-            .unwrap();
-        assert!(k.success(), "{moment}");
+        assert!(kill("9", &target), "{moment}");
         let _ = job.wait();
         // The workers see their parent gone and stop (or were killed with it).
         fault_schedule::wait_gone(&workers, &moment, Duration::from_secs(20));
@@ -2654,7 +2620,7 @@ fn fault_study(config: &Path, dir: &Path, seeds: &[u64]) -> (Vec<String>, Vec<St
         ],
         dir,
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     let wall_ms = t0.elapsed().as_millis() as u64;
     let calm = std::fs::read(calm_dir.join("results.csv")).unwrap();
     let points = fault_schedule::progress_points(&String::from_utf8_lossy(&calm));
@@ -2853,7 +2819,7 @@ fn a_full_or_read_only_disk_stops_the_run_cleanly_and_resume_continues() {
         ],
         &dir,
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_ran(&o);
     let disk = mount_tmpfs(&dir.join("disk"), "16m", "").expect("a second tmpfs");
     let out = disk.0.join("run");
     let name = format!("e2e-disk-{pid}");
