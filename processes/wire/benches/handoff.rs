@@ -229,6 +229,17 @@ fn next(
 }
 
 /// Pings until the peer answers, then drops the extra answers.
+/// A node of run `<run>-<mode>`, its ends (send θ on `policy`, receive on `fisher`) and the
+/// peer spawned to answer in `mode`, after the handshake.
+fn start_peer(run: &str, mode: Mode) -> Result<(WireNode, Ends, Child)> {
+    let run = format!("{run}-{}", mode.name());
+    let node = WireNode::new(&run, Role::Other)?;
+    let e = ends(&node, Channel::Policy, Channel::Fisher, mode)?;
+    let child = spawn_peer(&format!("{}:{run}", mode.name()))?;
+    handshake(&e, mode)?;
+    Ok((node, e, child))
+}
+
 fn handshake(e: &Ends, mode: Mode) -> Result<()> {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
@@ -274,11 +285,7 @@ struct InPlace {
 /// and reports the one-way latency (see the module doc); then paced, then the write control.
 fn bench_in_place(run: &str, sizes: &[(&str, usize)]) -> Result<InPlace> {
     let mode = Mode::InPlace;
-    let run = format!("{run}-{}", mode.name());
-    let node = WireNode::new(&run, Role::Other)?;
-    let e = ends(&node, Channel::Policy, Channel::Fisher, mode)?;
-    let child = spawn_peer(&format!("{}:{run}", mode.name()))?;
-    handshake(&e, mode)?;
+    let (_node, e, child) = start_peer(run, mode)?;
 
     let mut per_size = Vec::new();
     let mut fill_us = 0.0;
@@ -411,11 +418,7 @@ fn peer_in_place(run: &str) -> Result<()> {
 }
 
 fn bench_iceoryx(mode: Mode, run: &str, sizes: &[(&str, usize)]) -> Result<Stats> {
-    let run = format!("{run}-{}", mode.name());
-    let node = WireNode::new(&run, Role::Other)?;
-    let e = ends(&node, Channel::Policy, Channel::Fisher, mode)?;
-    let child = spawn_peer(&format!("{}:{run}", mode.name()))?;
-    handshake(&e, mode)?;
+    let (_node, e, child) = start_peer(run, mode)?;
 
     let mut out = Vec::new();
     for &(_, len) in sizes {

@@ -78,6 +78,21 @@ fn receive_one(sub: &SliceSubscriber) -> Received {
         .expect("a message within the timeout")
 }
 
+/// The next message of `sub`, checked: a header as [`header`]`(task, sample)` gives, stamped
+/// for `channel` with a payload of `len`, and the payload inside a shared-memory mapping.
+fn receive_checked(
+    sub: &SliceSubscriber,
+    channel: Channel,
+    len: usize,
+    task: u32,
+    sample: u32,
+) -> Received {
+    let m = receive_one(sub);
+    check_header(m.header(), channel, len, task, sample);
+    assert!(in_shared_memory(m.payload().as_ptr()));
+    m
+}
+
 fn trajectory(seed: u64) -> Trajectory {
     Trajectory {
         shape: SHAPE,
@@ -162,15 +177,13 @@ fn big_payloads_round_trip_bitwise_in_place() {
     assert!(in_shared_memory(loan.payload().as_ptr()));
     loan.trajectory_mut().unwrap().copy_from(&tr).unwrap();
     assert_eq!(loan.send().unwrap(), 1);
-    let m = receive_one(&s);
-    check_header(
-        m.header(),
+    let m = receive_checked(
+        &s,
         Channel::Trajectory,
         smtgps_wire::trajectory_len(SHAPE),
         1,
         4,
     );
-    assert!(in_shared_memory(m.payload().as_ptr()));
     let v = m.trajectory().unwrap();
     assert!(same_bits(v.xs, &tr.xs) && same_bits(v.us, &tr.us) && same_bits(v.costs, &tr.costs));
     assert_eq!(v.xs.as_ptr(), m.payload().as_ptr());
@@ -192,15 +205,7 @@ fn big_payloads_round_trip_bitwise_in_place() {
         let s = rx.slice_subscriber(channel, expect).unwrap();
         let c = controller(10);
         p.send_controller(header(2, 0), &c).unwrap();
-        let m = receive_one(&s);
-        check_header(
-            m.header(),
-            channel,
-            smtgps_wire::controller_len(SHAPE),
-            2,
-            0,
-        );
-        assert!(in_shared_memory(m.payload().as_ptr()));
+        let m = receive_checked(&s, channel, smtgps_wire::controller_len(SHAPE), 2, 0);
         let v = m.controller().unwrap();
         assert!(same_bits(v.gain, &c.gain) && same_bits(v.bias, &c.bias));
         assert!(same_bits(v.covar, &c.covar) && same_bits(v.chol_covar, &c.chol_covar));
@@ -214,15 +219,13 @@ fn big_payloads_round_trip_bitwise_in_place() {
     let s = rx.slice_subscriber(Channel::Dynamics, expect).unwrap();
     let d = dynamics(20);
     p.send_dynamics(header(3, 0), &d).unwrap();
-    let m = receive_one(&s);
-    check_header(
-        m.header(),
+    let m = receive_checked(
+        &s,
         Channel::Dynamics,
         smtgps_wire::dynamics_len(SHAPE),
         3,
         0,
     );
-    assert!(in_shared_memory(m.payload().as_ptr()));
     let v = m.dynamics().unwrap();
     assert!(same_bits(v.fm, &d.fm) && same_bits(v.fv, &d.fv) && same_bits(v.dynsig, &d.dynsig));
     assert!(same_bits(v.x0mu, &d.x0mu) && same_bits(v.x0sigma, &d.x0sigma));
@@ -236,9 +239,7 @@ fn big_payloads_round_trip_bitwise_in_place() {
             .slice_subscriber(channel, expect.with_vector_len(theta.len()))
             .unwrap();
         p.send_vector(header(4, 0), &theta).unwrap();
-        let m = receive_one(&s);
-        check_header(m.header(), channel, theta.len(), 4, 0);
-        assert!(in_shared_memory(m.payload().as_ptr()));
+        let m = receive_checked(&s, channel, theta.len(), 4, 0);
         assert!(same_bits(m.vector().unwrap(), &theta));
         assert!(matches!(
             m.trajectory(),
