@@ -238,9 +238,10 @@ fn markdown(
     ddpg: &super::Progress<Vec<After>>,
     tasks: usize,
 ) -> String {
-    let col = |p: &super::Progress<Vec<After>>, a: usize, f: fn(&After) -> f64| -> Vec<f64> {
+    /// `f` of every seed's [`After`] of task `a` (of the seeds that got that far).
+    fn col<T>(p: &super::Progress<Vec<After>>, a: usize, f: fn(&After) -> T) -> Vec<T> {
         p.done.iter().filter_map(|(_, v)| v.get(a).map(f)).collect()
-    };
+    }
     let mut md = format!(
         "# Table II: pendulum, DDPG vs SMT-GPS\n\n\
          After each task i, the policy alone on tasks 1..i from Table I's starts. **Cost**: gymnasium's Pendulum-v1 per-episode cost \
@@ -264,7 +265,7 @@ fn markdown(
         };
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {}/{} |",
             a + 1,
             paper(&PAPER_DDPG, 0),
             paper(&PAPER_DDPG, 1),
@@ -274,21 +275,8 @@ fn markdown(
             paper(&PAPER_SMTGPS, 1),
             fmt_mean_std(&col(smt, a, |x| x.cost_sum), 1),
             fmt_mean_std(&col(smt, a, |x| x.final_error), 4),
-            {
-                let k: usize = smt
-                    .done
-                    .iter()
-                    .filter_map(|(_, v)| v.get(a))
-                    .map(|x| x.successes)
-                    .sum();
-                let n: usize = smt
-                    .done
-                    .iter()
-                    .filter_map(|(_, v)| v.get(a))
-                    .map(|x| x.rollouts)
-                    .sum();
-                format!("{k}/{n}")
-            }
+            col(smt, a, |x| x.successes).iter().sum::<usize>(),
+            col(smt, a, |x| x.rollouts).iter().sum::<usize>()
         );
     }
     let _ = write!(

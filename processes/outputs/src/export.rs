@@ -480,14 +480,17 @@ mod tests {
     fn the_file_holds_theta_in_its_order_and_the_metadata() {
         let (config, file) = pendulum_config();
         let l = learner(Activation::LeakyRelu, Features::AngleTrig);
-        let bytes = to_bytes(
-            &config,
-            &file,
-            &l,
-            Path::new("x/learner-after-task2.bin"),
-            2,
-        )
-        .unwrap();
+        // The file of task 2's checkpoint.
+        let export = || {
+            to_bytes(
+                &config,
+                &file,
+                &l,
+                Path::new("x/learner-after-task2.bin"),
+                2,
+            )
+        };
+        let bytes = export().unwrap();
         let st = SafeTensors::deserialize(&bytes).unwrap();
         let mut names = st.names();
         names.sort();
@@ -543,14 +546,7 @@ mod tests {
 
         // The same bytes every time (the crate's metadata map has a random order), keys sorted.
         for _ in 0..4 {
-            let again = to_bytes(
-                &config,
-                &file,
-                &l,
-                Path::new("x/learner-after-task2.bin"),
-                2,
-            )
-            .unwrap();
+            let again = export().unwrap();
             assert_eq!(again, bytes);
         }
         let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;

@@ -242,17 +242,13 @@ fn attach_peg(
         ColliderBuilder::cylinder(half, radius)
     };
     world.colliders.insert_with_parent(
-        peg_shape
-            .position(peg_pose)
-            .mass_properties(peg_mass_properties(params))
-            .friction(0.0)
-            .friction_combine_rule(CoefficientCombineRule::Min)
-            .restitution(0.0)
-            .collision_groups(InteractionGroups::new(
-                PEG_GROUP,
-                TABLE_GROUP,
-                InteractionTestMode::And,
-            )),
+        contact(
+            peg_shape
+                .position(peg_pose)
+                .mass_properties(peg_mass_properties(params)),
+            PEG_GROUP,
+            TABLE_GROUP,
+        ),
         last,
         &mut world.bodies,
     )
@@ -333,18 +329,29 @@ fn build_table(params: &PegParams, world: &mut PhysicsWorld) {
     ];
     for (centre, half) in boxes {
         world.colliders.insert_with_parent(
-            ColliderBuilder::cuboid(half[0] as f32, half[1] as f32, half[2] as f32)
-                .translation(v3(centre))
-                .friction(0.0)
-                .friction_combine_rule(CoefficientCombineRule::Min)
-                .restitution(0.0)
-                .collision_groups(InteractionGroups::new(
-                    TABLE_GROUP,
-                    PEG_GROUP,
-                    InteractionTestMode::And,
-                )),
+            contact(
+                ColliderBuilder::cuboid(half[0] as f32, half[1] as f32, half[2] as f32)
+                    .translation(v3(centre)),
+                TABLE_GROUP,
+                PEG_GROUP,
+            ),
             table,
             &mut world.bodies,
         );
     }
+}
+
+/// `collider` as the peg and the table touch: frictionless (the smaller coefficient of a pair
+/// wins, so the other side's cannot add any), without restitution, and colliding with `filter`
+/// only, as a member of `group`.
+fn contact(collider: ColliderBuilder, group: Group, filter: Group) -> ColliderBuilder {
+    collider
+        .friction(0.0)
+        .friction_combine_rule(CoefficientCombineRule::Min)
+        .restitution(0.0)
+        .collision_groups(InteractionGroups::new(
+            group,
+            filter,
+            InteractionTestMode::And,
+        ))
 }
