@@ -303,34 +303,15 @@ fn collect_rollouts_scale_the_samples_noise_and_only_it() {
         sample: 10,
     };
     let smoothing = config.ilqr().noise_smoothing;
-    let mut at = |scale: f64| {
-        collect_rollouts(
-            &mut TaskEnv {
-                env: env.as_mut(),
-                condition: &cond,
-                cost: cost.as_ref(),
-            },
-            &controller,
-            smoothing,
-            first,
-            3,
-            scale,
-        )
-        .unwrap()
+    let mut task = TaskEnv {
+        env: env.as_mut(),
+        condition: &cond,
+        cost: cost.as_ref(),
     };
+    let mut at =
+        |scale: f64| collect_rollouts(&mut task, &controller, smoothing, first, 3, scale).unwrap();
     let (one, zero, three) = (at(1.0), at(0.0), at(3.0));
-    let samples = sample_rollouts(
-        &mut TaskEnv {
-            env: env.as_mut(),
-            condition: &cond,
-            cost: cost.as_ref(),
-        },
-        &controller,
-        smoothing,
-        first,
-        3,
-    )
-    .unwrap();
+    let samples = sample_rollouts(&mut task, &controller, smoothing, first, 3).unwrap();
     let mean = rollout(env.as_mut(), &cond, &controller, None, cost.as_ref()).unwrap();
     for j in 0..3 {
         assert_eq!(one[j].us, samples[j].us, "scale 1 is the seeded sample {j}");
