@@ -13,11 +13,9 @@ use std::time::Instant;
 use smtgps_outputs::mdgps_log::MdgpsLog;
 use smtgps_outputs::results::{Evaluation, TaskResult};
 use smtgps_process::ProcessError;
-use smtgps_shared::local::task_loop::Verdict;
 use smtgps_shared::method::choice;
-use smtgps_shared::method::interface::Method;
 use smtgps_shared::method::mdgps::{ConditionReport, IterationReport};
-use smtgps_shared::method::observe::{Event, Observer};
+use smtgps_shared::method::observe::report_sampled;
 use smtgps_shared::method::request::{Against, Close, Done, Fed, Request, Train};
 use smtgps_wire::Phase;
 
@@ -101,7 +99,9 @@ pub(crate) fn drive(
                     noiseless,
                 });
                 if let Fed::Judged(verdict) = fed.map_err(internal)? {
-                    report_sampled(sup, method.as_ref(), t, verdict);
+                    let (samples, max) = (ilqr.samples, ilqr.max_iterations);
+                    let last = method.history(m).and_then(|h| h.reports.last());
+                    report_sampled(sup, t.at(), last, verdict, samples, max);
                 }
                 continue;
             }
@@ -210,26 +210,6 @@ pub(crate) fn drive(
 /// A method's refusal, which only a driver's own mistake can cause.
 fn internal(e: smtgps_shared::method::request::MethodError) -> ProcessError {
     ProcessError::Internal(e.to_string())
-}
-
-/// The events of an iteration the method just judged: its report, and the end of the local
-/// loop if it ran out of iterations.
-fn report_sampled(sup: &mut Supervisor, method: &dyn Method, t: Task, verdict: Verdict) {
-    let ilqr = sup.config.ilqr();
-    let (samples, max_iterations) = (ilqr.samples, ilqr.max_iterations);
-    if let Some(report) = method.history(t.m).and_then(|h| h.reports.last()) {
-        sup.observe(&Event::Sampled {
-            at: t.at(),
-            report,
-            samples,
-        });
-    }
-    if verdict == Verdict::OutOfIterations {
-        sup.observe(&Event::OutOfIterations {
-            at: t.at(),
-            max_iterations,
-        });
-    }
 }
 
 /// After the last iteration of every unit: `results.md`'s summary, and one row per unit, the

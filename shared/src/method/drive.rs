@@ -14,13 +14,13 @@ use crate::cost::expansion::CostExpansion;
 use crate::local::controller::LinearGaussianController;
 use crate::local::ilqr::LocalState;
 use crate::local::rollout::{RolloutId, TaskEnv, TaskId, collect_rollouts, sample_rollouts};
-use crate::local::task_loop::{IterationReport, SampleOutcome, Verdict};
+use crate::local::task_loop::{IterationReport, SampleOutcome};
 use crate::local::trajectory::{Trajectory, rollout_actor};
 use crate::method::error::RunError;
 use crate::method::experiment::{fresh_start, make_cost, make_env, starting_controller};
 use crate::method::interface::Method;
 use crate::method::mdgps::{self, ConditionState, OnSystem};
-use crate::method::observe::{At, Event, Observer};
+use crate::method::observe::{At, Event, Observer, report_sampled};
 use crate::method::request::{Against, Close, Done, Fed, Request, Train};
 use crate::model::dynamics::{GmmPrior, fit_dynamics};
 use crate::policy::{PolicyLearner, RelabelTask, TaskData, train_task_relabelled};
@@ -172,7 +172,9 @@ pub fn drive(
                     noiseless,
                 })?;
                 if let Fed::Judged(verdict) = fed {
-                    d.report_sampled(method, unit, verdict, observer);
+                    let (samples, max) = (ilqr.samples, ilqr.max_iterations);
+                    let last = method.history(unit).and_then(|h| h.reports.last());
+                    report_sampled(observer, d.at(unit), last, verdict, samples, max);
                 }
                 continue;
             }
@@ -361,31 +363,6 @@ impl<'a> Driver<'a> {
             .collect();
         self.samples[unit] = samples;
         Ok((outcomes, noiseless))
-    }
-
-    /// The events of an iteration the method just judged: its report, and the end of the
-    /// local loop if it ran out of iterations.
-    fn report_sampled(
-        &self,
-        method: &dyn Method,
-        unit: usize,
-        verdict: Verdict,
-        observer: &mut dyn Observer,
-    ) {
-        let at = self.at(unit);
-        let ilqr = self.config.ilqr();
-        let history = method.history(unit);
-        if let Some(report) = history.and_then(|h| h.reports.last()) {
-            observer.observe(&Event::Sampled {
-                at,
-                report,
-                samples: ilqr.samples,
-            });
-        }
-        if verdict == Verdict::OutOfIterations {
-            let max_iterations = ilqr.max_iterations;
-            observer.observe(&Event::OutOfIterations { at, max_iterations });
-        }
     }
 
     /// The unit's fit and C-step on its latest samples: (KL, η) where the step says them.

@@ -1,11 +1,10 @@
-//! What the drivers of Algorithm 2 report as it runs, and the observers that turn it into
-//! output. The supervisor (through the workers) and [`crate::method::inproc::run_algorithm2`] (in
-//! one process) emit the same [`Event`]s at the same points of the [`crate::method::sequence::Sequence`],
-//! so their progress lines are one definition ([`Event::line`]) and a test can hold them equal.
+//! What the drivers report as a method runs, and the observers that turn it into output. The
+//! supervisor (through the workers) and [`crate::method::drive::drive`] (in one process) emit
+//! the same [`Event`]s at the same requests, so their progress lines are one definition
+//! ([`Event::line`]) and a test can hold them equal.
 
 use crate::local::task_loop::IterationReport;
 use crate::local::task_loop::Verdict;
-use crate::method::sequence::Sequence;
 
 /// Where in the run an event happened: task m (0-based) of `of`, at condition `condition`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -117,17 +116,18 @@ impl<F: FnMut(&Event<'_>)> Observer for F {
     }
 }
 
-/// The events of an iteration `seq` just judged (with `verdict`): its report, and the end of
-/// the local loop if it ran out of iterations. Both drivers report an iteration through this.
+/// The events of an iteration a method just judged (with `verdict`): its `report` (the unit's
+/// last in the method's history), and the end of the local loop if it ran out of iterations.
+/// Both drivers report an iteration through this.
 pub fn report_sampled(
     observer: &mut dyn Observer,
     at: At,
-    seq: &Sequence,
+    report: Option<&IterationReport>,
     verdict: Verdict,
     samples: usize,
     max_iterations: usize,
 ) {
-    if let Some(report) = seq.last() {
+    if let Some(report) = report {
         observer.observe(&Event::Sampled {
             at,
             report,
