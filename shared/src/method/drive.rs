@@ -22,7 +22,7 @@ use crate::method::interface::Method;
 use crate::method::mdgps::{self, ConditionState, OnSystem};
 use crate::method::observe::{At, Event, Observer, report_sampled};
 use crate::method::request::{Against, Close, Done, Fed, Request, Train};
-use crate::model::dynamics::{GmmPrior, fit_dynamics};
+use crate::model::dynamics::{GmmPrior, LinearGaussianDynamics, fit_dynamics};
 use crate::policy::{PolicyLearner, RelabelTask, TaskData, train_task_relabelled};
 use smtgps_sim::env::Environment;
 
@@ -101,21 +101,36 @@ impl Local {
 /// A task's D_m, labelled, with what its S-step needs (taken when the policy is next needed).
 struct Deferred {
     task: usize,
-    condition: Vec<f64>,
     controller: LinearGaussianController,
     data: TaskData,
+}
+
+/// The environment with each unit's start state and cost.
+struct World {
+    env: Box<dyn Environment>,
+    states: Vec<Vec<f64>>,
+    costs: Vec<Box<dyn Cost>>,
+}
+
+impl World {
+    /// Unit `unit`'s condition on the environment.
+    fn task(&mut self, unit: usize) -> TaskEnv<'_> {
+        TaskEnv {
+            env: self.env.as_mut(),
+            condition: &self.states[unit],
+            cost: self.costs[unit].as_ref(),
+        }
+    }
 }
 
 /// The driver's state: the environment, each unit's condition, cost, local state and latest
 /// samples, and what the last requests left for the next.
 struct Driver<'a> {
     config: &'a Config,
-    env: Box<dyn Environment>,
-    /// Per unit: its task position, condition index, start state and cost.
+    world: World,
+    /// Per unit: its task position and condition index.
     ids: Vec<u64>,
     order: Vec<usize>,
-    states: Vec<Vec<f64>>,
-    costs: Vec<Box<dyn Cost>>,
     locals: Vec<Option<Local>>,
     samples: Vec<Vec<Trajectory>>,
     /// The rollouts' first iteration number (after a start's own iterations).
@@ -190,7 +205,14 @@ pub fn drive(
                     && let Some(Local::Previous(s)) = d.locals[unit].as_mut()
                 {
                     let (seed, m) = (config.run().seed, d.ids[unit]);
-                    let c = fresh_start(config, d.env.as_mut(), &d.states[unit], seed, m, attempt)?;
+                    let c = fresh_start(
+                        config,
+                        d.world.env.as_mut(),
+                        &d.world.states[unit],
+                        seed,
+                        m,
+                        attempt,
+                    )?;
                     if let Some(c) = c {
                         s.start_afresh(c, ilqr);
                     }
@@ -255,11 +277,13 @@ impl<'a> Driver<'a> {
         };
         Ok(Driver {
             config,
-            env: make_env(config)?,
+            world: World {
+                env: make_env(config)?,
+                costs: states.iter().map(|c| make_cost(config, c)).collect(),
+                states,
+            },
             ids: tasks.iter().map(|&m| m as u64).collect(),
-            costs: states.iter().map(|c| make_cost(config, c)).collect(),
             order,
-            states,
             locals: (0..n).map(|_| None).collect(),
             samples: vec![Vec::new(); n],
             first_iteration,
@@ -283,14 +307,6 @@ impl<'a> Driver<'a> {
         }
     }
 
-    fn task_env(&mut self, unit: usize) -> TaskEnv<'_> {
-        TaskEnv {
-            env: self.env.as_mut(),
-            condition: &self.states[unit],
-            cost: self.costs[unit].as_ref(),
-        }
-    }
-
     /// The rollouts' ids of `unit` at `iteration`, from sample 0.
     fn ids(&self, unit: usize, iteration: usize) -> RolloutId {
         RolloutId {
@@ -307,7 +323,13 @@ impl<'a> Driver<'a> {
         let (seed, m) = (config.run().seed, self.ids[unit]);
         let init = match self.start.take() {
             Some(c) => c,
-            None => starting_controller(config, self.env.as_mut(), &self.states[unit], seed, m)?,
+            None => starting_controller(
+                config,
+                self.world.env.as_mut(),
+                &self.world.states[unit],
+                seed,
+                m,
+            )?,
         };
         let ilqr = config.ilqr();
         self.locals[unit] = Some(if all_at_once {
@@ -335,28 +357,22 @@ impl<'a> Driver<'a> {
     ) -> Result<(Vec<SampleOutcome>, Option<SampleOutcome>), RunError> {
         let ilqr = self.config.ilqr();
         let first = self.ids(unit, iteration);
-        let local = self.locals.get_mut(unit).and_then(Option::take);
-        let local = local.ok_or_else(|| RunError::Options(format!("unit {unit} not begun")))?;
-        let result = (|| {
-            let mut task = self.task_env(unit);
-            let samples = match &local {
-                Local::Previous(s) => s.sample(&mut task, ilqr, iteration)?,
-                Local::Policy { state, .. } => {
-                    let c = state.controller();
-                    sample_rollouts(&mut task, c, ilqr.noise_smoothing, first, ilqr.samples)?
-                }
-            };
-            let noiseless = match &local {
-                Local::Previous(s) if noiseless => {
-                    s.noiseless_outcome(&mut task, ilqr, iteration)?
-                }
-                _ => None,
-            };
-            Ok::<_, RunError>((samples, noiseless))
-        })();
-        self.locals[unit] = Some(local);
-        let (samples, noiseless) = result?;
-        let env = self.env.as_ref();
+        let Some(local) = self.locals[unit].as_ref() else {
+            return Err(RunError::Options(format!("unit {unit} not begun")));
+        };
+        let mut task = self.world.task(unit);
+        let samples = match local {
+            Local::Previous(s) => s.sample(&mut task, ilqr, iteration)?,
+            Local::Policy { state, .. } => {
+                let c = state.controller();
+                sample_rollouts(&mut task, c, ilqr.noise_smoothing, first, ilqr.samples)?
+            }
+        };
+        let noiseless = match local {
+            Local::Previous(s) if noiseless => s.noiseless_outcome(&mut task, ilqr, iteration)?,
+            _ => None,
+        };
+        let env = self.world.env.as_ref();
         let outcomes = samples
             .iter()
             .map(|t| SampleOutcome::of(env, ilqr, &t.xs, &t.costs))
@@ -376,22 +392,20 @@ impl<'a> Driver<'a> {
         let config = self.config;
         let ilqr = config.ilqr();
         let ids = self.ids(unit, iteration);
-        let mut local = self.locals[unit].take();
-        let result = (|| match (&mut local, against) {
+        let samples = &self.samples[unit];
+        match (self.locals[unit].as_mut(), against) {
             (Some(Local::Previous(s)), Against::Previous) => {
-                let samples = std::mem::take(&mut self.samples[unit]);
-                let step = s.improve(&mut self.task_env(unit), ilqr, &samples, iteration);
-                self.samples[unit] = samples;
-                let step = step?;
+                let step = s.improve(&mut self.world.task(unit), ilqr, samples, iteration)?;
                 Ok((step.kl, step.eta))
             }
             (Some(Local::Policy { state, prior }), Against::Policy) => {
-                let (dynamics, expansion) = self.fit(unit, state.controller(), prior)?;
+                let cost = self.world.costs[unit].as_ref();
+                let (dynamics, expansion) = fit(config, samples, cost, state.controller(), prior)?;
                 let (lo, hi) = self.step_mult;
                 state.fitted(dynamics, expansion, lo, hi)?;
-                let reference = learner.policy().linearize_jacobian(&self.samples[unit])?;
+                let reference = learner.policy().linearize_jacobian(samples)?;
                 let system = OnSystem {
-                    task: self.task_env(unit),
+                    task: self.world.task(unit),
                     ids,
                 };
                 state.c_step(&reference, ilqr, system)?;
@@ -400,37 +414,7 @@ impl<'a> Driver<'a> {
             _ => Err(RunError::Options(format!(
                 "unit {unit}: a C-step against {against:?} on a unit begun for the other kind"
             ))),
-        })();
-        self.locals[unit] = local;
-        result
-    }
-
-    /// The unit's dynamics fitted to its latest samples of `controller` with its prior, and
-    /// the cost expanded around them.
-    fn fit(
-        &self,
-        unit: usize,
-        controller: &LinearGaussianController,
-        prior: &mut GmmPrior,
-    ) -> Result<
-        (
-            crate::model::dynamics::LinearGaussianDynamics,
-            CostExpansion,
-        ),
-        RunError,
-    > {
-        let samples = &self.samples[unit];
-        let shape = controller.shape;
-        let xs: Vec<f64> = samples.iter().flat_map(|t| t.xs.iter().copied()).collect();
-        let us: Vec<f64> = samples.iter().flat_map(|t| t.us.iter().copied()).collect();
-        let fit = self.config.dynamics().fit_options();
-        let dynamics = fit_dynamics(&xs, &us, shape, samples.len(), prior, &fit)?;
-        let expansion = CostExpansion::around_samples(
-            self.costs[unit].as_ref(),
-            shape,
-            samples.iter().map(|t| (&t.xs[..], &t.us[..])),
-        );
-        Ok((dynamics, expansion))
+        }
     }
 
     /// An S-step: a task's D_m (trained when the policy is next needed), or every unit at once.
@@ -501,14 +485,14 @@ impl<'a> Driver<'a> {
             None => return Err(RunError::Options(format!("unit {unit} not begun"))),
         };
         let extra = collect_rollouts(
-            &mut self.task_env(unit),
+            &mut self.world.task(unit),
             &controller,
             ilqr.noise_smoothing,
             first,
             config.pipeline().collect_samples,
             config.pipeline().collect_noise,
         )?;
-        let env = self.env.as_ref();
+        let env = self.world.env.as_ref();
         let dx = env.dims().dx;
         let good: Vec<Trajectory> = self.samples[unit]
             .iter()
@@ -525,7 +509,6 @@ impl<'a> Driver<'a> {
         data.clip_targets(&config.action_limits())?;
         let deferred = Deferred {
             task: unit,
-            condition: self.states[unit].clone(),
             controller,
             data,
         };
@@ -535,14 +518,14 @@ impl<'a> Driver<'a> {
     /// A task's S-step on its D_m (with the config's relabelling).
     fn train_deferred(&mut self, d: Deferred, learner: &mut PolicyLearner) -> Result<(), RunError> {
         let config = self.config;
-        let cost = make_cost(config, &d.condition);
+        let World { env, states, costs } = &mut self.world;
         train_task_relabelled(
             learner,
             &d.data,
-            self.env.as_mut(),
+            env.as_mut(),
             &RelabelTask {
-                condition: &d.condition,
-                cost: cost.as_ref(),
+                condition: &states[d.task],
+                cost: costs[d.task].as_ref(),
                 controller: &d.controller,
                 task: self.ids[d.task],
             },
@@ -558,13 +541,13 @@ impl<'a> Driver<'a> {
         let mut actor = learner.policy();
         let mut out = Vec::with_capacity(units);
         for u in 0..units {
-            let env = self.env.as_mut();
+            let env = self.world.env.as_mut();
             let tr = rollout_actor(
                 env,
-                &self.states[u],
+                &self.world.states[u],
                 &mut actor,
                 None,
-                self.costs[u].as_ref(),
+                self.world.costs[u].as_ref(),
             )?;
             let x = tr.final_state();
             let held = self.config.ilqr().succeeds(&*env, &tr.xs, tr.shape.dx);
@@ -604,7 +587,7 @@ impl<'a> Driver<'a> {
                 closed(Closed::Task(&outcome), learner)
             }
             Close::Iteration(iteration) => {
-                let env = self.env.as_ref();
+                let env = self.world.env.as_ref();
                 let mut conditions = Vec::with_capacity(self.samples.len());
                 for (u, samples) in self.samples.iter().enumerate() {
                     let (policy_error, _, policy_success) = evaluation[u];
@@ -633,4 +616,23 @@ impl<'a> Driver<'a> {
             }
         }
     }
+}
+
+/// The dynamics fitted with `prior` to `samples` of `controller`, and `cost` expanded around
+/// them.
+fn fit(
+    config: &Config,
+    samples: &[Trajectory],
+    cost: &dyn Cost,
+    controller: &LinearGaussianController,
+    prior: &mut GmmPrior,
+) -> Result<(LinearGaussianDynamics, CostExpansion), RunError> {
+    let shape = controller.shape;
+    let xs: Vec<f64> = samples.iter().flat_map(|t| t.xs.iter().copied()).collect();
+    let us: Vec<f64> = samples.iter().flat_map(|t| t.us.iter().copied()).collect();
+    let options = config.dynamics().fit_options();
+    let dynamics = fit_dynamics(&xs, &us, shape, samples.len(), prior, &options)?;
+    let expansion =
+        CostExpansion::around_samples(cost, shape, samples.iter().map(|t| (&t.xs[..], &t.us[..])));
+    Ok((dynamics, expansion))
 }
