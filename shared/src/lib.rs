@@ -14,10 +14,12 @@
 //!   their per-step quadratic expansion consumed by the LQR.
 //! - [`config`]: the experiment configuration files (TOML), validated with errors that name the
 //!   key and the file; kept apart from the steps it configures.
-//! - [`rng`], [`shape`], [`parallel`], [`linalg`], [`durable`]: the ground floor (seeded streams,
-//!   array shapes, the thread pool, small dense kernels, files written whole).
+//! - [`rng`], [`shape`], [`parallel`], [`linalg`], [`durable`], [`codec`]: the ground floor (seeded
+//!   streams, array shapes, the thread pool, small dense kernels, files written whole, the bytes
+//!   of state files).
 
 pub mod baseline;
+pub mod codec;
 pub mod config;
 pub mod cost;
 pub mod durable;

@@ -682,3 +682,47 @@ fn the_prior_and_the_fit_are_the_same_on_one_thread_and_on_two() {
         assert_eq!(bits(a), bits(b), "the fit differs");
     }
 }
+
+/// A prior written after some updates and read back continues as the one kept in memory: the
+/// following fits are equal bit for bit, through re-initialisations (new K, drawing labels from
+/// the stored generator) and warm starts; a cut file is an error naming its field.
+#[test]
+fn a_prior_read_back_fits_as_the_one_it_was_written_from() {
+    use smtgps_shared::codec::{Reader, Writer};
+    let mut rng = Normal::new(12);
+    let sys = System::random(3, 1, 0.05, &mut rng);
+    let (t, n) = (30, 5);
+    let shape = sys.shape(t);
+    let batches: Vec<_> = (0..6).map(|_| sys.simulate(n, t, &mut rng)).collect();
+    let options = PriorOptions {
+        max_clusters: 6,
+        ..PriorOptions::default()
+    };
+    let round_trip = |p: &GmmPrior| {
+        let mut w = Writer::default();
+        p.encode(&mut w);
+        let mut r = Reader::new(&w.0, 0, "the test");
+        let back = GmmPrior::decode(&mut r, options, shape).expect("decode");
+        r.finish().expect("nothing follows");
+        (back, w.0)
+    };
+    for written_after in [0, 1, 2, 4] {
+        let mut kept = GmmPrior::new(options, 42);
+        for (xs, us) in &batches[..written_after] {
+            fit_dynamics(xs, us, shape, n, &mut kept, &FitOptions::default()).expect("fit");
+        }
+        let (mut back, bytes) = round_trip(&kept);
+        for (i, (xs, us)) in batches[written_after..].iter().enumerate() {
+            let a = fit_dynamics(xs, us, shape, n, &mut kept, &FitOptions::default()).expect("a");
+            let b = fit_dynamics(xs, us, shape, n, &mut back, &FitOptions::default()).expect("b");
+            assert_eq!(a, b, "written after {written_after}, update {i}");
+            assert_eq!(kept.last_report(), back.last_report());
+        }
+        assert_eq!(kept.gmm().mu(), back.gmm().mu());
+        for cut in [0, 9, bytes.len() / 2, bytes.len() - 1] {
+            let mut r = Reader::new(&bytes[..cut], 0, "the test");
+            let e = GmmPrior::decode(&mut r, options, shape).expect_err("cut");
+            assert!(e.to_string().contains("field"), "{e}");
+        }
+    }
+}

@@ -1,5 +1,6 @@
 //! The per-step quadratic expansion of a cost, the form the LQR consumes.
 
+use crate::codec::{CodecError, Reader, Writer};
 use crate::cost::{Cost, CostDerivatives};
 use crate::shape::Shape;
 
@@ -29,6 +30,25 @@ impl CostExpansion {
             cv: vec![0.0; t * n],
             cc: vec![0.0; t],
         }
+    }
+
+    /// Its arrays into a state file ([`crate::codec`]), in field order.
+    pub fn encode(&self, w: &mut Writer) {
+        for v in [&self.cm, &self.cv, &self.cc] {
+            w.vec(v);
+        }
+    }
+
+    /// An expansion of `shape` from [`Self::encode`]'s bytes: every length is `shape`'s, every
+    /// value finite.
+    pub fn decode(r: &mut Reader<'_>, shape: Shape) -> Result<Self, CodecError> {
+        let (t, n) = (shape.t, shape.n());
+        Ok(Self {
+            shape,
+            cm: r.finite_vec("cost expansion C", t * n * n)?,
+            cv: r.finite_vec("cost expansion c", t * n)?,
+            cc: r.finite_vec("cost expansion constant", t)?,
+        })
     }
 }
 

@@ -1,5 +1,6 @@
 //! Time-varying linear-Gaussian controllers p(u_t | x_t) = N(K_t x_t + k_t, C_t).
 
+use crate::codec::{CodecError, Reader, Writer};
 use crate::shape::Shape;
 
 /// A time-varying linear-Gaussian controller {K_t, k_t, C_t}, with the Cholesky factor and the
@@ -58,6 +59,33 @@ impl LinearGaussianController {
             chol: &self.chol_covar,
         };
         affine_gaussian_action(gains, t, x, xi, u);
+    }
+
+    /// Its arrays into a state file ([`crate::codec`]), in field order.
+    pub fn encode(&self, w: &mut Writer) {
+        for v in [
+            &self.gain,
+            &self.bias,
+            &self.covar,
+            &self.chol_covar,
+            &self.inv_covar,
+        ] {
+            w.vec(v);
+        }
+    }
+
+    /// A controller of `shape` from [`Self::encode`]'s bytes: every length is `shape`'s, every
+    /// value finite.
+    pub fn decode(r: &mut Reader<'_>, shape: Shape) -> Result<Self, CodecError> {
+        let (t, dx, du) = (shape.t, shape.dx, shape.du);
+        Ok(Self {
+            shape,
+            gain: r.finite_vec("controller gain", t * du * dx)?,
+            bias: r.finite_vec("controller bias", t * du)?,
+            covar: r.finite_vec("controller covariance", t * du * du)?,
+            chol_covar: r.finite_vec("controller covariance factor", t * du * du)?,
+            inv_covar: r.finite_vec("controller precision", t * du * du)?,
+        })
     }
 }
 

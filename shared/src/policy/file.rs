@@ -25,6 +25,7 @@
 
 use std::path::Path;
 
+use crate::codec::{CodecError, Reader, Writer};
 use crate::model::features::Features;
 use crate::policy::adam::Adam;
 use crate::policy::error::PolicyError;
@@ -44,7 +45,7 @@ pub const OLDEST_VERSION: u32 = 4;
 impl PolicyLearner {
     /// The state as bytes (see the module documentation for the format).
     pub fn to_bytes(&self) -> Vec<u8> {
-        let mut w = Writer(Vec::new());
+        let mut w = Writer::default();
         w.0.extend_from_slice(MAGIC);
         w.0.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
         let sizes = self.layout.sizes();
@@ -143,10 +144,7 @@ impl PolicyLearner {
                 expected: MAGIC,
             });
         }
-        let mut r = Reader {
-            buf: bytes,
-            pos: MAGIC.len(),
-        };
+        let mut r = Reader::new(bytes, MAGIC.len(), "the network");
         let version = u32::from_le_bytes(r.array::<4>("version")?);
         if !(OLDEST_VERSION..=FORMAT_VERSION).contains(&version) {
             return Err(PolicyError::UnsupportedVersion {
@@ -173,12 +171,7 @@ impl PolicyLearner {
         let m = r.vec("adam m", Some(n_params))?;
         let v = r.vec("adam v", Some(n_params))?;
         let anchors = read_anchors(&mut r, n_params)?;
-        if r.pos != bytes.len() {
-            return Err(corrupt(
-                "end",
-                &format!("{} trailing bytes", bytes.len() - r.pos),
-            ));
-        }
+        r.finish()?;
         check_values(
             &theta,
             &m,
@@ -376,113 +369,21 @@ fn corrupt(field: &'static str, reason: &str) -> PolicyError {
     }
 }
 
-struct Writer(Vec<u8>);
-
-impl Writer {
-    fn u64(&mut self, v: u64) {
-        self.0.extend_from_slice(&v.to_le_bytes());
-    }
-
-    fn f64(&mut self, v: f64) {
-        self.0.extend_from_slice(&v.to_le_bytes());
-    }
-
-    fn vec(&mut self, v: &[f64]) {
-        self.u64(v.len() as u64);
-        for x in v {
-            self.f64(*x);
-        }
-    }
-}
-
-struct Reader<'a> {
-    buf: &'a [u8],
-    pos: usize,
-}
-
-impl Reader<'_> {
-    fn take(&mut self, field: &'static str, needed: usize) -> Result<&[u8], PolicyError> {
-        let available = self.buf.len() - self.pos;
-        if needed > available {
-            return Err(PolicyError::Truncated {
-                field,
-                offset: self.pos,
-                needed,
-                available,
-            });
-        }
-        let s = &self.buf[self.pos..self.pos + needed];
-        self.pos += needed;
-        Ok(s)
-    }
-
-    fn array<const N: usize>(&mut self, field: &'static str) -> Result<[u8; N], PolicyError> {
-        let mut a = [0u8; N];
-        a.copy_from_slice(self.take(field, N)?);
-        Ok(a)
-    }
-
-    fn u8(&mut self, field: &'static str) -> Result<u8, PolicyError> {
-        Ok(self.array::<1>(field)?[0])
-    }
-
-    fn u64(&mut self, field: &'static str) -> Result<u64, PolicyError> {
-        Ok(u64::from_le_bytes(self.array::<8>(field)?))
-    }
-
-    fn f64(&mut self, field: &'static str) -> Result<f64, PolicyError> {
-        Ok(f64::from_le_bytes(self.array::<8>(field)?))
-    }
-
-    fn usize(&mut self, field: &'static str) -> Result<usize, PolicyError> {
-        usize::try_from(self.u64(field)?).map_err(|_| corrupt(field, "value overflows usize"))
-    }
-
-    /// A count of items of at least `item_bytes` each; a count the rest of the file cannot hold
-    /// is reported as truncation (and never allocated).
-    fn len(&mut self, field: &'static str, item_bytes: usize) -> Result<usize, PolicyError> {
-        let offset = self.pos;
-        let n = self.u64(field)?;
-        let available = self.buf.len() - self.pos;
-        let max = (available / item_bytes.max(1)) as u64;
-        if n > max {
-            return Err(PolicyError::Truncated {
+impl From<CodecError> for PolicyError {
+    fn from(e: CodecError) -> Self {
+        match e {
+            CodecError::Truncated {
                 field,
                 offset,
-                needed: usize::try_from(n)
-                    .unwrap_or(usize::MAX)
-                    .saturating_mul(item_bytes),
+                needed,
                 available,
-            });
-        }
-        Ok(n as usize)
-    }
-
-    fn vec(
-        &mut self,
-        field: &'static str,
-        expected: Option<usize>,
-    ) -> Result<Vec<f64>, PolicyError> {
-        let offset = self.pos;
-        let n = self.u64(field)?;
-        if let Some(e) = expected
-            && n != e as u64
-        {
-            return Err(corrupt(
+            } => PolicyError::Truncated {
                 field,
-                &format!("length {n} at byte {offset}, the network needs {e}"),
-            ));
+                offset,
+                needed,
+                available,
+            },
+            CodecError::Corrupt { field, reason } => PolicyError::Corrupt { field, reason },
         }
-        self.pos = offset;
-        let n = self.len(field, 8)?;
-        let bytes = self.take(field, n * 8)?;
-        Ok(bytes
-            .chunks_exact(8)
-            .map(|c| {
-                let mut a = [0u8; 8];
-                a.copy_from_slice(c);
-                f64::from_le_bytes(a)
-            })
-            .collect())
     }
 }

@@ -3,10 +3,12 @@
 //! that drew the samples and the fit to them). Steps 2-3 and 4 of Algorithm 1 (module docs of [`super`]) are its methods;
 //! the single-process loop and a driver over the worker processes hold one per condition.
 
+use crate::codec::{CodecError, Reader, Writer, corrupt};
 use crate::cost::expansion::CostExpansion;
 use crate::local::controller::LinearGaussianController;
 use crate::local::lqr::{ControllerRef, LqrError, forward};
 use crate::model::dynamics::LinearGaussianDynamics;
+use crate::shape::Shape;
 
 use crate::local::config::IlqrConfig;
 use crate::local::error::IlqrError;
@@ -44,14 +46,14 @@ pub fn next_step_mult(current: f64, predicted: f64, actual: f64, lo: f64, hi: f6
 }
 
 /// A fit: the dynamics and cost expansion of one iteration's samples.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 struct Fit {
     dynamics: LinearGaussianDynamics,
     expansion: CostExpansion,
 }
 
 /// One condition's controller, η, step multiplier and last fits (see the module docs).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ConditionState {
     controller: LinearGaussianController,
     eta: f64,
@@ -106,6 +108,82 @@ impl ConditionState {
             expansion,
         });
         Ok(self.step_mult)
+    }
+}
+
+impl Fit {
+    fn encode(&self, w: &mut Writer) {
+        self.dynamics.encode(w);
+        self.expansion.encode(w);
+    }
+
+    fn decode(r: &mut Reader<'_>, shape: Shape) -> Result<Self, CodecError> {
+        Ok(Fit {
+            dynamics: LinearGaussianDynamics::decode(r, shape)?,
+            expansion: CostExpansion::decode(r, shape)?,
+        })
+    }
+}
+
+impl ConditionState {
+    /// The state between two iterations into a state file ([`crate::codec`]): the controller,
+    /// η, the step multiplier, and a flag byte (1: the previous controller and its fit follow;
+    /// 2: and this iteration's fit too).
+    pub fn encode(&self, w: &mut Writer) {
+        self.controller.encode(w);
+        w.f64(self.eta);
+        w.f64(self.step_mult);
+        match (&self.previous, &self.fit) {
+            (None, None) => w.u8(0),
+            (Some((old, fit)), now) => {
+                w.u8(if now.is_some() { 2 } else { 1 });
+                old.encode(w);
+                fit.encode(w);
+                if let Some(now) = now {
+                    now.encode(w);
+                }
+            }
+            (None, Some(now)) => {
+                w.u8(3);
+                now.encode(w);
+            }
+        }
+    }
+
+    /// The state of a condition of `shape` from [`Self::encode`]'s bytes: it continues exactly
+    /// as the one written would have.
+    pub fn decode(r: &mut Reader<'_>, shape: Shape) -> Result<Self, CodecError> {
+        let controller = LinearGaussianController::decode(r, shape)?;
+        let eta = r.f64("eta")?;
+        let step_mult = r.f64("step multiplier")?;
+        if !(eta.is_finite() && eta >= 0.0 && step_mult.is_finite() && step_mult > 0.0) {
+            return Err(corrupt(
+                "eta",
+                &format!("η {eta} and the step multiplier {step_mult} must be finite, ≥ 0 and > 0"),
+            ));
+        }
+        let (previous, fit) = match r.u8("fit flag")? {
+            0 => (None, None),
+            f @ (1 | 2) => {
+                let old = LinearGaussianController::decode(r, shape)?;
+                let fit = Fit::decode(r, shape)?;
+                let now = if f == 2 {
+                    Some(Fit::decode(r, shape)?)
+                } else {
+                    None
+                };
+                (Some((old, fit)), now)
+            }
+            3 => (None, Some(Fit::decode(r, shape)?)),
+            f => return Err(corrupt("fit flag", &format!("byte {f}"))),
+        };
+        Ok(ConditionState {
+            controller,
+            eta,
+            step_mult,
+            previous,
+            fit,
+        })
     }
 }
 
@@ -302,5 +380,70 @@ mod tests {
         let mult = state.fitted(dynamics, expansion, 0.5, 3.0).unwrap();
         assert_eq!(mult, 3.0);
         assert_eq!(state.step_mult(), 3.0);
+    }
+
+    /// A state read back from its bytes is the state written, at each point between steps, and
+    /// the next fit and C-step from it give the same controller, η and multiplier bit for bit.
+    #[test]
+    fn a_state_read_back_continues_exactly_and_a_cut_one_is_refused() {
+        let (dynamics, expansion) = scalar_problem();
+        let shape = dynamics.shape;
+        let start = LinearGaussianController::zero(shape, 1.0);
+        let ilqr = IlqrConfig {
+            kl_step: 0.25,
+            ..IlqrConfig::default()
+        };
+        let mut env = smtgps_sim::pendulum::Pendulum::new(Default::default()).unwrap();
+        let cost = crate::cost::PendulumCost::new(Default::default());
+        let ids = RolloutId {
+            run_seed: 1,
+            task: 0,
+            iteration: 0,
+            sample: 0,
+        };
+        let round_trip = |s: &ConditionState| {
+            let mut w = Writer::default();
+            s.encode(&mut w);
+            let mut r = Reader::new(&w.0, 0, "the test");
+            let back = ConditionState::decode(&mut r, shape).unwrap();
+            r.finish().unwrap();
+            (back, w.0)
+        };
+        let mut state = ConditionState::new(start.clone(), 1.0);
+        assert_eq!(round_trip(&state).0, state);
+        let mut step = |s: &mut ConditionState, scale: f64| {
+            let mut e = expansion.clone();
+            e.cm.iter_mut().for_each(|c| *c *= scale);
+            s.fitted(dynamics.clone(), e, 0.5, 3.0).unwrap();
+            assert_eq!(round_trip(s).0, *s, "with this iteration's fit");
+            let system = OnSystem {
+                task: TaskEnv {
+                    env: &mut env,
+                    condition: &[0.0, 0.0],
+                    cost: &cost,
+                },
+                ids,
+            };
+            s.c_step(&start, &ilqr, system).unwrap();
+        };
+        step(&mut state, 1.0);
+        let (mut back, bytes) = round_trip(&state);
+        assert_eq!(back, state, "with the previous controller and its fit");
+        step(&mut state, 2.0);
+        step(&mut back, 2.0);
+        assert_eq!(back, state);
+        assert_eq!(back.eta.to_bits(), state.eta.to_bits());
+        // Cut anywhere: an error naming a field, never a panic or a state.
+        for cut in [0, 1, bytes.len() / 2, bytes.len() - 1] {
+            let mut r = Reader::new(&bytes[..cut], 0, "the test");
+            assert!(
+                ConditionState::decode(&mut r, shape).is_err(),
+                "cut at {cut}"
+            );
+        }
+        // Another shape's state is refused.
+        let mut r = Reader::new(&bytes, 0, "the test");
+        let e = ConditionState::decode(&mut r, Shape::new(5, 1, 1)).unwrap_err();
+        assert!(e.to_string().contains("controller gain"), "{e}");
     }
 }

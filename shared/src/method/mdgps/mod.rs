@@ -32,6 +32,7 @@ pub use crate::config::mdgps::{MdgpsConfig, MdgpsOptions};
 mod condition;
 pub mod method;
 mod schedule;
+pub mod state;
 
 pub use condition::{ConditionState, OnSystem, expected_cost, next_step_mult};
 pub use schedule::{Next, Schedule};

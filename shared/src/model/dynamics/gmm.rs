@@ -20,6 +20,7 @@ use super::labels::{LabelInit, SplitMix64, balanced_labels, nearest_seed_labels}
 use super::linalg::{
     CholeskyScratch, clear_upper_simd_state, exp_flushed, half_log_det, log_sum_exp, mirror_lower,
 };
+use crate::codec::{CodecError, Reader, Writer, corrupt};
 
 /// The identity multiple the reference adds to each cluster covariance at initialisation.
 const INIT_REGULARIZATION: f64 = 2e-6;
@@ -195,6 +196,50 @@ impl Gmm {
                 chol: CholeskyScratch::new(0),
             },
         }
+    }
+
+    /// The fitted clusters into a state file ([`crate::codec`]): D, K, the points of the last
+    /// fit, μ, Σ, the log-masses and the cached factors (the scratch is not kept).
+    pub fn encode(&self, w: &mut Writer) {
+        w.u64(self.d as u64);
+        w.u64(self.k as u64);
+        w.u64(self.n_points as u64);
+        for v in [
+            &self.mu,
+            &self.sigma,
+            &self.logmass,
+            &self.chol_inv,
+            &self.half_logdet,
+        ] {
+            w.vec(v);
+        }
+    }
+
+    /// A mixture from [`Self::encode`]'s bytes, of dimension `d` (or unfitted): a warm-started
+    /// fit from it takes the same steps as from the one written.
+    pub fn decode(r: &mut Reader<'_>, d: usize) -> Result<Self, CodecError> {
+        let mut g = Gmm::new();
+        let (dim, k) = (r.usize("gmm dimension")?, r.usize("gmm clusters")?);
+        if k > 0 && dim != d {
+            return Err(corrupt(
+                "gmm dimension",
+                &format!("{dim}, this config's shapes need {d}"),
+            ));
+        }
+        let Some(kdd) = k.checked_mul(dim).and_then(|kd| kd.checked_mul(dim)) else {
+            return Err(corrupt("gmm clusters", &format!("{k} clusters of {dim}")));
+        };
+        g.n_points = r.usize("gmm points")?;
+        g.mu = r.finite_vec("gmm means", k * dim)?;
+        g.sigma = r.finite_vec("gmm covariances", kdd)?;
+        g.logmass = r.vec("gmm log-masses", Some(k))?;
+        g.chol_inv = r.finite_vec("gmm factors", kdd)?;
+        g.half_logdet = r.finite_vec("gmm log-determinants", k)?;
+        if g.logmass.iter().any(|v| v.is_nan() || *v == f64::INFINITY) {
+            return Err(corrupt("gmm log-masses", "entries must be ≤ 0 or −∞"));
+        }
+        (g.d, g.k) = (dim, k);
+        Ok(g)
     }
 
     /// Whether the model has been fitted.

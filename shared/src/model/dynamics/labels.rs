@@ -36,6 +36,11 @@ impl SplitMix64 {
         Self { state: seed }
     }
 
+    /// Where the generator is: [`Self::new`] of it continues the same stream.
+    pub fn state(&self) -> u64 {
+        self.state
+    }
+
     /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
         crate::rng::splitmix64(&mut self.state)

@@ -25,6 +25,7 @@ pub use gmm::{EmReport, EmStop, Gmm, GmmInit, GmmOptions, StopRule};
 pub use labels::{LabelInit, SplitMix64};
 pub use prior::{GmmPrior, InitialStatePrior, NiwPrior, PriorOptions, StepPriors};
 
+use crate::codec::{CodecError, Reader, Writer};
 use crate::shape::Shape;
 
 /// Fitted linear-Gaussian dynamics and the initial-state estimate.
@@ -59,5 +60,26 @@ impl LinearGaussianDynamics {
             x0mu: vec![0.0; dx],
             x0sigma: vec![0.0; dx * dx],
         }
+    }
+
+    /// Its arrays into a state file ([`crate::codec`]), in field order.
+    pub fn encode(&self, w: &mut Writer) {
+        for v in [&self.fm, &self.fv, &self.dynsig, &self.x0mu, &self.x0sigma] {
+            w.vec(v);
+        }
+    }
+
+    /// Dynamics of `shape` from [`Self::encode`]'s bytes: every length is `shape`'s, every
+    /// value finite.
+    pub fn decode(r: &mut Reader<'_>, shape: Shape) -> Result<Self, CodecError> {
+        let (t, dx, n) = (shape.t, shape.dx, shape.n());
+        Ok(Self {
+            shape,
+            fm: r.finite_vec("dynamics F", t * dx * n)?,
+            fv: r.finite_vec("dynamics f", t * dx)?,
+            dynsig: r.finite_vec("dynamics covariance", t * dx * dx)?,
+            x0mu: r.finite_vec("initial-state mean", dx)?,
+            x0sigma: r.finite_vec("initial-state covariance", dx * dx)?,
+        })
     }
 }

@@ -14,6 +14,7 @@ use super::gmm::{EmReport, Gmm, GmmInit, GmmOptions, log_densities_into};
 use super::input::{check_samples, transition_point};
 use super::labels::SplitMix64;
 use super::linalg::{clear_upper_simd_state, log_sum_exp};
+use crate::codec::{CodecError, Reader, Writer, corrupt};
 use crate::shape::Shape;
 
 /// Settings of the GMM prior. The defaults are the values of docs/design.md §4 (and of the
@@ -184,6 +185,58 @@ impl GmmPrior {
     /// The report of the last EM run.
     pub fn last_report(&self) -> Option<&EmReport> {
         self.last_report.as_ref()
+    }
+
+    /// The prior between two updates into a state file ([`crate::codec`]): its generator, a
+    /// byte saying whether it has seen samples, the kept trajectories and the mixture. The
+    /// options are the config's and are not written; the transition points are rebuilt at every
+    /// update; the last EM report is not kept.
+    pub fn encode(&self, w: &mut Writer) {
+        w.u64(self.rng.state());
+        w.u8(u8::from(self.shape.is_some()));
+        w.u64(self.n_traj as u64);
+        w.vec(&self.x);
+        w.vec(&self.u);
+        self.gmm.encode(w);
+    }
+
+    /// A prior of a condition of `shape` under `options` from [`Self::encode`]'s bytes: its
+    /// next update takes the same steps as the one written would have.
+    pub fn decode(
+        r: &mut Reader<'_>,
+        options: PriorOptions,
+        shape: Shape,
+    ) -> Result<Self, CodecError> {
+        let rng = SplitMix64::new(r.u64("prior generator")?);
+        let seen = match r.u8("prior samples flag")? {
+            0 => false,
+            1 => true,
+            f => return Err(corrupt("prior samples flag", &format!("byte {f}"))),
+        };
+        let n_traj = r.usize("prior trajectories")?;
+        if n_traj > options.kept_trajectories() || (n_traj > 0) != seen {
+            return Err(corrupt(
+                "prior trajectories",
+                &format!(
+                    "{n_traj} kept (samples seen: {seen}); [dynamics] keeps at most {}",
+                    options.kept_trajectories()
+                ),
+            ));
+        }
+        let x = r.finite_vec("prior states", n_traj * shape.t * shape.dx)?;
+        let u = r.finite_vec("prior actions", n_traj * shape.t * shape.du)?;
+        let gmm = Gmm::decode(r, shape.d())?;
+        Ok(Self {
+            options,
+            rng,
+            shape: seen.then_some(shape),
+            x,
+            u,
+            n_traj,
+            points: Vec::new(),
+            gmm,
+            last_report: None,
+        })
     }
 
     /// Adds `n` trajectories `x` (n, T, dX) and `u` (n, T, dU), drops all but the last
