@@ -41,6 +41,10 @@ pub struct WorkerArgs {
     /// The ewc-learner: the last task the checkpoint was trained on (0-based).
     #[arg(long)]
     pub resume_task: Option<u32>,
+    /// A resumed run of an all-at-once method (MDGPS): the iterations done. The ilqr, the
+    /// dynamics-fitter and the ewc-learner read their state after them from `--out`.
+    #[arg(long)]
+    pub resume_iteration: Option<u32>,
 }
 
 /// The worker's node in its run: role `role`, instance `args.instance`, opening the services the

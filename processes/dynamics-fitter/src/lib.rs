@@ -19,6 +19,9 @@ use smtgps_process::{
 };
 use smtgps_shared::config::Config;
 use smtgps_shared::method::experiment::make_env;
+use smtgps_shared::method::mdgps::state::{
+    Keeper, StateHeader, load_states, remove_superseded, save_states,
+};
 use smtgps_shared::model::dynamics::{FitOptions, GmmPrior, LinearGaussianDynamics, fit_dynamics};
 use smtgps_shared::shape::Shape;
 use smtgps_wire::{
@@ -92,6 +95,72 @@ impl Fitter {
         };
         self.tasks.insert(task, fit);
         true
+    }
+
+    /// The header of this run's state file after `done` iterations.
+    fn header(&self, done: usize) -> StateHeader {
+        StateHeader {
+            keeper: Keeper::Fitter,
+            done,
+            shape: self.shape,
+            seed: self.config.run().seed,
+        }
+    }
+
+    /// All at once (MDGPS): the iterations every condition of the run has been fitted for.
+    pub fn iterations_done(&self) -> Option<usize> {
+        if !self.all_at_once || self.tasks.len() != self.config.run().task_order.len() {
+            return None;
+        }
+        let fitted = |t: &TaskFit| match &t.last {
+            Some(((_, k), Ok(_))) => Some(*k as usize + 1),
+            _ => None,
+        };
+        let first = fitted(self.tasks.values().next()?)?;
+        self.tasks
+            .values()
+            .all(|t| fitted(t) == Some(first))
+            .then_some(first)
+    }
+
+    /// Writes every condition's prior after `done` iterations into the run directory `dir`
+    /// (`fitter-after-iterationN.bin`, durably) and removes the one it supersedes.
+    pub fn save(&self, dir: &std::path::Path, done: usize) -> Result<(), ProcessError> {
+        let priors: Vec<(u32, &GmmPrior)> =
+            self.tasks.iter().map(|(t, f)| (*t, &f.prior)).collect();
+        let path = Keeper::Fitter.path(dir, done);
+        save_states(&path, self.header(done), &priors, GmmPrior::encode)
+            .map_err(|e| ProcessError::Internal(e.to_string()))?;
+        remove_superseded(Keeper::Fitter, dir, done);
+        Ok(())
+    }
+
+    /// A resumed run of an all-at-once method: every condition's prior after `done` iterations,
+    /// read from the run directory `dir`.
+    pub fn resume(&mut self, dir: &std::path::Path, done: usize) -> Result<(), ProcessError> {
+        let path = Keeper::Fitter.path(dir, done);
+        let (options, shape) = (self.config.dynamics().prior_options(), self.shape);
+        let priors = load_states(&path, self.header(done), |r| {
+            GmmPrior::decode(r, options, shape)
+        })
+        .map_err(|e| ProcessError::Usage(e.to_string()))?;
+        let tasks = self.config.run().task_order.len();
+        if priors.len() != tasks || priors.iter().any(|(t, _)| *t as usize >= tasks) {
+            return Err(ProcessError::Usage(format!(
+                "{}: holds the priors of tasks {:?}, the config has {tasks} (run.task_order); resume with the config the run wrote",
+                path.display(),
+                priors.iter().map(|(t, _)| *t).collect::<Vec<_>>()
+            )));
+        }
+        for (task, prior) in priors {
+            let fit = TaskFit {
+                prior,
+                batch: None,
+                last: None,
+            };
+            self.tasks.insert(task, fit);
+        }
+        Ok(())
     }
 
     /// A task assignment.
@@ -178,6 +247,10 @@ struct FitterLoop {
     shape: Shape,
     out: smtgps_wire::SlicePublisher<slice::Dynamics>,
     clock: smtgps_process::ComputeClock,
+    /// The run directory, where the priors after each iteration go (all at once).
+    dir: Option<std::path::PathBuf>,
+    /// The iterations done when the priors were last written (or resumed from).
+    saved: usize,
 }
 
 impl Handler for FitterLoop {
@@ -224,6 +297,19 @@ impl Handler for FitterLoop {
             }
             None => {}
         }
+        if fitting
+            && let (Some(dir), Some(done)) = (&self.dir, self.fitter.iterations_done())
+            && done > self.saved
+        {
+            // The priors after the iteration's last fit (a failed write is reported, not fatal:
+            // the run goes on, resumable from the last state written).
+            self.saved = done;
+            if let Err(e) = self.fitter.save(dir, done) {
+                eprintln!(
+                    "{WHO}: the priors after iteration {done} could not be written ({e}); the run goes on, resumable from the last state written"
+                );
+            }
+        }
         Ok(Flow::Continue)
     }
 }
@@ -240,7 +326,14 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         fitter: Fitter::new(config, shape),
         shape,
         clock: smtgps_process::ComputeClock::default(),
+        dir: args.out.clone(),
+        saved: 0,
     };
+    if let (Some(dir), Some(done)) = (&args.out, args.resume_iteration) {
+        fitter.fitter.resume(dir, done as usize)?;
+        fitter.saved = done as usize;
+        eprintln!("{WHO}: resumed after iteration {done}");
+    }
     let rt = Runtime {
         who: WHO,
         node: &node,

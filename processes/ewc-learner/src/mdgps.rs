@@ -103,6 +103,13 @@ impl MdgpsLearner {
         self.learner.as_ref()
     }
 
+    /// A resumed run: the learner's state after the S-step of the last iteration done (so no
+    /// catch-up is due).
+    pub fn resume(&mut self, learner: PolicyLearner) {
+        self.learner = Some(learner);
+        self.caught_up = true;
+    }
+
     /// A local controller: each condition's latest is kept (copied: it is needed after newer
     /// messages arrive).
     pub fn on_controller(&mut self, id: StageId, c: &ControllerSlices<'_>) {
@@ -328,20 +335,30 @@ fn serve(
     }
 }
 
-/// A training that ended: its result published, and after an S-step the checkpoint written
-/// as the one after the last task (a failed write is reported, not fatal).
+/// A training that ended: its result published, and after the S-step of iteration k the
+/// checkpoint written as the one after the last task (as `smtgps mdgps` writes it) and as the
+/// learner's state after k + 1 iterations in the run directory `dir` (a resumed run continues
+/// from it; see `shared::method::mdgps::state`). A failed write is reported, not fatal.
 fn finished(
     core: &mut MdgpsLearner,
     out: &Outputs,
     done: Done,
-    checkpoint: Option<&std::path::Path>,
+    (checkpoint, dir): (Option<&std::path::Path>, Option<&std::path::Path>),
 ) -> Result<(), ProcessError> {
+    use smtgps_shared::method::mdgps::state::{Keeper, remove_superseded};
     let (t, learner, result, _) = done;
     let p = core.finish(t, learner, result);
-    if let (Poll::Policy(..), Some(path), Some(l)) = (&p, checkpoint, core.learner())
-        && let Err(e) = l.save(path)
-    {
-        eprintln!("{}: checkpoint {}: {e}", crate::WHO, path.display());
+    if let (Poll::Policy(k, _), Some(l)) = (&p, core.learner()) {
+        let after = dir.map(|d| (d, *k as usize + 1));
+        let state = after.map(|(d, n)| Keeper::Learner.path(d, n));
+        for path in checkpoint.into_iter().chain(state.as_deref()) {
+            if let Err(e) = l.save(path) {
+                eprintln!("{}: checkpoint {}: {e}", crate::WHO, path.display());
+            }
+        }
+        if let Some((d, n)) = after {
+            remove_superseded(Keeper::Learner, d, n);
+        }
     }
     out.publish(p)
 }
@@ -352,9 +369,22 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     use smtgps_process::{Runtime, run_worker, worker_node};
     use smtgps_wire::policy::{policy_layout, policy_len};
     use smtgps_wire::{Role, controller_len, slice};
-    let core = MdgpsLearner::new(&config)?;
+    let mut core = MdgpsLearner::new(&config)?;
     let shape = core.shape();
     let layout = policy_layout(&config, shape)?;
+    if let (Some(dir), Some(done)) = (&args.out, args.resume_iteration) {
+        let path = smtgps_shared::method::mdgps::state::Keeper::Learner.path(dir, done as usize);
+        let learner = PolicyLearner::load(&path, Some(layout.sizes()))
+            .map_err(|e| ProcessError::Usage(format!("{}: {e}", path.display())))?;
+        if learner.config() != config.policy() {
+            return Err(ProcessError::Usage(format!(
+                "{}: it was written with other [policy] settings than this config's; resume with the config the run wrote",
+                path.display()
+            )));
+        }
+        core.resume(learner);
+        eprintln!("{}: resumed after iteration {done}", crate::WHO);
+    }
     let epoch = args.epoch;
     let node = worker_node(args, Role::EwcLearner)?;
     let tasks = config.run().task_order.len();
@@ -373,6 +403,7 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
             .out
             .as_ref()
             .map(|d| d.join(format!("learner-after-task{tasks}.bin"))),
+        dir: args.out.clone(),
     };
     let rt = Runtime {
         who: crate::WHO,
@@ -401,6 +432,8 @@ struct MdgpsLoop {
     clock: smtgps_process::ComputeClock,
     /// Where the checkpoint after an S-step goes (the one after the last task).
     checkpoint: Option<std::path::PathBuf>,
+    /// The run directory, where the learner's state after each iteration goes.
+    dir: Option<std::path::PathBuf>,
 }
 
 impl Handler for MdgpsLoop {
@@ -421,7 +454,8 @@ impl Handler for MdgpsLoop {
             Ok(done) => {
                 self.job = None;
                 self.clock.total += done.3;
-                finished(&mut self.core, &self.out, done, self.checkpoint.as_deref())?;
+                let files = (self.checkpoint.as_deref(), self.dir.as_deref());
+                finished(&mut self.core, &self.out, done, files)?;
             }
             Err(TryRecvError::Empty) => {}
             Err(TryRecvError::Disconnected) => {

@@ -20,6 +20,7 @@ use smtgps_shared::cost::expansion::CostExpansion;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::rollout::{RolloutId, TaskEnv};
 use smtgps_shared::method::experiment::{make_cost, make_env, starting_controller_beside};
+use smtgps_shared::method::mdgps::state::{Keeper, StateHeader, load_states, save_states};
 use smtgps_shared::method::mdgps::{ConditionState, MdgpsOptions, OnSystem};
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
@@ -69,6 +70,80 @@ impl MdgpsOptimiser {
     /// The run's (T, dX, dU).
     pub fn shape(&self) -> Shape {
         self.shape
+    }
+
+    /// The header of this run's state file after `done` iterations.
+    fn header(&self, done: usize) -> StateHeader {
+        StateHeader {
+            keeper: Keeper::Optimiser,
+            done,
+            shape: self.shape,
+            seed: self.config.run().seed,
+        }
+    }
+
+    /// The iterations every condition of the run has finished (its C-step taken), once each has
+    /// a state.
+    pub fn iterations_done(&self) -> Option<usize> {
+        let all = self.config.run().task_order.len();
+        let first = self.conditions.values().next()?.iteration;
+        (self.conditions.len() == all && self.conditions.values().all(|c| c.iteration == first))
+            .then_some(first as usize)
+    }
+
+    /// Writes every condition's state after `done` iterations into the run directory `dir`
+    /// (`ilqr-after-iterationN.bin`, durably) and removes the one it supersedes.
+    pub fn save(&self, dir: &std::path::Path, done: usize) -> Result<(), ProcessError> {
+        let states: Vec<(u32, &ConditionState)> = self
+            .conditions
+            .iter()
+            .map(|(t, c)| (*t, &c.state))
+            .collect();
+        let path = Keeper::Optimiser.path(dir, done);
+        save_states(&path, self.header(done), &states, ConditionState::encode)
+            .map_err(|e| ProcessError::Internal(e.to_string()))?;
+        smtgps_shared::method::mdgps::state::remove_superseded(Keeper::Optimiser, dir, done);
+        Ok(())
+    }
+
+    /// A resumed run: every condition's state after `done` iterations, read from the run
+    /// directory `dir`; each condition's next controller is then of iteration `done`.
+    pub fn resume(&mut self, dir: &std::path::Path, done: usize) -> Result<(), ProcessError> {
+        let path = Keeper::Optimiser.path(dir, done);
+        let shape = self.shape;
+        let states = load_states(&path, self.header(done), |r| {
+            ConditionState::decode(r, shape)
+        })
+        .map_err(|e| ProcessError::Usage(e.to_string()))?;
+        let (order, conditions) = (&self.config.run().task_order, self.config.conditions());
+        for (task, state) in states {
+            let Some(cond) = order.get(task as usize).and_then(|&c| conditions.get(c)) else {
+                return Err(ProcessError::Usage(format!(
+                    "{}: task {task} is not one of this config's {} (run.task_order); resume with the config the run wrote",
+                    path.display(),
+                    order.len()
+                )));
+            };
+            self.conditions.insert(
+                task,
+                Condition {
+                    condition: cond.clone(),
+                    cost: make_cost(&self.config, cond),
+                    state,
+                    iteration: done as u32,
+                    batch: None,
+                },
+            );
+        }
+        if self.iterations_done() != Some(done) {
+            return Err(ProcessError::Usage(format!(
+                "{}: holds {} conditions, the config has {}",
+                path.display(),
+                self.conditions.len(),
+                order.len()
+            )));
+        }
+        Ok(())
     }
 
     /// A task assignment: task `task` (condition `condition`) is sampled next. Returns its
@@ -224,7 +299,15 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     use smtgps_process::{Runtime, run_worker, worker_node};
     use smtgps_wire::{Role, controller_len};
     let heartbeat = std::time::Duration::from_millis(config.pipeline().heartbeat_ms);
-    let opt = MdgpsOptimiser::new(config)?;
+    let mut opt = MdgpsOptimiser::new(config)?;
+    let saved = match (&args.out, args.resume_iteration) {
+        (Some(dir), Some(done)) => {
+            opt.resume(dir, done as usize)?;
+            eprintln!("{}: resumed after iteration {done}", crate::WHO);
+            done as usize
+        }
+        _ => 0,
+    };
     let shape = opt.shape();
     let epoch = args.epoch;
     let node = worker_node(args, Role::Ilqr)?;
@@ -235,6 +318,8 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
         waiting_dynamics: None,
         waiting_reference: None,
         clock: smtgps_process::ComputeClock::default(),
+        dir: args.out.clone(),
+        saved,
     };
     let rt = Runtime {
         who: crate::WHO,
@@ -260,6 +345,30 @@ struct MdgpsLoop {
     /// The linearisation of a step, waiting (in place) beside its dynamics.
     waiting_reference: Option<Received<slice::PolicyLinearisation>>,
     clock: smtgps_process::ComputeClock,
+    /// The run directory, where the state after each iteration goes.
+    dir: Option<std::path::PathBuf>,
+    /// The iterations done when the state was last written (or resumed from).
+    saved: usize,
+}
+
+impl MdgpsLoop {
+    /// Once every condition has taken iteration k's C-step: the state after it, written before
+    /// the last controller goes out, so that the run can resume from it (a failed write is
+    /// reported, not fatal: the run goes on, resumable from the last state written).
+    fn save_if_done(&mut self) {
+        let (Some(dir), Some(done)) = (&self.dir, self.opt.iterations_done()) else {
+            return;
+        };
+        if done > self.saved {
+            self.saved = done;
+            if let Err(e) = self.opt.save(dir, done) {
+                eprintln!(
+                    "{}: the state after iteration {done} could not be written ({e}); the run goes on, resumable from the last state written",
+                    crate::WHO
+                );
+            }
+        }
+    }
 }
 
 impl Handler for MdgpsLoop {
@@ -302,8 +411,19 @@ impl Handler for MdgpsLoop {
             } else if (hr.task, hr.iteration) == id && self.opt.ready_for(id) {
                 hb.send(ProcessState::Busy)?;
                 let t0 = std::time::Instant::now();
-                let step = self.opt.on_step(id, &d.dynamics()?, r.controller()?);
+                let failed = match self.opt.on_step(id, &d.dynamics()?, r.controller()?) {
+                    Step::Failed(id, e) => Some(Step::Failed(id, e)),
+                    Step::Controller(..) => None,
+                    Step::NotReady => Some(Step::NotReady),
+                };
+                if failed.is_none() {
+                    self.save_if_done();
+                }
                 self.clock.total += t0.elapsed();
+                let step = failed.unwrap_or_else(|| match self.opt.controller(id.0) {
+                    Some((at, c)) => Step::Controller(at, c),
+                    None => Step::NotReady,
+                });
                 crate::publish(&self.out, self.shape, step)?;
                 self.waiting_dynamics = None;
                 self.waiting_reference = None;

@@ -28,6 +28,34 @@ fn mult(v: f64, digits: usize) -> String {
     }
 }
 
+/// The first line of `mdgps.csv`.
+const HEADER: &str =
+    "iteration,condition,mean_cost,successes,samples,policy_final_error,policy_success,step_mult\n";
+
+/// How many iterations `mdgps.csv`'s `text` holds whole, from iteration 0 on: each with the
+/// rows of all `units` conditions, in order. Err says what is wrong with the file.
+pub fn completed_iterations(text: &str, units: usize) -> Result<usize, String> {
+    let Some(rows) = text.strip_prefix(HEADER) else {
+        return Err("its first line is not this build's mdgps.csv header".into());
+    };
+    let mut seen = 0usize;
+    for (i, line) in rows.lines().enumerate() {
+        let mut fields = line.split(',');
+        let number = |f: Option<&str>| f.and_then(|v| v.parse::<usize>().ok());
+        let (k, m) = (number(fields.next()), number(fields.next()));
+        if (k, m) != (Some(i / units.max(1)), Some(i % units.max(1))) || units == 0 {
+            return Err(format!(
+                "row {} is {line:?}; iteration {} condition {} was expected there",
+                i + 2,
+                i / units.max(1),
+                i % units.max(1)
+            ));
+        }
+        seen = i + 1;
+    }
+    Ok(seen / units.max(1))
+}
+
 impl MdgpsLog {
     /// Into `dir`, N = `samples` per iteration; its clock starts now.
     pub fn new(dir: &Path, samples: usize) -> Self {
@@ -35,11 +63,32 @@ impl MdgpsLog {
             dir: dir.to_path_buf(),
             samples,
             start: Instant::now(),
-            csv: String::from(
-                "iteration,condition,mean_cost,successes,samples,policy_final_error,policy_success,step_mult\n",
-            ),
+            csv: String::from(HEADER),
             last: Vec::new(),
         }
+    }
+
+    /// A resumed run's log in `dir`: `mdgps.csv`'s rows of its first `done` iterations over
+    /// `units` conditions are kept (the rest, of an iteration cut short, are dropped and made
+    /// again); its clock starts now.
+    pub fn resumed(dir: &Path, samples: usize, units: usize, done: usize) -> Result<Self, String> {
+        let path = dir.join("mdgps.csv");
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let whole =
+            completed_iterations(&text, units).map_err(|e| format!("{}: {e}", path.display()))?;
+        if whole < done {
+            return Err(format!(
+                "{}: holds {whole} whole iterations, the run resumes after {done}",
+                path.display()
+            ));
+        }
+        let mut log = MdgpsLog::new(dir, samples);
+        for line in text.lines().skip(1).take(done * units) {
+            log.csv.push_str(line);
+            log.csv.push('\n');
+        }
+        Ok(log)
     }
 
     /// One iteration: its rows of `mdgps.csv` (the file rewritten); returns its progress line.
@@ -66,7 +115,9 @@ impl MdgpsLog {
             r.conditions.iter().map(|c| c.successes).collect::<Vec<_>>(),
             r.conditions.len()
         );
-        let _ = std::fs::write(self.dir.join("mdgps.csv"), &self.csv);
+        // Whole or absent after a kill: a resumed run reads it.
+        let _ =
+            smtgps_shared::durable::write_durably(&self.dir.join("mdgps.csv"), self.csv.as_bytes());
         self.last = r.conditions.clone();
         line
     }

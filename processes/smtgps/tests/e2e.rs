@@ -2488,11 +2488,128 @@ fn mdgps_through_the_workers_equals_the_single_process_loop() {
         let md = String::from_utf8(read(&out, "results.md")).unwrap();
         assert!(md.starts_with("# smtgps MDGPS baseline"), "{md}");
     }
-    // An MDGPS run is not resumable: the refusal says so.
-    let o = run(&config, &["--resume", "--out", "proc-1"], &dir);
-    assert!(!o.status.success());
+    // A finished MDGPS run resumed makes its last iteration again, from the states after the
+    // one before, and ends where it ended.
+    let out = dir.join("proc-1");
+    let before = read(&out, "learner-after-task2.bin");
+    let o = run(&config, &["--resume", "--out", out.to_str().unwrap()], &dir);
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("MDGPS") && e.contains("resumed"), "{e}");
+    assert!(o.status.success(), "{e}");
+    assert!(e.contains("going on after iteration 2 of 3"), "{e}");
+    assert_eq!(read(&out, "learner-after-task2.bin"), before);
+    assert_eq!(
+        without_step_mult(&String::from_utf8(read(&out, "mdgps.csv")).unwrap()),
+        without_step_mult(&lib_csv)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// How many whole MDGPS iterations (all `units` conditions' rows) a run's `mdgps.csv` holds.
+fn mdgps_iterations(run_dir: &Path, units: usize) -> usize {
+    let text = std::fs::read_to_string(run_dir.join("mdgps.csv")).unwrap_or_default();
+    text.lines().count().saturating_sub(1) / units
+}
+
+/// An MDGPS run goes on where it stopped, like any method: killed whole (`kill -9` of its
+/// process group, a power cut) mid-iteration, `--resume` continues after its last whole
+/// iteration from the ilqr's, the fitter's and the learner's states; a worker killed with -9
+/// restarts every worker from there. Each ends with the undisturbed run's `mdgps.csv` and
+/// policy, byte for byte.
+#[test]
+fn an_mdgps_run_killed_or_losing_a_worker_goes_on_to_the_undisturbed_results() {
+    use std::os::unix::process::CommandExt as _;
+    if !workers_present() {
+        return;
+    }
+    let dir = scratch("mdgps-resume");
+    let config = short_variant(
+        &dir,
+        "pendulum-mdgps-resume.toml",
+        &[
+            ("mode = \"smtgps\"", "mode = \"mdgps\""),
+            ("\n[mdgps]\n", "\n[mdgps]\niterations = 6\n"),
+            ("policy_steps = 2000", "policy_steps = 300"),
+        ],
+    );
+    let pid = std::process::id();
+    let calm = run_to_end(&config, &dir, "md-calm");
+    let run_dir = |name: &str| dir.join("runs").join(name);
+    let read = |name: &str, f: &str| std::fs::read(run_dir(name).join(f)).unwrap();
+    let files = ["mdgps.csv", "learner-after-task2.bin"];
+    // Only the newest two states of each worker are kept.
+    let kept: Vec<String> = std::fs::read_dir(run_dir(&calm))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("-after-iteration"))
+        .collect();
+    assert_eq!(kept.len(), 6, "{kept:?}");
+
+    // Killed whole in iteration 3 (2 whole iterations in mdgps.csv).
+    let name = format!("e2e-md-cut-{pid}");
+    let mut job = Command::new(smtgps())
+        .arg("run")
+        .arg(&config)
+        .args(["--run", &name])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while mdgps_iterations(&run_dir(&name), 2) < 2 {
+        assert!(start.elapsed() < Duration::from_secs(60), "no iteration 2");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let workers: Vec<u32> = {
+        let text = std::fs::read_to_string(run_dir(&name).join("status.json")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["workers"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|w| w["pid"].as_u64().map(|p| p as u32))
+            .collect()
+    };
+    assert!(kill("9", &format!("-{}", job.id())));
+    let _ = job.wait();
+    fault_schedule::wait_gone(&workers, "the cut MDGPS run", Duration::from_secs(20));
+    let o = run(&config, &["--run", &name, "--resume"], &dir);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("going on after iteration") && stderr.contains("resumed after iteration"),
+        "{stderr}"
+    );
+    for f in files {
+        assert!(read(&calm, f) == read(&name, f), "{f} differs ({stderr})");
+    }
+
+    // The ilqr killed with -9 in iteration 4: every worker restarts from the states.
+    let hit = format!("e2e-md-hit-{pid}");
+    let (mut job, log) = spawn_logged(&config, &hit, &dir);
+    let status = run_dir(&hit).join("status.json");
+    let hit_dir = run_dir(&hit);
+    let ilqr = worker_pid(&status, "smtgps-ilqr", |_| {
+        mdgps_iterations(&hit_dir, 2) >= 3
+    });
+    assert!(kill("9", &ilqr.to_string()));
+    assert!(
+        job.wait().unwrap().success(),
+        "{}",
+        std::fs::read_to_string(&log).unwrap()
+    );
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        stderr.contains("restarting every worker (restart 1 of")
+            && stderr.contains("resuming after iteration"),
+        "{stderr}"
+    );
+    for f in files {
+        assert!(read(&calm, f) == read(&hit, f), "{f} differs ({stderr})");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -22,6 +22,7 @@ use smtgps_wire::Phase;
 use crate::Supervisor;
 use crate::plan::Batch;
 use crate::serve::{self, Sampled, Task};
+use crate::startup::Resume;
 
 /// Runs `sup`'s method on every unit of `run.task_order` (after the rows `done` of a resumed
 /// run) and writes the results files as units and iterations close; returns one row per unit.
@@ -38,13 +39,23 @@ pub(crate) fn drive(
         // A resumed run: the learner publishes its checkpoint's policy on start.
         serve::wait_for_resumed_policy(sup, rows.len() as u32 - 1)?;
     }
-    let mut method = choice::for_config(&sup.config, rows.len(), true);
+    // An all-at-once method resumed after `iterations` (its workers read their states).
+    let iterations = match &sup.spawn.resume {
+        Some(Resume::AfterIteration(k)) => *k as usize,
+        _ => 0,
+    };
+    let mut method = choice::for_config(&sup.config, rows.len().max(iterations), true);
     let word = if method.serving().all_at_once {
         "condition"
     } else {
         "task"
     };
-    let mut log = MdgpsLog::new(dir, n as usize);
+    let mut log = if iterations > 0 {
+        let units = sup.config.run().task_order.len();
+        MdgpsLog::resumed(dir, n as usize, units, iterations).map_err(ProcessError::Usage)?
+    } else {
+        MdgpsLog::new(dir, n as usize)
+    };
     let mut sampled = vec![Sampled::default(); method.units()];
     let mut batch: Option<Batch> = None;
     let mut train_points = 0;

@@ -210,11 +210,17 @@ fn restart(
     let config = sup.config.clone();
     let (rows, resume) = startup::recovery_point(dir, &config, layout)?;
     match &resume {
-        Some((file, task)) => eprintln!(
+        Some(startup::Resume::AfterTask(file, task)) => eprintln!(
             "smtgps: resuming after task {} from {}",
             task + 1,
             file.display()
         ),
+        Some(startup::Resume::AfterIteration(n)) => {
+            eprintln!("smtgps: resuming after iteration {n} from the workers' states")
+        }
+        None if smtgps_shared::method::choice::serving(&config).all_at_once => {
+            eprintln!("smtgps: starting again from the first iteration")
+        }
         None => eprintln!("smtgps: starting again from the first task"),
     }
     std::thread::sleep(Duration::from_millis(config.pipeline().restart_backoff_ms));
@@ -245,8 +251,7 @@ fn hold_tests(config: &Config, dir: &std::path::Path) -> Result<Vec<hold::Hold>,
 }
 
 /// The sampler processes of a run of `config` under `opts`, once the options are checked
-/// (`--samplers` in range; no `--resume` of an MDGPS run, which keeps no checkpoint between
-/// iterations).
+/// (`--samplers` in range; no `--resume` of a method that cannot go on where it stopped).
 fn checked_samplers(opts: &RunOptions, config: &Config) -> Result<usize, ProcessError> {
     let n = opts.samplers.unwrap_or(config.pipeline().samplers);
     if n == 0 || n > smtgps_wire::MAX_SAMPLERS {
@@ -333,7 +338,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, ProcessError> {
         };
         if !resumes {
             let why = format!(
-                "{lost}; a run of {} ([policy] mode = \"{}\") does not recover a lost worker (it keeps no checkpoint between iterations): start it again",
+                "{lost}; a run of {} ([policy] mode = \"{}\") does not recover a lost worker: start it again",
                 config.policy().mode.label(),
                 config.policy().mode.name()
             );

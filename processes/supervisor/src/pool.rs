@@ -173,22 +173,33 @@ pub(crate) struct Spawn {
     pub(crate) run: String,
     pub(crate) epoch: u64,
     pub(crate) out: PathBuf,
-    /// A resumed run: the learner's checkpoint and the last task it was trained on.
-    pub(crate) resume: Option<(PathBuf, u32)>,
+    /// A resumed run: where it goes on from.
+    pub(crate) resume: Option<crate::startup::Resume>,
 }
 
 fn spawn(s: &Spawn, bin: &str, instance: u32) -> Result<Child, ProcessError> {
+    use crate::startup::Resume;
     let path = s
         .bin_dir
         .join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
     let (config, run, epoch) = (&s.config, s.run.as_str(), s.epoch);
     let mut cmd = Command::new(&path);
-    if bin == "smtgps-ewc-learner"
-        && let Some((file, task)) = &s.resume
-    {
-        cmd.arg("--resume-from")
-            .arg(file)
-            .args(["--resume-task", &task.to_string()]);
+    match &s.resume {
+        Some(Resume::AfterTask(file, task)) if bin == "smtgps-ewc-learner" => {
+            cmd.arg("--resume-from")
+                .arg(file)
+                .args(["--resume-task", &task.to_string()]);
+        }
+        // The workers that keep state between iterations read it from the run directory.
+        Some(Resume::AfterIteration(done))
+            if matches!(
+                bin,
+                "smtgps-ewc-learner" | "smtgps-ilqr" | "smtgps-dynamics-fitter"
+            ) =>
+        {
+            cmd.args(["--resume-iteration", &done.to_string()]);
+        }
+        _ => {}
     }
     cmd.arg("--config")
         .arg(config)

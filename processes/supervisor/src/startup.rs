@@ -220,12 +220,16 @@ pub(crate) fn prepare_run_dir(
 /// Where a resumed run continues: the results rows of the tasks before its last checkpoint and
 /// (the checkpoint, the last task it was trained on), or no rows and None when no task has both
 /// yet (the run then starts from the beginning). The checkpoint must load with this config's
-/// network and hold this config's `[policy]` settings; the results must cover those tasks.
+/// network and hold this config's `[policy]` settings; the results must cover those tasks. An
+/// all-at-once method goes on after its last whole iteration instead ([`iteration_point`]).
 pub(crate) fn resume_point(
     dir: &Path,
     config: &Config,
     layout: &smtgps_shared::policy::MlpLayout,
 ) -> Result<(Vec<smtgps_outputs::results::TaskResult>, Option<Resume>), ProcessError> {
+    if smtgps_shared::method::choice::serving(config).all_at_once {
+        return iteration_point(dir, config, layout, "--resume");
+    }
     let tasks = config.run().task_order.len();
     // A task's checkpoint is written when its S-step ends, its results row when its report is
     // out (after the next task's local loop): the run resumes after the last task with both.
@@ -247,26 +251,118 @@ pub(crate) fn resume_point(
         dir.display(),
         checkpoint.display()
     );
-    Ok((rows, Some((checkpoint, n as u32 - 1))))
+    Ok((rows, Some(Resume::AfterTask(checkpoint, n as u32 - 1))))
 }
 
-/// A resumed learner's checkpoint and the last task it was trained on (0-based).
-pub(crate) type Resume = (PathBuf, u32);
+/// Where a resumed run goes on from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) enum Resume {
+    /// A sequential method, after a task: the learner's checkpoint and the last task it was
+    /// trained on (0-based).
+    AfterTask(PathBuf, u32),
+    /// An all-at-once method, after this many iterations: the ilqr, the fitter and the learner
+    /// read their states after them from the run directory.
+    AfterIteration(u32),
+}
 
 /// Where a run that lost a worker continues: after the last task its `results.csv` holds (its
 /// checkpoint `learner-after-taskN.bin` is written before the row), or from the start when it
-/// holds none.
+/// holds none; an all-at-once method after its last whole iteration ([`iteration_point`]).
 pub(crate) fn recovery_point(
     dir: &Path,
     config: &Config,
     layout: &smtgps_shared::policy::MlpLayout,
 ) -> Result<(Vec<smtgps_outputs::results::TaskResult>, Option<Resume>), ProcessError> {
+    if smtgps_shared::method::choice::serving(config).all_at_once {
+        return iteration_point(dir, config, layout, "restart");
+    }
     let n = results_rows(dir)?;
     if n == 0 {
         return Ok((Vec::new(), None));
     }
     let (rows, checkpoint) = resume_at(dir, config, layout, n, "restart")?;
-    Ok((rows, Some((checkpoint, n as u32 - 1))))
+    Ok((rows, Some(Resume::AfterTask(checkpoint, n as u32 - 1))))
+}
+
+/// Where a run of an all-at-once method (MDGPS) goes on: after the last iteration n whose rows
+/// `mdgps.csv` holds whole and whose three state files (`shared::method::mdgps::state`) are
+/// there and read back under this config; or from the start when there is none. The last
+/// iteration is always made again, so that the run's final rows come from its own evaluation.
+fn iteration_point(
+    dir: &Path,
+    config: &Config,
+    layout: &smtgps_shared::policy::MlpLayout,
+    what: &str,
+) -> Result<(Vec<smtgps_outputs::results::TaskResult>, Option<Resume>), ProcessError> {
+    use smtgps_shared::method::mdgps::state::Keeper;
+    let units = config.run().task_order.len();
+    let iterations = config.mdgps_options().iterations;
+    let csv = dir.join("mdgps.csv");
+    let whole = match std::fs::read_to_string(&csv) {
+        Ok(text) => smtgps_outputs::mdgps_log::completed_iterations(&text, units)
+            .map_err(|e| ProcessError::Usage(format!("{what}: {}: {e}", csv.display())))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+        Err(e) => return Err(ProcessError::io(csv.display(), e)),
+    };
+    let Some(n) = (1..=whole.min(iterations.saturating_sub(1)))
+        .rev()
+        .find(|&n| Keeper::ALL.iter().all(|k| k.path(dir, n).is_file()))
+    else {
+        eprintln!(
+            "smtgps: {what} of {}: no iteration has its row in mdgps.csv and its states (ilqr-, fitter- and learner-after-iterationN.bin) yet, so the run starts from the beginning",
+            dir.display()
+        );
+        return Ok((Vec::new(), None));
+    };
+    check_iteration_states(dir, config, layout, n, what)?;
+    eprintln!(
+        "smtgps: {what} of {}: going on after iteration {n} of {iterations}",
+        dir.display()
+    );
+    Ok((Vec::new(), Some(Resume::AfterIteration(n as u32))))
+}
+
+/// The three states after `n` iterations in `dir` read back under `config` as the workers will
+/// read them, so that a file of another run or a damaged one is refused here, by name.
+fn check_iteration_states(
+    dir: &Path,
+    config: &Config,
+    layout: &smtgps_shared::policy::MlpLayout,
+    n: usize,
+    what: &str,
+) -> Result<(), ProcessError> {
+    use smtgps_shared::method::mdgps::ConditionState;
+    use smtgps_shared::method::mdgps::state::{Keeper, StateHeader, load_states};
+    use smtgps_shared::model::dynamics::GmmPrior;
+    let shape = smtgps_process::shape_of(make_env(config)?.as_ref());
+    let header = |keeper| StateHeader {
+        keeper,
+        done: n,
+        shape,
+        seed: config.run().seed,
+    };
+    let refuse = |e: String| ProcessError::Usage(format!("{what}: {e}"));
+    let path = Keeper::Optimiser.path(dir, n);
+    load_states(&path, header(Keeper::Optimiser), |r| {
+        ConditionState::decode(r, shape)
+    })
+    .map_err(|e| refuse(e.to_string()))?;
+    let options = config.dynamics().prior_options();
+    let path = Keeper::Fitter.path(dir, n);
+    load_states(&path, header(Keeper::Fitter), |r| {
+        GmmPrior::decode(r, options, shape)
+    })
+    .map_err(|e| refuse(e.to_string()))?;
+    let path = Keeper::Learner.path(dir, n);
+    let learner = smtgps_shared::policy::PolicyLearner::load(&path, Some(layout.sizes()))
+        .map_err(|e| refuse(format!("{}: {e}", path.display())))?;
+    if learner.config() != config.policy() {
+        return Err(refuse(format!(
+            "{}: it was written with other [policy] settings than this config's",
+            path.display()
+        )));
+    }
+    Ok(())
 }
 
 /// How many task rows the run's `results.csv` holds (0 when there is none yet).
@@ -320,10 +416,12 @@ fn resume_at(
 
 /// Whether `name` is a file a run writes into its directory.
 fn is_run_file(name: &str) -> bool {
+    use smtgps_shared::method::mdgps::state::Keeper;
     matches!(
         name,
-        "config.toml" | "results.md" | "results.csv" | "timings.md" | "status.json"
+        "config.toml" | "results.md" | "results.csv" | "mdgps.csv" | "timings.md" | "status.json"
     ) || (name.starts_with("learner-after-task") && name.ends_with(".bin"))
+        || Keeper::ALL.iter().any(|k| k.owns(name))
         || ((name.starts_with("compute-") || name.starts_with("steps-")) && name.ends_with(".txt"))
         || (name.starts_with("task-steps-") && name.ends_with(".tsv"))
 }

@@ -8,7 +8,8 @@ use crate::method::request::Serving;
 use crate::method::smtgps::SmtGps;
 use crate::policy::Mode;
 
-/// The method `config`'s `[policy] mode` names, at task `first` (`first` > 0: a resumed run);
+/// The method `config`'s `[policy] mode` names, after `first` units of progress (`first` > 0:
+/// a resumed run; tasks done for a sequential method, iterations done for an all-at-once one);
 /// `untrained`: the policy has not been trained yet.
 pub fn for_config(config: &Config, first: usize, untrained: bool) -> Box<dyn Method> {
     let ilqr = config.ilqr();
@@ -17,6 +18,11 @@ pub fn for_config(config: &Config, first: usize, untrained: bool) -> Box<dyn Met
     match config.policy().mode {
         Mode::Smtgps => Box::new(smtgps()),
         Mode::Policy1 => Box::new(Policy1(smtgps())),
+        Mode::Mdgps if first > 0 => Box::new(Mdgps::resumed(
+            tasks,
+            config.mdgps_options().iterations,
+            first,
+        )),
         Mode::Mdgps => Box::new(Mdgps::new(
             tasks,
             config.mdgps_options().iterations,

@@ -129,7 +129,9 @@ pub struct Serving {
     pub anchors: bool,
     /// Tasks can be added while the job runs (`smtgps task add`).
     pub grows: bool,
-    /// A stopped run can go on from its last finished unit (`--resume`).
+    /// A stopped run can go on where it stopped (`--resume`, and a restart after a lost
+    /// worker): from its last finished task, or for an all-at-once method from its last
+    /// finished iteration, whose states the workers keep (`mdgps::state`).
     pub resumes: bool,
 }
 
@@ -142,12 +144,13 @@ impl Serving {
         grows: true,
         resumes: true,
     };
-    /// Every unit at once from the start, no anchors, nothing added, no resume (MDGPS).
+    /// Every unit at once from the start, no anchors, nothing added, a stopped run going on
+    /// from its last finished iteration (MDGPS).
     pub const ALL_AT_ONCE: Serving = Serving {
         all_at_once: true,
         anchors: false,
         grows: false,
-        resumes: false,
+        resumes: true,
     };
 }
 

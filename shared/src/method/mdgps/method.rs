@@ -35,6 +35,19 @@ impl Mdgps {
     }
 }
 
+impl Mdgps {
+    /// A resumed run of `iterations` over `units` conditions, `done` of them over: the first
+    /// request is iteration `done`'s first unit.
+    pub fn resumed(units: usize, iterations: usize, done: usize) -> Self {
+        Mdgps {
+            schedule: Schedule::resumed(units, iterations, done),
+            units,
+            iterations,
+            half_done: false,
+        }
+    }
+}
+
 impl Method for Mdgps {
     fn name(&self) -> &'static str {
         "mdgps"
@@ -192,7 +205,7 @@ mod tests {
             ]
         );
         let s = Mdgps::new(2, 1, true).serving();
-        assert!(s.all_at_once && !s.grows && !s.resumes && !s.anchors);
+        assert!(s.all_at_once && !s.grows && s.resumes && !s.anchors);
         assert!(
             m.feed(Done::Begun).is_err(),
             "nothing is asked once finished"

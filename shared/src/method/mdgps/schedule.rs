@@ -57,6 +57,22 @@ impl Schedule {
         }
     }
 
+    /// A resumed run: `done` of the `iterations` are over (their states kept), so the next step
+    /// is iteration `done`'s first sample, with no catch-up; finished if none is left.
+    pub fn resumed(conditions: usize, iterations: usize, done: usize) -> Self {
+        let mut s = Schedule::new(conditions, iterations, false);
+        if done >= iterations {
+            s.next = Next::Finished;
+        } else if s.next != Next::Finished {
+            s.iteration = done;
+            s.next = Next::Sample {
+                condition: 0,
+                iteration: done,
+            };
+        }
+        s
+    }
+
     /// What comes next.
     pub fn next(&self) -> Next {
         self.next
@@ -141,6 +157,30 @@ mod tests {
         // A trained policy is linearised as it is: no catch-up.
         assert!(!steps(2, 2, false).contains(&CatchUp));
         assert_eq!(steps(2, 2, false).len(), 12);
+    }
+
+    #[test]
+    fn a_resumed_schedule_takes_the_remaining_iterations_steps_exactly() {
+        for done in 0..3 {
+            let mut s = Schedule::resumed(2, 3, done);
+            let mut rest = Vec::new();
+            while s.next() != Next::Finished {
+                rest.push(s.next());
+                s.done();
+            }
+            let all = steps(2, 3, true);
+            let from = all
+                .iter()
+                .position(|&n| {
+                    n == Next::Sample {
+                        condition: 0,
+                        iteration: done,
+                    }
+                })
+                .expect("present");
+            assert_eq!(rest, all[from..], "after {done}");
+        }
+        assert_eq!(Schedule::resumed(2, 3, 3).next(), Next::Finished);
     }
 
     #[test]
