@@ -160,3 +160,56 @@ impl MdgpsLog {
         std::fs::write(self.dir.join("results.md"), md)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn whole_iterations_are_counted_and_a_foreign_file_is_refused() {
+        let row = |k: usize, m: usize| format!("{k},{m},1.000000,2,10,0.500000,no,\n");
+        let mut text = HEADER.to_string();
+        assert_eq!(completed_iterations(&text, 2), Ok(0));
+        for (k, m) in [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0)] {
+            text.push_str(&row(k, m));
+        }
+        // Iteration 2 has one of its two rows: two whole iterations.
+        assert_eq!(completed_iterations(&text, 2), Ok(2));
+        assert_eq!(completed_iterations(&text, 1).map_err(|_| ()), Err(()));
+        let out_of_order = format!("{HEADER}{}{}", row(0, 1), row(0, 0));
+        let e = completed_iterations(&out_of_order, 2).unwrap_err();
+        assert!(e.contains("row 2") && e.contains("condition 0"), "{e}");
+        assert!(completed_iterations("iteration,task\n", 2).is_err());
+
+        // A resumed log keeps the whole iterations asked for and writes on after them.
+        let dir = std::env::temp_dir().join(format!("smtgps-mdgps-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("mdgps.csv"), &text).unwrap();
+        assert!(
+            MdgpsLog::resumed(&dir, 10, 2, 3).is_err(),
+            "only 2 are whole"
+        );
+        let mut log = MdgpsLog::resumed(&dir, 10, 2, 1).unwrap();
+        let report = |c| ConditionReport {
+            condition: c,
+            mean_cost: 1.0,
+            successes: 2,
+            policy_error: 0.5,
+            policy_success: false,
+            step_mult: f64::NAN,
+        };
+        log.observe(&IterationReport {
+            iteration: 1,
+            conditions: vec![report(0), report(1)],
+        });
+        let written = std::fs::read_to_string(dir.join("mdgps.csv")).unwrap();
+        assert_eq!(
+            written,
+            text.lines()
+                .take(5)
+                .map(|l| format!("{l}\n"))
+                .collect::<String>()
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

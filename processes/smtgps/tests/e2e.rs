@@ -2610,6 +2610,19 @@ fn an_mdgps_run_killed_or_losing_a_worker_goes_on_to_the_undisturbed_results() {
     for f in files {
         assert!(read(&calm, f) == read(&hit, f), "{f} differs ({stderr})");
     }
+
+    // A damaged state is refused by name before any worker starts, and nothing is archived.
+    let state = run_dir(&calm).join("ilqr-after-iteration5.bin");
+    let bytes = std::fs::read(&state).unwrap();
+    std::fs::write(&state, &bytes[..bytes.len() / 2]).unwrap();
+    let o = run(&config, &["--run", &calm, "--resume"], &dir);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("ilqr-after-iteration5.bin") && stderr.contains("truncated"),
+        "{stderr}"
+    );
+    assert!(run_dir(&calm).join("mdgps.csv").is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
