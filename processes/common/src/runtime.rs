@@ -140,6 +140,26 @@ pub struct Runtime<'a> {
     pub heartbeat: Duration,
 }
 
+impl<'a> Runtime<'a> {
+    /// The loop of `who` on `node` in run epoch `epoch`, for slices of `shape`, with a
+    /// heartbeat every `heartbeat`.
+    pub fn new(
+        who: &'a str,
+        node: &'a WireNode,
+        epoch: u64,
+        shape: Shape,
+        heartbeat: Duration,
+    ) -> Self {
+        Runtime {
+            who,
+            node,
+            epoch,
+            shape,
+            heartbeat,
+        }
+    }
+}
+
 /// Why a worker's loop ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stopped {

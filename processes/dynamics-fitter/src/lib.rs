@@ -334,13 +334,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         fitter.saved = done as usize;
         eprintln!("{WHO}: resumed after iteration {done}");
     }
-    let rt = Runtime {
-        who: WHO,
-        node: &node,
-        epoch,
-        shape,
-        heartbeat,
-    };
+    let rt = Runtime::new(WHO, &node, epoch, shape, heartbeat);
     run_worker(rt, &mut fitter)?;
     fitter.clock.write(args, Role::DynamicsFitter);
     Ok(())

@@ -98,42 +98,45 @@ pub enum Poll {
     Failed(StageId, String),
 }
 
-impl Learner {
-    /// From the config.
-    pub fn new(config: &Config) -> Result<Self, ProcessError> {
-        let env = make_env(config)?;
-        let shape = shape_of(env.as_ref());
-        let learner = PolicyLearner::new(shape.dx, shape.du, config.policy().clone())?;
-        Ok(Learner {
-            env,
-            ilqr: config.ilqr().clone(),
-            shape,
-            total: config.ilqr().samples + config.pipeline().collect_samples,
-            limits: config.action_limits(),
-            learner: Some(learner),
-            controller: None,
-            batch: None,
-            go: None,
-            training: None,
-            trained: None,
-            failed: None,
-        })
-    }
+/// What a learner's core takes from the messages it reads, under either method (the Algorithm
+/// 2 [`Learner`] and [`mdgps::MdgpsLearner`]).
+pub trait Inputs {
+    /// A local controller of (task, iteration).
+    fn on_controller(&mut self, id: StageId, c: &ControllerSlices<'_>);
+    /// A trajectory.
+    fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>);
+    /// A control message: a go-ahead.
+    fn on_control(&mut self, c: &Control);
+}
 
-    /// The run's shape.
-    pub fn shape(&self) -> Shape {
-        self.shape
+/// One message of the learner's inputs into `core`.
+fn take_input(
+    core: &mut impl Inputs,
+    input: smtgps_process::Input,
+) -> Result<smtgps_process::Flow, ProcessError> {
+    use smtgps_process::Input;
+    match input {
+        Input::Controller(m) if m.header().is_ok() => {
+            let h = *m.header();
+            core.on_controller((h.task, h.iteration), &m.controller()?);
+        }
+        Input::Trajectory(m) => core.on_trajectory(m.header(), &m.trajectory()?),
+        Input::Control(c) => core.on_control(&c),
+        _ => {}
     }
+    Ok(smtgps_process::Flow::Continue)
+}
 
+impl Inputs for Learner {
     /// A local controller (copied: it is needed after newer messages arrive).
-    pub fn on_controller(&mut self, id: StageId, c: &ControllerSlices<'_>) {
+    fn on_controller(&mut self, id: StageId, c: &ControllerSlices<'_>) {
         if self.controller.as_ref().is_none_or(|(cid, _)| id > *cid) {
             self.controller = Some((id, c.to_owned()));
         }
     }
 
     /// A trajectory: training samples 0..N + collect of the newest iteration are kept.
-    pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) {
+    fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) {
         if h.flags & FLAG_EVALUATION != 0 {
             return;
         }
@@ -165,10 +168,38 @@ impl Learner {
     }
 
     /// A control message: the go-ahead to train on (task, iteration).
-    pub fn on_control(&mut self, c: &Control) {
+    fn on_control(&mut self, c: &Control) {
         if c.sets_phase(Phase::PolicyTraining) {
             self.go = Some((c.task, c.iteration));
         }
+    }
+}
+
+impl Learner {
+    /// From the config.
+    pub fn new(config: &Config) -> Result<Self, ProcessError> {
+        let env = make_env(config)?;
+        let shape = shape_of(env.as_ref());
+        let learner = PolicyLearner::new(shape.dx, shape.du, config.policy().clone())?;
+        Ok(Learner {
+            env,
+            ilqr: config.ilqr().clone(),
+            shape,
+            total: config.ilqr().samples + config.pipeline().collect_samples,
+            limits: config.action_limits(),
+            learner: Some(learner),
+            controller: None,
+            batch: None,
+            go: None,
+            training: None,
+            trained: None,
+            failed: None,
+        })
+    }
+
+    /// The run's shape.
+    pub fn shape(&self) -> Shape {
+        self.shape
     }
 
     /// How many of the go-ahead's samples are in.

@@ -72,6 +72,47 @@ pub struct MdgpsLearner {
     trained: Option<(u32, Vec<f64>)>,
 }
 
+impl crate::Inputs for MdgpsLearner {
+    /// A local controller: each condition's latest is kept (copied: it is needed after newer
+    /// messages arrive).
+    fn on_controller(&mut self, id: StageId, c: &ControllerSlices<'_>) {
+        self.controllers.insert(id.0, (id, c.to_owned()));
+    }
+
+    /// A trajectory: samples 0..N of each condition's latest iteration are kept.
+    fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) {
+        if h.flags & FLAG_EVALUATION != 0 || !h.is_ok() || h.sample as usize >= self.n {
+            return;
+        }
+        let n = self.n;
+        let entry = self
+            .samples
+            .entry(h.task)
+            .or_insert_with(|| (h.iteration, vec![None; n]));
+        if entry.0 > h.iteration {
+            return;
+        }
+        if entry.0 < h.iteration {
+            *entry = (h.iteration, vec![None; n]);
+        }
+        let slot = &mut entry.1[h.sample as usize];
+        if slot.is_none() {
+            *slot = Some(tr.to_owned());
+        }
+    }
+
+    /// A control message: a go-ahead.
+    fn on_control(&mut self, c: &Control) {
+        if c.sets_phase(Phase::LocalOptimisation) {
+            self.linearise = Some((c.task, c.iteration));
+        } else if c.sets_phase(Phase::CatchUp) {
+            self.train = Some(Training::CatchUp);
+        } else if c.sets_phase(Phase::PolicyTraining) {
+            self.train = Some(Training::Iteration(c.iteration));
+        }
+    }
+}
+
 impl MdgpsLearner {
     /// From the config.
     pub fn new(config: &Config) -> Result<Self, ProcessError> {
@@ -108,45 +149,6 @@ impl MdgpsLearner {
     pub fn resume(&mut self, learner: PolicyLearner) {
         self.learner = Some(learner);
         self.caught_up = true;
-    }
-
-    /// A local controller: each condition's latest is kept (copied: it is needed after newer
-    /// messages arrive).
-    pub fn on_controller(&mut self, id: StageId, c: &ControllerSlices<'_>) {
-        self.controllers.insert(id.0, (id, c.to_owned()));
-    }
-
-    /// A trajectory: samples 0..N of each condition's latest iteration are kept.
-    pub fn on_trajectory(&mut self, h: &Header, tr: &TrajectorySlices<'_>) {
-        if h.flags & FLAG_EVALUATION != 0 || !h.is_ok() || h.sample as usize >= self.n {
-            return;
-        }
-        let n = self.n;
-        let entry = self
-            .samples
-            .entry(h.task)
-            .or_insert_with(|| (h.iteration, vec![None; n]));
-        if entry.0 > h.iteration {
-            return;
-        }
-        if entry.0 < h.iteration {
-            *entry = (h.iteration, vec![None; n]);
-        }
-        let slot = &mut entry.1[h.sample as usize];
-        if slot.is_none() {
-            *slot = Some(tr.to_owned());
-        }
-    }
-
-    /// A control message: a go-ahead.
-    pub fn on_control(&mut self, c: &Control) {
-        if c.sets_phase(Phase::LocalOptimisation) {
-            self.linearise = Some((c.task, c.iteration));
-        } else if c.sets_phase(Phase::CatchUp) {
-            self.train = Some(Training::CatchUp);
-        } else if c.sets_phase(Phase::PolicyTraining) {
-            self.train = Some(Training::Iteration(c.iteration));
-        }
     }
 
     /// Condition `task`'s complete samples of `iteration`, if they are in.
@@ -405,13 +407,13 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
             .map(|d| d.join(format!("learner-after-task{tasks}.bin"))),
         dir: args.out.clone(),
     };
-    let rt = Runtime {
-        who: crate::WHO,
-        node: &node,
+    let rt = Runtime::new(
+        crate::WHO,
+        &node,
         epoch,
         shape,
-        heartbeat: std::time::Duration::from_millis(config.pipeline().heartbeat_ms),
-    };
+        std::time::Duration::from_millis(config.pipeline().heartbeat_ms),
+    );
     run_worker(rt, &mut learner)?;
     learner
         .clock
@@ -468,17 +470,7 @@ impl Handler for MdgpsLoop {
     }
 
     fn on_input(&mut self, _hb: &mut Heartbeats, input: Input) -> Result<Flow, ProcessError> {
-        match input {
-            Input::Controller(m) if m.header().is_ok() => {
-                let h = *m.header();
-                self.core
-                    .on_controller((h.task, h.iteration), &m.controller()?);
-            }
-            Input::Trajectory(m) => self.core.on_trajectory(m.header(), &m.trajectory()?),
-            Input::Control(c) => self.core.on_control(&c),
-            _ => {}
-        }
-        Ok(Flow::Continue)
+        crate::take_input(&mut self.core, input)
     }
 
     fn on_pass(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
@@ -508,6 +500,7 @@ impl Handler for MdgpsLoop {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Inputs as _;
     use smtgps_shared::local::rollout::{RolloutId, TaskEnv, sample_rollouts};
     use smtgps_shared::method::experiment::{make_cost, starting_controller};
     use smtgps_wire::{ControlCommand, split_controller, split_trajectory};

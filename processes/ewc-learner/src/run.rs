@@ -175,17 +175,7 @@ impl Handler for LearnerLoop<'_> {
     }
 
     fn on_input(&mut self, _hb: &mut Heartbeats, input: Input) -> Result<Flow, ProcessError> {
-        match input {
-            Input::Controller(m) if m.header().is_ok() => {
-                let h = *m.header();
-                self.core
-                    .on_controller((h.task, h.iteration), &m.controller()?);
-            }
-            Input::Trajectory(m) => self.core.on_trajectory(m.header(), &m.trajectory()?),
-            Input::Control(c) => self.core.on_control(&c),
-            _ => {}
-        }
-        Ok(Flow::Continue)
+        crate::take_input(&mut self.core, input)
     }
 
     fn on_pass(&mut self, hb: &mut Heartbeats) -> Result<Flow, ProcessError> {
@@ -267,13 +257,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         job: None,
         clock: smtgps_process::ComputeClock::default(),
     };
-    let rt = Runtime {
-        who: WHO,
-        node: &node,
-        epoch,
-        shape,
-        heartbeat,
-    };
+    let rt = Runtime::new(WHO, &node, epoch, shape, heartbeat);
     run_worker(rt, &mut learner)?;
     learner
         .clock

@@ -428,13 +428,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         waiting: None,
         clock: smtgps_process::ComputeClock::default(),
     };
-    let rt = Runtime {
-        who: WHO,
-        node: &node,
-        epoch,
-        shape,
-        heartbeat,
-    };
+    let rt = Runtime::new(WHO, &node, epoch, shape, heartbeat);
     run_worker(rt, &mut ilqr)?;
     ilqr.clock
         .write_with_steps(args, Role::Ilqr, smtgps_process::PHASE_OPTIMIZER);

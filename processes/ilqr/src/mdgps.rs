@@ -321,13 +321,7 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
         dir: args.out.clone(),
         saved,
     };
-    let rt = Runtime {
-        who: crate::WHO,
-        node: &node,
-        epoch,
-        shape,
-        heartbeat,
-    };
+    let rt = Runtime::new(crate::WHO, &node, epoch, shape, heartbeat);
     run_worker(rt, &mut ilqr)?;
     ilqr.clock
         .write_with_steps(args, Role::Ilqr, smtgps_process::PHASE_OPTIMIZER);

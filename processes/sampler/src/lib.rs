@@ -466,13 +466,7 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
             policies: Vec::new(),
             pending: VecDeque::new(),
         };
-        let rt = Runtime {
-            who: &who,
-            node: &node,
-            epoch,
-            shape,
-            heartbeat,
-        };
+        let rt = Runtime::new(&who, &node, epoch, shape, heartbeat);
         let stopped = run_worker(rt, &mut sampler)?;
         drop(sampler);
         if !(stopped.restart() && parent.attached()) {

@@ -182,49 +182,46 @@ pub fn load_states<T>(
         source,
     };
     let mut r = Reader::new(&bytes, MAGIC.len(), "this config's shapes");
-    let version = r.u32("version").map_err(corrupt)?;
-    if version != VERSION {
-        return Err(mismatch(
+    // Each header field read, then held against what the run needs.
+    let fields = [
+        (
             "format version",
-            version.to_string(),
-            VERSION.to_string(),
-        ));
-    }
-    let keeper = r.u8("worker").map_err(corrupt)?;
-    if keeper != header.keeper.code() {
-        return Err(mismatch(
+            u64::from(r.u32("version").map_err(corrupt)?),
+            u64::from(VERSION),
+        ),
+        (
             "worker code",
-            keeper.to_string(),
-            format!("{} ({})", header.keeper.code(), header.keeper.prefix()),
-        ));
-    }
-    let done = r.usize("iterations done").map_err(corrupt)?;
-    if done != header.done {
-        return Err(mismatch(
+            u64::from(r.u8("worker").map_err(corrupt)?),
+            u64::from(header.keeper.code()),
+        ),
+        (
             "iterations done",
-            done.to_string(),
-            header.done.to_string(),
-        ));
-    }
-    let mut dims = [0usize; 3];
-    for d in &mut dims {
-        *d = r.usize("shape").map_err(corrupt)?;
-    }
-    let shape = Shape::new(dims[0], dims[1], dims[2]);
-    if shape != header.shape {
-        return Err(mismatch(
-            "(T, dX, dU)",
-            format!("{dims:?}"),
-            format!("{:?}", [header.shape.t, header.shape.dx, header.shape.du]),
-        ));
-    }
-    let seed = r.u64("seed").map_err(corrupt)?;
-    if seed != header.seed {
-        return Err(mismatch(
-            "run seed",
-            seed.to_string(),
-            header.seed.to_string(),
-        ));
+            r.u64("iterations done").map_err(corrupt)?,
+            header.done as u64,
+        ),
+        (
+            "horizon T",
+            r.u64("shape").map_err(corrupt)?,
+            header.shape.t as u64,
+        ),
+        (
+            "state dimension dX",
+            r.u64("shape").map_err(corrupt)?,
+            header.shape.dx as u64,
+        ),
+        (
+            "action dimension dU",
+            r.u64("shape").map_err(corrupt)?,
+            header.shape.du as u64,
+        ),
+        ("run seed", r.u64("seed").map_err(corrupt)?, header.seed),
+    ];
+    if let Some((what, found, expected)) = fields.into_iter().find(|(_, f, e)| f != e) {
+        let expected = match what {
+            "worker code" => format!("{expected} ({})", header.keeper.prefix()),
+            _ => expected.to_string(),
+        };
+        return Err(mismatch(what, found.to_string(), expected));
     }
     let count = r.len("count", 4).map_err(corrupt)?;
     let mut states = Vec::with_capacity(count);
@@ -282,7 +279,7 @@ mod tests {
                     shape: Shape::new(5, 3, 1),
                     ..header(Keeper::Optimiser)
                 },
-                "(T, dX, dU)",
+                "state dimension dX",
             ),
             (
                 StateHeader {
