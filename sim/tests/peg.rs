@@ -878,3 +878,60 @@ fn validate_rejects_out_of_range_values_naming_the_key() {
         assert_eq!(err.key, key);
     }
 }
+
+/// The reference's guide strips (`guide_tilt`, with its wider hole): a scripted insertion still
+/// reaches the floor, and full-torque sideways pushes at the floor keep the peg's bottom end
+/// within the gap the strips leave there (1.5 mm each side), where the same hole without them
+/// lets it go to its walls (5 mm).
+#[test]
+fn guide_strips_narrow_the_hole_towards_its_floor() {
+    let bottom_offset = |guides: bool| {
+        let p = PegParams {
+            hole_half_width: 0.033,
+            guide_tilt: if guides { 0.05 } else { 0.0 },
+            ..PegParams::default()
+        };
+        let mut env = PegArm::new(p.clone()).expect("valid");
+        let base = p.conditions[0];
+        let (x, _) = scripted_insertion(&mut env, base);
+        assert!(env.is_success(&x), "guides {guides}: insertion failed");
+        let (q_in, qd_in) = (q_of(&x), qd_of(&x));
+        let [hx, hy] = p.hole_center;
+        let mut worst: f64 = 0.0;
+        for dir in [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]] {
+            env.reset_to_joints(&base, &q_in, &qd_in).unwrap();
+            for _ in 0..40 {
+                let u = push_torques(&p, base, &observe(&env), [dir[0], dir[1], -0.5], 1.0);
+                env.step(&u).unwrap();
+                let b = &observe(&env)[layout::EE..layout::EE + 3];
+                worst = worst.max((b[0] - hx).abs().max((b[1] - hy).abs()));
+            }
+        }
+        (worst, p)
+    };
+    let (with, p) = bottom_offset(true);
+    let (without, _) = bottom_offset(false);
+    let gap = p.guide_gap_at_floor() - p.peg_radius;
+    println!(
+        "bottom end off the hole's centre under pushes: {:.2} mm with guides (gap {:.2} mm), {:.2} mm without",
+        with * 1e3,
+        gap * 1e3,
+        without * 1e3
+    );
+    assert!((gap - 0.0015).abs() < 2e-4, "the reference's 1.5 mm: {gap}");
+    assert!(with <= gap + 1e-3, "{with} past the guides' gap {gap}");
+    assert!(
+        without > gap + 2e-3,
+        "without guides the push should reach further: {without}"
+    );
+}
+
+#[test]
+fn a_guide_tilt_that_closes_the_hole_is_refused() {
+    let p = PegParams {
+        guide_tilt: 0.2,
+        ..PegParams::default()
+    };
+    let e = PegArm::new(p).err().expect("refused").to_string();
+    assert!(e.contains("guide_tilt") && e.contains("peg_radius"), "{e}");
+}

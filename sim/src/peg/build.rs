@@ -11,7 +11,7 @@ use rapier3d::prelude::*;
 use nalgebra::Rotation3;
 
 use super::kinematics::{self, JOINT_AXES};
-use super::params::{NUM_JOINTS, PegParams};
+use super::params::{GUIDE_HALF_EXTENTS, GUIDE_HEIGHT, GUIDE_OFFSET, NUM_JOINTS, PegParams};
 
 /// Collision group of the peg.
 const PEG_GROUP: Group = Group::GROUP_1;
@@ -293,7 +293,9 @@ fn init_joints(
     (link_ids, dofs)
 }
 
-/// The table: a floor slab under the hole and four walls around it, all on one fixed body.
+/// The table: a floor slab under the hole and four walls around it, all on one fixed body,
+/// and with `guide_tilt` > 0 four guide strips inside the hole, one at the middle of each wall,
+/// their tops leaning outward by the tilt (the reference's g1–g4).
 fn build_table(params: &PegParams, world: &mut PhysicsWorld) {
     let table = world.bodies.insert(RigidBodyBuilder::fixed());
     let [cx, cy] = params.hole_center;
@@ -327,17 +329,31 @@ fn build_table(params: &PegParams, world: &mut PhysicsWorld) {
             [w, 0.5 * (e - w), 0.5 * depth],
         ),
     ];
-    for (centre, half) in boxes {
+    let mut place = |centre: [f64; 3], half: [f64; 3], rotation: Rotation| {
         world.colliders.insert_with_parent(
             contact(
                 ColliderBuilder::cuboid(half[0] as f32, half[1] as f32, half[2] as f32)
-                    .translation(v3(centre)),
+                    .position(Pose::from_parts(v3(centre), rotation)),
                 TABLE_GROUP,
                 PEG_GROUP,
             ),
             table,
             &mut world.bodies,
         );
+    };
+    for (centre, half) in boxes {
+        place(centre, half, Rotation::IDENTITY);
+    }
+    let tilt = params.guide_tilt as f32;
+    if tilt > 0.0 {
+        let ([a, b, c], z) = (GUIDE_HALF_EXTENTS, params.hole_floor_z + GUIDE_HEIGHT);
+        let o = GUIDE_OFFSET;
+        // A rotation about y by +tilt moves a strip's top towards +x, about x by −tilt towards
+        // +y: each strip's top leans away from the hole's centre.
+        place([cx + o, cy, z], [a, b, c], Rotation::from_rotation_y(tilt));
+        place([cx - o, cy, z], [a, b, c], Rotation::from_rotation_y(-tilt));
+        place([cx, cy + o, z], [b, a, c], Rotation::from_rotation_x(-tilt));
+        place([cx, cy - o, z], [b, a, c], Rotation::from_rotation_x(tilt));
     }
 }
 

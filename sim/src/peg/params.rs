@@ -11,6 +11,14 @@ use crate::params::{ParamError, finite, non_negative, positive};
 /// Number of arm joints (and of action entries).
 pub const NUM_JOINTS: usize = 7;
 
+/// Half extents of a guide strip (`PegParams::guide_tilt`) across the wall, along it and
+/// upwards, m: 3 mm thick, 2 cm wide, 10 cm tall.
+pub const GUIDE_HALF_EXTENTS: [f64; 3] = [0.003, 0.01, 0.05];
+/// Distance of a guide strip's centre from the hole's centre, m.
+pub const GUIDE_OFFSET: f64 = 0.034;
+/// Height of a guide strip's centre above the hole's floor, m.
+pub const GUIDE_HEIGHT: f64 = 0.03;
+
 /// All parameters of [`super::PegArm`]: the `[env]` of a peg config. [`Default`] holds the
 /// docs/design.md numbers, which a key left out takes; unknown keys are an error.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,6 +94,12 @@ pub struct PegParams {
     pub hole_center: [f64; 2],
     /// Inner half-width of the square hole (the clearance is this minus the peg radius).
     pub hole_half_width: f64,
+    /// Tilt (rad) of four guide strips inside the hole, as the GPS reference's `pr2_arm3d.xml`
+    /// has them (g1–g4; [`GUIDE_HALF_EXTENTS`], their centres [`GUIDE_OFFSET`] from the hole's
+    /// centre and [`GUIDE_HEIGHT`] above its floor), each leaning outward at its top so that the
+    /// hole narrows towards the floor (the reference: 0.05 with `hole_half_width` 0.033). 0, the
+    /// default: no guides, straight walls.
+    pub guide_tilt: f64,
     /// Height of the table top.
     pub table_top_z: f64,
     /// Height of the hole's floor (the hole is `table_top_z - hole_floor_z` deep).
@@ -175,6 +189,7 @@ impl Default for PegParams {
             peg_edge_radius: 0.002,
             hole_center: [0.0, 0.3],
             hole_half_width: 0.031,
+            guide_tilt: 0.0,
             table_top_z: -0.4,
             hole_floor_z: -0.5,
             table_half_extent: 2.0,
@@ -194,6 +209,13 @@ fn at_least_one(key: &str, value: usize) -> Result<(), ParamError> {
 }
 
 impl PegParams {
+    /// Where the guide strips' inner faces are at the hole's floor, from its centre (m): the
+    /// narrowest the hole gets with `guide_tilt` > 0.
+    pub fn guide_gap_at_floor(&self) -> f64 {
+        let (a, [thick, _, _]) = (self.guide_tilt, GUIDE_HALF_EXTENTS);
+        GUIDE_OFFSET - thick * a.cos() - GUIDE_HEIGHT * a.sin()
+    }
+
     /// The control step in seconds, `physics_dt * substeps`.
     pub fn control_dt(&self) -> f64 {
         self.physics_dt * self.substeps as f64
@@ -309,6 +331,25 @@ impl PegParams {
             finite(&format!("hole_center[{i}]"), *c)?;
         }
         positive("hole_half_width", self.hole_half_width)?;
+        non_negative("guide_tilt", self.guide_tilt)?;
+        if self.guide_tilt > 0.3 {
+            return Err(ParamError::new(
+                "guide_tilt",
+                self.guide_tilt,
+                "must be at most 0.3 rad (the reference's guides lean 0.05)",
+            ));
+        }
+        if self.guide_tilt > 0.0 && self.guide_gap_at_floor() <= self.peg_radius {
+            return Err(ParamError::new(
+                "guide_tilt",
+                self.guide_tilt,
+                &format!(
+                    "leaves the guides {:.4} m from the hole's centre at its floor, not more than peg_radius = {}",
+                    self.guide_gap_at_floor(),
+                    self.peg_radius
+                ),
+            ));
+        }
         if self.peg_radius >= self.hole_half_width {
             return Err(ParamError::new(
                 "peg_radius",
