@@ -343,7 +343,7 @@ impl PegParams {
             return Err(ParamError::new(
                 "guide_tilt",
                 self.guide_tilt,
-                &format!(
+                format!(
                     "leaves the guides {:.4} m from the hole's centre at its floor, not more than peg_radius = {}",
                     self.guide_gap_at_floor(),
                     self.peg_radius
