@@ -21,8 +21,8 @@ use smtgps_wire::Phase;
 
 use crate::Supervisor;
 use crate::plan::Batch;
+use crate::pool::Resume;
 use crate::serve::{self, Sampled, Task};
-use crate::startup::Resume;
 
 /// Runs `sup`'s method on every unit of `run.task_order` (after the rows `done` of a resumed
 /// run) and writes the results files as units and iterations close; returns one row per unit.

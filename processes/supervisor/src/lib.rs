@@ -210,12 +210,12 @@ fn restart(
     let config = sup.config.clone();
     let (rows, resume) = startup::recovery_point(dir, &config, layout)?;
     match &resume {
-        Some(startup::Resume::AfterTask(file, task)) => eprintln!(
+        Some(pool::Resume::AfterTask(file, task)) => eprintln!(
             "smtgps: resuming after task {} from {}",
             task + 1,
             file.display()
         ),
-        Some(startup::Resume::AfterIteration(n)) => {
+        Some(pool::Resume::AfterIteration(n)) => {
             eprintln!("smtgps: resuming after iteration {n} from the workers' states")
         }
         None if smtgps_shared::method::choice::serving(&config).all_at_once => {

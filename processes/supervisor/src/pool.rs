@@ -165,6 +165,17 @@ impl Worker {
     }
 }
 
+/// Where a resumed run goes on from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) enum Resume {
+    /// A sequential method, after a task: the learner's checkpoint and the last task it was
+    /// trained on (0-based).
+    AfterTask(PathBuf, u32),
+    /// An all-at-once method, after this many iterations: the ilqr, the fitter and the learner
+    /// read their states after them from the run directory.
+    AfterIteration(u32),
+}
+
 /// How the workers are started (kept for restarts).
 #[derive(Clone)]
 pub(crate) struct Spawn {
@@ -174,11 +185,10 @@ pub(crate) struct Spawn {
     pub(crate) epoch: u64,
     pub(crate) out: PathBuf,
     /// A resumed run: where it goes on from.
-    pub(crate) resume: Option<crate::startup::Resume>,
+    pub(crate) resume: Option<Resume>,
 }
 
 fn spawn(s: &Spawn, bin: &str, instance: u32) -> Result<Child, ProcessError> {
-    use crate::startup::Resume;
     let path = s
         .bin_dir
         .join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));

@@ -20,7 +20,7 @@ use smtgps_wire::{
     cleanup_dead_nodes, slice,
 };
 
-use crate::pool::{Spawn, Workers};
+use crate::pool::{Resume, Spawn, Workers};
 use crate::{RunOptions, Supervisor};
 use smtgps_outputs::results::Timings;
 
@@ -252,17 +252,6 @@ pub(crate) fn resume_point(
         checkpoint.display()
     );
     Ok((rows, Some(Resume::AfterTask(checkpoint, n as u32 - 1))))
-}
-
-/// Where a resumed run goes on from.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub(crate) enum Resume {
-    /// A sequential method, after a task: the learner's checkpoint and the last task it was
-    /// trained on (0-based).
-    AfterTask(PathBuf, u32),
-    /// An all-at-once method, after this many iterations: the ilqr, the fitter and the learner
-    /// read their states after them from the run directory.
-    AfterIteration(u32),
 }
 
 /// Where a run that lost a worker continues: after the last task its `results.csv` holds (its
