@@ -4,6 +4,8 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use smtgps_shared::shape::Shape;
 
+use crate::wire_enum::wire_enum;
+
 /// The wire schema of this build. Bump it with any change to a header, a message struct, a
 /// payload layout or a channel's limits: processes of different schemas then refuse each other's
 /// services and messages with an error that says so, instead of misreading them.
@@ -20,80 +22,55 @@ pub fn new_run_epoch() -> u64 {
     (nanos ^ (u64::from(std::process::id()) << 40)) | 1
 }
 
-/// Which message a header or a fixed-size message carries; each channel carries one kind.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum MessageKind {
-    /// [`TaskAssignment`](super::TaskAssignment).
-    Task = 1,
-    /// [`RolloutRequest`](super::RolloutRequest).
-    RolloutRequest = 2,
-    /// [`Control`](super::Control).
-    Control = 3,
-    /// [`Heartbeat`](super::Heartbeat).
-    Heartbeat = 4,
-    /// Trajectory layout: xs, us, costs.
-    Trajectory = 16,
-    /// Dynamics layout: fm, fv, dynsig, x0mu, x0sigma.
-    Dynamics = 17,
-    /// Controller layout: K, k, covar, chol, inv.
-    Controller = 18,
-    /// Policy weights θ.
-    Policy = 19,
-    /// Diagonal Fisher information, θ's length.
-    Fisher = 20,
-    /// The global policy's linearisation, controller layout.
-    PolicyLinearisation = 21,
+wire_enum! {
+    /// Which message a header or a fixed-size message carries; each channel carries one kind.
+    pub enum MessageKind {
+        /// [`TaskAssignment`](super::TaskAssignment).
+        Task = 1,
+        /// [`RolloutRequest`](super::RolloutRequest).
+        RolloutRequest = 2,
+        /// [`Control`](super::Control).
+        Control = 3,
+        /// [`Heartbeat`](super::Heartbeat).
+        Heartbeat = 4,
+        /// Trajectory layout: xs, us, costs.
+        Trajectory = 16,
+        /// Dynamics layout: fm, fv, dynsig, x0mu, x0sigma.
+        Dynamics = 17,
+        /// Controller layout: K, k, covar, chol, inv.
+        Controller = 18,
+        /// Policy weights θ.
+        Policy = 19,
+        /// Diagonal Fisher information, θ's length.
+        Fisher = 20,
+        /// The global policy's linearisation, controller layout.
+        PolicyLinearisation = 21,
+    }
+    /// The kind of a raw header field, if it is one.
+    fn from_u32;
 }
 
 impl MessageKind {
-    /// The kind of a raw header field, if it is one.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Some(match v {
-            1 => MessageKind::Task,
-            2 => MessageKind::RolloutRequest,
-            3 => MessageKind::Control,
-            4 => MessageKind::Heartbeat,
-            16 => MessageKind::Trajectory,
-            17 => MessageKind::Dynamics,
-            18 => MessageKind::Controller,
-            19 => MessageKind::Policy,
-            20 => MessageKind::Fisher,
-            21 => MessageKind::PolicyLinearisation,
-            _ => return None,
-        })
-    }
-
     /// The raw value.
     pub fn as_u32(self) -> u32 {
         self as u32
     }
 }
 
-/// Outcome recorded in [`Header::status`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum Status {
-    /// The payload is a valid result.
-    Ok = 0,
-    /// The rollout failed (environment error, non-finite state); the payload is what was
-    /// recorded up to the failure (zeros after it). The identity fields say which rollout.
-    RolloutFailed = 1,
-    /// The producer could not compute a result (e.g. the LQR or the fit failed); the payload is
-    /// not to be used.
-    Failed = 2,
-}
-
-impl Status {
-    /// The status of a raw header field, if it is one.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Some(match v {
-            0 => Status::Ok,
-            1 => Status::RolloutFailed,
-            2 => Status::Failed,
-            _ => return None,
-        })
+wire_enum! {
+    /// Outcome recorded in [`Header::status`].
+    pub enum Status {
+        /// The payload is a valid result.
+        Ok = 0,
+        /// The rollout failed (environment error, non-finite state); the payload is what was
+        /// recorded up to the failure (zeros after it). The identity fields say which rollout.
+        RolloutFailed = 1,
+        /// The producer could not compute a result (e.g. the LQR or the fit failed); the payload is
+        /// not to be used.
+        Failed = 2,
     }
+    /// The status of a raw header field, if it is one.
+    fn from_u32;
 }
 
 /// [`Header::flags`]: the trajectory was produced by the global policy, not the local controller.

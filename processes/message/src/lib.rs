@@ -17,6 +17,7 @@ pub mod layout;
 pub mod message;
 pub mod policy;
 pub mod run_name;
+mod wire_enum;
 
 pub use channel::{
     Channel, FIXED_PROCESSES, Limits, MAX_NODES, MAX_SAMPLERS, MAX_TAPS, PayloadClass, SPARE_PORTS,

@@ -8,6 +8,7 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use super::channel::Channel;
 use super::header::MessageKind;
+use crate::wire_enum::wire_enum;
 
 /// `RolloutRequest::sampler` for "any sampler may take it".
 pub const ANY_SAMPLER: u32 = u32::MAX;
@@ -77,33 +78,18 @@ pub struct TaskAssignment {
 }
 fixed_message!(TaskAssignment, Channel::Task, MessageKind::Task);
 
-/// Which controller a rollout runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum ControllerKind {
-    /// The task's local linear-Gaussian controller (channel `controller`).
-    Local = 0,
-    /// The global policy (channel `policy`).
-    Global = 1,
-}
-
-impl ControllerKind {
+wire_enum! {
+    /// Which controller a rollout runs.
+    pub enum ControllerKind {
+        /// The task's local linear-Gaussian controller (channel `controller`).
+        Local = 0 => "local",
+        /// The global policy (channel `policy`).
+        Global = 1 => "global",
+    }
     /// The kind of a raw field, if it is one.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        match v {
-            0 => Some(ControllerKind::Local),
-            1 => Some(ControllerKind::Global),
-            _ => None,
-        }
-    }
-
+    fn from_u32;
     /// Its name in logs and recordings.
-    pub fn name(self) -> &'static str {
-        match self {
-            ControllerKind::Local => "local",
-            ControllerKind::Global => "global",
-        }
-    }
+    fn name;
 }
 
 /// Run rollouts `sample_begin..sample_end` of (task, iteration) (channel `rollout-request`).
@@ -155,89 +141,47 @@ impl RolloutRequest {
     }
 }
 
-/// Phases of a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum Phase {
-    /// Starting, nothing assigned.
-    Idle = 0,
-    /// Sample / fit / optimise iterations of the current task.
-    LocalOptimisation = 1,
-    /// Collecting the successful trajectories D_m.
-    Collect = 2,
-    /// Training the global policy (EWC).
-    PolicyTraining = 3,
-    /// Evaluating the global policy.
-    Evaluation = 4,
-    /// Done.
-    Finished = 5,
-    /// MDGPS (Algorithm 1): the first S-step, on every condition's samples labelled with its
-    /// starting controller, before the first C-step linearises the policy.
-    CatchUp = 6,
-}
-
-impl Phase {
+wire_enum! {
+    /// Phases of a run.
+    pub enum Phase {
+        /// Starting, nothing assigned.
+        Idle = 0 => "idle",
+        /// Sample / fit / optimise iterations of the current task.
+        LocalOptimisation = 1 => "local-optimisation",
+        /// Collecting the successful trajectories D_m.
+        Collect = 2 => "collect",
+        /// Training the global policy (EWC).
+        PolicyTraining = 3 => "policy-training",
+        /// Evaluating the global policy.
+        Evaluation = 4 => "evaluation",
+        /// Done.
+        Finished = 5 => "finished",
+        /// MDGPS (Algorithm 1): the first S-step, on every condition's samples labelled with its
+        /// starting controller, before the first C-step linearises the policy.
+        CatchUp = 6 => "catch-up",
+    }
     /// The phase of a raw field, if it is one.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Some(match v {
-            0 => Phase::Idle,
-            1 => Phase::LocalOptimisation,
-            2 => Phase::Collect,
-            3 => Phase::PolicyTraining,
-            4 => Phase::Evaluation,
-            5 => Phase::Finished,
-            6 => Phase::CatchUp,
-            _ => return None,
-        })
-    }
-
+    fn from_u32;
     /// Its name in logs, status and recordings.
-    pub fn name(self) -> &'static str {
-        match self {
-            Phase::Idle => "idle",
-            Phase::LocalOptimisation => "local-optimisation",
-            Phase::Collect => "collect",
-            Phase::PolicyTraining => "policy-training",
-            Phase::Evaluation => "evaluation",
-            Phase::Finished => "finished",
-            Phase::CatchUp => "catch-up",
-        }
+    fn name;
+}
+
+wire_enum! {
+    /// What a [`Control`] message asks.
+    pub enum ControlCommand {
+        /// Enter `phase` for (task, iteration).
+        SetPhase = 1 => "set-phase",
+        /// Finish what is in hand, release every port and exit.
+        Shutdown = 2 => "shutdown",
+        /// The run restarts on a new epoch after a lost worker: a worker the supervisor spawned
+        /// exits as at [`ControlCommand::Shutdown`] (it is spawned again); a sampler a user
+        /// attached rejoins the new epoch.
+        Restart = 3 => "restart",
     }
-}
-
-/// What a [`Control`] message asks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum ControlCommand {
-    /// Enter `phase` for (task, iteration).
-    SetPhase = 1,
-    /// Finish what is in hand, release every port and exit.
-    Shutdown = 2,
-    /// The run restarts on a new epoch after a lost worker: a worker the supervisor spawned
-    /// exits as at [`ControlCommand::Shutdown`] (it is spawned again); a sampler a user
-    /// attached rejoins the new epoch.
-    Restart = 3,
-}
-
-impl ControlCommand {
     /// The command of a raw field, if it is one.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        match v {
-            1 => Some(ControlCommand::SetPhase),
-            2 => Some(ControlCommand::Shutdown),
-            3 => Some(ControlCommand::Restart),
-            _ => None,
-        }
-    }
-
+    fn from_u32;
     /// Its name in logs and recordings.
-    pub fn name(self) -> &'static str {
-        match self {
-            ControlCommand::SetPhase => "set-phase",
-            ControlCommand::Shutdown => "shutdown",
-            ControlCommand::Restart => "restart",
-        }
-    }
+    fn name;
 }
 
 /// Phase change or shutdown (channel `control`; the latest is kept in the history).
@@ -288,90 +232,46 @@ impl Control {
     }
 }
 
-/// The role of a process.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum Role {
-    /// Anything else (tests, benchmarks, tools).
-    Other = 0,
-    /// The supervisor.
-    Supervisor = 1,
-    /// A sampler.
-    Sampler = 2,
-    /// The dynamics fitter.
-    DynamicsFitter = 3,
-    /// The iLQR optimiser.
-    Ilqr = 4,
-    /// The EWC learner.
-    EwcLearner = 5,
-    /// A recorder of channels.
-    Tap = 6,
-}
-
-impl Role {
+wire_enum! {
+    /// The role of a process.
+    pub enum Role {
+        /// Anything else (tests, benchmarks, tools).
+        Other = 0 => "other",
+        /// The supervisor.
+        Supervisor = 1 => "supervisor",
+        /// A sampler.
+        Sampler = 2 => "sampler",
+        /// The dynamics fitter.
+        DynamicsFitter = 3 => "dynamics-fitter",
+        /// The iLQR optimiser.
+        Ilqr = 4 => "ilqr",
+        /// The EWC learner.
+        EwcLearner = 5 => "ewc-learner",
+        /// A recorder of channels.
+        Tap = 6 => "tap",
+    }
     /// The role of a raw field, if it is one.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Some(match v {
-            0 => Role::Other,
-            1 => Role::Supervisor,
-            2 => Role::Sampler,
-            3 => Role::DynamicsFitter,
-            4 => Role::Ilqr,
-            5 => Role::EwcLearner,
-            6 => Role::Tap,
-            _ => return None,
-        })
-    }
-
+    fn from_u32;
     /// The role's name, as used in node names and process names.
-    pub fn name(self) -> &'static str {
-        match self {
-            Role::Other => "other",
-            Role::Supervisor => "supervisor",
-            Role::Sampler => "sampler",
-            Role::DynamicsFitter => "dynamics-fitter",
-            Role::Ilqr => "ilqr",
-            Role::EwcLearner => "ewc-learner",
-            Role::Tap => "tap",
-        }
+    fn name;
+}
+
+wire_enum! {
+    /// What a process is doing, in a [`Heartbeat`].
+    pub enum ProcessState {
+        /// Starting up.
+        Starting = 0 => "starting",
+        /// Waiting for work.
+        Idle = 1 => "idle",
+        /// Working.
+        Busy = 2 => "busy",
+        /// Shutting down.
+        Stopping = 3 => "stopping",
     }
-}
-
-/// What a process is doing, in a [`Heartbeat`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum ProcessState {
-    /// Starting up.
-    Starting = 0,
-    /// Waiting for work.
-    Idle = 1,
-    /// Working.
-    Busy = 2,
-    /// Shutting down.
-    Stopping = 3,
-}
-
-impl ProcessState {
     /// The state of a raw field, if it is one.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Some(match v {
-            0 => ProcessState::Starting,
-            1 => ProcessState::Idle,
-            2 => ProcessState::Busy,
-            3 => ProcessState::Stopping,
-            _ => return None,
-        })
-    }
-
+    fn from_u32;
     /// Its name in logs and recordings.
-    pub fn name(self) -> &'static str {
-        match self {
-            ProcessState::Starting => "starting",
-            ProcessState::Idle => "idle",
-            ProcessState::Busy => "busy",
-            ProcessState::Stopping => "stopping",
-        }
-    }
+    fn name;
 }
 
 /// "I am alive" (channel `heartbeat`), sent periodically by every process.
