@@ -178,12 +178,89 @@ fn assign(dst: &mut Vec<f64>, src: &[f64]) {
     dst.extend_from_slice(src);
 }
 
+fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), MessageError> {
+    for (part, g, e) in [
+        ("T", got.t, expected.t),
+        ("dX", got.dx, expected.dx),
+        ("dU", got.du, expected.du),
+    ] {
+        if g != e {
+            return Err(MessageError::Layout {
+                layout,
+                part,
+                got: g,
+                expected: e,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Copies an owned value of the same shape into a mutable payload view (one memcpy per field):
+/// for writing an owned trajectory, controller or dynamics into a loaned sample.
+pub trait CopyIn<T> {
+    /// Copies `src` in; a shape other than the view's is a [`MessageError::Layout`].
+    fn copy_from(&mut self, src: &T) -> Result<(), MessageError>;
+}
+
+/// For the layout `$layout` of the owned `$owned` (`$what` in docs and errors), its `$n` parts
+/// `$part` in layout order, of the lengths `$lens(shape)`: `$split` and `$split_mut`, a payload
+/// split into the views `$view` and `$view_mut` (no copy); `$parts`, the owned value's fields in
+/// layout order, lengths checked; and the [`CopyIn`] of `$owned` into `$view_mut`.
+macro_rules! layout_views {
+    (
+        $layout:ident, $what:literal, $owned:ty, $owned_doc:literal,
+        $view:ident, $view_mut:ident, $split:ident, $split_mut:ident, $parts:ident,
+        $lens:ident, [$($part:ident),+; $n:literal], $parts_doc:literal
+    ) => {
+        #[doc = concat!("Splits a ", $what, " payload of `shape` into ", $parts_doc, " (no copy).")]
+        pub fn $split(s: &[f64], shape: Shape) -> Result<$view<'_>, MessageError> {
+            check_whole(Layout::$layout, s.len(), shape)?;
+            let [$($part),+] = split_parts(s, $lens(shape));
+            Ok($view { shape, $($part),+ })
+        }
+
+        #[doc = concat!("Splits a ", $what, " payload of `shape` for writing in place.")]
+        pub fn $split_mut(s: &mut [f64], shape: Shape) -> Result<$view_mut<'_>, MessageError> {
+            check_whole(Layout::$layout, s.len(), shape)?;
+            let [$($part),+] = split_parts_mut(s, $lens(shape));
+            Ok($view_mut { shape, $($part),+ })
+        }
+
+        #[doc = concat!(
+            "The fields of ", $owned_doc, " in layout order, after checking their lengths."
+        )]
+        pub fn $parts(v: &$owned) -> Result<[&[f64]; $n], MessageError> {
+            checked_parts(
+                Layout::$layout,
+                [$((stringify!($part), &v.$part)),+],
+                $lens(v.shape),
+            )
+        }
+
+        impl CopyIn<$owned> for $view_mut<'_> {
+            fn copy_from(&mut self, src: &$owned) -> Result<(), MessageError> {
+                check_shape($what, src.shape, self.shape)?;
+                let src = $parts(src)?;
+                copy_parts([$(&mut *self.$part),+], src);
+                Ok(())
+            }
+        }
+    };
+}
+
 // ---------------------------------------------------------------------------------------------
 // Trajectory
 
 fn trajectory_parts_len(shape: Shape) -> [usize; 3] {
     [shape.t * shape.dx, shape.t * shape.du, shape.t]
 }
+
+layout_views!(
+    Trajectory, "trajectory", Trajectory, "an owned trajectory",
+    TrajectorySlices, TrajectoryBuffers, split_trajectory, split_trajectory_mut, trajectory_parts,
+    trajectory_parts_len, [xs, us, costs; 3], "xs, us, costs"
+);
 
 /// A trajectory payload, read in place.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -196,42 +273,6 @@ pub struct TrajectorySlices<'a> {
     pub us: &'a [f64],
     /// Per-step costs, (T).
     pub costs: &'a [f64],
-}
-
-/// Splits a trajectory payload of `shape` into xs, us, costs (no copy).
-pub fn split_trajectory(s: &[f64], shape: Shape) -> Result<TrajectorySlices<'_>, MessageError> {
-    check_whole(Layout::Trajectory, s.len(), shape)?;
-    let [xs, us, costs] = split_parts(s, trajectory_parts_len(shape));
-    Ok(TrajectorySlices {
-        shape,
-        xs,
-        us,
-        costs,
-    })
-}
-
-/// Splits a trajectory payload of `shape` for writing in place.
-pub fn split_trajectory_mut(
-    s: &mut [f64],
-    shape: Shape,
-) -> Result<TrajectoryBuffers<'_>, MessageError> {
-    check_whole(Layout::Trajectory, s.len(), shape)?;
-    let [xs, us, costs] = split_parts_mut(s, trajectory_parts_len(shape));
-    Ok(TrajectoryBuffers {
-        shape,
-        xs,
-        us,
-        costs,
-    })
-}
-
-/// The fields of an owned trajectory in layout order, after checking their lengths.
-pub fn trajectory_parts(tr: &Trajectory) -> Result<[&[f64]; 3], MessageError> {
-    checked_parts(
-        Layout::Trajectory,
-        [("xs", &tr.xs), ("us", &tr.us), ("costs", &tr.costs)],
-        trajectory_parts_len(tr.shape),
-    )
 }
 
 impl TrajectorySlices<'_> {
@@ -259,56 +300,6 @@ impl TrajectorySlices<'_> {
     }
 }
 
-fn check_shape(layout: &'static str, got: Shape, expected: Shape) -> Result<(), MessageError> {
-    for (part, g, e) in [
-        ("T", got.t, expected.t),
-        ("dX", got.dx, expected.dx),
-        ("dU", got.du, expected.du),
-    ] {
-        if g != e {
-            return Err(MessageError::Layout {
-                layout,
-                part,
-                got: g,
-                expected: e,
-            });
-        }
-    }
-    Ok(())
-}
-
-/// Copies an owned value of the same shape into a mutable payload view (one memcpy per field):
-/// for writing an owned trajectory, controller or dynamics into a loaned sample.
-pub trait CopyIn<T> {
-    /// Copies `src` in; a shape other than the view's is a [`MessageError::Layout`].
-    fn copy_from(&mut self, src: &T) -> Result<(), MessageError>;
-}
-
-impl CopyIn<Trajectory> for TrajectoryBuffers<'_> {
-    fn copy_from(&mut self, src: &Trajectory) -> Result<(), MessageError> {
-        check_shape("trajectory", src.shape, self.shape)?;
-        let src = trajectory_parts(src)?;
-        copy_parts([&mut *self.xs, &mut *self.us, &mut *self.costs], src);
-        Ok(())
-    }
-}
-
-impl CopyIn<LinearGaussianController> for ControllerMut<'_> {
-    fn copy_from(&mut self, src: &LinearGaussianController) -> Result<(), MessageError> {
-        check_shape("controller", src.shape, self.shape)?;
-        let src = controller_parts(src)?;
-        let dst = [
-            &mut *self.gain,
-            &mut *self.bias,
-            &mut *self.covar,
-            &mut *self.chol_covar,
-            &mut *self.inv_covar,
-        ];
-        copy_parts(dst, src);
-        Ok(())
-    }
-}
-
 // ---------------------------------------------------------------------------------------------
 // Controller
 
@@ -321,52 +312,11 @@ fn controller_parts_len(shape: Shape) -> [usize; 5] {
 /// received controller feeds `lqr::update` without conversion.
 pub type ControllerSlices<'a> = smtgps_shared::local::lqr::ControllerRef<'a>;
 
-/// Splits a controller payload of `shape` into K, k, covar, chol, inv (no copy).
-pub fn split_controller(s: &[f64], shape: Shape) -> Result<ControllerSlices<'_>, MessageError> {
-    check_whole(Layout::Controller, s.len(), shape)?;
-    let [gain, bias, covar, chol_covar, inv_covar] = split_parts(s, controller_parts_len(shape));
-    Ok(ControllerSlices {
-        shape,
-        gain,
-        bias,
-        covar,
-        chol_covar,
-        inv_covar,
-    })
-}
-
-/// Splits a controller payload of `shape` for writing in place.
-pub fn split_controller_mut(
-    s: &mut [f64],
-    shape: Shape,
-) -> Result<ControllerMut<'_>, MessageError> {
-    check_whole(Layout::Controller, s.len(), shape)?;
-    let [gain, bias, covar, chol_covar, inv_covar] =
-        split_parts_mut(s, controller_parts_len(shape));
-    Ok(ControllerMut {
-        shape,
-        gain,
-        bias,
-        covar,
-        chol_covar,
-        inv_covar,
-    })
-}
-
-/// The fields of an owned controller in layout order, after checking their lengths.
-pub fn controller_parts(c: &LinearGaussianController) -> Result<[&[f64]; 5], MessageError> {
-    checked_parts(
-        Layout::Controller,
-        [
-            ("gain", &c.gain),
-            ("bias", &c.bias),
-            ("covar", &c.covar),
-            ("chol_covar", &c.chol_covar),
-            ("inv_covar", &c.inv_covar),
-        ],
-        controller_parts_len(c.shape),
-    )
-}
+layout_views!(
+    Controller, "controller", LinearGaussianController, "an owned controller",
+    ControllerSlices, ControllerMut, split_controller, split_controller_mut, controller_parts,
+    controller_parts_len, [gain, bias, covar, chol_covar, inv_covar; 5], "K, k, covar, chol, inv"
+);
 
 // ---------------------------------------------------------------------------------------------
 // Dynamics
@@ -383,67 +333,11 @@ pub type DynamicsSlices<'a> = smtgps_shared::local::lqr::DynamicsRef<'a>;
 /// A dynamics payload, written in place (the layout of [`DynamicsSlices`]).
 pub type DynamicsSlicesMut<'a> = smtgps_shared::local::lqr::DynamicsMut<'a>;
 
-/// Splits a dynamics payload of `shape` into fm, fv, dynsig, x0mu, x0sigma (no copy).
-pub fn split_dynamics(s: &[f64], shape: Shape) -> Result<DynamicsSlices<'_>, MessageError> {
-    check_whole(Layout::Dynamics, s.len(), shape)?;
-    let [fm, fv, dynsig, x0mu, x0sigma] = split_parts(s, dynamics_parts_len(shape));
-    Ok(DynamicsSlices {
-        shape,
-        fm,
-        fv,
-        dynsig,
-        x0mu,
-        x0sigma,
-    })
-}
-
-/// Splits a dynamics payload of `shape` for writing in place.
-pub fn split_dynamics_mut(
-    s: &mut [f64],
-    shape: Shape,
-) -> Result<DynamicsSlicesMut<'_>, MessageError> {
-    check_whole(Layout::Dynamics, s.len(), shape)?;
-    let [fm, fv, dynsig, x0mu, x0sigma] = split_parts_mut(s, dynamics_parts_len(shape));
-    Ok(DynamicsSlicesMut {
-        shape,
-        fm,
-        fv,
-        dynsig,
-        x0mu,
-        x0sigma,
-    })
-}
-
-/// The fields of owned dynamics in layout order, after checking their lengths.
-pub fn dynamics_parts(d: &LinearGaussianDynamics) -> Result<[&[f64]; 5], MessageError> {
-    checked_parts(
-        Layout::Dynamics,
-        [
-            ("fm", &d.fm),
-            ("fv", &d.fv),
-            ("dynsig", &d.dynsig),
-            ("x0mu", &d.x0mu),
-            ("x0sigma", &d.x0sigma),
-        ],
-        dynamics_parts_len(d.shape),
-    )
-}
-
-impl CopyIn<LinearGaussianDynamics> for DynamicsSlicesMut<'_> {
-    fn copy_from(&mut self, src: &LinearGaussianDynamics) -> Result<(), MessageError> {
-        check_shape("dynamics", src.shape, self.shape)?;
-        let src = dynamics_parts(src)?;
-        let dst = [
-            &mut *self.fm,
-            &mut *self.fv,
-            &mut *self.dynsig,
-            &mut *self.x0mu,
-            &mut *self.x0sigma,
-        ];
-        copy_parts(dst, src);
-        Ok(())
-    }
-}
+layout_views!(
+    Dynamics, "dynamics", LinearGaussianDynamics, "owned dynamics",
+    DynamicsSlices, DynamicsSlicesMut, split_dynamics, split_dynamics_mut, dynamics_parts,
+    dynamics_parts_len, [fm, fv, dynsig, x0mu, x0sigma; 5], "fm, fv, dynsig, x0mu, x0sigma"
+);
 
 #[cfg(test)]
 mod tests {
