@@ -27,3 +27,20 @@ pub fn assert_missing_arguments_are_named(bin: &str) {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("--config"), "{stderr}");
 }
+
+/// Both checks as the `#[test]` functions of a worker's `tests/cli.rs`, for the executable at
+/// `$bin` (`env!("CARGO_BIN_EXE_<name>")` of that test).
+#[macro_export]
+macro_rules! cli_tests {
+    ($bin:expr) => {
+        #[test]
+        fn a_missing_config_is_a_clear_error() {
+            $crate::cli_check::assert_missing_config_is_named($bin);
+        }
+
+        #[test]
+        fn missing_arguments_are_named() {
+            $crate::cli_check::assert_missing_arguments_are_named($bin);
+        }
+    };
+}
