@@ -1,8 +1,9 @@
 //! What every smtgps process shares (docs/design.md §2): the worker command line
-//! ([`WorkerArgs`]), the error type ([`ProcessError`]), heartbeats ([`Heartbeats`]), the worker
-//! runtime ([`run_worker`] and its [`Handler`]) over a worker's inboxes on one WaitSet
-//! ([`Waiter`], [`drain`], [`log_rejection`]), the per-iteration sample buffer of the consumers
-//! ([`IterationBatch`]), and rollouts written in place into a loaned trajectory ([`rollout`]).
+//! ([`WorkerArgs`]) and `main` ([`worker_main`]), the error type ([`ProcessError`]), heartbeats
+//! ([`Heartbeats`]), the worker runtime ([`run_worker`] and its [`Handler`]) over a worker's
+//! inboxes on one WaitSet ([`Waiter`], [`drain`], [`log_rejection`]), the per-iteration sample
+//! buffer of the consumers ([`IterationBatch`]), and rollouts written in place into a loaned
+//! trajectory ([`rollout`]).
 
 /// The commit this build was made from (`git rev-parse HEAD` of the checkout, "unknown"
 /// outside one): the provenance the experiments and the exported policy record.
@@ -10,6 +11,7 @@ pub const COMMIT: &str = env!("SMTGPS_COMMIT");
 
 pub mod batch;
 pub mod cli_check;
+pub mod entry;
 pub mod error;
 pub mod inbox;
 pub mod jobs;
@@ -18,6 +20,7 @@ pub mod runtime;
 pub mod worker;
 
 pub use batch::IterationBatch;
+pub use entry::worker_main;
 pub use error::ProcessError;
 pub use inbox::{Flow, Inbox, RunHeard, Waiter, drain, log_rejection};
 pub use runtime::{Handler, Input, Runtime, Source, Stopped, run_worker};

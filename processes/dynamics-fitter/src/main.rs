@@ -3,16 +3,9 @@
 
 use std::process::ExitCode;
 
-use clap::Parser;
-use smtgps_process::{WorkerArgs, install_ctrlc};
-
 fn main() -> ExitCode {
-    let args = WorkerArgs::parse();
-    match install_ctrlc().and_then(|()| smtgps_dynamics_fitter::run(&args)) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("smtgps-dynamics-fitter: error: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    smtgps_process::worker_main(
+        |_| "smtgps-dynamics-fitter".to_string(),
+        smtgps_dynamics_fitter::run,
+    )
 }

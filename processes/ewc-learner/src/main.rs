@@ -3,16 +3,9 @@
 
 use std::process::ExitCode;
 
-use clap::Parser;
-use smtgps_process::{WorkerArgs, install_ctrlc};
-
 fn main() -> ExitCode {
-    let args = WorkerArgs::parse();
-    match install_ctrlc().and_then(|()| smtgps_ewc_learner::run(&args)) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("smtgps-ewc-learner: error: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    smtgps_process::worker_main(
+        |_| "smtgps-ewc-learner".to_string(),
+        smtgps_ewc_learner::run,
+    )
 }

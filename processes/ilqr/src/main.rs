@@ -3,16 +3,6 @@
 
 use std::process::ExitCode;
 
-use clap::Parser;
-use smtgps_process::{WorkerArgs, install_ctrlc};
-
 fn main() -> ExitCode {
-    let args = WorkerArgs::parse();
-    match install_ctrlc().and_then(|()| smtgps_ilqr::run(&args)) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("smtgps-ilqr: error: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    smtgps_process::worker_main(|_| "smtgps-ilqr".to_string(), smtgps_ilqr::run)
 }
