@@ -15,7 +15,8 @@
 //! - [`config`]: the experiment configuration files (TOML), validated with errors that name the
 //!   key and the file; kept apart from the steps it configures.
 //! - [`rng`], [`shape`], [`parallel`], [`linalg`], [`durable`]: the ground floor (seeded streams,
-//!   array shapes, the thread pool, small dense kernels, files written whole).
+//!   array shapes, the thread pool, small dense kernels, files written whole; and, inside the
+//!   crate, `multiversion!`, the loops compiled for wider instruction sets).
 
 pub mod baseline;
 pub mod config;
@@ -25,6 +26,7 @@ pub mod linalg;
 pub mod local;
 pub mod method;
 pub mod model;
+mod multiversion;
 pub mod parallel;
 pub mod policy;
 pub mod rng;

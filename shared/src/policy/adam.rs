@@ -1,5 +1,7 @@
 //! Adam (Kingma & Ba) with bias correction, over the flat θ.
 
+use crate::multiversion::multiversion;
+
 /// Adam's hyperparameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdamParams {
@@ -62,20 +64,7 @@ impl Adam {
             c1: 1.0 / (1.0 - p.beta1.powi(t)),
             c2: 1.0 / (1.0 - p.beta2.powi(t)),
         };
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU supports AVX-512F (checked just above).
-                unsafe { update_avx512(p, c, theta, grad, &mut self.m, &mut self.v) };
-                return;
-            }
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU supports AVX2 (checked just above).
-                unsafe { update_avx2(p, c, theta, grad, &mut self.m, &mut self.v) };
-                return;
-            }
-        }
-        update_elements(p, c, theta, grad, &mut self.m, &mut self.v);
+        update_all(p, c, theta, grad, &mut self.m, &mut self.v);
     }
 }
 
@@ -86,7 +75,19 @@ struct Corrections {
     c2: f64,
 }
 
-/// The per-element update, inlined into each instruction-set variant below.
+multiversion!(
+    /// One step over every element, in the widest registers the CPU has.
+    fn update_all(
+        p: AdamParams,
+        c: Corrections,
+        theta: &mut [f64],
+        grad: &[f64],
+        m: &mut [f64],
+        v: &mut [f64],
+    ) => update_elements, ["avx512f" => update_avx512, "avx2" => update_avx2]
+);
+
+/// The per-element update, inlined into each instruction-set variant of [`update_all`].
 #[inline(always)]
 fn update_elements(
     p: AdamParams,
@@ -107,32 +108,6 @@ fn update_elements(
         *v = beta2 * *v + (1.0 - beta2) * g * g;
         *th -= lr * (*m * c.c1) / ((*v * c.c2).sqrt() + eps);
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn update_avx512(
-    p: AdamParams,
-    c: Corrections,
-    theta: &mut [f64],
-    grad: &[f64],
-    m: &mut [f64],
-    v: &mut [f64],
-) {
-    update_elements(p, c, theta, grad, m, v);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn update_avx2(
-    p: AdamParams,
-    c: Corrections,
-    theta: &mut [f64],
-    grad: &[f64],
-    m: &mut [f64],
-    v: &mut [f64],
-) {
-    update_elements(p, c, theta, grad, m, v);
 }
 
 #[cfg(test)]

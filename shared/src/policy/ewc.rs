@@ -3,6 +3,8 @@
 //! (0 in the paper's form) keeps parameters whose Fisher on D_i is exactly 0 (ReLU units dead
 //! on every point of D_i, docs/design.md §6) from moving freely.
 
+use crate::multiversion::multiversion;
+
 /// What an anchor's per-parameter weight F_i measures (`[policy] importance`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -70,21 +72,12 @@ pub fn ewc_penalty(theta: &[f64], anchors: &[EwcAnchor], mut grad: Option<&mut [
 /// Partial sums of an anchor's Σ_j (F_j + φ) (θ_j − θ_ij)².
 const LANES: usize = 8;
 
-/// Adds anchor `a`'s gradient λ (F + φ) ⊙ (θ − θ_a) to `g`; returns Σ_j (F_j + φ) (θ_j − θ_aj)².
-fn penalise(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { penalise_avx512(theta, a, g) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { penalise_avx2(theta, a, g) };
-        }
-    }
-    penalise_elements(theta, a, g)
-}
+multiversion!(
+    /// Adds anchor `a`'s gradient λ (F + φ) ⊙ (θ − θ_a) to `g`; returns
+    /// Σ_j (F_j + φ) (θ_j − θ_aj)².
+    fn penalise(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 => penalise_elements,
+        ["avx512f" => penalise_avx512, "avx2" => penalise_avx2]
+);
 
 /// [`penalise`]'s pass, inlined into each instruction-set variant below.
 #[inline(always)]
@@ -118,18 +111,6 @@ fn penalise_elements(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 {
         tail += fd * d;
     }
     lanes.iter().sum::<f64>() + tail
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn penalise_avx512(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 {
-    penalise_elements(theta, a, g)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn penalise_avx2(theta: &[f64], a: &EwcAnchor, g: &mut [f64]) -> f64 {
-    penalise_elements(theta, a, g)
 }
 
 /// Σ_j (F_j + φ) (θ_j − θ_aj)², summed as [`penalise`] sums it.

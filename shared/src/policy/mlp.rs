@@ -16,6 +16,7 @@ use std::ops::Range;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+use crate::multiversion::multiversion;
 use crate::policy::error::PolicyError;
 use crate::rng::Rng;
 
@@ -489,25 +490,13 @@ impl Workspace {
     }
 }
 
-/// sums_i += w_ji · x_j for j = 0, 1, … in order (`w` (in × out) row-major, out = `sums.len()`),
-/// in the widest registers the CPU has; each sum's operations and their order are the same on
-/// every path (IEEE-exact: a product, then a sum, no fused multiply-add).
-fn accumulate_columns(sums: &mut [f64], w: &[f64], x: &[f64]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            unsafe { accumulate_columns_avx512(sums, w, x) };
-            return;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            unsafe { accumulate_columns_avx2(sums, w, x) };
-            return;
-        }
-    }
-    accumulate_columns_elements(sums, w, x);
-}
+multiversion!(
+    /// sums_i += w_ji · x_j for j = 0, 1, … in order (`w` (in × out) row-major, out =
+    /// `sums.len()`), in the widest registers the CPU has; each sum's operations and their order
+    /// are the same on every path (IEEE-exact: a product, then a sum, no fused multiply-add).
+    fn accumulate_columns(sums: &mut [f64], w: &[f64], x: &[f64]) => accumulate_columns_elements,
+        ["avx512f" => accumulate_columns_avx512, "avx2" => accumulate_columns_avx2]
+);
 
 /// [`accumulate_columns`]' loop, inlined into each instruction-set variant.
 #[inline(always)]
@@ -517,18 +506,6 @@ fn accumulate_columns_elements(sums: &mut [f64], w: &[f64], x: &[f64]) {
             *s += w * x;
         }
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn accumulate_columns_avx512(sums: &mut [f64], w: &[f64], x: &[f64]) {
-    accumulate_columns_elements(sums, w, x);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn accumulate_columns_avx2(sums: &mut [f64], w: &[f64], x: &[f64]) {
-    accumulate_columns_elements(sums, w, x);
 }
 
 #[cfg(test)]

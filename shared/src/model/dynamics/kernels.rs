@@ -5,34 +5,12 @@
 //! accumulator layout), so results are bitwise identical on every CPU; AVX2 only makes them
 //! wider. These loops are a third of EM's time on the arm cases in the baseline build.
 
-/// Defines `$name(args)` that calls `$body_fn(args)` compiled with AVX2 when the CPU has it.
-macro_rules! multiversion {
-    ($(#[$doc:meta])* $name:ident => $body_fn:ident, $avx2:ident ($($arg:ident: $ty:ty),*)) => {
-        $(#[$doc])*
-        #[inline]
-        pub(crate) fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU supports AVX2 (checked just above), the only
-                    // requirement of the `target_feature` function; the body is safe code.
-                    return unsafe { $avx2($($arg),*) };
-                }
-            }
-            $body_fn($($arg),*)
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2")]
-        unsafe fn $avx2($($arg: $ty),*) {
-            $body_fn($($arg),*)
-        }
-    };
-}
+use crate::multiversion::multiversion;
 
 multiversion!(
     /// `out[p·d + j] = points[p·d + j] − mu[j]` for every point p (d = `mu.len()`).
-    centre => centre_body, centre_avx2(points: &[f64], mu: &[f64], out: &mut [f64])
+    pub(crate) fn centre(points: &[f64], mu: &[f64], out: &mut [f64])
+        => centre_body, ["avx2" => centre_avx2]
 );
 
 #[inline(always)]
@@ -47,8 +25,8 @@ fn centre_body(points: &[f64], mu: &[f64], out: &mut [f64]) {
 
 multiversion!(
     /// `out[p·d + j] = √weights[p] · (points[p·d + j] − mu[j])` for every point p.
-    centre_weighted => centre_weighted_body,
-    centre_weighted_avx2(points: &[f64], mu: &[f64], weights: &[f64], out: &mut [f64])
+    pub(crate) fn centre_weighted(points: &[f64], mu: &[f64], weights: &[f64], out: &mut [f64])
+        => centre_weighted_body, ["avx2" => centre_weighted_avx2]
 );
 
 #[inline(always)]
@@ -68,8 +46,14 @@ fn centre_weighted_body(points: &[f64], mu: &[f64], weights: &[f64], out: &mut [
 
 multiversion!(
     /// `out[p] = (base − ½ ‖z_p‖²) + offset` for the columns z_p (length d) of `white`.
-    log_density_from_white => log_density_body,
-    log_density_avx2(white: &[f64], d: usize, base: f64, offset: f64, out: &mut [f64])
+    pub(crate) fn log_density_from_white(
+        white: &[f64],
+        d: usize,
+        base: f64,
+        offset: f64,
+        out: &mut [f64],
+    )
+        => log_density_body, ["avx2" => log_density_avx2]
 );
 
 #[inline(always)]
