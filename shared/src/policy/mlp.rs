@@ -376,19 +376,7 @@ impl MlpLayout {
                 }
             }
             if l > 0 {
-                matmul(
-                    MatMut::from_row_major_slice_mut(&mut ws.delta_next[..rows * n_in], rows, n_in),
-                    Accum::Replace,
-                    delta,
-                    self.weights(theta, l),
-                    1.0,
-                    Par::Seq,
-                );
-                self.activation.mask(
-                    &mut ws.delta_next[..rows * n_in],
-                    &ws.acts[l][..rows * n_in],
-                );
-                std::mem::swap(&mut ws.delta, &mut ws.delta_next);
+                self.backprop_layer(theta, ws, rows, l);
             }
         }
     }
@@ -412,8 +400,10 @@ impl MlpLayout {
         );
     }
 
-    /// Backpropagates the (rows × n_out) `delta` at the output of layer `l` to its input, masking
-    /// with the activation's derivative at layer l − 1; used by the Fisher pass. Result in `ws.delta` (rows × n_in).
+    /// Backpropagates the (rows × n_out) `ws.delta` at the output of layer `l` to its input,
+    /// masking with the activation's derivative at layer l − 1; used by [`Self::backward`],
+    /// [`Self::input_gradient`] and the batched passes of the Fisher and MAS. Result in `ws.delta`
+    /// (rows × n_in).
     pub(crate) fn backprop_layer(&self, theta: &[f64], ws: &mut Workspace, rows: usize, l: usize) {
         let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
         matmul(
