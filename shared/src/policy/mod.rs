@@ -15,6 +15,7 @@
 //! Everything is a flat `Vec<f64>` in the parameter order of [`mlp`].
 
 pub mod adam;
+mod backward_sums;
 pub mod data;
 pub mod error;
 pub mod ewc;
