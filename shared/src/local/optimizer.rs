@@ -13,6 +13,8 @@
 //! [`IlqrConfig::local_optimizer`] builds the configured one; [`crate::local::ilqr::c_step`] takes one
 //! step with it. A new optimiser is one implementation here and one `[ilqr] optimizer` value.
 
+use std::borrow::Cow;
+
 use crate::cost::expansion::CostExpansion;
 use crate::local::config::{IlqrConfig, kl_bound};
 use crate::local::controller::LinearGaussianController;
@@ -60,7 +62,7 @@ pub struct StepProblem<'a> {
     pub step_mult: f64,
 }
 
-impl StepProblem<'_> {
+impl<'a> StepProblem<'a> {
     /// The iteration the step follows (for errors).
     pub fn iteration(&self) -> usize {
         self.ids.iteration as usize
@@ -84,6 +86,18 @@ impl StepProblem<'_> {
             iteration,
             sample,
             source,
+        }
+    }
+
+    /// The cost's expansion an LQR step uses: the caller's [`StepProblem::expansion`] where it
+    /// gave one, else the one `expand` makes.
+    fn expansion_or(
+        &mut self,
+        expand: impl FnOnce(&mut Self) -> Result<CostExpansion, IlqrError>,
+    ) -> Result<Cow<'a, CostExpansion>, IlqrError> {
+        match self.expansion {
+            Some(given) => Ok(Cow::Borrowed(given)),
+            None => expand(self).map(Cow::Owned),
         }
     }
 }
@@ -166,23 +180,15 @@ impl LocalOptimizer for KlBoundLqr {
         eta: f64,
     ) -> Result<StepOutcome, IlqrError> {
         let shape = controller.shape;
-        let around_samples;
-        let expansion = match problem.expansion {
-            Some(given) => given,
-            None => {
-                around_samples = CostExpansion::around_samples(
-                    problem.task.cost,
-                    shape,
-                    problem.samples.iter().copied(),
-                );
-                &around_samples
-            }
-        };
+        let expansion = problem.expansion_or(|p| {
+            let samples = p.samples.iter().copied();
+            Ok(CostExpansion::around_samples(p.task.cost, shape, samples))
+        })?;
         let epsilon = kl_bound(self.kl_step, shape.t) * problem.step_mult;
         let reference = problem.reference.unwrap_or_else(|| controller.into());
         let step = update(
             problem.dynamics,
-            expansion,
+            &*expansion,
             reference,
             eta,
             epsilon,
@@ -340,25 +346,20 @@ impl LocalOptimizer for BestEtaLqr {
         controller: &LinearGaussianController,
         eta: f64,
     ) -> Result<StepOutcome, IlqrError> {
-        let around_nominal;
-        let expansion = match problem.expansion {
-            Some(given) => given,
-            None => {
-                let nominal = problem
-                    .task
-                    .rollout(controller, None)
-                    .map_err(problem.rollout_error(0))?;
-                around_nominal = CostExpansion::around_samples(
-                    problem.task.cost,
-                    controller.shape,
-                    [(&nominal.xs[..], &nominal.us[..])],
-                );
-                &around_nominal
-            }
-        };
+        let expansion = problem.expansion_or(|p| {
+            let nominal = p
+                .task
+                .rollout(controller, None)
+                .map_err(p.rollout_error(0))?;
+            Ok(CostExpansion::around_samples(
+                p.task.cost,
+                controller.shape,
+                [(&nominal.xs[..], &nominal.us[..])],
+            ))
+        })?;
         let rungs = EtaLadder {
             dynamics: problem.dynamics,
-            expansion,
+            expansion: &expansion,
             reference: problem.reference.unwrap_or_else(|| controller.into()),
             options: &self.options,
         };
