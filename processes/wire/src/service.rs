@@ -210,21 +210,6 @@ fn event_open_only_error(node: &WireNode, channel: Channel, e: EventOpenError) -
     }
 }
 
-/// Applies the channel's limits to a publish-subscribe builder (for slices and fixed messages).
-macro_rules! with_limits {
-    ($builder:expr, $limits:expr) => {{
-        let l = $limits;
-        $builder
-            .max_publishers(l.max_publishers)
-            .max_subscribers(l.max_subscribers)
-            .max_nodes(l.max_nodes)
-            .subscriber_max_buffer_size(l.subscriber_buffer)
-            .subscriber_max_borrowed_samples(l.subscriber_borrowed)
-            .history_size(l.history)
-            .enable_safe_overflow(true)
-    }};
-}
-
 /// Opens the service of `builder` (open-only nodes) or opens or creates it, with the channel's
 /// schema `verifier` (not for the services a tunnel mirrored, see
 /// [`WireNodeBuilder::mirrored`](super::WireNodeBuilder::mirrored)), mapping a failure with
@@ -249,6 +234,30 @@ macro_rules! open_builder {
     };
 }
 
+/// [`open_builder!`] for a publish-subscribe builder (of slices or of fixed messages), with the
+/// channel's limits applied first.
+macro_rules! open_pubsub {
+    ($builder:expr, $node:expr, $channel:expr, $verifier:expr) => {{
+        let l = $channel.limits();
+        let builder = $builder
+            .max_publishers(l.max_publishers)
+            .max_subscribers(l.max_subscribers)
+            .max_nodes(l.max_nodes)
+            .subscriber_max_buffer_size(l.subscriber_buffer)
+            .subscriber_max_borrowed_samples(l.subscriber_borrowed)
+            .history_size(l.history)
+            .enable_safe_overflow(true);
+        open_builder!(
+            builder,
+            $node,
+            $channel,
+            $verifier,
+            pubsub_open_only_error,
+            pubsub_error
+        )
+    }};
+}
+
 /// Opens (or, unless the node is open-only, creates) the publish-subscribe service of a slice
 /// channel.
 pub(crate) fn slice_service(node: &WireNode, channel: Channel) -> Result<SliceService, WireError> {
@@ -259,15 +268,7 @@ pub(crate) fn slice_service(node: &WireNode, channel: Channel) -> Result<SliceSe
         .service_builder(&name)
         .publish_subscribe::<[f64]>()
         .user_header::<Header>();
-    let builder = with_limits!(builder, channel.limits());
-    open_builder!(
-        builder,
-        node,
-        channel,
-        verifier,
-        pubsub_open_only_error,
-        pubsub_error
-    )
+    open_pubsub!(builder, node, channel, verifier)
 }
 
 /// Opens (or, unless the node is open-only, creates) the publish-subscribe service of a
@@ -279,15 +280,7 @@ pub(crate) fn fixed_service<M: super::message::FixedMessage>(
     let name = service_name(node, channel)?;
     let verifier = schema_verifier(channel)?;
     let builder = node.node().service_builder(&name).publish_subscribe::<M>();
-    let builder = with_limits!(builder, channel.limits());
-    open_builder!(
-        builder,
-        node,
-        channel,
-        verifier,
-        pubsub_open_only_error,
-        pubsub_error
-    )
+    open_pubsub!(builder, node, channel, verifier)
 }
 
 /// Whether the data and the event service of `channel` of run `run` exist in this process's
