@@ -490,30 +490,26 @@ impl Received<AnyChannel> {
     }
 }
 
-impl Received<slice::Trajectory> {
-    /// The payload as a trajectory (xs, us, costs), in place.
-    pub fn trajectory(&self) -> Result<TrajectorySlices<'_>, WireError> {
-        Ok(layout::split_trajectory(self.payload(), self.shape())?)
-    }
-}
-
-macro_rules! controller_accessor {
-    ($($c:ident),*) => {$(
+/// `$name`, the payload of channel `$c` split into its layout's `$view` in place.
+macro_rules! split_accessor {
+    ($($c:ident: $name:ident -> $view:ident, $split:ident, $doc:literal;)*) => {$(
         impl Received<slice::$c> {
-            /// The payload as a controller (K, k, covar, chol, inv), in place.
-            pub fn controller(&self) -> Result<ControllerSlices<'_>, WireError> {
-                Ok(layout::split_controller(self.payload(), self.shape())?)
+            #[doc = $doc]
+            pub fn $name(&self) -> Result<$view<'_>, WireError> {
+                Ok(layout::$split(self.payload(), self.shape())?)
             }
         }
     )*};
 }
-controller_accessor!(Controller, PolicyLinearisation);
-
-impl Received<slice::Dynamics> {
-    /// The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), in place.
-    pub fn dynamics(&self) -> Result<DynamicsSlices<'_>, WireError> {
-        Ok(layout::split_dynamics(self.payload(), self.shape())?)
-    }
+split_accessor! {
+    Trajectory: trajectory -> TrajectorySlices, split_trajectory,
+        "The payload as a trajectory (xs, us, costs), in place.";
+    Controller: controller -> ControllerSlices, split_controller,
+        "The payload as a controller (K, k, covar, chol, inv), in place.";
+    PolicyLinearisation: controller -> ControllerSlices, split_controller,
+        "The payload as a controller (K, k, covar, chol, inv), in place.";
+    Dynamics: dynamics -> DynamicsSlices, split_dynamics,
+        "The payload as dynamics (fm, fv, dynsig, x0mu, x0sigma), in place.";
 }
 
 macro_rules! vector_accessor {
