@@ -1,15 +1,15 @@
 //! Rollouts written straight into a loaned trajectory sample (no owned trajectory, no copy),
 //! by a local controller read in place from its received message, or by the global policy.
 //!
-//! [`rollout_in_place`] does exactly what `trajectory::rollout_actor` does, step by step, so a
-//! trajectory sampled here is bit-identical to the single-process loop's.
+//! The rollout itself is `trajectory::rollout_into`: it writes into the loaned sample's
+//! [`TrajectoryBuffers`](smtgps_shared::local::trajectory::TrajectoryBuffers) what
+//! `trajectory::rollout_actor` records, step by step, so a trajectory sampled with a
+//! [`SliceController`] is bit-identical to the single-process loop's.
 
-use smtgps_shared::cost::Cost;
 use smtgps_shared::local::controller::{Gains, affine_gaussian_action};
 use smtgps_shared::local::rollout::RolloutId;
-use smtgps_shared::local::trajectory::{Actor, RolloutError, TrajectoryBuffers, rollout_into};
+use smtgps_shared::local::trajectory::Actor;
 use smtgps_shared::shape::Shape;
-use smtgps_sim::env::Environment;
 use smtgps_wire::ControllerSlices;
 
 /// A local linear-Gaussian controller over the slices of a received `controller` message.
@@ -55,25 +55,13 @@ pub fn rollout_noise(
     smtgps_shared::local::rollout::rollout_noise(shape, smoothing, id, noise);
 }
 
-/// Runs `actor` in `env` from `condition` with noise rows `noise` (T × dU) or its mean, writing
-/// states, commanded actions and costs into `out` in place (`trajectory::rollout_into`).
-pub fn rollout_in_place(
-    env: &mut dyn Environment,
-    condition: &[f64],
-    actor: &mut dyn Actor,
-    noise: Option<&[f64]>,
-    cost: &dyn Cost,
-    out: TrajectoryBuffers<'_>,
-) -> Result<(), RolloutError> {
-    rollout_into(env, condition, actor, noise, cost, out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use smtgps_shared::config::Config;
     use smtgps_shared::local::controller::LinearGaussianController;
     use smtgps_shared::local::rollout::{RolloutId, TaskEnv, sample_rollout};
+    use smtgps_shared::local::trajectory::rollout_into;
     use smtgps_shared::method::experiment::{make_cost, make_env};
     use smtgps_wire::{
         ControllerSlices, controller_len, split_controller, split_trajectory_mut, trajectory_len,
@@ -124,7 +112,7 @@ mod tests {
         let mut buf = vec![0.0; trajectory_len(shape)];
         let mut noise2 = Vec::new();
         rollout_noise(shape, 2.0, 9, 1, 3, 4, &mut noise2);
-        rollout_in_place(
+        rollout_into(
             env.as_mut(),
             &cond,
             &mut SliceController(slices),

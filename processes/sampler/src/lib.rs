@@ -13,7 +13,7 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
-use smtgps_process::rollout::{SliceController, rollout_in_place, rollout_noise};
+use smtgps_process::rollout::{SliceController, rollout_noise};
 use smtgps_process::{
     Flow, Handler, Heartbeats, Input, ParentWatch, ProcessError, RunHeard, Runtime, Source,
     StageId, WorkerArgs, load_config, run_worker, shape_of, worker_node,
@@ -21,7 +21,7 @@ use smtgps_process::{
 use smtgps_shared::config::Config;
 use smtgps_shared::cost::Cost;
 use smtgps_shared::local::rollout::scale_noise;
-use smtgps_shared::local::trajectory::Actor;
+use smtgps_shared::local::trajectory::{Actor, rollout_into};
 use smtgps_shared::method::experiment::{make_cost, make_env};
 use smtgps_shared::policy::GlobalPolicy;
 use smtgps_shared::shape::Shape;
@@ -219,7 +219,7 @@ impl Roller {
         let mut loan = out.loan(header, trajectory_len(self.shape))?;
         let tr = loan.trajectory_mut()?;
         let cost = self.costs[req.condition as usize].as_ref();
-        if let Err(e) = rollout_in_place(self.env.as_mut(), cond, actor, noise, cost, tr) {
+        if let Err(e) = rollout_into(self.env.as_mut(), cond, actor, noise, cost, tr) {
             eprintln!(
                 "smtgps-sampler {}: rollout (task {}, iteration {}, sample {sample}) failed: {e}",
                 self.instance, req.task, req.iteration
