@@ -346,6 +346,14 @@ mod tests {
         }
     }
 
+    /// The sample indices `requests` ask for, in order.
+    fn asked(requests: &[RolloutRequest]) -> Vec<u32> {
+        requests
+            .iter()
+            .flat_map(|r| r.sample_begin..r.sample_end)
+            .collect()
+    }
+
     fn ok() -> Outcome {
         Outcome {
             cost: 1.0,
@@ -394,11 +402,7 @@ mod tests {
         // After the timeout, everything missing (2, 4, 5) is asked again.
         let later = t0 + timeout;
         let r = b.rerequests(&[0, 1], timeout, later);
-        let asked: Vec<u32> = r
-            .iter()
-            .flat_map(|r| r.sample_begin..r.sample_end)
-            .collect();
-        assert_eq!(asked, vec![2, 4, 5]);
+        assert_eq!(asked(&r), vec![2, 4, 5]);
         for s in [2, 4, 5] {
             assert!(b.record(1, 2, s, 0, ok()));
         }
@@ -407,11 +411,7 @@ mod tests {
         // A stage re-send queues everything again; it goes out a window at a time.
         b.resend_all();
         let r = b.top_up(&[0, 1], 4, later);
-        let asked: Vec<u32> = r
-            .iter()
-            .flat_map(|r| r.sample_begin..r.sample_end)
-            .collect();
-        assert_eq!(asked, vec![0, 1, 2, 3]);
+        assert_eq!(asked(&r), vec![0, 1, 2, 3]);
         assert!(b.top_up(&[0, 1], 4, later).is_empty(), "the window is full");
         assert!(
             !b.record(1, 2, 1, 0, ok()),
@@ -427,21 +427,13 @@ mod tests {
         let t0 = Instant::now();
         let mut b = Batch::new(0, 0, ControllerKind::Local, 0, (0..40).map(|s| (s, 0)), t0);
         let r = b.top_up(&[0, 1, 2], 16, t0);
-        let asked: Vec<u32> = r
-            .iter()
-            .flat_map(|r| r.sample_begin..r.sample_end)
-            .collect();
-        assert_eq!(asked, (0..16).collect::<Vec<_>>());
+        assert_eq!(asked(&r), (0..16).collect::<Vec<_>>());
         assert_eq!(b.in_flight(), 16);
         for s in 0..10 {
             b.record(0, 0, s, 0, ok());
         }
         let r = b.top_up(&[0, 1, 2], 16, t0);
-        let asked: Vec<u32> = r
-            .iter()
-            .flat_map(|r| r.sample_begin..r.sample_end)
-            .collect();
-        assert_eq!(asked, (16..26).collect::<Vec<_>>());
+        assert_eq!(asked(&r), (16..26).collect::<Vec<_>>());
         assert_eq!(window(), 16);
     }
 
