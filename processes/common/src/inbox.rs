@@ -154,20 +154,27 @@ impl RunHeard {
         who: &str,
         wanted: impl Fn(u64) -> bool,
     ) -> Result<Option<(u64, u64)>, ProcessError> {
-        let mut task = None;
-        drain(who, &self.tasks, |t| {
-            if wanted(t.stamp.run_epoch) {
-                task = Some((t.stamp.run_epoch, t.config_fingerprint));
-            }
-            Ok(Flow::Continue)
-        })?;
-        let mut request = None;
-        drain(who, &self.requests, |r| {
-            if wanted(r.stamp.run_epoch) {
-                request = Some((r.stamp.run_epoch, r.config_fingerprint));
-            }
-            Ok(Flow::Continue)
-        })?;
+        let task = newest_on(who, &self.tasks, &wanted, |t| t.config_fingerprint)?;
+        let request = newest_on(who, &self.requests, &wanted, |r| r.config_fingerprint)?;
         Ok(task.or(request))
     }
+}
+
+/// (epoch, `fingerprint`) of the newest message waiting on `inbox` whose epoch `wanted`
+/// accepts; every waiting message is taken (see [`RunHeard::newest`]).
+fn newest_on<M: FixedMessage>(
+    who: &str,
+    inbox: &Subscriber<M>,
+    wanted: impl Fn(u64) -> bool,
+    fingerprint: impl Fn(&M) -> u64,
+) -> Result<Option<(u64, u64)>, ProcessError> {
+    let mut newest = None;
+    drain(who, inbox, |m| {
+        let epoch = m.stamp().run_epoch;
+        if wanted(epoch) {
+            newest = Some((epoch, fingerprint(&m)));
+        }
+        Ok(Flow::Continue)
+    })?;
+    Ok(newest)
 }
