@@ -643,6 +643,31 @@ fn observe(x: &[f64]) -> [f64; 3] {
     [x[0].cos(), x[0].sin(), x[1]]
 }
 
+/// Runs the actor alone (no exploration noise) for `steps` steps from `start`, handing each
+/// step's reward to `on_reward`; the final state is left in `x`.
+fn run_actor(
+    env: &mut smtgps_sim::pendulum::Pendulum,
+    agent: &mut Ddpg,
+    start: &[f64],
+    steps: usize,
+    max: f64,
+    x: &mut [f64; 2],
+    mut on_reward: impl FnMut(f64),
+) -> Result<(), String> {
+    use smtgps_sim::env::Environment;
+    let sim = |e: smtgps_sim::env::SimError| e.to_string();
+    env.reset(start).map_err(sim)?;
+    env.observe(x).map_err(sim)?;
+    for _ in 0..steps {
+        let mut u = [0.0];
+        agent.act(&observe(x), &mut u);
+        on_reward(reward(x, u[0], max));
+        env.step(&u).map_err(sim)?;
+        env.observe(x).map_err(sim)?;
+    }
+    Ok(())
+}
+
 /// Runs the experiment: the tasks in order, every transition replayed, the actor evaluated
 /// after each task. `episode` and `task_done` report as it goes.
 pub fn train(
@@ -707,16 +732,16 @@ pub fn train(
         let horizon = env.dims().horizon;
         let mut evals = Vec::new();
         for (j, &cj) in exp.run.task_order[..=m].iter().enumerate() {
-            env.reset(&conditions[cj]).map_err(sim)?;
-            env.observe(&mut x).map_err(sim)?;
             let mut cost = 0.0;
-            for _ in 0..horizon {
-                let mut u = [0.0];
-                agent.act(&observe(&x), &mut u);
-                cost -= reward(&x, u[0], max);
-                env.step(&u).map_err(sim)?;
-                env.observe(&mut x).map_err(sim)?;
-            }
+            run_actor(
+                &mut env,
+                &mut agent,
+                &conditions[cj],
+                horizon,
+                max,
+                &mut x,
+                |r| cost -= r,
+            )?;
             let err = smtgps_sim::pendulum::wrap_angle(x[0]).abs();
             evals.push(TaskEvaluation {
                 after_task: m,
@@ -734,16 +759,16 @@ pub fn train(
                 eval_rng.uniform_in(-std::f64::consts::PI, std::f64::consts::PI),
                 eval_rng.uniform_in(-1.0, 1.0),
             ];
-            env.reset(&start).map_err(sim)?;
-            env.observe(&mut x).map_err(sim)?;
             let mut ret = 0.0;
-            for _ in 0..c.episode_steps {
-                let mut u = [0.0];
-                agent.act(&observe(&x), &mut u);
-                ret += reward(&x, u[0], max);
-                env.step(&u).map_err(sim)?;
-                env.observe(&mut x).map_err(sim)?;
-            }
+            run_actor(
+                &mut env,
+                &mut agent,
+                &start,
+                c.episode_steps,
+                max,
+                &mut x,
+                |r| ret += r,
+            )?;
             returns.push(ret);
         }
         let n = returns.len().max(1) as f64;
