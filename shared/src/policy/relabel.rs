@@ -263,7 +263,7 @@ impl NominalPath {
 mod tests {
     use super::*;
     use crate::cost::{PendulumCost, PendulumCostParams};
-    use crate::local::trajectory::rollout;
+    use crate::local::trajectory::{Trajectory, rollout};
     use crate::policy::PolicyConfig;
     use crate::shape::Shape;
     use smtgps_sim::pendulum::{Pendulum, PendulumParams};
@@ -283,6 +283,24 @@ mod tests {
             teacher.bias[t] = bias * t as f64;
         }
         (env, cost, [0.5, 0.0], teacher)
+    }
+
+    /// A small policy (one hidden layer of 4) trained for `steps` steps on `path` labelled by
+    /// `teacher`.
+    fn trained_on_path(
+        path: &Trajectory,
+        teacher: &LinearGaussianController,
+        steps: usize,
+    ) -> PolicyLearner {
+        let data = TaskData::from_samples(std::slice::from_ref(path), teacher).unwrap();
+        let config = PolicyConfig {
+            hidden: vec![4],
+            steps_per_task: steps,
+            ..PolicyConfig::default()
+        };
+        let mut learner = PolicyLearner::new(2, 1, config).unwrap();
+        learner.train(&data, steps).unwrap();
+        learner
     }
 
     #[test]
@@ -331,14 +349,7 @@ mod tests {
     fn the_trust_region_keeps_only_states_near_the_controllers_path() {
         let (mut env, cost, cond, teacher) = pendulum_case(1.0, 0.1);
         let path = rollout(&mut env, &cond, &teacher, None, &cost).unwrap();
-        let data = TaskData::from_samples(std::slice::from_ref(&path), &teacher).unwrap();
-        let config = PolicyConfig {
-            hidden: vec![4],
-            steps_per_task: 5,
-            ..PolicyConfig::default()
-        };
-        let mut learner = PolicyLearner::new(2, 1, config).unwrap();
-        learner.train(&data, 5).unwrap();
+        let learner = trained_on_path(&path, &teacher, 5);
         let task = RelabelTask {
             condition: &cond,
             cost: &cost,
@@ -392,14 +403,7 @@ mod tests {
         let (mut env, cost, cond, teacher) = pendulum_case(1.0, 0.1);
         let shape = teacher.shape;
         let path = rollout(&mut env, &cond, &teacher, None, &cost).unwrap();
-        let data = TaskData::from_samples(std::slice::from_ref(&path), &teacher).unwrap();
-        let config = PolicyConfig {
-            hidden: vec![4],
-            steps_per_task: 1,
-            ..PolicyConfig::default()
-        };
-        let mut learner = PolicyLearner::new(2, 1, config).unwrap();
-        learner.train(&data, 1).unwrap();
+        let learner = trained_on_path(&path, &teacher, 1);
         let mut nominal = NominalPath::of(&learner, &mut env, &cond, &teacher, &cost).unwrap();
         // The path's own states map to their own steps (the pendulum falls from 0.5 rad, so
         // its states are distinct).
