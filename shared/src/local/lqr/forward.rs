@@ -6,6 +6,7 @@
 //! μ_{t+1,x} = F μ_t + f, Σ_{t+1,xx} = F Σ_t Fᵀ + Σ_dyn (symmetrised).
 
 use faer::Accum;
+use faer::MatRef;
 use faer::Par;
 use faer::linalg::matmul::matmul;
 use faer::reborrow::{Reborrow, ReborrowMut};
@@ -109,15 +110,7 @@ pub(crate) fn forward_prepared(
         {
             // μ_u = K μ_x + k.
             let (mu_x, mu_u) = mu_t.split_at_mut(dx);
-            mu_u.copy_from_slice(bias);
-            matmul(
-                mat_mut(mu_u, du, 1),
-                Accum::Add,
-                gain,
-                mat(mu_x, dx, 1),
-                1.0,
-                Par::Seq,
-            );
+            affine(mu_u, bias, gain, mu_x);
         }
 
         if t + 1 < horizon {
@@ -144,15 +137,12 @@ pub(crate) fn forward_prepared(
                 );
             }
             symmetrise_leading(next, n, dx);
-            let mu_next = &mut mu_rest[..dx];
-            mu_next.copy_from_slice(&dynamics.fv[t * dx..(t + 1) * dx]);
-            matmul(
-                mat_mut(mu_next, dx, 1),
-                Accum::Add,
+            // μ_{t+1,x} = F μ_t + f.
+            affine(
+                &mut mu_rest[..dx],
+                &dynamics.fv[t * dx..(t + 1) * dx],
                 fm,
-                mat(mu_t, n, 1),
-                1.0,
-                Par::Seq,
+                mu_t,
             );
         }
         if !all_finite(sigma_t) || !all_finite(mu_t) {
@@ -163,6 +153,20 @@ pub(crate) fn forward_prepared(
         }
     }
     Ok(())
+}
+
+/// `out = offset + m v`, the matrix `m` (out's length × v's length).
+fn affine(out: &mut [f64], offset: &[f64], m: MatRef<'_, f64>, v: &[f64]) {
+    out.copy_from_slice(offset);
+    let (rows, cols) = (out.len(), v.len());
+    matmul(
+        mat_mut(out, rows, 1),
+        Accum::Add,
+        m,
+        mat(v, cols, 1),
+        1.0,
+        Par::Seq,
+    );
 }
 
 /// Symmetrises the Σ_uu block of a row-major (n, n) matrix (Σ_xu = Σ_uxᵀ is exact already).
