@@ -149,6 +149,29 @@ fn payload(len: usize) -> Vec<f64> {
     (0..len).map(|i| i as f64 * 0.5 + 1.0).collect()
 }
 
+/// The one-way latency (p50, p99 in µs: half the round trip) per size of `sizes`:
+/// `round_trip(i, data)` sends message `i` with the payload `data` and returns the time until
+/// its echo is back and checked. The first iterations of each size warm up, unmeasured.
+fn round_trips(
+    sizes: &[(&str, usize)],
+    mut round_trip: impl FnMut(usize, &[f64]) -> Result<Duration>,
+) -> Result<Stats> {
+    let mut out = Vec::new();
+    for &(_, len) in sizes {
+        let data = payload(len);
+        let (warm, n) = iterations(len);
+        let mut one_way = Vec::with_capacity(n);
+        for i in 0..warm + n {
+            let dt = round_trip(i, &data)?;
+            if i >= warm {
+                one_way.push(dt.as_secs_f64() * 1e6 / 2.0);
+            }
+        }
+        out.push(stats(one_way));
+    }
+    Ok(out)
+}
+
 /// Element `j` of the in-place payload of hand-off `seq` (the consumer checks the last one).
 fn in_place_value(j: usize, seq: u32) -> f64 {
     j as f64 * 0.5 + f64::from(seq)
@@ -420,32 +443,22 @@ fn peer_in_place(run: &str) -> Result<()> {
 fn bench_iceoryx(mode: Mode, run: &str, sizes: &[(&str, usize)]) -> Result<Stats> {
     let (_node, e, child) = start_peer(run, mode)?;
 
-    let mut out = Vec::new();
-    for &(_, len) in sizes {
-        let data = payload(len);
-        let (warm, n) = iterations(len);
-        let mut one_way = Vec::with_capacity(n);
-        for i in 0..warm + n {
-            let seq = i as u32;
-            let h = Header::default()
-                .with_iteration(len as u32)
-                .with_sample(seq);
-            let t0 = Instant::now();
-            e.out.send_parts(h, &[&data])?;
-            let m = next(&e, mode, REPLY_TIMEOUT, Some((len as u32, seq)))?
-                .ok_or("no reply from peer")?;
-            let p = m.payload();
-            let dt = t0.elapsed();
-            if p.len() != len || p[len - 1].to_bits() != data[len - 1].to_bits() {
-                return Err("echo differs".into());
-            }
-            drop(m);
-            if i >= warm {
-                one_way.push(dt.as_secs_f64() * 1e6 / 2.0);
-            }
+    let out = round_trips(sizes, |i, data| {
+        let (len, seq) = (data.len(), i as u32);
+        let h = Header::default()
+            .with_iteration(len as u32)
+            .with_sample(seq);
+        let t0 = Instant::now();
+        e.out.send_parts(h, &[data])?;
+        let m =
+            next(&e, mode, REPLY_TIMEOUT, Some((len as u32, seq)))?.ok_or("no reply from peer")?;
+        let p = m.payload();
+        let dt = t0.elapsed();
+        if p.len() != len || p[len - 1].to_bits() != data[len - 1].to_bits() {
+            return Err("echo differs".into());
         }
-        out.push(stats(one_way));
-    }
+        Ok(dt)
+    })?;
     e.out
         .send_vector(Header::default().with_iteration(STOP), &[0.0])?;
     finish_peer(child);
@@ -510,25 +523,17 @@ fn bench_socket(sizes: &[(&str, usize)]) -> Result<Stats> {
     let (mut s, _) = listener.accept()?;
     s.set_read_timeout(Some(REPLY_TIMEOUT))?;
     let (mut wbuf, mut rbytes, mut rdata) = (Vec::new(), Vec::new(), Vec::new());
-    let mut out = Vec::new();
-    for &(_, len) in sizes {
-        let data = payload(len);
-        let (warm, n) = iterations(len);
-        let mut one_way = Vec::with_capacity(n);
-        for i in 0..warm + n {
-            let t0 = Instant::now();
-            write_msg(&mut s, &mut wbuf, i as u64, &data)?;
-            let seq = read_msg(&mut s, &mut rbytes, &mut rdata)?;
-            let dt = t0.elapsed();
-            if seq != i as u64 || rdata.len() != len || rdata[len - 1] != data[len - 1] {
-                return Err("echo differs".into());
-            }
-            if i >= warm {
-                one_way.push(dt.as_secs_f64() * 1e6 / 2.0);
-            }
+    let out = round_trips(sizes, |i, data| {
+        let len = data.len();
+        let t0 = Instant::now();
+        write_msg(&mut s, &mut wbuf, i as u64, data)?;
+        let seq = read_msg(&mut s, &mut rbytes, &mut rdata)?;
+        let dt = t0.elapsed();
+        if seq != i as u64 || rdata.len() != len || rdata[len - 1] != data[len - 1] {
+            return Err("echo differs".into());
         }
-        out.push(stats(one_way));
-    }
+        Ok(dt)
+    })?;
     write_msg(&mut s, &mut wbuf, u64::MAX, &[])?;
     finish_peer(child);
     let _ = std::fs::remove_file(&path);
