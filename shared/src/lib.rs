@@ -16,7 +16,8 @@
 //!   key and the file; kept apart from the steps it configures.
 //! - [`rng`], [`shape`], [`parallel`], [`linalg`], [`durable`], [`codec`]: the ground floor (seeded
 //!   streams, array shapes, the thread pool, small dense kernels, files written whole, the bytes
-//!   of state files).
+//!   of state files; and, inside the crate, `multiversion!`, the loops compiled for wider
+//!   instruction sets).
 
 pub mod baseline;
 pub mod codec;
@@ -27,6 +28,7 @@ pub mod linalg;
 pub mod local;
 pub mod method;
 pub mod model;
+mod multiversion;
 pub mod parallel;
 pub mod policy;
 pub mod rng;

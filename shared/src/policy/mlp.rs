@@ -16,6 +16,7 @@ use std::ops::Range;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+use crate::multiversion::multiversion;
 use crate::policy::error::PolicyError;
 use crate::rng::Rng;
 
@@ -375,19 +376,7 @@ impl MlpLayout {
                 }
             }
             if l > 0 {
-                matmul(
-                    MatMut::from_row_major_slice_mut(&mut ws.delta_next[..rows * n_in], rows, n_in),
-                    Accum::Replace,
-                    delta,
-                    self.weights(theta, l),
-                    1.0,
-                    Par::Seq,
-                );
-                self.activation.mask(
-                    &mut ws.delta_next[..rows * n_in],
-                    &ws.acts[l][..rows * n_in],
-                );
-                std::mem::swap(&mut ws.delta, &mut ws.delta_next);
+                self.backprop_layer(theta, ws, rows, l);
             }
         }
     }
@@ -411,8 +400,10 @@ impl MlpLayout {
         );
     }
 
-    /// Backpropagates the (rows × n_out) `delta` at the output of layer `l` to its input, masking
-    /// with the activation's derivative at layer l − 1; used by the Fisher pass. Result in `ws.delta` (rows × n_in).
+    /// Backpropagates the (rows × n_out) `ws.delta` at the output of layer `l` to its input,
+    /// masking with the activation's derivative at layer l − 1; used by [`Self::backward`],
+    /// [`Self::input_gradient`] and the batched passes of the Fisher and MAS. Result in `ws.delta`
+    /// (rows × n_in).
     pub(crate) fn backprop_layer(&self, theta: &[f64], ws: &mut Workspace, rows: usize, l: usize) {
         let (n_in, n_out) = (self.sizes[l], self.sizes[l + 1]);
         matmul(
@@ -489,25 +480,13 @@ impl Workspace {
     }
 }
 
-/// sums_i += w_ji · x_j for j = 0, 1, … in order (`w` (in × out) row-major, out = `sums.len()`),
-/// in the widest registers the CPU has; each sum's operations and their order are the same on
-/// every path (IEEE-exact: a product, then a sum, no fused multiply-add).
-fn accumulate_columns(sums: &mut [f64], w: &[f64], x: &[f64]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            unsafe { accumulate_columns_avx512(sums, w, x) };
-            return;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            unsafe { accumulate_columns_avx2(sums, w, x) };
-            return;
-        }
-    }
-    accumulate_columns_elements(sums, w, x);
-}
+multiversion!(
+    /// sums_i += w_ji · x_j for j = 0, 1, … in order (`w` (in × out) row-major, out =
+    /// `sums.len()`), in the widest registers the CPU has; each sum's operations and their order
+    /// are the same on every path (IEEE-exact: a product, then a sum, no fused multiply-add).
+    fn accumulate_columns(sums: &mut [f64], w: &[f64], x: &[f64]) => accumulate_columns_elements,
+        ["avx512f" => accumulate_columns_avx512, "avx2" => accumulate_columns_avx2]
+);
 
 /// [`accumulate_columns`]' loop, inlined into each instruction-set variant.
 #[inline(always)]
@@ -517,18 +496,6 @@ fn accumulate_columns_elements(sums: &mut [f64], w: &[f64], x: &[f64]) {
             *s += w * x;
         }
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn accumulate_columns_avx512(sums: &mut [f64], w: &[f64], x: &[f64]) {
-    accumulate_columns_elements(sums, w, x);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn accumulate_columns_avx2(sums: &mut [f64], w: &[f64], x: &[f64]) {
-    accumulate_columns_elements(sums, w, x);
 }
 
 #[cfg(test)]
