@@ -326,17 +326,19 @@ mod tests {
         assert!(ladder.best(&start, etas, worse).unwrap().is_none());
     }
 
-    #[test]
-    fn a_c_step_needs_its_fit_lowers_the_expected_cost_and_adapts_the_next_step() {
-        let (dynamics, expansion) = scalar_problem();
-        let start = LinearGaussianController::zero(dynamics.shape, 1.0);
-        // The `kl-bound` step with ε = kl_step · T = 1; it rolls nothing out, so the system
-        // it is given (a pendulum) is never stepped.
+    /// The `kl-bound` step with ε = kl_step · T = 1, and the system it is given (a pendulum,
+    /// never stepped: the step rolls nothing out) with its cost and rollout ids.
+    fn kl_bound_step() -> (
+        IlqrConfig,
+        smtgps_sim::pendulum::Pendulum,
+        crate::cost::PendulumCost,
+        RolloutId,
+    ) {
         let ilqr = IlqrConfig {
             kl_step: 0.25,
             ..IlqrConfig::default()
         };
-        let mut env = smtgps_sim::pendulum::Pendulum::new(Default::default()).unwrap();
+        let env = smtgps_sim::pendulum::Pendulum::new(Default::default()).unwrap();
         let cost = crate::cost::PendulumCost::new(Default::default());
         let ids = RolloutId {
             run_seed: 1,
@@ -344,6 +346,14 @@ mod tests {
             iteration: 0,
             sample: 0,
         };
+        (ilqr, env, cost, ids)
+    }
+
+    #[test]
+    fn a_c_step_needs_its_fit_lowers_the_expected_cost_and_adapts_the_next_step() {
+        let (dynamics, expansion) = scalar_problem();
+        let start = LinearGaussianController::zero(dynamics.shape, 1.0);
+        let (ilqr, mut env, cost, ids) = kl_bound_step();
         fn system<'a>(
             env: &'a mut dyn Environment,
             cost: &'a dyn Cost,
@@ -389,18 +399,7 @@ mod tests {
         let (dynamics, expansion) = scalar_problem();
         let shape = dynamics.shape;
         let start = LinearGaussianController::zero(shape, 1.0);
-        let ilqr = IlqrConfig {
-            kl_step: 0.25,
-            ..IlqrConfig::default()
-        };
-        let mut env = smtgps_sim::pendulum::Pendulum::new(Default::default()).unwrap();
-        let cost = crate::cost::PendulumCost::new(Default::default());
-        let ids = RolloutId {
-            run_seed: 1,
-            task: 0,
-            iteration: 0,
-            sample: 0,
-        };
+        let (ilqr, mut env, cost, ids) = kl_bound_step();
         let round_trip = |s: &ConditionState| {
             let mut w = Writer::default();
             s.encode(&mut w);
