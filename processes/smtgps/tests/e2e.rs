@@ -2517,7 +2517,6 @@ fn mdgps_iterations(run_dir: &Path, units: usize) -> usize {
 /// policy, byte for byte.
 #[test]
 fn an_mdgps_run_killed_or_losing_a_worker_goes_on_to_the_undisturbed_results() {
-    use std::os::unix::process::CommandExt as _;
     if !workers_present() {
         return;
     }
@@ -2547,32 +2546,14 @@ fn an_mdgps_run_killed_or_losing_a_worker_goes_on_to_the_undisturbed_results() {
 
     // Killed whole in iteration 3 (2 whole iterations in mdgps.csv).
     let name = format!("e2e-md-cut-{pid}");
-    let mut job = Command::new(smtgps())
-        .arg("run")
-        .arg(&config)
-        .args(["--run", &name])
-        .current_dir(&dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .process_group(0)
-        .spawn()
-        .unwrap();
+    let mut job = spawn_in_group(&config, &name, &dir);
     let start = Instant::now();
     while mdgps_iterations(&run_dir(&name), 2) < 2 {
         assert!(start.elapsed() < Duration::from_secs(60), "no iteration 2");
         std::thread::sleep(Duration::from_millis(5));
     }
-    let workers: Vec<u32> = {
-        let text = std::fs::read_to_string(run_dir(&name).join("status.json")).unwrap();
-        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-        v["workers"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter_map(|w| w["pid"].as_u64().map(|p| p as u32))
-            .collect()
-    };
+    let text = std::fs::read_to_string(run_dir(&name).join("status.json")).unwrap();
+    let workers = status_pids(&text).expect("a status with its workers");
     assert!(kill("9", &format!("-{}", job.id())));
     let _ = job.wait();
     fault_schedule::wait_gone(&workers, "the cut MDGPS run", Duration::from_secs(20));
@@ -2626,6 +2607,35 @@ fn an_mdgps_run_killed_or_losing_a_worker_goes_on_to_the_undisturbed_results() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `smtgps run config --run name` in `dir` as the leader of a process group of its own (so
+/// that `kill -9 -PGID` cuts every process of the run at once), its output dropped.
+fn spawn_in_group(config: &Path, name: &str, dir: &Path) -> std::process::Child {
+    use std::os::unix::process::CommandExt as _;
+    Command::new(smtgps())
+        .arg("run")
+        .arg(config)
+        .args(["--run", name])
+        .current_dir(dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap()
+}
+
+/// The pids of the workers a run's `status.json` text lists (None until it parses).
+fn status_pids(text: &str) -> Option<Vec<u32>> {
+    let v = serde_json::from_str::<serde_json::Value>(text).ok()?;
+    Some(
+        v["workers"]
+            .as_array()?
+            .iter()
+            .filter_map(|w| w["pid"].as_u64().map(|p| p as u32))
+            .collect(),
+    )
+}
+
 /// The supervisor alone, or every process of the run at once (a power cut: `kill -9` of the
 /// process group), killed at moments from the first iteration to the last task's training:
 /// `smtgps run --resume` then continues from the last task whose checkpoint and results row
@@ -2633,7 +2643,6 @@ fn an_mdgps_run_killed_or_losing_a_worker_goes_on_to_the_undisturbed_results() {
 /// results, checkpoints and tables, byte for byte.
 #[test]
 fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
-    use std::os::unix::process::CommandExt as _;
     if !workers_present() {
         return;
     }
@@ -2668,17 +2677,7 @@ fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
     .enumerate()
     {
         let name = format!("e2e-kr-{i}-{pid}");
-        let mut job = Command::new(smtgps())
-            .arg("run")
-            .arg(&config)
-            .args(["--run", &name])
-            .current_dir(&dir)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .process_group(0)
-            .spawn()
-            .unwrap();
+        let mut job = spawn_in_group(&config, &name, &dir);
         let status = dir.join("runs").join(&name).join("status.json");
         let moment = format!("task {task} iteration {iteration} (group {group})");
         let start = Instant::now();
@@ -2689,13 +2688,8 @@ fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
             } else {
                 reached(&text, task, iteration)
             };
-            if now && let Ok(v) = serde_json::from_str::<serde_json::Value>(&text) {
-                break v["workers"]
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .filter_map(|w| w["pid"].as_u64().map(|p| p as u32))
-                    .collect();
+            if now && let Some(pids) = status_pids(&text) {
+                break pids;
             }
             assert!(
                 start.elapsed() < Duration::from_secs(60),
