@@ -41,9 +41,19 @@ pub fn corrupt(field: &'static str, reason: &str) -> CodecError {
 
 /// Bytes being written.
 #[derive(Debug, Default)]
-pub struct Writer(pub Vec<u8>);
+pub struct Writer(Vec<u8>);
 
 impl Writer {
+    /// The bytes written.
+    pub fn into_bytes(self) -> Vec<u8> {
+        self.0
+    }
+
+    /// Bytes as they are (a file's magic).
+    pub fn raw(&mut self, bytes: &[u8]) {
+        self.0.extend_from_slice(bytes);
+    }
+
     /// One byte.
     pub fn u8(&mut self, v: u8) {
         self.0.push(v);
@@ -84,9 +94,14 @@ pub struct Reader<'a> {
 }
 
 impl<'a> Reader<'a> {
-    /// Reads `buf` from byte `pos`; `needs` names who sets the expected lengths.
+    /// Reads `buf` from byte `pos` (at most its end); `needs` names who sets the expected
+    /// lengths.
     pub fn new(buf: &'a [u8], pos: usize, needs: &'static str) -> Self {
-        Reader { buf, pos, needs }
+        Reader {
+            buf,
+            pos: pos.min(buf.len()),
+            needs,
+        }
     }
 
     /// The position.
@@ -224,7 +239,7 @@ mod tests {
         w.u64(u64::MAX - 1);
         w.f64(-0.1);
         w.vec(&[1.0, f64::MIN_POSITIVE, -3.5e300]);
-        let bytes = w.0;
+        let bytes = w.into_bytes();
         let mut r = Reader::new(&bytes, 0, "the test");
         assert_eq!(r.u8("a"), Ok(7));
         assert_eq!(r.u32("b"), Ok(0xdead_beef));
@@ -255,7 +270,8 @@ mod tests {
         // A huge count is refused before any allocation.
         let mut huge = Writer::default();
         huge.u64(u64::MAX / 2);
-        let mut r = Reader::new(&huge.0, 0, "the test");
+        let huge = huge.into_bytes();
+        let mut r = Reader::new(&huge, 0, "the test");
         assert!(matches!(
             r.vec("h", None),
             Err(CodecError::Truncated { field: "h", .. })
@@ -265,7 +281,8 @@ mod tests {
         assert!(r.finish().is_err());
         let mut nan = Writer::default();
         nan.vec(&[0.0, f64::NAN]);
-        let mut r = Reader::new(&nan.0, 0, "the test");
+        let nan = nan.into_bytes();
+        let mut r = Reader::new(&nan, 0, "the test");
         assert!(
             r.finite_vec("n", 2)
                 .unwrap_err()

@@ -701,10 +701,11 @@ fn a_prior_read_back_fits_as_the_one_it_was_written_from() {
     let round_trip = |p: &GmmPrior| {
         let mut w = Writer::default();
         p.encode(&mut w);
-        let mut r = Reader::new(&w.0, 0, "the test");
+        let bytes = w.into_bytes();
+        let mut r = Reader::new(&bytes, 0, "the test");
         let back = GmmPrior::decode(&mut r, options, shape).expect("decode");
         r.finish().expect("nothing follows");
-        (back, w.0)
+        (back, bytes)
     };
     for written_after in [0, 1, 2, 4] {
         let mut kept = GmmPrior::new(options, 42);

@@ -47,6 +47,21 @@ pub struct WorkerArgs {
     pub resume_iteration: Option<u32>,
 }
 
+impl WorkerArgs {
+    /// A resumed run of an all-at-once method: the run directory its state is read from and
+    /// the iterations done (`--resume-iteration` with `--out`; Err for the first without the
+    /// second).
+    pub fn resumed_iterations(&self) -> Result<Option<(&Path, usize)>, ProcessError> {
+        match (&self.out, self.resume_iteration) {
+            (Some(dir), Some(done)) => Ok(Some((dir, done as usize))),
+            (None, Some(_)) => Err(ProcessError::Usage(
+                "--resume-iteration needs --out, the run directory that holds the states".into(),
+            )),
+            (_, None) => Ok(None),
+        }
+    }
+}
+
 /// The worker's node in its run: role `role`, instance `args.instance`, opening the services the
 /// supervisor created (never creating them) and leaving dead nodes to the supervisor.
 pub fn worker_node(args: &WorkerArgs, role: Role) -> Result<WireNode, ProcessError> {
@@ -447,5 +462,24 @@ mod tests {
         assert!(!process_alive(pid));
         assert!(!process_alive(0));
         assert!(!process_alive(u32::MAX));
+    }
+
+    #[test]
+    fn resume_iteration_needs_the_run_directory() {
+        use clap::Parser as _;
+        let args = |extra: &[&str]| {
+            let base = ["w", "--config", "c.toml", "--run", "r", "--epoch", "1"];
+            WorkerArgs::try_parse_from(base.iter().chain(extra)).unwrap()
+        };
+        assert!(args(&[]).resumed_iterations().unwrap().is_none());
+        let a = args(&["--out", "runs/r", "--resume-iteration", "3"]);
+        assert_eq!(
+            a.resumed_iterations().unwrap(),
+            Some((Path::new("runs/r"), 3))
+        );
+        let e = args(&["--resume-iteration", "3"])
+            .resumed_iterations()
+            .unwrap_err();
+        assert!(e.to_string().contains("--out"), "{e}");
     }
 }

@@ -99,12 +99,7 @@ impl Fitter {
 
     /// The header of this run's state file after `done` iterations.
     fn header(&self, done: usize) -> StateHeader {
-        StateHeader {
-            keeper: Keeper::Fitter,
-            done,
-            shape: self.shape,
-            seed: self.config.run().seed,
-        }
+        StateHeader::of(Keeper::Fitter, done, self.shape, &self.config)
     }
 
     /// All at once (MDGPS): the iterations every condition of the run has been fitted for.
@@ -129,8 +124,11 @@ impl Fitter {
         let priors: Vec<(u32, &GmmPrior)> =
             self.tasks.iter().map(|(t, f)| (*t, &f.prior)).collect();
         let path = Keeper::Fitter.path(dir, done);
-        save_states(&path, self.header(done), &priors, GmmPrior::encode)
-            .map_err(|e| ProcessError::Internal(e.to_string()))?;
+        save_states(&path, self.header(done), &priors, GmmPrior::encode).map_err(|e| {
+            ProcessError::Internal(format!(
+                "the priors after iteration {done} could not be written ({e}); free the disk, then continue with `smtgps run … --resume`"
+            ))
+        })?;
         remove_superseded(Keeper::Fitter, dir, done);
         Ok(())
     }
@@ -144,14 +142,7 @@ impl Fitter {
             GmmPrior::decode(r, options, shape)
         })
         .map_err(|e| ProcessError::Usage(e.to_string()))?;
-        let tasks = self.config.run().task_order.len();
-        if priors.len() != tasks || priors.iter().any(|(t, _)| *t as usize >= tasks) {
-            return Err(ProcessError::Usage(format!(
-                "{}: holds the priors of tasks {:?}, the config has {tasks} (run.task_order); resume with the config the run wrote",
-                path.display(),
-                priors.iter().map(|(t, _)| *t).collect::<Vec<_>>()
-            )));
-        }
+        // The file holds tasks 0..units, each once (`load_states` checks it).
         for (task, prior) in priors {
             let fit = TaskFit {
                 prior,
@@ -301,14 +292,11 @@ impl Handler for FitterLoop {
             && let (Some(dir), Some(done)) = (&self.dir, self.fitter.iterations_done())
             && done > self.saved
         {
-            // The priors after the iteration's last fit (a failed write is reported, not fatal:
-            // the run goes on, resumable from the last state written).
+            // The priors after the iteration's last fit. A failed write ends the worker (the
+            // supervisor restarts from the last state written): going on without it could leave
+            // no whole iteration to resume from.
+            self.fitter.save(dir, done)?;
             self.saved = done;
-            if let Err(e) = self.fitter.save(dir, done) {
-                eprintln!(
-                    "{WHO}: the priors after iteration {done} could not be written ({e}); the run goes on, resumable from the last state written"
-                );
-            }
         }
         Ok(Flow::Continue)
     }
@@ -329,10 +317,10 @@ pub fn run(args: &WorkerArgs) -> Result<(), ProcessError> {
         dir: args.out.clone(),
         saved: 0,
     };
-    if let (Some(dir), Some(done)) = (&args.out, args.resume_iteration) {
-        fitter.fitter.resume(dir, done as usize)?;
-        fitter.saved = done as usize;
-        eprintln!("{WHO}: resumed after iteration {done}");
+    if let Some((dir, done)) = args.resumed_iterations()? {
+        fitter.fitter.resume(dir, done)?;
+        fitter.saved = done;
+        eprintln!("{WHO}: resumed after {done} iterations");
     }
     let rt = Runtime::new(WHO, &node, epoch, shape, heartbeat);
     run_worker(rt, &mut fitter)?;

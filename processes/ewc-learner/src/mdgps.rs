@@ -338,9 +338,11 @@ fn serve(
 }
 
 /// A training that ended: its result published, and after the S-step of iteration k the
-/// checkpoint written as the one after the last task (as `smtgps mdgps` writes it) and as the
-/// learner's state after k + 1 iterations in the run directory `dir` (a resumed run continues
-/// from it; see `shared::method::mdgps::state`). A failed write is reported, not fatal.
+/// checkpoint written as the one after the last task (as `smtgps mdgps` writes it; a failed
+/// write is reported) and as the learner's state after k + 1 iterations in the run directory
+/// `dir` (a resumed run continues from it; see `shared::method::mdgps::state`). A failed state
+/// write ends the worker, as the ilqr's and the fitter's do: the supervisor restarts the run
+/// from the last state written.
 fn finished(
     core: &mut MdgpsLearner,
     out: &Outputs,
@@ -351,14 +353,18 @@ fn finished(
     let (t, learner, result, _) = done;
     let p = core.finish(t, learner, result);
     if let (Poll::Policy(k, _), Some(l)) = (&p, core.learner()) {
-        let after = dir.map(|d| (d, *k as usize + 1));
-        let state = after.map(|(d, n)| Keeper::Learner.path(d, n));
-        for path in checkpoint.into_iter().chain(state.as_deref()) {
-            if let Err(e) = l.save(path) {
-                eprintln!("{}: checkpoint {}: {e}", crate::WHO, path.display());
-            }
+        if let Some(path) = checkpoint
+            && let Err(e) = l.save(path)
+        {
+            eprintln!("{}: checkpoint {}: {e}", crate::WHO, path.display());
         }
-        if let Some((d, n)) = after {
+        if let Some(d) = dir {
+            let n = *k as usize + 1;
+            l.save(&Keeper::Learner.path(d, n)).map_err(|e| {
+                ProcessError::Internal(format!(
+                    "the state after iteration {n} could not be written ({e}); free the disk, then continue with `smtgps run … --resume`"
+                ))
+            })?;
             remove_superseded(Keeper::Learner, d, n);
         }
     }
@@ -374,18 +380,13 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     let mut core = MdgpsLearner::new(&config)?;
     let shape = core.shape();
     let layout = policy_layout(&config, shape)?;
-    if let (Some(dir), Some(done)) = (&args.out, args.resume_iteration) {
-        let path = smtgps_shared::method::mdgps::state::Keeper::Learner.path(dir, done as usize);
-        let learner = PolicyLearner::load(&path, Some(layout.sizes()))
-            .map_err(|e| ProcessError::Usage(format!("{}: {e}", path.display())))?;
-        if learner.config() != config.policy() {
-            return Err(ProcessError::Usage(format!(
-                "{}: it was written with other [policy] settings than this config's; resume with the config the run wrote",
-                path.display()
-            )));
-        }
+    if let Some((dir, done)) = args.resumed_iterations()? {
+        use smtgps_shared::method::mdgps::state::{Keeper, load_learner};
+        let path = Keeper::Learner.path(dir, done);
+        let learner = load_learner(&path, &config, layout.sizes())
+            .map_err(|e| ProcessError::Usage(e.to_string()))?;
         core.resume(learner);
-        eprintln!("{}: resumed after iteration {done}", crate::WHO);
+        eprintln!("{}: resumed after {done} iterations", crate::WHO);
     }
     let epoch = args.epoch;
     let node = worker_node(args, Role::EwcLearner)?;

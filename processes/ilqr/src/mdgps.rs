@@ -74,12 +74,7 @@ impl MdgpsOptimiser {
 
     /// The header of this run's state file after `done` iterations.
     fn header(&self, done: usize) -> StateHeader {
-        StateHeader {
-            keeper: Keeper::Optimiser,
-            done,
-            shape: self.shape,
-            seed: self.config.run().seed,
-        }
+        StateHeader::of(Keeper::Optimiser, done, self.shape, &self.config)
     }
 
     /// The iterations every condition of the run has finished (its C-step taken), once each has
@@ -100,8 +95,11 @@ impl MdgpsOptimiser {
             .map(|(t, c)| (*t, &c.state))
             .collect();
         let path = Keeper::Optimiser.path(dir, done);
-        save_states(&path, self.header(done), &states, ConditionState::encode)
-            .map_err(|e| ProcessError::Internal(e.to_string()))?;
+        save_states(&path, self.header(done), &states, ConditionState::encode).map_err(|e| {
+            ProcessError::Internal(format!(
+                "the state after iteration {done} could not be written ({e}); free the disk, then continue with `smtgps run … --resume`"
+            ))
+        })?;
         smtgps_shared::method::mdgps::state::remove_superseded(Keeper::Optimiser, dir, done);
         Ok(())
     }
@@ -115,13 +113,13 @@ impl MdgpsOptimiser {
             ConditionState::decode(r, shape)
         })
         .map_err(|e| ProcessError::Usage(e.to_string()))?;
+        // The file holds tasks 0..units, each once (`load_states` checks it).
         let (order, conditions) = (&self.config.run().task_order, self.config.conditions());
         for (task, state) in states {
             let Some(cond) = order.get(task as usize).and_then(|&c| conditions.get(c)) else {
                 return Err(ProcessError::Usage(format!(
-                    "{}: task {task} is not one of this config's {} (run.task_order); resume with the config the run wrote",
-                    path.display(),
-                    order.len()
+                    "{}: task {task} names no condition of this config; resume with the config the run wrote",
+                    path.display()
                 )));
             };
             self.conditions.insert(
@@ -134,14 +132,6 @@ impl MdgpsOptimiser {
                     batch: None,
                 },
             );
-        }
-        if self.iterations_done() != Some(done) {
-            return Err(ProcessError::Usage(format!(
-                "{}: holds {} conditions, the config has {}",
-                path.display(),
-                self.conditions.len(),
-                order.len()
-            )));
         }
         Ok(())
     }
@@ -300,13 +290,13 @@ pub fn run(args: &smtgps_process::WorkerArgs, config: Config) -> Result<(), Proc
     use smtgps_wire::{Role, controller_len};
     let heartbeat = std::time::Duration::from_millis(config.pipeline().heartbeat_ms);
     let mut opt = MdgpsOptimiser::new(config)?;
-    let saved = match (&args.out, args.resume_iteration) {
-        (Some(dir), Some(done)) => {
-            opt.resume(dir, done as usize)?;
-            eprintln!("{}: resumed after iteration {done}", crate::WHO);
-            done as usize
+    let saved = match args.resumed_iterations()? {
+        Some((dir, done)) => {
+            opt.resume(dir, done)?;
+            eprintln!("{}: resumed after {done} iterations", crate::WHO);
+            done
         }
-        _ => 0,
+        None => 0,
     };
     let shape = opt.shape();
     let epoch = args.epoch;
@@ -347,21 +337,18 @@ struct MdgpsLoop {
 
 impl MdgpsLoop {
     /// Once every condition has taken iteration k's C-step: the state after it, written before
-    /// the last controller goes out, so that the run can resume from it (a failed write is
-    /// reported, not fatal: the run goes on, resumable from the last state written).
-    fn save_if_done(&mut self) {
+    /// the last controller goes out, so that the run can resume from it. A failed write ends the
+    /// worker (the supervisor then restarts the run from the last state written, or stops and
+    /// names `--resume`): going on without it could leave no whole iteration to resume from.
+    fn save_if_done(&mut self) -> Result<(), ProcessError> {
         let (Some(dir), Some(done)) = (&self.dir, self.opt.iterations_done()) else {
-            return;
+            return Ok(());
         };
         if done > self.saved {
+            self.opt.save(dir, done)?;
             self.saved = done;
-            if let Err(e) = self.opt.save(dir, done) {
-                eprintln!(
-                    "{}: the state after iteration {done} could not be written ({e}); the run goes on, resumable from the last state written",
-                    crate::WHO
-                );
-            }
         }
+        Ok(())
     }
 }
 
@@ -410,10 +397,10 @@ impl Handler for MdgpsLoop {
                     Step::Controller(..) => None,
                     Step::NotReady => Some(Step::NotReady),
                 };
-                if failed.is_none() {
-                    self.save_if_done();
-                }
                 self.clock.total += t0.elapsed();
+                if failed.is_none() {
+                    self.save_if_done()?;
+                }
                 let step = failed.unwrap_or_else(|| match self.opt.controller(id.0) {
                     Some((at, c)) => Step::Controller(at, c),
                     None => Step::NotReady,

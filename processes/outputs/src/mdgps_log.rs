@@ -17,6 +17,8 @@ pub struct MdgpsLog {
     start: Instant,
     csv: String,
     last: Vec<ConditionReport>,
+    /// The last write of `mdgps.csv` that failed, if it did.
+    failed: Option<String>,
 }
 
 /// A step multiplier, or nothing where the driver does not know it.
@@ -65,6 +67,7 @@ impl MdgpsLog {
             start: Instant::now(),
             csv: String::from(HEADER),
             last: Vec::new(),
+            failed: None,
         }
     }
 
@@ -120,6 +123,11 @@ impl MdgpsLog {
             smtgps_shared::durable::write_durably(&self.dir.join("mdgps.csv"), self.csv.as_bytes());
         self.last = r.conditions.clone();
         line
+    }
+
+    /// Why the last write of `mdgps.csv` failed, if it did.
+    pub fn write_error(&self) -> Option<&str> {
+        self.failed.as_deref()
     }
 
     /// Every condition after the last iteration.

@@ -70,8 +70,9 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
         /// Continue the run in its directory from its last checkpoint (learner-after-taskN.bin)
-        /// and the results of the tasks before it; the same config and seed give the results
-        /// of an uninterrupted run.
+        /// and the results of the tasks before it (MDGPS: after its last whole iteration in
+        /// mdgps.csv, from the workers' *-after-iterationN.bin); the same config and seed give
+        /// the results of an uninterrupted run.
         #[arg(long)]
         resume: bool,
     },

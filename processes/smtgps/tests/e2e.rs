@@ -2495,7 +2495,7 @@ fn mdgps_through_the_workers_equals_the_single_process_loop() {
     let o = run(&config, &["--resume", "--out", out.to_str().unwrap()], &dir);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{e}");
-    assert!(e.contains("going on after iteration 2 of 3"), "{e}");
+    assert!(e.contains("going on after 2 of 3 iterations"), "{e}");
     assert_eq!(read(&out, "learner-after-task2.bin"), before);
     assert_eq!(
         without_step_mult(&String::from_utf8(read(&out, "mdgps.csv")).unwrap()),
@@ -2561,7 +2561,7 @@ fn an_mdgps_run_killed_or_losing_a_worker_goes_on_to_the_undisturbed_results() {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
     assert!(
-        stderr.contains("going on after iteration") && stderr.contains("resumed after iteration"),
+        stderr.contains(" of 6 iterations") && stderr.contains("resumed after"),
         "{stderr}"
     );
     for f in files {
@@ -2585,7 +2585,7 @@ fn an_mdgps_run_killed_or_losing_a_worker_goes_on_to_the_undisturbed_results() {
     let stderr = std::fs::read_to_string(&log).unwrap();
     assert!(
         stderr.contains("restarting every worker (restart 1 of")
-            && stderr.contains("resuming after iteration"),
+            && stderr.contains("iterations from the workers' states"),
         "{stderr}"
     );
     for f in files {

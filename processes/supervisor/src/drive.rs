@@ -206,6 +206,11 @@ pub(crate) fn drive(
                     iteration,
                     conditions,
                 });
+                if let Some(e) = log.write_error() {
+                    return Err(ProcessError::Internal(format!(
+                        "{e}; free the disk, then continue with `smtgps run … --resume`"
+                    )));
+                }
                 sup.progress(&line, true);
                 Done::Closed
             }

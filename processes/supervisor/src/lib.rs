@@ -188,8 +188,9 @@ impl Supervisor {
 /// workers start or later, a failure — shuts every spawned worker down before the services are
 /// dropped.
 /// Recovery after a lost worker: every worker restarts on a new epoch (the old one's messages
-/// are then rejected) and the run resumes after the last task its results hold, as
-/// `smtgps run --resume` would; the current task is redone, with the same seeds. Returns the
+/// are then rejected) and the run resumes after the last task its results hold (an
+/// all-at-once method: after its last whole iteration, from the workers' states), as
+/// `smtgps run --resume` would; the current task (or iteration) is redone, with the same seeds. Returns the
 /// new supervisor and the results already done; the old one's rejections add to `rejected`.
 fn restart(
     mut sup: Supervisor,
@@ -216,7 +217,7 @@ fn restart(
             file.display()
         ),
         Some(pool::Resume::AfterIteration(n)) => {
-            eprintln!("smtgps: resuming after iteration {n} from the workers' states")
+            eprintln!("smtgps: resuming after {n} iterations from the workers' states")
         }
         None if smtgps_shared::method::choice::serving(&config).all_at_once => {
             eprintln!("smtgps: starting again from the first iteration")

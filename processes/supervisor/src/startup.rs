@@ -283,9 +283,11 @@ fn iteration_point(
     layout: &smtgps_shared::policy::MlpLayout,
     what: &str,
 ) -> Result<(Vec<smtgps_outputs::results::TaskResult>, Option<Resume>), ProcessError> {
-    use smtgps_shared::method::mdgps::state::Keeper;
-    let units = config.run().task_order.len();
-    let iterations = config.mdgps_options().iterations;
+    use smtgps_shared::method::mdgps::state;
+    let (units, iterations) = (
+        config.run().task_order.len(),
+        config.mdgps_options().iterations,
+    );
     let csv = dir.join("mdgps.csv");
     let whole = match std::fs::read_to_string(&csv) {
         Ok(text) => smtgps_outputs::mdgps_log::completed_iterations(&text, units)
@@ -293,65 +295,21 @@ fn iteration_point(
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
         Err(e) => return Err(ProcessError::io(csv.display(), e)),
     };
-    let Some(n) = (1..=whole.min(iterations.saturating_sub(1)))
-        .rev()
-        .find(|&n| Keeper::ALL.iter().all(|k| k.path(dir, n).is_file()))
-    else {
+    let Some(n) = state::latest_kept(dir, whole.min(iterations.saturating_sub(1))) else {
         eprintln!(
-            "smtgps: {what} of {}: no iteration has its row in mdgps.csv and its states (ilqr-, fitter- and learner-after-iterationN.bin) yet, so the run starts from the beginning",
+            "smtgps: {what} of {}: no iteration has its row in mdgps.csv and its states (ilqr-, fitter- and learner-after-iterationN.bin) yet, so the run starts from the beginning (the earlier files move to previous-N/)",
             dir.display()
         );
         return Ok((Vec::new(), None));
     };
-    check_iteration_states(dir, config, layout, n, what)?;
+    let shape = smtgps_process::shape_of(make_env(config)?.as_ref());
+    state::check_states(dir, config, shape, layout.sizes(), n)
+        .map_err(|e| ProcessError::Usage(format!("{what}: {e}")))?;
     eprintln!(
-        "smtgps: {what} of {}: going on after iteration {n} of {iterations}",
+        "smtgps: {what} of {}: going on after {n} of {iterations} iterations",
         dir.display()
     );
     Ok((Vec::new(), Some(Resume::AfterIteration(n as u32))))
-}
-
-/// The three states after `n` iterations in `dir` read back under `config` as the workers will
-/// read them, so that a file of another run or a damaged one is refused here, by name.
-fn check_iteration_states(
-    dir: &Path,
-    config: &Config,
-    layout: &smtgps_shared::policy::MlpLayout,
-    n: usize,
-    what: &str,
-) -> Result<(), ProcessError> {
-    use smtgps_shared::method::mdgps::ConditionState;
-    use smtgps_shared::method::mdgps::state::{Keeper, StateHeader, load_states};
-    use smtgps_shared::model::dynamics::GmmPrior;
-    let shape = smtgps_process::shape_of(make_env(config)?.as_ref());
-    let header = |keeper| StateHeader {
-        keeper,
-        done: n,
-        shape,
-        seed: config.run().seed,
-    };
-    let refuse = |e: String| ProcessError::Usage(format!("{what}: {e}"));
-    let path = Keeper::Optimiser.path(dir, n);
-    load_states(&path, header(Keeper::Optimiser), |r| {
-        ConditionState::decode(r, shape)
-    })
-    .map_err(|e| refuse(e.to_string()))?;
-    let options = config.dynamics().prior_options();
-    let path = Keeper::Fitter.path(dir, n);
-    load_states(&path, header(Keeper::Fitter), |r| {
-        GmmPrior::decode(r, options, shape)
-    })
-    .map_err(|e| refuse(e.to_string()))?;
-    let path = Keeper::Learner.path(dir, n);
-    let learner = smtgps_shared::policy::PolicyLearner::load(&path, Some(layout.sizes()))
-        .map_err(|e| refuse(format!("{}: {e}", path.display())))?;
-    if learner.config() != config.policy() {
-        return Err(refuse(format!(
-            "{}: it was written with other [policy] settings than this config's",
-            path.display()
-        )));
-    }
-    Ok(())
 }
 
 /// How many task rows the run's `results.csv` holds (0 when there is none yet).

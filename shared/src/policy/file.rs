@@ -46,31 +46,31 @@ impl PolicyLearner {
     /// The state as bytes (see the module documentation for the format).
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut w = Writer::default();
-        w.0.extend_from_slice(MAGIC);
-        w.0.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        w.raw(MAGIC);
+        w.u32(FORMAT_VERSION);
         let sizes = self.layout.sizes();
         w.u64(sizes.len() as u64);
         for s in sizes {
             w.u64(*s as u64);
         }
         let c = &self.config;
-        w.0.push(c.mode.code());
+        w.u8(c.mode.code());
         w.u64(c.seed);
-        w.0.push(c.features.to_byte());
+        w.u8(c.features.to_byte());
         w.u64(self.d_state as u64);
         w.vec(&c.input_scale);
         w.vec(&c.input_offset);
         w.f64(c.fisher_floor);
         w.f64(c.lr_final_fraction);
-        w.0.push(c.activation.to_byte());
+        w.u8(c.activation.to_byte());
         w.u64(c.relabel_rounds as u64);
         w.u64(c.relabel_rollouts as u64);
         w.f64(c.relabel_noise);
         w.u64(c.relabel_steps as u64);
-        w.0.push(c.relabel_time.to_byte());
+        w.u8(c.relabel_time.to_byte());
         w.f64(c.lwf_lambda);
         w.f64(c.relabel_radius);
-        w.0.push(c.importance.to_byte());
+        w.u8(c.importance.to_byte());
         for v in [
             c.init_std,
             c.weight_decay,
@@ -86,9 +86,9 @@ impl PolicyLearner {
         w.u64(c.steps_per_task as u64);
         w.vec(&c.task_lambdas);
         match &self.normalization {
-            None => w.0.push(0),
+            None => w.u8(0),
             Some(n) => {
-                w.0.push(1);
+                w.u8(1);
                 w.vec(&n.scale);
                 w.vec(&n.bias);
             }
@@ -105,7 +105,7 @@ impl PolicyLearner {
             w.vec(&a.theta);
             w.vec(&a.fisher);
         }
-        w.0
+        w.into_bytes()
     }
 
     /// Writes the state to `path` durably (`crate::durable`: a temporary file beside it,

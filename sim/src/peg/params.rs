@@ -212,8 +212,10 @@ impl PegParams {
     /// Where the guide strips' inner faces are at the hole's floor, from its centre (m): the
     /// narrowest the hole gets with `guide_tilt` > 0.
     pub fn guide_gap_at_floor(&self) -> f64 {
+        // The inner face: through the centre − thick (cos a, 0, −sin a) along (sin a, 0, cos a),
+        // met at GUIDE_HEIGHT below the centre.
         let (a, [thick, _, _]) = (self.guide_tilt, GUIDE_HALF_EXTENTS);
-        GUIDE_OFFSET - thick * a.cos() - GUIDE_HEIGHT * a.sin()
+        GUIDE_OFFSET - thick / a.cos() - GUIDE_HEIGHT * a.tan()
     }
 
     /// The control step in seconds, `physics_dt * substeps`.

@@ -127,8 +127,8 @@ impl Fit {
 
 impl ConditionState {
     /// The state between two iterations into a state file ([`crate::codec`]): the controller,
-    /// η, the step multiplier, and a flag byte (1: the previous controller and its fit follow;
-    /// 2: and this iteration's fit too).
+    /// η, the step multiplier, and a flag byte for what follows: 0 nothing, 1 the previous
+    /// controller and its fit, 2 those and this iteration's fit, 3 this iteration's fit alone.
     pub fn encode(&self, w: &mut Writer) {
         self.controller.encode(w);
         w.f64(self.eta);
@@ -403,10 +403,11 @@ mod tests {
         let round_trip = |s: &ConditionState| {
             let mut w = Writer::default();
             s.encode(&mut w);
-            let mut r = Reader::new(&w.0, 0, "the test");
+            let bytes = w.into_bytes();
+            let mut r = Reader::new(&bytes, 0, "the test");
             let back = ConditionState::decode(&mut r, shape).unwrap();
             r.finish().unwrap();
-            (back, w.0)
+            (back, bytes)
         };
         let mut state = ConditionState::new(start.clone(), 1.0);
         assert_eq!(round_trip(&state).0, state);

@@ -58,9 +58,10 @@ impl Schedule {
     }
 
     /// A resumed run: `done` of the `iterations` are over (their states kept), so the next step
-    /// is iteration `done`'s first sample, with no catch-up; finished if none is left.
+    /// is iteration `done`'s first sample, with no catch-up; finished if none is left. With
+    /// `done` 0 nothing was kept: a fresh start, catch-up included.
     pub fn resumed(conditions: usize, iterations: usize, done: usize) -> Self {
-        let mut s = Schedule::new(conditions, iterations, false);
+        let mut s = Schedule::new(conditions, iterations, done == 0);
         if done >= iterations {
             s.next = Next::Finished;
         } else if s.next != Next::Finished {
@@ -161,7 +162,8 @@ mod tests {
 
     #[test]
     fn a_resumed_schedule_takes_the_remaining_iterations_steps_exactly() {
-        for done in 0..3 {
+        assert_eq!(Schedule::resumed(2, 3, 0), Schedule::new(2, 3, true));
+        for done in 1..3 {
             let mut s = Schedule::resumed(2, 3, done);
             let mut rest = Vec::new();
             while s.next() != Next::Finished {

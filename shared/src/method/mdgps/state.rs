@@ -23,7 +23,12 @@
 use std::path::{Path, PathBuf};
 
 use crate::codec::{CodecError, Reader, Writer};
+use crate::config::Config;
+use crate::model::dynamics::GmmPrior;
+use crate::policy::PolicyLearner;
 use crate::shape::Shape;
+
+use super::ConditionState;
 
 /// The first 8 bytes of an iteration state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSIT";
@@ -111,6 +116,14 @@ pub enum StateError {
         /// Where and what.
         source: CodecError,
     },
+    /// The learner's state file does not load under the run's config.
+    #[error("{}: {reason}; resume with the config the run wrote, or start the run again", path.display())]
+    Learner {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
 }
 
 /// The header every iteration state file starts with.
@@ -124,6 +137,21 @@ pub struct StateHeader {
     pub shape: Shape,
     /// The run seed.
     pub seed: u64,
+    /// The run's units (conditions): a file holds the state of each of tasks 0..units, once.
+    pub units: usize,
+}
+
+impl StateHeader {
+    /// `keeper`'s header after `done` iterations of a run of `config` of `shape`.
+    pub fn of(keeper: Keeper, done: usize, shape: Shape, config: &Config) -> Self {
+        StateHeader {
+            keeper,
+            done,
+            shape,
+            seed: config.run().seed,
+            units: config.run().task_order.len(),
+        }
+    }
 }
 
 /// Writes `states` (task, state) under `header` to `path` durably (complete or absent).
@@ -134,7 +162,7 @@ pub fn save_states<T>(
     encode: impl Fn(&T, &mut Writer),
 ) -> Result<(), StateError> {
     let mut w = Writer::default();
-    w.0.extend_from_slice(MAGIC);
+    w.raw(MAGIC);
     w.u32(VERSION);
     w.u8(header.keeper.code());
     w.u64(header.done as u64);
@@ -147,14 +175,15 @@ pub fn save_states<T>(
         w.u32(*task);
         encode(s, &mut w);
     }
-    crate::durable::write_durably(path, &w.0).map_err(|source| StateError::Io {
+    crate::durable::write_durably(path, &w.into_bytes()).map_err(|source| StateError::Io {
         path: path.to_path_buf(),
         source,
     })
 }
 
-/// Reads the states `path` holds, checked against `header` (the worker, iterations done, shape
-/// and seed the resumed run needs); `decode` reads one state.
+/// Reads the states `path` holds, checked against `header` (the worker, iterations done, shape,
+/// seed and the tasks 0..units, in order, that the resumed run needs); `decode` reads one
+/// state.
 pub fn load_states<T>(
     path: &Path,
     header: StateHeader,
@@ -224,13 +253,79 @@ pub fn load_states<T>(
         return Err(mismatch(what, found.to_string(), expected));
     }
     let count = r.len("count", 4).map_err(corrupt)?;
+    if count != header.units {
+        return Err(mismatch(
+            "count of conditions",
+            count.to_string(),
+            format!("{} (run.task_order)", header.units),
+        ));
+    }
     let mut states = Vec::with_capacity(count);
-    for _ in 0..count {
+    for m in 0..count {
         let task = r.u32("task").map_err(corrupt)?;
+        if task as usize != m {
+            return Err(mismatch("task", task.to_string(), m.to_string()));
+        }
         states.push((task, decode(&mut r).map_err(corrupt)?));
     }
     r.finish().map_err(corrupt)?;
     Ok(states)
+}
+
+/// The learner's state file `path` loaded for a run of `config` whose network has the layer
+/// `sizes`: refused unless it holds that network and this config's `[policy]` settings.
+pub fn load_learner(
+    path: &Path,
+    config: &Config,
+    sizes: &[usize],
+) -> Result<PolicyLearner, StateError> {
+    let refuse = |reason: String| StateError::Learner {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let learner = PolicyLearner::load(path, Some(sizes)).map_err(|e| match e {
+        // Its own text names the path again.
+        crate::policy::PolicyError::Io { source, .. } => refuse(source.to_string()),
+        e => refuse(e.to_string()),
+    })?;
+    if learner.config() != config.policy() {
+        return Err(refuse(
+            "it was written with other [policy] settings than this config's".into(),
+        ));
+    }
+    Ok(learner)
+}
+
+/// The last n ≤ `last` whose three files (every [`Keeper`]'s after n iterations) are all in
+/// `dir`: where a resumed run can go on from, once `mdgps.csv` holds n whole iterations too.
+pub fn latest_kept(dir: &Path, last: usize) -> Option<usize> {
+    (1..=last)
+        .rev()
+        .find(|&n| Keeper::ALL.iter().all(|k| k.path(dir, n).is_file()))
+}
+
+/// The three states after `n` iterations in `dir` read back for a run of `config` (of `shape`
+/// and network layer `sizes`) as its workers will read them, so that a file of another run or
+/// a damaged one is refused before any worker starts.
+pub fn check_states(
+    dir: &Path,
+    config: &Config,
+    shape: Shape,
+    sizes: &[usize],
+    n: usize,
+) -> Result<(), StateError> {
+    let header = |keeper| StateHeader::of(keeper, n, shape, config);
+    let path = Keeper::Optimiser.path(dir, n);
+    load_states(&path, header(Keeper::Optimiser), |r| {
+        ConditionState::decode(r, shape)
+    })?;
+    let options = config.dynamics().prior_options();
+    let path = Keeper::Fitter.path(dir, n);
+    load_states(&path, header(Keeper::Fitter), |r| {
+        GmmPrior::decode(r, options, shape)
+    })?;
+    load_learner(&Keeper::Learner.path(dir, n), config, sizes)?;
+    Ok(())
 }
 
 /// Removes `keeper`'s file of `done − 2` iterations from `dir` once that of `done` is written
@@ -251,6 +346,7 @@ mod tests {
             done: 3,
             shape: Shape::new(5, 2, 1),
             seed: 7,
+            units: 2,
         }
     }
 
@@ -260,10 +356,22 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = Keeper::Optimiser.path(&dir, 3);
         assert!(path.ends_with("ilqr-after-iteration3.bin"));
-        let states = [(0u32, &1.5f64), (2, &-2.0)];
+        let states = [(0u32, &1.5f64), (1, &-2.0)];
         save_states(&path, header(Keeper::Optimiser), &states, |v, w| w.f64(*v)).unwrap();
         let back = load_states(&path, header(Keeper::Optimiser), |r| r.f64("v")).unwrap();
-        assert_eq!(back, vec![(0, 1.5), (2, -2.0)]);
+        assert_eq!(back, vec![(0, 1.5), (1, -2.0)]);
+        // Another task set: refused by name, whether a task is missing or repeated.
+        let three = StateHeader {
+            units: 3,
+            ..header(Keeper::Optimiser)
+        };
+        let e = load_states(&path, three, |r| r.f64("v")).unwrap_err();
+        assert!(e.to_string().contains("count of conditions"), "{e}");
+        let twice = [(0u32, &1.5f64), (0, &-2.0)];
+        save_states(&path, header(Keeper::Optimiser), &twice, |v, w| w.f64(*v)).unwrap();
+        let e = load_states(&path, header(Keeper::Optimiser), |r| r.f64("v")).unwrap_err();
+        assert!(e.to_string().contains("task 0"), "{e}");
+        save_states(&path, header(Keeper::Optimiser), &states, |v, w| w.f64(*v)).unwrap();
 
         for (other, what) in [
             (header(Keeper::Fitter), "worker code"),
