@@ -119,8 +119,10 @@ impl MdgpsLog {
             r.conditions.len()
         );
         // Whole or absent after a kill: a resumed run reads it.
-        let _ =
-            smtgps_shared::durable::write_durably(&self.dir.join("mdgps.csv"), self.csv.as_bytes());
+        let path = self.dir.join("mdgps.csv");
+        self.failed = smtgps_shared::durable::write_durably(&path, self.csv.as_bytes())
+            .err()
+            .map(|e| format!("{}: {e}", path.display()));
         self.last = r.conditions.clone();
         line
     }
@@ -219,5 +221,18 @@ mod tests {
                 .collect::<String>()
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_failed_write_of_mdgps_csv_is_kept_for_the_driver() {
+        let dir = std::env::temp_dir().join(format!("smtgps-no-such-dir-{}", std::process::id()));
+        let mut log = MdgpsLog::new(&dir.join("missing"), 10);
+        assert!(log.write_error().is_none());
+        log.observe(&IterationReport {
+            iteration: 0,
+            conditions: Vec::new(),
+        });
+        let e = log.write_error().expect("the directory is missing");
+        assert!(e.contains("mdgps.csv"), "{e}");
     }
 }
