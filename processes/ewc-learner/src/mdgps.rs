@@ -349,20 +349,25 @@ fn finished(
     done: Done,
     (checkpoint, dir): (Option<&std::path::Path>, Option<&std::path::Path>),
 ) -> Result<(), ProcessError> {
+    use smtgps_shared::durable::write_durably;
     use smtgps_shared::method::mdgps::state::{Keeper, remove_superseded};
     let (t, learner, result, _) = done;
     let p = core.finish(t, learner, result);
     if let (Poll::Policy(k, _), Some(l)) = (&p, core.learner()) {
+        // One serialisation for both files.
+        let bytes = l.to_bytes();
         if let Some(path) = checkpoint
-            && let Err(e) = l.save(path)
+            && let Err(e) = write_durably(path, &bytes)
         {
             eprintln!("{}: checkpoint {}: {e}", crate::WHO, path.display());
         }
         if let Some(d) = dir {
             let n = *k as usize + 1;
-            l.save(&Keeper::Learner.path(d, n)).map_err(|e| {
+            let path = Keeper::Learner.path(d, n);
+            write_durably(&path, &bytes).map_err(|e| {
                 ProcessError::Internal(format!(
-                    "the state after iteration {n} could not be written ({e}); free the disk, then continue with `smtgps run … --resume`"
+                    "{}: the state after iteration {n} could not be written ({e}); free the disk, then continue with `smtgps run … --resume`",
+                    path.display()
                 ))
             })?;
             remove_superseded(Keeper::Learner, d, n);

@@ -340,13 +340,8 @@ fn resume_at(
             checkpoint.display()
         ))
     };
-    let learner = smtgps_shared::policy::PolicyLearner::load(&checkpoint, Some(layout.sizes()))
+    smtgps_shared::policy::PolicyLearner::load_for(&checkpoint, layout.sizes(), config.policy())
         .map_err(|e| refuse(e.to_string()))?;
-    if learner.config() != config.policy() {
-        return Err(refuse(
-            "it was written with other [policy] settings than this config's".into(),
-        ));
-    }
     let csv = dir.join("results.csv");
     let text = std::fs::read_to_string(&csv).map_err(|e| ProcessError::io(csv.display(), e))?;
     let mut rows = smtgps_outputs::results::parse_results_csv(&text)

@@ -130,6 +130,10 @@ pub enum PolicyError {
         /// The file's layer sizes.
         found: Vec<usize>,
     },
+    /// The file loads, but was written under other `[policy]` settings than the run that reads
+    /// it ([`crate::policy::PolicyLearner::load_for`]).
+    #[error("it was written with other [policy] settings than this config's")]
+    OtherSettings,
     /// The file is internally inconsistent (a length that does not match the network, a bad
     /// flag, trailing bytes).
     #[error("policy file corrupt in field {field}: {reason}")]

@@ -128,6 +128,21 @@ impl PolicyLearner {
         Self::from_bytes(&bytes, expected_sizes)
     }
 
+    /// [`Self::load`] for a run whose network has the layer `sizes` and whose `[policy]` is
+    /// `config` (a checkpoint it resumes from): [`PolicyError::OtherSettings`] unless the file
+    /// holds those settings.
+    pub fn load_for(
+        path: &Path,
+        sizes: &[usize],
+        config: &PolicyConfig,
+    ) -> Result<Self, PolicyError> {
+        let learner = Self::load(path, Some(sizes))?;
+        if learner.config() != config {
+            return Err(PolicyError::OtherSettings);
+        }
+        Ok(learner)
+    }
+
     /// Parses the bytes of [`Self::to_bytes`]; see [`Self::load`].
     pub fn from_bytes(bytes: &[u8], expected_sizes: Option<&[usize]>) -> Result<Self, PolicyError> {
         if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {

@@ -283,17 +283,11 @@ pub fn load_learner(
         path: path.to_path_buf(),
         reason,
     };
-    let learner = PolicyLearner::load(path, Some(sizes)).map_err(|e| match e {
+    PolicyLearner::load_for(path, sizes, config.policy()).map_err(|e| match e {
         // Its own text names the path again.
         crate::policy::PolicyError::Io { source, .. } => refuse(source.to_string()),
         e => refuse(e.to_string()),
-    })?;
-    if learner.config() != config.policy() {
-        return Err(refuse(
-            "it was written with other [policy] settings than this config's".into(),
-        ));
-    }
-    Ok(learner)
+    })
 }
 
 /// The last n ≤ `last` whose three files (every [`Keeper`]'s after n iterations) are all in
