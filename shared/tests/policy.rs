@@ -967,3 +967,129 @@ fn mas_keeps_the_first_task_where_fine_tuning_forgets_it() {
         assert!(b_mas < 1e-2, "B is still learned: {b_mas}");
     }
 }
+
+/// Online EWC (`[policy] consolidation = "online"`) over three toy tasks on disjoint inputs
+/// (A on [−2, −1], B on [1, 2], C on [−0.5, 0.5]): its one anchor at θ_B with F* = γ λ F_A + λ F_B
+/// keeps A after C where fine-tuning forgets it, and C is still learned. With one earlier task
+/// its penalty is the separate anchor's (the same term, summed in another order).
+#[test]
+fn online_ewc_keeps_the_first_of_three_tasks_where_fine_tuning_forgets_it() {
+    let a = toy_task(-2.0, -1.0, |x| (3.0 * x).sin(), 100);
+    let b = toy_task(1.0, 2.0, |x| (3.0 * x).cos() + 2.0, 100);
+    let c = toy_task(-0.5, 0.5, |x| (3.0 * x).sin() + 1.0, 100);
+    for seed in [1, 2] {
+        let run = |mode, consolidation| {
+            let cfg = PolicyConfig {
+                mode,
+                ewc_lambda: 1000.0,
+                consolidation,
+                online_gamma: 0.9,
+                ..toy_config(seed)
+            };
+            let mut l = toy_learner(cfg);
+            l.train_task(&a).unwrap();
+            let mut g_separate = vec![0.0; l.theta().len()];
+            let one = l.penalty_anchors().into_owned();
+            l.train_task(&b).unwrap();
+            let probe = l.theta().to_vec();
+            let v_separate = ewc_penalty(&probe, &l.anchors()[..1], Some(&mut g_separate));
+            let mut g_one = vec![0.0; probe.len()];
+            let v_one = ewc_penalty(&probe, &one, Some(&mut g_one));
+            l.train_task(&c).unwrap();
+            (
+                mse(&l, &a),
+                mse(&l, &c),
+                (v_separate, v_one),
+                (g_separate, g_one),
+                l,
+            )
+        };
+        let (a_on, c_on, (vs, vo), (gs, go), online) = run(Mode::Smtgps, Consolidation::Online);
+        let (a_ft, c_ft, _, _, _) = run(Mode::Policy1, Consolidation::Online);
+        let (a_sep, c_sep, _, _, _) = run(Mode::Smtgps, Consolidation::Separate);
+        println!(
+            "seed {seed}: A after C {a_on:.2e} (online EWC) vs {a_sep:.2e} (separate) vs {a_ft:.2e} (λ = 0); \
+             C {c_on:.2e} vs {c_sep:.2e} vs {c_ft:.2e}"
+        );
+        assert!((vs - vo).abs() <= 1e-12 * vs.abs().max(1.0), "{vs} vs {vo}");
+        for (x, y) in gs.iter().zip(&go) {
+            assert!((x - y).abs() <= 1e-12 * x.abs().max(1.0), "{x} vs {y}");
+        }
+        // After C the penalty has one term at θ_B (the last anchor before C's) …
+        let anchors = online.anchors();
+        assert_eq!(anchors.len(), 3, "each task still leaves its own anchor");
+        let consolidated = online.penalty_anchors();
+        assert_eq!(consolidated.len(), 1);
+        assert_eq!(consolidated[0].theta, anchors[2].theta);
+        // … weighted by the decayed sum of all three importances.
+        let j = anchors[0]
+            .fisher
+            .iter()
+            .enumerate()
+            .fold(0, |best, (k, f)| {
+                if *f > anchors[0].fisher[best] {
+                    k
+                } else {
+                    best
+                }
+            });
+        let expected = 1000.0
+            * (0.9 * (0.9 * anchors[0].fisher[j] + anchors[1].fisher[j]) + anchors[2].fisher[j]);
+        assert!((consolidated[0].fisher[j] - expected).abs() <= 1e-9 * expected);
+        assert!(a_ft > 1e-2, "fine-tuning forgets A: {a_ft}");
+        assert!(a_on * 5.0 < a_ft, "online EWC keeps A: {a_on} vs {a_ft}");
+        assert!(c_on < 1e-2, "C is still learned: {c_on}");
+    }
+}
+
+/// The two tasks of `ewc_keeps_the_first_task_where_fine_tuning_forgets_it` with Synaptic
+/// Intelligence as the anchors' importance (`[policy] importance = "si"`): it too keeps task A
+/// where fine-tuning (λ = 0) forgets it, the anchor stores Ω from task A's training path (every
+/// entry ≥ 0, not the Fisher), and a learner saved in the middle of task B's training and read
+/// back ends B with the same θ as one that never stopped (its path integral is in the file).
+#[test]
+fn si_keeps_the_first_task_where_fine_tuning_forgets_it_and_resumes_mid_path() {
+    let a = toy_task(-2.0, -1.0, |x| (3.0 * x).sin(), 100);
+    let b = toy_task(1.0, 2.0, |x| (3.0 * x).cos() + 2.0, 100);
+    for seed in [1, 2] {
+        let run = |mode| {
+            let cfg = PolicyConfig {
+                mode,
+                ewc_lambda: 300.0,
+                importance: Importance::Si,
+                ..toy_config(seed)
+            };
+            let mut l = toy_learner(cfg);
+            l.train_task(&a).unwrap();
+            let fisher = l.fisher(&a).unwrap();
+            let stored = l.anchors()[0].fisher.clone();
+            l.train_task(&b).unwrap();
+            (mse(&l, &a), mse(&l, &b), fisher, stored)
+        };
+        let (a_si, b_si, fisher, stored) = run(Mode::Smtgps);
+        let (a_ft, _, _, _) = run(Mode::Policy1);
+        println!("seed {seed}: A after B {a_si:.2e} (SI) vs {a_ft:.2e} (λ = 0); B {b_si:.2e}");
+        assert!(stored.iter().all(|w| *w >= 0.0) && stored.iter().any(|w| *w > 0.0));
+        assert_ne!(stored, fisher, "the anchor holds Ω, not the Fisher");
+        assert!(a_ft > 0.1, "fine-tuning forgets A: {a_ft}");
+        assert!(a_si * 5.0 < a_ft, "SI keeps A: {a_si} vs {a_ft}");
+        assert!(b_si < 1e-2, "B is still learned: {b_si}");
+    }
+    // Saved halfway through B and read back, the learner finishes B as if it had not stopped.
+    let cfg = PolicyConfig {
+        ewc_lambda: 300.0,
+        importance: Importance::Si,
+        ..toy_config(1)
+    };
+    let mut whole = toy_learner(cfg);
+    whole.train_task(&a).unwrap();
+    let mut halves = whole.clone();
+    whole.train(&b, 1000).unwrap();
+    whole.train_task_steps(&b, 1000).unwrap();
+    halves.train(&b, 1000).unwrap();
+    let mut back = PolicyLearner::from_bytes(&halves.to_bytes(), None).unwrap();
+    assert_eq!(back, halves, "the path integral reads back");
+    back.train_task_steps(&b, 1000).unwrap();
+    assert_eq!(back.theta(), whole.theta());
+    assert_eq!(back.anchors(), whole.anchors());
+}

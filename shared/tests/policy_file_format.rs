@@ -2,7 +2,7 @@
 //! the top of `shared/src/policy/file.rs` alone (not from the writer's code) parses a trained
 //! learner's file to its last byte and finds the learner's own values in every field.
 
-use smtgps_shared::policy::{Importance, PolicyConfig, PolicyLearner, TaskData};
+use smtgps_shared::policy::{Consolidation, Importance, PolicyConfig, PolicyLearner, TaskData};
 
 /// Reads little-endian fields from the front of a byte slice.
 struct Fields<'a>(&'a [u8]);
@@ -44,6 +44,8 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
         relabel_radius: 0.3,
         lwf_lambda: 0.125,
         importance: Importance::Mas,
+        consolidation: Consolidation::Online,
+        online_gamma: 0.75,
         input_scale: vec![2.0, 0.5],
         input_offset: vec![0.1, -0.2],
         seed: 42,
@@ -59,7 +61,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
 
     let mut r = Fields(&bytes);
     assert_eq!(r.bytes(8), b"SMTGPSPL", "magic");
-    assert_eq!(r.u32(), 6, "version");
+    assert_eq!(r.u32(), 7, "version");
     let count = r.u64() as usize;
     let sizes: Vec<usize> = (0..count).map(|_| r.u64() as usize).collect();
     assert_eq!(sizes, [2, 7, 5, 1], "layer sizes");
@@ -81,6 +83,9 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
     assert_eq!(r.f64(), 0.125, "lwf_lambda");
     assert_eq!(r.f64(), 0.3, "relabel_radius");
     assert_eq!(r.u8(), 1, "importance: mas");
+    assert_eq!(r.u8(), 1, "consolidation: online");
+    assert_eq!(r.f64(), 0.75, "online_gamma");
+    assert_eq!(r.f64(), config.si_damping, "si_damping");
     // Hyperparameters.
     let h: Vec<f64> = (0..7).map(|_| r.f64()).collect();
     assert_eq!(
@@ -122,4 +127,6 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
     // And back: the importance is what the loaded learner's next anchor takes.
     let loaded = PolicyLearner::from_bytes(&bytes, None).unwrap();
     assert_eq!(loaded.config().importance, Importance::Mas);
+    assert_eq!(loaded.config().consolidation, Consolidation::Online);
+    assert_eq!(loaded.config().online_gamma, 0.75);
 }

@@ -14,6 +14,9 @@ pub enum Importance {
     Fisher,
     /// Memory Aware Synapses: the mean |∂‖μθ‖²/∂θ| on D_i ([`crate::policy::mas`]).
     Mas,
+    /// Synaptic Intelligence: each parameter's share of the loss decrease along task i's
+    /// training path, over its squared movement ([`crate::policy::si`]).
+    Si,
 }
 
 impl Importance {
@@ -22,6 +25,7 @@ impl Importance {
         match self {
             Importance::Fisher => 0,
             Importance::Mas => 1,
+            Importance::Si => 2,
         }
     }
 
@@ -30,9 +34,65 @@ impl Importance {
         match b {
             0 => Some(Importance::Fisher),
             1 => Some(Importance::Mas),
+            2 => Some(Importance::Si),
             _ => None,
         }
     }
+}
+
+/// How the anchors of earlier tasks make the penalty (`[policy] consolidation`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Consolidation {
+    /// One term per earlier task, each pulling θ towards its own θ_i (eq. 6).
+    #[default]
+    Separate,
+    /// Online EWC (Schwarz et al. 2018): one term at the last task's θ_{m−1}, weighted by the
+    /// decayed sum F* = Σ_i γ^(m−1−i) λ_i (F_i + φ_i) of every earlier task's importance
+    /// ([`online_anchor`]). θ_{m−1} was trained under the earlier tasks' penalty, so it is the
+    /// point that kept them all, where the separate terms pull towards each θ_i in turn.
+    Online,
+}
+
+impl Consolidation {
+    /// Its byte in the learner's state file.
+    pub fn to_byte(self) -> u8 {
+        match self {
+            Consolidation::Separate => 0,
+            Consolidation::Online => 1,
+        }
+    }
+
+    /// The consolidation of a state file's byte.
+    pub fn from_byte(b: u8) -> Option<Self> {
+        match b {
+            0 => Some(Consolidation::Separate),
+            1 => Some(Consolidation::Online),
+            _ => None,
+        }
+    }
+}
+
+/// Online EWC's one anchor over `anchors` (in task order): θ* = the last anchor's θ,
+/// F* = Σ_i γ^(m−1−i) λ_i (F_i + φ_i) with m = `anchors.len()`, its λ 1 and floor 0, so that
+/// [`ewc_penalty`] over it is (1/2) Σ_j F*_j (θ_j − θ*_j)². None when no anchor has λ_i > 0.
+pub fn online_anchor(anchors: &[EwcAnchor], gamma: f64) -> Option<EwcAnchor> {
+    let last = anchors.last()?;
+    if anchors.iter().all(|a| a.lambda == 0.0) {
+        return None;
+    }
+    let mut fisher = vec![0.0; last.theta.len()];
+    for a in anchors {
+        for (f, fa) in fisher.iter_mut().zip(&a.fisher) {
+            *f = gamma * *f + a.lambda * (fa + a.floor);
+        }
+    }
+    Some(EwcAnchor {
+        theta: last.theta.clone(),
+        fisher,
+        lambda: 1.0,
+        floor: 0.0,
+    })
 }
 
 /// What task i leaves behind for later tasks: its trained parameters θ_i, the diagonal of its
@@ -122,6 +182,36 @@ fn weighted_squares(theta: &[f64], a: &EwcAnchor) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_online_anchor_decays_the_earlier_importances_and_sits_at_the_last_theta() {
+        let anchor = |theta: Vec<f64>, fisher: Vec<f64>, lambda, floor| EwcAnchor {
+            theta,
+            fisher,
+            lambda,
+            floor,
+        };
+        let anchors = [
+            anchor(vec![1.0, 2.0], vec![4.0, 0.0], 2.0, 0.5),
+            anchor(vec![3.0, -1.0], vec![1.0, 3.0], 1.0, 0.0),
+        ];
+        // F* = γ λ_1 (F_1 + φ_1) + λ_2 F_2 = 0.5 · 2 · [4.5, 0.5] + [1, 3] = [5.5, 3.5]
+        let online = online_anchor(&anchors, 0.5).unwrap();
+        assert_eq!(online.theta, vec![3.0, -1.0]);
+        assert_eq!(online.fisher, vec![5.5, 3.5]);
+        assert_eq!((online.lambda, online.floor), (1.0, 0.0));
+        // Its penalty: ½ (5.5 · 1² + 3.5 · 2²) at θ = [4, 1].
+        let v = ewc_penalty(&[4.0, 1.0], &[online], None);
+        assert!((v - 0.5 * (5.5 + 14.0)).abs() < 1e-15);
+        // With γ = 1 the importances add up undecayed; with every λ 0 there is no term.
+        assert_eq!(
+            online_anchor(&anchors, 1.0).unwrap().fisher,
+            vec![10.0, 4.0]
+        );
+        let zero = anchors.clone().map(|a| EwcAnchor { lambda: 0.0, ..a });
+        assert_eq!(online_anchor(&zero, 1.0), None);
+        assert_eq!(online_anchor(&[], 1.0), None);
+    }
 
     #[test]
     fn the_floor_adds_to_every_fisher_entry_and_the_gradient_matches_differences() {

@@ -1,19 +1,20 @@
 //! The learner's state file: everything needed to continue training or to run the policy.
 //!
-//! # Format (version 6; version 5, without importance, is read as `fisher`; version 4, also
-//! without lwf_lambda and relabel_radius, with both 0)
+//! # Format (version 7; version 6, without consolidation and online_gamma, is read as
+//! `separate` and 1; version 5, also without importance, as `fisher`; version 4, also without
+//! lwf_lambda and relabel_radius, with both 0)
 //! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
 //!
 //! | field            | encoding                                                        |
 //! |------------------|-----------------------------------------------------------------|
 //! | magic            | the 8 bytes `SMTGPSPL`                                          |
-//! | version          | u32 = 5                                                         |
+//! | version          | u32 = 7                                                         |
 //! | layer sizes      | u64 count, then count × u64                                     |
 //! | mode             | u8: 0 SMT-GPS, 1 Policy1, 2 MDGPS                               |
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5); u8 importance (0 fisher, 1 mas; version 6) |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5); u8 importance (0 fisher, 1 mas; version 6; 2 si, version 7); u8 consolidation (0 separate, 1 online), f64 online_gamma, si_damping (version 7) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -21,7 +22,9 @@
 //! | Adam             | u64 step, vec m, vec v                                          |
 //! | anchors          | u64 count, then per anchor: f64 λ_i, f64 floor, vec θ_i, vec F_i |
 //!
-//! Nothing may follow the anchors. Every length is checked against the layer sizes.
+//! Under importance `si` (byte 2, version 7) the anchors are followed by Synaptic
+//! Intelligence's path since the last anchor: vec ω, vec θ^start. Nothing else may follow.
+//! Every length is checked against the layer sizes.
 
 use std::path::Path;
 
@@ -29,16 +32,17 @@ use crate::codec::{CodecError, Reader, Writer};
 use crate::model::features::Features;
 use crate::policy::adam::Adam;
 use crate::policy::error::PolicyError;
-use crate::policy::ewc::{EwcAnchor, Importance};
+use crate::policy::ewc::{Consolidation, EwcAnchor, Importance};
 use crate::policy::learner::{Mode, PolicyConfig, PolicyLearner};
 use crate::policy::mlp::{Activation, MlpLayout};
 use crate::policy::normalize::Normalization;
 use crate::policy::relabel::RelabelTime;
+use crate::policy::si::PathIntegral;
 
 /// The first 8 bytes of a policy state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 6;
+pub const FORMAT_VERSION: u32 = 7;
 /// The oldest format version this build reads.
 pub const OLDEST_VERSION: u32 = 4;
 
@@ -71,6 +75,9 @@ impl PolicyLearner {
         w.f64(c.lwf_lambda);
         w.f64(c.relabel_radius);
         w.u8(c.importance.to_byte());
+        w.u8(c.consolidation.to_byte());
+        w.f64(c.online_gamma);
+        w.f64(c.si_damping);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -104,6 +111,10 @@ impl PolicyLearner {
             w.f64(a.floor);
             w.vec(&a.theta);
             w.vec(&a.fisher);
+        }
+        if let Some(path) = &self.path {
+            w.vec(&path.omega);
+            w.vec(&path.start);
         }
         w.into_bytes()
     }
@@ -186,6 +197,23 @@ impl PolicyLearner {
         let m = r.vec("adam m", Some(n_params))?;
         let v = r.vec("adam v", Some(n_params))?;
         let anchors = read_anchors(&mut r, n_params)?;
+        let path = if config.importance == Importance::Si {
+            let path = PathIntegral {
+                omega: r.vec("si path integral", Some(n_params))?,
+                start: r.vec("si path start", Some(n_params))?,
+            };
+            for (what, v) in [
+                ("si path integral", &path.omega),
+                ("si path start", &path.start),
+            ] {
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err(corrupt(what, "holds a non-finite value"));
+                }
+            }
+            Some(path)
+        } else {
+            None
+        };
         r.finish()?;
         check_values(
             &theta,
@@ -212,6 +240,7 @@ impl PolicyLearner {
             adam,
             policy_variance,
             d_state,
+            path,
         })
     }
 }
@@ -275,6 +304,18 @@ fn read_config(
     } else {
         Importance::Fisher
     };
+    let (consolidation, online_gamma, si_damping) = if version >= 7 {
+        let byte = r.u8("consolidation")?;
+        let consolidation = Consolidation::from_byte(byte)
+            .ok_or_else(|| corrupt("consolidation", "unknown consolidation byte"))?;
+        (consolidation, r.f64("online_gamma")?, r.f64("si_damping")?)
+    } else {
+        (
+            Consolidation::Separate,
+            1.0,
+            PolicyConfig::default().si_damping,
+        )
+    };
     if features.dim(d_state) != d_in {
         return Err(corrupt(
             "state dimension",
@@ -319,6 +360,9 @@ fn read_config(
         lwf_lambda,
         relabel_radius,
         importance,
+        consolidation,
+        online_gamma,
+        si_damping,
     };
     config
         .validate()

@@ -7,14 +7,16 @@ use crate::model::features::Features;
 use crate::policy::adam::{Adam, AdamParams};
 use crate::policy::data::TaskData;
 use crate::policy::error::{PolicyError, check_dimensions};
-use crate::policy::ewc::Importance;
-use crate::policy::ewc::{EwcAnchor, ewc_penalty};
+use std::borrow::Cow;
+
+use crate::policy::ewc::{Consolidation, EwcAnchor, Importance, ewc_penalty, online_anchor};
 use crate::policy::fisher::fisher_diagonal;
 use crate::policy::global::GlobalPolicy;
 use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};
 use crate::policy::mas::mas_importance;
 use crate::policy::mlp::{Activation, MlpLayout, Workspace};
 use crate::policy::normalize::Normalization;
+use crate::policy::si::PathIntegral;
 use crate::rng::{Rng, mix_seed};
 
 /// Which method: SMT-GPS (EWC anchors weighted by λ_i), the Policy1 baseline (every λ_i = 0:
@@ -146,6 +148,15 @@ pub struct PolicyConfig {
     /// What each anchor's per-parameter weight measures: `fisher` (diag F at θ_i on D_i, the
     /// paper's EWC) or `mas` (Memory Aware Synapses: the mean |∂‖μθ‖²/∂θ| on D_i).
     pub importance: Importance,
+    /// How the anchors make the penalty: `separate` (one term per earlier task, eq. 6) or
+    /// `online` (online EWC: one term at the last task's θ with the decayed sum of the
+    /// importances, [`crate::policy::ewc::online_anchor`]).
+    pub consolidation: Consolidation,
+    /// γ of online EWC, the decay of the earlier importances at each new task (1: none).
+    pub online_gamma: f64,
+    /// ξ of Synaptic Intelligence, added to each parameter's squared movement over the task
+    /// before it divides the path integral ([`crate::policy::si`]).
+    pub si_damping: f64,
 }
 
 impl Default for PolicyConfig {
@@ -179,6 +190,9 @@ impl Default for PolicyConfig {
             lwf_lambda: 0.0,
             relabel_radius: 0.0,
             importance: Importance::Fisher,
+            consolidation: Consolidation::Separate,
+            online_gamma: 1.0,
+            si_damping: 1e-3,
         }
     }
 }
@@ -226,6 +240,12 @@ impl PolicyConfig {
             ("lwf_lambda", self.lwf_lambda),
             ("fisher_floor", self.fisher_floor),
         ])?;
+        if !(self.si_damping.is_finite() && self.si_damping > 0.0) {
+            return bad(
+                "si_damping",
+                format!("= {}, expected finite and > 0", self.si_damping),
+            );
+        }
         if let Some(v) = self
             .input_scale
             .iter()
@@ -248,6 +268,12 @@ impl PolicyConfig {
         }
         if let Some(v) = self.input_offset.iter().find(|v| !v.is_finite()) {
             return bad("input_offset", format!("has {v}, expected finite values"));
+        }
+        if !(self.online_gamma > 0.0 && self.online_gamma <= 1.0) {
+            return bad(
+                "online_gamma",
+                format!("= {}, expected in (0, 1]", self.online_gamma),
+            );
         }
         for v in std::iter::once(&self.ewc_lambda).chain(&self.task_lambdas) {
             if !(v.is_finite() && *v >= 0.0) {
@@ -317,6 +343,8 @@ pub struct PolicyLearner {
     pub(crate) policy_variance: Vec<f64>,
     /// dX of the states the features are computed from.
     pub(crate) d_state: usize,
+    /// Synaptic Intelligence's path integral since the last anchor (importance `si` only).
+    pub(crate) path: Option<PathIntegral>,
 }
 
 impl PolicyLearner {
@@ -341,8 +369,10 @@ impl PolicyLearner {
         let layout = MlpLayout::with_activation(&sizes, config.activation)?;
         let theta = layout.init(&mut Rng::new(config.seed), config.init_std);
         let adam = Adam::new(config.adam(), layout.n_params());
+        let path = (config.importance == Importance::Si).then(|| PathIntegral::starting_at(&theta));
         Ok(Self {
             config,
+            path,
             theta,
             normalization: None,
             anchors: Vec::new(),
@@ -373,6 +403,9 @@ impl PolicyLearner {
         self.check_param_len("theta", theta.len())?;
         crate::policy::error::check_finite("theta", theta, theta.len())?;
         self.theta.copy_from_slice(theta);
+        if let Some(path) = &mut self.path {
+            *path = PathIntegral::starting_at(theta);
+        }
         Ok(())
     }
 
@@ -538,7 +571,14 @@ impl PolicyLearner {
         let fisher = match self.config.importance {
             Importance::Fisher => self.fisher(data)?,
             Importance::Mas => self.mas(data)?,
+            Importance::Si => self.path.as_ref().map_or_else(
+                || vec![0.0; self.theta.len()],
+                |p| p.importance(&self.theta, self.config.si_damping),
+            ),
         };
+        if let Some(path) = &mut self.path {
+            *path = PathIntegral::starting_at(&self.theta);
+        }
         let loss = self.loss(data, None)?;
         let floor = self.config.fisher_floor * fisher.iter().fold(0.0, |m: f64, f| m.max(*f));
         self.anchors.push(EwcAnchor {
@@ -602,6 +642,13 @@ impl PolicyLearner {
         let mut grad = vec![0.0; self.layout.n_params()];
         let mut order: Vec<usize> = (0..n).collect();
         let mut rng = shuffle_stream(self.config.seed, self.anchors.len(), self.adam.step);
+        let anchors = penalty_anchors(&self.anchors, &self.config);
+        // Synaptic Intelligence's record of each step: the data term's gradient and θ before
+        // the update.
+        let mut si_step = self
+            .path
+            .as_ref()
+            .map(|_| (vec![0.0; grad.len()], vec![0.0; grad.len()]));
         let mut pos = n;
         let mut losses = Vec::with_capacity(steps);
         let mut last = LossTerms::default();
@@ -624,6 +671,10 @@ impl PolicyLearner {
             self.layout.forward(&self.theta, &mut ws, batch);
             let data_loss = data_term(&mut ws, batch, du, &targets, &precision);
             self.layout.backward(&self.theta, &mut ws, batch, &mut grad);
+            if let Some((g, before)) = &mut si_step {
+                g.copy_from_slice(&grad);
+                before.copy_from_slice(&self.theta);
+            }
             last = LossTerms {
                 data: data_loss,
                 weight_decay: weight_decay_term(
@@ -631,7 +682,7 @@ impl PolicyLearner {
                     self.config.weight_decay,
                     Some(&mut grad),
                 ),
-                ewc: ewc_penalty(&self.theta, &self.anchors, Some(&mut grad)),
+                ewc: ewc_penalty(&self.theta, &anchors, Some(&mut grad)),
             };
             let total = last.total();
             if !total.is_finite() {
@@ -644,6 +695,9 @@ impl PolicyLearner {
             losses.push(total);
             self.adam.params.lr = self.config.lr * self.lr_factor(step, steps);
             self.adam.update(&mut self.theta, &grad);
+            if let (Some(path), Some((g, before))) = (&mut self.path, &si_step) {
+                path.record(g, before, &self.theta);
+            }
         }
         self.adam.params.lr = self.config.lr;
         if let Some(index) = self.theta.iter().position(|t| !t.is_finite()) {
@@ -672,18 +726,19 @@ impl PolicyLearner {
             self.check_param_len("gradient", g.len())?;
         }
         let obs = self.normalized(data);
-        Ok(self
-            .objective()
-            .evaluate(&self.theta, &obs, &data.targets, &data.precision, grad))
-    }
-
-    /// The loss function the learner minimises (network, weight decay, anchors).
-    pub fn objective(&self) -> Objective<'_> {
-        Objective {
+        let anchors = self.penalty_anchors();
+        let objective = Objective {
             layout: &self.layout,
             weight_decay: self.config.weight_decay,
-            anchors: &self.anchors,
-        }
+            anchors: &anchors,
+        };
+        Ok(objective.evaluate(&self.theta, &obs, &data.targets, &data.precision, grad))
+    }
+
+    /// The anchors the penalty is taken over: the tasks' own (`separate`), or online EWC's one
+    /// consolidated anchor (`online`).
+    pub fn penalty_anchors(&self) -> Cow<'_, [EwcAnchor]> {
+        penalty_anchors(&self.anchors, &self.config)
     }
 
     /// diag F at the current θ over `data`'s points (see [`fisher_diagonal`]).
@@ -732,6 +787,19 @@ impl PolicyLearner {
 
     fn check_param_len(&self, what: &'static str, got: usize) -> Result<(), PolicyError> {
         check_dimensions(&[(what, got, self.layout.n_params())])
+    }
+}
+
+/// [`PolicyLearner::penalty_anchors`] over the fields it reads (so that training can borrow
+/// them beside the optimiser).
+fn penalty_anchors<'a>(anchors: &'a [EwcAnchor], config: &PolicyConfig) -> Cow<'a, [EwcAnchor]> {
+    match config.consolidation {
+        Consolidation::Separate => Cow::Borrowed(anchors),
+        Consolidation::Online => Cow::Owned(
+            online_anchor(anchors, config.online_gamma)
+                .into_iter()
+                .collect(),
+        ),
     }
 }
 
