@@ -281,6 +281,14 @@ fn toy_task(lo: f64, hi: f64, f: fn(f64) -> f64, n: usize) -> TaskData {
     TaskData::new(1, 1, obs, targets, vec![1.0; n]).unwrap()
 }
 
+/// The toy tasks A (sin 3x on [−2, −1]) and B (cos 3x + 2 on [1, 2]), 100 points each.
+fn tasks_a_and_b() -> (TaskData, TaskData) {
+    (
+        toy_task(-2.0, -1.0, |x| (3.0 * x).sin(), 100),
+        toy_task(1.0, 2.0, |x| (3.0 * x).cos() + 2.0, 100),
+    )
+}
+
 /// The toy tasks' learner: a [1, 32, 32, 1] net, no weight decay, 3000 steps at lr 3e-3.
 fn toy_config(seed: u64) -> PolicyConfig {
     PolicyConfig {
@@ -312,8 +320,7 @@ fn mse(learner: &PolicyLearner, data: &TaskData) -> f64 {
 /// too; the report gives the numbers with it).
 #[test]
 fn ewc_keeps_the_first_task_where_fine_tuning_forgets_it() {
-    let a = toy_task(-2.0, -1.0, |x| (3.0 * x).sin(), 100);
-    let b = toy_task(1.0, 2.0, |x| (3.0 * x).cos() + 2.0, 100);
+    let (a, b) = tasks_a_and_b();
     for seed in [1, 2] {
         let run = |mode| {
             let cfg = PolicyConfig {
@@ -941,8 +948,7 @@ fn mas_importance_matches_finite_differences_point_by_point() {
 /// (λ = 0) forgets it, and the anchor stores Ω, not the Fisher.
 #[test]
 fn mas_keeps_the_first_task_where_fine_tuning_forgets_it() {
-    let a = toy_task(-2.0, -1.0, |x| (3.0 * x).sin(), 100);
-    let b = toy_task(1.0, 2.0, |x| (3.0 * x).cos() + 2.0, 100);
+    let (a, b) = tasks_a_and_b();
     for seed in [1, 2] {
         let run = |mode, importance| {
             let cfg = PolicyConfig {
@@ -974,8 +980,7 @@ fn mas_keeps_the_first_task_where_fine_tuning_forgets_it() {
 /// its penalty is the separate anchor's (the same term, summed in another order).
 #[test]
 fn online_ewc_keeps_the_first_of_three_tasks_where_fine_tuning_forgets_it() {
-    let a = toy_task(-2.0, -1.0, |x| (3.0 * x).sin(), 100);
-    let b = toy_task(1.0, 2.0, |x| (3.0 * x).cos() + 2.0, 100);
+    let (a, b) = tasks_a_and_b();
     let c = toy_task(-0.5, 0.5, |x| (3.0 * x).sin() + 1.0, 100);
     for seed in [1, 2] {
         let run = |mode, consolidation| {
@@ -1049,8 +1054,7 @@ fn online_ewc_keeps_the_first_of_three_tasks_where_fine_tuning_forgets_it() {
 /// back ends B with the same θ as one that never stopped (its path integral is in the file).
 #[test]
 fn si_keeps_the_first_task_where_fine_tuning_forgets_it_and_resumes_mid_path() {
-    let a = toy_task(-2.0, -1.0, |x| (3.0 * x).sin(), 100);
-    let b = toy_task(1.0, 2.0, |x| (3.0 * x).cos() + 2.0, 100);
+    let (a, b) = tasks_a_and_b();
     for seed in [1, 2] {
         let run = |mode| {
             let cfg = PolicyConfig {
