@@ -2662,14 +2662,16 @@ fn a_run_killed_at_any_moment_resumes_to_the_undisturbed_results() {
     ];
     let read = |name: &str, f: &str| std::fs::read(dir.join("runs").join(name).join(f)).unwrap();
     // (task, iteration, whole group): the first iterations (nothing saved yet), the end of
-    // task 1, the second task's loop (task 1 trained beside it), and its last iterations; an
-    // iteration of 0 is the moment task 1's row is written (task 2 then trains: the run
-    // resumes after task 1).
+    // task 1, the second task's loop (task 1 trained beside it), and its last iterations but
+    // the final one (this config's task 2 is solved at iteration 9, and its progress lines
+    // after that follow each other within milliseconds: a kill aimed at iteration 9 could land
+    // after the run had ended); an iteration of 0 is the moment task 1's row is written (task 2
+    // then trains: the run resumes after task 1).
     for (i, (task, iteration, group)) in [
         (1, 1, false),
         (1, 9, true),
         (2, 3, false),
-        (2, 9, true),
+        (2, 7, true),
         (2, 0, false),
         (2, 0, true),
     ]
