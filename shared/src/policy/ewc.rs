@@ -49,8 +49,8 @@ pub enum Consolidation {
     Separate,
     /// Online EWC (Schwarz et al. 2018): one term at the last task's θ_{m−1}, weighted by the
     /// decayed sum F* = Σ_i γ^(m−1−i) λ_i (F_i + φ_i) of every earlier task's importance
-    /// ([`online_anchor`]). θ_{m−1} was trained under the earlier tasks' penalty, so it is the
-    /// point that kept them all, where the separate terms pull towards each θ_i in turn.
+    /// ([`online_anchor`]). θ_{m−1} was trained under the earlier tasks' penalty; the separate
+    /// terms instead pull towards each θ_i (on seeds 1–10 they keep more tasks: docs/design.md §6).
     Online,
 }
 
