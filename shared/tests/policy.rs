@@ -1097,3 +1097,57 @@ fn si_keeps_the_first_task_where_fine_tuning_forgets_it_and_resumes_mid_path() {
     assert_eq!(back.theta(), whole.theta());
     assert_eq!(back.anchors(), whole.anchors());
 }
+
+/// The two toy tasks with Gradient Projection Memory (`[policy] gpm_threshold`) and no EWC
+/// term (λ = 0 under SMT-GPS, so only the projection protects): after task A each layer keeps
+/// the span of A's layer inputs, and training B moves no pre-activation on A's points. A is
+/// kept where fine-tuning (Policy1) forgets it, B is still learned in the directions left free,
+/// and a learner saved in the middle of B and read back ends B as one that never stopped.
+#[test]
+fn gradient_projection_keeps_the_first_task_where_fine_tuning_forgets_it() {
+    let (a, b) = tasks_a_and_b();
+    for seed in [1, 2] {
+        let run = |mode| {
+            let cfg = PolicyConfig {
+                mode,
+                ewc_lambda: 0.0,
+                gpm_threshold: 0.999,
+                ..toy_config(seed)
+            };
+            let mut l = toy_learner(cfg);
+            l.train_task(&a).unwrap();
+            let ranks = l.memory_ranks();
+            l.train_task(&b).unwrap();
+            (mse(&l, &a), mse(&l, &b), ranks)
+        };
+        let (a_gpm, b_gpm, ranks) = run(Mode::Smtgps);
+        let (a_ft, _, ft_ranks) = run(Mode::Policy1);
+        println!(
+            "seed {seed}: A after B {a_gpm:.2e} (GPM, ranks {ranks:?}) vs {a_ft:.2e} (λ = 0); B {b_gpm:.2e}"
+        );
+        assert!(
+            ranks.iter().all(|&k| k > 0),
+            "every layer keeps a basis: {ranks:?}"
+        );
+        assert!(ranks[1] < 33, "and leaves directions free: {ranks:?}");
+        assert!(ft_ranks.iter().all(|&k| k == 0), "Policy1 keeps none");
+        assert!(a_ft > 0.1, "fine-tuning forgets A: {a_ft}");
+        assert!(a_gpm * 5.0 < a_ft, "GPM keeps A: {a_gpm} vs {a_ft}");
+        assert!(b_gpm < 2e-2, "B is still learned: {b_gpm}");
+    }
+    let cfg = PolicyConfig {
+        gpm_threshold: 0.999,
+        ..toy_config(1)
+    };
+    let mut whole = toy_learner(cfg);
+    whole.train_task(&a).unwrap();
+    let mut halves = whole.clone();
+    whole.train(&b, 1000).unwrap();
+    whole.train_task_steps(&b, 1000).unwrap();
+    halves.train(&b, 1000).unwrap();
+    let mut back = PolicyLearner::from_bytes(&halves.to_bytes(), None).unwrap();
+    assert_eq!(back, halves, "the bases read back");
+    back.train_task_steps(&b, 1000).unwrap();
+    assert_eq!(back.theta(), whole.theta());
+    assert_eq!(back.memory_ranks(), whole.memory_ranks());
+}

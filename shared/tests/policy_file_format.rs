@@ -46,6 +46,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
         importance: Importance::Mas,
         consolidation: Consolidation::Online,
         online_gamma: 0.75,
+        gpm_threshold: 0.9,
         input_scale: vec![2.0, 0.5],
         input_offset: vec![0.1, -0.2],
         seed: 42,
@@ -61,7 +62,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
 
     let mut r = Fields(&bytes);
     assert_eq!(r.bytes(8), b"SMTGPSPL", "magic");
-    assert_eq!(r.u32(), 7, "version");
+    assert_eq!(r.u32(), 8, "version");
     let count = r.u64() as usize;
     let sizes: Vec<usize> = (0..count).map(|_| r.u64() as usize).collect();
     assert_eq!(sizes, [2, 7, 5, 1], "layer sizes");
@@ -86,6 +87,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
     assert_eq!(r.u8(), 1, "consolidation: online");
     assert_eq!(r.f64(), 0.75, "online_gamma");
     assert_eq!(r.f64(), config.si_damping, "si_damping");
+    assert_eq!(r.f64(), 0.9, "gpm_threshold");
     // Hyperparameters.
     let h: Vec<f64> = (0..7).map(|_| r.f64()).collect();
     assert_eq!(
@@ -123,10 +125,22 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
         assert_eq!(r.vec(), a.fisher, "anchor {i} F");
     }
     assert_eq!(learner.anchors()[1].lambda, 2.0, "task_lambdas apply");
+    // Gradient Projection Memory: per layer its dimension n_in + 1 and its columns.
+    assert_eq!(r.u64(), 3, "projection memory layers");
+    for (l, k) in learner.memory_ranks().into_iter().enumerate() {
+        let dim = [3, 8, 6][l];
+        assert_eq!(r.u64(), dim as u64, "layer {l} dimension");
+        assert_eq!(r.vec().len(), k * dim, "layer {l} columns");
+    }
+    assert!(
+        learner.memory_ranks().iter().any(|&k| k > 0),
+        "a basis is kept"
+    );
     assert!(r.0.is_empty(), "{} bytes follow the anchors", r.0.len());
     // And back: the importance is what the loaded learner's next anchor takes.
     let loaded = PolicyLearner::from_bytes(&bytes, None).unwrap();
     assert_eq!(loaded.config().importance, Importance::Mas);
     assert_eq!(loaded.config().consolidation, Consolidation::Online);
     assert_eq!(loaded.config().online_gamma, 0.75);
+    assert_eq!(loaded, learner, "the projection memory reads back");
 }

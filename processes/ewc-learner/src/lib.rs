@@ -15,7 +15,7 @@ use smtgps_shared::local::config::IlqrConfig;
 use smtgps_shared::local::controller::LinearGaussianController;
 use smtgps_shared::local::trajectory::Trajectory;
 use smtgps_shared::method::experiment::make_env;
-use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport};
+use smtgps_shared::policy::{PolicyError, PolicyLearner, TaskData, TaskReport, Tube};
 use smtgps_shared::shape::Shape;
 use smtgps_sim::env::Environment;
 use smtgps_wire::policy::policy_parts;
@@ -70,6 +70,8 @@ pub struct Learner {
     shape: Shape,
     total: usize,
     limits: Vec<f64>,
+    tube: Tube,
+    run_seed: u64,
     learner: Option<PolicyLearner>,
     controller: Option<(StageId, LinearGaussianController)>,
     batch: Option<(StageId, Vec<Option<Trajectory>>)>,
@@ -187,6 +189,8 @@ impl Learner {
             shape,
             total: config.ilqr().samples + config.pipeline().collect_samples,
             limits: config.action_limits(),
+            tube: config.pipeline().tube(),
+            run_seed: config.run().seed,
             learner: Some(learner),
             controller: None,
             batch: None,
@@ -250,10 +254,14 @@ impl Learner {
                     .collect()
             })
             .unwrap_or_default();
-        let data = TaskData::from_samples(&samples, controller).and_then(|mut d| {
-            d.clip_targets(&self.limits)?;
-            Ok(d)
-        });
+        let data = TaskData::for_task(
+            &samples,
+            controller,
+            &self.limits,
+            self.tube,
+            self.run_seed,
+            u64::from(go.0),
+        );
         match (data, self.learner.take()) {
             (Ok(d), Some(l)) => {
                 self.training = Some(go);

@@ -247,6 +247,12 @@ pub struct PipelineConfig {
     /// while the controller keeps steering, so every visited state is labelled on the
     /// controller's own clock (noise injected into the supervisor, DART; Laskey et al. 2017).
     pub collect_noise: f64,
+    /// Copies of D_m's states displaced across the samples' tube and labelled by the local
+    /// controller's feedback K_t (`TaskData::tube_displaced`; 0: none, the paper's D_m). They
+    /// cost no environment step.
+    pub tube_copies: usize,
+    /// Multiplier of the samples' own deviation from their mean that displaces those copies.
+    pub tube_scale: f64,
     /// Rollouts of the global policy with its own noise per task in each evaluation, beside
     /// the noiseless one (the paper's 50; 0: noiseless only). Their success rate, mean cost and
     /// mean final error go into the results.
@@ -286,6 +292,8 @@ impl Default for PipelineConfig {
             samplers: 2,
             collect_samples: 60,
             collect_noise: 1.0,
+            tube_copies: 0,
+            tube_scale: 1.0,
             noisy_evaluations: 50,
             hold_starts: Vec::new(),
             request_timeout_ms: 2000,
@@ -301,6 +309,14 @@ impl Default for PipelineConfig {
 }
 
 impl PipelineConfig {
+    /// D_m's tube copies.
+    pub fn tube(&self) -> crate::policy::Tube {
+        crate::policy::Tube {
+            copies: self.tube_copies,
+            scale: self.tube_scale,
+        }
+    }
+
     fn validate(&self) -> Result<(), ParamError> {
         let max = MAX_SAMPLERS;
         if self.samplers == 0 || self.samplers > max {
@@ -332,6 +348,13 @@ impl PipelineConfig {
             return Err(ParamError::new(
                 "collect_noise",
                 self.collect_noise,
+                "must be a finite number >= 0",
+            ));
+        }
+        if !(self.tube_scale.is_finite() && self.tube_scale >= 0.0) {
+            return Err(ParamError::new(
+                "tube_scale",
+                self.tube_scale,
                 "must be a finite number >= 0",
             ));
         }

@@ -505,8 +505,14 @@ impl<'a> Driver<'a> {
             iteration,
             samples: good.len(),
         });
-        let mut data = TaskData::from_samples(&good, &controller)?;
-        data.clip_targets(&config.action_limits())?;
+        let data = TaskData::for_task(
+            &good,
+            &controller,
+            &config.action_limits(),
+            config.pipeline().tube(),
+            config.run().seed,
+            self.ids[unit],
+        )?;
         let deferred = Deferred {
             task: unit,
             controller,

@@ -4,6 +4,15 @@ use crate::local::controller::LinearGaussianController;
 use crate::local::trajectory::Trajectory;
 use crate::policy::error::{PolicyError, check_dimensions, check_finite};
 
+/// D_m's tube copies (`[pipeline] tube_copies`, `tube_scale`; [`TaskData::for_task`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Tube {
+    /// Displaced copies of each successful sample (0: none, the paper's D_m).
+    pub copies: usize,
+    /// Multiplier of the samples' own deviation from their mean.
+    pub scale: f64,
+}
+
 /// The points (o_j, u*_j, P_j) the global policy is trained on for one task (or several tasks
 /// merged with [`TaskData::merged`]).
 ///
@@ -181,6 +190,87 @@ impl TaskData {
         Self::from_samples(&moved, controller)
     }
 
+    /// Points across D_m's tube, labelled by the local controller's feedback: for each of
+    /// `copies` copies and each sample τ, every state x_t displaced by
+    /// δ = `scale` · (x_t^(a) − x̄_t), the deviation of a sample a drawn from `rng` (one draw per
+    /// state and copy) from the samples' mean x̄_t at t, and labelled u* = K_t (x_t + δ) + k_t,
+    /// P = C_t⁻¹. So δ has the samples' own covariance at t times `scale`²: it moves along the
+    /// directions the task's rollouts spread in (on the peg, joint angles and end-effector
+    /// points together, as the kinematics tie them), which a per-dimension draw cannot. In
+    /// expectation the squared error of these points is D_m's plus the mismatch between the
+    /// policy's input slope and K_t over that covariance, the first-order Jacobian match of
+    /// the teacher's feedback. They cost no environment step. Ordered copy-major, then as
+    /// [`Self::from_samples`]. Needs at least two samples.
+    pub fn tube_displaced(
+        samples: &[Trajectory],
+        controller: &LinearGaussianController,
+        scale: f64,
+        copies: usize,
+        rng: &mut crate::rng::Rng,
+    ) -> Result<Self, PolicyError> {
+        let (t_len, dx) = (controller.shape.t, controller.shape.dx);
+        if copies == 0 || samples.len() < 2 {
+            return Err(PolicyError::Empty {
+                what: "tube copies (at least one copy of at least two samples)",
+            });
+        }
+        for s in samples {
+            check_dimensions(&[("sample xs length (T·dX)", s.xs.len(), t_len * dx)])?;
+        }
+        let mut mean = vec![0.0; t_len * dx];
+        for s in samples {
+            for (m, x) in mean.iter_mut().zip(&s.xs) {
+                *m += x;
+            }
+        }
+        let inv = 1.0 / samples.len() as f64;
+        for m in &mut mean {
+            *m *= inv;
+        }
+        let mut moved = Vec::with_capacity(copies * samples.len());
+        for _ in 0..copies {
+            for s in samples {
+                let mut m = s.clone();
+                for (t, x) in m.xs.chunks_exact_mut(dx).enumerate() {
+                    let a = &samples[rng.below(samples.len())].xs[t * dx..(t + 1) * dx];
+                    let centre = &mean[t * dx..(t + 1) * dx];
+                    for ((x, a), c) in x.iter_mut().zip(a).zip(centre) {
+                        *x += scale * (a - c);
+                    }
+                }
+                moved.push(m);
+            }
+        }
+        Self::from_samples(&moved, controller)
+    }
+
+    /// D_m of eq. 6 for one task as the S-step trains on it: [`Self::from_samples`] of the
+    /// task's successful `samples`, then, with `tube.copies` > 0 and at least two samples,
+    /// [`Self::tube_displaced`] copies of them appended (drawn from a stream seeded by the run
+    /// seed and the task), every target clipped to ±`limits`.
+    pub fn for_task(
+        samples: &[Trajectory],
+        controller: &LinearGaussianController,
+        limits: &[f64],
+        tube: Tube,
+        run_seed: u64,
+        task: u64,
+    ) -> Result<Self, PolicyError> {
+        let mut data = Self::from_samples(samples, controller)?;
+        if tube.copies > 0 && samples.len() >= 2 {
+            let mut rng = crate::rng::Rng::new(crate::rng::mix_seed(
+                run_seed ^ 0x5455_4245_434f_5059, // "TUBECOPY"
+                &[task],
+                0x9E37_79B9_7F4A_7C15,
+            ));
+            let extra =
+                Self::tube_displaced(samples, controller, tube.scale, tube.copies, &mut rng)?;
+            data = Self::merged(&[&data, &extra])?;
+        }
+        data.clip_targets(limits)?;
+        Ok(data)
+    }
+
     /// [`Self::from_samples`] with each state x_t labelled at the controller's step
     /// `step(t, x_t)` instead of t: u* = K_τ x_t + k_τ, P = C_τ⁻¹ with τ = step(t, x_t) (< T).
     pub fn from_samples_at(
@@ -342,6 +432,108 @@ mod tests {
         assert_eq!(d.targets, vec![3.5, -2.0, 3.5, -2.0]);
         assert_eq!(d.precision, vec![2.0; 4]);
         assert_eq!(d.policy_variance(), vec![0.5]);
+    }
+
+    /// Three samples of a 2-state, 1-action, 2-step task and a controller u = K_t x + k_t.
+    fn three_samples() -> (Vec<Trajectory>, LinearGaussianController) {
+        let shape = Shape::new(2, 2, 1);
+        let mut c = LinearGaussianController::zero(shape, 0.5);
+        c.gain = vec![1.0, 2.0, -1.0, 3.0];
+        c.bias = vec![0.5, 1.0];
+        let sample = |xs: [f64; 4]| Trajectory {
+            shape,
+            xs: xs.to_vec(),
+            us: vec![0.0, 0.0],
+            costs: vec![0.0, 0.0],
+        };
+        let samples = vec![
+            sample([1.0, 1.0, 3.0, 4.0]),
+            sample([2.0, 0.0, 3.5, 4.5]),
+            sample([0.0, 2.0, 2.5, 2.5]),
+        ];
+        (samples, c)
+    }
+
+    #[test]
+    fn tube_copies_move_along_the_samples_own_deviations_and_keep_the_feedback() {
+        let (samples, c) = three_samples();
+        // Means at t = 0: (1, 1); at t = 1: (3, 11/3).
+        let mean = [[1.0, 1.0], [3.0, 11.0 / 3.0]];
+        let scale = 1.5;
+        let mut rng = crate::rng::Rng::new(7);
+        let copies = 40;
+        let d = TaskData::tube_displaced(&samples, &c, scale, copies, &mut rng).unwrap();
+        assert_eq!(d.len(), copies * samples.len() * 2);
+        let mut drawn = [[0usize; 3]; 2];
+        for (point, (x, u)) in d.obs.chunks_exact(2).zip(&d.targets).enumerate() {
+            let t = point % 2;
+            let own = &samples[(point / 2) % 3].xs[t * 2..t * 2 + 2];
+            let delta = [x[0] - own[0], x[1] - own[1]];
+            // δ is scale × (x_a − x̄_t) for one of the samples a.
+            let a = (0..3)
+                .find(|&a| {
+                    let xa = &samples[a].xs[t * 2..t * 2 + 2];
+                    (0..2).all(|k| (delta[k] - scale * (xa[k] - mean[t][k])).abs() < 1e-12)
+                })
+                .unwrap_or_else(|| panic!("point {point}: δ {delta:?} is no sample's deviation"));
+            drawn[t][a] += 1;
+            // The label is the controller's action at the displaced state.
+            let want = c.gain[t * 2] * x[0] + c.gain[t * 2 + 1] * x[1] + c.bias[t];
+            assert!((u - want).abs() < 1e-12, "point {point}: {u} vs {want}");
+            assert_eq!(d.precision[point], 2.0);
+        }
+        // Every sample's deviation is drawn at both steps.
+        assert!(drawn.iter().flatten().all(|&n| n > 10), "{drawn:?}");
+        // Scale 0 gives D_m itself, copy after copy.
+        let zero = TaskData::tube_displaced(&samples, &c, 0.0, 2, &mut rng).unwrap();
+        let plain = TaskData::from_samples(&samples, &c).unwrap();
+        assert_eq!(zero, TaskData::merged(&[&plain, &plain]).unwrap());
+        // One sample has no tube; no copies is refused.
+        assert!(TaskData::tube_displaced(&samples[..1], &c, 1.0, 1, &mut rng).is_err());
+        assert!(TaskData::tube_displaced(&samples, &c, 1.0, 0, &mut rng).is_err());
+    }
+
+    #[test]
+    fn a_tasks_points_are_d_m_then_its_tube_copies_all_clipped_and_seeded_by_run_and_task() {
+        let (samples, c) = three_samples();
+        let none = Tube::default();
+        let tube = Tube {
+            copies: 2,
+            scale: 1.0,
+        };
+        let mut plain = TaskData::from_samples(&samples, &c).unwrap();
+        plain.clip_targets(&[6.0]).unwrap();
+        assert_eq!(
+            TaskData::for_task(&samples, &c, &[6.0], none, 1, 0).unwrap(),
+            plain
+        );
+        let d = TaskData::for_task(&samples, &c, &[6.0], tube, 1, 0).unwrap();
+        assert_eq!(d.len(), 3 * plain.len());
+        assert_eq!(d.obs[..plain.obs.len()], plain.obs[..]);
+        assert!(d.targets.iter().all(|u| u.abs() <= 6.0));
+        assert!(
+            d.targets.iter().any(|u| u.abs() == 6.0),
+            "some label is clipped"
+        );
+        assert_eq!(
+            d,
+            TaskData::for_task(&samples, &c, &[6.0], tube, 1, 0).unwrap()
+        );
+        assert_ne!(
+            d,
+            TaskData::for_task(&samples, &c, &[6.0], tube, 2, 0).unwrap()
+        );
+        assert_ne!(
+            d,
+            TaskData::for_task(&samples, &c, &[6.0], tube, 1, 1).unwrap()
+        );
+        // A task with one successful sample has no tube: D_m alone.
+        assert_eq!(
+            TaskData::for_task(&samples[..1], &c, &[6.0], tube, 1, 0)
+                .unwrap()
+                .len(),
+            2
+        );
     }
 
     #[test]

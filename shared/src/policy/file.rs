@@ -1,6 +1,6 @@
 //! The learner's state file: everything needed to continue training or to run the policy.
 //!
-//! # Format (version 7; version 6, without consolidation and online_gamma, is read as
+//! # Format (version 8; version 7, without gpm_threshold, is read with 0; version 6, without consolidation and online_gamma, is read as
 //! `separate` and 1; version 5, also without importance, as `fisher`; version 4, also without
 //! lwf_lambda and relabel_radius, with both 0)
 //! All integers and floats little-endian. A "vec" is a u64 length followed by that many f64.
@@ -8,13 +8,13 @@
 //! | field            | encoding                                                        |
 //! |------------------|-----------------------------------------------------------------|
 //! | magic            | the 8 bytes `SMTGPSPL`                                          |
-//! | version          | u32 = 7                                                         |
+//! | version          | u32 = 8                                                         |
 //! | layer sizes      | u64 count, then count × u64                                     |
 //! | mode             | u8: 0 SMT-GPS, 1 Policy1, 2 MDGPS                               |
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5); u8 importance (0 fisher, 1 mas; version 6; 2 si, version 7); u8 consolidation (0 separate, 1 online), f64 online_gamma, si_damping (version 7) |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5); u8 importance (0 fisher, 1 mas; version 6; 2 si, version 7); u8 consolidation (0 separate, 1 online), f64 online_gamma, si_damping (version 7); f64 gpm_threshold (version 8) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -23,7 +23,9 @@
 //! | anchors          | u64 count, then per anchor: f64 λ_i, f64 floor, vec θ_i, vec F_i |
 //!
 //! Under importance `si` (byte 2, version 7) the anchors are followed by Synaptic
-//! Intelligence's path since the last anchor: vec ω, vec θ^start. Nothing else may follow.
+//! Intelligence's path since the last anchor: vec ω, vec θ^start. With gpm_threshold > 0
+//! (version 8) Gradient Projection Memory's bases follow: u64 layer count, then per layer u64
+//! dim (n_in + 1) and vec of its columns one after another. Nothing else may follow.
 //! Every length is checked against the layer sizes.
 
 use std::path::Path;
@@ -33,6 +35,7 @@ use crate::model::features::Features;
 use crate::policy::adam::Adam;
 use crate::policy::error::PolicyError;
 use crate::policy::ewc::{Consolidation, EwcAnchor, Importance};
+use crate::policy::gpm::{LayerBasis, ProjectionMemory};
 use crate::policy::learner::{Mode, PolicyConfig, PolicyLearner};
 use crate::policy::mlp::{Activation, MlpLayout};
 use crate::policy::normalize::Normalization;
@@ -42,7 +45,7 @@ use crate::policy::si::PathIntegral;
 /// The first 8 bytes of a policy state file.
 pub const MAGIC: &[u8; 8] = b"SMTGPSPL";
 /// The format version this build writes and reads.
-pub const FORMAT_VERSION: u32 = 7;
+pub const FORMAT_VERSION: u32 = 8;
 /// The oldest format version this build reads.
 pub const OLDEST_VERSION: u32 = 4;
 
@@ -78,6 +81,7 @@ impl PolicyLearner {
         w.u8(c.consolidation.to_byte());
         w.f64(c.online_gamma);
         w.f64(c.si_damping);
+        w.f64(c.gpm_threshold);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -115,6 +119,13 @@ impl PolicyLearner {
         if let Some(path) = &self.path {
             w.vec(&path.omega);
             w.vec(&path.start);
+        }
+        if let Some(memory) = &self.memory {
+            w.u64(memory.layers.len() as u64);
+            for b in &memory.layers {
+                w.u64(b.dim as u64);
+                w.vec(&b.columns);
+            }
         }
         w.into_bytes()
     }
@@ -214,6 +225,11 @@ impl PolicyLearner {
         } else {
             None
         };
+        let memory = if config.gpm_threshold > 0.0 {
+            Some(read_memory(&mut r, &layout)?)
+        } else {
+            None
+        };
         r.finish()?;
         check_values(
             &theta,
@@ -241,8 +257,34 @@ impl PolicyLearner {
             policy_variance,
             d_state,
             path,
+            memory,
         })
     }
+}
+
+/// Gradient Projection Memory's bases, checked against the layout.
+fn read_memory(r: &mut Reader<'_>, layout: &MlpLayout) -> Result<ProjectionMemory, PolicyError> {
+    let count = r.usize("projection memory layers")?;
+    if count != layout.n_layers() {
+        return Err(corrupt(
+            "projection memory layers",
+            &format!("{count}, the network has {}", layout.n_layers()),
+        ));
+    }
+    let mut layers = Vec::with_capacity(count);
+    for _ in 0..count {
+        let dim = r.usize("projection memory dimension")?;
+        let columns = r.vec("projection memory basis", None)?;
+        if columns.iter().any(|x| !x.is_finite()) {
+            return Err(corrupt(
+                "projection memory basis",
+                "holds a non-finite value",
+            ));
+        }
+        layers.push(LayerBasis { dim, columns });
+    }
+    ProjectionMemory::from_layers(layout, layers)
+        .map_err(|e| corrupt("projection memory basis", &e.to_string()))
 }
 
 /// The layer sizes, checked against `expected` if given.
@@ -304,6 +346,7 @@ fn read_config(
     } else {
         Importance::Fisher
     };
+    let gpm_threshold_at = version >= 8;
     let (consolidation, online_gamma, si_damping) = if version >= 7 {
         let byte = r.u8("consolidation")?;
         let consolidation = Consolidation::from_byte(byte)
@@ -315,6 +358,11 @@ fn read_config(
             1.0,
             PolicyConfig::default().si_damping,
         )
+    };
+    let gpm_threshold = if gpm_threshold_at {
+        r.f64("gpm_threshold")?
+    } else {
+        0.0
     };
     if features.dim(d_state) != d_in {
         return Err(corrupt(
@@ -363,6 +411,7 @@ fn read_config(
         consolidation,
         online_gamma,
         si_damping,
+        gpm_threshold,
     };
     config
         .validate()

@@ -12,6 +12,7 @@ use std::borrow::Cow;
 use crate::policy::ewc::{Consolidation, EwcAnchor, Importance, ewc_penalty, online_anchor};
 use crate::policy::fisher::fisher_diagonal;
 use crate::policy::global::GlobalPolicy;
+use crate::policy::gpm::{ProjectionMemory, Scratch};
 use crate::policy::loss::{LossTerms, Objective, data_term, weight_decay_term};
 use crate::policy::mas::mas_importance;
 use crate::policy::mlp::{Activation, MlpLayout, Workspace};
@@ -157,6 +158,10 @@ pub struct PolicyConfig {
     /// ξ of Synaptic Intelligence, added to each parameter's squared movement over the task
     /// before it divides the path integral ([`crate::policy::si`]).
     pub si_damping: f64,
+    /// The share of each earlier task's layer-input energy that Gradient Projection Memory
+    /// keeps every later update off ([`crate::policy::gpm`]; 0: none, the paper's form). Under
+    /// Policy1 and MDGPS no memory is kept whatever the config says.
+    pub gpm_threshold: f64,
 }
 
 impl Default for PolicyConfig {
@@ -193,6 +198,7 @@ impl Default for PolicyConfig {
             consolidation: Consolidation::Separate,
             online_gamma: 1.0,
             si_damping: 1e-3,
+            gpm_threshold: 0.0,
         }
     }
 }
@@ -240,6 +246,12 @@ impl PolicyConfig {
             ("lwf_lambda", self.lwf_lambda),
             ("fisher_floor", self.fisher_floor),
         ])?;
+        if !(self.gpm_threshold.is_finite() && (0.0..=1.0).contains(&self.gpm_threshold)) {
+            return Err(PolicyError::Config {
+                field: "gpm_threshold",
+                reason: format!("= {}, expected in [0, 1]", self.gpm_threshold),
+            });
+        }
         if !(self.si_damping.is_finite() && self.si_damping > 0.0) {
             return bad(
                 "si_damping",
@@ -345,6 +357,8 @@ pub struct PolicyLearner {
     pub(crate) d_state: usize,
     /// Synaptic Intelligence's path integral since the last anchor (importance `si` only).
     pub(crate) path: Option<PathIntegral>,
+    /// Gradient Projection Memory's bases (`gpm_threshold` > 0 only).
+    pub(crate) memory: Option<ProjectionMemory>,
 }
 
 impl PolicyLearner {
@@ -370,9 +384,11 @@ impl PolicyLearner {
         let theta = layout.init(&mut Rng::new(config.seed), config.init_std);
         let adam = Adam::new(config.adam(), layout.n_params());
         let path = (config.importance == Importance::Si).then(|| PathIntegral::starting_at(&theta));
+        let memory = (config.gpm_threshold > 0.0).then(|| ProjectionMemory::empty(&layout));
         Ok(Self {
             config,
             path,
+            memory,
             theta,
             normalization: None,
             anchors: Vec::new(),
@@ -381,6 +397,14 @@ impl PolicyLearner {
             layout,
             d_state: d_obs,
         })
+    }
+
+    /// Gradient Projection Memory's basis size per layer (empty without a memory).
+    pub fn memory_ranks(&self) -> Vec<usize> {
+        self.memory
+            .as_ref()
+            .map(ProjectionMemory::ranks)
+            .unwrap_or_default()
     }
 
     /// The settings.
@@ -579,6 +603,18 @@ impl PolicyLearner {
         if let Some(path) = &mut self.path {
             *path = PathIntegral::starting_at(&self.theta);
         }
+        if self.config.mode.keeps_anchors() && self.memory.is_some() {
+            let inputs = self.normalized(data);
+            let memory = self.memory.as_mut().ok_or(PolicyError::Empty {
+                what: "projection memory",
+            })?;
+            memory.extend(
+                &self.layout,
+                &self.theta,
+                &inputs,
+                self.config.gpm_threshold,
+            )?;
+        }
         let loss = self.loss(data, None)?;
         let floor = self.config.fisher_floor * fisher.iter().fold(0.0, |m: f64, f| m.max(*f));
         self.anchors.push(EwcAnchor {
@@ -649,6 +685,12 @@ impl PolicyLearner {
             .path
             .as_ref()
             .map(|_| (vec![0.0; grad.len()], vec![0.0; grad.len()]));
+        // Gradient Projection Memory's projection of each update, once a task has left a basis.
+        let memory = self
+            .memory
+            .as_ref()
+            .filter(|m| m.ranks().iter().any(|&k| k > 0));
+        let mut projected = memory.map(|_| (vec![0.0; grad.len()], Scratch::default()));
         let mut pos = n;
         let mut losses = Vec::with_capacity(steps);
         let mut last = LossTerms::default();
@@ -694,7 +736,19 @@ impl PolicyLearner {
             }
             losses.push(total);
             self.adam.params.lr = self.config.lr * self.lr_factor(step, steps);
-            self.adam.update(&mut self.theta, &grad);
+            if let (Some(memory), Some((before, scratch))) = (memory, &mut projected) {
+                before.copy_from_slice(&self.theta);
+                self.adam.update(&mut self.theta, &grad);
+                for (t, b) in self.theta.iter_mut().zip(before.iter()) {
+                    *t -= b;
+                }
+                memory.project(&self.layout, &mut self.theta, scratch);
+                for (t, b) in self.theta.iter_mut().zip(before.iter()) {
+                    *t += b;
+                }
+            } else {
+                self.adam.update(&mut self.theta, &grad);
+            }
             if let (Some(path), Some((g, before))) = (&mut self.path, &si_step) {
                 path.record(g, before, &self.theta);
             }
