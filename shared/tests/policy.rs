@@ -1080,11 +1080,18 @@ fn si_keeps_the_first_task_where_fine_tuning_forgets_it_and_resumes_mid_path() {
         assert!(b_si < 1e-2, "B is still learned: {b_si}");
     }
     // Saved halfway through B and read back, the learner finishes B as if it had not stopped.
-    let cfg = PolicyConfig {
+    resumes_mid_task(PolicyConfig {
         ewc_lambda: 300.0,
         importance: Importance::Si,
         ..toy_config(1)
-    };
+    });
+}
+
+/// A learner of `cfg` trained on task A, saved halfway through B's training and read back,
+/// equals the one it was saved from and ends B with the same θ, anchors and projection bases
+/// as one that never stopped (whatever it keeps across a task is in the file).
+fn resumes_mid_task(cfg: PolicyConfig) {
+    let (a, b) = tasks_a_and_b();
     let mut whole = toy_learner(cfg);
     whole.train_task(&a).unwrap();
     let mut halves = whole.clone();
@@ -1092,10 +1099,11 @@ fn si_keeps_the_first_task_where_fine_tuning_forgets_it_and_resumes_mid_path() {
     whole.train_task_steps(&b, 1000).unwrap();
     halves.train(&b, 1000).unwrap();
     let mut back = PolicyLearner::from_bytes(&halves.to_bytes(), None).unwrap();
-    assert_eq!(back, halves, "the path integral reads back");
+    assert_eq!(back, halves, "the state reads back");
     back.train_task_steps(&b, 1000).unwrap();
     assert_eq!(back.theta(), whole.theta());
     assert_eq!(back.anchors(), whole.anchors());
+    assert_eq!(back.memory_ranks(), whole.memory_ranks());
 }
 
 /// The two toy tasks with Gradient Projection Memory (`[policy] gpm_threshold`) and no EWC
@@ -1112,6 +1120,7 @@ fn gradient_projection_keeps_the_first_task_where_fine_tuning_forgets_it() {
                 mode,
                 ewc_lambda: 0.0,
                 gpm_threshold: 0.999,
+                gpm_from_layer: 0,
                 ..toy_config(seed)
             };
             let mut l = toy_learner(cfg);
@@ -1135,19 +1144,25 @@ fn gradient_projection_keeps_the_first_task_where_fine_tuning_forgets_it() {
         assert!(a_gpm * 5.0 < a_ft, "GPM keeps A: {a_gpm} vs {a_ft}");
         assert!(b_gpm < 2e-2, "B is still learned: {b_gpm}");
     }
-    let cfg = PolicyConfig {
+    // By default (gpm_from_layer 1) the first layer keeps no basis and is not projected.
+    let mut first_free = toy_learner(PolicyConfig {
         gpm_threshold: 0.999,
         ..toy_config(1)
-    };
-    let mut whole = toy_learner(cfg);
-    whole.train_task(&a).unwrap();
-    let mut halves = whole.clone();
-    whole.train(&b, 1000).unwrap();
-    whole.train_task_steps(&b, 1000).unwrap();
-    halves.train(&b, 1000).unwrap();
-    let mut back = PolicyLearner::from_bytes(&halves.to_bytes(), None).unwrap();
-    assert_eq!(back, halves, "the bases read back");
-    back.train_task_steps(&b, 1000).unwrap();
-    assert_eq!(back.theta(), whole.theta());
-    assert_eq!(back.memory_ranks(), whole.memory_ranks());
+    });
+    first_free.train_task(&a).unwrap();
+    let ranks = first_free.memory_ranks();
+    assert!(ranks[0] == 0 && ranks[1] > 0 && ranks[2] > 0, "{ranks:?}");
+    let layer0 = first_free.layout().weight_range(0).start..first_free.layout().bias_range(0).end;
+    let before = first_free.theta()[layer0.clone()].to_vec();
+    first_free.train(&b, 200).unwrap();
+    assert_ne!(
+        first_free.theta()[layer0].to_vec(),
+        before,
+        "the first layer learns B freely"
+    );
+    resumes_mid_task(PolicyConfig {
+        gpm_threshold: 0.999,
+        gpm_from_layer: 0,
+        ..toy_config(1)
+    });
 }

@@ -47,6 +47,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
         consolidation: Consolidation::Online,
         online_gamma: 0.75,
         gpm_threshold: 0.9,
+        gpm_from_layer: 0,
         input_scale: vec![2.0, 0.5],
         input_offset: vec![0.1, -0.2],
         seed: 42,
@@ -88,6 +89,7 @@ fn a_reader_written_from_the_format_table_reads_every_field() {
     assert_eq!(r.f64(), 0.75, "online_gamma");
     assert_eq!(r.f64(), config.si_damping, "si_damping");
     assert_eq!(r.f64(), 0.9, "gpm_threshold");
+    assert_eq!(r.u64(), 0, "gpm_from_layer");
     // Hyperparameters.
     let h: Vec<f64> = (0..7).map(|_| r.f64()).collect();
     assert_eq!(

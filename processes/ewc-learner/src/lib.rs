@@ -39,16 +39,15 @@ pub struct Trained {
     pub policy: Vec<f64>,
     /// diag F of the task.
     pub fisher: Vec<f64>,
-    /// Points trained on.
-    pub points: usize,
-    /// The final data loss.
-    pub loss: f64,
+    /// Points trained on and the final data loss; `None` for a policy restored from a
+    /// checkpoint, which trained on nothing in this process.
+    pub training: Option<(usize, f64)>,
 }
 
 impl Trained {
-    /// The result of `learner` after training `id` on `points` points with final data loss
-    /// `loss`: its policy payload and its last anchor's Fisher.
-    fn of(id: StageId, learner: &PolicyLearner, points: usize, loss: f64) -> Self {
+    /// The result of `learner` after training `id` (on `training`'s points, to its final data
+    /// loss; `None` when restored): its policy payload and its last anchor's Fisher.
+    fn of(id: StageId, learner: &PolicyLearner, training: Option<(usize, f64)>) -> Self {
         Trained {
             id,
             policy: policy_parts(&learner.policy()).concat(),
@@ -57,8 +56,7 @@ impl Trained {
                 .last()
                 .map(|a| a.fisher.clone())
                 .unwrap_or_default(),
-            points,
-            loss,
+            training,
         }
     }
 }
@@ -289,7 +287,7 @@ impl Learner {
         self.training = None;
         let out = match result {
             Ok(report) => {
-                let t = Trained::of(id, &learner, points, report.loss.data);
+                let t = Trained::of(id, &learner, Some((points, report.loss.data)));
                 self.trained = Some(t.clone());
                 Poll::Publish(t)
             }
@@ -320,7 +318,7 @@ impl Learner {
     /// Continues from `learner`, a checkpoint trained on tasks up to `task`: its policy is the
     /// stored result of `task`, published now (iteration 0: the checkpoint does not keep it).
     pub fn resume(&mut self, learner: PolicyLearner, task: u32) -> Poll {
-        let t = Trained::of((task, 0), &learner, 0, f64::NAN);
+        let t = Trained::of((task, 0), &learner, None);
         self.learner = Some(learner);
         self.trained = Some(t.clone());
         Poll::Publish(t)

@@ -34,13 +34,14 @@ impl Outputs {
                     .with_iteration(t.id.1);
                 self.policy.send_vector(h, &t.policy)?;
                 self.fisher.send_vector(h, &t.fisher)?;
-                smtgps_process::say(&format!(
-                    "{WHO}: task {} trained on {} points (iteration {}), loss {:.4}",
-                    t.id.0 + 1,
-                    t.points,
-                    t.id.1,
-                    t.loss
-                ));
+                smtgps_process::say(&match t.training {
+                    Some((points, loss)) => format!(
+                        "{WHO}: task {} trained on {points} points (iteration {}), loss {loss:.4}",
+                        t.id.0 + 1,
+                        t.id.1,
+                    ),
+                    None => format!("{WHO}: task {} restored from its checkpoint", t.id.0 + 1),
+                });
             }
             Poll::Failed((task, iteration), e) => {
                 eprintln!("{WHO}: task {}: training failed: {e}", task + 1);

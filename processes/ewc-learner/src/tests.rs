@@ -77,6 +77,15 @@ fn buffers_the_iteration_trains_on_its_successes_and_republishes() {
     // The policy payload is θ, then the input normalisation (scale, bias), then the variance.
     let inputs = config.policy().features.dim(shape.dx);
     assert_eq!(t.fisher.len(), t.policy.len() - 2 * inputs - shape.du);
+    assert_eq!(t.training.map(|(points, _)| points), Some(n));
     core.on_control(&go);
     assert!(matches!(core.poll(), Poll::Publish(t2) if t2 == t));
+    // Restarted from that state, a learner publishes the same policy, trained on nothing in
+    // this process (its log says restored, not "0 points, loss NaN").
+    let saved = core.learner.clone().unwrap();
+    let mut restarted = Learner::new(&config).unwrap();
+    let Poll::Publish(r) = restarted.resume(saved, 0) else {
+        panic!("a resumed learner publishes its checkpoint");
+    };
+    assert_eq!((r.id, &r.policy, r.training), ((0, 0), &t.policy, None));
 }

@@ -14,7 +14,7 @@
 //! | seed             | u64                                                             |
 //! | features         | u8: 0 state, 1 angle-trig; then u64 dX of the state             |
 //! | input scales     | vec input_scale, vec input_offset                               |
-//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5); u8 importance (0 fisher, 1 mas; version 6; 2 si, version 7); u8 consolidation (0 separate, 1 online), f64 online_gamma, si_damping (version 7); f64 gpm_threshold (version 8) |
+//! | training extras  | f64 fisher_floor, lr_final_fraction; u8 activation (0 ReLU, 1 leaky ReLU, 2 softplus, 3 tanh); u64 relabel_rounds, relabel_rollouts; f64 relabel_noise; u64 relabel_steps; u8 relabel_time (0 clock, 1 nearest); f64 lwf_lambda, relabel_radius (version 5); u8 importance (0 fisher, 1 mas; version 6; 2 si, version 7); u8 consolidation (0 separate, 1 online), f64 online_gamma, si_damping (version 7); f64 gpm_threshold, u64 gpm_from_layer (version 8) |
 //! | hyperparameters  | f64 init_std, weight_decay, lr, beta1, beta2, eps, ewc_lambda; u64 batch_size, steps_per_task; vec task_lambdas |
 //! | normalisation    | u8 0 (none yet) or 1 followed by vec scale, vec bias            |
 //! | θ                | vec                                                             |
@@ -82,6 +82,7 @@ impl PolicyLearner {
         w.f64(c.online_gamma);
         w.f64(c.si_damping);
         w.f64(c.gpm_threshold);
+        w.u64(c.gpm_from_layer as u64);
         for v in [
             c.init_std,
             c.weight_decay,
@@ -359,10 +360,10 @@ fn read_config(
             PolicyConfig::default().si_damping,
         )
     };
-    let gpm_threshold = if gpm_threshold_at {
-        r.f64("gpm_threshold")?
+    let (gpm_threshold, gpm_from_layer) = if gpm_threshold_at {
+        (r.f64("gpm_threshold")?, r.usize("gpm_from_layer")?)
     } else {
-        0.0
+        (0.0, PolicyConfig::default().gpm_from_layer)
     };
     if features.dim(d_state) != d_in {
         return Err(corrupt(
@@ -412,6 +413,7 @@ fn read_config(
         online_gamma,
         si_damping,
         gpm_threshold,
+        gpm_from_layer,
     };
     config
         .validate()

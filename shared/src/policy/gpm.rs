@@ -98,19 +98,26 @@ impl ProjectionMemory {
     }
 
     /// Adds the directions of one task's layer inputs at `theta` on `inputs` (normalised,
-    /// N × n_0) until each layer spans `threshold` of their energy (see the module
-    /// documentation). Returns how many directions each layer gained.
+    /// N × n_0) to the layers `from_layer` … L−1 until each leaves at most 1 − `threshold` of
+    /// their spread off its span (see the module documentation); the layers below keep no
+    /// basis, so their updates are not projected. Returns how many directions each layer
+    /// gained.
     pub fn extend(
         &mut self,
         layout: &MlpLayout,
         theta: &[f64],
         inputs: &[f64],
         threshold: f64,
+        from_layer: usize,
     ) -> Result<Vec<usize>, PolicyError> {
         let grams = input_moments(layout, theta, inputs);
         let mut added = Vec::with_capacity(grams.len());
-        for (basis, gram) in self.layers.iter_mut().zip(&grams) {
-            added.push(grow(basis, gram.as_ref(), threshold)?);
+        for (l, (basis, gram)) in self.layers.iter_mut().zip(&grams).enumerate() {
+            added.push(if l < from_layer {
+                0
+            } else {
+                grow(basis, gram.as_ref(), threshold)?
+            });
         }
         Ok(added)
     }
@@ -310,7 +317,7 @@ mod tests {
         let mut memory = ProjectionMemory::empty(&layout);
         // Threshold 1: every direction with energy (the two of the subspace and the bias's).
         let added = memory
-            .extend(&layout, &theta, &inputs, 1.0 - 1e-12)
+            .extend(&layout, &theta, &inputs, 1.0 - 1e-12, 0)
             .unwrap();
         assert_eq!(added, vec![3]);
         let m = &memory.layers[0];
@@ -337,14 +344,14 @@ mod tests {
         }
         // The same inputs again add nothing.
         assert_eq!(
-            memory.extend(&layout, &theta, &inputs, 0.99).unwrap(),
+            memory.extend(&layout, &theta, &inputs, 0.99, 0).unwrap(),
             vec![0]
         );
         // A lower threshold keeps fewer directions: the largest first, as many as leave at most
         // half the inputs' spread about their mean off the span, against a direct
         // eigendecomposition of Σ ããᵀ.
         let mut low = ProjectionMemory::empty(&layout);
-        low.extend(&layout, &theta, &inputs, 0.5).unwrap();
+        low.extend(&layout, &theta, &inputs, 0.5, 0).unwrap();
         let k = low.layers[0].cols();
         let mut gram = Mat::<f64>::zeros(4, 4);
         let mut mean = [0.0; 3];
@@ -361,7 +368,12 @@ mod tests {
         }
         let spread: f64 = inputs
             .chunks_exact(3)
-            .map(|x| x.iter().zip(&mean).map(|(v, m)| (v - m) * (v - m)).sum::<f64>())
+            .map(|x| {
+                x.iter()
+                    .zip(&mean)
+                    .map(|(v, m)| (v - m) * (v - m))
+                    .sum::<f64>()
+            })
             .sum();
         let e = gram.as_ref().self_adjoint_eigen(Side::Lower).unwrap();
         let values: Vec<f64> = (0..4).rev().map(|j| e.S()[j]).collect();
@@ -392,7 +404,9 @@ mod tests {
             old.extend_from_slice(&[a, b, a + b, a - 2.0 * b]);
         }
         let mut memory = ProjectionMemory::empty(&layout);
-        memory.extend(&layout, &theta, &old, 1.0 - 1e-12).unwrap();
+        memory
+            .extend(&layout, &theta, &old, 1.0 - 1e-12, 0)
+            .unwrap();
         assert!(memory.ranks()[0] <= 3);
         // A random change of every parameter, projected.
         let mut delta = vec![0.0; layout.n_params()];

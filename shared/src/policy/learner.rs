@@ -162,6 +162,11 @@ pub struct PolicyConfig {
     /// keeps every later update off ([`crate::policy::gpm`]; 0: none, the paper's form). Under
     /// Policy1 and MDGPS no memory is kept whatever the config says.
     pub gpm_threshold: f64,
+    /// The lowest layer whose updates Gradient Projection Memory projects (1: every hidden
+    /// and output layer, the first layer left to the EWC term; 0: every layer). The first
+    /// layer reads the few raw features, which one task's states already span, so projecting
+    /// it leaves no room for the next task.
+    pub gpm_from_layer: usize,
 }
 
 impl Default for PolicyConfig {
@@ -199,6 +204,7 @@ impl Default for PolicyConfig {
             online_gamma: 1.0,
             si_damping: 1e-3,
             gpm_threshold: 0.0,
+            gpm_from_layer: 1,
         }
     }
 }
@@ -250,6 +256,16 @@ impl PolicyConfig {
             return Err(PolicyError::Config {
                 field: "gpm_threshold",
                 reason: format!("= {}, expected in [0, 1]", self.gpm_threshold),
+            });
+        }
+        if self.gpm_from_layer > self.hidden.len() {
+            return Err(PolicyError::Config {
+                field: "gpm_from_layer",
+                reason: format!(
+                    "= {}, the network has layers 0 ..= {} (one per hidden width and the output)",
+                    self.gpm_from_layer,
+                    self.hidden.len()
+                ),
             });
         }
         if !(self.si_damping.is_finite() && self.si_damping > 0.0) {
@@ -613,6 +629,7 @@ impl PolicyLearner {
                 &self.theta,
                 &inputs,
                 self.config.gpm_threshold,
+                self.config.gpm_from_layer,
             )?;
         }
         let loss = self.loss(data, None)?;
@@ -737,6 +754,10 @@ impl PolicyLearner {
             losses.push(total);
             self.adam.params.lr = self.config.lr * self.lr_factor(step, steps);
             if let (Some(memory), Some((before, scratch))) = (memory, &mut projected) {
+                // The gradient is projected before Adam sees it, or its moments would scale
+                // the free directions' steps by the blocked ones' magnitude; the update is
+                // projected after, since Adam's per-entry scaling turns it back into the span.
+                memory.project(&self.layout, &mut grad, scratch);
                 before.copy_from_slice(&self.theta);
                 self.adam.update(&mut self.theta, &grad);
                 for (t, b) in self.theta.iter_mut().zip(before.iter()) {
