@@ -817,6 +817,21 @@ mod tests {
                 "heartbeat_timeout_ms = 150",
                 "pipeline.heartbeat_timeout_ms",
             ),
+            (
+                "samplers = 2",
+                "samplers = 2\ntube_scale = -1.0",
+                "pipeline.tube_scale",
+            ),
+            (
+                "lr = 1e-3",
+                "lr = 1e-3\ngpm_threshold = 1.5",
+                "policy.gpm_threshold",
+            ),
+            (
+                "lr = 1e-3",
+                "lr = 1e-3\ngpm_from_layer = 3",
+                "policy.gpm_from_layer",
+            ),
             ("lr = 1e-3", "lr = 0.0", "policy.lr"),
             ("batch_size = 25", "batch_size = 0", "policy.batch_size"),
             (
