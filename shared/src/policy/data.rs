@@ -173,16 +173,30 @@ impl TaskData {
                 what: "perturbed copies",
             });
         }
-        let mut moved = Vec::with_capacity(copies * samples.len());
         let mut delta = vec![0.0; dx];
+        Self::displaced(samples, controller, copies, |_, x| {
+            rng.fill_normal(&mut delta);
+            for ((x, d), sd) in x.iter_mut().zip(&delta).zip(std) {
+                *x += d * sd;
+            }
+        })
+    }
+
+    /// [`Self::from_samples`] of `copies` copies of `samples` (copy-major), each state x_t of
+    /// each copy moved in place by `displace(t, x_t)`, in that order (copy, sample, step).
+    fn displaced(
+        samples: &[Trajectory],
+        controller: &LinearGaussianController,
+        copies: usize,
+        mut displace: impl FnMut(usize, &mut [f64]),
+    ) -> Result<Self, PolicyError> {
+        let dx = controller.shape.dx;
+        let mut moved = Vec::with_capacity(copies * samples.len());
         for _ in 0..copies {
             for s in samples {
                 let mut m = s.clone();
-                for x in m.xs.chunks_exact_mut(dx) {
-                    rng.fill_normal(&mut delta);
-                    for ((x, d), sd) in x.iter_mut().zip(&delta).zip(std) {
-                        *x += d * sd;
-                    }
+                for (t, x) in m.xs.chunks_exact_mut(dx).enumerate() {
+                    displace(t, x);
                 }
                 moved.push(m);
             }
@@ -227,21 +241,13 @@ impl TaskData {
         for m in &mut mean {
             *m *= inv;
         }
-        let mut moved = Vec::with_capacity(copies * samples.len());
-        for _ in 0..copies {
-            for s in samples {
-                let mut m = s.clone();
-                for (t, x) in m.xs.chunks_exact_mut(dx).enumerate() {
-                    let a = &samples[rng.below(samples.len())].xs[t * dx..(t + 1) * dx];
-                    let centre = &mean[t * dx..(t + 1) * dx];
-                    for ((x, a), c) in x.iter_mut().zip(a).zip(centre) {
-                        *x += scale * (a - c);
-                    }
-                }
-                moved.push(m);
+        Self::displaced(samples, controller, copies, |t, x| {
+            let a = &samples[rng.below(samples.len())].xs[t * dx..(t + 1) * dx];
+            let centre = &mean[t * dx..(t + 1) * dx];
+            for ((x, a), c) in x.iter_mut().zip(a).zip(centre) {
+                *x += scale * (a - c);
             }
-        }
-        Self::from_samples(&moved, controller)
+        })
     }
 
     /// D_m of eq. 6 for one task as the S-step trains on it: [`Self::from_samples`] of the
