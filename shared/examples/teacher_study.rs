@@ -12,7 +12,7 @@ fn main() {
     let config = Config::load(&args[0]).expect("config");
     let seeds: Vec<u64> = args[1..].iter().map(|s| s.parse().expect("seed")).collect();
     let mut env = make_env(&config).expect("env");
-    println!("seed task verified steps rounds gym_cost wall_s");
+    println!("seed task verified steps rounds gym_cost final_error wall_s");
     for &seed in &seeds {
         for (m, &c) in config.run().task_order.iter().enumerate() {
             let cond = config.conditions()[c].clone();
@@ -37,6 +37,9 @@ fn main() {
             if std::env::var_os("VERBOSE").is_some() {
                 let kmax = t.controller.gain.iter().fold(0.0f64, |a, k| a.max(k.abs()));
                 let umax = tr.us.iter().fold(0.0f64, |a, u| a.max(u.abs()));
+                for r in &t.rounds {
+                    eprintln!("  round: {r:?}");
+                }
                 let over = tr.us.iter().filter(|u| u.abs() > 2.0).count();
                 eprintln!("  max|K| {kmax:.1}, max|u| {umax:.2}, commands over the limit {over}");
                 let g = &t.controller.gain;
@@ -51,8 +54,11 @@ fn main() {
                     );
                 }
             }
+            let dx = tr.shape.dx;
+            let last = &tr.xs[tr.xs.len() - dx..];
+            let error = env.goal_error(last);
             println!(
-                "{seed} {} {} {} {} {gym:.1} {:.2}",
+                "{seed} {} {} {} {} {gym:.1} {error:.4} {:.2}",
                 m + 1,
                 t.verified,
                 t.steps,

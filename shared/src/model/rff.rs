@@ -73,6 +73,8 @@ pub struct RffModel {
     /// The targets' mean and standard deviation per entry of Δx.
     y_mean: Vec<f64>,
     y_std: Vec<f64>,
+    /// Per-step corrections r_t ((T − 1) × dX) added by [`Self::predict_at`]; empty: none.
+    offsets: Vec<f64>,
 }
 
 impl RffModel {
@@ -116,6 +118,7 @@ impl RffModel {
             theta: vec![0.0; d * dx],
             y_mean: vec![0.0; dx],
             y_std: vec![1.0; dx],
+            offsets: Vec::new(),
         };
         // Standardised targets Y = (Δx − mean) / std.
         let mut y = vec![0.0; n * dx];
@@ -226,6 +229,41 @@ impl RffModel {
         for k in 0..dx {
             delta[k] = delta[k] * self.y_std[k] + self.y_mean[k];
         }
+    }
+
+    /// The prediction at step t: Δ(x, u) plus the step's correction r_t, if the model has been
+    /// [corrected](Self::correct_along) (the Jacobians are the model's own either way).
+    pub fn predict_at(&self, t: usize, x: &[f64], u: &[f64], delta: &mut [f64], s: &mut Scratch) {
+        self.predict_with(x, u, delta, s);
+        let dx = self.spec.dx;
+        if let Some(r) = self.offsets.get(t * dx..(t + 1) * dx) {
+            for (d, r) in delta.iter_mut().zip(r) {
+                *d += r;
+            }
+        }
+    }
+
+    /// Corrects the model along a real trajectory (`xs`, T × dX; `us`, T × dU): r_t = x_{t+1} −
+    /// x_t − Δ(x_t, u_t), so that [`Self::predict_at`] reproduces it exactly from its actions
+    /// (Abbeel, Quigley & Ng, "Using inaccurate models in reinforcement learning", 2006).
+    pub fn correct_along(&mut self, xs: &[f64], us: &[f64]) {
+        let (dx, du) = (self.spec.dx, self.spec.du);
+        let t_len = xs.len() / dx.max(1);
+        let mut s = Scratch::new(self);
+        let mut delta = vec![0.0; dx];
+        let mut offsets = vec![0.0; t_len.saturating_sub(1) * dx];
+        for t in 0..t_len.saturating_sub(1) {
+            self.predict_with(
+                &xs[t * dx..(t + 1) * dx],
+                &us[t * du..(t + 1) * du],
+                &mut delta,
+                &mut s,
+            );
+            for k in 0..dx {
+                offsets[t * dx + k] = xs[(t + 1) * dx + k] - xs[t * dx + k] - delta[k];
+            }
+        }
+        self.offsets = offsets;
     }
 
     /// Δ(x, u) and its Jacobians: `dfdx` = ∂Δ/∂x (dX × dX) and `dfdu` = ∂Δ/∂u (dX × dU),
@@ -491,6 +529,51 @@ mod tests {
         }
         // θ̇ moves by up to 0.05 · (15 + 6) ≈ 1 a step; the held-out error is a few percent.
         assert!(worst < 0.05, "held-out error {worst}");
+    }
+
+    /// Corrected along a trajectory of the true system (one the model was not fitted to), the
+    /// model steps it exactly from its own states and actions (to rounding), while before the
+    /// correction, and at a step past the correction's end, it is off by its fit error.
+    #[test]
+    fn the_corrected_model_reproduces_the_trajectory_it_was_corrected_along() {
+        let sp = spec(Features::AngleTrig, 50);
+        let (xs, us, next) = data(300, 11);
+        let mut model = RffModel::fit(&sp, &xs, &us, &next, 12).unwrap();
+        // A rollout of the true system of `data` under smooth actions.
+        let t_len = 40;
+        let (mut txs, mut tus): (Vec<f64>, Vec<f64>) = (vec![0.3, 0.0], Vec::new());
+        for t in 0..t_len {
+            let u = 1.5 * (0.2 * t as f64).sin();
+            tus.push(u);
+            if t + 1 < t_len {
+                let (th, om) = (txs[2 * t], txs[2 * t + 1]);
+                let v = om + 0.05 * (15.0 * th.sin() + 3.0 * u);
+                txs.extend_from_slice(&[th + 0.05 * v, v]);
+            }
+        }
+        let mut s = Scratch::new(&model);
+        let mut d = [0.0; 2];
+        let off = |model: &RffModel, s: &mut Scratch, d: &mut [f64; 2], t: usize| {
+            model.predict_at(t, &txs[2 * t..2 * t + 2], &tus[t..t + 1], d, s);
+            (0..2)
+                .map(|k| (txs[2 * t + k] + d[k] - txs[2 * (t + 1) + k]).abs())
+                .fold(0.0, f64::max)
+        };
+        let before = (0..t_len - 1)
+            .map(|t| off(&model, &mut s, &mut d, t))
+            .fold(0.0, f64::max);
+        assert!(before > 1e-4, "the fit alone is off by {before}");
+        model.correct_along(&txs, &tus);
+        for t in 0..t_len - 1 {
+            let e = off(&model, &mut s, &mut d, t);
+            assert!(e < 1e-12, "step {t}: {e}");
+        }
+        // Past the corrected steps the prediction is the model's own.
+        let (x, u) = ([0.1, 0.2], [0.5]);
+        let mut own = [0.0; 2];
+        model.predict_with(&x, &u, &mut own, &mut s);
+        model.predict_at(t_len, &x, &u, &mut d, &mut s);
+        assert_eq!(own, d);
     }
 
     #[test]

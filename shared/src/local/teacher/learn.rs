@@ -12,6 +12,10 @@
 //! 3. Execute it once, noiselessly, on the environment: the only environment steps of a round.
 //!    Its transitions join the data. It is verified when it passes the local loop's success
 //!    test (x_T and the `hold_steps` states before it).
+//!    Under `correct_refine`, once a rollout is verified, a round also corrects a copy of the
+//!    model along the best verified rollout ([`RffModel::correct_along`]: it then reproduces
+//!    that rollout exactly) and runs the iLQR from its actions alone at the actuator's limits;
+//!    the round executes that polished plan when the corrected model scores it cheaper.
 //! 4. Stop `refine` rounds after the first verified teacher, or after `rounds`; the result is
 //!    the cheapest verified teacher (by the cost the environment scored it with), or, if none
 //!    was verified, the cheapest executed one (the local loop then takes over from it).
@@ -29,8 +33,8 @@ use crate::local::rollout::TaskEnv;
 use crate::local::task_loop::SampleOutcome;
 use crate::local::teacher::ModelConfig;
 use crate::local::teacher::plan::{
-    CemSettings, IlqrSettings, Plan, cross_entropy_on_model, ilqr_from_starts, lqr_gains,
-    starting_sequences,
+    CemSettings, IlqrSettings, Plan, cross_entropy_on_model, ilqr_from_starts, ilqr_on_model,
+    lqr_gains, starting_sequences,
 };
 use crate::local::trajectory::{RolloutError, Trajectory, rollout};
 use crate::model::rff::{ModelError, RffModel, RffSpec};
@@ -203,7 +207,8 @@ pub fn learn_teacher(
         prune_ratio: config.prune_ratio,
     };
     let mut rounds = Vec::new();
-    let mut best: Option<(bool, f64, LinearGaussianController, Plan)> = None;
+    // (verified, cost on the environment, controller, plan, the executed rollout).
+    let mut best: Option<(bool, f64, LinearGaussianController, Plan, Trajectory)> = None;
     let mut last: Option<Plan> = None;
     let mut first_success: Option<usize> = None;
     for round in 0..config.rounds {
@@ -247,7 +252,23 @@ pub fn learn_teacher(
                 plan = full;
             }
         }
-        let gain = lqr_gains(&model, cost, &plan).ok_or(TeacherError::Gains { round })?;
+        // `correct_refine`, once a rollout is verified: the best verified rollout polished on
+        // the model corrected along it (module docs, step 4), executed instead of the plan
+        // above when the corrected model scores it cheaper. It runs at the actuator's limits,
+        // the ones the rollout ran at: from its actions the corrected model reproduces it.
+        let along = best.as_ref().filter(|b| b.0 && config.correct_refine);
+        let mut corrected = None;
+        if let Some(b) = along {
+            let mut m = model.clone();
+            m.correct_along(&b.4.xs, &b.4.us);
+            let polished = ilqr_on_model(&m, cost, &x0, &b.4.us, &full_limits, &ilqr_settings);
+            if polished.cost < plan.cost {
+                plan = polished;
+                corrected = Some(m);
+            }
+        }
+        let planned_on = corrected.as_ref().unwrap_or(&model);
+        let gain = lqr_gains(planned_on, cost, &plan).ok_or(TeacherError::Gains { round })?;
         let controller = plan_controller(&plan, &gain, shape, variance);
         let tr = rollout(env, condition, &controller, None, cost)?;
         steps += per_rollout;
@@ -262,12 +283,18 @@ pub fn learn_teacher(
         });
         let better = match &best {
             None => true,
-            Some((ok, c, _, _)) => {
+            Some((ok, c, _, _, _)) => {
                 (outcome.succeeded && !ok) || (outcome.succeeded == *ok && outcome.cost < *c)
             }
         };
         if better {
-            best = Some((outcome.succeeded, outcome.cost, controller, plan.clone()));
+            best = Some((
+                outcome.succeeded,
+                outcome.cost,
+                controller,
+                plan.clone(),
+                tr,
+            ));
         }
         last = Some(plan);
         if outcome.succeeded && first_success.is_none() {
@@ -277,7 +304,7 @@ pub fn learn_teacher(
             break;
         }
     }
-    let (verified, cost, controller, _) = best.expect("rounds >= 1 (validated)");
+    let (verified, cost, controller, _, _) = best.expect("rounds >= 1 (validated)");
     Ok(Teacher {
         controller,
         verified,

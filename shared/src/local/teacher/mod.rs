@@ -67,6 +67,10 @@ pub struct ModelConfig {
     pub prune_at: usize,
     /// See `prune_at`.
     pub prune_ratio: f64,
+    /// The `refine` rounds plan on the model corrected along the best verified rollout (Abbeel,
+    /// Quigley & Ng 2006): each step's prediction gets that rollout's residual at the same step,
+    /// so the model reproduces it exactly, and the iLQR starts from its executed actions alone.
+    pub correct_refine: bool,
 }
 
 impl Default for ModelConfig {
@@ -94,6 +98,7 @@ impl Default for ModelConfig {
             ilqr_tolerance: 1e-4,
             prune_at: 0,
             prune_ratio: 1.3,
+            correct_refine: false,
         }
     }
 }

@@ -66,7 +66,7 @@ fn roll(
         clip(u, limits, du);
         total += cost.value(x, u, t_len - 1 - t);
         if t + 1 < t_len {
-            model.predict_with(x, u, &mut delta, &mut s);
+            model.predict_at(t, x, u, &mut delta, &mut s);
             for k in 0..dx {
                 xs[(t + 1) * dx + k] = xs[t * dx + k] + delta[k];
             }
