@@ -14,8 +14,9 @@
 //!    test (x_T and the `hold_steps` states before it).
 //!    Under `correct_refine`, once a rollout is verified, a round also corrects a copy of the
 //!    model along the best verified rollout ([`RffModel::correct_along`]: it then reproduces
-//!    that rollout exactly) and runs the iLQR from its actions alone at the actuator's limits;
-//!    the round executes that polished plan when the corrected model scores it cheaper.
+//!    that rollout exactly) and runs the iLQR, within the plan's limits, from that teacher run
+//!    on the corrected model alone; the round executes that polished plan when the corrected
+//!    model scores it cheaper than the round's global plan.
 //! 4. Stop `refine` rounds after the first verified teacher, or after `rounds`; the result is
 //!    the cheapest verified teacher (by the cost the environment scored it with), or, if none
 //!    was verified, the cheapest executed one (the local loop then takes over from it).
@@ -33,8 +34,8 @@ use crate::local::rollout::TaskEnv;
 use crate::local::task_loop::SampleOutcome;
 use crate::local::teacher::ModelConfig;
 use crate::local::teacher::plan::{
-    CemSettings, IlqrSettings, Plan, cross_entropy_on_model, ilqr_from_starts, ilqr_on_model,
-    lqr_gains, starting_sequences,
+    CemSettings, IlqrSettings, Plan, closed_loop_rollout, cross_entropy_on_model, ilqr_from_starts,
+    ilqr_on_model, lqr_gains, starting_sequences,
 };
 use crate::local::trajectory::{RolloutError, Trajectory, rollout};
 use crate::model::rff::{ModelError, RffModel, RffSpec};
@@ -252,16 +253,18 @@ pub fn learn_teacher(
                 plan = full;
             }
         }
-        // `correct_refine`, once a rollout is verified: the best verified rollout polished on
-        // the model corrected along it (module docs, step 4), executed instead of the plan
-        // above when the corrected model scores it cheaper. It runs at the actuator's limits,
-        // the ones the rollout ran at: from its actions the corrected model reproduces it.
+        // `correct_refine`, once a rollout is verified: the best verified teacher polished on
+        // the model corrected along its rollout (module docs, step 4), executed instead of the
+        // plan above when the corrected model scores it cheaper. The iLQR starts from the
+        // teacher itself run on the corrected model, which is its rollout wherever the rollout's
+        // actions were within the plan's limits.
         let along = best.as_ref().filter(|b| b.0 && config.correct_refine);
         let mut corrected = None;
-        if let Some(b) = along {
+        if let Some((_, _, teacher, taught, tr)) = along {
             let mut m = model.clone();
-            m.correct_along(&b.4.xs, &b.4.us);
-            let polished = ilqr_on_model(&m, cost, &x0, &b.4.us, &full_limits, &ilqr_settings);
+            m.correct_along(&tr.xs, &tr.us);
+            let start = closed_loop_rollout(&m, cost, taught, &teacher.gain, &plan_limits);
+            let polished = ilqr_on_model(&m, cost, &x0, &start.us, &plan_limits, &ilqr_settings);
             if polished.cost < plan.cost {
                 plan = polished;
                 corrected = Some(m);

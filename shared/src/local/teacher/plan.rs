@@ -407,6 +407,19 @@ fn line_step(
     })
 }
 
+/// The controller u_t = ū_t + K_t (x_t − x̄_t) of `plan` with gains `gain` (T × dU × dX),
+/// rolled out on the model from the plan's x̄_0, each action clipped to ±`limits`.
+pub fn closed_loop_rollout(
+    model: &RffModel,
+    cost: &dyn Cost,
+    plan: &Plan,
+    gain: &[f64],
+    limits: &[f64],
+) -> Plan {
+    let zeros = vec![0.0; plan.us.len()];
+    line_step(model, cost, plan, gain, &zeros, 0.0, limits)
+}
+
 /// Box-constrained iLQR on the model from the actions `us` (T × dU), |u| ≤ `limits`.
 pub fn ilqr_on_model(
     model: &RffModel,
@@ -682,6 +695,71 @@ mod tests {
             "{:?}",
             &plan.xs[(t_len - 1) * 2..]
         );
+    }
+
+    /// Abbeel et al.'s correction against a bias the model cannot know: the true system is the
+    /// integrator with a constant drift of 0.01 on x₁. The teacher planned on the fitted model
+    /// settles off the goal on the true system (its feedback balances the drift); the model
+    /// corrected along that rollout reproduces it when the teacher is run on it, and the plan
+    /// polished from there, executed on the true system, ends far nearer the goal.
+    #[test]
+    fn a_plan_polished_on_the_corrected_model_removes_an_unmodelled_drift() {
+        let model = integrator(100.0);
+        let cost = quadratic();
+        let (x0, t_len, limits) = ([1.0, 0.0], 60, [100.0]);
+        let settings = IlqrSettings {
+            iterations: 50,
+            tolerance: 1e-10,
+            prune_at: 0,
+            prune_ratio: 1.0,
+        };
+        // The controller u = ū_t + K_t (x − x̄_t) of a plan, run on the drifting true system.
+        let execute = |plan: &Plan, gain: &[f64]| {
+            let (mut xs, mut us) = (x0.to_vec(), Vec::new());
+            for t in 0..t_len {
+                let x = [xs[2 * t], xs[2 * t + 1]];
+                let u = plan.us[t]
+                    + gain[2 * t] * (x[0] - plan.xs[2 * t])
+                    + gain[2 * t + 1] * (x[1] - plan.xs[2 * t + 1]);
+                us.push(u);
+                if t + 1 < t_len {
+                    xs.extend_from_slice(&[x[0] + 0.1 * x[1], x[1] + 0.1 * u + 0.01]);
+                }
+            }
+            (xs, us)
+        };
+        let plan = ilqr_on_model(&model, &cost, &x0, &vec![0.0; t_len], &limits, &settings);
+        let gain = lqr_gains(&model, &cost, &plan).unwrap();
+        let (xs, us) = execute(&plan, &gain);
+        // How far the true system ends from where the model said the plan would.
+        let miss = |plan: &Plan, xs: &[f64]| {
+            (0..2)
+                .map(|k| (xs[2 * (t_len - 1) + k] - plan.xs[2 * (t_len - 1) + k]).abs())
+                .fold(0.0, f64::max)
+        };
+        let before = miss(&plan, &xs);
+        let mut corrected = model.clone();
+        corrected.correct_along(&xs, &us);
+        let start = closed_loop_rollout(&corrected, &cost, &plan, &gain, &limits);
+        let off = start
+            .xs
+            .iter()
+            .zip(&xs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            off < 1e-9,
+            "the teacher on the corrected model is off its rollout by {off}"
+        );
+        let polished = ilqr_on_model(&corrected, &cost, &x0, &start.us, &limits, &settings);
+        let gain = lqr_gains(&corrected, &cost, &polished).unwrap();
+        let after = miss(&polished, &execute(&polished, &gain).0);
+        assert!(
+            before > 0.01 && after < before / 100.0,
+            "the true final state misses the plan's by {before} before the correction, {after} after"
+        );
+        // And the polished plan ends nearer the goal than the first one did on the true system.
+        assert!(polished.xs[2 * (t_len - 1)].abs() < xs[2 * (t_len - 1)].abs());
     }
 
     /// With a tight box, the plan stays inside it, and the box costs: the optimum under the box
