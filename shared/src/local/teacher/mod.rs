@@ -98,7 +98,7 @@ impl Default for ModelConfig {
             ilqr_tolerance: 1e-4,
             prune_at: 0,
             prune_ratio: 1.3,
-            correct_refine: false,
+            correct_refine: true,
         }
     }
 }
