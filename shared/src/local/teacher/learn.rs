@@ -97,6 +97,19 @@ pub struct Teacher {
 /// Seeds of the teacher's streams: apart from the iterations' and the search's.
 const TEACHER_STREAM: u64 = 0x7EAC_4E20_0000_0003;
 
+/// The best teacher executed so far (module docs, step 4).
+struct Best {
+    /// Whether its rollout passed the success test.
+    verified: bool,
+    /// Its cost on the environment.
+    cost: f64,
+    controller: LinearGaussianController,
+    /// The plan it was made from.
+    plan: Plan,
+    /// Its rollout on the environment.
+    rollout: Trajectory,
+}
+
 /// Transitions gathered so far.
 #[derive(Default)]
 struct Data {
@@ -208,8 +221,7 @@ pub fn learn_teacher(
         prune_ratio: config.prune_ratio,
     };
     let mut rounds = Vec::new();
-    // (verified, cost on the environment, controller, plan, the executed rollout).
-    let mut best: Option<(bool, f64, LinearGaussianController, Plan, Trajectory)> = None;
+    let mut best: Option<Best> = None;
     let mut last: Option<Plan> = None;
     let mut first_success: Option<usize> = None;
     for round in 0..config.rounds {
@@ -223,8 +235,8 @@ pub fn learn_teacher(
         // Seed the search with the best verified plan so far, else the last one.
         let seed_plan = best
             .as_ref()
-            .filter(|b| b.0)
-            .map(|b| b.3.us.clone())
+            .filter(|b| b.verified)
+            .map(|b| b.plan.us.clone())
             .or_else(|| last.as_ref().map(|p| p.us.clone()));
         let two = config.plan_limit < 1.0 && config.plan_limit_share > 0.0;
         let mut plan_at = |bounds: &[f64], salt: u64| {
@@ -254,24 +266,32 @@ pub fn learn_teacher(
             }
         }
         // `correct_refine`, once a rollout is verified: the best verified teacher polished on
-        // the model corrected along its rollout (module docs, step 4), executed instead of the
+        // the model corrected along its rollout (module docs, step 3), executed instead of the
         // plan above when the corrected model scores it cheaper. The iLQR starts from the
         // teacher itself run on the corrected model, which is its rollout wherever the rollout's
         // actions were within the plan's limits.
-        let along = best.as_ref().filter(|b| b.0 && config.correct_refine);
-        let mut corrected = None;
-        if let Some((_, _, teacher, taught, tr)) = along {
-            let mut m = model.clone();
-            m.correct_along(&tr.xs, &tr.us);
-            let start = closed_loop_rollout(&m, cost, taught, &teacher.gain, &plan_limits);
-            let polished = ilqr_on_model(&m, cost, &x0, &start.us, &plan_limits, &ilqr_settings);
+        if let Some(b) = best
+            .as_ref()
+            .filter(|b| b.verified && config.correct_refine)
+        {
+            let mut corrected = model.clone();
+            corrected.correct_along(&b.rollout.xs, &b.rollout.us);
+            let start =
+                closed_loop_rollout(&corrected, cost, &b.plan, &b.controller.gain, &plan_limits);
+            let polished = ilqr_on_model(
+                &corrected,
+                cost,
+                &x0,
+                &start.us,
+                &plan_limits,
+                &ilqr_settings,
+            );
             if polished.cost < plan.cost {
                 plan = polished;
-                corrected = Some(m);
             }
         }
-        let planned_on = corrected.as_ref().unwrap_or(&model);
-        let gain = lqr_gains(planned_on, cost, &plan).ok_or(TeacherError::Gains { round })?;
+        // The correction moves predictions, not Jacobians: the gains are the model's either way.
+        let gain = lqr_gains(&model, cost, &plan).ok_or(TeacherError::Gains { round })?;
         let controller = plan_controller(&plan, &gain, shape, variance);
         let tr = rollout(env, condition, &controller, None, cost)?;
         steps += per_rollout;
@@ -284,20 +304,18 @@ pub fn learn_teacher(
             succeeded: outcome.succeeded,
             steps,
         });
-        let better = match &best {
-            None => true,
-            Some((ok, c, _, _, _)) => {
-                (outcome.succeeded && !ok) || (outcome.succeeded == *ok && outcome.cost < *c)
-            }
-        };
+        let better = best.as_ref().is_none_or(|b| {
+            (outcome.succeeded && !b.verified)
+                || (outcome.succeeded == b.verified && outcome.cost < b.cost)
+        });
         if better {
-            best = Some((
-                outcome.succeeded,
-                outcome.cost,
+            best = Some(Best {
+                verified: outcome.succeeded,
+                cost: outcome.cost,
                 controller,
-                plan.clone(),
-                tr,
-            ));
+                plan: plan.clone(),
+                rollout: tr,
+            });
         }
         last = Some(plan);
         if outcome.succeeded && first_success.is_none() {
@@ -307,7 +325,12 @@ pub fn learn_teacher(
             break;
         }
     }
-    let (verified, cost, controller, _, _) = best.expect("rounds >= 1 (validated)");
+    let Best {
+        verified,
+        cost,
+        controller,
+        ..
+    } = best.expect("rounds >= 1 (validated)");
     Ok(Teacher {
         controller,
         verified,

@@ -67,9 +67,11 @@ pub struct ModelConfig {
     pub prune_at: usize,
     /// See `prune_at`.
     pub prune_ratio: f64,
-    /// The `refine` rounds plan on the model corrected along the best verified rollout (Abbeel,
-    /// Quigley & Ng 2006): each step's prediction gets that rollout's residual at the same step,
-    /// so the model reproduces it exactly, and the iLQR starts from its executed actions alone.
+    /// Once a rollout is verified, each round also polishes the best verified teacher on the
+    /// model corrected along its rollout (Abbeel, Quigley & Ng 2006: each step's prediction
+    /// gets that rollout's residual at the same step, so the model reproduces it), by an iLQR
+    /// within the plan's limits from that teacher run on the corrected model, and executes the
+    /// polished plan when the corrected model scores it cheaper than the round's global plan.
     pub correct_refine: bool,
 }
 
